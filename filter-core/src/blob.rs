@@ -1,0 +1,748 @@
+//! The weight blob: one versioned, CRC-checked file that the host exports and the device
+//! reads in place from flash. The byte layout is specified in `FORMAT.md`.
+//!
+//! Loading ([`Weights::parse`]) checks everything before any tensor is used and returns a
+//! [`LoadError`] naming the first problem. Tensors stay in the blob: a [`Tensor`] is a view
+//! of 4-byte little-endian words, decoded one at a time as the layers run, so nothing is
+//! copied into RAM and no `unsafe` cast is needed.
+//!
+//! Writing ([`write_blob`]) needs no allocation either: it fills a caller's buffer, pulling
+//! each tensor's values from a callback.
+
+use crate::crc32::crc32;
+use crate::dims::Dims;
+use serde::{Deserialize, Serialize};
+
+/// The four bytes every blob starts with.
+pub const MAGIC: [u8; 4] = *b"DAFB";
+/// The format version this crate reads and writes.
+pub const FORMAT_VERSION: u16 = 1;
+/// Size of the fixed preamble (magic, version, flags, header length, total length).
+pub const PREAMBLE_LEN: usize = 16;
+/// Most tensor-table entries a blob may have.
+pub const MAX_TENSORS: usize = 48;
+
+/// Where a blob came from (stored in the header, printed by tools).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Provenance<'a> {
+    /// Task the weights were trained on (e.g. `half-cheetah`), or `none`.
+    pub task: &'a str,
+    /// Delay model used in training (e.g. `uniform:0:10`).
+    pub delay: &'a str,
+    /// Training method (`da`, `undelayed`, ...), or `random-init`.
+    pub method: &'a str,
+    /// Training seed.
+    pub seed: u64,
+    /// Source revision (git commit) that produced the blob.
+    pub commit: &'a str,
+    /// Environment steps trained for (0 for random weights).
+    pub env_steps: u64,
+    /// True when the weights are random, not trained.
+    pub random_init: bool,
+}
+
+/// One tensor-table entry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TableEntry<'a> {
+    /// Tensor name (see [`TENSOR_NAMES`]).
+    pub name: &'a str,
+    /// Rows (output size for a weight matrix).
+    pub rows: u32,
+    /// Columns (input size; 1 for a vector).
+    pub cols: u32,
+    /// Byte offset from the start of the blob; a multiple of 4.
+    pub offset: u32,
+}
+
+/// The postcard-encoded header that follows the preamble.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Header<'a> {
+    /// Model dimensions.
+    pub dims: Dims,
+    /// Training provenance.
+    #[serde(borrow)]
+    pub provenance: Provenance<'a>,
+    /// Tensor table.
+    #[serde(borrow)]
+    pub tensors: heapless::Vec<TableEntry<'a>, MAX_TENSORS>,
+}
+
+/// Why a blob was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum LoadError {
+    /// The blob is shorter than its preamble or its declared length.
+    Truncated {
+        /// Bytes needed.
+        needed: usize,
+        /// Bytes present.
+        len: usize,
+    },
+    /// The blob does not start with [`MAGIC`].
+    BadMagic,
+    /// The format version is not [`FORMAT_VERSION`].
+    UnsupportedVersion {
+        /// Version in the blob.
+        found: u16,
+    },
+    /// The preamble's reserved flags are not zero.
+    UnsupportedFlags(u16),
+    /// More bytes than the declared length.
+    TrailingBytes {
+        /// Declared total length.
+        declared: usize,
+        /// Bytes present.
+        len: usize,
+    },
+    /// The CRC-32 over the blob does not match the stored one.
+    BadCrc {
+        /// CRC stored in the last 4 bytes.
+        stored: u32,
+        /// CRC computed over the rest.
+        computed: u32,
+    },
+    /// The header does not decode.
+    BadHeader,
+    /// A model dimension differs from the compile-time model.
+    DimMismatch {
+        /// Which dimension.
+        field: &'static str,
+        /// The compile-time value.
+        expected: u32,
+        /// The blob's value.
+        found: u32,
+    },
+    /// A required tensor is missing from the table.
+    MissingTensor(&'static str),
+    /// A tensor appears twice in the table.
+    DuplicateTensor(&'static str),
+    /// A tensor has the wrong shape for the header's dims.
+    TensorShape {
+        /// Tensor name.
+        name: &'static str,
+        /// Expected (rows, cols).
+        expected: (u32, u32),
+        /// Found (rows, cols).
+        found: (u32, u32),
+    },
+    /// A tensor's bytes are unaligned, overlap the header or run past the data.
+    TensorRange(&'static str),
+    /// A weight is NaN or infinite.
+    NonFinite {
+        /// Tensor name.
+        name: &'static str,
+        /// Element index.
+        index: u32,
+    },
+    /// An observation scale is not positive, or an action bound has low >= high.
+    BadScaling {
+        /// Tensor name.
+        name: &'static str,
+        /// Element index.
+        index: u32,
+    },
+}
+
+impl core::fmt::Display for LoadError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match *self {
+            LoadError::Truncated { needed, len } => {
+                write!(f, "blob truncated: {len} bytes, need {needed}")
+            }
+            LoadError::BadMagic => write!(f, "not a DA-Filter blob (bad magic)"),
+            LoadError::UnsupportedVersion { found } => write!(
+                f,
+                "blob format version {found} is not supported (this build reads {FORMAT_VERSION})"
+            ),
+            LoadError::UnsupportedFlags(v) => write!(f, "unsupported blob flags {v:#06x}"),
+            LoadError::TrailingBytes { declared, len } => {
+                write!(f, "blob has {len} bytes but declares {declared}")
+            }
+            LoadError::BadCrc { stored, computed } => write!(
+                f,
+                "blob CRC mismatch (stored {stored:#010x}, computed {computed:#010x}): corrupt"
+            ),
+            LoadError::BadHeader => write!(f, "blob header does not decode"),
+            LoadError::DimMismatch {
+                field,
+                expected,
+                found,
+            } => write!(
+                f,
+                "blob model dimension `{field}` is {found}, this build expects {expected}"
+            ),
+            LoadError::MissingTensor(n) => write!(f, "blob lacks tensor `{n}`"),
+            LoadError::DuplicateTensor(n) => write!(f, "blob has tensor `{n}` twice"),
+            LoadError::TensorShape {
+                name,
+                expected,
+                found,
+            } => write!(
+                f,
+                "tensor `{name}` is {}x{}, expected {}x{}",
+                found.0, found.1, expected.0, expected.1
+            ),
+            LoadError::TensorRange(n) => write!(f, "tensor `{n}` lies outside the data area"),
+            LoadError::NonFinite { name, index } => {
+                write!(f, "tensor `{name}` element {index} is not finite")
+            }
+            LoadError::BadScaling { name, index } => {
+                write!(f, "scaling tensor `{name}` element {index} is invalid")
+            }
+        }
+    }
+}
+
+impl core::error::Error for LoadError {}
+
+/// Tensor names, in table order. The first [`REQUIRED_TENSORS`] must be present; the rest
+/// (the observation decoder) are optional but come as a set.
+pub const TENSOR_NAMES: [&str; REQUIRED_TENSORS + DECODER_TENSORS] = [
+    "obs.shift",
+    "obs.scale",
+    "act.low",
+    "act.high", // scaling
+    "enc.w",
+    "enc.ln.g",
+    "enc.ln.b", // encoder
+    "img.w",
+    "img.ln.g",
+    "img.ln.b", // transition input
+    "gru.w",
+    "gru.ln.g",
+    "gru.ln.b", // GRU
+    "prior.w1",
+    "prior.ln.g",
+    "prior.ln.b",
+    "prior.w2",
+    "prior.b2", // prior head
+    "post.w1",
+    "post.ln.g",
+    "post.ln.b",
+    "post.w2",
+    "post.b2", // posterior head
+    "actor.w1",
+    "actor.ln.g",
+    "actor.ln.b",
+    "actor.w2",
+    "actor.b2", // actor
+    "dec.w1",
+    "dec.ln.g",
+    "dec.ln.b",
+    "dec.w2",
+    "dec.b2", // optional decoder
+];
+/// Number of tensors every blob must have.
+pub const REQUIRED_TENSORS: usize = 28;
+/// Number of tensors in the optional decoder set.
+pub const DECODER_TENSORS: usize = 5;
+
+/// Shape (rows, cols) of tensor `index` of [`TENSOR_NAMES`] for the given dims.
+pub const fn tensor_shape(index: usize, d: &Dims) -> (u32, u32) {
+    let (o, a, h, det, z, f) = (d.obs, d.act, d.hidden, d.deter, d.stoch(), d.feat());
+    match index {
+        0 | 1 => (o, 1),
+        2 | 3 => (a, 1),
+        4 => (h, o),
+        7 => (h, z + a),
+        10 => (3 * det, h + det),
+        11 | 12 => (3 * det, 1),
+        13 => (h, det),
+        16 | 21 => (z, h),
+        17 | 22 => (z, 1),
+        18 => (h, det + h),
+        23 | 28 => (h, f),
+        26 => (2 * a, h),
+        27 => (2 * a, 1),
+        31 => (o, h),
+        32 => (o, 1),
+        5 | 6 | 8 | 9 | 14 | 15 | 19 | 20 | 24 | 25 | 29 | 30 => (h, 1),
+        _ => (0, 0),
+    }
+}
+
+/// A read-only view of one tensor in the blob: row-major little-endian `f32` words.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Tensor<'a> {
+    words: &'a [[u8; 4]],
+    rows: usize,
+    cols: usize,
+}
+
+impl<'a> Tensor<'a> {
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    /// The raw words (for LayerNorm gains and biases).
+    pub fn words(&self) -> &'a [[u8; 4]] {
+        self.words
+    }
+    /// Element `i` (row-major), or 0.0 past the end.
+    pub fn get(&self, i: usize) -> f32 {
+        self.words.get(i).map_or(0.0, |w| f32::from_le_bytes(*w))
+    }
+    /// Iterates the elements.
+    pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
+        self.words.iter().map(|w| f32::from_le_bytes(*w))
+    }
+
+    /// `out[i] += sum_j W[i, col + j] * x[j]`, `j` ascending, for every row `i`.
+    #[inline]
+    pub fn matvec_acc(&self, col: usize, x: &[f32], out: &mut [f32]) {
+        if self.cols == 0 {
+            return;
+        }
+        for (row, y) in self.words.chunks_exact(self.cols).zip(out.iter_mut()) {
+            let seg = row.get(col..col + x.len()).unwrap_or(&[]);
+            let mut acc = *y;
+            for (w, xv) in seg.iter().zip(x) {
+                acc += f32::from_le_bytes(*w) * *xv;
+            }
+            *y = acc;
+        }
+    }
+
+    /// Like [`matvec_acc`](Self::matvec_acc) but skips exact zeros in `x` (one-hot latents).
+    ///
+    /// Bit-identical to the dense version: the per-row sums still run in `j` order, and
+    /// adding `w * 0.0` to an accumulator that started at `+0.0` never changes it.
+    #[inline]
+    pub fn matvec_acc_sparse(&self, col: usize, x: &[f32], out: &mut [f32]) {
+        if self.cols == 0 {
+            return;
+        }
+        for (j, xv) in x.iter().enumerate() {
+            if *xv == 0.0 {
+                continue;
+            }
+            for (row, y) in self.words.chunks_exact(self.cols).zip(out.iter_mut()) {
+                if let Some(w) = row.get(col + j) {
+                    *y += f32::from_le_bytes(*w) * *xv;
+                }
+            }
+        }
+    }
+
+    /// `out[i] += v[i]` (bias add).
+    #[inline]
+    pub fn add_to(&self, out: &mut [f32]) {
+        for (y, w) in out.iter_mut().zip(self.words) {
+            *y += f32::from_le_bytes(*w);
+        }
+    }
+}
+
+/// A parsed, fully checked blob: header fields plus a view of every tensor.
+#[derive(Clone, Debug)]
+pub struct Weights<'a> {
+    /// Model dimensions from the header.
+    pub dims: Dims,
+    /// Training provenance from the header.
+    pub provenance: Provenance<'a>,
+    /// Whether the optional observation decoder is present.
+    pub has_decoder: bool,
+    tensors: [Tensor<'a>; REQUIRED_TENSORS + DECODER_TENSORS],
+}
+
+fn read_u16(b: &[u8], at: usize) -> u16 {
+    let mut w = [0u8; 2];
+    if let Some(s) = b.get(at..at + 2) {
+        w.copy_from_slice(s);
+    }
+    u16::from_le_bytes(w)
+}
+
+fn read_u32(b: &[u8], at: usize) -> u32 {
+    let mut w = [0u8; 4];
+    if let Some(s) = b.get(at..at + 4) {
+        w.copy_from_slice(s);
+    }
+    u32::from_le_bytes(w)
+}
+
+impl<'a> Weights<'a> {
+    /// Parses and checks a blob. Checks run in this order, and the first failure is
+    /// returned: length of the preamble, magic, version, flags, declared length, CRC,
+    /// header decoding, tensor table (names, shapes, ranges), finite values, scaling.
+    pub fn parse(blob: &'a [u8]) -> Result<Self, LoadError> {
+        let len = blob.len();
+        if len < PREAMBLE_LEN + 4 {
+            return Err(LoadError::Truncated {
+                needed: PREAMBLE_LEN + 4,
+                len,
+            });
+        }
+        if blob.get(0..4) != Some(&MAGIC[..]) {
+            return Err(LoadError::BadMagic);
+        }
+        let version = read_u16(blob, 4);
+        if version != FORMAT_VERSION {
+            return Err(LoadError::UnsupportedVersion { found: version });
+        }
+        let flags = read_u16(blob, 6);
+        if flags != 0 {
+            return Err(LoadError::UnsupportedFlags(flags));
+        }
+        let header_len = read_u32(blob, 8) as usize;
+        let total = read_u32(blob, 12) as usize;
+        if total < PREAMBLE_LEN + 4 || len < total {
+            return Err(LoadError::Truncated {
+                needed: total.max(PREAMBLE_LEN + 4),
+                len,
+            });
+        }
+        if len > total {
+            return Err(LoadError::TrailingBytes {
+                declared: total,
+                len,
+            });
+        }
+        let body = blob.get(..total - 4).unwrap_or(&[]);
+        let stored = read_u32(blob, total - 4);
+        let computed = crc32(body);
+        if stored != computed {
+            return Err(LoadError::BadCrc { stored, computed });
+        }
+        let header_bytes = blob
+            .get(PREAMBLE_LEN..PREAMBLE_LEN.saturating_add(header_len))
+            .ok_or(LoadError::BadHeader)?;
+        let (header, rest): (Header<'a>, &[u8]) =
+            postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+        if !rest.is_empty() {
+            return Err(LoadError::BadHeader);
+        }
+        let data_start = PREAMBLE_LEN + header_len;
+        let data_end = total - 4;
+        let dims = header.dims;
+        if dims.obs == 0 || dims.act == 0 || dims.deter == 0 || dims.groups == 0 {
+            return Err(LoadError::BadHeader);
+        }
+        if dims.classes < 2 || dims.hidden == 0 {
+            return Err(LoadError::BadHeader);
+        }
+
+        let mut tensors = [Tensor::default(); REQUIRED_TENSORS + DECODER_TENSORS];
+        let mut found = [false; REQUIRED_TENSORS + DECODER_TENSORS];
+        for entry in header.tensors.iter() {
+            // Unknown names are skipped: a newer exporter may add tensors (e.g. reward
+            // heads) that a device does not need.
+            let Some(idx) = TENSOR_NAMES
+                .iter()
+                .take(REQUIRED_TENSORS + DECODER_TENSORS)
+                .position(|n| *n == entry.name)
+            else {
+                continue;
+            };
+            let name = TENSOR_NAMES.get(idx).copied().unwrap_or("?");
+            let (Some(slot), Some(seen)) = (tensors.get_mut(idx), found.get_mut(idx)) else {
+                continue;
+            };
+            if *seen {
+                return Err(LoadError::DuplicateTensor(name));
+            }
+            *seen = true;
+            let expected = tensor_shape(idx, &dims);
+            if (entry.rows, entry.cols) != expected {
+                return Err(LoadError::TensorShape {
+                    name,
+                    expected,
+                    found: (entry.rows, entry.cols),
+                });
+            }
+            let n = (entry.rows as usize)
+                .checked_mul(entry.cols as usize)
+                .and_then(|n| n.checked_mul(4))
+                .ok_or(LoadError::TensorRange(name))?;
+            let start = entry.offset as usize;
+            let end = start.checked_add(n).ok_or(LoadError::TensorRange(name))?;
+            if !start.is_multiple_of(4) || start < data_start || end > data_end {
+                return Err(LoadError::TensorRange(name));
+            }
+            let bytes = blob.get(start..end).ok_or(LoadError::TensorRange(name))?;
+            let (words, _) = bytes.as_chunks::<4>();
+            *slot = Tensor {
+                words,
+                rows: entry.rows as usize,
+                cols: entry.cols as usize,
+            };
+        }
+        for (i, seen) in found.iter().enumerate().take(REQUIRED_TENSORS) {
+            if !seen {
+                return Err(LoadError::MissingTensor(
+                    TENSOR_NAMES.get(i).copied().unwrap_or("?"),
+                ));
+            }
+        }
+        let decoder = found.get(REQUIRED_TENSORS..).unwrap_or(&[]);
+        let has_decoder = decoder.iter().all(|s| *s);
+        // A partial decoder is a broken export, not an absent decoder.
+        if !has_decoder && decoder.iter().any(|s| *s) {
+            let missing = decoder.iter().position(|s| !*s).unwrap_or(0);
+            let name = TENSOR_NAMES.get(REQUIRED_TENSORS + missing).copied();
+            return Err(LoadError::MissingTensor(name.unwrap_or("?")));
+        }
+        for (i, t) in tensors.iter().enumerate() {
+            let name = TENSOR_NAMES.get(i).copied().unwrap_or("?");
+            if let Some(index) = t.iter().position(|v| !v.is_finite()) {
+                return Err(LoadError::NonFinite {
+                    name,
+                    index: index as u32,
+                });
+            }
+        }
+        let w = Weights {
+            dims,
+            provenance: header.provenance,
+            has_decoder,
+            tensors,
+        };
+        if let Some(index) = w.tensor(1).iter().position(|s| s <= 0.0) {
+            return Err(LoadError::BadScaling {
+                name: "obs.scale",
+                index: index as u32,
+            });
+        }
+        if let Some(index) = w
+            .tensor(2)
+            .iter()
+            .zip(w.tensor(3).iter())
+            .position(|(l, h)| l >= h)
+        {
+            return Err(LoadError::BadScaling {
+                name: "act.high",
+                index: index as u32,
+            });
+        }
+        Ok(w)
+    }
+
+    /// Tensor `index` of [`TENSOR_NAMES`] (empty if absent).
+    pub fn tensor(&self, index: usize) -> Tensor<'a> {
+        self.tensors.get(index).copied().unwrap_or_default()
+    }
+
+    /// Tensor by name (empty if absent or unknown).
+    pub fn tensor_by_name(&self, name: &str) -> Tensor<'a> {
+        TENSOR_NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map_or_else(Tensor::default, |i| self.tensor(i))
+    }
+
+    /// Checks the header dims against `expected`, naming the first difference.
+    pub fn check_dims(&self, expected: &Dims) -> Result<(), LoadError> {
+        let pairs = [
+            ("obs", expected.obs, self.dims.obs),
+            ("act", expected.act, self.dims.act),
+            ("deter", expected.deter, self.dims.deter),
+            ("groups", expected.groups, self.dims.groups),
+            ("classes", expected.classes, self.dims.classes),
+            ("hidden", expected.hidden, self.dims.hidden),
+        ];
+        for (field, expected, found) in pairs {
+            if expected != found {
+                return Err(LoadError::DimMismatch {
+                    field,
+                    expected,
+                    found,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a blob could not be written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum WriteError {
+    /// The output buffer is too small; `needed` bytes are required.
+    BufferTooSmall {
+        /// Bytes required.
+        needed: usize,
+    },
+    /// More than [`MAX_TENSORS`] tensors.
+    TooManyTensors,
+    /// The header could not be encoded.
+    Encode,
+    /// The blob would exceed 4 GiB.
+    TooLarge,
+}
+
+impl core::fmt::Display for WriteError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            WriteError::BufferTooSmall { needed } => {
+                write!(f, "output buffer too small: {needed} bytes needed")
+            }
+            WriteError::TooManyTensors => write!(f, "more than {MAX_TENSORS} tensors"),
+            WriteError::Encode => write!(f, "header encoding failed"),
+            WriteError::TooLarge => write!(f, "blob would exceed 4 GiB"),
+        }
+    }
+}
+
+impl core::error::Error for WriteError {}
+
+/// One tensor to write: name, shape, and a function giving element `i` (row-major).
+pub struct TensorSource<'s> {
+    /// Name (see [`TENSOR_NAMES`]).
+    pub name: &'s str,
+    /// Rows.
+    pub rows: u32,
+    /// Columns.
+    pub cols: u32,
+    /// Element `i` of `rows * cols`.
+    pub values: &'s dyn Fn(usize) -> f32,
+}
+
+fn build_header<'s>(
+    dims: Dims,
+    provenance: Provenance<'s>,
+    tensors: &[TensorSource<'s>],
+    data_start: usize,
+) -> Result<(Header<'s>, usize), WriteError> {
+    let mut table = heapless::Vec::new();
+    let mut at = data_start;
+    for t in tensors {
+        let offset = u32::try_from(at).map_err(|_| WriteError::TooLarge)?;
+        table
+            .push(TableEntry {
+                name: t.name,
+                rows: t.rows,
+                cols: t.cols,
+                offset,
+            })
+            .map_err(|_| WriteError::TooManyTensors)?;
+        at += t.rows as usize * t.cols as usize * 4;
+    }
+    Ok((
+        Header {
+            dims,
+            provenance,
+            tensors: table,
+        },
+        at,
+    ))
+}
+
+/// Writes a blob into `out` and returns its length. Pass an empty `out` to learn the length
+/// (the error is then [`WriteError::BufferTooSmall`] with the size).
+pub fn write_blob(
+    out: &mut [u8],
+    dims: Dims,
+    provenance: Provenance<'_>,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    // Offsets are varints in the header, so the header length depends on them: iterate to a
+    // fixed point (padding to 4 bytes absorbs most changes; converges in <= 3 rounds).
+    let mut header_len = 0usize;
+    let mut scratch = [0u8; 4096];
+    let mut encoded_len;
+    let mut end;
+    let mut rounds = 0;
+    loop {
+        let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
+        let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
+        let encoded = postcard::to_slice(&header, &mut scratch).map_err(|_| WriteError::Encode)?;
+        encoded_len = encoded.len();
+        end = data_end;
+        let padded = (PREAMBLE_LEN + encoded_len).next_multiple_of(4) - PREAMBLE_LEN;
+        if padded == header_len {
+            break;
+        }
+        header_len = padded;
+        rounds += 1;
+        if rounds > 8 {
+            return Err(WriteError::Encode);
+        }
+    }
+    let total = end + 4;
+    let total_u32 = u32::try_from(total).map_err(|_| WriteError::TooLarge)?;
+    if out.len() < total {
+        return Err(WriteError::BufferTooSmall { needed: total });
+    }
+    let (out, _) = out.split_at_mut(total);
+    out.fill(0);
+    let header_bytes = scratch.get(..encoded_len).ok_or(WriteError::Encode)?;
+    let put = |out: &mut [u8], at: usize, bytes: &[u8]| {
+        if let Some(dst) = out.get_mut(at..at + bytes.len()) {
+            dst.copy_from_slice(bytes);
+        }
+    };
+    put(out, 0, &MAGIC);
+    put(out, 4, &FORMAT_VERSION.to_le_bytes());
+    put(out, 6, &0u16.to_le_bytes());
+    put(out, 8, &(header_len as u32).to_le_bytes());
+    put(out, 12, &total_u32.to_le_bytes());
+    put(out, PREAMBLE_LEN, header_bytes);
+    let mut at = PREAMBLE_LEN + header_len;
+    for t in tensors {
+        for i in 0..t.rows as usize * t.cols as usize {
+            put(out, at, &(t.values)(i).to_le_bytes());
+            at += 4;
+        }
+    }
+    let crc = crc32(out.get(..total - 4).unwrap_or(&[]));
+    put(out, total - 4, &crc.to_le_bytes());
+    Ok(total)
+}
+
+/// Deterministic random initial value of element `i` of tensor `index` for `dims`:
+/// weights `U(-1/sqrt(cols), 1/sqrt(cols))`, LayerNorm gains 1, biases and shifts 0, scales 1,
+/// action bounds -1 and 1.
+pub fn random_init_value(index: usize, dims: &Dims, seed: u64, i: usize) -> f32 {
+    let name = TENSOR_NAMES.get(index).copied().unwrap_or("");
+    let (_, cols) = tensor_shape(index, dims);
+    if name == "obs.scale" || name == "act.high" || name.ends_with(".ln.g") {
+        1.0
+    } else if name == "act.low" {
+        -1.0
+    } else if name.ends_with(".w") || name.ends_with(".w1") || name.ends_with(".w2") {
+        let u = crate::rng::uniform(seed, crate::rng::Stream::User, index as u64, 0, i as u32);
+        (2.0 * u - 1.0) / libm::sqrtf(cols as f32)
+    } else {
+        0.0
+    }
+}
+
+/// Writes a blob of deterministic random weights (labelled `random_init`) for `dims`.
+pub fn write_random_blob(
+    out: &mut [u8],
+    dims: Dims,
+    seed: u64,
+    with_decoder: bool,
+    commit: &str,
+) -> Result<usize, WriteError> {
+    let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
+    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
+        core::array::from_fn(|idx| move |i: usize| random_init_value(idx, &dims, seed, i));
+    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
+    for (idx, fill) in fills.iter().enumerate().take(count) {
+        let (rows, cols) = tensor_shape(idx, &dims);
+        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
+        sources
+            .push(TensorSource {
+                name,
+                rows,
+                cols,
+                values: fill,
+            })
+            .map_err(|_| WriteError::TooManyTensors)?;
+    }
+    let provenance = Provenance {
+        task: "none",
+        delay: "none",
+        method: "random-init",
+        seed,
+        commit,
+        env_steps: 0,
+        random_init: true,
+    };
+    write_blob(out, dims, provenance, &sources)
+}

@@ -1,0 +1,59 @@
+//! # filter-core
+//!
+//! A `no_std`, allocation-free, `unsafe`-free runtime that keeps a belief over the *current*
+//! latent state of a Dreamer-style RSSM world model while sensor frames arrive late, out of
+//! order or not at all, and picks actions from that belief (DA-Dreamer's inference mode).
+//!
+//! ## Architecture
+//! - [`dims`]: compile-time model dimensions ([`ModelDims`], [`model_dims!`]); every buffer
+//!   is an array sized by them.
+//! - [`blob`]: the versioned, CRC-checked weight file, parsed in place from flash
+//!   (`FORMAT.md` has the byte layout) and written without allocation.
+//! - [`model`]: the RSSM step (encoder, GRU transition, prior and posterior heads), the actor
+//!   and the optional decoder, evaluated from the blob's tensors. Equations in its docs.
+//! - [`filter`]: the delay filter: checkpoint at `kappa - 1`, a `D`-slot ring of actions,
+//!   received frames and cached beliefs, incremental recompute, loss and rejection rules.
+//! - [`rng`]: counter-based random numbers keyed by (seed, tick, particle), so recomputed
+//!   steps draw the same samples.
+//! - [`math`], [`crc32`]: the shared numerics (all through `libm`, so host and device agree
+//!   bit for bit) and the blob checksum.
+//!
+//! ## Use
+//! ```
+//! use filter_core::{blob, ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel};
+//! // On a device the blob comes from `include_bytes!`; here we make a random one.
+//! let mut buf = vec![0u8; 1 << 20];
+//! let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 0, false, "doc").unwrap();
+//! let model = Model::<RefModel>::from_blob(&buf[..n]).unwrap();
+//! let mut filter = DelayFilter::<RefModel, 10, 1>::new(&model, FilterConfig::default());
+//! for tick in 0..5u64 {
+//!     // Frames that arrived this tick, each with its emission tick (here: 2 ticks late).
+//!     if tick >= 2 {
+//!         filter.receive(tick - 2, &[0.0; 17]).unwrap();
+//!     }
+//!     let action = model.act(&filter.features(), ActionMode::Mean, filter.now());
+//!     let _actuator = model.to_actuator(&action);
+//!     filter.advance(&action).unwrap();
+//! }
+//! assert_eq!(filter.counters().received, 3);
+//! ```
+#![no_std]
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
+
+pub mod blob;
+pub mod crc32;
+pub mod dims;
+pub mod filter;
+pub mod math;
+pub mod model;
+pub mod rng;
+#[cfg(feature = "selftest")]
+pub mod selftest;
+
+pub use blob::{LoadError, Weights};
+pub use dims::{Dims, ModelDims, RefModel, Vector};
+pub use filter::{
+    Counters, DelayFilter, FilterConfig, FrameError, Receipt, Recompute, state_bytes,
+};
+pub use model::{ActionMode, Latent, Model, Sampling, StepKey};

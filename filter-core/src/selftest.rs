@@ -1,0 +1,172 @@
+//! A scripted, seeded delay scenario with a checksum of every belief and action.
+//!
+//! The same code runs on the host and on the Cortex-M firmware under QEMU; equal checksums
+//! show that the device computes bit-identical beliefs. The script is stateless per tick:
+//! each frame's delay, loss, duplication and values are hashes of (seed, tick), so no queue
+//! of pending frames is needed. It exercises every filter path: delays `0..=D`, frames
+//! 1-2 ticks past the window (refused as too late), lost frames, duplicates, a frame from
+//! the future, NaN frames, random arrival order, and a bus-off burst with no frames at all.
+
+use crate::crc32::Crc32;
+use crate::dims::{ModelDims, Vector};
+use crate::filter::{Counters, DelayFilter, FilterConfig, FrameError, Receipt};
+use crate::model::{ActionMode, Model};
+use crate::rng::{Stream, hash, normal};
+
+/// Largest window the script supports (it lists candidate frames in a fixed array).
+pub const MAX_SCRIPT_D: usize = 48;
+
+/// Bus-off bursts: no frame is delivered during ticks `[40, 52)` of every 100.
+pub fn in_burst(tick: u64) -> bool {
+    (40..52).contains(&(tick % 100))
+}
+
+/// The scripted observation emitted at `tick` (element `i`): smooth signals plus noise.
+pub fn script_obs<M: ModelDims>(seed: u64, tick: u64) -> M::Obs {
+    let mut o = M::Obs::ZERO;
+    for (i, v) in o.as_mut_slice().iter_mut().enumerate() {
+        let phase = 0.07 * tick as f32 * (1.0 + i as f32 * 0.3) + i as f32;
+        *v = libm::sinf(phase) * (1.0 + i as f32 * 0.5)
+            + 0.05 * normal(seed, Stream::User, tick, 1, i as u32);
+    }
+    o
+}
+
+/// Delivery tick of the frame emitted at `tau`, or `None` if it is never sent.
+/// Delays are uniform on `0..=D+2`: the top two values arrive past the window.
+pub fn script_arrival(seed: u64, tau: u64, d: usize) -> Option<u64> {
+    let h = hash(seed, Stream::User, tau, 2, 0);
+    if h % 100 < 8 {
+        return None; // lost on the bus
+    }
+    Some(tau + (h >> 8) % (d as u64 + 3))
+}
+
+/// Whether the frame emitted at `tau` is sent a second time, one tick after the first.
+pub fn script_duplicated(seed: u64, tau: u64) -> bool {
+    hash(seed, Stream::User, tau, 3, 0) % 100 < 10
+}
+
+/// One tick's outcome.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TickReport {
+    /// Frames handed to the filter this tick (including refused ones).
+    pub frames: u32,
+    /// Model steps evaluated this tick.
+    pub steps: u32,
+}
+
+/// A scripted run of the filter and actor.
+pub struct ScriptedRun<'m, M: ModelDims, const D: usize, const K: usize> {
+    model: &'m Model<'m, M>,
+    filter: DelayFilter<'m, M, D, K>,
+    seed: u64,
+    crc: Crc32,
+}
+
+impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> {
+    /// A run with the filter configured by `config` (its seed also seeds the script).
+    pub fn new(model: &'m Model<'m, M>, config: FilterConfig) -> Self {
+        const { assert!(D <= MAX_SCRIPT_D, "script supports D <= 48") };
+        ScriptedRun {
+            model,
+            filter: DelayFilter::new(model, config),
+            seed: config.seed,
+            crc: Crc32::new(),
+        }
+    }
+
+    /// The filter (for inspection).
+    pub fn filter(&self) -> &DelayFilter<'m, M, D, K> {
+        &self.filter
+    }
+
+    fn deliver(&mut self, tau: u64, obs: &[f32]) {
+        let code: u8 = match self.filter.receive(tau, obs) {
+            Ok(Receipt::Accepted) => 1,
+            Ok(Receipt::Duplicate) => 2,
+            Err(FrameError::TooLate { .. }) => 3,
+            Err(FrameError::Future { .. }) => 4,
+            Err(FrameError::NonFinite { .. }) => 5,
+            Err(_) => 6,
+        };
+        self.crc.update(&[code]);
+    }
+
+    /// Runs one tick: deliver this tick's frames, compute the belief, act, advance.
+    pub fn step(&mut self) -> TickReport {
+        let t = self.filter.now();
+        let before = self.filter.counters().ticks_recomputed;
+        let mut frames: heapless::Vec<u64, { MAX_SCRIPT_D + 4 }> = heapless::Vec::new();
+        if !in_burst(t) {
+            for tau in t.saturating_sub(D as u64 + 3)..=t {
+                let Some(at) = script_arrival(self.seed, tau, D) else {
+                    continue;
+                };
+                let dup = script_duplicated(self.seed, tau) && at + 1 == t;
+                if at == t || dup {
+                    let _ = frames.push(tau);
+                }
+            }
+        }
+        // Arrival order: rotate the list by a per-tick hash, sometimes reversed.
+        let h = hash(self.seed, Stream::User, t, 4, 0);
+        if !frames.is_empty() {
+            let n = frames.len();
+            frames.rotate_left((h % n as u64) as usize);
+            if h & (1 << 20) != 0 {
+                frames.reverse();
+            }
+        }
+        let mut report = TickReport {
+            frames: frames.len() as u32,
+            steps: 0,
+        };
+        for tau in frames.iter().copied() {
+            let obs = script_obs::<M>(self.seed, tau);
+            self.deliver(tau, obs.as_slice());
+        }
+        if h % 50 == 7 {
+            // A frame stamped one tick in the future, then a NaN frame for this tick.
+            let obs = script_obs::<M>(self.seed, t + 1);
+            self.deliver(t + 1, obs.as_slice());
+            let mut bad = script_obs::<M>(self.seed, t);
+            if let Some(v) = bad.as_mut_slice().first_mut() {
+                *v = f32::NAN;
+            }
+            self.deliver(t, bad.as_slice());
+            report.frames += 2;
+        }
+        let feat = self.filter.features();
+        let action = self
+            .model
+            .act(&feat, ActionMode::Sample { seed: self.seed }, t);
+        self.crc.update_f32(feat.as_slice());
+        self.crc.update_f32(action.as_slice());
+        let _ = self.filter.advance(action.as_slice());
+        report.steps = self
+            .filter
+            .counters()
+            .ticks_recomputed
+            .saturating_sub(before);
+        report
+    }
+
+    /// The checksum of everything so far (beliefs, actions, receipts, counters).
+    pub fn checksum(&self) -> u32 {
+        let mut crc = self.crc;
+        let c: Counters = self.filter.counters();
+        for v in [
+            c.received,
+            c.duplicate,
+            c.rejected_late,
+            c.rejected_future,
+            c.rejected_non_finite,
+            c.lost,
+            c.ticks_recomputed,
+        ] {
+            crc.update(&v.to_le_bytes());
+        }
+        crc.finish()
+    }
+}

@@ -1,0 +1,125 @@
+//! Shared helpers for the workspace tests and the benchmark: small model types, blob
+//! builders, and the brute-force reference filter (the oracle).
+#![deny(missing_docs)]
+
+use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, tensor_shape};
+use filter_core::{Dims, Latent, Model, ModelDims, Sampling, StepKey, Vector};
+
+pub mod oracle;
+
+filter_core::model_dims! {
+    /// A tiny model for property tests (fast enough for 10,000 cases).
+    pub struct Tiny { obs: 3, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
+}
+
+filter_core::model_dims! {
+    /// A model with other dims, for mismatch tests.
+    pub struct Other { obs: 4, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
+}
+
+/// A deterministic random-weight blob for `M` in a `Vec`.
+pub fn random_blob<M: ModelDims>(seed: u64, with_decoder: bool) -> Vec<u8> {
+    let dims = Dims::of::<M>();
+    let needed = match blob::write_random_blob(&mut [], dims, seed, with_decoder, "test") {
+        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+        other => panic!("sizing the blob failed: {other:?}"),
+    };
+    let mut out = vec![0u8; needed];
+    let n = blob::write_random_blob(&mut out, dims, seed, with_decoder, "test")
+        .expect("random blob fits its own size");
+    out.truncate(n);
+    out
+}
+
+/// Provenance used by the test blobs.
+pub fn test_provenance() -> Provenance<'static> {
+    Provenance {
+        task: "test",
+        delay: "none",
+        method: "test",
+        seed: 0,
+        commit: "0000000",
+        env_steps: 0,
+        random_init: false,
+    }
+}
+
+/// Writes a blob from explicit tensors `(name, rows, cols, values)`.
+pub fn blob_from(dims: Dims, tensors: &[(&str, u32, u32, Vec<f32>)]) -> Vec<u8> {
+    let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
+        .iter()
+        .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
+        .collect();
+    let sources: Vec<TensorSource<'_>> = tensors
+        .iter()
+        .zip(&fills)
+        .map(|((name, rows, cols, _), f)| TensorSource {
+            name,
+            rows: *rows,
+            cols: *cols,
+            values: f.as_ref(),
+        })
+        .collect();
+    let needed = match blob::write_blob(&mut [], dims, test_provenance(), &sources) {
+        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+        other => panic!("sizing failed: {other:?}"),
+    };
+    let mut out = vec![0u8; needed];
+    let n = blob::write_blob(&mut out, dims, test_provenance(), &sources).expect("write");
+    out.truncate(n);
+    out
+}
+
+/// The full tensor list of a random-init model of `dims`, as explicit values (to edit).
+pub fn random_tensors(
+    dims: Dims,
+    seed: u64,
+    with_decoder: bool,
+) -> Vec<(&'static str, u32, u32, Vec<f32>)> {
+    let count = blob::REQUIRED_TENSORS
+        + if with_decoder {
+            blob::DECODER_TENSORS
+        } else {
+            0
+        };
+    (0..count)
+        .map(|idx| {
+            let (rows, cols) = tensor_shape(idx, &dims);
+            let vals = (0..(rows * cols) as usize)
+                .map(|i| blob::random_init_value(idx, &dims, seed, i))
+                .collect();
+            (TENSOR_NAMES[idx], rows, cols, vals)
+        })
+        .collect()
+}
+
+/// Runs the plain (undelayed) posterior filter over `obs` and `actions` (`actions[t]` is
+/// applied after tick `t`), returning the latent at every tick.
+pub fn posterior_filter<M: ModelDims, const K: usize>(
+    model: &Model<'_, M>,
+    obs: &[M::Obs],
+    actions: &[M::Act],
+    sampling: Sampling,
+    seed: u64,
+) -> Vec<[Latent<M>; K]> {
+    let mut x = [Latent::<M>::ZERO; K];
+    let mut out = Vec::new();
+    for (t, o) in obs.iter().enumerate() {
+        let a = if t == 0 { M::Act::ZERO } else { actions[t - 1] };
+        for (k, p) in x.iter_mut().enumerate() {
+            *p = model.step(
+                p,
+                &a,
+                Some(o),
+                sampling,
+                StepKey {
+                    seed,
+                    tick: t as u64,
+                    particle: k as u32,
+                },
+            );
+        }
+        out.push(x);
+    }
+    out
+}

@@ -1,0 +1,249 @@
+//! The delay filter equals the brute-force reference on random delay patterns, bit for bit:
+//! delays inside and beyond the window, loss, duplicates, bursts, future and NaN frames,
+//! random arrival order, several window sizes, particle counts, sampling modes and both
+//! recompute policies. 10,000 cases in all.
+
+use da_tests::oracle::Oracle;
+use da_tests::{Tiny, posterior_filter, random_blob};
+use filter_core::{DelayFilter, FilterConfig, Model, Recompute, Sampling, Vector};
+use proptest::prelude::*;
+
+/// One emitted frame: its delay (None = lost), whether a copy follows, and its values.
+#[derive(Clone, Debug)]
+struct Emission {
+    delay: Option<u8>,
+    dup_after: Option<u8>,
+    obs: [f32; 3],
+}
+
+#[derive(Clone, Debug)]
+struct Pattern {
+    emissions: Vec<Emission>,
+    actions: Vec<[f32; 2]>,
+    /// Ticks with no deliveries at all (bus-off).
+    burst: Option<(u8, u8)>,
+    /// Per-tick arrival-order seeds.
+    order: Vec<u32>,
+    /// Ticks at which a junk frame (future / NaN / wrong length) is also handed in.
+    junk: Vec<(u8, u8)>,
+}
+
+fn pattern(max_delay: u8) -> impl Strategy<Value = Pattern> {
+    (1usize..36).prop_flat_map(move |ticks| {
+        let emission = (
+            prop_oneof![1 => Just(None), 8 => (0..=max_delay + 2).prop_map(Some)],
+            prop_oneof![5 => Just(None), 1 => (0u8..4).prop_map(Some)],
+            prop::array::uniform3(-3.0f32..3.0),
+        )
+            .prop_map(|(delay, dup_after, obs)| Emission {
+                delay,
+                dup_after,
+                obs,
+            });
+        (
+            prop::collection::vec(emission, ticks),
+            prop::collection::vec(prop::array::uniform2(-1.0f32..1.0), ticks),
+            prop::option::of((0u8..36, 1u8..8)),
+            prop::collection::vec(any::<u32>(), ticks),
+            prop::collection::vec((0u8..36, 0u8..3), 0..4),
+        )
+            .prop_map(|(emissions, actions, burst, order, junk)| Pattern {
+                emissions,
+                actions,
+                burst,
+                order,
+                junk,
+            })
+    })
+}
+
+/// Frames handed in during tick `t`, in the pattern's arrival order.
+fn deliveries(p: &Pattern, t: usize) -> Vec<(u64, [f32; 3])> {
+    if let Some((start, len)) = p.burst
+        && (start as usize..start as usize + len as usize).contains(&t)
+    {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    for (tau, e) in p.emissions.iter().enumerate() {
+        let Some(d) = e.delay else { continue };
+        let first = tau + d as usize;
+        let copy = e.dup_after.map(|g| first + g as usize);
+        if first == t {
+            out.push((tau as u64, e.obs));
+        }
+        if copy == Some(t) {
+            out.push((tau as u64, e.obs));
+        }
+    }
+    let seed = p.order[t] as usize;
+    if !out.is_empty() {
+        let n = out.len();
+        out.rotate_left(seed % n);
+        if seed & 1 == 1 {
+            out.reverse();
+        }
+    }
+    out
+}
+
+fn check<const D: usize, const K: usize>(
+    p: &Pattern,
+    sampling: Sampling,
+    recompute: Recompute,
+) -> Result<(), TestCaseError> {
+    let blob = random_blob::<Tiny>(11, false);
+    let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
+    let seed = 5;
+    let mut filter = DelayFilter::<Tiny, D, K>::new(
+        &model,
+        FilterConfig {
+            seed,
+            sampling,
+            recompute,
+        },
+    );
+    let mut oracle = Oracle::new(&model, D, seed, sampling);
+    for t in 0..p.emissions.len() {
+        for (tau, obs) in deliveries(p, t) {
+            let _ = filter.receive(tau, &obs);
+            oracle.receive(tau, &obs);
+        }
+        for (at, kind) in &p.junk {
+            if *at as usize == t {
+                let (tick, obs): (u64, Vec<f32>) = match kind {
+                    0 => (t as u64 + 1, vec![0.5; 3]),
+                    1 => (t as u64, vec![f32::NAN, 0.0, 0.0]),
+                    _ => (t as u64, vec![0.0; 4]),
+                };
+                assert!(filter.receive(tick, &obs).is_err());
+                oracle.receive(tick, &obs);
+            }
+        }
+        let got = *filter.belief();
+        let want = oracle.belief::<K>();
+        prop_assert_eq!(got, want, "belief differs at tick {}", t);
+        prop_assert_eq!(
+            filter.kappa(),
+            oracle.kappa(),
+            "kappa differs at tick {}",
+            t
+        );
+        filter.advance(&p.actions[t]).expect("valid action");
+        oracle.advance(&p.actions[t]);
+    }
+    let c = filter.counters();
+    prop_assert_eq!(c.received as usize, oracle.accepted().len());
+    prop_assert_eq!(c.duplicate, oracle.duplicates());
+    prop_assert_eq!(c.lost, oracle.lost());
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+    #[test]
+    fn d3_one_particle_sampled(p in pattern(3)) {
+        check::<3, 1>(&p, Sampling::Sample, Recompute::Incremental)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+    #[test]
+    fn d8_two_particles_sampled(p in pattern(8)) {
+        check::<8, 2>(&p, Sampling::Sample, Recompute::Incremental)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+    #[test]
+    fn d1_mode_and_probs(p in pattern(1), probs in any::<bool>()) {
+        let s = if probs { Sampling::Probs } else { Sampling::Mode };
+        check::<1, 1>(&p, s, Recompute::Incremental)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+    #[test]
+    fn d0_no_window(p in pattern(0)) {
+        check::<0, 1>(&p, Sampling::Sample, Recompute::Incremental)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+    #[test]
+    fn d5_paper_recompute_from_checkpoint(p in pattern(5)) {
+        check::<5, 1>(&p, Sampling::Sample, Recompute::FromCheckpoint)?;
+    }
+}
+
+/// With every frame on time the delay filter is the plain posterior filter.
+#[test]
+fn zero_delay_equals_posterior_filter() {
+    let blob = random_blob::<Tiny>(3, false);
+    let model = Model::<Tiny>::from_blob(&blob).unwrap();
+    let obs: Vec<[f32; 3]> = (0..200)
+        .map(|t| [(t as f32 * 0.1).sin(), (t as f32 * 0.05).cos(), 0.3])
+        .collect();
+    let actions: Vec<[f32; 2]> = (0..200).map(|t| [(t as f32 * 0.2).sin(), 0.1]).collect();
+    for sampling in [Sampling::Sample, Sampling::Mode, Sampling::Probs] {
+        let want = posterior_filter::<Tiny, 2>(&model, &obs, &actions, sampling, 9);
+        let mut f = DelayFilter::<Tiny, 10, 2>::new(
+            &model,
+            FilterConfig {
+                seed: 9,
+                sampling,
+                ..FilterConfig::default()
+            },
+        );
+        for t in 0..obs.len() {
+            f.receive(t as u64, &obs[t]).unwrap();
+            assert_eq!(*f.belief(), want[t], "tick {t}");
+            assert_eq!(f.kappa(), t as u64 + 1);
+            f.advance(&actions[t]).unwrap();
+        }
+        let c = f.counters();
+        assert_eq!(
+            (c.received, c.lost, c.ticks_recomputed),
+            (200, 0, 400),
+            "one step per tick per particle"
+        );
+    }
+}
+
+/// Incremental recompute does less work than the paper's recompute-from-checkpoint.
+#[test]
+fn incremental_recomputes_fewer_ticks() {
+    let blob = random_blob::<Tiny>(3, false);
+    let model = Model::<Tiny>::from_blob(&blob).unwrap();
+    let mut inc = DelayFilter::<Tiny, 10, 1>::new(&model, FilterConfig::default());
+    let mut full = DelayFilter::<Tiny, 10, 1>::new(
+        &model,
+        FilterConfig {
+            recompute: Recompute::FromCheckpoint,
+            ..FilterConfig::default()
+        },
+    );
+    // Frames arrive on time, but every 7th is lost: kappa sticks at the lost tick until it
+    // leaves the window, so the paper's filter recomputes up to 11 ticks each tick while the
+    // incremental one recomputes only the new tick.
+    for t in 0..100u64 {
+        for f in [&mut inc, &mut full] {
+            if t % 7 != 3 {
+                f.receive(t, &[0.1; 3]).unwrap();
+            }
+            let _ = f.belief();
+            f.advance(&[0.0; 2]).unwrap();
+        }
+    }
+    assert_eq!(inc.features(), full.features());
+    let (a, b) = (
+        inc.counters().ticks_recomputed,
+        full.counters().ticks_recomputed,
+    );
+    assert!(a * 3 < b, "incremental {a} vs from-checkpoint {b}");
+    assert_eq!(<[f32; 3] as Vector>::LEN, 3);
+}
