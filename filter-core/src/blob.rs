@@ -416,7 +416,12 @@ impl<'a> Weights<'a> {
         if !rest.is_empty() {
             return Err(LoadError::BadHeader);
         }
-        let data_start = PREAMBLE_LEN + header_len;
+        // Data starts at the next multiple of 4; the padding must be zero.
+        let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
+        match blob.get(PREAMBLE_LEN + header_len..data_start) {
+            Some(pad) if pad.iter().all(|b| *b == 0) => {}
+            _ => return Err(LoadError::BadHeader),
+        }
         let data_end = total - 4;
         let dims = header.dims;
         if dims.obs == 0 || dims.act == 0 || dims.deter == 0 || dims.groups == 0 {
@@ -640,28 +645,24 @@ pub fn write_blob(
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
     // Offsets are varints in the header, so the header length depends on them: iterate to a
-    // fixed point (padding to 4 bytes absorbs most changes; converges in <= 3 rounds).
-    let mut header_len = 0usize;
+    // fixed point on the data start (padding to 4 bytes absorbs most changes).
+    let mut data_start = PREAMBLE_LEN;
     let mut scratch = [0u8; 4096];
-    let mut encoded_len;
-    let mut end;
     let mut rounds = 0;
-    loop {
-        let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
+    let (header_len, end) = loop {
         let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
         let encoded = postcard::to_slice(&header, &mut scratch).map_err(|_| WriteError::Encode)?;
-        encoded_len = encoded.len();
-        end = data_end;
-        let padded = (PREAMBLE_LEN + encoded_len).next_multiple_of(4) - PREAMBLE_LEN;
-        if padded == header_len {
-            break;
+        let encoded_len = encoded.len();
+        let start = (PREAMBLE_LEN + encoded_len).next_multiple_of(4);
+        if start == data_start {
+            break (encoded_len, data_end);
         }
-        header_len = padded;
+        data_start = start;
         rounds += 1;
         if rounds > 8 {
             return Err(WriteError::Encode);
         }
-    }
+    };
     let total = end + 4;
     let total_u32 = u32::try_from(total).map_err(|_| WriteError::TooLarge)?;
     if out.len() < total {
@@ -669,7 +670,7 @@ pub fn write_blob(
     }
     let (out, _) = out.split_at_mut(total);
     out.fill(0);
-    let header_bytes = scratch.get(..encoded_len).ok_or(WriteError::Encode)?;
+    let header_bytes = scratch.get(..header_len).ok_or(WriteError::Encode)?;
     let put = |out: &mut [u8], at: usize, bytes: &[u8]| {
         if let Some(dst) = out.get_mut(at..at + bytes.len()) {
             dst.copy_from_slice(bytes);
@@ -681,7 +682,7 @@ pub fn write_blob(
     put(out, 8, &(header_len as u32).to_le_bytes());
     put(out, 12, &total_u32.to_le_bytes());
     put(out, PREAMBLE_LEN, header_bytes);
-    let mut at = PREAMBLE_LEN + header_len;
+    let mut at = data_start;
     for t in tensors {
         for i in 0..t.rows as usize * t.cols as usize {
             put(out, at, &(t.values)(i).to_le_bytes());

@@ -230,13 +230,14 @@ pub struct DelayFilter<'m, M: ModelDims, const D: usize, const K: usize> {
 /// ```text
 /// slot  = 4 * (ACT + OBS + K * (DETER + S*C)) + 4      (bool padded to a word)
 /// state = (D + 1) * slot + 4 * K * (DETER + S*C) + FIXED
-/// FIXED = P + 32 (config) + 24 (now, kappa, fresh_until) + 32 (counters),
-///         rounded up to 8, with P the pointer size (8 on x86-64, 4 on Cortex-M)
+/// FIXED = P + 16 (config: seed and two one-byte enums) + 24 (now, kappa, fresh_until)
+///         + 32 (counters); the total is rounded up to 8 (the alignment of u64).
+///         P is the pointer size: 8 on x86-64, 4 on Cortex-M.
 /// ```
 pub const fn state_bytes<M: ModelDims, const D: usize, const K: usize>() -> usize {
     let latent = <M::Deter as Vector>::LEN + <M::Stoch as Vector>::LEN;
     let slot = 4 * (<M::Act as Vector>::LEN + <M::Obs as Vector>::LEN + K * latent) + 4;
-    let fixed = core::mem::size_of::<usize>() + 32 + 24 + 32;
+    let fixed = core::mem::size_of::<usize>() + 16 + 24 + 32;
     ((D + 1) * slot + 4 * K * latent + fixed).next_multiple_of(8)
 }
 
@@ -284,7 +285,13 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
     /// `kappa`: the oldest tick whose frame has neither arrived nor been declared lost
     /// (`now + 1` when everything up to now has arrived).
     pub fn kappa(&self) -> u64 {
-        self.kappa
+        // The field is the checkpoint's tick + 1, folded forward lazily in `update`; frames
+        // received since then may already have moved the true kappa.
+        let mut k = self.kappa;
+        while k <= self.now && self.slot(k).is_some_and(|s| s.received) {
+            k += 1;
+        }
+        k
     }
 
     /// Event counters since the last reset.

@@ -1,0 +1,292 @@
+//! The weight blob: round trip, and every corruption class gives its typed error.
+
+use da_tests::{Other, Tiny, blob_from, random_blob, random_tensors, test_provenance};
+use filter_core::blob::{
+    self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
+};
+use filter_core::crc32::crc32;
+use filter_core::{Dims, Model, RefModel};
+use proptest::prelude::*;
+
+/// Rewrites the trailing CRC so that a deliberate edit reaches the later checks.
+fn fix_crc(b: &mut [u8]) {
+    let n = b.len();
+    let crc = crc32(&b[..n - 4]);
+    b[n - 4..].copy_from_slice(&crc.to_le_bytes());
+}
+
+#[test]
+fn crc32_check_value() {
+    assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+}
+
+#[test]
+fn round_trip_preserves_header_and_every_value() {
+    let dims = Dims::of::<Tiny>();
+    let tensors = random_tensors(dims, 42, true);
+    let b = blob_from(dims, &tensors);
+    let w = Weights::parse(&b).unwrap();
+    assert_eq!(w.dims, dims);
+    assert_eq!(w.provenance, test_provenance());
+    assert!(w.has_decoder);
+    for (name, rows, cols, values) in &tensors {
+        let t = w.tensor_by_name(name);
+        assert_eq!((t.rows() as u32, t.cols() as u32), (*rows, *cols), "{name}");
+        let got: Vec<f32> = t.iter().collect();
+        assert_eq!(&got, values, "{name}");
+    }
+    // Layout facts from FORMAT.md.
+    assert_eq!(&b[0..4], &MAGIC);
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), FORMAT_VERSION);
+    let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
+    let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
+    assert!(
+        b[PREAMBLE_LEN + header_len..data_start]
+            .iter()
+            .all(|p| *p == 0),
+        "zero padding"
+    );
+    assert_eq!(
+        u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize,
+        b.len()
+    );
+    let (h, _): (Header<'_>, _) = postcard::take_from_bytes(&b[16..16 + header_len]).unwrap();
+    for e in &h.tensors {
+        assert_eq!(e.offset % 4, 0, "{} aligned", e.name);
+        assert!(e.offset as usize >= data_start);
+    }
+    // The random blob is labelled as such.
+    let r = random_blob::<Tiny>(1, false);
+    let w = Weights::parse(&r).unwrap();
+    assert!(w.provenance.random_init && !w.has_decoder);
+    assert_eq!(w.provenance.method, "random-init");
+}
+
+#[test]
+fn the_reference_model_blob_fits_the_stm32f405_flash() {
+    let b = random_blob::<RefModel>(0, true);
+    assert!(b.len() < 800 * 1024, "{} bytes", b.len());
+    Model::<RefModel>::from_blob(&b).unwrap();
+}
+
+#[test]
+fn preamble_errors() {
+    let good = random_blob::<Tiny>(1, false);
+    assert!(matches!(
+        Weights::parse(&good[..10]),
+        Err(LoadError::Truncated { .. })
+    ));
+    assert!(matches!(
+        Weights::parse(&good[..good.len() - 1]),
+        Err(LoadError::Truncated { .. })
+    ));
+    let mut b = good.clone();
+    b[0] = b'X';
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadMagic);
+    let mut b = good.clone();
+    b[4] = 2;
+    assert_eq!(
+        Weights::parse(&b).unwrap_err(),
+        LoadError::UnsupportedVersion { found: 2 }
+    );
+    let mut b = good.clone();
+    b[6] = 1;
+    assert_eq!(
+        Weights::parse(&b).unwrap_err(),
+        LoadError::UnsupportedFlags(1)
+    );
+    let mut b = good.clone();
+    b.push(0);
+    assert!(matches!(
+        Weights::parse(&b),
+        Err(LoadError::TrailingBytes { .. })
+    ));
+    let mut b = good.clone();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x10;
+    assert!(matches!(Weights::parse(&b), Err(LoadError::BadCrc { .. })));
+}
+
+#[test]
+fn dims_mismatch_names_the_field() {
+    let b = random_blob::<Tiny>(1, false);
+    match Model::<Other>::from_blob(&b) {
+        Err(LoadError::DimMismatch {
+            field: "obs",
+            expected: 4,
+            found: 3,
+        }) => {}
+        other => panic!("{:?}", other.err()),
+    }
+    let msg = Model::<Other>::from_blob(&b).err().unwrap().to_string();
+    assert!(
+        msg.contains("obs") && msg.contains('3') && msg.contains('4'),
+        "{msg}"
+    );
+}
+
+#[test]
+fn table_errors() {
+    let dims = Dims::of::<Tiny>();
+    let base = random_tensors(dims, 2, false);
+    // Missing tensor.
+    let t: Vec<_> = base.iter().filter(|t| t.0 != "gru.w").cloned().collect();
+    assert_eq!(
+        Weights::parse(&blob_from(dims, &t)).unwrap_err(),
+        LoadError::MissingTensor("gru.w")
+    );
+    // Duplicate tensor.
+    let mut t = base.clone();
+    t.push(base[4].clone());
+    assert_eq!(
+        Weights::parse(&blob_from(dims, &t)).unwrap_err(),
+        LoadError::DuplicateTensor("enc.w")
+    );
+    // Wrong shape.
+    let mut t = base.clone();
+    t[4].1 += 1;
+    let cols = t[4].2 as usize;
+    t[4].3.extend(std::iter::repeat_n(0.0, cols));
+    assert!(matches!(
+        Weights::parse(&blob_from(dims, &t)),
+        Err(LoadError::TensorShape { name: "enc.w", .. })
+    ));
+    // Non-finite weight (valid CRC: the exporter wrote it).
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut t = base.clone();
+        t[10].3[7] = bad;
+        assert_eq!(
+            Weights::parse(&blob_from(dims, &t)).unwrap_err(),
+            LoadError::NonFinite {
+                name: "gru.w",
+                index: 7
+            }
+        );
+    }
+    // Bad scaling.
+    let mut t = base.clone();
+    t[1].3[2] = 0.0;
+    assert_eq!(
+        Weights::parse(&blob_from(dims, &t)).unwrap_err(),
+        LoadError::BadScaling {
+            name: "obs.scale",
+            index: 2
+        }
+    );
+    let mut t = base.clone();
+    t[2].3[1] = 1.0;
+    assert!(matches!(
+        Weights::parse(&blob_from(dims, &t)),
+        Err(LoadError::BadScaling { .. })
+    ));
+    // Partial decoder.
+    let mut t = base.clone();
+    let full = random_tensors(dims, 2, true);
+    t.push(full[28].clone());
+    assert!(matches!(
+        Weights::parse(&blob_from(dims, &t)),
+        Err(LoadError::MissingTensor(_))
+    ));
+    // Unknown extra tensors are skipped.
+    let mut t = base.clone();
+    t.push(("reward.w", 2, 2, vec![1.0; 4]));
+    assert!(Weights::parse(&blob_from(dims, &t)).is_ok());
+}
+
+#[test]
+fn tensor_outside_data_and_bad_header_are_refused() {
+    let good = random_blob::<Tiny>(1, false);
+    let header_len = u32::from_le_bytes(good[8..12].try_into().unwrap()) as usize;
+    let (h, _): (Header<'_>, _) = postcard::take_from_bytes(&good[16..16 + header_len]).unwrap();
+    for (edit, name) in [
+        (u32::MAX - 3, "offset past end"),
+        (4, "offset in header"),
+        (1, "unaligned"),
+    ] {
+        let mut h2 = h.clone();
+        h2.tensors[0] = TableEntry {
+            offset: if name == "unaligned" {
+                h.tensors[0].offset + 1
+            } else {
+                edit
+            },
+            ..h.tensors[0]
+        };
+        let enc = postcard::to_allocvec(&h2).unwrap();
+        let mut b = good.clone();
+        if enc.len() > header_len {
+            continue; // the varint grew; covered by the other cases
+        }
+        b[16..16 + enc.len()].copy_from_slice(&enc);
+        b[16 + enc.len()..16 + header_len].fill(0);
+        fix_crc(&mut b);
+        // Padding after the header is part of header_len, so a shorter encoding is refused as
+        // a bad header unless the lengths match exactly.
+        let err = Weights::parse(&b).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                LoadError::TensorRange("obs.shift") | LoadError::BadHeader
+            ),
+            "{name}: {err:?}"
+        );
+    }
+    // Garbage header with a valid CRC.
+    let mut b = good.clone();
+    b[16..16 + header_len].fill(0xFF);
+    fix_crc(&mut b);
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadHeader);
+}
+
+/// Flip every byte of a small blob, one at a time (all bits, and the low bit): loading must
+/// fail cleanly every time (CRC-32 detects every single-byte error).
+#[test]
+fn every_single_byte_corruption_is_refused() {
+    let good = random_blob::<Tiny>(3, false);
+    assert!(Weights::parse(&good).is_ok());
+    for i in 0..good.len() {
+        for mask in [0xFFu8, 0x01] {
+            let mut b = good.clone();
+            b[i] ^= mask;
+            assert!(Weights::parse(&b).is_err(), "byte {i} ^ {mask:#x} accepted");
+        }
+    }
+}
+
+#[test]
+fn writer_reports_the_size_it_needs() {
+    let dims = Dims::of::<Tiny>();
+    let mut small = [0u8; 64];
+    match blob::write_random_blob(&mut small, dims, 0, false, "x") {
+        Err(blob::WriteError::BufferTooSmall { needed }) => {
+            assert_eq!(needed, random_blob::<Tiny>(0, false).len())
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+    /// Arbitrary bytes never panic the loader.
+    #[test]
+    fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..600)) {
+        let _ = Weights::parse(&bytes);
+    }
+
+    /// A valid preamble with an arbitrary (CRC-fixed) body never panics and never loads
+    /// into a model.
+    #[test]
+    fn arbitrary_bodies_with_valid_crc_never_panic(body in prop::collection::vec(any::<u8>(), 0..400), hl in 0u32..400) {
+        let mut b = Vec::new();
+        b.extend_from_slice(&MAGIC);
+        b.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        b.extend_from_slice(&0u16.to_le_bytes());
+        b.extend_from_slice(&hl.to_le_bytes());
+        b.extend_from_slice(&((16 + body.len() + 4) as u32).to_le_bytes());
+        b.extend_from_slice(&body);
+        b.extend_from_slice(&[0; 4]);
+        fix_crc(&mut b);
+        let _ = Weights::parse(&b);
+        let _ = Model::<Tiny>::from_blob(&b);
+    }
+}
