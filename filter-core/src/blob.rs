@@ -163,21 +163,13 @@ impl core::fmt::Display for LoadError {
                 "blob CRC mismatch (stored {stored:#010x}, computed {computed:#010x}): corrupt"
             ),
             LoadError::BadHeader => write!(f, "blob header does not decode"),
-            LoadError::DimMismatch {
-                field,
-                expected,
-                found,
-            } => write!(
+            LoadError::DimMismatch { field, expected, found } => write!(
                 f,
                 "blob model dimension `{field}` is {found}, this build expects {expected}"
             ),
             LoadError::MissingTensor(n) => write!(f, "blob lacks tensor `{n}`"),
             LoadError::DuplicateTensor(n) => write!(f, "blob has tensor `{n}` twice"),
-            LoadError::TensorShape {
-                name,
-                expected,
-                found,
-            } => write!(
+            LoadError::TensorShape { name, expected, found } => write!(
                 f,
                 "tensor `{name}` is {}x{}, expected {}x{}",
                 found.0, found.1, expected.0, expected.1
@@ -346,6 +338,8 @@ pub struct Weights<'a> {
     pub provenance: Provenance<'a>,
     /// Whether the optional observation decoder is present.
     pub has_decoder: bool,
+    /// The blob's CRC-32 (identifies the exact weights).
+    pub crc: u32,
     tensors: [Tensor<'a>; REQUIRED_TENSORS + DECODER_TENSORS],
 }
 
@@ -372,10 +366,7 @@ impl<'a> Weights<'a> {
     pub fn parse(blob: &'a [u8]) -> Result<Self, LoadError> {
         let len = blob.len();
         if len < PREAMBLE_LEN + 4 {
-            return Err(LoadError::Truncated {
-                needed: PREAMBLE_LEN + 4,
-                len,
-            });
+            return Err(LoadError::Truncated { needed: PREAMBLE_LEN + 4, len });
         }
         if blob.get(0..4) != Some(&MAGIC[..]) {
             return Err(LoadError::BadMagic);
@@ -391,16 +382,10 @@ impl<'a> Weights<'a> {
         let header_len = read_u32(blob, 8) as usize;
         let total = read_u32(blob, 12) as usize;
         if total < PREAMBLE_LEN + 4 || len < total {
-            return Err(LoadError::Truncated {
-                needed: total.max(PREAMBLE_LEN + 4),
-                len,
-            });
+            return Err(LoadError::Truncated { needed: total.max(PREAMBLE_LEN + 4), len });
         }
         if len > total {
-            return Err(LoadError::TrailingBytes {
-                declared: total,
-                len,
-            });
+            return Err(LoadError::TrailingBytes { declared: total, len });
         }
         let body = blob.get(..total - 4).unwrap_or(&[]);
         let stored = read_u32(blob, total - 4);
@@ -470,17 +455,11 @@ impl<'a> Weights<'a> {
             }
             let bytes = blob.get(start..end).ok_or(LoadError::TensorRange(name))?;
             let (words, _) = bytes.as_chunks::<4>();
-            *slot = Tensor {
-                words,
-                rows: entry.rows as usize,
-                cols: entry.cols as usize,
-            };
+            *slot = Tensor { words, rows: entry.rows as usize, cols: entry.cols as usize };
         }
         for (i, seen) in found.iter().enumerate().take(REQUIRED_TENSORS) {
             if !seen {
-                return Err(LoadError::MissingTensor(
-                    TENSOR_NAMES.get(i).copied().unwrap_or("?"),
-                ));
+                return Err(LoadError::MissingTensor(TENSOR_NAMES.get(i).copied().unwrap_or("?")));
             }
         }
         let decoder = found.get(REQUIRED_TENSORS..).unwrap_or(&[]);
@@ -494,34 +473,15 @@ impl<'a> Weights<'a> {
         for (i, t) in tensors.iter().enumerate() {
             let name = TENSOR_NAMES.get(i).copied().unwrap_or("?");
             if let Some(index) = t.iter().position(|v| !v.is_finite()) {
-                return Err(LoadError::NonFinite {
-                    name,
-                    index: index as u32,
-                });
+                return Err(LoadError::NonFinite { name, index: index as u32 });
             }
         }
-        let w = Weights {
-            dims,
-            provenance: header.provenance,
-            has_decoder,
-            tensors,
-        };
+        let w = Weights { dims, provenance: header.provenance, has_decoder, crc: stored, tensors };
         if let Some(index) = w.tensor(1).iter().position(|s| s <= 0.0) {
-            return Err(LoadError::BadScaling {
-                name: "obs.scale",
-                index: index as u32,
-            });
+            return Err(LoadError::BadScaling { name: "obs.scale", index: index as u32 });
         }
-        if let Some(index) = w
-            .tensor(2)
-            .iter()
-            .zip(w.tensor(3).iter())
-            .position(|(l, h)| l >= h)
-        {
-            return Err(LoadError::BadScaling {
-                name: "act.high",
-                index: index as u32,
-            });
+        if let Some(index) = w.tensor(2).iter().zip(w.tensor(3).iter()).position(|(l, h)| l >= h) {
+            return Err(LoadError::BadScaling { name: "act.high", index: index as u32 });
         }
         Ok(w)
     }
@@ -551,11 +511,7 @@ impl<'a> Weights<'a> {
         ];
         for (field, expected, found) in pairs {
             if expected != found {
-                return Err(LoadError::DimMismatch {
-                    field,
-                    expected,
-                    found,
-                });
+                return Err(LoadError::DimMismatch { field, expected, found });
             }
         }
         Ok(())
@@ -617,23 +573,11 @@ fn build_header<'s>(
     for t in tensors {
         let offset = u32::try_from(at).map_err(|_| WriteError::TooLarge)?;
         table
-            .push(TableEntry {
-                name: t.name,
-                rows: t.rows,
-                cols: t.cols,
-                offset,
-            })
+            .push(TableEntry { name: t.name, rows: t.rows, cols: t.cols, offset })
             .map_err(|_| WriteError::TooManyTensors)?;
         at += t.rows as usize * t.cols as usize * 4;
     }
-    Ok((
-        Header {
-            dims,
-            provenance,
-            tensors: table,
-        },
-        at,
-    ))
+    Ok((Header { dims, provenance, tensors: table }, at))
 }
 
 /// Writes a blob into `out` and returns its length. Pass an empty `out` to learn the length
@@ -728,12 +672,7 @@ pub fn write_random_blob(
         let (rows, cols) = tensor_shape(idx, &dims);
         let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
         sources
-            .push(TensorSource {
-                name,
-                rows,
-                cols,
-                values: fill,
-            })
+            .push(TensorSource { name, rows, cols, values: fill })
             .map_err(|_| WriteError::TooManyTensors)?;
     }
     let provenance = Provenance {

@@ -105,35 +105,14 @@ pub const fn check_dims<M: ModelDims>() {
     let deter = <M::Deter as Vector>::LEN;
     let stoch = <M::Stoch as Vector>::LEN;
     let hidden = <M::Hidden as Vector>::LEN;
-    assert!(
-        obs > 0 && act > 0 && deter > 0 && hidden > 0,
-        "dims must be non-zero"
-    );
-    assert!(
-        M::GROUPS > 0 && M::CLASSES > 1,
-        "need >= 1 group of >= 2 classes"
-    );
-    assert!(
-        stoch == M::GROUPS * M::CLASSES,
-        "Stoch must have GROUPS * CLASSES elements"
-    );
-    assert!(
-        <M::Gates as Vector>::LEN == 3 * deter,
-        "Gates must have 3 * DETER elements"
-    );
-    assert!(
-        <M::Feat as Vector>::LEN == deter + stoch,
-        "Feat must have DETER + STOCH elements"
-    );
-    assert!(
-        <M::ActorOut as Vector>::LEN == 2 * act,
-        "ActorOut must have 2 * ACT elements"
-    );
+    assert!(obs > 0 && act > 0 && deter > 0 && hidden > 0, "dims must be non-zero");
+    assert!(M::GROUPS > 0 && M::CLASSES > 1, "need >= 1 group of >= 2 classes");
+    assert!(stoch == M::GROUPS * M::CLASSES, "Stoch must have GROUPS * CLASSES elements");
+    assert!(<M::Gates as Vector>::LEN == 3 * deter, "Gates must have 3 * DETER elements");
+    assert!(<M::Feat as Vector>::LEN == deter + stoch, "Feat must have DETER + STOCH elements");
+    assert!(<M::ActorOut as Vector>::LEN == 2 * act, "ActorOut must have 2 * ACT elements");
     // Tensor sizes are stored as u32 in the blob.
-    assert!(
-        3 * deter * (hidden + deter) < u32::MAX as usize / 4,
-        "model too large"
-    );
+    assert!(3 * deter * (hidden + deter) < u32::MAX as usize / 4, "model too large");
 }
 
 /// Defines a model type from its six dimensions.

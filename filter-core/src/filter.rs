@@ -57,11 +57,7 @@ pub struct FilterConfig {
 
 impl Default for FilterConfig {
     fn default() -> Self {
-        FilterConfig {
-            seed: 0,
-            sampling: Sampling::Sample,
-            recompute: Recompute::Incremental,
-        }
+        FilterConfig { seed: 0, sampling: Sampling::Sample, recompute: Recompute::Incremental }
     }
 }
 
@@ -105,16 +101,10 @@ impl core::fmt::Display for FrameError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match *self {
             FrameError::TooLate { tick, oldest } => {
-                write!(
-                    f,
-                    "frame of tick {tick} is too late (oldest usable tick is {oldest})"
-                )
+                write!(f, "frame of tick {tick} is too late (oldest usable tick is {oldest})")
             }
             FrameError::Future { tick, now } => {
-                write!(
-                    f,
-                    "frame of tick {tick} is from the future (now is tick {now})"
-                )
+                write!(f, "frame of tick {tick} is from the future (now is tick {now})")
             }
             FrameError::WrongLength { expected, found } => {
                 write!(f, "vector has {found} elements, expected {expected}")
@@ -347,17 +337,11 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
         }
         if tick > self.now {
             bump(&mut self.counters.rejected_future, 1);
-            return Err(FrameError::Future {
-                tick,
-                now: self.now,
-            });
+            return Err(FrameError::Future { tick, now: self.now });
         }
         if tick.saturating_add(D as u64) < self.now {
             bump(&mut self.counters.rejected_late, 1);
-            return Err(FrameError::TooLate {
-                tick,
-                oldest: self.oldest_usable(),
-            });
+            return Err(FrameError::TooLate { tick, oldest: self.oldest_usable() });
         }
         // Within the window, every tick before kappa has arrived (a tick is declared lost
         // only once it leaves the window), so an older frame is a duplicate.
@@ -368,10 +352,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
         let Some(slot) = self.slot_mut(tick) else {
             // Unreachable with the checks above; refuse rather than panic.
             bump(&mut self.counters.rejected_late, 1);
-            return Err(FrameError::TooLate {
-                tick,
-                oldest: self.oldest_usable(),
-            });
+            return Err(FrameError::TooLate { tick, oldest: self.oldest_usable() });
         };
         if slot.received {
             bump(&mut self.counters.duplicate, 1);
@@ -406,11 +387,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
                 let obs = slot.received.then_some(&slot.obs);
                 let mut next = prev;
                 for (k, (n, p)) in next.iter_mut().zip(prev.iter()).enumerate() {
-                    let key = StepKey {
-                        seed: config.seed,
-                        tick: tau,
-                        particle: k as u32,
-                    };
+                    let key = StepKey { seed: config.seed, tick: tau, particle: k as u32 };
                     *n = model.step(p, &slot.action, obs, config.sampling, key);
                 }
                 slot.latent = next;
@@ -418,10 +395,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
                 tau += 1;
             }
             let steps = (self.now + 1 - start).saturating_mul(K as u64);
-            bump(
-                &mut self.counters.ticks_recomputed,
-                u32::try_from(steps).unwrap_or(u32::MAX),
-            );
+            bump(&mut self.counters.ticks_recomputed, u32::try_from(steps).unwrap_or(u32::MAX));
         }
         self.fresh_until = self.now + 1;
         self.fold_received();

@@ -79,19 +79,13 @@ impl<M: ModelDims> PartialEq for Latent<M> {
 }
 impl<M: ModelDims> core::fmt::Debug for Latent<M> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("Latent")
-            .field("deter", &self.deter)
-            .field("stoch", &self.stoch)
-            .finish()
+        f.debug_struct("Latent").field("deter", &self.deter).field("stoch", &self.stoch).finish()
     }
 }
 
 impl<M: ModelDims> Latent<M> {
     /// The initial latent `x_{-1}`: all zeros.
-    pub const ZERO: Self = Latent {
-        deter: M::Deter::ZERO,
-        stoch: M::Stoch::ZERO,
-    };
+    pub const ZERO: Self = Latent { deter: M::Deter::ZERO, stoch: M::Stoch::ZERO };
 }
 
 struct Mlp<'a> {
@@ -235,29 +229,21 @@ impl<'a, M: ModelDims> Model<'a, M> {
         let z = <M::Stoch as Vector>::LEN;
         let hidden = <M::Hidden as Vector>::LEN;
         let mut x = M::Hidden::ZERO;
-        self.img_w
-            .matvec_acc_sparse(0, prev.stoch.as_slice(), x.as_mut_slice());
-        self.img_w
-            .matvec_acc(z, action.as_slice(), x.as_mut_slice());
+        self.img_w.matvec_acc_sparse(0, prev.stoch.as_slice(), x.as_mut_slice());
+        self.img_w.matvec_acc(z, action.as_slice(), x.as_mut_slice());
         layer_norm(x.as_mut_slice(), self.img_g.words(), self.img_b.words());
         x.as_mut_slice().iter_mut().for_each(|v| *v = silu(*v));
 
         let mut g = M::Gates::ZERO;
         self.gru_w.matvec_acc(0, x.as_slice(), g.as_mut_slice());
-        self.gru_w
-            .matvec_acc(hidden, prev.deter.as_slice(), g.as_mut_slice());
+        self.gru_w.matvec_acc(hidden, prev.deter.as_slice(), g.as_mut_slice());
         layer_norm(g.as_mut_slice(), self.gru_g.words(), self.gru_b.words());
         let det = <M::Deter as Vector>::LEN;
         let (reset, rest) = g.as_slice().split_at(det.min(g.as_slice().len()));
         let (cand, update) = rest.split_at(det.min(rest.len()));
         let mut h = M::Deter::ZERO;
-        for ((((h, hp), r), c), u) in h
-            .as_mut_slice()
-            .iter_mut()
-            .zip(prev.deter.as_slice())
-            .zip(reset)
-            .zip(cand)
-            .zip(update)
+        for ((((h, hp), r), c), u) in
+            h.as_mut_slice().iter_mut().zip(prev.deter.as_slice()).zip(reset).zip(cand).zip(update)
         {
             let u = sigmoid(*u - 1.0);
             let c = libm::tanhf(sigmoid(*r) * *c);
@@ -275,19 +261,13 @@ impl<'a, M: ModelDims> Model<'a, M> {
             Some(o) => {
                 let e = self.encode(o);
                 let det = <M::Deter as Vector>::LEN;
-                self.post
-                    .w1
-                    .matvec_acc(0, deter.as_slice(), hid.as_mut_slice());
-                self.post
-                    .w1
-                    .matvec_acc(det, e.as_slice(), hid.as_mut_slice());
+                self.post.w1.matvec_acc(0, deter.as_slice(), hid.as_mut_slice());
+                self.post.w1.matvec_acc(det, e.as_slice(), hid.as_mut_slice());
                 self.post.norm_act(hid.as_mut_slice());
                 self.post.out(hid.as_slice(), logits.as_mut_slice());
             }
             None => {
-                self.prior
-                    .w1
-                    .matvec_acc(0, deter.as_slice(), hid.as_mut_slice());
+                self.prior.w1.matvec_acc(0, deter.as_slice(), hid.as_mut_slice());
                 self.prior.norm_act(hid.as_mut_slice());
                 self.prior.out(hid.as_slice(), logits.as_mut_slice());
             }
@@ -314,9 +294,8 @@ impl<'a, M: ModelDims> Model<'a, M> {
             Sampling::Mode | Sampling::Sample => {
                 let mut z = M::Stoch::ZERO;
                 let groups = probs.as_slice().chunks_exact(M::CLASSES);
-                for (g, (p, zg)) in groups
-                    .zip(z.as_mut_slice().chunks_exact_mut(M::CLASSES))
-                    .enumerate()
+                for (g, (p, zg)) in
+                    groups.zip(z.as_mut_slice().chunks_exact_mut(M::CLASSES)).enumerate()
                 {
                     let pick = match sampling {
                         Sampling::Sample => {
@@ -346,15 +325,9 @@ impl<'a, M: ModelDims> Model<'a, M> {
         let mut f = M::Feat::ZERO;
         let det = <M::Deter as Vector>::LEN;
         for p in particles {
-            let (fd, fz) = f
-                .as_mut_slice()
-                .split_at_mut(det.min(<M::Feat as Vector>::LEN));
-            fd.iter_mut()
-                .zip(p.deter.as_slice())
-                .for_each(|(a, b)| *a += *b);
-            fz.iter_mut()
-                .zip(p.stoch.as_slice())
-                .for_each(|(a, b)| *a += *b);
+            let (fd, fz) = f.as_mut_slice().split_at_mut(det.min(<M::Feat as Vector>::LEN));
+            fd.iter_mut().zip(p.deter.as_slice()).for_each(|(a, b)| *a += *b);
+            fz.iter_mut().zip(p.stoch.as_slice()).for_each(|(a, b)| *a += *b);
         }
         if particles.len() > 1 {
             let inv = 1.0 / particles.len() as f32;
@@ -366,9 +339,7 @@ impl<'a, M: ModelDims> Model<'a, M> {
     /// The actor: a normalised action in [-1, 1] from belief features.
     pub fn act(&self, feat: &M::Feat, mode: ActionMode, tick: u64) -> M::Act {
         let mut hid = M::Hidden::ZERO;
-        self.actor
-            .w1
-            .matvec_acc(0, feat.as_slice(), hid.as_mut_slice());
+        self.actor.w1.matvec_acc(0, feat.as_slice(), hid.as_mut_slice());
         self.actor.norm_act(hid.as_mut_slice());
         let mut y = M::ActorOut::ZERO;
         self.actor.out(hid.as_slice(), y.as_mut_slice());
@@ -411,11 +382,8 @@ impl<'a, M: ModelDims> Model<'a, M> {
         dec.norm_act(hid.as_mut_slice());
         let mut y = M::Obs::ZERO;
         dec.out(hid.as_slice(), y.as_mut_slice());
-        for ((v, s), c) in y
-            .as_mut_slice()
-            .iter_mut()
-            .zip(self.obs_shift.iter())
-            .zip(self.obs_scale.iter())
+        for ((v, s), c) in
+            y.as_mut_slice().iter_mut().zip(self.obs_shift.iter()).zip(self.obs_scale.iter())
         {
             *v = symexp(*v) * c + s;
         }
@@ -426,20 +394,11 @@ impl<'a, M: ModelDims> Model<'a, M> {
     /// dense matrix products only; `one_hot` counts the latent input as S nonzeros.
     pub const fn step_macs(posterior: bool, one_hot: bool) -> u64 {
         let d = Dims::of::<M>();
-        let (o, a, h, det, z) = (
-            d.obs as u64,
-            d.act as u64,
-            d.hidden as u64,
-            d.deter as u64,
-            d.stoch() as u64,
-        );
+        let (o, a, h, det, z) =
+            (d.obs as u64, d.act as u64, d.hidden as u64, d.deter as u64, d.stoch() as u64);
         let zin = if one_hot { d.groups as u64 } else { z };
         let trans = h * (zin + a) + 3 * det * (h + det);
-        let head = if posterior {
-            h * o + h * (det + h) + z * h
-        } else {
-            h * det + z * h
-        };
+        let head = if posterior { h * o + h * (det + h) + z * h } else { h * det + z * h };
         trans + head
     }
 

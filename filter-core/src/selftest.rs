@@ -16,6 +16,39 @@ use crate::rng::{Stream, hash, normal};
 /// Largest window the script supports (it lists candidate frames in a fixed array).
 pub const MAX_SCRIPT_D: usize = 48;
 
+/// Seed of the random-weight blob the QEMU firmware embeds (the host test rebuilds it).
+pub const FIRMWARE_BLOB_SEED: u64 = 2026;
+/// Seed of the firmware's scripted run.
+pub const FIRMWARE_RUN_SEED: u64 = 7;
+/// Ticks of the firmware's checksum run.
+pub const FIRMWARE_TICKS: u64 = 300;
+
+/// Which delays the run's frames see.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pattern {
+    /// Everything: delays `0..=D+2`, 8% lost, 10% duplicated, future and NaN frames,
+    /// shuffled order, bus-off bursts (the checksum run).
+    Scripted,
+    /// Every frame on time.
+    ZeroDelay,
+    /// Delays i.i.d. uniform on `0..=D`, nothing lost.
+    Uniform,
+    /// Every frame exactly `D` ticks late: the most recomputation per tick.
+    WorstCase,
+}
+
+impl Pattern {
+    /// Short name for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Pattern::Scripted => "scripted",
+            Pattern::ZeroDelay => "zero-delay",
+            Pattern::Uniform => "uniform",
+            Pattern::WorstCase => "worst-case",
+        }
+    }
+}
+
 /// Bus-off bursts: no frame is delivered during ticks `[40, 52)` of every 100.
 pub fn in_burst(tick: u64) -> bool {
     (40..52).contains(&(tick % 100))
@@ -61,18 +94,32 @@ pub struct ScriptedRun<'m, M: ModelDims, const D: usize, const K: usize> {
     model: &'m Model<'m, M>,
     filter: DelayFilter<'m, M, D, K>,
     seed: u64,
+    pattern: Pattern,
     crc: Crc32,
 }
 
 impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> {
-    /// A run with the filter configured by `config` (its seed also seeds the script).
-    pub fn new(model: &'m Model<'m, M>, config: FilterConfig) -> Self {
+    /// A run of `pattern` with the filter configured by `config` (its seed also seeds the
+    /// script).
+    pub fn new(model: &'m Model<'m, M>, config: FilterConfig, pattern: Pattern) -> Self {
         const { assert!(D <= MAX_SCRIPT_D, "script supports D <= 48") };
         ScriptedRun {
             model,
             filter: DelayFilter::new(model, config),
             seed: config.seed,
+            pattern,
             crc: Crc32::new(),
+        }
+    }
+
+    fn arrival(&self, tau: u64) -> Option<u64> {
+        match self.pattern {
+            Pattern::Scripted => script_arrival(self.seed, tau, D),
+            Pattern::ZeroDelay => Some(tau),
+            Pattern::Uniform => {
+                Some(tau + (hash(self.seed, Stream::User, tau, 5, 0) >> 8) % (D as u64 + 1))
+            }
+            Pattern::WorstCase => Some(tau + D as u64),
         }
     }
 
@@ -98,12 +145,13 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
         let t = self.filter.now();
         let before = self.filter.counters().ticks_recomputed;
         let mut frames: heapless::Vec<u64, { MAX_SCRIPT_D + 4 }> = heapless::Vec::new();
-        if !in_burst(t) {
+        let scripted = self.pattern == Pattern::Scripted;
+        if !(scripted && in_burst(t)) {
             for tau in t.saturating_sub(D as u64 + 3)..=t {
-                let Some(at) = script_arrival(self.seed, tau, D) else {
+                let Some(at) = self.arrival(tau) else {
                     continue;
                 };
-                let dup = script_duplicated(self.seed, tau) && at + 1 == t;
+                let dup = scripted && script_duplicated(self.seed, tau) && at + 1 == t;
                 if at == t || dup {
                     let _ = frames.push(tau);
                 }
@@ -118,15 +166,12 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
                 frames.reverse();
             }
         }
-        let mut report = TickReport {
-            frames: frames.len() as u32,
-            steps: 0,
-        };
+        let mut report = TickReport { frames: frames.len() as u32, steps: 0 };
         for tau in frames.iter().copied() {
             let obs = script_obs::<M>(self.seed, tau);
             self.deliver(tau, obs.as_slice());
         }
-        if h % 50 == 7 {
+        if scripted && h % 50 == 7 {
             // A frame stamped one tick in the future, then a NaN frame for this tick.
             let obs = script_obs::<M>(self.seed, t + 1);
             self.deliver(t + 1, obs.as_slice());
@@ -138,17 +183,11 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
             report.frames += 2;
         }
         let feat = self.filter.features();
-        let action = self
-            .model
-            .act(&feat, ActionMode::Sample { seed: self.seed }, t);
+        let action = self.model.act(&feat, ActionMode::Sample { seed: self.seed }, t);
         self.crc.update_f32(feat.as_slice());
         self.crc.update_f32(action.as_slice());
         let _ = self.filter.advance(action.as_slice());
-        report.steps = self
-            .filter
-            .counters()
-            .ticks_recomputed
-            .saturating_sub(before);
+        report.steps = self.filter.counters().ticks_recomputed.saturating_sub(before);
         report
     }
 

@@ -6,6 +6,7 @@ use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, tensor_sha
 use filter_core::{Dims, Latent, Model, ModelDims, Sampling, StepKey, Vector};
 
 pub mod oracle;
+pub mod qemu;
 
 filter_core::model_dims! {
     /// A tiny model for property tests (fast enough for 10,000 cases).
@@ -76,12 +77,7 @@ pub fn random_tensors(
     seed: u64,
     with_decoder: bool,
 ) -> Vec<(&'static str, u32, u32, Vec<f32>)> {
-    let count = blob::REQUIRED_TENSORS
-        + if with_decoder {
-            blob::DECODER_TENSORS
-        } else {
-            0
-        };
+    let count = blob::REQUIRED_TENSORS + if with_decoder { blob::DECODER_TENSORS } else { 0 };
     (0..count)
         .map(|idx| {
             let (rows, cols) = tensor_shape(idx, &dims);
@@ -112,11 +108,7 @@ pub fn posterior_filter<M: ModelDims, const K: usize>(
                 &a,
                 Some(o),
                 sampling,
-                StepKey {
-                    seed,
-                    tick: t as u64,
-                    particle: k as u32,
-                },
+                StepKey { seed, tick: t as u64, particle: k as u32 },
             );
         }
         out.push(x);

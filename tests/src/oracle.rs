@@ -21,14 +21,7 @@ pub struct Oracle<'m, M: ModelDims> {
 impl<'m, M: ModelDims> Oracle<'m, M> {
     /// An empty history.
     pub fn new(model: &'m Model<'m, M>, d: usize, seed: u64, sampling: Sampling) -> Self {
-        Oracle {
-            model,
-            d: d as u64,
-            seed,
-            sampling,
-            arrivals: Vec::new(),
-            actions: Vec::new(),
-        }
+        Oracle { model, d: d as u64, seed, sampling, arrivals: Vec::new(), actions: Vec::new() }
     }
 
     /// The current tick.
@@ -69,8 +62,7 @@ impl<'m, M: ModelDims> Oracle<'m, M> {
         for tau in 0..=self.now() {
             let mut a = M::Act::ZERO;
             if tau > 0 {
-                a.as_mut_slice()
-                    .copy_from_slice(&self.actions[tau as usize - 1]);
+                a.as_mut_slice().copy_from_slice(&self.actions[tau as usize - 1]);
             }
             let obs = used.get(&tau).map(|v| {
                 let mut o = M::Obs::ZERO;
@@ -78,11 +70,7 @@ impl<'m, M: ModelDims> Oracle<'m, M> {
                 o
             });
             for (k, p) in x.iter_mut().enumerate() {
-                let key = StepKey {
-                    seed: self.seed,
-                    tick: tau,
-                    particle: k as u32,
-                };
+                let key = StepKey { seed: self.seed, tick: tau, particle: k as u32 };
                 *p = self.model.step(p, &a, obs.as_ref(), self.sampling, key);
             }
         }
@@ -93,9 +81,7 @@ impl<'m, M: ModelDims> Oracle<'m, M> {
     pub fn kappa(&self) -> u64 {
         let used = self.accepted();
         let now = self.now();
-        (now.saturating_sub(self.d)..=now)
-            .find(|t| !used.contains_key(t))
-            .unwrap_or(now + 1)
+        (now.saturating_sub(self.d)..=now).find(|t| !used.contains_key(t)).unwrap_or(now + 1)
     }
 
     /// Frames that were not used because they were duplicates of a usable tick.
@@ -115,8 +101,6 @@ impl<'m, M: ModelDims> Oracle<'m, M> {
     pub fn lost(&self) -> u32 {
         let used = self.accepted();
         let now = self.now();
-        (0..now)
-            .filter(|t| t + self.d < now && !used.contains_key(t))
-            .count() as u32
+        (0..now).filter(|t| t + self.d < now && !used.contains_key(t)).count() as u32
     }
 }

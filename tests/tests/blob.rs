@@ -40,16 +40,8 @@ fn round_trip_preserves_header_and_every_value() {
     assert_eq!(u16::from_le_bytes([b[4], b[5]]), FORMAT_VERSION);
     let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
     let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
-    assert!(
-        b[PREAMBLE_LEN + header_len..data_start]
-            .iter()
-            .all(|p| *p == 0),
-        "zero padding"
-    );
-    assert_eq!(
-        u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize,
-        b.len()
-    );
+    assert!(b[PREAMBLE_LEN + header_len..data_start].iter().all(|p| *p == 0), "zero padding");
+    assert_eq!(u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize, b.len());
     let (h, _): (Header<'_>, _) = postcard::take_from_bytes(&b[16..16 + header_len]).unwrap();
     for e in &h.tensors {
         assert_eq!(e.offset % 4, 0, "{} aligned", e.name);
@@ -72,35 +64,20 @@ fn the_reference_model_blob_fits_the_stm32f405_flash() {
 #[test]
 fn preamble_errors() {
     let good = random_blob::<Tiny>(1, false);
-    assert!(matches!(
-        Weights::parse(&good[..10]),
-        Err(LoadError::Truncated { .. })
-    ));
-    assert!(matches!(
-        Weights::parse(&good[..good.len() - 1]),
-        Err(LoadError::Truncated { .. })
-    ));
+    assert!(matches!(Weights::parse(&good[..10]), Err(LoadError::Truncated { .. })));
+    assert!(matches!(Weights::parse(&good[..good.len() - 1]), Err(LoadError::Truncated { .. })));
     let mut b = good.clone();
     b[0] = b'X';
     assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadMagic);
     let mut b = good.clone();
     b[4] = 2;
-    assert_eq!(
-        Weights::parse(&b).unwrap_err(),
-        LoadError::UnsupportedVersion { found: 2 }
-    );
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedVersion { found: 2 });
     let mut b = good.clone();
     b[6] = 1;
-    assert_eq!(
-        Weights::parse(&b).unwrap_err(),
-        LoadError::UnsupportedFlags(1)
-    );
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedFlags(1));
     let mut b = good.clone();
     b.push(0);
-    assert!(matches!(
-        Weights::parse(&b),
-        Err(LoadError::TrailingBytes { .. })
-    ));
+    assert!(matches!(Weights::parse(&b), Err(LoadError::TrailingBytes { .. })));
     let mut b = good.clone();
     let mid = b.len() / 2;
     b[mid] ^= 0x10;
@@ -111,18 +88,11 @@ fn preamble_errors() {
 fn dims_mismatch_names_the_field() {
     let b = random_blob::<Tiny>(1, false);
     match Model::<Other>::from_blob(&b) {
-        Err(LoadError::DimMismatch {
-            field: "obs",
-            expected: 4,
-            found: 3,
-        }) => {}
+        Err(LoadError::DimMismatch { field: "obs", expected: 4, found: 3 }) => {}
         other => panic!("{:?}", other.err()),
     }
     let msg = Model::<Other>::from_blob(&b).err().unwrap().to_string();
-    assert!(
-        msg.contains("obs") && msg.contains('3') && msg.contains('4'),
-        "{msg}"
-    );
+    assert!(msg.contains("obs") && msg.contains('3') && msg.contains('4'), "{msg}");
 }
 
 #[test]
@@ -157,10 +127,7 @@ fn table_errors() {
         t[10].3[7] = bad;
         assert_eq!(
             Weights::parse(&blob_from(dims, &t)).unwrap_err(),
-            LoadError::NonFinite {
-                name: "gru.w",
-                index: 7
-            }
+            LoadError::NonFinite { name: "gru.w", index: 7 }
         );
     }
     // Bad scaling.
@@ -168,25 +135,16 @@ fn table_errors() {
     t[1].3[2] = 0.0;
     assert_eq!(
         Weights::parse(&blob_from(dims, &t)).unwrap_err(),
-        LoadError::BadScaling {
-            name: "obs.scale",
-            index: 2
-        }
+        LoadError::BadScaling { name: "obs.scale", index: 2 }
     );
     let mut t = base.clone();
     t[2].3[1] = 1.0;
-    assert!(matches!(
-        Weights::parse(&blob_from(dims, &t)),
-        Err(LoadError::BadScaling { .. })
-    ));
+    assert!(matches!(Weights::parse(&blob_from(dims, &t)), Err(LoadError::BadScaling { .. })));
     // Partial decoder.
     let mut t = base.clone();
     let full = random_tensors(dims, 2, true);
     t.push(full[28].clone());
-    assert!(matches!(
-        Weights::parse(&blob_from(dims, &t)),
-        Err(LoadError::MissingTensor(_))
-    ));
+    assert!(matches!(Weights::parse(&blob_from(dims, &t)), Err(LoadError::MissingTensor(_))));
     // Unknown extra tensors are skipped.
     let mut t = base.clone();
     t.push(("reward.w", 2, 2, vec![1.0; 4]));
@@ -198,18 +156,12 @@ fn tensor_outside_data_and_bad_header_are_refused() {
     let good = random_blob::<Tiny>(1, false);
     let header_len = u32::from_le_bytes(good[8..12].try_into().unwrap()) as usize;
     let (h, _): (Header<'_>, _) = postcard::take_from_bytes(&good[16..16 + header_len]).unwrap();
-    for (edit, name) in [
-        (u32::MAX - 3, "offset past end"),
-        (4, "offset in header"),
-        (1, "unaligned"),
-    ] {
+    for (edit, name) in
+        [(u32::MAX - 3, "offset past end"), (4, "offset in header"), (1, "unaligned")]
+    {
         let mut h2 = h.clone();
         h2.tensors[0] = TableEntry {
-            offset: if name == "unaligned" {
-                h.tensors[0].offset + 1
-            } else {
-                edit
-            },
+            offset: if name == "unaligned" { h.tensors[0].offset + 1 } else { edit },
             ..h.tensors[0]
         };
         let enc = postcard::to_allocvec(&h2).unwrap();
@@ -224,10 +176,7 @@ fn tensor_outside_data_and_bad_header_are_refused() {
         // a bad header unless the lengths match exactly.
         let err = Weights::parse(&b).unwrap_err();
         assert!(
-            matches!(
-                err,
-                LoadError::TensorRange("obs.shift") | LoadError::BadHeader
-            ),
+            matches!(err, LoadError::TensorRange("obs.shift") | LoadError::BadHeader),
             "{name}: {err:?}"
         );
     }

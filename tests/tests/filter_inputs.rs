@@ -29,54 +29,24 @@ fn rejected_frames_leave_the_belief_unchanged() {
     run(&mut clean, 6, &[4]);
     run(&mut noisy, 6, &[4]);
     // now = 6; tick 4 is pending, ticks 0..=2 out of window.
-    assert_eq!(
-        noisy.receive(7, &[0.0; 3]),
-        Err(FrameError::Future { tick: 7, now: 6 })
-    );
-    assert_eq!(
-        noisy.receive(2, &[0.0; 3]),
-        Err(FrameError::TooLate { tick: 2, oldest: 3 })
-    );
-    assert_eq!(
-        noisy.receive(4, &[0.0; 2]),
-        Err(FrameError::WrongLength {
-            expected: 3,
-            found: 2
-        })
-    );
+    assert_eq!(noisy.receive(7, &[0.0; 3]), Err(FrameError::Future { tick: 7, now: 6 }));
+    assert_eq!(noisy.receive(2, &[0.0; 3]), Err(FrameError::TooLate { tick: 2, oldest: 3 }));
+    assert_eq!(noisy.receive(4, &[0.0; 2]), Err(FrameError::WrongLength { expected: 3, found: 2 }));
     assert_eq!(
         noisy.receive(4, &[0.0, f32::INFINITY, 0.0]),
         Err(FrameError::NonFinite { index: 1 })
     );
-    assert_eq!(
-        noisy.receive(4, &[f32::NAN; 3]),
-        Err(FrameError::NonFinite { index: 0 })
-    );
+    assert_eq!(noisy.receive(4, &[f32::NAN; 3]), Err(FrameError::NonFinite { index: 0 }));
     assert_eq!(noisy.receive(5, &[9.0; 3]), Ok(Receipt::Duplicate));
     assert_eq!(noisy.receive(3, &[9.0; 3]), Ok(Receipt::Duplicate));
-    assert_eq!(
-        noisy.advance(&[0.0]),
-        Err(FrameError::WrongLength {
-            expected: 2,
-            found: 1
-        })
-    );
-    assert_eq!(
-        noisy.advance(&[f32::NAN, 0.0]),
-        Err(FrameError::NonFinite { index: 0 })
-    );
+    assert_eq!(noisy.advance(&[0.0]), Err(FrameError::WrongLength { expected: 2, found: 1 }));
+    assert_eq!(noisy.advance(&[f32::NAN, 0.0]), Err(FrameError::NonFinite { index: 0 }));
     assert_eq!(noisy.now(), 6);
     assert_eq!(noisy.belief(), clean.belief());
     assert_eq!(noisy.kappa(), clean.kappa());
     let c = noisy.counters();
     assert_eq!(
-        (
-            c.rejected_future,
-            c.rejected_late,
-            c.rejected_length,
-            c.rejected_non_finite,
-            c.duplicate
-        ),
+        (c.rejected_future, c.rejected_late, c.rejected_length, c.rejected_non_finite, c.duplicate),
         (1, 1, 2, 3, 2)
     );
     // The late frame of tick 4 still counts when it comes.
@@ -94,10 +64,7 @@ fn a_lost_tick_is_declared_once_and_its_frame_is_then_too_late() {
     // Tick 0 could arrive up to tick 3; after advancing past 3 it is lost.
     assert_eq!(f.counters().lost, 1);
     assert_eq!(f.kappa(), 4);
-    assert!(matches!(
-        f.receive(0, &[0.0; 3]),
-        Err(FrameError::TooLate { tick: 0, .. })
-    ));
+    assert!(matches!(f.receive(0, &[0.0; 3]), Err(FrameError::TooLate { tick: 0, .. })));
     // During tick 3 it was still accepted.
     let mut g = DelayFilter::<Tiny, 3, 1>::new(&m, FilterConfig::default());
     run(&mut g, 3, &[0]);
@@ -121,11 +88,7 @@ fn bus_off_burst_loses_the_window_and_recovers() {
         assert_eq!(f.receive(t, &[0.0; 3]), Ok(Receipt::Accepted));
     }
     assert_eq!(f.kappa(), 51);
-    assert!(
-        f.belief()
-            .iter()
-            .all(|p| p.deter.iter().all(|v| v.is_finite()))
-    );
+    assert!(f.belief().iter().all(|p| p.deter.iter().all(|v| v.is_finite())));
 }
 
 #[test]
@@ -143,22 +106,10 @@ fn reset_clears_everything() {
 
 #[test]
 fn state_size_matches_the_documented_formula() {
-    assert_eq!(
-        size_of::<DelayFilter<'static, Tiny, 0, 1>>(),
-        state_bytes::<Tiny, 0, 1>()
-    );
-    assert_eq!(
-        size_of::<DelayFilter<'static, Tiny, 3, 1>>(),
-        state_bytes::<Tiny, 3, 1>()
-    );
-    assert_eq!(
-        size_of::<DelayFilter<'static, Tiny, 8, 2>>(),
-        state_bytes::<Tiny, 8, 2>()
-    );
-    assert_eq!(
-        size_of::<DelayFilter<'static, Tiny, 5, 4>>(),
-        state_bytes::<Tiny, 5, 4>()
-    );
+    assert_eq!(size_of::<DelayFilter<'static, Tiny, 0, 1>>(), state_bytes::<Tiny, 0, 1>());
+    assert_eq!(size_of::<DelayFilter<'static, Tiny, 3, 1>>(), state_bytes::<Tiny, 3, 1>());
+    assert_eq!(size_of::<DelayFilter<'static, Tiny, 8, 2>>(), state_bytes::<Tiny, 8, 2>());
+    assert_eq!(size_of::<DelayFilter<'static, Tiny, 5, 4>>(), state_bytes::<Tiny, 5, 4>());
     assert_eq!(
         size_of::<DelayFilter<'static, RefModel, 10, 1>>(),
         state_bytes::<RefModel, 10, 1>()

@@ -19,10 +19,7 @@ fn words(v: &[f32]) -> Vec<[u8; 4]> {
 fn close(got: &[f32], want: &[f64], tol: f64) {
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (*g as f64 - w).abs() <= tol,
-            "element {i}: got {g}, want {w}"
-        );
+        assert!((*g as f64 - w).abs() <= tol, "element {i}: got {g}, want {w}");
     }
 }
 
@@ -32,12 +29,7 @@ fn layer_norm_golden() {
     layer_norm(&mut x, &words(&[1.0; 4]), &words(&[0.0; 4]));
     close(
         &x,
-        &[
-            -1.3411044519645503,
-            -0.4470348173215168,
-            0.4470348173215168,
-            1.3411044519645503,
-        ],
+        &[-1.3411044519645503, -0.4470348173215168, 0.4470348173215168, 1.3411044519645503],
         1e-6,
     );
     // Gain and bias apply after normalisation.
@@ -45,12 +37,7 @@ fn layer_norm_golden() {
     layer_norm(&mut y, &words(&[2.0; 4]), &words(&[0.5; 4]));
     close(
         &y,
-        &[
-            -2.1822089039291006,
-            -0.3940696346430336,
-            1.3940696346430336,
-            3.1822089039291006,
-        ],
+        &[-2.1822089039291006, -0.3940696346430336, 1.3940696346430336, 3.1822089039291006],
         1e-6,
     );
 }
@@ -59,11 +46,7 @@ fn layer_norm_golden() {
 fn unimix_softmax_and_symlog_golden() {
     let mut l = [1.0f32, 2.0, 0.5];
     unimix_softmax(&mut l);
-    close(
-        &l,
-        &[0.2322449919792609, 0.6255797353529781, 0.14217527266776092],
-        1e-7,
-    );
+    close(&l, &[0.2322449919792609, 0.6255797353529781, 0.14217527266776092], 1e-7);
     close(
         &[symlog(-2.5), symlog(0.0), symlog(2.5)],
         &[-1.252762968495368, 0.0, 1.252762968495368],
@@ -96,10 +79,7 @@ fn gru_transition_golden() {
     set("gru.ln.b", vec![0.0, 0.1, -0.1, 0.05, 0.2, -0.3]);
     let blob = blob_from(dims, &tensors);
     let model = Model::<Golden>::from_blob(&blob).unwrap();
-    let prev = Latent::<Golden> {
-        deter: [0.3, -0.6],
-        stoch: [1.0, 0.0],
-    };
+    let prev = Latent::<Golden> { deter: [0.3, -0.6], stoch: [1.0, 0.0] };
     let h = model.transition(&prev, &[0.4]);
     close(&h, &[-0.5000952697744491, -0.5458156404476627], 2e-6);
 }

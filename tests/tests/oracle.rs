@@ -35,11 +35,7 @@ fn pattern(max_delay: u8) -> impl Strategy<Value = Pattern> {
             prop_oneof![5 => Just(None), 1 => (0u8..4).prop_map(Some)],
             prop::array::uniform3(-3.0f32..3.0),
         )
-            .prop_map(|(delay, dup_after, obs)| Emission {
-                delay,
-                dup_after,
-                obs,
-            });
+            .prop_map(|(delay, dup_after, obs)| Emission { delay, dup_after, obs });
         (
             prop::collection::vec(emission, ticks),
             prop::collection::vec(prop::array::uniform2(-1.0f32..1.0), ticks),
@@ -95,14 +91,8 @@ fn check<const D: usize, const K: usize>(
     let blob = random_blob::<Tiny>(11, false);
     let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
     let seed = 5;
-    let mut filter = DelayFilter::<Tiny, D, K>::new(
-        &model,
-        FilterConfig {
-            seed,
-            sampling,
-            recompute,
-        },
-    );
+    let mut filter =
+        DelayFilter::<Tiny, D, K>::new(&model, FilterConfig { seed, sampling, recompute });
     let mut oracle = Oracle::new(&model, D, seed, sampling);
     for t in 0..p.emissions.len() {
         for (tau, obs) in deliveries(p, t) {
@@ -123,12 +113,7 @@ fn check<const D: usize, const K: usize>(
         let got = *filter.belief();
         let want = oracle.belief::<K>();
         prop_assert_eq!(got, want, "belief differs at tick {}", t);
-        prop_assert_eq!(
-            filter.kappa(),
-            oracle.kappa(),
-            "kappa differs at tick {}",
-            t
-        );
+        prop_assert_eq!(filter.kappa(), oracle.kappa(), "kappa differs at tick {}", t);
         filter.advance(&p.actions[t]).expect("valid action");
         oracle.advance(&p.actions[t]);
     }
@@ -185,19 +170,14 @@ proptest! {
 fn zero_delay_equals_posterior_filter() {
     let blob = random_blob::<Tiny>(3, false);
     let model = Model::<Tiny>::from_blob(&blob).unwrap();
-    let obs: Vec<[f32; 3]> = (0..200)
-        .map(|t| [(t as f32 * 0.1).sin(), (t as f32 * 0.05).cos(), 0.3])
-        .collect();
+    let obs: Vec<[f32; 3]> =
+        (0..200).map(|t| [(t as f32 * 0.1).sin(), (t as f32 * 0.05).cos(), 0.3]).collect();
     let actions: Vec<[f32; 2]> = (0..200).map(|t| [(t as f32 * 0.2).sin(), 0.1]).collect();
     for sampling in [Sampling::Sample, Sampling::Mode, Sampling::Probs] {
         let want = posterior_filter::<Tiny, 2>(&model, &obs, &actions, sampling, 9);
         let mut f = DelayFilter::<Tiny, 10, 2>::new(
             &model,
-            FilterConfig {
-                seed: 9,
-                sampling,
-                ..FilterConfig::default()
-            },
+            FilterConfig { seed: 9, sampling, ..FilterConfig::default() },
         );
         for t in 0..obs.len() {
             f.receive(t as u64, &obs[t]).unwrap();
@@ -222,10 +202,7 @@ fn incremental_recomputes_fewer_ticks() {
     let mut inc = DelayFilter::<Tiny, 10, 1>::new(&model, FilterConfig::default());
     let mut full = DelayFilter::<Tiny, 10, 1>::new(
         &model,
-        FilterConfig {
-            recompute: Recompute::FromCheckpoint,
-            ..FilterConfig::default()
-        },
+        FilterConfig { recompute: Recompute::FromCheckpoint, ..FilterConfig::default() },
     );
     // Frames arrive on time, but every 7th is lost: kappa sticks at the lost tick until it
     // leaves the window, so the paper's filter recomputes up to 11 ticks each tick while the
@@ -240,10 +217,7 @@ fn incremental_recomputes_fewer_ticks() {
         }
     }
     assert_eq!(inc.features(), full.features());
-    let (a, b) = (
-        inc.counters().ticks_recomputed,
-        full.counters().ticks_recomputed,
-    );
+    let (a, b) = (inc.counters().ticks_recomputed, full.counters().ticks_recomputed);
     assert!(a * 3 < b, "incremental {a} vs from-checkpoint {b}");
     assert_eq!(<[f32; 3] as Vector>::LEN, 3);
 }
