@@ -291,11 +291,7 @@ impl<'a> Tensor<'a> {
         }
         for (row, y) in self.words.chunks_exact(self.cols).zip(out.iter_mut()) {
             let seg = row.get(col..col + x.len()).unwrap_or(&[]);
-            let mut acc = *y;
-            for (w, xv) in seg.iter().zip(x) {
-                acc += f32::from_le_bytes(*w) * *xv;
-            }
-            *y = acc;
+            *y = dot_acc(*y, seg, x);
         }
     }
 
@@ -327,6 +323,27 @@ impl<'a> Tensor<'a> {
             *y += f32::from_le_bytes(*w);
         }
     }
+}
+
+/// `acc + w[0] x[0] + w[1] x[1] + ...`, summed strictly left to right. Unrolled by four to
+/// cut loop overhead on Cortex-M; the order of the additions is unchanged, so the result is
+/// bit-identical to the plain loop.
+#[inline(always)]
+fn dot_acc(mut acc: f32, w: &[[u8; 4]], x: &[f32]) -> f32 {
+    let (w4, w_rest) = w.as_chunks::<4>();
+    let (x4, x_rest) = x.as_chunks::<4>();
+    for (w, x) in w4.iter().zip(x4) {
+        let [w0, w1, w2, w3] = *w;
+        let [x0, x1, x2, x3] = *x;
+        acc += f32::from_le_bytes(w0) * x0;
+        acc += f32::from_le_bytes(w1) * x1;
+        acc += f32::from_le_bytes(w2) * x2;
+        acc += f32::from_le_bytes(w3) * x3;
+    }
+    for (w, x) in w_rest.iter().zip(x_rest) {
+        acc += f32::from_le_bytes(*w) * *x;
+    }
+    acc
 }
 
 /// A parsed, fully checked blob: header fields plus a view of every tensor.

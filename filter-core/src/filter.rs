@@ -145,6 +145,8 @@ pub struct Counters {
     pub lost: u32,
     /// Model steps evaluated (ticks recomputed, counting each particle once per tick).
     pub ticks_recomputed: u32,
+    /// Of those, steps that used the posterior (a frame was in); the rest used the prior.
+    pub posterior_steps: u32,
 }
 
 fn bump(c: &mut u32, by: u32) {
@@ -221,13 +223,13 @@ pub struct DelayFilter<'m, M: ModelDims, const D: usize, const K: usize> {
 /// slot  = 4 * (ACT + OBS + K * (DETER + S*C)) + 4      (bool padded to a word)
 /// state = (D + 1) * slot + 4 * K * (DETER + S*C) + FIXED
 /// FIXED = P + 16 (config: seed and two one-byte enums) + 24 (now, kappa, fresh_until)
-///         + 32 (counters); the total is rounded up to 8 (the alignment of u64).
+///         + 36 (counters); the total is rounded up to 8 (the alignment of u64).
 ///         P is the pointer size: 8 on x86-64, 4 on Cortex-M.
 /// ```
 pub const fn state_bytes<M: ModelDims, const D: usize, const K: usize>() -> usize {
     let latent = <M::Deter as Vector>::LEN + <M::Stoch as Vector>::LEN;
     let slot = 4 * (<M::Act as Vector>::LEN + <M::Obs as Vector>::LEN + K * latent) + 4;
-    let fixed = core::mem::size_of::<usize>() + 16 + 24 + 32;
+    let fixed = core::mem::size_of::<usize>() + 16 + 24 + 36;
     ((D + 1) * slot + 4 * K * latent + fixed).next_multiple_of(8)
 }
 
@@ -368,6 +370,11 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
     /// Brings the cached beliefs up to date through `now` and folds final ticks into the
     /// checkpoint.
     fn update(&mut self) {
+        if self.fresh_until > self.now {
+            // Nothing changed since the last update (both policies compute once per tick).
+            self.fold_received();
+            return;
+        }
         let start = match self.config.recompute {
             Recompute::Incremental => self.fresh_until.max(self.kappa),
             Recompute::FromCheckpoint => self.kappa,
@@ -379,12 +386,16 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
                 self.slot(start - 1).map_or(self.checkpoint, |s| s.latent)
             };
             let (model, config) = (self.model, self.config);
+            let mut posterior = 0u32;
             let mut tau = start;
             while tau <= self.now {
                 let Some(slot) = self.slot_mut(tau) else {
                     break;
                 };
                 let obs = slot.received.then_some(&slot.obs);
+                if obs.is_some() {
+                    posterior = posterior.saturating_add(K as u32);
+                }
                 let mut next = prev;
                 for (k, (n, p)) in next.iter_mut().zip(prev.iter()).enumerate() {
                     let key = StepKey { seed: config.seed, tick: tau, particle: k as u32 };
@@ -396,6 +407,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
             }
             let steps = (self.now + 1 - start).saturating_mul(K as u64);
             bump(&mut self.counters.ticks_recomputed, u32::try_from(steps).unwrap_or(u32::MAX));
+            bump(&mut self.counters.posterior_steps, posterior);
         }
         self.fresh_until = self.now + 1;
         self.fold_received();

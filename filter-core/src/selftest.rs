@@ -87,6 +87,8 @@ pub struct TickReport {
     pub frames: u32,
     /// Model steps evaluated this tick.
     pub steps: u32,
+    /// Of those, posterior steps.
+    pub posterior_steps: u32,
 }
 
 /// A scripted run of the filter and actor.
@@ -143,7 +145,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
     /// Runs one tick: deliver this tick's frames, compute the belief, act, advance.
     pub fn step(&mut self) -> TickReport {
         let t = self.filter.now();
-        let before = self.filter.counters().ticks_recomputed;
+        let before = self.filter.counters();
         let mut frames: heapless::Vec<u64, { MAX_SCRIPT_D + 4 }> = heapless::Vec::new();
         let scripted = self.pattern == Pattern::Scripted;
         if !(scripted && in_burst(t)) {
@@ -166,7 +168,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
                 frames.reverse();
             }
         }
-        let mut report = TickReport { frames: frames.len() as u32, steps: 0 };
+        let mut report = TickReport { frames: frames.len() as u32, ..TickReport::default() };
         for tau in frames.iter().copied() {
             let obs = script_obs::<M>(self.seed, tau);
             self.deliver(tau, obs.as_slice());
@@ -187,7 +189,9 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
         self.crc.update_f32(feat.as_slice());
         self.crc.update_f32(action.as_slice());
         let _ = self.filter.advance(action.as_slice());
-        report.steps = self.filter.counters().ticks_recomputed.saturating_sub(before);
+        let after = self.filter.counters();
+        report.steps = after.ticks_recomputed.saturating_sub(before.ticks_recomputed);
+        report.posterior_steps = after.posterior_steps.saturating_sub(before.posterior_steps);
         report
     }
 
@@ -203,6 +207,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
             c.rejected_non_finite,
             c.lost,
             c.ticks_recomputed,
+            c.posterior_steps,
         ] {
             crc.update(&v.to_le_bytes());
         }

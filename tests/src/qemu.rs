@@ -21,12 +21,21 @@ pub fn build_firmware(bench: bool) -> Result<PathBuf, String> {
     let dir = firmware_dir();
     let target_dir = dir.join("target").join(if bench { "bench" } else { "test" });
     let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    cmd.current_dir(&dir).args(["build", "--release", "--quiet"]).arg("--target-dir").arg(&target_dir);
+    cmd.current_dir(&dir)
+        .args(["build", "--release", "--quiet"])
+        .arg("--target-dir")
+        .arg(&target_dir);
     if bench {
         cmd.args(["--features", "bench"]);
     }
     // The outer cargo's settings must not leak into the firmware build.
-    for var in ["RUSTFLAGS", "CARGO_ENCODED_RUSTFLAGS", "CARGO_BUILD_RUSTFLAGS", "CARGO_TARGET_DIR", "CARGO_BUILD_TARGET"] {
+    for var in [
+        "RUSTFLAGS",
+        "CARGO_ENCODED_RUSTFLAGS",
+        "CARGO_BUILD_RUSTFLAGS",
+        "CARGO_TARGET_DIR",
+        "CARGO_BUILD_TARGET",
+    ] {
         cmd.env_remove(var);
     }
     let out = cmd.output().map_err(|e| format!("cannot run cargo: {e}"))?;
@@ -50,14 +59,21 @@ pub fn run_firmware(elf: &Path, timeout: Duration) -> Result<String, String> {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| format!("cannot start qemu-system-arm ({e}); install it: apt-get install qemu-system-arm"))?;
+        .map_err(|e| {
+            format!(
+                "cannot start qemu-system-arm ({e}); install it: apt-get install qemu-system-arm"
+            )
+        })?;
     let start = Instant::now();
     loop {
         if let Some(status) = child.try_wait().map_err(|e| e.to_string())? {
             let out = child.wait_with_output().map_err(|e| e.to_string())?;
             let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
             if !status.success() {
-                return Err(format!("firmware exited with {status}:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr)));
+                return Err(format!(
+                    "firmware exited with {status}:\n{stdout}\n{}",
+                    String::from_utf8_lossy(&out.stderr)
+                ));
             }
             return Ok(stdout);
         }
@@ -86,11 +102,9 @@ pub fn lines_with(output: &str, tag: &str) -> Vec<BTreeMap<String, String>> {
 
 /// Flash and RAM section sizes of an ELF from `arm-none-eabi-size -A`.
 pub fn section_sizes(elf: &Path) -> Result<BTreeMap<String, u64>, String> {
-    let out = Command::new("arm-none-eabi-size")
-        .arg("-A")
-        .arg(elf)
-        .output()
-        .map_err(|e| format!("cannot run arm-none-eabi-size ({e}); apt-get install binutils-arm-none-eabi"))?;
+    let out = Command::new("arm-none-eabi-size").arg("-A").arg(elf).output().map_err(|e| {
+        format!("cannot run arm-none-eabi-size ({e}); apt-get install binutils-arm-none-eabi")
+    })?;
     let text = String::from_utf8_lossy(&out.stdout);
     Ok(text
         .lines()

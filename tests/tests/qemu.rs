@@ -1,7 +1,9 @@
 //! The Cortex-M4F firmware under QEMU computes bit-identical beliefs and actions to the host.
 
 use da_tests::qemu::{build_firmware, lines_with, run_firmware};
-use filter_core::selftest::{FIRMWARE_BLOB_SEED, FIRMWARE_RUN_SEED, FIRMWARE_TICKS, Pattern, ScriptedRun};
+use filter_core::selftest::{
+    FIRMWARE_BLOB_SEED, FIRMWARE_RUN_SEED, FIRMWARE_TICKS, Pattern, ScriptedRun,
+};
 use filter_core::{Dims, FilterConfig, Model, RefModel, Weights, blob};
 use std::time::Duration;
 
@@ -13,7 +15,14 @@ fn firmware_checksum_equals_host_checksum() {
 
     // The same blob as build.rs embeds.
     let mut buf = vec![0u8; 1 << 20];
-    let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), FIRMWARE_BLOB_SEED, false, "qemu-firmware").unwrap();
+    let n = blob::write_random_blob(
+        &mut buf,
+        Dims::of::<RefModel>(),
+        FIRMWARE_BLOB_SEED,
+        false,
+        "qemu-firmware",
+    )
+    .unwrap();
     let weights = Weights::parse(&buf[..n]).unwrap();
     let info = &lines_with(&out, "DAFW")[0];
     assert_eq!(info["blob_bytes"], n.to_string());
@@ -33,8 +42,19 @@ fn firmware_checksum_equals_host_checksum() {
     let device = runs.iter().find(|r| r["pattern"] == "scripted").expect("scripted run line");
     assert_eq!(device["ticks"], FIRMWARE_TICKS.to_string());
     assert_eq!(device["steps"], steps.to_string(), "same recompute work");
-    assert_eq!(device["checksum"], format!("{:08x}", run.checksum()), "device and host beliefs differ");
+    assert_eq!(
+        device["checksum"],
+        format!("{:08x}", run.checksum()),
+        "device and host beliefs differ"
+    );
     // The script exercised every path.
     let c = run.filter().counters();
-    assert!(c.lost > 0 && c.duplicate > 0 && c.rejected_late > 0 && c.rejected_future > 0 && c.rejected_non_finite > 0, "{c:?}");
+    assert!(
+        c.lost > 0
+            && c.duplicate > 0
+            && c.rejected_late > 0
+            && c.rejected_future > 0
+            && c.rejected_non_finite > 0,
+        "{c:?}"
+    );
 }

@@ -76,6 +76,7 @@ struct Totals {
     counts: u64,
     max: u32,
     steps: u64,
+    posterior: u64,
 }
 
 fn run<const D: usize>(
@@ -86,7 +87,7 @@ fn run<const D: usize>(
 ) -> (u32, Totals) {
     let config = FilterConfig { seed: FIRMWARE_RUN_SEED, recompute, ..FilterConfig::default() };
     let mut run = ScriptedRun::<RefModel, D, 1>::new(model, config, pattern);
-    let mut t = Totals { counts: 0, max: 0, steps: 0 };
+    let mut t = Totals { counts: 0, max: 0, steps: 0, posterior: 0 };
     for _ in 0..ticks {
         let start = SYST::get_current();
         let report = run.step();
@@ -94,6 +95,7 @@ fn run<const D: usize>(
         t.counts += c as u64;
         t.max = t.max.max(c);
         t.steps += report.steps as u64;
+        t.posterior += report.posterior_steps as u64;
     }
     (run.checksum(), t)
 }
@@ -110,13 +112,14 @@ fn report<const D: usize>(
         _ => "from-checkpoint",
     };
     hprintln!(
-        "RUN pattern={} d={} recompute={} ticks={} checksum={:08x} steps={} counts={} max_counts={}",
+        "RUN pattern={} d={} recompute={} ticks={} checksum={:08x} steps={} posterior_steps={} counts={} max_counts={}",
         pattern.name(),
         D,
         policy,
         ticks,
         checksum,
         t.steps,
+        t.posterior,
         t.counts,
         t.max
     );

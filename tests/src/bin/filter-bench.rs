@@ -1,0 +1,307 @@
+//! filter-core benchmark: host time per tick against the paper's recompute-from-checkpoint
+//! filter measured in the same run, MACs per tick, and on QEMU (Cortex-M4F) instructions per
+//! tick, instructions per MAC, flash and RAM. Prints a table, writes JSON. Figures are
+//! measured, never asserted.
+
+use da_tests::qemu::{build_firmware, lines_with, run_firmware, section_sizes};
+use filter_core::selftest::{FIRMWARE_BLOB_SEED, Pattern, ScriptedRun};
+use filter_core::{Dims, FilterConfig, Model, Recompute, RefModel, blob, state_bytes};
+use serde_json::{Value, json};
+use std::time::{Duration, Instant};
+
+const HELP: &str = "filter-bench: benchmark filter-core on the reference model (17 obs, 6 act, deter 128, 8x8, hidden 96)
+
+USAGE: filter-bench [--out FILE] [--ticks N] [--repeats N] [--quick] [--no-qemu]
+
+  --out FILE     JSON results (default bench-out/filter-core.json)
+  --ticks N      ticks per host measurement (default 300)
+  --repeats N    host repeats; the median is reported (default 5)
+  --quick        60 ticks, 2 repeats (smoke run)
+  --no-qemu      skip the Cortex-M4F measurements (no firmware build, no QEMU)
+  -h, --help     this text
+
+Patterns: zero-delay (every frame on time), uniform (delay U{0..D}), worst-case (every frame
+exactly D late). Baseline: Recompute::FromCheckpoint, the paper's filter, which recomputes
+kappa..t every tick; ratio = baseline time / incremental time.";
+
+struct Args {
+    out: String,
+    ticks: u64,
+    repeats: usize,
+    qemu: bool,
+}
+
+fn parse_args() -> Result<Args, String> {
+    let mut a =
+        Args { out: "bench-out/filter-core.json".into(), ticks: 300, repeats: 5, qemu: true };
+    let mut it = std::env::args().skip(1);
+    while let Some(arg) = it.next() {
+        let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
+        match arg.as_str() {
+            "-h" | "--help" => {
+                println!("{HELP}");
+                std::process::exit(0);
+            }
+            "--out" => a.out = value("--out")?,
+            "--ticks" => {
+                a.ticks = value("--ticks")?.parse().map_err(|_| "--ticks takes a number")?
+            }
+            "--repeats" => {
+                a.repeats = value("--repeats")?.parse().map_err(|_| "--repeats takes a number")?
+            }
+            "--quick" => {
+                a.ticks = 60;
+                a.repeats = 2;
+            }
+            "--no-qemu" => a.qemu = false,
+            other => return Err(format!("unknown option {other} (see --help)")),
+        }
+    }
+    if a.ticks == 0 || a.repeats == 0 {
+        return Err("--ticks and --repeats must be positive".into());
+    }
+    Ok(a)
+}
+
+struct HostFigures {
+    ns_per_tick: f64,
+    steps_per_tick: f64,
+    macs_per_tick: f64,
+}
+
+fn macs(steps: u64, posterior: u64, ticks: u64) -> f64 {
+    let post = Model::<RefModel>::step_macs(true, true);
+    let prior = Model::<RefModel>::step_macs(false, true);
+    (posterior * post + (steps - posterior) * prior + ticks * Model::<RefModel>::actor_macs())
+        as f64
+        / ticks as f64
+}
+
+fn host_run<const D: usize>(
+    model: &Model<'_, RefModel>,
+    pattern: Pattern,
+    recompute: Recompute,
+    ticks: u64,
+    repeats: usize,
+) -> HostFigures {
+    let mut times = Vec::new();
+    let (mut steps, mut posterior) = (0, 0);
+    for _ in 0..repeats {
+        let config = FilterConfig { seed: 7, recompute, ..FilterConfig::default() };
+        let mut run = ScriptedRun::<RefModel, D, 1>::new(model, config, pattern);
+        let (mut s, mut p) = (0u64, 0u64);
+        let start = Instant::now();
+        for _ in 0..ticks {
+            let r = std::hint::black_box(run.step());
+            s += r.steps as u64;
+            p += r.posterior_steps as u64;
+        }
+        times.push(start.elapsed());
+        (steps, posterior) = (s, p);
+    }
+    times.sort();
+    let median: Duration = times[times.len() / 2];
+    HostFigures {
+        ns_per_tick: median.as_nanos() as f64 / ticks as f64,
+        steps_per_tick: steps as f64 / ticks as f64,
+        macs_per_tick: macs(steps, posterior, ticks),
+    }
+}
+
+fn main() {
+    let args = match parse_args() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("filter-bench: {e}");
+            std::process::exit(2);
+        }
+    };
+    let mut buf = vec![0u8; 1 << 20];
+    let n = blob::write_random_blob(
+        &mut buf,
+        Dims::of::<RefModel>(),
+        FIRMWARE_BLOB_SEED,
+        false,
+        "qemu-firmware",
+    )
+    .expect("reference blob fits 1 MiB");
+    let blob = &buf[..n];
+    let model = Model::<RefModel>::from_blob(blob).expect("reference blob loads");
+
+    let patterns = [Pattern::ZeroDelay, Pattern::Uniform, Pattern::WorstCase];
+    let mut host_rows = Vec::new();
+    println!("Host (x86-64, one thread): {} ticks x {} repeats, median", args.ticks, args.repeats);
+    println!(
+        "{:>3} {:<11} {:>13} {:>13} {:>7} {:>10} {:>10} {:>11}",
+        "D",
+        "pattern",
+        "incr ns/tick",
+        "naive ns/tick",
+        "ratio",
+        "incr st/t",
+        "naive st/t",
+        "MACs/tick"
+    );
+    for d in [10usize, 20] {
+        for pattern in patterns {
+            let (inc, naive) = match d {
+                10 => (
+                    host_run::<10>(
+                        &model,
+                        pattern,
+                        Recompute::Incremental,
+                        args.ticks,
+                        args.repeats,
+                    ),
+                    host_run::<10>(
+                        &model,
+                        pattern,
+                        Recompute::FromCheckpoint,
+                        args.ticks,
+                        args.repeats,
+                    ),
+                ),
+                _ => (
+                    host_run::<20>(
+                        &model,
+                        pattern,
+                        Recompute::Incremental,
+                        args.ticks,
+                        args.repeats,
+                    ),
+                    host_run::<20>(
+                        &model,
+                        pattern,
+                        Recompute::FromCheckpoint,
+                        args.ticks,
+                        args.repeats,
+                    ),
+                ),
+            };
+            let ratio = naive.ns_per_tick / inc.ns_per_tick;
+            println!(
+                "{:>3} {:<11} {:>13.0} {:>13.0} {:>6.2}x {:>10.2} {:>10.2} {:>11.0}",
+                d,
+                pattern.name(),
+                inc.ns_per_tick,
+                naive.ns_per_tick,
+                ratio,
+                inc.steps_per_tick,
+                naive.steps_per_tick,
+                inc.macs_per_tick
+            );
+            host_rows.push(json!({
+                "d": d, "pattern": pattern.name(),
+                "incremental": {"ns_per_tick": inc.ns_per_tick, "steps_per_tick": inc.steps_per_tick, "macs_per_tick": inc.macs_per_tick},
+                "from_checkpoint": {"ns_per_tick": naive.ns_per_tick, "steps_per_tick": naive.steps_per_tick, "macs_per_tick": naive.macs_per_tick},
+                "time_ratio_from_checkpoint_over_incremental": ratio,
+            }));
+        }
+    }
+
+    let mut result = json!({
+        "model": {"obs": 17, "act": 6, "deter": 128, "groups": 8, "classes": 8, "hidden": 96,
+                  "blob_bytes": n,
+                  "macs_posterior_step": Model::<RefModel>::step_macs(true, true),
+                  "macs_prior_step": Model::<RefModel>::step_macs(false, true),
+                  "macs_actor": Model::<RefModel>::actor_macs()},
+        "host": {"ticks": args.ticks, "repeats": args.repeats, "rows": host_rows,
+                 "filter_state_bytes_d10": state_bytes::<RefModel, 10, 1>(),
+                 "filter_state_bytes_d20": state_bytes::<RefModel, 20, 1>()},
+    });
+
+    if args.qemu {
+        match qemu_figures() {
+            Ok(v) => result["qemu"] = v,
+            Err(e) => {
+                eprintln!("filter-bench: QEMU part failed: {e}");
+                std::process::exit(1);
+            }
+        }
+    }
+
+    if let Some(dir) = std::path::Path::new(&args.out).parent()
+        && !dir.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(dir)
+            .unwrap_or_else(|e| panic!("cannot create {}: {e}", dir.display()));
+    }
+    let tmp = format!("{}.tmp", args.out);
+    std::fs::write(&tmp, serde_json::to_string_pretty(&result).expect("json"))
+        .expect("write results");
+    std::fs::rename(&tmp, &args.out).expect("rename results");
+    println!("\nwrote {}", args.out);
+}
+
+fn qemu_figures() -> Result<Value, String> {
+    eprintln!("building the firmware (bench feature) ...");
+    let elf = build_firmware(true)?;
+    eprintln!("running it under qemu-system-arm -M netduinoplus2 -icount shift=0 ...");
+    let out = run_firmware(&elf, Duration::from_secs(1200))?;
+    let info = lines_with(&out, "DAFW").into_iter().next().ok_or("no DAFW line")?;
+    let num = |m: &std::collections::BTreeMap<String, String>, k: &str| -> Result<f64, String> {
+        m.get(k).ok_or(format!("missing {k}"))?.parse::<f64>().map_err(|e| format!("{k}: {e}"))
+    };
+    let insns_per_count = num(&info, "calib_insns")? / num(&info, "calib_counts")?;
+    let stack = lines_with(&out, "STACK").into_iter().next().ok_or("no STACK line")?;
+    let stack_used = num(&stack, "used")?;
+    let sizes = section_sizes(&elf)?;
+    let sec = |n: &str| *sizes.get(n).unwrap_or(&0);
+    let flash = sec(".vector_table") + sec(".text") + sec(".rodata") + sec(".data");
+    let ram_static = sec(".data") + sec(".bss") + sec(".uninit");
+
+    println!(
+        "\nCortex-M4F (QEMU netduinoplus2, -icount shift=0): {insns_per_count:.3} instructions per SysTick count (calibrated)"
+    );
+    println!(
+        "{:>3} {:<11} {:<15} {:>6} {:>12} {:>12} {:>10} {:>9}",
+        "D", "pattern", "recompute", "ticks", "insn/tick", "max insn", "MACs/tick", "insn/MAC"
+    );
+    let mut rows = Vec::new();
+    for r in lines_with(&out, "RUN") {
+        let ticks = num(&r, "ticks")?;
+        let steps = num(&r, "steps")? as u64;
+        let post = num(&r, "posterior_steps")? as u64;
+        let insn_tick = num(&r, "counts")? * insns_per_count / ticks;
+        let max_insn = num(&r, "max_counts")? * insns_per_count;
+        let macs_tick = macs(steps, post, ticks as u64);
+        println!(
+            "{:>3} {:<11} {:<15} {:>6} {:>12.0} {:>12.0} {:>10.0} {:>9.2}",
+            r["d"],
+            r["pattern"],
+            r["recompute"],
+            ticks,
+            insn_tick,
+            max_insn,
+            macs_tick,
+            insn_tick / macs_tick
+        );
+        rows.push(json!({
+            "d": r["d"].parse::<u32>().unwrap_or(0), "pattern": r["pattern"], "recompute": r["recompute"],
+            "ticks": ticks, "steps_per_tick": steps as f64 / ticks, "instructions_per_tick": insn_tick,
+            "max_instructions_per_tick": max_insn, "macs_per_tick": macs_tick,
+            "instructions_per_mac": insn_tick / macs_tick, "checksum": r["checksum"],
+        }));
+    }
+    let load_insns = num(&info, "load_counts")? * insns_per_count;
+    println!(
+        "flash {flash} B (.text {} + .rodata {} + vectors {}), RAM {} B static + {} B stack high-water; blob load+check {:.0} instructions",
+        sec(".text"),
+        sec(".rodata"),
+        sec(".vector_table"),
+        ram_static,
+        stack_used,
+        load_insns
+    );
+    Ok(json!({
+        "machine": "qemu-system-arm -M netduinoplus2 (STM32F405, Cortex-M4F), -icount shift=0",
+        "note": "instruction counts, not cycles: QEMU models no pipeline, FPU latency or flash wait states",
+        "instructions_per_systick_count": insns_per_count,
+        "rows": rows,
+        "flash_bytes": flash, "text_bytes": sec(".text"), "rodata_bytes": sec(".rodata"),
+        "ram_static_bytes": ram_static, "stack_high_water_bytes": stack_used,
+        "ram_total_bytes": ram_static as f64 + stack_used,
+        "filter_state_bytes_d10": num(&info, "filter_bytes_d10")?, "filter_state_bytes_d20": num(&info, "filter_bytes_d20")?,
+        "blob_load_instructions": load_insns,
+    }))
+}
