@@ -2,6 +2,7 @@
 # Installs what the build and tests need, skipping what is already there:
 # the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 if ! rustup target list --installed | grep -qx thumbv7em-none-eabihf; then
   echo "setup: adding rustup target thumbv7em-none-eabihf"
@@ -17,4 +18,23 @@ if [ ${#need[@]} -gt 0 ]; then
   echo "setup: installing ${need[*]} with apt-get"
   $sudo apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+
+# MuJoCo 3.17.0 (from the PyPI wheel) and gymnasium 1.4 (task XML files, reference tests),
+# in a project-local virtualenv; the link folder holds the two names mujoco-rs and the loader
+# need. .cargo/config.toml points MUJOCO_DYNAMIC_LINK_DIR and DA_MUJOCO_ASSETS here.
+deps="$(pwd)/.deps"
+marker="$deps/.mujoco-3.17.0-gymnasium-1.4.0"
+if [ ! -f "$marker" ]; then
+  echo "setup: installing mujoco==3.17.0 and gymnasium[mujoco]==1.4.0 into .deps/venv"
+  python3 -m venv "$deps/venv"
+  "$deps/venv/bin/pip" install -q --disable-pip-version-check "mujoco==3.17.0" "gymnasium[mujoco]==1.4.0"
+  mj=$("$deps/venv/bin/python" -c 'import mujoco, os; print(os.path.dirname(mujoco.__file__))')
+  gym=$("$deps/venv/bin/python" -c 'import gymnasium, os; print(os.path.dirname(gymnasium.__file__))')
+  rm -rf "$deps/mujoco-lib" "$deps/gym-assets"
+  mkdir -p "$deps/mujoco-lib"
+  cp "$mj/libmujoco.so.3.17.0" "$deps/mujoco-lib/libmujoco.so.3.17.0"
+  ln -s libmujoco.so.3.17.0 "$deps/mujoco-lib/libmujoco.so"
+  cp -r "$gym/envs/mujoco/assets" "$deps/gym-assets"
+  touch "$marker"
 fi

@@ -453,10 +453,12 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
             bump(&mut self.counters.rejected_non_finite, 1);
             return Err(FrameError::NonFinite { index });
         }
-        let next = self.now.checked_add(1).ok_or(FrameError::TickOverflow)?;
+        // `now` stays below u64::MAX, so `now + 1` (used for kappa and the cache) cannot overflow.
+        let next =
+            self.now.checked_add(1).filter(|n| *n < u64::MAX).ok_or(FrameError::TickOverflow)?;
         self.update();
         // A tick tau is still receivable during tick now+1 only if tau + D >= now + 1.
-        while self.kappa <= self.now && self.kappa + D as u64 <= self.now {
+        while self.kappa <= self.now && self.kappa.saturating_add(D as u64) <= self.now {
             // Not received (fold_received stopped here): lost, keeps its prior belief.
             if let Some(s) = self.slot(self.kappa) {
                 self.checkpoint = s.latent;

@@ -157,7 +157,7 @@ fn main() -> ! {
     report::<10>(&model, Pattern::Scripted, Recompute::Incremental, FIRMWARE_TICKS);
     #[cfg(feature = "bench")]
     {
-        let ticks = 60;
+        let ticks = 150;
         for pattern in [Pattern::ZeroDelay, Pattern::Uniform, Pattern::WorstCase] {
             for recompute in [Recompute::Incremental, Recompute::FromCheckpoint] {
                 report::<10>(&model, pattern, recompute, ticks);
