@@ -12,6 +12,8 @@
 //! - [`error`]: one error type with one-line, actionable messages; atomic file writes.
 #![deny(missing_docs)]
 
+pub mod can;
+pub mod delay;
 pub mod error;
 pub mod plant;
 pub mod rng;

@@ -1,0 +1,7 @@
+//! The CAN-like bus: exact frame timing ([`frame`]), the discrete-event bus ([`bus`]), and
+//! the classic worst-case response-time analysis it is checked against ([`rta`]).
+pub mod bus;
+pub mod frame;
+pub mod rta;
+
+pub use bus::{BusConfig, CanBus, Delivery, NodeConfig};
