@@ -96,7 +96,8 @@ fn fd_frames_are_shorter_at_the_data_rate() {
     let data = [0xA5u8; 64];
     let f = fd_frame_bits(0x123, false, &data, true);
     // 64 data bytes = 512 bits plus ESI, DLC, stuff count, CRC-21 with 7 fixed stuff bits.
-    assert!(f.data >= 1 + 4 + 512 + 4 + 21 + 7 + 1, "{f:?}");
+    let minimum = 1 + 4 + 512 + 4 + 21 + 7; // ESI, DLC, data, stuff count, CRC, fixed stuff
+    assert!(f.data > minimum, "{f:?}"); // plus the CRC delimiter and dynamic stuff bits
     assert!(f.nominal < 40, "{f:?}");
     let slow = fd_frame_bits(0x123, false, &data, false);
     assert_eq!(slow.nominal, f.nominal + f.data);
