@@ -12,10 +12,15 @@
 //! - [`error`]: one error type with one-line, actionable messages; atomic file writes.
 #![deny(missing_docs)]
 
+pub mod bus_report;
 pub mod can;
+pub mod closed_loop;
 pub mod delay;
 pub mod error;
+pub mod models;
 pub mod plant;
+pub mod plot;
+pub mod replay;
 pub mod rng;
 pub mod rollout;
 

@@ -1,22 +1,111 @@
 //! The `firmware-sim` command line.
 use clap::{Parser, Subcommand};
-use firmware_sim::SimError;
-use std::path::PathBuf;
+use firmware_sim::closed_loop::{self, Agent, RunConfig};
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::error::write_atomic;
+use firmware_sim::plant::{Plant, Task, assets_dir};
+use firmware_sim::{SimError, bus_report, models, replay};
+use std::path::{Path, PathBuf};
 
-/// MuJoCo plant -> CAN-like bus -> filter-core -> actuators, before you flash.
+/// MuJoCo plant -> CAN-like bus -> filter-core -> actuators: the regression run before you
+/// flash. Errors print one line and exit with code 2.
 #[derive(Parser)]
 #[command(name = "firmware-sim", version, about, long_about = None)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Weight blob (filter-core format). Default: the built-in deterministic random-weight
+    /// model for the task (labelled as untrained in the output).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Task: half-cheetah, hopper, walker2d, reacher, swimmer, inverted-double-pendulum, or
+    /// gymnasium's id (HalfCheetah-v5); add -pos for the positions-only variant.
+    #[arg(long, default_value = "half-cheetah")]
+    task: String,
+    /// Delay model: fixed:N, uniform:A:B, gauss:MU:SIGMA, can:RATE[:load=F:ber=F:drop=F:fd:
+    /// data=RATE:mb=N:fifo:offset=F:ext], or can:bus.toml.
+    #[arg(long, default_value = "can:125k:load=0.8:offset=0.2:ber=2e-5")]
+    delay: String,
+    /// Max delay D in ticks: frames older than this are refused as too late.
+    #[arg(long = "max-delay", default_value_t = 10)]
+    max_delay: u32,
+    /// Episodes.
+    #[arg(long, default_value_t = 5)]
+    episodes: usize,
+    /// Seed (plant resets, bus, filter samples): same seed, same numbers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Controller: belief (the delay-aware filter), memoryless (newest frame as if current),
+    /// wait (zero action until a newer frame).
+    #[arg(long, value_enum, default_value_t = Agent::Belief)]
+    agent: Agent,
+    /// Output folder for summary.json, steps.csv (and plot.png).
+    #[arg(long, default_value = "sim-out")]
+    out: PathBuf,
+    /// Also write plot.png (returns per episode, delay histogram, belief vs truth).
+    #[arg(long)]
+    plot: bool,
+    /// Observation index whose decoded belief goes into steps.csv and the plot.
+    #[arg(long, default_value_t = 0)]
+    signal: usize,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the closed loop plant -> bus -> filter-core -> actuators (the default command).
+    Run(RunArgs),
+    /// Bus load analysis: per-message response times against the worst-case analysis.
+    Bus {
+        /// Bus configuration: a TOML file or a preset such as can:500k:load=0.6.
+        #[arg(long, default_value = "can:500k:load=0.6")]
+        config: String,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Observation signals the sensor nodes carry.
+        #[arg(long, default_value_t = 17)]
+        obs: usize,
+        /// Control (sampling) period, milliseconds.
+        #[arg(long = "period-ms", default_value_t = 50.0)]
+        period_ms: f64,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Feed a recorded bus log (JSON lines, see README) through the filter.
+    Replay {
+        /// Weight blob (default: the built-in random model for --obs/--act).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// The log.
+        #[arg(long)]
+        log: PathBuf,
+        /// Output: per-tick belief features and actions, JSON lines.
+        #[arg(long, default_value = "beliefs.jsonl")]
+        out: PathBuf,
+        /// Observation size for the default model.
+        #[arg(long, default_value_t = 17)]
+        obs: usize,
+        /// Action size for the default model.
+        #[arg(long, default_value_t = 6)]
+        act: usize,
+        /// Filter seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Replay logged actuator commands through the plant from a given state (no reset noise).
     Rollout {
-        /// Task: half-cheetah, hopper, walker2d, reacher, swimmer, inverted-double-pendulum
-        /// (or gymnasium's id, e.g. HalfCheetah-v5); add -pos for positions only.
+        /// Task (as for run).
         #[arg(long)]
         task: String,
         /// State file {"qpos": [...], "qvel": [...]}, applied as gymnasium's set_state.
@@ -31,18 +120,127 @@ enum Command {
     },
 }
 
+fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
+    std::fs::read(path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+}
+
+fn run_command(a: RunArgs) -> Result<(), SimError> {
+    let task = Task::parse(&a.task)?;
+    let delay = DelaySpec::parse(&a.delay, a.max_delay)?;
+    if !models::SUPPORTED_D.contains(&a.max_delay) {
+        return Err(SimError::BadInput(format!(
+            "--max-delay {} is not compiled in; use one of {:?}",
+            a.max_delay,
+            models::SUPPORTED_D
+        )));
+    }
+    let plant = Plant::new(task, &assets_dir()?)?;
+    let blob = match &a.model {
+        Some(p) => read_blob(p)?,
+        None => models::default_blob(plant.obs_dim(), plant.act_dim()),
+    };
+    if a.signal >= plant.obs_dim() {
+        return Err(SimError::BadInput(format!(
+            "--signal {} but {} has {} observations",
+            a.signal,
+            task.name(),
+            plant.obs_dim()
+        )));
+    }
+    let cfg = RunConfig {
+        task,
+        delay_label: a.delay.clone(),
+        delay,
+        max_delay: a.max_delay,
+        episodes: a.episodes.max(1),
+        seed: a.seed,
+        agent: a.agent,
+        signal: a.signal,
+        progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    let (summary, rows) = closed_loop::run(&blob, &cfg).map_err(|e| match (e, &a.model) {
+        (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),
+        (e, _) => e,
+    })?;
+    print!("{}", closed_loop::summary_text(&summary));
+    let json =
+        serde_json::to_string_pretty(&summary).map_err(|e| SimError::BadInput(e.to_string()))?;
+    write_atomic(&a.out.join("summary.json"), json.as_bytes())?;
+    write_atomic(&a.out.join("steps.csv"), closed_loop::steps_csv(&rows).as_bytes())?;
+    let mut written = vec!["summary.json", "steps.csv"];
+    if a.plot {
+        firmware_sim::plot::write_run_plot(&a.out.join("plot.png"), &summary, &rows)?;
+        written.push("plot.png");
+    }
+    println!("wrote {} in {}", written.join(", "), a.out.display());
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), SimError> {
-    match cli.command {
+    let command = cli.command.unwrap_or_else(|| Command::Run(RunArgs::parse_from_defaults()));
+    match command {
+        Command::Run(a) => run_command(a)?,
+        Command::Bus { config, seconds, obs, period_ms, seed, json } => {
+            let cfg = match DelaySpec::parse(&config, u32::MAX)? {
+                DelaySpec::Can(c) => *c,
+                _ => {
+                    return Err(SimError::BadInput(format!(
+                        "--config `{config}` is not a CAN bus (use a .toml file or can:...)"
+                    )));
+                }
+            };
+            if !(seconds > 0.0 && period_ms > 0.0) {
+                return Err(SimError::BadInput(
+                    "--seconds and --period-ms must be positive".into(),
+                ));
+            }
+            let report = bus_report::analyse(cfg, seconds, obs, period_ms * 1e-3, seed)?;
+            print!("{}", bus_report::report_text(&report));
+            if let Some(p) = json {
+                let text = serde_json::to_string_pretty(&report)
+                    .map_err(|e| SimError::BadInput(e.to_string()))?;
+                write_atomic(&p, text.as_bytes())?;
+                println!("wrote {}", p.display());
+            }
+        }
+        Command::Replay { model, log, out, obs, act, seed } => {
+            let blob = match &model {
+                Some(p) => read_blob(p)?,
+                None => models::default_blob(obs, act),
+            };
+            let n = replay::run(&blob, &log, &out, seed)?;
+            println!("wrote {} ({n} ticks)", out.display());
+        }
         Command::Rollout { task, state, actions, out } => {
             let n = firmware_sim::rollout::run(&task, &state, &actions, &out)?;
-            eprintln!("wrote {} ({n} steps)", out.display());
+            println!("wrote {} ({n} steps)", out.display());
         }
     }
     Ok(())
 }
 
+trait DefaultArgs {
+    fn parse_from_defaults() -> Self;
+}
+
+impl DefaultArgs for RunArgs {
+    fn parse_from_defaults() -> Self {
+        #[derive(Parser)]
+        struct Only {
+            #[command(flatten)]
+            run: RunArgs,
+        }
+        Only::parse_from(["firmware-sim"]).run
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
+    // MuJoCo's compiler prints warnings (e.g. half_cheetah.xml's deprecated `settotalmass`)
+    // straight to the console; route them to the `log` crate, which this binary leaves
+    // silent. Errors still come back as `Err` from the calls that fail.
+    // SAFETY: called once, before any other thread exists or MuJoCo is used.
+    unsafe { mujoco_rs::prelude::install_logging_hook() };
     if let Err(e) = run(cli) {
         eprintln!("firmware-sim: error: {e}");
         std::process::exit(2);

@@ -1,0 +1,477 @@
+//! The closed loop: plant -> delay line (bus) -> filter-core -> actuators, one control tick
+//! at a time, exactly as the device would run it.
+//!
+//! Per tick `t`: the plant's observation `o_t` is emitted (as `f32`, as a sensor sends it),
+//! everything that has arrived by the controller's read point is handed to the agent with its
+//! emission tick, the agent picks a normalised action, the blob's bounds map it to actuator
+//! units, and the plant steps. Agents:
+//! - `belief`: filter-core's delay filter (window D) and the blob's actor on its features.
+//! - `memoryless`: the newest frame received so far, fed to a zero-delay filter as if it
+//!   were the current observation.
+//! - `wait`: like memoryless on ticks where a newer frame arrived, the zero action otherwise.
+
+use crate::delay::{DelaySpec, delay_line};
+use crate::error::SimError;
+use crate::models::{ModelVisitor, WindowVisitor, with_model, with_window};
+use crate::plant::{Plant, Task, assets_dir};
+use crate::rng::SimRng;
+use filter_core::{
+    ActionMode, DelayFilter, FilterConfig, FrameError, Model, ModelDims, Receipt, Sampling, Vector,
+    Weights,
+};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// Which controller runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Agent {
+    /// The delay-aware belief filter (the blob's policy).
+    Belief,
+    /// The newest frame as if it were current.
+    Memoryless,
+    /// The zero action until a newer frame arrives.
+    Wait,
+}
+
+/// A closed-loop run's settings.
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    /// Task.
+    pub task: Task,
+    /// Delay spec text (for reports).
+    pub delay_label: String,
+    /// Parsed delay model.
+    pub delay: DelaySpec,
+    /// Window D in ticks.
+    pub max_delay: u32,
+    /// Episodes.
+    pub episodes: usize,
+    /// Seed of everything (plant resets, bus, filter samples).
+    pub seed: u64,
+    /// Controller.
+    pub agent: Agent,
+    /// Observation index whose decoded belief is recorded (for the plot).
+    pub signal: usize,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// One recorded control tick.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct StepRow {
+    /// Episode.
+    pub episode: usize,
+    /// Tick.
+    pub tick: u64,
+    /// Reward of the step.
+    pub reward: f64,
+    /// Frames that arrived this tick.
+    pub arrived: u32,
+    /// Of those, accepted by the filter.
+    pub accepted: u32,
+    /// Of those, refused as too late.
+    pub late: u32,
+    /// Ticks between now and the oldest missing observation (`t - kappa`).
+    pub kappa_lag: u64,
+    /// Model steps the filter evaluated this tick.
+    pub recomputed: u32,
+    /// The recorded signal's true value.
+    pub signal_true: f64,
+    /// The belief's decoded estimate of it (NaN without a decoder).
+    pub signal_belief: f64,
+    /// First actuator command.
+    pub action_0: f64,
+}
+
+/// Per-episode results.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct EpisodeSummary {
+    /// Return.
+    #[serde(rename = "return")]
+    pub ret: f64,
+    /// Ticks run.
+    pub steps: u64,
+    /// Ended by termination (fell, unhealthy).
+    pub terminated: bool,
+    /// Reached the task's success threshold, where the task defines one.
+    pub success: Option<bool>,
+}
+
+/// Everything a run reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunSummary {
+    /// Task name.
+    pub task: String,
+    /// Delay spec.
+    pub delay: String,
+    /// Window D.
+    pub max_delay: u32,
+    /// Agent.
+    pub agent: Agent,
+    /// Seed.
+    pub seed: u64,
+    /// The model's provenance, as the blob states it.
+    pub model: ModelInfo,
+    /// Per-episode results.
+    pub episodes: Vec<EpisodeSummary>,
+    /// Mean return.
+    pub mean_return: f64,
+    /// Half-width of the 95% confidence interval of the mean (Student t).
+    pub ci95: f64,
+    /// Fraction of episodes that reached the success threshold (if the task has one).
+    pub success_rate: Option<f64>,
+    /// Frame counts.
+    pub frames: FrameCounts,
+    /// Accepted frames by delay in ticks.
+    pub delay_histogram: BTreeMap<u64, u64>,
+    /// Filter work per tick.
+    pub compute: Compute,
+    /// Bus counters (CAN delay models only).
+    pub bus: Option<crate::can::bus::BusCounters>,
+}
+
+/// The blob's identity.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ModelInfo {
+    /// Random weights (not trained).
+    pub random_init: bool,
+    /// Training method.
+    pub method: String,
+    /// Training task.
+    pub task: String,
+    /// Training delay model.
+    pub delay: String,
+    /// Blob CRC.
+    pub crc: String,
+}
+
+/// Frame counts over the run.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct FrameCounts {
+    /// Observations emitted by the plant.
+    pub emitted: u64,
+    /// Accepted by the filter (delivered within the window).
+    pub delivered: u64,
+    /// Arrived, but after the window (refused as too late).
+    pub late: u64,
+    /// Never usable: emitted minus delivered.
+    pub lost: u64,
+    /// Arrived after a newer observation had already arrived.
+    pub reordered: u64,
+    /// Duplicates ignored.
+    pub duplicate: u64,
+}
+
+/// Filter compute.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Compute {
+    /// Mean model steps evaluated per tick.
+    pub steps_per_tick: f64,
+    /// Mean host nanoseconds per tick for receive + belief + actor (not deterministic).
+    pub host_ns_per_tick: f64,
+}
+
+/// Student-t 97.5% quantiles for 1..=30 degrees of freedom.
+const T975: [f64; 30] = [
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+    2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+    2.052, 2.048, 2.045, 2.042,
+];
+
+/// Mean and 95% CI half-width.
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return (mean, f64::NAN);
+    }
+    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1) as f64;
+    let t = T975.get(n - 2).copied().unwrap_or(1.96);
+    (mean, t * (var / n as f64).sqrt())
+}
+
+struct Typed<'a> {
+    blob: &'a [u8],
+    cfg: &'a RunConfig,
+}
+
+impl ModelVisitor for Typed<'_> {
+    type Out = Result<(RunSummary, Vec<StepRow>), SimError>;
+    fn visit<M: ModelDims>(self) -> Self::Out {
+        with_window::<M, _>(self.cfg.max_delay, self)?
+    }
+}
+
+impl WindowVisitor for Typed<'_> {
+    type Out = Result<(RunSummary, Vec<StepRow>), SimError>;
+    fn visit<M: ModelDims, const D: usize>(self) -> Self::Out {
+        run_typed::<M, D>(self.blob, self.cfg)
+    }
+}
+
+/// Runs the closed loop and returns the summary and every tick's row.
+pub fn run(blob: &[u8], cfg: &RunConfig) -> Result<(RunSummary, Vec<StepRow>), SimError> {
+    let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
+    let plant = Plant::new(cfg.task, &assets_dir()?)?;
+    if weights.dims.obs as usize != plant.obs_dim() || weights.dims.act as usize != plant.act_dim()
+    {
+        return Err(SimError::BlobMismatch(format!(
+            "the blob's model takes {} observations and {} actions; {} has {} and {} (train or pick a blob for this task)",
+            weights.dims.obs,
+            weights.dims.act,
+            cfg.task.name(),
+            plant.obs_dim(),
+            plant.act_dim()
+        )));
+    }
+    with_model(weights.dims, Typed { blob, cfg })?
+}
+
+fn to_f32<M: ModelDims>(o: &[f64]) -> M::Obs {
+    let mut v = M::Obs::ZERO;
+    v.as_mut_slice().iter_mut().zip(o).for_each(|(a, b)| *a = *b as f32);
+    v
+}
+
+fn run_typed<M: ModelDims, const D: usize>(
+    blob: &[u8],
+    cfg: &RunConfig,
+) -> Result<(RunSummary, Vec<StepRow>), SimError> {
+    let model = Model::<M>::from_blob(blob).map_err(|e| SimError::Blob("model".into(), e))?;
+    let w = model.weights();
+    let info = ModelInfo {
+        random_init: w.provenance.random_init,
+        method: w.provenance.method.to_string(),
+        task: w.provenance.task.to_string(),
+        delay: w.provenance.delay.to_string(),
+        crc: format!("{:08x}", w.crc),
+    };
+    let mut plant = Plant::new(cfg.task, &assets_dir()?)?;
+    let obs_len = plant.obs_dim();
+    let mut line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), obs_len, cfg.seed)?;
+    let mut reset_rng = SimRng::new(cfg.seed, 1);
+    let config =
+        FilterConfig { seed: cfg.seed, sampling: Sampling::Sample, ..FilterConfig::default() };
+    let mut filter = DelayFilter::<M, D, 1>::new(&model, config);
+    let mut latest_filter = DelayFilter::<M, 0, 1>::new(&model, config);
+    let max_steps = cfg.task.max_steps();
+    let bar = if cfg.progress {
+        let b = indicatif::ProgressBar::new((cfg.episodes * max_steps) as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {bar:40} {pos}/{len} ticks  {per_sec}  eta {eta}  {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut rows = Vec::new();
+    let mut episodes = Vec::new();
+    let mut frames = FrameCounts::default();
+    let mut hist: BTreeMap<u64, u64> = BTreeMap::new();
+    let (mut total_steps, mut total_ticks, mut total_ns) = (0u64, 0u64, 0u128);
+    for ep in 0..cfg.episodes {
+        let mut obs = plant.reset(&mut reset_rng);
+        line.reset();
+        filter.reset();
+        latest_filter.reset();
+        let mut latest: Option<(u64, Vec<f32>)> = None;
+        let mut newest_arrived: Option<u64> = None;
+        let mut ret = 0.0;
+        let mut t = 0u64;
+        let terminated = loop {
+            let signal_true = obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
+            let sent = to_f32::<M>(&obs);
+            line.emit(t, sent.as_slice());
+            frames.emitted += 1;
+            let arrivals = line.arrivals(t);
+            let start = Instant::now();
+            let before = filter.counters();
+            let (mut accepted, mut late, mut fresh) = (0u32, 0u32, false);
+            for a in &arrivals {
+                if newest_arrived.is_some_and(|n| a.tick < n) {
+                    frames.reordered += 1;
+                }
+                newest_arrived = Some(newest_arrived.map_or(a.tick, |n| n.max(a.tick)));
+                match filter.receive(a.tick, &a.obs) {
+                    Ok(Receipt::Accepted) => {
+                        accepted += 1;
+                        *hist.entry(t - a.tick).or_default() += 1;
+                    }
+                    Ok(Receipt::Duplicate) => frames.duplicate += 1,
+                    Err(FrameError::TooLate { .. }) => late += 1,
+                    Err(_) => {}
+                }
+                if latest.as_ref().is_none_or(|(lt, _)| a.tick > *lt) {
+                    latest = Some((a.tick, a.obs.clone()));
+                    fresh = true;
+                }
+            }
+            let features = filter.features();
+            let action = match cfg.agent {
+                Agent::Belief => model.act(&features, ActionMode::Mean, t),
+                Agent::Memoryless | Agent::Wait => {
+                    if let Some((_, o)) = &latest {
+                        let _ = latest_filter.receive(latest_filter.now(), o);
+                    }
+                    let f = latest_filter.features();
+                    if cfg.agent == Agent::Wait && !fresh {
+                        M::Act::ZERO
+                    } else {
+                        model.act(&f, ActionMode::Mean, t)
+                    }
+                }
+            };
+            total_ns += start.elapsed().as_nanos();
+            let actuator = model.to_actuator(&action);
+            let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
+            let step = plant.step(&cmd)?;
+            let _ = filter.advance(action.as_slice());
+            let _ = latest_filter.advance(action.as_slice());
+            let after = filter.counters();
+            frames.delivered += accepted as u64;
+            frames.late += late as u64;
+            let recomputed = after.ticks_recomputed.saturating_sub(before.ticks_recomputed);
+            total_steps += recomputed as u64;
+            total_ticks += 1;
+            let decoded =
+                model.decode(&features).and_then(|o| o.as_slice().get(cfg.signal).copied());
+            rows.push(StepRow {
+                episode: ep,
+                tick: t,
+                reward: step.reward,
+                arrived: arrivals.len() as u32,
+                accepted,
+                late,
+                kappa_lag: t.saturating_sub(filter.kappa().min(t)),
+                recomputed,
+                signal_true,
+                signal_belief: decoded.map_or(f64::NAN, |v| v as f64),
+                action_0: cmd.first().copied().unwrap_or(0.0),
+            });
+            ret += step.reward;
+            obs = step.obs;
+            t += 1;
+            bar.inc(1);
+            if step.terminated || step.truncated {
+                break step.terminated;
+            }
+        };
+        bar.set_message(format!("episode {} return {ret:.1}", ep + 1));
+        let success = cfg.task.success_threshold().map(|th| ret >= th);
+        episodes.push(EpisodeSummary { ret, steps: t, terminated, success });
+    }
+    bar.finish_and_clear();
+    frames.lost = frames.emitted - frames.delivered;
+    let returns: Vec<f64> = episodes.iter().map(|e| e.ret).collect();
+    let (mean_return, ci95) = mean_ci(&returns);
+    let success_rate = cfg.task.success_threshold().map(|_| {
+        episodes.iter().filter(|e| e.success == Some(true)).count() as f64
+            / episodes.len().max(1) as f64
+    });
+    let summary = RunSummary {
+        task: cfg.task.name(),
+        delay: cfg.delay_label.clone(),
+        max_delay: cfg.max_delay,
+        agent: cfg.agent,
+        seed: cfg.seed,
+        model: info,
+        episodes,
+        mean_return,
+        ci95,
+        success_rate,
+        frames,
+        delay_histogram: hist,
+        compute: Compute {
+            steps_per_tick: total_steps as f64 / total_ticks.max(1) as f64,
+            host_ns_per_tick: total_ns as f64 / total_ticks.max(1) as f64,
+        },
+        bus: line.bus().map(|b| b.counters().clone()),
+    };
+    Ok((summary, rows))
+}
+
+/// The per-step CSV.
+pub fn steps_csv(rows: &[StepRow]) -> String {
+    let mut s = String::from(
+        "episode,tick,reward,arrived,accepted,late,kappa_lag,recomputed,signal_true,signal_belief,action_0\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.episode,
+            r.tick,
+            r.reward,
+            r.arrived,
+            r.accepted,
+            r.late,
+            r.kappa_lag,
+            r.recomputed,
+            r.signal_true,
+            r.signal_belief,
+            r.action_0
+        ));
+    }
+    s
+}
+
+/// The human-readable summary.
+pub fn summary_text(s: &RunSummary) -> String {
+    let mut out = String::new();
+    let label = if s.model.random_init {
+        "RANDOM WEIGHTS (not trained: a deterministic random-init blob)".to_string()
+    } else {
+        format!(
+            "trained: method {}, task {}, delay {}",
+            s.model.method, s.model.task, s.model.delay
+        )
+    };
+    out.push_str(&format!("model      {label}, crc {}\n", s.model.crc));
+    out.push_str(&format!(
+        "run        task {}, delay {}, D = {}, agent {:?}, seed {}, {} episodes\n",
+        s.task,
+        s.delay,
+        s.max_delay,
+        s.agent,
+        s.seed,
+        s.episodes.len()
+    ));
+    out.push_str(&format!("return     {:.2} +- {:.2} (mean, 95% CI)\n", s.mean_return, s.ci95));
+    if let Some(r) = s.success_rate {
+        out.push_str(&format!("success    {:.0}% of episodes\n", 100.0 * r));
+    }
+    let f = &s.frames;
+    out.push_str(&format!(
+        "frames     {} emitted, {} delivered, {} late, {} lost, {} reordered, {} duplicate\n",
+        f.emitted, f.delivered, f.late, f.lost, f.reordered, f.duplicate
+    ));
+    let total: u64 = s.delay_histogram.values().sum();
+    out.push_str("delay      ticks: share of delivered frames\n");
+    for (d, n) in &s.delay_histogram {
+        let share = *n as f64 / total.max(1) as f64;
+        out.push_str(&format!(
+            "  {d:>3}  {:>6.2}%  {}\n",
+            100.0 * share,
+            "#".repeat((share * 50.0).round() as usize)
+        ));
+    }
+    out.push_str(&format!(
+        "compute    {:.2} model steps per tick, {:.1} us per tick on this host\n",
+        s.compute.steps_per_tick,
+        s.compute.host_ns_per_tick / 1000.0
+    ));
+    if let Some(b) = &s.bus {
+        out.push_str(&format!(
+            "bus        {} frames ok, {} error frames, {} dropped, {} bus-off events, {} frames reordered in mailboxes\n",
+            b.frames_ok, b.errors, b.dropped, b.bus_off_events, b.reordered_frames
+        ));
+    }
+    out
+}

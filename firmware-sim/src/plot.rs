@@ -1,0 +1,145 @@
+//! `--plot`: one PNG with the returns per episode, the delay histogram, and the decoded
+//! belief against the true observation for one signal (first episode).
+
+use crate::closed_loop::{RunSummary, StepRow};
+use crate::error::SimError;
+use plotters::prelude::*;
+use std::path::Path;
+
+const FONT_PATHS: [&str; 2] =
+    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+
+fn register_font() -> Result<(), SimError> {
+    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| {
+        let bytes = FONT_PATHS.iter().find_map(|p| std::fs::read(p).ok()).ok_or_else(|| {
+            "no DejaVuSans.ttf for plot labels; install Debian's fonts-dejavu-core (scripts/setup.sh does)".to_string()
+        })?;
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| "DejaVuSans.ttf is not a usable font".to_string())
+    })
+    .clone()
+    .map_err(SimError::BadInput)
+}
+
+fn plot_err<E: std::fmt::Display>(e: E) -> SimError {
+    SimError::BadInput(format!("plot: {e}"))
+}
+
+/// Draws the run plot to `path` (PNG, written atomically).
+pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(), SimError> {
+    register_font()?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    let tmp = dir.join(format!(".plot.{}.tmp.png", std::process::id()));
+    {
+        let root = BitMapBackend::new(&tmp, (1500, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let title = format!(
+            "{} | {} | D={} | agent {:?}{}",
+            s.task,
+            s.delay,
+            s.max_delay,
+            s.agent,
+            if s.model.random_init { " | RANDOM WEIGHTS (untrained)" } else { "" }
+        );
+        let root = root.titled(&title, ("sans-serif", 20)).map_err(plot_err)?;
+        let panels = root.split_evenly((1, 3));
+
+        // Returns per episode.
+        let rets: Vec<f64> = s.episodes.iter().map(|e| e.ret).collect();
+        let (lo, hi) = rets
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| (a.min(*r), b.max(*r)));
+        let pad = ((hi - lo).abs() * 0.1).max(1.0);
+        let mut c = ChartBuilder::on(&panels[0])
+            .caption(
+                format!("return per episode (mean {:.1} +- {:.1})", s.mean_return, s.ci95),
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(
+                0f64..(rets.len().max(2) as f64 - 1.0).max(1.0),
+                (lo - pad)..(hi + pad),
+            )
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc("episode").y_desc("return").draw().map_err(plot_err)?;
+        c.draw_series(LineSeries::new(rets.iter().enumerate().map(|(i, r)| (i as f64, *r)), &BLUE))
+            .map_err(plot_err)?;
+        c.draw_series(
+            rets.iter().enumerate().map(|(i, r)| Circle::new((i as f64, *r), 4, BLUE.filled())),
+        )
+        .map_err(plot_err)?;
+
+        // Delay histogram.
+        let total: u64 = s.delay_histogram.values().sum();
+        let max_d = s.delay_histogram.keys().max().copied().unwrap_or(0).max(s.max_delay as u64);
+        let top = s
+            .delay_histogram
+            .values()
+            .map(|n| *n as f64 / total.max(1) as f64)
+            .fold(0.0, f64::max)
+            .max(0.01);
+        let mut c = ChartBuilder::on(&panels[1])
+            .caption(
+                format!(
+                    "delay of delivered frames ({} lost of {})",
+                    s.frames.lost, s.frames.emitted
+                ),
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d((0u64..max_d + 1).into_segmented(), 0f64..top * 1.1)
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc("delay (ticks)").y_desc("share").draw().map_err(plot_err)?;
+        c.draw_series(
+            Histogram::vertical(&c)
+                .style(GREEN.mix(0.7).filled())
+                .margin(2)
+                .data(s.delay_histogram.iter().map(|(d, n)| (*d, *n as f64 / total.max(1) as f64))),
+        )
+        .map_err(plot_err)?;
+
+        // Belief vs truth for the recorded signal, first episode.
+        let ep: Vec<&StepRow> = rows.iter().filter(|r| r.episode == 0).collect();
+        let vals =
+            ep.iter().flat_map(|r| [r.signal_true, r.signal_belief]).filter(|v| v.is_finite());
+        let (lo, hi) =
+            vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (-1.0, 1.0) };
+        let pad = ((hi - lo) * 0.1).max(1e-3);
+        let has_decoder = ep.iter().any(|r| r.signal_belief.is_finite());
+        let mut c = ChartBuilder::on(&panels[2])
+            .caption(
+                if has_decoder {
+                    "signal: truth (black) vs decoded belief (red)"
+                } else {
+                    "signal: truth (blob has no decoder)"
+                },
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..ep.len().max(2) as f64, (lo - pad)..(hi + pad))
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc("tick").y_desc("value").draw().map_err(plot_err)?;
+        c.draw_series(LineSeries::new(ep.iter().map(|r| (r.tick as f64, r.signal_true)), &BLACK))
+            .map_err(plot_err)?;
+        if has_decoder {
+            c.draw_series(LineSeries::new(
+                ep.iter()
+                    .filter(|r| r.signal_belief.is_finite())
+                    .map(|r| (r.tick as f64, r.signal_belief)),
+                &RED,
+            ))
+            .map_err(plot_err)?;
+        }
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+}
