@@ -102,10 +102,8 @@ pub fn analyse(
         let (t, j, bytes) = match explicit {
             Some(m) => (m.period_us * 1e-6, m.jitter_us * 1e-6, m.bytes),
             None if st.node.starts_with("bg") => {
-                // Background messages: their period is implied by the load share.
-                let share = config.background_load / config.background_messages.max(1) as f64;
-                let avg = config.seconds(config.frame_bits(0x2AA, &[0x55; 8]));
-                let t = avg / share;
+                let k: usize = st.node.trim_start_matches("bg").parse().unwrap_or(0);
+                let t = crate::can::bus::background_period(&config, k);
                 (t, config.background_jitter * t, 8)
             }
             None => (period, 0.0, per),

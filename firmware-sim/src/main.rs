@@ -28,7 +28,7 @@ struct RunArgs {
     task: String,
     /// Delay model: fixed:N, uniform:A:B, gauss:MU:SIGMA, can:RATE[:load=F:ber=F:drop=F:fd:
     /// data=RATE:mb=N:fifo:offset=F:ext], or can:bus.toml.
-    #[arg(long, default_value = "can:125k:load=0.8:offset=0.2:ber=2e-5")]
+    #[arg(long, default_value = "can:125k:load=0.8:offset=0.25:ber=2e-5")]
     delay: String,
     /// Max delay D in ticks: frames older than this are refused as too late.
     #[arg(long = "max-delay", default_value_t = 10)]

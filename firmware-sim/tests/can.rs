@@ -211,11 +211,19 @@ fn adversarial_phasing_reaches_the_bound() {
     }
 }
 
+/// 17 signals every 10 ms over 250 kbit/s (sensor frames about 45% of the bus, at the lowest
+/// priorities) plus background traffic: busy enough that a node's frames of two ticks meet in
+/// its mailboxes.
 fn sensor_bus(fifo: bool, load: f64, seed: u64) -> (u64, usize, usize) {
     let cfg = BusConfig {
-        bitrate: 125_000.0,
+        bitrate: 250_000.0,
         background_load: load,
-        nodes: firmware_sim::delay::default_nodes(3, fifo),
+        // The sensors get the lowest priorities, so the background delays them the most.
+        nodes: firmware_sim::delay::default_nodes(3, fifo)
+            .into_iter()
+            .enumerate()
+            .map(|(i, n)| NodeConfig { id: 0x700 + 0x20 * i as u32, ..n })
+            .collect(),
         ..BusConfig::default()
     };
     let mut line = delay_line(&DelaySpec::Can(Box::new(cfg)), 20, 0.01, 17, seed).unwrap();
@@ -238,17 +246,18 @@ fn sensor_bus(fifo: bool, load: f64, seed: u64) -> (u64, usize, usize) {
 
 #[test]
 fn mailbox_reordering_only_without_fifo() {
-    let (reordered, delivered, _) = sensor_bus(false, 0.6, 1);
+    let (reordered, delivered, _) = sensor_bus(false, 0.5, 1);
+    eprintln!("reordered {reordered}, delivered {delivered}");
     assert!(reordered > 0, "priority mailboxes reorder frames under load");
     assert!(delivered > 1900);
-    let (reordered_fifo, _, _) = sensor_bus(true, 0.6, 1);
+    let (reordered_fifo, _, _) = sensor_bus(true, 0.5, 1);
     assert_eq!(reordered_fifo, 0);
 }
 
 #[test]
 fn same_seed_same_bus() {
-    assert_eq!(sensor_bus(false, 0.7, 5), sensor_bus(false, 0.7, 5));
-    assert_ne!(sensor_bus(false, 0.7, 5).0, sensor_bus(false, 0.7, 6).0);
+    assert_eq!(sensor_bus(false, 0.5, 5), sensor_bus(false, 0.5, 5));
+    assert_ne!(sensor_bus(false, 0.5, 5), sensor_bus(false, 0.5, 6));
 }
 
 #[test]

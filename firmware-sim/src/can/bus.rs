@@ -239,6 +239,21 @@ pub fn worst_payload(config: &BusConfig, id: u32, len: usize) -> Vec<u8> {
         .unwrap_or_default()
 }
 
+/// Period multipliers of the background messages (cycled): a mix of fast and slow messages,
+/// as on a vehicle bus, so that their phasing does not repeat every few control ticks.
+const BACKGROUND_MULTIPLIERS: [f64; 6] = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0];
+
+/// The period of background message `k`: message `k` gets a load share proportional to
+/// `1 / multiplier`, the shares sum to `background_load`.
+pub fn background_period(config: &BusConfig, k: usize) -> f64 {
+    let m = config.background_messages.max(1);
+    let mult = |i: usize| BACKGROUND_MULTIPLIERS[i % BACKGROUND_MULTIPLIERS.len()];
+    let weight_sum: f64 = (0..m).map(|i| 1.0 / mult(i)).sum();
+    let share = config.background_load * (1.0 / mult(k)) / weight_sum;
+    let frame = config.seconds(config.frame_bits(0x2AA, &[0x55; 8]));
+    frame / share
+}
+
 /// Where a frame came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Source {
@@ -415,11 +430,9 @@ impl CanBus {
         // sensors in priority), 8-byte payloads, periods sized to the target load.
         let m = config.background_messages;
         if config.background_load > 0.0 && m > 0 {
-            let avg_bits = config.seconds(config.frame_bits(0x2AA, &[0x55; 8])) * config.bitrate;
             let id_max = if config.extended_ids { 0x1FFF_FFFF } else { 0x7FF };
             for k in 0..m {
-                let share = config.background_load / m as f64;
-                let period = avg_bits / config.bitrate / share;
+                let period = background_period(&config, k);
                 let id = ((k as u64 * 2 + 1) * id_max as u64 / (2 * m as u64)) as u32;
                 let offset = rng.range(0.0, period);
                 nodes.push(Node {

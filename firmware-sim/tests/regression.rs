@@ -1,0 +1,115 @@
+//! Closed-loop regression: fixed seeds on committed fixture blobs against committed golden
+//! summaries. Everything but host timing is deterministic, so the comparison is exact.
+//! Regenerate on purpose with `scripts/regen-goldens.sh` (sets DA_UPDATE_GOLDENS=1).
+
+use firmware_sim::closed_loop::{Agent, RunConfig, run};
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::models::default_blob;
+use firmware_sim::plant::Task;
+use std::path::PathBuf;
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests")
+}
+
+fn update() -> bool {
+    std::env::var_os("DA_UPDATE_GOLDENS").is_some()
+}
+
+/// The fixture blob `name` (obs x act): committed, and equal to the generator's output.
+fn fixture(name: &str, obs: usize, act: usize) -> Vec<u8> {
+    let path = dir().join("fixtures").join(name);
+    let generated = default_blob(obs, act);
+    if update() {
+        firmware_sim::error::write_atomic(&path, &generated).unwrap();
+    }
+    let committed = std::fs::read(&path)
+        .unwrap_or_else(|e| panic!("{}: {e} (run scripts/regen-goldens.sh)", path.display()));
+    assert_eq!(
+        committed, generated,
+        "the random-init generator changed; regenerate the fixtures on purpose"
+    );
+    committed
+}
+
+fn golden(
+    name: &str,
+    blob: &[u8],
+    task: &str,
+    delay: &str,
+    max_delay: u32,
+    agent: Agent,
+    seed: u64,
+) {
+    let cfg = RunConfig {
+        task: Task::parse(task).unwrap(),
+        delay_label: delay.to_string(),
+        delay: DelaySpec::parse(delay, max_delay).unwrap(),
+        max_delay,
+        episodes: 2,
+        seed,
+        agent,
+        signal: 0,
+        progress: false,
+    };
+    let (summary, rows) = run(blob, &cfg).unwrap();
+    let mut value = serde_json::to_value(&summary).unwrap();
+    value["compute"].as_object_mut().unwrap().remove("host_ns_per_tick");
+    // A digest of every tick's row pins the whole trajectory, not only the totals.
+    let csv = firmware_sim::closed_loop::steps_csv(&rows);
+    value["steps_crc32"] = format!("{:08x}", filter_core::crc32::crc32(csv.as_bytes())).into();
+    let path = dir().join("golden").join(format!("{name}.json"));
+    if update() {
+        firmware_sim::error::write_atomic(
+            &path,
+            (serde_json::to_string_pretty(&value).unwrap() + "\n").as_bytes(),
+        )
+        .unwrap();
+    }
+    let want: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap();
+    assert_eq!(
+        value, want,
+        "{name}: the closed loop changed (regenerate with scripts/regen-goldens.sh if on purpose)"
+    );
+    // Same seed, same numbers.
+    let (again, rows2) = run(blob, &cfg).unwrap();
+    assert_eq!(rows, rows2);
+    assert_eq!(summary.episodes, again.episodes);
+}
+
+#[test]
+fn half_cheetah_belief_uniform() {
+    let blob = fixture("half-cheetah-17x6-random.blob", 17, 6);
+    golden(
+        "half-cheetah-belief-uniform-0-10",
+        &blob,
+        "half-cheetah",
+        "uniform:0:10",
+        10,
+        Agent::Belief,
+        1,
+    );
+}
+
+#[test]
+fn half_cheetah_memoryless_can() {
+    let blob = fixture("half-cheetah-17x6-random.blob", 17, 6);
+    golden(
+        "half-cheetah-memoryless-can",
+        &blob,
+        "half-cheetah",
+        "can:125k:load=0.8:offset=0.25:ber=2e-5",
+        10,
+        Agent::Memoryless,
+        2,
+    );
+}
+
+#[test]
+fn hopper_wait_gauss() {
+    let blob = fixture("hopper-11x3-random.blob", 11, 3);
+    golden("hopper-wait-gauss-3-2", &blob, "hopper", "gauss:3:2", 5, Agent::Wait, 3);
+}
