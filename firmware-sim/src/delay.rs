@@ -69,7 +69,7 @@ impl DelaySpec {
             ["uniform", a, b] => {
                 let (a, b) = (int(a)?, int(b)?);
                 if a > b || b > max_delay {
-                    return Err(bad(&format!("need A <= B <= D = {max_delay}")));
+                    return Err(bad(&format!("need A <= B <= the max delay D = {max_delay}")));
                 }
                 Ok(DelaySpec::Uniform(a, b))
             }

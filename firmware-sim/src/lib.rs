@@ -12,6 +12,7 @@
 //! - [`error`]: one error type with one-line, actionable messages; atomic file writes.
 #![deny(missing_docs)]
 
+pub mod bench;
 pub mod bus_report;
 pub mod can;
 pub mod closed_loop;

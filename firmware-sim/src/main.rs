@@ -103,6 +103,15 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Benchmark: plant steps/s, bus frames/s, closed-loop ticks/s (table and JSON).
+    Bench {
+        /// Fewer ticks (a smoke run).
+        #[arg(long)]
+        quick: bool,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Replay logged actuator commands through the plant from a given state (no reset noise).
     Rollout {
         /// Task (as for run).
@@ -181,7 +190,10 @@ fn run(cli: Cli) -> Result<(), SimError> {
     match command {
         Command::Run(a) => run_command(a)?,
         Command::Bus { config, seconds, obs, period_ms, seed, json } => {
-            let cfg = match DelaySpec::parse(&config, u32::MAX)? {
+            // A bare TOML path is accepted as well as can:PATH.toml and presets.
+            let spec =
+                if config.starts_with("can:") { config.clone() } else { format!("can:{config}") };
+            let cfg = match DelaySpec::parse(&spec, u32::MAX)? {
                 DelaySpec::Can(c) => *c,
                 _ => {
                     return Err(SimError::BadInput(format!(
@@ -210,6 +222,16 @@ fn run(cli: Cli) -> Result<(), SimError> {
             };
             let n = replay::run(&blob, &log, &out, seed)?;
             println!("wrote {} ({n} ticks)", out.display());
+        }
+        Command::Bench { quick, json } => {
+            let r = firmware_sim::bench::run(quick)?;
+            print!("{}", firmware_sim::bench::text(&r));
+            if let Some(p) = json {
+                let text = serde_json::to_string_pretty(&r)
+                    .map_err(|e| SimError::BadInput(e.to_string()))?;
+                write_atomic(&p, text.as_bytes())?;
+                println!("wrote {}", p.display());
+            }
         }
         Command::Rollout { task, state, actions, out } => {
             let n = firmware_sim::rollout::run(&task, &state, &actions, &out)?;

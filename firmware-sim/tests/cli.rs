@@ -1,0 +1,274 @@
+//! The command line: the default run, bus and replay commands, and bad input (one-line error
+//! naming the problem, exit code 2, nothing written).
+
+use filter_core::{DelayFilter, FilterConfig, Model};
+use firmware_sim::models::{Obs17Act6, default_blob};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn sim(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_firmware-sim")).args(args).current_dir(dir).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn no_arguments_runs_the_default_model_on_half_cheetah_over_can() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = sim(&["run", "--episodes", "1", "--plot"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("RANDOM WEIGHTS"), "untrained blob labelled: {out}");
+    assert!(out.contains("half-cheetah") && out.contains("can:125k"), "{out}");
+    assert!(out.contains("return") && out.contains("delay") && out.contains("compute"));
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("sim-out/summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(summary["task"], "half-cheetah");
+    assert_eq!(summary["model"]["random_init"], true);
+    assert_eq!(summary["episodes"].as_array().unwrap().len(), 1);
+    let csv = std::fs::read_to_string(dir.path().join("sim-out/steps.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1001, "header + 1000 ticks");
+    let png = std::fs::read(dir.path().join("sim-out/plot.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // Truly no arguments: the same defaults (5 episodes).
+    let o = sim(&[], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("5 episodes"));
+}
+
+#[test]
+fn help_explains_every_run_option() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = sim(&["run", "--help"], dir.path());
+    let h = stdout(&o);
+    for opt in [
+        "--model",
+        "--task",
+        "--delay",
+        "--max-delay",
+        "--episodes",
+        "--seed",
+        "--agent",
+        "--out",
+        "--plot",
+        "--signal",
+        "--quiet",
+    ] {
+        assert!(h.contains(opt), "{opt} missing from --help");
+    }
+}
+
+#[test]
+fn every_agent_and_iid_delay_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    for (agent, delay) in
+        [("belief", "uniform:0:10"), ("memoryless", "fixed:3"), ("wait", "gauss:4:2")]
+    {
+        let o = sim(
+            &[
+                "run",
+                "--task",
+                "HalfCheetah-v5",
+                "--agent",
+                agent,
+                "--delay",
+                delay,
+                "--episodes",
+                "1",
+                "--quiet",
+            ],
+            dir.path(),
+        );
+        assert!(o.status.success(), "{agent}: {}", stderr(&o));
+    }
+    let o = sim(
+        &[
+            "run",
+            "--task",
+            "hopper-pos",
+            "--episodes",
+            "2",
+            "--delay",
+            "uniform:0:5",
+            "--max-delay",
+            "5",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+fn assert_refused(args: &[&str], needle: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("bad.toml"), "bitrate = \"fast\"\n").unwrap();
+    std::fs::write(dir.path().join("corrupt.blob"), b"DAFB not really").unwrap();
+    std::fs::write(dir.path().join("hopper.blob"), default_blob(11, 3)).unwrap();
+    std::fs::write(dir.path().join("state.json"), "{\"qpos\": [1, 2]").unwrap();
+    std::fs::write(dir.path().join("actions.csv"), "0.1,0.2,x\n").unwrap();
+    std::fs::write(dir.path().join("log.jsonl"), "{\"tick\": 0, \"frames\": [}\n").unwrap();
+    let o = sim(args, dir.path());
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+    let err = stderr(&o);
+    assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: one line: {err}");
+    assert!(err.contains(needle), "{args:?}: `{needle}` not in: {err}");
+    // Nothing half-written.
+    assert!(!dir.path().join("sim-out").exists(), "{args:?}: output written despite the error");
+    assert!(!dir.path().join("obs.csv").exists() && !dir.path().join("beliefs.jsonl").exists());
+}
+
+#[test]
+fn bad_input_gives_one_line_and_exit_code_2() {
+    assert_refused(&["run", "--task", "cheetah"], "unknown task `cheetah`");
+    assert_refused(&["run", "--delay", "poisson:3"], "poisson:3");
+    assert_refused(&["run", "--delay", "uniform:0:30"], "max delay");
+    assert_refused(&["run", "--delay", "can:bad.toml"], "bad.toml");
+    assert_refused(&["run", "--max-delay", "7", "--delay", "fixed:1"], "not compiled in");
+    assert_refused(&["run", "--model", "missing.blob"], "missing.blob");
+    assert_refused(&["run", "--model", "corrupt.blob"], "corrupt.blob");
+    assert_refused(&["run", "--model", "hopper.blob"], "11 observations");
+    assert_refused(
+        &["rollout", "--task", "hopper", "--state", "state.json", "--actions", "actions.csv"],
+        "state.json",
+    );
+    assert_refused(&["replay", "--log", "log.jsonl"], "log.jsonl line 1");
+}
+
+#[test]
+fn missing_mujoco_files_name_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
+        .args(["run", "--episodes", "1"])
+        .env("DA_MUJOCO_ASSETS", "/nonexistent/assets")
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("scripts/setup.sh"), "{}", stderr(&o));
+}
+
+#[test]
+fn bus_command_reports_every_message_against_its_bound() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bus.toml"),
+        r#"
+bitrate = 250000
+background_load = 0.3
+[[nodes]]
+name = "imu"
+id = 0x080
+[[nodes]]
+name = "joints"
+id = 0x200
+mailboxes = 2
+fifo = true
+[[messages]]
+name = "engine"
+id = 0x010
+period_us = 10000
+bytes = 8
+"#,
+    )
+    .unwrap();
+    let o =
+        sim(&["bus", "--config", "bus.toml", "--seconds", "5", "--json", "bus.json"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    for needle in [
+        "0x010",
+        "0x080",
+        "0x200",
+        "engine",
+        "imu",
+        "joints",
+        "p99 us",
+        "bound us",
+        "measured load",
+    ] {
+        assert!(text.contains(needle), "{needle} missing:\n{text}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("bus.json")).unwrap())
+            .unwrap();
+    let load = report["measured_load"].as_f64().unwrap();
+    assert!(load > 0.3 && load < 0.9, "{load}");
+    // Without errors, the explicit high-priority message never exceeds its analytic bound.
+    let engine =
+        report["messages"].as_array().unwrap().iter().find(|m| m["node"] == "engine").unwrap();
+    assert!(engine["max_us"].as_f64().unwrap() <= engine["bound_us"].as_f64().unwrap());
+    // Presets work too.
+    let o = sim(&["bus", "--config", "can:500k:load=0.6", "--seconds", "2"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn replay_matches_the_filter_fed_directly() {
+    let dir = tempfile::tempdir().unwrap();
+    // A log: tick t receives the frame of t-2 (and of t-1 on odd ticks), one action given.
+    let mut log = String::new();
+    for t in 0..30u64 {
+        let mut frames = Vec::new();
+        for tau in [t.wrapping_sub(2), if t % 2 == 1 { t - 1 } else { u64::MAX }] {
+            if tau < t + 1 && tau != u64::MAX {
+                frames.push(serde_json::json!({"tick": tau, "obs": vec![tau as f32 * 0.1; 17]}));
+            }
+        }
+        let mut line = serde_json::json!({"tick": t, "frames": frames});
+        if t == 5 {
+            line["action"] = serde_json::json!(vec![0.5f32; 6]);
+        }
+        log.push_str(&line.to_string());
+        log.push('\n');
+    }
+    std::fs::write(dir.path().join("bus.jsonl"), &log).unwrap();
+    let o = sim(&["replay", "--log", "bus.jsonl", "--out", "beliefs.jsonl"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("beliefs.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 30);
+
+    let blob = default_blob(17, 6);
+    let model = Model::<Obs17Act6>::from_blob(&blob).unwrap();
+    let mut f = DelayFilter::<Obs17Act6, 20, 1>::new(&model, FilterConfig::default());
+    for (t, line) in log.lines().zip(&lines) {
+        let entry: serde_json::Value = serde_json::from_str(t).unwrap();
+        for fr in entry["frames"].as_array().unwrap() {
+            let obs: Vec<f32> = serde_json::from_value(fr["obs"].clone()).unwrap();
+            let _ = f.receive(fr["tick"].as_u64().unwrap(), &obs);
+        }
+        let feat = f.features();
+        let got: Vec<f32> = serde_json::from_value(line["features"].clone()).unwrap();
+        assert_eq!(got, feat.as_slice().to_vec());
+        let action: Vec<f32> = serde_json::from_value(line["action"].clone()).unwrap();
+        if entry["tick"] == 5 {
+            assert_eq!(action, vec![0.5; 6], "the logged action is applied");
+        }
+        assert_eq!(line["kappa"].as_u64().unwrap(), f.kappa());
+        f.advance(&action).unwrap();
+    }
+}
+
+#[test]
+fn bench_quick_prints_and_writes_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = sim(&["bench", "--quick", "--json", "bench.json"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("control ticks/s"));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("bench.json")).unwrap())
+            .unwrap();
+    for k in ["plant_steps_per_s", "bus_frames_per_s", "closed_loop_ticks_per_s"] {
+        assert!(r[k].as_f64().unwrap() > 0.0, "{k}");
+    }
+}
