@@ -443,7 +443,14 @@ pub fn summary_text(s: &RunSummary) -> String {
         s.seed,
         s.episodes.len()
     ));
-    out.push_str(&format!("return     {:.2} +- {:.2} (mean, 95% CI)\n", s.mean_return, s.ci95));
+    if s.ci95.is_finite() {
+        out.push_str(&format!("return     {:.2} +- {:.2} (mean, 95% CI)\n", s.mean_return, s.ci95));
+    } else {
+        out.push_str(&format!(
+            "return     {:.2} (one episode: no confidence interval)\n",
+            s.mean_return
+        ));
+    }
     if let Some(r) = s.success_rate {
         out.push_str(&format!("success    {:.0}% of episodes\n", 100.0 * r));
     }
