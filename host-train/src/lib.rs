@@ -1,6 +1,16 @@
-//! # host-train (not built yet)
+//! # host-train
 //!
-//! Will collect delayed MuJoCo experience through `firmware-sim`, train the RSSM world model
-//! and actor-critic in candle (DA, undelayed, Memoryless, Stack, Wait, DA-inference), and
-//! export `filter-core` blobs. Tracked in issue 4; nothing here is functional yet.
+//! Trains the delay-aware Dreamer world model and actor-critic in candle (CPU) and exports
+//! filter-core blobs.
+//!
+//! ## Architecture
+//! - [`model`]: filter-core's RSSM, actor and decoder in candle, layer by layer, plus the
+//!   training-only reward, continuation and critic heads; blob import and export.
+//! - [`belief`]: beliefs computed as filter-core computes them, on the host.
+//!
+//! State: the model, export and the host/device parity test are built; the training loop,
+//! delay-aware policy learning, baselines and the CLI are not yet (issue 4).
 #![deny(missing_docs)]
+
+pub mod belief;
+pub mod model;

@@ -1,0 +1,100 @@
+//! Host (candle) and device (filter-core) forward passes agree on the same blob: beliefs and
+//! actions over 1,000 ticks of random delays (out of window, lost, duplicated, reordered).
+//! Tolerance: 1e-5 max abs difference on every belief feature and action.
+
+use filter_core::rng::{Stream, hash};
+use filter_core::{ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel, Sampling, blob};
+use host_train::belief::HostFilter;
+use host_train::model::{HostModel, HostSampling};
+
+const TOL: f32 = 1e-5;
+
+fn obs_at(tau: u64) -> [f32; 17] {
+    let mut o = [0f32; 17];
+    for (i, v) in o.iter_mut().enumerate() {
+        *v = ((tau as f32) * 0.05 * (1.0 + i as f32 * 0.2)).sin() * (1.0 + i as f32 * 0.3);
+    }
+    o
+}
+
+fn parity(ticks: u64, device_mode: Sampling, host_mode: HostSampling) -> (f32, f32) {
+    let mut buf = vec![0u8; 1 << 20];
+    let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 5, true, "parity").unwrap();
+    let bytes = &buf[..n];
+    let device = Model::<RefModel>::from_blob(bytes).unwrap();
+    let host = HostModel::from_blob(bytes, 0).unwrap();
+    let mut df = DelayFilter::<RefModel, 10, 1>::new(
+        &device,
+        FilterConfig { sampling: device_mode, ..FilterConfig::default() },
+    );
+    let mut hf = HostFilter::new(&host, 10, host_mode);
+    let (mut worst_feat, mut worst_act) = (0f32, 0f32);
+    for t in 0..ticks {
+        // Frame tau arrives at tau + d, d uniform on 0..=12 (11, 12 past the window), 5% lost,
+        // some twice; arrival order within a tick by hash.
+        let mut arrivals: Vec<u64> = (t.saturating_sub(13)..=t)
+            .filter(|tau| {
+                let h = hash(1, Stream::User, *tau, 0, 0);
+                let d = (h >> 8) % 13;
+                h % 100 >= 5 && (tau + d == t || (h.is_multiple_of(7) && tau + d + 1 == t))
+            })
+            .collect();
+        arrivals.sort_by_key(|tau| hash(2, Stream::User, *tau, t as u32, 0));
+        for tau in arrivals {
+            let o = obs_at(tau);
+            let used_device = matches!(df.receive(tau, &o), Ok(filter_core::Receipt::Accepted));
+            let used_host = hf.receive(tau, &o).unwrap();
+            assert_eq!(used_device, used_host, "tick {t}: frame {tau} acceptance differs");
+        }
+        let feat_d = df.features();
+        let hb = hf.belief().unwrap();
+        let feat_h: Vec<f32> =
+            host.features(&hb).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        for (a, b) in feat_d.as_slice().iter().zip(&feat_h) {
+            worst_feat = worst_feat.max((a - b).abs());
+        }
+        let act_d = device.act(&feat_d, ActionMode::Mean, t);
+        let (mean_h, _) = host.actor(&host.features(&hb).unwrap()).unwrap();
+        let act_h: Vec<f32> = mean_h.flatten_all().unwrap().to_vec1().unwrap();
+        for (a, b) in act_d.as_slice().iter().zip(&act_h) {
+            worst_act = worst_act.max((a - b).abs());
+        }
+        assert!(
+            worst_feat <= TOL && worst_act <= TOL,
+            "tick {t}: feature diff {worst_feat}, action diff {worst_act}"
+        );
+        df.advance(act_d.as_slice()).unwrap();
+        hf.advance(act_d.as_slice()).unwrap();
+    }
+    (worst_feat, worst_act)
+}
+
+#[test]
+fn beliefs_and_actions_agree_over_1000_ticks_probabilities() {
+    let (f, a) = parity(1000, Sampling::Probs, HostSampling::Probs);
+    eprintln!("probabilities: max |feature diff| {f:e}, max |action diff| {a:e}");
+}
+
+#[test]
+fn beliefs_and_actions_agree_with_one_hot_modes() {
+    let (f, a) = parity(300, Sampling::Mode, HostSampling::Mode);
+    eprintln!("mode: max |feature diff| {f:e}, max |action diff| {a:e}");
+}
+
+#[test]
+fn export_round_trips_the_blob() {
+    let mut buf = vec![0u8; 1 << 20];
+    let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 9, true, "rt").unwrap();
+    let host = HostModel::from_blob(&buf[..n], 0).unwrap();
+    let provenance = filter_core::blob::Provenance {
+        task: "none",
+        delay: "none",
+        method: "random-init",
+        seed: 9,
+        commit: "rt",
+        env_steps: 0,
+        random_init: true,
+    };
+    let again = host.to_blob(provenance).unwrap();
+    assert_eq!(again, buf[..n].to_vec(), "import then export reproduces the blob byte for byte");
+}
