@@ -72,6 +72,7 @@ pub fn run(quick: bool) -> Result<BenchReport, SimError> {
             agent: Agent::Belief,
             signal: 0,
             progress: false,
+            explore: false,
         };
         let start = Instant::now();
         crate::closed_loop::run(&blob, &cfg)?;

@@ -56,6 +56,25 @@ pub struct RunConfig {
     pub signal: usize,
     /// Show a progress bar.
     pub progress: bool,
+    /// Explore: sample actions from the actor (keyed by the seed) instead of its mean.
+    pub explore: bool,
+}
+
+/// One recorded episode, complete and time-ordered, with each observation's delay: what
+/// host-train stores in its replay buffer.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Episode {
+    /// `obs[t]`: the observation of tick t as the sensors sent it (`f32`), t = 0..=T.
+    pub obs: Vec<Vec<f32>>,
+    /// `actions[t]`: the normalised action applied after tick t, t = 0..T.
+    pub actions: Vec<Vec<f32>>,
+    /// `rewards[t]`: the reward of step t.
+    pub rewards: Vec<f64>,
+    /// Whether the last step terminated (rather than hit the time limit).
+    pub terminated: bool,
+    /// `delays[t]`: ticks until obs t was usable by the filter, `None` if never (lost, or
+    /// later than D). Observations in flight at the end are waited for, up to D ticks.
+    pub delays: Vec<Option<u32>>,
 }
 
 /// One recorded control tick.
@@ -195,20 +214,23 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
     (mean, t * (var / n as f64).sqrt())
 }
 
+/// Summary, per-tick rows and recorded episodes.
+pub type Outcome = (RunSummary, Vec<StepRow>, Vec<Episode>);
+
 struct Typed<'a> {
     blob: &'a [u8],
     cfg: &'a RunConfig,
 }
 
 impl ModelVisitor for Typed<'_> {
-    type Out = Result<(RunSummary, Vec<StepRow>), SimError>;
+    type Out = Result<Outcome, SimError>;
     fn visit<M: ModelDims>(self) -> Self::Out {
         with_window::<M, _>(self.cfg.max_delay, self)?
     }
 }
 
 impl WindowVisitor for Typed<'_> {
-    type Out = Result<(RunSummary, Vec<StepRow>), SimError>;
+    type Out = Result<Outcome, SimError>;
     fn visit<M: ModelDims, const D: usize>(self) -> Self::Out {
         run_typed::<M, D>(self.blob, self.cfg)
     }
@@ -216,6 +238,11 @@ impl WindowVisitor for Typed<'_> {
 
 /// Runs the closed loop and returns the summary and every tick's row.
 pub fn run(blob: &[u8], cfg: &RunConfig) -> Result<(RunSummary, Vec<StepRow>), SimError> {
+    run_recorded(blob, cfg).map(|(s, r, _)| (s, r))
+}
+
+/// Runs the closed loop and also returns every episode's trajectory with its delays.
+pub fn run_recorded(blob: &[u8], cfg: &RunConfig) -> Result<Outcome, SimError> {
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
     if weights.dims.obs as usize != plant.obs_dim() || weights.dims.act as usize != plant.act_dim()
@@ -241,7 +268,7 @@ fn to_f32<M: ModelDims>(o: &[f64]) -> M::Obs {
 fn run_typed<M: ModelDims, const D: usize>(
     blob: &[u8],
     cfg: &RunConfig,
-) -> Result<(RunSummary, Vec<StepRow>), SimError> {
+) -> Result<Outcome, SimError> {
     let model = Model::<M>::from_blob(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let w = model.weights();
     let info = ModelInfo {
@@ -260,6 +287,7 @@ fn run_typed<M: ModelDims, const D: usize>(
     let mut filter = DelayFilter::<M, D, 1>::new(&model, config);
     let mut latest_filter = DelayFilter::<M, 0, 1>::new(&model, config);
     let max_steps = cfg.task.max_steps();
+    let mode = if cfg.explore { ActionMode::Sample { seed: cfg.seed } } else { ActionMode::Mean };
     let bar = if cfg.progress {
         let b = indicatif::ProgressBar::new((cfg.episodes * max_steps) as u64);
         b.set_style(
@@ -274,6 +302,7 @@ fn run_typed<M: ModelDims, const D: usize>(
     };
     let mut rows = Vec::new();
     let mut episodes = Vec::new();
+    let mut recorded = Vec::new();
     let mut frames = FrameCounts::default();
     let mut hist: BTreeMap<u64, u64> = BTreeMap::new();
     let (mut total_steps, mut total_ticks, mut total_ns) = (0u64, 0u64, 0u128);
@@ -283,12 +312,15 @@ fn run_typed<M: ModelDims, const D: usize>(
         filter.reset();
         latest_filter.reset();
         let mut latest: Option<(u64, Vec<f32>)> = None;
+        let mut rec = Episode::default();
+        let mut used_at: BTreeMap<u64, u64> = BTreeMap::new();
         let mut newest_arrived: Option<u64> = None;
         let mut ret = 0.0;
         let mut t = 0u64;
         let terminated = loop {
             let signal_true = obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
             let sent = to_f32::<M>(&obs);
+            rec.obs.push(sent.as_slice().to_vec());
             line.emit(t, sent.as_slice());
             frames.emitted += 1;
             let arrivals = line.arrivals(t);
@@ -304,6 +336,7 @@ fn run_typed<M: ModelDims, const D: usize>(
                     Ok(Receipt::Accepted) => {
                         accepted += 1;
                         *hist.entry(t - a.tick).or_default() += 1;
+                        used_at.insert(a.tick, t);
                     }
                     Ok(Receipt::Duplicate) => frames.duplicate += 1,
                     Err(FrameError::TooLate { .. }) => late += 1,
@@ -316,7 +349,7 @@ fn run_typed<M: ModelDims, const D: usize>(
             }
             let features = filter.features();
             let action = match cfg.agent {
-                Agent::Belief => model.act(&features, ActionMode::Mean, t),
+                Agent::Belief => model.act(&features, mode, t),
                 Agent::Memoryless | Agent::Wait => {
                     if let Some((_, o)) = &latest {
                         let _ = latest_filter.receive(latest_filter.now(), o);
@@ -333,6 +366,8 @@ fn run_typed<M: ModelDims, const D: usize>(
             let actuator = model.to_actuator(&action);
             let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
             let step = plant.step(&cmd)?;
+            rec.actions.push(action.as_slice().to_vec());
+            rec.rewards.push(step.reward);
             let _ = filter.advance(action.as_slice());
             let _ = latest_filter.advance(action.as_slice());
             let after = filter.counters();
@@ -364,6 +399,19 @@ fn run_typed<M: ModelDims, const D: usize>(
                 break step.terminated;
             }
         };
+        // The final observation, and the frames still in flight: wait up to D ticks for them
+        // (the filter would have taken them while within its window).
+        rec.obs.push(to_f32::<M>(&obs).as_slice().to_vec());
+        for extra in t..t + cfg.max_delay as u64 + 1 {
+            for a in line.arrivals(extra) {
+                if extra - a.tick <= cfg.max_delay as u64 {
+                    used_at.entry(a.tick).or_insert(extra);
+                }
+            }
+        }
+        rec.delays = (0..=t).map(|tau| used_at.get(&tau).map(|at| (at - tau) as u32)).collect();
+        rec.terminated = terminated;
+        recorded.push(rec);
         bar.set_message(format!("episode {} return {ret:.1}", ep + 1));
         let success = cfg.task.success_threshold().map(|th| ret >= th);
         episodes.push(EpisodeSummary { ret, steps: t, terminated, success });
@@ -395,7 +443,7 @@ fn run_typed<M: ModelDims, const D: usize>(
         },
         bus: line.bus().map(|b| b.counters().clone()),
     };
-    Ok((summary, rows))
+    Ok((summary, rows, recorded))
 }
 
 /// The per-step CSV.

@@ -51,6 +51,7 @@ fn golden(
         agent,
         signal: 0,
         progress: false,
+        explore: false,
     };
     let (summary, rows) = run(blob, &cfg).unwrap();
     let mut value = serde_json::to_value(&summary).unwrap();
