@@ -7,10 +7,16 @@
 //! - [`model`]: filter-core's RSSM, actor and decoder in candle, layer by layer, plus the
 //!   training-only reward, continuation and critic heads; blob import and export.
 //! - [`belief`]: beliefs computed as filter-core computes them, on the host.
+//! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
+//! - [`learn`]: DreamerV3's world-model losses on that architecture.
+//! - [`optim`]: Adam with global-norm clipping.
 //!
 //! State: the model, export and the host/device parity test are built; the training loop,
 //! delay-aware policy learning, baselines and the CLI are not yet (issue 4).
 #![deny(missing_docs)]
 
 pub mod belief;
+pub mod learn;
 pub mod model;
+pub mod optim;
+pub mod replay;

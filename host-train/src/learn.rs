@@ -1,0 +1,183 @@
+//! DreamerV3's losses on filter-core's architecture.
+//!
+//! World model (per step, averaged): symlog-MSE decoder on `symlog((o - shift) / scale)`,
+//! two-hot symlog reward head (255 bins on [-20, 20]), continuation head (binary
+//! cross-entropy), and KL balancing `0.5 max(1, KL[sg(q) || p]) + 0.1 max(1, KL[q || sg(p)])`
+//! (1 nat free bits), with straight-through categorical samples and 1% unimix.
+//!
+//! Delay-aware beliefs ([`beliefs`]): for each step `t` of a window, the belief the filter
+//! held at `t` given the stored delays: the "final" chain (posterior where the frame was ever
+//! usable, prior where it was lost) up to `kappa_t - 1`, then `kappa_t ..= t` with the
+//! posterior only where the frame had arrived by `t`. A window's start is taken as fully
+//! received before it (its first state is the initial latent), a documented approximation.
+//!
+//! Actor-critic in imagination: from (a random subset of) those beliefs, `horizon` steps of the
+//! prior with actions sampled from the actor; rewards and continuation from the heads;
+//! lambda-returns (gamma 0.997, lambda 0.95) bootstrapped by the slow critic; returns
+//! normalised by the EMA of their 5th-95th percentile range (at least 1); REINFORCE actor
+//! loss with entropy bonus 3e-4; two-hot critic loss.
+
+use crate::model::{BINS, HostModel, HostSampling, LatentT};
+use crate::replay::Batch;
+use candle_core::{D, Result, Tensor};
+use firmware_sim::rng::SimRng;
+
+/// Two-hot bins in symlog space.
+pub fn bins() -> Vec<f32> {
+    (0..BINS).map(|i| -20.0 + 40.0 * i as f32 / (BINS - 1) as f32).collect()
+}
+
+fn symlog(x: f32) -> f32 {
+    x.signum() * x.abs().ln_1p()
+}
+
+fn symexp(x: f32) -> f32 {
+    x.signum() * x.abs().exp_m1()
+}
+
+/// Two-hot encoding of `symlog(values)`: [N, BINS].
+pub fn two_hot(values: &[f32], dev: &candle_core::Device) -> Result<Tensor> {
+    let b = bins();
+    let mut out = vec![0f32; values.len() * BINS];
+    for (i, v) in values.iter().enumerate() {
+        let y = symlog(*v).clamp(b[0], b[BINS - 1]);
+        let k = b.iter().rposition(|x| *x <= y).unwrap_or(0).min(BINS - 2);
+        let w = ((y - b[k]) / (b[k + 1] - b[k])).clamp(0.0, 1.0);
+        out[i * BINS + k] = 1.0 - w;
+        out[i * BINS + k + 1] = w;
+    }
+    Tensor::from_vec(out, (values.len(), BINS), dev)
+}
+
+/// Log-softmax over the last dimension, composed.
+pub fn log_softmax(l: &Tensor) -> Result<Tensor> {
+    let max = l.max_keepdim(D::Minus1)?.detach();
+    let s = l.broadcast_sub(&max)?;
+    s.broadcast_sub(&s.exp()?.sum_keepdim(D::Minus1)?.log()?)
+}
+
+/// The expected value decoded from two-hot logits [N, BINS] -> [N].
+pub fn decode_two_hot(logits: &Tensor) -> Result<Vec<f32>> {
+    let p = log_softmax(logits)?.exp()?.to_vec2::<f32>()?;
+    let b = bins();
+    Ok(p.iter().map(|row| symexp(row.iter().zip(&b).map(|(p, x)| p * x).sum())).collect())
+}
+
+/// Uniform draws [rows][groups] for straight-through sampling.
+pub fn uniforms(rng: &mut SimRng, rows: usize, groups: usize) -> Vec<Vec<f32>> {
+    (0..rows).map(|_| (0..groups).map(|_| rng.uniform() as f32).collect()).collect()
+}
+
+/// Categorical KL per row, summed over groups: `sum p (log p - log q)` on probabilities.
+fn kl(p: &Tensor, q: &Tensor) -> Result<Tensor> {
+    p.mul(&(p.log()? - q.log()?)?)?.sum_keepdim(D::Minus1)
+}
+
+/// World-model losses and their parts.
+pub struct WorldOut {
+    /// Total loss (scalar).
+    pub loss: Tensor,
+    /// Decoder, reward, continuation, dynamics KL, representation KL (means).
+    pub parts: [f32; 5],
+    /// Posterior latents per step [B*L rows], detached, time-major per sequence.
+    pub post: Vec<LatentT>,
+    /// Encoder embeddings [B*L, H] (row i*len + t), detached.
+    pub embed: Tensor,
+}
+
+fn rows_of(batch: &Batch, t: usize) -> Vec<usize> {
+    (0..batch.b).map(|i| i * batch.len + t).collect()
+}
+
+fn column(
+    batch: &Batch,
+    t: usize,
+    f: impl Fn(&crate::replay::Step) -> f32,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let v: Vec<f32> = rows_of(batch, t).iter().map(|r| f(&batch.steps[*r])).collect();
+    Tensor::from_vec(v, (batch.b, 1), dev)
+}
+
+fn matrix(
+    batch: &Batch,
+    t: usize,
+    f: impl Fn(&crate::replay::Step) -> &[f32],
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let rows = rows_of(batch, t);
+    let w = f(&batch.steps[rows[0]]).len();
+    let v: Vec<f32> = rows.iter().flat_map(|r| f(&batch.steps[*r]).to_vec()).collect();
+    Tensor::from_vec(v, (batch.b, w), dev)
+}
+
+/// The world-model loss on a batch.
+pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<WorldOut> {
+    let dev = &m.device;
+    let (b, len) = (batch.b, batch.len);
+    let obs: Vec<f32> = batch.steps.iter().flat_map(|s| s.obs.clone()).collect();
+    let obs = Tensor::from_vec(obs, (b * len, m.dims.obs as usize), dev)?;
+    let target = m.prepare_obs(&obs)?.detach();
+    let embed_all = m.encode(&target)?;
+    let mut x = m.initial(b)?;
+    let (mut feats, mut priors, mut posts, mut states) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for t in 0..len {
+        let first = column(batch, t, |s| s.is_first as u8 as f32, dev)?;
+        let keep = first.affine(-1.0, 1.0)?;
+        x = LatentT { deter: x.deter.broadcast_mul(&keep)?, stoch: x.stoch.broadcast_mul(&keep)? };
+        let a = matrix(batch, t, |s| &s.prev_action, dev)?.broadcast_mul(&keep)?;
+        let idx = Tensor::from_vec(
+            rows_of(batch, t).iter().map(|r| *r as u32).collect::<Vec<_>>(),
+            b,
+            dev,
+        )?;
+        let e = embed_all.index_select(&idx, 0)?;
+        let deter = m.transition(&x, &a)?;
+        let prior = m.probs(&m.prior_logits(&deter)?)?;
+        let post = m.probs(&m.post_logits(&deter, &e)?)?;
+        let u = uniforms(rng, b, m.dims.groups as usize);
+        let stoch = m.stoch(&post, HostSampling::Sample, Some(&u))?;
+        x = LatentT { deter, stoch };
+        feats.push(m.features(&x)?);
+        priors.push(prior);
+        posts.push(post);
+        states.push(LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() });
+    }
+    // Time-major stacks [L*B, ...] -> reorder to batch-major rows i*len + t.
+    let order: Vec<u32> = (0..b).flat_map(|i| (0..len).map(move |t| (t * b + i) as u32)).collect();
+    let order = Tensor::from_vec(order, b * len, dev)?;
+    let feat = Tensor::cat(&feats, 0)?.index_select(&order, 0)?;
+    let prior = Tensor::cat(&priors, 0)?.index_select(&order, 0)?;
+    let post = Tensor::cat(&posts, 0)?.index_select(&order, 0)?;
+    let (s, c) = (m.dims.groups as usize, m.dims.classes as usize);
+    let rows = b * len;
+    let g = |p: &Tensor| p.reshape((rows, s, c));
+    let dyn_kl = kl(&g(&post)?.detach(), &g(&prior)?)?.sum_keepdim(1)?.reshape((rows, 1))?;
+    let rep_kl = kl(&g(&post)?, &g(&prior)?.detach())?.sum_keepdim(1)?.reshape((rows, 1))?;
+    let free = |k: &Tensor| k.maximum(1.0);
+    let dyn_loss = free(&dyn_kl)?.mean_all()?;
+    let rep_loss = free(&rep_kl)?.mean_all()?;
+    let dec = (m.decode(&feat)? - &target)?.sqr()?.sum_keepdim(1)?.mean_all()?;
+    let rewards: Vec<f32> = batch.steps.iter().map(|s| s.prev_reward).collect();
+    let rew_target = two_hot(&rewards, dev)?;
+    let rew =
+        (log_softmax(&m.reward_logits(&feat)?)? * rew_target)?.sum_keepdim(1)?.neg()?.mean_all()?;
+    let cont_target: Vec<f32> =
+        batch.steps.iter().map(|s| if s.is_terminal { 0.0 } else { 1.0 }).collect();
+    let ct = Tensor::from_vec(cont_target, (rows, 1), dev)?;
+    let logit = m.cont_logit(&feat)?;
+    // BCE with logits: softplus(l) - y l, with softplus(l) = max(l, 0) + log(1 + exp(-|l|)).
+    let softplus = (logit.maximum(0.0)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let cont = (softplus - ct.mul(&logit)?)?.mean_all()?;
+    let loss = (((&dec + &rew)? + &cont)? + ((&dyn_loss * 0.5)? + (&rep_loss * 0.1)?)?)?;
+    let part = |t: &Tensor| t.to_scalar::<f32>();
+    let parts = [
+        part(&dec)?,
+        part(&rew)?,
+        part(&cont)?,
+        part(&dyn_kl.mean_all()?)?,
+        part(&rep_kl.mean_all()?)?,
+    ];
+    Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach() })
+}

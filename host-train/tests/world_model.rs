@@ -1,0 +1,92 @@
+//! The world-model loss falls on a fixed replay of real (delayed) HalfCheetah experience, and
+//! every world-model parameter gets a non-zero gradient (the candle traps are avoided).
+
+use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::models::default_blob;
+use firmware_sim::plant::Task;
+use firmware_sim::rng::SimRng;
+use host_train::learn::world_loss;
+use host_train::model::HostModel;
+use host_train::optim::Adam;
+use host_train::replay::Replay;
+
+fn replay() -> Replay {
+    let cfg = RunConfig {
+        task: Task::parse("half-cheetah").unwrap(),
+        delay_label: "uniform:0:10".into(),
+        delay: DelaySpec::parse("uniform:0:10", 10).unwrap(),
+        max_delay: 10,
+        episodes: 1,
+        seed: 0,
+        agent: Agent::Belief,
+        signal: 0,
+        progress: false,
+        explore: true,
+    };
+    let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
+    let mut r = Replay::default();
+    for e in &episodes {
+        r.push(e);
+    }
+    r
+}
+
+#[test]
+fn every_world_model_parameter_gets_a_gradient() {
+    let r = replay();
+    let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
+    let mut rng = SimRng::new(0, 0);
+    // The reward head's output layer starts at zero (DreamerV3), so its first layer gets a
+    // gradient only after one update.
+    let vars: Vec<_> = m
+        .names
+        .iter()
+        .zip(&m.vars)
+        .filter(|(n, _)| HostModel::is_world_model(n))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let mut opt = Adam::new(vars, 1e-3, 100.0).unwrap();
+    let batch = r.sample(&mut rng, 4, 16).unwrap();
+    opt.step(&world_loss(&m, &batch, &mut rng).unwrap().loss.backward().unwrap()).unwrap();
+    let batch = r.sample(&mut rng, 4, 16).unwrap();
+    let out = world_loss(&m, &batch, &mut rng).unwrap();
+    let grads = out.loss.backward().unwrap();
+    for (name, var) in m.names.iter().zip(&m.vars) {
+        if !HostModel::is_world_model(name) {
+            continue;
+        }
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm > 0.0, "{name}: zero gradient");
+    }
+}
+
+#[test]
+fn world_model_loss_falls_on_a_fixed_replay() {
+    let r = replay();
+    let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
+    let vars: Vec<_> = m
+        .names
+        .iter()
+        .zip(&m.vars)
+        .filter(|(n, _)| HostModel::is_world_model(n))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let mut opt = Adam::new(vars, 1e-3, 100.0).unwrap();
+    let mut rng = SimRng::new(3, 0);
+    let eval_batch = r.sample(&mut SimRng::new(99, 0), 8, 32).unwrap();
+    let eval = |m: &HostModel| {
+        world_loss(m, &eval_batch, &mut SimRng::new(5, 0)).unwrap().loss.to_scalar::<f32>().unwrap()
+    };
+    let before = eval(&m);
+    for _ in 0..40 {
+        let batch = r.sample(&mut rng, 8, 32).unwrap();
+        let out = world_loss(&m, &batch, &mut rng).unwrap();
+        let grads = out.loss.backward().unwrap();
+        opt.step(&grads).unwrap();
+    }
+    let after = eval(&m);
+    eprintln!("world-model loss on a held batch: {before:.3} -> {after:.3}");
+    assert!(after < 0.7 * before, "loss {before} -> {after}");
+}
