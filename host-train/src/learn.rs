@@ -181,3 +181,168 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
     ];
     Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach() })
 }
+
+/// Which beliefs the policy learns from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BeliefKind {
+    /// The delay-aware belief rebuilt from the stored delays (window `d`).
+    Delayed(u32),
+    /// The posterior (every frame on time): undelayed Dreamer.
+    Posterior,
+}
+
+/// Beliefs at every step of the batch, batch-major rows `i * len + t`, detached.
+pub fn beliefs(
+    m: &HostModel,
+    batch: &Batch,
+    out: &WorldOut,
+    kind: BeliefKind,
+    sampling: HostSampling,
+    rng: &mut SimRng,
+) -> Result<LatentT> {
+    let dev = &m.device;
+    let (b, len) = (batch.b, batch.len);
+    let order: Vec<u32> = (0..b).flat_map(|i| (0..len).map(move |t| (t * b + i) as u32)).collect();
+    let order = Tensor::from_vec(order, b * len, dev)?;
+    let stack = |v: &[LatentT]| -> Result<LatentT> {
+        let deter = Tensor::cat(&v.iter().map(|x| x.deter.clone()).collect::<Vec<_>>(), 0)?
+            .index_select(&order, 0)?;
+        let stoch = Tensor::cat(&v.iter().map(|x| x.stoch.clone()).collect::<Vec<_>>(), 0)?
+            .index_select(&order, 0)?;
+        Ok(LatentT { deter, stoch })
+    };
+    let BeliefKind::Delayed(d) = kind else {
+        return stack(&out.post);
+    };
+    let d = d as usize;
+    let groups = m.dims.groups as usize;
+    // Keyed draws per (row, step), shared by the final chain and the window rolls, as
+    // filter-core keys its samples by tick.
+    let draws = uniforms(rng, b * len, groups);
+    let step = |i: usize, t: usize| &batch.steps[i * len + t];
+    // Window start: a fresh latent (the step is marked first), as in the world-model pass.
+    let usable = |i: usize, tau: usize, by: usize| -> bool {
+        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
+    };
+    // The final chain: posterior where the frame was ever usable, prior where lost.
+    let mut chain: Vec<LatentT> = Vec::with_capacity(len);
+    let mut x = m.initial(b)?;
+    for t in 0..len {
+        let first: Vec<f32> = (0..b).map(|i| step(i, t).is_first as u8 as f32).collect();
+        let keep = Tensor::from_vec(first, (b, 1), dev)?.affine(-1.0, 1.0)?;
+        x = LatentT { deter: x.deter.broadcast_mul(&keep)?, stoch: x.stoch.broadcast_mul(&keep)? };
+        let a = Tensor::from_vec(
+            (0..b).flat_map(|i| step(i, t).prev_action.clone()).collect::<Vec<_>>(),
+            (b, m.dims.act as usize),
+            dev,
+        )?
+        .broadcast_mul(&keep)?;
+        let rows: Vec<u32> = (0..b).map(|i| (i * len + t) as u32).collect();
+        let e = out.embed.index_select(&Tensor::from_vec(rows.clone(), b, dev)?, 0)?;
+        let mask: Vec<u8> =
+            (0..b).map(|i| step(i, t).delay.is_some_and(|dl| dl as usize <= d) as u8).collect();
+        let u: Vec<Vec<f32>> = rows.iter().map(|r| draws[*r as usize].clone()).collect();
+        x = masked_step(m, &x, &a, &e, &mask, sampling, &u)?;
+        chain.push(LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() });
+    }
+    let chain_all = stack(&chain)?;
+    // kappa for every (i, t), then roll the window from the checkpoint at kappa - 1.
+    let r = b * len;
+    let mut kappa = vec![0usize; r];
+    for i in 0..b {
+        // The most recent window start at or before t.
+        let mut start = 0;
+        for t in 0..len {
+            if step(i, t).is_first {
+                start = t;
+            }
+            let lo = start.max(t.saturating_sub(d));
+            kappa[i * len + t] = (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1);
+        }
+    }
+    let starts: Vec<usize> = (0..b)
+        .flat_map(|i| {
+            let mut s = 0;
+            (0..len).map(move |t| {
+                if step(i, t).is_first {
+                    s = t;
+                }
+                s
+            })
+        })
+        .collect();
+    // Initial state per row: chain[kappa - 1] (same sequence), or zeros at a window start.
+    let init_rows: Vec<u32> =
+        (0..r)
+            .map(|row| {
+                if kappa[row] > starts[row] {
+                    (row - (row % len) + kappa[row] - 1) as u32
+                } else {
+                    0
+                }
+            })
+            .collect();
+    let at_start: Vec<f32> = (0..r).map(|row| (kappa[row] <= starts[row]) as u8 as f32).collect();
+    let keep0 = Tensor::from_vec(at_start, (r, 1), dev)?.affine(-1.0, 1.0)?;
+    let idx = Tensor::from_vec(init_rows, r, dev)?;
+    let mut state = LatentT {
+        deter: chain_all.deter.index_select(&idx, 0)?.broadcast_mul(&keep0)?,
+        stoch: chain_all.stoch.index_select(&idx, 0)?.broadcast_mul(&keep0)?,
+    };
+    for j in 0..=d {
+        let taus: Vec<Option<usize>> =
+            (0..r).map(|row| Some(kappa[row] + j).filter(|tau| *tau <= row % len)).collect();
+        if taus.iter().all(|t| t.is_none()) {
+            break;
+        }
+        let src: Vec<u32> =
+            (0..r).map(|row| (row - row % len + taus[row].unwrap_or(row % len)) as u32).collect();
+        let src_t = Tensor::from_vec(src.clone(), r, dev)?;
+        let e = out.embed.index_select(&src_t, 0)?;
+        let act = m.dims.act as usize;
+        let a: Vec<f32> = (0..r)
+            .flat_map(|row| {
+                let tau = taus[row].unwrap_or(row % len);
+                let s = &batch.steps[row - row % len + tau];
+                if tau == starts[row] { vec![0.0; act] } else { s.prev_action.clone() }
+            })
+            .collect();
+        let a = Tensor::from_vec(a, (r, act), dev)?;
+        let mask: Vec<u8> = (0..r)
+            .map(|row| taus[row].is_some_and(|tau| usable(row / len, tau, row % len)) as u8)
+            .collect();
+        let u: Vec<Vec<f32>> = src.iter().map(|s| draws[*s as usize].clone()).collect();
+        let next = masked_step(m, &state, &a, &e, &mask, sampling, &u)?;
+        let active: Vec<f32> = taus.iter().map(|t| t.is_some() as u8 as f32).collect();
+        let on = Tensor::from_vec(active, (r, 1), dev)?;
+        let off = on.affine(-1.0, 1.0)?;
+        state = LatentT {
+            deter: (next.deter.broadcast_mul(&on)? + state.deter.broadcast_mul(&off)?)?,
+            stoch: (next.stoch.broadcast_mul(&on)? + state.stoch.broadcast_mul(&off)?)?,
+        };
+    }
+    Ok(LatentT { deter: state.deter.detach(), stoch: state.stoch.detach() })
+}
+
+/// One step for a batch where row `k` uses the posterior iff `mask[k] == 1`, sampled with the
+/// given uniforms.
+fn masked_step(
+    m: &HostModel,
+    x: &LatentT,
+    a: &Tensor,
+    e: &Tensor,
+    mask: &[u8],
+    sampling: HostSampling,
+    u: &[Vec<f32>],
+) -> Result<LatentT> {
+    let dev = &m.device;
+    let deter = m.transition(x, a)?;
+    let prior = m.prior_logits(&deter)?;
+    let post = m.post_logits(&deter, e)?;
+    let sel = Tensor::from_vec(mask.to_vec(), (mask.len(), 1), dev)?
+        .broadcast_as(prior.shape())?
+        .contiguous()?;
+    let logits = sel.where_cond(&post, &prior)?;
+    let probs = m.probs(&logits)?;
+    Ok(LatentT { stoch: m.stoch(&probs, sampling, Some(u))?, deter })
+}

@@ -1,0 +1,77 @@
+//! The batched delay-aware beliefs rebuilt from stored delays equal the host filter (which
+//! equals filter-core, see parity.rs) fed the same frames at the same ticks.
+
+use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::models::default_blob;
+use firmware_sim::plant::Task;
+use firmware_sim::rng::SimRng;
+use host_train::belief::HostFilter;
+use host_train::learn::{BeliefKind, beliefs, world_loss};
+use host_train::model::{HostModel, HostSampling};
+use host_train::replay::{Batch, Replay};
+
+#[test]
+fn batched_beliefs_equal_the_filter_on_stored_delays() {
+    let cfg = RunConfig {
+        task: Task::parse("half-cheetah").unwrap(),
+        delay_label: "uniform:0:12".into(),
+        delay: DelaySpec::parse("uniform:0:12", 12).unwrap(),
+        max_delay: 10,
+        episodes: 2,
+        seed: 8,
+        agent: Agent::Belief,
+        signal: 0,
+        progress: false,
+        explore: true,
+    };
+    let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
+    let mut r = Replay::default();
+    for e in &episodes {
+        r.push(e);
+    }
+    let m = HostModel::from_blob(&default_blob(17, 6), 0).unwrap();
+    // Two windows that start at episode starts (where the batch needs no approximation).
+    let len = 40;
+    let mut steps = r.steps[..len].to_vec();
+    steps.extend(r.steps[1001..1001 + len].to_vec());
+    assert!(steps[len].is_first);
+    assert!(
+        steps.iter().any(|s| s.delay.is_none())
+            && steps.iter().any(|s| s.delay.is_some_and(|d| d > 3))
+    );
+    let batch = Batch { b: 2, len, steps };
+    let out = world_loss(&m, &batch, &mut SimRng::new(0, 0)).unwrap();
+    let bel = beliefs(
+        &m,
+        &batch,
+        &out,
+        BeliefKind::Delayed(10),
+        HostSampling::Probs,
+        &mut SimRng::new(1, 0),
+    )
+    .unwrap();
+    let feats = m.features(&bel).unwrap().to_vec2::<f32>().unwrap();
+    let mut worst = 0f32;
+    for i in 0..2 {
+        let mut f = HostFilter::new(&m, 10, HostSampling::Probs);
+        let rows = &batch.steps[i * len..(i + 1) * len];
+        for t in 0..len {
+            for (tau, s) in rows.iter().enumerate().take(t + 1) {
+                if s.delay.is_some_and(|d| tau + d as usize == t) {
+                    assert!(f.receive(tau as u64, &s.obs).unwrap());
+                }
+            }
+            let x = f.belief().unwrap();
+            let want = m.features(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (a, b) in feats[i * len + t].iter().zip(&want) {
+                worst = worst.max((a - b).abs());
+            }
+            if t + 1 < len {
+                f.advance(&rows[t + 1].prev_action).unwrap();
+            }
+        }
+    }
+    eprintln!("max |batched - filter| over 80 beliefs: {worst:e}");
+    assert!(worst < 1e-4, "{worst}");
+}
