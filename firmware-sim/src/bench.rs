@@ -73,6 +73,7 @@ pub fn run(quick: bool) -> Result<BenchReport, SimError> {
             signal: 0,
             progress: false,
             explore: false,
+            time_limit: None,
         };
         let start = Instant::now();
         crate::closed_loop::run(&blob, &cfg)?;

@@ -58,6 +58,8 @@ pub struct RunConfig {
     pub progress: bool,
     /// Explore: sample actions from the actor (keyed by the seed) instead of its mean.
     pub explore: bool,
+    /// End episodes after this many ticks (truncation), if shorter than the task's limit.
+    pub time_limit: Option<usize>,
 }
 
 /// One recorded episode, complete and time-ordered, with each observation's delay: what
@@ -286,7 +288,7 @@ fn run_typed<M: ModelDims, const D: usize>(
         FilterConfig { seed: cfg.seed, sampling: Sampling::Sample, ..FilterConfig::default() };
     let mut filter = DelayFilter::<M, D, 1>::new(&model, config);
     let mut latest_filter = DelayFilter::<M, 0, 1>::new(&model, config);
-    let max_steps = cfg.task.max_steps();
+    let max_steps = cfg.time_limit.map_or(cfg.task.max_steps(), |l| l.min(cfg.task.max_steps()));
     let mode = if cfg.explore { ActionMode::Sample { seed: cfg.seed } } else { ActionMode::Mean };
     let bar = if cfg.progress {
         let b = indicatif::ProgressBar::new((cfg.episodes * max_steps) as u64);
@@ -395,7 +397,8 @@ fn run_typed<M: ModelDims, const D: usize>(
             obs = step.obs;
             t += 1;
             bar.inc(1);
-            if step.terminated || step.truncated {
+            let limit = cfg.time_limit.is_some_and(|l| t as usize >= l);
+            if step.terminated || step.truncated || limit {
                 break step.terminated;
             }
         };

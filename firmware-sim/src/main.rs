@@ -167,6 +167,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         signal: a.signal,
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         explore: false,
+        time_limit: None,
     };
     let (summary, rows) = closed_loop::run(&blob, &cfg).map_err(|e| match (e, &a.model) {
         (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),

@@ -143,3 +143,54 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
     }
     std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
 }
+
+/// A line chart of one or more named series (e.g. a learning curve), written atomically.
+pub fn write_curve(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> Result<(), SimError> {
+    register_font()?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    let tmp = dir.join(format!(".curve.{}.tmp.png", std::process::id()));
+    {
+        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let pts = series.iter().flat_map(|(_, v)| v.iter());
+        let (x0, x1, y0, y1) = pts.fold(
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY),
+            |a, (x, y)| (a.0.min(*x), a.1.max(*x), a.2.min(*y), a.3.max(*y)),
+        );
+        let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
+        let (y0, y1) = if y0.is_finite() { (y0, y1.max(y0 + 1e-9)) } else { (0.0, 1.0) };
+        let pad = (y1 - y0) * 0.1 + 1e-6;
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc(x_label).y_desc(y_label).draw().map_err(plot_err)?;
+        let colors = [BLUE, RED, GREEN, BLACK, MAGENTA, CYAN];
+        for (k, (name, pts)) in series.iter().enumerate() {
+            let color = colors[k % colors.len()];
+            c.draw_series(LineSeries::new(pts.iter().copied(), color))
+                .map_err(plot_err)?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color));
+            c.draw_series(pts.iter().map(|p| Circle::new(*p, 3, color.filled())))
+                .map_err(plot_err)?;
+        }
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+}

@@ -3,7 +3,7 @@
 //! and every dependency version.
 
 /// A seeded pseudo-random generator.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct SimRng {
     s: [u64; 4],
 }

@@ -19,6 +19,7 @@ fn recorded_episodes_carry_the_delays_the_filter_saw() {
         signal: 0,
         progress: false,
         explore: true,
+        time_limit: None,
     };
     let (summary, rows, episodes) = run_recorded(&default_blob(11, 3), &cfg).unwrap();
     assert_eq!(episodes.len(), 3);

@@ -52,6 +52,7 @@ fn golden(
         signal: 0,
         progress: false,
         explore: false,
+        time_limit: None,
     };
     let (summary, rows) = run(blob, &cfg).unwrap();
     let mut value = serde_json::to_value(&summary).unwrap();

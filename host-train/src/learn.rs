@@ -346,3 +346,141 @@ fn masked_step(
     let probs = m.probs(&logits)?;
     Ok(LatentT { stoch: m.stoch(&probs, sampling, Some(u))?, deter })
 }
+
+/// Imagination settings.
+#[derive(Clone, Copy, Debug)]
+pub struct ImagConfig {
+    /// Horizon (DreamerV3: 15).
+    pub horizon: usize,
+    /// Discount (0.997).
+    pub gamma: f64,
+    /// Lambda (0.95).
+    pub lambda: f64,
+    /// Entropy bonus (3e-4).
+    pub entropy: f64,
+    /// Imagination starts drawn from the beliefs (all if larger).
+    pub starts: usize,
+}
+
+impl Default for ImagConfig {
+    fn default() -> Self {
+        ImagConfig { horizon: 15, gamma: 0.997, lambda: 0.95, entropy: 3e-4, starts: 256 }
+    }
+}
+
+/// Actor-critic state kept across updates: the slow critic and the return scale.
+pub struct AcState {
+    /// Slow (EMA) critic parameters.
+    pub slow: Vec<Tensor>,
+    /// EMA of the returns' 5th-95th percentile range.
+    pub range_ema: f64,
+}
+
+/// Actor and critic losses from imagined rollouts, and metrics (mean return, scale).
+pub struct AcOut {
+    /// Actor loss (REINFORCE with entropy bonus).
+    pub actor: Tensor,
+    /// Critic loss (two-hot on lambda-returns).
+    pub critic: Tensor,
+    /// Mean imagined lambda-return.
+    pub mean_return: f32,
+    /// Return scale used.
+    pub scale: f64,
+}
+
+fn percentile(v: &mut [f32], p: f64) -> f32 {
+    v.sort_by(f32::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Imagines `horizon` steps from (a random subset of) `starts` and returns the losses.
+pub fn actor_critic(
+    m: &HostModel,
+    starts: &LatentT,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+) -> Result<AcOut> {
+    let dev = &m.device;
+    let total = starts.deter.dims2()?.0;
+    let n = cfg.starts.min(total);
+    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
+    let idx = Tensor::from_vec(pick, n, dev)?;
+    let mut x = LatentT {
+        deter: starts.deter.index_select(&idx, 0)?,
+        stoch: starts.stoch.index_select(&idx, 0)?,
+    };
+    let act = m.dims.act as usize;
+    let groups = m.dims.groups as usize;
+    let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..cfg.horizon {
+        let feat = m.features(&x)?.detach();
+        let (mean, std) = m.actor(&feat)?;
+        let noise: Vec<f32> = (0..n * act).map(|_| rng.normal() as f32).collect();
+        let noise = Tensor::from_vec(noise, (n, act), dev)?;
+        let raw = (mean.detach() + std.detach().mul(&noise)?)?;
+        let z = (raw.sub(&mean)?.div(&std))?;
+        let logp = ((z.sqr()? * -0.5)? - std.log()?)?
+            .affine(1.0, -0.5 * (2.0 * std::f64::consts::PI).ln())?
+            .sum_keepdim(1)?;
+        ents.push(std.log()?.sum_keepdim(1)?);
+        logps.push(logp);
+        let a = raw.clamp(-1.0f32, 1.0f32)?;
+        let u = uniforms(rng, n, groups);
+        x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
+        x = LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() };
+        feats.push(feat);
+    }
+    feats.push(m.features(&x)?.detach());
+    // Rewards and continuation of arriving at h+1; slow-critic values at every h.
+    let after = Tensor::cat(&feats[1..], 0)?;
+    let rewards = decode_two_hot(&m.reward_logits(&after)?)?;
+    let conts: Vec<f32> =
+        crate::model::sigmoid(&m.cont_logit(&after)?)?.flatten_all()?.to_vec1()?;
+    let all = Tensor::cat(&feats, 0)?;
+    let values = decode_two_hot(&m.critic_logits_with(&all, &ac.slow)?)?;
+    let h = cfg.horizon;
+    let at = |k: usize, i: usize| k * n + i;
+    let mut returns = vec![0f32; h * n];
+    let mut weights = vec![0f32; h * n];
+    for i in 0..n {
+        let mut next = values[at(h, i)];
+        for k in (0..h).rev() {
+            let c = conts[at(k, i)] as f64;
+            let boot = (1.0 - cfg.lambda) * values[at(k + 1, i)] as f64 + cfg.lambda * next as f64;
+            next = (rewards[at(k, i)] as f64 + cfg.gamma * c * boot) as f32;
+            returns[at(k, i)] = next;
+        }
+        let mut w = 1.0f32;
+        for k in 0..h {
+            weights[at(k, i)] = w;
+            w *= conts[at(k, i)];
+        }
+    }
+    let mut sorted = returns.clone();
+    let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
+    ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;
+    let scale = ac.range_ema.max(1.0);
+    let adv: Vec<f32> =
+        (0..h * n).map(|j| ((returns[j] - values[j]) as f64 / scale) as f32).collect();
+    let adv = Tensor::from_vec(adv, (h * n, 1), dev)?;
+    let w = Tensor::from_vec(weights, (h * n, 1), dev)?;
+    let logp = Tensor::cat(&logps, 0)?;
+    let ent = Tensor::cat(&ents, 0)?;
+    let actor = ((logp.mul(&adv)?.neg()? - (ent * cfg.entropy)?)?.mul(&w)?).mean_all()?;
+    let target = two_hot(&returns, dev)?;
+    let before = Tensor::cat(&feats[..h], 0)?;
+    let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
+    let critic = ce.mul(&w)?.mean_all()?;
+    let mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
+    Ok(AcOut { actor, critic, mean_return, scale })
+}
+
+/// Moves the slow critic 2% towards the critic.
+pub fn update_slow(m: &HostModel, ac: &mut AcState) -> Result<()> {
+    let now = m.critic_params();
+    for (s, c) in ac.slow.iter_mut().zip(now) {
+        *s = ((&*s * 0.98)? + (c * 0.02)?)?;
+    }
+    Ok(())
+}

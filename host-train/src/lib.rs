@@ -10,6 +10,7 @@
 //! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
 //! - [`learn`]: DreamerV3's world-model losses on that architecture.
 //! - [`optim`]: Adam with global-norm clipping.
+//! - [`train`]: the collect / update / evaluate / checkpoint loop and its outputs.
 //!
 //! State: the model, export and the host/device parity test are built; the training loop,
 //! delay-aware policy learning, baselines and the CLI are not yet (issue 4).
@@ -20,3 +21,4 @@ pub mod learn;
 pub mod model;
 pub mod optim;
 pub mod replay;
+pub mod train;

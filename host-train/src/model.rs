@@ -327,6 +327,25 @@ impl HostModel {
         self.mlp_head(feat, "critic")
     }
 
+    /// The critic's parameters (w1, ln.g, ln.b, w2, b2), e.g. to start a slow copy.
+    pub fn critic_params(&self) -> Vec<Tensor> {
+        ["critic.w1", "critic.ln.g", "critic.ln.b", "critic.w2", "critic.b2"]
+            .iter()
+            .map(|n| self.p(n).detach())
+            .collect()
+    }
+
+    /// Critic logits with explicit parameters (the slow critic).
+    pub fn critic_logits_with(&self, feat: &Tensor, p: &[Tensor]) -> Result<Tensor> {
+        let x = feat.matmul(&p[0].t()?)?;
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let d = x.broadcast_sub(&mean)?;
+        let inv = (d.sqr()?.mean_keepdim(D::Minus1)? + math::LN_EPS as f64)?.sqrt()?.recip()?;
+        let h =
+            d.broadcast_mul(&inv)?.broadcast_mul(&p[1].t()?)?.broadcast_add(&p[2].t()?)?.silu()?;
+        h.matmul(&p[3].t()?)?.broadcast_add(&p[4].t()?)
+    }
+
     /// The initial latent for a batch of `b`.
     pub fn initial(&self, b: usize) -> Result<LatentT> {
         Ok(LatentT {

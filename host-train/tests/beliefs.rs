@@ -24,6 +24,7 @@ fn batched_beliefs_equal_the_filter_on_stored_delays() {
         signal: 0,
         progress: false,
         explore: true,
+        time_limit: None,
     };
     let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
     let mut r = Replay::default();

@@ -23,6 +23,7 @@ fn replay() -> Replay {
         signal: 0,
         progress: false,
         explore: true,
+        time_limit: None,
     };
     let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
     let mut r = Replay::default();

@@ -1,0 +1,258 @@
+//! The `host-train` command line.
+use clap::{Parser, Subcommand};
+use host_train::train::{Method, Rate, TrainConfig, Trainer};
+use std::path::{Path, PathBuf};
+
+/// Delay-aware Dreamer training in candle (CPU); writes filter-core blobs. Errors print one
+/// line and exit with code 2.
+#[derive(Parser)]
+#[command(name = "host-train", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a world model and actor-critic; writes metrics, a learning curve, checkpoints and
+    /// the final blob into --out.
+    Train {
+        /// Task (as firmware-sim: half-cheetah, hopper, ..., -pos variants).
+        #[arg(long, default_value = "half-cheetah")]
+        task: String,
+        /// Delay model of the delayed task (firmware-sim's specs).
+        #[arg(long, default_value = "uniform:0:10")]
+        delay: String,
+        /// Method: da (delay-aware), undelayed, memoryless, wait, da-inference (stack: not yet).
+        #[arg(long, value_enum, default_value_t = Method::Da)]
+        method: Method,
+        /// Environment steps (default 100000; with --resume, the run's own unless given).
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Seed: same seed, same run.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Run folder.
+        #[arg(long, default_value = "runs/default")]
+        out: PathBuf,
+        /// A few hundred steps with tiny batches (tests, smoke runs).
+        #[arg(long)]
+        quick: bool,
+        /// Continue the run in this folder from its latest checkpoint (same result as an
+        /// uninterrupted run); --steps may extend it, other options are taken from the run.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Threads for candle's matrix products.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Export a run's latest checkpoint as a blob.
+    Export {
+        /// Run folder.
+        #[arg(long)]
+        run: PathBuf,
+        /// Output blob.
+        #[arg(long, default_value = "model.blob")]
+        out: PathBuf,
+    },
+    /// Print a blob's header, dims, provenance and per-tensor statistics.
+    Inspect {
+        /// The blob.
+        blob: PathBuf,
+    },
+}
+
+fn fail(msg: impl std::fmt::Display) -> ! {
+    eprintln!("host-train: error: {msg}");
+    std::process::exit(2)
+}
+
+fn commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+fn writable(dir: &Path) -> Result<(), String> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| format!("{}: cannot create the run folder: {e}", dir.display()))?;
+    let probe = dir.join(".write-test");
+    std::fs::write(&probe, b"").map_err(|e| format!("{}: not writable: {e}", dir.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train(
+    task: String,
+    delay: String,
+    method: Method,
+    steps: Option<u64>,
+    seed: u64,
+    out: PathBuf,
+    quick: bool,
+    resume: Option<PathBuf>,
+    quiet: bool,
+) -> Result<(), String> {
+    let (mut t, dir) = match resume {
+        Some(dir) => (Trainer::load(&dir, steps)?, dir),
+        None => {
+            writable(&out)?;
+            (
+                Trainer::new(TrainConfig::new(
+                    &task,
+                    &delay,
+                    method,
+                    steps.unwrap_or(100_000),
+                    seed,
+                    quick,
+                ))?,
+                out,
+            )
+        }
+    };
+    writable(&dir)?;
+    let commit = commit();
+    let bar = if quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(t.cfg.steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} env steps  eta {eta}  {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    };
+    bar.set_position(t.env_steps);
+    let rate = Rate::new(&t);
+    let mut last_eval = None;
+    while t.env_steps < t.cfg.steps {
+        let m = t.episode()?;
+        if m.eval_return.is_some() {
+            last_eval = m.eval_return;
+        }
+        let (sps, ups) = rate.rates(&t);
+        bar.set_position(t.env_steps);
+        bar.set_message(format!(
+            "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
+            last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
+            m.wm[0],
+            m.wm[3],
+            m.actor_loss,
+            m.critic_loss
+        ));
+        if t.episodes % t.cfg.checkpoint_every == 0 {
+            t.save(&dir)?;
+        }
+    }
+    bar.finish_and_clear();
+    t.save(&dir)?;
+    t.write_outputs(&dir, &commit)?;
+    let (sps, ups) = rate.rates(&t);
+    println!(
+        "trained {} env steps, {} updates ({sps:.0} env steps/s, {ups:.2} updates/s); final eval return {}",
+        t.env_steps,
+        t.updates,
+        last_eval.map_or("n/a".into(), |v| format!("{v:.2}"))
+    );
+    println!(
+        "wrote model.blob, metrics.jsonl, metrics.csv, learning-curve.png and checkpoints in {}",
+        dir.display()
+    );
+    Ok(())
+}
+
+fn inspect(path: &Path) -> Result<(), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let w = filter_core::Weights::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+    let d = w.dims;
+    println!(
+        "blob       {} ({} bytes, format version {}, crc {:08x})",
+        path.display(),
+        bytes.len(),
+        filter_core::blob::FORMAT_VERSION,
+        w.crc
+    );
+    println!(
+        "dims       obs {}, act {}, deter {}, latents {}x{}, hidden {}",
+        d.obs, d.act, d.deter, d.groups, d.classes, d.hidden
+    );
+    let p = w.provenance;
+    println!(
+        "provenance task {}, delay {}, method {}, seed {}, commit {}, env steps {}{}",
+        p.task,
+        p.delay,
+        p.method,
+        p.seed,
+        p.commit,
+        p.env_steps,
+        if p.random_init { ", RANDOM WEIGHTS (not trained)" } else { "" }
+    );
+    println!("decoder    {}", if w.has_decoder { "yes" } else { "no" });
+    println!(
+        "{:<12} {:>10} {:>11} {:>11} {:>11} {:>11}",
+        "tensor", "shape", "min", "max", "mean", "std"
+    );
+    for (i, name) in filter_core::blob::TENSOR_NAMES.iter().enumerate() {
+        let t = w.tensor(i);
+        if t.rows() == 0 {
+            continue;
+        }
+        let v: Vec<f64> = t.iter().map(|x| x as f64).collect();
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let std = (v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n).sqrt();
+        let (lo, hi) =
+            v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, x| (a.0.min(*x), a.1.max(*x)));
+        println!(
+            "{:<12} {:>10} {:>11.4} {:>11.4} {:>11.4} {:>11.4}",
+            name,
+            format!("{}x{}", t.rows(), t.cols()),
+            lo,
+            hi,
+            mean,
+            std
+        );
+    }
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let threads = match &cli.command {
+        Command::Train { threads, .. } => (*threads).max(1),
+        _ => 1,
+    };
+    // candle reads RAYON_NUM_THREADS on every matrix product otherwise re-reads /proc/cpuinfo.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: set before any thread is started.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+    }
+    // MuJoCo warnings go to the (silent) log crate; see firmware-sim.
+    // SAFETY: called once, before MuJoCo is used or other threads exist.
+    unsafe { mujoco_rs::prelude::install_logging_hook() };
+    let result = match cli.command {
+        Command::Train { task, delay, method, steps, seed, out, quick, resume, quiet, .. } => {
+            train(task, delay, method, steps, seed, out, quick, resume, quiet)
+        }
+        Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
+            let blob = t.blob(&commit())?;
+            firmware_sim::error::write_atomic(&out, &blob).map_err(|e| e.to_string())?;
+            println!("wrote {} ({} bytes, {} env steps)", out.display(), blob.len(), t.env_steps);
+            Ok(())
+        }),
+        Command::Inspect { blob } => inspect(&blob),
+    };
+    if let Err(e) = result {
+        fail(e);
+    }
+}

@@ -1,0 +1,566 @@
+//! The training loop: collect an episode through filter-core (the current weights exported to
+//! a blob in memory and run by firmware-sim's closed loop, exploring), store it with its
+//! delays, then update the world model and the actor-critic; evaluate periodically in the
+//! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
+
+use crate::learn::{
+    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, update_slow, world_loss,
+};
+use crate::model::{HostModel, HostSampling};
+use crate::optim::Adam;
+use crate::replay::Replay;
+use candle_core::{Tensor, Var};
+use filter_core::Dims;
+use filter_core::blob::Provenance;
+use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::error::write_atomic;
+use firmware_sim::plant::{Plant, Task, assets_dir};
+use firmware_sim::rng::SimRng;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Training methods.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Delay-aware: policy on beliefs rebuilt from the stored delays (the method).
+    Da,
+    /// Dreamer without delays (collects and evaluates undelayed): the upper reference.
+    Undelayed,
+    /// Acts on the newest frame as if current.
+    Memoryless,
+    /// The last D frames, zero-filled, plus a received mask, as the encoder input.
+    Stack,
+    /// The zero action until a newer frame arrives.
+    Wait,
+    /// Trained undelayed, deployed with the delay filter.
+    DaInference,
+}
+
+impl Method {
+    /// The name used in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Da => "da",
+            Method::Undelayed => "undelayed",
+            Method::Memoryless => "memoryless",
+            Method::Stack => "stack",
+            Method::Wait => "wait",
+            Method::DaInference => "da-inference",
+        }
+    }
+}
+
+/// Everything that defines a run (saved with its checkpoints).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Task.
+    pub task: String,
+    /// Delay spec of the delayed task.
+    pub delay: String,
+    /// Window D.
+    pub max_delay: u32,
+    /// Method.
+    pub method: Method,
+    /// Environment steps to train for.
+    pub steps: u64,
+    /// Seed.
+    pub seed: u64,
+    /// Batch size (sequences).
+    pub batch: usize,
+    /// Sequence length.
+    pub seq_len: usize,
+    /// One update per this many environment steps.
+    pub train_every: u64,
+    /// Imagination horizon.
+    pub horizon: usize,
+    /// Imagination starts per update.
+    pub imag_starts: usize,
+    /// World-model learning rate.
+    pub wm_lr: f64,
+    /// Actor and critic learning rate.
+    pub ac_lr: f64,
+    /// Evaluate every this many environment steps.
+    pub eval_every: u64,
+    /// Evaluation episodes.
+    pub eval_episodes: usize,
+    /// Episode time limit override (quick runs), ticks.
+    pub time_limit: Option<usize>,
+    /// Checkpoint every this many episodes.
+    pub checkpoint_every: usize,
+}
+
+impl TrainConfig {
+    /// Defaults for a task, delay, method, steps and seed; `quick` shrinks everything.
+    pub fn new(
+        task: &str,
+        delay: &str,
+        method: Method,
+        steps: u64,
+        seed: u64,
+        quick: bool,
+    ) -> TrainConfig {
+        let mut c = TrainConfig {
+            task: task.into(),
+            delay: delay.into(),
+            max_delay: 10,
+            method,
+            steps,
+            seed,
+            batch: 16,
+            seq_len: 64,
+            train_every: 16,
+            horizon: 15,
+            imag_starts: 256,
+            wm_lr: 3e-4,
+            ac_lr: 8e-5,
+            eval_every: 5_000,
+            eval_episodes: 3,
+            time_limit: None,
+            checkpoint_every: 5,
+        };
+        if quick {
+            c.steps = c.steps.min(300);
+            c.batch = 4;
+            c.seq_len = 16;
+            c.train_every = 10;
+            c.horizon = 5;
+            c.imag_starts = 32;
+            c.eval_every = 100;
+            c.eval_episodes = 1;
+            c.time_limit = Some(50);
+            c.checkpoint_every = 2;
+        }
+        c
+    }
+}
+
+/// One metrics row.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Metrics {
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Updates so far.
+    pub updates: u64,
+    /// Episodes collected.
+    pub episodes: usize,
+    /// Last collected episode's return.
+    pub train_return: f64,
+    /// Mean evaluation return (when evaluated at this row).
+    pub eval_return: Option<f64>,
+    /// World-model loss parts: decoder, reward, continuation, dyn KL, rep KL.
+    pub wm: [f32; 5],
+    /// Actor loss.
+    pub actor_loss: f32,
+    /// Critic loss.
+    pub critic_loss: f32,
+    /// Mean imagined return.
+    pub imag_return: f32,
+}
+
+/// The run's mutable state (all of it goes into a checkpoint).
+pub struct Trainer {
+    /// Settings.
+    pub cfg: TrainConfig,
+    /// Model.
+    pub model: HostModel,
+    wm_opt: Adam,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    ac: AcState,
+    /// Replay.
+    pub replay: Replay,
+    rng: SimRng,
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Updates so far.
+    pub updates: u64,
+    /// Episodes collected.
+    pub episodes: usize,
+    /// Metrics so far.
+    pub metrics: Vec<Metrics>,
+    next_eval: u64,
+}
+
+fn err<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
+/// The task's (obs, act) sizes.
+pub fn task_dims(task: Task) -> Result<Dims, String> {
+    let plant = Plant::new(task, &assets_dir().map_err(err)?).map_err(err)?;
+    Ok(Dims {
+        obs: plant.obs_dim() as u32,
+        act: plant.act_dim() as u32,
+        deter: 128,
+        groups: 8,
+        classes: 8,
+        hidden: 96,
+    })
+}
+
+fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> {
+    model.names.iter().zip(&model.vars).filter(|(n, _)| pick(n)).map(|(_, v)| v.clone()).collect()
+}
+
+impl Trainer {
+    /// A fresh run.
+    pub fn new(cfg: TrainConfig) -> Result<Trainer, String> {
+        if cfg.method == Method::Stack {
+            return Err("method `stack` is not implemented yet (it needs a stacked-frame encoder in filter-core); use da, undelayed, memoryless, wait or da-inference".into());
+        }
+        let task = Task::parse(&cfg.task).map_err(err)?;
+        DelaySpec::parse(&cfg.delay, cfg.max_delay).map_err(err)?;
+        let dims = task_dims(task)?;
+        let model = HostModel::random(dims, cfg.seed).map_err(err)?;
+        let wm_opt =
+            Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0).map_err(err)?;
+        let actor_opt =
+            Adam::new(group(&model, |n| n.starts_with("actor.")), cfg.ac_lr, 100.0).map_err(err)?;
+        let critic_opt = Adam::new(group(&model, |n| n.starts_with("critic.")), cfg.ac_lr, 100.0)
+            .map_err(err)?;
+        let ac = AcState { slow: model.critic_params(), range_ema: 0.0 };
+        Ok(Trainer {
+            rng: SimRng::new(cfg.seed, 0x7A1),
+            next_eval: cfg.eval_every,
+            cfg,
+            model,
+            wm_opt,
+            actor_opt,
+            critic_opt,
+            ac,
+            replay: Replay::default(),
+            env_steps: 0,
+            updates: 0,
+            episodes: 0,
+            metrics: Vec::new(),
+        })
+    }
+
+    /// The blob of the current weights.
+    pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
+        self.model.to_blob(Provenance {
+            task: &self.cfg.task,
+            delay: &self.cfg.delay,
+            method: self.cfg.method.name(),
+            seed: self.cfg.seed,
+            commit,
+            env_steps: self.env_steps,
+            random_init: false,
+        })
+    }
+
+    fn run_config(
+        &self,
+        delayed: bool,
+        explore: bool,
+        episodes: usize,
+        seed: u64,
+    ) -> Result<RunConfig, String> {
+        let delay = if delayed { self.cfg.delay.clone() } else { "fixed:0".to_string() };
+        let agent = match self.cfg.method {
+            Method::Memoryless => Agent::Memoryless,
+            Method::Wait => Agent::Wait,
+            _ => Agent::Belief,
+        };
+        Ok(RunConfig {
+            task: Task::parse(&self.cfg.task).map_err(err)?,
+            delay: DelaySpec::parse(&delay, self.cfg.max_delay).map_err(err)?,
+            delay_label: delay,
+            max_delay: self.cfg.max_delay,
+            episodes,
+            seed,
+            agent,
+            signal: 0,
+            progress: false,
+            explore,
+            time_limit: self.cfg.time_limit,
+        })
+    }
+
+    /// Collects with delays unless the method trains undelayed.
+    fn collects_delayed(&self) -> bool {
+        !matches!(self.cfg.method, Method::Undelayed | Method::DaInference)
+    }
+
+    /// Evaluates in the delayed task (the undelayed reference is evaluated undelayed).
+    pub fn evaluate(&self) -> Result<f64, String> {
+        let blob = self.blob("eval")?;
+        let delayed = self.cfg.method != Method::Undelayed;
+        let seed = self.cfg.seed.wrapping_mul(7919).wrapping_add(1_000_000 + self.env_steps);
+        let rc = self.run_config(delayed, false, self.cfg.eval_episodes, seed)?;
+        let (summary, _, _) = run_recorded(&blob, &rc).map_err(err)?;
+        Ok(summary.mean_return)
+    }
+
+    fn update(&mut self) -> Result<([f32; 5], f32, f32, f32), String> {
+        let Some(batch) = self.replay.sample(&mut self.rng, self.cfg.batch, self.cfg.seq_len)
+        else {
+            return Ok(([0.0; 5], 0.0, 0.0, 0.0));
+        };
+        let wm = world_loss(&self.model, &batch, &mut self.rng).map_err(err)?;
+        let grads = wm.loss.backward().map_err(err)?;
+        self.wm_opt.step(&grads).map_err(err)?;
+        let kind = if matches!(self.cfg.method, Method::Da) {
+            BeliefKind::Delayed(self.cfg.max_delay)
+        } else {
+            BeliefKind::Posterior
+        };
+        let starts = beliefs(&self.model, &batch, &wm, kind, HostSampling::Sample, &mut self.rng)
+            .map_err(err)?;
+        let imag = ImagConfig {
+            horizon: self.cfg.horizon,
+            starts: self.cfg.imag_starts,
+            ..ImagConfig::default()
+        };
+        let out =
+            actor_critic(&self.model, &starts, &mut self.ac, &imag, &mut self.rng).map_err(err)?;
+        let g = out.actor.backward().map_err(err)?;
+        self.actor_opt.step(&g).map_err(err)?;
+        let g = out.critic.backward().map_err(err)?;
+        self.critic_opt.step(&g).map_err(err)?;
+        update_slow(&self.model, &mut self.ac).map_err(err)?;
+        self.updates += 1;
+        let s = |t: &Tensor| t.to_scalar::<f32>().unwrap_or(f32::NAN);
+        Ok((wm.parts, s(&out.actor), s(&out.critic), out.mean_return))
+    }
+
+    /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
+    pub fn episode(&mut self) -> Result<Metrics, String> {
+        let blob = self.blob("training")?;
+        let seed = self.cfg.seed.wrapping_mul(1_000_003).wrapping_add(self.episodes as u64);
+        let rc = self.run_config(self.collects_delayed(), true, 1, seed)?;
+        let (summary, _, eps) = run_recorded(&blob, &rc).map_err(err)?;
+        for e in &eps {
+            self.replay.push(e);
+        }
+        self.episodes += 1;
+        self.env_steps += summary.episodes.iter().map(|e| e.steps).sum::<u64>();
+        let mut last = ([0.0; 5], 0.0, 0.0, 0.0);
+        while self.updates < self.env_steps / self.cfg.train_every {
+            last = self.update()?;
+        }
+        let eval_return = if self.env_steps >= self.next_eval || self.env_steps >= self.cfg.steps {
+            while self.next_eval <= self.env_steps {
+                self.next_eval += self.cfg.eval_every;
+            }
+            Some(self.evaluate()?)
+        } else {
+            None
+        };
+        let m = Metrics {
+            env_steps: self.env_steps,
+            updates: self.updates,
+            episodes: self.episodes,
+            train_return: summary.mean_return,
+            eval_return,
+            wm: last.0,
+            actor_loss: last.1,
+            critic_loss: last.2,
+            imag_return: last.3,
+        };
+        self.metrics.push(m.clone());
+        Ok(m)
+    }
+
+    /// Writes a checkpoint into `dir` atomically (a new folder, then the `latest` pointer).
+    pub fn save(&self, dir: &Path) -> Result<(), String> {
+        let name = format!("ckpt-{:06}", self.episodes);
+        let tmp = dir.join(format!(".{name}.tmp"));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(err)?;
+        let mut tensors: Vec<&Tensor> = self.model.vars.iter().map(|v| v.as_tensor()).collect();
+        tensors.extend(self.wm_opt.moments());
+        tensors.extend(self.actor_opt.moments());
+        tensors.extend(self.critic_opt.moments());
+        tensors.extend(self.ac.slow.iter());
+        let mut bytes = Vec::new();
+        let mut shapes = Vec::new();
+        for t in &tensors {
+            shapes.push(t.dims().to_vec());
+            for v in t.flatten_all().map_err(err)?.to_vec1::<f32>().map_err(err)? {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(tmp.join("tensors.bin"), &bytes).map_err(err)?;
+        let state = serde_json::json!({
+            "config": self.cfg,
+            "dims": [self.model.dims.obs, self.model.dims.act, self.model.dims.deter, self.model.dims.groups, self.model.dims.classes, self.model.dims.hidden],
+            "shapes": shapes,
+            "steps": [self.wm_opt.steps(), self.actor_opt.steps(), self.critic_opt.steps()],
+            "range_ema": self.ac.range_ema,
+            "rng": self.rng,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "next_eval": self.next_eval,
+            "metrics": self.metrics,
+        });
+        std::fs::write(tmp.join("state.json"), serde_json::to_string(&state).map_err(err)?)
+            .map_err(err)?;
+        std::fs::write(tmp.join("replay.json"), serde_json::to_string(&self.replay).map_err(err)?)
+            .map_err(err)?;
+        let final_dir = dir.join(&name);
+        let _ = std::fs::remove_dir_all(&final_dir);
+        std::fs::rename(&tmp, &final_dir).map_err(err)?;
+        write_atomic(&dir.join("latest"), name.as_bytes()).map_err(err)?;
+        // Keep the two newest checkpoints.
+        let mut old: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(err)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ckpt-")))
+            .collect();
+        old.sort();
+        for p in old.iter().rev().skip(2) {
+            let _ = std::fs::remove_dir_all(p);
+        }
+        Ok(())
+    }
+
+    /// Loads the latest checkpoint of `dir`; `steps` may extend the run.
+    pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer, String> {
+        let name = std::fs::read_to_string(dir.join("latest"))
+            .map_err(|e| format!("{}: no checkpoint to resume ({e})", dir.display()))?;
+        let ck = dir.join(name.trim());
+        let state: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).map_err(err)?)
+                .map_err(err)?;
+        let mut cfg: TrainConfig = serde_json::from_value(state["config"].clone()).map_err(err)?;
+        if let Some(s) = steps {
+            cfg.steps = s;
+        }
+        let mut t = Trainer::new(cfg)?;
+        let dims: Vec<u32> = serde_json::from_value(state["dims"].clone()).map_err(err)?;
+        let d = t.model.dims;
+        if dims != vec![d.obs, d.act, d.deter, d.groups, d.classes, d.hidden] {
+            return Err(format!(
+                "{}: the checkpoint's model dims {dims:?} differ from this build's",
+                dir.display()
+            ));
+        }
+        let shapes: Vec<Vec<usize>> =
+            serde_json::from_value(state["shapes"].clone()).map_err(err)?;
+        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(err)?;
+        let mut at = 0;
+        let mut tensors = Vec::new();
+        for s in &shapes {
+            let n: usize = s.iter().product();
+            let chunk = bytes.get(at..at + 4 * n).ok_or("checkpoint tensors.bin is truncated")?;
+            let v: Vec<f32> = chunk
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            tensors.push(Tensor::from_vec(v, s.as_slice(), &t.model.device).map_err(err)?);
+            at += 4 * n;
+        }
+        let nv = t.model.vars.len();
+        if tensors.len() < nv {
+            return Err("checkpoint holds fewer tensors than the model".into());
+        }
+        let mut it = tensors.into_iter();
+        for var in &t.model.vars {
+            var.set(&it.next().ok_or("truncated")?).map_err(err)?;
+        }
+        let steps3: Vec<u64> = serde_json::from_value(state["steps"].clone()).map_err(err)?;
+        let take = |it: &mut std::vec::IntoIter<Tensor>, n: usize| -> Vec<Tensor> {
+            it.by_ref().take(n).collect()
+        };
+        let (a, b, c) = (
+            group(&t.model, HostModel::is_world_model).len(),
+            group(&t.model, |n| n.starts_with("actor.")).len(),
+            group(&t.model, |n| n.starts_with("critic.")).len(),
+        );
+        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a));
+        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b));
+        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c));
+        t.ac.slow = it.collect();
+        t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
+        t.rng = serde_json::from_value(state["rng"].clone()).map_err(err)?;
+        t.env_steps = state["env_steps"].as_u64().unwrap_or(0);
+        t.updates = state["updates"].as_u64().unwrap_or(0);
+        t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
+        t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
+        t.metrics = serde_json::from_value(state["metrics"].clone()).map_err(err)?;
+        t.replay =
+            serde_json::from_str(&std::fs::read_to_string(ck.join("replay.json")).map_err(err)?)
+                .map_err(err)?;
+        Ok(t)
+    }
+
+    /// Writes metrics.jsonl, metrics.csv, the learning curve and the final blob into `dir`.
+    pub fn write_outputs(&self, dir: &Path, commit: &str) -> Result<(), String> {
+        let jsonl: String = self
+            .metrics
+            .iter()
+            .map(|m| serde_json::to_string(m).unwrap_or_default() + "\n")
+            .collect();
+        write_atomic(&dir.join("metrics.jsonl"), jsonl.as_bytes()).map_err(err)?;
+        let mut csv = String::from(
+            "env_steps,updates,episodes,train_return,eval_return,wm_dec,wm_rew,wm_cont,wm_dyn,wm_rep,actor_loss,critic_loss,imag_return\n",
+        );
+        for m in &self.metrics {
+            csv.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                m.env_steps,
+                m.updates,
+                m.episodes,
+                m.train_return,
+                m.eval_return.map_or(String::new(), |v| v.to_string()),
+                m.wm[0],
+                m.wm[1],
+                m.wm[2],
+                m.wm[3],
+                m.wm[4],
+                m.actor_loss,
+                m.critic_loss,
+                m.imag_return
+            ));
+        }
+        write_atomic(&dir.join("metrics.csv"), csv.as_bytes()).map_err(err)?;
+        let eval: Vec<(f64, f64)> = self
+            .metrics
+            .iter()
+            .filter_map(|m| m.eval_return.map(|r| (m.env_steps as f64, r)))
+            .collect();
+        let train: Vec<(f64, f64)> =
+            self.metrics.iter().map(|m| (m.env_steps as f64, m.train_return)).collect();
+        let title = format!(
+            "{} | {} | method {} | seed {}",
+            self.cfg.task,
+            self.cfg.delay,
+            self.cfg.method.name(),
+            self.cfg.seed
+        );
+        firmware_sim::plot::write_curve(
+            &dir.join("learning-curve.png"),
+            &title,
+            "environment steps",
+            "return",
+            &[("eval (delayed task)", eval), ("training episodes", train)],
+        )
+        .map_err(err)?;
+        write_atomic(&dir.join("model.blob"), &self.blob(commit)?).map_err(err)?;
+        Ok(())
+    }
+}
+
+/// Progress figures for the bar.
+pub struct Rate {
+    start: Instant,
+    steps0: u64,
+    updates0: u64,
+}
+
+impl Rate {
+    /// Starts timing at these counters.
+    pub fn new(t: &Trainer) -> Rate {
+        Rate { start: Instant::now(), steps0: t.env_steps, updates0: t.updates }
+    }
+    /// (env steps/s, updates/s) since the start.
+    pub fn rates(&self, t: &Trainer) -> (f64, f64) {
+        let s = self.start.elapsed().as_secs_f64().max(1e-9);
+        ((t.env_steps - self.steps0) as f64 / s, (t.updates - self.updates0) as f64 / s)
+    }
+}

@@ -1,0 +1,129 @@
+//! host-train end to end: quick train -> export -> firmware-sim run on the blob; resume gives
+//! the same result as an uninterrupted run; bad input gives one line and exit code 2.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn ht(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_host-train")).args(args).current_dir(dir).output().unwrap()
+}
+
+fn err(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn quick_train_export_and_run_in_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--out", "runs/q", "--seed", "1"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    for f in ["model.blob", "metrics.jsonl", "metrics.csv", "learning-curve.png", "latest"] {
+        assert!(dir.path().join("runs/q").join(f).exists(), "{f}");
+    }
+    let o = ht(&["export", "--run", "runs/q", "--out", "exported.blob"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let o = ht(&["inspect", "exported.blob"], dir.path());
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("method da") && text.contains("env steps 300") && text.contains("gru.w"),
+        "{text}"
+    );
+    assert!(!text.contains("RANDOM WEIGHTS"));
+    // The exported blob runs in firmware-sim's closed loop (filter-core on the device path).
+    let blob = std::fs::read(dir.path().join("exported.blob")).unwrap();
+    let cfg = firmware_sim::closed_loop::RunConfig {
+        task: firmware_sim::plant::Task::parse("half-cheetah").unwrap(),
+        delay_label: "uniform:0:10".into(),
+        delay: firmware_sim::delay::DelaySpec::parse("uniform:0:10", 10).unwrap(),
+        max_delay: 10,
+        episodes: 1,
+        seed: 0,
+        agent: firmware_sim::closed_loop::Agent::Belief,
+        signal: 0,
+        progress: false,
+        explore: false,
+        time_limit: None,
+    };
+    let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
+    assert!(!summary.model.random_init && summary.model.method == "da");
+    assert!(summary.mean_return.is_finite());
+}
+
+#[test]
+fn resume_continues_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(
+        &[
+            "train",
+            "--quick",
+            "--method",
+            "memoryless",
+            "--out",
+            "a",
+            "--seed",
+            "4",
+            "--steps",
+            "200",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let o = ht(
+        &[
+            "train",
+            "--quick",
+            "--method",
+            "memoryless",
+            "--out",
+            "b",
+            "--seed",
+            "4",
+            "--steps",
+            "100",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let o = ht(&["train", "--resume", "b", "--steps", "200"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let a = std::fs::read(dir.path().join("a/model.blob")).unwrap();
+    let b = std::fs::read(dir.path().join("b/model.blob")).unwrap();
+    assert_eq!(a, b, "an interrupted and resumed run ends with the same weights");
+}
+
+#[test]
+fn bad_input_is_one_line_and_exit_code_2() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, needle) in [
+        (vec!["train", "--quick", "--task", "cheetah", "--out", "x"], "unknown task"),
+        (vec!["train", "--quick", "--delay", "poisson:1", "--out", "x"], "poisson:1"),
+        (vec!["train", "--quick", "--method", "stack", "--out", "x"], "stack"),
+        (vec!["train", "--quick", "--out", "/proc/no-such-dir/run"], "/proc/no-such-dir/run"),
+        (vec!["train", "--resume", "missing-run"], "no checkpoint"),
+        (vec!["inspect", "missing.blob"], "missing.blob"),
+    ] {
+        let o = ht(&args, dir.path());
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
+        let e = err(&o);
+        assert_eq!(e.trim_end().lines().count(), 1, "{args:?}: {e}");
+        assert!(e.contains(needle), "{args:?}: {e}");
+    }
+    let o = ht(&["train", "--method", "nonsense"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn resume_refuses_a_run_with_other_dims() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--out", "r", "--steps", "50"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let latest = std::fs::read_to_string(dir.path().join("r/latest")).unwrap();
+    let state_path = dir.path().join("r").join(latest.trim()).join("state.json");
+    let mut state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    state["dims"][2] = 256.into();
+    std::fs::write(&state_path, state.to_string()).unwrap();
+    let o = ht(&["train", "--resume", "r"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("dims"), "{}", err(&o));
+}
