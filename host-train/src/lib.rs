@@ -10,6 +10,7 @@
 //! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
 //! - [`learn`]: DreamerV3's world-model losses on that architecture.
 //! - [`optim`]: Adam with global-norm clipping.
+//! - [`bench`]: per-update cost by part, for two model sizes.
 //! - [`train`]: the collect / update / evaluate / checkpoint loop and its outputs.
 //!
 //! State: the model, export and the host/device parity test are built; the training loop,
@@ -17,6 +18,7 @@
 #![deny(missing_docs)]
 
 pub mod belief;
+pub mod bench;
 pub mod learn;
 pub mod model;
 pub mod optim;

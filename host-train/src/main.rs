@@ -58,6 +58,19 @@ enum Command {
         #[arg(long, default_value = "model.blob")]
         out: PathBuf,
     },
+    /// Benchmark: ms per world-model step, beliefs and actor-critic step; updates/s; for the
+    /// device-sized and a 256-unit model (figures printed, JSON optional).
+    Bench {
+        /// Repetitions (median reported).
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Threads for candle's matrix products.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
         /// The blob.
@@ -229,7 +242,7 @@ fn inspect(path: &Path) -> Result<(), String> {
 fn main() {
     let cli = Cli::parse();
     let threads = match &cli.command {
-        Command::Train { threads, .. } => (*threads).max(1),
+        Command::Train { threads, .. } | Command::Bench { threads, .. } => (*threads).max(1),
         _ => 1,
     };
     // candle reads RAYON_NUM_THREADS on every matrix product otherwise re-reads /proc/cpuinfo.
@@ -251,6 +264,18 @@ fn main() {
             Ok(())
         }),
         Command::Inspect { blob } => inspect(&blob),
+        Command::Bench { reps, json, .. } => {
+            host_train::bench::run(reps.max(1)).map_err(|e| e.to_string()).and_then(|rows| {
+                print!("{}", host_train::bench::text(&rows));
+                if let Some(p) = json {
+                    let text = serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
+                    firmware_sim::error::write_atomic(&p, text.as_bytes())
+                        .map_err(|e| e.to_string())?;
+                    println!("wrote {}", p.display());
+                }
+                Ok(())
+            })
+        }
     };
     if let Err(e) = result {
         fail(e);

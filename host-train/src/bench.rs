@@ -1,0 +1,154 @@
+//! `host-train bench`: per-update cost split into world-model step, delay-aware beliefs and
+//! imagination + actor-critic step, for the reference (device-sized) model and a 256-unit
+//! model, on synthetic replay data of the task's shape, plus collection through filter-core.
+
+use crate::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, world_loss};
+use crate::model::{HostModel, HostSampling};
+use crate::optim::Adam;
+use crate::replay::Replay;
+use filter_core::Dims;
+use firmware_sim::closed_loop::Episode;
+use firmware_sim::rng::SimRng;
+use serde::Serialize;
+use std::time::Instant;
+
+/// One model's figures (milliseconds per call, medians).
+#[derive(Clone, Debug, Serialize)]
+pub struct ModelBench {
+    /// Label.
+    pub model: String,
+    /// Dimensions.
+    pub deter: u32,
+    /// Hidden width.
+    pub hidden: u32,
+    /// Latent groups x classes.
+    pub latents: String,
+    /// Batch x sequence length.
+    pub batch: String,
+    /// Imagination starts x horizon.
+    pub imagination: String,
+    /// World-model step (loss, backward, Adam), ms.
+    pub world_model_ms: f64,
+    /// Delay-aware beliefs for the batch, ms.
+    pub beliefs_ms: f64,
+    /// Imagination + actor and critic losses, backward, Adam, ms.
+    pub actor_critic_ms: f64,
+    /// Updates per second (1 / sum).
+    pub updates_per_s: f64,
+}
+
+fn synthetic_replay(dims: Dims, steps: usize, rng: &mut SimRng) -> Replay {
+    let mut e = Episode::default();
+    for t in 0..steps {
+        e.obs.push((0..dims.obs).map(|_| rng.normal() as f32).collect());
+        if t + 1 < steps {
+            e.actions.push((0..dims.act).map(|_| rng.range(-1.0, 1.0) as f32).collect());
+            e.rewards.push(rng.normal());
+        }
+        e.delays.push(if rng.chance(0.05) { None } else { Some(rng.below(11) as u32) });
+    }
+    let mut r = Replay::default();
+    r.push(&e);
+    r
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Benchmarks one model size.
+pub fn bench_model(
+    label: &str,
+    dims: Dims,
+    starts: usize,
+    reps: usize,
+) -> candle_core::Result<ModelBench> {
+    let mut rng = SimRng::new(0, 0);
+    let m = HostModel::random(dims, 0)?;
+    let replay = synthetic_replay(dims, 4000, &mut rng);
+    let group = |pick: &dyn Fn(&str) -> bool| {
+        m.names
+            .iter()
+            .zip(&m.vars)
+            .filter(|(n, _)| pick(n))
+            .map(|(_, v)| v.clone())
+            .collect::<Vec<_>>()
+    };
+    let mut wm_opt = Adam::new(group(&HostModel::is_world_model), 3e-4, 1000.0)?;
+    let mut a_opt = Adam::new(group(&|n: &str| n.starts_with("actor.")), 8e-5, 100.0)?;
+    let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
+    let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
+    let imag = ImagConfig { starts, ..ImagConfig::default() };
+    let (mut t_wm, mut t_bel, mut t_ac) = (Vec::new(), Vec::new(), Vec::new());
+    for rep in 0..reps + 1 {
+        let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
+        let s = Instant::now();
+        let out = world_loss(&m, &batch, &mut rng)?;
+        wm_opt.step(&out.loss.backward()?)?;
+        let w = s.elapsed().as_secs_f64();
+        let s = Instant::now();
+        let bel =
+            beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &mut rng)?;
+        let b = s.elapsed().as_secs_f64();
+        let s = Instant::now();
+        let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
+        a_opt.step(&o.actor.backward()?)?;
+        c_opt.step(&o.critic.backward()?)?;
+        let a = s.elapsed().as_secs_f64();
+        if rep > 0 {
+            // The first repetition warms caches and allocators.
+            t_wm.push(w);
+            t_bel.push(b);
+            t_ac.push(a);
+        }
+    }
+    let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
+    Ok(ModelBench {
+        model: label.into(),
+        deter: dims.deter,
+        hidden: dims.hidden,
+        latents: format!("{}x{}", dims.groups, dims.classes),
+        batch: "16x64".into(),
+        imagination: format!("{starts}x15"),
+        world_model_ms: w,
+        beliefs_ms: b,
+        actor_critic_ms: a,
+        updates_per_s: 1e3 / (w + b + a),
+    })
+}
+
+/// The whole benchmark: both sizes, 256 and 1024 imagination starts.
+pub fn run(reps: usize) -> candle_core::Result<Vec<ModelBench>> {
+    let reference = Dims { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 };
+    let big = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
+    Ok(vec![
+        bench_model("reference (device)", reference, 256, reps)?,
+        bench_model("reference (device)", reference, 1024, reps)?,
+        bench_model("256-unit", big, 256, reps)?,
+        bench_model("256-unit", big, 1024, reps)?,
+    ])
+}
+
+/// As a table.
+pub fn text(rows: &[ModelBench]) -> String {
+    let mut s = format!(
+        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>10} {:>9}\n",
+        "model", "deter", "hidden", "latents", "imag", "wm ms", "beliefs ms", "ac ms", "upd/s"
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>10.1} {:>9.2}\n",
+            r.model,
+            r.deter,
+            r.hidden,
+            r.latents,
+            r.imagination,
+            r.world_model_ms,
+            r.beliefs_ms,
+            r.actor_critic_ms,
+            r.updates_per_s
+        ));
+    }
+    s
+}
