@@ -48,6 +48,24 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Max delay D of the filter (ticks).
+        #[arg(long = "max-delay")]
+        max_delay: Option<u32>,
+        /// Sequences per batch (default 16; quick 4).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Sequence length (default 64; quick 16).
+        #[arg(long = "seq-len")]
+        seq_len: Option<usize>,
+        /// One update per this many environment steps (default 16).
+        #[arg(long = "train-every")]
+        train_every: Option<u64>,
+        /// Imagination starts per update, drawn from the replayed beliefs (default 256).
+        #[arg(long = "imag-starts")]
+        imag_starts: Option<usize>,
+        /// Evaluate every this many environment steps (default 5000).
+        #[arg(long = "eval-every")]
+        eval_every: Option<u64>,
     },
     /// Export a run's latest checkpoint as a blob.
     Export {
@@ -102,6 +120,16 @@ fn writable(dir: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// Overrides of the run settings from the command line.
+struct Overrides {
+    max_delay: Option<u32>,
+    batch: Option<usize>,
+    seq_len: Option<usize>,
+    train_every: Option<u64>,
+    imag_starts: Option<usize>,
+    eval_every: Option<u64>,
+}
+
 #[allow(clippy::too_many_arguments)]
 fn train(
     task: String,
@@ -113,22 +141,21 @@ fn train(
     quick: bool,
     resume: Option<PathBuf>,
     quiet: bool,
+    o: Overrides,
 ) -> Result<(), String> {
     let (mut t, dir) = match resume {
         Some(dir) => (Trainer::load(&dir, steps)?, dir),
         None => {
             writable(&out)?;
-            (
-                Trainer::new(TrainConfig::new(
-                    &task,
-                    &delay,
-                    method,
-                    steps.unwrap_or(100_000),
-                    seed,
-                    quick,
-                ))?,
-                out,
-            )
+            let mut cfg =
+                TrainConfig::new(&task, &delay, method, steps.unwrap_or(100_000), seed, quick);
+            cfg.max_delay = o.max_delay.unwrap_or(cfg.max_delay);
+            cfg.batch = o.batch.unwrap_or(cfg.batch).max(1);
+            cfg.seq_len = o.seq_len.unwrap_or(cfg.seq_len).max(2);
+            cfg.train_every = o.train_every.unwrap_or(cfg.train_every).max(1);
+            cfg.imag_starts = o.imag_starts.unwrap_or(cfg.imag_starts).max(1);
+            cfg.eval_every = o.eval_every.unwrap_or(cfg.eval_every).max(1);
+            (Trainer::new(cfg)?, out)
         }
     };
     writable(&dir)?;
@@ -254,8 +281,26 @@ fn main() {
     // SAFETY: called once, before MuJoCo is used or other threads exist.
     unsafe { mujoco_rs::prelude::install_logging_hook() };
     let result = match cli.command {
-        Command::Train { task, delay, method, steps, seed, out, quick, resume, quiet, .. } => {
-            train(task, delay, method, steps, seed, out, quick, resume, quiet)
+        Command::Train {
+            task,
+            delay,
+            method,
+            steps,
+            seed,
+            out,
+            quick,
+            resume,
+            quiet,
+            max_delay,
+            batch,
+            seq_len,
+            train_every,
+            imag_starts,
+            eval_every,
+            ..
+        } => {
+            let o = Overrides { max_delay, batch, seq_len, train_every, imag_starts, eval_every };
+            train(task, delay, method, steps, seed, out, quick, resume, quiet, o)
         }
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
             let blob = t.blob(&commit())?;

@@ -213,6 +213,13 @@ impl Trainer {
         }
         let task = Task::parse(&cfg.task).map_err(err)?;
         DelaySpec::parse(&cfg.delay, cfg.max_delay).map_err(err)?;
+        if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
+            return Err(format!(
+                "--max-delay {} is not compiled into firmware-sim; use one of {:?}",
+                cfg.max_delay,
+                firmware_sim::models::SUPPORTED_D
+            ));
+        }
         let dims = task_dims(task)?;
         let model = HostModel::random(dims, cfg.seed).map_err(err)?;
         let wm_opt =

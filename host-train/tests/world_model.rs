@@ -91,3 +91,62 @@ fn world_model_loss_falls_on_a_fixed_replay() {
     eprintln!("world-model loss on a held batch: {before:.3} -> {after:.3}");
     assert!(after < 0.7 * before, "loss {before} -> {after}");
 }
+
+#[test]
+fn actor_and_critic_get_gradients_from_imagination() {
+    use host_train::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs};
+    use host_train::model::HostSampling;
+    let r = replay();
+    let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
+    let mut rng = SimRng::new(2, 0);
+    let batch = r.sample(&mut rng, 4, 16).unwrap();
+    let out = world_loss(&m, &batch, &mut rng).unwrap();
+    let starts =
+        beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &mut rng).unwrap();
+    let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
+    let imag = ImagConfig { starts: 32, horizon: 5, ..ImagConfig::default() };
+    // The critic's output layer starts at zero: its first layer gets a gradient from the
+    // second update on.
+    let critic_vars: Vec<_> = m
+        .names
+        .iter()
+        .zip(&m.vars)
+        .filter(|(n, _)| n.starts_with("critic."))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let mut copt = Adam::new(critic_vars, 1e-3, 100.0).unwrap();
+    let o = actor_critic(&m, &starts, &mut ac, &imag, &mut rng).unwrap();
+    copt.step(&o.critic.backward().unwrap()).unwrap();
+    let o = actor_critic(&m, &starts, &mut ac, &imag, &mut rng).unwrap();
+    let ga = o.actor.backward().unwrap();
+    let gc = o.critic.backward().unwrap();
+    for (name, var) in m.names.iter().zip(&m.vars) {
+        let g = if name.starts_with("actor.") {
+            ga.get(var.as_tensor())
+        } else if name.starts_with("critic.") {
+            gc.get(var.as_tensor())
+        } else {
+            continue;
+        };
+        let norm = g
+            .unwrap_or_else(|| panic!("{name}: no gradient"))
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(norm > 0.0, "{name}: zero gradient");
+    }
+    // The world model is not trained by the actor's loss.
+    assert!(
+        ga.get(m.p("gru.w")).is_none_or(|g| g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            == 0.0)
+    );
+}
