@@ -141,6 +141,7 @@ pub fn default_nodes(mailboxes: usize, fifo: bool) -> Vec<crate::can::NodeConfig
             phase_us: 100.0 * i as f64,
             mailboxes,
             fifo,
+            period_ticks: 1,
         })
         .collect()
 }

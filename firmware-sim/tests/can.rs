@@ -137,6 +137,7 @@ fn message_set(offsets: &[f64], payload: Payload) -> (BusConfig, Vec<RtaMessage>
             phase_us: 0.0,
             mailboxes: 1,
             fifo: true,
+            period_ticks: 1,
         }],
         ..BusConfig::default()
     };
@@ -321,5 +322,40 @@ fn iid_delays_follow_their_spec() {
         for a in line.arrivals(t) {
             assert!(t - a.tick <= 6);
         }
+    }
+}
+
+#[test]
+fn slower_nodes_are_held_between_their_samples() {
+    // Node "fast" carries signals 0..2 every tick, "slow" signals 2..4 every third tick.
+    let node = |name: &str, id, period_ticks| NodeConfig {
+        name: name.into(),
+        id,
+        signals: 2,
+        phase_us: 0.0,
+        mailboxes: 3,
+        fifo: false,
+        period_ticks,
+    };
+    let cfg = BusConfig {
+        nodes: vec![node("fast", 0x100, 1), node("slow", 0x200, 3)],
+        ..BusConfig::default()
+    };
+    let mut bus = CanBus::new(cfg, 4, 0).unwrap();
+    let mut got = Vec::new();
+    for t in 0..9u64 {
+        let v = t as f32;
+        bus.emit(t, t as f64 * 0.01, &[v, v, 100.0 + v, 100.0 + v]);
+        got.extend(bus.advance_to(t as f64 * 0.01 + 0.009));
+    }
+    assert_eq!(got.len(), 9, "every tick has the fast node's frame");
+    for d in &got {
+        let held = (d.tick / 3 * 3) as f32; // the slow node's last sample
+        assert_eq!(
+            d.obs,
+            vec![d.tick as f32, d.tick as f32, 100.0 + held, 100.0 + held],
+            "tick {}",
+            d.tick
+        );
     }
 }

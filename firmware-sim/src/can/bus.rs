@@ -39,10 +39,19 @@ pub struct NodeConfig {
     /// FIFO mailbox mode (no reordering within the node); otherwise lowest ID first.
     #[serde(default)]
     pub fifo: bool,
+    /// The node samples and sends every `period_ticks` control ticks (at ticks that are
+    /// multiples of it). On the other ticks the controller holds the node's last received
+    /// values (sample-and-hold); a tick on which no node sends delivers nothing.
+    #[serde(default = "default_period")]
+    pub period_ticks: u64,
 }
 
 fn default_mailboxes() -> usize {
     3
+}
+
+fn default_period() -> u64 {
+    1
 }
 
 /// A bus configuration (TOML; every field has a default).
@@ -362,6 +371,8 @@ struct Assembly {
     frames_left: usize,
     obs: Vec<f32>,
     broken: bool,
+    /// Signals carried by this tick's frames; the others are filled from the held values.
+    sent: Vec<bool>,
 }
 
 /// The simulated bus.
@@ -374,6 +385,8 @@ pub struct CanBus {
     assembly: BTreeMap<u64, Assembly>,
     ready: Vec<Delivery>,
     obs_len: usize,
+    /// The latest received value of every signal, and the tick it was emitted at.
+    held: Vec<(u64, f32)>,
     stats: BTreeMap<u32, MessageStats>,
     counters: BusCounters,
 }
@@ -393,6 +406,7 @@ impl CanBus {
                     phase_us: 100.0 * i as f64,
                     mailboxes: 3,
                     fifo: false,
+                    period_ticks: 1,
                 })
                 .collect();
         }
@@ -499,6 +513,7 @@ impl CanBus {
             assembly: BTreeMap::new(),
             ready: Vec::new(),
             obs_len,
+            held: vec![(0, 0.0); obs_len],
             stats: BTreeMap::new(),
             counters: BusCounters::default(),
         })
@@ -523,22 +538,44 @@ impl CanBus {
     /// Queues observation `tick`, sampled at `time` (seconds; each node adds its phase).
     pub fn emit(&mut self, tick: u64, time: f64, obs: &[f32]) {
         let per = self.config.payload_bytes / 4;
-        let frames = self.frames_per_observation();
-        self.assembly.insert(
-            tick,
-            Assembly { frames_left: frames, obs: vec![0.0; self.obs_len], broken: false },
-        );
+        let period = |ni: usize| self.config.nodes.get(ni).map_or(1, |n| n.period_ticks.max(1));
+        let scheduled: Vec<bool> =
+            (0..self.sensor_nodes).map(|ni| tick % period(ni) == 0).collect();
+        let frames: usize = self.nodes[..self.sensor_nodes]
+            .iter()
+            .zip(&scheduled)
+            .filter(|(_, s)| **s)
+            .map(|(n, _)| n.signals.len().div_ceil(per))
+            .sum();
+        let mut sent = vec![false; self.obs_len];
+        for (n, s) in self.nodes[..self.sensor_nodes].iter().zip(&scheduled) {
+            if *s {
+                sent[n.signals.clone()].iter_mut().for_each(|v| *v = true);
+            }
+        }
+        if frames > 0 {
+            self.assembly.insert(
+                tick,
+                Assembly { frames_left: frames, obs: vec![0.0; self.obs_len], broken: false, sent },
+            );
+        }
         let phases: Vec<f64> = {
             let cfg = &self.config.nodes;
             (0..self.sensor_nodes)
                 .map(|i| cfg.get(i).map_or(100e-6 * i as f64, |n| n.phase_us * 1e-6))
                 .collect()
         };
+        // Frame numbers run over every node's frames, sent or not, so that a number always
+        // names the same signals.
         let mut index = 0;
         for (ni, node) in self.nodes[..self.sensor_nodes].iter_mut().enumerate() {
             let base = self.config.nodes.get(ni).map_or(0x100 + 0x40 * ni as u32, |n| n.id);
             let signals = node.signals.clone();
             for (k, chunk) in obs.get(signals).unwrap_or(&[]).chunks(per).enumerate() {
+                if !scheduled[ni] {
+                    index += 1;
+                    continue;
+                }
                 let mut bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
                 if self.config.fd {
                     bytes.resize(fd_length(bytes.len()).unwrap_or(64), 0);
@@ -567,6 +604,7 @@ impl CanBus {
         }
         self.assembly.clear();
         self.ready.clear();
+        self.held.iter_mut().for_each(|h| *h = (0, 0.0));
     }
 
     fn release_due(&mut self) {
@@ -711,16 +749,30 @@ impl CanBus {
             let now = self.now;
             // Frame `index` carries signals start..start+per of the observation.
             let start = self.frame_signal_start(index);
-            if let Some(a) = self.assembly.get_mut(&tick) {
-                for (j, chunk) in frame.bytes.chunks_exact(4).take(per).enumerate() {
-                    if let Some(v) = a.obs.get_mut(start + j) {
-                        *v = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
-                    }
+            for (j, chunk) in frame.bytes.chunks_exact(4).take(per).enumerate() {
+                let v = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
+                if let Some(h) = self.held.get_mut(start + j)
+                    && h.0 <= tick
+                {
+                    *h = (tick, v);
                 }
+                if let Some(a) = self.assembly.get_mut(&tick)
+                    && let Some(x) = a.obs.get_mut(start + j)
+                {
+                    *x = v;
+                }
+            }
+            if let Some(a) = self.assembly.get_mut(&tick) {
                 a.frames_left -= 1;
                 if a.frames_left == 0 {
-                    let a = self.assembly.remove(&tick).expect("present");
+                    let mut a = self.assembly.remove(&tick).expect("present");
                     if !a.broken {
+                        // Signals of nodes that did not send this tick: the held values.
+                        for ((x, sent), h) in a.obs.iter_mut().zip(&a.sent).zip(&self.held) {
+                            if !sent {
+                                *x = h.1;
+                            }
+                        }
                         self.ready.push(Delivery { tick, time: now, obs: a.obs });
                     }
                 }
