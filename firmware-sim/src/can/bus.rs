@@ -540,7 +540,7 @@ impl CanBus {
         let per = self.config.payload_bytes / 4;
         let period = |ni: usize| self.config.nodes.get(ni).map_or(1, |n| n.period_ticks.max(1));
         let scheduled: Vec<bool> =
-            (0..self.sensor_nodes).map(|ni| tick % period(ni) == 0).collect();
+            (0..self.sensor_nodes).map(|ni| tick.is_multiple_of(period(ni))).collect();
         let frames: usize = self.nodes[..self.sensor_nodes]
             .iter()
             .zip(&scheduled)
