@@ -1,0 +1,28 @@
+//! Arbitrary bytes into the blob loader (and, when the CRC is made valid, past it): it must
+//! return an error or a model, never panic.
+#![no_main]
+use filter_core::{Dims, Model, Weights, blob, crc32::crc32};
+use libfuzzer_sys::fuzz_target;
+
+filter_core::model_dims! {
+    /// Small fuzz model.
+    pub struct Small { obs: 3, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
+}
+
+fuzz_target!(|data: &[u8]| {
+    let _ = Weights::parse(data);
+    // Also with a valid preamble and CRC, so the header and table parsers see the input.
+    let mut b = Vec::with_capacity(data.len() + 20);
+    b.extend_from_slice(&blob::MAGIC);
+    b.extend_from_slice(&blob::FORMAT_VERSION.to_le_bytes());
+    b.extend_from_slice(&0u16.to_le_bytes());
+    let hl = data.first().copied().unwrap_or(0) as u32 * 4;
+    b.extend_from_slice(&hl.to_le_bytes());
+    b.extend_from_slice(&((16 + data.len() + 4) as u32).to_le_bytes());
+    b.extend_from_slice(data);
+    let crc = crc32(&b);
+    b.extend_from_slice(&crc.to_le_bytes());
+    let _ = Weights::parse(&b);
+    let _ = Model::<Small>::from_blob(&b);
+    let _ = Dims::of::<Small>();
+});
