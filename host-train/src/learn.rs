@@ -360,12 +360,106 @@ pub struct ImagConfig {
     pub entropy: f64,
     /// Imagination starts drawn from the beliefs (all if larger).
     pub starts: usize,
+    /// Actor gradient: through the imagined dynamics (reparameterised actions,
+    /// straight-through latents) instead of REINFORCE.
+    pub backprop: bool,
 }
 
 impl Default for ImagConfig {
     fn default() -> Self {
-        ImagConfig { horizon: 15, gamma: 0.997, lambda: 0.95, entropy: 3e-4, starts: 256 }
+        ImagConfig {
+            horizon: 15,
+            gamma: 0.997,
+            lambda: 0.95,
+            entropy: 3e-4,
+            starts: 256,
+            backprop: false,
+        }
     }
+}
+
+/// The expected value of two-hot logits [N, BINS] as a differentiable tensor [N, 1].
+fn two_hot_mean(logits: &Tensor) -> Result<Tensor> {
+    let b = Tensor::from_vec(bins(), (BINS, 1), logits.device())?;
+    let e = log_softmax(logits)?.exp()?.matmul(&b)?;
+    // symexp(x) = sign(x) (exp(|x|) - 1)
+    e.sign()?.mul(&(e.abs()?.exp()? - 1.0)?)
+}
+
+/// Actor loss by backpropagation through the imagined dynamics (Dreamer's continuous-action
+/// estimator); the critic loss is as in [`actor_critic`].
+fn actor_critic_backprop(
+    m: &HostModel,
+    starts: &LatentT,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+) -> Result<AcOut> {
+    let dev = &m.device;
+    let total = starts.deter.dims2()?.0;
+    let n = cfg.starts.min(total);
+    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
+    let idx = Tensor::from_vec(pick, n, dev)?;
+    let mut x = LatentT {
+        deter: starts.deter.index_select(&idx, 0)?,
+        stoch: starts.stoch.index_select(&idx, 0)?,
+    };
+    let act = m.dims.act as usize;
+    let groups = m.dims.groups as usize;
+    let (mut feats, mut ents) = (Vec::new(), Vec::new());
+    for _ in 0..cfg.horizon {
+        let feat = m.features(&x)?;
+        let (mean, std) = m.actor(&feat)?;
+        let noise = Tensor::from_vec(
+            (0..n * act).map(|_| rng.normal() as f32).collect::<Vec<_>>(),
+            (n, act),
+            dev,
+        )?;
+        let a = (mean + std.mul(&noise)?)?.clamp(-1.0f32, 1.0f32)?;
+        ents.push(std.log()?.sum_keepdim(1)?);
+        let u = uniforms(rng, n, groups);
+        x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
+        feats.push(feat);
+    }
+    feats.push(m.features(&x)?);
+    let h = cfg.horizon;
+    let after = Tensor::cat(&feats[1..], 0)?;
+    let rewards = two_hot_mean(&m.reward_logits(&after)?)?; // [h*n, 1]
+    let conts = crate::model::sigmoid(&m.cont_logit(&after)?)?;
+    let values = two_hot_mean(&m.critic_logits_with(&Tensor::cat(&feats, 0)?, &ac.slow)?)?;
+    let at = |t: &Tensor, k: usize| t.narrow(0, k * n, n);
+    let mut next = at(&values, h)?;
+    let mut rets = vec![next.clone(); h];
+    for k in (0..h).rev() {
+        let boot = ((at(&values, k + 1)? * (1.0 - cfg.lambda))? + (&next * cfg.lambda)?)?;
+        next = (at(&rewards, k)? + (at(&conts, k)?.mul(&boot)? * cfg.gamma)?)?;
+        rets[k] = next.clone();
+    }
+    // Weights: cumulative continuation, not differentiated.
+    let c = conts.detach().flatten_all()?.to_vec1::<f32>()?;
+    let mut w = vec![0f32; h * n];
+    for i in 0..n {
+        let mut acc = 1.0f32;
+        for k in 0..h {
+            w[k * n + i] = acc;
+            acc *= c[k * n + i];
+        }
+    }
+    let w = Tensor::from_vec(w, (h * n, 1), dev)?;
+    let returns = Tensor::cat(&rets, 0)?;
+    let ret_vals = returns.detach().flatten_all()?.to_vec1::<f32>()?;
+    let mut sorted = ret_vals.clone();
+    let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
+    ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;
+    let scale = ac.range_ema.max(1.0);
+    let ent = Tensor::cat(&ents, 0)?;
+    let actor = ((returns.mul(&w)? / scale)?.neg()? - (ent.mul(&w)? * cfg.entropy)?)?.mean_all()?;
+    let target = two_hot(&ret_vals, dev)?;
+    let before = Tensor::cat(&feats[..h], 0)?.detach();
+    let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
+    let critic = ce.mul(&w)?.mean_all()?;
+    let mean_return = ret_vals.iter().sum::<f32>() / ret_vals.len() as f32;
+    Ok(AcOut { actor, critic, mean_return, scale })
 }
 
 /// Actor-critic state kept across updates: the slow critic and the return scale.
@@ -401,6 +495,9 @@ pub fn actor_critic(
     cfg: &ImagConfig,
     rng: &mut SimRng,
 ) -> Result<AcOut> {
+    if cfg.backprop {
+        return actor_critic_backprop(m, starts, ac, cfg, rng);
+    }
     let dev = &m.device;
     let total = starts.deter.dims2()?.0;
     let n = cfg.starts.min(total);

@@ -66,6 +66,10 @@ enum Command {
         /// Evaluate every this many environment steps (default 5000).
         #[arg(long = "eval-every")]
         eval_every: Option<u64>,
+        /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics;
+        /// about 7x slower per update here).
+        #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
+        actor_grad: Option<String>,
     },
     /// Export a run's latest checkpoint as a blob.
     Export {
@@ -128,6 +132,7 @@ struct Overrides {
     train_every: Option<u64>,
     imag_starts: Option<usize>,
     eval_every: Option<u64>,
+    actor_grad: Option<String>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -155,6 +160,7 @@ fn train(
             cfg.train_every = o.train_every.unwrap_or(cfg.train_every).max(1);
             cfg.imag_starts = o.imag_starts.unwrap_or(cfg.imag_starts).max(1);
             cfg.eval_every = o.eval_every.unwrap_or(cfg.eval_every).max(1);
+            cfg.actor_backprop = o.actor_grad.as_deref() == Some("backprop");
             (Trainer::new(cfg)?, out)
         }
     };
@@ -297,9 +303,18 @@ fn main() {
             train_every,
             imag_starts,
             eval_every,
+            actor_grad,
             ..
         } => {
-            let o = Overrides { max_delay, batch, seq_len, train_every, imag_starts, eval_every };
+            let o = Overrides {
+                max_delay,
+                batch,
+                seq_len,
+                train_every,
+                imag_starts,
+                eval_every,
+                actor_grad,
+            };
             train(task, delay, method, steps, seed, out, quick, resume, quiet, o)
         }
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {

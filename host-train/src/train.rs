@@ -90,6 +90,9 @@ pub struct TrainConfig {
     pub time_limit: Option<usize>,
     /// Checkpoint every this many episodes.
     pub checkpoint_every: usize,
+    /// Actor gradient through the imagined dynamics (else REINFORCE).
+    #[serde(default)]
+    pub actor_backprop: bool,
 }
 
 impl TrainConfig {
@@ -120,6 +123,7 @@ impl TrainConfig {
             eval_episodes: 3,
             time_limit: None,
             checkpoint_every: 5,
+            actor_backprop: false,
         };
         if quick {
             c.steps = c.steps.min(300);

@@ -94,6 +94,15 @@ fn world_model_loss_falls_on_a_fixed_replay() {
 
 #[test]
 fn actor_and_critic_get_gradients_from_imagination() {
+    gradients_from_imagination(false);
+}
+
+#[test]
+fn actor_and_critic_get_gradients_through_the_dynamics() {
+    gradients_from_imagination(true);
+}
+
+fn gradients_from_imagination(backprop: bool) {
     use host_train::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs};
     use host_train::model::HostSampling;
     let r = replay();
@@ -104,7 +113,7 @@ fn actor_and_critic_get_gradients_from_imagination() {
     let starts =
         beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &mut rng).unwrap();
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
-    let imag = ImagConfig { starts: 32, horizon: 5, ..ImagConfig::default() };
+    let imag = ImagConfig { starts: 32, horizon: 5, backprop, ..ImagConfig::default() };
     // The critic's output layer starts at zero: its first layer gets a gradient from the
     // second update on.
     let critic_vars: Vec<_> = m
@@ -138,15 +147,10 @@ fn actor_and_critic_get_gradients_from_imagination() {
             .unwrap();
         assert!(norm > 0.0, "{name}: zero gradient");
     }
-    // The world model is not trained by the actor's loss.
-    assert!(
-        ga.get(m.p("gru.w")).is_none_or(|g| g
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-            == 0.0)
-    );
+    // REINFORCE does not differentiate the world model; backprop goes through it (the
+    // trainer steps only the actor's parameters with the actor's gradients).
+    let wm_grad = ga
+        .get(m.p("gru.w"))
+        .map_or(0.0, |g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+    assert_eq!(wm_grad > 0.0, backprop);
 }
