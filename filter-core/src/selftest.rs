@@ -18,6 +18,13 @@ pub const MAX_SCRIPT_D: usize = 48;
 
 /// Seed of the random-weight blob the QEMU firmware embeds (the host test rebuilds it).
 pub const FIRMWARE_BLOB_SEED: u64 = 2026;
+/// Writes the blob the QEMU firmware embeds (deterministic random weights for
+/// [`RefModel`](crate::RefModel), labelled `random_init`); returns its length.
+pub fn write_firmware_blob(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+    let dims = crate::Dims::of::<crate::RefModel>();
+    crate::blob::write_random_blob(out, dims, FIRMWARE_BLOB_SEED, false, "qemu-firmware")
+}
+
 /// Seed of the firmware's scripted run.
 pub const FIRMWARE_RUN_SEED: u64 = 7;
 /// Ticks of the firmware's checksum run.

@@ -378,6 +378,21 @@ impl Default for ImagConfig {
     }
 }
 
+/// `count` imagination starts drawn uniformly (with replacement) from `starts`.
+fn pick_starts(starts: &LatentT, count: usize, rng: &mut SimRng) -> Result<(LatentT, usize)> {
+    let total = starts.deter.dims2()?.0;
+    let n = count.min(total);
+    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
+    let idx = Tensor::from_vec(pick, n, starts.deter.device())?;
+    Ok((
+        LatentT {
+            deter: starts.deter.index_select(&idx, 0)?,
+            stoch: starts.stoch.index_select(&idx, 0)?,
+        },
+        n,
+    ))
+}
+
 /// The expected value of two-hot logits [N, BINS] as a differentiable tensor [N, 1].
 fn two_hot_mean(logits: &Tensor) -> Result<Tensor> {
     let b = Tensor::from_vec(bins(), (BINS, 1), logits.device())?;
@@ -396,14 +411,7 @@ fn actor_critic_backprop(
     rng: &mut SimRng,
 ) -> Result<AcOut> {
     let dev = &m.device;
-    let total = starts.deter.dims2()?.0;
-    let n = cfg.starts.min(total);
-    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
-    let idx = Tensor::from_vec(pick, n, dev)?;
-    let mut x = LatentT {
-        deter: starts.deter.index_select(&idx, 0)?,
-        stoch: starts.stoch.index_select(&idx, 0)?,
-    };
+    let (mut x, n) = pick_starts(starts, cfg.starts, rng)?;
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut ents) = (Vec::new(), Vec::new());
@@ -499,14 +507,7 @@ pub fn actor_critic(
         return actor_critic_backprop(m, starts, ac, cfg, rng);
     }
     let dev = &m.device;
-    let total = starts.deter.dims2()?.0;
-    let n = cfg.starts.min(total);
-    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
-    let idx = Tensor::from_vec(pick, n, dev)?;
-    let mut x = LatentT {
-        deter: starts.deter.index_select(&idx, 0)?,
-        stoch: starts.stoch.index_select(&idx, 0)?,
-    };
+    let (mut x, n) = pick_starts(starts, cfg.starts, rng)?;
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());

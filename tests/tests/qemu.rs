@@ -1,10 +1,8 @@
 //! The Cortex-M4F firmware under QEMU computes bit-identical beliefs and actions to the host.
 
 use da_tests::qemu::{build_firmware, lines_with, run_firmware};
-use filter_core::selftest::{
-    FIRMWARE_BLOB_SEED, FIRMWARE_RUN_SEED, FIRMWARE_TICKS, Pattern, ScriptedRun,
-};
-use filter_core::{Dims, FilterConfig, Model, RefModel, Weights, blob};
+use filter_core::selftest::{FIRMWARE_RUN_SEED, FIRMWARE_TICKS, Pattern, ScriptedRun};
+use filter_core::{FilterConfig, Model, RefModel, Weights};
 use std::time::Duration;
 
 #[test]
@@ -15,14 +13,7 @@ fn firmware_checksum_equals_host_checksum() {
 
     // The same blob as build.rs embeds.
     let mut buf = vec![0u8; 1 << 20];
-    let n = blob::write_random_blob(
-        &mut buf,
-        Dims::of::<RefModel>(),
-        FIRMWARE_BLOB_SEED,
-        false,
-        "qemu-firmware",
-    )
-    .unwrap();
+    let n = filter_core::selftest::write_firmware_blob(&mut buf).unwrap();
     let weights = Weights::parse(&buf[..n]).unwrap();
     let info = &lines_with(&out, "DAFW")[0];
     assert_eq!(info["blob_bytes"], n.to_string());

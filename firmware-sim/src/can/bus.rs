@@ -309,6 +309,28 @@ struct Background {
 }
 
 impl Node {
+    fn new(
+        name: String,
+        capacity: usize,
+        fifo: bool,
+        signals: std::ops::Range<usize>,
+        background: Option<Background>,
+    ) -> Node {
+        Node {
+            name,
+            queue: VecDeque::new(),
+            mailboxes: Vec::new(),
+            capacity,
+            fifo,
+            tec: 0,
+            bus_off_until: 0.0,
+            signals,
+            background,
+            next_seq: 0,
+            last_rx_seq: None,
+        }
+    }
+
     /// Index of the mailbox this node offers to arbitration.
     fn presented(&self) -> Option<usize> {
         if self.fifo {
@@ -419,19 +441,7 @@ impl CanBus {
             } else {
                 left.div_ceil(node_cfgs.len() - i)
             };
-            nodes.push(Node {
-                name: n.name.clone(),
-                queue: VecDeque::new(),
-                mailboxes: Vec::new(),
-                capacity: n.mailboxes,
-                fifo: n.fifo,
-                tec: 0,
-                bus_off_until: 0.0,
-                signals: start..start + share,
-                background: None,
-                next_seq: 0,
-                last_rx_seq: None,
-            });
+            nodes.push(Node::new(n.name.clone(), n.mailboxes, n.fifo, start..start + share, None));
             start += share;
         }
         if start < obs_len {
@@ -449,16 +459,12 @@ impl CanBus {
                 let period = background_period(&config, k);
                 let id = ((k as u64 * 2 + 1) * id_max as u64 / (2 * m as u64)) as u32;
                 let offset = rng.range(0.0, period);
-                nodes.push(Node {
-                    name: format!("bg{k}"),
-                    queue: VecDeque::new(),
-                    mailboxes: Vec::new(),
-                    capacity: 1,
-                    fifo: true,
-                    tec: 0,
-                    bus_off_until: 0.0,
-                    signals: 0..0,
-                    background: Some(Background {
+                nodes.push(Node::new(
+                    format!("bg{k}"),
+                    1,
+                    true,
+                    0..0,
+                    Some(Background {
                         id,
                         period,
                         jitter: config.background_jitter * period,
@@ -468,9 +474,7 @@ impl CanBus {
                         payload: Payload::Random,
                         worst: Vec::new(),
                     }),
-                    next_seq: 0,
-                    last_rx_seq: None,
-                });
+                ));
             }
         }
         for msg in &config.messages {
@@ -481,16 +485,12 @@ impl CanBus {
                 )));
             }
             let bytes = if config.fd { fd_length(msg.bytes).unwrap_or(64) } else { msg.bytes };
-            nodes.push(Node {
-                name: msg.name.clone(),
-                queue: VecDeque::new(),
-                mailboxes: Vec::new(),
-                capacity: 1,
-                fifo: true,
-                tec: 0,
-                bus_off_until: 0.0,
-                signals: 0..0,
-                background: Some(Background {
+            nodes.push(Node::new(
+                msg.name.clone(),
+                1,
+                true,
+                0..0,
+                Some(Background {
                     id: msg.id,
                     period: msg.period_us * 1e-6,
                     jitter: msg.jitter_us * 1e-6,
@@ -500,9 +500,7 @@ impl CanBus {
                     payload: msg.payload,
                     worst: worst_payload(&config, msg.id, bytes),
                 }),
-                next_seq: 0,
-                last_rx_seq: None,
-            });
+            ));
         }
         Ok(CanBus {
             config,

@@ -4,8 +4,8 @@
 //! measured, never asserted.
 
 use da_tests::qemu::{build_firmware, lines_with, run_firmware, section_sizes};
-use filter_core::selftest::{FIRMWARE_BLOB_SEED, Pattern, ScriptedRun};
-use filter_core::{Dims, FilterConfig, Model, Recompute, RefModel, blob, state_bytes};
+use filter_core::selftest::{Pattern, ScriptedRun};
+use filter_core::{FilterConfig, Model, Recompute, RefModel, state_bytes};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -117,14 +117,8 @@ fn main() {
         }
     };
     let mut buf = vec![0u8; 1 << 20];
-    let n = blob::write_random_blob(
-        &mut buf,
-        Dims::of::<RefModel>(),
-        FIRMWARE_BLOB_SEED,
-        false,
-        "qemu-firmware",
-    )
-    .expect("reference blob fits 1 MiB");
+    let n =
+        filter_core::selftest::write_firmware_blob(&mut buf).expect("reference blob fits 1 MiB");
     let blob = &buf[..n];
     let model = Model::<RefModel>::from_blob(blob).expect("reference blob loads");
 
