@@ -18,8 +18,8 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct RunArgs {
-    /// Weight blob (filter-core format). Default: the built-in deterministic random-weight
-    /// model for the task (labelled as untrained in the output).
+    /// Weight blob (filter-core format). Default: the shipped trained model for HalfCheetah
+    /// (models/), else a deterministic random-weight model (labelled untrained in the output).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Task: half-cheetah, hopper, walker2d, reacher, swimmer, inverted-double-pendulum, or
@@ -146,7 +146,8 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     let plant = Plant::new(task, &assets_dir()?)?;
     let blob = match &a.model {
         Some(p) => read_blob(p)?,
-        None => models::default_blob(plant.obs_dim(), plant.act_dim()),
+        None => models::shipped_blob(task)
+            .map_or_else(|| models::default_blob(plant.obs_dim(), plant.act_dim()), <[u8]>::to_vec),
     };
     if a.signal >= plant.obs_dim() {
         return Err(SimError::BadInput(format!(

@@ -99,3 +99,14 @@ pub fn default_blob(obs: usize, act: usize) -> Vec<u8> {
     buf.truncate(n);
     buf
 }
+
+/// The trained HalfCheetah model shipped in `models/` (see `models/README.md` for the command,
+/// seed and commit that made it).
+pub const SHIPPED_HALF_CHEETAH: &[u8] =
+    include_bytes!("../../models/half-cheetah-da-uniform-0-10.blob");
+
+/// The shipped trained model for a task, if there is one (HalfCheetah with velocities).
+pub fn shipped_blob(task: crate::plant::Task) -> Option<&'static [u8]> {
+    (task.family == crate::plant::Family::HalfCheetah && !task.pos_only)
+        .then_some(SHIPPED_HALF_CHEETAH)
+}

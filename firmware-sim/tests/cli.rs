@@ -24,7 +24,7 @@ fn no_arguments_runs_the_default_model_on_half_cheetah_over_can() {
     let o = sim(&["run", "--episodes", "1", "--plot"], dir.path());
     assert!(o.status.success(), "{}", stderr(&o));
     let out = stdout(&o);
-    assert!(out.contains("RANDOM WEIGHTS"), "untrained blob labelled: {out}");
+    assert!(out.contains("trained: method da"), "the shipped trained model: {out}");
     assert!(out.contains("half-cheetah") && out.contains("can:125k"), "{out}");
     assert!(out.contains("return") && out.contains("delay") && out.contains("compute"));
     let summary: serde_json::Value = serde_json::from_str(
@@ -32,7 +32,7 @@ fn no_arguments_runs_the_default_model_on_half_cheetah_over_can() {
     )
     .unwrap();
     assert_eq!(summary["task"], "half-cheetah");
-    assert_eq!(summary["model"]["random_init"], true);
+    assert_eq!(summary["model"]["random_init"], false);
     assert_eq!(summary["episodes"].as_array().unwrap().len(), 1);
     let csv = std::fs::read_to_string(dir.path().join("sim-out/steps.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1001, "header + 1000 ticks");
