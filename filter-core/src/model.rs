@@ -409,8 +409,9 @@ impl<'a, M: ModelDims> Model<'a, M> {
     }
 }
 
-/// Inverse-CDF sample: the first class whose cumulative probability exceeds `u`.
-fn sample_index(p: &[f32], u: f32) -> usize {
+/// Inverse-CDF sample: the first class whose cumulative probability exceeds `u * sum(p)`
+/// (the draw every categorical sample uses; host-train calls it too).
+pub fn sample_index(p: &[f32], u: f32) -> usize {
     let mut total = 0.0f32;
     for v in p {
         total += *v;
@@ -426,7 +427,8 @@ fn sample_index(p: &[f32], u: f32) -> usize {
     p.len().saturating_sub(1)
 }
 
-fn argmax(p: &[f32]) -> usize {
+/// Index of the first maximum.
+pub fn argmax(p: &[f32]) -> usize {
     let mut best = 0;
     let mut best_v = f32::NEG_INFINITY;
     for (i, v) in p.iter().enumerate() {

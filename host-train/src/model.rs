@@ -264,8 +264,10 @@ impl HostModel {
         for (bi, row) in p.iter().enumerate() {
             for (g, group) in row.chunks_exact(c).enumerate() {
                 let pick = match (mode, uniforms) {
-                    (HostSampling::Sample, Some(u)) => inverse_cdf(group, u[bi][g]),
-                    _ => argmax(group),
+                    (HostSampling::Sample, Some(u)) => {
+                        filter_core::model::sample_index(group, u[bi][g])
+                    }
+                    _ => filter_core::model::argmax(group),
                 };
                 onehot[bi * z + g * c + pick] = 1.0;
             }
@@ -371,27 +373,4 @@ impl HostModel {
 /// `1 / (1 + exp(-x))`, composed (gradients flow).
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
     (x.neg()?.exp()? + 1.0)?.recip()
-}
-
-fn inverse_cdf(p: &[f32], u: f32) -> usize {
-    let total: f32 = p.iter().sum();
-    let target = u * total;
-    let mut acc = 0.0f32;
-    for (i, v) in p.iter().enumerate() {
-        acc += *v;
-        if target < acc {
-            return i;
-        }
-    }
-    p.len() - 1
-}
-
-fn argmax(p: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, v) in p.iter().enumerate() {
-        if *v > p[best] {
-            best = i;
-        }
-    }
-    best
 }
