@@ -1,7 +1,7 @@
 //! `firmware-sim bench`: plant steps/s, bus frames/s and closed-loop ticks/s for HalfCheetah
 //! with the default CAN preset, measured in one run and printed as a table and JSON.
 
-use crate::closed_loop::{Agent, RunConfig};
+use crate::closed_loop::RunConfig;
 use crate::delay::DelaySpec;
 use crate::error::SimError;
 use crate::plant::{Plant, Task, assets_dir};
@@ -62,19 +62,7 @@ pub fn run(quick: bool) -> Result<BenchReport, SimError> {
     let episodes = (ticks / 1000).max(1) as usize;
     let closed = |delay: &str| -> Result<f64, SimError> {
         let blob = crate::models::default_blob(17, 6);
-        let cfg = RunConfig {
-            task,
-            delay_label: delay.into(),
-            delay: DelaySpec::parse(delay, 10)?,
-            max_delay: 10,
-            episodes,
-            seed: 0,
-            agent: Agent::Belief,
-            signal: 0,
-            progress: false,
-            explore: false,
-            time_limit: None,
-        };
+        let cfg = RunConfig { task, episodes, ..RunConfig::new("half-cheetah", delay, 10)? };
         let start = Instant::now();
         crate::closed_loop::run(&blob, &cfg)?;
         Ok((episodes * 1000) as f64 / start.elapsed().as_secs_f64())

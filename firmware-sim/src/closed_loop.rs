@@ -62,6 +62,27 @@ pub struct RunConfig {
     pub time_limit: Option<usize>,
 }
 
+impl RunConfig {
+    /// One episode of `task` under `delay` with window `max_delay`, seed 0, the belief agent,
+    /// acting on the actor's mean, no progress bar, the task's own time limit. Parses both
+    /// names; adjust the rest with struct-update syntax.
+    pub fn new(task: &str, delay: &str, max_delay: u32) -> Result<RunConfig, SimError> {
+        Ok(RunConfig {
+            task: Task::parse(task)?,
+            delay_label: delay.to_string(),
+            delay: DelaySpec::parse(delay, max_delay)?,
+            max_delay,
+            episodes: 1,
+            seed: 0,
+            agent: Agent::Belief,
+            signal: 0,
+            progress: false,
+            explore: false,
+            time_limit: None,
+        })
+    }
+}
+
 /// One recorded episode, complete and time-ordered, with each observation's delay: what
 /// host-train stores in its replay buffer.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -1,25 +1,18 @@
 //! Recorded episodes (host-train's replay data): complete, time-ordered, with the delay of
 //! every observation as the filter saw it.
 
-use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
-use firmware_sim::delay::DelaySpec;
+use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
-use firmware_sim::plant::Task;
 
 #[test]
 fn recorded_episodes_carry_the_delays_the_filter_saw() {
+    // Delays up to 12 against a window of 10: some frames arrive too late.
     let cfg = RunConfig {
-        task: Task::parse("hopper").unwrap(),
-        delay_label: "uniform:0:12".into(),
-        delay: DelaySpec::parse("uniform:0:12", 12).unwrap(),
         max_delay: 10,
         episodes: 3,
         seed: 4,
-        agent: Agent::Belief,
-        signal: 0,
-        progress: false,
         explore: true,
-        time_limit: None,
+        ..RunConfig::new("hopper", "uniform:0:12", 12).unwrap()
     };
     let (summary, rows, episodes) = run_recorded(&default_blob(11, 3), &cfg).unwrap();
     assert_eq!(episodes.len(), 3);

@@ -3,9 +3,7 @@
 //! Regenerate on purpose with `scripts/regen-goldens.sh` (sets DA_UPDATE_GOLDENS=1).
 
 use firmware_sim::closed_loop::{Agent, RunConfig, run};
-use firmware_sim::delay::DelaySpec;
 use firmware_sim::models::default_blob;
-use firmware_sim::plant::Task;
 use std::path::PathBuf;
 
 fn dir() -> PathBuf {
@@ -41,19 +39,8 @@ fn golden(
     agent: Agent,
     seed: u64,
 ) {
-    let cfg = RunConfig {
-        task: Task::parse(task).unwrap(),
-        delay_label: delay.to_string(),
-        delay: DelaySpec::parse(delay, max_delay).unwrap(),
-        max_delay,
-        episodes: 2,
-        seed,
-        agent,
-        signal: 0,
-        progress: false,
-        explore: false,
-        time_limit: None,
-    };
+    let cfg =
+        RunConfig { episodes: 2, seed, agent, ..RunConfig::new(task, delay, max_delay).unwrap() };
     let (summary, rows) = run(blob, &cfg).unwrap();
     let mut value = serde_json::to_value(&summary).unwrap();
     value["compute"].as_object_mut().unwrap().remove("host_ns_per_tick");

@@ -277,17 +277,12 @@ impl Trainer {
             _ => Agent::Belief,
         };
         Ok(RunConfig {
-            task: Task::parse(&self.cfg.task).map_err(err)?,
-            delay: DelaySpec::parse(&delay, self.cfg.max_delay).map_err(err)?,
-            delay_label: delay,
-            max_delay: self.cfg.max_delay,
             episodes,
             seed,
             agent,
-            signal: 0,
-            progress: false,
             explore,
             time_limit: self.cfg.time_limit,
+            ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay).map_err(err)?
         })
     }
 

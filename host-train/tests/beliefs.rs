@@ -1,10 +1,8 @@
 //! The batched delay-aware beliefs rebuilt from stored delays equal the host filter (which
 //! equals filter-core, see parity.rs) fed the same frames at the same ticks.
 
-use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
-use firmware_sim::delay::DelaySpec;
+use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
-use firmware_sim::plant::Task;
 use firmware_sim::rng::SimRng;
 use host_train::belief::HostFilter;
 use host_train::learn::{BeliefKind, beliefs, world_loss};
@@ -13,18 +11,13 @@ use host_train::replay::{Batch, Replay};
 
 #[test]
 fn batched_beliefs_equal_the_filter_on_stored_delays() {
+    // Delays up to 12 against a window of 10: some frames arrive too late.
     let cfg = RunConfig {
-        task: Task::parse("half-cheetah").unwrap(),
-        delay_label: "uniform:0:12".into(),
-        delay: DelaySpec::parse("uniform:0:12", 12).unwrap(),
         max_delay: 10,
         episodes: 2,
         seed: 8,
-        agent: Agent::Belief,
-        signal: 0,
-        progress: false,
         explore: true,
-        time_limit: None,
+        ..RunConfig::new("half-cheetah", "uniform:0:12", 12).unwrap()
     };
     let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
     let mut r = Replay::default();

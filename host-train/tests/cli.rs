@@ -31,19 +31,8 @@ fn quick_train_export_and_run_in_the_simulator() {
     assert!(!text.contains("RANDOM WEIGHTS"));
     // The exported blob runs in firmware-sim's closed loop (filter-core on the device path).
     let blob = std::fs::read(dir.path().join("exported.blob")).unwrap();
-    let cfg = firmware_sim::closed_loop::RunConfig {
-        task: firmware_sim::plant::Task::parse("half-cheetah").unwrap(),
-        delay_label: "uniform:0:10".into(),
-        delay: firmware_sim::delay::DelaySpec::parse("uniform:0:10", 10).unwrap(),
-        max_delay: 10,
-        episodes: 1,
-        seed: 0,
-        agent: firmware_sim::closed_loop::Agent::Belief,
-        signal: 0,
-        progress: false,
-        explore: false,
-        time_limit: None,
-    };
+    let cfg =
+        firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap();
     let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
     assert!(!summary.model.random_init && summary.model.method == "da");
     assert!(summary.mean_return.is_finite());

@@ -1,10 +1,8 @@
 //! The world-model loss falls on a fixed replay of real (delayed) HalfCheetah experience, and
 //! every world-model parameter gets a non-zero gradient (the candle traps are avoided).
 
-use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
-use firmware_sim::delay::DelaySpec;
+use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
-use firmware_sim::plant::Task;
 use firmware_sim::rng::SimRng;
 use host_train::learn::world_loss;
 use host_train::model::HostModel;
@@ -12,19 +10,8 @@ use host_train::optim::Adam;
 use host_train::replay::Replay;
 
 fn replay() -> Replay {
-    let cfg = RunConfig {
-        task: Task::parse("half-cheetah").unwrap(),
-        delay_label: "uniform:0:10".into(),
-        delay: DelaySpec::parse("uniform:0:10", 10).unwrap(),
-        max_delay: 10,
-        episodes: 1,
-        seed: 0,
-        agent: Agent::Belief,
-        signal: 0,
-        progress: false,
-        explore: true,
-        time_limit: None,
-    };
+    let cfg =
+        RunConfig { explore: true, ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap() };
     let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
     let mut r = Replay::default();
     for e in &episodes {
