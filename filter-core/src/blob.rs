@@ -15,8 +15,12 @@ use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.
 pub const MAGIC: [u8; 4] = *b"DAFB";
-/// The format version this crate reads and writes.
-pub const FORMAT_VERSION: u16 = 1;
+/// The newest format version this crate reads and writes (2: adds the [`Input`] kind).
+pub const FORMAT_VERSION: u16 = 2;
+/// The oldest format version this crate reads. A blob whose input is plain frames is
+/// written as version 1, so firmware built before version 2 still reads it, and refuses
+/// (by version) a stacked-input blob it could not run correctly.
+pub const MIN_FORMAT_VERSION: u16 = 1;
 /// Size of the fixed preamble (magic, version, flags, header length, total length).
 pub const PREAMBLE_LEN: usize = 16;
 /// Most tensor-table entries a blob may have.
@@ -54,7 +58,39 @@ pub struct TableEntry<'a> {
     pub offset: u32,
 }
 
-/// The postcard-encoded header that follows the preamble.
+/// What the model's observation vector is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Input {
+    /// One sensor frame `o_t` (the delay filter's input). Format version 1 implies this.
+    Frames,
+    /// `window` frames stacked, newest first, each followed by its received flag (the
+    /// `stack` baseline; see [`crate::stack`]). The model's `obs` is `window * (frame + 1)`.
+    Stack {
+        /// Slots: the window D + 1.
+        window: u32,
+    },
+}
+
+impl Input {
+    /// The frame length for a model whose observation vector has `obs` elements, or `None`
+    /// if `obs` does not split into this input's slots (each a frame of at least one
+    /// element plus a flag).
+    pub const fn frame_len(&self, obs: u32) -> Option<u32> {
+        match *self {
+            Input::Frames => Some(obs),
+            Input::Stack { window } => {
+                if window == 0 || !obs.is_multiple_of(window) || obs / window < 2 {
+                    None
+                } else {
+                    Some(obs / window - 1)
+                }
+            }
+        }
+    }
+}
+
+/// The postcard-encoded header that follows the preamble (all of it in version 1; version 2
+/// appends an [`Input`]).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Header<'a> {
     /// Model dimensions.
@@ -65,6 +101,16 @@ pub struct Header<'a> {
     /// Tensor table.
     #[serde(borrow)]
     pub tensors: heapless::Vec<TableEntry<'a>, MAX_TENSORS>,
+}
+
+/// The version-2 header: the version-1 fields, then the input kind.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HeaderV2<'a> {
+    /// The version-1 fields.
+    #[serde(borrow)]
+    pub base: Header<'a>,
+    /// What the observation vector is.
+    pub input: Input,
 }
 
 /// Why a blob was refused.
@@ -80,7 +126,7 @@ pub enum LoadError {
     },
     /// The blob does not start with [`MAGIC`].
     BadMagic,
-    /// The format version is not [`FORMAT_VERSION`].
+    /// The format version is not in [`MIN_FORMAT_VERSION`]`..=`[`FORMAT_VERSION`].
     UnsupportedVersion {
         /// Version in the blob.
         found: u16,
@@ -103,6 +149,14 @@ pub enum LoadError {
     },
     /// The header does not decode.
     BadHeader,
+    /// A stacked input whose window does not divide the observation size into slots of a
+    /// frame plus a flag.
+    BadInput {
+        /// The stack's window.
+        window: u32,
+        /// The model's observation size.
+        obs: u32,
+    },
     /// A model dimension differs from the compile-time model.
     DimMismatch {
         /// Which dimension.
@@ -152,7 +206,7 @@ impl core::fmt::Display for LoadError {
             LoadError::BadMagic => write!(f, "not a DA-Filter blob (bad magic)"),
             LoadError::UnsupportedVersion { found } => write!(
                 f,
-                "blob format version {found} is not supported (this build reads {FORMAT_VERSION})"
+                "blob format version {found} is not supported (this build reads {MIN_FORMAT_VERSION} to {FORMAT_VERSION})"
             ),
             LoadError::UnsupportedFlags(v) => write!(f, "unsupported blob flags {v:#06x}"),
             LoadError::TrailingBytes { declared, len } => {
@@ -163,6 +217,10 @@ impl core::fmt::Display for LoadError {
                 "blob CRC mismatch (stored {stored:#010x}, computed {computed:#010x}): corrupt"
             ),
             LoadError::BadHeader => write!(f, "blob header does not decode"),
+            LoadError::BadInput { window, obs } => write!(
+                f,
+                "blob declares {window} stacked frames, which do not split its {obs} observations into frames plus flags"
+            ),
             LoadError::DimMismatch { field, expected, found } => write!(
                 f,
                 "blob model dimension `{field}` is {found}, this build expects {expected}"
@@ -353,6 +411,8 @@ pub struct Weights<'a> {
     pub dims: Dims,
     /// Training provenance from the header.
     pub provenance: Provenance<'a>,
+    /// What the observation vector is (frames unless the header says stacked).
+    pub input: Input,
     /// Whether the optional observation decoder is present.
     pub has_decoder: bool,
     /// The blob's CRC-32 (identifies the exact weights).
@@ -389,7 +449,7 @@ impl<'a> Weights<'a> {
             return Err(LoadError::BadMagic);
         }
         let version = read_u16(blob, 4);
-        if version != FORMAT_VERSION {
+        if !(MIN_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(LoadError::UnsupportedVersion { found: version });
         }
         let flags = read_u16(blob, 6);
@@ -413,8 +473,15 @@ impl<'a> Weights<'a> {
         let header_bytes = blob
             .get(PREAMBLE_LEN..PREAMBLE_LEN.saturating_add(header_len))
             .ok_or(LoadError::BadHeader)?;
-        let (header, rest): (Header<'a>, &[u8]) =
-            postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+        let (header, input, rest) = if version == 1 {
+            let (h, rest): (Header<'a>, &[u8]) =
+                postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+            (h, Input::Frames, rest)
+        } else {
+            let (h, rest): (HeaderV2<'a>, &[u8]) =
+                postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+            (h.base, h.input, rest)
+        };
         if !rest.is_empty() {
             return Err(LoadError::BadHeader);
         }
@@ -431,6 +498,11 @@ impl<'a> Weights<'a> {
         }
         if dims.classes < 2 || dims.hidden == 0 {
             return Err(LoadError::BadHeader);
+        }
+        if let Input::Stack { window } = input
+            && input.frame_len(dims.obs).is_none()
+        {
+            return Err(LoadError::BadInput { window, obs: dims.obs });
         }
 
         let mut tensors = [Tensor::default(); REQUIRED_TENSORS + DECODER_TENSORS];
@@ -493,7 +565,14 @@ impl<'a> Weights<'a> {
                 return Err(LoadError::NonFinite { name, index: index as u32 });
             }
         }
-        let w = Weights { dims, provenance: header.provenance, has_decoder, crc: stored, tensors };
+        let w = Weights {
+            dims,
+            provenance: header.provenance,
+            input,
+            has_decoder,
+            crc: stored,
+            tensors,
+        };
         if let Some(index) = w.tensor(1).iter().position(|s| s <= 0.0) {
             return Err(LoadError::BadScaling { name: "obs.scale", index: index as u32 });
         }
@@ -597,14 +676,28 @@ fn build_header<'s>(
     Ok((Header { dims, provenance, tensors: table }, at))
 }
 
-/// Writes a blob into `out` and returns its length. Pass an empty `out` to learn the length
-/// (the error is then [`WriteError::BufferTooSmall`] with the size).
+/// Writes a blob of a frame-input model into `out` and returns its length. Pass an empty
+/// `out` to learn the length (the error is then [`WriteError::BufferTooSmall`] with the
+/// size).
 pub fn write_blob(
     out: &mut [u8],
     dims: Dims,
     provenance: Provenance<'_>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
+    write_blob_with_input(out, dims, Input::Frames, provenance, tensors)
+}
+
+/// Like [`write_blob`] for any [`Input`]: frames are written as format version 1, a stacked
+/// input as version 2 (the oldest version that can say it).
+pub fn write_blob_with_input(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    provenance: Provenance<'_>,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    let version: u16 = if input == Input::Frames { 1 } else { 2 };
     // Offsets are varints in the header, so the header length depends on them: iterate to a
     // fixed point on the data start (padding to 4 bytes absorbs most changes).
     let mut data_start = PREAMBLE_LEN;
@@ -612,8 +705,12 @@ pub fn write_blob(
     let mut rounds = 0;
     let (header_len, end) = loop {
         let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
-        let encoded = postcard::to_slice(&header, &mut scratch).map_err(|_| WriteError::Encode)?;
-        let encoded_len = encoded.len();
+        let encoded_len = if version == 1 {
+            postcard::to_slice(&header, &mut scratch).map(|e| e.len())
+        } else {
+            postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch).map(|e| e.len())
+        }
+        .map_err(|_| WriteError::Encode)?;
         let start = (PREAMBLE_LEN + encoded_len).next_multiple_of(4);
         if start == data_start {
             break (encoded_len, data_end);
@@ -638,7 +735,7 @@ pub fn write_blob(
         }
     };
     put(out, 0, &MAGIC);
-    put(out, 4, &FORMAT_VERSION.to_le_bytes());
+    put(out, 4, &version.to_le_bytes());
     put(out, 6, &0u16.to_le_bytes());
     put(out, 8, &(header_len as u32).to_le_bytes());
     put(out, 12, &total_u32.to_le_bytes());
@@ -681,6 +778,18 @@ pub fn write_random_blob(
     with_decoder: bool,
     commit: &str,
 ) -> Result<usize, WriteError> {
+    write_random_blob_with_input(out, dims, Input::Frames, seed, with_decoder, commit)
+}
+
+/// [`write_random_blob`] for any [`Input`].
+pub fn write_random_blob_with_input(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    seed: u64,
+    with_decoder: bool,
+    commit: &str,
+) -> Result<usize, WriteError> {
     let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
     let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
         core::array::from_fn(|idx| move |i: usize| random_init_value(idx, &dims, seed, i));
@@ -701,5 +810,5 @@ pub fn write_random_blob(
         env_steps: 0,
         random_init: true,
     };
-    write_blob(out, dims, provenance, &sources)
+    write_blob_with_input(out, dims, input, provenance, &sources)
 }

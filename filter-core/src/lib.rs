@@ -13,6 +13,8 @@
 //!   and the optional decoder, evaluated from the blob's tensors. Equations in its docs.
 //! - [`filter`]: the delay filter: checkpoint at `kappa - 1`, a `D`-slot ring of actions,
 //!   received frames and cached beliefs, incremental recompute, loss and rejection rules.
+//! - [`stack`]: the `stack` baseline's input (the last `D + 1` frames, zero-filled, with
+//!   received flags), fed to a zero-window filter; its blobs say so in their header.
 //! - [`rng`]: counter-based random numbers keyed by (seed, tick, particle), so recomputed
 //!   steps draw the same samples.
 //! - [`math`], [`crc32`]: the shared numerics (all through `libm`, so host and device agree
@@ -48,12 +50,14 @@ pub mod filter;
 pub mod math;
 pub mod model;
 pub mod rng;
+pub mod stack;
 #[cfg(feature = "selftest")]
 pub mod selftest;
 
-pub use blob::{LoadError, Weights};
+pub use blob::{Input, LoadError, Weights};
 pub use dims::{Dims, ModelDims, RefModel, Vector};
 pub use filter::{
     Counters, DelayFilter, FilterConfig, FrameError, Receipt, Recompute, state_bytes,
 };
 pub use model::{ActionMode, Latent, Model, Sampling, StepKey};
+pub use stack::FrameStack;

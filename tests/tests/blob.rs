@@ -5,7 +5,7 @@ use filter_core::blob::{
     self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
 };
 use filter_core::crc32::crc32;
-use filter_core::{Dims, Model, RefModel};
+use filter_core::{Dims, FrameStack, Input, Model, RefModel};
 use proptest::prelude::*;
 
 /// Rewrites the trailing CRC so that a deliberate edit reaches the later checks.
@@ -37,7 +37,9 @@ fn round_trip_preserves_header_and_every_value() {
     }
     // Layout facts from FORMAT.md.
     assert_eq!(&b[0..4], &MAGIC);
-    assert_eq!(u16::from_le_bytes([b[4], b[5]]), FORMAT_VERSION);
+    // A frame-input blob is written as version 1, which firmware from before version 2 reads.
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), 1);
+    assert_eq!(w.input, Input::Frames);
     let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
     let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
     assert!(b[PREAMBLE_LEN + header_len..data_start].iter().all(|p| *p == 0), "zero padding");
@@ -70,8 +72,19 @@ fn preamble_errors() {
     b[0] = b'X';
     assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadMagic);
     let mut b = good.clone();
+    b[4] = FORMAT_VERSION as u8 + 1;
+    assert_eq!(
+        Weights::parse(&b).unwrap_err(),
+        LoadError::UnsupportedVersion { found: FORMAT_VERSION + 1 }
+    );
+    let mut b = good.clone();
+    b[4] = 0;
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedVersion { found: 0 });
+    // A version-1 body relabelled as version 2 lacks the input field.
+    let mut b = good.clone();
     b[4] = 2;
-    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedVersion { found: 2 });
+    fix_crc(&mut b);
+    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadHeader);
     let mut b = good.clone();
     b[6] = 1;
     assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedFlags(1));
@@ -238,4 +251,49 @@ proptest! {
         let _ = Weights::parse(&b);
         let _ = Model::<Tiny>::from_blob(&b);
     }
+}
+
+filter_core::model_dims! {
+    /// Tiny's core with 3 stacked slots of a 2-element frame.
+    struct Stacked3 { obs: 9, act: 1, deter: 4, groups: 2, classes: 3, hidden: 4 }
+}
+
+fn stacked_blob(window: u32, obs: u32) -> Vec<u8> {
+    let dims = Dims { obs, ..Dims::of::<Stacked3>() };
+    let mut buf = vec![0u8; 1 << 16];
+    let n = blob::write_random_blob_with_input(&mut buf, dims, Input::Stack { window }, 3, true, "t")
+        .unwrap();
+    buf.truncate(n);
+    buf
+}
+
+#[test]
+fn stacked_input_blobs_are_version_2_and_checked() {
+    let b = stacked_blob(3, 9);
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), 2);
+    let w = Weights::parse(&b).unwrap();
+    assert_eq!(w.input, Input::Stack { window: 3 });
+    assert_eq!(w.input.frame_len(9), Some(2));
+    let model = Model::<Stacked3>::from_blob(&b).unwrap();
+    FrameStack::<Stacked3, 3>::check(&model).unwrap();
+    // A different window, or a frame-input blob, is refused by the stack.
+    assert!(matches!(
+        FrameStack::<Stacked3, 9>::check(&model),
+        Err(LoadError::DimMismatch { field: "stack window", expected: 9, found: 3 })
+    ));
+    let frames = random_blob::<Stacked3>(3, false);
+    assert!(FrameStack::<Stacked3, 3>::check(&Model::from_blob(&frames).unwrap()).is_err());
+    // Windows that do not split the observation vector into frame + flag slots.
+    assert_eq!(Weights::parse(&stacked_blob(2, 9)).unwrap_err(), LoadError::BadInput {
+        window: 2,
+        obs: 9
+    });
+    assert_eq!(Weights::parse(&stacked_blob(9, 9)).unwrap_err(), LoadError::BadInput {
+        window: 9,
+        obs: 9
+    });
+    assert_eq!(Weights::parse(&stacked_blob(0, 9)).unwrap_err(), LoadError::BadInput {
+        window: 0,
+        obs: 9
+    });
 }

@@ -1,7 +1,9 @@
 //! Bad input to the filter: typed errors, state unchanged, counters, no panics.
 
 use da_tests::{Tiny, random_blob};
-use filter_core::{DelayFilter, FilterConfig, FrameError, Model, Receipt, RefModel, state_bytes};
+use filter_core::{
+    DelayFilter, FilterConfig, FrameError, FrameStack, Model, Receipt, RefModel, state_bytes,
+};
 use proptest::prelude::*;
 use std::mem::size_of;
 
@@ -148,6 +150,11 @@ fn op() -> impl Strategy<Value = Op> {
     ]
 }
 
+filter_core::model_dims! {
+    /// Four stacked slots of Tiny's 3-element frames.
+    struct Stacked4 { obs: 16, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 1500, ..ProptestConfig::default() })]
     /// Any sequence of calls with any arguments: no panic, finite beliefs, tick invariants.
@@ -157,24 +164,41 @@ proptest! {
         let m = model(&b);
         let mut f0 = DelayFilter::<Tiny, 0, 1>::new(&m, FilterConfig::default());
         let mut f3 = DelayFilter::<Tiny, 3, 2>::new(&m, FilterConfig::default());
+        let mut stack = FrameStack::<Stacked4, 4>::new();
         for op in &ops {
             match op {
-                Op::Receive(t, v) => { let _ = f0.receive(*t, v); let _ = f3.receive(*t, v); }
+                Op::Receive(t, v) => {
+                    let _ = f0.receive(*t, v);
+                    let _ = f3.receive(*t, v);
+                    let _ = stack.receive(*t, v);
+                }
                 Op::ReceiveRel(d, v) => {
                     let t = (f3.now() as i64 + *d as i64).max(0) as u64;
                     let _ = f3.receive(t, v);
+                    let _ = stack.receive(t, v);
                     let t = (f0.now() as i64 + *d as i64).max(0) as u64;
                     let _ = f0.receive(t, v);
                 }
                 Op::Advance(a) => {
                     let a2 = [a[0], *a.get(1).unwrap_or(&0.0)];
-                    let _ = f0.advance(&a2); let _ = f3.advance(&a2); let _ = f3.advance(a);
+                    let _ = f0.advance(&a2);
+                    for a in [&a2[..], a] {
+                        if f3.advance(a).is_ok() {
+                            stack.advance().unwrap();
+                        }
+                    }
                 }
                 Op::Belief => {
                     prop_assert!(f3.belief().iter().all(|p| p.deter.iter().chain(p.stoch.iter()).all(|v| v.is_finite())));
                     let _ = f0.belief();
                 }
-                Op::Reset => { f0.reset(); f3.reset(); }
+                Op::Reset => { f0.reset(); f3.reset(); stack.reset(); }
+            }
+            // The stack holds finite values, 0/1 flags, and zeros in every empty slot.
+            prop_assert_eq!(stack.now(), f3.now());
+            for slot in stack.stacked().chunks(4) {
+                prop_assert!(slot.iter().all(|v| v.is_finite()));
+                prop_assert!(slot[3] == 1.0 || (slot[3] == 0.0 && slot[..3] == [0.0; 3]));
             }
             prop_assert!(f3.kappa() <= f3.now() + 1 && f3.kappa() + 3 >= f3.now());
             prop_assert!(f0.kappa() <= f0.now() + 1 && f0.kappa() >= f0.now());

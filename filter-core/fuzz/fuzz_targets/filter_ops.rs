@@ -1,13 +1,19 @@
 //! Arbitrary call sequences into the delay filter (receive with any tick and values, advance
-//! with any action, belief, reset): never panics, beliefs stay finite.
+//! with any action, belief, reset), and the same frames into a frame stack: never panics,
+//! beliefs stay finite.
 #![no_main]
-use filter_core::{DelayFilter, Dims, FilterConfig, Model, Sampling, blob};
+use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 
 filter_core::model_dims! {
     /// Small fuzz model.
     pub struct Small { obs: 3, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
+}
+
+filter_core::model_dims! {
+    /// Five stacked slots of Small's frames.
+    pub struct Stacked { obs: 20, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
 }
 
 fn blob() -> &'static [u8] {
@@ -28,8 +34,9 @@ fuzz_target!(|data: &[u8]| {
         _ => Sampling::Probs,
     };
     let mut f = DelayFilter::<Small, 4, 2>::new(&model, FilterConfig { sampling, ..FilterConfig::default() });
+    let mut stack = FrameStack::<Stacked, 5>::new();
     let mut it = data.iter().skip(1);
-    let mut val = |it: &mut std::iter::Skip<std::slice::Iter<u8>>| -> f32 {
+    let val = |it: &mut std::iter::Skip<std::slice::Iter<u8>>| -> f32 {
         let b = [*it.next().unwrap_or(&0), *it.next().unwrap_or(&0), *it.next().unwrap_or(&0), *it.next().unwrap_or(&0)];
         f32::from_le_bytes(b)
     };
@@ -41,19 +48,27 @@ fuzz_target!(|data: &[u8]| {
                 let len = (*it.next().unwrap_or(&3) % 5) as usize;
                 let v: Vec<f32> = (0..len).map(|_| val(&mut it)).collect();
                 let _ = f.receive(tick, &v);
+                let _ = stack.receive(tick, &v);
             }
             2 => {
                 let len = (*it.next().unwrap_or(&2) % 4) as usize;
                 let v: Vec<f32> = (0..len).map(|_| val(&mut it)).collect();
-                let _ = f.advance(&v);
+                if f.advance(&v).is_ok() {
+                    assert!(stack.advance().is_ok());
+                }
             }
             3 => {
                 for p in f.belief() {
                     assert!(p.deter.iter().chain(p.stoch.iter()).all(|x| x.is_finite()));
                 }
             }
-            _ => f.reset(),
+            _ => {
+                f.reset();
+                stack.reset();
+            }
         }
+        assert_eq!(stack.now(), f.now());
+        assert!(stack.stacked().iter().all(|v| v.is_finite()));
         assert!(f.kappa() <= f.now() + 1);
     }
 });
