@@ -50,9 +50,9 @@ pub mod filter;
 pub mod math;
 pub mod model;
 pub mod rng;
-pub mod stack;
 #[cfg(feature = "selftest")]
 pub mod selftest;
+pub mod stack;
 
 pub use blob::{Input, LoadError, Weights};
 pub use dims::{Dims, ModelDims, RefModel, Vector};

@@ -91,6 +91,18 @@ impl<M: ModelDims, const W: usize> FrameStack<M, W> {
         &self.stacked
     }
 
+    /// Whether the frame of tick `now - age` has arrived.
+    pub fn received(&self, age: usize) -> bool {
+        self.stacked.as_slice().get(age * Self::SLOT + Self::FRAME_LEN).is_some_and(|f| *f != 0.0)
+    }
+
+    /// Age of the oldest frame within the window (and not before tick 0) that has not
+    /// arrived.
+    pub fn oldest_missing_age(&self) -> Option<usize> {
+        let newest_valid = (W as u64 - 1).min(self.now) as usize;
+        (0..=newest_valid).rev().find(|a| !self.received(*a))
+    }
+
     /// Hands in the frame emitted at tick `tick`. Refused, leaving the stack unchanged:
     /// wrong length, NaN or infinite elements, a future tick, or one older than `W - 1`
     /// ticks. A second copy of a frame is ignored.
@@ -134,35 +146,5 @@ impl<M: ModelDims, const W: usize> FrameStack<M, W> {
             first.fill(0.0);
         }
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    crate::model_dims! {
-        /// 3 slots of a 2-frame.
-        struct S3 { obs: 9, act: 1, deter: 4, groups: 2, classes: 3, hidden: 4 }
-    }
-
-    #[test]
-    fn refusals_leave_the_stack_unchanged() {
-        let mut s = FrameStack::<S3, 3>::new();
-        s.receive(0, &[1.0, 1.0]).unwrap();
-        let before = *s.stacked();
-        assert_eq!(s.receive(1, &[0.0, 0.0]), Err(FrameError::Future { tick: 1, now: 0 }));
-        assert_eq!(s.receive(0, &[0.0]), Err(FrameError::WrongLength { expected: 2, found: 1 }));
-        assert_eq!(s.receive(0, &[f32::NAN, 0.0]), Err(FrameError::NonFinite { index: 0 }));
-        assert_eq!(s.receive(0, &[5.0, 5.0]), Ok(Receipt::Duplicate));
-        assert_eq!(s.stacked(), &before);
-        for _ in 0..3 {
-            s.advance().unwrap();
-        }
-        // Frame 0 has aged out: slots are empty again, and tick 0 is now too old.
-        assert_eq!(s.stacked(), &[0.0; 9]);
-        assert_eq!(s.receive(0, &[1.0, 1.0]), Err(FrameError::TooLate { tick: 0, oldest: 1 }));
-        s.now = u64::MAX;
-        assert_eq!(s.advance(), Err(FrameError::TickOverflow));
     }
 }

@@ -9,15 +9,19 @@
 //! - `memoryless`: the newest frame received so far, fed to a zero-delay filter as if it
 //!   were the current observation.
 //! - `wait`: like memoryless on ticks where a newer frame arrived, the zero action otherwise.
+//! - `stack`: the last D + 1 frames, zero-filled, with received flags, as the observation of
+//!   a zero-window filter (the `stack` baseline; needs a stacked-input blob).
 
 use crate::delay::{DelaySpec, delay_line};
 use crate::error::SimError;
-use crate::models::{ModelVisitor, WindowVisitor, with_model, with_window};
+use crate::models::{
+    ModelVisitor, StackVisitor, WindowVisitor, with_model, with_stack_model, with_window,
+};
 use crate::plant::{Plant, Task, assets_dir};
 use crate::rng::SimRng;
 use filter_core::{
-    ActionMode, DelayFilter, FilterConfig, FrameError, Model, ModelDims, Receipt, Sampling, Vector,
-    Weights,
+    ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Input, Model, ModelDims,
+    Receipt, Sampling, Vector, Weights,
 };
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -33,6 +37,20 @@ pub enum Agent {
     Memoryless,
     /// The zero action until a newer frame arrives.
     Wait,
+    /// The last D + 1 frames, zero-filled, with received flags (a `--method stack` blob).
+    Stack,
+}
+
+impl Agent {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Agent::Belief => "belief",
+            Agent::Memoryless => "memoryless",
+            Agent::Wait => "wait",
+            Agent::Stack => "stack",
+        }
+    }
 }
 
 /// A closed-loop run's settings.
@@ -237,6 +255,11 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
     (mean, t * (var / n as f64).sqrt())
 }
 
+/// An observation as a sensor sends it.
+fn to_f32(o: &[f64]) -> Vec<f32> {
+    o.iter().map(|v| *v as f32).collect()
+}
+
 /// Summary, per-tick rows and recorded episodes.
 pub type Outcome = (RunSummary, Vec<StepRow>, Vec<Episode>);
 
@@ -255,7 +278,31 @@ impl ModelVisitor for Typed<'_> {
 impl WindowVisitor for Typed<'_> {
     type Out = Result<Outcome, SimError>;
     fn visit<M: ModelDims, const D: usize>(self) -> Self::Out {
-        run_typed::<M, D>(self.blob, self.cfg)
+        let model =
+            Model::<M>::from_blob(self.blob).map_err(|e| SimError::Blob("model".into(), e))?;
+        let config = filter_config(self.cfg);
+        let ctl = FrameController {
+            filter: DelayFilter::<M, D, 1>::new(&model, config),
+            latest_filter: DelayFilter::<M, 0, 1>::new(&model, config),
+            latest: None,
+            agent: self.cfg.agent,
+        };
+        run_loop(&model, self.cfg, ctl)
+    }
+}
+
+impl StackVisitor for Typed<'_> {
+    type Out = Result<Outcome, SimError>;
+    fn visit<M: ModelDims, const W: usize>(self) -> Self::Out {
+        let model =
+            Model::<M>::from_blob(self.blob).map_err(|e| SimError::Blob("model".into(), e))?;
+        FrameStack::<M, W>::check(&model).map_err(|e| SimError::Blob("model".into(), e))?;
+        let ctl = StackController {
+            stack: FrameStack::<M, W>::new(),
+            filter: DelayFilter::<M, 0, 1>::new(&model, filter_config(self.cfg)),
+            lag: 0,
+        };
+        run_loop(&model, self.cfg, ctl)
     }
 }
 
@@ -268,31 +315,160 @@ pub fn run(blob: &[u8], cfg: &RunConfig) -> Result<(RunSummary, Vec<StepRow>), S
 pub fn run_recorded(blob: &[u8], cfg: &RunConfig) -> Result<Outcome, SimError> {
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
-    if weights.dims.obs as usize != plant.obs_dim() || weights.dims.act as usize != plant.act_dim()
-    {
+    let frame = weights.input.frame_len(weights.dims.obs).unwrap_or(0);
+    if frame as usize != plant.obs_dim() || weights.dims.act as usize != plant.act_dim() {
         return Err(SimError::BlobMismatch(format!(
-            "the blob's model takes {} observations and {} actions; {} has {} and {} (train or pick a blob for this task)",
-            weights.dims.obs,
+            "the blob's model takes {} observations{} and {} actions; {} has {} and {} (train or pick a blob for this task)",
+            frame,
+            if weights.input == Input::Frames { "" } else { " per stacked frame" },
             weights.dims.act,
             cfg.task.name(),
             plant.obs_dim(),
             plant.act_dim()
         )));
     }
-    with_model(weights.dims, Typed { blob, cfg })?
+    match (weights.input, cfg.agent) {
+        (Input::Stack { window }, Agent::Stack) => {
+            if window != cfg.max_delay + 1 {
+                return Err(SimError::BlobMismatch(format!(
+                    "the blob stacks {window} frames (trained for max delay {}); run it with --max-delay {}",
+                    window - 1,
+                    window - 1
+                )));
+            }
+            with_stack_model(weights.dims, frame, window, Typed { blob, cfg })?
+        }
+        (Input::Stack { .. }, agent) => Err(SimError::BlobMismatch(format!(
+            "the blob's model takes stacked frames (method stack); the {} agent needs a frame model: use --agent stack",
+            agent.name()
+        ))),
+        (_, Agent::Stack) => Err(SimError::BlobMismatch(
+            "the stack agent needs a blob trained with --method stack (stacked-frame input); this one takes single frames".into(),
+        )),
+        _ => with_model(weights.dims, Typed { blob, cfg })?,
+    }
 }
 
-fn to_f32<M: ModelDims>(o: &[f64]) -> M::Obs {
-    let mut v = M::Obs::ZERO;
-    v.as_mut_slice().iter_mut().zip(o).for_each(|(a, b)| *a = *b as f32);
-    v
+fn filter_config(cfg: &RunConfig) -> FilterConfig {
+    FilterConfig { seed: cfg.seed, sampling: Sampling::Sample, ..FilterConfig::default() }
 }
 
-fn run_typed<M: ModelDims, const D: usize>(
-    blob: &[u8],
+/// What the closed loop needs from a controller: frames in, an action out, one tick at a
+/// time.
+trait Controller<M: ModelDims> {
+    /// Back to tick 0.
+    fn reset(&mut self);
+    /// Hands in a frame that arrived (by the window's rules: the result says whether it is
+    /// used).
+    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError>;
+    /// The action for the current tick (`fresh`: a newer frame than any before arrived
+    /// this tick) and the belief features it was computed from.
+    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, fresh: bool) -> (M::Act, M::Feat);
+    /// Applies the action and moves to the next tick.
+    fn advance(&mut self, action: &[f32]);
+    /// Model steps evaluated so far.
+    fn model_steps(&self) -> u32;
+    /// After advancing from tick `t`: ticks between `t` and the oldest frame still missing
+    /// within the window.
+    fn kappa_lag(&self, t: u64) -> u64;
+}
+
+/// The belief, memoryless and wait agents: the frames go to the delay filter (window D); the
+/// memoryless and wait agents act on the newest frame through a zero-window filter.
+struct FrameController<'m, M: ModelDims, const D: usize> {
+    filter: DelayFilter<'m, M, D, 1>,
+    latest_filter: DelayFilter<'m, M, 0, 1>,
+    latest: Option<(u64, M::Obs)>,
+    agent: Agent,
+}
+
+impl<M: ModelDims, const D: usize> Controller<M> for FrameController<'_, M, D> {
+    fn reset(&mut self) {
+        self.filter.reset();
+        self.latest_filter.reset();
+        self.latest = None;
+    }
+    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError> {
+        if self.latest.as_ref().is_none_or(|(lt, _)| tick > *lt)
+            && frame.len() == <M::Obs as Vector>::LEN
+        {
+            let mut o = M::Obs::ZERO;
+            o.as_mut_slice().copy_from_slice(frame);
+            self.latest = Some((tick, o));
+        }
+        self.filter.receive(tick, frame)
+    }
+    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, fresh: bool) -> (M::Act, M::Feat) {
+        let t = self.filter.now();
+        let features = self.filter.features();
+        let action = match self.agent {
+            Agent::Memoryless | Agent::Wait => {
+                if let Some((_, o)) = &self.latest {
+                    let _ = self.latest_filter.receive(self.latest_filter.now(), o.as_slice());
+                }
+                let f = self.latest_filter.features();
+                if self.agent == Agent::Wait && !fresh {
+                    M::Act::ZERO
+                } else {
+                    model.act(&f, ActionMode::Mean, t)
+                }
+            }
+            _ => model.act(&features, mode, t),
+        };
+        (action, features)
+    }
+    fn advance(&mut self, action: &[f32]) {
+        let _ = self.filter.advance(action);
+        let _ = self.latest_filter.advance(action);
+    }
+    fn model_steps(&self) -> u32 {
+        self.filter.counters().ticks_recomputed
+    }
+    fn kappa_lag(&self, t: u64) -> u64 {
+        t.saturating_sub(self.filter.kappa().min(t))
+    }
+}
+
+/// The stack agent: the last D + 1 frames, zero-filled, with received flags, as the current
+/// observation of a zero-window filter.
+struct StackController<'m, M: ModelDims, const W: usize> {
+    stack: FrameStack<M, W>,
+    filter: DelayFilter<'m, M, 0, 1>,
+    /// The lag at the last action.
+    lag: u64,
+}
+
+impl<M: ModelDims, const W: usize> Controller<M> for StackController<'_, M, W> {
+    fn reset(&mut self) {
+        self.stack.reset();
+        self.filter.reset();
+    }
+    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError> {
+        self.stack.receive(tick, frame)
+    }
+    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, _fresh: bool) -> (M::Act, M::Feat) {
+        self.lag = self.stack.oldest_missing_age().unwrap_or(0) as u64;
+        let _ = self.filter.receive(self.filter.now(), self.stack.stacked().as_slice());
+        let features = self.filter.features();
+        (model.act(&features, mode, self.filter.now()), features)
+    }
+    fn advance(&mut self, action: &[f32]) {
+        let _ = self.filter.advance(action);
+        let _ = self.stack.advance();
+    }
+    fn model_steps(&self) -> u32 {
+        self.filter.counters().ticks_recomputed
+    }
+    fn kappa_lag(&self, _t: u64) -> u64 {
+        self.lag
+    }
+}
+
+fn run_loop<M: ModelDims, C: Controller<M>>(
+    model: &Model<'_, M>,
     cfg: &RunConfig,
+    mut ctl: C,
 ) -> Result<Outcome, SimError> {
-    let model = Model::<M>::from_blob(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let w = model.weights();
     let info = ModelInfo {
         random_init: w.provenance.random_init,
@@ -305,10 +481,6 @@ fn run_typed<M: ModelDims, const D: usize>(
     let obs_len = plant.obs_dim();
     let mut line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), obs_len, cfg.seed)?;
     let mut reset_rng = SimRng::new(cfg.seed, 1);
-    let config =
-        FilterConfig { seed: cfg.seed, sampling: Sampling::Sample, ..FilterConfig::default() };
-    let mut filter = DelayFilter::<M, D, 1>::new(&model, config);
-    let mut latest_filter = DelayFilter::<M, 0, 1>::new(&model, config);
     let max_steps = cfg.time_limit.map_or(cfg.task.max_steps(), |l| l.min(cfg.task.max_steps()));
     let mode = if cfg.explore { ActionMode::Sample { seed: cfg.seed } } else { ActionMode::Mean };
     let bar = if cfg.progress {
@@ -332,9 +504,7 @@ fn run_typed<M: ModelDims, const D: usize>(
     for ep in 0..cfg.episodes {
         let mut obs = plant.reset(&mut reset_rng);
         line.reset();
-        filter.reset();
-        latest_filter.reset();
-        let mut latest: Option<(u64, Vec<f32>)> = None;
+        ctl.reset();
         let mut rec = Episode::default();
         let mut used_at: BTreeMap<u64, u64> = BTreeMap::new();
         let mut newest_arrived: Option<u64> = None;
@@ -342,20 +512,23 @@ fn run_typed<M: ModelDims, const D: usize>(
         let mut t = 0u64;
         let terminated = loop {
             let signal_true = obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
-            let sent = to_f32::<M>(&obs);
-            rec.obs.push(sent.as_slice().to_vec());
-            line.emit(t, sent.as_slice());
+            let sent = to_f32(&obs);
+            line.emit(t, &sent);
+            rec.obs.push(sent);
             frames.emitted += 1;
             let arrivals = line.arrivals(t);
             let start = Instant::now();
-            let before = filter.counters();
+            let before = ctl.model_steps();
             let (mut accepted, mut late, mut fresh) = (0u32, 0u32, false);
             for a in &arrivals {
                 if newest_arrived.is_some_and(|n| a.tick < n) {
                     frames.reordered += 1;
                 }
+                if newest_arrived.is_none_or(|n| a.tick > n) {
+                    fresh = true;
+                }
                 newest_arrived = Some(newest_arrived.map_or(a.tick, |n| n.max(a.tick)));
-                match filter.receive(a.tick, &a.obs) {
+                match ctl.receive(a.tick, &a.obs) {
                     Ok(Receipt::Accepted) => {
                         accepted += 1;
                         *hist.entry(t - a.tick).or_default() += 1;
@@ -365,38 +538,19 @@ fn run_typed<M: ModelDims, const D: usize>(
                     Err(FrameError::TooLate { .. }) => late += 1,
                     Err(_) => {}
                 }
-                if latest.as_ref().is_none_or(|(lt, _)| a.tick > *lt) {
-                    latest = Some((a.tick, a.obs.clone()));
-                    fresh = true;
-                }
             }
-            let features = filter.features();
-            let action = match cfg.agent {
-                Agent::Belief => model.act(&features, mode, t),
-                Agent::Memoryless | Agent::Wait => {
-                    if let Some((_, o)) = &latest {
-                        let _ = latest_filter.receive(latest_filter.now(), o);
-                    }
-                    let f = latest_filter.features();
-                    if cfg.agent == Agent::Wait && !fresh {
-                        M::Act::ZERO
-                    } else {
-                        model.act(&f, ActionMode::Mean, t)
-                    }
-                }
-            };
+            let (action, features) = ctl.act(model, mode, fresh);
             total_ns += start.elapsed().as_nanos();
             let actuator = model.to_actuator(&action);
             let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
             let step = plant.step(&cmd)?;
             rec.actions.push(action.as_slice().to_vec());
             rec.rewards.push(step.reward);
-            let _ = filter.advance(action.as_slice());
-            let _ = latest_filter.advance(action.as_slice());
-            let after = filter.counters();
+            ctl.advance(action.as_slice());
+            let kappa_lag = ctl.kappa_lag(t);
             frames.delivered += accepted as u64;
             frames.late += late as u64;
-            let recomputed = after.ticks_recomputed.saturating_sub(before.ticks_recomputed);
+            let recomputed = ctl.model_steps().saturating_sub(before);
             total_steps += recomputed as u64;
             total_ticks += 1;
             let decoded =
@@ -408,7 +562,7 @@ fn run_typed<M: ModelDims, const D: usize>(
                 arrived: arrivals.len() as u32,
                 accepted,
                 late,
-                kappa_lag: t.saturating_sub(filter.kappa().min(t)),
+                kappa_lag,
                 recomputed,
                 signal_true,
                 signal_belief: decoded.map_or(f64::NAN, |v| v as f64),
@@ -425,7 +579,7 @@ fn run_typed<M: ModelDims, const D: usize>(
         };
         // The final observation, and the frames still in flight: wait up to D ticks for them
         // (the filter would have taken them while within its window).
-        rec.obs.push(to_f32::<M>(&obs).as_slice().to_vec());
+        rec.obs.push(to_f32(&obs));
         for extra in t..t + cfg.max_delay as u64 + 1 {
             for a in line.arrivals(extra) {
                 if extra - a.tick <= cfg.max_delay as u64 {

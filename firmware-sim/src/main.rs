@@ -30,9 +30,10 @@ struct RunArgs {
     /// data=RATE:mb=N:fifo:offset=F:ext], or can:bus.toml.
     #[arg(long, default_value = "can:125k:load=0.8:offset=0.25:ber=2e-5")]
     delay: String,
-    /// Max delay D in ticks: frames older than this are refused as too late.
-    #[arg(long = "max-delay", default_value_t = 10)]
-    max_delay: u32,
+    /// Max delay D in ticks: frames older than this are refused as too late. Default 10, or
+    /// the window a stack blob was trained for.
+    #[arg(long = "max-delay")]
+    max_delay: Option<u32>,
     /// Episodes.
     #[arg(long, default_value_t = 5)]
     episodes: usize,
@@ -40,9 +41,10 @@ struct RunArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Controller: belief (the delay-aware filter), memoryless (newest frame as if current),
-    /// wait (zero action until a newer frame).
-    #[arg(long, value_enum, default_value_t = Agent::Belief)]
-    agent: Agent,
+    /// wait (zero action until a newer frame), stack (last D + 1 frames with flags; needs a
+    /// --method stack blob). Default: stack for a stack blob, else belief.
+    #[arg(long, value_enum)]
+    agent: Option<Agent>,
     /// Output folder for summary.json, steps.csv (and plot.png).
     #[arg(long, default_value = "sim-out")]
     out: PathBuf,
@@ -135,20 +137,31 @@ fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
 
 fn run_command(a: RunArgs) -> Result<(), SimError> {
     let task = Task::parse(&a.task)?;
-    let delay = DelaySpec::parse(&a.delay, a.max_delay)?;
-    if !models::SUPPORTED_D.contains(&a.max_delay) {
+    let plant = Plant::new(task, &assets_dir()?)?;
+    let stacked = |blob: &[u8]| match filter_core::Weights::parse(blob).map(|w| w.input) {
+        Ok(filter_core::Input::Stack { window }) => Some(window),
+        _ => None,
+    };
+    let blob = match (&a.model, a.agent) {
+        (Some(p), _) => read_blob(p)?,
+        (None, Some(Agent::Stack)) => models::default_stack_blob(
+            plant.obs_dim(),
+            plant.act_dim(),
+            a.max_delay.unwrap_or(10) + 1,
+        ),
+        (None, _) => models::shipped_blob(task)
+            .map_or_else(|| models::default_blob(plant.obs_dim(), plant.act_dim()), <[u8]>::to_vec),
+    };
+    let window = stacked(&blob);
+    let agent = a.agent.unwrap_or(if window.is_some() { Agent::Stack } else { Agent::Belief });
+    let max_delay = a.max_delay.unwrap_or(window.map_or(10, |w| w.saturating_sub(1)));
+    let delay = DelaySpec::parse(&a.delay, max_delay)?;
+    if !models::SUPPORTED_D.contains(&max_delay) {
         return Err(SimError::BadInput(format!(
-            "--max-delay {} is not compiled in; use one of {:?}",
-            a.max_delay,
+            "--max-delay {max_delay} is not compiled in; use one of {:?}",
             models::SUPPORTED_D
         )));
     }
-    let plant = Plant::new(task, &assets_dir()?)?;
-    let blob = match &a.model {
-        Some(p) => read_blob(p)?,
-        None => models::shipped_blob(task)
-            .map_or_else(|| models::default_blob(plant.obs_dim(), plant.act_dim()), <[u8]>::to_vec),
-    };
     if a.signal >= plant.obs_dim() {
         return Err(SimError::BadInput(format!(
             "--signal {} but {} has {} observations",
@@ -161,10 +174,10 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         task,
         delay_label: a.delay.clone(),
         delay,
-        max_delay: a.max_delay,
+        max_delay,
         episodes: a.episodes.max(1),
         seed: a.seed,
-        agent: a.agent,
+        agent,
         signal: a.signal,
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         explore: false,

@@ -4,7 +4,7 @@
 //! reference core (deter 128, 8 x 8 latents, hidden 96), and windows D in [`SUPPORTED_D`].
 
 use crate::error::SimError;
-use filter_core::{Dims, ModelDims};
+use filter_core::{Dims, Input, ModelDims};
 
 macro_rules! shapes {
     ($($name:ident: $obs:literal x $act:literal),* $(,)?) => {
@@ -39,6 +39,74 @@ shapes! {
     Obs5Act3: 5 x 3,    // hopper-pos
     Obs3Act2: 3 x 2,    // swimmer-pos
     Obs6Act1: 6 x 1,    // inverted-double-pendulum-pos
+}
+
+macro_rules! stack_shapes {
+    ($($name:ident: $frame:literal x $act:literal, window $w:literal),* $(,)?) => {
+        $(filter_core::model_dims! {
+            /// A reference-core model on `window` stacked frames (`window * (frame + 1)`).
+            pub struct $name { obs: $w * ($frame + 1), act: $act, deter: 128, groups: 8, classes: 8, hidden: 96 }
+        })*
+
+        /// Calls `v` with the compile-time stacked-input model for frames of `frame`
+        /// values, `dims.act` actions and `window` slots.
+        pub fn with_stack_model<V: StackVisitor>(
+            dims: Dims,
+            frame: u32,
+            window: u32,
+            v: V,
+        ) -> Result<V::Out, SimError> {
+            if (dims.deter, dims.groups, dims.classes, dims.hidden) != (128, 8, 8, 96)
+                || dims.obs != window * (frame + 1)
+            {
+                return Err(unsupported_stack(dims, frame, window));
+            }
+            match (frame, dims.act, window) {
+                $(($frame, $act, $w) => Ok(v.visit::<$name, $w>()),)*
+                _ => Err(unsupported_stack(dims, frame, window)),
+            }
+        }
+
+        /// (frame, act, window) triples with a compiled stacked-input model.
+        pub const STACK_SHAPES: &[(u32, u32, u32)] = &[$(($frame, $act, $w)),*];
+    };
+}
+
+// The `stack` baseline for the full-observation tasks at D = 5, 10, 20 (window D + 1).
+stack_shapes! {
+    Stack17x6W6: 17 x 6, window 6,
+    Stack17x6W11: 17 x 6, window 11,
+    Stack17x6W21: 17 x 6, window 21,
+    Stack11x3W6: 11 x 3, window 6,
+    Stack11x3W11: 11 x 3, window 11,
+    Stack11x3W21: 11 x 3, window 21,
+    Stack10x2W6: 10 x 2, window 6,
+    Stack10x2W11: 10 x 2, window 11,
+    Stack10x2W21: 10 x 2, window 21,
+    Stack8x2W6: 8 x 2, window 6,
+    Stack8x2W11: 8 x 2, window 11,
+    Stack8x2W21: 8 x 2, window 21,
+    Stack9x1W6: 9 x 1, window 6,
+    Stack9x1W11: 9 x 1, window 11,
+    Stack9x1W21: 9 x 1, window 21,
+}
+
+fn unsupported_stack(d: Dims, frame: u32, window: u32) -> SimError {
+    SimError::BlobMismatch(format!(
+        "the stack agent is not compiled for frames of {frame} with {} actions at max delay {} (blob obs {}); it runs the full-observation tasks at --max-delay 5, 10 or 20 with the reference core: (frame, actions, window D + 1) in {:?}",
+        d.act,
+        window.saturating_sub(1),
+        d.obs,
+        STACK_SHAPES
+    ))
+}
+
+/// Something generic over a stacked-input model type and its window.
+pub trait StackVisitor {
+    /// Result.
+    type Out;
+    /// Runs with model `M` over `W` stacked slots.
+    fn visit<M: ModelDims, const W: usize>(self) -> Self::Out;
 }
 
 /// Windows (max delay D, ticks) with a compiled filter.
@@ -91,11 +159,29 @@ pub fn with_window<M: ModelDims, V: WindowVisitor>(d: u32, v: V) -> Result<V::Ou
 /// The deterministic random-weight blob the simulator uses when no model is given (labelled
 /// `random_init` in its provenance), for a task's observation and action sizes.
 pub fn default_blob(obs: usize, act: usize) -> Vec<u8> {
+    default_blob_for(obs, act, Input::Frames)
+}
+
+/// [`default_blob`] for a stacked input of `window` slots of `frame` values (the `stack`
+/// agent without a trained model).
+pub fn default_stack_blob(frame: usize, act: usize, window: u32) -> Vec<u8> {
+    let obs = window as usize * (frame + 1);
+    default_blob_for(obs, act, Input::Stack { window })
+}
+
+fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     let dims =
         Dims { obs: obs as u32, act: act as u32, deter: 128, groups: 8, classes: 8, hidden: 96 };
-    let mut buf = vec![0u8; 1 << 20];
-    let n = filter_core::blob::write_random_blob(&mut buf, dims, 0, true, "firmware-sim-default")
-        .expect("a reference-core blob fits in 1 MiB");
+    let mut buf = vec![0u8; 2 << 20];
+    let n = filter_core::blob::write_random_blob_with_input(
+        &mut buf,
+        dims,
+        input,
+        0,
+        true,
+        "firmware-sim-default",
+    )
+    .expect("a reference-core blob fits in 2 MiB");
     buf.truncate(n);
     buf
 }

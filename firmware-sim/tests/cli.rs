@@ -2,7 +2,7 @@
 //! naming the problem, exit code 2, nothing written).
 
 use filter_core::{DelayFilter, FilterConfig, Model};
-use firmware_sim::models::{Obs17Act6, default_blob};
+use firmware_sim::models::{Obs17Act6, default_blob, default_stack_blob};
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -106,11 +106,40 @@ fn every_agent_and_iid_delay_runs() {
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
+/// The stack agent accepts frames by the same window rules as the delay filter: on the same
+/// seed and an iid delay (independent of the actions), delivered, late and the delay
+/// histogram are equal; the default for a stack blob is the stack agent at its window.
+#[test]
+fn the_stack_agent_uses_the_frames_the_filter_would() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("stack5.blob"), default_stack_blob(17, 6, 6)).unwrap();
+    let summary = |args: &[&str], out: &str| -> serde_json::Value {
+        let mut all = vec!["run", "--delay", "gauss:4:2", "--episodes", "1", "--quiet"];
+        all.extend_from_slice(args);
+        all.extend_from_slice(&["--out", out]);
+        let o = sim(&all, dir.path());
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        let text = std::fs::read_to_string(dir.path().join(out).join("summary.json")).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    let stack = summary(&["--model", "stack5.blob"], "stack");
+    let belief = summary(&["--max-delay", "5"], "belief");
+    assert_eq!(stack["agent"], "stack");
+    assert_eq!(stack["max_delay"], 5);
+    assert_eq!(stack["model"]["random_init"], true);
+    assert_eq!(stack["frames"], belief["frames"]);
+    assert_eq!(stack["delay_histogram"], belief["delay_histogram"]);
+    assert!(stack["delay_histogram"].as_object().unwrap().len() >= 4, "delays 0..=5 seen");
+    assert_eq!(stack["compute"]["steps_per_tick"], 1.0, "one posterior step per tick");
+}
+
 fn assert_refused(args: &[&str], needle: &str) {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("bad.toml"), "bitrate = \"fast\"\n").unwrap();
     std::fs::write(dir.path().join("corrupt.blob"), b"DAFB not really").unwrap();
     std::fs::write(dir.path().join("hopper.blob"), default_blob(11, 3)).unwrap();
+    std::fs::write(dir.path().join("stack5.blob"), default_stack_blob(17, 6, 6)).unwrap();
+    std::fs::write(dir.path().join("cheetah.blob"), default_blob(17, 6)).unwrap();
     std::fs::write(dir.path().join("state.json"), "{\"qpos\": [1, 2]").unwrap();
     std::fs::write(dir.path().join("actions.csv"), "0.1,0.2,x\n").unwrap();
     std::fs::write(dir.path().join("log.jsonl"), "{\"tick\": 0, \"frames\": [}\n").unwrap();
@@ -134,6 +163,12 @@ fn bad_input_gives_one_line_and_exit_code_2() {
     assert_refused(&["run", "--model", "missing.blob"], "missing.blob");
     assert_refused(&["run", "--model", "corrupt.blob"], "corrupt.blob");
     assert_refused(&["run", "--model", "hopper.blob"], "11 observations");
+    // A stack blob runs only with the stack agent, at the window it was trained for, and the
+    // stack agent only with a stack blob.
+    assert_refused(&["run", "--model", "stack5.blob", "--agent", "belief"], "--agent stack");
+    assert_refused(&["run", "--model", "stack5.blob", "--max-delay", "10"], "--max-delay 5");
+    assert_refused(&["run", "--model", "cheetah.blob", "--agent", "stack"], "--method stack");
+    assert_refused(&["run", "--agent", "stack", "--task", "hopper-pos"], "not compiled");
     assert_refused(
         &["rollout", "--task", "hopper", "--state", "state.json", "--actions", "actions.csv"],
         "state.json",

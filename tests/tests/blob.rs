@@ -261,8 +261,9 @@ filter_core::model_dims! {
 fn stacked_blob(window: u32, obs: u32) -> Vec<u8> {
     let dims = Dims { obs, ..Dims::of::<Stacked3>() };
     let mut buf = vec![0u8; 1 << 16];
-    let n = blob::write_random_blob_with_input(&mut buf, dims, Input::Stack { window }, 3, true, "t")
-        .unwrap();
+    let n =
+        blob::write_random_blob_with_input(&mut buf, dims, Input::Stack { window }, 3, true, "t")
+            .unwrap();
     buf.truncate(n);
     buf
 }
@@ -284,16 +285,16 @@ fn stacked_input_blobs_are_version_2_and_checked() {
     let frames = random_blob::<Stacked3>(3, false);
     assert!(FrameStack::<Stacked3, 3>::check(&Model::from_blob(&frames).unwrap()).is_err());
     // Windows that do not split the observation vector into frame + flag slots.
-    assert_eq!(Weights::parse(&stacked_blob(2, 9)).unwrap_err(), LoadError::BadInput {
-        window: 2,
-        obs: 9
-    });
-    assert_eq!(Weights::parse(&stacked_blob(9, 9)).unwrap_err(), LoadError::BadInput {
-        window: 9,
-        obs: 9
-    });
-    assert_eq!(Weights::parse(&stacked_blob(0, 9)).unwrap_err(), LoadError::BadInput {
-        window: 0,
-        obs: 9
-    });
+    assert_eq!(
+        Weights::parse(&stacked_blob(2, 9)).unwrap_err(),
+        LoadError::BadInput { window: 2, obs: 9 }
+    );
+    assert_eq!(
+        Weights::parse(&stacked_blob(9, 9)).unwrap_err(),
+        LoadError::BadInput { window: 9, obs: 9 }
+    );
+    assert_eq!(
+        Weights::parse(&stacked_blob(0, 9)).unwrap_err(),
+        LoadError::BadInput { window: 0, obs: 9 }
+    );
 }

@@ -155,6 +155,37 @@ filter_core::model_dims! {
     struct Stacked4 { obs: 16, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
 }
 
+filter_core::model_dims! {
+    /// Three stacked slots of 2-element frames.
+    struct Stacked3 { obs: 9, act: 1, deter: 4, groups: 2, classes: 3, hidden: 4 }
+}
+
+#[test]
+fn stack_refusals_leave_it_unchanged() {
+    let mut s = FrameStack::<Stacked3, 3>::new();
+    s.receive(0, &[1.0, 1.0]).unwrap();
+    let before = *s.stacked();
+    assert_eq!(s.receive(1, &[0.0, 0.0]), Err(FrameError::Future { tick: 1, now: 0 }));
+    assert_eq!(s.receive(0, &[0.0]), Err(FrameError::WrongLength { expected: 2, found: 1 }));
+    assert_eq!(s.receive(0, &[f32::NAN, 0.0]), Err(FrameError::NonFinite { index: 0 }));
+    assert_eq!(s.receive(0, &[5.0, 5.0]), Ok(Receipt::Duplicate));
+    assert_eq!(s.stacked(), &before);
+    assert_eq!(s.oldest_missing_age(), None);
+    s.advance().unwrap();
+    assert_eq!(s.oldest_missing_age(), Some(0));
+    assert!(s.received(1) && !s.received(0));
+    s.receive(1, &[2.0, 2.0]).unwrap();
+    assert_eq!(s.oldest_missing_age(), None);
+    s.reset();
+    s.receive(0, &[1.0, 1.0]).unwrap();
+    for _ in 0..3 {
+        s.advance().unwrap();
+    }
+    // Frame 0 has aged out: slots are empty again, and tick 0 is now too old.
+    assert_eq!(s.stacked(), &[0.0; 9]);
+    assert_eq!(s.receive(0, &[1.0, 1.0]), Err(FrameError::TooLate { tick: 0, oldest: 1 }));
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 1500, ..ProptestConfig::default() })]
     /// Any sequence of calls with any arguments: no panic, finite beliefs, tick invariants.
