@@ -23,7 +23,8 @@ enum Command {
         /// Delay model of the delayed task (firmware-sim's specs).
         #[arg(long, default_value = "uniform:0:10")]
         delay: String,
-        /// Method: da (delay-aware), undelayed, memoryless, wait, da-inference (stack: not yet).
+        /// Method: da (delay-aware), undelayed, memoryless, stack (last D + 1 frames + received
+        /// flags as the input), wait, da-inference (trained undelayed, run with the filter).
         #[arg(long, value_enum, default_value_t = Method::Da)]
         method: Method,
         /// Environment steps (default 100000; with --resume, the run's own unless given).
@@ -105,14 +106,9 @@ fn fail(msg: impl std::fmt::Display) -> ! {
     std::process::exit(2)
 }
 
+/// The commit this binary was built from (blob provenance; set by build.rs).
 fn commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "--short=12", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into())
+    env!("DA_BUILD_COMMIT").to_string()
 }
 
 fn writable(dir: &Path) -> Result<(), String> {
@@ -225,7 +221,7 @@ fn inspect(path: &Path) -> Result<(), String> {
         "blob       {} ({} bytes, format version {}, crc {:08x})",
         path.display(),
         bytes.len(),
-        filter_core::blob::FORMAT_VERSION,
+        u16::from_le_bytes([bytes[4], bytes[5]]),
         w.crc
     );
     println!(
@@ -243,6 +239,14 @@ fn inspect(path: &Path) -> Result<(), String> {
         p.env_steps,
         if p.random_init { ", RANDOM WEIGHTS (not trained)" } else { "" }
     );
+    match w.input {
+        filter_core::Input::Frames => println!("input      one frame per tick"),
+        filter_core::Input::Stack { window } => println!(
+            "input      {window} stacked frames of {} + received flags (method stack, D = {})",
+            w.input.frame_len(d.obs).unwrap_or(0),
+            window.saturating_sub(1)
+        ),
+    }
     println!("decoder    {}", if w.has_decoder { "yes" } else { "no" });
     println!(
         "{:<12} {:>10} {:>11} {:>11} {:>11} {:>11}",

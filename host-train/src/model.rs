@@ -10,7 +10,7 @@ use candle_core::{D, DType, Device, Result, Tensor, Var};
 use filter_core::blob::{
     self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TensorSource, Weights, tensor_shape,
 };
-use filter_core::{Dims, math};
+use filter_core::{Dims, Input, math};
 
 /// Bins of the two-hot symlog reward and value heads (DreamerV3).
 pub const BINS: usize = 255;
@@ -33,6 +33,8 @@ pub fn extra_shapes(d: &Dims) -> Vec<(String, usize, usize)> {
 pub struct HostModel {
     /// Dimensions.
     pub dims: Dims,
+    /// What the observation vector is (frames, or the `stack` baseline's stacked frames).
+    pub input: Input,
     /// Parameters in blob order (`TENSOR_NAMES`), then [`extra_shapes`].
     pub vars: Vec<Var>,
     /// Parameter names, same order.
@@ -83,7 +85,8 @@ impl HostModel {
             return Err("the blob has no decoder; host-train needs one to train".into());
         }
         let device = Device::Cpu;
-        let m = HostModel::random(w.dims, seed).map_err(|e| e.to_string())?;
+        let mut m = HostModel::random(w.dims, seed).map_err(|e| e.to_string())?;
+        m.input = w.input;
         for (i, name) in TENSOR_NAMES.iter().enumerate() {
             let t = w.tensor(i);
             let values: Vec<f32> = t.iter().collect();
@@ -135,7 +138,7 @@ impl HostModel {
             vars.push(Var::from_tensor(&Tensor::from_vec(v, (rows, cols), &device)?)?);
             names.push(name);
         }
-        Ok(HostModel { dims, vars, names, device })
+        Ok(HostModel { dims, input: Input::Frames, vars, names, device })
     }
 
     /// Writes the device blob (the first 33 tensors) with this provenance.
@@ -157,14 +160,16 @@ impl HostModel {
                 TensorSource { name, rows, cols, values: fills[i].as_ref() }
             })
             .collect();
-        let needed = match blob::write_blob(&mut [], self.dims, provenance, &sources) {
+        let write = |out: &mut [u8]| {
+            blob::write_blob_with_input(out, self.dims, self.input, provenance, &sources)
+        };
+        let needed = match write(&mut []) {
             Err(blob::WriteError::BufferTooSmall { needed }) => needed,
             Err(e) => return Err(e.to_string()),
             Ok(_) => 0,
         };
         let mut out = vec![0u8; needed];
-        let n = blob::write_blob(&mut out, self.dims, provenance, &sources)
-            .map_err(|e| e.to_string())?;
+        let n = write(&mut out).map_err(|e| e.to_string())?;
         out.truncate(n);
         Ok(out)
     }

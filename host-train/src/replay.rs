@@ -2,6 +2,7 @@
 //! as one flat sequence of steps (episodes back to back, marked by `is_first`), from which
 //! fixed-length windows are sampled (DreamerV3's layout).
 
+use filter_core::Input;
 use firmware_sim::closed_loop::Episode;
 use firmware_sim::rng::SimRng;
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,13 @@ impl Replay {
 
     /// `b` windows of `len` consecutive steps, uniformly placed.
     pub fn sample(&self, rng: &mut SimRng, b: usize, len: usize) -> Option<Batch> {
+        self.sample_as(rng, b, len, Input::Frames)
+    }
+
+    /// [`sample`](Self::sample) with each step's observation as the model's `input` sees
+    /// it: for [`Input::Stack`], the stack the agent held at that tick ([`stacked_at`]),
+    /// always on time (delay 0).
+    pub fn sample_as(&self, rng: &mut SimRng, b: usize, len: usize, input: Input) -> Option<Batch> {
         if self.steps.len() < len {
             return None;
         }
@@ -79,10 +87,38 @@ impl Replay {
         for _ in 0..b {
             let start = rng.below((self.steps.len() - len + 1) as u64) as usize;
             let mut window = self.steps[start..start + len].to_vec();
+            if let Input::Stack { window: slots } = input {
+                for (k, step) in window.iter_mut().enumerate() {
+                    step.obs = stacked_at(&self.steps, start + k, slots as usize);
+                    step.delay = Some(0);
+                }
+            }
             // A window starts a fresh latent state, as an episode start does.
             window[0].is_first = true;
             steps.extend(window);
         }
         Some(Batch { b, len, steps })
     }
+}
+
+/// The `stack` baseline's input at step `i` of `steps`, rebuilt from the stored delays as
+/// `filter_core::FrameStack` held it on that tick: `window` slots, slot `a` = the frame of
+/// step `i - a` if it had arrived by step `i` (delay <= a), else zeros, then its flag; slots
+/// before the episode's first step stay empty.
+pub fn stacked_at(steps: &[Step], i: usize, window: usize) -> Vec<f32> {
+    let frame = steps.get(i).map_or(0, |s| s.obs.len());
+    let mut v = vec![0.0; window * (frame + 1)];
+    for (age, slot) in v.chunks_exact_mut(frame + 1).enumerate() {
+        let Some(step) = i.checked_sub(age).and_then(|j| steps.get(j)) else {
+            break;
+        };
+        if step.delay.is_some_and(|d| d as usize <= age) {
+            slot[..frame].copy_from_slice(&step.obs);
+            slot[frame] = 1.0;
+        }
+        if step.is_first {
+            break;
+        }
+    }
+    v
 }

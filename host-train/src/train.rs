@@ -10,8 +10,8 @@ use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
 use candle_core::{Tensor, Var};
-use filter_core::Dims;
 use filter_core::blob::Provenance;
+use filter_core::{Dims, Input};
 use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::error::write_atomic;
@@ -96,6 +96,15 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// The model's input: stacked frames for `stack`, single frames otherwise.
+    pub fn input(&self) -> Input {
+        if self.method == Method::Stack {
+            Input::Stack { window: self.max_delay + 1 }
+        } else {
+            Input::Frames
+        }
+    }
+
     /// Defaults for a task, delay, method, steps and seed; `quick` shrinks everything.
     pub fn new(
         task: &str,
@@ -212,9 +221,6 @@ fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> {
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer, String> {
-        if cfg.method == Method::Stack {
-            return Err("method `stack` is not implemented yet (it needs a stacked-frame encoder in filter-core); use da, undelayed, memoryless, wait or da-inference".into());
-        }
         let task = Task::parse(&cfg.task).map_err(err)?;
         DelaySpec::parse(&cfg.delay, cfg.max_delay).map_err(err)?;
         if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
@@ -224,8 +230,24 @@ impl Trainer {
                 firmware_sim::models::SUPPORTED_D
             ));
         }
-        let dims = task_dims(task)?;
-        let model = HostModel::random(dims, cfg.seed).map_err(err)?;
+        let mut dims = task_dims(task)?;
+        let input = cfg.input();
+        if let Input::Stack { window } = input {
+            let shape = (dims.obs, dims.act, window);
+            if !firmware_sim::models::STACK_SHAPES.contains(&shape) {
+                return Err(format!(
+                    "method stack for {} at --max-delay {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
+                    cfg.task,
+                    cfg.max_delay,
+                    dims.obs,
+                    dims.act,
+                    firmware_sim::models::STACK_SHAPES
+                ));
+            }
+            dims.obs = window * (dims.obs + 1);
+        }
+        let mut model = HostModel::random(dims, cfg.seed).map_err(err)?;
+        model.input = input;
         let wm_opt =
             Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0).map_err(err)?;
         let actor_opt =
@@ -274,6 +296,7 @@ impl Trainer {
         let agent = match self.cfg.method {
             Method::Memoryless => Agent::Memoryless,
             Method::Wait => Agent::Wait,
+            Method::Stack => Agent::Stack,
             _ => Agent::Belief,
         };
         Ok(RunConfig {
@@ -302,8 +325,12 @@ impl Trainer {
     }
 
     fn update(&mut self) -> Result<([f32; 5], f32, f32, f32), String> {
-        let Some(batch) = self.replay.sample(&mut self.rng, self.cfg.batch, self.cfg.seq_len)
-        else {
+        let Some(batch) = self.replay.sample_as(
+            &mut self.rng,
+            self.cfg.batch,
+            self.cfg.seq_len,
+            self.model.input,
+        ) else {
             return Ok(([0.0; 5], 0.0, 0.0, 0.0));
         };
         let wm = world_loss(&self.model, &batch, &mut self.rng).map_err(err)?;

@@ -38,6 +38,43 @@ fn quick_train_export_and_run_in_the_simulator() {
     assert!(summary.mean_return.is_finite());
 }
 
+/// Every method trains (quick), exports a blob labelled with its method, and that blob runs
+/// in firmware-sim's closed loop with the method's own agent.
+#[test]
+fn every_method_trains_and_runs_on_the_device_path() {
+    use firmware_sim::closed_loop::{Agent, RunConfig, run};
+    let dir = tempfile::tempdir().unwrap();
+    for (method, agent) in [
+        ("undelayed", Agent::Belief),
+        ("memoryless", Agent::Memoryless),
+        ("stack", Agent::Stack),
+        ("wait", Agent::Wait),
+        ("da-inference", Agent::Belief),
+    ] {
+        let o = ht(
+            &["train", "--quick", "--method", method, "--steps", "120", "--out", method],
+            dir.path(),
+        );
+        assert!(o.status.success(), "{method}: {}", err(&o));
+        let blob = std::fs::read(dir.path().join(method).join("model.blob")).unwrap();
+        let w = filter_core::Weights::parse(&blob).unwrap();
+        assert_eq!(w.provenance.method, method);
+        assert_eq!(w.input == filter_core::Input::Stack { window: 11 }, method == "stack");
+        let cfg = RunConfig {
+            agent,
+            time_limit: Some(50),
+            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        };
+        let (summary, rows) = run(&blob, &cfg).unwrap();
+        assert_eq!((summary.agent, rows.len()), (agent, 50), "{method}");
+        assert!(summary.mean_return.is_finite(), "{method}");
+        // Each method's metrics record real updates.
+        let csv = std::fs::read_to_string(dir.path().join(method).join("metrics.csv")).unwrap();
+        let last = csv.lines().last().unwrap();
+        assert!(last.starts_with("150,15,"), "{method}: 150 env steps, 15 updates: {last}");
+    }
+}
+
 #[test]
 fn resume_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
@@ -86,7 +123,21 @@ fn bad_input_is_one_line_and_exit_code_2() {
     for (args, needle) in [
         (vec!["train", "--quick", "--task", "cheetah", "--out", "x"], "unknown task"),
         (vec!["train", "--quick", "--delay", "poisson:1", "--out", "x"], "poisson:1"),
-        (vec!["train", "--quick", "--method", "stack", "--out", "x"], "stack"),
+        (
+            vec![
+                "train",
+                "--quick",
+                "--method",
+                "stack",
+                "--max-delay",
+                "3",
+                "--delay",
+                "uniform:0:3",
+                "--out",
+                "x",
+            ],
+            "not compiled",
+        ),
         (vec!["train", "--quick", "--out", "/proc/no-such-dir/run"], "/proc/no-such-dir/run"),
         (vec!["train", "--resume", "missing-run"], "no checkpoint"),
         (vec!["inspect", "missing.blob"], "missing.blob"),
