@@ -194,6 +194,8 @@ fn train(
         ));
         if t.episodes % t.cfg.checkpoint_every == 0 {
             t.save(&dir)?;
+            // The curve and blob so far, so that a run stopped early still shows its result.
+            t.write_outputs(&dir, &commit)?;
         }
     }
     bar.finish_and_clear();
