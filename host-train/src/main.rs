@@ -16,62 +16,7 @@ struct Cli {
 enum Command {
     /// Train a world model and actor-critic; writes metrics, a learning curve, checkpoints and
     /// the final blob into --out.
-    Train {
-        /// Task (as firmware-sim: half-cheetah, hopper, ..., -pos variants).
-        #[arg(long, default_value = "half-cheetah")]
-        task: String,
-        /// Delay model of the delayed task (firmware-sim's specs).
-        #[arg(long, default_value = "uniform:0:10")]
-        delay: String,
-        /// Method: da (delay-aware), undelayed, memoryless, stack (last D + 1 frames + received
-        /// flags as the input), wait, da-inference (trained undelayed, run with the filter).
-        #[arg(long, value_enum, default_value_t = Method::Da)]
-        method: Method,
-        /// Environment steps (default 100000; with --resume, the run's own unless given).
-        #[arg(long)]
-        steps: Option<u64>,
-        /// Seed: same seed, same run.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Run folder.
-        #[arg(long, default_value = "runs/default")]
-        out: PathBuf,
-        /// A few hundred steps with tiny batches (tests, smoke runs).
-        #[arg(long)]
-        quick: bool,
-        /// Continue the run in this folder from its latest checkpoint (same result as an
-        /// uninterrupted run); --steps may extend it, other options are taken from the run.
-        #[arg(long)]
-        resume: Option<PathBuf>,
-        /// Threads for candle's matrix products.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-        /// Max delay D of the filter (ticks).
-        #[arg(long = "max-delay")]
-        max_delay: Option<u32>,
-        /// Sequences per batch (default 16; quick 4).
-        #[arg(long)]
-        batch: Option<usize>,
-        /// Sequence length (default 64; quick 16).
-        #[arg(long = "seq-len")]
-        seq_len: Option<usize>,
-        /// One update per this many environment steps (default 16).
-        #[arg(long = "train-every")]
-        train_every: Option<u64>,
-        /// Imagination starts per update, drawn from the replayed beliefs (default 256).
-        #[arg(long = "imag-starts")]
-        imag_starts: Option<usize>,
-        /// Evaluate every this many environment steps (default 5000).
-        #[arg(long = "eval-every")]
-        eval_every: Option<u64>,
-        /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics;
-        /// about 7x slower per update here).
-        #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
-        actor_grad: Option<String>,
-    },
+    Train(TrainArgs),
     /// Export a run's latest checkpoint as a blob.
     Export {
         /// Run folder.
@@ -120,30 +65,76 @@ fn writable(dir: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// `host-train train` options.
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Task (as firmware-sim: half-cheetah, hopper, ..., -pos variants).
+    #[arg(long, default_value = "half-cheetah")]
+    task: String,
+    /// Delay model of the delayed task (firmware-sim's specs).
+    #[arg(long, default_value = "uniform:0:10")]
+    delay: String,
+    /// Method: da (delay-aware), undelayed, memoryless, stack (last D + 1 frames + received
+    /// flags as the input), wait, da-inference (trained undelayed, run with the filter).
+    #[arg(long, value_enum, default_value_t = Method::Da)]
+    method: Method,
+    /// Environment steps (default 100000; with --resume, the run's own unless given).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed: same seed, same run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder.
+    #[arg(long, default_value = "runs/default")]
+    out: PathBuf,
+    /// A few hundred steps with tiny batches (tests, smoke runs).
+    #[arg(long)]
+    quick: bool,
+    /// Continue the run in this folder from its latest checkpoint (same result as an
+    /// uninterrupted run); --steps may extend it, other options are taken from the run.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Threads for candle's matrix products.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    #[command(flatten)]
+    overrides: Overrides,
+}
+
 /// Overrides of the run settings from the command line.
+#[derive(clap::Args)]
 struct Overrides {
+    /// Max delay D of the filter (ticks).
+    #[arg(long = "max-delay")]
     max_delay: Option<u32>,
+    /// Sequences per batch (default 16; quick 4).
+    #[arg(long)]
     batch: Option<usize>,
+    /// Sequence length (default 64; quick 16).
+    #[arg(long = "seq-len")]
     seq_len: Option<usize>,
+    /// One update per this many environment steps (default 16).
+    #[arg(long = "train-every")]
     train_every: Option<u64>,
+    /// Imagination starts per update, drawn from the replayed beliefs (default 256).
+    #[arg(long = "imag-starts")]
     imag_starts: Option<usize>,
+    /// Evaluate every this many environment steps (default 5000).
+    #[arg(long = "eval-every")]
     eval_every: Option<u64>,
+    /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics;
+    /// about 7x slower per update here).
+    #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
     actor_grad: Option<String>,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn train(
-    task: String,
-    delay: String,
-    method: Method,
-    steps: Option<u64>,
-    seed: u64,
-    out: PathBuf,
-    quick: bool,
-    resume: Option<PathBuf>,
-    quiet: bool,
-    o: Overrides,
-) -> Result<(), String> {
+fn train(a: TrainArgs) -> Result<(), String> {
+    let TrainArgs {
+        task, delay, method, steps, seed, out, quick, resume, quiet, overrides: o, ..
+    } = a;
     let (mut t, dir) = match resume {
         Some(dir) => (Trainer::load(&dir, steps)?, dir),
         None => {
@@ -281,7 +272,9 @@ fn inspect(path: &Path) -> Result<(), String> {
 fn main() {
     let cli = Cli::parse();
     let threads = match &cli.command {
-        Command::Train { threads, .. } | Command::Bench { threads, .. } => (*threads).max(1),
+        Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => {
+            (*threads).max(1)
+        }
         _ => 1,
     };
     // candle reads RAYON_NUM_THREADS on every matrix product otherwise re-reads /proc/cpuinfo.
@@ -293,36 +286,7 @@ fn main() {
     // SAFETY: called once, before MuJoCo is used or other threads exist.
     unsafe { mujoco_rs::prelude::install_logging_hook() };
     let result = match cli.command {
-        Command::Train {
-            task,
-            delay,
-            method,
-            steps,
-            seed,
-            out,
-            quick,
-            resume,
-            quiet,
-            max_delay,
-            batch,
-            seq_len,
-            train_every,
-            imag_starts,
-            eval_every,
-            actor_grad,
-            ..
-        } => {
-            let o = Overrides {
-                max_delay,
-                batch,
-                seq_len,
-                train_every,
-                imag_starts,
-                eval_every,
-                actor_grad,
-            };
-            train(task, delay, method, steps, seed, out, quick, resume, quiet, o)
-        }
+        Command::Train(a) => train(a),
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
             let blob = t.blob(&commit())?;
             firmware_sim::error::write_atomic(&out, &blob).map_err(|e| e.to_string())?;
