@@ -2,7 +2,7 @@
 //! imagination + actor-critic step, for the reference (device-sized) model and a 256-unit
 //! model, on synthetic replay data of the task's shape, plus collection through filter-core.
 
-use crate::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, world_loss};
+use crate::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, world_loss};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
@@ -29,8 +29,10 @@ pub struct ModelBench {
     pub imagination: String,
     /// World-model step (loss, backward, Adam), ms.
     pub world_model_ms: f64,
-    /// Delay-aware beliefs for the batch, ms.
+    /// Delay-aware beliefs of the imagination starts (what an update rebuilds), ms.
     pub beliefs_ms: f64,
+    /// Baseline in the same run: the beliefs of every batch row (16 x 64), ms.
+    pub beliefs_all_rows_ms: f64,
     /// Imagination + actor and critic losses, backward, Adam, ms.
     pub actor_critic_ms: f64,
     /// Updates per second (1 / sum).
@@ -80,7 +82,8 @@ pub fn bench_model(
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
     let imag = ImagConfig { starts, ..ImagConfig::default() };
-    let (mut t_wm, mut t_bel, mut t_ac) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut t_wm, mut t_bel, mut t_ac, mut t_all) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps + 1 {
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
         let s = Instant::now();
@@ -88,9 +91,14 @@ pub fn bench_model(
         wm_opt.step(&out.loss.backward()?)?;
         let w = s.elapsed().as_secs_f64();
         let s = Instant::now();
-        let bel =
-            beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &mut rng)?;
+        let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
+        let kind = BeliefKind::Delayed(10);
+        let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &rows)?;
         let b = s.elapsed().as_secs_f64();
+        let s = Instant::now();
+        let every: Vec<usize> = (0..batch.b * batch.len).collect();
+        beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &every)?;
+        let all = s.elapsed().as_secs_f64();
         let s = Instant::now();
         let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
         a_opt.step(&o.actor.backward()?)?;
@@ -101,6 +109,7 @@ pub fn bench_model(
             t_wm.push(w);
             t_bel.push(b);
             t_ac.push(a);
+            t_all.push(all);
         }
     }
     let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
@@ -113,6 +122,7 @@ pub fn bench_model(
         imagination: format!("{starts}x15"),
         world_model_ms: w,
         beliefs_ms: b,
+        beliefs_all_rows_ms: median(t_all) * 1e3,
         actor_critic_ms: a,
         updates_per_s: 1e3 / (w + b + a),
     })
@@ -133,12 +143,21 @@ pub fn run(reps: usize) -> candle_core::Result<Vec<ModelBench>> {
 /// As a table.
 pub fn text(rows: &[ModelBench]) -> String {
     let mut s = format!(
-        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>10} {:>9}\n",
-        "model", "deter", "hidden", "latents", "imag", "wm ms", "beliefs ms", "ac ms", "upd/s"
+        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>10} {:>9} {:>22}\n",
+        "model",
+        "deter",
+        "hidden",
+        "latents",
+        "imag",
+        "wm ms",
+        "beliefs ms",
+        "ac ms",
+        "upd/s",
+        "beliefs all rows ms"
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>10.1} {:>9.2}\n",
+            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>10.1} {:>9.2} {:>13.1} ({:.1}x)\n",
             r.model,
             r.deter,
             r.hidden,
@@ -147,7 +166,9 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.world_model_ms,
             r.beliefs_ms,
             r.actor_critic_ms,
-            r.updates_per_s
+            r.updates_per_s,
+            r.beliefs_all_rows_ms,
+            r.beliefs_all_rows_ms / r.beliefs_ms
         ));
     }
     s

@@ -191,7 +191,14 @@ pub enum BeliefKind {
     Posterior,
 }
 
-/// Beliefs at every step of the batch, batch-major rows `i * len + t`, detached.
+/// `count` rows drawn uniformly with replacement from `0..total` (imagination starts).
+pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
+    (0..count.min(total)).map(|_| rng.below(total as u64) as usize).collect()
+}
+
+/// The beliefs at batch rows `rows` (batch-major `i * len + t`, in that order, repeats
+/// allowed), detached. Only the chosen rows' windows are rolled, so asking for the
+/// imagination starts alone costs a fraction of every row.
 pub fn beliefs(
     m: &HostModel,
     batch: &Batch,
@@ -199,6 +206,7 @@ pub fn beliefs(
     kind: BeliefKind,
     sampling: HostSampling,
     rng: &mut SimRng,
+    rows: &[usize],
 ) -> Result<LatentT> {
     let dev = &m.device;
     let (b, len) = (batch.b, batch.len);
@@ -211,8 +219,13 @@ pub fn beliefs(
             .index_select(&order, 0)?;
         Ok(LatentT { deter, stoch })
     };
+    let select = |x: &LatentT, rows: &[usize]| -> Result<LatentT> {
+        let idx =
+            Tensor::from_vec(rows.iter().map(|r| *r as u32).collect::<Vec<_>>(), rows.len(), dev)?;
+        Ok(LatentT { deter: x.deter.index_select(&idx, 0)?, stoch: x.stoch.index_select(&idx, 0)? })
+    };
     let BeliefKind::Delayed(d) = kind else {
-        return stack(&out.post);
+        return select(&stack(&out.post)?, rows);
     };
     let d = d as usize;
     let groups = m.dims.groups as usize;
@@ -246,70 +259,64 @@ pub fn beliefs(
         chain.push(LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() });
     }
     let chain_all = stack(&chain)?;
-    // kappa for every (i, t), then roll the window from the checkpoint at kappa - 1.
-    let r = b * len;
-    let mut kappa = vec![0usize; r];
+    // kappa for each chosen (i, t), then roll its window from the checkpoint at kappa - 1.
+    let r = rows.len();
+    // The most recent window start at or before each step.
+    let mut start_of = vec![0usize; b * len];
     for i in 0..b {
-        // The most recent window start at or before t.
-        let mut start = 0;
+        let mut s = 0;
         for t in 0..len {
             if step(i, t).is_first {
-                start = t;
+                s = t;
             }
-            let lo = start.max(t.saturating_sub(d));
-            kappa[i * len + t] = (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1);
+            start_of[i * len + t] = s;
         }
     }
-    let starts: Vec<usize> = (0..b)
-        .flat_map(|i| {
-            let mut s = 0;
-            (0..len).map(move |t| {
-                if step(i, t).is_first {
-                    s = t;
-                }
-                s
-            })
+    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
+    let kappa: Vec<usize> = rows
+        .iter()
+        .zip(&starts)
+        .map(|(row, start)| {
+            let (i, t) = (row / len, row % len);
+            let lo = (*start).max(t.saturating_sub(d));
+            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
         })
         .collect();
     // Initial state per row: chain[kappa - 1] (same sequence), or zeros at a window start.
-    let init_rows: Vec<u32> =
-        (0..r)
-            .map(|row| {
-                if kappa[row] > starts[row] {
-                    (row - (row % len) + kappa[row] - 1) as u32
-                } else {
-                    0
-                }
-            })
-            .collect();
-    let at_start: Vec<f32> = (0..r).map(|row| (kappa[row] <= starts[row]) as u8 as f32).collect();
+    let init_rows: Vec<usize> = (0..r)
+        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
+        .collect();
+    let at_start: Vec<f32> = (0..r).map(|k| (kappa[k] <= starts[k]) as u8 as f32).collect();
     let keep0 = Tensor::from_vec(at_start, (r, 1), dev)?.affine(-1.0, 1.0)?;
-    let idx = Tensor::from_vec(init_rows, r, dev)?;
+    let init = select(&chain_all, &init_rows)?;
     let mut state = LatentT {
-        deter: chain_all.deter.index_select(&idx, 0)?.broadcast_mul(&keep0)?,
-        stoch: chain_all.stoch.index_select(&idx, 0)?.broadcast_mul(&keep0)?,
+        deter: init.deter.broadcast_mul(&keep0)?,
+        stoch: init.stoch.broadcast_mul(&keep0)?,
     };
+    let act = m.dims.act as usize;
     for j in 0..=d {
         let taus: Vec<Option<usize>> =
-            (0..r).map(|row| Some(kappa[row] + j).filter(|tau| *tau <= row % len)).collect();
+            (0..r).map(|k| Some(kappa[k] + j).filter(|tau| *tau <= rows[k] % len)).collect();
         if taus.iter().all(|t| t.is_none()) {
             break;
         }
-        let src: Vec<u32> =
-            (0..r).map(|row| (row - row % len + taus[row].unwrap_or(row % len)) as u32).collect();
-        let src_t = Tensor::from_vec(src.clone(), r, dev)?;
-        let e = out.embed.index_select(&src_t, 0)?;
-        let act = m.dims.act as usize;
+        let src: Vec<u32> = (0..r)
+            .map(|k| (rows[k] - rows[k] % len + taus[k].unwrap_or(rows[k] % len)) as u32)
+            .collect();
+        let e = out.embed.index_select(&Tensor::from_vec(src.clone(), r, dev)?, 0)?;
         let a: Vec<f32> = (0..r)
-            .flat_map(|row| {
-                let tau = taus[row].unwrap_or(row % len);
-                let s = &batch.steps[row - row % len + tau];
-                if tau == starts[row] { vec![0.0; act] } else { s.prev_action.clone() }
+            .flat_map(|k| {
+                let tau = taus[k].unwrap_or(rows[k] % len);
+                if tau == starts[k] {
+                    vec![0.0; act]
+                } else {
+                    batch.steps[src[k] as usize].prev_action.clone()
+                }
             })
             .collect();
         let a = Tensor::from_vec(a, (r, act), dev)?;
         let mask: Vec<u8> = (0..r)
-            .map(|row| taus[row].is_some_and(|tau| usable(row / len, tau, row % len)) as u8)
+            .map(|k| taus[k].is_some_and(|tau| usable(rows[k] / len, tau, rows[k] % len)) as u8)
             .collect();
         let u: Vec<Vec<f32>> = src.iter().map(|s| draws[*s as usize].clone()).collect();
         let next = masked_step(m, &state, &a, &e, &mask, sampling, &u)?;
@@ -358,7 +365,8 @@ pub struct ImagConfig {
     pub lambda: f64,
     /// Entropy bonus (3e-4).
     pub entropy: f64,
-    /// Imagination starts drawn from the beliefs (all if larger).
+    /// Imagination starts drawn from the replayed beliefs (by the caller, [`pick_rows`];
+    /// [`actor_critic`] imagines from every start it is given).
     pub starts: usize,
     /// Actor gradient: through the imagined dynamics (reparameterised actions,
     /// straight-through latents) instead of REINFORCE.
@@ -376,21 +384,6 @@ impl Default for ImagConfig {
             backprop: false,
         }
     }
-}
-
-/// `count` imagination starts drawn uniformly (with replacement) from `starts`.
-fn pick_starts(starts: &LatentT, count: usize, rng: &mut SimRng) -> Result<(LatentT, usize)> {
-    let total = starts.deter.dims2()?.0;
-    let n = count.min(total);
-    let pick: Vec<u32> = (0..n).map(|_| rng.below(total as u64) as u32).collect();
-    let idx = Tensor::from_vec(pick, n, starts.deter.device())?;
-    Ok((
-        LatentT {
-            deter: starts.deter.index_select(&idx, 0)?,
-            stoch: starts.stoch.index_select(&idx, 0)?,
-        },
-        n,
-    ))
 }
 
 /// The expected value of two-hot logits [N, BINS] as a differentiable tensor [N, 1].
@@ -411,7 +404,7 @@ fn actor_critic_backprop(
     rng: &mut SimRng,
 ) -> Result<AcOut> {
     let dev = &m.device;
-    let (mut x, n) = pick_starts(starts, cfg.starts, rng)?;
+    let (mut x, n) = (starts.clone(), starts.deter.dims2()?.0);
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut ents) = (Vec::new(), Vec::new());
@@ -507,7 +500,7 @@ pub fn actor_critic(
         return actor_critic_backprop(m, starts, ac, cfg, rng);
     }
     let dev = &m.device;
-    let (mut x, n) = pick_starts(starts, cfg.starts, rng)?;
+    let (mut x, n) = (starts.clone(), starts.deter.dims2()?.0);
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());

@@ -4,7 +4,7 @@
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
 use crate::learn::{
-    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, update_slow, world_loss,
+    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, update_slow, world_loss,
 };
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
@@ -341,8 +341,11 @@ impl Trainer {
         } else {
             BeliefKind::Posterior
         };
-        let starts = beliefs(&self.model, &batch, &wm, kind, HostSampling::Sample, &mut self.rng)
-            .map_err(err)?;
+        // Only the imagination starts' beliefs are rebuilt.
+        let rows = pick_rows(batch.b * batch.len, self.cfg.imag_starts, &mut self.rng);
+        let starts =
+            beliefs(&self.model, &batch, &wm, kind, HostSampling::Sample, &mut self.rng, &rows)
+                .map_err(err)?;
         let imag = ImagConfig {
             horizon: self.cfg.horizon,
             starts: self.cfg.imag_starts,

@@ -43,6 +43,7 @@ fn batched_beliefs_equal_the_filter_on_stored_delays() {
         BeliefKind::Delayed(10),
         HostSampling::Probs,
         &mut SimRng::new(1, 0),
+        &(0..2 * len).collect::<Vec<_>>(),
     )
     .unwrap();
     let feats = m.features(&bel).unwrap().to_vec2::<f32>().unwrap();
@@ -68,4 +69,37 @@ fn batched_beliefs_equal_the_filter_on_stored_delays() {
     }
     eprintln!("max |batched - filter| over 80 beliefs: {worst:e}");
     assert!(worst < 1e-4, "{worst}");
+}
+
+/// Rebuilding only some rows (the imagination starts, in any order, with repeats) gives
+/// exactly those rows of the full rebuild, samples included.
+#[test]
+fn beliefs_of_chosen_rows_equal_those_rows_of_all() {
+    let cfg = RunConfig {
+        episodes: 1,
+        seed: 3,
+        explore: true,
+        time_limit: Some(200),
+        ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+    };
+    let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
+    let mut r = Replay::default();
+    r.push(&episodes[0]);
+    let m = HostModel::from_blob(&default_blob(17, 6), 0).unwrap();
+    let batch = r.sample(&mut SimRng::new(4, 0), 4, 32).unwrap();
+    let out = world_loss(&m, &batch, &mut SimRng::new(0, 0)).unwrap();
+    let rebuild = |rows: &[usize]| {
+        let kind = BeliefKind::Delayed(10);
+        let x = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut SimRng::new(9, 0), rows)
+            .unwrap();
+        m.features(&x).unwrap().to_vec2::<f32>().unwrap()
+    };
+    let all = rebuild(&(0..4 * 32).collect::<Vec<_>>());
+    let chosen = [127, 3, 64, 3, 0, 95, 31, 32];
+    let some = rebuild(&chosen);
+    for (k, row) in chosen.iter().enumerate() {
+        assert_eq!(some[k], all[*row], "row {row}");
+    }
+    // Rows differ from each other (the comparison is not trivially true).
+    assert_ne!(all[3], all[64]);
 }

@@ -90,15 +90,16 @@ fn actor_and_critic_get_gradients_through_the_dynamics() {
 }
 
 fn gradients_from_imagination(backprop: bool) {
-    use host_train::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs};
+    use host_train::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows};
     use host_train::model::HostSampling;
     let r = replay();
     let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
     let mut rng = SimRng::new(2, 0);
     let batch = r.sample(&mut rng, 4, 16).unwrap();
     let out = world_loss(&m, &batch, &mut rng).unwrap();
-    let starts =
-        beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &mut rng).unwrap();
+    let rows = pick_rows(batch.b * batch.len, 32, &mut rng);
+    let kind = BeliefKind::Delayed(10);
+    let starts = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &rows).unwrap();
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
     let imag = ImagConfig { starts: 32, horizon: 5, backprop, ..ImagConfig::default() };
     // The critic's output layer starts at zero: its first layer gets a gradient from the
