@@ -8,17 +8,18 @@
 //!   training-only reward, continuation and critic heads; blob import and export.
 //! - [`belief`]: beliefs computed as filter-core computes them, on the host.
 //! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
-//! - [`learn`]: DreamerV3's world-model losses on that architecture.
+//! - [`learn`]: DreamerV3's world-model losses on that architecture, the beliefs rebuilt
+//!   from stored delays, and the imagination actor-critic.
 //! - [`optim`]: Adam with global-norm clipping.
 //! - [`bench`]: per-update cost by part, for two model sizes.
-//! - [`train`]: the collect / update / evaluate / checkpoint loop and its outputs.
-//!
-//! State: the model, export and the host/device parity test are built; the training loop,
-//! delay-aware policy learning, baselines and the CLI are not yet (issue 4).
+//! - [`train`]: the collect / update / evaluate / checkpoint loop and its outputs, for
+//!   every method (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`).
+//! - [`compare`]: several runs' evaluation curves in one plot and table.
 #![deny(missing_docs)]
 
 pub mod belief;
 pub mod bench;
+pub mod compare;
 pub mod learn;
 pub mod model;
 pub mod optim;

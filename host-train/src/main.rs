@@ -39,6 +39,16 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
+    /// return, env steps) on stdout and as CSV.
+    Compare {
+        /// Run folders (each with metrics.jsonl; labelled by method unless named NAME=DIR).
+        #[arg(required = true)]
+        runs: Vec<String>,
+        /// Output PNG (the CSV goes next to it).
+        #[arg(long, default_value = "compare.png")]
+        out: PathBuf,
+    },
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
         /// The blob.
@@ -294,6 +304,7 @@ fn main() {
             Ok(())
         }),
         Command::Inspect { blob } => inspect(&blob),
+        Command::Compare { runs, out } => host_train::compare::run(&runs, &out),
         Command::Bench { reps, json, .. } => {
             host_train::bench::run(reps.max(1)).map_err(|e| e.to_string()).and_then(|rows| {
                 print!("{}", host_train::bench::text(&rows));

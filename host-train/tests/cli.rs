@@ -29,6 +29,18 @@ fn quick_train_export_and_run_in_the_simulator() {
         "{text}"
     );
     assert!(!text.contains("RANDOM WEIGHTS"));
+    // Compare: a curve PNG and a table of each run's evaluations.
+    let o = ht(&["compare", "runs/q", "again=runs/q", "--out", "cmp/c.png"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let png = std::fs::read(dir.path().join("cmp/c.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    let csv = std::fs::read_to_string(dir.path().join("cmp/c.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 3, "{csv}");
+    assert!(lines[1].starts_with("da,300,") && lines[2].starts_with("again,300,"), "{csv}");
+    let o = ht(&["compare", "no-such-run"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("no-such-run"), "{}", err(&o));
     // The exported blob runs in firmware-sim's closed loop (filter-core on the device path).
     let blob = std::fs::read(dir.path().join("exported.blob")).unwrap();
     let cfg =

@@ -1,0 +1,113 @@
+//! `host-train compare`: the evaluation curves of several runs in one PNG, and a table of
+//! each run's final and best evaluation return (stdout and CSV).
+
+use crate::train::Metrics;
+use firmware_sim::error::write_atomic;
+use std::path::{Path, PathBuf};
+
+/// One run's evaluation curve.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Curve {
+    /// Label (the method, or the NAME of NAME=DIR).
+    pub label: String,
+    /// Environment steps trained.
+    pub env_steps: u64,
+    /// (env steps, mean evaluation return).
+    pub eval: Vec<(f64, f64)>,
+}
+
+/// Reads `DIR` or `NAME=DIR`: the run's metrics.jsonl, labelled by its method.
+pub fn read_curve(arg: &str) -> Result<Curve, String> {
+    let (name, dir) = match arg.split_once('=') {
+        Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
+        None => (None, PathBuf::from(arg)),
+    };
+    let path = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let m: Metrics = serde_json::from_str(line)
+            .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+        rows.push(m);
+    }
+    let label = match name {
+        Some(n) => n,
+        None => method_of(&dir).unwrap_or_else(|| dir.display().to_string()),
+    };
+    Ok(Curve {
+        label,
+        env_steps: rows.last().map_or(0, |m| m.env_steps),
+        eval: rows.iter().filter_map(|m| m.eval_return.map(|r| (m.env_steps as f64, r))).collect(),
+    })
+}
+
+/// The method named in the run's latest checkpoint.
+fn method_of(dir: &Path) -> Option<String> {
+    let latest = std::fs::read_to_string(dir.join("latest")).ok()?;
+    let state = std::fs::read_to_string(dir.join(latest.trim()).join("state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&state).ok()?;
+    v["config"]["method"].as_str().map(str::to_string)
+}
+
+impl Curve {
+    /// The last evaluation's return (NaN if none).
+    pub fn final_eval(&self) -> f64 {
+        self.eval.last().map_or(f64::NAN, |p| p.1)
+    }
+    /// The best evaluation's return (NaN if none).
+    pub fn best_eval(&self) -> f64 {
+        self.eval.iter().map(|p| p.1).fold(f64::NAN, f64::max)
+    }
+}
+
+/// The table as CSV: label, env steps, evaluations, final and best eval return.
+pub fn table_csv(curves: &[Curve]) -> String {
+    let mut s = String::from("run,env_steps,evaluations,final_eval_return,best_eval_return\n");
+    for c in curves {
+        let label = c.label.replace([',', '"'], "_");
+        s.push_str(&format!(
+            "{label},{},{},{},{}\n",
+            c.env_steps,
+            c.eval.len(),
+            c.final_eval(),
+            c.best_eval()
+        ));
+    }
+    s
+}
+
+/// Reads the runs, writes the PNG and the CSV next to it, prints the table.
+pub fn run(args: &[String], out: &Path) -> Result<(), String> {
+    let curves = args.iter().map(|a| read_curve(a)).collect::<Result<Vec<_>, _>>()?;
+    let series: Vec<(&str, Vec<(f64, f64)>)> =
+        curves.iter().map(|c| (c.label.as_str(), c.eval.clone())).collect();
+    firmware_sim::plot::write_curve(
+        out,
+        "evaluation return by method",
+        "environment steps",
+        "mean evaluation return",
+        &series,
+    )
+    .map_err(|e| e.to_string())?;
+    let csv = table_csv(&curves);
+    let csv_path = out.with_extension("csv");
+    write_atomic(&csv_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+    println!(
+        "{:<16} {:>10} {:>6} {:>12} {:>12}",
+        "run", "env steps", "evals", "final eval", "best eval"
+    );
+    for c in &curves {
+        let num = |v: f64| if v.is_nan() { "-".to_string() } else { format!("{v:.1}") };
+        println!(
+            "{:<16} {:>10} {:>6} {:>12} {:>12}",
+            c.label,
+            c.env_steps,
+            c.eval.len(),
+            num(c.final_eval()),
+            num(c.best_eval())
+        );
+    }
+    println!("wrote {} and {}", out.display(), csv_path.display());
+    Ok(())
+}
