@@ -661,11 +661,11 @@ pub fn summary_text(s: &RunSummary) -> String {
     };
     out.push_str(&format!("model      {label}, crc {}\n", s.model.crc));
     out.push_str(&format!(
-        "run        task {}, delay {}, D = {}, agent {:?}, seed {}, {} episodes\n",
+        "run        task {}, delay {}, D = {}, agent {}, seed {}, {} episodes\n",
         s.task,
         s.delay,
         s.max_delay,
-        s.agent,
+        s.agent.name(),
         s.seed,
         s.episodes.len()
     ));

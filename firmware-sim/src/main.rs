@@ -274,6 +274,10 @@ impl DefaultArgs for RunArgs {
 
 fn main() {
     let cli = Cli::parse();
+    // A closed stdout (`| head`) ends the process quietly, as Unix tools do, instead of a
+    // panic in println! (Rust ignores SIGPIPE by default).
+    // SAFETY: restoring a signal's default disposition, before any other thread exists.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     // MuJoCo's compiler prints warnings (e.g. half_cheetah.xml's deprecated `settotalmass`)
     // straight to the console; route them to the `log` crate, which this binary leaves
     // silent. Errors still come back as `Err` from the calls that fail.

@@ -36,11 +36,11 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
         let root = BitMapBackend::new(&tmp, (1500, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let title = format!(
-            "{} | {} | D={} | agent {:?}{}",
+            "{} | {} | D={} | agent {}{}",
             s.task,
             s.delay,
             s.max_delay,
-            s.agent,
+            s.agent.name(),
             if s.model.random_init { " | RANDOM WEIGHTS (untrained)" } else { "" }
         );
         let root = root.titled(&title, ("sans-serif", 20)).map_err(plot_err)?;

@@ -281,6 +281,10 @@ fn inspect(path: &Path) -> Result<(), String> {
 
 fn main() {
     let cli = Cli::parse();
+    // A closed stdout (`| head`) ends the process quietly, as Unix tools do, instead of a
+    // panic in println! (Rust ignores SIGPIPE by default).
+    // SAFETY: restoring a signal's default disposition, before any other thread exists.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let threads = match &cli.command {
         Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => {
             (*threads).max(1)
