@@ -1,6 +1,7 @@
 //! Host (candle) and device (filter-core) forward passes agree on the same blob: beliefs and
 //! actions over 1,000 ticks of random delays (out of window, lost, duplicated, reordered).
-//! Tolerance: 1e-5 max abs difference on every belief feature and action.
+//! Tolerance: 1e-5 max abs difference on every belief feature and action. Also the `stack`
+//! baseline's stacked-input model.
 
 use filter_core::rng::{Stream, hash};
 use filter_core::{ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel, Sampling, blob};
@@ -97,4 +98,62 @@ fn export_round_trips_the_blob() {
     };
     let again = host.to_blob(provenance).unwrap();
     assert_eq!(again, buf[..n].to_vec(), "import then export reproduces the blob byte for byte");
+}
+
+/// The `stack` baseline: filter-core's `FrameStack` into a zero-window filter against the
+/// candle model fed the same stacked vectors; and a stack blob round-trips (input kind too).
+#[test]
+fn stacked_input_models_agree_and_round_trip() {
+    use filter_core::{FrameStack, Input};
+    use firmware_sim::models::Stack17x6W11;
+    let dims = Dims::of::<Stack17x6W11>();
+    let mut buf = vec![0u8; 2 << 20];
+    let input = Input::Stack { window: 11 };
+    let n = blob::write_random_blob_with_input(&mut buf, dims, input, 6, true, "p").unwrap();
+    let bytes = &buf[..n];
+    let device = Model::<Stack17x6W11>::from_blob(bytes).unwrap();
+    let host = HostModel::from_blob(bytes, 0).unwrap();
+    assert_eq!(host.input, input);
+    let mut stack = FrameStack::<Stack17x6W11, 11>::new();
+    let config = FilterConfig { sampling: Sampling::Probs, ..FilterConfig::default() };
+    let mut df = DelayFilter::<Stack17x6W11, 0, 1>::new(&device, config);
+    let mut hf = HostFilter::new(&host, 0, HostSampling::Probs);
+    let mut worst = 0f32;
+    for t in 0..300u64 {
+        for tau in t.saturating_sub(12)..=t {
+            let h = hash(3, Stream::User, tau, 0, 0);
+            if h % 100 >= 5 && tau + (h >> 8) % 13 == t {
+                let _ = stack.receive(tau, &obs_at(tau));
+            }
+        }
+        df.receive(t, stack.stacked()).unwrap();
+        assert!(hf.receive(t, stack.stacked()).unwrap());
+        let feat_d = df.features();
+        let hb = hf.belief().unwrap();
+        let feat_h: Vec<f32> =
+            host.features(&hb).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let act_d = device.act(&feat_d, ActionMode::Mean, t);
+        let (mean_h, _) = host.actor(&host.features(&hb).unwrap()).unwrap();
+        let act_h: Vec<f32> = mean_h.flatten_all().unwrap().to_vec1().unwrap();
+        for (a, b) in
+            feat_d.as_slice().iter().zip(&feat_h).chain(act_d.as_slice().iter().zip(&act_h))
+        {
+            worst = worst.max((a - b).abs());
+        }
+        assert!(worst <= TOL, "tick {t}: diff {worst}");
+        df.advance(act_d.as_slice()).unwrap();
+        hf.advance(act_d.as_slice()).unwrap();
+        stack.advance().unwrap();
+    }
+    eprintln!("stack: max |feature or action diff| over 300 ticks {worst:e}");
+    let provenance = filter_core::blob::Provenance {
+        task: "none",
+        delay: "none",
+        method: "random-init",
+        seed: 6,
+        commit: "p",
+        env_steps: 0,
+        random_init: true,
+    };
+    assert_eq!(host.to_blob(provenance).unwrap(), bytes.to_vec());
 }
