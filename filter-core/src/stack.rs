@@ -93,7 +93,8 @@ impl<M: ModelDims, const W: usize> FrameStack<M, W> {
 
     /// Whether the frame of tick `now - age` has arrived.
     pub fn received(&self, age: usize) -> bool {
-        self.stacked.as_slice().get(age * Self::SLOT + Self::FRAME_LEN).is_some_and(|f| *f != 0.0)
+        let flag = age.checked_mul(Self::SLOT).and_then(|i| i.checked_add(Self::FRAME_LEN));
+        flag.and_then(|i| self.stacked.as_slice().get(i)).is_some_and(|f| *f != 0.0)
     }
 
     /// Age of the oldest frame within the window (and not before tick 0) that has not

@@ -173,7 +173,7 @@ fn stack_refusals_leave_it_unchanged() {
     assert_eq!(s.oldest_missing_age(), None);
     s.advance().unwrap();
     assert_eq!(s.oldest_missing_age(), Some(0));
-    assert!(s.received(1) && !s.received(0));
+    assert!(s.received(1) && !s.received(0) && !s.received(3) && !s.received(usize::MAX));
     s.receive(1, &[2.0, 2.0]).unwrap();
     assert_eq!(s.oldest_missing_age(), None);
     s.reset();
