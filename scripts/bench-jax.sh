@@ -25,7 +25,7 @@ jax = [json.loads(l) for l in open("bench-out/jax.jsonl")]
 print("candle (host-train) against JAX jit, same model and batch, back to back on this machine")
 print(f"{'model':<20} {'imag':>6} {'candle wm ms':>13} {'jax wm ms':>10} {'ratio':>6} {'candle ac ms':>13} {'jax ac ms':>10} {'ratio':>6} {'beliefs ms':>11}")
 for o, j in zip(ours, jax):
-    ac = o["actor_critic_ms"]
+    ac = o["imagination_ms"] + o["actor_critic_ms"]  # JAX times rollout and losses as one jitted step
     print(f"{o['model']:<20} {j['starts']:>6} {o['world_model_ms']:>13.1f} {j['world_model_ms']:>10.1f} {o['world_model_ms']/j['world_model_ms']:>5.2f}x {ac:>13.1f} {j['actor_critic_ms']:>10.1f} {ac/j['actor_critic_ms']:>5.2f}x {o['beliefs_ms']:>11.1f}")
 print("(the JAX script has no delay-aware belief step; candle's is listed separately)")
 PY

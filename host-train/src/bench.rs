@@ -33,7 +33,9 @@ pub struct ModelBench {
     pub beliefs_ms: f64,
     /// Baseline in the same run: the beliefs of every batch row (16 x 64), ms.
     pub beliefs_all_rows_ms: f64,
-    /// Imagination + actor and critic losses, backward, Adam, ms.
+    /// The imagined rollout (horizon 15 from every start), ms.
+    pub imagination_ms: f64,
+    /// Actor and critic losses, backward, Adam (after the rollout), ms.
     pub actor_critic_ms: f64,
     /// Updates per second (1 / sum).
     pub updates_per_s: f64,
@@ -82,8 +84,8 @@ pub fn bench_model(
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
     let imag = ImagConfig { starts, ..ImagConfig::default() };
-    let (mut t_wm, mut t_bel, mut t_ac, mut t_all) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps + 1 {
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
         let s = Instant::now();
@@ -108,11 +110,13 @@ pub fn bench_model(
             // The first repetition warms caches and allocators.
             t_wm.push(w);
             t_bel.push(b);
-            t_ac.push(a);
+            t_ac.push(a - o.imagine_secs);
             t_all.push(all);
+            t_imag.push(o.imagine_secs);
         }
     }
     let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
+    let i = median(t_imag) * 1e3;
     Ok(ModelBench {
         model: label.into(),
         deter: dims.deter,
@@ -123,8 +127,9 @@ pub fn bench_model(
         world_model_ms: w,
         beliefs_ms: b,
         beliefs_all_rows_ms: median(t_all) * 1e3,
+        imagination_ms: i,
         actor_critic_ms: a,
-        updates_per_s: 1e3 / (w + b + a),
+        updates_per_s: 1e3 / (w + b + i + a),
     })
 }
 
@@ -143,7 +148,7 @@ pub fn run(reps: usize) -> candle_core::Result<Vec<ModelBench>> {
 /// As a table.
 pub fn text(rows: &[ModelBench]) -> String {
     let mut s = format!(
-        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>10} {:>9} {:>22}\n",
+        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>11} {:>10} {:>9} {:>22}\n",
         "model",
         "deter",
         "hidden",
@@ -151,13 +156,14 @@ pub fn text(rows: &[ModelBench]) -> String {
         "imag",
         "wm ms",
         "beliefs ms",
+        "imagine ms",
         "ac ms",
         "upd/s",
         "beliefs all rows ms"
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>10.1} {:>9.2} {:>13.1} ({:.1}x)\n",
+            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>11.1} {:>10.1} {:>9.2} {:>13.1} ({:.1}x)\n",
             r.model,
             r.deter,
             r.hidden,
@@ -165,6 +171,7 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.imagination,
             r.world_model_ms,
             r.beliefs_ms,
+            r.imagination_ms,
             r.actor_critic_ms,
             r.updates_per_s,
             r.beliefs_all_rows_ms,

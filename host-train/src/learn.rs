@@ -408,6 +408,7 @@ fn actor_critic_backprop(
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut ents) = (Vec::new(), Vec::new());
+    let clock = std::time::Instant::now();
     for _ in 0..cfg.horizon {
         let feat = m.features(&x)?;
         let (mean, std) = m.actor(&feat)?;
@@ -423,6 +424,7 @@ fn actor_critic_backprop(
         feats.push(feat);
     }
     feats.push(m.features(&x)?);
+    let imagine_secs = clock.elapsed().as_secs_f64();
     let h = cfg.horizon;
     let after = Tensor::cat(&feats[1..], 0)?;
     let rewards = two_hot_mean(&m.reward_logits(&after)?)?; // [h*n, 1]
@@ -460,7 +462,7 @@ fn actor_critic_backprop(
     let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
     let critic = ce.mul(&w)?.mean_all()?;
     let mean_return = ret_vals.iter().sum::<f32>() / ret_vals.len() as f32;
-    Ok(AcOut { actor, critic, mean_return, scale })
+    Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }
 
 /// Actor-critic state kept across updates: the slow critic and the return scale.
@@ -481,6 +483,8 @@ pub struct AcOut {
     pub mean_return: f32,
     /// Return scale used.
     pub scale: f64,
+    /// Seconds spent in the imagined rollout itself (the rest of the call is losses).
+    pub imagine_secs: f64,
 }
 
 fn percentile(v: &mut [f32], p: f64) -> f32 {
@@ -504,6 +508,7 @@ pub fn actor_critic(
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
+    let clock = std::time::Instant::now();
     for _ in 0..cfg.horizon {
         let feat = m.features(&x)?.detach();
         let (mean, std) = m.actor(&feat)?;
@@ -523,6 +528,7 @@ pub fn actor_critic(
         feats.push(feat);
     }
     feats.push(m.features(&x)?.detach());
+    let imagine_secs = clock.elapsed().as_secs_f64();
     // Rewards and continuation of arriving at h+1; slow-critic values at every h.
     let after = Tensor::cat(&feats[1..], 0)?;
     let rewards = decode_two_hot(&m.reward_logits(&after)?)?;
@@ -564,7 +570,7 @@ pub fn actor_critic(
     let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
     let critic = ce.mul(&w)?.mean_all()?;
     let mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
-    Ok(AcOut { actor, critic, mean_return, scale })
+    Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }
 
 /// Moves the slow critic 2% towards the critic.
