@@ -1,11 +1,15 @@
 //! filter-core benchmark: host time per tick against the paper's recompute-from-checkpoint
 //! filter measured in the same run, MACs per tick, and on QEMU (Cortex-M4F) instructions per
-//! tick, instructions per MAC, flash and RAM. Prints a table, writes JSON. Figures are
-//! measured, never asserted.
+//! tick, instructions per MAC, flash and RAM; the stack baseline's cost beside the filter's.
+//! Prints a table, writes JSON. Figures are measured, never asserted.
 
 use da_tests::qemu::{build_firmware, lines_with, run_firmware, section_sizes};
+use filter_core::rng::{Stream, hash};
 use filter_core::selftest::{Pattern, ScriptedRun};
-use filter_core::{FilterConfig, Model, Recompute, RefModel, state_bytes};
+use filter_core::{
+    ActionMode, DelayFilter, Dims, FilterConfig, FrameStack, Input, Model, ModelDims, Recompute,
+    RefModel, Vector, state_bytes,
+};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -22,7 +26,9 @@ USAGE: filter-bench [--out FILE] [--ticks N] [--repeats N] [--quick] [--no-qemu]
 
 Patterns: zero-delay (every frame on time), uniform (delay U{0..D}), worst-case (every frame
 exactly D late). Baseline: Recompute::FromCheckpoint, the paper's filter, which recomputes
-kappa..t every tick; ratio = baseline time / incremental time.";
+kappa..t every tick; ratio = baseline time / incremental time. Also the stack baseline
+(FrameStack of the last D + 1 frames into a zero-window filter, delays U{0..D}) against the
+delay filter's incremental uniform-delay time: time ratio, MACs, RAM and blob size.";
 
 struct Args {
     out: String,
@@ -105,6 +111,72 @@ fn host_run<const D: usize>(
         ns_per_tick: median.as_nanos() as f64 / ticks as f64,
         steps_per_tick: steps as f64 / ticks as f64,
         macs_per_tick: macs(steps, posterior, ticks),
+    }
+}
+
+filter_core::model_dims! {
+    /// The stack baseline's model for D = 10: 11 slots of 17 + 1.
+    struct StackD10 { obs: 11 * 18, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
+}
+filter_core::model_dims! {
+    /// The stack baseline's model for D = 20: 21 slots of 17 + 1.
+    struct StackD20 { obs: 21 * 18, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
+}
+
+struct StackFigures {
+    ns_per_tick: f64,
+    macs_per_tick: f64,
+    state_bytes: usize,
+    blob_bytes: usize,
+}
+
+/// The stack baseline on the device path: frames with delays U{0..W-1} into a `FrameStack`,
+/// the stack into a zero-window filter, the actor: one posterior step per tick.
+fn stack_run<M: ModelDims, const W: usize>(ticks: u64, repeats: usize) -> StackFigures {
+    let mut buf = vec![0u8; 2 << 20];
+    let input = Input::Stack { window: W as u32 };
+    let n = filter_core::blob::write_random_blob_with_input(
+        &mut buf,
+        Dims::of::<M>(),
+        input,
+        7,
+        false,
+        "bench",
+    )
+    .expect("a stack blob fits 2 MiB");
+    let model = Model::<M>::from_blob(&buf[..n]).expect("stack blob loads");
+    let frame_len = FrameStack::<M, W>::FRAME_LEN;
+    let frame = |tau: u64| -> Vec<f32> {
+        (0..frame_len).map(|i| ((tau as f32) * 0.05 + i as f32).sin()).collect()
+    };
+    let mut times = Vec::new();
+    for _ in 0..repeats {
+        let mut stack = FrameStack::<M, W>::new();
+        let mut filter = DelayFilter::<M, 0, 1>::new(
+            &model,
+            FilterConfig { seed: 7, ..FilterConfig::default() },
+        );
+        let start = Instant::now();
+        for t in 0..ticks {
+            for tau in t.saturating_sub(W as u64 - 1)..=t {
+                if tau + hash(3, Stream::User, tau, 0, 0) % W as u64 == t {
+                    let _ = stack.receive(tau, &frame(tau));
+                }
+            }
+            let _ = filter.receive(t, stack.stacked().as_slice());
+            let action = model.act(&filter.features(), ActionMode::Mean, t);
+            let _ = filter.advance(std::hint::black_box(&action).as_slice());
+            let _ = stack.advance();
+        }
+        times.push(start.elapsed());
+    }
+    times.sort();
+    StackFigures {
+        ns_per_tick: times[times.len() / 2].as_nanos() as f64 / ticks as f64,
+        macs_per_tick: (Model::<M>::step_macs(true, true) + Model::<M>::actor_macs()) as f64,
+        state_bytes: std::mem::size_of::<FrameStack<M, W>>()
+            + std::mem::size_of::<DelayFilter<'_, M, 0, 1>>(),
+        blob_bytes: n,
     }
 }
 
@@ -193,6 +265,47 @@ fn main() {
         }
     }
 
+    // The stack baseline against the delay filter (incremental, uniform delays) measured above.
+    println!(
+        "\nStack baseline (FrameStack + zero-window filter, uniform delays), against the delay filter"
+    );
+    println!(
+        "{:>3} {:>12} {:>14} {:>7} {:>11} {:>12} {:>12} {:>12}",
+        "D", "ns/tick", "filter ns/tick", "ratio", "MACs/tick", "state B", "filter B", "blob B"
+    );
+    let mut stack_rows = Vec::new();
+    for d in [10usize, 20] {
+        let st = match d {
+            10 => stack_run::<StackD10, 11>(args.ticks, args.repeats),
+            _ => stack_run::<StackD20, 21>(args.ticks, args.repeats),
+        };
+        let da = host_rows
+            .iter()
+            .find(|r| r["d"] == d && r["pattern"] == Pattern::Uniform.name())
+            .map_or(f64::NAN, |r| r["incremental"]["ns_per_tick"].as_f64().unwrap_or(f64::NAN));
+        let filter_bytes = if d == 10 {
+            state_bytes::<RefModel, 10, 1>()
+        } else {
+            state_bytes::<RefModel, 20, 1>()
+        };
+        println!(
+            "{:>3} {:>12.0} {:>14.0} {:>6.2}x {:>11.0} {:>12} {:>12} {:>12}",
+            d,
+            st.ns_per_tick,
+            da,
+            st.ns_per_tick / da,
+            st.macs_per_tick,
+            st.state_bytes,
+            filter_bytes,
+            st.blob_bytes
+        );
+        stack_rows.push(json!({
+            "d": d, "ns_per_tick": st.ns_per_tick, "macs_per_tick": st.macs_per_tick,
+            "state_bytes": st.state_bytes, "blob_bytes": st.blob_bytes,
+            "delay_filter_uniform_ns_per_tick": da, "time_ratio_stack_over_delay_filter": st.ns_per_tick / da,
+        }));
+    }
+
     let mut result = json!({
         "model": {"obs": 17, "act": 6, "deter": 128, "groups": 8, "classes": 8, "hidden": 96,
                   "blob_bytes": n,
@@ -202,6 +315,7 @@ fn main() {
         "host": {"ticks": args.ticks, "repeats": args.repeats, "rows": host_rows,
                  "filter_state_bytes_d10": state_bytes::<RefModel, 10, 1>(),
                  "filter_state_bytes_d20": state_bytes::<RefModel, 20, 1>()},
+        "stack_baseline": stack_rows,
     });
 
     if args.qemu {
