@@ -122,6 +122,11 @@ pub fn run(blob: &[u8], log_path: &Path, out: &Path, seed: u64) -> Result<usize,
         std::fs::read_to_string(log_path).map_err(|e| SimError::Io(log_path.to_path_buf(), e))?;
     let log = parse_log(&text, log_path)?;
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
+    if weights.input != filter_core::Input::Frames {
+        return Err(SimError::BlobMismatch(
+            "replay feeds frames to the delay filter; this blob takes stacked frames (method stack): run it with `firmware-sim run --agent stack`".into(),
+        ));
+    }
     let lines = with_model(weights.dims, Replay { blob, log: &log, seed })??;
     write_atomic(out, lines.as_bytes())?;
     Ok(log.len())

@@ -143,6 +143,7 @@ fn assert_refused(args: &[&str], needle: &str) {
     std::fs::write(dir.path().join("state.json"), "{\"qpos\": [1, 2]").unwrap();
     std::fs::write(dir.path().join("actions.csv"), "0.1,0.2,x\n").unwrap();
     std::fs::write(dir.path().join("log.jsonl"), "{\"tick\": 0, \"frames\": [}\n").unwrap();
+    std::fs::write(dir.path().join("good.jsonl"), "{\"tick\": 0, \"frames\": []}\n").unwrap();
     let o = sim(args, dir.path());
     assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
     let err = stderr(&o);
@@ -169,6 +170,7 @@ fn bad_input_gives_one_line_and_exit_code_2() {
     assert_refused(&["run", "--model", "stack5.blob", "--max-delay", "10"], "--max-delay 5");
     assert_refused(&["run", "--model", "cheetah.blob", "--agent", "stack"], "--method stack");
     assert_refused(&["run", "--agent", "stack", "--task", "hopper-pos"], "not compiled");
+    assert_refused(&["replay", "--model", "stack5.blob", "--log", "good.jsonl"], "stacked frames");
     assert_refused(
         &["rollout", "--task", "hopper", "--state", "state.json", "--actions", "actions.csv"],
         "state.json",
