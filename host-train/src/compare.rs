@@ -16,8 +16,9 @@ pub struct Curve {
     pub eval: Vec<(f64, f64)>,
 }
 
-/// Reads `DIR` or `NAME=DIR`: the run's metrics.jsonl, labelled by its method.
-pub fn read_curve(arg: &str) -> Result<Curve, String> {
+/// Reads `DIR` or `NAME=DIR`: the run's metrics.jsonl, labelled by its method; with
+/// `until`, only the rows at or before that many env steps.
+pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
     let (name, dir) = match arg.split_once('=') {
         Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
         None => (None, PathBuf::from(arg)),
@@ -29,7 +30,9 @@ pub fn read_curve(arg: &str) -> Result<Curve, String> {
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let m: Metrics = serde_json::from_str(line)
             .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
-        rows.push(m);
+        if until.is_none_or(|u| m.env_steps <= u) {
+            rows.push(m);
+        }
     }
     let label = match name {
         Some(n) => n,
@@ -78,8 +81,8 @@ pub fn table_csv(curves: &[Curve]) -> String {
 }
 
 /// Reads the runs, writes the PNG and the CSV next to it, prints the table.
-pub fn run(args: &[String], out: &Path) -> Result<(), String> {
-    let curves = args.iter().map(|a| read_curve(a)).collect::<Result<Vec<_>, _>>()?;
+pub fn run(args: &[String], out: &Path, until: Option<u64>) -> Result<(), String> {
+    let curves = args.iter().map(|a| read_curve(a, until)).collect::<Result<Vec<_>, _>>()?;
     let series: Vec<(&str, Vec<(f64, f64)>)> =
         curves.iter().map(|c| (c.label.as_str(), c.eval.clone())).collect();
     firmware_sim::plot::write_curve(

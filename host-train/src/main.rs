@@ -48,6 +48,9 @@ enum Command {
         /// Output PNG (the CSV goes next to it).
         #[arg(long, default_value = "compare.png")]
         out: PathBuf,
+        /// Only evaluations at or before this many env steps (compare equal budgets).
+        #[arg(long)]
+        until: Option<u64>,
     },
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
@@ -308,7 +311,7 @@ fn main() {
             Ok(())
         }),
         Command::Inspect { blob } => inspect(&blob),
-        Command::Compare { runs, out } => host_train::compare::run(&runs, &out),
+        Command::Compare { runs, out, until } => host_train::compare::run(&runs, &out, until),
         Command::Bench { reps, json, .. } => {
             host_train::bench::run(reps.max(1)).map_err(|e| e.to_string()).and_then(|rows| {
                 print!("{}", host_train::bench::text(&rows));

@@ -38,6 +38,10 @@ fn quick_train_export_and_run_in_the_simulator() {
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 3, "{csv}");
     assert!(lines[1].starts_with("da,300,") && lines[2].starts_with("again,300,"), "{csv}");
+    let o = ht(&["compare", "runs/q", "--until", "100", "--out", "cmp/u.png"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let csv = std::fs::read_to_string(dir.path().join("cmp/u.csv")).unwrap();
+    assert!(csv.lines().nth(1).unwrap().starts_with("da,100,"), "{csv}");
     let o = ht(&["compare", "no-such-run"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     assert!(err(&o).contains("no-such-run"), "{}", err(&o));
