@@ -394,6 +394,42 @@ fn two_hot_mean(logits: &Tensor) -> Result<Tensor> {
     e.sign()?.mul(&(e.abs()?.exp()? - 1.0)?)
 }
 
+/// Weights of imagined step `k` (row `k * n + i`): the product of the continuation
+/// probabilities before it, so steps after a likely termination count less.
+fn continuation_weights(
+    conts: &[f32],
+    h: usize,
+    n: usize,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let mut w = vec![0f32; h * n];
+    for i in 0..n {
+        let mut acc = 1.0f32;
+        for k in 0..h {
+            w[k * n + i] = acc;
+            acc *= conts[k * n + i];
+        }
+    }
+    Tensor::from_vec(w, (h * n, 1), dev)
+}
+
+/// Updates the EMA of the returns' 5th-95th percentile range and returns the scale
+/// (at least 1) that normalises them.
+fn update_return_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
+    let mut sorted = returns.to_vec();
+    let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
+    ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;
+    ac.range_ema.max(1.0)
+}
+
+/// The critic's two-hot cross-entropy on the lambda-returns, at the (detached) features of
+/// the imagined steps, weighted by `w`.
+fn critic_loss(m: &HostModel, before: &Tensor, returns: &[f32], w: &Tensor) -> Result<Tensor> {
+    let target = two_hot(returns, before.device())?;
+    let ce = (log_softmax(&m.critic_logits(before)?)? * target)?.sum_keepdim(1)?.neg()?;
+    ce.mul(w)?.mean_all()
+}
+
 /// Actor loss by backpropagation through the imagined dynamics (Dreamer's continuous-action
 /// estimator); the critic loss is as in [`actor_critic`].
 fn actor_critic_backprop(
@@ -440,27 +476,13 @@ fn actor_critic_backprop(
     }
     // Weights: cumulative continuation, not differentiated.
     let c = conts.detach().flatten_all()?.to_vec1::<f32>()?;
-    let mut w = vec![0f32; h * n];
-    for i in 0..n {
-        let mut acc = 1.0f32;
-        for k in 0..h {
-            w[k * n + i] = acc;
-            acc *= c[k * n + i];
-        }
-    }
-    let w = Tensor::from_vec(w, (h * n, 1), dev)?;
+    let w = continuation_weights(&c, h, n, dev)?;
     let returns = Tensor::cat(&rets, 0)?;
     let ret_vals = returns.detach().flatten_all()?.to_vec1::<f32>()?;
-    let mut sorted = ret_vals.clone();
-    let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
-    ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;
-    let scale = ac.range_ema.max(1.0);
+    let scale = update_return_scale(ac, &ret_vals);
     let ent = Tensor::cat(&ents, 0)?;
     let actor = ((returns.mul(&w)? / scale)?.neg()? - (ent.mul(&w)? * cfg.entropy)?)?.mean_all()?;
-    let target = two_hot(&ret_vals, dev)?;
-    let before = Tensor::cat(&feats[..h], 0)?.detach();
-    let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
-    let critic = ce.mul(&w)?.mean_all()?;
+    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?.detach(), &ret_vals, &w)?;
     let mean_return = ret_vals.iter().sum::<f32>() / ret_vals.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }
@@ -492,7 +514,7 @@ fn percentile(v: &mut [f32], p: f64) -> f32 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Imagines `horizon` steps from (a random subset of) `starts` and returns the losses.
+/// Imagines `horizon` steps from every start in `starts` and returns the losses.
 pub fn actor_critic(
     m: &HostModel,
     starts: &LatentT,
@@ -539,7 +561,6 @@ pub fn actor_critic(
     let h = cfg.horizon;
     let at = |k: usize, i: usize| k * n + i;
     let mut returns = vec![0f32; h * n];
-    let mut weights = vec![0f32; h * n];
     for i in 0..n {
         let mut next = values[at(h, i)];
         for k in (0..h).rev() {
@@ -548,27 +569,16 @@ pub fn actor_critic(
             next = (rewards[at(k, i)] as f64 + cfg.gamma * c * boot) as f32;
             returns[at(k, i)] = next;
         }
-        let mut w = 1.0f32;
-        for k in 0..h {
-            weights[at(k, i)] = w;
-            w *= conts[at(k, i)];
-        }
     }
-    let mut sorted = returns.clone();
-    let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
-    ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;
-    let scale = ac.range_ema.max(1.0);
+    let scale = update_return_scale(ac, &returns);
     let adv: Vec<f32> =
         (0..h * n).map(|j| ((returns[j] - values[j]) as f64 / scale) as f32).collect();
     let adv = Tensor::from_vec(adv, (h * n, 1), dev)?;
-    let w = Tensor::from_vec(weights, (h * n, 1), dev)?;
+    let w = continuation_weights(&conts, h, n, dev)?;
     let logp = Tensor::cat(&logps, 0)?;
     let ent = Tensor::cat(&ents, 0)?;
     let actor = ((logp.mul(&adv)?.neg()? - (ent * cfg.entropy)?)?.mul(&w)?).mean_all()?;
-    let target = two_hot(&returns, dev)?;
-    let before = Tensor::cat(&feats[..h], 0)?;
-    let ce = (log_softmax(&m.critic_logits(&before)?)? * target)?.sum_keepdim(1)?.neg()?;
-    let critic = ce.mul(&w)?.mean_all()?;
+    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?, &returns, &w)?;
     let mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }
