@@ -1,16 +1,20 @@
 //! The weight blob: one versioned, CRC-checked file that the host exports and the device
 //! reads in place from flash. The byte layout is specified in `FORMAT.md`.
 //!
-//! Loading ([`Weights::parse`]) checks everything before any tensor is used and returns a
-//! [`LoadError`] naming the first problem. Tensors stay in the blob: a [`Tensor`] is a view
-//! of 4-byte little-endian words, decoded one at a time as the layers run, so nothing is
-//! copied into RAM and no `unsafe` cast is needed.
-//!
-//! Writing ([`write_blob`]) needs no allocation either: it fills a caller's buffer, pulling
-//! each tensor's values from a callback.
+//! This module holds the format (magic, versions, header, tensor table, [`TensorId`]) and
+//! the parser: [`Weights::parse`] checks everything before any tensor is used and returns a
+//! [`LoadError`] naming the first problem. Tensors stay in the blob as [`Tensor`] views
+//! ([`crate::tensor`]: read in place as `f32`, or decoded word by word when the buffer is
+//! misaligned or the host big-endian, chosen once here). Writing lives in
+//! [`crate::writer`] (re-exported here): it fills a caller's buffer without allocation.
 
 use crate::crc32::crc32;
 use crate::dims::Dims;
+pub use crate::tensor::Tensor;
+pub use crate::writer::{
+    TensorSource, WriteError, random_init_value, write_blob, write_blob_with_input,
+    write_random_blob, write_random_blob_with_input,
+};
 use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.
@@ -287,23 +291,25 @@ pub const REQUIRED_TENSORS: usize = 28;
 /// Number of tensors in the optional decoder set.
 pub const DECODER_TENSORS: usize = 5;
 
-/// Shape (rows, cols) of tensor `index` of [`TENSOR_NAMES`] for the given dims.
+/// Shape (rows, cols) of tensor `index` of [`TENSOR_NAMES`] for the given dims (`(0, 0)`
+/// for an unknown index). Arithmetic saturates, so absurd header dims give a shape no table
+/// entry matches instead of an overflow.
 pub const fn tensor_shape(index: usize, d: &Dims) -> (u32, u32) {
     let (o, a, h, det, z, f) = (d.obs, d.act, d.hidden, d.deter, d.stoch(), d.feat());
     match index {
         0 | 1 => (o, 1),
         2 | 3 => (a, 1),
         4 => (h, o),
-        7 => (h, z + a),
-        10 => (3 * det, h + det),
-        11 | 12 => (3 * det, 1),
+        7 => (h, z.saturating_add(a)),
+        10 => (det.saturating_mul(3), h.saturating_add(det)),
+        11 | 12 => (det.saturating_mul(3), 1),
         13 => (h, det),
         16 | 21 => (z, h),
         17 | 22 => (z, 1),
-        18 => (h, det + h),
+        18 => (h, det.saturating_add(h)),
         23 | 28 => (h, f),
-        26 => (2 * a, h),
-        27 => (2 * a, 1),
+        26 => (a.saturating_mul(2), h),
+        27 => (a.saturating_mul(2), 1),
         31 => (o, h),
         32 => (o, 1),
         5 | 6 | 8 | 9 | 14 | 15 | 19 | 20 | 24 | 25 | 29 | 30 => (h, 1),
@@ -311,98 +317,70 @@ pub const fn tensor_shape(index: usize, d: &Dims) -> (u32, u32) {
     }
 }
 
-/// A read-only view of one tensor in the blob: row-major little-endian `f32` words.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Tensor<'a> {
-    words: &'a [[u8; 4]],
-    rows: usize,
-    cols: usize,
+/// The tensors by name, in table order ([`TENSOR_NAMES`]); `id as usize` is the index.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[allow(missing_docs)] // each variant is the tensor of the same name in `TENSOR_NAMES`
+pub enum TensorId {
+    ObsShift,
+    ObsScale,
+    ActLow,
+    ActHigh,
+    EncW,
+    EncLnG,
+    EncLnB,
+    ImgW,
+    ImgLnG,
+    ImgLnB,
+    GruW,
+    GruLnG,
+    GruLnB,
+    PriorW1,
+    PriorLnG,
+    PriorLnB,
+    PriorW2,
+    PriorB2,
+    PostW1,
+    PostLnG,
+    PostLnB,
+    PostW2,
+    PostB2,
+    ActorW1,
+    ActorLnG,
+    ActorLnB,
+    ActorW2,
+    ActorB2,
+    DecW1,
+    DecLnG,
+    DecLnB,
+    DecW2,
+    DecB2,
 }
 
-impl<'a> Tensor<'a> {
-    /// Rows.
-    pub fn rows(&self) -> usize {
-        self.rows
+impl TensorId {
+    /// The name in the tensor table.
+    #[allow(clippy::indexing_slicing)] // every variant's index is in the table (checked below)
+    pub const fn name(self) -> &'static str {
+        TENSOR_NAMES[self as usize]
     }
-    /// Columns.
-    pub fn cols(&self) -> usize {
-        self.cols
+    /// Shape (rows, cols) for `dims`.
+    pub const fn shape(self, dims: &Dims) -> (u32, u32) {
+        tensor_shape(self as usize, dims)
     }
-    /// The raw words (for LayerNorm gains and biases).
-    pub fn words(&self) -> &'a [[u8; 4]] {
-        self.words
-    }
-    /// Element `i` (row-major), or 0.0 past the end.
-    pub fn get(&self, i: usize) -> f32 {
-        self.words.get(i).map_or(0.0, |w| f32::from_le_bytes(*w))
-    }
-    /// Iterates the elements.
-    pub fn iter(&self) -> impl Iterator<Item = f32> + 'a {
-        self.words.iter().map(|w| f32::from_le_bytes(*w))
-    }
-
-    /// `out[i] += sum_j W[i, col + j] * x[j]`, `j` ascending, for every row `i`.
-    #[inline]
-    pub fn matvec_acc(&self, col: usize, x: &[f32], out: &mut [f32]) {
-        if self.cols == 0 {
-            return;
-        }
-        for (row, y) in self.words.chunks_exact(self.cols).zip(out.iter_mut()) {
-            let seg = row.get(col..col + x.len()).unwrap_or(&[]);
-            *y = dot_acc(*y, seg, x);
-        }
-    }
-
-    /// Like [`matvec_acc`](Self::matvec_acc) but skips exact zeros in `x` (one-hot latents).
-    ///
-    /// Bit-identical to the dense version: the per-row sums still run in `j` order, and
-    /// adding `w * 0.0` to an accumulator that started at `+0.0` never changes it.
-    #[inline]
-    pub fn matvec_acc_sparse(&self, col: usize, x: &[f32], out: &mut [f32]) {
-        if self.cols == 0 {
-            return;
-        }
-        for (j, xv) in x.iter().enumerate() {
-            if *xv == 0.0 {
-                continue;
-            }
-            for (row, y) in self.words.chunks_exact(self.cols).zip(out.iter_mut()) {
-                if let Some(w) = row.get(col + j) {
-                    *y += f32::from_le_bytes(*w) * *xv;
-                }
-            }
-        }
-    }
-
-    /// `out[i] += v[i]` (bias add).
-    #[inline]
-    pub fn add_to(&self, out: &mut [f32]) {
-        for (y, w) in out.iter_mut().zip(self.words) {
-            *y += f32::from_le_bytes(*w);
-        }
-    }
+    /// The first tensor of each five-tensor MLP head (`w1`, `ln.g`, `ln.b`, `w2`, `b2`).
+    pub const PRIOR: TensorId = TensorId::PriorW1;
+    /// See [`TensorId::PRIOR`].
+    pub const POSTERIOR: TensorId = TensorId::PostW1;
+    /// See [`TensorId::PRIOR`].
+    pub const ACTOR: TensorId = TensorId::ActorW1;
+    /// See [`TensorId::PRIOR`].
+    pub const DECODER: TensorId = TensorId::DecW1;
 }
 
-/// `acc + w[0] x[0] + w[1] x[1] + ...`, summed strictly left to right. Unrolled by four to
-/// cut loop overhead on Cortex-M; the order of the additions is unchanged, so the result is
-/// bit-identical to the plain loop.
-#[inline(always)]
-fn dot_acc(mut acc: f32, w: &[[u8; 4]], x: &[f32]) -> f32 {
-    let (w4, w_rest) = w.as_chunks::<4>();
-    let (x4, x_rest) = x.as_chunks::<4>();
-    for (w, x) in w4.iter().zip(x4) {
-        let [w0, w1, w2, w3] = *w;
-        let [x0, x1, x2, x3] = *x;
-        acc += f32::from_le_bytes(w0) * x0;
-        acc += f32::from_le_bytes(w1) * x1;
-        acc += f32::from_le_bytes(w2) * x2;
-        acc += f32::from_le_bytes(w3) * x3;
-    }
-    for (w, x) in w_rest.iter().zip(x_rest) {
-        acc += f32::from_le_bytes(*w) * *x;
-    }
-    acc
-}
+// The enum and the name table list the same tensors in the same order.
+const _: () = {
+    assert!(TensorId::DecB2 as usize + 1 == TENSOR_NAMES.len());
+    assert!(TensorId::ActorB2 as usize + 1 == REQUIRED_TENSORS);
+};
 
 /// A parsed, fully checked blob: header fields plus a view of every tensor.
 #[derive(Clone, Debug)]
@@ -417,6 +395,7 @@ pub struct Weights<'a> {
     pub has_decoder: bool,
     /// The blob's CRC-32 (identifies the exact weights).
     pub crc: u32,
+    in_place: bool,
     tensors: [Tensor<'a>; REQUIRED_TENSORS + DECODER_TENSORS],
 }
 
@@ -440,7 +419,27 @@ impl<'a> Weights<'a> {
     /// Parses and checks a blob. Checks run in this order, and the first failure is
     /// returned: length of the preamble, magic, version, flags, declared length, CRC,
     /// header decoding, tensor table (names, shapes, ranges), finite values, scaling.
+    ///
+    /// The tensors are read in place as `f32` when the blob starts on a 4-byte boundary and
+    /// the target is little-endian, and decoded word by word otherwise
+    /// ([`reads_in_place`](Self::reads_in_place) says which); the results are identical.
     pub fn parse(blob: &'a [u8]) -> Result<Self, LoadError> {
+        let aligned = (blob.as_ptr() as usize).is_multiple_of(4);
+        Self::parse_with(blob, aligned && cfg!(target_endian = "little"))
+    }
+
+    /// Like [`parse`](Self::parse) but always decodes the tensors word by word (the path a
+    /// misaligned buffer or a big-endian host takes; for tests and comparisons).
+    pub fn parse_decoded(blob: &'a [u8]) -> Result<Self, LoadError> {
+        Self::parse_with(blob, false)
+    }
+
+    /// Whether the tensors are read in place as `f32` (else decoded from bytes on use).
+    pub fn reads_in_place(&self) -> bool {
+        self.in_place
+    }
+
+    fn parse_with(blob: &'a [u8], in_place: bool) -> Result<Self, LoadError> {
         let len = blob.len();
         if len < PREAMBLE_LEN + 4 {
             return Err(LoadError::Truncated { needed: PREAMBLE_LEN + 4, len });
@@ -470,9 +469,8 @@ impl<'a> Weights<'a> {
         if stored != computed {
             return Err(LoadError::BadCrc { stored, computed });
         }
-        let header_bytes = blob
-            .get(PREAMBLE_LEN..PREAMBLE_LEN.saturating_add(header_len))
-            .ok_or(LoadError::BadHeader)?;
+        let header_end = PREAMBLE_LEN.checked_add(header_len).ok_or(LoadError::BadHeader)?;
+        let header_bytes = blob.get(PREAMBLE_LEN..header_end).ok_or(LoadError::BadHeader)?;
         let (header, input, rest) = if version == 1 {
             let (h, rest): (Header<'a>, &[u8]) =
                 postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
@@ -486,8 +484,8 @@ impl<'a> Weights<'a> {
             return Err(LoadError::BadHeader);
         }
         // Data starts at the next multiple of 4; the padding must be zero.
-        let data_start = (PREAMBLE_LEN + header_len).next_multiple_of(4);
-        match blob.get(PREAMBLE_LEN + header_len..data_start) {
+        let data_start = header_end.checked_next_multiple_of(4).ok_or(LoadError::BadHeader)?;
+        match blob.get(header_end..data_start) {
             Some(pad) if pad.iter().all(|b| *b == 0) => {}
             _ => return Err(LoadError::BadHeader),
         }
@@ -543,8 +541,7 @@ impl<'a> Weights<'a> {
                 return Err(LoadError::TensorRange(name));
             }
             let bytes = blob.get(start..end).ok_or(LoadError::TensorRange(name))?;
-            let (words, _) = bytes.as_chunks::<4>();
-            *slot = Tensor { words, rows: entry.rows as usize, cols: entry.cols as usize };
+            *slot = Tensor::new(bytes, entry.rows as usize, entry.cols as usize, in_place);
         }
         for (i, seen) in found.iter().enumerate().take(REQUIRED_TENSORS) {
             if !seen {
@@ -571,15 +568,22 @@ impl<'a> Weights<'a> {
             input,
             has_decoder,
             crc: stored,
+            in_place,
             tensors,
         };
-        if let Some(index) = w.tensor(1).iter().position(|s| s <= 0.0) {
+        if let Some(index) = w.get(TensorId::ObsScale).iter().position(|s| s <= 0.0) {
             return Err(LoadError::BadScaling { name: "obs.scale", index: index as u32 });
         }
-        if let Some(index) = w.tensor(2).iter().zip(w.tensor(3).iter()).position(|(l, h)| l >= h) {
+        let (low, high) = (w.get(TensorId::ActLow), w.get(TensorId::ActHigh));
+        if let Some(index) = low.iter().zip(high.iter()).position(|(l, h)| l >= h) {
             return Err(LoadError::BadScaling { name: "act.high", index: index as u32 });
         }
         Ok(w)
+    }
+
+    /// Tensor `id` (empty if absent: only the optional decoder can be).
+    pub fn get(&self, id: TensorId) -> Tensor<'a> {
+        self.tensor(id as usize)
     }
 
     /// Tensor `index` of [`TENSOR_NAMES`] (empty if absent).
@@ -612,203 +616,4 @@ impl<'a> Weights<'a> {
         }
         Ok(())
     }
-}
-
-/// Why a blob could not be written.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum WriteError {
-    /// The output buffer is too small; `needed` bytes are required.
-    BufferTooSmall {
-        /// Bytes required.
-        needed: usize,
-    },
-    /// More than [`MAX_TENSORS`] tensors.
-    TooManyTensors,
-    /// The header could not be encoded.
-    Encode,
-    /// The blob would exceed 4 GiB.
-    TooLarge,
-}
-
-impl core::fmt::Display for WriteError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        match self {
-            WriteError::BufferTooSmall { needed } => {
-                write!(f, "output buffer too small: {needed} bytes needed")
-            }
-            WriteError::TooManyTensors => write!(f, "more than {MAX_TENSORS} tensors"),
-            WriteError::Encode => write!(f, "header encoding failed"),
-            WriteError::TooLarge => write!(f, "blob would exceed 4 GiB"),
-        }
-    }
-}
-
-impl core::error::Error for WriteError {}
-
-/// One tensor to write: name, shape, and a function giving element `i` (row-major).
-pub struct TensorSource<'s> {
-    /// Name (see [`TENSOR_NAMES`]).
-    pub name: &'s str,
-    /// Rows.
-    pub rows: u32,
-    /// Columns.
-    pub cols: u32,
-    /// Element `i` of `rows * cols`.
-    pub values: &'s dyn Fn(usize) -> f32,
-}
-
-fn build_header<'s>(
-    dims: Dims,
-    provenance: Provenance<'s>,
-    tensors: &[TensorSource<'s>],
-    data_start: usize,
-) -> Result<(Header<'s>, usize), WriteError> {
-    let mut table = heapless::Vec::new();
-    let mut at = data_start;
-    for t in tensors {
-        let offset = u32::try_from(at).map_err(|_| WriteError::TooLarge)?;
-        table
-            .push(TableEntry { name: t.name, rows: t.rows, cols: t.cols, offset })
-            .map_err(|_| WriteError::TooManyTensors)?;
-        at += t.rows as usize * t.cols as usize * 4;
-    }
-    Ok((Header { dims, provenance, tensors: table }, at))
-}
-
-/// Writes a blob of a frame-input model into `out` and returns its length. Pass an empty
-/// `out` to learn the length (the error is then [`WriteError::BufferTooSmall`] with the
-/// size).
-pub fn write_blob(
-    out: &mut [u8],
-    dims: Dims,
-    provenance: Provenance<'_>,
-    tensors: &[TensorSource<'_>],
-) -> Result<usize, WriteError> {
-    write_blob_with_input(out, dims, Input::Frames, provenance, tensors)
-}
-
-/// Like [`write_blob`] for any [`Input`]: frames are written as format version 1, a stacked
-/// input as version 2 (the oldest version that can say it).
-pub fn write_blob_with_input(
-    out: &mut [u8],
-    dims: Dims,
-    input: Input,
-    provenance: Provenance<'_>,
-    tensors: &[TensorSource<'_>],
-) -> Result<usize, WriteError> {
-    let version: u16 = if input == Input::Frames { 1 } else { 2 };
-    // Offsets are varints in the header, so the header length depends on them: iterate to a
-    // fixed point on the data start (padding to 4 bytes absorbs most changes).
-    let mut data_start = PREAMBLE_LEN;
-    let mut scratch = [0u8; 4096];
-    let mut rounds = 0;
-    let (header_len, end) = loop {
-        let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
-        let encoded_len = if version == 1 {
-            postcard::to_slice(&header, &mut scratch).map(|e| e.len())
-        } else {
-            postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch).map(|e| e.len())
-        }
-        .map_err(|_| WriteError::Encode)?;
-        let start = (PREAMBLE_LEN + encoded_len).next_multiple_of(4);
-        if start == data_start {
-            break (encoded_len, data_end);
-        }
-        data_start = start;
-        rounds += 1;
-        if rounds > 8 {
-            return Err(WriteError::Encode);
-        }
-    };
-    let total = end + 4;
-    let total_u32 = u32::try_from(total).map_err(|_| WriteError::TooLarge)?;
-    if out.len() < total {
-        return Err(WriteError::BufferTooSmall { needed: total });
-    }
-    let (out, _) = out.split_at_mut(total);
-    out.fill(0);
-    let header_bytes = scratch.get(..header_len).ok_or(WriteError::Encode)?;
-    let put = |out: &mut [u8], at: usize, bytes: &[u8]| {
-        if let Some(dst) = out.get_mut(at..at + bytes.len()) {
-            dst.copy_from_slice(bytes);
-        }
-    };
-    put(out, 0, &MAGIC);
-    put(out, 4, &version.to_le_bytes());
-    put(out, 6, &0u16.to_le_bytes());
-    put(out, 8, &(header_len as u32).to_le_bytes());
-    put(out, 12, &total_u32.to_le_bytes());
-    put(out, PREAMBLE_LEN, header_bytes);
-    let mut at = data_start;
-    for t in tensors {
-        for i in 0..t.rows as usize * t.cols as usize {
-            put(out, at, &(t.values)(i).to_le_bytes());
-            at += 4;
-        }
-    }
-    let crc = crc32(out.get(..total - 4).unwrap_or(&[]));
-    put(out, total - 4, &crc.to_le_bytes());
-    Ok(total)
-}
-
-/// Deterministic random initial value of element `i` of tensor `index` for `dims`:
-/// weights `U(-1/sqrt(cols), 1/sqrt(cols))`, LayerNorm gains 1, biases and shifts 0, scales 1,
-/// action bounds -1 and 1.
-pub fn random_init_value(index: usize, dims: &Dims, seed: u64, i: usize) -> f32 {
-    let name = TENSOR_NAMES.get(index).copied().unwrap_or("");
-    let (_, cols) = tensor_shape(index, dims);
-    if name == "obs.scale" || name == "act.high" || name.ends_with(".ln.g") {
-        1.0
-    } else if name == "act.low" {
-        -1.0
-    } else if name.ends_with(".w") || name.ends_with(".w1") || name.ends_with(".w2") {
-        let u = crate::rng::uniform(seed, crate::rng::Stream::User, index as u64, 0, i as u32);
-        (2.0 * u - 1.0) / libm::sqrtf(cols as f32)
-    } else {
-        0.0
-    }
-}
-
-/// Writes a blob of deterministic random weights (labelled `random_init`) for `dims`.
-pub fn write_random_blob(
-    out: &mut [u8],
-    dims: Dims,
-    seed: u64,
-    with_decoder: bool,
-    commit: &str,
-) -> Result<usize, WriteError> {
-    write_random_blob_with_input(out, dims, Input::Frames, seed, with_decoder, commit)
-}
-
-/// [`write_random_blob`] for any [`Input`].
-pub fn write_random_blob_with_input(
-    out: &mut [u8],
-    dims: Dims,
-    input: Input,
-    seed: u64,
-    with_decoder: bool,
-    commit: &str,
-) -> Result<usize, WriteError> {
-    let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
-    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
-        core::array::from_fn(|idx| move |i: usize| random_init_value(idx, &dims, seed, i));
-    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
-    for (idx, fill) in fills.iter().enumerate().take(count) {
-        let (rows, cols) = tensor_shape(idx, &dims);
-        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
-        sources
-            .push(TensorSource { name, rows, cols, values: fill })
-            .map_err(|_| WriteError::TooManyTensors)?;
-    }
-    let provenance = Provenance {
-        task: "none",
-        delay: "none",
-        method: "random-init",
-        seed,
-        commit,
-        env_steps: 0,
-        random_init: true,
-    };
-    write_blob_with_input(out, dims, input, provenance, &sources)
 }

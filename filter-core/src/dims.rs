@@ -88,12 +88,13 @@ impl Dims {
 
     /// Stochastic state size `groups * classes`.
     pub const fn stoch(&self) -> u32 {
-        self.groups * self.classes
+        // Saturating: a corrupt header's dims must not overflow (the parser refuses them).
+        self.groups.saturating_mul(self.classes)
     }
 
     /// Belief feature size `deter + groups * classes`.
     pub const fn feat(&self) -> u32 {
-        self.deter + self.stoch()
+        self.deter.saturating_add(self.stoch())
     }
 }
 

@@ -28,6 +28,34 @@
 //! arrive in time: it is declared lost, keeps its prior, and the checkpoint moves on. A frame
 //! for it that turns up later is refused as [`FrameError::TooLate`].
 //!
+//! # Step budget (a bounded worst case)
+//! With [`FilterConfig::max_steps_per_tick`] set to `B`, no tick computes more than `B`
+//! steps (a step is one tick of the RSSM for all `K` particles; the optional surprise signal
+//! adds one prior head on top, see [`FilterConfig::surprise`]). When late frames need more
+//! recompute than the budget leaves, the filter starts a *catch-up pass*: it fixes the set of
+//! frames received so far as the pass's target, keeps publishing its last exact belief carried
+//! forward by one prior step per tick, and spends the rest of each tick's budget recomputing
+//! the window from the earliest changed tick for that target. When the pass reaches the
+//! current tick its belief is published. Frames received during a pass wait for the next one.
+//!
+//! **Guarantee.** At every tick `t` the belief is, bit for bit, the unbudgeted filter's belief
+//! given the frames received by tick `t - lag` ([`Health::lag`]) minus the frames the budget
+//! dropped ([`Counters::budget_dropped`]). A frame is dropped only when its tick leaves the
+//! window before a pass could fuse it (it waited behind a running pass, or arrived at the
+//! window edge after the tick's budget was spent). `lag` is 0 whenever the frames that arrived
+//! need no more recompute than the budget allows; under a sustained overload it stays
+//! bounded, because each pass fixes its target. With no budget (`None`, the default) the
+//! filter is exactly the incremental filter above. Hand a tick's frames in before reading its
+//! belief; a frame handed in after that counts from the next tick on.
+//!
+//! # Health
+//! [`DelayFilter::health`] gives the figures a firmware's safety logic can act on each tick:
+//! staleness, frames missing in the window, lost and dropped frames, steps computed this
+//! tick, catch-up lag and the surprise (KL) of the newest fused frame. All but the surprise
+//! are counters the filter keeps anyway (reading them scans the `D + 1` slots, no model
+//! math); the surprise costs one prior head (`H*DET + Z*H` MACs, about a sixth of a step)
+//! per tick that fuses a newer frame, and can be switched off.
+//!
 //! # Memory
 //! `size_of::<DelayFilter<M, D, K>>()` is fixed at compile time; see [`state_bytes`].
 
@@ -53,11 +81,28 @@ pub struct FilterConfig {
     pub sampling: Sampling,
     /// Recompute policy.
     pub recompute: Recompute,
+    /// Most steps per tick (see the module docs' *Step budget*); `None`: unlimited. A budget
+    /// below [`MIN_STEP_BUDGET`] is raised to it (a catch-up pass needs one step to carry the
+    /// belief forward, one to keep pace with the new tick, and one to gain on the backlog). Applies to [`Recompute::Incremental`];
+    /// [`Recompute::FromCheckpoint`] is the paper's unbounded baseline and ignores it.
+    pub max_steps_per_tick: Option<u32>,
+    /// Compute [`Health::surprise`] (one prior head per tick that fuses a newer frame).
+    pub surprise: bool,
 }
+
+/// The smallest step budget: one step carries the published belief forward, one keeps pace
+/// with the new tick a catch-up pass must also cover, and one gains on the backlog.
+pub const MIN_STEP_BUDGET: u32 = 3;
 
 impl Default for FilterConfig {
     fn default() -> Self {
-        FilterConfig { seed: 0, sampling: Sampling::Sample, recompute: Recompute::Incremental }
+        FilterConfig {
+            seed: 0,
+            sampling: Sampling::Sample,
+            recompute: Recompute::Incremental,
+            max_steps_per_tick: None,
+            surprise: true,
+        }
     }
 }
 
@@ -147,6 +192,35 @@ pub struct Counters {
     pub ticks_recomputed: u32,
     /// Of those, steps that used the posterior (a frame was in); the rest used the prior.
     pub posterior_steps: u32,
+    /// Accepted frames the step budget could not fuse before their tick left the window.
+    pub budget_dropped: u32,
+}
+
+/// Per-tick figures for a firmware's safety logic ([`DelayFilter::health`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Health {
+    /// Ticks: `now - kappa`, how far the oldest still-missing frame lies behind the current
+    /// tick (0 when nothing older than the current tick is missing).
+    pub staleness: u64,
+    /// Ticks of the window `max(0, now - D) ..= now` whose frame has not arrived.
+    pub missing_in_window: u32,
+    /// Frames declared lost since the reset (their tick left the window without a frame).
+    pub lost: u32,
+    /// Accepted frames dropped by the step budget since the reset.
+    pub budget_dropped: u32,
+    /// Steps computed so far in this tick (each for all particles; catch-up included).
+    pub steps_this_tick: u32,
+    /// Ticks: the belief is exact given the frames received by tick `now - lag` (0 unless a
+    /// step budget is catching up).
+    pub lag: u64,
+    /// Whether a catch-up pass is running.
+    pub catching_up: bool,
+    /// Nats: `KL(posterior || prior)` of the newest fused frame, summed over the categorical
+    /// groups and averaged over particles (`None` before the first frame, or when
+    /// [`FilterConfig::surprise`] is off). A large value: the frame disagreed with the model.
+    pub surprise: Option<f32>,
+    /// The tick of the frame [`surprise`](Self::surprise) belongs to.
+    pub surprise_tick: Option<u64>,
 }
 
 fn bump(c: &mut u32, by: u32) {
@@ -159,6 +233,8 @@ struct Slot<M: ModelDims, const K: usize> {
     /// `o_tau`, valid when `received`.
     obs: M::Obs,
     received: bool,
+    /// Received while a catch-up pass runs: not part of that pass's target.
+    pending: bool,
     /// Cached belief at `tau` (valid for ticks before `fresh_until`).
     latent: [Latent<M>; K],
 }
@@ -175,6 +251,7 @@ impl<M: ModelDims, const K: usize> Slot<M, K> {
         action: M::Act::ZERO,
         obs: M::Obs::ZERO,
         received: false,
+        pending: false,
         latent: [Latent::ZERO; K],
     };
 }
@@ -214,23 +291,41 @@ pub struct DelayFilter<'m, M: ModelDims, const D: usize, const K: usize> {
     head: Slot<M, K>,
     ring: [Slot<M, K>; D],
     counters: Counters,
+    /// The belief handed out for tick `published_tick`, exact given the frames received by
+    /// tick `horizon`.
+    published: [Latent<M>; K],
+    published_tick: u64,
+    horizon: u64,
+    /// A catch-up pass runs: its cursor is `fresh_until`, its target every frame received
+    /// before it started (through tick `pass_horizon`).
+    catching_up: bool,
+    pass_horizon: u64,
+    /// Earliest tick with a pending frame (`NONE`: none).
+    pending_from: u64,
+    steps_this_tick: u32,
+    /// Surprise of the newest fused frame and its tick (`NONE`: none yet).
+    surprise: f32,
+    surprise_tick: u64,
 }
+
+/// "No tick" in the tick-valued fields.
+const NONE: u64 = u64::MAX;
 
 /// Bytes of filter state for model `M`, window `D` and `K` particles, by the documented
 /// formula (checked against `size_of` in the tests):
 ///
 /// ```text
-/// slot  = 4 * (ACT + OBS + K * (DETER + S*C)) + 4      (bool padded to a word)
-/// state = (D + 1) * slot + 4 * K * (DETER + S*C) + FIXED
-/// FIXED = P + 16 (config: seed and two one-byte enums) + 24 (now, kappa, fresh_until)
-///         + 36 (counters); the total is rounded up to 8 (the alignment of u64).
+/// slot  = 4 * (ACT + OBS + K * (DETER + S*C)) + 4      (two bools padded to a word)
+/// state = (D + 1) * slot + 2 * 4 * K * (DETER + S*C) + FIXED   (checkpoint, published)
+/// FIXED = P + 24 (config) + 64 (eight u64 ticks) + 40 (counters) + 4 (steps this tick)
+///         + 4 (surprise) + 1 (catching_up); the total is rounded up to 8 (u64's alignment).
 ///         P is the pointer size: 8 on x86-64, 4 on Cortex-M.
 /// ```
 pub const fn state_bytes<M: ModelDims, const D: usize, const K: usize>() -> usize {
     let latent = <M::Deter as Vector>::LEN + <M::Stoch as Vector>::LEN;
     let slot = 4 * (<M::Act as Vector>::LEN + <M::Obs as Vector>::LEN + K * latent) + 4;
-    let fixed = core::mem::size_of::<usize>() + 16 + 24 + 36;
-    ((D + 1) * slot + 4 * K * latent + fixed).next_multiple_of(8)
+    let fixed = core::mem::size_of::<usize>() + 24 + 64 + 40 + 4 + 4 + 1;
+    ((D + 1) * slot + 2 * 4 * K * latent + fixed).next_multiple_of(8)
 }
 
 fn first_non_finite(v: &[f32]) -> Option<usize> {
@@ -255,18 +350,21 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
             head: Slot::EMPTY,
             ring: [Slot::EMPTY; D],
             counters: Counters::default(),
+            published: [Latent::ZERO; K],
+            published_tick: NONE,
+            horizon: 0,
+            catching_up: false,
+            pass_horizon: 0,
+            pending_from: NONE,
+            steps_this_tick: 0,
+            surprise: 0.0,
+            surprise_tick: NONE,
         }
     }
 
     /// Starts a new episode: tick 0, nothing received, counters cleared.
     pub fn reset(&mut self) {
-        self.now = 0;
-        self.kappa = 0;
-        self.fresh_until = 0;
-        self.checkpoint = [Latent::ZERO; K];
-        self.head = Slot::EMPTY;
-        self.ring = [Slot::EMPTY; D];
-        self.counters = Counters::default();
+        *self = DelayFilter::new(self.model, self.config);
     }
 
     /// The current tick `t`.
@@ -351,6 +449,7 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
             bump(&mut self.counters.duplicate, 1);
             return Ok(Receipt::Duplicate);
         }
+        let catching_up = self.catching_up;
         let Some(slot) = self.slot_mut(tick) else {
             // Unreachable with the checks above; refuse rather than panic.
             bump(&mut self.counters.rejected_late, 1);
@@ -362,62 +461,193 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
         }
         slot.obs.as_mut_slice().copy_from_slice(obs);
         slot.received = true;
-        self.fresh_until = self.fresh_until.min(tick);
+        if catching_up {
+            // Not part of the running pass's target: the next pass fuses it.
+            slot.pending = true;
+            self.pending_from = self.pending_from.min(tick);
+        } else {
+            self.fresh_until = self.fresh_until.min(tick);
+        }
         bump(&mut self.counters.received, 1);
         Ok(Receipt::Accepted)
     }
 
-    /// Brings the cached beliefs up to date through `now` and folds final ticks into the
-    /// checkpoint.
-    fn update(&mut self) {
-        if self.fresh_until > self.now {
-            // Nothing changed since the last update (both policies compute once per tick).
-            self.fold_received();
+    /// The tick budget in steps (`u32::MAX`: unlimited).
+    fn budget(&self) -> u32 {
+        match (self.config.recompute, self.config.max_steps_per_tick) {
+            (Recompute::Incremental, Some(b)) => b.max(MIN_STEP_BUDGET),
+            _ => u32::MAX,
+        }
+    }
+
+    fn budget_left(&self) -> u64 {
+        self.budget().saturating_sub(self.steps_this_tick) as u64
+    }
+
+    /// Recomputes ticks `from ..= to` (all `>= kappa`, the ticks before `from` cached) for
+    /// the current target: frames that are received and not pending.
+    fn run(&mut self, from: u64, to: u64) {
+        if from > to {
             return;
         }
-        let start = match self.config.recompute {
-            Recompute::Incremental => self.fresh_until.max(self.kappa),
-            Recompute::FromCheckpoint => self.kappa,
+        let mut prev = if from == self.kappa {
+            self.checkpoint
+        } else {
+            self.slot(from - 1).map_or(self.checkpoint, |s| s.latent)
         };
-        if start <= self.now {
-            let mut prev = if start == self.kappa {
-                self.checkpoint
-            } else {
-                self.slot(start - 1).map_or(self.checkpoint, |s| s.latent)
-            };
-            let (model, config) = (self.model, self.config);
-            let mut posterior = 0u32;
-            let mut tau = start;
-            while tau <= self.now {
-                let Some(slot) = self.slot_mut(tau) else {
+        let (model, config) = (self.model, self.config);
+        // The surprise belongs to the newest fused frame: at most one extra prior head a run.
+        let mut surprise_at = NONE;
+        if config.surprise {
+            let mut tau = to;
+            while tau >= from {
+                if self.slot(tau).is_some_and(|s| s.received && !s.pending) {
+                    if self.surprise_tick == NONE || tau >= self.surprise_tick {
+                        surprise_at = tau;
+                    }
                     break;
-                };
-                let obs = slot.received.then_some(&slot.obs);
-                if obs.is_some() {
-                    posterior = posterior.saturating_add(K as u32);
                 }
-                let mut next = prev;
-                for (k, (n, p)) in next.iter_mut().zip(prev.iter()).enumerate() {
-                    let key = StepKey { seed: config.seed, tick: tau, particle: k as u32 };
-                    *n = model.step(p, &slot.action, obs, config.sampling, key);
+                if tau == 0 {
+                    break;
                 }
-                slot.latent = next;
-                prev = next;
-                tau += 1;
+                tau -= 1;
             }
-            let steps = (self.now + 1 - start).saturating_mul(K as u64);
-            bump(&mut self.counters.ticks_recomputed, u32::try_from(steps).unwrap_or(u32::MAX));
-            bump(&mut self.counters.posterior_steps, posterior);
         }
-        self.fresh_until = self.now + 1;
+        let mut posterior = 0u32;
+        let mut tau = from;
+        while tau <= to {
+            let newer = tau == surprise_at;
+            let Some(slot) = self.slot_mut(tau) else {
+                break;
+            };
+            let obs = (slot.received && !slot.pending).then_some(&slot.obs);
+            let mut next = prev;
+            let mut kl = 0.0f32;
+            for (k, (n, p)) in next.iter_mut().zip(prev.iter()).enumerate() {
+                let key = StepKey { seed: config.seed, tick: tau, particle: k as u32 };
+                *n = match obs {
+                    Some(o) if newer => {
+                        let (latent, surprise) =
+                            model.step_with_surprise(p, &slot.action, o, config.sampling, key);
+                        kl += surprise;
+                        latent
+                    }
+                    _ => model.step(p, &slot.action, obs, config.sampling, key),
+                };
+            }
+            if obs.is_some() {
+                posterior = posterior.saturating_add(K as u32);
+                if newer {
+                    self.surprise = kl / K as f32;
+                    self.surprise_tick = tau;
+                }
+            }
+            if let Some(slot) = self.slot_mut(tau) {
+                slot.latent = next;
+            }
+            prev = next;
+            tau += 1;
+        }
+        let steps = to + 1 - from;
+        self.steps_this_tick =
+            self.steps_this_tick.saturating_add(u32::try_from(steps).unwrap_or(u32::MAX));
+        let evaluated = steps.saturating_mul(K as u64);
+        bump(&mut self.counters.ticks_recomputed, u32::try_from(evaluated).unwrap_or(u32::MAX));
+        bump(&mut self.counters.posterior_steps, posterior);
+    }
+
+    /// Publishes the head slot's belief (exact given the frames received by `horizon`).
+    fn publish_head(&mut self, horizon: u64) {
+        self.published = self.head.latent;
+        self.published_tick = self.now;
+        self.horizon = horizon;
+    }
+
+    /// Carries the published belief forward to `now` with prior steps (no frame of a tick
+    /// after `horizon`'s can have been received by `horizon`).
+    fn carry_published(&mut self) {
+        let (model, config) = (self.model, self.config);
+        let action = self.head.action;
+        if self.published_tick == self.now.wrapping_sub(1) {
+            for (k, p) in self.published.iter_mut().enumerate() {
+                let key = StepKey { seed: config.seed, tick: self.now, particle: k as u32 };
+                *p = model.step(p, &action, None, config.sampling, key);
+            }
+            self.published_tick = self.now;
+            self.steps_this_tick = self.steps_this_tick.saturating_add(1);
+            let evaluated = u32::try_from(K).unwrap_or(u32::MAX);
+            bump(&mut self.counters.ticks_recomputed, evaluated);
+        }
+    }
+
+    /// Brings the beliefs up to date through `now` within the tick's budget, publishes the
+    /// newest exact one, and folds final ticks into the checkpoint.
+    fn update(&mut self) {
+        if !self.catching_up && self.fresh_until <= self.now {
+            let start = match self.config.recompute {
+                Recompute::Incremental => self.fresh_until.max(self.kappa),
+                Recompute::FromCheckpoint => self.kappa,
+            };
+            let work = self.now + 1 - start;
+            if work <= self.budget_left() {
+                self.run(start, self.now);
+                self.fresh_until = self.now + 1;
+                self.publish_head(self.now);
+            } else if self.budget_left() > u64::from(self.published_tick != self.now) {
+                // (At least one pass step after the carry-forward, if one is due.)
+                // Too much for this tick: a catch-up pass over everything received so far.
+                self.catching_up = true;
+                self.pass_horizon = self.now;
+                self.fresh_until = start;
+            }
+            // Else this tick's budget is spent on work already published for `now`; the
+            // change waits for the next tick.
+        }
+        if self.catching_up {
+            let remaining = self.now + 1 - self.fresh_until;
+            if remaining <= self.budget_left() {
+                self.run(self.fresh_until, self.now);
+                self.fresh_until = self.now + 1;
+                self.publish_head(self.pass_horizon);
+                self.finish_pass();
+            } else {
+                self.carry_published();
+                let steps = self.budget_left().min(remaining);
+                if steps > 0 {
+                    let from = self.fresh_until;
+                    self.run(from, from + steps - 1);
+                    self.fresh_until = from + steps;
+                }
+            }
+        }
+        if self.published_tick != self.now {
+            // A new tick whose work cannot start this tick (no budget left for it).
+            self.carry_published();
+        }
         self.fold_received();
     }
 
-    /// Moves the checkpoint over every leading tick whose frame has arrived.
+    /// Ends a catch-up pass: its pending frames become ordinary, due from the earliest.
+    fn finish_pass(&mut self) {
+        self.catching_up = false;
+        if self.pending_from != NONE {
+            let mut tau = self.pending_from;
+            while tau <= self.now {
+                if let Some(s) = self.slot_mut(tau) {
+                    s.pending = false;
+                }
+                tau += 1;
+            }
+            self.fresh_until = self.fresh_until.min(self.pending_from);
+            self.pending_from = NONE;
+        }
+    }
+
+    /// Moves the checkpoint over every leading tick whose frame is fused and final.
     fn fold_received(&mut self) {
-        while self.kappa <= self.now {
+        while self.kappa <= self.now && self.kappa < self.fresh_until {
             match self.slot(self.kappa) {
-                Some(s) if s.received => {
+                Some(s) if s.received && !s.pending => {
                     self.checkpoint = s.latent;
                     self.kappa += 1;
                 }
@@ -429,14 +659,40 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
     /// The belief at the current tick: `K` particles `(h, z)`.
     pub fn belief(&mut self) -> &[Latent<M>; K] {
         self.update();
-        &self.head.latent
+        &self.published
     }
 
     /// Belief features `[h, z]` at the current tick, averaged over particles (the actor's
     /// input).
     pub fn features(&mut self) -> M::Feat {
         self.update();
-        self.model.features(&self.head.latent)
+        self.model.features(&self.published)
+    }
+
+    /// This tick's health figures (see [`Health`]); computes nothing.
+    pub fn health(&self) -> Health {
+        let oldest = self.now.saturating_sub(D as u64);
+        let mut missing = 0u32;
+        let mut tau = oldest;
+        while tau <= self.now {
+            // Every tick of the window has its slot (lost and dropped ones unreceived).
+            if !self.slot(tau).is_some_and(|s| s.received) {
+                missing += 1;
+            }
+            tau += 1;
+        }
+        let has_surprise = self.surprise_tick != NONE;
+        Health {
+            staleness: self.now.saturating_sub(self.kappa()),
+            missing_in_window: missing,
+            lost: self.counters.lost,
+            budget_dropped: self.counters.budget_dropped,
+            steps_this_tick: self.steps_this_tick,
+            lag: self.now.saturating_sub(self.horizon),
+            catching_up: self.catching_up,
+            surprise: has_surprise.then_some(self.surprise),
+            surprise_tick: has_surprise.then_some(self.surprise_tick),
+        }
     }
 
     /// Closes tick `t` with the action `a_t` that was applied, and moves to tick `t + 1`.
@@ -459,17 +715,40 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
         self.update();
         // A tick tau is still receivable during tick now+1 only if tau + D >= now + 1.
         while self.kappa <= self.now && self.kappa.saturating_add(D as u64) <= self.now {
-            // Not received (fold_received stopped here): lost, keeps its prior belief.
-            if let Some(s) = self.slot(self.kappa) {
+            // fold_received stopped here: the frame is missing, pending behind a catch-up
+            // pass, or arrived after this tick's budget was spent. Its cached belief follows
+            // from the checkpoint (a running pass's cursor is always past the window edge),
+            // so it becomes the checkpoint as it is.
+            let tau = self.kappa;
+            let stale = tau >= self.fresh_until;
+            let mut dropped = false;
+            if let Some(s) = self.slot_mut(tau) {
+                if s.received && (s.pending || stale) {
+                    // Accepted, never fused, and now out of the window: dropped.
+                    s.received = false;
+                    s.pending = false;
+                    dropped = true;
+                }
                 self.checkpoint = s.latent;
             }
-            bump(&mut self.counters.lost, 1);
+            if dropped {
+                bump(&mut self.counters.budget_dropped, 1);
+                if stale {
+                    // Later ticks follow this one but may lack frames received since.
+                    self.fresh_until = tau + 1;
+                }
+                if self.pending_from == tau {
+                    self.pending_from = self.first_pending(tau + 1);
+                }
+            } else {
+                bump(&mut self.counters.lost, 1);
+            }
             self.kappa += 1;
             self.fold_received();
         }
-        // Tick `now` moves from the head into the ring if it is still needed.
-        if self.kappa <= self.now
-            && let Some(i) = self.now.checked_rem(D as u64)
+        // Tick `now` moves from the head into the ring (the slot it takes held tick
+        // `now - D`, which has just left the window).
+        if let Some(i) = self.now.checked_rem(D as u64)
             && let Some(r) = self.ring.get_mut(i as usize)
         {
             *r = self.head;
@@ -479,6 +758,19 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
         head.action.as_mut_slice().copy_from_slice(action);
         head.latent = self.head.latent;
         self.head = head;
+        self.steps_this_tick = 0;
         Ok(())
+    }
+
+    /// The earliest tick `>= from` with a pending frame, or `NONE`.
+    fn first_pending(&self, from: u64) -> u64 {
+        let mut tau = from;
+        while tau <= self.now {
+            if self.slot(tau).is_some_and(|s| s.pending) {
+                return tau;
+            }
+            tau += 1;
+        }
+        NONE
     }
 }

@@ -7,8 +7,10 @@
 //! ## Architecture
 //! - [`dims`]: compile-time model dimensions ([`ModelDims`], [`model_dims!`]); every buffer
 //!   is an array sized by them.
-//! - [`blob`]: the versioned, CRC-checked weight file, parsed in place from flash
-//!   (`FORMAT.md` has the byte layout) and written without allocation.
+//! - [`blob`]: the versioned, CRC-checked weight file and its parser (`FORMAT.md` has the
+//!   byte layout); [`writer`] writes one without allocation.
+//! - [`tensor`]: a tensor's view of the blob (read in place as `f32` from flash, or decoded
+//!   word by word from a misaligned buffer) and the matrix-vector kernels.
 //! - [`model`]: the RSSM step (encoder, GRU transition, prior and posterior heads), the actor
 //!   and the optional decoder, evaluated from the blob's tensors. Equations in its docs.
 //! - [`filter`]: the delay filter: checkpoint at `kappa - 1`, a `D`-slot ring of actions,
@@ -53,11 +55,14 @@ pub mod rng;
 #[cfg(feature = "selftest")]
 pub mod selftest;
 pub mod stack;
+pub mod tensor;
+pub mod writer;
 
-pub use blob::{Input, LoadError, Weights};
+pub use blob::{Input, LoadError, TensorId, Weights};
 pub use dims::{Dims, ModelDims, RefModel, Vector};
 pub use filter::{
-    Counters, DelayFilter, FilterConfig, FrameError, Receipt, Recompute, state_bytes,
+    Counters, DelayFilter, FilterConfig, FrameError, Health, MIN_STEP_BUDGET, Receipt, Recompute,
+    state_bytes,
 };
 pub use model::{ActionMode, Latent, Model, Sampling, StepKey};
 pub use stack::FrameStack;

@@ -26,10 +26,11 @@
 //! `act.low`/`act.high` map them to actuator units. The optional decoder predicts
 //! `symlog((o - shift) / scale)` as `W_d2 · silu(LN_d(W_d1 · feat)) + b_d2`.
 
-use crate::blob::{LoadError, Tensor, Weights};
+use crate::blob::{LoadError, TensorId, Weights};
 use crate::dims::{Dims, ModelDims, Vector, check_dims};
-use crate::math::{layer_norm, sigmoid, silu, symexp, symlog, unimix_softmax};
+use crate::math::{sigmoid, silu, symexp, symlog, unimix_softmax};
 use crate::rng::{self, Stream};
+use crate::tensor::Tensor;
 
 /// How a step turns the categorical probabilities into the stochastic state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -97,19 +98,15 @@ struct Mlp<'a> {
 }
 
 impl<'a> Mlp<'a> {
-    fn from(w: &Weights<'a>, first: usize) -> Mlp<'a> {
-        Mlp {
-            w1: w.tensor(first),
-            ln_g: w.tensor(first + 1),
-            ln_b: w.tensor(first + 2),
-            w2: w.tensor(first + 3),
-            b2: w.tensor(first + 4),
-        }
+    /// The head whose five tensors (`w1`, `ln.g`, `ln.b`, `w2`, `b2`) start at `first`.
+    fn from(w: &Weights<'a>, first: TensorId) -> Mlp<'a> {
+        let t = |k: usize| w.tensor(first as usize + k);
+        Mlp { w1: t(0), ln_g: t(1), ln_b: t(2), w2: t(3), b2: t(4) }
     }
 
     /// `hidden = silu(LN(W1 · x))` in place (caller fills `hidden` with `W1 · x`).
     fn norm_act(&self, hidden: &mut [f32]) {
-        layer_norm(hidden, self.ln_g.words(), self.ln_b.words());
+        self.ln_g.layer_norm(&self.ln_b, hidden);
         hidden.iter_mut().for_each(|v| *v = silu(*v));
     }
 
@@ -176,25 +173,25 @@ impl<'a, M: ModelDims> Model<'a, M> {
     pub fn from_weights(weights: Weights<'a>) -> Result<Self, LoadError> {
         const { check_dims::<M>() };
         weights.check_dims(&Dims::of::<M>())?;
-        let t = |i| weights.tensor(i);
+        let t = |id| weights.get(id);
         Ok(Model {
-            obs_shift: t(0),
-            obs_scale: t(1),
-            act_low: t(2),
-            act_high: t(3),
-            enc_w: t(4),
-            enc_g: t(5),
-            enc_b: t(6),
-            img_w: t(7),
-            img_g: t(8),
-            img_b: t(9),
-            gru_w: t(10),
-            gru_g: t(11),
-            gru_b: t(12),
-            prior: Mlp::from(&weights, 13),
-            post: Mlp::from(&weights, 18),
-            actor: Mlp::from(&weights, 23),
-            decoder: weights.has_decoder.then(|| Mlp::from(&weights, 28)),
+            obs_shift: t(TensorId::ObsShift),
+            obs_scale: t(TensorId::ObsScale),
+            act_low: t(TensorId::ActLow),
+            act_high: t(TensorId::ActHigh),
+            enc_w: t(TensorId::EncW),
+            enc_g: t(TensorId::EncLnG),
+            enc_b: t(TensorId::EncLnB),
+            img_w: t(TensorId::ImgW),
+            img_g: t(TensorId::ImgLnG),
+            img_b: t(TensorId::ImgLnB),
+            gru_w: t(TensorId::GruW),
+            gru_g: t(TensorId::GruLnG),
+            gru_b: t(TensorId::GruLnB),
+            prior: Mlp::from(&weights, TensorId::PRIOR),
+            post: Mlp::from(&weights, TensorId::POSTERIOR),
+            actor: Mlp::from(&weights, TensorId::ACTOR),
+            decoder: weights.has_decoder.then(|| Mlp::from(&weights, TensorId::DECODER)),
             weights,
             _dims: core::marker::PhantomData,
         })
@@ -219,7 +216,7 @@ impl<'a, M: ModelDims> Model<'a, M> {
         }
         let mut e = M::Hidden::ZERO;
         self.enc_w.matvec_acc(0, x.as_slice(), e.as_mut_slice());
-        layer_norm(e.as_mut_slice(), self.enc_g.words(), self.enc_b.words());
+        self.enc_g.layer_norm(&self.enc_b, e.as_mut_slice());
         e.as_mut_slice().iter_mut().for_each(|v| *v = silu(*v));
         e
     }
@@ -227,17 +224,16 @@ impl<'a, M: ModelDims> Model<'a, M> {
     /// The deterministic part of a step: `h_t` from `(h_{t-1}, z_{t-1}, a_{t-1})`.
     pub fn transition(&self, prev: &Latent<M>, action: &M::Act) -> M::Deter {
         let z = <M::Stoch as Vector>::LEN;
-        let hidden = <M::Hidden as Vector>::LEN;
         let mut x = M::Hidden::ZERO;
         self.img_w.matvec_acc_sparse(0, prev.stoch.as_slice(), x.as_mut_slice());
         self.img_w.matvec_acc(z, action.as_slice(), x.as_mut_slice());
-        layer_norm(x.as_mut_slice(), self.img_g.words(), self.img_b.words());
+        self.img_g.layer_norm(&self.img_b, x.as_mut_slice());
         x.as_mut_slice().iter_mut().for_each(|v| *v = silu(*v));
 
+        // All three gates in one pass over W_gru's rows, input [x, h_{t-1}].
         let mut g = M::Gates::ZERO;
-        self.gru_w.matvec_acc(0, x.as_slice(), g.as_mut_slice());
-        self.gru_w.matvec_acc(hidden, prev.deter.as_slice(), g.as_mut_slice());
-        layer_norm(g.as_mut_slice(), self.gru_g.words(), self.gru_b.words());
+        self.gru_w.matvec_acc_parts(0, &[x.as_slice(), prev.deter.as_slice()], g.as_mut_slice());
+        self.gru_g.layer_norm(&self.gru_b, g.as_mut_slice());
         let det = <M::Deter as Vector>::LEN;
         let (reset, rest) = g.as_slice().split_at(det.min(g.as_slice().len()));
         let (cand, update) = rest.split_at(det.min(rest.len()));
@@ -260,9 +256,8 @@ impl<'a, M: ModelDims> Model<'a, M> {
         match obs {
             Some(o) => {
                 let e = self.encode(o);
-                let det = <M::Deter as Vector>::LEN;
-                self.post.w1.matvec_acc(0, deter.as_slice(), hid.as_mut_slice());
-                self.post.w1.matvec_acc(det, e.as_slice(), hid.as_mut_slice());
+                let input = [deter.as_slice(), e.as_slice()];
+                self.post.w1.matvec_acc_parts(0, &input, hid.as_mut_slice());
                 self.post.norm_act(hid.as_mut_slice());
                 self.post.out(hid.as_slice(), logits.as_mut_slice());
             }
@@ -289,35 +284,29 @@ impl<'a, M: ModelDims> Model<'a, M> {
     ) -> Latent<M> {
         let deter = self.transition(prev, action);
         let probs = self.stoch_probs(&deter, obs);
-        let stoch = match sampling {
-            Sampling::Probs => probs,
-            Sampling::Mode | Sampling::Sample => {
-                let mut z = M::Stoch::ZERO;
-                let groups = probs.as_slice().chunks_exact(M::CLASSES);
-                for (g, (p, zg)) in
-                    groups.zip(z.as_mut_slice().chunks_exact_mut(M::CLASSES)).enumerate()
-                {
-                    let pick = match sampling {
-                        Sampling::Sample => {
-                            let u = rng::uniform(
-                                key.seed,
-                                Stream::Latent,
-                                key.tick,
-                                key.particle,
-                                g as u32,
-                            );
-                            sample_index(p, u)
-                        }
-                        _ => argmax(p),
-                    };
-                    if let Some(v) = zg.get_mut(pick) {
-                        *v = 1.0;
-                    }
-                }
-                z
-            }
-        };
-        Latent { deter, stoch }
+        Latent { deter, stoch: pick::<M>(&probs, sampling, key) }
+    }
+
+    /// A posterior [`step`](Self::step) that also returns the surprise of the frame:
+    /// `KL(q(z | h, o) || p(z | h))` in nats, summed over the groups, at the step's `h_t`.
+    /// Costs one prior head on top of the step; the latent is the same as `step`'s.
+    pub fn step_with_surprise(
+        &self,
+        prev: &Latent<M>,
+        action: &M::Act,
+        obs: &M::Obs,
+        sampling: Sampling,
+        key: StepKey,
+    ) -> (Latent<M>, f32) {
+        let deter = self.transition(prev, action);
+        let post = self.stoch_probs(&deter, Some(obs));
+        let prior = self.stoch_probs(&deter, None);
+        let mut kl = 0.0f32;
+        for (q, p) in post.as_slice().iter().zip(prior.as_slice()) {
+            // Unimix keeps every probability at least 1% / C, so both logs are finite.
+            kl += *q * (libm::logf(*q) - libm::logf(*p));
+        }
+        (Latent { deter, stoch: pick::<M>(&post, sampling, key) }, kl)
     }
 
     /// Belief features `[h, z]`, averaged over the particles.
@@ -407,6 +396,29 @@ impl<'a, M: ModelDims> Model<'a, M> {
         let d = Dims::of::<M>();
         d.hidden as u64 * d.feat() as u64 + 2 * d.act as u64 * d.hidden as u64
     }
+}
+
+/// The stochastic state from categorical probabilities: a keyed one-hot sample, the one-hot
+/// argmax, or the probabilities themselves.
+fn pick<M: ModelDims>(probs: &M::Stoch, sampling: Sampling, key: StepKey) -> M::Stoch {
+    if sampling == Sampling::Probs {
+        return *probs;
+    }
+    let mut z = M::Stoch::ZERO;
+    let groups = probs.as_slice().chunks_exact(M::CLASSES);
+    for (g, (p, zg)) in groups.zip(z.as_mut_slice().chunks_exact_mut(M::CLASSES)).enumerate() {
+        let pick = match sampling {
+            Sampling::Sample => {
+                let u = rng::uniform(key.seed, Stream::Latent, key.tick, key.particle, g as u32);
+                sample_index(p, u)
+            }
+            _ => argmax(p),
+        };
+        if let Some(v) = zg.get_mut(pick) {
+            *v = 1.0;
+        }
+    }
+    z
 }
 
 /// Inverse-CDF sample: the first class whose cumulative probability exceeds `u * sum(p)`

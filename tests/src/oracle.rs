@@ -57,9 +57,32 @@ impl<'m, M: ModelDims> Oracle<'m, M> {
 
     /// The belief at the current tick, recomputed from tick 0.
     pub fn belief<const K: usize>(&self) -> [Latent<M>; K] {
-        let used = self.accepted();
+        self.belief_given::<K>(self.now(), u64::MAX, &std::collections::BTreeSet::new())
+    }
+
+    /// The belief at tick `now` (`<=` the current tick) given only the frames handed in
+    /// during ticks `<= horizon`, without the frames of the ticks in `dropped`, recomputed
+    /// from tick 0 (the budgeted filter's guarantee).
+    pub fn belief_given<const K: usize>(
+        &self,
+        now: u64,
+        horizon: u64,
+        dropped: &std::collections::BTreeSet<u64>,
+    ) -> [Latent<M>; K] {
+        let mut used = BTreeMap::new();
+        for (arrived, tick, obs) in &self.arrivals {
+            let ok = *arrived <= horizon
+                && obs.len() == M::Obs::LEN
+                && obs.iter().all(|v| v.is_finite())
+                && tick <= arrived
+                && arrived - tick <= self.d
+                && !dropped.contains(tick);
+            if ok {
+                used.entry(*tick).or_insert_with(|| obs.clone());
+            }
+        }
         let mut x = [Latent::<M>::ZERO; K];
-        for tau in 0..=self.now() {
+        for tau in 0..=now {
             let mut a = M::Act::ZERO;
             if tau > 0 {
                 a.as_mut_slice().copy_from_slice(&self.actions[tau as usize - 1]);

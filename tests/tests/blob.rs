@@ -298,3 +298,44 @@ fn stacked_input_blobs_are_version_2_and_checked() {
         LoadError::BadInput { window: 0, obs: 9 }
     );
 }
+
+/// The two ways of reading tensors, chosen at load: in place as `f32` (an aligned buffer on
+/// a little-endian host) and decoded word by word (a misaligned buffer, or a big-endian host,
+/// forced here with `parse_decoded`). Same checksum of every belief and action on the
+/// scripted run, so the kernels sum in the same order on both paths.
+#[test]
+fn in_place_and_decoded_tensors_give_identical_results() {
+    use filter_core::selftest::{Pattern, ScriptedRun};
+    use filter_core::{FilterConfig, Model, RefModel};
+    let mut buf = vec![0u8; 1 << 20];
+    let n = filter_core::selftest::write_firmware_blob(&mut buf).unwrap();
+    // Vec<u8> comes from the allocator 8-aligned; offset 1 makes a misaligned copy.
+    let aligned = &buf[..n];
+    let mut shifted = vec![0u8; n + 1];
+    shifted[1..].copy_from_slice(aligned);
+    let misaligned = &shifted[1..];
+    assert_eq!(aligned.as_ptr() as usize % 4, 0);
+    assert_ne!(misaligned.as_ptr() as usize % 4, 0);
+
+    let in_place = Weights::parse(aligned).unwrap();
+    let decoded = Weights::parse_decoded(aligned).unwrap();
+    let unaligned = Weights::parse(misaligned).unwrap();
+    assert!(in_place.reads_in_place());
+    assert!(!decoded.reads_in_place());
+    assert!(!unaligned.reads_in_place());
+    assert!(in_place.get(filter_core::TensorId::GruW).is_in_place());
+    assert!(!unaligned.get(filter_core::TensorId::GruW).is_in_place());
+
+    let checksum = |w: Weights<'_>| {
+        let model = Model::<RefModel>::from_weights(w).unwrap();
+        let config = FilterConfig { seed: 7, ..FilterConfig::default() };
+        let mut run = ScriptedRun::<RefModel, 10, 1>::new(&model, config, Pattern::Scripted);
+        for _ in 0..120 {
+            run.step();
+        }
+        run.checksum()
+    };
+    let want = checksum(in_place);
+    assert_eq!(checksum(decoded), want);
+    assert_eq!(checksum(unaligned), want);
+}

@@ -1,7 +1,7 @@
 //! The delay filter equals the brute-force reference on random delay patterns, bit for bit:
 //! delays inside and beyond the window, loss, duplicates, bursts, future and NaN frames,
 //! random arrival order, several window sizes, particle counts, sampling modes and both
-//! recompute policies. 10,000 cases in all.
+//! recompute policies, and the step-budgeted filter's guarantee. 12,500 cases in all.
 
 use da_tests::oracle::Oracle;
 use da_tests::{Tiny, posterior_filter, random_blob};
@@ -91,8 +91,10 @@ fn check<const D: usize, const K: usize>(
     let blob = random_blob::<Tiny>(11, false);
     let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
     let seed = 5;
-    let mut filter =
-        DelayFilter::<Tiny, D, K>::new(&model, FilterConfig { seed, sampling, recompute });
+    let mut filter = DelayFilter::<Tiny, D, K>::new(
+        &model,
+        FilterConfig { seed, sampling, recompute, ..FilterConfig::default() },
+    );
     let mut oracle = Oracle::new(&model, D, seed, sampling);
     for t in 0..p.emissions.len() {
         for (tau, obs) in deliveries(p, t) {
@@ -122,6 +124,97 @@ fn check<const D: usize, const K: usize>(
     prop_assert_eq!(c.duplicate, oracle.duplicates());
     prop_assert_eq!(c.lost, oracle.lost());
     Ok(())
+}
+
+/// The budgeted filter (`max_steps_per_tick`): at every tick its belief equals the
+/// brute-force belief given the frames handed in by tick `now - lag`, minus the frames the
+/// budget dropped; no tick computes more than the budget; after a quiet spell the lag is 0;
+/// and a budget that never binds gives the unbudgeted filter's beliefs bit for bit.
+fn check_budgeted<const D: usize, const K: usize>(
+    p: &Pattern,
+    sampling: Sampling,
+    budget: u32,
+) -> Result<(), TestCaseError> {
+    let blob = random_blob::<Tiny>(11, false);
+    let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
+    let seed = 5;
+    let config = FilterConfig { seed, sampling, ..FilterConfig::default() };
+    let budgeted = FilterConfig { max_steps_per_tick: Some(budget), ..config };
+    let mut filter = DelayFilter::<Tiny, D, K>::new(&model, budgeted);
+    let mut exact = DelayFilter::<Tiny, D, K>::new(&model, config);
+    let mut oracle = Oracle::new(&model, D, seed, sampling);
+    let mut seen = Vec::new(); // (tick, belief, lag)
+    let mut dropped = std::collections::BTreeSet::new();
+    let quiet = 2 * D + 4;
+    let ticks = p.emissions.len();
+    let mut max_lag = 0;
+    for t in 0..ticks + quiet {
+        let frames = if t < ticks { deliveries(p, t) } else { Vec::new() };
+        for (tau, obs) in frames {
+            let _ = filter.receive(tau, &obs);
+            let _ = exact.receive(tau, &obs);
+            oracle.receive(tau, &obs);
+        }
+        let before = filter.counters();
+        let got = *filter.belief();
+        let health = filter.health();
+        let lag = health.lag;
+        max_lag = max_lag.max(lag);
+        seen.push((t as u64, got, lag));
+        if budget as usize > D + 1 {
+            // The budget never binds: the unbudgeted filter, bit for bit.
+            prop_assert_eq!(lag, 0);
+            prop_assert_eq!(got, *exact.belief(), "tick {}", t);
+        }
+        let action = if t < ticks { p.actions[t] } else { [0.25, -0.5] };
+        filter.advance(&action).expect("valid action");
+        exact.advance(&action).expect("valid action");
+        oracle.advance(&action);
+        let after = filter.counters();
+        let steps = (after.ticks_recomputed - before.ticks_recomputed) as usize / K;
+        prop_assert!(
+            steps <= budget.max(filter_core::MIN_STEP_BUDGET) as usize,
+            "tick {}: {} steps",
+            t,
+            steps
+        );
+        if after.budget_dropped > before.budget_dropped {
+            // At most one tick leaves the window per advance: tick t - D.
+            prop_assert_eq!(after.budget_dropped, before.budget_dropped + 1);
+            dropped.insert(t as u64 - D as u64);
+        }
+    }
+    for (t, got, lag) in &seen {
+        let want = oracle.belief_given::<K>(*t, t - lag, &dropped);
+        prop_assert_eq!(*got, want, "tick {} (lag {})", t, lag);
+    }
+    prop_assert_eq!(seen.last().map(|s| s.2), Some(0), "lag after the quiet spell");
+    prop_assert!(max_lag as usize <= ticks + quiet);
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1500, ..ProptestConfig::default() })]
+    #[test]
+    fn budgeted_d5_exact_given_lag(p in pattern(5), budget in 1u32..9) {
+        check_budgeted::<5, 1>(&p, Sampling::Sample, budget)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 500, ..ProptestConfig::default() })]
+    #[test]
+    fn budgeted_d8_two_particles(p in pattern(8), budget in 1u32..12) {
+        check_budgeted::<8, 2>(&p, Sampling::Sample, budget)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 500, ..ProptestConfig::default() })]
+    #[test]
+    fn budgeted_d3_probs(p in pattern(3), budget in 1u32..6) {
+        check_budgeted::<3, 1>(&p, Sampling::Probs, budget)?;
+    }
 }
 
 proptest! {

@@ -18,6 +18,7 @@ fn firmware_checksum_equals_host_checksum() {
     let info = &lines_with(&out, "DAFW")[0];
     assert_eq!(info["blob_bytes"], n.to_string());
     assert_eq!(info["blob_crc"], format!("{:08x}", weights.crc));
+    assert_eq!(info["in_place"], "true", "the firmware reads its aligned blob in place");
     // The state-size formula holds on the 32-bit target too.
     assert_eq!(info["filter_bytes_d10"], info["formula_d10"]);
     assert_eq!(info["filter_bytes_d20"], info["formula_d20"]);
