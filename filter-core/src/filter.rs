@@ -54,7 +54,7 @@
 //! tick, catch-up lag and the surprise (KL) of the newest fused frame. All but the surprise
 //! are counters the filter keeps anyway (reading them scans the `D + 1` slots, no model
 //! math); the surprise costs one prior head (`H*DET + Z*H` MACs, about a sixth of a step)
-//! per tick that fuses a newer frame, and can be switched off.
+//! per tick that fuses a newer frame, so it is opt-in ([`FilterConfig::surprise`]).
 //!
 //! # Memory
 //! `size_of::<DelayFilter<M, D, K>>()` is fixed at compile time; see [`state_bytes`].
@@ -86,7 +86,8 @@ pub struct FilterConfig {
     /// belief forward, one to keep pace with the new tick, and one to gain on the backlog). Applies to [`Recompute::Incremental`];
     /// [`Recompute::FromCheckpoint`] is the paper's unbounded baseline and ignores it.
     pub max_steps_per_tick: Option<u32>,
-    /// Compute [`Health::surprise`] (one prior head per tick that fuses a newer frame).
+    /// Compute [`Health::surprise`]: one prior head per tick that fuses a newer frame, about
+    /// 80k instructions on a Cortex-M4F (12% of an on-time tick), so off by default.
     pub surprise: bool,
 }
 
@@ -101,7 +102,7 @@ impl Default for FilterConfig {
             sampling: Sampling::Sample,
             recompute: Recompute::Incremental,
             max_steps_per_tick: None,
-            surprise: true,
+            surprise: false,
         }
     }
 }

@@ -22,6 +22,23 @@
 //! - [`math`], [`crc32`]: the shared numerics (all through `libm`, so host and device agree
 //!   bit for bit) and the blob checksum.
 //!
+//! ## Why `libm`, and not micromath or nalgebra
+//! The design first suggested micromath (fast approximations) and nalgebra (matrix types).
+//! Both would cost the property everything else rests on: that the device computes the same
+//! beliefs as the host, bit for bit, so the host's oracle tests, the trainer's parity test and
+//! the firmware-sim goldens speak for the firmware (the QEMU checksum test checks it).
+//! micromath's `exp`/`tanh` are approximations that differ from any host `f32` library (and
+//! micromath 2 has no `tanh`); nalgebra's products choose their own summation order and, with
+//! its SIMD paths, differ between targets. `libm` is a plain Rust port of musl's correctly
+//! specified routines, compiled from the same source for x86-64 and Cortex-M, and the matrix
+//! kernels in [`tensor`] fix every sum's order.
+//!
+//! ## Timing on a Cortex-M4F
+//! Every step costs the same; a tick's cost is its number of steps (one per recomputed tick,
+//! up to `D + 1` when late frames land at once) plus the actor. `FilterConfig::max_steps_per_tick`
+//! bounds it by construction ([`filter`]'s *Step budget*). `scripts/bench.sh` measures
+//! instructions under QEMU and turns them into a cycle range for a 168 MHz STM32F405.
+//!
 //! ## Use
 //! ```
 //! use filter_core::{blob, ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel};

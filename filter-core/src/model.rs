@@ -2,7 +2,7 @@
 //!
 //! # Equations
 //! Notation: `W·x` is a matrix-vector product with a row-major `[out, in]` weight (no
-//! bias), `[a, b]` concatenation, `LN` LayerNorm with gain and bias ([`math::layer_norm`],
+//! bias), `[a, b]` concatenation, `LN` LayerNorm with gain and bias ([`crate::math::layer_norm`],
 //! eps 1e-3), `σ` the logistic sigmoid, `silu(x) = x σ(x)`. One step from latent
 //! `(h_{t-1}, z_{t-1})` with action `a_{t-1}` and, if it has arrived, observation `o_t`:
 //!

@@ -87,6 +87,12 @@ pub fn script_duplicated(seed: u64, tau: u64) -> bool {
     hash(seed, Stream::User, tau, 3, 0) % 100 < 10
 }
 
+/// One tick's frames as the scenario delivers them: (emission tick, values), in arrival
+/// order (at most the window plus the late, future and NaN extras).
+pub struct TickFrames<M: ModelDims> {
+    frames: heapless::Vec<(u64, M::Obs), { MAX_SCRIPT_D + 6 }>,
+}
+
 /// One tick's outcome.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct TickReport {
@@ -96,6 +102,8 @@ pub struct TickReport {
     pub steps: u32,
     /// Of those, posterior steps.
     pub posterior_steps: u32,
+    /// The filter's catch-up lag when the belief was read ([`crate::Health::lag`]).
+    pub lag: u64,
 }
 
 /// A scripted run of the filter and actor.
@@ -151,9 +159,15 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
 
     /// Runs one tick: deliver this tick's frames, compute the belief, act, advance.
     pub fn step(&mut self) -> TickReport {
+        let frames = self.frames();
+        self.run_tick(&frames)
+    }
+
+    /// The frames handed in during the current tick, in arrival order, with their values
+    /// (the scenario's work, kept apart so a benchmark can time the filter alone).
+    pub fn frames(&self) -> TickFrames<M> {
         let t = self.filter.now();
-        let before = self.filter.counters();
-        let mut frames: heapless::Vec<u64, { MAX_SCRIPT_D + 4 }> = heapless::Vec::new();
+        let mut ticks: heapless::Vec<u64, { MAX_SCRIPT_D + 4 }> = heapless::Vec::new();
         let scripted = self.pattern == Pattern::Scripted;
         if !(scripted && in_burst(t)) {
             for tau in t.saturating_sub(D as u64 + 3)..=t {
@@ -162,36 +176,46 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> ScriptedRun<'m, M, D, K> 
                 };
                 let dup = scripted && script_duplicated(self.seed, tau) && at + 1 == t;
                 if at == t || dup {
-                    let _ = frames.push(tau);
+                    let _ = ticks.push(tau);
                 }
             }
         }
         // Arrival order: rotate the list by a per-tick hash, sometimes reversed.
         let h = hash(self.seed, Stream::User, t, 4, 0);
-        if !frames.is_empty() {
-            let n = frames.len();
-            frames.rotate_left((h % n as u64) as usize);
+        if !ticks.is_empty() {
+            let n = ticks.len();
+            ticks.rotate_left((h % n as u64) as usize);
             if h & (1 << 20) != 0 {
-                frames.reverse();
+                ticks.reverse();
             }
         }
-        let mut report = TickReport { frames: frames.len() as u32, ..TickReport::default() };
-        for tau in frames.iter().copied() {
-            let obs = script_obs::<M>(self.seed, tau);
-            self.deliver(tau, obs.as_slice());
+        let mut out = TickFrames { frames: heapless::Vec::new() };
+        for tau in ticks.iter().copied() {
+            let _ = out.frames.push((tau, script_obs::<M>(self.seed, tau)));
         }
         if scripted && h % 50 == 7 {
             // A frame stamped one tick in the future, then a NaN frame for this tick.
-            let obs = script_obs::<M>(self.seed, t + 1);
-            self.deliver(t + 1, obs.as_slice());
+            let _ = out.frames.push((t + 1, script_obs::<M>(self.seed, t + 1)));
             let mut bad = script_obs::<M>(self.seed, t);
             if let Some(v) = bad.as_mut_slice().first_mut() {
                 *v = f32::NAN;
             }
-            self.deliver(t, bad.as_slice());
-            report.frames += 2;
+            let _ = out.frames.push((t, bad));
+        }
+        out
+    }
+
+    /// The filter's part of a tick: hand in `frames` (from [`frames`](Self::frames)),
+    /// compute the belief, act, advance.
+    pub fn run_tick(&mut self, frames: &TickFrames<M>) -> TickReport {
+        let t = self.filter.now();
+        let before = self.filter.counters();
+        let mut report = TickReport { frames: frames.frames.len() as u32, ..TickReport::default() };
+        for (tau, obs) in frames.frames.iter() {
+            self.deliver(*tau, obs.as_slice());
         }
         let feat = self.filter.features();
+        report.lag = self.filter.health().lag;
         let action = self.model.act(&feat, ActionMode::Sample { seed: self.seed }, t);
         self.crc.update_f32(feat.as_slice());
         self.crc.update_f32(action.as_slice());

@@ -2,7 +2,7 @@
 //! not arrived, each followed by its received flag.
 //!
 //! A stack model is an ordinary RSSM whose observation vector is the stack
-//! ([`Input::Stack`](crate::blob::Input::Stack) in its blob); it runs in a zero-window
+//! ([`crate::blob::Input::Stack`] in its blob); it runs in a zero-window
 //! [`DelayFilter`](crate::DelayFilter) that is handed [`FrameStack::stacked`] as the current
 //! observation on every tick. Nothing is inferred about missing frames: that is the point of
 //! the baseline.

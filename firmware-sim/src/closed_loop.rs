@@ -20,7 +20,7 @@ use crate::models::{
 use crate::plant::{Plant, Task, assets_dir};
 use crate::rng::SimRng;
 use filter_core::{
-    ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Input, Model, ModelDims,
+    ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Health, Input, Model, ModelDims,
     Receipt, Sampling, Vector, Weights,
 };
 use serde::Serialize;
@@ -78,6 +78,8 @@ pub struct RunConfig {
     pub explore: bool,
     /// End episodes after this many ticks (truncation), if shorter than the task's limit.
     pub time_limit: Option<usize>,
+    /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
+    pub step_budget: Option<u32>,
 }
 
 impl RunConfig {
@@ -97,6 +99,7 @@ impl RunConfig {
             progress: false,
             explore: false,
             time_limit: None,
+            step_budget: None,
         })
     }
 }
@@ -137,6 +140,16 @@ pub struct StepRow {
     pub kappa_lag: u64,
     /// Model steps the filter evaluated this tick.
     pub recomputed: u32,
+    /// Ticks of the window whose frame has not arrived (`Health::missing_in_window`).
+    pub missing: u32,
+    /// Frames declared lost so far this episode.
+    pub lost: u32,
+    /// Frames the step budget dropped so far this episode.
+    pub dropped: u32,
+    /// Catch-up lag in ticks: the belief is exact given the frames of tick `t - lag`.
+    pub catchup_lag: u64,
+    /// KL(posterior || prior) of the newest fused frame, nats (none before the first).
+    pub surprise: Option<f64>,
     /// The recorded signal's true value.
     pub signal_true: f64,
     /// The belief's decoded estimate of it (NaN without a decoder).
@@ -172,6 +185,8 @@ pub struct RunSummary {
     pub agent: Agent,
     /// Seed.
     pub seed: u64,
+    /// Observation index recorded as the signal (steps.csv, the plot).
+    pub signal: usize,
     /// The model's provenance, as the blob states it.
     pub model: ModelInfo,
     /// Per-episode results.
@@ -188,6 +203,8 @@ pub struct RunSummary {
     pub delay_histogram: BTreeMap<u64, u64>,
     /// Filter work per tick.
     pub compute: Compute,
+    /// The delay filter's health figures over the run (none for the stack agent).
+    pub health: Option<HealthSummary>,
     /// Bus counters (CAN delay models only).
     pub bus: Option<crate::can::bus::BusCounters>,
 }
@@ -231,6 +248,77 @@ pub struct Compute {
     pub steps_per_tick: f64,
     /// Mean host nanoseconds per tick for receive + belief + actor (not deterministic).
     pub host_ns_per_tick: f64,
+}
+
+/// The delay filter's health over a run (`filter_core::Health`, aggregated over every tick).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct HealthSummary {
+    /// The step budget the filter ran with (`None`: unlimited).
+    pub step_budget: Option<u32>,
+    /// Most steps the filter computed in one tick.
+    pub max_steps_per_tick: u32,
+    /// Mean and largest staleness (`t - kappa`), ticks.
+    pub mean_staleness: f64,
+    /// See `mean_staleness`.
+    pub max_staleness: u64,
+    /// Mean and largest catch-up lag, ticks (0 without a binding budget).
+    pub mean_lag: f64,
+    /// See `mean_lag`.
+    pub max_lag: u64,
+    /// Share of ticks acting on a lagging belief.
+    pub lagging_share: f64,
+    /// Frames declared lost (window passed without them), all episodes.
+    pub lost: u64,
+    /// Accepted frames the step budget dropped, all episodes.
+    pub budget_dropped: u64,
+    /// Mean and largest surprise, nats (over ticks where one is known; none if never).
+    pub mean_surprise: Option<f64>,
+    /// See `mean_surprise`.
+    pub max_surprise: Option<f64>,
+}
+
+#[derive(Default)]
+struct HealthAcc {
+    ticks: u64,
+    staleness: u64,
+    lag: u64,
+    lagging: u64,
+    surprise: f64,
+    surprise_n: u64,
+    out: HealthSummary,
+}
+
+impl HealthAcc {
+    fn add(&mut self, h: &Health) {
+        self.ticks += 1;
+        self.staleness += h.staleness;
+        self.lag += h.lag;
+        self.lagging += u64::from(h.lag > 0);
+        let o = &mut self.out;
+        o.max_steps_per_tick = o.max_steps_per_tick.max(h.steps_this_tick);
+        o.max_staleness = o.max_staleness.max(h.staleness);
+        o.max_lag = o.max_lag.max(h.lag);
+        if let Some(s) = h.surprise {
+            self.surprise += s as f64;
+            self.surprise_n += 1;
+            o.max_surprise = Some(o.max_surprise.map_or(s as f64, |m| m.max(s as f64)));
+        }
+    }
+    /// Adds an episode's final counts.
+    fn end_episode(&mut self, h: &Health) {
+        self.out.lost += h.lost as u64;
+        self.out.budget_dropped += h.budget_dropped as u64;
+    }
+    fn finish(mut self, step_budget: Option<u32>) -> HealthSummary {
+        let n = self.ticks.max(1) as f64;
+        self.out.step_budget = step_budget;
+        self.out.mean_staleness = self.staleness as f64 / n;
+        self.out.mean_lag = self.lag as f64 / n;
+        self.out.lagging_share = self.lagging as f64 / n;
+        self.out.mean_surprise =
+            (self.surprise_n > 0).then(|| self.surprise / self.surprise_n as f64);
+        self.out
+    }
 }
 
 /// Student-t 97.5% quantiles for 1..=30 degrees of freedom.
@@ -350,7 +438,14 @@ pub fn run_recorded(blob: &[u8], cfg: &RunConfig) -> Result<Outcome, SimError> {
 }
 
 fn filter_config(cfg: &RunConfig) -> FilterConfig {
-    FilterConfig { seed: cfg.seed, sampling: Sampling::Sample, ..FilterConfig::default() }
+    FilterConfig {
+        seed: cfg.seed,
+        sampling: Sampling::Sample,
+        max_steps_per_tick: cfg.step_budget,
+        // On a host the surprise's extra prior head is cheap; firmware opts in.
+        surprise: true,
+        ..FilterConfig::default()
+    }
 }
 
 /// What the closed loop needs from a controller: frames in, an action out, one tick at a
@@ -368,6 +463,8 @@ trait Controller<M: ModelDims> {
     fn advance(&mut self, action: &[f32]);
     /// Model steps evaluated so far.
     fn model_steps(&self) -> u32;
+    /// The delay filter's health after `act` (none for a controller without one).
+    fn health(&self) -> Option<Health>;
     /// After advancing from tick `t`: ticks between `t` and the oldest frame still missing
     /// within the window.
     fn kappa_lag(&self, t: u64) -> u64;
@@ -424,6 +521,9 @@ impl<M: ModelDims, const D: usize> Controller<M> for FrameController<'_, M, D> {
     fn model_steps(&self) -> u32 {
         self.filter.counters().ticks_recomputed
     }
+    fn health(&self) -> Option<Health> {
+        Some(self.filter.health())
+    }
     fn kappa_lag(&self, t: u64) -> u64 {
         t.saturating_sub(self.filter.kappa().min(t))
     }
@@ -458,6 +558,9 @@ impl<M: ModelDims, const W: usize> Controller<M> for StackController<'_, M, W> {
     }
     fn model_steps(&self) -> u32 {
         self.filter.counters().ticks_recomputed
+    }
+    fn health(&self) -> Option<Health> {
+        None
     }
     fn kappa_lag(&self, _t: u64) -> u64 {
         self.lag
@@ -501,6 +604,8 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
     let mut frames = FrameCounts::default();
     let mut hist: BTreeMap<u64, u64> = BTreeMap::new();
     let (mut total_steps, mut total_ticks, mut total_ns) = (0u64, 0u64, 0u128);
+    let mut health_acc = HealthAcc::default();
+    let mut has_health = false;
     for ep in 0..cfg.episodes {
         let mut obs = plant.reset(&mut reset_rng);
         line.reset();
@@ -541,6 +646,11 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             }
             let (action, features) = ctl.act(model, mode, fresh);
             total_ns += start.elapsed().as_nanos();
+            let health = ctl.health();
+            if let Some(h) = &health {
+                health_acc.add(h);
+                has_health = true;
+            }
             let actuator = model.to_actuator(&action);
             let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
             let step = plant.step(&cmd)?;
@@ -564,6 +674,11 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
                 late,
                 kappa_lag,
                 recomputed,
+                missing: health.map_or(0, |h| h.missing_in_window),
+                lost: health.map_or(0, |h| h.lost),
+                dropped: health.map_or(0, |h| h.budget_dropped),
+                catchup_lag: health.map_or(0, |h| h.lag),
+                surprise: health.and_then(|h| h.surprise).map(f64::from),
                 signal_true,
                 signal_belief: decoded.map_or(f64::NAN, |v| v as f64),
                 action_0: cmd.first().copied().unwrap_or(0.0),
@@ -574,6 +689,9 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             bar.inc(1);
             let limit = cfg.time_limit.is_some_and(|l| t as usize >= l);
             if step.terminated || step.truncated || limit {
+                if let Some(h) = ctl.health() {
+                    health_acc.end_episode(&h);
+                }
                 break step.terminated;
             }
         };
@@ -608,6 +726,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         max_delay: cfg.max_delay,
         agent: cfg.agent,
         seed: cfg.seed,
+        signal: cfg.signal,
         model: info,
         episodes,
         mean_return,
@@ -619,6 +738,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             steps_per_tick: total_steps as f64 / total_ticks.max(1) as f64,
             host_ns_per_tick: total_ns as f64 / total_ticks.max(1) as f64,
         },
+        health: has_health.then(|| health_acc.finish(cfg.step_budget)),
         bus: line.bus().map(|b| b.counters().clone()),
     };
     Ok((summary, rows, recorded))
@@ -627,11 +747,11 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
 /// The per-step CSV.
 pub fn steps_csv(rows: &[StepRow]) -> String {
     let mut s = String::from(
-        "episode,tick,reward,arrived,accepted,late,kappa_lag,recomputed,signal_true,signal_belief,action_0\n",
+        "episode,tick,reward,arrived,accepted,late,kappa_lag,recomputed,missing,lost,dropped,catchup_lag,surprise,signal_true,signal_belief,action_0\n",
     );
     for r in rows {
         s.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.episode,
             r.tick,
             r.reward,
@@ -640,6 +760,11 @@ pub fn steps_csv(rows: &[StepRow]) -> String {
             r.late,
             r.kappa_lag,
             r.recomputed,
+            r.missing,
+            r.lost,
+            r.dropped,
+            r.catchup_lag,
+            r.surprise.map_or(String::new(), |v| v.to_string()),
             r.signal_true,
             r.signal_belief,
             r.action_0
@@ -700,6 +825,25 @@ pub fn summary_text(s: &RunSummary) -> String {
         s.compute.steps_per_tick,
         s.compute.host_ns_per_tick / 1000.0
     ));
+    if let Some(h) = &s.health {
+        let budget = h.step_budget.map_or("unlimited".to_string(), |b| format!("{b} steps"));
+        out.push_str(&format!(
+            "health     step budget {budget}: at most {} steps in a tick; staleness {:.2} mean, {} max ticks; catch-up lag {:.2} mean, {} max ({:.1}% of ticks lagging)\n",
+            h.max_steps_per_tick,
+            h.mean_staleness,
+            h.max_staleness,
+            h.mean_lag,
+            h.max_lag,
+            100.0 * h.lagging_share
+        ));
+        out.push_str(&format!(
+            "           {} frames lost, {} dropped by the budget; surprise {} mean, {} max nats\n",
+            h.lost,
+            h.budget_dropped,
+            h.mean_surprise.map_or("-".into(), |v| format!("{v:.2}")),
+            h.max_surprise.map_or("-".into(), |v| format!("{v:.2}"))
+        ));
+    }
     if let Some(b) = &s.bus {
         out.push_str(&format!(
             "bus        {} frames ok, {} error frames, {} dropped, {} bus-off events, {} frames reordered in mailboxes\n",

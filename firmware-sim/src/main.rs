@@ -57,6 +57,22 @@ struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// The delay filter's step budget: at most N model steps in a tick (N >= 3); late
+    /// frames that need more recompute are caught up over the next ticks (see the summary's
+    /// health line). Default: unlimited.
+    #[arg(long = "step-budget")]
+    step_budget: Option<u32>,
+}
+
+/// A step budget as the command line gives it: at least filter-core's minimum.
+fn check_budget(budget: Option<u32>) -> Result<Option<u32>, SimError> {
+    match budget {
+        Some(b) if b < filter_core::MIN_STEP_BUDGET => Err(SimError::BadInput(format!(
+            "--step-budget {b} is below the minimum of {} (one step carries the belief forward, one keeps pace with the new tick, one catches up)",
+            filter_core::MIN_STEP_BUDGET
+        ))),
+        b => Ok(b),
+    }
 }
 
 #[derive(Subcommand)]
@@ -104,6 +120,9 @@ enum Command {
         /// Filter seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The filter's step budget (as for run); default unlimited.
+        #[arg(long = "step-budget")]
+        step_budget: Option<u32>,
     },
     /// Benchmark: plant steps/s, bus frames/s, closed-loop ticks/s (table and JSON).
     Bench {
@@ -137,6 +156,7 @@ fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
 
 fn run_command(a: RunArgs) -> Result<(), SimError> {
     let task = Task::parse(&a.task)?;
+    let step_budget = check_budget(a.step_budget)?;
     let plant = Plant::new(task, &assets_dir()?)?;
     let stacked = |blob: &[u8]| match filter_core::Weights::parse(blob).map(|w| w.input) {
         Ok(filter_core::Input::Stack { window }) => Some(window),
@@ -182,6 +202,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         explore: false,
         time_limit: None,
+        step_budget,
     };
     let (summary, rows) = closed_loop::run(&blob, &cfg).map_err(|e| match (e, &a.model) {
         (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),
@@ -231,12 +252,13 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 println!("wrote {}", p.display());
             }
         }
-        Command::Replay { model, log, out, obs, act, seed } => {
+        Command::Replay { model, log, out, obs, act, seed, step_budget } => {
+            let step_budget = check_budget(step_budget)?;
             let blob = match &model {
                 Some(p) => read_blob(p)?,
                 None => models::default_blob(obs, act),
             };
-            let n = replay::run(&blob, &log, &out, seed)?;
+            let n = replay::run(&blob, &log, &out, seed, step_budget)?;
             println!("wrote {} ({n} ticks)", out.display());
         }
         Command::Bench { quick, json } => {

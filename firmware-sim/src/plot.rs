@@ -33,7 +33,7 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
     let tmp = dir.join(format!(".plot.{}.tmp.png", std::process::id()));
     {
-        let root = BitMapBackend::new(&tmp, (1500, 500)).into_drawing_area();
+        let root = BitMapBackend::new(&tmp, (2000, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let title = format!(
             "{} | {} | D={} | agent {}{}",
@@ -44,7 +44,7 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
             if s.model.random_init { " | RANDOM WEIGHTS (untrained)" } else { "" }
         );
         let root = root.titled(&title, ("sans-serif", 20)).map_err(plot_err)?;
-        let panels = root.split_evenly((1, 3));
+        let panels = root.split_evenly((1, 4));
 
         // Returns per episode.
         let rets: Vec<f64> = s.episodes.iter().map(|e| e.ret).collect();
@@ -116,9 +116,9 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
         let mut c = ChartBuilder::on(&panels[2])
             .caption(
                 if has_decoder {
-                    "signal: truth (black) vs decoded belief (red)"
+                    format!("obs[{}]: truth (black) vs decoded belief (red)", s.signal)
                 } else {
-                    "signal: truth (blob has no decoder)"
+                    format!("obs[{}]: truth (blob has no decoder)", s.signal)
                 },
                 ("sans-serif", 16),
             )
@@ -139,6 +139,35 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
             ))
             .map_err(plot_err)?;
         }
+
+        // Belief health over time, first episode: staleness and the step budget's lag.
+        let top = ep.iter().map(|r| r.kappa_lag.max(r.catchup_lag)).max().unwrap_or(0).max(1);
+        let budget = s
+            .health
+            .as_ref()
+            .and_then(|h| h.step_budget)
+            .map_or("no step budget".to_string(), |b| format!("step budget {b}"));
+        let mut c = ChartBuilder::on(&panels[3])
+            .caption(
+                format!("staleness t-kappa (blue), catch-up lag (red); {budget}"),
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..ep.len().max(2) as f64, 0f64..top as f64 * 1.1)
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc("tick").y_desc("ticks").draw().map_err(plot_err)?;
+        c.draw_series(LineSeries::new(
+            ep.iter().map(|r| (r.tick as f64, r.kappa_lag as f64)),
+            &BLUE,
+        ))
+        .map_err(plot_err)?;
+        c.draw_series(LineSeries::new(
+            ep.iter().map(|r| (r.tick as f64, r.catchup_lag as f64)),
+            &RED,
+        ))
+        .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
     }
     std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))

@@ -5,7 +5,10 @@
 //! `frames` are the observations received during that tick with their emission ticks (any
 //! order); `action` (optional) is the normalised action that was applied; without it the
 //! blob's actor picks one. Output (JSON lines, one per tick):
-//! `{"tick", "kappa", "features": [..], "action": [..], "receipts": ["accepted" | "duplicate" | error text]}`.
+//! `{"tick", "kappa", "features": [..], "action": [..], "receipts": ["accepted" | "duplicate" | error text],
+//!   "health": {"staleness", "missing", "lost", "dropped", "steps", "lag", "surprise", "surprise_tick"}}`
+//! (`filter_core::Health`: ticks, counts, steps this tick, nats; `surprise` null before the
+//! first fused frame).
 
 use crate::error::{SimError, write_atomic};
 use crate::models::{ModelVisitor, WindowVisitor, with_model, with_window};
@@ -63,6 +66,7 @@ struct Replay<'a> {
     blob: &'a [u8],
     log: &'a [LogTick],
     seed: u64,
+    step_budget: Option<u32>,
 }
 
 impl ModelVisitor for Replay<'_> {
@@ -82,7 +86,12 @@ impl WindowVisitor for Replay<'_> {
             Model::<M>::from_blob(self.blob).map_err(|e| SimError::Blob("model".into(), e))?;
         let mut filter = DelayFilter::<M, D, 1>::new(
             &model,
-            FilterConfig { seed: self.seed, ..FilterConfig::default() },
+            FilterConfig {
+                seed: self.seed,
+                max_steps_per_tick: self.step_budget,
+                surprise: true,
+                ..FilterConfig::default()
+            },
         );
         let mut out = String::new();
         for t in self.log {
@@ -95,6 +104,7 @@ impl WindowVisitor for Replay<'_> {
                 });
             }
             let features = filter.features();
+            let h = filter.health();
             let action: Vec<f32> = match &t.action {
                 Some(a) => a.clone(),
                 None => model.act(&features, ActionMode::Mean, t.tick).as_slice().to_vec(),
@@ -105,6 +115,11 @@ impl WindowVisitor for Replay<'_> {
                 "features": features.as_slice(),
                 "action": action,
                 "receipts": receipts,
+                "health": {
+                    "staleness": h.staleness, "missing": h.missing_in_window, "lost": h.lost,
+                    "dropped": h.budget_dropped, "steps": h.steps_this_tick, "lag": h.lag,
+                    "surprise": h.surprise, "surprise_tick": h.surprise_tick,
+                },
             });
             out.push_str(&line.to_string());
             out.push('\n');
@@ -117,7 +132,13 @@ impl WindowVisitor for Replay<'_> {
 }
 
 /// The whole `replay` command; returns the number of ticks.
-pub fn run(blob: &[u8], log_path: &Path, out: &Path, seed: u64) -> Result<usize, SimError> {
+pub fn run(
+    blob: &[u8],
+    log_path: &Path,
+    out: &Path,
+    seed: u64,
+    step_budget: Option<u32>,
+) -> Result<usize, SimError> {
     let text =
         std::fs::read_to_string(log_path).map_err(|e| SimError::Io(log_path.to_path_buf(), e))?;
     let log = parse_log(&text, log_path)?;
@@ -127,7 +148,7 @@ pub fn run(blob: &[u8], log_path: &Path, out: &Path, seed: u64) -> Result<usize,
             "replay feeds frames to the delay filter; this blob takes stacked frames (method stack): run it with `firmware-sim run --agent stack`".into(),
         ));
     }
-    let lines = with_model(weights.dims, Replay { blob, log: &log, seed })??;
+    let lines = with_model(weights.dims, Replay { blob, log: &log, seed, step_budget })??;
     write_atomic(out, lines.as_bytes())?;
     Ok(log.len())
 }

@@ -176,6 +176,8 @@ fn bad_input_gives_one_line_and_exit_code_2() {
         "state.json",
     );
     assert_refused(&["replay", "--log", "log.jsonl"], "log.jsonl line 1");
+    assert_refused(&["run", "--step-budget", "2"], "below the minimum of 3");
+    assert_refused(&["replay", "--log", "good.jsonl", "--step-budget", "0"], "--step-budget 0");
 }
 
 #[test]
@@ -266,33 +268,53 @@ fn replay_matches_the_filter_fed_directly() {
         log.push('\n');
     }
     std::fs::write(dir.path().join("bus.jsonl"), &log).unwrap();
-    let o = sim(&["replay", "--log", "bus.jsonl", "--out", "beliefs.jsonl"], dir.path());
-    assert!(o.status.success(), "{}", stderr(&o));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join("beliefs.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(lines.len(), 30);
+    for budget in [None, Some(3u32)] {
+        let out = format!("beliefs-{budget:?}.jsonl");
+        let mut args = vec!["replay", "--log", "bus.jsonl", "--out", &out];
+        let b = budget.map(|b| b.to_string());
+        if let Some(b) = &b {
+            args.extend(["--step-budget", b]);
+        }
+        let o = sim(&args, dir.path());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.path().join(&out))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 30);
 
-    let blob = default_blob(17, 6);
-    let model = Model::<Obs17Act6>::from_blob(&blob).unwrap();
-    let mut f = DelayFilter::<Obs17Act6, 20, 1>::new(&model, FilterConfig::default());
-    for (t, line) in log.lines().zip(&lines) {
-        let entry: serde_json::Value = serde_json::from_str(t).unwrap();
-        for fr in entry["frames"].as_array().unwrap() {
-            let obs: Vec<f32> = serde_json::from_value(fr["obs"].clone()).unwrap();
-            let _ = f.receive(fr["tick"].as_u64().unwrap(), &obs);
+        let blob = default_blob(17, 6);
+        let model = Model::<Obs17Act6>::from_blob(&blob).unwrap();
+        let config =
+            FilterConfig { max_steps_per_tick: budget, surprise: true, ..Default::default() };
+        let mut f = DelayFilter::<Obs17Act6, 20, 1>::new(&model, config);
+        let mut lagged = false;
+        for (t, line) in log.lines().zip(&lines) {
+            let entry: serde_json::Value = serde_json::from_str(t).unwrap();
+            for fr in entry["frames"].as_array().unwrap() {
+                let obs: Vec<f32> = serde_json::from_value(fr["obs"].clone()).unwrap();
+                let _ = f.receive(fr["tick"].as_u64().unwrap(), &obs);
+            }
+            let feat = f.features();
+            let got: Vec<f32> = serde_json::from_value(line["features"].clone()).unwrap();
+            assert_eq!(got, feat.as_slice().to_vec());
+            let action: Vec<f32> = serde_json::from_value(line["action"].clone()).unwrap();
+            if entry["tick"] == 5 {
+                assert_eq!(action, vec![0.5; 6], "the logged action is applied");
+            }
+            assert_eq!(line["kappa"].as_u64().unwrap(), f.kappa());
+            let (h, want) = (&line["health"], f.health());
+            assert_eq!(h["staleness"], want.staleness);
+            assert_eq!(h["missing"], want.missing_in_window);
+            assert_eq!(h["steps"], want.steps_this_tick);
+            assert_eq!(h["lag"], want.lag);
+            assert_eq!(h["surprise"].as_f64().map(|v| v as f32), want.surprise);
+            lagged |= want.lag > 0;
+            f.advance(&action).unwrap();
         }
-        let feat = f.features();
-        let got: Vec<f32> = serde_json::from_value(line["features"].clone()).unwrap();
-        assert_eq!(got, feat.as_slice().to_vec());
-        let action: Vec<f32> = serde_json::from_value(line["action"].clone()).unwrap();
-        if entry["tick"] == 5 {
-            assert_eq!(action, vec![0.5; 6], "the logged action is applied");
-        }
-        assert_eq!(line["kappa"].as_u64().unwrap(), f.kappa());
-        f.advance(&action).unwrap();
+        // The frames two ticks late need three steps a tick: a budget of 3 keeps up.
+        assert!(!lagged, "{budget:?}");
     }
 }
 

@@ -30,17 +30,12 @@ fn fixture(name: &str, obs: usize, act: usize) -> Vec<u8> {
     committed
 }
 
-fn golden(
-    name: &str,
-    blob: &[u8],
-    task: &str,
-    delay: &str,
-    max_delay: u32,
-    agent: Agent,
-    seed: u64,
-) {
-    let cfg =
-        RunConfig { episodes: 2, seed, agent, ..RunConfig::new(task, delay, max_delay).unwrap() };
+/// Two episodes of `task` under `delay` (window `max_delay`) with `agent` and `seed`.
+fn config(task: &str, delay: &str, max_delay: u32, agent: Agent, seed: u64) -> RunConfig {
+    RunConfig { episodes: 2, seed, agent, ..RunConfig::new(task, delay, max_delay).unwrap() }
+}
+
+fn golden(name: &str, blob: &[u8], cfg: RunConfig) {
     let (summary, rows) = run(blob, &cfg).unwrap();
     let mut value = serde_json::to_value(&summary).unwrap();
     value["compute"].as_object_mut().unwrap().remove("host_ns_per_tick");
@@ -72,33 +67,35 @@ fn golden(
 #[test]
 fn half_cheetah_belief_uniform() {
     let blob = fixture("half-cheetah-17x6-random.blob", 17, 6);
+    let cfg = config("half-cheetah", "uniform:0:10", 10, Agent::Belief, 1);
+    golden("half-cheetah-belief-uniform-0-10", &blob, cfg);
+}
+
+/// The step budget binds under U{0..10} (up to 11 steps a tick at budget 4).
+#[test]
+fn half_cheetah_belief_uniform_budget_4() {
+    let blob = fixture("half-cheetah-17x6-random.blob", 17, 6);
+    let cfg = config("half-cheetah", "uniform:0:10", 10, Agent::Belief, 1);
     golden(
-        "half-cheetah-belief-uniform-0-10",
+        "half-cheetah-belief-uniform-0-10-budget-4",
         &blob,
-        "half-cheetah",
-        "uniform:0:10",
-        10,
-        Agent::Belief,
-        1,
+        RunConfig { step_budget: Some(4), ..cfg },
     );
 }
 
 #[test]
 fn half_cheetah_memoryless_can() {
     let blob = fixture("half-cheetah-17x6-random.blob", 17, 6);
+    let can = "can:125k:load=0.8:offset=0.25:ber=2e-5";
     golden(
         "half-cheetah-memoryless-can",
         &blob,
-        "half-cheetah",
-        "can:125k:load=0.8:offset=0.25:ber=2e-5",
-        10,
-        Agent::Memoryless,
-        2,
+        config("half-cheetah", can, 10, Agent::Memoryless, 2),
     );
 }
 
 #[test]
 fn hopper_wait_gauss() {
     let blob = fixture("hopper-11x3-random.blob", 11, 3);
-    golden("hopper-wait-gauss-3-2", &blob, "hopper", "gauss:3:2", 5, Agent::Wait, 3);
+    golden("hopper-wait-gauss-3-2", &blob, config("hopper", "gauss:3:2", 5, Agent::Wait, 3));
 }

@@ -5,6 +5,7 @@
 use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, tensor_shape};
 use filter_core::{Dims, Latent, Model, ModelDims, Sampling, StepKey, Vector};
 
+pub mod cycles;
 pub mod oracle;
 pub mod qemu;
 

@@ -18,15 +18,21 @@ pub fn firmware_dir() -> PathBuf {
 /// Builds the firmware in release mode (with `--features bench` if `bench`) and returns the
 /// ELF path. Errors carry cargo's output.
 pub fn build_firmware(bench: bool) -> Result<PathBuf, String> {
+    build_firmware_with(if bench { Some("bench") } else { None })
+}
+
+/// Builds the firmware in release mode with one cargo feature (`bench`, `trace`) or none,
+/// each in its own target folder, and returns the ELF path.
+pub fn build_firmware_with(feature: Option<&str>) -> Result<PathBuf, String> {
     let dir = firmware_dir();
-    let target_dir = dir.join("target").join(if bench { "bench" } else { "test" });
+    let target_dir = dir.join("target").join(feature.unwrap_or("test"));
     let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
     cmd.current_dir(&dir)
         .args(["build", "--release", "--quiet"])
         .arg("--target-dir")
         .arg(&target_dir);
-    if bench {
-        cmd.args(["--features", "bench"]);
+    if let Some(f) = feature {
+        cmd.args(["--features", f]);
     }
     // The outer cargo's settings must not leak into the firmware build.
     for var in [
@@ -51,7 +57,22 @@ pub fn build_firmware(bench: bool) -> Result<PathBuf, String> {
 /// Runs the ELF under `qemu-system-arm -M netduinoplus2 -icount shift=0` with semihosting
 /// and returns its standard output. Fails on a non-zero exit or after `timeout`.
 pub fn run_firmware(elf: &Path, timeout: Duration) -> Result<String, String> {
-    let mut child = Command::new("qemu-system-arm")
+    run_firmware_logged(elf, None, timeout)
+}
+
+/// Like [`run_firmware`], and with `log` also writes QEMU's translation and execution log
+/// there (`-d in_asm,exec,nochain`: every translated block's instructions, and every block
+/// executed), for [`crate::cycles::InstructionMix`].
+pub fn run_firmware_logged(
+    elf: &Path,
+    log: Option<&Path>,
+    timeout: Duration,
+) -> Result<String, String> {
+    let mut cmd = Command::new("qemu-system-arm");
+    if let Some(log) = log {
+        cmd.args(["-d", "in_asm,exec,nochain", "-D"]).arg(log);
+    }
+    let mut child = cmd
         .args(["-M", "netduinoplus2", "-nographic", "-monitor", "none", "-serial", "none"])
         .args(["-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel"])
         .arg(elf)

@@ -102,7 +102,8 @@ fn health_figures_by_hand() {
     const D: usize = 3;
     let blob = random_blob::<Tiny>(5, false);
     let model = Model::<Tiny>::from_blob(&blob).unwrap();
-    let mut f = DelayFilter::<Tiny, D, 1>::new(&model, FilterConfig::default());
+    let config = FilterConfig { surprise: true, ..Default::default() };
+    let mut f = DelayFilter::<Tiny, D, 1>::new(&model, config);
     // Tick 0: frame 0 on time.
     f.receive(0, &obs(0)).unwrap();
     let _ = f.belief();
@@ -141,7 +142,8 @@ fn surprise_is_the_newest_frames_kl() {
     const D: usize = 4;
     let blob = random_blob::<Tiny>(6, false);
     let model = Model::<Tiny>::from_blob(&blob).unwrap();
-    let mut f = DelayFilter::<Tiny, D, 1>::new(&model, FilterConfig::default());
+    let config = FilterConfig { surprise: true, ..Default::default() };
+    let mut f = DelayFilter::<Tiny, D, 1>::new(&model, config);
     let key = |t| StepKey { seed: 0, tick: t, particle: 0 };
     let mut x = Latent::<Tiny>::ZERO;
     let act = [0.3, -0.2];

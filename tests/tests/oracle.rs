@@ -139,7 +139,7 @@ fn check_budgeted<const D: usize, const K: usize>(
     let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
     let seed = 5;
     let config = FilterConfig { seed, sampling, ..FilterConfig::default() };
-    let budgeted = FilterConfig { max_steps_per_tick: Some(budget), ..config };
+    let budgeted = FilterConfig { max_steps_per_tick: Some(budget), surprise: true, ..config };
     let mut filter = DelayFilter::<Tiny, D, K>::new(&model, budgeted);
     let mut exact = DelayFilter::<Tiny, D, K>::new(&model, config);
     let mut oracle = Oracle::new(&model, D, seed, sampling);

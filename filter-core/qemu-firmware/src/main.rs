@@ -85,51 +85,69 @@ struct Totals {
     max: u32,
     steps: u64,
     posterior: u64,
+    lag: u64,
+    max_lag: u64,
 }
 
 fn run<const D: usize>(
     model: &Model<'_, RefModel>,
     pattern: Pattern,
     recompute: Recompute,
+    budget: Option<u32>,
     ticks: u64,
-) -> (u32, Totals) {
-    let config = FilterConfig { seed: FIRMWARE_RUN_SEED, recompute, ..FilterConfig::default() };
+) -> (u32, Totals, u32) {
+    let config = FilterConfig {
+        seed: FIRMWARE_RUN_SEED,
+        recompute,
+        max_steps_per_tick: budget,
+        ..FilterConfig::default()
+    };
     let mut run = ScriptedRun::<RefModel, D, 1>::new(model, config, pattern);
-    let mut t = Totals { counts: 0, max: 0, steps: 0, posterior: 0 };
+    let mut t = Totals { counts: 0, max: 0, steps: 0, posterior: 0, lag: 0, max_lag: 0 };
     for _ in 0..ticks {
+        // The scenario makes this tick's frames outside the timed part: only the filter's
+        // work (receive, belief, actor, advance) is counted.
+        let frames = run.frames();
         let start = SYST::get_current();
-        let report = run.step();
+        let report = run.run_tick(&frames);
         let c = elapsed(start, SYST::get_current());
         t.counts += c as u64;
         t.max = t.max.max(c);
         t.steps += report.steps as u64;
         t.posterior += report.posterior_steps as u64;
+        t.lag += report.lag;
+        t.max_lag = t.max_lag.max(report.lag);
     }
-    (run.checksum(), t)
+    (run.checksum(), t, run.filter().counters().budget_dropped)
 }
 
 fn report<const D: usize>(
     model: &Model<'_, RefModel>,
     pattern: Pattern,
     recompute: Recompute,
+    budget: Option<u32>,
     ticks: u64,
 ) {
-    let (checksum, t) = run::<D>(model, pattern, recompute, ticks);
+    let (checksum, t, dropped) = run::<D>(model, pattern, recompute, budget, ticks);
     let policy = match recompute {
         Recompute::Incremental => "incremental",
         _ => "from-checkpoint",
     };
     hprintln!(
-        "RUN pattern={} d={} recompute={} ticks={} checksum={:08x} steps={} posterior_steps={} counts={} max_counts={}",
+        "RUN pattern={} d={} recompute={} budget={} ticks={} checksum={:08x} steps={} posterior_steps={} counts={} max_counts={} lag_sum={} max_lag={} dropped={}",
         pattern.name(),
         D,
         policy,
+        budget.unwrap_or(0),
         ticks,
         checksum,
         t.steps,
         t.posterior,
         t.counts,
-        t.max
+        t.max,
+        t.lag,
+        t.max_lag,
+        dropped
     );
 }
 
@@ -148,7 +166,7 @@ fn profile(part: &str, n: u32, mut f: impl FnMut(u32)) {
 #[cfg(feature = "bench")]
 fn profile_parts(model: &Model<'_, RefModel>) {
     use filter_core::selftest::script_obs;
-    use filter_core::{ActionMode, Latent, Sampling, StepKey, Vector};
+    use filter_core::{ActionMode, Latent, Sampling, StepKey};
     let obs = script_obs::<RefModel>(1, 3);
     let mut prev = Latent::<RefModel>::ZERO;
     prev.stoch.iter_mut().step_by(8).for_each(|v| *v = 1.0);
@@ -167,14 +185,65 @@ fn profile_parts(model: &Model<'_, RefModel>) {
     profile("posterior-step", n, |i| {
         sink += model.step(&prev, &act, Some(&obs), Sampling::Sample, key(i)).deter[0]
     });
+    profile("surprise-step", n, |i| {
+        sink += model.step_with_surprise(&prev, &act, &obs, Sampling::Sample, key(i)).1
+    });
     let feat = model.features(&[prev]);
     profile("actor", n, |i| sink += model.act(&feat, ActionMode::Mean, i as u64)[0]);
-    profile("script-frame", n, |i| sink += script_obs::<RefModel>(1, i as u64).as_slice()[0]);
+    // Keeps the results alive (the optimiser may not drop the calls).
     hprintln!("PROF part=sink calls=0 counts={}", (sink != 1.2345) as u32);
+}
+
+/// Marks the start of the traced section: the benchmark counts the instruction classes QEMU
+/// executes between this function and [`trace_end`] (`-d in_asm,exec`).
+#[cfg(feature = "trace")]
+#[inline(never)]
+#[unsafe(no_mangle)]
+pub extern "C" fn trace_begin() {
+    cortex_m::asm::nop();
+}
+
+/// Marks the end of the traced section.
+#[cfg(feature = "trace")]
+#[inline(never)]
+#[unsafe(no_mangle)]
+pub extern "C" fn trace_end() {
+    cortex_m::asm::nop();
+}
+
+/// The traced section: ticks of the uniform-delay scenario at D = 10 (posterior and prior
+/// steps, the actor, the filter's bookkeeping) in the proportions the bench rows have.
+#[cfg(feature = "trace")]
+fn trace_section(model: &Model<'_, RefModel>) -> ! {
+    let config = FilterConfig { seed: FIRMWARE_RUN_SEED, ..FilterConfig::default() };
+    let mut run = ScriptedRun::<RefModel, 10, 1>::new(model, config, Pattern::Uniform);
+    for _ in 0..12 {
+        run.step();
+    }
+    let (mut steps, mut posterior, ticks) = (0u32, 0u32, 6);
+    for _ in 0..ticks {
+        let frames = run.frames();
+        trace_begin();
+        let r = run.run_tick(&frames);
+        trace_end();
+        steps += r.steps;
+        posterior += r.posterior_steps;
+    }
+    hprintln!("TRACE ticks={} steps={} posterior_steps={}", ticks, steps, posterior);
+    hprintln!("DONE");
+    debug::exit(debug::EXIT_SUCCESS);
+    loop {
+        cortex_m::asm::wfi();
+    }
 }
 
 #[entry]
 fn main() -> ! {
+    // (A refused blob falls through to the normal path, which reports it.)
+    #[cfg(feature = "trace")]
+    if let Ok(m) = Model::<RefModel>::from_blob(BLOB) {
+        trace_section(&m)
+    }
     paint_stack();
     let mut cp = cortex_m::Peripherals::take().unwrap_or_else(|| fail("peripherals taken"));
     cp.SYST.set_clock_source(SystClkSource::Core);
@@ -203,15 +272,22 @@ fn main() -> ! {
         core::mem::size_of::<DelayFilter<'static, RefModel, 20, 1>>(),
         state_bytes::<RefModel, 20, 1>()
     );
-    report::<10>(&model, Pattern::Scripted, Recompute::Incremental, FIRMWARE_TICKS);
+    report::<10>(&model, Pattern::Scripted, Recompute::Incremental, None, FIRMWARE_TICKS);
     #[cfg(feature = "bench")]
     {
         profile_parts(&model);
         let ticks = 150;
         for pattern in [Pattern::ZeroDelay, Pattern::Uniform, Pattern::WorstCase] {
             for recompute in [Recompute::Incremental, Recompute::FromCheckpoint] {
-                report::<10>(&model, pattern, recompute, ticks);
-                report::<20>(&model, pattern, recompute, ticks);
+                report::<10>(&model, pattern, recompute, None, ticks);
+                report::<20>(&model, pattern, recompute, None, ticks);
+            }
+        }
+        // The step budget: the largest tick is bounded by construction.
+        for pattern in [Pattern::Uniform, Pattern::WorstCase] {
+            for budget in [4, 6, 8] {
+                report::<10>(&model, pattern, Recompute::Incremental, Some(budget), ticks);
+                report::<20>(&model, pattern, Recompute::Incremental, Some(budget), ticks);
             }
         }
     }

@@ -3,7 +3,11 @@
 //! tick, instructions per MAC, flash and RAM; the stack baseline's cost beside the filter's.
 //! Prints a table, writes JSON. Figures are measured, never asserted.
 
-use da_tests::qemu::{build_firmware, lines_with, run_firmware, section_sizes};
+use da_tests::cycles::{CLOCK_HZ, InstructionMix, cycle_range};
+use da_tests::qemu::{
+    build_firmware, build_firmware_with, lines_with, run_firmware, run_firmware_logged,
+    section_sizes,
+};
 use filter_core::rng::{Stream, hash};
 use filter_core::selftest::{Pattern, ScriptedRun};
 use filter_core::{
@@ -96,13 +100,17 @@ fn host_run<const D: usize>(
         let config = FilterConfig { seed: 7, recompute, ..FilterConfig::default() };
         let mut run = ScriptedRun::<RefModel, D, 1>::new(model, config, pattern);
         let (mut s, mut p) = (0u64, 0u64);
-        let start = Instant::now();
+        let mut elapsed = Duration::ZERO;
         for _ in 0..ticks {
-            let r = std::hint::black_box(run.step());
+            // The scenario's frames are made outside the timed part.
+            let frames = run.frames();
+            let start = Instant::now();
+            let r = std::hint::black_box(run.run_tick(&frames));
+            elapsed += start.elapsed();
             s += r.steps as u64;
             p += r.posterior_steps as u64;
         }
-        times.push(start.elapsed());
+        times.push(elapsed);
         (steps, posterior) = (s, p);
     }
     times.sort();
@@ -341,6 +349,50 @@ fn main() {
     println!("\nwrote {}", args.out);
 }
 
+/// HalfCheetah's control period (gymnasium's dt): the deadline a tick must meet.
+const CONTROL_PERIOD_MS: f64 = 50.0;
+
+fn symbol_address(elf: &std::path::Path, name: &str) -> Result<u64, String> {
+    let out = std::process::Command::new("arm-none-eabi-nm")
+        .arg(elf)
+        .output()
+        .map_err(|e| format!("cannot run arm-none-eabi-nm ({e})"))?;
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .find_map(|l| {
+            let mut f = l.split_whitespace();
+            let addr = f.next()?;
+            let _kind = f.next()?;
+            (f.next()? == name).then(|| u64::from_str_radix(addr, 16).ok()).flatten()
+        })
+        .map(|a| a & !1)
+        .ok_or(format!("symbol {name} not in the trace firmware"))
+}
+
+/// The instruction mix of a traced section of filter ticks (see `da_tests::cycles`).
+fn traced_mix() -> Result<(InstructionMix, f64), String> {
+    eprintln!("building the trace firmware and tracing 6 uniform-delay ticks ...");
+    let elf = build_firmware_with(Some("trace"))?;
+    let log = elf.with_file_name("qemu-trace.log");
+    let out = run_firmware_logged(&elf, Some(&log), Duration::from_secs(600))?;
+    let info = lines_with(&out, "TRACE").into_iter().next().ok_or("no TRACE line")?;
+    let field =
+        |k: &str| info.get(k).and_then(|v| v.parse::<u64>().ok()).ok_or(format!("TRACE {k}"));
+    let mix = InstructionMix::from_qemu_log(
+        &log,
+        symbol_address(&elf, "trace_begin")?,
+        symbol_address(&elf, "trace_end")?,
+    )?;
+    let _ = std::fs::remove_file(&log);
+    let macs =
+        macs(field("steps")?, field("posterior_steps")?, field("ticks")?) * field("ticks")? as f64;
+    Ok((mix, macs))
+}
+
+fn ms(cycles: f64) -> f64 {
+    cycles / CLOCK_HZ * 1e3
+}
+
 fn qemu_figures() -> Result<Value, String> {
     eprintln!("building the firmware (bench feature) ...");
     let elf = build_firmware(true)?;
@@ -357,13 +409,47 @@ fn qemu_figures() -> Result<Value, String> {
     let sec = |n: &str| *sizes.get(n).unwrap_or(&0);
     let flash = sec(".vector_table") + sec(".text") + sec(".rodata") + sec(".data");
     let ram_static = sec(".data") + sec(".bss") + sec(".uninit");
+    let (mix, traced_macs) = traced_mix()?;
+    let (cpi_lo, cpi_hi) = mix.cpi();
 
     println!(
         "\nCortex-M4F (QEMU netduinoplus2, -icount shift=0): {insns_per_count:.3} instructions per SysTick count (calibrated)"
     );
     println!(
-        "{:>3} {:<11} {:<15} {:>6} {:>12} {:>12} {:>10} {:>9}",
-        "D", "pattern", "recompute", "ticks", "insn/tick", "max insn", "MACs/tick", "insn/MAC"
+        "\nInstruction mix of 6 traced uniform-delay ticks at D = 10 ({} instructions, {:.2} per MAC):",
+        mix.instructions,
+        mix.instructions as f64 / traced_macs
+    );
+    for (class, n) in &mix.counts {
+        println!(
+            "  {:<22} {:>9} {:>6.1}%",
+            format!("{class:?}"),
+            n,
+            100.0 * *n as f64 / mix.instructions as f64
+        );
+    }
+    println!(
+        "  => {cpi_lo:.2}-{cpi_hi:.2} cycles per instruction, plus 0-{} flash wait cycles per weight read (cost model: tests/src/cycles.rs)",
+        da_tests::cycles::FLASH_WAIT_PER_WEIGHT.1
+    );
+    println!(
+        "\nPer tick (cycles and ms at 168 MHz from the mix; control period {CONTROL_PERIOD_MS} ms):"
+    );
+    println!(
+        "{:>3} {:<11} {:<15} {:>6} {:>6} {:>11} {:>11} {:>9} {:>9} {:>15} {:>6} {:>7} {:>7}",
+        "D",
+        "pattern",
+        "recompute",
+        "budget",
+        "ticks",
+        "insn/tick",
+        "max insn",
+        "MACs/tick",
+        "insn/MAC",
+        "max tick ms",
+        "deadl.",
+        "mean lag",
+        "dropped"
     );
     let mut rows = Vec::new();
     for r in lines_with(&out, "RUN") {
@@ -373,23 +459,58 @@ fn qemu_figures() -> Result<Value, String> {
         let insn_tick = num(&r, "counts")? * insns_per_count / ticks;
         let max_insn = num(&r, "max_counts")? * insns_per_count;
         let macs_tick = macs(steps, post, ticks as u64);
+        let budget = num(&r, "budget")? as u32;
+        // The largest tick's MACs are not counted separately: bound its flash waits by the
+        // largest tick's instructions at the mix's MACs per instruction.
+        let max_macs = max_insn * traced_macs / mix.instructions as f64;
+        let (lo, hi) = cycle_range(&mix, max_insn, max_macs);
+        let (mean_lo, mean_hi) = cycle_range(&mix, insn_tick, macs_tick);
+        let meets = if ms(hi) <= CONTROL_PERIOD_MS {
+            "yes"
+        } else if ms(lo) <= CONTROL_PERIOD_MS {
+            "maybe"
+        } else {
+            "no"
+        };
+        let mean_lag = num(&r, "lag_sum")? / ticks;
         println!(
-            "{:>3} {:<11} {:<15} {:>6} {:>12.0} {:>12.0} {:>10.0} {:>9.2}",
+            "{:>3} {:<11} {:<15} {:>6} {:>6} {:>11.0} {:>11.0} {:>9.0} {:>9.2} {:>7.1}-{:<7.1} {:>6} {:>7.2} {:>7}",
             r["d"],
             r["pattern"],
             r["recompute"],
+            if budget == 0 { "-".to_string() } else { budget.to_string() },
             ticks,
             insn_tick,
             max_insn,
             macs_tick,
-            insn_tick / macs_tick
+            insn_tick / macs_tick,
+            ms(lo),
+            ms(hi),
+            meets,
+            mean_lag,
+            r["dropped"]
         );
         rows.push(json!({
             "d": r["d"].parse::<u32>().unwrap_or(0), "pattern": r["pattern"], "recompute": r["recompute"],
+            "step_budget": if budget == 0 { Value::Null } else { json!(budget) },
             "ticks": ticks, "steps_per_tick": steps as f64 / ticks, "instructions_per_tick": insn_tick,
             "max_instructions_per_tick": max_insn, "macs_per_tick": macs_tick,
             "instructions_per_mac": insn_tick / macs_tick, "checksum": r["checksum"],
+            "mean_tick_cycles": [mean_lo, mean_hi], "max_tick_cycles": [lo, hi],
+            "max_tick_ms_168mhz": [ms(lo), ms(hi)], "meets_50ms_period": meets,
+            "mean_lag_ticks": mean_lag, "max_lag_ticks": num(&r, "max_lag")?,
+            "budget_dropped": num(&r, "dropped")?,
         }));
+    }
+    let mut parts = Vec::new();
+    let prof = lines_with(&out, "PROF");
+    if !prof.is_empty() {
+        println!("\nProfile of one call of each part (instructions):");
+    }
+    for p in prof.iter().filter(|p| p["part"] != "sink") {
+        let per_call = num(p, "counts")? * insns_per_count / num(p, "calls")?;
+        println!("  {:<16} {:>9.0}", p["part"], per_call);
+        parts.push(json!({"part": p["part"], "instructions_per_call": per_call}));
     }
     let load_insns = num(&info, "load_counts")? * insns_per_count;
     println!(
@@ -401,11 +522,19 @@ fn qemu_figures() -> Result<Value, String> {
         stack_used,
         load_insns
     );
+    let mix_json: serde_json::Map<String, Value> =
+        mix.counts.iter().map(|(c, n)| (format!("{c:?}"), json!(n))).collect();
     Ok(json!({
         "machine": "qemu-system-arm -M netduinoplus2 (STM32F405, Cortex-M4F), -icount shift=0",
-        "note": "instruction counts, not cycles: QEMU models no pipeline, FPU latency or flash wait states",
+        "note": "instruction counts are measured; cycles are an estimate from the traced instruction mix and the cost model in tests/src/cycles.rs",
         "instructions_per_systick_count": insns_per_count,
+        "instruction_mix": {"instructions": mix.instructions, "macs": traced_macs, "classes": mix_json,
+                             "cycles_per_instruction": [cpi_lo, cpi_hi],
+                             "flash_wait_cycles_per_weight": [da_tests::cycles::FLASH_WAIT_PER_WEIGHT.0, da_tests::cycles::FLASH_WAIT_PER_WEIGHT.1],
+                             "clock_hz": CLOCK_HZ},
+        "control_period_ms": CONTROL_PERIOD_MS,
         "rows": rows,
+        "profile": parts,
         "flash_bytes": flash, "text_bytes": sec(".text"), "rodata_bytes": sec(".rodata"),
         "ram_static_bytes": ram_static, "stack_high_water_bytes": stack_used,
         "ram_total_bytes": ram_static as f64 + stack_used,
