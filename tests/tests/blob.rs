@@ -249,7 +249,90 @@ proptest! {
         b.extend_from_slice(&[0; 4]);
         fix_crc(&mut b);
         let _ = Weights::parse(&b);
-        let _ = Model::<Tiny>::from_blob(&b);
+        prop_assert!(Model::<Tiny>::from_blob(&b).is_err());
+    }
+
+    /// CRC-valid blobs whose header decodes but holds arbitrary dims, windows and tensor
+    /// entries never panic (tests build with overflow checks on, so any unchecked arithmetic
+    /// on the header's numbers would), and never load into a model they do not fit.
+    #[test]
+    fn crc_valid_headers_with_arbitrary_dims_never_panic(
+        dims in prop::array::uniform6(prop_oneof![1 => Just(0u32), 6 => 2u32..8, 3 => any::<u32>()]),
+        // Per table slot: keep the shape the dims imply (so parsing goes on to the ranges) or
+        // take an arbitrary one; an arbitrary offset; skip the entry or not.
+        entries in prop::collection::vec(
+            (any::<bool>(), any::<u32>(), any::<u32>(), prop_oneof![any::<u32>(), 0u32..512], 0u8..8),
+            blob::TENSOR_NAMES.len() + 1),
+        window in prop::option::of(any::<u32>()),
+        data_len in 0usize..256,
+    ) {
+        #[derive(serde::Serialize)]
+        struct Head<'a> {
+            dims: Dims,
+            provenance: blob::Provenance<'a>,
+            tensors: Vec<TableEntry<'a>>,
+            input: Option<Input>,
+        }
+        let [obs, act, deter, groups, classes, hidden] = dims;
+        let dims = Dims { obs, act, deter, groups, classes, hidden };
+        let tensors = entries
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.4 != 0)
+            .map(|(i, (keep, rows, cols, offset, _))| {
+                let (r, c) = if *keep { blob::tensor_shape(i, &dims) } else { (*rows, *cols) };
+                TableEntry {
+                    name: blob::TENSOR_NAMES.get(i).copied().unwrap_or("extra.w"),
+                    rows: r,
+                    cols: c,
+                    offset: *offset & !3,
+                }
+            })
+            .collect();
+        let input = window.map(|window| Input::Stack { window });
+        let head = Head { dims, provenance: test_provenance(), tensors, input };
+        // Version 1 has no input field; postcard encodes `None` as one 0 byte, `Some(x)` as a 1
+        // byte then x, so drop the option's tag to get the version-2 layout.
+        let mut header = postcard::to_allocvec(&head).unwrap();
+        let version: u16 = if input.is_some() { 2 } else { 1 };
+        match input {
+            Some(_) => {
+                let tag = header.len() - postcard::to_allocvec(&input.unwrap()).unwrap().len() - 1;
+                header.remove(tag);
+            }
+            None => {
+                header.pop();
+            }
+        }
+        let mut b = Vec::new();
+        b.extend_from_slice(&MAGIC);
+        b.extend_from_slice(&version.to_le_bytes());
+        b.extend_from_slice(&0u16.to_le_bytes());
+        b.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        let data_start = (PREAMBLE_LEN + header.len()).next_multiple_of(4);
+        let total = data_start + data_len + 4;
+        b.extend_from_slice(&(total as u32).to_le_bytes());
+        b.extend_from_slice(&header);
+        b.resize(total, 0);
+        fix_crc(&mut b);
+        match Weights::parse(&b) {
+            // Only the header's own refusals, never a panic.
+            Err(_) => {}
+            Ok(w) => prop_assert_eq!(w.dims, dims),
+        }
+        let tiny = Model::<Tiny>::from_blob(&b);
+        prop_assert!(tiny.is_err() || dims == Dims::of::<Tiny>());
+    }
+
+    /// Tensor shapes and the derived sizes never overflow, whatever the dims.
+    #[test]
+    fn shapes_of_arbitrary_dims_never_overflow(dims in prop::array::uniform6(any::<u32>())) {
+        let [obs, act, deter, groups, classes, hidden] = dims;
+        let d = Dims { obs, act, deter, groups, classes, hidden };
+        let _ = (d.stoch(), d.feat());
+        for i in 0..blob::TENSOR_NAMES.len() + 2 {
+            let _ = blob::tensor_shape(i, &d);
+        }
     }
 }
 

@@ -1,6 +1,6 @@
 //! Arbitrary call sequences into the delay filter (receive with any tick and values, advance
-//! with any action, belief, reset), and the same frames into a frame stack: never panics,
-//! beliefs stay finite.
+//! with any action, belief, reset, with or without a step budget), and the same frames into a
+//! frame stack: never panics, beliefs stay finite, no tick exceeds its budget.
 #![no_main]
 use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
 use libfuzzer_sys::fuzz_target;
@@ -33,7 +33,16 @@ fuzz_target!(|data: &[u8]| {
         1 => Sampling::Mode,
         _ => Sampling::Probs,
     };
-    let mut f = DelayFilter::<Small, 4, 2>::new(&model, FilterConfig { sampling, ..FilterConfig::default() });
+    // Bits 2-4 of the first byte: a step budget (0: none), bit 5: the surprise signal.
+    let first = data.first().copied().unwrap_or(0);
+    let max_steps_per_tick = match (first >> 2) & 7 {
+        0 => None,
+        b => Some(b as u32),
+    };
+    let surprise = first & 0x20 != 0;
+    let config = FilterConfig { sampling, max_steps_per_tick, surprise, ..FilterConfig::default() };
+    let mut f = DelayFilter::<Small, 4, 2>::new(&model, config);
+    let budget = max_steps_per_tick.map_or(u32::MAX, |b| b.max(filter_core::MIN_STEP_BUDGET));
     let mut stack = FrameStack::<Stacked, 5>::new();
     let mut it = data.iter().skip(1);
     let val = |it: &mut std::iter::Skip<std::slice::Iter<u8>>| -> f32 {
@@ -70,5 +79,9 @@ fuzz_target!(|data: &[u8]| {
         assert_eq!(stack.now(), f.now());
         assert!(stack.stacked().iter().all(|v| v.is_finite()));
         assert!(f.kappa() <= f.now() + 1);
+        let h = f.health();
+        assert!(h.steps_this_tick <= budget, "{h:?}");
+        assert!(h.lag <= f.now());
+        assert!(h.surprise.is_none_or(|s| s.is_finite()));
     }
 });
