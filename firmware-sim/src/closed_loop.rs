@@ -207,6 +207,8 @@ pub struct RunSummary {
     pub health: Option<HealthSummary>,
     /// Bus counters (CAN delay models only).
     pub bus: Option<crate::can::bus::BusCounters>,
+    /// What makes the run's figures doubtful (a bus that delivers little or nothing).
+    pub warnings: Vec<String>,
 }
 
 /// The blob's identity.
@@ -740,7 +742,22 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         },
         health: has_health.then(|| health_acc.finish(cfg.step_budget)),
         bus: line.bus().map(|b| b.counters().clone()),
+        warnings: Vec::new(),
     };
+    let mut summary = summary;
+    let share = summary.frames.delivered as f64 / summary.frames.emitted.max(1) as f64;
+    if summary.frames.delivered == 0 {
+        summary.warnings.push(format!(
+            "no observation of {} was delivered: the bus is saturated or drops everything",
+            summary.frames.emitted
+        ));
+    } else if share < 0.5 {
+        summary.warnings.push(format!(
+            "only {:.1}% of the observations were delivered within D = {}: the bus is near saturation",
+            100.0 * share,
+            cfg.max_delay
+        ));
+    }
     Ok((summary, rows, recorded))
 }
 
@@ -843,6 +860,9 @@ pub fn summary_text(s: &RunSummary) -> String {
             h.mean_surprise.map_or("-".into(), |v| format!("{v:.2}")),
             h.max_surprise.map_or("-".into(), |v| format!("{v:.2}"))
         ));
+    }
+    for w in &s.warnings {
+        out.push_str(&format!("WARNING    {w}\n"));
     }
     if let Some(b) = &s.bus {
         out.push_str(&format!(

@@ -96,7 +96,12 @@ impl DelaySpec {
                     bitrate: parse_rate(rest[0]).ok_or_else(|| bad("unknown bit rate"))?,
                     ..BusConfig::default()
                 };
+                let mut seen = std::collections::BTreeSet::new();
                 for opt in &rest[1..] {
+                    let key = opt.split_once('=').map_or(*opt, |(k, _)| k);
+                    if !seen.insert(key) {
+                        return Err(bad(&format!("CAN option `{key}` given twice")));
+                    }
                     match opt.split_once('=') {
                         Some(("load", v)) => cfg.background_load = float(v)?,
                         Some(("ber", v)) => cfg.bit_error_rate = float(v)?,

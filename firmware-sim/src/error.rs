@@ -7,8 +7,8 @@ use std::path::PathBuf;
 #[derive(Debug)]
 #[non_exhaustive]
 pub enum SimError {
-    /// The task name is not known.
-    UnknownTask(String),
+    /// The task name is not known: the name, and the known names.
+    UnknownTask(String, String),
     /// The delay spec does not parse.
     BadDelaySpec(String),
     /// The MuJoCo task XML files are not where they should be.
@@ -28,10 +28,9 @@ pub enum SimError {
 impl std::fmt::Display for SimError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            SimError::UnknownTask(t) => write!(
+            SimError::UnknownTask(t, known) => write!(
                 f,
-                "unknown task `{t}`; use one of {} (or gymnasium's id, e.g. HalfCheetah-v5)",
-                crate::plant::Task::all_names().join(", ")
+                "unknown task `{t}`; use one of {known} (or gymnasium's id, e.g. HalfCheetah-v5)"
             ),
             SimError::BadDelaySpec(s) => write!(f, "bad delay spec: {s}"),
             SimError::MissingAssets(p) => write!(
@@ -50,20 +49,4 @@ impl std::fmt::Display for SimError {
 
 impl std::error::Error for SimError {}
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it, then a rename, so a crash
-/// never leaves a half-written output.
-pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), SimError> {
-    let dir =
-        path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    // Unique per process and call, so concurrent writers never share a temporary file.
-    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = dir.join(format!(".{name}.{}.{n}.tmp", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| SimError::Io(tmp.clone(), e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        SimError::Io(path.to_path_buf(), e)
-    })
-}
+pub use crate::atomic::write_atomic;

@@ -9,9 +9,18 @@
 //!   velocities), with gymnasium's reset noise, rewards, termination and time limits.
 //! - [`rollout`]: replaying logged actuator commands from a given state (CSV in and out).
 //! - [`rng`]: the seeded generator every random choice uses (same seed, same numbers).
-//! - [`error`]: one error type with one-line, actionable messages; atomic file writes.
+//! - [`can`]: the CAN bus model (frames bit by bit, arbitration, mailboxes, errors, bus-off)
+//!   and its response-time analysis; [`delay`] turns a delay spec (i.i.d. or a bus) into the
+//!   delay line the closed loop reads; [`bus_report`] is the `bus` command's analysis.
+//! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time;
+//!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
+//! - [`replay`]: a recorded bus log through the filter; [`plot`]: the run and curve PNGs;
+//!   [`bench`]: the simulator's throughput figures.
+//! - [`error`]: one error type with one-line, actionable messages; [`atomic`]: crash-safe
+//!   file and folder replacement (shared with host-train).
 #![deny(missing_docs)]
 
+pub mod atomic;
 pub mod bench;
 pub mod bus_report;
 pub mod can;

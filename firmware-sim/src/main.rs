@@ -1,8 +1,10 @@
 //! The `firmware-sim` command line.
 use clap::{Parser, Subcommand};
+use firmware_sim::atomic::{
+    check_owned, clean_stale_temporaries, replace_dir, temporary_for, write_atomic,
+};
 use firmware_sim::closed_loop::{self, Agent, RunConfig};
 use firmware_sim::delay::DelaySpec;
-use firmware_sim::error::write_atomic;
 use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::{SimError, bus_report, models, replay};
 use std::path::{Path, PathBuf};
@@ -57,6 +59,9 @@ struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Run a trained blob on a task other than the one its provenance names.
+    #[arg(long)]
+    force: bool,
     /// The delay filter's step budget: at most N model steps in a tick (N >= 3); late
     /// frames that need more recompute are caught up over the next ticks (see the summary's
     /// health line). Default: unlimited.
@@ -150,13 +155,48 @@ enum Command {
     },
 }
 
+/// Largest blob file read (a device blob is about 1 MB; filter-core's format allows 4 GiB,
+/// but nothing that large fits a microcontroller).
+const MAX_BLOB_BYTES: u64 = 64 << 20;
+
+/// Reads a blob file, refusing anything over [`MAX_BLOB_BYTES`] before reading it whole (a
+/// device or pipe such as /dev/zero included).
 fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
-    std::fs::read(path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+    use std::io::Read;
+    let io = |e| SimError::Io(path.to_path_buf(), e);
+    let file = std::fs::File::open(path).map_err(io)?;
+    let too_big = || {
+        SimError::BadInput(format!(
+            "{}: larger than {} MiB, not a weight blob",
+            path.display(),
+            MAX_BLOB_BYTES >> 20
+        ))
+    };
+    if file.metadata().map_err(io)?.len() > MAX_BLOB_BYTES {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::new();
+    file.take(MAX_BLOB_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > MAX_BLOB_BYTES {
+        return Err(too_big());
+    }
+    Ok(bytes)
 }
+
+/// Most episodes of one run.
+const MAX_EPISODES: usize = 100_000;
+/// Longest simulated bus time, seconds.
+const MAX_BUS_SECONDS: f64 = 3600.0;
 
 fn run_command(a: RunArgs) -> Result<(), SimError> {
     let task = Task::parse(&a.task)?;
     let step_budget = check_budget(a.step_budget)?;
+    if !(1..=MAX_EPISODES).contains(&a.episodes) {
+        return Err(SimError::BadInput(format!(
+            "--episodes {} is out of range: it takes 1 to {MAX_EPISODES}",
+            a.episodes
+        )));
+    }
     let plant = Plant::new(task, &assets_dir()?)?;
     let stacked = |blob: &[u8]| match filter_core::Weights::parse(blob).map(|w| w.input) {
         Ok(filter_core::Input::Stack { window }) => Some(window),
@@ -172,6 +212,15 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         (None, _) => models::shipped_blob(task)
             .map_or_else(|| models::default_blob(plant.obs_dim(), plant.act_dim()), <[u8]>::to_vec),
     };
+    if let Ok(w) = filter_core::Weights::parse(&blob) {
+        let trained = w.provenance.task;
+        if !w.provenance.random_init && trained != "none" && trained != task.name() && !a.force {
+            return Err(SimError::BlobMismatch(format!(
+                "the blob was trained on {trained}, this run is {} (same sizes, other dynamics); pass --force to run it anyway",
+                task.name()
+            )));
+        }
+    }
     let window = stacked(&blob);
     let agent = a.agent.unwrap_or(if window.is_some() { Agent::Stack } else { Agent::Belief });
     let max_delay = a.max_delay.unwrap_or(window.map_or(10, |w| w.saturating_sub(1)));
@@ -195,7 +244,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         delay_label: a.delay.clone(),
         delay,
         max_delay,
-        episodes: a.episodes.max(1),
+        episodes: a.episodes,
         seed: a.seed,
         agent,
         signal: a.signal,
@@ -204,21 +253,49 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         time_limit: None,
         step_budget,
     };
-    let (summary, rows) = closed_loop::run(&blob, &cfg).map_err(|e| match (e, &a.model) {
+    // The output folder is written as a unit: staged beside it, renamed in at the end. Check
+    // it (and make the stage) before any simulation runs, so a bad --out fails at once.
+    check_owned(&a.out, RUN_OUTPUTS)?;
+    let parent = a.out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| SimError::Io(parent.to_path_buf(), e))?;
+    clean_stale_temporaries(parent);
+    let stage = temporary_for(&a.out);
+    std::fs::create_dir(&stage).map_err(|e| SimError::Io(a.out.clone(), e))?;
+    let result = run_into(&a, &blob, &cfg, &stage);
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&stage);
+    }
+    result
+}
+
+/// Files `run` writes into its output folder.
+const RUN_OUTPUTS: &[&str] = &["summary.json", "steps.csv", "plot.png"];
+
+fn run_into(a: &RunArgs, blob: &[u8], cfg: &RunConfig, stage: &Path) -> Result<(), SimError> {
+    let (summary, rows) = closed_loop::run(blob, cfg).map_err(|e| match (e, &a.model) {
         (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),
         (e, _) => e,
     })?;
     print!("{}", closed_loop::summary_text(&summary));
     let json =
         serde_json::to_string_pretty(&summary).map_err(|e| SimError::BadInput(e.to_string()))?;
-    write_atomic(&a.out.join("summary.json"), json.as_bytes())?;
-    write_atomic(&a.out.join("steps.csv"), closed_loop::steps_csv(&rows).as_bytes())?;
+    write_atomic(&stage.join("summary.json"), json.as_bytes())?;
+    write_atomic(&stage.join("steps.csv"), closed_loop::steps_csv(&rows).as_bytes())?;
     let mut written = vec!["summary.json", "steps.csv"];
     if a.plot {
-        firmware_sim::plot::write_run_plot(&a.out.join("plot.png"), &summary, &rows)?;
+        firmware_sim::plot::write_run_plot(&stage.join("plot.png"), &summary, &rows)?;
         written.push("plot.png");
     }
+    replace_dir(stage, &a.out, RUN_OUTPUTS)?;
     println!("wrote {} in {}", written.join(", "), a.out.display());
+    if summary.frames.delivered == 0 {
+        // A run in which the filter never saw a frame tests nothing: say so, and fail.
+        return Err(SimError::BadInput(format!(
+            "no observation was delivered in the whole run ({} emitted; the bus is saturated or drops everything); outputs are in {}",
+            summary.frames.emitted,
+            a.out.display()
+        )));
+    }
     Ok(())
 }
 
@@ -238,9 +315,14 @@ fn run(cli: Cli) -> Result<(), SimError> {
                     )));
                 }
             };
-            if !(seconds > 0.0 && period_ms > 0.0) {
+            if !(seconds > 0.0 && seconds <= MAX_BUS_SECONDS) {
+                return Err(SimError::BadInput(format!(
+                    "--seconds {seconds} must be in (0, {MAX_BUS_SECONDS}] (an hour of bus time)"
+                )));
+            }
+            if !(0.1..=10_000.0).contains(&period_ms) || !(1..=64).contains(&obs) {
                 return Err(SimError::BadInput(
-                    "--seconds and --period-ms must be positive".into(),
+                    "--period-ms must be in 0.1..=10000 and --obs in 1..=64".into(),
                 ));
             }
             let report = bus_report::analyse(cfg, seconds, obs, period_ms * 1e-3, seed)?;

@@ -172,16 +172,23 @@ pub fn default_stack_blob(frame: usize, act: usize, window: u32) -> Vec<u8> {
 fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     let dims =
         Dims { obs: obs as u32, act: act as u32, deter: 128, groups: 8, classes: 8, hidden: 96 };
-    let mut buf = vec![0u8; 2 << 20];
-    let n = filter_core::blob::write_random_blob_with_input(
-        &mut buf,
-        dims,
-        input,
-        0,
-        true,
-        "firmware-sim-default",
-    )
-    .expect("a reference-core blob fits in 2 MiB");
+    let write = |buf: &mut [u8]| {
+        filter_core::blob::write_random_blob_with_input(
+            buf,
+            dims,
+            input,
+            0,
+            true,
+            "firmware-sim-default",
+        )
+    };
+    // Sized by the writer itself, so any observation size gets its blob.
+    let needed = match write(&mut []) {
+        Err(filter_core::blob::WriteError::BufferTooSmall { needed }) => needed,
+        _ => 0,
+    };
+    let mut buf = vec![0u8; needed];
+    let n = write(&mut buf).unwrap_or(0);
     buf.truncate(n);
     buf
 }

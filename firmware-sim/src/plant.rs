@@ -114,7 +114,7 @@ impl Task {
             .iter()
             .find(|f| f.short == base || f.gym_id.eq_ignore_ascii_case(base))
             .map(|f| Task { family: f.family, pos_only })
-            .ok_or_else(|| SimError::UnknownTask(name.to_string()))
+            .ok_or_else(|| SimError::UnknownTask(name.to_string(), Task::all_names().join(", ")))
     }
 
     /// All task names (short form), velocities-included first.

@@ -170,7 +170,7 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
         .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
 }
 
 /// A line chart of one or more named series (e.g. a learning curve), written atomically.
@@ -221,5 +221,5 @@ pub fn write_curve(
             .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
 }

@@ -10,7 +10,7 @@
 //! (`filter_core::Health`: ticks, counts, steps this tick, nats; `surprise` null before the
 //! first fused frame).
 
-use crate::error::{SimError, write_atomic};
+use crate::error::SimError;
 use crate::models::{ModelVisitor, WindowVisitor, with_model, with_window};
 use filter_core::{
     ActionMode, DelayFilter, FilterConfig, Model, ModelDims, Receipt, Vector, Weights,
@@ -35,42 +35,38 @@ struct LogTick {
     action: Option<Vec<f32>>,
 }
 
-fn parse_log(text: &str, path: &Path) -> Result<Vec<LogTick>, SimError> {
-    let mut out: Vec<LogTick> = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let t: LogTick = serde_json::from_str(line).map_err(|e| {
-            SimError::BadInput(format!(
-                "{} line {}: {e} (see the log format in the README)",
-                path.display(),
-                i + 1
-            ))
-        })?;
-        let expected = out.len() as u64;
-        if t.tick != expected {
-            return Err(SimError::BadInput(format!(
-                "{} line {}: tick {} out of sequence, expected {expected} (one line per tick from 0)",
-                path.display(),
-                i + 1,
-                t.tick
-            )));
-        }
-        out.push(t);
+/// Parses line `i` (0-based) of the log, which must be tick `expected`.
+fn parse_line(line: &str, i: usize, expected: u64, path: &Path) -> Result<LogTick, SimError> {
+    let t: LogTick = serde_json::from_str(line).map_err(|e| {
+        SimError::BadInput(format!(
+            "{} line {}: {e} (see the log format in the README)",
+            path.display(),
+            i + 1
+        ))
+    })?;
+    if t.tick != expected {
+        return Err(SimError::BadInput(format!(
+            "{} line {}: tick {} out of sequence, expected {expected} (one line per tick from 0)",
+            path.display(),
+            i + 1,
+            t.tick
+        )));
     }
-    Ok(out)
+    Ok(t)
 }
 
+/// The replay's input and output, streamed: one tick read, filtered and written at a time,
+/// so a log of any length runs in constant memory.
 struct Replay<'a> {
     blob: &'a [u8],
-    log: &'a [LogTick],
+    log: &'a Path,
+    out: &'a mut dyn std::io::Write,
     seed: u64,
     step_budget: Option<u32>,
 }
 
 impl ModelVisitor for Replay<'_> {
-    type Out = Result<String, SimError>;
+    type Out = Result<usize, SimError>;
     fn visit<M: ModelDims>(self) -> Self::Out {
         with_window::<M, _>(REPLAY_D, self)?
     }
@@ -80,7 +76,7 @@ impl ModelVisitor for Replay<'_> {
 pub const REPLAY_D: u32 = 20;
 
 impl WindowVisitor for Replay<'_> {
-    type Out = Result<String, SimError>;
+    type Out = Result<usize, SimError>;
     fn visit<M: ModelDims, const D: usize>(self) -> Self::Out {
         let model =
             Model::<M>::from_blob(self.blob).map_err(|e| SimError::Blob("model".into(), e))?;
@@ -93,8 +89,17 @@ impl WindowVisitor for Replay<'_> {
                 ..FilterConfig::default()
             },
         );
-        let mut out = String::new();
-        for t in self.log {
+        use std::io::BufRead;
+        let file =
+            std::fs::File::open(self.log).map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
+        let mut ticks = 0u64;
+        for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+            let line = line.map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let t = &parse_line(&line, i, ticks, self.log)?;
+            ticks += 1;
             let mut receipts = Vec::new();
             for f in &t.frames {
                 receipts.push(match filter.receive(f.tick, &f.obs) {
@@ -121,17 +126,20 @@ impl WindowVisitor for Replay<'_> {
                     "surprise": h.surprise, "surprise_tick": h.surprise_tick,
                 },
             });
-            out.push_str(&line.to_string());
-            out.push('\n');
+            let write_err = |e| SimError::BadInput(format!("writing the replay output: {e}"));
+            serde_json::to_writer(&mut *self.out, &line).map_err(|e| write_err(e.into()))?;
+            self.out.write_all(b"\n").map_err(write_err)?;
             filter
                 .advance(&action)
                 .map_err(|e| SimError::BadInput(format!("tick {}: action refused: {e}", t.tick)))?;
         }
-        Ok(out)
+        Ok(ticks as usize)
     }
 }
 
-/// The whole `replay` command; returns the number of ticks.
+/// The whole `replay` command; returns the number of ticks. The output is written to a
+/// temporary beside `out` and renamed in when the whole log has been replayed, so an error
+/// (or a kill) part-way leaves no partial output.
 pub fn run(
     blob: &[u8],
     log_path: &Path,
@@ -139,16 +147,37 @@ pub fn run(
     seed: u64,
     step_budget: Option<u32>,
 ) -> Result<usize, SimError> {
-    let text =
-        std::fs::read_to_string(log_path).map_err(|e| SimError::Io(log_path.to_path_buf(), e))?;
-    let log = parse_log(&text, log_path)?;
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     if weights.input != filter_core::Input::Frames {
         return Err(SimError::BlobMismatch(
             "replay feeds frames to the delay filter; this blob takes stacked frames (method stack): run it with `firmware-sim run --agent stack`".into(),
         ));
     }
-    let lines = with_model(weights.dims, Replay { blob, log: &log, seed, step_budget })??;
-    write_atomic(out, lines.as_bytes())?;
-    Ok(log.len())
+    if !log_path.is_file() {
+        let e = std::fs::metadata(log_path).err().unwrap_or_else(|| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a regular file")
+        });
+        return Err(SimError::Io(log_path.to_path_buf(), e));
+    }
+    let dir = out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    let tmp = crate::atomic::temporary_for(out);
+    let file = std::fs::File::create(&tmp).map_err(|e| SimError::Io(out.to_path_buf(), e))?;
+    let mut writer = std::io::BufWriter::new(file);
+    let result = with_model(
+        weights.dims,
+        Replay { blob, log: log_path, out: &mut writer, seed, step_budget },
+    )
+    .and_then(|r| r)
+    .and_then(|n| {
+        use std::io::Write;
+        writer.flush().map_err(|e| SimError::Io(out.to_path_buf(), e))?;
+        drop(writer);
+        crate::atomic::rename(&tmp, out).map_err(|e| SimError::Io(out.to_path_buf(), e))?;
+        Ok(n)
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
 }

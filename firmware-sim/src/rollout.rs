@@ -17,13 +17,27 @@ pub struct StateFile {
 /// Reads a state JSON file.
 pub fn read_state(path: &Path) -> Result<StateFile, SimError> {
     let text = std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
-    serde_json::from_str(&text).map_err(|e| {
+    let state: StateFile = serde_json::from_str(&text).map_err(|e| {
         SimError::BadInput(format!(
             "{}: not a {{\"qpos\": [...], \"qvel\": [...]}} state: {e}",
             path.display()
         ))
-    })
+    })?;
+    // MuJoCo silently resets a state it cannot integrate; refuse absurd ones up front.
+    for (name, v) in [("qpos", &state.qpos), ("qvel", &state.qvel)] {
+        if let Some(i) = v.iter().position(|x| !(x.is_finite() && x.abs() <= MAX_STATE)) {
+            return Err(SimError::BadInput(format!(
+                "{}: {name}[{i}] = {:e} is not a finite value within +-{MAX_STATE:e}",
+                path.display(),
+                v[i]
+            )));
+        }
+    }
+    Ok(state)
 }
+
+/// Largest magnitude of a state value `rollout` accepts.
+pub const MAX_STATE: f64 = 1e6;
 
 /// Reads an actions CSV: one row per step, comma-separated, no header.
 pub fn read_actions(path: &Path, act_dim: usize) -> Result<Vec<Vec<f64>>, SimError> {
@@ -70,6 +84,11 @@ pub fn rollout_csv(
     out.push_str(",reward,terminated,truncated\n");
     for (step, a) in actions.iter().enumerate() {
         let r = plant.step(a)?;
+        if !(r.reward.is_finite() && r.obs.iter().all(|v| v.is_finite())) {
+            return Err(SimError::Mujoco(format!(
+                "the simulation diverged at step {step} (non-finite state or reward); nothing written"
+            )));
+        }
         out.push_str(&step.to_string());
         for v in &r.obs {
             out.push(',');

@@ -144,6 +144,28 @@ fn assert_refused(args: &[&str], needle: &str) {
     std::fs::write(dir.path().join("actions.csv"), "0.1,0.2,x\n").unwrap();
     std::fs::write(dir.path().join("log.jsonl"), "{\"tick\": 0, \"frames\": [}\n").unwrap();
     std::fs::write(dir.path().join("good.jsonl"), "{\"tick\": 0, \"frames\": []}\n").unwrap();
+    std::fs::write(
+        dir.path().join("huge.json"),
+        "{\"qpos\": [1e308, 0, 0, 0, 0, 0, 0, 0, 0], \"qvel\": [0, 0, 0, 0, 0, 0, 0, 0, 0]}",
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("zero.csv"), "0,0,0,0,0,0\n").unwrap();
+    let bus = |name: &str, text: &str| std::fs::write(dir.path().join(name), text).unwrap();
+    bus(
+        "dup.toml",
+        "[[nodes]]\nname = \"a\"\nid = 0x100\nsignals = 9\n[[nodes]]\nname = \"b\"\nid = 0x101\nsignals = 8\n",
+    );
+    bus("std-id.toml", "[[nodes]]\nname = \"a\"\nid = 0x800\n");
+    bus("period0.toml", "[[nodes]]\nname = \"a\"\nid = 0x100\nperiod_ticks = 0\n");
+    bus("signals.toml", "[[nodes]]\nname = \"a\"\nid = 0x100\nsignals = 100\n");
+    bus("bg.toml", "background_messages = 10000000\n");
+    std::fs::create_dir(dir.path().join("busy")).unwrap();
+    std::fs::write(dir.path().join("busy/notes.txt"), "mine").unwrap();
+    if let Ok(b) = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/half-cheetah-da-uniform-0-10.blob"),
+    ) {
+        std::fs::write(dir.path().join("trained.blob"), b).unwrap();
+    }
     let o = sim(args, dir.path());
     assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
     let err = stderr(&o);
@@ -177,6 +199,50 @@ fn bad_input_gives_one_line_and_exit_code_2() {
     );
     assert_refused(&["replay", "--log", "log.jsonl"], "log.jsonl line 1");
     assert_refused(&["run", "--step-budget", "2"], "below the minimum of 3");
+    // Hardening: every class of bad input refused up front, one line, exit 2.
+    let table: &[(&[&str], &str)] = &[
+        (&["run", "--episodes", "0"], "--episodes 0"),
+        (&["run", "--model", "/dev/zero"], "larger than 64 MiB"),
+        (&["run", "--out", "busy", "--episodes", "1"], "notes.txt"),
+        (&["run", "--delay", "can:125k:load=0.8:load=0.1"], "`load` given twice"),
+        (&["run", "--delay", "can:dup.toml"], "both use id 0x101"),
+        (&["run", "--delay", "can:std-id.toml"], "extended_ids"),
+        (&["run", "--delay", "can:period0.toml"], "period_ticks 0"),
+        (&["run", "--delay", "can:signals.toml"], "signals 100"),
+        (&["bus", "--config", "bg.toml"], "background_messages 10000000"),
+        (&["bus", "--seconds", "inf"], "--seconds inf"),
+        (&["bus", "--seconds", "1e9"], "--seconds 1000000000"),
+        (&["bus", "--period-ms", "1e-6"], "--period-ms"),
+        (&["replay", "--obs", "1771", "--log", "good.jsonl"], "not compiled"),
+        (&["replay", "--act", "1178", "--log", "good.jsonl"], "not compiled"),
+        (
+            &["rollout", "--task", "half-cheetah", "--state", "huge.json", "--actions", "zero.csv"],
+            "qpos[0]",
+        ),
+        (&["run", "--task", "walker2d", "--episodes", "1"], "no observation was delivered"),
+    ];
+    for (args, needle) in table {
+        if args.contains(&"walker2d") {
+            // Outputs are written (they show the saturated bus), and the exit status says so.
+            let dir = tempfile::tempdir().unwrap();
+            let o = sim(args, dir.path());
+            assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+            assert!(stderr(&o).contains(needle), "{}", stderr(&o));
+            let summary = std::fs::read_to_string(dir.path().join("sim-out/summary.json")).unwrap();
+            assert!(summary.contains("no observation of 125 was delivered"), "{summary}");
+            continue;
+        }
+        assert_refused(args, needle);
+    }
+    if Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/half-cheetah-da-uniform-0-10.blob")
+        .exists()
+    {
+        assert_refused(
+            &["run", "--model", "trained.blob", "--task", "walker2d", "--delay", "uniform:0:3"],
+            "pass --force",
+        );
+    }
     assert_refused(&["replay", "--log", "good.jsonl", "--step-budget", "0"], "--step-budget 0");
 }
 

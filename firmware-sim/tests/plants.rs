@@ -23,7 +23,7 @@ fn task_names_short_and_gymnasium_ids() {
         assert_eq!(Task::parse(&name).unwrap().name(), name);
     }
     let err = Task::parse("cheetah").unwrap_err();
-    assert!(matches!(err, SimError::UnknownTask(_)));
+    assert!(matches!(err, SimError::UnknownTask(..)));
     assert!(err.to_string().contains("half-cheetah"), "the message lists the valid names");
 }
 

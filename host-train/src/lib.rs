@@ -12,13 +12,15 @@
 //!   from stored delays, and the imagination actor-critic.
 //! - [`optim`]: Adam with global-norm clipping.
 //! - [`bench`]: per-update cost by part, for two model sizes.
-//! - [`train`]: the collect / update / evaluate / checkpoint loop and its outputs, for
-//!   every method (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`).
+//! - [`train`]: the collect / update / evaluate loop and its outputs, for every method
+//!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
+//!   crash-safe save and exact resume.
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
 #![deny(missing_docs)]
 
 pub mod belief;
 pub mod bench;
+pub mod checkpoint;
 pub mod compare;
 pub mod learn;
 pub mod model;

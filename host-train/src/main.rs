@@ -32,7 +32,7 @@ enum Command {
         /// Repetitions (median reported).
         #[arg(long, default_value_t = 5)]
         reps: usize,
-        /// Threads for candle's matrix products.
+        /// Threads for candle's matrix products (1 to 64).
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Also write the figures as JSON here.
@@ -78,6 +78,52 @@ fn writable(dir: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// Most environment steps of a `--quick` run.
+const QUICK_MAX_STEPS: u64 = 300;
+/// Largest `--batch`: 1024 sequences of 64 steps already need several GB for the graph.
+const MAX_BATCH: usize = 1024;
+/// Longest `--seq-len`.
+const MAX_SEQ_LEN: usize = 1024;
+/// Most `--threads` (this kind of machine has 2 cores; more threads only contend).
+const MAX_THREADS: usize = 64;
+
+/// An override within `[lo, hi]`, or a one-line error naming the option and the range.
+fn bounded<T: PartialOrd + Copy + std::fmt::Display>(
+    name: &str,
+    given: Option<T>,
+    default: T,
+    lo: T,
+    hi: T,
+) -> Result<T, String> {
+    match given {
+        None => Ok(default),
+        Some(v) if v >= lo && v <= hi => Ok(v),
+        Some(v) => Err(format!("{name} {v} is out of range: it takes {lo} to {hi}")),
+    }
+}
+
+/// Refuses settings under which training could not run (checked before any work).
+fn check_run(cfg: &TrainConfig) -> Result<(), String> {
+    if cfg.steps == 0 {
+        return Err("--steps 0: a run needs at least one environment step".into());
+    }
+    if (cfg.seq_len as u64) > cfg.steps {
+        return Err(format!(
+            "--seq-len {} exceeds the run's {} environment steps: no training window could ever be sampled",
+            cfg.seq_len, cfg.steps
+        ));
+    }
+    if let Some(limit) = cfg.time_limit
+        && cfg.seq_len > limit + 1
+    {
+        return Err(format!(
+            "--seq-len {} is longer than a --quick episode ({limit} steps)",
+            cfg.seq_len
+        ));
+    }
+    Ok(())
+}
+
 /// `host-train train` options.
 #[derive(clap::Args)]
 struct TrainArgs {
@@ -107,7 +153,7 @@ struct TrainArgs {
     /// uninterrupted run); --steps may extend it, other options are taken from the run.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Threads for candle's matrix products.
+    /// Threads for candle's matrix products (1 to 64).
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// No progress bar.
@@ -149,18 +195,37 @@ fn train(a: TrainArgs) -> Result<(), String> {
         task, delay, method, steps, seed, out, quick, resume, quiet, overrides: o, ..
     } = a;
     let (mut t, dir) = match resume {
-        Some(dir) => (Trainer::load(&dir, steps)?, dir),
+        Some(dir) => {
+            // What a killed run left behind (temporaries) goes before anything is read.
+            host_train::checkpoint::clean_run_dir(&dir);
+            (Trainer::load(&dir, steps)?, dir)
+        }
         None => {
-            writable(&out)?;
             let mut cfg =
                 TrainConfig::new(&task, &delay, method, steps.unwrap_or(100_000), seed, quick);
+            if quick && steps.is_some_and(|s| s > QUICK_MAX_STEPS) {
+                return Err(format!(
+                    "--quick runs at most {QUICK_MAX_STEPS} environment steps; drop --quick for --steps {}",
+                    steps.unwrap_or(0)
+                ));
+            }
             cfg.max_delay = o.max_delay.unwrap_or(cfg.max_delay);
-            cfg.batch = o.batch.unwrap_or(cfg.batch).max(1);
-            cfg.seq_len = o.seq_len.unwrap_or(cfg.seq_len).max(2);
-            cfg.train_every = o.train_every.unwrap_or(cfg.train_every).max(1);
-            cfg.imag_starts = o.imag_starts.unwrap_or(cfg.imag_starts).max(1);
-            cfg.eval_every = o.eval_every.unwrap_or(cfg.eval_every).max(1);
+            cfg.batch = bounded("--batch", o.batch, cfg.batch, 1, MAX_BATCH)?;
+            cfg.seq_len = bounded("--seq-len", o.seq_len, cfg.seq_len, 2, MAX_SEQ_LEN)?;
+            cfg.train_every =
+                bounded("--train-every", o.train_every, cfg.train_every, 1, u64::MAX)?;
+            cfg.imag_starts = bounded(
+                "--imag-starts",
+                o.imag_starts,
+                cfg.imag_starts,
+                1,
+                cfg.batch * cfg.seq_len,
+            )?;
+            cfg.eval_every = bounded("--eval-every", o.eval_every, cfg.eval_every, 1, u64::MAX)?;
             cfg.actor_backprop = o.actor_grad.as_deref() == Some("backprop");
+            check_run(&cfg)?;
+            writable(&out)?;
+            host_train::checkpoint::clean_run_dir(&out);
             (Trainer::new(cfg)?, out)
         }
     };
@@ -289,11 +354,12 @@ fn main() {
     // SAFETY: restoring a signal's default disposition, before any other thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let threads = match &cli.command {
-        Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => {
-            (*threads).max(1)
-        }
+        Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => *threads,
         _ => 1,
     };
+    if !(1..=MAX_THREADS).contains(&threads) {
+        fail(format!("--threads {threads} is out of range: it takes 1 to {MAX_THREADS}"));
+    }
     // candle reads RAYON_NUM_THREADS on every matrix product otherwise re-reads /proc/cpuinfo.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: set before any thread is started.

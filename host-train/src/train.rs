@@ -18,8 +18,11 @@ use firmware_sim::error::write_atomic;
 use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::rng::SimRng;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
+
+/// One update's figures: world-model loss parts, actor loss, critic loss, imagined return.
+type UpdateFigures = ([f32; 5], f32, f32, f32);
 
 /// Training methods.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -179,13 +182,13 @@ pub struct Trainer {
     pub cfg: TrainConfig,
     /// Model.
     pub model: HostModel,
-    wm_opt: Adam,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    ac: AcState,
+    pub(crate) wm_opt: Adam,
+    pub(crate) actor_opt: Adam,
+    pub(crate) critic_opt: Adam,
+    pub(crate) ac: AcState,
     /// Replay.
     pub replay: Replay,
-    rng: SimRng,
+    pub(crate) rng: SimRng,
     /// Environment steps so far.
     pub env_steps: u64,
     /// Updates so far.
@@ -194,10 +197,10 @@ pub struct Trainer {
     pub episodes: usize,
     /// Metrics so far.
     pub metrics: Vec<Metrics>,
-    next_eval: u64,
+    pub(crate) next_eval: u64,
 }
 
-fn err<E: std::fmt::Display>(e: E) -> String {
+pub(crate) fn err<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
@@ -214,7 +217,7 @@ pub fn task_dims(task: Task) -> Result<Dims, String> {
     })
 }
 
-fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> {
+pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> {
     model.names.iter().zip(&model.vars).filter(|(n, _)| pick(n)).map(|(_, v)| v.clone()).collect()
 }
 
@@ -274,7 +277,7 @@ impl Trainer {
 
     /// The blob of the current weights.
     pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
-        self.model.to_blob(Provenance {
+        let blob = self.model.to_blob(Provenance {
             task: &self.cfg.task,
             delay: &self.cfg.delay,
             method: self.cfg.method.name(),
@@ -282,7 +285,12 @@ impl Trainer {
             commit,
             env_steps: self.env_steps,
             random_init: false,
-        })
+        })?;
+        // Never hand out a blob the device would refuse (NaN weights after a divergence).
+        filter_core::Weights::parse(&blob).map_err(|e| {
+            format!("the model's weights do not make a valid blob: {e} (did training diverge?)")
+        })?;
+        Ok(blob)
     }
 
     fn run_config(
@@ -324,14 +332,14 @@ impl Trainer {
         Ok(summary.mean_return)
     }
 
-    fn update(&mut self) -> Result<([f32; 5], f32, f32, f32), String> {
+    fn update(&mut self) -> Result<Option<UpdateFigures>, String> {
         let Some(batch) = self.replay.sample_as(
             &mut self.rng,
             self.cfg.batch,
             self.cfg.seq_len,
             self.model.input,
         ) else {
-            return Ok(([0.0; 5], 0.0, 0.0, 0.0));
+            return Ok(None);
         };
         let wm = world_loss(&self.model, &batch, &mut self.rng).map_err(err)?;
         let grads = wm.loss.backward().map_err(err)?;
@@ -360,7 +368,7 @@ impl Trainer {
         update_slow(&self.model, &mut self.ac).map_err(err)?;
         self.updates += 1;
         let s = |t: &Tensor| t.to_scalar::<f32>().unwrap_or(f32::NAN);
-        Ok((wm.parts, s(&out.actor), s(&out.critic), out.mean_return))
+        Ok(Some((wm.parts, s(&out.actor), s(&out.critic), out.mean_return)))
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
@@ -376,7 +384,12 @@ impl Trainer {
         self.env_steps += summary.episodes.iter().map(|e| e.steps).sum::<u64>();
         let mut last = ([0.0; 5], 0.0, 0.0, 0.0);
         while self.updates < self.env_steps / self.cfg.train_every {
-            last = self.update()?;
+            // Until the replay holds one window there is nothing to learn from; the updates
+            // owed are made once it does.
+            match self.update()? {
+                Some(parts) => last = parts,
+                None => break,
+            }
         }
         let eval_return = if self.env_steps >= self.next_eval || self.env_steps >= self.cfg.steps {
             while self.next_eval <= self.env_steps {
@@ -399,130 +412,6 @@ impl Trainer {
         };
         self.metrics.push(m.clone());
         Ok(m)
-    }
-
-    /// Writes a checkpoint into `dir` atomically (a new folder, then the `latest` pointer).
-    pub fn save(&self, dir: &Path) -> Result<(), String> {
-        let name = format!("ckpt-{:06}", self.episodes);
-        let tmp = dir.join(format!(".{name}.tmp"));
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(err)?;
-        let mut tensors: Vec<&Tensor> = self.model.vars.iter().map(|v| v.as_tensor()).collect();
-        tensors.extend(self.wm_opt.moments());
-        tensors.extend(self.actor_opt.moments());
-        tensors.extend(self.critic_opt.moments());
-        tensors.extend(self.ac.slow.iter());
-        let mut bytes = Vec::new();
-        let mut shapes = Vec::new();
-        for t in &tensors {
-            shapes.push(t.dims().to_vec());
-            for v in t.flatten_all().map_err(err)?.to_vec1::<f32>().map_err(err)? {
-                bytes.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        std::fs::write(tmp.join("tensors.bin"), &bytes).map_err(err)?;
-        let state = serde_json::json!({
-            "config": self.cfg,
-            "dims": [self.model.dims.obs, self.model.dims.act, self.model.dims.deter, self.model.dims.groups, self.model.dims.classes, self.model.dims.hidden],
-            "shapes": shapes,
-            "steps": [self.wm_opt.steps(), self.actor_opt.steps(), self.critic_opt.steps()],
-            "range_ema": self.ac.range_ema,
-            "rng": self.rng,
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "episodes": self.episodes,
-            "next_eval": self.next_eval,
-            "metrics": self.metrics,
-        });
-        std::fs::write(tmp.join("state.json"), serde_json::to_string(&state).map_err(err)?)
-            .map_err(err)?;
-        std::fs::write(tmp.join("replay.json"), serde_json::to_string(&self.replay).map_err(err)?)
-            .map_err(err)?;
-        let final_dir = dir.join(&name);
-        let _ = std::fs::remove_dir_all(&final_dir);
-        std::fs::rename(&tmp, &final_dir).map_err(err)?;
-        write_atomic(&dir.join("latest"), name.as_bytes()).map_err(err)?;
-        // Keep the two newest checkpoints.
-        let mut old: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(err)?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ckpt-")))
-            .collect();
-        old.sort();
-        for p in old.iter().rev().skip(2) {
-            let _ = std::fs::remove_dir_all(p);
-        }
-        Ok(())
-    }
-
-    /// Loads the latest checkpoint of `dir`; `steps` may extend the run.
-    pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer, String> {
-        let name = std::fs::read_to_string(dir.join("latest"))
-            .map_err(|e| format!("{}: no checkpoint to resume ({e})", dir.display()))?;
-        let ck = dir.join(name.trim());
-        let state: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).map_err(err)?)
-                .map_err(err)?;
-        let mut cfg: TrainConfig = serde_json::from_value(state["config"].clone()).map_err(err)?;
-        if let Some(s) = steps {
-            cfg.steps = s;
-        }
-        let mut t = Trainer::new(cfg)?;
-        let dims: Vec<u32> = serde_json::from_value(state["dims"].clone()).map_err(err)?;
-        let d = t.model.dims;
-        if dims != vec![d.obs, d.act, d.deter, d.groups, d.classes, d.hidden] {
-            return Err(format!(
-                "{}: the checkpoint's model dims {dims:?} differ from this build's",
-                dir.display()
-            ));
-        }
-        let shapes: Vec<Vec<usize>> =
-            serde_json::from_value(state["shapes"].clone()).map_err(err)?;
-        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(err)?;
-        let mut at = 0;
-        let mut tensors = Vec::new();
-        for s in &shapes {
-            let n: usize = s.iter().product();
-            let chunk = bytes.get(at..at + 4 * n).ok_or("checkpoint tensors.bin is truncated")?;
-            let v: Vec<f32> = chunk
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            tensors.push(Tensor::from_vec(v, s.as_slice(), &t.model.device).map_err(err)?);
-            at += 4 * n;
-        }
-        let nv = t.model.vars.len();
-        if tensors.len() < nv {
-            return Err("checkpoint holds fewer tensors than the model".into());
-        }
-        let mut it = tensors.into_iter();
-        for var in &t.model.vars {
-            var.set(&it.next().ok_or("truncated")?).map_err(err)?;
-        }
-        let steps3: Vec<u64> = serde_json::from_value(state["steps"].clone()).map_err(err)?;
-        let take = |it: &mut std::vec::IntoIter<Tensor>, n: usize| -> Vec<Tensor> {
-            it.by_ref().take(n).collect()
-        };
-        let (a, b, c) = (
-            group(&t.model, HostModel::is_world_model).len(),
-            group(&t.model, |n| n.starts_with("actor.")).len(),
-            group(&t.model, |n| n.starts_with("critic.")).len(),
-        );
-        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a));
-        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b));
-        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c));
-        t.ac.slow = it.collect();
-        t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
-        t.rng = serde_json::from_value(state["rng"].clone()).map_err(err)?;
-        t.env_steps = state["env_steps"].as_u64().unwrap_or(0);
-        t.updates = state["updates"].as_u64().unwrap_or(0);
-        t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
-        t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
-        t.metrics = serde_json::from_value(state["metrics"].clone()).map_err(err)?;
-        t.replay =
-            serde_json::from_str(&std::fs::read_to_string(ck.join("replay.json")).map_err(err)?)
-                .map_err(err)?;
-        Ok(t)
     }
 
     /// Writes metrics.jsonl, metrics.csv, the learning curve and the final blob into `dir`.

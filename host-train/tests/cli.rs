@@ -93,36 +93,20 @@ fn every_method_trains_and_runs_on_the_device_path() {
 
 #[test]
 fn resume_continues_exactly() {
+    for method in ["memoryless", "da"] {
+        resume_continues_exactly_for(method);
+    }
+}
+
+fn resume_continues_exactly_for(method: &str) {
     let dir = tempfile::tempdir().unwrap();
     let o = ht(
-        &[
-            "train",
-            "--quick",
-            "--method",
-            "memoryless",
-            "--out",
-            "a",
-            "--seed",
-            "4",
-            "--steps",
-            "200",
-        ],
+        &["train", "--quick", "--method", method, "--out", "a", "--seed", "4", "--steps", "200"],
         dir.path(),
     );
     assert!(o.status.success(), "{}", err(&o));
     let o = ht(
-        &[
-            "train",
-            "--quick",
-            "--method",
-            "memoryless",
-            "--out",
-            "b",
-            "--seed",
-            "4",
-            "--steps",
-            "100",
-        ],
+        &["train", "--quick", "--method", method, "--out", "b", "--seed", "4", "--steps", "100"],
         dir.path(),
     );
     assert!(o.status.success(), "{}", err(&o));
@@ -130,7 +114,7 @@ fn resume_continues_exactly() {
     assert!(o.status.success(), "{}", err(&o));
     let a = std::fs::read(dir.path().join("a/model.blob")).unwrap();
     let b = std::fs::read(dir.path().join("b/model.blob")).unwrap();
-    assert_eq!(a, b, "an interrupted and resumed run ends with the same weights");
+    assert_eq!(a, b, "{method}: an interrupted and resumed run ends with the same weights");
 }
 
 #[test]
@@ -157,6 +141,18 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--out", "/proc/no-such-dir/run"], "/proc/no-such-dir/run"),
         (vec!["train", "--resume", "missing-run"], "no checkpoint"),
         (vec!["inspect", "missing.blob"], "missing.blob"),
+        // Hardening: out-of-range settings are refused before any work.
+        (vec!["train", "--quick", "--threads", "100000", "--out", "x"], "--threads 100000"),
+        (vec!["train", "--quick", "--threads", "0", "--out", "x"], "--threads 0"),
+        (vec!["train", "--quick", "--batch", "100000", "--out", "x"], "--batch 100000"),
+        (vec!["train", "--quick", "--batch", "0", "--out", "x"], "--batch 0"),
+        (vec!["train", "--quick", "--seq-len", "1", "--out", "x"], "--seq-len 1"),
+        (vec!["train", "--quick", "--seq-len", "200", "--out", "x"], "--seq-len 200"),
+        (vec!["train", "--quick", "--train-every", "0", "--out", "x"], "--train-every 0"),
+        (vec!["train", "--quick", "--imag-starts", "0", "--out", "x"], "--imag-starts 0"),
+        (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
+        (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
+        (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
     ] {
         let o = ht(&args, dir.path());
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
@@ -166,6 +162,23 @@ fn bad_input_is_one_line_and_exit_code_2() {
     }
     let o = ht(&["train", "--method", "nonsense"], dir.path());
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// A checkpoint whose weights went NaN is not exported as a blob the device would refuse.
+#[test]
+fn export_refuses_non_finite_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--out", "r", "--steps", "50"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let latest = std::fs::read_to_string(dir.path().join("r/latest")).unwrap();
+    let tensors = dir.path().join("r").join(latest.trim()).join("tensors.bin");
+    let mut bytes = std::fs::read(&tensors).unwrap();
+    bytes[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&tensors, bytes).unwrap();
+    let o = ht(&["export", "--run", "r", "--out", "nan.blob"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("not finite"), "{}", err(&o));
+    assert!(!dir.path().join("nan.blob").exists());
 }
 
 #[test]

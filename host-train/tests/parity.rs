@@ -51,12 +51,14 @@ fn parity(ticks: u64, device_mode: Sampling, host_mode: HostSampling) -> (f32, f
         let hb = hf.belief().unwrap();
         let feat_h: Vec<f32> =
             host.features(&hb).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(feat_d.as_slice().len(), feat_h.len(), "feature sizes");
         for (a, b) in feat_d.as_slice().iter().zip(&feat_h) {
             worst_feat = worst_feat.max((a - b).abs());
         }
         let act_d = device.act(&feat_d, ActionMode::Mean, t);
         let (mean_h, _) = host.actor(&host.features(&hb).unwrap()).unwrap();
         let act_h: Vec<f32> = mean_h.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(act_d.as_slice().len(), act_h.len(), "action sizes");
         for (a, b) in act_d.as_slice().iter().zip(&act_h) {
             worst_act = worst_act.max((a - b).abs());
         }
@@ -135,6 +137,8 @@ fn stacked_input_models_agree_and_round_trip() {
         let act_d = device.act(&feat_d, ActionMode::Mean, t);
         let (mean_h, _) = host.actor(&host.features(&hb).unwrap()).unwrap();
         let act_h: Vec<f32> = mean_h.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(feat_d.as_slice().len(), feat_h.len(), "feature sizes");
+        assert_eq!(act_d.as_slice().len(), act_h.len(), "action sizes");
         for (a, b) in
             feat_d.as_slice().iter().zip(&feat_h).chain(act_d.as_slice().iter().zip(&act_h))
         {

@@ -147,6 +147,15 @@ impl Default for BusConfig {
     }
 }
 
+/// Most background messages a bus may have (the set-up is quadratic in them).
+pub const MAX_BACKGROUND_MESSAGES: usize = 512;
+/// Most sensor nodes.
+pub const MAX_NODES: usize = 64;
+/// Longest sensor period in control ticks.
+pub const MAX_PERIOD_TICKS: u64 = 1000;
+/// Most signals one node can carry (the largest task observation is Walker2d's 17).
+pub const MAX_SIGNALS: usize = 64;
+
 impl BusConfig {
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), SimError> {
@@ -190,13 +199,63 @@ impl BusConfig {
             return bad(format!("background_jitter {} outside 0..1", self.background_jitter));
         }
         let id_max = if self.extended_ids { 0x1FFF_FFFF } else { 0x7FF };
+        if self.background_messages > MAX_BACKGROUND_MESSAGES {
+            return bad(format!(
+                "background_messages {} is more than {MAX_BACKGROUND_MESSAGES}",
+                self.background_messages
+            ));
+        }
+        if self.nodes.len() > MAX_NODES {
+            return bad(format!("{} sensor nodes is more than {MAX_NODES}", self.nodes.len()));
+        }
         for n in &self.nodes {
-            if n.id > id_max || n.mailboxes == 0 || n.phase_us < 0.0 {
+            if n.id > id_max || n.mailboxes == 0 || !(n.phase_us >= 0.0 && n.phase_us.is_finite()) {
                 return bad(format!(
-                    "node {}: id must be <= {id_max:#x}, mailboxes >= 1, phase_us >= 0",
-                    n.name
+                    "node {}: id must be <= {id_max:#x}{}, mailboxes >= 1, phase_us >= 0",
+                    n.name,
+                    if self.extended_ids {
+                        ""
+                    } else {
+                        " (set extended_ids = true for 29-bit IDs)"
+                    }
                 ));
             }
+            if n.period_ticks == 0 || n.period_ticks > MAX_PERIOD_TICKS {
+                return bad(format!(
+                    "node {}: period_ticks {} must be 1..={MAX_PERIOD_TICKS}",
+                    n.name, n.period_ticks
+                ));
+            }
+            if n.signals > MAX_SIGNALS {
+                return bad(format!(
+                    "node {}: signals {} is more than any task's observation ({MAX_SIGNALS})",
+                    n.name, n.signals
+                ));
+            }
+        }
+        // Arbitration needs every ID on the bus to be unique: a sensor node's frame k uses
+        // id + k, explicit messages their own id.
+        let per = self.payload_bytes / 4;
+        let mut ids: std::collections::BTreeMap<u32, String> = std::collections::BTreeMap::new();
+        let mut claim = |id: u32, who: String| -> Result<(), SimError> {
+            if id > id_max {
+                return bad(format!("{who} uses id {id:#x}, above {id_max:#x}"));
+            }
+            match ids.insert(id, who.clone()) {
+                Some(other) => bad(format!(
+                    "{who} and {other} both use id {id:#x} (IDs must be unique on a bus)"
+                )),
+                None => Ok(()),
+            }
+        };
+        for n in &self.nodes {
+            let frames = if n.signals > 0 { n.signals.div_ceil(per.max(1)) } else { 1 };
+            for k in 0..frames as u32 {
+                claim(n.id + k, format!("node {} frame {k}", n.name))?;
+            }
+        }
+        for m in &self.messages {
+            claim(m.id, format!("message {}", m.name))?;
         }
         Ok(())
     }

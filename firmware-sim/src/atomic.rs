@@ -1,0 +1,113 @@
+//! Crash-safe replacement of files and folders, shared by firmware-sim and host-train.
+//!
+//! Everything a run writes goes to a temporary beside its target and is renamed into place,
+//! so a process killed at any moment leaves either the old file or the new one, never half of
+//! one. Temporaries are named `.<name>.<pid>.<n>.tmp`; [`clean_stale_temporaries`] removes the
+//! ones a killed process left behind.
+//!
+//! Every rename passes through [`rename`], which also serves the crash tests: with the
+//! environment variable `DA_KILL_AT_RENAME=N` the process aborts just before its N-th rename
+//! (as a kill would stop it), so a test can stop a run at every point where state changes.
+
+use crate::error::SimError;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+static RENAMES: AtomicU64 = AtomicU64::new(0);
+static NEXT_TMP: AtomicU64 = AtomicU64::new(0);
+
+/// Renames `from` to `to` (atomic on one file system), honouring `DA_KILL_AT_RENAME`.
+pub fn rename(from: &Path, to: &Path) -> std::io::Result<()> {
+    let n = RENAMES.fetch_add(1, Ordering::SeqCst) + 1;
+    if std::env::var("DA_KILL_AT_RENAME").ok().and_then(|v| v.parse::<u64>().ok()) == Some(n) {
+        // A crash test: stop as abruptly as a kill would (no destructors, no clean-up).
+        std::process::abort();
+    }
+    std::fs::rename(from, to)
+}
+
+/// A fresh temporary path beside `path` (unique per process and call).
+pub fn temporary_for(path: &Path) -> PathBuf {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let n = NEXT_TMP.fetch_add(1, Ordering::Relaxed);
+    dir.join(format!(".{name}.{}.{n}.tmp", std::process::id()))
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, then a rename, so a crash
+/// never leaves a half-written output.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SimError> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    let tmp = temporary_for(path);
+    std::fs::write(&tmp, bytes).map_err(|e| SimError::Io(tmp.clone(), e))?;
+    rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        SimError::Io(path.to_path_buf(), e)
+    })
+}
+
+/// Removes the temporaries (`.*.tmp` files and folders) a killed process left in `dir`.
+/// Returns how many it removed; a missing `dir` has none.
+pub fn clean_stale_temporaries(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') && name.ends_with(".tmp") {
+            let p = e.path();
+            let ok = if p.is_dir() {
+                std::fs::remove_dir_all(&p).is_ok()
+            } else {
+                std::fs::remove_file(&p).is_ok()
+            };
+            removed += usize::from(ok);
+        }
+    }
+    removed
+}
+
+/// Replaces the folder `target` by `staged` as a unit: the old folder is moved aside, the new
+/// one renamed in, the old one deleted, so readers see the old set or the new set of files,
+/// never a mix. `target` may not exist yet. Only folders holding nothing but `owned` files
+/// are replaced (a run's output folder), so a mistaken `--out` never deletes other files.
+pub fn replace_dir(staged: &Path, target: &Path, owned: &[&str]) -> Result<(), SimError> {
+    if target.exists() {
+        check_owned(target, owned)?;
+        let aside = temporary_for(target);
+        rename(target, &aside).map_err(|e| SimError::Io(target.to_path_buf(), e))?;
+        rename(staged, target).map_err(|e| SimError::Io(target.to_path_buf(), e))?;
+        let _ = std::fs::remove_dir_all(&aside);
+    } else {
+        rename(staged, target).map_err(|e| SimError::Io(target.to_path_buf(), e))?;
+    }
+    Ok(())
+}
+
+/// Refuses a folder that holds anything but `owned` files (or stale temporaries).
+pub fn check_owned(target: &Path, owned: &[&str]) -> Result<(), SimError> {
+    if !target.exists() {
+        return Ok(());
+    }
+    if !target.is_dir() {
+        return Err(SimError::BadInput(format!(
+            "{}: exists and is not a folder; pick another --out",
+            target.display()
+        )));
+    }
+    let entries = std::fs::read_dir(target).map_err(|e| SimError::Io(target.to_path_buf(), e))?;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let ours =
+            owned.contains(&name.as_str()) || name.starts_with('.') && name.ends_with(".tmp");
+        if !ours {
+            return Err(SimError::BadInput(format!(
+                "{}: holds `{name}`, which this command did not write; the output folder is replaced as a whole, so pick an empty or new --out",
+                target.display()
+            )));
+        }
+    }
+    Ok(())
+}

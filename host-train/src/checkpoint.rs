@@ -1,0 +1,178 @@
+//! Checkpoints: everything `--resume` needs to continue a run exactly (weights, optimiser
+//! moments, slow critic, return-scale EMA, random-number state, counters, metrics, replay).
+//!
+//! # Crash safety
+//! A checkpoint is a folder `ckpt-<episodes>` (a `.<n>` suffix if that name is taken, e.g. by
+//! the end of a run that had just checkpointed), written in this order: the files into a
+//! temporary folder; the folder renamed in under its new name; the `latest` pointer replaced
+//! atomically to name it; then the checkpoints older than the previous one deleted. A kill at
+//! any point leaves `latest` naming a complete checkpoint (or no `latest` before the first),
+//! and [`clean_run_dir`] removes the temporaries a kill leaves. The crash test stops a quick
+//! run at every rename and checks that resuming ends byte-equal to an uninterrupted run.
+
+use crate::model::HostModel;
+use crate::train::{TrainConfig, Trainer, err, group};
+use candle_core::Tensor;
+use firmware_sim::atomic::{clean_stale_temporaries, rename, temporary_for, write_atomic};
+use std::path::Path;
+
+/// The checkpoint folder names in `dir`, oldest first.
+fn checkpoints(dir: &Path) -> Result<Vec<String>, String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map_err(err)?
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with("ckpt-"))
+        .collect();
+    // `ckpt-000010` < `ckpt-000010.1` < `ckpt-000012`: name order is save order.
+    names.sort_by_key(|n| {
+        let (base, suffix) = n.split_once('.').unwrap_or((n, "0"));
+        (base.to_string(), suffix.parse::<u64>().unwrap_or(0))
+    });
+    Ok(names)
+}
+
+/// `ckpt-<episodes>`, or with the first free `.<n>` suffix.
+fn fresh_name(dir: &Path, episodes: usize) -> String {
+    let base = format!("ckpt-{episodes:06}");
+    let mut name = base.clone();
+    let mut n = 0;
+    while dir.join(&name).exists() {
+        n += 1;
+        name = format!("{base}.{n}");
+    }
+    name
+}
+
+/// Removes what a killed run left in its folder: temporary files and folders.
+pub fn clean_run_dir(dir: &Path) -> usize {
+    clean_stale_temporaries(dir)
+}
+
+impl Trainer {
+    /// Writes a checkpoint into `dir` (see the module docs for the order that makes it
+    /// crash-safe).
+    pub fn save(&self, dir: &Path) -> Result<(), String> {
+        let name = fresh_name(dir, self.episodes);
+        let tmp = temporary_for(&dir.join(&name));
+        std::fs::create_dir_all(&tmp).map_err(err)?;
+        let mut tensors: Vec<&Tensor> = self.model.vars.iter().map(|v| v.as_tensor()).collect();
+        tensors.extend(self.wm_opt.moments());
+        tensors.extend(self.actor_opt.moments());
+        tensors.extend(self.critic_opt.moments());
+        tensors.extend(self.ac.slow.iter());
+        let mut bytes = Vec::new();
+        let mut shapes = Vec::new();
+        for t in &tensors {
+            shapes.push(t.dims().to_vec());
+            for v in t.flatten_all().map_err(err)?.to_vec1::<f32>().map_err(err)? {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(tmp.join("tensors.bin"), &bytes).map_err(err)?;
+        let state = serde_json::json!({
+            "config": self.cfg,
+            "dims": [self.model.dims.obs, self.model.dims.act, self.model.dims.deter, self.model.dims.groups, self.model.dims.classes, self.model.dims.hidden],
+            "shapes": shapes,
+            "steps": [self.wm_opt.steps(), self.actor_opt.steps(), self.critic_opt.steps()],
+            "range_ema": self.ac.range_ema,
+            "rng": self.rng,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "next_eval": self.next_eval,
+            "metrics": self.metrics,
+        });
+        std::fs::write(tmp.join("state.json"), serde_json::to_string(&state).map_err(err)?)
+            .map_err(err)?;
+        std::fs::write(tmp.join("replay.json"), serde_json::to_string(&self.replay).map_err(err)?)
+            .map_err(err)?;
+        // The new folder goes in under a name no checkpoint has, then `latest` names it, and
+        // only then do old checkpoints go: `latest` always names a complete folder.
+        rename(&tmp, &dir.join(&name)).map_err(err)?;
+        write_atomic(&dir.join("latest"), name.as_bytes()).map_err(err)?;
+        // Keep the two newest checkpoints, never the one `latest` names.
+        let mut old = checkpoints(dir)?;
+        old.retain(|n| *n != name);
+        for n in old.iter().rev().skip(1) {
+            let _ = std::fs::remove_dir_all(dir.join(n));
+        }
+        Ok(())
+    }
+
+    /// Loads the latest checkpoint of `dir`; `steps` may extend the run.
+    pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer, String> {
+        let name = std::fs::read_to_string(dir.join("latest"))
+            .map_err(|e| format!("{}: no checkpoint to resume ({e})", dir.display()))?;
+        let ck = dir.join(name.trim());
+        if !ck.join("replay.json").is_file() {
+            return Err(format!(
+                "{}: `latest` names {}, which is not a complete checkpoint",
+                dir.display(),
+                ck.display()
+            ));
+        }
+        let state: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).map_err(err)?)
+                .map_err(err)?;
+        let mut cfg: TrainConfig = serde_json::from_value(state["config"].clone()).map_err(err)?;
+        if let Some(s) = steps {
+            cfg.steps = s;
+        }
+        let mut t = Trainer::new(cfg)?;
+        let dims: Vec<u32> = serde_json::from_value(state["dims"].clone()).map_err(err)?;
+        let d = t.model.dims;
+        if dims != vec![d.obs, d.act, d.deter, d.groups, d.classes, d.hidden] {
+            return Err(format!(
+                "{}: the checkpoint's model dims {dims:?} differ from this build's",
+                dir.display()
+            ));
+        }
+        let shapes: Vec<Vec<usize>> =
+            serde_json::from_value(state["shapes"].clone()).map_err(err)?;
+        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(err)?;
+        let mut at = 0;
+        let mut tensors = Vec::new();
+        for s in &shapes {
+            let n: usize = s.iter().product();
+            let chunk = bytes.get(at..at + 4 * n).ok_or("checkpoint tensors.bin is truncated")?;
+            let v: Vec<f32> = chunk
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            tensors.push(Tensor::from_vec(v, s.as_slice(), &t.model.device).map_err(err)?);
+            at += 4 * n;
+        }
+        let nv = t.model.vars.len();
+        if tensors.len() < nv {
+            return Err("checkpoint holds fewer tensors than the model".into());
+        }
+        let mut it = tensors.into_iter();
+        for var in &t.model.vars {
+            var.set(&it.next().ok_or("truncated")?).map_err(err)?;
+        }
+        let steps3: Vec<u64> = serde_json::from_value(state["steps"].clone()).map_err(err)?;
+        let take = |it: &mut std::vec::IntoIter<Tensor>, n: usize| -> Vec<Tensor> {
+            it.by_ref().take(n).collect()
+        };
+        let (a, b, c) = (
+            group(&t.model, HostModel::is_world_model).len(),
+            group(&t.model, |n| n.starts_with("actor.")).len(),
+            group(&t.model, |n| n.starts_with("critic.")).len(),
+        );
+        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a));
+        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b));
+        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c));
+        t.ac.slow = it.collect();
+        t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
+        t.rng = serde_json::from_value(state["rng"].clone()).map_err(err)?;
+        t.env_steps = state["env_steps"].as_u64().unwrap_or(0);
+        t.updates = state["updates"].as_u64().unwrap_or(0);
+        t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
+        t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
+        t.metrics = serde_json::from_value(state["metrics"].clone()).map_err(err)?;
+        t.replay =
+            serde_json::from_str(&std::fs::read_to_string(ck.join("replay.json")).map_err(err)?)
+                .map_err(err)?;
+        Ok(t)
+    }
+}
