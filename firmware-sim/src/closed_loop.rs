@@ -11,16 +11,24 @@
 //! - `wait`: like memoryless on ticks where a newer frame arrived, the zero action otherwise.
 //! - `stack`: the last D + 1 frames, zero-filled, with received flags, as the observation of
 //!   a zero-window filter (the `stack` baseline; needs a stacked-input blob).
+//!
+//! The controllers live in [`crate::controller`], what a run reports in [`crate::summary`];
+//! this module holds the settings and the loop: a tick step and an episode end.
 
-use crate::delay::{DelaySpec, delay_line};
+use crate::controller::{Controller, FrameController, StackController};
+use crate::delay::{DelayLine, DelaySpec, delay_line};
 use crate::error::SimError;
 use crate::models::{
     ModelVisitor, StackVisitor, WindowVisitor, with_model, with_stack_model, with_window,
 };
 use crate::plant::{Plant, Task, assets_dir};
 use crate::rng::SimRng;
+use crate::summary::{Compute, FrameCounts, HealthAcc, ModelInfo};
+pub use crate::summary::{
+    EpisodeSummary, HealthSummary, RunSummary, StepRow, mean_ci, steps_csv, summary_text,
+};
 use filter_core::{
-    ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Health, Input, Model, ModelDims,
+    ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Input, Model, ModelDims,
     Receipt, Sampling, Vector, Weights,
 };
 use serde::Serialize;
@@ -119,230 +127,6 @@ pub struct Episode {
     /// `delays[t]`: ticks until obs t was usable by the filter, `None` if never (lost, or
     /// later than D). Observations in flight at the end are waited for, up to D ticks.
     pub delays: Vec<Option<u32>>,
-}
-
-/// One recorded control tick.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct StepRow {
-    /// Episode.
-    pub episode: usize,
-    /// Tick.
-    pub tick: u64,
-    /// Reward of the step.
-    pub reward: f64,
-    /// Frames that arrived this tick.
-    pub arrived: u32,
-    /// Of those, accepted by the filter.
-    pub accepted: u32,
-    /// Of those, refused as too late.
-    pub late: u32,
-    /// Ticks between now and the oldest missing observation (`t - kappa`).
-    pub kappa_lag: u64,
-    /// Model steps the filter evaluated this tick.
-    pub recomputed: u32,
-    /// Ticks of the window whose frame has not arrived (`Health::missing_in_window`).
-    pub missing: u32,
-    /// Frames declared lost so far this episode.
-    pub lost: u32,
-    /// Frames the step budget dropped so far this episode.
-    pub dropped: u32,
-    /// Catch-up lag in ticks: the belief is exact given the frames of tick `t - lag`.
-    pub catchup_lag: u64,
-    /// KL(posterior || prior) of the newest fused frame, nats (none before the first).
-    pub surprise: Option<f64>,
-    /// The recorded signal's true value.
-    pub signal_true: f64,
-    /// The belief's decoded estimate of it (NaN without a decoder).
-    pub signal_belief: f64,
-    /// First actuator command.
-    pub action_0: f64,
-}
-
-/// Per-episode results.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct EpisodeSummary {
-    /// Return.
-    #[serde(rename = "return")]
-    pub ret: f64,
-    /// Ticks run.
-    pub steps: u64,
-    /// Ended by termination (fell, unhealthy).
-    pub terminated: bool,
-    /// Reached the task's success threshold, where the task defines one.
-    pub success: Option<bool>,
-}
-
-/// Everything a run reports.
-#[derive(Clone, Debug, Serialize)]
-pub struct RunSummary {
-    /// Task name.
-    pub task: String,
-    /// Delay spec.
-    pub delay: String,
-    /// Window D.
-    pub max_delay: u32,
-    /// Agent.
-    pub agent: Agent,
-    /// Seed.
-    pub seed: u64,
-    /// Observation index recorded as the signal (steps.csv, the plot).
-    pub signal: usize,
-    /// The model's provenance, as the blob states it.
-    pub model: ModelInfo,
-    /// Per-episode results.
-    pub episodes: Vec<EpisodeSummary>,
-    /// Mean return.
-    pub mean_return: f64,
-    /// Half-width of the 95% confidence interval of the mean (Student t).
-    pub ci95: f64,
-    /// Fraction of episodes that reached the success threshold (if the task has one).
-    pub success_rate: Option<f64>,
-    /// Frame counts.
-    pub frames: FrameCounts,
-    /// Accepted frames by delay in ticks.
-    pub delay_histogram: BTreeMap<u64, u64>,
-    /// Filter work per tick.
-    pub compute: Compute,
-    /// The delay filter's health figures over the run (none for the stack agent).
-    pub health: Option<HealthSummary>,
-    /// Bus counters (CAN delay models only).
-    pub bus: Option<crate::can::bus::BusCounters>,
-    /// What makes the run's figures doubtful (a bus that delivers little or nothing).
-    pub warnings: Vec<String>,
-}
-
-/// The blob's identity.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct ModelInfo {
-    /// Random weights (not trained).
-    pub random_init: bool,
-    /// Training method.
-    pub method: String,
-    /// Training task.
-    pub task: String,
-    /// Training delay model.
-    pub delay: String,
-    /// Blob CRC.
-    pub crc: String,
-}
-
-/// Frame counts over the run.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
-pub struct FrameCounts {
-    /// Observations emitted by the plant.
-    pub emitted: u64,
-    /// Accepted by the filter (delivered within the window).
-    pub delivered: u64,
-    /// Arrived, but after the window (refused as too late).
-    pub late: u64,
-    /// Never usable: emitted minus delivered.
-    pub lost: u64,
-    /// Arrived after a newer observation had already arrived.
-    pub reordered: u64,
-    /// Duplicates ignored.
-    pub duplicate: u64,
-}
-
-/// Filter compute.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct Compute {
-    /// Mean model steps evaluated per tick.
-    pub steps_per_tick: f64,
-    /// Mean host nanoseconds per tick for receive + belief + actor (not deterministic).
-    pub host_ns_per_tick: f64,
-}
-
-/// The delay filter's health over a run (`filter_core::Health`, aggregated over every tick).
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct HealthSummary {
-    /// The step budget the filter ran with (`None`: unlimited).
-    pub step_budget: Option<u32>,
-    /// Most steps the filter computed in one tick.
-    pub max_steps_per_tick: u32,
-    /// Mean and largest staleness (`t - kappa`), ticks.
-    pub mean_staleness: f64,
-    /// See `mean_staleness`.
-    pub max_staleness: u64,
-    /// Mean and largest catch-up lag, ticks (0 without a binding budget).
-    pub mean_lag: f64,
-    /// See `mean_lag`.
-    pub max_lag: u64,
-    /// Share of ticks acting on a lagging belief.
-    pub lagging_share: f64,
-    /// Frames declared lost (window passed without them), all episodes.
-    pub lost: u64,
-    /// Accepted frames the step budget dropped, all episodes.
-    pub budget_dropped: u64,
-    /// Mean and largest surprise, nats (over ticks where one is known; none if never).
-    pub mean_surprise: Option<f64>,
-    /// See `mean_surprise`.
-    pub max_surprise: Option<f64>,
-}
-
-#[derive(Default)]
-struct HealthAcc {
-    ticks: u64,
-    staleness: u64,
-    lag: u64,
-    lagging: u64,
-    surprise: f64,
-    surprise_n: u64,
-    out: HealthSummary,
-}
-
-impl HealthAcc {
-    fn add(&mut self, h: &Health) {
-        self.ticks += 1;
-        self.staleness += h.staleness;
-        self.lag += h.lag;
-        self.lagging += u64::from(h.lag > 0);
-        let o = &mut self.out;
-        o.max_steps_per_tick = o.max_steps_per_tick.max(h.steps_this_tick);
-        o.max_staleness = o.max_staleness.max(h.staleness);
-        o.max_lag = o.max_lag.max(h.lag);
-        if let Some(s) = h.surprise {
-            self.surprise += s as f64;
-            self.surprise_n += 1;
-            o.max_surprise = Some(o.max_surprise.map_or(s as f64, |m| m.max(s as f64)));
-        }
-    }
-    /// Adds an episode's final counts.
-    fn end_episode(&mut self, h: &Health) {
-        self.out.lost += h.lost as u64;
-        self.out.budget_dropped += h.budget_dropped as u64;
-    }
-    fn finish(mut self, step_budget: Option<u32>) -> HealthSummary {
-        let n = self.ticks.max(1) as f64;
-        self.out.step_budget = step_budget;
-        self.out.mean_staleness = self.staleness as f64 / n;
-        self.out.mean_lag = self.lag as f64 / n;
-        self.out.lagging_share = self.lagging as f64 / n;
-        self.out.mean_surprise =
-            (self.surprise_n > 0).then(|| self.surprise / self.surprise_n as f64);
-        self.out
-    }
-}
-
-/// Student-t 97.5% quantiles for 1..=30 degrees of freedom.
-const T975: [f64; 30] = [
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-    2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-    2.052, 2.048, 2.045, 2.042,
-];
-
-/// Mean and 95% CI half-width.
-pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len();
-    if n == 0 {
-        return (f64::NAN, f64::NAN);
-    }
-    let mean = xs.iter().sum::<f64>() / n as f64;
-    if n == 1 {
-        return (mean, f64::NAN);
-    }
-    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1) as f64;
-    let t = T975.get(n - 2).copied().unwrap_or(1.96);
-    (mean, t * (var / n as f64).sqrt())
 }
 
 /// An observation as a sensor sends it.
@@ -450,129 +234,156 @@ fn filter_config(cfg: &RunConfig) -> FilterConfig {
     }
 }
 
-/// What the closed loop needs from a controller: frames in, an action out, one tick at a
-/// time.
-trait Controller<M: ModelDims> {
-    /// Back to tick 0.
-    fn reset(&mut self);
-    /// Hands in a frame that arrived (by the window's rules: the result says whether it is
-    /// used).
-    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError>;
-    /// The action for the current tick (`fresh`: a newer frame than any before arrived
-    /// this tick) and the belief features it was computed from.
-    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, fresh: bool) -> (M::Act, M::Feat);
-    /// Applies the action and moves to the next tick.
-    fn advance(&mut self, action: &[f32]);
-    /// Model steps evaluated so far.
-    fn model_steps(&self) -> u32;
-    /// The delay filter's health after `act` (none for a controller without one).
-    fn health(&self) -> Option<Health>;
-    /// After advancing from tick `t`: ticks between `t` and the oldest frame still missing
-    /// within the window.
-    fn kappa_lag(&self, t: u64) -> u64;
+/// The run-wide state of the loop: the plant, the delay line, the controller and everything
+/// the summary accumulates.
+struct Loop<'a, 'm, M: ModelDims, C: Controller<M>> {
+    model: &'a Model<'m, M>,
+    cfg: &'a RunConfig,
+    ctl: C,
+    plant: Plant,
+    line: Box<dyn DelayLine>,
+    mode: ActionMode,
+    rows: Vec<StepRow>,
+    frames: FrameCounts,
+    hist: BTreeMap<u64, u64>,
+    total_steps: u64,
+    total_ticks: u64,
+    total_ns: u128,
+    health: HealthAcc,
+    has_health: bool,
 }
 
-/// The belief, memoryless and wait agents: the frames go to the delay filter (window D); the
-/// memoryless and wait agents act on the newest frame through a zero-window filter.
-struct FrameController<'m, M: ModelDims, const D: usize> {
-    filter: DelayFilter<'m, M, D, 1>,
-    latest_filter: DelayFilter<'m, M, 0, 1>,
-    latest: Option<(u64, M::Obs)>,
-    agent: Agent,
+/// One episode's state.
+struct EpisodeRun {
+    index: usize,
+    obs: Vec<f64>,
+    rec: Episode,
+    /// Emission tick -> the tick its frame was first usable.
+    used_at: BTreeMap<u64, u64>,
+    newest_arrived: Option<u64>,
+    ret: f64,
+    t: u64,
 }
 
-impl<M: ModelDims, const D: usize> Controller<M> for FrameController<'_, M, D> {
-    fn reset(&mut self) {
-        self.filter.reset();
-        self.latest_filter.reset();
-        self.latest = None;
-    }
-    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError> {
-        if self.latest.as_ref().is_none_or(|(lt, _)| tick > *lt)
-            && frame.len() == <M::Obs as Vector>::LEN
-        {
-            let mut o = M::Obs::ZERO;
-            o.as_mut_slice().copy_from_slice(frame);
-            self.latest = Some((tick, o));
-        }
-        self.filter.receive(tick, frame)
-    }
-    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, fresh: bool) -> (M::Act, M::Feat) {
-        let t = self.filter.now();
-        let features = self.filter.features();
-        let action = match self.agent {
-            Agent::Memoryless | Agent::Wait => {
-                if let Some((_, o)) = &self.latest {
-                    let _ = self.latest_filter.receive(self.latest_filter.now(), o.as_slice());
+impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
+    /// One control tick: emit, deliver, act, step the plant, record. Returns the plant step
+    /// (its termination flags end the episode).
+    fn tick(&mut self, ep: &mut EpisodeRun) -> Result<crate::plant::StepResult, SimError> {
+        let (cfg, model, t) = (self.cfg, self.model, ep.t);
+        let signal_true = ep.obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
+        let sent = to_f32(&ep.obs);
+        self.line.emit(t, &sent);
+        ep.rec.obs.push(sent);
+        self.frames.emitted += 1;
+        let arrivals = self.line.arrivals(t);
+        let start = Instant::now();
+        let before = self.ctl.model_steps();
+        let (mut accepted, mut late, mut fresh) = (0u32, 0u32, false);
+        for a in &arrivals {
+            if ep.newest_arrived.is_some_and(|n| a.tick < n) {
+                self.frames.reordered += 1;
+            }
+            if ep.newest_arrived.is_none_or(|n| a.tick > n) {
+                fresh = true;
+            }
+            ep.newest_arrived = Some(ep.newest_arrived.map_or(a.tick, |n| n.max(a.tick)));
+            match self.ctl.receive(a.tick, &a.obs) {
+                Ok(Receipt::Accepted) => {
+                    accepted += 1;
+                    *self.hist.entry(t - a.tick).or_default() += 1;
+                    ep.used_at.insert(a.tick, t);
                 }
-                let f = self.latest_filter.features();
-                if self.agent == Agent::Wait && !fresh {
-                    M::Act::ZERO
-                } else {
-                    model.act(&f, ActionMode::Mean, t)
+                Ok(Receipt::Duplicate) => self.frames.duplicate += 1,
+                Err(FrameError::TooLate { .. }) => late += 1,
+                Err(_) => {}
+            }
+        }
+        let (action, features) = self.ctl.act(model, self.mode, fresh);
+        self.total_ns += start.elapsed().as_nanos();
+        let health = self.ctl.health();
+        if let Some(h) = &health {
+            self.health.add(h);
+            self.has_health = true;
+        }
+        let actuator = model.to_actuator(&action);
+        let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
+        let step = self.plant.step(&cmd)?;
+        ep.rec.actions.push(action.as_slice().to_vec());
+        ep.rec.rewards.push(step.reward);
+        self.ctl.advance(action.as_slice());
+        let kappa_lag = self.ctl.kappa_lag(t);
+        self.frames.delivered += accepted as u64;
+        self.frames.late += late as u64;
+        let recomputed = self.ctl.model_steps().saturating_sub(before);
+        self.total_steps += recomputed as u64;
+        self.total_ticks += 1;
+        let decoded = model.decode(&features).and_then(|o| o.as_slice().get(cfg.signal).copied());
+        self.rows.push(StepRow {
+            episode: ep.index,
+            tick: t,
+            reward: step.reward,
+            arrived: arrivals.len() as u32,
+            accepted,
+            late,
+            kappa_lag,
+            recomputed,
+            missing: health.map_or(0, |h| h.missing_in_window),
+            lost: health.map_or(0, |h| h.lost),
+            dropped: health.map_or(0, |h| h.budget_dropped),
+            catchup_lag: health.map_or(0, |h| h.lag),
+            surprise: health.and_then(|h| h.surprise).map(f64::from),
+            signal_true,
+            signal_belief: decoded.map_or(f64::NAN, |v| v as f64),
+            action_0: cmd.first().copied().unwrap_or(0.0),
+        });
+        ep.ret += step.reward;
+        ep.t += 1;
+        Ok(step)
+    }
+
+    /// Closes an episode: the final observation, the delays of the frames still in flight
+    /// (waited for up to D ticks, as the filter would have taken them while within its
+    /// window), and the episode's result.
+    fn end_episode(&mut self, mut ep: EpisodeRun, terminated: bool) -> (Episode, EpisodeSummary) {
+        if let Some(h) = self.ctl.health() {
+            self.health.end_episode(&h);
+        }
+        let d = self.cfg.max_delay as u64;
+        ep.rec.obs.push(to_f32(&ep.obs));
+        for extra in ep.t..ep.t + d + 1 {
+            for a in self.line.arrivals(extra) {
+                if extra - a.tick <= d {
+                    ep.used_at.entry(a.tick).or_insert(extra);
                 }
             }
-            _ => model.act(&features, mode, t),
-        };
-        (action, features)
-    }
-    fn advance(&mut self, action: &[f32]) {
-        let _ = self.filter.advance(action);
-        let _ = self.latest_filter.advance(action);
-    }
-    fn model_steps(&self) -> u32 {
-        self.filter.counters().ticks_recomputed
-    }
-    fn health(&self) -> Option<Health> {
-        Some(self.filter.health())
-    }
-    fn kappa_lag(&self, t: u64) -> u64 {
-        t.saturating_sub(self.filter.kappa().min(t))
+        }
+        ep.rec.delays =
+            (0..=ep.t).map(|tau| ep.used_at.get(&tau).map(|at| (at - tau) as u32)).collect();
+        ep.rec.terminated = terminated;
+        let success = self.cfg.task.success_threshold().map(|th| ep.ret >= th);
+        (ep.rec, EpisodeSummary { ret: ep.ret, steps: ep.t, terminated, success })
     }
 }
 
-/// The stack agent: the last D + 1 frames, zero-filled, with received flags, as the current
-/// observation of a zero-window filter.
-struct StackController<'m, M: ModelDims, const W: usize> {
-    stack: FrameStack<M, W>,
-    filter: DelayFilter<'m, M, 0, 1>,
-    /// The lag at the last action.
-    lag: u64,
-}
-
-impl<M: ModelDims, const W: usize> Controller<M> for StackController<'_, M, W> {
-    fn reset(&mut self) {
-        self.stack.reset();
-        self.filter.reset();
+fn progress_bar(cfg: &RunConfig) -> indicatif::ProgressBar {
+    if !cfg.progress {
+        return indicatif::ProgressBar::hidden();
     }
-    fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError> {
-        self.stack.receive(tick, frame)
-    }
-    fn act(&mut self, model: &Model<'_, M>, mode: ActionMode, _fresh: bool) -> (M::Act, M::Feat) {
-        self.lag = self.stack.oldest_missing_age().unwrap_or(0) as u64;
-        let _ = self.filter.receive(self.filter.now(), self.stack.stacked().as_slice());
-        let features = self.filter.features();
-        (model.act(&features, mode, self.filter.now()), features)
-    }
-    fn advance(&mut self, action: &[f32]) {
-        let _ = self.filter.advance(action);
-        let _ = self.stack.advance();
-    }
-    fn model_steps(&self) -> u32 {
-        self.filter.counters().ticks_recomputed
-    }
-    fn health(&self) -> Option<Health> {
-        None
-    }
-    fn kappa_lag(&self, _t: u64) -> u64 {
-        self.lag
-    }
+    let max_steps = cfg.time_limit.map_or(cfg.task.max_steps(), |l| l.min(cfg.task.max_steps()));
+    let b = indicatif::ProgressBar::new((cfg.episodes * max_steps) as u64);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {bar:40} {pos}/{len} ticks  {per_sec}  eta {eta}  {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b
 }
 
 fn run_loop<M: ModelDims, C: Controller<M>>(
     model: &Model<'_, M>,
     cfg: &RunConfig,
-    mut ctl: C,
+    ctl: C,
 ) -> Result<Outcome, SimError> {
     let w = model.weights();
     let info = ModelInfo {
@@ -582,139 +393,58 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         delay: w.provenance.delay.to_string(),
         crc: format!("{:08x}", w.crc),
     };
-    let mut plant = Plant::new(cfg.task, &assets_dir()?)?;
-    let obs_len = plant.obs_dim();
-    let mut line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), obs_len, cfg.seed)?;
-    let mut reset_rng = SimRng::new(cfg.seed, 1);
-    let max_steps = cfg.time_limit.map_or(cfg.task.max_steps(), |l| l.min(cfg.task.max_steps()));
-    let mode = if cfg.explore { ActionMode::Sample { seed: cfg.seed } } else { ActionMode::Mean };
-    let bar = if cfg.progress {
-        let b = indicatif::ProgressBar::new((cfg.episodes * max_steps) as u64);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} {bar:40} {pos}/{len} ticks  {per_sec}  eta {eta}  {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b
-    } else {
-        indicatif::ProgressBar::hidden()
+    let plant = Plant::new(cfg.task, &assets_dir()?)?;
+    let line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), plant.obs_dim(), cfg.seed)?;
+    let mut lp = Loop {
+        model,
+        cfg,
+        ctl,
+        plant,
+        line,
+        mode: if cfg.explore { ActionMode::Sample { seed: cfg.seed } } else { ActionMode::Mean },
+        rows: Vec::new(),
+        frames: FrameCounts::default(),
+        hist: BTreeMap::new(),
+        total_steps: 0,
+        total_ticks: 0,
+        total_ns: 0,
+        health: HealthAcc::default(),
+        has_health: false,
     };
-    let mut rows = Vec::new();
+    let mut reset_rng = SimRng::new(cfg.seed, 1);
+    let bar = progress_bar(cfg);
     let mut episodes = Vec::new();
     let mut recorded = Vec::new();
-    let mut frames = FrameCounts::default();
-    let mut hist: BTreeMap<u64, u64> = BTreeMap::new();
-    let (mut total_steps, mut total_ticks, mut total_ns) = (0u64, 0u64, 0u128);
-    let mut health_acc = HealthAcc::default();
-    let mut has_health = false;
-    for ep in 0..cfg.episodes {
-        let mut obs = plant.reset(&mut reset_rng);
-        line.reset();
-        ctl.reset();
-        let mut rec = Episode::default();
-        let mut used_at: BTreeMap<u64, u64> = BTreeMap::new();
-        let mut newest_arrived: Option<u64> = None;
-        let mut ret = 0.0;
-        let mut t = 0u64;
+    for index in 0..cfg.episodes {
+        let obs = lp.plant.reset(&mut reset_rng);
+        lp.line.reset();
+        lp.ctl.reset();
+        let mut ep = EpisodeRun {
+            index,
+            obs,
+            rec: Episode::default(),
+            used_at: BTreeMap::new(),
+            newest_arrived: None,
+            ret: 0.0,
+            t: 0,
+        };
         let terminated = loop {
-            let signal_true = obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
-            let sent = to_f32(&obs);
-            line.emit(t, &sent);
-            rec.obs.push(sent);
-            frames.emitted += 1;
-            let arrivals = line.arrivals(t);
-            let start = Instant::now();
-            let before = ctl.model_steps();
-            let (mut accepted, mut late, mut fresh) = (0u32, 0u32, false);
-            for a in &arrivals {
-                if newest_arrived.is_some_and(|n| a.tick < n) {
-                    frames.reordered += 1;
-                }
-                if newest_arrived.is_none_or(|n| a.tick > n) {
-                    fresh = true;
-                }
-                newest_arrived = Some(newest_arrived.map_or(a.tick, |n| n.max(a.tick)));
-                match ctl.receive(a.tick, &a.obs) {
-                    Ok(Receipt::Accepted) => {
-                        accepted += 1;
-                        *hist.entry(t - a.tick).or_default() += 1;
-                        used_at.insert(a.tick, t);
-                    }
-                    Ok(Receipt::Duplicate) => frames.duplicate += 1,
-                    Err(FrameError::TooLate { .. }) => late += 1,
-                    Err(_) => {}
-                }
-            }
-            let (action, features) = ctl.act(model, mode, fresh);
-            total_ns += start.elapsed().as_nanos();
-            let health = ctl.health();
-            if let Some(h) = &health {
-                health_acc.add(h);
-                has_health = true;
-            }
-            let actuator = model.to_actuator(&action);
-            let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
-            let step = plant.step(&cmd)?;
-            rec.actions.push(action.as_slice().to_vec());
-            rec.rewards.push(step.reward);
-            ctl.advance(action.as_slice());
-            let kappa_lag = ctl.kappa_lag(t);
-            frames.delivered += accepted as u64;
-            frames.late += late as u64;
-            let recomputed = ctl.model_steps().saturating_sub(before);
-            total_steps += recomputed as u64;
-            total_ticks += 1;
-            let decoded =
-                model.decode(&features).and_then(|o| o.as_slice().get(cfg.signal).copied());
-            rows.push(StepRow {
-                episode: ep,
-                tick: t,
-                reward: step.reward,
-                arrived: arrivals.len() as u32,
-                accepted,
-                late,
-                kappa_lag,
-                recomputed,
-                missing: health.map_or(0, |h| h.missing_in_window),
-                lost: health.map_or(0, |h| h.lost),
-                dropped: health.map_or(0, |h| h.budget_dropped),
-                catchup_lag: health.map_or(0, |h| h.lag),
-                surprise: health.and_then(|h| h.surprise).map(f64::from),
-                signal_true,
-                signal_belief: decoded.map_or(f64::NAN, |v| v as f64),
-                action_0: cmd.first().copied().unwrap_or(0.0),
-            });
-            ret += step.reward;
-            obs = step.obs;
-            t += 1;
+            let step = lp.tick(&mut ep)?;
+            ep.obs = step.obs;
             bar.inc(1);
-            let limit = cfg.time_limit.is_some_and(|l| t as usize >= l);
+            let limit = cfg.time_limit.is_some_and(|l| ep.t as usize >= l);
             if step.terminated || step.truncated || limit {
-                if let Some(h) = ctl.health() {
-                    health_acc.end_episode(&h);
-                }
                 break step.terminated;
             }
         };
-        // The final observation, and the frames still in flight: wait up to D ticks for them
-        // (the filter would have taken them while within its window).
-        rec.obs.push(to_f32(&obs));
-        for extra in t..t + cfg.max_delay as u64 + 1 {
-            for a in line.arrivals(extra) {
-                if extra - a.tick <= cfg.max_delay as u64 {
-                    used_at.entry(a.tick).or_insert(extra);
-                }
-            }
-        }
-        rec.delays = (0..=t).map(|tau| used_at.get(&tau).map(|at| (at - tau) as u32)).collect();
-        rec.terminated = terminated;
+        let ret = ep.ret;
+        let (rec, summary) = lp.end_episode(ep, terminated);
         recorded.push(rec);
-        bar.set_message(format!("episode {} return {ret:.1}", ep + 1));
-        let success = cfg.task.success_threshold().map(|th| ret >= th);
-        episodes.push(EpisodeSummary { ret, steps: t, terminated, success });
+        episodes.push(summary);
+        bar.set_message(format!("episode {} return {ret:.1}", index + 1));
     }
     bar.finish_and_clear();
+    let mut frames = lp.frames;
     frames.lost = frames.emitted - frames.delivered;
     let returns: Vec<f64> = episodes.iter().map(|e| e.ret).collect();
     let (mean_return, ci95) = mean_ci(&returns);
@@ -722,7 +452,8 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         episodes.iter().filter(|e| e.success == Some(true)).count() as f64
             / episodes.len().max(1) as f64
     });
-    let summary = RunSummary {
+    let ticks = lp.total_ticks.max(1) as f64;
+    let mut summary = RunSummary {
         task: cfg.task.name(),
         delay: cfg.delay_label.clone(),
         max_delay: cfg.max_delay,
@@ -735,16 +466,15 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         ci95,
         success_rate,
         frames,
-        delay_histogram: hist,
+        delay_histogram: lp.hist,
         compute: Compute {
-            steps_per_tick: total_steps as f64 / total_ticks.max(1) as f64,
-            host_ns_per_tick: total_ns as f64 / total_ticks.max(1) as f64,
+            steps_per_tick: lp.total_steps as f64 / ticks,
+            host_ns_per_tick: lp.total_ns as f64 / ticks,
         },
-        health: has_health.then(|| health_acc.finish(cfg.step_budget)),
-        bus: line.bus().map(|b| b.counters().clone()),
+        health: lp.has_health.then(|| lp.health.finish(cfg.step_budget)),
+        bus: lp.line.bus().map(|b| b.counters().clone()),
         warnings: Vec::new(),
     };
-    let mut summary = summary;
     let share = summary.frames.delivered as f64 / summary.frames.emitted.max(1) as f64;
     if summary.frames.delivered == 0 {
         summary.warnings.push(format!(
@@ -758,117 +488,5 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             cfg.max_delay
         ));
     }
-    Ok((summary, rows, recorded))
-}
-
-/// The per-step CSV.
-pub fn steps_csv(rows: &[StepRow]) -> String {
-    let mut s = String::from(
-        "episode,tick,reward,arrived,accepted,late,kappa_lag,recomputed,missing,lost,dropped,catchup_lag,surprise,signal_true,signal_belief,action_0\n",
-    );
-    for r in rows {
-        s.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.episode,
-            r.tick,
-            r.reward,
-            r.arrived,
-            r.accepted,
-            r.late,
-            r.kappa_lag,
-            r.recomputed,
-            r.missing,
-            r.lost,
-            r.dropped,
-            r.catchup_lag,
-            r.surprise.map_or(String::new(), |v| v.to_string()),
-            r.signal_true,
-            r.signal_belief,
-            r.action_0
-        ));
-    }
-    s
-}
-
-/// The human-readable summary.
-pub fn summary_text(s: &RunSummary) -> String {
-    let mut out = String::new();
-    let label = if s.model.random_init {
-        "RANDOM WEIGHTS (not trained: a deterministic random-init blob)".to_string()
-    } else {
-        format!(
-            "trained: method {}, task {}, delay {}",
-            s.model.method, s.model.task, s.model.delay
-        )
-    };
-    out.push_str(&format!("model      {label}, crc {}\n", s.model.crc));
-    out.push_str(&format!(
-        "run        task {}, delay {}, D = {}, agent {}, seed {}, {} episodes\n",
-        s.task,
-        s.delay,
-        s.max_delay,
-        s.agent.name(),
-        s.seed,
-        s.episodes.len()
-    ));
-    if s.ci95.is_finite() {
-        out.push_str(&format!("return     {:.2} +- {:.2} (mean, 95% CI)\n", s.mean_return, s.ci95));
-    } else {
-        out.push_str(&format!(
-            "return     {:.2} (one episode: no confidence interval)\n",
-            s.mean_return
-        ));
-    }
-    if let Some(r) = s.success_rate {
-        out.push_str(&format!("success    {:.0}% of episodes\n", 100.0 * r));
-    }
-    let f = &s.frames;
-    out.push_str(&format!(
-        "frames     {} emitted, {} delivered, {} late, {} lost, {} reordered, {} duplicate\n",
-        f.emitted, f.delivered, f.late, f.lost, f.reordered, f.duplicate
-    ));
-    let total: u64 = s.delay_histogram.values().sum();
-    out.push_str("delay      ticks: share of delivered frames\n");
-    for (d, n) in &s.delay_histogram {
-        let share = *n as f64 / total.max(1) as f64;
-        out.push_str(&format!(
-            "  {d:>3}  {:>6.2}%  {}\n",
-            100.0 * share,
-            "#".repeat((share * 50.0).round() as usize)
-        ));
-    }
-    out.push_str(&format!(
-        "compute    {:.2} model steps per tick, {:.1} us per tick on this host\n",
-        s.compute.steps_per_tick,
-        s.compute.host_ns_per_tick / 1000.0
-    ));
-    if let Some(h) = &s.health {
-        let budget = h.step_budget.map_or("unlimited".to_string(), |b| format!("{b} steps"));
-        out.push_str(&format!(
-            "health     step budget {budget}: at most {} steps in a tick; staleness {:.2} mean, {} max ticks; catch-up lag {:.2} mean, {} max ({:.1}% of ticks lagging)\n",
-            h.max_steps_per_tick,
-            h.mean_staleness,
-            h.max_staleness,
-            h.mean_lag,
-            h.max_lag,
-            100.0 * h.lagging_share
-        ));
-        out.push_str(&format!(
-            "           {} frames lost, {} dropped by the budget; surprise {} mean, {} max nats\n",
-            h.lost,
-            h.budget_dropped,
-            h.mean_surprise.map_or("-".into(), |v| format!("{v:.2}")),
-            h.max_surprise.map_or("-".into(), |v| format!("{v:.2}"))
-        ));
-    }
-    for w in &s.warnings {
-        out.push_str(&format!("WARNING    {w}\n"));
-    }
-    if let Some(b) = &s.bus {
-        out.push_str(&format!(
-            "bus        {} frames ok, {} error frames, {} dropped, {} bus-off events, {} frames reordered in mailboxes\n",
-            b.frames_ok, b.errors, b.dropped, b.bus_off_events, b.reordered_frames
-        ));
-    }
-    out
+    Ok((summary, lp.rows, recorded))
 }

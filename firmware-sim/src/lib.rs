@@ -12,7 +12,8 @@
 //! - [`can`]: the CAN bus model (frames bit by bit, arbitration, mailboxes, errors, bus-off)
 //!   and its response-time analysis; [`delay`] turns a delay spec (i.i.d. or a bus) into the
 //!   delay line the closed loop reads; [`bus_report`] is the `bus` command's analysis.
-//! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time;
+//! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time,
+//!   running a [`controller`] and reporting a [`summary`];
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
 //! - [`replay`]: a recorded bus log through the filter; [`plot`]: the run and curve PNGs;
 //!   [`bench`]: the simulator's throughput figures.
@@ -25,6 +26,7 @@ pub mod bench;
 pub mod bus_report;
 pub mod can;
 pub mod closed_loop;
+pub mod controller;
 pub mod delay;
 pub mod error;
 pub mod models;
@@ -33,6 +35,7 @@ pub mod plot;
 pub mod replay;
 pub mod rng;
 pub mod rollout;
+pub mod summary;
 
 pub use error::SimError;
 pub use plant::{Plant, StepResult, Task};

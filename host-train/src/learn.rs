@@ -5,11 +5,8 @@
 //! cross-entropy), and KL balancing `0.5 max(1, KL[sg(q) || p]) + 0.1 max(1, KL[q || sg(p)])`
 //! (1 nat free bits), with straight-through categorical samples and 1% unimix.
 //!
-//! Delay-aware beliefs ([`beliefs`]): for each step `t` of a window, the belief the filter
-//! held at `t` given the stored delays: the "final" chain (posterior where the frame was ever
-//! usable, prior where it was lost) up to `kappa_t - 1`, then `kappa_t ..= t` with the
-//! posterior only where the frame had arrived by `t`. A window's start is taken as fully
-//! received before it (its first state is the initial latent), a documented approximation.
+//! The delay-aware beliefs the policy learns from ([`beliefs`]) are rebuilt in
+//! [`crate::belief`], beside the single-sequence host filter they must agree with.
 //!
 //! Actor-critic in imagination: from (a random subset of) those beliefs, `horizon` steps of the
 //! prior with actions sampled from the actor; rewards and continuation from the heads;
@@ -17,6 +14,7 @@
 //! normalised by the EMA of their 5th-95th percentile range (at least 1); REINFORCE actor
 //! loss with entropy bonus 3e-4; two-hot critic loss.
 
+pub use crate::belief::{BeliefKind, beliefs, pick_rows};
 use crate::model::{BINS, HostModel, HostSampling, LatentT};
 use crate::replay::Batch;
 use candle_core::{D, Result, Tensor};
@@ -180,178 +178,6 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
         part(&rep_kl.mean_all()?)?,
     ];
     Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach() })
-}
-
-/// Which beliefs the policy learns from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BeliefKind {
-    /// The delay-aware belief rebuilt from the stored delays (window `d`).
-    Delayed(u32),
-    /// The posterior (every frame on time): undelayed Dreamer.
-    Posterior,
-}
-
-/// `count` rows drawn uniformly with replacement from `0..total` (imagination starts).
-pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
-    (0..count.min(total)).map(|_| rng.below(total as u64) as usize).collect()
-}
-
-/// The beliefs at batch rows `rows` (batch-major `i * len + t`, in that order, repeats
-/// allowed), detached. Only the chosen rows' windows are rolled, so asking for the
-/// imagination starts alone costs a fraction of every row.
-pub fn beliefs(
-    m: &HostModel,
-    batch: &Batch,
-    out: &WorldOut,
-    kind: BeliefKind,
-    sampling: HostSampling,
-    rng: &mut SimRng,
-    rows: &[usize],
-) -> Result<LatentT> {
-    let dev = &m.device;
-    let (b, len) = (batch.b, batch.len);
-    let order: Vec<u32> = (0..b).flat_map(|i| (0..len).map(move |t| (t * b + i) as u32)).collect();
-    let order = Tensor::from_vec(order, b * len, dev)?;
-    let stack = |v: &[LatentT]| -> Result<LatentT> {
-        let deter = Tensor::cat(&v.iter().map(|x| x.deter.clone()).collect::<Vec<_>>(), 0)?
-            .index_select(&order, 0)?;
-        let stoch = Tensor::cat(&v.iter().map(|x| x.stoch.clone()).collect::<Vec<_>>(), 0)?
-            .index_select(&order, 0)?;
-        Ok(LatentT { deter, stoch })
-    };
-    let select = |x: &LatentT, rows: &[usize]| -> Result<LatentT> {
-        let idx =
-            Tensor::from_vec(rows.iter().map(|r| *r as u32).collect::<Vec<_>>(), rows.len(), dev)?;
-        Ok(LatentT { deter: x.deter.index_select(&idx, 0)?, stoch: x.stoch.index_select(&idx, 0)? })
-    };
-    let BeliefKind::Delayed(d) = kind else {
-        return select(&stack(&out.post)?, rows);
-    };
-    let d = d as usize;
-    let groups = m.dims.groups as usize;
-    // Keyed draws per (row, step), shared by the final chain and the window rolls, as
-    // filter-core keys its samples by tick.
-    let draws = uniforms(rng, b * len, groups);
-    let step = |i: usize, t: usize| &batch.steps[i * len + t];
-    // Window start: a fresh latent (the step is marked first), as in the world-model pass.
-    let usable = |i: usize, tau: usize, by: usize| -> bool {
-        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
-    };
-    // The final chain: posterior where the frame was ever usable, prior where lost.
-    let mut chain: Vec<LatentT> = Vec::with_capacity(len);
-    let mut x = m.initial(b)?;
-    for t in 0..len {
-        let first: Vec<f32> = (0..b).map(|i| step(i, t).is_first as u8 as f32).collect();
-        let keep = Tensor::from_vec(first, (b, 1), dev)?.affine(-1.0, 1.0)?;
-        x = LatentT { deter: x.deter.broadcast_mul(&keep)?, stoch: x.stoch.broadcast_mul(&keep)? };
-        let a = Tensor::from_vec(
-            (0..b).flat_map(|i| step(i, t).prev_action.clone()).collect::<Vec<_>>(),
-            (b, m.dims.act as usize),
-            dev,
-        )?
-        .broadcast_mul(&keep)?;
-        let rows: Vec<u32> = (0..b).map(|i| (i * len + t) as u32).collect();
-        let e = out.embed.index_select(&Tensor::from_vec(rows.clone(), b, dev)?, 0)?;
-        let mask: Vec<u8> =
-            (0..b).map(|i| step(i, t).delay.is_some_and(|dl| dl as usize <= d) as u8).collect();
-        let u: Vec<Vec<f32>> = rows.iter().map(|r| draws[*r as usize].clone()).collect();
-        x = masked_step(m, &x, &a, &e, &mask, sampling, &u)?;
-        chain.push(LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() });
-    }
-    let chain_all = stack(&chain)?;
-    // kappa for each chosen (i, t), then roll its window from the checkpoint at kappa - 1.
-    let r = rows.len();
-    // The most recent window start at or before each step.
-    let mut start_of = vec![0usize; b * len];
-    for i in 0..b {
-        let mut s = 0;
-        for t in 0..len {
-            if step(i, t).is_first {
-                s = t;
-            }
-            start_of[i * len + t] = s;
-        }
-    }
-    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
-    let kappa: Vec<usize> = rows
-        .iter()
-        .zip(&starts)
-        .map(|(row, start)| {
-            let (i, t) = (row / len, row % len);
-            let lo = (*start).max(t.saturating_sub(d));
-            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
-        })
-        .collect();
-    // Initial state per row: chain[kappa - 1] (same sequence), or zeros at a window start.
-    let init_rows: Vec<usize> = (0..r)
-        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
-        .collect();
-    let at_start: Vec<f32> = (0..r).map(|k| (kappa[k] <= starts[k]) as u8 as f32).collect();
-    let keep0 = Tensor::from_vec(at_start, (r, 1), dev)?.affine(-1.0, 1.0)?;
-    let init = select(&chain_all, &init_rows)?;
-    let mut state = LatentT {
-        deter: init.deter.broadcast_mul(&keep0)?,
-        stoch: init.stoch.broadcast_mul(&keep0)?,
-    };
-    let act = m.dims.act as usize;
-    for j in 0..=d {
-        let taus: Vec<Option<usize>> =
-            (0..r).map(|k| Some(kappa[k] + j).filter(|tau| *tau <= rows[k] % len)).collect();
-        if taus.iter().all(|t| t.is_none()) {
-            break;
-        }
-        let src: Vec<u32> = (0..r)
-            .map(|k| (rows[k] - rows[k] % len + taus[k].unwrap_or(rows[k] % len)) as u32)
-            .collect();
-        let e = out.embed.index_select(&Tensor::from_vec(src.clone(), r, dev)?, 0)?;
-        let a: Vec<f32> = (0..r)
-            .flat_map(|k| {
-                let tau = taus[k].unwrap_or(rows[k] % len);
-                if tau == starts[k] {
-                    vec![0.0; act]
-                } else {
-                    batch.steps[src[k] as usize].prev_action.clone()
-                }
-            })
-            .collect();
-        let a = Tensor::from_vec(a, (r, act), dev)?;
-        let mask: Vec<u8> = (0..r)
-            .map(|k| taus[k].is_some_and(|tau| usable(rows[k] / len, tau, rows[k] % len)) as u8)
-            .collect();
-        let u: Vec<Vec<f32>> = src.iter().map(|s| draws[*s as usize].clone()).collect();
-        let next = masked_step(m, &state, &a, &e, &mask, sampling, &u)?;
-        let active: Vec<f32> = taus.iter().map(|t| t.is_some() as u8 as f32).collect();
-        let on = Tensor::from_vec(active, (r, 1), dev)?;
-        let off = on.affine(-1.0, 1.0)?;
-        state = LatentT {
-            deter: (next.deter.broadcast_mul(&on)? + state.deter.broadcast_mul(&off)?)?,
-            stoch: (next.stoch.broadcast_mul(&on)? + state.stoch.broadcast_mul(&off)?)?,
-        };
-    }
-    Ok(LatentT { deter: state.deter.detach(), stoch: state.stoch.detach() })
-}
-
-/// One step for a batch where row `k` uses the posterior iff `mask[k] == 1`, sampled with the
-/// given uniforms.
-fn masked_step(
-    m: &HostModel,
-    x: &LatentT,
-    a: &Tensor,
-    e: &Tensor,
-    mask: &[u8],
-    sampling: HostSampling,
-    u: &[Vec<f32>],
-) -> Result<LatentT> {
-    let dev = &m.device;
-    let deter = m.transition(x, a)?;
-    let prior = m.prior_logits(&deter)?;
-    let post = m.post_logits(&deter, e)?;
-    let sel = Tensor::from_vec(mask.to_vec(), (mask.len(), 1), dev)?
-        .broadcast_as(prior.shape())?
-        .contiguous()?;
-    let logits = sel.where_cond(&post, &prior)?;
-    let probs = m.probs(&logits)?;
-    Ok(LatentT { stoch: m.stoch(&probs, sampling, Some(u))?, deter })
 }
 
 /// Imagination settings.

@@ -1,0 +1,264 @@
+//! The bus configuration: bit rates, payloads, error and drop rates, background load, the
+//! sensor nodes and other ECUs' messages (a TOML file or a preset), and its validation:
+//! every range checked, every ID unique and within the 11- or 29-bit space.
+
+use super::frame::{FrameBits, classic_frame_bits, fd_frame_bits, fd_length};
+use crate::error::SimError;
+use serde::{Deserialize, Serialize};
+
+/// One sensor node's configuration.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NodeConfig {
+    /// Name for reports.
+    pub name: String,
+    /// CAN ID of the node's first frame; frame `k` uses `id + k`.
+    pub id: u32,
+    /// Number of observation signals this node carries (consecutive, after the previous
+    /// node's); 0 = an even share of what is left.
+    #[serde(default)]
+    pub signals: usize,
+    /// Sampling phase after the tick boundary, in microseconds.
+    #[serde(default)]
+    pub phase_us: f64,
+    /// Transmit mailboxes (hardware buffers); the rest waits in a software queue.
+    #[serde(default = "default_mailboxes")]
+    pub mailboxes: usize,
+    /// FIFO mailbox mode (no reordering within the node); otherwise lowest ID first.
+    #[serde(default)]
+    pub fifo: bool,
+    /// The node samples and sends every `period_ticks` control ticks (at ticks that are
+    /// multiples of it). On the other ticks the controller holds the node's last received
+    /// values (sample-and-hold); a tick on which no node sends delivers nothing.
+    #[serde(default = "default_period")]
+    pub period_ticks: u64,
+}
+
+fn default_mailboxes() -> usize {
+    3
+}
+
+fn default_period() -> u64 {
+    1
+}
+
+/// A bus configuration (TOML; every field has a default).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusConfig {
+    /// Nominal bit rate, bit/s (125k .. 1M).
+    pub bitrate: f64,
+    /// CAN FD frames.
+    pub fd: bool,
+    /// CAN FD data-phase bit rate, bit/s (with bit-rate switch).
+    pub data_bitrate: f64,
+    /// 29-bit identifiers.
+    pub extended_ids: bool,
+    /// Payload bytes per sensor frame (8 classic; up to 64 FD).
+    pub payload_bytes: usize,
+    /// Probability that any one bit is corrupted.
+    pub bit_error_rate: f64,
+    /// Probability that a received frame is lost anyway (receiver overrun).
+    pub drop_probability: f64,
+    /// Target load of background traffic, fraction of the bit rate.
+    pub background_load: f64,
+    /// Number of background messages sharing that load.
+    pub background_messages: usize,
+    /// Background release jitter, fraction of each message's period.
+    pub background_jitter: f64,
+    /// When, within a control period, the controller reads what has arrived (fraction).
+    pub control_offset: f64,
+    /// Sensor nodes; empty = three nodes sharing the observation (IDs 0x100, 0x140, 0x180).
+    pub nodes: Vec<NodeConfig>,
+    /// Explicit periodic messages (other ECUs), in addition to `background_load`.
+    pub messages: Vec<MessageConfig>,
+}
+
+/// What a periodic message's payload holds.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Payload {
+    /// Fresh random bytes each instance.
+    #[default]
+    Random,
+    /// All zero bytes.
+    Zeros,
+    /// Bytes chosen (greedily) to maximise bit stuffing: the worst case for timing.
+    Worst,
+}
+
+/// A periodic message sent by another node.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MessageConfig {
+    /// Name for reports.
+    pub name: String,
+    /// CAN ID.
+    pub id: u32,
+    /// Period, microseconds.
+    pub period_us: f64,
+    /// First release, microseconds.
+    #[serde(default)]
+    pub offset_us: f64,
+    /// Release jitter (uniform 0..jitter), microseconds.
+    #[serde(default)]
+    pub jitter_us: f64,
+    /// Payload bytes (0..=8 classic, CAN FD lengths up to 64).
+    #[serde(default = "default_bytes")]
+    pub bytes: usize,
+    /// Payload content.
+    #[serde(default)]
+    pub payload: Payload,
+}
+
+fn default_bytes() -> usize {
+    8
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        BusConfig {
+            bitrate: 500_000.0,
+            fd: false,
+            data_bitrate: 2_000_000.0,
+            extended_ids: false,
+            payload_bytes: 8,
+            bit_error_rate: 0.0,
+            drop_probability: 0.0,
+            background_load: 0.0,
+            background_messages: 12,
+            background_jitter: 0.1,
+            control_offset: 0.9,
+            nodes: Vec::new(),
+            messages: Vec::new(),
+        }
+    }
+}
+
+/// Most background messages a bus may have (the set-up is quadratic in them).
+pub const MAX_BACKGROUND_MESSAGES: usize = 512;
+/// Most sensor nodes.
+pub const MAX_NODES: usize = 64;
+/// Longest sensor period in control ticks.
+pub const MAX_PERIOD_TICKS: u64 = 1000;
+/// Most signals one node can carry (the largest task observation is Walker2d's 17).
+pub const MAX_SIGNALS: usize = 64;
+
+impl BusConfig {
+    /// Checks ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let bad = |m: String| Err(SimError::BadInput(format!("bus config: {m}")));
+        if !(10_000.0..=1_000_000.0).contains(&self.bitrate) {
+            return bad(format!("bitrate {} outside 10k..1M", self.bitrate));
+        }
+        if self.fd && !(self.bitrate..=16_000_000.0).contains(&self.data_bitrate) {
+            return bad(format!(
+                "data_bitrate {} must be >= bitrate and <= 16M",
+                self.data_bitrate
+            ));
+        }
+        let max_payload = if self.fd { 64 } else { 8 };
+        if self.payload_bytes < 4
+            || self.payload_bytes > max_payload
+            || !self.payload_bytes.is_multiple_of(4)
+        {
+            return bad(format!(
+                "payload_bytes {} must be a multiple of 4 in 4..={max_payload}",
+                self.payload_bytes
+            ));
+        }
+        if self.fd && fd_length(self.payload_bytes) != Some(self.payload_bytes) {
+            return bad(format!("payload_bytes {} is not a CAN FD length", self.payload_bytes));
+        }
+        for (name, v) in
+            [("bit_error_rate", self.bit_error_rate), ("drop_probability", self.drop_probability)]
+        {
+            if !(0.0..=0.5).contains(&v) {
+                return bad(format!("{name} {v} outside 0..0.5"));
+            }
+        }
+        if !(0.0..0.98).contains(&self.background_load) {
+            return bad(format!("background_load {} outside 0..0.98", self.background_load));
+        }
+        if !(0.0..1.0).contains(&self.control_offset) {
+            return bad(format!("control_offset {} outside 0..1", self.control_offset));
+        }
+        if !(0.0..=1.0).contains(&self.background_jitter) {
+            return bad(format!("background_jitter {} outside 0..1", self.background_jitter));
+        }
+        let id_max = if self.extended_ids { 0x1FFF_FFFF } else { 0x7FF };
+        if self.background_messages > MAX_BACKGROUND_MESSAGES {
+            return bad(format!(
+                "background_messages {} is more than {MAX_BACKGROUND_MESSAGES}",
+                self.background_messages
+            ));
+        }
+        if self.nodes.len() > MAX_NODES {
+            return bad(format!("{} sensor nodes is more than {MAX_NODES}", self.nodes.len()));
+        }
+        for n in &self.nodes {
+            if n.id > id_max || n.mailboxes == 0 || !(n.phase_us >= 0.0 && n.phase_us.is_finite()) {
+                return bad(format!(
+                    "node {}: id must be <= {id_max:#x}{}, mailboxes >= 1, phase_us >= 0",
+                    n.name,
+                    if self.extended_ids {
+                        ""
+                    } else {
+                        " (set extended_ids = true for 29-bit IDs)"
+                    }
+                ));
+            }
+            if n.period_ticks == 0 || n.period_ticks > MAX_PERIOD_TICKS {
+                return bad(format!(
+                    "node {}: period_ticks {} must be 1..={MAX_PERIOD_TICKS}",
+                    n.name, n.period_ticks
+                ));
+            }
+            if n.signals > MAX_SIGNALS {
+                return bad(format!(
+                    "node {}: signals {} is more than any task's observation ({MAX_SIGNALS})",
+                    n.name, n.signals
+                ));
+            }
+        }
+        // Arbitration needs every ID on the bus to be unique: a sensor node's frame k uses
+        // id + k, explicit messages their own id.
+        let per = self.payload_bytes / 4;
+        let mut ids: std::collections::BTreeMap<u32, String> = std::collections::BTreeMap::new();
+        let mut claim = |id: u32, who: String| -> Result<(), SimError> {
+            if id > id_max {
+                return bad(format!("{who} uses id {id:#x}, above {id_max:#x}"));
+            }
+            match ids.insert(id, who.clone()) {
+                Some(other) => bad(format!(
+                    "{who} and {other} both use id {id:#x} (IDs must be unique on a bus)"
+                )),
+                None => Ok(()),
+            }
+        };
+        for n in &self.nodes {
+            let frames = if n.signals > 0 { n.signals.div_ceil(per.max(1)) } else { 1 };
+            for k in 0..frames as u32 {
+                claim(n.id + k, format!("node {} frame {k}", n.name))?;
+            }
+        }
+        for m in &self.messages {
+            claim(m.id, format!("message {}", m.name))?;
+        }
+        Ok(())
+    }
+
+    /// Exact bits of a frame with this ID and payload under this configuration.
+    pub fn frame_bits(&self, id: u32, data: &[u8]) -> FrameBits {
+        if self.fd {
+            fd_frame_bits(id, self.extended_ids, data, self.data_bitrate > self.bitrate)
+        } else {
+            classic_frame_bits(id, self.extended_ids, data)
+        }
+    }
+
+    /// Duration of a frame under this configuration's bit rates.
+    pub fn seconds(&self, bits: FrameBits) -> f64 {
+        bits.seconds(self.bitrate, self.data_bitrate)
+    }
+}
