@@ -183,6 +183,17 @@ fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
     Ok(bytes)
 }
 
+/// Fails at once if `path`'s folder cannot be made or written (so a bad output path is
+/// reported before any work, not after it).
+fn check_writable(path: &Path) -> Result<(), SimError> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+    let probe = temporary_for(path);
+    std::fs::write(&probe, b"").map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
 /// Most episodes of one run.
 const MAX_EPISODES: usize = 100_000;
 /// Longest simulated bus time, seconds.
@@ -304,6 +315,9 @@ fn run(cli: Cli) -> Result<(), SimError> {
     match command {
         Command::Run(a) => run_command(a)?,
         Command::Bus { config, seconds, obs, period_ms, seed, json } => {
+            if let Some(p) = &json {
+                check_writable(p)?;
+            }
             // A bare TOML path is accepted as well as can:PATH.toml and presets.
             let spec =
                 if config.starts_with("can:") { config.clone() } else { format!("can:{config}") };
@@ -344,6 +358,9 @@ fn run(cli: Cli) -> Result<(), SimError> {
             println!("wrote {} ({n} ticks)", out.display());
         }
         Command::Bench { quick, json } => {
+            if let Some(p) = &json {
+                check_writable(p)?;
+            }
             let r = firmware_sim::bench::run(quick)?;
             print!("{}", firmware_sim::bench::text(&r));
             if let Some(p) = json {
@@ -354,6 +371,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             }
         }
         Command::Rollout { task, state, actions, out } => {
+            check_writable(&out)?;
             let n = firmware_sim::rollout::run(&task, &state, &actions, &out)?;
             println!("wrote {} ({n} steps)", out.display());
         }
@@ -382,6 +400,20 @@ fn main() {
     // panic in println! (Rust ignores SIGPIPE by default).
     // SAFETY: restoring a signal's default disposition, before any other thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    // A bug or an exhausted resource (a thread that cannot start, say) is one line, not a
+    // backtrace; exit code 101 marks it as the tool's fault rather than the input's.
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown".into());
+        let at =
+            info.location().map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
+        eprintln!("firmware-sim: internal error: {msg}{at} (please report it)");
+        std::process::exit(101);
+    }));
     // MuJoCo's compiler prints warnings (e.g. half_cheetah.xml's deprecated `settotalmass`)
     // straight to the console; route them to the `log` crate, which this binary leaves
     // silent. Errors still come back as `Err` from the calls that fail.

@@ -219,6 +219,7 @@ fn bad_input_gives_one_line_and_exit_code_2() {
             &["rollout", "--task", "half-cheetah", "--state", "huge.json", "--actions", "zero.csv"],
             "qpos[0]",
         ),
+        (&["bus", "--json", "/proc/no-such-dir/bus.json"], "/proc/no-such-dir/bus.json"),
         (&["run", "--task", "walker2d", "--episodes", "1"], "no observation was delivered"),
     ];
     for (args, needle) in table {

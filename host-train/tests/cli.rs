@@ -153,6 +153,7 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
         (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
+        (vec!["inspect", "/dev/zero"], "larger than 64 MiB"),
     ] {
         let o = ht(&args, dir.path());
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
