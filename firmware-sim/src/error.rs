@@ -50,3 +50,24 @@ impl std::fmt::Display for SimError {
 impl std::error::Error for SimError {}
 
 pub use crate::atomic::write_atomic;
+
+/// Prints the `log` crate's error records (where MuJoCo's own errors go) to stderr as one
+/// line each, prefixed with the tool's name. MuJoCo ends the process (exit code 1) after an
+/// error such as running out of memory; this makes sure it says why first.
+pub fn install_error_logger(tool: &'static str) {
+    struct ErrorsToStderr(&'static str);
+    impl log::Log for ErrorsToStderr {
+        fn enabled(&self, m: &log::Metadata<'_>) -> bool {
+            m.level() == log::Level::Error
+        }
+        fn log(&self, r: &log::Record<'_>) {
+            if self.enabled(r.metadata()) {
+                eprintln!("{}: error: MuJoCo: {}", self.0, r.args());
+            }
+        }
+        fn flush(&self) {}
+    }
+    if log::set_logger(Box::leak(Box::new(ErrorsToStderr(tool)))).is_ok() {
+        log::set_max_level(log::LevelFilter::Error);
+    }
+}

@@ -419,6 +419,7 @@ fn main() {
     // silent. Errors still come back as `Err` from the calls that fail.
     // SAFETY: called once, before any other thread exists or MuJoCo is used.
     unsafe { mujoco_rs::prelude::install_logging_hook() };
+    firmware_sim::error::install_error_logger("firmware-sim");
     if let Err(e) = run(cli) {
         eprintln!("firmware-sim: error: {e}");
         std::process::exit(2);

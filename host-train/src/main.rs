@@ -390,6 +390,7 @@ fn main() {
     // MuJoCo warnings go to the (silent) log crate; see firmware-sim.
     // SAFETY: called once, before MuJoCo is used or other threads exist.
     unsafe { mujoco_rs::prelude::install_logging_hook() };
+    firmware_sim::error::install_error_logger("host-train");
     let result = match cli.command {
         Command::Train(a) => train(a),
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
