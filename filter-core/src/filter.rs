@@ -595,8 +595,9 @@ impl<'m, M: ModelDims, const D: usize, const K: usize> DelayFilter<'m, M, D, K> 
                 self.fresh_until = self.now + 1;
                 self.publish_head(self.now);
             } else if self.budget_left() > u64::from(self.published_tick != self.now) {
-                // (At least one pass step after the carry-forward, if one is due.)
-                // Too much for this tick: a catch-up pass over everything received so far.
+                // Too much for this tick: a catch-up pass over everything received so far
+                // (started only if this tick leaves it a step after any carry-forward, so a
+                // running pass always gains on the window's edge).
                 self.catching_up = true;
                 self.pass_horizon = self.now;
                 self.fresh_until = start;

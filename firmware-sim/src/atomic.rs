@@ -47,16 +47,32 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SimError> {
     })
 }
 
-/// Removes the temporaries (`.*.tmp` files and folders) a killed process left in `dir`.
-/// Returns how many it removed; a missing `dir` has none.
+/// Removes the temporaries (`.*.tmp` files and folders) a killed process left in `dir`, a
+/// folder this crate owns (a run folder). Returns how many it removed; a missing `dir` has
+/// none.
 pub fn clean_stale_temporaries(dir: &Path) -> usize {
+    clean_matching(dir, "")
+}
+
+/// Removes only the temporaries [`temporary_for`] made for `path` (in `path`'s folder, which
+/// may hold other people's files).
+pub fn clean_stale_temporaries_for(path: &Path) -> usize {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if name.is_empty() {
+        return 0;
+    }
+    clean_matching(dir, &format!("{name}."))
+}
+
+fn clean_matching(dir: &Path, stem: &str) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };
     let mut removed = 0;
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if name.starts_with('.') && name.ends_with(".tmp") {
+        if name.starts_with('.') && name[1..].starts_with(stem) && name.ends_with(".tmp") {
             let p = e.path();
             let ok = if p.is_dir() {
                 std::fs::remove_dir_all(&p).is_ok()

@@ -1,7 +1,7 @@
 //! The `firmware-sim` command line.
 use clap::{Parser, Subcommand};
 use firmware_sim::atomic::{
-    check_owned, clean_stale_temporaries, replace_dir, temporary_for, write_atomic,
+    check_owned, clean_stale_temporaries_for, replace_dir, temporary_for, write_atomic,
 };
 use firmware_sim::closed_loop::{self, Agent, RunConfig};
 use firmware_sim::delay::DelaySpec;
@@ -269,7 +269,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     check_owned(&a.out, RUN_OUTPUTS)?;
     let parent = a.out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| SimError::Io(parent.to_path_buf(), e))?;
-    clean_stale_temporaries(parent);
+    clean_stale_temporaries_for(&a.out);
     let stage = temporary_for(&a.out);
     std::fs::create_dir(&stage).map_err(|e| SimError::Io(a.out.clone(), e))?;
     let result = run_into(&a, &blob, &cfg, &stage);

@@ -398,3 +398,23 @@ fn bench_quick_prints_and_writes_figures() {
         assert!(r[k].as_f64().unwrap() > 0.0, "{k}");
     }
 }
+
+/// The output folder is replaced as a unit (no file of an earlier run survives beside a new
+/// summary), stale stages of a killed run are cleaned, and nobody else's files are touched.
+#[test]
+fn output_folder_is_replaced_as_a_unit() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = sim(&["run", "--episodes", "1", "--quiet", "--plot"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(dir.path().join("sim-out/plot.png").exists());
+    std::fs::write(dir.path().join(".mine.tmp"), "not ours").unwrap();
+    std::fs::create_dir(dir.path().join(".sim-out.1.2.tmp")).unwrap();
+    let o = sim(&["run", "--episodes", "1", "--quiet", "--seed", "3"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The second run wrote no plot: the first run's plot went with its folder.
+    assert!(!dir.path().join("sim-out/plot.png").exists());
+    let summary = std::fs::read_to_string(dir.path().join("sim-out/summary.json")).unwrap();
+    assert!(summary.contains("\"seed\": 3"), "{summary}");
+    assert!(dir.path().join(".mine.tmp").exists(), "another program's temporary is kept");
+    assert!(!dir.path().join(".sim-out.1.2.tmp").exists(), "a stale stage is cleaned");
+}
