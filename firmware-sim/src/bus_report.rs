@@ -1,10 +1,14 @@
-//! `firmware-sim bus`: a bus load analysis. Runs the configured bus (sensor observations every
-//! control period plus every other message) for a while and reports, per CAN ID, response
-//! times (release to end of successful transmission: min, mean, p99, max) beside the
-//! worst-case bound of the classic analysis (Davis et al. 2007, worst-case stuffing, one
-//! buffer per message, no errors), and bus-wide load, errors, drops and reorderings.
+//! `firmware-sim bus`: a bus load and schedulability analysis. Runs the configured bus (sensor
+//! observations every control period plus every other message) for a while and reports, for
+//! every configured CAN ID (starved ones too, with 0 frames), response times (from the
+//! frame's actual, jittered release to the end of its successful transmission: min, mean,
+//! p99, max), the worst-case bound of the classic analysis (Davis et al. 2007, worst-case
+//! stuffing, one buffer per message, no errors; measured from the *nominal* release, so it
+//! includes the release jitter), the deadline (the period unless the TOML gives
+//! `deadline_us`) and a verdict; then per-node figures (frames, errors, bus-off, error
+//! counter) and bus-wide load, errors, drops and reorderings.
 
-use crate::can::bus::BusCounters;
+use crate::can::bus::{BusCounters, NodeStats};
 use crate::can::frame::{classic_worst_case_bits, fd_frame_bits};
 use crate::can::rta::{RtaMessage, response_times};
 use crate::can::{BusConfig, CanBus};
@@ -28,8 +32,16 @@ pub struct MessageRow {
     pub p99_us: f64,
     /// Maximum.
     pub max_us: f64,
-    /// Worst-case bound of the analysis, microseconds (None: unschedulable or not periodic).
+    /// Worst-case bound of the analysis from the nominal release (release jitter included),
+    /// microseconds (None: the analysis finds no bound, the message is unschedulable).
     pub bound_us: Option<f64>,
+    /// Deadline after each release, microseconds (the period unless configured).
+    pub deadline_us: f64,
+    /// No frame of this ID got through in the whole run.
+    pub starved: bool,
+    /// The analysis bounds the response time within the deadline, and every observed
+    /// response met it, and frames got through.
+    pub schedulable: bool,
 }
 
 /// The whole report.
@@ -41,8 +53,10 @@ pub struct BusReport {
     pub config: BusConfig,
     /// Measured load: busy time / time.
     pub measured_load: f64,
-    /// Per-ID rows, by priority.
+    /// Per-ID rows, by priority: every configured message, starved ones included.
     pub messages: Vec<MessageRow>,
+    /// Per-node figures.
+    pub nodes: Vec<NodeStats>,
     /// Bus-wide counters.
     pub counters: BusCounters,
     /// Observations completed / emitted.
@@ -93,40 +107,66 @@ pub fn analyse(
             classic_worst_case_bits(config.extended_ids, bytes as u32) as f64 * tau
         }
     };
-    // The periodic message set as the analysis sees it.
+    // The periodic message set as the analysis sees it: every configured message.
     let stats = bus.message_stats();
-    let mut set = Vec::new();
+    let configured = bus.configured_messages();
     let per = config.payload_bytes;
-    for st in &stats {
-        let explicit = config.messages.iter().find(|m| m.id == st.id);
-        let (t, j, bytes) = match explicit {
-            Some(m) => (m.period_us * 1e-6, m.jitter_us * 1e-6, m.bytes),
-            None if st.node.starts_with("bg") => {
-                let k: usize = st.node.trim_start_matches("bg").parse().unwrap_or(0);
-                let t = crate::can::bus::background_period(&config, k);
-                (t, config.background_jitter * t, 8)
+    let sensor_period = |node: &str| -> f64 {
+        let ticks = config.nodes.iter().find(|n| n.name == node).map_or(1, |n| n.period_ticks);
+        period * ticks as f64
+    };
+    let mut set = Vec::new();
+    let mut deadlines = Vec::new();
+    for m in &configured {
+        let explicit = config.messages.iter().find(|e| e.id == m.id);
+        let (t, j, bytes, deadline) = match explicit {
+            Some(e) => {
+                let t = e.period_us * 1e-6;
+                (t, e.jitter_us * 1e-6, e.bytes, e.deadline_us.map_or(t, |d| d * 1e-6))
             }
-            None => (period, 0.0, per),
+            None if !m.sensor => {
+                let k: usize = m.node.trim_start_matches("bg").parse().unwrap_or(0);
+                let t = crate::can::bus::background_period(&config, k);
+                (t, config.background_jitter * t, 8, t)
+            }
+            None => {
+                let t = sensor_period(&m.node);
+                (t, 0.0, per, t)
+            }
         };
-        set.push(RtaMessage { id: st.id, c: worst_c(st.id, bytes), t, j });
+        set.push(RtaMessage { id: m.id, c: worst_c(m.id, bytes), t, j });
+        deadlines.push(deadline);
     }
     let bounds = response_times(&set, tau, 10.0);
-    let messages = stats
+    let messages = configured
         .iter()
         .zip(&bounds)
-        .map(|(st, b)| {
-            let mut r = st.response.clone();
+        .zip(&deadlines)
+        .map(|((m, b), deadline)| {
+            let st = stats.iter().find(|s| s.id == m.id);
+            let mut r = st.map_or(Vec::new(), |s| s.response.clone());
             r.sort_by(f64::total_cmp);
             let mean = r.iter().sum::<f64>() / r.len().max(1) as f64;
+            let frames = st.map_or(0, |s| s.frames);
+            let max = r.last().copied().unwrap_or(f64::NAN);
+            let starved = frames == 0;
+            let schedulable = !starved && max <= *deadline && b.is_some_and(|b| b <= *deadline);
             MessageRow {
-                id: format!("{:#05x}", st.id),
-                node: st.node.clone(),
-                frames: st.frames,
+                id: if config.extended_ids {
+                    format!("{:#010x}", m.id)
+                } else {
+                    format!("{:#05x}", m.id)
+                },
+                node: m.node.clone(),
+                frames,
                 min_us: r.first().copied().unwrap_or(f64::NAN) * 1e6,
-                mean_us: mean * 1e6,
+                mean_us: if starved { f64::NAN } else { mean * 1e6 },
                 p99_us: percentile(&r, 0.99) * 1e6,
-                max_us: r.last().copied().unwrap_or(f64::NAN) * 1e6,
+                max_us: max * 1e6,
                 bound_us: b.map(|b| b * 1e6),
+                deadline_us: deadline * 1e6,
+                starved,
+                schedulable,
             }
         })
         .collect();
@@ -136,6 +176,7 @@ pub fn analyse(
         measured_load: counters.busy_seconds / (ticks as f64 * period),
         config,
         messages,
+        nodes: bus.node_stats(),
         counters,
         observations_delivered: delivered,
         observations_emitted: ticks,
@@ -158,18 +199,49 @@ pub fn report_text(r: &BusReport) -> String {
         100.0 * c.background_load
     );
     s.push_str(&format!(
-        "{:<7} {:<10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>11}\n",
-        "id", "node", "frames", "min us", "mean us", "p99 us", "max us", "bound us"
+        "{:<10} {:<10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>11} {:>11} {:>7}\n",
+        "id",
+        "node",
+        "frames",
+        "min us",
+        "mean us",
+        "p99 us",
+        "max us",
+        "bound us",
+        "deadline us",
+        "sched."
     ));
     for m in &r.messages {
-        let bound = m.bound_us.map_or("unsched.".to_string(), |b| format!("{b:.1}"));
+        let bound = m.bound_us.map_or("none".to_string(), |b| format!("{b:.1}"));
         let flag = match m.bound_us {
+            _ if m.starved => "  STARVED",
             Some(b) if m.max_us > b + 1e-6 => "  > bound",
             _ => "",
         };
         s.push_str(&format!(
-            "{:<7} {:<10} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>11}{flag}\n",
-            m.id, m.node, m.frames, m.min_us, m.mean_us, m.p99_us, m.max_us, bound
+            "{:<10} {:<10} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11.1} {:>7}{flag}\n",
+            m.id,
+            m.node,
+            m.frames,
+            m.min_us,
+            m.mean_us,
+            m.p99_us,
+            m.max_us,
+            bound,
+            m.deadline_us,
+            if m.schedulable { "yes" } else { "NO" }
+        ));
+    }
+    s.push_str("response times from each frame's actual (jittered) release; bounds from the nominal release, so they include the release jitter\n");
+    s.push_str(&format!(
+        "{:<10} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
+        "node", "frames", "errors", "bus-off", "max TEC", "TEC"
+    ));
+    for n in r.nodes.iter().filter(|n| n.frames_ok > 0 || n.errors > 0 || !n.name.starts_with("bg"))
+    {
+        s.push_str(&format!(
+            "{:<10} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
+            n.name, n.frames_ok, n.errors, n.bus_off_events, n.max_tec, n.tec
         ));
     }
     let k = &r.counters;

@@ -120,6 +120,7 @@ fn message_set(offsets: &[f64], payload: Payload) -> (BusConfig, Vec<RtaMessage>
             jitter_us: 0.0,
             bytes: 8,
             payload,
+            deadline_us: None,
         })
         .collect();
     let rta = messages

@@ -310,6 +310,39 @@ bytes = 8
     let engine =
         report["messages"].as_array().unwrap().iter().find(|m| m["node"] == "engine").unwrap();
     assert!(engine["max_us"].as_f64().unwrap() <= engine["bound_us"].as_f64().unwrap());
+    // Every message has a deadline (implicit: its period) and a verdict, and the nodes
+    // their figures.
+    assert_eq!(engine["deadline_us"].as_f64(), Some(10_000.0));
+    assert_eq!(engine["schedulable"], true);
+    assert_eq!(engine["starved"], false);
+    let nodes = report["nodes"].as_array().unwrap();
+    let imu = nodes.iter().find(|n| n["name"] == "imu").unwrap();
+    assert!(imu["frames_ok"].as_u64().unwrap() > 0, "{imu}");
+    assert!(text.contains("deadline us") && text.contains("(jittered) release"), "{text}");
+
+    // A message that hogs the bus starves every lower-priority one: they are still listed,
+    // with no frames, marked starved and not schedulable.
+    std::fs::write(
+        dir.path().join("hog.toml"),
+        "bitrate = 125000\nbackground_load = 0.0\n[[nodes]]\nname = \"imu\"\nid = 0x080\n[[messages]]\nname = \"hog\"\nid = 0x001\nperiod_us = 100\nbytes = 8\n",
+    )
+    .unwrap();
+    let o =
+        sim(&["bus", "--config", "hog.toml", "--seconds", "1", "--json", "hog.json"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("STARVED"), "{}", stdout(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("hog.json")).unwrap())
+            .unwrap();
+    let rows = report["messages"].as_array().unwrap();
+    let sensor: Vec<_> = rows.iter().filter(|m| m["node"] == "imu").collect();
+    assert!(!sensor.is_empty(), "starved messages are listed: {rows:?}");
+    for m in sensor {
+        assert_eq!(m["frames"], 0);
+        assert_eq!(m["starved"], true);
+        assert_eq!(m["schedulable"], false);
+    }
+
     // Presets work too.
     let o = sim(&["bus", "--config", "can:500k:load=0.6", "--seconds", "2"], dir.path());
     assert!(o.status.success(), "{}", stderr(&o));

@@ -95,6 +95,8 @@ struct Node {
     fifo: bool,
     tec: u32,
     bus_off_until: f64,
+    /// Per-node figures for the report.
+    stats: NodeStats,
     /// For sensor nodes: signal range; for background nodes: the message.
     signals: std::ops::Range<usize>,
     background: Option<Background>,
@@ -123,6 +125,7 @@ impl Node {
         background: Option<Background>,
     ) -> Node {
         Node {
+            stats: NodeStats { name: name.clone(), ..NodeStats::default() },
             name,
             queue: VecDeque::new(),
             mailboxes: Vec::new(),
@@ -160,6 +163,34 @@ pub struct MessageStats {
     /// Response times (release to end of successful transmission), seconds.
     #[serde(skip)]
     pub response: Vec<f64>,
+}
+
+/// One node's figures: what it sent, the errors its frames met, its error counter.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct NodeStats {
+    /// Node name.
+    pub name: String,
+    /// Frames it sent successfully.
+    pub frames_ok: u64,
+    /// Its transmissions destroyed by a bit error (each cost an error frame).
+    pub errors: u64,
+    /// Times it went bus-off.
+    pub bus_off_events: u64,
+    /// The highest its transmit error counter reached.
+    pub max_tec: u32,
+    /// Its transmit error counter at the end.
+    pub tec: u32,
+}
+
+/// A message the bus can carry: its ID, sending node, and whether it is a sensor frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConfiguredMessage {
+    /// CAN ID.
+    pub id: u32,
+    /// Sending node.
+    pub node: String,
+    /// A sensor node's frame (released every control period it sends).
+    pub sensor: bool,
 }
 
 /// Bus-wide counters.
@@ -510,9 +541,12 @@ impl CanBus {
             self.counters.errors += 1;
             let node = &mut self.nodes[ni];
             node.tec += 8;
+            node.stats.errors += 1;
+            node.stats.max_tec = node.stats.max_tec.max(node.tec);
             if node.tec > 255 {
                 // Bus-off: discard everything, rejoin after 128 x 11 recessive bits.
                 self.counters.bus_off_events += 1;
+                node.stats.bus_off_events += 1;
                 let lost: Vec<TxFrame> =
                     node.mailboxes.drain(..).chain(node.queue.drain(..)).collect();
                 node.tec = 0;
@@ -530,6 +564,7 @@ impl CanBus {
         self.counters.stuff_bits += bits.stuff as u64;
         let node = &mut self.nodes[ni];
         node.tec = node.tec.saturating_sub(1);
+        node.stats.frames_ok += 1;
         node.mailboxes.swap_remove(mi);
         if node.last_rx_seq.is_some_and(|s| frame.seq < s) {
             self.counters.reordered_frames += 1;
@@ -612,6 +647,34 @@ impl CanBus {
     /// Per-message statistics so far, by ID.
     pub fn message_stats(&self) -> Vec<MessageStats> {
         self.stats.values().cloned().collect()
+    }
+
+    /// Every node's figures so far (sensor nodes first, then background, then messages).
+    pub fn node_stats(&self) -> Vec<NodeStats> {
+        self.nodes.iter().map(|n| NodeStats { tec: n.tec, ..n.stats.clone() }).collect()
+    }
+
+    /// Every message the configuration can put on the bus, by ID, whether or not one has got
+    /// through (a starved message has none).
+    pub fn configured_messages(&self) -> Vec<ConfiguredMessage> {
+        let per = (self.config.payload_bytes / 4).max(1);
+        let mut out = Vec::new();
+        for (ni, node) in self.nodes.iter().enumerate() {
+            if ni < self.sensor_nodes {
+                let base = self.config.nodes.get(ni).map_or(0x100 + 0x40 * ni as u32, |n| n.id);
+                for k in 0..node.signals.len().div_ceil(per) as u32 {
+                    out.push(ConfiguredMessage {
+                        id: base + k,
+                        node: node.name.clone(),
+                        sensor: true,
+                    });
+                }
+            } else if let Some(bg) = &node.background {
+                out.push(ConfiguredMessage { id: bg.id, node: node.name.clone(), sensor: false });
+            }
+        }
+        out.sort_by_key(|m| m.id);
+        out
     }
 
     /// Bus-wide counters so far.

@@ -109,6 +109,9 @@ pub struct MessageConfig {
     /// Payload content.
     #[serde(default)]
     pub payload: Payload,
+    /// Deadline after each release, microseconds (default: the period, an implicit deadline).
+    #[serde(default)]
+    pub deadline_us: Option<f64>,
 }
 
 fn default_bytes() -> usize {
