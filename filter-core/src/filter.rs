@@ -87,7 +87,7 @@ pub struct FilterConfig {
     /// [`Recompute::FromCheckpoint`] is the paper's unbounded baseline and ignores it.
     pub max_steps_per_tick: Option<u32>,
     /// Compute [`Health::surprise`]: one prior head per tick that fuses a newer frame, about
-    /// 80k instructions on a Cortex-M4F (12% of an on-time tick), so off by default.
+    /// 87k instructions on a Cortex-M4F (14% of an on-time tick), so off by default.
     pub surprise: bool,
 }
 
