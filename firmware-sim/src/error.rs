@@ -51,6 +51,24 @@ impl std::error::Error for SimError {}
 
 pub use crate::atomic::write_atomic;
 
+/// Makes a panic (a bug, or an exhausted resource such as a thread that cannot start) one
+/// line on stderr, prefixed with the tool's name, and exit code 101, which marks it as the
+/// tool's fault rather than the input's; no backtrace.
+pub fn install_panic_hook(tool: &'static str) {
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown".into());
+        let at =
+            info.location().map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
+        eprintln!("{tool}: internal error: {msg}{at} (please report it)");
+        std::process::exit(101);
+    }));
+}
+
 /// Prints the `log` crate's error records (where MuJoCo's own errors go) to stderr as one
 /// line each, prefixed with the tool's name. MuJoCo ends the process (exit code 1) after an
 /// error such as running out of memory; this makes sure it says why first.

@@ -155,34 +155,6 @@ enum Command {
     },
 }
 
-/// Largest blob file read (a device blob is about 1 MB; filter-core's format allows 4 GiB,
-/// but nothing that large fits a microcontroller).
-const MAX_BLOB_BYTES: u64 = 64 << 20;
-
-/// Reads a blob file, refusing anything over [`MAX_BLOB_BYTES`] before reading it whole (a
-/// device or pipe such as /dev/zero included).
-fn read_blob(path: &Path) -> Result<Vec<u8>, SimError> {
-    use std::io::Read;
-    let io = |e| SimError::Io(path.to_path_buf(), e);
-    let file = std::fs::File::open(path).map_err(io)?;
-    let too_big = || {
-        SimError::BadInput(format!(
-            "{}: larger than {} MiB, not a weight blob",
-            path.display(),
-            MAX_BLOB_BYTES >> 20
-        ))
-    };
-    if file.metadata().map_err(io)?.len() > MAX_BLOB_BYTES {
-        return Err(too_big());
-    }
-    let mut bytes = Vec::new();
-    file.take(MAX_BLOB_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
-    if bytes.len() as u64 > MAX_BLOB_BYTES {
-        return Err(too_big());
-    }
-    Ok(bytes)
-}
-
 /// Fails at once if `path`'s folder cannot be made or written (so a bad output path is
 /// reported before any work, not after it).
 fn check_writable(path: &Path) -> Result<(), SimError> {
@@ -214,7 +186,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         _ => None,
     };
     let blob = match (&a.model, a.agent) {
-        (Some(p), _) => read_blob(p)?,
+        (Some(p), _) => models::read_blob_file(p)?,
         (None, Some(Agent::Stack)) => models::default_stack_blob(
             plant.obs_dim(),
             plant.act_dim(),
@@ -351,7 +323,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
         Command::Replay { model, log, out, obs, act, seed, step_budget } => {
             let step_budget = check_budget(step_budget)?;
             let blob = match &model {
-                Some(p) => read_blob(p)?,
+                Some(p) => models::read_blob_file(p)?,
                 None => models::default_blob(obs, act),
             };
             let n = replay::run(&blob, &log, &out, seed, step_budget)?;
@@ -400,20 +372,7 @@ fn main() {
     // panic in println! (Rust ignores SIGPIPE by default).
     // SAFETY: restoring a signal's default disposition, before any other thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
-    // A bug or an exhausted resource (a thread that cannot start, say) is one line, not a
-    // backtrace; exit code 101 marks it as the tool's fault rather than the input's.
-    std::panic::set_hook(Box::new(|info| {
-        let msg = info
-            .payload()
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| info.payload().downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown".into());
-        let at =
-            info.location().map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
-        eprintln!("firmware-sim: internal error: {msg}{at} (please report it)");
-        std::process::exit(101);
-    }));
+    firmware_sim::error::install_panic_hook("firmware-sim");
     // MuJoCo's compiler prints warnings (e.g. half_cheetah.xml's deprecated `settotalmass`)
     // straight to the console; route them to the `log` crate, which this binary leaves
     // silent. Errors still come back as `Err` from the calls that fail.

@@ -203,3 +203,31 @@ pub fn shipped_blob(task: crate::plant::Task) -> Option<&'static [u8]> {
     (task.family == crate::plant::Family::HalfCheetah && !task.pos_only)
         .then_some(SHIPPED_HALF_CHEETAH)
 }
+
+/// Largest blob file read (a device blob is about 1 MB; filter-core's format allows 4 GiB,
+/// but nothing that large fits a microcontroller).
+pub const MAX_BLOB_BYTES: u64 = 64 << 20;
+
+/// Reads a blob file, refusing anything over [`MAX_BLOB_BYTES`] before reading it whole (a
+/// device or pipe such as /dev/zero included). Both CLIs read blobs through this.
+pub fn read_blob_file(path: &std::path::Path) -> Result<Vec<u8>, SimError> {
+    use std::io::Read;
+    let io = |e| SimError::Io(path.to_path_buf(), e);
+    let file = std::fs::File::open(path).map_err(io)?;
+    let too_big = || {
+        SimError::BadInput(format!(
+            "{}: larger than {} MiB, not a weight blob",
+            path.display(),
+            MAX_BLOB_BYTES >> 20
+        ))
+    };
+    if file.metadata().map_err(io)?.len() > MAX_BLOB_BYTES {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::new();
+    file.take(MAX_BLOB_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > MAX_BLOB_BYTES {
+        return Err(too_big());
+    }
+    Ok(bytes)
+}

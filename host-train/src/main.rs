@@ -285,15 +285,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
 }
 
 fn inspect(path: &Path) -> Result<(), String> {
-    use std::io::Read;
-    // A blob is about 1 MB; refuse anything over 64 MiB before reading it whole.
-    const MAX: u64 = 64 << 20;
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut bytes = Vec::new();
-    file.take(MAX + 1).read_to_end(&mut bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-    if bytes.len() as u64 > MAX {
-        return Err(format!("{}: larger than 64 MiB, not a weight blob", path.display()));
-    }
+    let bytes = firmware_sim::models::read_blob_file(path).map_err(|e| e.to_string())?;
     let w = filter_core::Weights::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     let d = w.dims;
     println!(
@@ -361,20 +353,7 @@ fn main() {
     // panic in println! (Rust ignores SIGPIPE by default).
     // SAFETY: restoring a signal's default disposition, before any other thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
-    // A bug or an exhausted resource (a thread that cannot start, say) is one line, not a
-    // backtrace; exit code 101 marks it as the tool's fault rather than the input's.
-    std::panic::set_hook(Box::new(|info| {
-        let msg = info
-            .payload()
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| info.payload().downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown".into());
-        let at =
-            info.location().map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
-        eprintln!("host-train: internal error: {msg}{at} (please report it)");
-        std::process::exit(101);
-    }));
+    firmware_sim::error::install_panic_hook("host-train");
     let threads = match &cli.command {
         Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => *threads,
         _ => 1,
