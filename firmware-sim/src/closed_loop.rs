@@ -88,6 +88,9 @@ pub struct RunConfig {
     pub time_limit: Option<usize>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
+    /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
+    /// default, off where nobody reads it, e.g. host-train's collection).
+    pub surprise: bool,
 }
 
 impl RunConfig {
@@ -108,6 +111,7 @@ impl RunConfig {
             explore: false,
             time_limit: None,
             step_budget: None,
+            surprise: true,
         })
     }
 }
@@ -228,8 +232,7 @@ fn filter_config(cfg: &RunConfig) -> FilterConfig {
         seed: cfg.seed,
         sampling: Sampling::Sample,
         max_steps_per_tick: cfg.step_budget,
-        // On a host the surprise's extra prior head is cheap; firmware opts in.
-        surprise: true,
+        surprise: cfg.surprise,
         ..FilterConfig::default()
     }
 }

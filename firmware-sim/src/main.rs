@@ -235,6 +235,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         explore: false,
         time_limit: None,
         step_budget,
+        surprise: true,
     };
     // The output folder is written as a unit: staged beside it, renamed in at the end. Check
     // it (and make the stage) before any simulation runs, so a bad --out fails at once.

@@ -313,6 +313,8 @@ impl Trainer {
             agent,
             explore,
             time_limit: self.cfg.time_limit,
+            // Collection and evaluation read returns, not health: skip the extra prior head.
+            surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay).map_err(err)?
         })
     }
