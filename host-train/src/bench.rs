@@ -2,7 +2,10 @@
 //! imagination + actor-critic step, for the reference (device-sized) model and a 256-unit
 //! model, on synthetic replay data of the task's shape, plus collection through filter-core.
 
-use crate::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, world_loss};
+use crate::engine;
+use crate::learn::{
+    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, update_slow, world_loss,
+};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
@@ -12,11 +15,25 @@ use firmware_sim::rng::SimRng;
 use serde::Serialize;
 use std::time::Instant;
 
+/// Which implementation of the update is measured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Engine {
+    /// candle's autograd ([`crate::learn`], [`crate::belief`]): the baseline and oracle.
+    Candle,
+    /// The tape engine ([`crate::engine`]) the trainer uses.
+    Tape,
+}
+
 /// One model's figures (milliseconds per call, medians).
 #[derive(Clone, Debug, Serialize)]
 pub struct ModelBench {
     /// Label.
     pub model: String,
+    /// Implementation.
+    pub engine: Engine,
+    /// Actor gradient: `reinforce` or `backprop`.
+    pub actor_grad: String,
     /// Dimensions.
     pub deter: u32,
     /// Hidden width.
@@ -37,7 +54,9 @@ pub struct ModelBench {
     pub imagination_ms: f64,
     /// Actor and critic losses, backward, Adam (after the rollout), ms.
     pub actor_critic_ms: f64,
-    /// Updates per second (1 / sum).
+    /// The whole update (world model + beliefs + imagination + actor-critic), ms.
+    pub total_ms: f64,
+    /// Updates per second (1 / total).
     pub updates_per_s: f64,
 }
 
@@ -61,12 +80,14 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Benchmarks one model size.
+/// Benchmarks one model size with one engine and actor-gradient estimator.
 pub fn bench_model(
     label: &str,
     dims: Dims,
     starts: usize,
     reps: usize,
+    engine: Engine,
+    backprop: bool,
 ) -> candle_core::Result<ModelBench> {
     let mut rng = SimRng::new(0, 0);
     let m = HostModel::random(dims, 0)?;
@@ -83,42 +104,72 @@ pub fn bench_model(
     let mut a_opt = Adam::new(group(&|n: &str| n.starts_with("actor.")), 8e-5, 100.0)?;
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
-    let imag = ImagConfig { starts, ..ImagConfig::default() };
+    let imag = ImagConfig { starts, backprop, ..ImagConfig::default() };
+    let threads = crate::tape::threads();
+    let kind = BeliefKind::Delayed(10);
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps + 1 {
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
-        let s = Instant::now();
-        let out = world_loss(&m, &batch, &mut rng)?;
-        wm_opt.step(&out.loss.backward()?)?;
-        let w = s.elapsed().as_secs_f64();
-        let s = Instant::now();
-        let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
-        let kind = BeliefKind::Delayed(10);
-        let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &rows)?;
-        let b = s.elapsed().as_secs_f64();
-        let s = Instant::now();
         let every: Vec<usize> = (0..batch.b * batch.len).collect();
-        beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &every)?;
-        let all = s.elapsed().as_secs_f64();
-        let s = Instant::now();
-        let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
-        a_opt.step(&o.actor.backward()?)?;
-        c_opt.step(&o.critic.backward()?)?;
-        let a = s.elapsed().as_secs_f64();
+        let (w, b, all, a, imagine) = match engine {
+            Engine::Candle => {
+                let s = Instant::now();
+                let out = world_loss(&m, &batch, &mut rng)?;
+                wm_opt.step(&out.loss.backward()?)?;
+                let w = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
+                let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &rows)?;
+                let b = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &every)?;
+                let all = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
+                a_opt.step(&o.actor.backward()?)?;
+                c_opt.step(&o.critic.backward()?)?;
+                (w, b, all, s.elapsed().as_secs_f64(), o.imagine_secs)
+            }
+            Engine::Tape => {
+                let s = Instant::now();
+                let params = engine::snapshot(&m)?;
+                let out = engine::world_step(&m, &params, &batch, &mut rng, threads);
+                wm_opt.step_flat(&out.grads, &m.vars)?;
+                let w = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                let params = engine::snapshot(&m)?;
+                let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
+                let sampling = HostSampling::Sample;
+                let bel =
+                    engine::beliefs(&m, &params, &batch, &out, kind, sampling, &mut rng, &rows);
+                let b = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                engine::beliefs(&m, &params, &batch, &out, kind, sampling, &mut rng, &every);
+                let all = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                let o = engine::actor_critic(&m, &params, &bel, &mut ac, &imag, &mut rng, threads)?;
+                a_opt.step_flat(&o.grads, &m.vars)?;
+                c_opt.step_flat(&o.grads, &m.vars)?;
+                (w, b, all, s.elapsed().as_secs_f64(), o.imagine_secs)
+            }
+        };
+        update_slow(&m, &mut ac)?;
         if rep > 0 {
             // The first repetition warms caches and allocators.
             t_wm.push(w);
             t_bel.push(b);
-            t_ac.push(a - o.imagine_secs);
+            t_ac.push(a - imagine);
             t_all.push(all);
-            t_imag.push(o.imagine_secs);
+            t_imag.push(imagine);
         }
     }
     let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
     let i = median(t_imag) * 1e3;
     Ok(ModelBench {
         model: label.into(),
+        engine,
+        actor_grad: if backprop { "backprop" } else { "reinforce" }.into(),
         deter: dims.deter,
         hidden: dims.hidden,
         latents: format!("{}x{}", dims.groups, dims.classes),
@@ -129,50 +180,77 @@ pub fn bench_model(
         beliefs_all_rows_ms: median(t_all) * 1e3,
         imagination_ms: i,
         actor_critic_ms: a,
+        total_ms: w + b + i + a,
         updates_per_s: 1e3 / (w + b + i + a),
     })
 }
 
-/// The whole benchmark: both sizes, 256 and 1024 imagination starts.
-pub fn run(reps: usize) -> candle_core::Result<Vec<ModelBench>> {
-    let reference = Dims { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 };
-    let big = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
-    Ok(vec![
-        bench_model("reference (device)", reference, 256, reps)?,
-        bench_model("reference (device)", reference, 1024, reps)?,
-        bench_model("256-unit", big, 256, reps)?,
-        bench_model("256-unit", big, 1024, reps)?,
-    ])
+/// The reference (device-sized) model.
+pub const REFERENCE: Dims = Dims { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 };
+/// The 256-unit model.
+pub const BIG: Dims = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
+
+/// The whole benchmark: both sizes at 256 and 1024 imagination starts; per size and count the
+/// candle baseline (REINFORCE, as the JAX reference), then the tape engine with REINFORCE and
+/// with backpropagation through the dynamics, back to back in one process.
+/// `reference_only` skips the 256-unit model, `tape_only` the candle baseline; `starts`
+/// measures one imagination-start count instead of 256 and 1024.
+pub fn run(
+    reps: usize,
+    reference_only: bool,
+    tape_only: bool,
+    starts: Option<usize>,
+) -> candle_core::Result<Vec<ModelBench>> {
+    let mut rows = Vec::new();
+    let models: &[(&str, Dims)] = if reference_only {
+        &[("reference (device)", REFERENCE)]
+    } else {
+        &[("reference (device)", REFERENCE), ("256-unit", BIG)]
+    };
+    for (label, dims) in models {
+        let counts = starts.map_or(vec![256, 1024], |s| vec![s]);
+        for starts in counts {
+            if !tape_only {
+                rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false)?);
+            }
+            rows.push(bench_model(label, *dims, starts, reps, Engine::Tape, false)?);
+            rows.push(bench_model(label, *dims, starts, reps, Engine::Tape, true)?);
+        }
+    }
+    Ok(rows)
 }
 
 /// As a table.
 pub fn text(rows: &[ModelBench]) -> String {
     let mut s = format!(
-        "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9} {:>11} {:>11} {:>10} {:>9} {:>22}\n",
+        "{:<20} {:>7} {:>10} {:>9} {:>8} {:>11} {:>11} {:>8} {:>9} {:>7} {:>20}\n",
         "model",
-        "deter",
-        "hidden",
-        "latents",
+        "engine",
+        "actor grad",
         "imag",
         "wm ms",
         "beliefs ms",
         "imagine ms",
         "ac ms",
+        "total ms",
         "upd/s",
         "beliefs all rows ms"
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>6} {:>6} {:>7} {:>9} {:>9.1} {:>11.1} {:>11.1} {:>10.1} {:>9.2} {:>13.1} ({:.1}x)\n",
+            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11.1} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>11.1} ({:.1}x)\n",
             r.model,
-            r.deter,
-            r.hidden,
-            r.latents,
+            match r.engine {
+                Engine::Candle => "candle",
+                Engine::Tape => "tape",
+            },
+            r.actor_grad,
             r.imagination,
             r.world_model_ms,
             r.beliefs_ms,
             r.imagination_ms,
             r.actor_critic_ms,
+            r.total_ms,
             r.updates_per_s,
             r.beliefs_all_rows_ms,
             r.beliefs_all_rows_ms / r.beliefs_ms

@@ -55,11 +55,12 @@ impl Trainer {
         let name = fresh_name(dir, self.episodes);
         let tmp = temporary_for(&dir.join(&name));
         std::fs::create_dir_all(&tmp).map_err(err)?;
-        let mut tensors: Vec<&Tensor> = self.model.vars.iter().map(|v| v.as_tensor()).collect();
-        tensors.extend(self.wm_opt.moments());
-        tensors.extend(self.actor_opt.moments());
-        tensors.extend(self.critic_opt.moments());
-        tensors.extend(self.ac.slow.iter());
+        let mut tensors: Vec<Tensor> =
+            self.model.vars.iter().map(|v| v.as_tensor().clone()).collect();
+        tensors.extend(self.wm_opt.moments().map_err(err)?);
+        tensors.extend(self.actor_opt.moments().map_err(err)?);
+        tensors.extend(self.critic_opt.moments().map_err(err)?);
+        tensors.extend(self.ac.slow.iter().cloned());
         let mut bytes = Vec::new();
         let mut shapes = Vec::new();
         for t in &tensors {
@@ -159,9 +160,9 @@ impl Trainer {
             group(&t.model, |n| n.starts_with("actor.")).len(),
             group(&t.model, |n| n.starts_with("critic.")).len(),
         );
-        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a));
-        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b));
-        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c));
+        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a)).map_err(err)?;
+        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b)).map_err(err)?;
+        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c)).map_err(err)?;
         t.ac.slow = it.collect();
         t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
         t.rng = serde_json::from_value(state["rng"].clone()).map_err(err)?;

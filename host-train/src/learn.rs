@@ -35,6 +35,11 @@ fn symexp(x: f32) -> f32 {
 
 /// Two-hot encoding of `symlog(values)`: [N, BINS].
 pub fn two_hot(values: &[f32], dev: &candle_core::Device) -> Result<Tensor> {
+    Tensor::from_vec(two_hot_values(values), (values.len(), BINS), dev)
+}
+
+/// Two-hot encoding of `symlog(values)`, row-major `[N, BINS]`.
+pub fn two_hot_values(values: &[f32]) -> Vec<f32> {
     let b = bins();
     let mut out = vec![0f32; values.len() * BINS];
     for (i, v) in values.iter().enumerate() {
@@ -44,7 +49,7 @@ pub fn two_hot(values: &[f32], dev: &candle_core::Device) -> Result<Tensor> {
         out[i * BINS + k] = 1.0 - w;
         out[i * BINS + k + 1] = w;
     }
-    Tensor::from_vec(out, (values.len(), BINS), dev)
+    out
 }
 
 /// Log-softmax over the last dimension, composed.
@@ -241,7 +246,7 @@ fn continuation_weights(
 
 /// Updates the EMA of the returns' 5th-95th percentile range and returns the scale
 /// (at least 1) that normalises them.
-fn update_return_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
+pub(crate) fn update_return_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
     let mut sorted = returns.to_vec();
     let range = (percentile(&mut sorted, 0.95) - percentile(&mut sorted, 0.05)) as f64;
     ac.range_ema = 0.99 * ac.range_ema + 0.01 * range;

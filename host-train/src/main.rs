@@ -38,6 +38,15 @@ enum Command {
         /// Also write the figures as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Only the reference (device-sized) model.
+        #[arg(long)]
+        reference_only: bool,
+        /// Only the tape engine (skip the candle baseline).
+        #[arg(long)]
+        tape_only: bool,
+        /// One imagination-start count (default: 256 and 1024).
+        #[arg(long)]
+        starts: Option<usize>,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -175,17 +184,21 @@ struct Overrides {
     /// Sequence length (default 64; quick 16).
     #[arg(long = "seq-len")]
     seq_len: Option<usize>,
-    /// One update per this many environment steps (default 16).
-    #[arg(long = "train-every")]
+    /// One update per this many environment steps (default 16). See --train-ratio.
+    #[arg(long = "train-every", conflicts_with = "train_ratio")]
     train_every: Option<u64>,
+    /// Replay ratio: replayed steps (batch x seq-len per update) per environment step,
+    /// DreamerV3's `train_ratio`; sets --train-every to batch x seq-len / ratio (default 64).
+    #[arg(long = "train-ratio")]
+    train_ratio: Option<u64>,
     /// Imagination starts per update, drawn from the replayed beliefs (default 256).
     #[arg(long = "imag-starts")]
     imag_starts: Option<usize>,
     /// Evaluate every this many environment steps (default 5000).
     #[arg(long = "eval-every")]
     eval_every: Option<u64>,
-    /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics;
-    /// about 7x slower per update here).
+    /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics,
+    /// DreamerV3's choice for continuous actions; about 1.3x the update time of reinforce).
     #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
     actor_grad: Option<String>,
 }
@@ -214,6 +227,17 @@ fn train(a: TrainArgs) -> Result<(), String> {
             cfg.seq_len = bounded("--seq-len", o.seq_len, cfg.seq_len, 2, MAX_SEQ_LEN)?;
             cfg.train_every =
                 bounded("--train-every", o.train_every, cfg.train_every, 1, u64::MAX)?;
+            let replayed = (cfg.batch * cfg.seq_len) as u64;
+            if let Some(ratio) = o.train_ratio {
+                let ratio = bounded("--train-ratio", Some(ratio), 1, 1, replayed)?;
+                if !replayed.is_multiple_of(ratio) {
+                    return Err(format!(
+                        "--train-ratio {ratio} does not divide batch x seq-len = {replayed}: \
+                         an update replays {replayed} steps, so the ratio must be {replayed} / N"
+                    ));
+                }
+                cfg.train_every = replayed / ratio;
+            }
             cfg.imag_starts = bounded(
                 "--imag-starts",
                 o.imag_starts,
@@ -354,6 +378,14 @@ fn main() {
     // SAFETY: restoring a signal's default disposition, before any other thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     firmware_sim::error::install_panic_hook("host-train");
+    // The trainer allocates and frees the same large activation buffers every update; glibc
+    // would hand each one back to the kernel (mmap above 128 KiB) and fault it in again, 11%
+    // of an update in `perf`. Keeping them on the heap makes the next update reuse them.
+    // SAFETY: mallopt only sets allocator parameters; called before other threads exist.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
     let threads = match &cli.command {
         Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => *threads,
         _ => 1,
@@ -366,6 +398,7 @@ fn main() {
         // SAFETY: set before any thread is started.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
     }
+    host_train::tape::set_threads(threads);
     // MuJoCo warnings go to the (silent) log crate; see firmware-sim.
     // SAFETY: called once, before MuJoCo is used or other threads exist.
     unsafe { mujoco_rs::prelude::install_logging_hook() };
@@ -380,17 +413,20 @@ fn main() {
         }),
         Command::Inspect { blob } => inspect(&blob),
         Command::Compare { runs, out, until } => host_train::compare::run(&runs, &out, until),
-        Command::Bench { reps, json, .. } => {
-            host_train::bench::run(reps.max(1)).map_err(|e| e.to_string()).and_then(|rows| {
-                print!("{}", host_train::bench::text(&rows));
-                if let Some(p) = json {
-                    let text = serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
-                    firmware_sim::error::write_atomic(&p, text.as_bytes())
-                        .map_err(|e| e.to_string())?;
-                    println!("wrote {}", p.display());
-                }
-                Ok(())
-            })
+        Command::Bench { reps, json, reference_only, tape_only, starts, .. } => {
+            host_train::bench::run(reps.max(1), reference_only, tape_only, starts)
+                .map_err(|e| e.to_string())
+                .and_then(|rows| {
+                    print!("{}", host_train::bench::text(&rows));
+                    if let Some(p) = json {
+                        let text =
+                            serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
+                        firmware_sim::error::write_atomic(&p, text.as_bytes())
+                            .map_err(|e| e.to_string())?;
+                        println!("wrote {}", p.display());
+                    }
+                    Ok(())
+                })
         }
     };
     if let Err(e) = result {

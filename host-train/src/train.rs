@@ -3,13 +3,12 @@
 //! delays, then update the world model and the actor-critic; evaluate periodically in the
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
-use crate::learn::{
-    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, update_slow, world_loss,
-};
+use crate::engine;
+use crate::learn::{AcState, BeliefKind, ImagConfig, pick_rows, update_slow};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
-use candle_core::{Tensor, Var};
+use candle_core::Var;
 use filter_core::blob::Provenance;
 use filter_core::{Dims, Input};
 use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
@@ -75,7 +74,8 @@ pub struct TrainConfig {
     pub batch: usize,
     /// Sequence length.
     pub seq_len: usize,
-    /// One update per this many environment steps.
+    /// One update per this many environment steps (the replay ratio is
+    /// `batch * seq_len / train_every`, [`TrainConfig::train_ratio`]).
     pub train_every: u64,
     /// Imagination horizon.
     pub horizon: usize,
@@ -99,6 +99,11 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// Replayed steps per environment step (DreamerV3's `train_ratio`).
+    pub fn train_ratio(&self) -> f64 {
+        (self.batch * self.seq_len) as f64 / self.train_every as f64
+    }
+
     /// The model's input: stacked frames for `stack`, single frames otherwise.
     pub fn input(&self) -> Input {
         if self.method == Method::Stack {
@@ -174,6 +179,9 @@ pub struct Metrics {
     pub critic_loss: f32,
     /// Mean imagined return.
     pub imag_return: f32,
+    /// The run's replay ratio (replayed steps per environment step).
+    #[serde(default)]
+    pub train_ratio: f64,
 }
 
 /// The run's mutable state (all of it goes into a checkpoint).
@@ -343,34 +351,53 @@ impl Trainer {
         ) else {
             return Ok(None);
         };
-        let wm = world_loss(&self.model, &batch, &mut self.rng).map_err(err)?;
-        let grads = wm.loss.backward().map_err(err)?;
-        self.wm_opt.step(&grads).map_err(err)?;
+        // The tape engine (crate::engine); crate::learn is the candle oracle it is tested
+        // against.
+        let threads = crate::tape::threads();
+        let params = engine::snapshot(&self.model).map_err(err)?;
+        let wm = engine::world_step(&self.model, &params, &batch, &mut self.rng, threads);
+        self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         let kind = if matches!(self.cfg.method, Method::Da) {
             BeliefKind::Delayed(self.cfg.max_delay)
         } else {
             BeliefKind::Posterior
         };
-        // Only the imagination starts' beliefs are rebuilt.
+        // Only the imagination starts' beliefs are rebuilt, on the updated world model.
         let rows = pick_rows(batch.b * batch.len, self.cfg.imag_starts, &mut self.rng);
-        let starts =
-            beliefs(&self.model, &batch, &wm, kind, HostSampling::Sample, &mut self.rng, &rows)
-                .map_err(err)?;
+        let params = engine::snapshot(&self.model).map_err(err)?;
+        let starts = engine::beliefs(
+            &self.model,
+            &params,
+            &batch,
+            &wm,
+            kind,
+            HostSampling::Sample,
+            &mut self.rng,
+            &rows,
+        );
         let imag = ImagConfig {
             horizon: self.cfg.horizon,
             starts: self.cfg.imag_starts,
+            backprop: self.cfg.actor_backprop,
             ..ImagConfig::default()
         };
-        let out =
-            actor_critic(&self.model, &starts, &mut self.ac, &imag, &mut self.rng).map_err(err)?;
-        let g = out.actor.backward().map_err(err)?;
-        self.actor_opt.step(&g).map_err(err)?;
-        let g = out.critic.backward().map_err(err)?;
-        self.critic_opt.step(&g).map_err(err)?;
+        let out = engine::actor_critic(
+            &self.model,
+            &params,
+            &starts,
+            &mut self.ac,
+            &imag,
+            &mut self.rng,
+            threads,
+        )
+        .map_err(err)?;
+        // Actor and critic gradients are disjoint (the critic learns on detached features,
+        // the actor's returns use the slow critic), so one backward pass serves both.
+        self.actor_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
+        self.critic_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
         update_slow(&self.model, &mut self.ac).map_err(err)?;
         self.updates += 1;
-        let s = |t: &Tensor| t.to_scalar::<f32>().unwrap_or(f32::NAN);
-        Ok(Some((wm.parts, s(&out.actor), s(&out.critic), out.mean_return)))
+        Ok(Some((wm.parts, out.actor, out.critic, out.mean_return)))
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
@@ -411,6 +438,7 @@ impl Trainer {
             actor_loss: last.1,
             critic_loss: last.2,
             imag_return: last.3,
+            train_ratio: self.cfg.train_ratio(),
         };
         self.metrics.push(m.clone());
         Ok(m)
@@ -425,11 +453,11 @@ impl Trainer {
             .collect();
         write_atomic(&dir.join("metrics.jsonl"), jsonl.as_bytes()).map_err(err)?;
         let mut csv = String::from(
-            "env_steps,updates,episodes,train_return,eval_return,wm_dec,wm_rew,wm_cont,wm_dyn,wm_rep,actor_loss,critic_loss,imag_return\n",
+            "env_steps,updates,episodes,train_return,eval_return,wm_dec,wm_rew,wm_cont,wm_dyn,wm_rep,actor_loss,critic_loss,imag_return,train_ratio\n",
         );
         for m in &self.metrics {
             csv.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 m.env_steps,
                 m.updates,
                 m.episodes,
@@ -442,7 +470,8 @@ impl Trainer {
                 m.wm[4],
                 m.actor_loss,
                 m.critic_loss,
-                m.imag_return
+                m.imag_return,
+                m.train_ratio
             ));
         }
         write_atomic(&dir.join("metrics.csv"), csv.as_bytes()).map_err(err)?;

@@ -1,0 +1,670 @@
+//! One training update on the [`crate::tape`]: the world-model loss, the delay-aware beliefs of
+//! the imagination starts, and the imagination actor-critic, with the same equations, the same
+//! random draws in the same order and the same outputs as the candle implementation in
+//! [`crate::learn`] and [`crate::belief`] (which stays as the oracle the tests compare with).
+//!
+//! Layout: the world-model pass is time-major (row `t * b + i`), so step `t`'s rows are one
+//! contiguous block; everything outside the recurrence runs once on all `b * len` rows: the
+//! encoder, the embedding's half of the posterior's first layer, the prior head, the decoder,
+//! reward and continuation heads, and the losses. Inside the recurrence a step is three matrix
+//! products (transition input, the three GRU gates at once, the posterior's deterministic half)
+//! and one for the posterior logits.
+
+use crate::belief::BeliefKind;
+use crate::learn::{AcState, ImagConfig, bins, two_hot_values, uniforms};
+use crate::model::{HostModel, HostSampling};
+use crate::replay::Batch;
+use crate::tape::{Mat, Node, Tape};
+use filter_core::{Dims, math};
+use firmware_sim::rng::SimRng;
+
+/// Where each layer's first tensor sits in [`HostModel::names`]. A dense layer is
+/// `w, ln.g, ln.b`; a head is `w1, ln.g, ln.b, w2, b2` (that order, as in the blob).
+#[derive(Clone, Copy, Debug)]
+pub struct Layout {
+    obs_shift: usize,
+    obs_scale: usize,
+    enc: usize,
+    img: usize,
+    gru: usize,
+    prior: usize,
+    post: usize,
+    actor: usize,
+    dec: usize,
+    reward: usize,
+    cont: usize,
+    critic: usize,
+}
+
+impl Layout {
+    /// The layout of a model's parameter list.
+    pub fn new(m: &HostModel) -> Layout {
+        let at = |name: &str| {
+            m.names.iter().position(|n| n == name).unwrap_or_else(|| panic!("no parameter {name}"))
+        };
+        Layout {
+            obs_shift: at("obs.shift"),
+            obs_scale: at("obs.scale"),
+            enc: at("enc.w"),
+            img: at("img.w"),
+            gru: at("gru.w"),
+            prior: at("prior.w1"),
+            post: at("post.w1"),
+            actor: at("actor.w1"),
+            dec: at("dec.w1"),
+            reward: at("reward.w1"),
+            cont: at("cont.w1"),
+            critic: at("critic.w1"),
+        }
+    }
+}
+
+/// The model's parameter values, in [`HostModel::vars`] order.
+pub fn snapshot(m: &HostModel) -> candle_core::Result<Vec<Mat>> {
+    m.vars
+        .iter()
+        .map(|v| {
+            let (r, c) = v.as_tensor().dims2()?;
+            Ok(Mat::new(r, c, v.as_tensor().flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect()
+}
+
+/// Which parameters a loss trains.
+pub fn trainable(m: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<bool> {
+    m.names.iter().map(|n| pick(n)).collect()
+}
+
+/// The model's layers on a tape.
+struct Net<'t, 'p> {
+    t: &'t mut Tape<'p>,
+    l: Layout,
+    d: Dims,
+}
+
+impl Net<'_, '_> {
+    /// `silu(LN(x w^T))` with the layer at `base`, reading `w`'s columns from `col0`.
+    fn dense(&mut self, x: Node, base: usize, col0: usize) -> Node {
+        let w = self.t.param(base);
+        let y = self.t.matmul_t(x, w, col0);
+        self.ln_silu(y, base + 1)
+    }
+
+    fn ln_silu(&mut self, y: Node, gain: usize) -> Node {
+        let (g, b) = (self.t.param(gain), self.t.param(gain + 1));
+        let y = self.t.layer_norm(y, g, b, math::LN_EPS);
+        self.t.silu(y)
+    }
+
+    /// A head's logits `silu(LN(x w1^T)) w2^T + b2`.
+    fn head(&mut self, x: Node, base: usize) -> Node {
+        let h = self.dense(x, base, 0);
+        let (w2, b2) = (self.t.param(base + 3), self.t.param(base + 4));
+        let y = self.t.matmul_t(h, w2, 0);
+        self.t.add_bias(y, b2)
+    }
+
+    /// A head with explicit (constant) parameters `[w1, g, b, w2, b2]` (the slow critic).
+    fn head_with(&mut self, x: Node, p: [Node; 5]) -> Node {
+        let y = self.t.matmul_t(x, p[0], 0);
+        let y = self.t.layer_norm(y, p[1], p[2], math::LN_EPS);
+        let h = self.t.silu(y);
+        let y = self.t.matmul_t(h, p[3], 0);
+        self.t.add_bias(y, p[4])
+    }
+
+    /// The GRU transition `h_t` from `(h_{t-1}, z_{t-1}, a_{t-1})`.
+    fn transition(&mut self, deter: Node, stoch: Node, action: Node) -> Node {
+        let xin = self.t.cat_cols(&[stoch, action]);
+        let x = self.dense(xin, self.l.img, 0);
+        let gin = self.t.cat_cols(&[x, deter]);
+        let w = self.t.param(self.l.gru);
+        let g = self.t.matmul_t(gin, w, 0);
+        let (lg, lb) = (self.t.param(self.l.gru + 1), self.t.param(self.l.gru + 2));
+        let g = self.t.layer_norm(g, lg, lb, math::LN_EPS);
+        self.t.gru(g, deter)
+    }
+
+    /// Posterior logits from `h` and the embedding's precomputed half of the first layer.
+    fn post_logits(&mut self, deter: Node, embed_part: Node) -> Node {
+        let w = self.t.param(self.l.post);
+        let y = self.t.matmul_t(deter, w, 0);
+        let y = self.t.add(y, embed_part);
+        let h = self.ln_silu(y, self.l.post + 1);
+        let (w2, b2) = (self.t.param(self.l.post + 3), self.t.param(self.l.post + 4));
+        let y = self.t.matmul_t(h, w2, 0);
+        self.t.add_bias(y, b2)
+    }
+
+    /// `embed w1[:, deter..]^T`: the embedding's half of the posterior's first layer.
+    fn embed_part(&mut self, embed: Node) -> Node {
+        let w = self.t.param(self.l.post);
+        self.t.matmul_t(embed, w, self.d.deter as usize)
+    }
+
+    fn probs(&mut self, logits: Node) -> Node {
+        self.t.probs(logits, self.d.classes as usize, math::UNIMIX)
+    }
+
+    /// The stochastic state from probabilities (straight-through for one-hot modes).
+    fn stoch(&mut self, probs: Node, mode: HostSampling, u: Option<&[Vec<f32>]>) -> Node {
+        if mode == HostSampling::Probs {
+            return probs;
+        }
+        let hard = one_hot(self.t.value(probs), self.d.classes as usize, mode, u);
+        self.t.straight_through(probs, hard)
+    }
+}
+
+/// One-hot picks per group of `classes` (inverse-CDF samples from `u[row][group]`, or argmax).
+fn one_hot(p: &[f32], classes: usize, mode: HostSampling, u: Option<&[Vec<f32>]>) -> Vec<f32> {
+    let mut out = vec![0f32; p.len()];
+    let groups_per_row = u.and_then(|u| u.first()).map_or(0, |r| r.len()).max(1);
+    for (k, group) in p.chunks_exact(classes).enumerate() {
+        let pick = match (mode, u) {
+            (HostSampling::Sample, Some(u)) => {
+                filter_core::model::sample_index(group, u[k / groups_per_row][k % groups_per_row])
+            }
+            _ => filter_core::model::argmax(group),
+        };
+        out[k * classes + pick] = 1.0;
+    }
+    out
+}
+
+/// `symlog((o - shift) / scale)` row by row, as [`HostModel::prepare_obs`].
+fn prepare(obs: &[f32], shift: &[f32], scale: &[f32]) -> Vec<f32> {
+    let o = shift.len();
+    obs.iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let x = (v - shift[i % o]) / scale[i % o];
+            if x == 0.0 { 0.0 } else { x.signum() * (x.abs() + 1.0).ln() }
+        })
+        .collect()
+}
+
+/// The world model's update: gradients and what the beliefs reuse.
+pub struct WorldStep {
+    /// Total loss.
+    pub loss: f32,
+    /// Decoder, reward, continuation, dynamics KL, representation KL (means).
+    pub parts: [f32; 5],
+    /// Gradients of the world-model parameters ([`HostModel::vars`] order).
+    pub grads: Vec<Option<Vec<f32>>>,
+    /// Encoder embeddings, time-major `[len * b, hidden]`.
+    pub embed: Vec<f32>,
+    /// The posterior states of the pass, time-major.
+    pub post: Latents,
+}
+
+fn time_major(batch: &Batch) -> impl Iterator<Item = &crate::replay::Step> {
+    (0..batch.len).flat_map(move |t| (0..batch.b).map(move |i| &batch.steps[i * batch.len + t]))
+}
+
+/// The world-model loss and its gradients (as [`crate::learn::world_loss`], whose random draws
+/// it repeats in order).
+pub fn world_step(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    rng: &mut SimRng,
+    threads: usize,
+) -> WorldStep {
+    let (d, l) = (m.dims, Layout::new(m));
+    let (b, len) = (batch.b, batch.len);
+    let rows = b * len;
+    let (tdim, zdim, odim, adim) =
+        (d.deter as usize, d.stoch() as usize, d.obs as usize, d.act as usize);
+    let mut tape = Tape::new(params, trainable(m, HostModel::is_world_model), threads);
+    let mut n = Net { t: &mut tape, l, d };
+    let obs: Vec<f32> = time_major(batch).flat_map(|s| s.obs.iter().copied()).collect();
+    let target = prepare(&obs, &params[l.obs_shift].data, &params[l.obs_scale].data);
+    let x = n.t.leaf(rows, odim, target.clone());
+    let embed = n.dense(x, l.enc, 0);
+    let embed_part = n.embed_part(embed);
+    let mut deter = n.t.leaf(b, tdim, vec![0.0; b * tdim]);
+    let mut stoch = n.t.leaf(b, zdim, vec![0.0; b * zdim]);
+    let (mut deters, mut stochs, mut posts) = (Vec::new(), Vec::new(), Vec::new());
+    for t in 0..len {
+        let step = |i: usize| &batch.steps[i * len + t];
+        let keep: Vec<f32> = (0..b).map(|i| if step(i).is_first { 0.0 } else { 1.0 }).collect();
+        if keep.contains(&0.0) {
+            deter = n.t.scale_rows(deter, keep.clone());
+            stoch = n.t.scale_rows(stoch, keep.clone());
+        }
+        let a: Vec<f32> = (0..b)
+            .flat_map(|i| {
+                let k = keep[i];
+                step(i).prev_action.iter().map(move |v| v * k)
+            })
+            .collect();
+        let a = n.t.leaf(b, adim, a);
+        let h = n.transition(deter, stoch, a);
+        let ep = n.t.narrow_rows(embed_part, t * b, b);
+        let logits = n.post_logits(h, ep);
+        let post = n.probs(logits);
+        let u = uniforms(rng, b, d.groups as usize);
+        stoch = n.stoch(post, HostSampling::Sample, Some(&u));
+        deter = h;
+        deters.push(deter);
+        stochs.push(stoch);
+        posts.push(post);
+    }
+    let deter_all = n.t.cat_rows(&deters);
+    let stoch_all = n.t.cat_rows(&stochs);
+    let post_all = n.t.cat_rows(&posts);
+    let prior_logits = n.head(deter_all, l.prior);
+    let prior_all = n.probs(prior_logits);
+    let feat = n.t.cat_cols(&[deter_all, stoch_all]);
+    let post_sg = n.t.detach(post_all);
+    let prior_sg = n.t.detach(prior_all);
+    let dyn_kl = n.t.kl(post_sg, prior_all);
+    let rep_kl = n.t.kl(post_all, prior_sg);
+    let dyn_free = n.t.at_least(dyn_kl, 1.0);
+    let dyn_loss = n.t.mean(dyn_free);
+    let rep_free = n.t.at_least(rep_kl, 1.0);
+    let rep_loss = n.t.mean(rep_free);
+    let dec = n.head(feat, l.dec);
+    let dec = n.t.sq_err(dec, target);
+    let dec = n.t.mean(dec);
+    let rewards: Vec<f32> = time_major(batch).map(|s| s.prev_reward).collect();
+    let rew = n.head(feat, l.reward);
+    let rew = n.t.softmax_xent(rew, two_hot_values(&rewards));
+    let rew = n.t.mean(rew);
+    let cont_target: Vec<f32> =
+        time_major(batch).map(|s| if s.is_terminal { 0.0 } else { 1.0 }).collect();
+    let cont = n.head(feat, l.cont);
+    let cont = n.t.bce_logits(cont, cont_target);
+    let cont = n.t.mean(cont);
+    let a = n.t.add(dec, rew);
+    let a = n.t.add(a, cont);
+    let dl = n.t.scale(dyn_loss, 0.5);
+    let rl = n.t.scale(rep_loss, 0.1);
+    let kls = n.t.add(dl, rl);
+    let loss = n.t.add(a, kls);
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let parts = [
+        tape.scalar(dec),
+        tape.scalar(rew),
+        tape.scalar(cont),
+        mean(tape.value(dyn_kl)),
+        mean(tape.value(rep_kl)),
+    ];
+    WorldStep {
+        loss: tape.scalar(loss),
+        parts,
+        grads: tape.backward(loss),
+        embed: tape.value(embed).to_vec(),
+        post: Latents {
+            deter: tape.value(deter_all).to_vec(),
+            stoch: tape.value(stoch_all).to_vec(),
+            n: rows,
+        },
+    }
+}
+
+/// A batch of latent states as plain rows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Latents {
+    /// `[n, deter]`.
+    pub deter: Vec<f32>,
+    /// `[n, stoch]`.
+    pub stoch: Vec<f32>,
+    /// Rows.
+    pub n: usize,
+}
+
+/// One forward step for `r` rows where row `k` uses the posterior iff `mask[k]`.
+#[allow(clippy::too_many_arguments)]
+fn masked_step(
+    n: &mut Net<'_, '_>,
+    deter: Node,
+    stoch: Node,
+    action: Vec<f32>,
+    embed: Vec<f32>,
+    mask: &[bool],
+    sampling: HostSampling,
+    u: &[Vec<f32>],
+) -> (Node, Node) {
+    let r = mask.len();
+    let a = n.t.leaf(r, n.d.act as usize, action);
+    let h = n.transition(deter, stoch, a);
+    let zdim = n.d.stoch() as usize;
+    let mut logits = vec![0f32; r * zdim];
+    if mask.iter().any(|m| !m) {
+        let p = n.head(h, n.l.prior);
+        for k in (0..r).filter(|k| !mask[*k]) {
+            logits[k * zdim..(k + 1) * zdim]
+                .copy_from_slice(&n.t.value(p)[k * zdim..(k + 1) * zdim]);
+        }
+    }
+    if mask.iter().any(|m| *m) {
+        let e = n.t.leaf(r, n.d.hidden as usize, embed);
+        let ep = n.embed_part(e);
+        let p = n.post_logits(h, ep);
+        for k in (0..r).filter(|k| mask[*k]) {
+            logits[k * zdim..(k + 1) * zdim]
+                .copy_from_slice(&n.t.value(p)[k * zdim..(k + 1) * zdim]);
+        }
+    }
+    let logits = n.t.leaf(r, zdim, logits);
+    let probs = n.probs(logits);
+    let z = n.stoch(probs, sampling, Some(u));
+    (h, z)
+}
+
+/// The beliefs at batch rows `rows` (batch-major `i * len + t`), as
+/// [`crate::belief::beliefs`] (same acceptance rules, recursion and random draws), computed
+/// forward only on the current parameters from the world-model step's embeddings.
+#[allow(clippy::too_many_arguments)]
+pub fn beliefs(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    wm: &WorldStep,
+    kind: BeliefKind,
+    sampling: HostSampling,
+    rng: &mut SimRng,
+    rows: &[usize],
+) -> Latents {
+    let (b, len) = (batch.b, batch.len);
+    let (tdim, zdim, hdim, adim) = (
+        m.dims.deter as usize,
+        m.dims.stoch() as usize,
+        m.dims.hidden as usize,
+        m.dims.act as usize,
+    );
+    let tm = |row: usize| (row % len) * b + row / len;
+    let select = |x: &Latents, rows: &[usize]| Latents {
+        deter: rows
+            .iter()
+            .flat_map(|r| x.deter[tm(*r) * tdim..(tm(*r) + 1) * tdim].to_vec())
+            .collect(),
+        stoch: rows
+            .iter()
+            .flat_map(|r| x.stoch[tm(*r) * zdim..(tm(*r) + 1) * zdim].to_vec())
+            .collect(),
+        n: rows.len(),
+    };
+    let BeliefKind::Delayed(d) = kind else {
+        return select(&wm.post, rows);
+    };
+    let d = d as usize;
+    let mut tape = Tape::new(params, vec![false; params.len()], 1);
+    let mut n = Net { t: &mut tape, l: Layout::new(m), d: m.dims };
+    let draws = uniforms(rng, b * len, m.dims.groups as usize);
+    let step = |i: usize, t: usize| &batch.steps[i * len + t];
+    let usable = |i: usize, tau: usize, by: usize| -> bool {
+        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
+    };
+    let embed_row = |i: usize, t: usize| &wm.embed[(t * b + i) * hdim..(t * b + i + 1) * hdim];
+    // The final chain (time-major): posterior where the frame was ever usable, prior where lost.
+    let mut chain = Latents { deter: Vec::new(), stoch: Vec::new(), n: b * len };
+    let mut deter = n.t.leaf(b, tdim, vec![0.0; b * tdim]);
+    let mut stoch = n.t.leaf(b, zdim, vec![0.0; b * zdim]);
+    for t in 0..len {
+        let keep: Vec<f32> = (0..b).map(|i| if step(i, t).is_first { 0.0 } else { 1.0 }).collect();
+        deter = n.t.scale_rows(deter, keep.clone());
+        stoch = n.t.scale_rows(stoch, keep.clone());
+        let a = (0..b).flat_map(|i| {
+            let k = keep[i];
+            step(i, t).prev_action.iter().map(move |v| v * k)
+        });
+        let e = (0..b).flat_map(|i| embed_row(i, t).to_vec()).collect();
+        let mask: Vec<bool> =
+            (0..b).map(|i| step(i, t).delay.is_some_and(|dl| dl as usize <= d)).collect();
+        let u: Vec<Vec<f32>> = (0..b).map(|i| draws[i * len + t].clone()).collect();
+        (deter, stoch) = masked_step(&mut n, deter, stoch, a.collect(), e, &mask, sampling, &u);
+        chain.deter.extend_from_slice(n.t.value(deter));
+        chain.stoch.extend_from_slice(n.t.value(stoch));
+    }
+    let r = rows.len();
+    let mut start_of = vec![0usize; b * len];
+    for i in 0..b {
+        let mut s = 0;
+        for t in 0..len {
+            if step(i, t).is_first {
+                s = t;
+            }
+            start_of[i * len + t] = s;
+        }
+    }
+    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
+    let kappa: Vec<usize> = rows
+        .iter()
+        .zip(&starts)
+        .map(|(row, start)| {
+            let (i, t) = (row / len, row % len);
+            let lo = (*start).max(t.saturating_sub(d));
+            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
+        })
+        .collect();
+    let init_rows: Vec<usize> = (0..r)
+        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
+        .collect();
+    let keep0: Vec<f32> = (0..r).map(|k| if kappa[k] <= starts[k] { 0.0 } else { 1.0 }).collect();
+    let init = select(&chain, &init_rows);
+    let mut state_d = init.deter;
+    let mut state_z = init.stoch;
+    for k in 0..r {
+        state_d[k * tdim..(k + 1) * tdim].iter_mut().for_each(|v| *v *= keep0[k]);
+        state_z[k * zdim..(k + 1) * zdim].iter_mut().for_each(|v| *v *= keep0[k]);
+    }
+    for j in 0..=d {
+        let taus: Vec<Option<usize>> =
+            (0..r).map(|k| Some(kappa[k] + j).filter(|tau| *tau <= rows[k] % len)).collect();
+        if taus.iter().all(|t| t.is_none()) {
+            break;
+        }
+        // Only the rows still rolling take the step.
+        let live: Vec<usize> = (0..r).filter(|k| taus[*k].is_some()).collect();
+        let src: Vec<usize> =
+            live.iter().map(|k| rows[*k] - rows[*k] % len + taus[*k].unwrap_or(0)).collect();
+        let e: Vec<f32> = src.iter().flat_map(|s| embed_row(s / len, s % len).to_vec()).collect();
+        let a: Vec<f32> = live
+            .iter()
+            .zip(&src)
+            .flat_map(|(k, s)| {
+                if taus[*k] == Some(starts[*k]) {
+                    vec![0.0; adim]
+                } else {
+                    batch.steps[*s].prev_action.clone()
+                }
+            })
+            .collect();
+        let mask: Vec<bool> = live
+            .iter()
+            .map(|k| taus[*k].is_some_and(|tau| usable(rows[*k] / len, tau, rows[*k] % len)))
+            .collect();
+        let u: Vec<Vec<f32>> = src.iter().map(|s| draws[*s].clone()).collect();
+        let dn = n.t.leaf(
+            live.len(),
+            tdim,
+            live.iter().flat_map(|k| state_d[k * tdim..(k + 1) * tdim].to_vec()).collect(),
+        );
+        let zn = n.t.leaf(
+            live.len(),
+            zdim,
+            live.iter().flat_map(|k| state_z[k * zdim..(k + 1) * zdim].to_vec()).collect(),
+        );
+        let (h, z) = masked_step(&mut n, dn, zn, a, e, &mask, sampling, &u);
+        for (row, k) in live.iter().enumerate() {
+            state_d[k * tdim..(k + 1) * tdim]
+                .copy_from_slice(&n.t.value(h)[row * tdim..(row + 1) * tdim]);
+            state_z[k * zdim..(k + 1) * zdim]
+                .copy_from_slice(&n.t.value(z)[row * zdim..(row + 1) * zdim]);
+        }
+    }
+    Latents { deter: state_d, stoch: state_z, n: r }
+}
+
+/// The actor-critic step's results.
+pub struct AcStep {
+    /// Actor loss.
+    pub actor: f32,
+    /// Critic loss.
+    pub critic: f32,
+    /// Gradients of the actor's and critic's parameters.
+    pub grads: Vec<Option<Vec<f32>>>,
+    /// Mean imagined lambda-return.
+    pub mean_return: f32,
+    /// Return scale used.
+    pub scale: f64,
+    /// Seconds in the imagined rollout itself.
+    pub imagine_secs: f64,
+}
+
+/// Imagines `cfg.horizon` steps from every start and returns the actor's and critic's losses
+/// and gradients (as [`crate::learn::actor_critic`], whose random draws it repeats in order).
+pub fn actor_critic(
+    m: &HostModel,
+    params: &[Mat],
+    starts: &Latents,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+    threads: usize,
+) -> candle_core::Result<AcStep> {
+    let (d, l) = (m.dims, Layout::new(m));
+    let pick = |name: &str| name.starts_with("actor.") || name.starts_with("critic.");
+    let mut tape = Tape::new(params, trainable(m, pick), threads);
+    let slow: Vec<Mat> = ac
+        .slow
+        .iter()
+        .map(|t| {
+            let (r, c) = t.dims2()?;
+            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let mut n = Net { t: &mut tape, l, d };
+    let slow: [Node; 5] =
+        std::array::from_fn(|i| n.t.leaf(slow[i].rows, slow[i].cols, slow[i].data.clone()));
+    let (tdim, zdim, act) = (d.deter as usize, d.stoch() as usize, d.act as usize);
+    let groups = d.groups as usize;
+    let count = starts.n;
+    let mut deter = n.t.leaf(count, tdim, starts.deter.clone());
+    let mut stoch = n.t.leaf(count, zdim, starts.stoch.clone());
+    let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
+    let clock = std::time::Instant::now();
+    let h = cfg.horizon;
+    for _ in 0..h {
+        let feat = n.t.cat_cols(&[deter, stoch]);
+        let y = n.head(feat, l.actor);
+        let mean = n.t.narrow_cols(y, 0, act);
+        let mean = n.t.tanh(mean);
+        let std = n.t.narrow_cols(y, act, act);
+        let std = n.t.std_head(std);
+        let noise: Vec<f32> = (0..count * act).map(|_| rng.normal() as f32).collect();
+        let log_std = n.t.log(std);
+        ents.push(n.t.sum_cols(log_std));
+        let a = if cfg.backprop {
+            let spread = n.t.mul_const(std, noise);
+            let raw = n.t.add(mean, spread);
+            n.t.clamp(raw, -1.0, 1.0)
+        } else {
+            let (mv, sv) = (n.t.value(mean), n.t.value(std));
+            let raw: Vec<f32> = (0..count * act).map(|i| mv[i] + sv[i] * noise[i]).collect();
+            logps.push(n.t.gauss_logp(mean, std, raw.clone()));
+            let clamped = raw.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+            n.t.leaf(count, act, clamped)
+        };
+        let u = uniforms(rng, count, groups);
+        let next = n.transition(deter, stoch, a);
+        let prior = n.head(next, l.prior);
+        let prior = n.probs(prior);
+        stoch = n.stoch(prior, HostSampling::Sample, Some(&u));
+        deter = next;
+        if !cfg.backprop {
+            deter = n.t.detach(deter);
+            stoch = n.t.detach(stoch);
+        }
+        feats.push(feat);
+    }
+    feats.push(n.t.cat_cols(&[deter, stoch]));
+    let imagine_secs = clock.elapsed().as_secs_f64();
+    let all = n.t.cat_rows(&feats);
+    let after = n.t.narrow_rows(all, count, h * count);
+    let rew = n.head(after, l.reward);
+    let rewards = n.t.two_hot_mean(rew, bins());
+    let cont = n.head(after, l.cont);
+    let conts = n.t.sigmoid(cont);
+    let critic_in = if cfg.backprop { all } else { n.t.detach(all) };
+    let values = n.head_with(critic_in, slow);
+    let values = n.t.two_hot_mean(values, bins());
+    let conts_v = n.t.value(conts).to_vec();
+    let mut w = vec![0f32; h * count];
+    for i in 0..count {
+        let mut acc = 1.0f32;
+        for k in 0..h {
+            w[k * count + i] = acc;
+            acc *= conts_v[k * count + i];
+        }
+    }
+    let (returns_v, actor) = if cfg.backprop {
+        let at = |t: &mut Tape, x: Node, k: usize| t.narrow_rows(x, k * count, count);
+        let mut next = at(n.t, values, h);
+        let mut rets = vec![next; h];
+        for k in (0..h).rev() {
+            let v = at(n.t, values, k + 1);
+            let v = n.t.scale(v, (1.0 - cfg.lambda) as f32);
+            let nl = n.t.scale(next, cfg.lambda as f32);
+            let boot = n.t.add(v, nl);
+            let c = at(n.t, conts, k);
+            let cb = n.t.mul(c, boot);
+            let cb = n.t.scale(cb, cfg.gamma as f32);
+            let r = at(n.t, rewards, k);
+            next = n.t.add(r, cb);
+            rets[k] = next;
+        }
+        let returns = n.t.cat_rows(&rets);
+        let returns_v = n.t.value(returns).to_vec();
+        let scale = update_scale(ac, &returns_v);
+        let ent = n.t.cat_rows(&ents);
+        let a1 = n.t.weighted_mean(returns, w.iter().map(|w| -w / scale as f32).collect());
+        let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32).collect());
+        (returns_v, (n.t.add(a1, a2), scale))
+    } else {
+        let (rv, vv, cv) = (n.t.value(rewards), n.t.value(values), &conts_v);
+        let mut returns = vec![0f32; h * count];
+        for i in 0..count {
+            let mut next = vv[h * count + i];
+            for k in (0..h).rev() {
+                let c = cv[k * count + i] as f64;
+                let boot =
+                    (1.0 - cfg.lambda) * vv[(k + 1) * count + i] as f64 + cfg.lambda * next as f64;
+                next = (rv[k * count + i] as f64 + cfg.gamma * c * boot) as f32;
+                returns[k * count + i] = next;
+            }
+        }
+        let scale = update_scale(ac, &returns);
+        let adv: Vec<f32> =
+            (0..h * count).map(|j| ((returns[j] - vv[j]) as f64 / scale) as f32).collect();
+        let logp = n.t.cat_rows(&logps);
+        let ent = n.t.cat_rows(&ents);
+        let a1 = n.t.weighted_mean(logp, (0..h * count).map(|j| -adv[j] * w[j]).collect());
+        let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32).collect());
+        (returns, (n.t.add(a1, a2), scale))
+    };
+    let (actor, scale) = actor;
+    // The critic learns on the (detached) features of the imagined steps.
+    let before = n.t.narrow_rows(all, 0, h * count);
+    let before = n.t.detach(before);
+    let logits = n.head(before, l.critic);
+    let ce = n.t.softmax_xent(logits, two_hot_values(&returns_v));
+    let critic = n.t.weighted_mean(ce, w);
+    let total = n.t.add(actor, critic);
+    let mean_return = returns_v.iter().sum::<f32>() / returns_v.len() as f32;
+    Ok(AcStep {
+        actor: tape.scalar(actor),
+        critic: tape.scalar(critic),
+        grads: tape.backward(total),
+        mean_return,
+        scale,
+        imagine_secs,
+    })
+}
+
+fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
+    crate::learn::update_return_scale(ac, returns)
+}

@@ -1,0 +1,1092 @@
+//! A small reverse-mode autodiff over row-major `f32` matrices: the trainer's hot path.
+//!
+//! Why not candle's autograd: the reference model is small (16 rows per world-model step,
+//! 128-unit GRU), so a candle update spends most of its time in per-op overhead (shape and
+//! dtype dispatch, `Arc`ed storage, a thread pool per elementwise op) and in many tiny
+//! kernels. Here an op is a plain loop over contiguous `f32`s, the layers are fused where the
+//! backward pass is simple to write by hand (LayerNorm, the GRU gates, grouped softmax with
+//! unimix, the two-hot heads' cross-entropy and expectation), and every matrix product is one
+//! call to the `gemm` crate (the kernel candle itself uses on CPU), with transposes expressed
+//! as strides instead of copies. The candle implementation (`learn`, `belief`) stays as the
+//! oracle: tests check that losses and every gradient agree.
+//!
+//! A [`Tape`] records ops eagerly (values are computed at once, so sampling can read them) and
+//! [`Tape::backward`] walks it in reverse. Only parameters marked trainable get gradients;
+//! nodes that depend on none are not visited, and a matrix product whose weight is frozen
+//! skips its weight-gradient product.
+
+static THREADS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(1);
+
+/// Threads for the large matrix products of the trainer's tapes (`--threads`; default 1).
+pub fn set_threads(n: usize) {
+    THREADS.store(n.max(1), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The thread count set by [`set_threads`].
+pub fn threads() -> usize {
+    THREADS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// A handle to a value recorded on a [`Tape`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Node(usize);
+
+/// A row-major matrix.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mat {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// `rows * cols` values, row after row.
+    pub data: Vec<f32>,
+}
+
+impl Mat {
+    /// A matrix from its values.
+    pub fn new(rows: usize, cols: usize, data: Vec<f32>) -> Mat {
+        assert_eq!(rows * cols, data.len(), "matrix shape");
+        Mat { rows, cols, data }
+    }
+
+    /// Row `i`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+}
+
+enum Op {
+    Leaf,
+    Param(usize),
+    MatMulT { x: Node, w: Node, col0: usize },
+    AddBias { x: Node, b: Node },
+    Add(Node, Node),
+    Sub(Node, Node),
+    Mul(Node, Node),
+    Scale(Node, f32),
+    MulConst { x: Node, c: Vec<f32> },
+    ScaleRows { x: Node, s: Vec<f32> },
+    LayerNorm { x: Node, g: Node, b: Node, inv: Vec<f32> },
+    Silu(Node),
+    Sigmoid(Node),
+    Tanh(Node),
+    Log(Node),
+    Clamp { x: Node, lo: f32, hi: f32 },
+    StdHead(Node),
+    CatCols(Vec<Node>),
+    NarrowCols { x: Node, start: usize },
+    CatRows(Vec<Node>),
+    NarrowRows { x: Node, start: usize },
+    Gru { g: Node, h: Node },
+    Probs { x: Node, classes: usize, unimix: f32 },
+    StraightThrough(Node),
+    Kl { p: Node, q: Node },
+    SumCols(Node),
+    Mean(Node),
+    WeightedMean { x: Node, c: Vec<f32> },
+    AtLeast { x: Node, c: f32 },
+    SoftmaxXent { x: Node, target: Vec<f32> },
+    SqErr { x: Node, target: Vec<f32> },
+    BceLogits { x: Node, y: Vec<f32> },
+    TwoHotMean { x: Node, bins: Vec<f32> },
+    GaussLogp { mean: Node, std: Node, raw: Vec<f32> },
+}
+
+struct Entry {
+    rows: usize,
+    cols: usize,
+    value: Vec<f32>,
+    op: Op,
+    grad: bool,
+}
+
+/// The recorded computation.
+pub struct Tape<'p> {
+    params: &'p [Mat],
+    trainable: Vec<bool>,
+    nodes: Vec<Entry>,
+    threads: usize,
+}
+
+/// `dst[m x n] (+)= lhs[m x k] * rhs[k x n]`, each operand given as (values, offset, row
+/// stride, column stride). The one `unsafe` block of the trainer: `gemm` takes raw pointers,
+/// so every index it can reach is bounds-checked here first.
+#[allow(clippy::too_many_arguments)]
+fn gemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: (&[f32], usize, usize, usize),
+    rhs: (&[f32], usize, usize, usize),
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let reach = |off: usize, rows: usize, cols: usize, rs: usize, cs: usize| {
+        off + (rows - 1) * rs + (cols - 1) * cs
+    };
+    assert!(reach(0, m, n, dst_rs, 1) < dst.len(), "gemm destination out of bounds");
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    let (l, l_off, l_rs, l_cs) = lhs;
+    let (r, r_off, r_rs, r_cs) = rhs;
+    assert!(reach(l_off, m, k, l_rs, l_cs) < l.len(), "gemm lhs out of bounds");
+    assert!(reach(r_off, k, n, r_rs, r_cs) < r.len(), "gemm rhs out of bounds");
+    // Two threads only pay for themselves on large products (and collapse when another
+    // process holds the second core), so small ones always run on the calling thread.
+    let parallelism = if threads > 1 && m * n * k >= 1 << 21 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above bound every element gemm reads or writes (offsets plus
+    // (extent - 1) * stride for both dimensions, strides non-negative) inside the slices,
+    // `dst` is borrowed mutably and so does not alias `lhs` or `rhs`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            l.as_ptr().add(l_off),
+            l_cs as isize,
+            l_rs as isize,
+            r.as_ptr().add(r_off),
+            r_cs as isize,
+            r_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+use crate::fastmath::{exp, sigmoid, tanh};
+
+fn add_into(dst: &mut Vec<f32>, len: usize, f: impl Fn(usize) -> f32) {
+    if dst.is_empty() {
+        *dst = (0..len).map(f).collect();
+        return;
+    }
+    for (i, d) in dst[..len].iter_mut().enumerate() {
+        *d += f(i);
+    }
+}
+
+/// A sum in eight interleaved lanes (vectorisable, unlike a strict left-to-right sum).
+fn lane_sum(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = xs.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += c[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+impl<'p> Tape<'p> {
+    /// A tape over `params`; `trainable[i]` says whether parameter `i` gets a gradient.
+    pub fn new(params: &'p [Mat], trainable: Vec<bool>, threads: usize) -> Tape<'p> {
+        assert_eq!(params.len(), trainable.len());
+        Tape { params, trainable, nodes: Vec::with_capacity(4096), threads }
+    }
+
+    /// The values of `n`.
+    pub fn value(&self, n: Node) -> &[f32] {
+        match self.nodes[n.0].op {
+            Op::Param(i) => &self.params[i].data,
+            _ => &self.nodes[n.0].value,
+        }
+    }
+
+    /// `(rows, cols)` of `n`.
+    pub fn shape(&self, n: Node) -> (usize, usize) {
+        (self.nodes[n.0].rows, self.nodes[n.0].cols)
+    }
+
+    /// The single value of a `[1, 1]` node.
+    pub fn scalar(&self, n: Node) -> f32 {
+        self.value(n)[0]
+    }
+
+    fn push(&mut self, rows: usize, cols: usize, value: Vec<f32>, op: Op, inputs: &[Node]) -> Node {
+        debug_assert!(matches!(op, Op::Param(_)) || value.len() == rows * cols);
+        let grad = match op {
+            Op::Param(i) => self.trainable[i],
+            _ => inputs.iter().any(|i| self.nodes[i.0].grad),
+        };
+        self.nodes.push(Entry { rows, cols, value, op, grad });
+        Node(self.nodes.len() - 1)
+    }
+
+    /// A constant (no gradient).
+    pub fn leaf(&mut self, rows: usize, cols: usize, value: Vec<f32>) -> Node {
+        assert_eq!(rows * cols, value.len(), "leaf shape");
+        self.push(rows, cols, value, Op::Leaf, &[])
+    }
+
+    /// Parameter `i`.
+    pub fn param(&mut self, i: usize) -> Node {
+        let (r, c) = (self.params[i].rows, self.params[i].cols);
+        self.push(r, c, Vec::new(), Op::Param(i), &[])
+    }
+
+    /// A constant copy of `x` (gradients stop here).
+    pub fn detach(&mut self, x: Node) -> Node {
+        let (r, c) = self.shape(x);
+        let v = self.value(x).to_vec();
+        self.leaf(r, c, v)
+    }
+
+    /// `x[r, k] * w[:, col0 .. col0 + k]^T` with `w` stored `[out, in]` (as in the blob).
+    pub fn matmul_t(&mut self, x: Node, w: Node, col0: usize) -> Node {
+        let (r, k) = self.shape(x);
+        let (n, wc) = self.shape(w);
+        assert!(col0 + k <= wc, "matmul_t: weight has {wc} columns, needs {}", col0 + k);
+        let mut out = vec![0f32; r * n];
+        gemm_strided(
+            r,
+            n,
+            k,
+            &mut out,
+            n,
+            false,
+            (self.value(x), 0, k, 1),
+            (self.value(w), col0, 1, wc),
+            self.threads,
+        );
+        self.push(r, n, out, Op::MatMulT { x, w, col0 }, &[x, w])
+    }
+
+    /// `x + b^T` per row (`b` holds one value per column).
+    pub fn add_bias(&mut self, x: Node, b: Node) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(self.value(b).len(), c, "bias length");
+        let (xv, bv) = (self.value(x), self.value(b));
+        let out = (0..r * c).map(|i| xv[i] + bv[i % c]).collect();
+        self.push(r, c, out, Op::AddBias { x, b }, &[x, b])
+    }
+
+    fn zip(&mut self, a: Node, b: Node, f: impl Fn(f32, f32) -> f32, op: Op) -> Node {
+        let (r, c) = self.shape(a);
+        assert_eq!(self.shape(b), (r, c), "elementwise shapes");
+        let out = self.value(a).iter().zip(self.value(b)).map(|(x, y)| f(*x, *y)).collect();
+        self.push(r, c, out, op, &[a, b])
+    }
+
+    /// `a + b`.
+    pub fn add(&mut self, a: Node, b: Node) -> Node {
+        self.zip(a, b, |x, y| x + y, Op::Add(a, b))
+    }
+
+    /// `a - b`.
+    pub fn sub(&mut self, a: Node, b: Node) -> Node {
+        self.zip(a, b, |x, y| x - y, Op::Sub(a, b))
+    }
+
+    /// `a * b` elementwise.
+    pub fn mul(&mut self, a: Node, b: Node) -> Node {
+        self.zip(a, b, |x, y| x * y, Op::Mul(a, b))
+    }
+
+    fn map(&mut self, x: Node, f: impl Fn(f32) -> f32, op: Op) -> Node {
+        let (r, c) = self.shape(x);
+        let out = self.value(x).iter().map(|v| f(*v)).collect();
+        self.push(r, c, out, op, &[x])
+    }
+
+    /// `a * x`.
+    pub fn scale(&mut self, x: Node, a: f32) -> Node {
+        self.map(x, |v| a * v, Op::Scale(x, a))
+    }
+
+    /// `x * c` elementwise with constants `c`.
+    pub fn mul_const(&mut self, x: Node, c: Vec<f32>) -> Node {
+        let (r, cols) = self.shape(x);
+        assert_eq!(c.len(), r * cols, "mul_const length");
+        let out = self.value(x).iter().zip(&c).map(|(v, k)| v * k).collect();
+        self.push(r, cols, out, Op::MulConst { x, c }, &[x])
+    }
+
+    /// Row `i` of `x` times `s[i]`.
+    pub fn scale_rows(&mut self, x: Node, s: Vec<f32>) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(s.len(), r, "scale_rows length");
+        let out = self.value(x).iter().enumerate().map(|(i, v)| v * s[i / c]).collect();
+        self.push(r, c, out, Op::ScaleRows { x, s }, &[x])
+    }
+
+    /// LayerNorm over each row with gain `g` and bias `b` (one value per column).
+    pub fn layer_norm(&mut self, x: Node, g: Node, b: Node, eps: f32) -> Node {
+        let (r, c) = self.shape(x);
+        let (xv, gv, bv) = (self.value(x), self.value(g), self.value(b));
+        assert!(gv.len() == c && bv.len() == c, "layer_norm gain/bias length");
+        let mut out = vec![0f32; r * c];
+        let mut inv = vec![0f32; r];
+        for i in 0..r {
+            let row = &xv[i * c..(i + 1) * c];
+            let mean = lane_sum(row) / c as f32;
+            let centred: Vec<f32> = row.iter().map(|v| (v - mean) * (v - mean)).collect();
+            let var = lane_sum(&centred) / c as f32;
+            let s = 1.0 / (var + eps).sqrt();
+            inv[i] = s;
+            let o = &mut out[i * c..(i + 1) * c];
+            for j in 0..c {
+                o[j] = (row[j] - mean) * s * gv[j] + bv[j];
+            }
+        }
+        self.push(r, c, out, Op::LayerNorm { x, g, b, inv }, &[x, g, b])
+    }
+
+    /// `x * sigmoid(x)`.
+    pub fn silu(&mut self, x: Node) -> Node {
+        self.map(x, |v| v * sigmoid(v), Op::Silu(x))
+    }
+
+    /// `1 / (1 + exp(-x))`.
+    pub fn sigmoid(&mut self, x: Node) -> Node {
+        self.map(x, sigmoid, Op::Sigmoid(x))
+    }
+
+    /// `tanh(x)`.
+    pub fn tanh(&mut self, x: Node) -> Node {
+        self.map(x, tanh, Op::Tanh(x))
+    }
+
+    /// `ln(x)`.
+    pub fn log(&mut self, x: Node) -> Node {
+        self.map(x, f32::ln, Op::Log(x))
+    }
+
+    /// `x` clamped to `[lo, hi]` (gradient where `lo <= x <= hi`, as candle's).
+    pub fn clamp(&mut self, x: Node, lo: f32, hi: f32) -> Node {
+        self.map(x, |v| v.clamp(lo, hi), Op::Clamp { x, lo, hi })
+    }
+
+    /// The actor's standard deviation head `0.9 sigmoid(x + 2) + 0.1`.
+    pub fn std_head(&mut self, x: Node) -> Node {
+        self.map(x, |v| 0.9 * sigmoid(v + 2.0) + 0.1, Op::StdHead(x))
+    }
+
+    /// Columns of `parts` side by side.
+    pub fn cat_cols(&mut self, parts: &[Node]) -> Node {
+        let r = self.shape(parts[0]).0;
+        let c: usize = parts.iter().map(|p| self.shape(*p).1).sum();
+        let mut out = Vec::with_capacity(r * c);
+        for i in 0..r {
+            for p in parts {
+                let (pr, pc) = self.shape(*p);
+                assert_eq!(pr, r, "cat_cols rows");
+                out.extend_from_slice(&self.value(*p)[i * pc..(i + 1) * pc]);
+            }
+        }
+        self.push(r, c, out, Op::CatCols(parts.to_vec()), parts)
+    }
+
+    /// Columns `start .. start + len` of `x`.
+    pub fn narrow_cols(&mut self, x: Node, start: usize, len: usize) -> Node {
+        let (r, c) = self.shape(x);
+        assert!(start + len <= c, "narrow_cols range");
+        let v = self.value(x);
+        let out = (0..r).flat_map(|i| v[i * c + start..i * c + start + len].iter().copied());
+        let out = out.collect();
+        self.push(r, len, out, Op::NarrowCols { x, start }, &[x])
+    }
+
+    /// Rows of `parts` one after another.
+    pub fn cat_rows(&mut self, parts: &[Node]) -> Node {
+        let c = self.shape(parts[0]).1;
+        let mut out = Vec::new();
+        let mut r = 0;
+        for p in parts {
+            assert_eq!(self.shape(*p).1, c, "cat_rows columns");
+            out.extend_from_slice(self.value(*p));
+            r += self.shape(*p).0;
+        }
+        self.push(r, c, out, Op::CatRows(parts.to_vec()), parts)
+    }
+
+    /// Rows `start .. start + len` of `x`.
+    pub fn narrow_rows(&mut self, x: Node, start: usize, len: usize) -> Node {
+        let (r, c) = self.shape(x);
+        assert!(start + len <= r, "narrow_rows range");
+        let out = self.value(x)[start * c..(start + len) * c].to_vec();
+        self.push(len, c, out, Op::NarrowRows { x, start }, &[x])
+    }
+
+    /// The GRU update from the LayerNormed gate pre-activations `g = [reset, cand, update]`
+    /// and the previous state `h`: `u * tanh(sigmoid(g_r) * g_c) + (1 - u) * h` with
+    /// `u = sigmoid(g_u - 1)` (filter-core's equations).
+    pub fn gru(&mut self, g: Node, h: Node) -> Node {
+        let (r, t) = self.shape(h);
+        assert_eq!(self.shape(g), (r, 3 * t), "gru gate shape");
+        let (gv, hv) = (self.value(g), self.value(h));
+        let mut out = vec![0f32; r * t];
+        for i in 0..r {
+            let row = &gv[i * 3 * t..(i + 1) * 3 * t];
+            for j in 0..t {
+                let reset = sigmoid(row[j]);
+                let cand = tanh(reset * row[t + j]);
+                let update = sigmoid(row[2 * t + j] - 1.0);
+                out[i * t + j] = update * cand + (1.0 - update) * hv[i * t + j];
+            }
+        }
+        self.push(r, t, out, Op::Gru { g, h }, &[g, h])
+    }
+
+    /// Softmax over each group of `classes` columns, mixed with `unimix` of the uniform.
+    pub fn probs(&mut self, x: Node, classes: usize, unimix: f32) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(c % classes, 0, "probs groups");
+        let mut out = self.value(x).to_vec();
+        for group in out.chunks_exact_mut(classes) {
+            let max = group.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for v in group.iter_mut() {
+                *v = exp(*v - max);
+                sum += *v;
+            }
+            for v in group.iter_mut() {
+                *v = (1.0 - unimix) * (*v / sum) + unimix / classes as f32;
+            }
+        }
+        self.push(r, c, out, Op::Probs { x, classes, unimix }, &[x])
+    }
+
+    /// The value `hard`, the gradient of `probs` (straight-through samples).
+    pub fn straight_through(&mut self, probs: Node, hard: Vec<f32>) -> Node {
+        let (r, c) = self.shape(probs);
+        assert_eq!(hard.len(), r * c, "straight_through shape");
+        self.push(r, c, hard, Op::StraightThrough(probs), &[probs])
+    }
+
+    /// Per row `sum_j p_j (ln p_j - ln q_j)` -> `[rows, 1]`.
+    pub fn kl(&mut self, p: Node, q: Node) -> Node {
+        let (r, c) = self.shape(p);
+        assert_eq!(self.shape(q), (r, c), "kl shapes");
+        let (pv, qv) = (self.value(p), self.value(q));
+        let out = (0..r)
+            .map(|i| (i * c..(i + 1) * c).map(|j| pv[j] * (pv[j].ln() - qv[j].ln())).sum())
+            .collect();
+        self.push(r, 1, out, Op::Kl { p, q }, &[p, q])
+    }
+
+    /// Row sums -> `[rows, 1]`.
+    pub fn sum_cols(&mut self, x: Node) -> Node {
+        let (r, c) = self.shape(x);
+        let v = self.value(x);
+        let out = (0..r).map(|i| v[i * c..(i + 1) * c].iter().sum()).collect();
+        self.push(r, 1, out, Op::SumCols(x), &[x])
+    }
+
+    /// The mean of every value -> `[1, 1]`.
+    pub fn mean(&mut self, x: Node) -> Node {
+        let v = self.value(x);
+        let m = v.iter().sum::<f32>() / v.len() as f32;
+        self.push(1, 1, vec![m], Op::Mean(x), &[x])
+    }
+
+    /// `mean(x * c)` with constants `c` -> `[1, 1]`.
+    pub fn weighted_mean(&mut self, x: Node, c: Vec<f32>) -> Node {
+        let v = self.value(x);
+        assert_eq!(v.len(), c.len(), "weighted_mean length");
+        let m = v.iter().zip(&c).map(|(a, b)| a * b).sum::<f32>() / v.len() as f32;
+        self.push(1, 1, vec![m], Op::WeightedMean { x, c }, &[x])
+    }
+
+    /// `max(x, c)` (gradient where `x >= c`, as candle's `maximum`).
+    pub fn at_least(&mut self, x: Node, c: f32) -> Node {
+        self.map(x, |v| v.max(c), Op::AtLeast { x, c })
+    }
+
+    /// Per row `-sum_j target_j log_softmax(x)_j` -> `[rows, 1]`.
+    pub fn softmax_xent(&mut self, x: Node, target: Vec<f32>) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(target.len(), r * c, "softmax_xent target");
+        let v = self.value(x);
+        let out = (0..r)
+            .map(|i| {
+                let row = &v[i * c..(i + 1) * c];
+                let lse = log_sum_exp(row);
+                -row.iter()
+                    .zip(&target[i * c..(i + 1) * c])
+                    .map(|(l, t)| t * (l - lse))
+                    .sum::<f32>()
+            })
+            .collect();
+        self.push(r, 1, out, Op::SoftmaxXent { x, target }, &[x])
+    }
+
+    /// Per row `sum_j (x_j - target_j)^2` -> `[rows, 1]`.
+    pub fn sq_err(&mut self, x: Node, target: Vec<f32>) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(target.len(), r * c, "sq_err target");
+        let v = self.value(x);
+        let out = (0..r)
+            .map(|i| (i * c..(i + 1) * c).map(|j| (v[j] - target[j]) * (v[j] - target[j])).sum())
+            .collect();
+        self.push(r, 1, out, Op::SqErr { x, target }, &[x])
+    }
+
+    /// Binary cross-entropy of logits `x` `[rows, 1]` against labels `y`.
+    pub fn bce_logits(&mut self, x: Node, y: Vec<f32>) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(y.len(), r * c, "bce labels");
+        let v = self.value(x);
+        let out = v
+            .iter()
+            .zip(&y)
+            .map(|(l, y)| l.max(0.0) + (1.0 + exp(-l.abs())).ln() - y * l)
+            .collect();
+        self.push(r, c, out, Op::BceLogits { x, y }, &[x])
+    }
+
+    /// `symexp(sum_j softmax(x)_j bins_j)` per row -> `[rows, 1]` (the two-hot heads'
+    /// expected value).
+    pub fn two_hot_mean(&mut self, x: Node, bins: Vec<f32>) -> Node {
+        let (r, c) = self.shape(x);
+        assert_eq!(bins.len(), c, "two_hot_mean bins");
+        let v = self.value(x);
+        let mut soft = vec![0f32; c];
+        let out = (0..r)
+            .map(|i| {
+                let e = softmax_dot(&v[i * c..(i + 1) * c], &bins, &mut soft);
+                e.signum() * e.abs().exp_m1()
+            })
+            .collect();
+        self.push(r, 1, out, Op::TwoHotMean { x, bins }, &[x])
+    }
+
+    /// Per row the log density of `raw` under `N(mean, std^2)` (diagonal) -> `[rows, 1]`.
+    pub fn gauss_logp(&mut self, mean: Node, std: Node, raw: Vec<f32>) -> Node {
+        let (r, c) = self.shape(mean);
+        assert!(self.shape(std) == (r, c) && raw.len() == r * c, "gauss_logp shapes");
+        let (m, s) = (self.value(mean), self.value(std));
+        let half_log_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+        let out = (0..r)
+            .map(|i| {
+                (i * c..(i + 1) * c)
+                    .map(|j| {
+                        let z = (raw[j] - m[j]) / s[j];
+                        -0.5 * z * z - s[j].ln() - half_log_2pi
+                    })
+                    .sum()
+            })
+            .collect();
+        self.push(r, 1, out, Op::GaussLogp { mean, std, raw }, &[mean, std])
+    }
+
+    /// Gradients of the scalar `loss` for every trainable parameter (`None` where a
+    /// parameter is frozen or does not reach the loss).
+    pub fn backward(&self, loss: Node) -> Vec<Option<Vec<f32>>> {
+        assert_eq!(self.shape(loss), (1, 1), "backward needs a scalar");
+        let mut grads: Vec<Vec<f32>> = (0..self.nodes.len()).map(|_| Vec::new()).collect();
+        let mut param_grads: Vec<Option<Vec<f32>>> = vec![None; self.params.len()];
+        grads[loss.0] = vec![1.0];
+        for id in (0..=loss.0).rev() {
+            if !self.nodes[id].grad || grads[id].is_empty() {
+                continue;
+            }
+            let dy = std::mem::take(&mut grads[id]);
+            self.backward_node(id, &dy, &mut grads, &mut param_grads);
+        }
+        param_grads
+    }
+
+    fn needs(&self, n: Node) -> bool {
+        self.nodes[n.0].grad
+    }
+
+    fn backward_node(
+        &self,
+        id: usize,
+        dy: &[f32],
+        grads: &mut [Vec<f32>],
+        param_grads: &mut [Option<Vec<f32>>],
+    ) {
+        let e = &self.nodes[id];
+        let (r, c) = (e.rows, e.cols);
+        let y = &e.value;
+        // Elementwise gradient into `x` (a macro, not a closure over `&dyn Fn`, so that the
+        // loop is monomorphised and vectorised).
+        macro_rules! unary {
+            ($x:expr, $f:expr) => {{
+                let x: Node = $x;
+                if self.needs(x) {
+                    add_into(&mut grads[x.0], r * c, $f);
+                }
+            }};
+        }
+        match &e.op {
+            Op::Leaf => {}
+            Op::Param(i) => {
+                let g = param_grads[*i].get_or_insert_with(|| vec![0.0; dy.len()]);
+                for (a, b) in g.iter_mut().zip(dy) {
+                    *a += b;
+                }
+            }
+            Op::MatMulT { x, w, col0 } => {
+                let (_, k) = self.shape(*x);
+                let (n, wc) = self.shape(*w);
+                if self.needs(*x) {
+                    let gx = &mut grads[x.0];
+                    let acc = !gx.is_empty();
+                    if !acc {
+                        gx.resize(r * k, 0.0);
+                    }
+                    // dx = dy * w[:, col0..]
+                    gemm_strided(
+                        r,
+                        k,
+                        n,
+                        gx,
+                        k,
+                        acc,
+                        (dy, 0, n, 1),
+                        (self.value(*w), *col0, wc, 1),
+                        self.threads,
+                    );
+                }
+                if self.needs(*w) {
+                    let gw = &mut grads[w.0];
+                    let acc = !gw.is_empty();
+                    if !acc {
+                        gw.resize(n * wc, 0.0);
+                    }
+                    // dw[:, col0..] += dy^T * x
+                    let mut window = std::mem::take(gw);
+                    let len = window.len();
+                    gemm_strided(
+                        n,
+                        k,
+                        r,
+                        &mut window[*col0..len],
+                        wc,
+                        true,
+                        (dy, 0, 1, n),
+                        (self.value(*x), 0, k, 1),
+                        self.threads,
+                    );
+                    grads[w.0] = window;
+                }
+            }
+            Op::AddBias { x, b } => {
+                unary!(*x, |i| dy[i]);
+                if self.needs(*b) {
+                    let mut gb = vec![0f32; c];
+                    for i in 0..r {
+                        for j in 0..c {
+                            gb[j] += dy[i * c + j];
+                        }
+                    }
+                    add_into(&mut grads[b.0], c, |j| gb[j]);
+                }
+            }
+            Op::Add(a, b) => {
+                unary!(*a, |i| dy[i]);
+                unary!(*b, |i| dy[i]);
+            }
+            Op::Sub(a, b) => {
+                unary!(*a, |i| dy[i]);
+                unary!(*b, |i| -dy[i]);
+            }
+            Op::Mul(a, b) => {
+                let (av, bv) = (self.value(*a), self.value(*b));
+                unary!(*a, |i| dy[i] * bv[i]);
+                unary!(*b, |i| dy[i] * av[i]);
+            }
+            Op::Scale(x, a) => unary!(*x, |i| a * dy[i]),
+            Op::MulConst { x, c: k } => unary!(*x, |i| k[i] * dy[i]),
+            Op::ScaleRows { x, s } => unary!(*x, |i| s[i / c] * dy[i]),
+            Op::LayerNorm { x, g, b, inv } => {
+                let (xv, gv) = (self.value(*x), self.value(*g));
+                let mut dx = vec![0f32; r * c];
+                let (mut dg, mut db) = (vec![0f32; c], vec![0f32; c]);
+                let (mut xhat, mut dxhat) = (vec![0f32; c], vec![0f32; c]);
+                for i in 0..r {
+                    let row = &xv[i * c..(i + 1) * c];
+                    let d = &dy[i * c..(i + 1) * c];
+                    let mean = lane_sum(row) / c as f32;
+                    let s = inv[i];
+                    for j in 0..c {
+                        xhat[j] = (row[j] - mean) * s;
+                        dg[j] += d[j] * xhat[j];
+                        db[j] += d[j];
+                        dxhat[j] = d[j] * gv[j];
+                    }
+                    let m1 = lane_sum(&dxhat) / c as f32;
+                    for j in 0..c {
+                        xhat[j] *= dxhat[j];
+                    }
+                    let m2 = lane_sum(&xhat) / c as f32;
+                    let o = &mut dx[i * c..(i + 1) * c];
+                    for j in 0..c {
+                        let xh = (row[j] - mean) * s;
+                        o[j] = s * (dxhat[j] - m1 - xh * m2);
+                    }
+                }
+                unary!(*x, |i| dx[i]);
+                if self.needs(*g) {
+                    add_into(&mut grads[g.0], c, |j| dg[j]);
+                }
+                if self.needs(*b) {
+                    add_into(&mut grads[b.0], c, |j| db[j]);
+                }
+            }
+            Op::Silu(x) => {
+                let xv = self.value(*x);
+                unary!(*x, |i| {
+                    let s = sigmoid(xv[i]);
+                    dy[i] * s * (1.0 + xv[i] * (1.0 - s))
+                });
+            }
+            Op::Sigmoid(x) => unary!(*x, |i| dy[i] * y[i] * (1.0 - y[i])),
+            Op::Tanh(x) => unary!(*x, |i| dy[i] * (1.0 - y[i] * y[i])),
+            Op::Log(x) => {
+                let xv = self.value(*x);
+                unary!(*x, |i| dy[i] / xv[i]);
+            }
+            Op::Clamp { x, lo, hi } => {
+                let xv = self.value(*x);
+                unary!(*x, |i| if xv[i] >= *lo && xv[i] <= *hi { dy[i] } else { 0.0 });
+            }
+            Op::StdHead(x) => unary!(*x, |i| {
+                let s = (y[i] - 0.1) / 0.9;
+                dy[i] * 0.9 * s * (1.0 - s)
+            }),
+            Op::CatCols(parts) => {
+                let mut off = 0;
+                for p in parts {
+                    let pc = self.shape(*p).1;
+                    if self.needs(*p) {
+                        add_into(&mut grads[p.0], r * pc, |i| dy[(i / pc) * c + off + i % pc]);
+                    }
+                    off += pc;
+                }
+            }
+            Op::NarrowCols { x, start } => {
+                if self.needs(*x) {
+                    let xc = self.shape(*x).1;
+                    let g = &mut grads[x.0];
+                    if g.is_empty() {
+                        g.resize(r * xc, 0.0);
+                    }
+                    for i in 0..r {
+                        for j in 0..c {
+                            g[i * xc + start + j] += dy[i * c + j];
+                        }
+                    }
+                }
+            }
+            Op::CatRows(parts) => {
+                let mut off = 0;
+                for p in parts {
+                    let n = self.value(*p).len();
+                    if self.needs(*p) {
+                        add_into(&mut grads[p.0], n, |i| dy[off + i]);
+                    }
+                    off += n;
+                }
+            }
+            Op::NarrowRows { x, start } => {
+                if self.needs(*x) {
+                    let xr = self.shape(*x).0;
+                    let g = &mut grads[x.0];
+                    if g.is_empty() {
+                        g.resize(xr * c, 0.0);
+                    }
+                    for (a, b) in g[start * c..(start + r) * c].iter_mut().zip(dy) {
+                        *a += b;
+                    }
+                }
+            }
+            Op::Gru { g, h } => {
+                let t = c;
+                let (gv, hv) = (self.value(*g), self.value(*h));
+                let mut dg = vec![0f32; r * 3 * t];
+                for i in 0..r {
+                    let row = &gv[i * 3 * t..(i + 1) * 3 * t];
+                    for j in 0..t {
+                        let d = dy[i * t + j];
+                        let reset = sigmoid(row[j]);
+                        let cand = tanh(reset * row[t + j]);
+                        let update = sigmoid(row[2 * t + j] - 1.0);
+                        let du = d * (cand - hv[i * t + j]);
+                        let dpre = d * update * (1.0 - cand * cand);
+                        dg[i * 3 * t + 2 * t + j] = du * update * (1.0 - update);
+                        dg[i * 3 * t + t + j] = dpre * reset;
+                        dg[i * 3 * t + j] = dpre * row[t + j] * reset * (1.0 - reset);
+                    }
+                }
+                if self.needs(*g) {
+                    add_into(&mut grads[g.0], r * 3 * t, |i| dg[i]);
+                }
+                if self.needs(*h) {
+                    add_into(&mut grads[h.0], r * t, |i| {
+                        let (row, j) = (i / t, i % t);
+                        dy[i] * (1.0 - sigmoid(gv[row * 3 * t + 2 * t + j] - 1.0))
+                    });
+                }
+            }
+            Op::Probs { x, classes, unimix } => {
+                if self.needs(*x) {
+                    let mut dx = vec![0f32; r * c];
+                    for (k, (ys, ds)) in
+                        y.chunks_exact(*classes).zip(dy.chunks_exact(*classes)).enumerate()
+                    {
+                        // y = (1 - u) s + u / C, so s = (y - u / C) / (1 - u).
+                        let soft = |j: usize| (ys[j] - unimix / *classes as f32) / (1.0 - unimix);
+                        let dot: f32 = (0..*classes).map(|j| ds[j] * soft(j)).sum();
+                        for j in 0..*classes {
+                            dx[k * classes + j] = (1.0 - unimix) * soft(j) * (ds[j] - dot);
+                        }
+                    }
+                    add_into(&mut grads[x.0], r * c, |i| dx[i]);
+                }
+            }
+            Op::StraightThrough(p) => unary!(*p, |i| dy[i]),
+            Op::Kl { p, q } => {
+                let cols = self.shape(*p).1;
+                let (pv, qv) = (self.value(*p), self.value(*q));
+                if self.needs(*p) {
+                    add_into(&mut grads[p.0], r * cols, |i| {
+                        dy[i / cols] * (pv[i].ln() - qv[i].ln() + 1.0)
+                    });
+                }
+                if self.needs(*q) {
+                    add_into(&mut grads[q.0], r * cols, |i| -dy[i / cols] * pv[i] / qv[i]);
+                }
+            }
+            Op::SumCols(x) => {
+                let xc = self.shape(*x).1;
+                if self.needs(*x) {
+                    add_into(&mut grads[x.0], r * xc, |i| dy[i / xc]);
+                }
+            }
+            Op::Mean(x) => {
+                let n = self.value(*x).len();
+                if self.needs(*x) {
+                    add_into(&mut grads[x.0], n, |_| dy[0] / n as f32);
+                }
+            }
+            Op::WeightedMean { x, c: k } => {
+                let n = k.len();
+                if self.needs(*x) {
+                    add_into(&mut grads[x.0], n, |i| dy[0] * k[i] / n as f32);
+                }
+            }
+            Op::AtLeast { x, c: k } => {
+                let xv = self.value(*x);
+                unary!(*x, |i| if xv[i] >= *k { dy[i] } else { 0.0 });
+            }
+            Op::SoftmaxXent { x, target } => {
+                let xc = self.shape(*x).1;
+                if self.needs(*x) {
+                    let v = self.value(*x);
+                    let mut dx = vec![0f32; r * xc];
+                    for i in 0..r {
+                        let row = &v[i * xc..(i + 1) * xc];
+                        let t = &target[i * xc..(i + 1) * xc];
+                        let lse = log_sum_exp(row);
+                        let tsum: f32 = t.iter().sum();
+                        for j in 0..xc {
+                            dx[i * xc + j] = dy[i] * (exp(row[j] - lse) * tsum - t[j]);
+                        }
+                    }
+                    add_into(&mut grads[x.0], r * xc, |i| dx[i]);
+                }
+            }
+            Op::SqErr { x, target } => {
+                let xc = self.shape(*x).1;
+                if self.needs(*x) {
+                    let v = self.value(*x);
+                    add_into(&mut grads[x.0], r * xc, |i| 2.0 * dy[i / xc] * (v[i] - target[i]));
+                }
+            }
+            Op::BceLogits { x, y: labels } => {
+                let v = self.value(*x);
+                unary!(*x, |i| dy[i] * (sigmoid(v[i]) - labels[i]));
+            }
+            Op::TwoHotMean { x, bins } => {
+                let xc = self.shape(*x).1;
+                if self.needs(*x) {
+                    let v = self.value(*x);
+                    let mut dx = vec![0f32; r * xc];
+                    let mut soft = vec![0f32; xc];
+                    for i in 0..r {
+                        let e = softmax_dot(&v[i * xc..(i + 1) * xc], bins, &mut soft);
+                        let de = dy[i] * e.abs().exp();
+                        for j in 0..xc {
+                            dx[i * xc + j] = de * soft[j] * (bins[j] - e);
+                        }
+                    }
+                    add_into(&mut grads[x.0], r * xc, |i| dx[i]);
+                }
+            }
+            Op::GaussLogp { mean, std, raw } => {
+                let cols = self.shape(*mean).1;
+                let (m, s) = (self.value(*mean), self.value(*std));
+                if self.needs(*mean) {
+                    add_into(&mut grads[mean.0], r * cols, |i| {
+                        dy[i / cols] * (raw[i] - m[i]) / (s[i] * s[i])
+                    });
+                }
+                if self.needs(*std) {
+                    add_into(&mut grads[std.0], r * cols, |i| {
+                        let d = raw[i] - m[i];
+                        dy[i / cols] * (d * d / (s[i] * s[i] * s[i]) - 1.0 / s[i])
+                    });
+                }
+            }
+        }
+    }
+}
+
+fn log_sum_exp(row: &[f32]) -> f32 {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut acc = [0f32; 8];
+    let chunks = row.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|v| exp(v - max)).sum();
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += exp(c[k] - max);
+        }
+    }
+    max + (acc.iter().sum::<f32>() + tail).ln()
+}
+
+/// The expectation over `bins` of the softmax of `row`; `soft` receives the softmax.
+fn softmax_dot(row: &[f32], bins: &[f32], soft: &mut [f32]) -> f32 {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for (s, v) in soft.iter_mut().zip(row) {
+        *s = exp(v - max);
+    }
+    let inv = 1.0 / lane_sum(soft);
+    let mut e = [0f32; 8];
+    let (chunks, bchunks) = (soft.chunks_exact_mut(8), bins.chunks_exact(8));
+    let tail: f32 =
+        chunks.into_remainder().iter().zip(bchunks.remainder()).map(|(s, b)| *s * b).sum();
+    for (c, b) in soft.chunks_exact_mut(8).zip(bins.chunks_exact(8)) {
+        for k in 0..8 {
+            e[k] += c[k] * b[k];
+        }
+    }
+    for s in soft.iter_mut() {
+        *s *= inv;
+    }
+    (e.iter().sum::<f32>() + tail) * inv
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every op's gradient against central differences of the same tape.
+    #[allow(clippy::needless_range_loop)]
+    #[test]
+    fn ops_match_finite_differences() {
+        let mut seed = 1u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let (r, k, n) = (3, 4, 6);
+        let params = vec![
+            Mat::new(r, k, (0..r * k).map(|_| rnd()).collect()),
+            Mat::new(n, k + 2, (0..n * (k + 2)).map(|_| rnd()).collect()),
+            Mat::new(n, 1, (0..n).map(|_| 1.0 + 0.3 * rnd()).collect()),
+            Mat::new(n, 1, (0..n).map(|_| 0.3 * rnd()).collect()),
+            Mat::new(r, 2, (0..r * 2).map(|_| rnd()).collect()),
+        ];
+        let noise: Vec<f32> = (0..r * 3).map(|_| rnd()).collect();
+        let target: Vec<f32> = (0..r * 3).map(|_| rnd().abs()).collect();
+        let bins: Vec<f32> = (0..3).map(|j| j as f32 - 1.0).collect();
+        let f = |params: &[Mat]| -> (f32, Vec<Option<Vec<f32>>>) {
+            let mut t = Tape::new(params, vec![true; params.len()], 1);
+            let (x, w, g, b, h) = (t.param(0), t.param(1), t.param(2), t.param(3), t.param(4));
+            let y = t.matmul_t(x, w, 1);
+            let y = t.layer_norm(y, g, b, 1e-3);
+            let y = t.add_bias(y, b);
+            let y2 = t.silu(y);
+            let y3 = t.tanh(y);
+            let y = t.mul(y2, y3);
+            let gated = t.gru(y, h);
+            let gated = t.cat_cols(&[gated, gated, h]);
+            let p = t.probs(gated, 3, 0.01);
+            let p = t.straight_through(p, t.value(p).to_vec());
+            let q = t.sigmoid(gated);
+            let q = t.probs(q, 3, 0.01);
+            let k1 = t.kl(p, q);
+            let k1 = t.at_least(k1, -10.0);
+            let m = t.narrow_cols(gated, 0, 3);
+            let s = t.narrow_cols(gated, 3, 3);
+            let s = t.std_head(s);
+            let lp = t.gauss_logp(m, s, noise.clone());
+            let xe = t.softmax_xent(m, target.clone());
+            let th = t.two_hot_mean(s, bins.clone());
+            let sq = t.sq_err(s, target.clone());
+            let bce = t.bce_logits(th, vec![1.0, 0.0, 1.0]);
+            let cl = t.clamp(m, -0.3, 0.3);
+            let cl = t.sum_cols(cl);
+            let ls = t.log(s);
+            let ls = t.sum_cols(ls);
+            let rows = t.cat_rows(&[k1, lp, xe, th, sq, bce, cl, ls]);
+            let part = t.narrow_rows(rows, 2, 20);
+            let sc = t.scale_rows(part, (0..20).map(|i| 0.5 + i as f32 * 0.1).collect());
+            let sc = t.mul_const(sc, (0..20).map(|i| 1.0 - i as f32 * 0.03).collect());
+            let d = t.sub(sc, part);
+            let d = t.scale(d, 0.7);
+            let a = t.add(d, part);
+            let l1 = t.mean(a);
+            let l2 = t.weighted_mean(part, (0..20).map(|i| i as f32 * 0.1).collect());
+            let loss = t.add(l1, l2);
+            (t.scalar(loss), t.backward(loss))
+        };
+        let (_, grads) = f(&params);
+        let eps = 1e-3f32;
+        let mut worst = 0f32;
+        for p in 0..params.len() {
+            let g = grads[p].as_ref().expect("every parameter reaches the loss");
+            for i in 0..params[p].data.len() {
+                let mut plus = params.clone();
+                plus[p].data[i] += eps;
+                let mut minus = params.clone();
+                minus[p].data[i] -= eps;
+                let fd = (f(&plus).0 - f(&minus).0) / (2.0 * eps);
+                let err = (fd - g[i]).abs() / (1e-2 + fd.abs().max(g[i].abs()));
+                worst = worst.max(err);
+                assert!(err < 2e-2, "param {p}[{i}]: finite difference {fd}, tape {}", g[i]);
+            }
+        }
+        eprintln!("worst relative error {worst}");
+    }
+
+    #[test]
+    fn frozen_parameters_get_no_gradient() {
+        let params = vec![Mat::new(2, 2, vec![1.0, 2.0, 3.0, 4.0]), Mat::new(2, 2, vec![0.5; 4])];
+        let mut t = Tape::new(&params, vec![true, false], 1);
+        let (x, w) = (t.param(0), t.param(1));
+        let y = t.matmul_t(x, w, 0);
+        let loss = t.mean(y);
+        let g = t.backward(loss);
+        assert!(g[0].is_some() && g[1].is_none());
+    }
+}

@@ -1,0 +1,209 @@
+//! The tape engine (the trainer's update) against the candle implementation it replaces:
+//! the same batch, parameters and random state give the same losses, beliefs and gradients
+//! (to float rounding) for the world model, the delay-aware beliefs, and both actor
+//! gradient estimators.
+
+use candle_core::Tensor;
+use firmware_sim::closed_loop::{RunConfig, run_recorded};
+use firmware_sim::models::default_blob;
+use firmware_sim::rng::SimRng;
+use host_train::engine::{self, Latents};
+use host_train::learn::{self, AcState, BeliefKind, ImagConfig};
+use host_train::model::{HostModel, HostSampling, LatentT};
+use host_train::replay::{Batch, Replay};
+
+fn replay() -> Replay {
+    let cfg =
+        RunConfig { explore: true, ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap() };
+    let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
+    let mut r = Replay::default();
+    for e in &episodes {
+        r.push(e);
+    }
+    r
+}
+
+fn model() -> HostModel {
+    let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
+    // Non-zero output layers for the reward and critic heads (DreamerV3 starts them at zero,
+    // which would leave their first layers without a gradient to compare).
+    for name in ["reward.w2", "critic.w2"] {
+        let i = m.names.iter().position(|n| n == name).unwrap();
+        let t = m.vars[i].as_tensor();
+        let (r, c) = t.dims2().unwrap();
+        let v: Vec<f32> =
+            (0..r * c).map(|k| ((k * 7919 % 1000) as f32 / 1000.0 - 0.5) * 0.2).collect();
+        m.vars[i].set(&Tensor::from_vec(v, (r, c), &m.device).unwrap()).unwrap();
+    }
+    m
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// `|a - b| / max(|b|, floor)` over whole vectors (norms), so single tiny entries do not
+/// dominate.
+fn rel(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let diff: f32 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
+    let norm: f32 = b.iter().map(|y| y * y).sum::<f32>().sqrt();
+    diff / norm.max(1e-6)
+}
+
+fn candle_posteriors(out: &learn::WorldOut) -> Latents {
+    let cat = |f: &dyn Fn(&LatentT) -> &Tensor| -> Vec<f32> {
+        out.post.iter().flat_map(|x| flat(f(x))).collect()
+    };
+    Latents { deter: cat(&|x| &x.deter), stoch: cat(&|x| &x.stoch), n: 0 }
+}
+
+fn batch(r: &Replay, seed: u64) -> Batch {
+    r.sample(&mut SimRng::new(seed, 0), 8, 32).unwrap()
+}
+
+#[test]
+fn world_model_loss_gradients_and_beliefs_equal_candle() {
+    let r = replay();
+    let m = model();
+    let params = engine::snapshot(&m).unwrap();
+    let batch = batch(&r, 11);
+    let (b, len) = (batch.b, batch.len);
+    let mut rng_c = SimRng::new(4, 0);
+    let mut rng_t = rng_c.clone();
+    let out = learn::world_loss(&m, &batch, &mut rng_c).unwrap();
+    let grads = out.loss.backward().unwrap();
+    let step = engine::world_step(&m, &params, &batch, &mut rng_t, 1);
+    let loss = out.loss.to_scalar::<f32>().unwrap();
+    assert!((loss - step.loss).abs() < 1e-4 * loss.abs().max(1.0), "loss {loss} vs {}", step.loss);
+    for k in 0..5 {
+        let (a, c) = (step.parts[k], out.parts[k]);
+        assert!((a - c).abs() < 1e-4 * c.abs().max(1.0), "part {k}: {a} vs {c}");
+    }
+    let mut checked = 0;
+    for (i, name) in m.names.iter().enumerate() {
+        let candle = grads.get(m.vars[i].as_tensor());
+        let tape = step.grads[i].as_ref();
+        if !HostModel::is_world_model(name) {
+            assert!(tape.is_none(), "{name}: the world-model loss trains it");
+            continue;
+        }
+        let (Some(c), Some(t)) = (candle, tape) else { panic!("{name}: gradient missing") };
+        let e = rel(t, &flat(c));
+        assert!(e < 2e-3, "{name}: relative gradient error {e}");
+        checked += 1;
+    }
+    assert!(checked >= 25, "{checked} world-model gradients compared");
+    // Embeddings and posterior states (the beliefs' inputs).
+    let emb_c = out.embed.to_vec2::<f32>().unwrap();
+    let emb_c: Vec<f32> = (0..len)
+        .flat_map(|t| (0..b).flat_map(|i| emb_c[i * len + t].clone()).collect::<Vec<_>>())
+        .collect();
+    assert!(rel(&step.embed, &emb_c) < 1e-5);
+    let post_c = candle_posteriors(&out);
+    assert_eq!(step.post.stoch, post_c.stoch, "posterior samples differ");
+    assert!(rel(&step.post.deter, &post_c.deter) < 1e-5);
+
+    // Beliefs of chosen rows, both kinds, from the same random state.
+    let rows: Vec<usize> = (0..64).map(|k| (k * 37 + 5) % (b * len)).collect();
+    for kind in [BeliefKind::Delayed(10), BeliefKind::Delayed(3), BeliefKind::Posterior] {
+        let mut rc = SimRng::new(9, 0);
+        let mut rt = rc.clone();
+        let bc =
+            learn::beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rc, &rows).unwrap();
+        let bt =
+            engine::beliefs(&m, &params, &batch, &step, kind, HostSampling::Sample, &mut rt, &rows);
+        assert_eq!(bt.stoch, flat(&bc.stoch), "{kind:?}: belief samples differ");
+        let e = rel(&bt.deter, &flat(&bc.deter));
+        assert!(e < 1e-5, "{kind:?}: deterministic states differ by {e}");
+        assert_eq!(rc.uniform(), rt.uniform(), "{kind:?}: random streams diverged");
+    }
+    // A wrong acceptance rule would be seen: the delayed beliefs differ from the posteriors.
+    let mut rt = SimRng::new(9, 0);
+    let delayed = engine::beliefs(
+        &m,
+        &params,
+        &batch,
+        &step,
+        BeliefKind::Delayed(3),
+        HostSampling::Sample,
+        &mut rt,
+        &rows,
+    );
+    let mut rt = SimRng::new(9, 0);
+    let post = engine::beliefs(
+        &m,
+        &params,
+        &batch,
+        &step,
+        BeliefKind::Posterior,
+        HostSampling::Sample,
+        &mut rt,
+        &rows,
+    );
+    assert_ne!(delayed.deter, post.deter);
+}
+
+fn actor_critic_equal(backprop: bool) {
+    let r = replay();
+    let m = model();
+    let params = engine::snapshot(&m).unwrap();
+    let batch = batch(&r, 12);
+    let mut rng = SimRng::new(5, 0);
+    let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
+    let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
+    let starts = learn::beliefs(
+        &m,
+        &batch,
+        &out,
+        BeliefKind::Delayed(10),
+        HostSampling::Sample,
+        &mut rng,
+        &rows,
+    )
+    .unwrap();
+    let latents = Latents { deter: flat(&starts.deter), stoch: flat(&starts.stoch), n: rows.len() };
+    let cfg = ImagConfig { starts: rows.len(), backprop, ..ImagConfig::default() };
+    let mut ac_c = AcState { slow: m.critic_params(), range_ema: 3.0 };
+    let mut ac_t = AcState { slow: m.critic_params(), range_ema: 3.0 };
+    let mut rc = SimRng::new(6, 0);
+    let mut rt = rc.clone();
+    let oc = learn::actor_critic(&m, &starts, &mut ac_c, &cfg, &mut rc).unwrap();
+    let ot = engine::actor_critic(&m, &params, &latents, &mut ac_t, &cfg, &mut rt, 1).unwrap();
+    let (a, c) = (oc.actor.to_scalar::<f32>().unwrap(), oc.critic.to_scalar::<f32>().unwrap());
+    assert!((a - ot.actor).abs() < 1e-3 * a.abs().max(1e-2), "actor loss {a} vs {}", ot.actor);
+    assert!((c - ot.critic).abs() < 1e-4 * c.abs().max(1.0), "critic loss {c} vs {}", ot.critic);
+    assert!((oc.mean_return - ot.mean_return).abs() < 1e-4 * oc.mean_return.abs().max(1.0));
+    assert!((ac_c.range_ema - ac_t.range_ema).abs() < 1e-6 * ac_c.range_ema.abs().max(1.0));
+    let ga = oc.actor.backward().unwrap();
+    let gc = oc.critic.backward().unwrap();
+    let mut checked = 0;
+    for (i, name) in m.names.iter().enumerate() {
+        let candle = if name.starts_with("actor.") {
+            ga.get(m.vars[i].as_tensor())
+        } else if name.starts_with("critic.") {
+            gc.get(m.vars[i].as_tensor())
+        } else {
+            assert!(ot.grads[i].is_none(), "{name}: the actor-critic step trains it");
+            continue;
+        };
+        let (Some(c), Some(t)) = (candle, ot.grads[i].as_ref()) else {
+            panic!("{name}: gradient missing")
+        };
+        let e = rel(t, &flat(c));
+        assert!(e < 5e-3, "{name} (backprop {backprop}): relative gradient error {e}");
+        checked += 1;
+    }
+    assert_eq!(checked, 10);
+    assert_eq!(rc.uniform(), rt.uniform(), "random streams diverged");
+}
+
+#[test]
+fn reinforce_actor_critic_equals_candle() {
+    actor_critic_equal(false);
+}
+
+#[test]
+fn backprop_actor_critic_equals_candle() {
+    actor_critic_equal(true);
+}
