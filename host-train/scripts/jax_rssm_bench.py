@@ -4,7 +4,8 @@ The same model and batch as host-train: encoder, LayerNorm-GRU RSSM with S x C c
 latents (1% unimix, straight-through samples), decoder, two-hot reward head, continuation
 head, KL balancing with free bits, Adam with global-norm clipping; imagination of 15 steps
 from N starts with the actor, lambda-returns from a slow critic, REINFORCE actor loss with
-entropy bonus, two-hot critic loss. Not part of the test suite.
+entropy bonus (or, with --actor-grad backprop, the
+returns differentiated through the imagined dynamics), two-hot critic loss. Not part of the test suite.
 
 usage: python jax_rssm_bench.py [--deter 256 --hidden 256 --groups 16 --classes 16 --starts 1024 --reps 5]
 Prints JSON: milliseconds per world-model step and per actor-critic step (medians).
@@ -28,6 +29,7 @@ p.add_argument("--length", type=int, default=64)
 p.add_argument("--starts", type=int, default=1024)
 p.add_argument("--horizon", type=int, default=15)
 p.add_argument("--reps", type=int, default=5)
+p.add_argument("--actor-grad", choices=["reinforce", "backprop"], default="reinforce")
 a = p.parse_args()
 O, A, T, H, S, C = a.obs, a.act, a.deter, a.hidden, a.groups, a.classes
 Z, F, BINS = S * C, T + S * C, 255
@@ -161,19 +163,24 @@ def wm_update(p, st, batch, key):
     return p, st, loss, starts
 
 
+BACKPROP = a.actor_grad == "backprop"
+sg = (lambda x: x) if BACKPROP else jax.lax.stop_gradient
+
+
 def imagine(wmp, ap, h, z, key):
     def step(carry, _):
         h, z, k = carry
         k, k1, k2 = jax.random.split(k, 3)
         feat = jnp.concatenate([h, z], -1)
-        y = mlp(ap, jax.lax.stop_gradient(feat))
+        y = mlp(ap, sg(feat))
         mean, std = jnp.tanh(y[:, :A]), 0.9 * jax.nn.sigmoid(y[:, A:] + 2) + 0.1
-        raw = jax.lax.stop_gradient(mean + std * jax.random.normal(k1, mean.shape))
+        # backprop: the reparameterised action carries the actor's gradient into the dynamics.
+        raw = sg(mean + std * jax.random.normal(k1, mean.shape))
         logp = (-0.5 * ((raw - mean) / std) ** 2 - jnp.log(std) - 0.9189385).sum(-1)
         ent = jnp.log(std).sum(-1)
         h2 = transition(wmp, h, z, jnp.clip(raw, -1, 1))
         z2 = sample(k2, probs(mlp(wmp["prior"], h2)))
-        return (jax.lax.stop_gradient(h2), jax.lax.stop_gradient(z2), k), (feat, logp, ent)
+        return (sg(h2), sg(z2), k), (feat, logp, ent)
 
     (hN, zN, _), (feats, logps, ents) = jax.lax.scan(step, (h, z, key), None, length=a.horizon)
     return jnp.concatenate([feats, jnp.concatenate([hN, zN], -1)[None]], 0), logps, ents
@@ -192,11 +199,14 @@ def ac_loss(params, wmp, slow, h, z, key):
         return out, out
 
     _, rets = jax.lax.scan(ret, val[-1], (rew, cont, val[1:]), reverse=True)
-    rets = jax.lax.stop_gradient(rets)
     w = jax.lax.stop_gradient(jnp.cumprod(jnp.concatenate([jnp.ones_like(cont[:1]), cont[:-1]], 0), 0))
-    scale = jnp.maximum(1.0, jnp.percentile(rets, 95) - jnp.percentile(rets, 5))
-    adv = (rets - val[:-1]) / scale
-    actor = (w * (-logps * adv - 3e-4 * ents)).mean()
+    scale = jax.lax.stop_gradient(jnp.maximum(1.0, jnp.percentile(rets, 95) - jnp.percentile(rets, 5)))
+    if BACKPROP:
+        actor = (w * (-rets / scale - 3e-4 * ents)).mean()
+    else:
+        adv = (jax.lax.stop_gradient(rets) - val[:-1]) / scale
+        actor = (w * (-logps * adv - 3e-4 * ents)).mean()
+    rets = jax.lax.stop_gradient(rets)
     critic = (w * -(jax.nn.log_softmax(mlp(cp, jax.lax.stop_gradient(feats[:-1])), -1) * two_hot(rets)).sum(-1)).mean()
     return actor + critic
 
@@ -237,5 +247,5 @@ wm_times.sort()
 ac_times.sort()
 print(json.dumps({
     "jax": jax.__version__, "deter": T, "hidden": H, "latents": f"{S}x{C}", "starts": a.starts,
-    "world_model_ms": wm_times[len(wm_times) // 2], "actor_critic_ms": ac_times[len(ac_times) // 2],
+    "actor_grad": a.actor_grad, "world_model_ms": wm_times[len(wm_times) // 2], "actor_critic_ms": ac_times[len(ac_times) // 2],
 }))

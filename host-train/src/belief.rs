@@ -11,7 +11,7 @@
 //! start is taken as fully received before it (its first state is the initial latent), a
 //! documented approximation.
 
-use crate::learn::{WorldOut, uniforms};
+use crate::learn::WorldOut;
 use crate::model::{HostModel, HostSampling, LatentT};
 use crate::replay::Batch;
 use candle_core::{Result, Tensor};
@@ -113,14 +113,15 @@ pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
 
 /// The beliefs at batch rows `rows` (batch-major `i * len + t`, in that order, repeats
 /// allowed), detached. Only the chosen rows' windows are rolled, so asking for the
-/// imagination starts alone costs a fraction of every row.
+/// imagination starts alone costs a fraction of every row. Samples use the world-model
+/// pass's draws for the same (row, step), so where every frame so far was usable the final
+/// chain is the world model's posterior chain.
 pub fn beliefs(
     m: &HostModel,
     batch: &Batch,
     out: &WorldOut,
     kind: BeliefKind,
     sampling: HostSampling,
-    rng: &mut SimRng,
     rows: &[usize],
 ) -> Result<LatentT> {
     let dev = &m.device;
@@ -143,10 +144,9 @@ pub fn beliefs(
         return select(&stack(&out.post)?, rows);
     };
     let d = d as usize;
-    let groups = m.dims.groups as usize;
-    // Keyed draws per (row, step), shared by the final chain and the window rolls, as
-    // filter-core keys its samples by tick.
-    let draws = uniforms(rng, b * len, groups);
+    // Keyed draws per (row, step), shared by the world-model pass, the final chain and the
+    // window rolls, as filter-core keys its samples by tick.
+    let draws = &out.draws;
     let step = |i: usize, t: usize| &batch.steps[i * len + t];
     // Window start: a fresh latent (the step is marked first), as in the world-model pass.
     let usable = |i: usize, tau: usize, by: usize| -> bool {

@@ -48,6 +48,9 @@ pub struct ModelBench {
     pub world_model_ms: f64,
     /// Delay-aware beliefs of the imagination starts (what an update rebuilds), ms.
     pub beliefs_ms: f64,
+    /// The beliefs ran beside the world model's backward pass (two threads): their time is
+    /// inside `world_model_ms` and not added to the total.
+    pub beliefs_overlap: bool,
     /// Baseline in the same run: the beliefs of every batch row (16 x 64), ms.
     pub beliefs_all_rows_ms: f64,
     /// The imagined rollout (horizon 15 from every start), ms.
@@ -107,6 +110,7 @@ pub fn bench_model(
     let imag = ImagConfig { starts, backprop, ..ImagConfig::default() };
     let threads = crate::tape::threads();
     let kind = BeliefKind::Delayed(10);
+    let mut overlapped = false;
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rep in 0..reps + 1 {
@@ -120,10 +124,10 @@ pub fn bench_model(
                 let w = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
-                let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &rows)?;
+                let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &rows)?;
                 let b = s.elapsed().as_secs_f64();
                 let s = Instant::now();
-                beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rng, &every)?;
+                beliefs(&m, &batch, &out, kind, HostSampling::Sample, &every)?;
                 let all = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
@@ -132,26 +136,52 @@ pub fn bench_model(
                 (w, b, all, s.elapsed().as_secs_f64(), o.imagine_secs)
             }
             Engine::Tape => {
+                // As the trainer: every loss at the same parameters, then the optimisers.
                 let s = Instant::now();
                 let params = engine::snapshot(&m)?;
-                let out = engine::world_step(&m, &params, &batch, &mut rng, threads);
-                wm_opt.step_flat(&out.grads, &m.vars)?;
-                let w = s.elapsed().as_secs_f64();
-                let s = Instant::now();
-                let params = engine::snapshot(&m)?;
-                let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
                 let sampling = HostSampling::Sample;
-                let bel =
-                    engine::beliefs(&m, &params, &batch, &out, kind, sampling, &mut rng, &rows);
-                let b = s.elapsed().as_secs_f64();
+                let (out, bel) = if threads > 1 {
+                    // The world model's backward pass beside the beliefs (as the trainer).
+                    let r = engine::world_step_and_starts(
+                        &m,
+                        &params,
+                        &batch,
+                        kind,
+                        sampling,
+                        imag.starts,
+                        &mut rng,
+                        threads,
+                    );
+                    (r.0, Some((r.1, r.2)))
+                } else {
+                    (engine::world_step(&m, &params, &batch, &mut rng, 1), None)
+                };
+                let w = s.elapsed().as_secs_f64();
+                let (bel, b) = match bel {
+                    Some((bel, secs)) => {
+                        overlapped = true;
+                        (bel, secs)
+                    }
+                    None => {
+                        let s = Instant::now();
+                        let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
+                        let bel = engine::beliefs(&m, &params, &batch, &out, kind, sampling, &rows);
+                        (bel, s.elapsed().as_secs_f64())
+                    }
+                };
                 let s = Instant::now();
-                engine::beliefs(&m, &params, &batch, &out, kind, sampling, &mut rng, &every);
+                engine::beliefs(&m, &params, &batch, &out, kind, sampling, &every);
                 let all = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let o = engine::actor_critic(&m, &params, &bel, &mut ac, &imag, &mut rng, threads)?;
+                let a = s.elapsed().as_secs_f64();
+                let s = Instant::now();
+                wm_opt.step_flat(&out.grads, &m.vars)?;
+                let w = w + s.elapsed().as_secs_f64();
+                let s = Instant::now();
                 a_opt.step_flat(&o.grads, &m.vars)?;
                 c_opt.step_flat(&o.grads, &m.vars)?;
-                (w, b, all, s.elapsed().as_secs_f64(), o.imagine_secs)
+                (w, b, all, a + s.elapsed().as_secs_f64(), o.imagine_secs)
             }
         };
         update_slow(&m, &mut ac)?;
@@ -180,8 +210,9 @@ pub fn bench_model(
         beliefs_all_rows_ms: median(t_all) * 1e3,
         imagination_ms: i,
         actor_critic_ms: a,
-        total_ms: w + b + i + a,
-        updates_per_s: 1e3 / (w + b + i + a),
+        beliefs_overlap: overlapped,
+        total_ms: w + if overlapped { 0.0 } else { b } + i + a,
+        updates_per_s: 1e3 / (w + if overlapped { 0.0 } else { b } + i + a),
     })
 }
 
@@ -238,7 +269,7 @@ pub fn text(rows: &[ModelBench]) -> String {
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11.1} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>11.1} ({:.1}x)\n",
+            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>11.1} ({:.1}x)\n",
             r.model,
             match r.engine {
                 Engine::Candle => "candle",
@@ -247,7 +278,7 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.actor_grad,
             r.imagination,
             r.world_model_ms,
-            r.beliefs_ms,
+            if r.beliefs_overlap { format!("({:.1})", r.beliefs_ms) } else { format!("{:.1}", r.beliefs_ms) },
             r.imagination_ms,
             r.actor_critic_ms,
             r.total_ms,
@@ -255,6 +286,9 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.beliefs_all_rows_ms,
             r.beliefs_all_rows_ms / r.beliefs_ms
         ));
+    }
+    if rows.iter().any(|r| r.beliefs_overlap) {
+        s.push_str("(beliefs in parentheses ran beside the world model's backward pass, on the second thread: inside wm ms, not added to the total)\n");
     }
     s
 }

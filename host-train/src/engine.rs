@@ -196,6 +196,9 @@ pub struct WorldStep {
     pub embed: Vec<f32>,
     /// The posterior states of the pass, time-major.
     pub post: Latents,
+    /// The uniforms of each posterior sample, `[i * len + t][group]` (as
+    /// [`crate::learn::WorldOut::draws`]).
+    pub draws: Vec<Vec<f32>>,
 }
 
 fn time_major(batch: &Batch) -> impl Iterator<Item = &crate::replay::Step> {
@@ -211,6 +214,20 @@ pub fn world_step(
     rng: &mut SimRng,
     threads: usize,
 ) -> WorldStep {
+    let (tape, loss, mut step) = world_forward(m, params, batch, rng, threads);
+    step.grads = tape.backward(loss);
+    step
+}
+
+/// The world-model pass without its backward pass: the tape, the loss node and the step's
+/// outputs (`grads` empty), so that the backward pass can run beside the beliefs.
+pub fn world_forward<'p>(
+    m: &HostModel,
+    params: &'p [Mat],
+    batch: &Batch,
+    rng: &mut SimRng,
+    threads: usize,
+) -> (Tape<'p>, Node, WorldStep) {
     let (d, l) = (m.dims, Layout::new(m));
     let (b, len) = (batch.b, batch.len);
     let rows = b * len;
@@ -226,6 +243,7 @@ pub fn world_step(
     let mut deter = n.t.leaf(b, tdim, vec![0.0; b * tdim]);
     let mut stoch = n.t.leaf(b, zdim, vec![0.0; b * zdim]);
     let (mut deters, mut stochs, mut posts) = (Vec::new(), Vec::new(), Vec::new());
+    let mut draws = vec![Vec::new(); rows];
     for t in 0..len {
         let step = |i: usize| &batch.steps[i * len + t];
         let keep: Vec<f32> = (0..b).map(|i| if step(i).is_first { 0.0 } else { 1.0 }).collect();
@@ -246,6 +264,9 @@ pub fn world_step(
         let post = n.probs(logits);
         let u = uniforms(rng, b, d.groups as usize);
         stoch = n.stoch(post, HostSampling::Sample, Some(&u));
+        for (i, ui) in u.into_iter().enumerate() {
+            draws[i * len + t] = ui;
+        }
         deter = h;
         deters.push(deter);
         stochs.push(stoch);
@@ -291,16 +312,55 @@ pub fn world_step(
         mean(tape.value(dyn_kl)),
         mean(tape.value(rep_kl)),
     ];
-    WorldStep {
+    let step = WorldStep {
         loss: tape.scalar(loss),
         parts,
-        grads: tape.backward(loss),
+        grads: Vec::new(),
         embed: tape.value(embed).to_vec(),
         post: Latents {
             deter: tape.value(deter_all).to_vec(),
             stoch: tape.value(stoch_all).to_vec(),
             n: rows,
         },
+        draws,
+    };
+    (tape, loss, step)
+}
+
+/// The world-model step and the beliefs of `starts` imagination starts drawn from its rows
+/// (as [`world_step`], [`crate::belief::pick_rows`] and [`beliefs`] in turn, same random
+/// draws), with the world model's backward pass on a second thread beside the beliefs when
+/// `threads > 1`; also the seconds the beliefs took.
+#[allow(clippy::too_many_arguments)]
+pub fn world_step_and_starts(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    kind: BeliefKind,
+    sampling: HostSampling,
+    starts: usize,
+    rng: &mut SimRng,
+    threads: usize,
+) -> (WorldStep, Latents, f64) {
+    let (tape, loss, mut step) = world_forward(m, params, batch, rng, 1);
+    let rows = crate::belief::pick_rows(batch.b * batch.len, starts, rng);
+    let timed_beliefs = |step: &WorldStep| {
+        let clock = std::time::Instant::now();
+        let latents = beliefs(m, params, batch, step, kind, sampling, &rows);
+        (latents, clock.elapsed().as_secs_f64())
+    };
+    if threads > 1 {
+        let (grads, (latents, secs)) = std::thread::scope(|s| {
+            let backward = s.spawn(|| tape.backward(loss));
+            let latents = timed_beliefs(&step);
+            (backward.join().expect("world-model backward thread"), latents)
+        });
+        step.grads = grads;
+        (step, latents, secs)
+    } else {
+        step.grads = tape.backward(loss);
+        let (latents, secs) = timed_beliefs(&step);
+        (step, latents, secs)
     }
 }
 
@@ -330,22 +390,30 @@ fn masked_step(
     let r = mask.len();
     let a = n.t.leaf(r, n.d.act as usize, action);
     let h = n.transition(deter, stoch, a);
-    let zdim = n.d.stoch() as usize;
+    let (zdim, tdim, hdim) = (n.d.stoch() as usize, n.d.deter as usize, n.d.hidden as usize);
     let mut logits = vec![0f32; r * zdim];
-    if mask.iter().any(|m| !m) {
-        let p = n.head(h, n.l.prior);
-        for k in (0..r).filter(|k| !mask[*k]) {
-            logits[k * zdim..(k + 1) * zdim]
-                .copy_from_slice(&n.t.value(p)[k * zdim..(k + 1) * zdim]);
+    // Each head runs on the rows that use it only (forward only: the rows are copied out).
+    for posterior in [false, true] {
+        let pick: Vec<usize> = (0..r).filter(|k| mask[*k] == posterior).collect();
+        if pick.is_empty() {
+            continue;
         }
-    }
-    if mask.iter().any(|m| *m) {
-        let e = n.t.leaf(r, n.d.hidden as usize, embed);
-        let ep = n.embed_part(e);
-        let p = n.post_logits(h, ep);
-        for k in (0..r).filter(|k| mask[*k]) {
-            logits[k * zdim..(k + 1) * zdim]
-                .copy_from_slice(&n.t.value(p)[k * zdim..(k + 1) * zdim]);
+        let hv = n.t.value(h);
+        let rows: Vec<f32> =
+            pick.iter().flat_map(|k| hv[k * tdim..(k + 1) * tdim].to_vec()).collect();
+        let hs = n.t.leaf(pick.len(), tdim, rows);
+        let p = if posterior {
+            let e: Vec<f32> =
+                pick.iter().flat_map(|k| embed[k * hdim..(k + 1) * hdim].to_vec()).collect();
+            let e = n.t.leaf(pick.len(), hdim, e);
+            let ep = n.embed_part(e);
+            n.post_logits(hs, ep)
+        } else {
+            n.head(hs, n.l.prior)
+        };
+        let pv = n.t.value(p);
+        for (j, k) in pick.iter().enumerate() {
+            logits[k * zdim..(k + 1) * zdim].copy_from_slice(&pv[j * zdim..(j + 1) * zdim]);
         }
     }
     let logits = n.t.leaf(r, zdim, logits);
@@ -356,7 +424,10 @@ fn masked_step(
 
 /// The beliefs at batch rows `rows` (batch-major `i * len + t`), as
 /// [`crate::belief::beliefs`] (same acceptance rules, recursion and random draws), computed
-/// forward only on the current parameters from the world-model step's embeddings.
+/// forward only from the world-model step's embeddings, posteriors and draws. `params` must
+/// be the parameters that step ran with: then the final chain (posterior where a frame was
+/// ever usable, prior where it was lost) is the world model's posterior chain until a
+/// sequence's first lost frame, and only the sequences past one are stepped.
 #[allow(clippy::too_many_arguments)]
 pub fn beliefs(
     m: &HostModel,
@@ -365,7 +436,6 @@ pub fn beliefs(
     wm: &WorldStep,
     kind: BeliefKind,
     sampling: HostSampling,
-    rng: &mut SimRng,
     rows: &[usize],
 ) -> Latents {
     let (b, len) = (batch.b, batch.len);
@@ -393,31 +463,62 @@ pub fn beliefs(
     let d = d as usize;
     let mut tape = Tape::new(params, vec![false; params.len()], 1);
     let mut n = Net { t: &mut tape, l: Layout::new(m), d: m.dims };
-    let draws = uniforms(rng, b * len, m.dims.groups as usize);
+    let draws = &wm.draws;
     let step = |i: usize, t: usize| &batch.steps[i * len + t];
     let usable = |i: usize, tau: usize, by: usize| -> bool {
         step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
     };
     let embed_row = |i: usize, t: usize| &wm.embed[(t * b + i) * hdim..(t * b + i + 1) * hdim];
-    // The final chain (time-major): posterior where the frame was ever usable, prior where lost.
-    let mut chain = Latents { deter: Vec::new(), stoch: Vec::new(), n: b * len };
-    let mut deter = n.t.leaf(b, tdim, vec![0.0; b * tdim]);
-    let mut stoch = n.t.leaf(b, zdim, vec![0.0; b * zdim]);
+    // The final chain (time-major): the world model's chain while a sequence has lost no
+    // frame since its start (same parameters, inputs and draws); stepped past a loss. With
+    // sampling other than the world model's, every sequence is stepped.
+    let mut chain = wm.post.clone();
+    let mut diverged = vec![sampling != HostSampling::Sample; b];
     for t in 0..len {
-        let keep: Vec<f32> = (0..b).map(|i| if step(i, t).is_first { 0.0 } else { 1.0 }).collect();
-        deter = n.t.scale_rows(deter, keep.clone());
-        stoch = n.t.scale_rows(stoch, keep.clone());
-        let a = (0..b).flat_map(|i| {
-            let k = keep[i];
-            step(i, t).prev_action.iter().map(move |v| v * k)
-        });
-        let e = (0..b).flat_map(|i| embed_row(i, t).to_vec()).collect();
+        for (i, div) in diverged.iter_mut().enumerate() {
+            if step(i, t).is_first && sampling == HostSampling::Sample {
+                *div = false;
+            }
+            if step(i, t).delay.is_none_or(|dl| dl as usize > d) {
+                *div = true;
+            }
+        }
+        let live: Vec<usize> = (0..b).filter(|i| diverged[*i]).collect();
+        if live.is_empty() {
+            continue;
+        }
+        let keep: Vec<f32> =
+            live.iter().map(|i| if t == 0 || step(*i, t).is_first { 0.0 } else { 1.0 }).collect();
+        let prev = |x: &[f32], w: usize, i: usize, k: f32| -> Vec<f32> {
+            if k == 0.0 {
+                vec![0.0; w]
+            } else {
+                x[((t - 1) * b + i) * w..((t - 1) * b + i + 1) * w].to_vec()
+            }
+        };
+        let pd: Vec<f32> =
+            live.iter().zip(&keep).flat_map(|(i, k)| prev(&chain.deter, tdim, *i, *k)).collect();
+        let pz: Vec<f32> =
+            live.iter().zip(&keep).flat_map(|(i, k)| prev(&chain.stoch, zdim, *i, *k)).collect();
+        let a: Vec<f32> = live
+            .iter()
+            .zip(&keep)
+            .flat_map(|(i, k)| step(*i, t).prev_action.iter().map(|v| v * k).collect::<Vec<_>>())
+            .collect();
+        let e: Vec<f32> = live.iter().flat_map(|i| embed_row(*i, t).to_vec()).collect();
         let mask: Vec<bool> =
-            (0..b).map(|i| step(i, t).delay.is_some_and(|dl| dl as usize <= d)).collect();
-        let u: Vec<Vec<f32>> = (0..b).map(|i| draws[i * len + t].clone()).collect();
-        (deter, stoch) = masked_step(&mut n, deter, stoch, a.collect(), e, &mask, sampling, &u);
-        chain.deter.extend_from_slice(n.t.value(deter));
-        chain.stoch.extend_from_slice(n.t.value(stoch));
+            live.iter().map(|i| step(*i, t).delay.is_some_and(|dl| dl as usize <= d)).collect();
+        let u: Vec<Vec<f32>> = live.iter().map(|i| draws[i * len + t].clone()).collect();
+        let dn = n.t.leaf(live.len(), tdim, pd);
+        let zn = n.t.leaf(live.len(), zdim, pz);
+        let (h, z) = masked_step(&mut n, dn, zn, a, e, &mask, sampling, &u);
+        for (k, i) in live.iter().enumerate() {
+            let row = t * b + i;
+            chain.deter[row * tdim..(row + 1) * tdim]
+                .copy_from_slice(&n.t.value(h)[k * tdim..(k + 1) * tdim]);
+            chain.stoch[row * zdim..(row + 1) * zdim]
+                .copy_from_slice(&n.t.value(z)[k * zdim..(k + 1) * zdim]);
+        }
     }
     let r = rows.len();
     let mut start_of = vec![0usize; b * len];
@@ -515,47 +616,65 @@ pub struct AcStep {
     pub imagine_secs: f64,
 }
 
-/// Imagines `cfg.horizon` steps from every start and returns the actor's and critic's losses
-/// and gradients (as [`crate::learn::actor_critic`], whose random draws it repeats in order).
-pub fn actor_critic(
+/// One part's imagined rollout and heads, before the return scale is known.
+struct Imagined<'p> {
+    tape: Tape<'p>,
+    /// Features of every imagined step, `[(h + 1) * count, feat]`, step-major.
+    all: Node,
+    ents: Vec<Node>,
+    logps: Vec<Node>,
+    /// The lambda-returns as a node (backprop: the actor's objective).
+    rets: Option<Node>,
+    returns: Vec<f32>,
+    values: Vec<f32>,
+    w: Vec<f32>,
+    count: usize,
+    imagine_secs: f64,
+}
+
+/// The random draws of one imagined step for every start, in the order the sequential
+/// rollout takes them: the actions' normals, then the latents' uniforms.
+struct StepDraws {
+    noise: Vec<f32>,
+    uniforms: Vec<Vec<f32>>,
+}
+
+/// Imagination and heads for the starts `range` (forward only; the losses wait for the
+/// return scale of all parts).
+#[allow(clippy::too_many_arguments)]
+fn imagine_part<'p>(
     m: &HostModel,
-    params: &[Mat],
+    params: &'p [Mat],
+    slow: &[Mat],
     starts: &Latents,
-    ac: &mut AcState,
+    range: std::ops::Range<usize>,
+    draws: &[StepDraws],
     cfg: &ImagConfig,
-    rng: &mut SimRng,
     threads: usize,
-) -> candle_core::Result<AcStep> {
+) -> Imagined<'p> {
     let (d, l) = (m.dims, Layout::new(m));
     let pick = |name: &str| name.starts_with("actor.") || name.starts_with("critic.");
     let mut tape = Tape::new(params, trainable(m, pick), threads);
-    let slow: Vec<Mat> = ac
-        .slow
-        .iter()
-        .map(|t| {
-            let (r, c) = t.dims2()?;
-            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
-        })
-        .collect::<candle_core::Result<_>>()?;
     let mut n = Net { t: &mut tape, l, d };
     let slow: [Node; 5] =
         std::array::from_fn(|i| n.t.leaf(slow[i].rows, slow[i].cols, slow[i].data.clone()));
     let (tdim, zdim, act) = (d.deter as usize, d.stoch() as usize, d.act as usize);
-    let groups = d.groups as usize;
-    let count = starts.n;
-    let mut deter = n.t.leaf(count, tdim, starts.deter.clone());
-    let mut stoch = n.t.leaf(count, zdim, starts.stoch.clone());
+    let count = range.len();
+    let mut deter =
+        n.t.leaf(count, tdim, starts.deter[range.start * tdim..range.end * tdim].to_vec());
+    let mut stoch =
+        n.t.leaf(count, zdim, starts.stoch[range.start * zdim..range.end * zdim].to_vec());
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
     let clock = std::time::Instant::now();
     let h = cfg.horizon;
-    for _ in 0..h {
+    for step in draws.iter().take(h) {
         let feat = n.t.cat_cols(&[deter, stoch]);
         let y = n.head(feat, l.actor);
         let mean = n.t.narrow_cols(y, 0, act);
         let mean = n.t.tanh(mean);
         let std = n.t.narrow_cols(y, act, act);
         let std = n.t.std_head(std);
-        let noise: Vec<f32> = (0..count * act).map(|_| rng.normal() as f32).collect();
+        let noise = step.noise[range.start * act..range.end * act].to_vec();
         let log_std = n.t.log(std);
         ents.push(n.t.sum_cols(log_std));
         let a = if cfg.backprop {
@@ -569,11 +688,11 @@ pub fn actor_critic(
             let clamped = raw.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
             n.t.leaf(count, act, clamped)
         };
-        let u = uniforms(rng, count, groups);
+        let u = &step.uniforms[range.clone()];
         let next = n.transition(deter, stoch, a);
         let prior = n.head(next, l.prior);
         let prior = n.probs(prior);
-        stoch = n.stoch(prior, HostSampling::Sample, Some(&u));
+        stoch = n.stoch(prior, HostSampling::Sample, Some(u));
         deter = next;
         if !cfg.backprop {
             deter = n.t.detach(deter);
@@ -601,7 +720,8 @@ pub fn actor_critic(
             acc *= conts_v[k * count + i];
         }
     }
-    let (returns_v, actor) = if cfg.backprop {
+    let values_v = n.t.value(values).to_vec();
+    let (rets, returns) = if cfg.backprop {
         let at = |t: &mut Tape, x: Node, k: usize| t.narrow_rows(x, k * count, count);
         let mut next = at(n.t, values, h);
         let mut rets = vec![next; h];
@@ -618,14 +738,9 @@ pub fn actor_critic(
             rets[k] = next;
         }
         let returns = n.t.cat_rows(&rets);
-        let returns_v = n.t.value(returns).to_vec();
-        let scale = update_scale(ac, &returns_v);
-        let ent = n.t.cat_rows(&ents);
-        let a1 = n.t.weighted_mean(returns, w.iter().map(|w| -w / scale as f32).collect());
-        let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32).collect());
-        (returns_v, (n.t.add(a1, a2), scale))
+        (Some(returns), n.t.value(returns).to_vec())
     } else {
-        let (rv, vv, cv) = (n.t.value(rewards), n.t.value(values), &conts_v);
+        let (rv, vv, cv) = (n.t.value(rewards), &values_v, &conts_v);
         let mut returns = vec![0f32; h * count];
         for i in 0..count {
             let mut next = vv[h * count + i];
@@ -637,32 +752,132 @@ pub fn actor_critic(
                 returns[k * count + i] = next;
             }
         }
-        let scale = update_scale(ac, &returns);
-        let adv: Vec<f32> =
-            (0..h * count).map(|j| ((returns[j] - vv[j]) as f64 / scale) as f32).collect();
-        let logp = n.t.cat_rows(&logps);
-        let ent = n.t.cat_rows(&ents);
-        let a1 = n.t.weighted_mean(logp, (0..h * count).map(|j| -adv[j] * w[j]).collect());
-        let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32).collect());
-        (returns, (n.t.add(a1, a2), scale))
+        (None, returns)
     };
-    let (actor, scale) = actor;
+    Imagined { tape, all, ents, logps, rets, returns, values: values_v, w, count, imagine_secs }
+}
+
+/// A part's actor loss, critic loss and gradients.
+type PartResult = (f32, f32, Vec<Option<Vec<f32>>>);
+
+/// One part's losses at the common return scale, each weighted by the part's share of the
+/// starts (so that the parts' losses and gradients add up to those of one whole batch), and
+/// their gradients.
+fn finish_part(
+    m: &HostModel,
+    mut im: Imagined<'_>,
+    scale: f64,
+    share: f32,
+    cfg: &ImagConfig,
+) -> PartResult {
+    let (d, l) = (m.dims, Layout::new(m));
+    let n = &mut Net { t: &mut im.tape, l, d };
+    let (h, count, w) = (cfg.horizon, im.count, &im.w);
+    let ent = n.t.cat_rows(&im.ents);
+    let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32 * share).collect());
+    let a1 = match im.rets {
+        Some(returns) => {
+            n.t.weighted_mean(returns, w.iter().map(|w| -w / scale as f32 * share).collect())
+        }
+        None => {
+            let adv: Vec<f32> = (0..h * count)
+                .map(|j| ((im.returns[j] - im.values[j]) as f64 / scale) as f32)
+                .collect();
+            let logp = n.t.cat_rows(&im.logps);
+            n.t.weighted_mean(logp, (0..h * count).map(|j| -adv[j] * w[j] * share).collect())
+        }
+    };
+    let actor = n.t.add(a1, a2);
     // The critic learns on the (detached) features of the imagined steps.
-    let before = n.t.narrow_rows(all, 0, h * count);
+    let before = n.t.narrow_rows(im.all, 0, h * count);
     let before = n.t.detach(before);
     let logits = n.head(before, l.critic);
-    let ce = n.t.softmax_xent(logits, two_hot_values(&returns_v));
-    let critic = n.t.weighted_mean(ce, w);
+    let ce = n.t.softmax_xent(logits, two_hot_values(&im.returns));
+    let critic = n.t.weighted_mean(ce, w.iter().map(|w| w * share).collect());
     let total = n.t.add(actor, critic);
-    let mean_return = returns_v.iter().sum::<f32>() / returns_v.len() as f32;
-    Ok(AcStep {
-        actor: tape.scalar(actor),
-        critic: tape.scalar(critic),
-        grads: tape.backward(total),
-        mean_return,
-        scale,
-        imagine_secs,
-    })
+    (im.tape.scalar(actor), im.tape.scalar(critic), im.tape.backward(total))
+}
+
+/// Imagines `cfg.horizon` steps from every start and returns the actor's and critic's losses
+/// and gradients (as [`crate::learn::actor_critic`], whose random draws it repeats in order).
+///
+/// The starts are split into two parts that run on two threads when `threads > 1` (in turn
+/// otherwise, with the same result): the rollouts and heads first, then, with the return
+/// scale of all returns, each part's losses and backward pass; the gradients are summed.
+pub fn actor_critic(
+    m: &HostModel,
+    params: &[Mat],
+    starts: &Latents,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+    threads: usize,
+) -> candle_core::Result<AcStep> {
+    let slow: Vec<Mat> = ac
+        .slow
+        .iter()
+        .map(|t| {
+            let (r, c) = t.dims2()?;
+            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let (count, act, groups) = (starts.n, m.dims.act as usize, m.dims.groups as usize);
+    let draws: Vec<StepDraws> = (0..cfg.horizon)
+        .map(|_| StepDraws {
+            noise: (0..count * act).map(|_| rng.normal() as f32).collect(),
+            uniforms: uniforms(rng, count, groups),
+        })
+        .collect();
+    let half = count / 2;
+    let ranges: Vec<std::ops::Range<usize>> =
+        if half == 0 { std::iter::once(0..count).collect() } else { vec![0..half, half..count] };
+    // Each part's matrix products run on its part's thread (gemm's own threads only
+    // contend with the other part).
+    let run = |r: std::ops::Range<usize>| imagine_part(m, params, &slow, starts, r, &draws, cfg, 1);
+    let parts: Vec<Imagined<'_>> = if threads > 1 && ranges.len() == 2 {
+        std::thread::scope(|s| {
+            let second = s.spawn(|| run(ranges[1].clone()));
+            let first = run(ranges[0].clone());
+            vec![first, second.join().expect("imagination thread")]
+        })
+    } else {
+        ranges.iter().map(|r| run(r.clone())).collect()
+    };
+    // The return scale and the mean return over all parts, returns step-major within each.
+    let all_returns: Vec<f32> = parts.iter().flat_map(|p| p.returns.iter().copied()).collect();
+    let scale = update_scale(ac, &all_returns);
+    let mean_return = all_returns.iter().sum::<f32>() / all_returns.len() as f32;
+    let imagine_secs = if threads > 1 {
+        parts.iter().map(|p| p.imagine_secs).fold(0.0, f64::max)
+    } else {
+        parts.iter().map(|p| p.imagine_secs).sum()
+    };
+    let shares: Vec<f32> = parts.iter().map(|p| p.count as f32 / count as f32).collect();
+    let finished: Vec<PartResult> = if threads > 1 && parts.len() == 2 {
+        let mut it = parts.into_iter();
+        let (p0, p1) = (it.next().expect("two parts"), it.next().expect("two parts"));
+        std::thread::scope(|s| {
+            let second = s.spawn(|| finish_part(m, p1, scale, shares[1], cfg));
+            let first = finish_part(m, p0, scale, shares[0], cfg);
+            vec![first, second.join().expect("actor-critic thread")]
+        })
+    } else {
+        parts.into_iter().zip(&shares).map(|(p, s)| finish_part(m, p, scale, *s, cfg)).collect()
+    };
+    let (mut actor, mut critic) = (0.0, 0.0);
+    let mut grads: Vec<Option<Vec<f32>>> = vec![None; m.vars.len()];
+    for (a, c, g) in finished {
+        actor += a;
+        critic += c;
+        for (total, part) in grads.iter_mut().zip(g) {
+            match (total.as_mut(), part) {
+                (Some(t), Some(p)) => t.iter_mut().zip(&p).for_each(|(t, p)| *t += p),
+                (None, Some(p)) => *total = Some(p),
+                _ => {}
+            }
+        }
+    }
+    Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs })
 }
 
 fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {

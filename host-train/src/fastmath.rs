@@ -14,9 +14,14 @@ const ROUND: f32 = 12_582_912.0;
 /// `e^x`.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    // min/max rather than `clamp` (which LLVM does not vectorise); NaN is put back at the end.
+    let xc = if x < -87.0 { -87.0 } else { x };
+    let xc = if xc > 88.0 { 88.0 } else { xc };
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    // The integer n, read from t's mantissa (no float-to-int conversion in the loop).
+    let k = t.to_bits() as i32 - ROUND.to_bits() as i32;
+    let r = xc - n * 0.693_359_4 + n * 2.121_944_4e-4;
     let p = 1.987_569_1e-4;
     let p = p * r + 1.398_199_9e-3;
     let p = p * r + 8.333_452e-3;
@@ -24,9 +29,9 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
-    // 2^n from its exponent bits; n is in [-126, 127] after the clamp. NaN gives n = 0 and
-    // stays NaN through `y`.
-    y * f32::from_bits((((n as i32) + 127) as u32) << 23)
+    // 2^n from its exponent bits (n is in [-126, 127] after the clamp).
+    let y = y * f32::from_bits(((k + 127) as u32) << 23);
+    if x.is_nan() { x } else { y }
 }
 
 /// `1 / (1 + e^-x)`.
@@ -73,5 +78,42 @@ mod tests {
             assert!((tanh(x) - x.tanh()).abs() <= 2e-7, "tanh({x}) {} vs {}", tanh(x), x.tanh());
         }
         assert!(tanh(f32::NAN).is_nan() && sigmoid(f32::NAN).is_nan());
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    #[test]
+    #[ignore]
+    fn exp_speed() {
+        let xs: Vec<f32> = (0..1_000_000).map(|i| (i as f32) * 1e-5 - 5.0).collect();
+        let t = std::time::Instant::now();
+        let a: Vec<f32> = xs.iter().map(|x| super::exp(*x)).collect();
+        let fast = t.elapsed();
+        let mut d = vec![0f32; xs.len()];
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            for (o, x) in d.iter_mut().zip(&xs) {
+                *o = super::exp(*x);
+            }
+            let f = t.elapsed();
+            let t = std::time::Instant::now();
+            for (o, x) in d.iter_mut().zip(&xs) {
+                *o = x.exp();
+            }
+            let g = t.elapsed();
+            let t = std::time::Instant::now();
+            for (o, x) in d.iter_mut().zip(&xs) {
+                *o = super::sigmoid(*x);
+            }
+            eprintln!("warm: fast {f:?} std {g:?} sigmoid {:?} {}", t.elapsed(), d[3]);
+        }
+        let t = std::time::Instant::now();
+        let b: Vec<f32> = xs.iter().map(|x| x.exp()).collect();
+        let std = t.elapsed();
+        let t = std::time::Instant::now();
+        let c: Vec<f32> = xs.iter().map(|x| super::tanh(*x)).collect();
+        let th = t.elapsed();
+        eprintln!("fast {fast:?} std {std:?} tanh {th:?} {}", a[7] + b[7] + c[7]);
     }
 }

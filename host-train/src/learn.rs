@@ -86,6 +86,10 @@ pub struct WorldOut {
     pub post: Vec<LatentT>,
     /// Encoder embeddings [B*L, H] (row i*len + t), detached.
     pub embed: Tensor,
+    /// The uniforms each posterior sample was drawn with, `[i * len + t][group]`; the
+    /// beliefs reuse them (filter-core keys a tick's sample by the tick, whatever the
+    /// frames received).
+    pub draws: Vec<Vec<f32>>,
 }
 
 fn rows_of(batch: &Batch, t: usize) -> Vec<usize> {
@@ -125,6 +129,7 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
     let mut x = m.initial(b)?;
     let (mut feats, mut priors, mut posts, mut states) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut draws = vec![Vec::new(); b * len];
     for t in 0..len {
         let first = column(batch, t, |s| s.is_first as u8 as f32, dev)?;
         let keep = first.affine(-1.0, 1.0)?;
@@ -141,6 +146,9 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
         let post = m.probs(&m.post_logits(&deter, &e)?)?;
         let u = uniforms(rng, b, m.dims.groups as usize);
         let stoch = m.stoch(&post, HostSampling::Sample, Some(&u))?;
+        for (i, ui) in u.into_iter().enumerate() {
+            draws[i * len + t] = ui;
+        }
         x = LatentT { deter, stoch };
         feats.push(m.features(&x)?);
         priors.push(prior);
@@ -182,7 +190,7 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
         part(&dyn_kl.mean_all()?)?,
         part(&rep_kl.mean_all()?)?,
     ];
-    Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach() })
+    Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach(), draws })
 }
 
 /// Imagination settings.

@@ -189,6 +189,87 @@ fn add_into(dst: &mut Vec<f32>, len: usize, f: impl Fn(usize) -> f32) {
     }
 }
 
+/// `dst += f(a)` elementwise (`dst` empty: `dst = f(a)`). Kept out of line: inside the large
+/// `backward_node` match LLVM leaves these loops scalar; on their own they vectorise.
+#[inline(never)]
+fn acc_map(dst: &mut Vec<f32>, a: &[f32], f: impl Fn(f32) -> f32) {
+    if dst.is_empty() {
+        *dst = a.iter().map(|a| f(*a)).collect();
+    } else {
+        for (d, a) in dst.iter_mut().zip(a) {
+            *d += f(*a);
+        }
+    }
+}
+
+/// `dst += f(a, b)` elementwise (as [`acc_map`]).
+#[inline(never)]
+fn acc_zip(dst: &mut Vec<f32>, a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
+    if dst.is_empty() {
+        *dst = a.iter().zip(b).map(|(a, b)| f(*a, *b)).collect();
+    } else {
+        for (d, (a, b)) in dst.iter_mut().zip(a.iter().zip(b)) {
+            *d += f(*a, *b);
+        }
+    }
+}
+
+/// `dst += f(a, b, c)` elementwise (as [`acc_map`]).
+#[inline(never)]
+fn acc_zip3(dst: &mut Vec<f32>, a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32) {
+    if dst.is_empty() {
+        *dst = a.iter().zip(b).zip(c).map(|((a, b), c)| f(*a, *b, *c)).collect();
+    } else {
+        for (d, ((a, b), c)) in dst.iter_mut().zip(a.iter().zip(b).zip(c)) {
+            *d += f(*a, *b, *c);
+        }
+    }
+}
+
+/// The GRU update for rows of `t` units (see [`Tape::gru`]).
+#[inline(never)]
+fn gru_forward(gv: &[f32], hv: &[f32], out: &mut [f32], t: usize) {
+    for ((o, row), h) in out.chunks_exact_mut(t).zip(gv.chunks_exact(3 * t)).zip(hv.chunks_exact(t))
+    {
+        let (gr, gc, gu) = (&row[..t], &row[t..2 * t], &row[2 * t..3 * t]);
+        let (o, h) = (&mut o[..t], &h[..t]);
+        for j in 0..t {
+            let reset = sigmoid(gr[j]);
+            let cand = tanh(reset * gc[j]);
+            let update = sigmoid(gu[j] - 1.0);
+            o[j] = update * cand + (1.0 - update) * h[j];
+        }
+    }
+}
+
+/// The GRU update's gradients: `dg` (gate pre-activations) and `dh` (previous state).
+#[inline(never)]
+fn gru_backward(gv: &[f32], hv: &[f32], dy: &[f32], dg: &mut [f32], dh: &mut [f32], t: usize) {
+    let rows = dg
+        .chunks_exact_mut(3 * t)
+        .zip(dh.chunks_exact_mut(t))
+        .zip(gv.chunks_exact(3 * t))
+        .zip(hv.chunks_exact(t).zip(dy.chunks_exact(t)));
+    for (((dgr, dhr), row), (h, d)) in rows {
+        let (gr, gc, gu) = (&row[..t], &row[t..2 * t], &row[2 * t..3 * t]);
+        let (dr, rest) = dgr.split_at_mut(t);
+        let (dc, du_out) = rest.split_at_mut(t);
+        let (dr, dc, du_out, dhr) = (&mut dr[..t], &mut dc[..t], &mut du_out[..t], &mut dhr[..t]);
+        let (h, d) = (&h[..t], &d[..t]);
+        for j in 0..t {
+            let reset = sigmoid(gr[j]);
+            let cand = tanh(reset * gc[j]);
+            let update = sigmoid(gu[j] - 1.0);
+            let du = d[j] * (cand - h[j]);
+            let dpre = d[j] * update * (1.0 - cand * cand);
+            du_out[j] = du * update * (1.0 - update);
+            dc[j] = dpre * reset;
+            dr[j] = dpre * gc[j] * reset * (1.0 - reset);
+            dhr[j] = d[j] * (1.0 - update);
+        }
+    }
+}
+
 /// A sum in eight interleaved lanes (vectorisable, unlike a strict left-to-right sum).
 fn lane_sum(xs: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
@@ -281,14 +362,20 @@ impl<'p> Tape<'p> {
         let (r, c) = self.shape(x);
         assert_eq!(self.value(b).len(), c, "bias length");
         let (xv, bv) = (self.value(x), self.value(b));
-        let out = (0..r * c).map(|i| xv[i] + bv[i % c]).collect();
+        let mut out = xv.to_vec();
+        for row in out.chunks_exact_mut(c.max(1)) {
+            for (o, b) in row.iter_mut().zip(bv) {
+                *o += b;
+            }
+        }
         self.push(r, c, out, Op::AddBias { x, b }, &[x, b])
     }
 
     fn zip(&mut self, a: Node, b: Node, f: impl Fn(f32, f32) -> f32, op: Op) -> Node {
         let (r, c) = self.shape(a);
         assert_eq!(self.shape(b), (r, c), "elementwise shapes");
-        let out = self.value(a).iter().zip(self.value(b)).map(|(x, y)| f(*x, *y)).collect();
+        let mut out = Vec::new();
+        acc_zip(&mut out, self.value(a), self.value(b), f);
         self.push(r, c, out, op, &[a, b])
     }
 
@@ -309,7 +396,8 @@ impl<'p> Tape<'p> {
 
     fn map(&mut self, x: Node, f: impl Fn(f32) -> f32, op: Op) -> Node {
         let (r, c) = self.shape(x);
-        let out = self.value(x).iter().map(|v| f(*v)).collect();
+        let mut out = Vec::new();
+        acc_map(&mut out, self.value(x), f);
         self.push(r, c, out, op, &[x])
     }
 
@@ -330,7 +418,10 @@ impl<'p> Tape<'p> {
     pub fn scale_rows(&mut self, x: Node, s: Vec<f32>) -> Node {
         let (r, c) = self.shape(x);
         assert_eq!(s.len(), r, "scale_rows length");
-        let out = self.value(x).iter().enumerate().map(|(i, v)| v * s[i / c]).collect();
+        let mut out = self.value(x).to_vec();
+        for (row, k) in out.chunks_exact_mut(c.max(1)).zip(&s) {
+            row.iter_mut().for_each(|v| *v *= k);
+        }
         self.push(r, c, out, Op::ScaleRows { x, s }, &[x])
     }
 
@@ -344,8 +435,11 @@ impl<'p> Tape<'p> {
         for i in 0..r {
             let row = &xv[i * c..(i + 1) * c];
             let mean = lane_sum(row) / c as f32;
-            let centred: Vec<f32> = row.iter().map(|v| (v - mean) * (v - mean)).collect();
-            let var = lane_sum(&centred) / c as f32;
+            let o = &mut out[i * c..(i + 1) * c];
+            for (o, v) in o.iter_mut().zip(row) {
+                *o = (v - mean) * (v - mean);
+            }
+            let var = lane_sum(o) / c as f32;
             let s = 1.0 / (var + eps).sqrt();
             inv[i] = s;
             let o = &mut out[i * c..(i + 1) * c];
@@ -440,15 +534,7 @@ impl<'p> Tape<'p> {
         assert_eq!(self.shape(g), (r, 3 * t), "gru gate shape");
         let (gv, hv) = (self.value(g), self.value(h));
         let mut out = vec![0f32; r * t];
-        for i in 0..r {
-            let row = &gv[i * 3 * t..(i + 1) * 3 * t];
-            for j in 0..t {
-                let reset = sigmoid(row[j]);
-                let cand = tanh(reset * row[t + j]);
-                let update = sigmoid(row[2 * t + j] - 1.0);
-                out[i * t + j] = update * cand + (1.0 - update) * hv[i * t + j];
-            }
-        }
+        gru_forward(gv, hv, &mut out, t);
         self.push(r, t, out, Op::Gru { g, h }, &[g, h])
     }
 
@@ -624,6 +710,10 @@ impl<'p> Tape<'p> {
     ) {
         let e = &self.nodes[id];
         let (r, c) = (e.rows, e.cols);
+        let n = r * c;
+        // Slices of exactly `n` values, so that the elementwise loops below index without
+        // bounds checks (LLVM sees `i < n`) and vectorise.
+        let dy = &dy[..n];
         let y = &e.value;
         // Elementwise gradient into `x` (a macro, not a closure over `&dyn Fn`, so that the
         // loop is monomorphised and vectorised).
@@ -689,7 +779,9 @@ impl<'p> Tape<'p> {
                 }
             }
             Op::AddBias { x, b } => {
-                unary!(*x, |i| dy[i]);
+                if self.needs(*x) {
+                    acc_map(&mut grads[x.0], dy, |d| d);
+                }
                 if self.needs(*b) {
                     let mut gb = vec![0f32; c];
                     for i in 0..r {
@@ -701,20 +793,36 @@ impl<'p> Tape<'p> {
                 }
             }
             Op::Add(a, b) => {
-                unary!(*a, |i| dy[i]);
-                unary!(*b, |i| dy[i]);
+                for p in [a, b] {
+                    if self.needs(*p) {
+                        acc_map(&mut grads[p.0], dy, |d| d);
+                    }
+                }
             }
             Op::Sub(a, b) => {
-                unary!(*a, |i| dy[i]);
-                unary!(*b, |i| -dy[i]);
+                if self.needs(*a) {
+                    acc_map(&mut grads[a.0], dy, |d| d);
+                }
+                if self.needs(*b) {
+                    acc_map(&mut grads[b.0], dy, |d| -d);
+                }
             }
             Op::Mul(a, b) => {
-                let (av, bv) = (self.value(*a), self.value(*b));
-                unary!(*a, |i| dy[i] * bv[i]);
-                unary!(*b, |i| dy[i] * av[i]);
+                let (av, bv) = (&self.value(*a)[..n], &self.value(*b)[..n]);
+                if self.needs(*a) {
+                    acc_zip(&mut grads[a.0], dy, bv, |d, b| d * b);
+                }
+                if self.needs(*b) {
+                    acc_zip(&mut grads[b.0], dy, av, |d, a| d * a);
+                }
             }
             Op::Scale(x, a) => unary!(*x, |i| a * dy[i]),
-            Op::MulConst { x, c: k } => unary!(*x, |i| k[i] * dy[i]),
+            Op::MulConst { x, c: k } => {
+                let k = &k[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, k, |d, k| d * k);
+                }
+            }
             Op::ScaleRows { x, s } => unary!(*x, |i| s[i / c] * dy[i]),
             Op::LayerNorm { x, g, b, inv } => {
                 let (xv, gv) = (self.value(*x), self.value(*g));
@@ -743,7 +851,9 @@ impl<'p> Tape<'p> {
                         o[j] = s * (dxhat[j] - m1 - xh * m2);
                     }
                 }
-                unary!(*x, |i| dx[i]);
+                if self.needs(*x) {
+                    acc_map(&mut grads[x.0], &dx, |v| v);
+                }
                 if self.needs(*g) {
                     add_into(&mut grads[g.0], c, |j| dg[j]);
                 }
@@ -752,26 +862,53 @@ impl<'p> Tape<'p> {
                 }
             }
             Op::Silu(x) => {
-                let xv = self.value(*x);
-                unary!(*x, |i| {
-                    let s = sigmoid(xv[i]);
-                    dy[i] * s * (1.0 + xv[i] * (1.0 - s))
-                });
+                let xv = &self.value(*x)[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, xv, |d, x| {
+                        let s = sigmoid(x);
+                        d * s * (1.0 + x * (1.0 - s))
+                    });
+                }
             }
-            Op::Sigmoid(x) => unary!(*x, |i| dy[i] * y[i] * (1.0 - y[i])),
-            Op::Tanh(x) => unary!(*x, |i| dy[i] * (1.0 - y[i] * y[i])),
+            Op::Sigmoid(x) => {
+                let y = &y[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, y, |d, y| d * y * (1.0 - y));
+                }
+            }
+            Op::Tanh(x) => {
+                let y = &y[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, y, |d, y| d * (1.0 - y * y));
+                }
+            }
             Op::Log(x) => {
-                let xv = self.value(*x);
-                unary!(*x, |i| dy[i] / xv[i]);
+                let xv = &self.value(*x)[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, xv, |d, x| d / x);
+                }
             }
             Op::Clamp { x, lo, hi } => {
-                let xv = self.value(*x);
-                unary!(*x, |i| if xv[i] >= *lo && xv[i] <= *hi { dy[i] } else { 0.0 });
+                let xv = &self.value(*x)[..n];
+                let (lo, hi) = (*lo, *hi);
+                if self.needs(*x) {
+                    acc_zip(
+                        &mut grads[x.0],
+                        dy,
+                        xv,
+                        |d, x| if x >= lo && x <= hi { d } else { 0.0 },
+                    );
+                }
             }
-            Op::StdHead(x) => unary!(*x, |i| {
-                let s = (y[i] - 0.1) / 0.9;
-                dy[i] * 0.9 * s * (1.0 - s)
-            }),
+            Op::StdHead(x) => {
+                let y = &y[..n];
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, y, |d, y| {
+                        let s = (y - 0.1) / 0.9;
+                        d * 0.9 * s * (1.0 - s)
+                    });
+                }
+            }
             Op::CatCols(parts) => {
                 let mut off = 0;
                 for p in parts {
@@ -822,28 +959,13 @@ impl<'p> Tape<'p> {
                 let t = c;
                 let (gv, hv) = (self.value(*g), self.value(*h));
                 let mut dg = vec![0f32; r * 3 * t];
-                for i in 0..r {
-                    let row = &gv[i * 3 * t..(i + 1) * 3 * t];
-                    for j in 0..t {
-                        let d = dy[i * t + j];
-                        let reset = sigmoid(row[j]);
-                        let cand = tanh(reset * row[t + j]);
-                        let update = sigmoid(row[2 * t + j] - 1.0);
-                        let du = d * (cand - hv[i * t + j]);
-                        let dpre = d * update * (1.0 - cand * cand);
-                        dg[i * 3 * t + 2 * t + j] = du * update * (1.0 - update);
-                        dg[i * 3 * t + t + j] = dpre * reset;
-                        dg[i * 3 * t + j] = dpre * row[t + j] * reset * (1.0 - reset);
-                    }
-                }
+                let mut dh = vec![0f32; r * t];
+                gru_backward(gv, hv, dy, &mut dg, &mut dh, t);
                 if self.needs(*g) {
-                    add_into(&mut grads[g.0], r * 3 * t, |i| dg[i]);
+                    acc_map(&mut grads[g.0], &dg, |v| v);
                 }
                 if self.needs(*h) {
-                    add_into(&mut grads[h.0], r * t, |i| {
-                        let (row, j) = (i / t, i % t);
-                        dy[i] * (1.0 - sigmoid(gv[row * 3 * t + 2 * t + j] - 1.0))
-                    });
+                    acc_map(&mut grads[h.0], &dh, |v| v);
                 }
             }
             Op::Probs { x, classes, unimix } => {
@@ -862,7 +984,11 @@ impl<'p> Tape<'p> {
                     add_into(&mut grads[x.0], r * c, |i| dx[i]);
                 }
             }
-            Op::StraightThrough(p) => unary!(*p, |i| dy[i]),
+            Op::StraightThrough(p) => {
+                if self.needs(*p) {
+                    acc_map(&mut grads[p.0], dy, |d| d);
+                }
+            }
             Op::Kl { p, q } => {
                 let cols = self.shape(*p).1;
                 let (pv, qv) = (self.value(*p), self.value(*q));
@@ -894,24 +1020,29 @@ impl<'p> Tape<'p> {
                 }
             }
             Op::AtLeast { x, c: k } => {
-                let xv = self.value(*x);
-                unary!(*x, |i| if xv[i] >= *k { dy[i] } else { 0.0 });
+                let xv = &self.value(*x)[..n];
+                let k = *k;
+                if self.needs(*x) {
+                    acc_zip(&mut grads[x.0], dy, xv, |d, x| if x >= k { d } else { 0.0 });
+                }
             }
             Op::SoftmaxXent { x, target } => {
                 let xc = self.shape(*x).1;
                 if self.needs(*x) {
                     let v = self.value(*x);
-                    let mut dx = vec![0f32; r * xc];
-                    for i in 0..r {
-                        let row = &v[i * xc..(i + 1) * xc];
-                        let t = &target[i * xc..(i + 1) * xc];
+                    let g = &mut grads[x.0];
+                    let fresh = g.is_empty();
+                    if fresh {
+                        g.resize(r * xc, 0.0);
+                    }
+                    let rows = g.chunks_exact_mut(xc).zip(v.chunks_exact(xc));
+                    for ((g, row), (t, d)) in rows.zip(target.chunks_exact(xc).zip(dy)) {
                         let lse = log_sum_exp(row);
-                        let tsum: f32 = t.iter().sum();
-                        for j in 0..xc {
-                            dx[i * xc + j] = dy[i] * (exp(row[j] - lse) * tsum - t[j]);
+                        let tsum = lane_sum(t);
+                        for ((g, l), t) in g.iter_mut().zip(row).zip(t) {
+                            *g += d * (exp(l - lse) * tsum - t);
                         }
                     }
-                    add_into(&mut grads[x.0], r * xc, |i| dx[i]);
                 }
             }
             Op::SqErr { x, target } => {
@@ -922,8 +1053,10 @@ impl<'p> Tape<'p> {
                 }
             }
             Op::BceLogits { x, y: labels } => {
-                let v = self.value(*x);
-                unary!(*x, |i| dy[i] * (sigmoid(v[i]) - labels[i]));
+                let (v, labels) = (&self.value(*x)[..n], &labels[..n]);
+                if self.needs(*x) {
+                    acc_zip3(&mut grads[x.0], dy, v, labels, |d, v, l| d * (sigmoid(v) - l));
+                }
             }
             Op::TwoHotMean { x, bins } => {
                 let xc = self.shape(*x).1;
@@ -1088,5 +1221,45 @@ mod tests {
         let loss = t.mean(y);
         let g = t.backward(loss);
         assert!(g[0].is_some() && g[1].is_none());
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn gru_speed() {
+        let (r, t) = (16, 128);
+        let params = vec![
+            Mat::new(
+                r,
+                3 * t,
+                (0..r * 3 * t).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect(),
+            ),
+            Mat::new(
+                r,
+                t,
+                (0..r * t).map(|i| ((i * 104729) % 1000) as f32 / 500.0 - 1.0).collect(),
+            ),
+        ];
+        for _ in 0..3 {
+            let mut tape = Tape::new(&params, vec![true, true], 1);
+            let clock = std::time::Instant::now();
+            let (g, h) = (tape.param(0), tape.param(1));
+            let mut x = h;
+            for _ in 0..64 {
+                x = tape.gru(g, x);
+            }
+            let fwd = clock.elapsed();
+            let loss = tape.mean(x);
+            let clock = std::time::Instant::now();
+            let grads = tape.backward(loss);
+            eprintln!(
+                "64 gru steps: forward {fwd:?} backward {:?} {}",
+                clock.elapsed(),
+                grads[0].as_ref().unwrap()[5]
+            );
+        }
     }
 }

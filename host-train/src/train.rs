@@ -4,7 +4,7 @@
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
 use crate::engine;
-use crate::learn::{AcState, BeliefKind, ImagConfig, pick_rows, update_slow};
+use crate::learn::{AcState, BeliefKind, ImagConfig, update_slow};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
@@ -354,26 +354,24 @@ impl Trainer {
         // The tape engine (crate::engine); crate::learn is the candle oracle it is tested
         // against.
         let threads = crate::tape::threads();
+        // As DreamerV3, every loss of an update is taken at the same parameters (the world
+        // model's, the beliefs' and imagination's), and the optimisers step afterwards.
         let params = engine::snapshot(&self.model).map_err(err)?;
-        let wm = engine::world_step(&self.model, &params, &batch, &mut self.rng, threads);
-        self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         let kind = if matches!(self.cfg.method, Method::Da) {
             BeliefKind::Delayed(self.cfg.max_delay)
         } else {
             BeliefKind::Posterior
         };
-        // Only the imagination starts' beliefs are rebuilt, on the updated world model.
-        let rows = pick_rows(batch.b * batch.len, self.cfg.imag_starts, &mut self.rng);
-        let params = engine::snapshot(&self.model).map_err(err)?;
-        let starts = engine::beliefs(
+        // Only the imagination starts' beliefs are rebuilt.
+        let (wm, starts, _) = engine::world_step_and_starts(
             &self.model,
             &params,
             &batch,
-            &wm,
             kind,
             HostSampling::Sample,
+            self.cfg.imag_starts,
             &mut self.rng,
-            &rows,
+            threads,
         );
         let imag = ImagConfig {
             horizon: self.cfg.horizon,
@@ -391,6 +389,7 @@ impl Trainer {
             threads,
         )
         .map_err(err)?;
+        self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         // Actor and critic gradients are disjoint (the critic learns on detached features,
         // the actor's returns use the slow critic), so one backward pass serves both.
         self.actor_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;

@@ -101,46 +101,41 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
         .collect();
     assert!(rel(&step.embed, &emb_c) < 1e-5);
     let post_c = candle_posteriors(&out);
-    assert_eq!(step.post.stoch, post_c.stoch, "posterior samples differ");
+    let differ = step.post.stoch.iter().zip(&post_c.stoch).filter(|(a, b)| a != b).count();
+    assert_eq!(differ, 0, "posterior samples differ");
     assert!(rel(&step.post.deter, &post_c.deter) < 1e-5);
 
-    // Beliefs of chosen rows, both kinds, from the same random state.
-    let rows: Vec<usize> = (0..64).map(|k| (k * 37 + 5) % (b * len)).collect();
-    for kind in [BeliefKind::Delayed(10), BeliefKind::Delayed(3), BeliefKind::Posterior] {
-        let mut rc = SimRng::new(9, 0);
-        let mut rt = rc.clone();
-        let bc =
-            learn::beliefs(&m, &batch, &out, kind, HostSampling::Sample, &mut rc, &rows).unwrap();
-        let bt =
-            engine::beliefs(&m, &params, &batch, &step, kind, HostSampling::Sample, &mut rt, &rows);
-        assert_eq!(bt.stoch, flat(&bc.stoch), "{kind:?}: belief samples differ");
-        let e = rel(&bt.deter, &flat(&bc.deter));
-        assert!(e < 1e-5, "{kind:?}: deterministic states differ by {e}");
-        assert_eq!(rc.uniform(), rt.uniform(), "{kind:?}: random streams diverged");
+    // Beliefs of chosen rows and of every row, for windows with no lost frame (D = 10: the
+    // final chain is the world model's), with lost frames (D = 3: sequences are stepped past
+    // their first loss), without delays, and with probabilities (every sequence stepped).
+    let chosen: Vec<usize> = (0..64).map(|k| (k * 37 + 5) % (b * len)).collect();
+    let every: Vec<usize> = (0..b * len).collect();
+    let cases = [
+        (BeliefKind::Delayed(10), HostSampling::Sample),
+        (BeliefKind::Delayed(3), HostSampling::Sample),
+        (BeliefKind::Posterior, HostSampling::Sample),
+        (BeliefKind::Delayed(3), HostSampling::Probs),
+    ];
+    for (kind, sampling) in cases {
+        for rows in [&chosen, &every] {
+            let bc = learn::beliefs(&m, &batch, &out, kind, sampling, rows).unwrap();
+            let bt = engine::beliefs(&m, &params, &batch, &step, kind, sampling, rows);
+            if sampling == HostSampling::Sample {
+                let differ =
+                    bt.stoch.iter().zip(flat(&bc.stoch)).filter(|(a, b)| **a != *b).count();
+                assert_eq!(differ, 0, "{kind:?}: belief samples differ");
+            } else {
+                assert!(rel(&bt.stoch, &flat(&bc.stoch)) < 1e-5, "{kind:?} {sampling:?}");
+            }
+            let e = rel(&bt.deter, &flat(&bc.deter));
+            assert!(e < 1e-5, "{kind:?} {sampling:?}: deterministic states differ by {e}");
+        }
     }
-    // A wrong acceptance rule would be seen: the delayed beliefs differ from the posteriors.
-    let mut rt = SimRng::new(9, 0);
-    let delayed = engine::beliefs(
-        &m,
-        &params,
-        &batch,
-        &step,
-        BeliefKind::Delayed(3),
-        HostSampling::Sample,
-        &mut rt,
-        &rows,
-    );
-    let mut rt = SimRng::new(9, 0);
-    let post = engine::beliefs(
-        &m,
-        &params,
-        &batch,
-        &step,
-        BeliefKind::Posterior,
-        HostSampling::Sample,
-        &mut rt,
-        &rows,
-    );
+    // The comparison is not trivially true: lost frames change the beliefs.
+    let sampling = HostSampling::Sample;
+    let delayed =
+        engine::beliefs(&m, &params, &batch, &step, BeliefKind::Delayed(3), sampling, &every);
+    let post = engine::beliefs(&m, &params, &batch, &step, BeliefKind::Posterior, sampling, &every);
     assert_ne!(delayed.deter, post.deter);
 }
 
@@ -152,16 +147,9 @@ fn actor_critic_equal(backprop: bool) {
     let mut rng = SimRng::new(5, 0);
     let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
     let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
-    let starts = learn::beliefs(
-        &m,
-        &batch,
-        &out,
-        BeliefKind::Delayed(10),
-        HostSampling::Sample,
-        &mut rng,
-        &rows,
-    )
-    .unwrap();
+    let starts =
+        learn::beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &rows)
+            .unwrap();
     let latents = Latents { deter: flat(&starts.deter), stoch: flat(&starts.stoch), n: rows.len() };
     let cfg = ImagConfig { starts: rows.len(), backprop, ..ImagConfig::default() };
     let mut ac_c = AcState { slow: m.critic_params(), range_ema: 3.0 };
@@ -196,6 +184,14 @@ fn actor_critic_equal(backprop: bool) {
     }
     assert_eq!(checked, 10);
     assert_eq!(rc.uniform(), rt.uniform(), "random streams diverged");
+    // Two threads give the same numbers as one (the parts are the same either way).
+    let mut ac_2 = AcState { slow: m.critic_params(), range_ema: 3.0 };
+    let o2 =
+        engine::actor_critic(&m, &params, &latents, &mut ac_2, &cfg, &mut SimRng::new(6, 0), 2)
+            .unwrap();
+    assert_eq!((o2.actor, o2.critic, o2.mean_return), (ot.actor, ot.critic, ot.mean_return));
+    assert_eq!(o2.grads, ot.grads);
+    assert_eq!(ac_2.range_ema, ac_t.range_ema);
 }
 
 #[test]
