@@ -1,6 +1,6 @@
 //! # host-train
 //!
-//! Trains the delay-aware Dreamer world model and actor-critic in candle (CPU) and exports
+//! Trains the delay-aware Dreamer world model and actor-critic on the CPU and exports
 //! filter-core blobs.
 //!
 //! ## Architecture
@@ -9,7 +9,12 @@
 //! - [`belief`]: beliefs computed as filter-core computes them, on the host.
 //! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
 //! - [`learn`]: DreamerV3's world-model losses on that architecture, the beliefs rebuilt
-//!   from stored delays, and the imagination actor-critic.
+//!   from stored delays, and the imagination actor-critic, in candle: the reference
+//!   implementation (and the oracle of the tape engine's tests).
+//! - [`engine`]: the same update on [`tape`] (a small reverse-mode autodiff with fused,
+//!   hand-differentiated layers, `gemm` products and [`fastmath`]'s vectorisable `exp`), which
+//!   the trainer runs: every loss of an update at one parameter set, the world model's
+//!   backward pass beside the beliefs, the actor-critic in two parts on two threads.
 //! - [`optim`]: Adam with global-norm clipping.
 //! - [`bench`]: per-update cost by part, for two model sizes.
 //! - [`train`]: the collect / update / evaluate loop and its outputs, for every method

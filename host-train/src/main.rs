@@ -32,7 +32,8 @@ enum Command {
         /// Repetitions (median reported).
         #[arg(long, default_value_t = 5)]
         reps: usize,
-        /// Threads for candle's matrix products (1 to 64).
+        /// Threads (1 to 64): 2 runs the tape engine's two parts side by side; candle's baseline
+        /// uses them for its matrix products.
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Also write the figures as JSON here.
@@ -162,7 +163,8 @@ struct TrainArgs {
     /// uninterrupted run); --steps may extend it, other options are taken from the run.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Threads for candle's matrix products (1 to 64).
+    /// Threads (1 to 64): with 2 an update runs its world-model backward pass beside the
+    /// beliefs and the actor-critic in two parts side by side (the same numbers with any count).
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// No progress bar.
@@ -184,11 +186,11 @@ struct Overrides {
     /// Sequence length (default 64; quick 16).
     #[arg(long = "seq-len")]
     seq_len: Option<usize>,
-    /// One update per this many environment steps (default 16). See --train-ratio.
+    /// One update per this many environment steps (default 8). See --train-ratio.
     #[arg(long = "train-every", conflicts_with = "train_ratio")]
     train_every: Option<u64>,
     /// Replay ratio: replayed steps (batch x seq-len per update) per environment step,
-    /// DreamerV3's `train_ratio`; sets --train-every to batch x seq-len / ratio (default 64).
+    /// DreamerV3's `train_ratio`; sets --train-every to batch x seq-len / ratio (default 128).
     #[arg(long = "train-ratio")]
     train_ratio: Option<u64>,
     /// Imagination starts per update, drawn from the replayed beliefs (default 256).
@@ -197,8 +199,8 @@ struct Overrides {
     /// Evaluate every this many environment steps (default 5000).
     #[arg(long = "eval-every")]
     eval_every: Option<u64>,
-    /// Actor gradient: reinforce (the default) or backprop (through the imagined dynamics,
-    /// DreamerV3's choice for continuous actions; about 1.3x the update time of reinforce).
+    /// Actor gradient: backprop (the default: through the imagined dynamics, DreamerV3's
+    /// choice for continuous actions) or reinforce (about 0.75x the update time).
     #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
     actor_grad: Option<String>,
 }
@@ -246,7 +248,8 @@ fn train(a: TrainArgs) -> Result<(), String> {
                 cfg.batch * cfg.seq_len,
             )?;
             cfg.eval_every = bounded("--eval-every", o.eval_every, cfg.eval_every, 1, u64::MAX)?;
-            cfg.actor_backprop = o.actor_grad.as_deref() == Some("backprop");
+            cfg.actor_backprop =
+                o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             check_run(&cfg)?;
             writable(&out)?;
             host_train::checkpoint::clean_run_dir(&out);

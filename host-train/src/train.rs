@@ -93,7 +93,8 @@ pub struct TrainConfig {
     pub time_limit: Option<usize>,
     /// Checkpoint every this many episodes.
     pub checkpoint_every: usize,
-    /// Actor gradient through the imagined dynamics (else REINFORCE).
+    /// Actor gradient through the imagined dynamics (else REINFORCE). Runs saved before
+    /// this option existed trained with REINFORCE, and resume so.
     #[serde(default)]
     pub actor_backprop: bool,
 }
@@ -131,7 +132,9 @@ impl TrainConfig {
             seed,
             batch: 16,
             seq_len: 64,
-            train_every: 16,
+            // Replay ratio 128 (batch 16 x 64 every 8 steps): DreamerV3 uses 512; 128 is what
+            // fits the hour a 100k-step run may take here (README, host-train).
+            train_every: 8,
             horizon: 15,
             imag_starts: 256,
             wm_lr: 3e-4,
@@ -140,7 +143,8 @@ impl TrainConfig {
             eval_episodes: 3,
             time_limit: None,
             checkpoint_every: 5,
-            actor_backprop: false,
+            // DreamerV3's estimator for continuous actions.
+            actor_backprop: true,
         };
         if quick {
             c.steps = c.steps.min(300);

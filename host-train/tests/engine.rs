@@ -131,6 +131,23 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
             assert!(e < 1e-5, "{kind:?} {sampling:?}: deterministic states differ by {e}");
         }
     }
+    // The trainer's combined step equals the parts in turn, with one thread or two.
+    let kind = BeliefKind::Delayed(3);
+    let sampling = HostSampling::Sample;
+    let mut r1 = SimRng::new(4, 0);
+    let (s1, l1, _) =
+        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, &mut r1, 1);
+    let mut r2 = SimRng::new(4, 0);
+    let (s2, l2, _) =
+        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, &mut r2, 2);
+    assert_eq!((s1.grads, s1.loss), (s2.grads, s2.loss));
+    assert_eq!(l1, l2);
+    assert_eq!(r1.uniform(), r2.uniform());
+    let mut r3 = SimRng::new(4, 0);
+    let _ = engine::world_step(&m, &params, &batch, &mut r3, 1);
+    let rows3 = host_train::learn::pick_rows(b * len, 64, &mut r3);
+    let l3 = engine::beliefs(&m, &params, &batch, &step, kind, sampling, &rows3);
+    assert_eq!(l3, l1);
     // The comparison is not trivially true: lost frames change the beliefs.
     let sampling = HostSampling::Sample;
     let delayed =
