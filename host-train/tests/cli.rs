@@ -150,6 +150,9 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--seq-len", "200", "--out", "x"], "--seq-len 200"),
         (vec!["train", "--quick", "--train-every", "0", "--out", "x"], "--train-every 0"),
         (vec!["train", "--quick", "--imag-starts", "0", "--out", "x"], "--imag-starts 0"),
+        (vec!["train", "--quick", "--train-ratio", "0", "--out", "x"], "--train-ratio 0"),
+        (vec!["train", "--quick", "--train-ratio", "65", "--out", "x"], "--train-ratio 65"),
+        (vec!["train", "--quick", "--train-ratio", "5", "--out", "x"], "does not divide"),
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
         (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
@@ -163,6 +166,24 @@ fn bad_input_is_one_line_and_exit_code_2() {
     }
     let o = ht(&["train", "--method", "nonsense"], dir.path());
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// `--train-ratio` sets the update interval (replayed steps per environment step) and the
+/// metrics record it.
+#[test]
+fn train_ratio_sets_updates_and_is_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(
+        &["train", "--quick", "--steps", "100", "--train-ratio", "16", "--out", "run", "--quiet"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let text = std::fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    // Quick runs replay 4 x 16 = 64 steps per update: ratio 16 is one update per 4 steps.
+    assert_eq!(last["train_ratio"], 16.0);
+    let (steps, updates) = (last["env_steps"].as_u64().unwrap(), last["updates"].as_u64().unwrap());
+    assert!(updates > 0 && updates <= steps / 4 && updates + 16 >= steps / 4, "{steps} {updates}");
 }
 
 /// A checkpoint whose weights went NaN is not exported as a blob the device would refuse.
