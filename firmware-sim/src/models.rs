@@ -15,6 +15,9 @@ macro_rules! shapes {
 
         /// Calls `v` with the compile-time model matching `dims`.
         pub fn with_model<V: ModelVisitor>(dims: Dims, v: V) -> Result<V::Out, SimError> {
+            if dims == WIDE_HALF_CHEETAH {
+                return Ok(v.visit::<Wide17x6>());
+            }
             if (dims.deter, dims.groups, dims.classes, dims.hidden) != (128, 8, 8, 96) {
                 return Err(unsupported(dims));
             }
@@ -40,6 +43,18 @@ shapes! {
     Obs3Act2: 3 x 2,    // swimmer-pos
     Obs6Act1: 6 x 1,    // inverted-double-pendulum-pos
 }
+
+filter_core::model_dims! {
+    /// A wider model for HalfCheetah's 17 observations and 6 actions: a 256-unit GRU,
+    /// 16 x 16 latents, 256 hidden units (host-train `--model 256-unit`). Too large for the
+    /// reference Cortex-M4F (`scripts/device-cost.py`); compiled here so that it can be
+    /// trained and evaluated in the closed loop, to see what model size buys.
+    pub struct Wide17x6 { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 }
+}
+
+/// The dims of [`Wide17x6`].
+pub const WIDE_HALF_CHEETAH: Dims =
+    Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
 
 macro_rules! stack_shapes {
     ($($name:ident: $frame:literal x $act:literal, window $w:literal),* $(,)?) => {
@@ -114,7 +129,7 @@ pub const SUPPORTED_D: &[u32] = &[0, 1, 2, 3, 5, 10, 15, 20, 30, 40];
 
 fn unsupported(d: Dims) -> SimError {
     SimError::BlobMismatch(format!(
-        "the blob's model (obs {}, act {}, deter {}, {}x{} latents, hidden {}) is not compiled into firmware-sim; it runs deter 128, 8x8, hidden 96 with (obs, act) in {:?}",
+        "the blob's model (obs {}, act {}, deter {}, {}x{} latents, hidden {}) is not compiled into firmware-sim; it runs deter 128, 8x8, hidden 96 with (obs, act) in {:?}, and deter 256, 16x16, hidden 256 with (17, 6)",
         d.obs, d.act, d.deter, d.groups, d.classes, d.hidden, SHAPES
     ))
 }

@@ -199,6 +199,10 @@ struct Overrides {
     /// Evaluate every this many environment steps (default 5000).
     #[arg(long = "eval-every")]
     eval_every: Option<u64>,
+    /// Model size: reference (device-sized, the default) or 256-unit (HalfCheetah and
+    /// Walker2d; does not fit the reference microcontroller).
+    #[arg(long, value_enum)]
+    model: Option<host_train::train::ModelSize>,
     /// Actor gradient: backprop (the default: through the imagined dynamics, DreamerV3's
     /// choice for continuous actions) or reinforce (about 0.75x the update time).
     #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
@@ -248,6 +252,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
                 cfg.batch * cfg.seq_len,
             )?;
             cfg.eval_every = bounded("--eval-every", o.eval_every, cfg.eval_every, 1, u64::MAX)?;
+            cfg.model = o.model.unwrap_or(cfg.model);
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             check_run(&cfg)?;

@@ -55,6 +55,20 @@ impl Method {
     }
 }
 
+/// Model sizes host-train can train (and firmware-sim run).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelSize {
+    /// The device-sized reference core: deter 128, 8 x 8 latents, hidden 96.
+    #[default]
+    Reference,
+    /// deter 256, 16 x 16 latents, hidden 256 (HalfCheetah only; too large for the
+    /// reference microcontroller, see `scripts/device-cost.py`).
+    #[value(name = "256-unit")]
+    #[serde(rename = "256-unit")]
+    Wide256,
+}
+
 /// Everything that defines a run (saved with its checkpoints).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -93,6 +107,9 @@ pub struct TrainConfig {
     pub time_limit: Option<usize>,
     /// Checkpoint every this many episodes.
     pub checkpoint_every: usize,
+    /// Model size.
+    #[serde(default)]
+    pub model: ModelSize,
     /// Actor gradient through the imagined dynamics (else REINFORCE). Runs saved before
     /// this option existed trained with REINFORCE, and resume so.
     #[serde(default)]
@@ -145,6 +162,7 @@ impl TrainConfig {
             checkpoint_every: 5,
             // DreamerV3's estimator for continuous actions.
             actor_backprop: true,
+            model: ModelSize::Reference,
         };
         if quick {
             c.steps = c.steps.min(300);
@@ -246,6 +264,19 @@ impl Trainer {
             ));
         }
         let mut dims = task_dims(task)?;
+        if cfg.model == ModelSize::Wide256 {
+            let wide = firmware_sim::models::WIDE_HALF_CHEETAH;
+            if (dims.obs, dims.act) != (wide.obs, wide.act) || cfg.method == Method::Stack {
+                return Err(format!(
+                    "--model 256-unit is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d); {} with method {} is not",
+                    wide.obs,
+                    wide.act,
+                    cfg.task,
+                    cfg.method.name()
+                ));
+            }
+            dims = wide;
+        }
         let input = cfg.input();
         if let Input::Stack { window } = input {
             let shape = (dims.obs, dims.act, window);

@@ -153,6 +153,10 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--train-ratio", "0", "--out", "x"], "--train-ratio 0"),
         (vec!["train", "--quick", "--train-ratio", "65", "--out", "x"], "--train-ratio 65"),
         (vec!["train", "--quick", "--train-ratio", "5", "--out", "x"], "does not divide"),
+        (
+            vec!["train", "--quick", "--model", "256-unit", "--task", "hopper", "--out", "x"],
+            "256-unit",
+        ),
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
         (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
@@ -166,6 +170,24 @@ fn bad_input_is_one_line_and_exit_code_2() {
     }
     let o = ht(&["train", "--method", "nonsense"], dir.path());
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// The wider model trains, exports and runs in firmware-sim's closed loop.
+#[test]
+fn the_256_unit_model_trains_and_runs_in_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--model", "256-unit", "--out", "run", "--quiet"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let o = ht(&["inspect", "run/model.blob"], dir.path());
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(text.contains("deter 256, latents 16x16, hidden 256"), "{text}");
+    let blob = std::fs::read(dir.path().join("run/model.blob")).unwrap();
+    let cfg = firmware_sim::closed_loop::RunConfig {
+        time_limit: Some(50),
+        ..firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+    };
+    let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
+    assert!(summary.mean_return.is_finite() && summary.episodes[0].steps == 50);
 }
 
 /// `--train-ratio` sets the update interval (replayed steps per environment step) and the
