@@ -16,7 +16,7 @@ struct Cli {
 enum Command {
     /// Train a world model and actor-critic; writes metrics, a learning curve, checkpoints and
     /// the final blob into --out.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Export a run's latest checkpoint as a blob.
     Export {
         /// Run folder.
@@ -395,7 +395,8 @@ fn main() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
     let threads = match &cli.command {
-        Command::Train(TrainArgs { threads, .. }) | Command::Bench { threads, .. } => *threads,
+        Command::Train(a) => a.threads,
+        Command::Bench { threads, .. } => *threads,
         _ => 1,
     };
     if !(1..=MAX_THREADS).contains(&threads) {
@@ -412,7 +413,7 @@ fn main() {
     unsafe { mujoco_rs::prelude::install_logging_hook() };
     firmware_sim::error::install_error_logger("host-train");
     let result = match cli.command {
-        Command::Train(a) => train(a),
+        Command::Train(a) => train(*a),
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
             let blob = t.blob(&commit())?;
             firmware_sim::error::write_atomic(&out, &blob).map_err(|e| e.to_string())?;
