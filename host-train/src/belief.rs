@@ -176,31 +176,7 @@ pub fn beliefs(
     let chain_all = stack(&chain)?;
     // kappa for each chosen (i, t), then roll its window from the checkpoint at kappa - 1.
     let r = rows.len();
-    // The most recent window start at or before each step.
-    let mut start_of = vec![0usize; b * len];
-    for i in 0..b {
-        let mut s = 0;
-        for t in 0..len {
-            if step(i, t).is_first {
-                s = t;
-            }
-            start_of[i * len + t] = s;
-        }
-    }
-    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
-    let kappa: Vec<usize> = rows
-        .iter()
-        .zip(&starts)
-        .map(|(row, start)| {
-            let (i, t) = (row / len, row % len);
-            let lo = (*start).max(t.saturating_sub(d));
-            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
-        })
-        .collect();
-    // Initial state per row: chain[kappa - 1] (same sequence), or zeros at a window start.
-    let init_rows: Vec<usize> = (0..r)
-        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
-        .collect();
+    let Windows { starts, kappa, init_rows } = windows(batch, d, rows);
     let at_start: Vec<f32> = (0..r).map(|k| (kappa[k] <= starts[k]) as u8 as f32).collect();
     let keep0 = Tensor::from_vec(at_start, (r, 1), dev)?.affine(-1.0, 1.0)?;
     let init = select(&chain_all, &init_rows)?;
@@ -244,6 +220,51 @@ pub fn beliefs(
         };
     }
     Ok(LatentT { deter: state.deter.detach(), stoch: state.stoch.detach() })
+}
+
+/// Where each chosen row's window roll starts.
+pub(crate) struct Windows {
+    /// The most recent window start (`is_first`, or the sequence's first step) at or before
+    /// the row's step.
+    pub starts: Vec<usize>,
+    /// `kappa`: the oldest step of the row's window not usable by the row's step (the step
+    /// after it when every frame is in).
+    pub kappa: Vec<usize>,
+    /// The batch row of the checkpoint `chain[kappa - 1]` (0, unused, at a window start).
+    pub init_rows: Vec<usize>,
+}
+
+/// [`Windows`] for batch rows `rows` (batch-major `i * len + t`) with window `d`.
+pub(crate) fn windows(batch: &Batch, d: usize, rows: &[usize]) -> Windows {
+    let (b, len) = (batch.b, batch.len);
+    let step = |i: usize, t: usize| &batch.steps[i * len + t];
+    let usable = |i: usize, tau: usize, by: usize| -> bool {
+        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
+    };
+    let mut start_of = vec![0usize; b * len];
+    for i in 0..b {
+        let mut s = 0;
+        for t in 0..len {
+            if step(i, t).is_first {
+                s = t;
+            }
+            start_of[i * len + t] = s;
+        }
+    }
+    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
+    let kappa: Vec<usize> = rows
+        .iter()
+        .zip(&starts)
+        .map(|(row, start)| {
+            let (i, t) = (row / len, row % len);
+            let lo = (*start).max(t.saturating_sub(d));
+            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
+        })
+        .collect();
+    let init_rows = (0..rows.len())
+        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
+        .collect();
+    Windows { starts, kappa, init_rows }
 }
 
 /// One step for a batch where row `k` uses the posterior iff `mask[k] == 1`, sampled with the

@@ -521,29 +521,8 @@ pub fn beliefs(
         }
     }
     let r = rows.len();
-    let mut start_of = vec![0usize; b * len];
-    for i in 0..b {
-        let mut s = 0;
-        for t in 0..len {
-            if step(i, t).is_first {
-                s = t;
-            }
-            start_of[i * len + t] = s;
-        }
-    }
-    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
-    let kappa: Vec<usize> = rows
-        .iter()
-        .zip(&starts)
-        .map(|(row, start)| {
-            let (i, t) = (row / len, row % len);
-            let lo = (*start).max(t.saturating_sub(d));
-            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
-        })
-        .collect();
-    let init_rows: Vec<usize> = (0..r)
-        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
-        .collect();
+    let crate::belief::Windows { starts, kappa, init_rows } =
+        crate::belief::windows(batch, d, rows);
     let keep0: Vec<f32> = (0..r).map(|k| if kappa[k] <= starts[k] { 0.0 } else { 1.0 }).collect();
     let init = select(&chain, &init_rows);
     let mut state_d = init.deter;
@@ -712,14 +691,7 @@ fn imagine_part<'p>(
     let values = n.head_with(critic_in, slow);
     let values = n.t.two_hot_mean(values, bins());
     let conts_v = n.t.value(conts).to_vec();
-    let mut w = vec![0f32; h * count];
-    for i in 0..count {
-        let mut acc = 1.0f32;
-        for k in 0..h {
-            w[k * count + i] = acc;
-            acc *= conts_v[k * count + i];
-        }
-    }
+    let w = crate::learn::continuation_weight_values(&conts_v, h, count);
     let values_v = n.t.value(values).to_vec();
     let (rets, returns) = if cfg.backprop {
         let at = |t: &mut Tape, x: Node, k: usize| t.narrow_rows(x, k * count, count);

@@ -241,6 +241,11 @@ fn continuation_weights(
     n: usize,
     dev: &candle_core::Device,
 ) -> Result<Tensor> {
+    Tensor::from_vec(continuation_weight_values(conts, h, n), (h * n, 1), dev)
+}
+
+/// [`continuation_weights`] as plain values, row `k * n + i`.
+pub(crate) fn continuation_weight_values(conts: &[f32], h: usize, n: usize) -> Vec<f32> {
     let mut w = vec![0f32; h * n];
     for i in 0..n {
         let mut acc = 1.0f32;
@@ -249,7 +254,7 @@ fn continuation_weights(
             acc *= conts[k * n + i];
         }
     }
-    Tensor::from_vec(w, (h * n, 1), dev)
+    w
 }
 
 /// Updates the EMA of the returns' 5th-95th percentile range and returns the scale
