@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the build and tests need, skipping what is already there:
-# the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes.
+# the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes,
+# Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -14,6 +15,7 @@ command -v qemu-system-arm >/dev/null || need+=(qemu-system-arm)
 command -v arm-none-eabi-size >/dev/null || need+=(binutils-arm-none-eabi)
 [ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need+=(fonts-dejavu-core)  # plot labels
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
+command -v slurmctld >/dev/null || need+=(slurm-wlm)  # host-train's sweep test: a real single-node Slurm
 if [ ${#need[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"

@@ -223,3 +223,89 @@ pub fn write_curve(
     }
     crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
 }
+
+/// A named curve with a shaded band: points `(x, line, band low, band high)`.
+pub struct BandSeries {
+    /// Legend label.
+    pub name: String,
+    /// Points in x order.
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// A line chart of curves, each with a shaded band (e.g. the mean over seeds and their
+/// range), written atomically. `note` goes under the title (say what the band is).
+pub fn write_band_curve(
+    path: &Path,
+    title: &str,
+    note: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[BandSeries],
+) -> Result<(), SimError> {
+    register_font()?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    let tmp = dir.join(format!(".band.{}.tmp.png", std::process::id()));
+    {
+        let root = BitMapBackend::new(&tmp, (1000, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let pts = series.iter().flat_map(|s| s.points.iter());
+        let (x0, x1, y0, y1) = pts
+            .fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+                (a.0.min(p.0), a.1.max(p.0), a.2.min(p.2.min(p.1)), a.3.max(p.3.max(p.1)))
+            });
+        let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
+        let (y0, y1) = if y0.is_finite() { (y0, y1.max(y0 + 1e-9)) } else { (0.0, 1.0) };
+        let pad = (y1 - y0) * 0.08 + 1e-6;
+        let caption = if note.is_empty() { title.to_string() } else { format!("{title} ({note})") };
+        let mut c = ChartBuilder::on(&root)
+            .caption(caption, ("sans-serif", 17))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(plot_err)?;
+        c.configure_mesh().x_desc(x_label).y_desc(y_label).draw().map_err(plot_err)?;
+        let colors = [
+            RGBColor(31, 119, 180),
+            RGBColor(214, 39, 40),
+            RGBColor(44, 160, 44),
+            RGBColor(255, 127, 14),
+            RGBColor(148, 103, 189),
+            RGBColor(140, 86, 75),
+            RGBColor(227, 119, 194),
+            RGBColor(23, 190, 207),
+            RGBColor(0, 0, 0),
+        ];
+        for (k, s) in series.iter().enumerate() {
+            let color = colors[k % colors.len()];
+            if s.points.len() > 1 {
+                let band: Vec<(f64, f64)> = s
+                    .points
+                    .iter()
+                    .map(|p| (p.0, p.3))
+                    .chain(s.points.iter().rev().map(|p| (p.0, p.2)))
+                    .collect();
+                c.draw_series(std::iter::once(Polygon::new(band, color.mix(0.18).filled())))
+                    .map_err(plot_err)?;
+            }
+            c.draw_series(LineSeries::new(
+                s.points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))
+            .map_err(plot_err)?
+            .label(s.name.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+}

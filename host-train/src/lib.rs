@@ -21,6 +21,8 @@
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
 //!   crash-safe save and exact resume.
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
+//! - [`sweep`]: a grid of runs (tasks x delays x methods x seeds) from a plan file, run by a
+//!   local process pool or a Slurm job array, aggregated over seeds with [`stats`].
 #![deny(missing_docs)]
 
 pub mod belief;
@@ -33,5 +35,7 @@ pub mod learn;
 pub mod model;
 pub mod optim;
 pub mod replay;
+pub mod stats;
+pub mod sweep;
 pub mod tape;
 pub mod train;

@@ -1,6 +1,6 @@
 //! The `host-train` command line.
 use clap::{Parser, Subcommand};
-use host_train::train::{Method, Rate, TrainConfig, Trainer};
+use host_train::train::{Method, TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 
 /// Delay-aware Dreamer training in candle (CPU); writes filter-core blobs. Errors print one
@@ -62,6 +62,11 @@ enum Command {
         #[arg(long)]
         until: Option<u64>,
     },
+    /// Run a grid of trainings from a plan file (tasks x delays x methods x seeds), each
+    /// final blob evaluated as the plan says; locally with --jobs workers, or as a Slurm job
+    /// array (--slurm); --collect aggregates what has finished. Resumable: finished runs are
+    /// skipped, unfinished ones resumed from their last checkpoint.
+    Sweep(SweepArgs),
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
         /// The blob.
@@ -89,7 +94,7 @@ fn writable(dir: &Path) -> Result<(), String> {
 }
 
 /// Most environment steps of a `--quick` run.
-const QUICK_MAX_STEPS: u64 = 300;
+const QUICK_MAX_STEPS: u64 = host_train::train::QUICK_STEPS;
 /// Largest `--batch`: 1024 sequences of 64 steps already need several GB for the graph.
 const MAX_BATCH: usize = 1024;
 /// Longest `--seq-len`.
@@ -129,6 +134,198 @@ fn check_run(cfg: &TrainConfig) -> Result<(), String> {
         return Err(format!(
             "--seq-len {} is longer than a --quick episode ({limit} steps)",
             cfg.seq_len
+        ));
+    }
+    Ok(())
+}
+
+/// `host-train sweep` options.
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// The plan (TOML; format in the README and `host_train::sweep::plan`).
+    plan: PathBuf,
+    /// Sweep folder (default: sweeps/<plan name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Runs at once on this machine.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Threads per run (default: this machine's cores / --jobs, at least 1).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Tiny runs (a few hundred steps, one short evaluation episode): tests and smoke runs,
+    /// not results.
+    #[arg(long)]
+    quick: bool,
+    /// Write the Slurm job-array script (<out>/sweep.sbatch) instead of running.
+    #[arg(long, conflicts_with_all = ["collect", "run", "index"])]
+    slurm: bool,
+    /// Aggregate the finished runs (results.csv, results.md, curves-<task>.png in <out>).
+    #[arg(long, conflicts_with_all = ["run", "index"])]
+    collect: bool,
+    /// Print the grid: every run with its status.
+    #[arg(long, conflicts_with_all = ["slurm", "collect", "run", "index"])]
+    list: bool,
+    /// Also copy each finished run's result.json and metrics.csv to <DIR>/runs/<id>/ (a
+    /// results folder to commit; --collect --out DIR rebuilds the tables from it).
+    #[arg(long)]
+    publish: Option<PathBuf>,
+    /// Run only this run (by id; what the pool's workers do).
+    #[arg(long)]
+    run: Option<String>,
+    /// Run only the run at this position (0-based; what a Slurm array task does).
+    #[arg(long, conflicts_with = "run")]
+    index: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Cores of this machine (1 if unknown).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+fn sweep(a: SweepArgs) -> Result<(), String> {
+    use host_train::sweep::{collect, plan::Grid, pool, run, slurm};
+    let grid = Grid::load(&a.plan)?;
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("sweeps").join(&grid.plan.name));
+    let opts = run::RunOptions {
+        quick: a.quick,
+        publish: a.publish.clone(),
+        progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    let abs = |p: &Path| std::path::absolute(p).map_err(|e| format!("{}: {e}", p.display()));
+    if a.list {
+        println!(
+            "{} runs, {} environment steps each:",
+            grid.runs.len(),
+            run::run_steps(&grid, &opts)
+        );
+        for (i, r) in grid.runs.iter().enumerate() {
+            let evals: Vec<String> = r.evals.iter().map(|e| e.key()).collect();
+            let st = match run::status(&grid, r, &out, &opts) {
+                run::Status::Done => "done".to_string(),
+                run::Status::Evaluating => "evaluating".to_string(),
+                run::Status::Partial(s) => format!("at {s} steps"),
+                run::Status::Fresh => "not started".to_string(),
+            };
+            println!(
+                "{i:>4}  {:<48} D {:<3} {st:<16} evals: {}",
+                r.id,
+                r.max_delay,
+                evals.join(", ")
+            );
+        }
+        return Ok(());
+    }
+    if a.collect {
+        let c = collect::collect(&grid, &out, &out, &opts)?;
+        print!("{}", c.markdown);
+        for f in &c.files {
+            println!("wrote {}", f.display());
+        }
+        return Ok(());
+    }
+    if a.slurm {
+        writable(&out)?;
+        std::fs::create_dir_all(out.join("slurm")).map_err(|e| e.to_string())?;
+        let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+        let text = slurm::script(&grid, &exe, &abs(&a.plan)?, &abs(&out)?, a.quick);
+        let path = out.join("sweep.sbatch");
+        firmware_sim::error::write_atomic(&path, text.as_bytes()).map_err(|e| e.to_string())?;
+        println!(
+            "wrote {} ({} array tasks); submit with: sbatch {}",
+            path.display(),
+            grid.runs.len(),
+            path.display()
+        );
+        println!(
+            "then aggregate with: host-train sweep {} --out {} --collect",
+            a.plan.display(),
+            out.display()
+        );
+        return Ok(());
+    }
+    let one = match (&a.run, a.index) {
+        (Some(id), _) => Some(
+            grid.run(id)
+                .ok_or_else(|| format!("--run {id}: no such run in the plan (see --list)"))?,
+        ),
+        (None, Some(i)) => Some(grid.runs.get(i).ok_or_else(|| {
+            format!(
+                "--index {i}: the plan has {} runs (0 to {})",
+                grid.runs.len(),
+                grid.runs.len().saturating_sub(1)
+            )
+        })?),
+        (None, None) => None,
+    };
+    if let Some(spec) = one {
+        host_train::sweep::pool::die_with_parent();
+        writable(&out)?;
+        return match run::run_one(&grid, spec, &out, &opts, &commit())? {
+            run::Outcome::Finished(r) => {
+                for e in &r.evals {
+                    let ci = e.ci95.map_or(String::new(), |c| format!(" +- {c:.1}"));
+                    println!(
+                        "{} {}: {:.1}{ci} ({} episodes)",
+                        r.id,
+                        e.key(),
+                        e.mean_return,
+                        e.episodes
+                    );
+                }
+                Ok(())
+            }
+            run::Outcome::Busy => {
+                eprintln!("host-train: {}: another process is running it; skipped", spec.id);
+                std::process::exit(pool::BUSY_EXIT)
+            }
+        };
+    }
+    if a.jobs == 0 || a.jobs > MAX_THREADS {
+        return Err(format!("--jobs {} is out of range: it takes 1 to {MAX_THREADS}", a.jobs));
+    }
+    writable(&out)?;
+    let threads = a.threads.unwrap_or((cores() / a.jobs).max(1));
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    println!(
+        "sweep {}: {} runs in {}, {} at a time with {} thread{} each",
+        grid.plan.name,
+        grid.runs.len(),
+        out.display(),
+        a.jobs,
+        threads,
+        if threads == 1 { "" } else { "s" }
+    );
+    let report = pool::run_pool(
+        &grid,
+        &abs(&a.plan)?,
+        &abs(&out)?,
+        &opts,
+        a.jobs,
+        threads,
+        &exe,
+        opts.progress,
+    )?;
+    println!(
+        "{} finished now, {} already finished, {} busy elsewhere, {} failed",
+        report.finished.len(),
+        report.skipped.len(),
+        report.busy.len(),
+        report.failed.len()
+    );
+    let c = collect::collect(&grid, &out, &out, &opts)?;
+    print!("{}", c.markdown);
+    for f in &c.files {
+        println!("wrote {}", f.display());
+    }
+    if let Some((id, log)) = report.failed.first() {
+        return Err(format!(
+            "{} run(s) failed, first {id}: see {}",
+            report.failed.len(),
+            log.display()
         ));
     }
     Ok(())
@@ -275,34 +472,9 @@ fn train(a: TrainArgs) -> Result<(), String> {
         );
         b
     };
-    bar.set_position(t.env_steps);
-    let rate = Rate::new(&t);
-    let mut last_eval = None;
-    while t.env_steps < t.cfg.steps {
-        let m = t.episode()?;
-        if m.eval_return.is_some() {
-            last_eval = m.eval_return;
-        }
-        let (sps, ups) = rate.rates(&t);
-        bar.set_position(t.env_steps);
-        bar.set_message(format!(
-            "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
-            last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
-            m.wm[0],
-            m.wm[3],
-            m.actor_loss,
-            m.critic_loss
-        ));
-        if t.episodes % t.cfg.checkpoint_every == 0 {
-            t.save(&dir)?;
-            // The curve and blob so far, so that a run stopped early still shows its result.
-            t.write_outputs(&dir, &commit)?;
-        }
-    }
-    bar.finish_and_clear();
-    t.save(&dir)?;
-    t.write_outputs(&dir, &commit)?;
-    let (sps, ups) = rate.rates(&t);
+    let f = host_train::train::train_to_end(&mut t, &dir, &commit, &bar, &mut |_| Ok(()))?;
+    let (sps, ups) = (f.steps_per_sec, f.updates_per_sec);
+    let last_eval = f.last_eval;
     println!(
         "trained {} env steps, {} updates ({sps:.0} env steps/s, {ups:.2} updates/s); final eval return {}",
         t.env_steps,
@@ -397,6 +569,7 @@ fn main() {
     let threads = match &cli.command {
         Command::Train(a) => a.threads,
         Command::Bench { threads, .. } => *threads,
+        Command::Sweep(a) => a.threads.unwrap_or(1),
         _ => 1,
     };
     if !(1..=MAX_THREADS).contains(&threads) {
@@ -414,6 +587,7 @@ fn main() {
     firmware_sim::error::install_error_logger("host-train");
     let result = match cli.command {
         Command::Train(a) => train(*a),
+        Command::Sweep(a) => sweep(a),
         Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
             let blob = t.blob(&commit())?;
             firmware_sim::error::write_atomic(&out, &blob).map_err(|e| e.to_string())?;

@@ -69,6 +69,11 @@ pub enum ModelSize {
     Wide256,
 }
 
+/// Most environment steps of a `--quick` run.
+pub const QUICK_STEPS: u64 = 300;
+/// Episode length of a `--quick` run (ticks).
+pub const QUICK_TIME_LIMIT: usize = 50;
+
 /// Everything that defines a run (saved with its checkpoints).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -165,7 +170,7 @@ impl TrainConfig {
             model: ModelSize::Reference,
         };
         if quick {
-            c.steps = c.steps.min(300);
+            c.steps = c.steps.min(QUICK_STEPS);
             c.batch = 4;
             c.seq_len = 16;
             c.train_every = 10;
@@ -173,7 +178,7 @@ impl TrainConfig {
             c.imag_starts = 32;
             c.eval_every = 100;
             c.eval_episodes = 1;
-            c.time_limit = Some(50);
+            c.time_limit = Some(QUICK_TIME_LIMIT);
             c.checkpoint_every = 2;
         }
         c
@@ -553,4 +558,59 @@ impl Rate {
         let s = self.start.elapsed().as_secs_f64().max(1e-9);
         ((t.env_steps - self.steps0) as f64 / s, (t.updates - self.updates0) as f64 / s)
     }
+}
+
+/// What [`train_to_end`] reports.
+#[derive(Clone, Copy, Debug)]
+pub struct Finished {
+    /// The last evaluation return of this stretch, if it evaluated.
+    pub last_eval: Option<f64>,
+    /// Environment steps per second over this stretch.
+    pub steps_per_sec: f64,
+    /// Updates per second over this stretch.
+    pub updates_per_sec: f64,
+}
+
+/// Trains `t` to its step budget: collects episodes (each with its updates), shows progress
+/// on `bar`, checkpoints into `dir` every `checkpoint_every` episodes together with the
+/// curve and blob so far, and saves at the end. `on_episode` runs after every episode (the
+/// sweep writes its progress file there). Stopping the process at any point loses at most
+/// the work since the last checkpoint.
+pub fn train_to_end(
+    t: &mut Trainer,
+    dir: &Path,
+    commit: &str,
+    bar: &indicatif::ProgressBar,
+    on_episode: &mut dyn FnMut(&Trainer) -> Result<(), String>,
+) -> Result<Finished, String> {
+    bar.set_position(t.env_steps);
+    let rate = Rate::new(t);
+    let mut last_eval = None;
+    while t.env_steps < t.cfg.steps {
+        let m = t.episode()?;
+        if m.eval_return.is_some() {
+            last_eval = m.eval_return;
+        }
+        let (sps, ups) = rate.rates(t);
+        bar.set_position(t.env_steps);
+        bar.set_message(format!(
+            "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
+            last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
+            m.wm[0],
+            m.wm[3],
+            m.actor_loss,
+            m.critic_loss
+        ));
+        if t.episodes.is_multiple_of(t.cfg.checkpoint_every) {
+            t.save(dir)?;
+            // The curve and blob so far, so that a run stopped early still shows its result.
+            t.write_outputs(dir, commit)?;
+        }
+        on_episode(t)?;
+    }
+    bar.finish_and_clear();
+    t.save(dir)?;
+    t.write_outputs(dir, commit)?;
+    let (steps_per_sec, updates_per_sec) = rate.rates(t);
+    Ok(Finished { last_eval, steps_per_sec, updates_per_sec })
 }

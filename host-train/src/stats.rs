@@ -1,0 +1,214 @@
+//! Small-sample statistics for comparing seeds: mean, 95% confidence interval (Student t)
+//! and Welch's unequal-variance t-test, from the regularised incomplete beta function.
+//!
+//! Checked against SciPy (`scipy.stats.t.ppf`, `t.cdf`, `ttest_ind(equal_var=False)`) in the
+//! tests below.
+
+/// Mean, sample standard deviation and 95% CI half-width of one cell's values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Summary {
+    /// Number of values.
+    pub n: usize,
+    /// Mean.
+    pub mean: f64,
+    /// Sample standard deviation (n - 1); `NaN` below two values.
+    pub std: f64,
+    /// Half-width of the 95% confidence interval of the mean, `t(0.975, n - 1) * std / sqrt(n)`;
+    /// `NaN` below two values.
+    pub ci95: f64,
+}
+
+/// Summarises `xs` (empty: n = 0 and NaN everywhere).
+pub fn summarise(xs: &[f64]) -> Summary {
+    let n = xs.len();
+    let mean = if n == 0 { f64::NAN } else { xs.iter().sum::<f64>() / n as f64 };
+    if n < 2 {
+        return Summary { n, mean, std: f64::NAN, ci95: f64::NAN };
+    }
+    let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1) as f64;
+    let std = var.sqrt();
+    let ci95 = t_quantile(0.975, (n - 1) as f64) * std / (n as f64).sqrt();
+    Summary { n, mean, std, ci95 }
+}
+
+/// Welch's t-test of `a` against `b`: the statistic, the Welch-Satterthwaite degrees of
+/// freedom and the two-sided p-value. `None` when either side has fewer than two values or
+/// both have zero variance.
+pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, f64)> {
+    let (sa, sb) = (summarise(a), summarise(b));
+    if sa.n < 2 || sb.n < 2 {
+        return None;
+    }
+    let (va, vb) = (sa.std * sa.std / sa.n as f64, sb.std * sb.std / sb.n as f64);
+    let se2 = va + vb;
+    if se2 <= 0.0 || !se2.is_finite() {
+        return None;
+    }
+    let t = (sa.mean - sb.mean) / se2.sqrt();
+    let df = se2 * se2 / (va * va / (sa.n - 1) as f64 + vb * vb / (sb.n - 1) as f64);
+    let p = 2.0 * t_cdf(-t.abs(), df);
+    Some((t, df, p.min(1.0)))
+}
+
+/// Student t cumulative distribution function with `df` (> 0, may be fractional) degrees of
+/// freedom.
+pub fn t_cdf(t: f64, df: f64) -> f64 {
+    let x = df / (df + t * t);
+    let tail = 0.5 * inc_beta(0.5 * df, 0.5, x);
+    if t > 0.0 { 1.0 - tail } else { tail }
+}
+
+/// The `p` quantile (0 < p < 1) of the Student t distribution, by bisection on [`t_cdf`].
+pub fn t_quantile(p: f64, df: f64) -> f64 {
+    let (mut lo, mut hi) = (-1e6, 1e6);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if t_cdf(mid, df) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// ln Gamma(x) for x > 0 (Lanczos, g = 7, 9 terms; ~1e-15 relative).
+fn ln_gamma(x: f64) -> f64 {
+    const G: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        // Reflection: Gamma(x) Gamma(1 - x) = pi / sin(pi x).
+        return (std::f64::consts::PI / (std::f64::consts::PI * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut a = G[0];
+    let t = x + 7.5;
+    for (i, g) in G.iter().enumerate().skip(1) {
+        a += g / (x + i as f64);
+    }
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
+}
+
+/// The regularised incomplete beta function I_x(a, b), by its continued fraction (modified
+/// Lentz), using the symmetry I_x(a, b) = 1 - I_{1-x}(b, a) where that converges faster.
+fn inc_beta(a: f64, b: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let ln_front = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln();
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - inc_beta(b, a, 1.0 - x);
+    }
+    const TINY: f64 = 1e-300;
+    let mut f = 1.0;
+    let mut c = 1.0;
+    let mut d = 0.0;
+    for i in 0..=400 {
+        let m = (i / 2) as f64;
+        let num = if i == 0 {
+            1.0
+        } else if i % 2 == 0 {
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m))
+        } else {
+            -((a + m) * (a + b + m) * x) / ((a + 2.0 * m) * (a + 2.0 * m + 1.0))
+        };
+        d = 1.0 + num * d;
+        if d.abs() < TINY {
+            d = TINY;
+        }
+        d = 1.0 / d;
+        c = 1.0 + num / c;
+        if c.abs() < TINY {
+            c = TINY;
+        }
+        let cd = c * d;
+        f *= cd;
+        if (1.0 - cd).abs() < 1e-15 {
+            break;
+        }
+    }
+    ln_front.exp() * (f - 1.0) / a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol * b.abs().max(1e-12)
+    }
+
+    #[test]
+    fn quantiles_and_cdf_match_scipy() {
+        // scipy.stats.t.ppf(0.975, df)
+        for (df, want) in [
+            (1.0, 12.706204736174694),
+            (2.0, 4.302652729749462),
+            (4.0, 2.7764451051977934),
+            (30.5, 2.04086944518632),
+        ] {
+            let got = t_quantile(0.975, df);
+            assert!(close(got, want, 1e-9), "df {df}: {got} vs {want}");
+        }
+        // scipy.stats.t.cdf(-1.3, 3.7)
+        assert!(close(t_cdf(-1.3, 3.7), 0.13433336208631375, 1e-9));
+        assert!(close(t_cdf(1.3, 3.7), 1.0 - 0.13433336208631375, 1e-9));
+    }
+
+    #[test]
+    fn welch_matches_scipy() {
+        // scipy.stats.ttest_ind(a, b, equal_var=False): statistic, df, pvalue.
+        type Case<'a> = (&'a [f64], &'a [f64], f64, f64, f64);
+        let cases: [Case; 3] = [
+            (
+                &[1.0, 2.0, 3.0],
+                &[4.0, 5.0, 6.5],
+                -3.4125007385087236,
+                3.8059405940594067,
+                0.029145305862049335,
+            ),
+            (
+                &[1327.9, 1200.5, 1410.2],
+                &[893.1, 950.3, 870.0],
+                6.234824667038185,
+                2.5983290574988427,
+                0.012549232578346546,
+            ),
+            (
+                &[10.0, 12.0, 11.0, 13.5],
+                &[9.0, 9.5, 14.0],
+                0.45072317305436305,
+                2.8855759082165555,
+                0.6838920102829912,
+            ),
+        ];
+        for (a, b, t, df, p) in cases {
+            let (gt, gdf, gp) = welch(a, b).unwrap();
+            assert!(close(gt, t, 1e-12) && close(gdf, df, 1e-12), "{gt} {gdf}");
+            assert!(close(gp, p, 1e-8), "p {gp} vs {p}");
+        }
+        assert_eq!(welch(&[1.0], &[2.0, 3.0]), None);
+        assert_eq!(welch(&[1.0, 1.0], &[2.0, 2.0]), None);
+    }
+
+    #[test]
+    fn summary_ci_uses_student_t() {
+        let s = summarise(&[1.0, 2.0, 3.0]);
+        assert_eq!((s.n, s.mean, s.std), (3, 2.0, 1.0));
+        assert!(close(s.ci95, 4.302652729749462 / 3f64.sqrt(), 1e-9));
+        assert!(summarise(&[5.0]).ci95.is_nan());
+        assert_eq!(summarise(&[]).n, 0);
+    }
+}

@@ -1,0 +1,293 @@
+//! `--collect`: aggregates whatever has finished into tables and plots.
+//!
+//! Reads each run's `result.json` and `metrics.csv` (so a folder holding only those two files
+//! per run, as committed to the repository, collects the same as the live sweep folder) and
+//! writes, into the output folder:
+//! - `results.csv`: one row per part x cell x evaluation: seeds done, mean, 95% CI (Student t
+//!   over seeds), std, min, max, the Welch t-test against the part's reference (t, df, p), and
+//!   every seed's return;
+//! - `results.md`: the same as Markdown tables, one per part;
+//! - `curves-<task>.png`: the evaluation return during training, mean over seeds with the
+//!   seeds' range shaded, one curve per method and training delay.
+
+use super::plan::{Grid, Row, trains_undelayed};
+use super::run::{RunOptions, RunResult, run_dir, run_steps};
+use crate::stats::{summarise, welch};
+use firmware_sim::error::write_atomic;
+use firmware_sim::plot::{BandSeries, write_band_curve};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One aggregated row.
+#[derive(Clone, Debug)]
+pub struct RowStats {
+    /// Seeds whose run has this evaluation.
+    pub done: usize,
+    /// Seeds in the plan.
+    pub planned: usize,
+    /// Each finished seed's mean evaluation return, (seed, return).
+    pub returns: Vec<(u64, f64)>,
+    /// Mean over seeds.
+    pub mean: f64,
+    /// 95% CI half-width over seeds.
+    pub ci95: f64,
+    /// Sample std over seeds.
+    pub std: f64,
+    /// Welch t-test against the reference row: (t, df, p).
+    pub welch: Option<(f64, f64, f64)>,
+}
+
+/// What a collection found and wrote.
+#[derive(Clone, Debug)]
+pub struct Collected {
+    /// Rows, in plan order, with their stats.
+    pub rows: Vec<(Row, RowStats)>,
+    /// Runs finished / in the plan.
+    pub finished: usize,
+    /// Runs in the plan.
+    pub planned: usize,
+    /// The Markdown text (also in `results.md`).
+    pub markdown: String,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+/// A run's result when it counts for this collection: trained to the plan's steps under the
+/// same `--quick` setting.
+fn finished(grid: &Grid, sweep: &Path, id: &str, opts: &RunOptions) -> Option<RunResult> {
+    let r = RunResult::read(&run_dir(sweep, id)).ok().flatten()?;
+    (r.env_steps >= run_steps(grid, opts) && r.quick == opts.quick).then_some(r)
+}
+
+/// The `(env_steps, eval_return)` points of a run's metrics.csv.
+fn eval_curve(dir: &Path) -> Vec<(f64, f64)> {
+    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else {
+        return Vec::new();
+    };
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let (Some(xs), Some(ys)) = (
+        header.iter().position(|h| *h == "env_steps"),
+        header.iter().position(|h| *h == "eval_return"),
+    ) else {
+        return Vec::new();
+    };
+    lines
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f.get(xs)?.parse().ok()?, f.get(ys)?.parse().ok()?))
+        })
+        .collect()
+}
+
+fn fmt(v: f64, digits: usize) -> String {
+    if v.is_finite() { format!("{v:.digits$}") } else { String::new() }
+}
+
+fn p_text(p: f64) -> String {
+    if p < 0.001 { "<0.001".into() } else { format!("{p:.3}") }
+}
+
+/// Aggregates the sweep folder `sweep` into `out` (often the same folder).
+pub fn collect(
+    grid: &Grid,
+    sweep: &Path,
+    out: &Path,
+    opts: &RunOptions,
+) -> Result<Collected, String> {
+    let results: BTreeMap<String, RunResult> = grid
+        .runs
+        .iter()
+        .filter_map(|r| finished(grid, sweep, &r.id, opts).map(|res| (r.id.clone(), res)))
+        .collect();
+    let values = |row: &Row| -> Vec<(u64, f64)> {
+        row.runs
+            .iter()
+            .filter_map(|id| {
+                let r = results.get(id)?;
+                Some((r.seed, r.eval(&row.eval)?.mean_return))
+            })
+            .collect()
+    };
+    let mut rows: Vec<(Row, RowStats)> = Vec::new();
+    for row in &grid.rows {
+        let returns = values(row);
+        let xs: Vec<f64> = returns.iter().map(|v| v.1).collect();
+        let s = summarise(&xs);
+        let welch = row.reference.and_then(|j| {
+            let ys: Vec<f64> = values(&grid.rows[j]).iter().map(|v| v.1).collect();
+            welch(&xs, &ys)
+        });
+        rows.push((
+            row.clone(),
+            RowStats {
+                done: returns.len(),
+                planned: row.runs.len(),
+                returns,
+                mean: s.mean,
+                ci95: s.ci95,
+                std: s.std,
+                welch,
+            },
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let mut files = Vec::new();
+
+    let mut csv = String::from(
+        "part,task,method,train_delay,agent,eval_delay,seeds_done,seeds_planned,mean,ci95,std,min,max,reference,welch_t,welch_df,p_value,returns\n",
+    );
+    for (row, s) in &rows {
+        let (lo, hi) = s
+            .returns
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| (a.0.min(v.1), a.1.max(v.1)));
+        let reference = row.reference.map(|j| label(&grid.rows[j])).unwrap_or_default();
+        let (t, df, p) = s.welch.map_or((String::new(), String::new(), String::new()), |w| {
+            (fmt(w.0, 3), fmt(w.1, 2), format!("{:.4}", w.2))
+        });
+        let seeds: Vec<String> =
+            s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            row.part,
+            row.task,
+            row.method.name(),
+            trained_on(row),
+            row.eval.agent.name(),
+            row.eval.delay,
+            s.done,
+            s.planned,
+            fmt(s.mean, 1),
+            fmt(s.ci95, 1),
+            fmt(s.std, 1),
+            fmt(lo, 1),
+            fmt(hi, 1),
+            reference,
+            t,
+            df,
+            p,
+            seeds.join(" ")
+        ));
+    }
+    let csv_path = out.join("results.csv");
+    write_atomic(&csv_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+    files.push(csv_path);
+
+    let mut md = String::new();
+    let steps = run_steps(grid, opts);
+    md.push_str(&format!(
+        "Sweep `{}`: {} of {} runs finished; {} environment steps per run, {} evaluation episodes (seed {}) per blob{}.\n",
+        grid.plan.name,
+        results.len(),
+        grid.runs.len(),
+        steps,
+        if opts.quick { 1 } else { grid.plan.eval_episodes },
+        grid.plan.eval_seed,
+        if opts.quick { ", QUICK (not a result)" } else { "" }
+    ));
+    md.push_str("Mean over seeds of each seed's mean evaluation return, 95% CI (Student t over seeds), Welch t-test against the part's reference row under the same evaluation delay.\n");
+    let mut part = String::new();
+    for (row, s) in &rows {
+        if row.part != part {
+            part = row.part.clone();
+            md.push_str(&format!("\n**{}** ({})\n\n", row.part, row.task));
+            md.push_str("| method | trained on | evaluated on | seeds | mean | 95% CI | per seed | vs reference (p) |\n");
+            md.push_str("|---|---|---|---|---|---|---|---|\n");
+        }
+        let vs = if row.is_reference {
+            "reference".to_string()
+        } else {
+            match (row.reference, s.welch) {
+                (Some(j), Some(w)) => format!("{} ({})", label(&grid.rows[j]), p_text(w.2)),
+                (Some(j), None) => format!("{} (n/a)", label(&grid.rows[j])),
+                (None, _) => String::new(),
+            }
+        };
+        let seeds: Vec<String> = s.returns.iter().map(|(_, v)| format!("{v:.0}")).collect();
+        md.push_str(&format!(
+            "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} |\n",
+            row.method.name(),
+            trained_on(row),
+            row.eval.delay,
+            row.eval.agent.name(),
+            s.done,
+            s.planned,
+            if s.done > 0 { fmt(s.mean, 1) } else { "-".into() },
+            if s.ci95.is_finite() { format!("± {}", fmt(s.ci95, 1)) } else { "-".into() },
+            seeds.join(", "),
+            vs
+        ));
+    }
+    let md_path = out.join("results.md");
+    write_atomic(&md_path, md.as_bytes()).map_err(|e| e.to_string())?;
+    files.push(md_path);
+
+    // Learning curves: per task, per (method, training delay), over the seeds that have
+    // finished (their metrics.csv evaluation points, aligned by environment steps).
+    let mut tasks: Vec<&str> = grid.runs.iter().map(|r| r.task.as_str()).collect();
+    tasks.dedup();
+    tasks.sort_unstable();
+    tasks.dedup();
+    for task in tasks {
+        let mut groups: Vec<(String, Vec<&str>)> = Vec::new();
+        for r in grid.runs.iter().filter(|r| r.task == task && results.contains_key(&r.id)) {
+            let name = if trains_undelayed(r.method) {
+                format!("{} (no delay)", r.method.name())
+            } else {
+                format!("{} ({})", r.method.name(), r.delay)
+            };
+            match groups.iter_mut().find(|g| g.0 == name) {
+                Some(g) => g.1.push(&r.id),
+                None => groups.push((name, vec![&r.id])),
+            }
+        }
+        if groups.is_empty() {
+            continue;
+        }
+        let series: Vec<BandSeries> = groups
+            .iter()
+            .map(|(name, ids)| {
+                let mut at: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+                for id in ids {
+                    for (x, y) in eval_curve(&run_dir(sweep, id)) {
+                        at.entry(x as u64).or_default().push(y);
+                    }
+                }
+                let points = at
+                    .into_iter()
+                    .filter(|(_, ys)| ys.len() == ids.len())
+                    .map(|(x, ys)| {
+                        let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+                        let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+                        let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                        (x as f64, mean, lo, hi)
+                    })
+                    .collect();
+                BandSeries { name: format!("{name}, {} seeds", ids.len()), points }
+            })
+            .collect();
+        let path = out.join(format!("curves-{task}.png"));
+        write_band_curve(
+            &path,
+            &format!("{task}: evaluation return during training"),
+            "line: mean over seeds, band: their range",
+            "environment steps",
+            "return",
+            &series,
+        )
+        .map_err(|e| e.to_string())?;
+        files.push(path);
+    }
+    Ok(Collected { rows, finished: results.len(), planned: grid.runs.len(), markdown: md, files })
+}
+
+/// The delay a row's model was trained under (`none` for the undelayed-trained methods).
+fn trained_on(row: &Row) -> String {
+    if trains_undelayed(row.method) { "none".into() } else { row.train.clone() }
+}
+
+/// `method@train` (the short name of a row's cell).
+fn label(row: &Row) -> String {
+    format!("{}@{}", row.method.name(), row.train)
+}

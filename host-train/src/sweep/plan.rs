@@ -1,0 +1,538 @@
+//! The sweep plan (TOML) and the grid it expands to: the runs to train (deduplicated across
+//! parts, one per task x method x training delay x seed), the evaluations of each final
+//! blob, and the table rows that aggregate them over seeds.
+//!
+//! ```toml
+//! name = "evidence"          # the sweep's name (default output folder sweeps/<name>)
+//! steps = 100000             # environment steps of every run
+//! seeds = [0, 1, 2]
+//! eval_episodes = 10         # per evaluation of a final blob (default 10)
+//! eval_seed = 100            # (default 100, as scripts/results.sh)
+//!
+//! [slurm]                    # used by --slurm
+//! cpus_per_task = 2
+//! time = "02:00:00"
+//!
+//! [[part]]                   # one table of the results
+//! name = "delays"
+//! task = "half-cheetah"
+//! train = "uniform:0:10"     # the part's default training delay
+//! eval = ["uniform:0:10"]    # the part's default evaluations (delay specs)
+//! methods = ["da", "memoryless"]
+//! [[part.cell]]              # a cell with its own training delay or evaluations
+//! method = "undelayed"
+//! eval = ["fixed:0"]
+//! ```
+//!
+//! Each final blob is evaluated with its method's agent (`belief` for da, da-inference and
+//! undelayed; `memoryless`, `wait`, `stack` for those) under each evaluation delay, as
+//! `scripts/results.sh` does. Rows are compared (Welch) against the part's `reference`
+//! (`"METHOD"` or `"METHOD@TRAIN-DELAY"`; default `da` at the part's training delay) at the
+//! same evaluation delay.
+
+use crate::train::Method;
+use firmware_sim::closed_loop::Agent;
+use firmware_sim::delay::DelaySpec;
+use firmware_sim::plant::Task;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// A sweep plan as written in the TOML file.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// The sweep's name.
+    pub name: String,
+    /// Environment steps of every run.
+    #[serde(default = "default_steps")]
+    pub steps: u64,
+    /// Seeds; every cell runs once per seed.
+    pub seeds: Vec<u64>,
+    /// Episodes per evaluation of a final blob.
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: usize,
+    /// Seed of the evaluations.
+    #[serde(default = "default_eval_seed")]
+    pub eval_seed: u64,
+    /// Slurm settings (`--slurm`).
+    #[serde(default)]
+    pub slurm: SlurmSettings,
+    /// The parts (tables) of the sweep.
+    #[serde(rename = "part")]
+    pub parts: Vec<Part>,
+}
+
+fn default_steps() -> u64 {
+    100_000
+}
+fn default_eval_episodes() -> usize {
+    10
+}
+fn default_eval_seed() -> u64 {
+    100
+}
+
+/// Slurm job-array settings.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmSettings {
+    /// CPUs per array task (also the run's `--threads`).
+    #[serde(default = "default_cpus")]
+    pub cpus_per_task: usize,
+    /// Time limit per array task (`HH:MM:SS` or Slurm's other forms).
+    #[serde(default = "default_time")]
+    pub time: String,
+    /// Partition, if not the cluster's default.
+    pub partition: Option<String>,
+    /// Memory per array task (e.g. `8G`), if not the cluster's default.
+    pub mem: Option<String>,
+    /// Most array tasks running at once (`--array=0-N%M`).
+    pub max_parallel: Option<usize>,
+}
+
+fn default_cpus() -> usize {
+    2
+}
+fn default_time() -> String {
+    "02:00:00".into()
+}
+
+impl Default for SlurmSettings {
+    fn default() -> Self {
+        SlurmSettings {
+            cpus_per_task: default_cpus(),
+            time: default_time(),
+            partition: None,
+            mem: None,
+            max_parallel: None,
+        }
+    }
+}
+
+/// One part (table) of the plan.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Part {
+    /// Name (table heading).
+    pub name: String,
+    /// Task of every cell.
+    pub task: String,
+    /// Default training delay of the part's cells.
+    pub train: Option<String>,
+    /// Default evaluation delays of the part's cells.
+    #[serde(default)]
+    pub eval: Vec<String>,
+    /// Methods with the part's defaults (shorthand for cells).
+    #[serde(default)]
+    pub methods: Vec<Method>,
+    /// Cells with their own settings.
+    #[serde(default, rename = "cell")]
+    pub cells: Vec<CellSpec>,
+    /// The row the others are tested against: `METHOD` or `METHOD@TRAIN-DELAY`.
+    pub reference: Option<String>,
+}
+
+/// A cell: one method trained under one delay, evaluated under some.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellSpec {
+    /// Method.
+    pub method: Method,
+    /// Training delay (default: the part's).
+    pub train: Option<String>,
+    /// Evaluation delays (default: the part's).
+    pub eval: Option<Vec<String>>,
+    /// Window D (default: 10, or the smallest supported window covering the delay's maximum).
+    pub max_delay: Option<u32>,
+}
+
+/// One evaluation of a final blob: agent and delay.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EvalSpec {
+    /// Agent.
+    pub agent: Agent,
+    /// Delay spec.
+    pub delay: String,
+}
+
+impl EvalSpec {
+    /// `agent@delay`, the key in result files.
+    pub fn key(&self) -> String {
+        format!("{}@{}", self.agent.name(), self.delay)
+    }
+}
+
+/// One training run of the grid.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunSpec {
+    /// Folder name: `task.method.delay.sSEED`.
+    pub id: String,
+    /// Task.
+    pub task: String,
+    /// Method.
+    pub method: Method,
+    /// Training delay.
+    pub delay: String,
+    /// Window D.
+    pub max_delay: u32,
+    /// Seed.
+    pub seed: u64,
+    /// Evaluations of its final blob.
+    pub evals: Vec<EvalSpec>,
+}
+
+/// One row of a results table: a cell at one evaluation, over the seeds.
+#[derive(Clone, Debug)]
+pub struct Row {
+    /// Part name.
+    pub part: String,
+    /// Task.
+    pub task: String,
+    /// Method.
+    pub method: Method,
+    /// Training delay.
+    pub train: String,
+    /// Evaluation.
+    pub eval: EvalSpec,
+    /// The run ids, one per seed (the plan's seed order).
+    pub runs: Vec<String>,
+    /// Whether this row is its part's reference at its evaluation.
+    pub is_reference: bool,
+    /// The reference row's index for the Welch test (same part and evaluation), if any.
+    pub reference: Option<usize>,
+}
+
+/// The expanded plan.
+#[derive(Clone, Debug)]
+pub struct Grid {
+    /// The plan.
+    pub plan: Plan,
+    /// Runs, in plan order (the Slurm array index is the position here).
+    pub runs: Vec<RunSpec>,
+    /// Table rows, in plan order.
+    pub rows: Vec<Row>,
+}
+
+/// Stands in for characters that do not belong in a folder name.
+fn slug(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '-' }).collect()
+}
+
+/// The window for a training delay: 10 (the trainer's default), or the smallest window
+/// firmware-sim compiles that covers the delay's largest value.
+fn default_window(delay: &str) -> u32 {
+    let parts: Vec<&str> = delay.split(':').collect();
+    let top = match parts.as_slice() {
+        ["uniform", _, b] => b.parse::<u32>().ok(),
+        ["fixed", n] => n.parse::<u32>().ok(),
+        _ => None,
+    };
+    match top {
+        Some(top) if top > 10 => {
+            firmware_sim::models::SUPPORTED_D.iter().copied().find(|&d| d >= top).unwrap_or(top)
+        }
+        _ => 10,
+    }
+}
+
+/// Whether a method trains without delays (undelayed, and da-inference, which deploys that
+/// model with the delay filter).
+pub fn trains_undelayed(method: Method) -> bool {
+    matches!(method, Method::Undelayed | Method::DaInference)
+}
+
+/// The agent that runs a method's blob.
+pub fn agent_for(method: Method) -> Agent {
+    match method {
+        Method::Da | Method::DaInference | Method::Undelayed => Agent::Belief,
+        Method::Memoryless => Agent::Memoryless,
+        Method::Wait => Agent::Wait,
+        Method::Stack => Agent::Stack,
+    }
+}
+
+impl Grid {
+    /// Reads and expands a plan file.
+    pub fn load(path: &Path) -> Result<Grid, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read the plan: {e}", path.display()))?;
+        Grid::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Parses and expands plan text; every task, delay and method is checked here, before
+    /// any work starts.
+    pub fn parse(text: &str) -> Result<Grid, String> {
+        let plan: Plan = toml::from_str(text).map_err(|e| e.message().to_string())?;
+        Grid::expand(plan)
+    }
+
+    fn expand(plan: Plan) -> Result<Grid, String> {
+        if plan.seeds.is_empty() {
+            return Err("`seeds` is empty: every cell runs once per seed".into());
+        }
+        let mut seen_seeds = plan.seeds.clone();
+        seen_seeds.sort_unstable();
+        seen_seeds.dedup();
+        if seen_seeds.len() != plan.seeds.len() {
+            return Err("`seeds` lists a seed twice".into());
+        }
+        if plan.steps == 0 {
+            return Err("`steps` is 0: a run needs at least one environment step".into());
+        }
+        if plan.eval_episodes == 0 {
+            return Err("`eval_episodes` is 0".into());
+        }
+        if plan.parts.is_empty() {
+            return Err("the plan has no [[part]]".into());
+        }
+        if plan.slurm.cpus_per_task == 0 {
+            return Err("[slurm] cpus_per_task is 0".into());
+        }
+        let mut runs: Vec<RunSpec> = Vec::new();
+        let mut index: BTreeMap<String, usize> = BTreeMap::new();
+        let mut rows: Vec<Row> = Vec::new();
+        let mut part_names = Vec::new();
+        for part in &plan.parts {
+            if part_names.contains(&part.name) {
+                return Err(format!("part `{}` appears twice", part.name));
+            }
+            part_names.push(part.name.clone());
+            let task = Task::parse(&part.task).map_err(|e| format!("part `{}`: {e}", part.name))?;
+            let task = task.name();
+            let mut cells: Vec<CellSpec> = part
+                .methods
+                .iter()
+                .map(|&method| CellSpec { method, train: None, eval: None, max_delay: None })
+                .collect();
+            cells.extend(part.cells.iter().cloned());
+            if cells.is_empty() {
+                return Err(format!("part `{}` has no methods or cells", part.name));
+            }
+            let first_row = rows.len();
+            for cell in &cells {
+                let train = cell.train.clone().or_else(|| part.train.clone()).ok_or_else(|| {
+                    format!(
+                        "part `{}`: {} has no training delay (set `train` on the part or the cell)",
+                        part.name,
+                        cell.method.name()
+                    )
+                })?;
+                let evals = cell.eval.clone().unwrap_or_else(|| part.eval.clone());
+                if evals.is_empty() {
+                    return Err(format!(
+                        "part `{}`: {} has no evaluations (set `eval` on the part or the cell)",
+                        part.name,
+                        cell.method.name()
+                    ));
+                }
+                let max_delay = cell.max_delay.unwrap_or_else(|| default_window(&train));
+                let ctx = |e: String| format!("part `{}`, {}: {e}", part.name, cell.method.name());
+                if !firmware_sim::models::SUPPORTED_D.contains(&max_delay) {
+                    return Err(ctx(format!(
+                        "window D = {max_delay} is not one firmware-sim compiles ({:?})",
+                        firmware_sim::models::SUPPORTED_D
+                    )));
+                }
+                DelaySpec::parse(&train, max_delay).map_err(|e| ctx(e.to_string()))?;
+                let agent = agent_for(cell.method);
+                let evals: Vec<EvalSpec> = evals
+                    .iter()
+                    .map(|d| {
+                        DelaySpec::parse(d, max_delay)
+                            .map_err(|e| ctx(format!("evaluation: {e}")))?;
+                        Ok(EvalSpec { agent, delay: d.clone() })
+                    })
+                    .collect::<Result<_, String>>()?;
+                // da-inference trains exactly as undelayed (the same code path and random
+                // stream: only its periodic evaluations run under delays), so both cells share
+                // the undelayed run, whose final blob is evaluated with each one's agent and
+                // delays. The training delay does not affect an undelayed run.
+                let run_method =
+                    if trains_undelayed(cell.method) { Method::Undelayed } else { cell.method };
+                let base = if trains_undelayed(cell.method) {
+                    format!("{task}.undelayed")
+                } else {
+                    format!("{task}.{}.{}", cell.method.name(), slug(&train))
+                };
+                let base = match cell.max_delay {
+                    Some(d) if d != default_window(&train) => format!("{base}.d{d}"),
+                    _ => base,
+                };
+                let mut ids = Vec::new();
+                for &seed in &plan.seeds {
+                    let id = format!("{base}.s{seed}");
+                    let at = *index.entry(id.clone()).or_insert_with(|| {
+                        runs.push(RunSpec {
+                            id: id.clone(),
+                            task: task.clone(),
+                            method: run_method,
+                            delay: train.clone(),
+                            max_delay,
+                            seed,
+                            evals: Vec::new(),
+                        });
+                        runs.len() - 1
+                    });
+                    for e in &evals {
+                        if !runs[at].evals.contains(e) {
+                            runs[at].evals.push(e.clone());
+                        }
+                    }
+                    ids.push(id);
+                }
+                for e in evals {
+                    let dup = rows[first_row..]
+                        .iter()
+                        .any(|r| r.method == cell.method && r.train == train && r.eval == e);
+                    if dup {
+                        return Err(ctx(format!(
+                            "the cell {}@{train} evaluated under {} is listed twice",
+                            cell.method.name(),
+                            e.delay
+                        )));
+                    }
+                    rows.push(Row {
+                        part: part.name.clone(),
+                        task: task.clone(),
+                        method: cell.method,
+                        train: train.clone(),
+                        eval: e,
+                        runs: ids.clone(),
+                        is_reference: false,
+                        reference: None,
+                    });
+                }
+            }
+            // The reference cell: named, or da at the part's training delay.
+            let (ref_method, ref_train) = match &part.reference {
+                Some(r) => {
+                    let (m, t) = match r.split_once('@') {
+                        Some((m, t)) => (m, Some(t.to_string())),
+                        None => (r.as_str(), part.train.clone()),
+                    };
+                    let m = <Method as clap::ValueEnum>::from_str(m, false).map_err(|_| {
+                        format!("part `{}`: reference `{r}` names no method", part.name)
+                    })?;
+                    (Some(m), t)
+                }
+                None => (Some(Method::Da), part.train.clone()),
+            };
+            let is_ref = |r: &Row| {
+                Some(r.method) == ref_method && ref_train.as_ref().is_none_or(|t| &r.train == t)
+            };
+            if part.reference.is_some() && !rows[first_row..].iter().any(is_ref) {
+                return Err(format!(
+                    "part `{}`: the reference `{}` is not one of its cells",
+                    part.name,
+                    part.reference.as_deref().unwrap_or("")
+                ));
+            }
+            for row in &mut rows[first_row..] {
+                row.is_reference = is_ref(row);
+            }
+            for i in first_row..rows.len() {
+                rows[i].reference = (first_row..rows.len()).find(|&j| {
+                    rows[j].is_reference && rows[j].eval.delay == rows[i].eval.delay && j != i
+                });
+            }
+        }
+        Ok(Grid { plan, runs, rows })
+    }
+
+    /// The run with this id.
+    pub fn run(&self, id: &str) -> Option<&RunSpec> {
+        self.runs.iter().find(|r| r.id == id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PLAN: &str = r#"
+name = "t"
+steps = 1000
+seeds = [0, 1]
+
+[[part]]
+name = "delays"
+task = "half-cheetah"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da", "memoryless", "da-inference"]
+[[part.cell]]
+method = "undelayed"
+eval = ["fixed:0"]
+
+[[part]]
+name = "shift"
+task = "half-cheetah"
+reference = "da@uniform:0:20"
+[[part.cell]]
+method = "da"
+train = "uniform:0:20"
+eval = ["uniform:0:10", "uniform:10:20"]
+[[part.cell]]
+method = "da"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+"#;
+
+    #[test]
+    fn expands_dedups_and_links_references() {
+        let g = Grid::parse(PLAN).unwrap();
+        let ids: Vec<&str> = g.runs.iter().map(|r| r.id.as_str()).collect();
+        // The shift part's da@0:10 is the delays part's da run: trained once.
+        assert_eq!(
+            ids,
+            [
+                "half-cheetah.da.uniform-0-10.s0",
+                "half-cheetah.da.uniform-0-10.s1",
+                "half-cheetah.memoryless.uniform-0-10.s0",
+                "half-cheetah.memoryless.uniform-0-10.s1",
+                "half-cheetah.undelayed.s0",
+                "half-cheetah.undelayed.s1",
+                "half-cheetah.da.uniform-0-20.s0",
+                "half-cheetah.da.uniform-0-20.s1",
+            ]
+        );
+        let wide = g.run("half-cheetah.da.uniform-0-20.s0").unwrap();
+        assert_eq!(wide.max_delay, 20);
+        assert_eq!(wide.evals.len(), 2);
+        assert_eq!(g.run("half-cheetah.da.uniform-0-10.s1").unwrap().max_delay, 10);
+        assert_eq!(
+            g.run("half-cheetah.memoryless.uniform-0-10.s0").unwrap().evals[0].agent,
+            Agent::Memoryless
+        );
+        // da-inference and undelayed share one undelayed run with both evaluations.
+        let undelayed = g.run("half-cheetah.undelayed.s1").unwrap();
+        assert_eq!(undelayed.method, Method::Undelayed);
+        let keys: Vec<String> = undelayed.evals.iter().map(|e| e.key()).collect();
+        assert_eq!(keys, ["belief@uniform:0:10", "belief@fixed:0"]);
+        assert_eq!(g.rows.len(), 7);
+        assert_eq!(g.rows[2].method, Method::DaInference);
+        assert_eq!(g.rows[2].runs, ["half-cheetah.undelayed.s0", "half-cheetah.undelayed.s1"]);
+        // delays: da is the reference of memoryless and da-inference (same evaluation delay,
+        // other agents); undelayed (fixed:0) has none.
+        assert!(g.rows[0].is_reference && g.rows[0].reference.is_none());
+        assert_eq!(g.rows[1].reference, Some(0));
+        assert_eq!(g.rows[2].reference, Some(0));
+        assert_eq!(g.rows[3].reference, None);
+        // shift: da@0:10 under 0:10 is tested against da@0:20 under 0:10.
+        assert!(g.rows[4].is_reference && g.rows[5].is_reference);
+        assert_eq!(g.rows[6].reference, Some(4));
+    }
+
+    #[test]
+    fn refuses_bad_plans_with_the_reason() {
+        let bad = |from: &str, to: &str| Grid::parse(&PLAN.replacen(from, to, 1)).unwrap_err();
+        assert!(bad("seeds = [0, 1]", "seeds = []").contains("seeds"));
+        assert!(bad("seeds = [0, 1]", "seeds = [1, 1]").contains("twice"));
+        assert!(bad("\"memoryless\"", "\"memoryles\"").contains("memoryles"));
+        assert!(bad("task = \"half-cheetah\"", "task = \"half-chetah\"").contains("half-chetah"));
+        assert!(bad("eval = [\"fixed:0\"]", "eval = [\"uniform:0:30\"]").contains("evaluation"));
+        assert!(bad("da@uniform:0:20", "da@uniform:0:5").contains("reference"));
+        assert!(bad("steps = 1000", "stepz = 1000").contains("stepz"));
+    }
+}

@@ -1,0 +1,191 @@
+//! The local pool: up to `jobs` worker processes (`host-train sweep PLAN --run ID`), each
+//! with `threads` threads, over the runs that are not finished, with one progress bar for
+//! the whole grid and an estimate of the time left.
+//!
+//! Workers are separate processes so that a run's memory and threads end with it, and each
+//! asks the kernel to end it when the pool process dies (`PR_SET_PDEATHSIG`), so killing
+//! the sweep stops every run at once; each keeps what its last checkpoint saved, and the
+//! next sweep resumes from there.
+
+use super::plan::Grid;
+use super::run::{RunOptions, RunResult, Status, progress, run_dir, run_steps, status};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The environment variable that tells a worker the pool's process id (it then dies with the
+/// pool).
+pub const PARENT_ENV: &str = "DA_SWEEP_PARENT";
+
+/// Makes this process die with the pool that started it, if it was started by one.
+pub fn die_with_parent() {
+    let Some(parent) = std::env::var(PARENT_ENV).ok().and_then(|v| v.parse::<i32>().ok()) else {
+        return;
+    };
+    // SAFETY: prctl with an integer signal number and getppid take no pointers.
+    let now_parent = unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+        libc::getppid()
+    };
+    // The pool may have died before the prctl: then the parent is already someone else.
+    if now_parent != parent {
+        std::process::exit(BUSY_EXIT);
+    }
+}
+
+/// How the pool ended.
+#[derive(Clone, Debug, Default)]
+pub struct PoolReport {
+    /// Runs finished by this invocation.
+    pub finished: Vec<String>,
+    /// Runs that were already finished.
+    pub skipped: Vec<String>,
+    /// Runs another process was working on.
+    pub busy: Vec<String>,
+    /// Runs whose worker failed, with the log to read.
+    pub failed: Vec<(String, PathBuf)>,
+}
+
+/// Exit code of a worker whose run folder is locked by another process.
+pub const BUSY_EXIT: i32 = 4;
+
+struct Worker {
+    id: String,
+    child: Child,
+    log: PathBuf,
+    started: Instant,
+}
+
+fn hms(secs: f64) -> String {
+    let s = secs.max(0.0) as u64;
+    format!("{}h{:02}m", s / 3600, (s / 60) % 60)
+}
+
+/// Runs the unfinished runs of `grid` in `sweep` with `jobs` workers of `threads` threads.
+#[allow(clippy::too_many_arguments)]
+pub fn run_pool(
+    grid: &Grid,
+    plan: &Path,
+    sweep: &Path,
+    opts: &RunOptions,
+    jobs: usize,
+    threads: usize,
+    exe: &Path,
+    show_progress: bool,
+) -> Result<PoolReport, String> {
+    let mut report = PoolReport::default();
+    let steps = run_steps(grid, opts);
+    let mut queue: Vec<String> = Vec::new();
+    for r in &grid.runs {
+        if status(grid, r, sweep, opts) == Status::Done {
+            report.skipped.push(r.id.clone());
+        } else {
+            queue.push(r.id.clone());
+        }
+    }
+    queue.reverse(); // pop() takes plan order
+    let total = steps * grid.runs.len() as u64;
+    let bar = if show_progress {
+        let b = indicatif::ProgressBar::new(total);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps  {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let say = |line: String| if show_progress { bar.println(line) } else { println!("{line}") };
+    let started = Instant::now();
+    let reached = |id: &str| -> u64 {
+        match RunResult::read(&run_dir(sweep, id)) {
+            Ok(Some(r)) if r.env_steps >= steps && r.quick == opts.quick => steps,
+            _ => progress(&run_dir(sweep, id)).unwrap_or(0).min(steps),
+        }
+    };
+    let at_start: u64 = grid.runs.iter().map(|r| reached(&r.id)).sum();
+    let mut running: Vec<Worker> = Vec::new();
+    loop {
+        while running.len() < jobs
+            && let Some(id) = queue.pop()
+        {
+            let dir = run_dir(sweep, &id);
+            std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            let log = dir.join("worker.log");
+            let out = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log)
+                .map_err(|e| format!("{}: {e}", log.display()))?;
+            let err = out.try_clone().map_err(|e| e.to_string())?;
+            let mut cmd = Command::new(exe);
+            cmd.arg("sweep")
+                .arg(plan)
+                .arg("--out")
+                .arg(sweep)
+                .args(["--run", &id, "--threads", &threads.to_string()])
+                .env(PARENT_ENV, std::process::id().to_string())
+                .stdin(Stdio::null())
+                .stdout(out)
+                .stderr(err);
+            if opts.quick {
+                cmd.arg("--quick");
+            }
+            if let Some(p) = &opts.publish {
+                cmd.arg("--publish").arg(p);
+            }
+            let child = cmd
+                .spawn()
+                .map_err(|e| format!("{}: cannot start a worker: {e}", exe.display()))?;
+            running.push(Worker { id, child, log, started: Instant::now() });
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(if show_progress { 1000 } else { 200 }));
+        let mut still = Vec::new();
+        for mut w in running {
+            match w.child.try_wait().map_err(|e| e.to_string())? {
+                None => still.push(w),
+                Some(st) if st.success() => {
+                    let line = match RunResult::read(&run_dir(sweep, &w.id)) {
+                        Ok(Some(r)) => r
+                            .evals
+                            .iter()
+                            .map(|e| format!("{} {:.1}", e.key(), e.mean_return))
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                        _ => String::new(),
+                    };
+                    say(format!(
+                        "finished {} in {}: {line}",
+                        w.id,
+                        hms(w.started.elapsed().as_secs_f64())
+                    ));
+                    report.finished.push(w.id);
+                }
+                Some(st) if st.code() == Some(BUSY_EXIT) => {
+                    say(format!("skipped {}: another process is running it", w.id));
+                    report.busy.push(w.id);
+                }
+                Some(st) => {
+                    say(format!("FAILED {} ({st}); see {}", w.id, w.log.display()));
+                    report.failed.push((w.id, w.log));
+                }
+            }
+        }
+        running = still;
+        let now: u64 = grid.runs.iter().map(|r| reached(&r.id)).sum();
+        let rate = (now - at_start.min(now)) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        let eta = if rate > 0.0 { hms((total - now.min(total)) as f64 / rate) } else { "-".into() };
+        bar.set_position(now);
+        bar.set_message(format!(
+            "{} of {} runs done, {} running | left ~{eta}",
+            report.skipped.len() + report.finished.len(),
+            grid.runs.len(),
+            running.len()
+        ));
+    }
+    bar.finish_and_clear();
+    Ok(report)
+}

@@ -1,0 +1,344 @@
+//! One run of the grid, start to finish: train (fresh, or resumed from the folder's latest
+//! checkpoint), then evaluate the final blob under each of its evaluations, recording each
+//! step in `result.json`. The same function serves a local pool's worker process and a
+//! Slurm array task, so a requeued or restarted task continues where the last one stopped.
+//!
+//! A run folder is locked (`flock` on `.lock`) while a process works in it: a second sweep
+//! on the same folder skips the run instead of training it twice.
+
+use super::plan::{EvalSpec, Grid, RunSpec};
+use crate::train::{TrainConfig, Trainer, train_to_end};
+use firmware_sim::closed_loop::{RunConfig, run};
+use firmware_sim::error::write_atomic;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// A finished evaluation of a run's final blob.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct EvalResult {
+    /// Agent.
+    pub agent: String,
+    /// Delay spec.
+    pub delay: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Evaluation seed.
+    pub seed: u64,
+    /// Mean episode return.
+    pub mean_return: f64,
+    /// 95% CI half-width over the episodes (none for one episode).
+    pub ci95: Option<f64>,
+    /// Every episode's return.
+    pub returns: Vec<f64>,
+}
+
+impl EvalResult {
+    /// `agent@delay`.
+    pub fn key(&self) -> String {
+        format!("{}@{}", self.agent, self.delay)
+    }
+}
+
+/// `result.json`: what a finished (or partly evaluated) run reports. Together with the
+/// trainer's `metrics.csv` this is everything `--collect` reads, so committing the two files
+/// keeps a run's results.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct RunResult {
+    /// Run id (folder name).
+    pub id: String,
+    /// Task.
+    pub task: String,
+    /// Method.
+    pub method: String,
+    /// Training delay.
+    pub delay: String,
+    /// Window D.
+    pub max_delay: u32,
+    /// Seed.
+    pub seed: u64,
+    /// Environment steps trained.
+    pub env_steps: u64,
+    /// Updates.
+    pub updates: u64,
+    /// Replay ratio.
+    pub train_ratio: f64,
+    /// A `--quick` run (tests, smoke runs), not a result.
+    pub quick: bool,
+    /// The commit of the binary that finished the training.
+    pub commit: String,
+    /// Wall-clock seconds of the training stretches that ended in this result.
+    pub train_seconds: f64,
+    /// Evaluations done so far.
+    pub evals: Vec<EvalResult>,
+}
+
+impl RunResult {
+    /// Reads `result.json` from a run folder (`None` when absent).
+    pub fn read(dir: &Path) -> Result<Option<RunResult>, String> {
+        let path = dir.join("result.json");
+        match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text)
+                .map(Some)
+                .map_err(|e| format!("{}: {e}", path.display())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(format!("{}: {e}", path.display())),
+        }
+    }
+
+    fn write(&self, dir: &Path) -> Result<(), String> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| e.to_string())? + "\n";
+        write_atomic(&dir.join("result.json"), text.as_bytes()).map_err(|e| e.to_string())
+    }
+
+    /// The evaluation with this key.
+    pub fn eval(&self, e: &EvalSpec) -> Option<&EvalResult> {
+        self.evals.iter().find(|r| r.key() == e.key())
+    }
+}
+
+/// How runs are executed.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// `--quick`: a few hundred steps, tiny batches, one short evaluation episode.
+    pub quick: bool,
+    /// Also copy each finished run's `result.json` and `metrics.csv` here
+    /// (`<publish>/runs/<id>/`), e.g. into the repository's results folder.
+    pub publish: Option<PathBuf>,
+    /// Show the trainer's progress bar.
+    pub progress: bool,
+}
+
+/// Whether a run is finished, and how far it got.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Status {
+    /// Trained to the plan's steps and every evaluation done.
+    Done,
+    /// Trained, some evaluations missing.
+    Evaluating,
+    /// Checkpointed at this many steps.
+    Partial(u64),
+    /// Nothing yet.
+    Fresh,
+}
+
+/// The steps a run trains for under these options.
+pub fn run_steps(grid: &Grid, opts: &RunOptions) -> u64 {
+    if opts.quick { grid.plan.steps.min(crate::train::QUICK_STEPS) } else { grid.plan.steps }
+}
+
+/// A run's folder in the sweep folder.
+pub fn run_dir(sweep: &Path, id: &str) -> PathBuf {
+    sweep.join("runs").join(id)
+}
+
+/// The run's status from its folder.
+pub fn status(grid: &Grid, spec: &RunSpec, sweep: &Path, opts: &RunOptions) -> Status {
+    let dir = run_dir(sweep, &spec.id);
+    if let Ok(Some(r)) = RunResult::read(&dir)
+        && r.env_steps >= run_steps(grid, opts)
+        && r.quick == opts.quick
+    {
+        return if spec.evals.iter().all(|e| r.eval(e).is_some()) {
+            Status::Done
+        } else {
+            Status::Evaluating
+        };
+    }
+    match progress(&dir) {
+        Some(s) if s > 0 => Status::Partial(s),
+        _ => Status::Fresh,
+    }
+}
+
+/// The environment steps a run folder has reached (its progress file, written every
+/// episode), if any.
+pub fn progress(dir: &Path) -> Option<u64> {
+    std::fs::read_to_string(dir.join("progress")).ok()?.trim().parse().ok()
+}
+
+/// An exclusive lock on a run folder, released when dropped or when the process dies.
+struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    fn acquire(dir: &Path) -> Result<Option<RunLock>, String> {
+        use std::os::fd::AsRawFd;
+        let path = dir.join(".lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        // SAFETY: flock on a file descriptor this function owns; no memory is involved.
+        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        Ok((rc == 0).then_some(RunLock { _file: file }))
+    }
+}
+
+/// What [`run_one`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    /// The run is finished (now, or it already was).
+    Finished(RunResult),
+    /// Another process holds the run folder's lock.
+    Busy,
+}
+
+/// Trains (or resumes) and evaluates one run; returns its result. Safe to call on a finished
+/// run (returns at once) and on a run another process is working on ([`Outcome::Busy`]).
+pub fn run_one(
+    grid: &Grid,
+    spec: &RunSpec,
+    sweep: &Path,
+    opts: &RunOptions,
+    commit: &str,
+) -> Result<Outcome, String> {
+    let dir = run_dir(sweep, &spec.id);
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| format!("{}: cannot create the run folder: {e}", dir.display()))?;
+    let Some(_lock) = RunLock::acquire(&dir)? else {
+        return Ok(Outcome::Busy);
+    };
+    crate::checkpoint::clean_run_dir(&dir);
+    let steps = run_steps(grid, opts);
+    let mut result = match RunResult::read(&dir)? {
+        Some(r) if r.env_steps >= steps && r.quick == opts.quick => r,
+        _ => train(spec, &dir, steps, opts, commit)?,
+    };
+    for e in &spec.evals {
+        if result.eval(e).is_some() {
+            continue;
+        }
+        result.evals.push(evaluate(grid, spec, &dir, e, opts)?);
+        result.write(&dir)?;
+    }
+    if let Some(publish) = &opts.publish {
+        let to = run_dir(publish, &spec.id);
+        std::fs::create_dir_all(&to).map_err(|e| format!("{}: {e}", to.display()))?;
+        for f in ["result.json", "metrics.csv"] {
+            let bytes = std::fs::read(dir.join(f)).map_err(|e| format!("{f}: {e}"))?;
+            write_atomic(&to.join(f), &bytes).map_err(|e| e.to_string())?;
+        }
+    }
+    Ok(Outcome::Finished(result))
+}
+
+fn train(
+    spec: &RunSpec,
+    dir: &Path,
+    steps: u64,
+    opts: &RunOptions,
+    commit: &str,
+) -> Result<RunResult, String> {
+    let mut t = if dir.join("latest").is_file() {
+        let t = Trainer::load(dir, Some(steps))?;
+        let c = &t.cfg;
+        if c.task != spec.task
+            || c.method != spec.method
+            || c.delay != spec.delay
+            || c.seed != spec.seed
+            || c.max_delay != spec.max_delay
+            || c.time_limit.is_some() != opts.quick
+        {
+            return Err(format!(
+                "{}: the folder holds a different run ({} {} {} seed {} D {}{}); move it away or use another --out",
+                dir.display(),
+                c.task,
+                c.method.name(),
+                c.delay,
+                c.seed,
+                c.max_delay,
+                if c.time_limit.is_some() { ", quick" } else { "" }
+            ));
+        }
+        t
+    } else {
+        let mut cfg =
+            TrainConfig::new(&spec.task, &spec.delay, spec.method, steps, spec.seed, opts.quick);
+        cfg.max_delay = spec.max_delay;
+        Trainer::new(cfg)?
+    };
+    let bar = if opts.progress {
+        let b = indicatif::ProgressBar::new(t.cfg.steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} env steps  eta {eta}  {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let started = Instant::now();
+    let before = previous_seconds(dir);
+    let progress_file = dir.join("progress");
+    let mut on_episode = |t: &Trainer| {
+        write_atomic(&progress_file, format!("{}\n", t.env_steps).as_bytes())
+            .map_err(|e| e.to_string())?;
+        // Training time so far, so that a resumed run reports the whole.
+        let secs = before + started.elapsed().as_secs_f64();
+        write_atomic(&dir.join("train-seconds"), format!("{secs:.1}\n").as_bytes())
+            .map_err(|e| e.to_string())
+    };
+    train_to_end(&mut t, dir, commit, &bar, &mut on_episode)?;
+    on_episode(&t)?;
+    let result = RunResult {
+        id: spec.id.clone(),
+        task: spec.task.clone(),
+        method: spec.method.name().into(),
+        delay: spec.delay.clone(),
+        max_delay: spec.max_delay,
+        seed: spec.seed,
+        env_steps: t.env_steps,
+        updates: t.updates,
+        train_ratio: t.cfg.train_ratio(),
+        quick: opts.quick,
+        commit: commit.into(),
+        train_seconds: before + started.elapsed().as_secs_f64(),
+        evals: Vec::new(),
+    };
+    result.write(dir)?;
+    Ok(result)
+}
+
+/// Training seconds recorded by earlier stretches of this run.
+fn previous_seconds(dir: &Path) -> f64 {
+    std::fs::read_to_string(dir.join("train-seconds"))
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
+fn evaluate(
+    grid: &Grid,
+    spec: &RunSpec,
+    dir: &Path,
+    e: &EvalSpec,
+    opts: &RunOptions,
+) -> Result<EvalResult, String> {
+    let blob =
+        firmware_sim::models::read_blob_file(&dir.join("model.blob")).map_err(|e| e.to_string())?;
+    let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
+    let cfg = RunConfig {
+        episodes,
+        seed: grid.plan.eval_seed,
+        agent: e.agent,
+        time_limit: opts.quick.then_some(crate::train::QUICK_TIME_LIMIT),
+        ..RunConfig::new(&spec.task, &e.delay, spec.max_delay).map_err(|e| e.to_string())?
+    };
+    let (summary, _) =
+        run(&blob, &cfg).map_err(|err| format!("{}: evaluating {}: {err}", spec.id, e.key()))?;
+    Ok(EvalResult {
+        agent: e.agent.name().into(),
+        delay: e.delay.clone(),
+        episodes,
+        seed: grid.plan.eval_seed,
+        mean_return: summary.mean_return,
+        ci95: summary.ci95.is_finite().then_some(summary.ci95),
+        returns: summary.episodes.iter().map(|ep| ep.ret).collect(),
+    })
+}

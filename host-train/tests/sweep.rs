@@ -1,0 +1,320 @@
+//! `host-train sweep` end to end on quick runs: the local pool (skips finished runs, resumes
+//! killed ones to the same numbers, collects from published files alone) and the Slurm path
+//! on a real single-node slurmctld + slurmd (Debian's slurm-wlm, `scripts/setup.sh`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn ht(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_host-train")).args(args).current_dir(dir).output().unwrap()
+}
+
+fn ok(o: Output) -> String {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+const PLAN: &str = r#"
+name = "t"
+steps = 300
+seeds = [0, 1]
+[[part]]
+name = "delays"
+task = "half-cheetah"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da", "memoryless", "da-inference"]
+[[part.cell]]
+method = "undelayed"
+eval = ["fixed:0"]
+"#;
+
+fn read(p: &Path) -> String {
+    std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// A run's evaluation results without its wall-clock time.
+fn evals(sweep: &Path, id: &str) -> serde_json::Value {
+    let v: serde_json::Value =
+        serde_json::from_str(&read(&sweep.join("runs").join(id).join("result.json"))).unwrap();
+    serde_json::json!([v["evals"], v["env_steps"], v["updates"]])
+}
+
+const RUNS: [&str; 6] = [
+    "half-cheetah.da.uniform-0-10.s0",
+    "half-cheetah.da.uniform-0-10.s1",
+    "half-cheetah.memoryless.uniform-0-10.s0",
+    "half-cheetah.memoryless.uniform-0-10.s1",
+    "half-cheetah.undelayed.s0",
+    "half-cheetah.undelayed.s1",
+];
+
+#[test]
+fn local_pool_runs_skips_resumes_and_collects() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let out = ok(ht(
+        &["sweep", "plan.toml", "--out", "a", "--jobs", "2", "--quick", "--publish", "pub"],
+        d,
+    ));
+    assert!(out.contains("6 finished now, 0 already finished"), "{out}");
+    let csv = read(&d.join("a/results.csv"));
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 5, "{csv}");
+    assert!(
+        lines[1].starts_with("delays,half-cheetah,da,uniform:0:10,belief,uniform:0:10,2,2,"),
+        "{csv}"
+    );
+    assert!(
+        lines[3].starts_with("delays,half-cheetah,da-inference,none,belief,uniform:0:10,2,2,"),
+        "{csv}"
+    );
+    assert!(
+        lines[4].starts_with("delays,half-cheetah,undelayed,none,belief,fixed:0,2,2,"),
+        "{csv}"
+    );
+    // memoryless is tested against da: a p-value in (0, 1].
+    let p: f64 = lines[2].split(',').nth(16).unwrap().parse().unwrap();
+    assert!(p > 0.0 && p <= 1.0, "{csv}");
+    assert!(
+        read(&d.join("a/results.md"))
+            .contains("| memoryless | uniform:0:10 | uniform:0:10 (memoryless) | 2/2 |")
+    );
+    assert_eq!(&std::fs::read(d.join("a/curves-half-cheetah.png")).unwrap()[1..4], b"PNG");
+
+    // Again: nothing to do, nothing rewritten.
+    let before = read(&d.join("a/runs").join(RUNS[0]).join("result.json"));
+    let out = ok(ht(&["sweep", "plan.toml", "--out", "a", "--jobs", "2", "--quick"], d));
+    assert!(out.contains("0 finished now, 6 already finished"), "{out}");
+    assert_eq!(before, read(&d.join("a/runs").join(RUNS[0]).join("result.json")));
+
+    // The published files alone (result.json + metrics.csv per run) collect to the same table.
+    let published: Vec<String> = std::fs::read_dir(d.join("pub/runs").join(RUNS[0]))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(published.len(), 2, "{published:?}");
+    ok(ht(&["sweep", "plan.toml", "--out", "pub", "--collect", "--quick"], d));
+    assert_eq!(read(&d.join("pub/results.csv")), csv);
+
+    // Killed mid-run: the next sweep resumes from the checkpoints to the same numbers.
+    let mut pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
+        .args(["sweep", "plan.toml", "--out", "b", "--jobs", "1", "--quick", "--quiet"])
+        .current_dir(d)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Any run caught between its first checkpoint and its result.
+    let mid_run = |id: &&&str| {
+        let r = d.join("b/runs").join(id);
+        r.join("latest").exists() && !r.join("result.json").exists()
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let first = loop {
+        if let Some(id) = RUNS.iter().find(mid_run) {
+            break d.join("b/runs").join(id);
+        }
+        assert!(Instant::now() < deadline, "no checkpoint appeared");
+        assert!(pool.try_wait().unwrap().is_none(), "the sweep ended before it could be killed");
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    pool.kill().unwrap();
+    pool.wait().unwrap();
+    // The worker died with the pool: its run folder's lock is free.
+    let lock = std::fs::File::open(first.join(".lock")).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    // SAFETY: flock on a file this test owns.
+    while unsafe {
+        libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX | libc::LOCK_NB)
+    } != 0
+    {
+        assert!(Instant::now() < deadline, "the worker outlived the killed sweep");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(lock);
+    assert!(!first.join("result.json").exists());
+    let out = ok(ht(&["sweep", "plan.toml", "--out", "b", "--jobs", "2", "--quick"], d));
+    assert!(out.contains("6 finished now"), "{out}");
+    for id in RUNS {
+        assert_eq!(evals(&d.join("a"), id), evals(&d.join("b"), id), "{id}");
+    }
+}
+
+#[test]
+fn bad_plans_and_arguments_fail_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN.replace("\"memoryless\"", "\"memoryles\"")).unwrap();
+    let o = ht(&["sweep", "plan.toml", "--quick"], d);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("plan.toml") && err.contains("memoryles"), "{err}");
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let o = ht(&["sweep", "plan.toml", "--index", "6", "--quick"], d);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("the plan has 6 runs"), "{o:?}");
+    let o = ht(&["sweep", "missing.toml"], d);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("missing.toml"), "{o:?}");
+}
+
+/// A single-node Slurm cluster in a temporary folder, stopped on drop.
+struct Slurm {
+    dir: PathBuf,
+    conf: PathBuf,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn sh(cmd: &str, args: &[&str]) -> String {
+    let o = Command::new(cmd).args(args).output().unwrap_or_else(|e| {
+        panic!("{cmd}: {e} (Debian's slurm-wlm is needed: scripts/setup.sh installs it)")
+    });
+    String::from_utf8_lossy(&o.stdout).trim().to_string()
+}
+
+impl Slurm {
+    fn start(dir: &Path) -> Slurm {
+        let host = sh("hostname", &["-s"]);
+        let user = sh("id", &["-un"]);
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        for sub in ["state", "spool"] {
+            std::fs::create_dir_all(dir.join(sub)).unwrap();
+        }
+        let d = dir.display();
+        let conf = dir.join("slurm.conf");
+        let (ctl_port, d_port) = (free_port(), free_port());
+        std::fs::write(
+            &conf,
+            format!(
+                "ClusterName=datest\nSlurmctldHost={host}\nSlurmctldPort={ctl_port}\nSlurmdPort={d_port}\n\
+                 AuthType=auth/none\nCredType=cred/none\nSlurmUser={user}\nSlurmdUser={user}\n\
+                 ProctrackType=proctrack/linuxproc\nTaskPlugin=task/none\nSelectType=select/cons_tres\n\
+                 SelectTypeParameters=CR_Core\nStateSaveLocation={d}/state\nSlurmdSpoolDir={d}/spool\n\
+                 SlurmctldPidFile={d}/slurmctld.pid\nSlurmdPidFile={d}/slurmd.pid\n\
+                 SlurmctldLogFile={d}/slurmctld.log\nSlurmdLogFile={d}/slurmd.log\nReturnToService=2\n\
+                 MpiDefault=none\nJobAcctGatherType=jobacct_gather/none\n\
+                 AccountingStorageType=accounting_storage/none\nSchedulerType=sched/backfill\n\
+                 NodeName={host} CPUs={cpus} RealMemory=4000 State=UNKNOWN\n\
+                 PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP\n"
+            ),
+        )
+        .unwrap();
+        let c = conf.to_string_lossy().into_owned();
+        let s = Slurm { dir: dir.to_path_buf(), conf };
+        for (daemon, args) in [("slurmctld", vec!["-c", "-f", &c]), ("slurmd", vec!["-f", &c])] {
+            let st = Command::new(daemon).args(&args).status().unwrap_or_else(|e| {
+                panic!("{daemon}: {e} (Debian's slurm-wlm is needed: scripts/setup.sh installs it)")
+            });
+            assert!(st.success(), "{daemon} did not start: {}", s.log());
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while s.run("sinfo", &["-h", "-o", "%T"]) != "idle" {
+            assert!(Instant::now() < deadline, "the node never became idle: {}", s.log());
+            std::thread::sleep(Duration::from_millis(250));
+        }
+        s
+    }
+
+    fn run(&self, cmd: &str, args: &[&str]) -> String {
+        let o = Command::new(cmd).args(args).env("SLURM_CONF", &self.conf).output().unwrap();
+        String::from_utf8_lossy(&o.stdout).trim().to_string()
+    }
+
+    fn log(&self) -> String {
+        ["slurmctld.log", "slurmd.log"]
+            .iter()
+            .map(|f| std::fs::read_to_string(self.dir.join(f)).unwrap_or_default())
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+impl Drop for Slurm {
+    fn drop(&mut self) {
+        for pid in ["slurmd.pid", "slurmctld.pid"] {
+            if let Ok(p) = std::fs::read_to_string(self.dir.join(pid)) {
+                let _ = Command::new("kill").arg(p.trim()).status();
+            }
+        }
+    }
+}
+
+#[test]
+fn slurm_job_array_on_a_real_single_node_cluster() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plan = r#"
+name = "slurm-test"
+steps = 300
+seeds = [0, 1]
+[slurm]
+cpus_per_task = 1
+time = "00:10:00"
+[[part]]
+name = "p"
+task = "half-cheetah"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da"]
+"#;
+    std::fs::write(d.join("plan.toml"), plan).unwrap();
+    let out = ok(ht(&["sweep", "plan.toml", "--out", "s", "--slurm", "--quick"], d));
+    assert!(out.contains("2 array tasks"), "{out}");
+    let slurm = Slurm::start(&d.join("cluster"));
+    let submitted =
+        slurm.run("sbatch", &["--parsable", &d.join("s/sweep.sbatch").to_string_lossy()]);
+    let job: String = submitted.chars().take_while(|c| c.is_ascii_digit()).collect();
+    assert!(!job.is_empty(), "sbatch printed `{submitted}`: {}", slurm.log());
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !slurm.run("squeue", &["-h", "-j", &job]).is_empty() {
+        assert!(Instant::now() < deadline, "the array did not finish: {}", slurm.log());
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let out = ok(ht(&["sweep", "plan.toml", "--out", "s", "--collect", "--quick"], d));
+    assert!(out.contains("2 of 2 runs finished"), "{out}\n{}", slurm.log());
+    assert!(out.contains("| da | uniform:0:10 | uniform:0:10 (belief) | 2/2 |"), "{out}");
+    // Each array task ran its own run, logged under Slurm's job id.
+    for i in 0..2 {
+        assert!(d.join(format!("s/slurm/{job}_{i}.out")).exists());
+    }
+    // The same plan in a local pool gives the same numbers as the cluster.
+    ok(ht(&["sweep", "plan.toml", "--out", "l", "--jobs", "2", "--quick"], d));
+    for id in ["half-cheetah.da.uniform-0-10.s0", "half-cheetah.da.uniform-0-10.s1"] {
+        assert_eq!(evals(&d.join("s"), id), evals(&d.join("l"), id), "{id}");
+    }
+    drop(slurm);
+}
+
+/// The sweep trains `da-inference` cells on the `undelayed` run: the two methods must train
+/// to the same weights (only their periodic evaluations and provenance differ).
+#[test]
+fn da_inference_trains_exactly_as_undelayed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for m in ["undelayed", "da-inference"] {
+        ok(ht(&["train", "--quick", "--method", m, "--seed", "3", "--out", m, "--quiet"], d));
+    }
+    let a = std::fs::read(d.join("undelayed/model.blob")).unwrap();
+    let b = std::fs::read(d.join("da-inference/model.blob")).unwrap();
+    let (wa, wb) =
+        (filter_core::Weights::parse(&a).unwrap(), filter_core::Weights::parse(&b).unwrap());
+    assert_eq!((wa.provenance.method, wb.provenance.method), ("undelayed", "da-inference"));
+    for (i, name) in filter_core::blob::TENSOR_NAMES.iter().enumerate() {
+        let (x, y): (Vec<f32>, Vec<f32>) =
+            (wa.tensor(i).iter().collect(), wb.tensor(i).iter().collect());
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()) && x.len() == y.len(),
+            "{name}"
+        );
+    }
+    // Their training curves differ: da-inference evaluates under delays.
+    assert_ne!(read(&d.join("undelayed/metrics.csv")), read(&d.join("da-inference/metrics.csv")));
+}
