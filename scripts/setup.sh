@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what the build and tests need, skipping what is already there:
 # the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes,
-# Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test.
+# Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test, can-utils (log2asc), and
+# cantools (PyPI, in the venv) as the reference encoder of the DBC signal test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -16,6 +17,7 @@ command -v arm-none-eabi-size >/dev/null || need+=(binutils-arm-none-eabi)
 [ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need+=(fonts-dejavu-core)  # plot labels
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
 command -v slurmctld >/dev/null || need+=(slurm-wlm)  # host-train's sweep test: a real single-node Slurm
+command -v log2asc >/dev/null || need+=(can-utils)    # the candump log test runs log2asc
 if [ ${#need[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"
@@ -41,4 +43,11 @@ if [ ! -f "$marker" ]; then
   ln -s libmujoco.so.3.17.0 "$deps/mujoco-lib/libmujoco.so"
   cp -r "$gym/envs/mujoco/assets" "$deps/gym-assets"
   touch "$marker"
+fi
+
+# cantools: the reference for the DBC signal encoding test (firmware-sim/tests/dbc.rs).
+if [ ! -f "$deps/.cantools-45.1.0" ]; then
+  echo "setup: installing cantools==45.1.0 into .deps/venv"
+  "$deps/venv/bin/pip" install -q --disable-pip-version-check "cantools==45.1.0"
+  touch "$deps/.cantools-45.1.0"
 fi

@@ -18,8 +18,15 @@ use serde::Serialize;
 /// One CAN ID's figures.
 #[derive(Clone, Debug, Serialize)]
 pub struct MessageRow {
-    /// CAN ID.
+    /// CAN ID (hex: 3 digits for 11-bit IDs, 8 for 29-bit).
     pub id: String,
+    /// 29-bit identifier.
+    pub extended: bool,
+    /// Message name (the DBC's, or the TOML's; sensor frames of the native layout are
+    /// `<node>_<k>`, generated background messages `bg<k>`).
+    pub name: String,
+    /// Payload bytes.
+    pub bytes: usize,
     /// Sending node.
     pub node: String,
     /// Frames received.
@@ -59,6 +66,10 @@ pub struct BusReport {
     pub nodes: Vec<NodeStats>,
     /// Bus-wide counters.
     pub counters: BusCounters,
+    /// Messages of an imported network left out of the simulation (event-driven), and why.
+    pub skipped: Vec<crate::can::SkippedMessage>,
+    /// Where the configuration came from (DBC and mapping files), if imported.
+    pub source: Option<String>,
     /// Observations completed / emitted.
     pub observations_delivered: u64,
     /// Observations emitted.
@@ -91,26 +102,20 @@ pub fn analyse(
         delivered += bus.advance_to((t + 1) as f64 * period).len() as u64;
     }
     let tau = 1.0 / config.bitrate;
-    let worst_c = |id: u32, bytes: usize| -> f64 {
+    let worst_c = |id: crate::can::frame::CanId, bytes: usize| -> f64 {
         if config.fd {
             let worst = crate::can::bus::worst_payload(&config, id, bytes);
             // FD: the exact frame of the most-stuffed payload (the analysis of classic CAN's
             // bit formula does not carry over to FD).
-            let f = fd_frame_bits(
-                id,
-                config.extended_ids,
-                &worst,
-                config.data_bitrate > config.bitrate,
-            );
+            let f = fd_frame_bits(id.id, id.extended, &worst, config.data_bitrate > config.bitrate);
             f.seconds(config.bitrate, config.data_bitrate)
         } else {
-            classic_worst_case_bits(config.extended_ids, bytes as u32) as f64 * tau
+            classic_worst_case_bits(id.extended, bytes as u32) as f64 * tau
         }
     };
     // The periodic message set as the analysis sees it: every configured message.
     let stats = bus.message_stats();
     let configured = bus.configured_messages();
-    let per = config.payload_bytes;
     let sensor_period = |node: &str| -> f64 {
         let ticks = config.nodes.iter().find(|n| n.name == node).map_or(1, |n| n.period_ticks);
         period * ticks as f64
@@ -118,7 +123,7 @@ pub fn analyse(
     let mut set = Vec::new();
     let mut deadlines = Vec::new();
     for m in &configured {
-        let explicit = config.messages.iter().find(|e| e.id == m.id);
+        let explicit = config.messages.iter().find(|e| e.can_id(config.extended_ids) == m.id);
         let (t, j, bytes, deadline) = match explicit {
             Some(e) => {
                 let t = e.period_us * 1e-6;
@@ -131,7 +136,7 @@ pub fn analyse(
             }
             None => {
                 let t = sensor_period(&m.node);
-                (t, 0.0, per, t)
+                (t, 0.0, m.bytes, t)
             }
         };
         set.push(RtaMessage { id: m.id, c: worst_c(m.id, bytes), t, j });
@@ -152,11 +157,10 @@ pub fn analyse(
             let starved = frames == 0;
             let schedulable = !starved && max <= *deadline && b.is_some_and(|b| b <= *deadline);
             MessageRow {
-                id: if config.extended_ids {
-                    format!("{:#010x}", m.id)
-                } else {
-                    format!("{:#05x}", m.id)
-                },
+                id: m.id.label(),
+                extended: m.id.extended,
+                name: m.name.clone(),
+                bytes: m.bytes,
                 node: m.node.clone(),
                 frames,
                 min_us: r.first().copied().unwrap_or(f64::NAN) * 1e6,
@@ -174,6 +178,8 @@ pub fn analyse(
     Ok(BusReport {
         seconds: ticks as f64 * period,
         measured_load: counters.busy_seconds / (ticks as f64 * period),
+        skipped: config.skipped.clone(),
+        source: config.source.clone(),
         config,
         messages,
         nodes: bus.node_stats(),
@@ -198,9 +204,13 @@ pub fn report_text(r: &BusReport) -> String {
         100.0 * r.measured_load,
         100.0 * c.background_load
     );
+    if let Some(src) = &r.source {
+        s.push_str(&format!("network: {src}\n"));
+    }
     s.push_str(&format!(
-        "{:<10} {:<10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>11} {:>11} {:>7}\n",
+        "{:<10} {:<16} {:<12} {:>8} {:>9} {:>9} {:>9} {:>9} {:>11} {:>11} {:>7}\n",
         "id",
+        "message",
         "node",
         "frames",
         "min us",
@@ -219,8 +229,9 @@ pub fn report_text(r: &BusReport) -> String {
             _ => "",
         };
         s.push_str(&format!(
-            "{:<10} {:<10} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11.1} {:>7}{flag}\n",
+            "{:<10} {:<16} {:<12} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11.1} {:>7}{flag}\n",
             m.id,
+            m.name,
             m.node,
             m.frames,
             m.min_us,
@@ -233,14 +244,20 @@ pub fn report_text(r: &BusReport) -> String {
         ));
     }
     s.push_str("response times from each frame's actual (jittered) release; bounds from the nominal release, so they include the release jitter\n");
+    for k in &r.skipped {
+        s.push_str(&format!(
+            "skipped    {:<16} {:<12} {} ({})\n",
+            k.name, k.sender, k.reason, k.id
+        ));
+    }
     s.push_str(&format!(
-        "{:<10} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
+        "{:<16} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
         "node", "frames", "errors", "bus-off", "max TEC", "TEC"
     ));
     for n in r.nodes.iter().filter(|n| n.frames_ok > 0 || n.errors > 0 || !n.name.starts_with("bg"))
     {
         s.push_str(&format!(
-            "{:<10} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
+            "{:<16} {:>9} {:>7} {:>8} {:>8} {:>4}\n",
             n.name, n.frames_ok, n.errors, n.bus_off_events, n.max_tec, n.tec
         ));
     }

@@ -91,6 +91,8 @@ pub struct RunConfig {
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
     /// default, off where nobody reads it, e.g. host-train's collection).
     pub surprise: bool,
+    /// Record every bus transmission into `RunSummary::bus_log` (`--log-candump`).
+    pub log_bus: bool,
 }
 
 impl RunConfig {
@@ -112,6 +114,7 @@ impl RunConfig {
             time_limit: None,
             step_budget: None,
             surprise: true,
+            log_bus: false,
         })
     }
 }
@@ -397,7 +400,10 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         crc: format!("{:08x}", w.crc),
     };
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
-    let line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), plant.obs_dim(), cfg.seed)?;
+    let mut line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), plant.obs_dim(), cfg.seed)?;
+    if cfg.log_bus {
+        line.enable_log();
+    }
     let mut lp = Loop {
         model,
         cfg,
@@ -477,6 +483,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         health: lp.has_health.then(|| lp.health.finish(cfg.step_budget)),
         bus: lp.line.bus().map(|b| b.counters().clone()),
         warnings: Vec::new(),
+        bus_log: lp.line.take_log(),
     };
     let share = summary.frames.delivered as f64 / summary.frames.emitted.max(1) as f64;
     if summary.frames.delivered == 0 {

@@ -26,6 +26,65 @@ pub enum DelaySpec {
     Gauss(f64, f64),
     /// The simulated CAN bus.
     Can(Box<BusConfig>),
+    /// The simulated CAN bus carrying a DBC network; the bus configuration is built when the
+    /// task's observation size and control period are known ([`DbcNetwork::bus_config`]).
+    CanDbc(Box<DbcNetwork>),
+}
+
+/// A DBC network and its mapping, as given to `can:NET.dbc`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DbcNetwork {
+    /// The parsed DBC.
+    pub dbc: can_dbc::Dbc,
+    /// The mapping.
+    pub map: crate::can::dbc::DbcMap,
+    /// The files (for reports): `net.dbc with net.map.toml`.
+    pub source: String,
+}
+
+impl DbcNetwork {
+    /// Reads `dbc` with the mapping `map` (default: `<dbc without .dbc>.map.toml` beside it).
+    pub fn load(dbc: &Path, map: Option<&Path>) -> Result<DbcNetwork, SimError> {
+        let default_map;
+        let map = match map {
+            Some(m) => m,
+            None => {
+                let stem = dbc.to_string_lossy();
+                default_map = std::path::PathBuf::from(format!(
+                    "{}.map.toml",
+                    stem.strip_suffix(".dbc").unwrap_or(&stem)
+                ));
+                &default_map
+            }
+        };
+        let (dbc_parsed, map_parsed) = crate::can::dbc::load(dbc, map)?;
+        Ok(DbcNetwork {
+            dbc: dbc_parsed,
+            map: map_parsed,
+            source: format!("{} with {}", dbc.display(), map.display()),
+        })
+    }
+
+    /// The shipped HalfCheetah example network (`firmware-sim/networks/half-cheetah.dbc`).
+    pub fn example_half_cheetah() -> Result<DbcNetwork, SimError> {
+        let (dbc, map) = crate::can::dbc::parse(
+            crate::can::dbc::EXAMPLE_HALF_CHEETAH_DBC,
+            "half-cheetah.dbc",
+            crate::can::dbc::EXAMPLE_HALF_CHEETAH_MAP,
+            "half-cheetah.map.toml",
+        )?;
+        Ok(DbcNetwork {
+            dbc,
+            map,
+            source: "the built-in example network half-cheetah.dbc with half-cheetah.map.toml"
+                .into(),
+        })
+    }
+
+    /// The bus configuration for observations of `obs_len` components every `period` seconds.
+    pub fn bus_config(&self, obs_len: usize, period: f64) -> Result<BusConfig, SimError> {
+        crate::can::dbc::bus_config(&self.dbc, &self.map, obs_len, period, &self.source)
+    }
 }
 
 fn parse_rate(s: &str) -> Option<f64> {
@@ -45,7 +104,7 @@ impl DelaySpec {
     pub fn parse(spec: &str, max_delay: u32) -> Result<DelaySpec, SimError> {
         let bad = |why: &str| {
             SimError::BadDelaySpec(format!(
-                "`{spec}`: {why}; use fixed:N, uniform:A:B, gauss:MU:SIGMA, can:500k[:load=0.6...] or can:bus.toml"
+                "`{spec}`: {why}; use fixed:N, uniform:A:B, gauss:MU:SIGMA, can:500k[:load=0.6...], can:bus.toml, can:net.dbc[:map=net.map.toml] or can:example-half-cheetah"
             ))
         };
         let parts: Vec<&str> = spec.split(':').collect();
@@ -82,6 +141,17 @@ impl DelaySpec {
             }
             ["can", rest @ ..] if !rest.is_empty() => {
                 let joined = rest.join(":");
+                if joined == "example-half-cheetah" {
+                    return Ok(DelaySpec::CanDbc(Box::new(DbcNetwork::example_half_cheetah()?)));
+                }
+                if let Some((dbc, map)) = joined
+                    .split_once(".dbc:map=")
+                    .map(|(d, m)| (format!("{d}.dbc"), Some(m.to_string())))
+                    .or_else(|| joined.ends_with(".dbc").then(|| (joined.clone(), None)))
+                {
+                    let net = DbcNetwork::load(Path::new(&dbc), map.as_deref().map(Path::new))?;
+                    return Ok(DelaySpec::CanDbc(Box::new(net)));
+                }
                 if joined.ends_with(".toml") {
                     let path = Path::new(&joined);
                     let text = std::fs::read_to_string(path)
@@ -140,6 +210,8 @@ impl DelaySpec {
 pub fn default_nodes(mailboxes: usize, fifo: bool) -> Vec<crate::can::NodeConfig> {
     (0..3)
         .map(|i| crate::can::NodeConfig {
+            extended: None,
+            frames: Vec::new(),
             name: format!("sensor{i}"),
             id: 0x100 + 0x40 * i as u32,
             signals: 0,
@@ -172,6 +244,12 @@ pub trait DelayLine {
     fn bus(&self) -> Option<&CanBus> {
         None
     }
+    /// Starts recording the bus's transmissions (a bus only).
+    fn enable_log(&mut self) {}
+    /// The transmissions recorded so far (a bus only).
+    fn take_log(&mut self) -> Vec<crate::can::LoggedFrame> {
+        Vec::new()
+    }
 }
 
 /// An i.i.d. (or fixed) delay line.
@@ -190,7 +268,7 @@ impl IidLine {
             DelaySpec::Gauss(mu, sigma) => {
                 (mu + sigma * self.rng.normal()).round().clamp(0.0, self.max_delay as f64) as u32
             }
-            DelaySpec::Can(_) => 0,
+            DelaySpec::Can(_) | DelaySpec::CanDbc(_) => 0,
         }
     }
 }
@@ -254,6 +332,14 @@ impl DelayLine for CanLine {
     fn bus(&self) -> Option<&CanBus> {
         Some(&self.bus)
     }
+
+    fn enable_log(&mut self) {
+        self.bus.enable_log();
+    }
+
+    fn take_log(&mut self) -> Vec<crate::can::LoggedFrame> {
+        self.bus.take_log()
+    }
 }
 
 /// Builds the delay line for `spec`: D = `max_delay` ticks, control period `period`
@@ -274,6 +360,11 @@ pub fn delay_line(
                 offset,
                 base: 0.0,
             })
+        }
+        DelaySpec::CanDbc(net) => {
+            let cfg = net.bus_config(obs_len, period)?;
+            let offset = cfg.control_offset;
+            Box::new(CanLine { bus: CanBus::new(cfg, obs_len, seed)?, period, offset, base: 0.0 })
         }
         other => Box::new(IidLine {
             spec: other.clone(),

@@ -15,7 +15,8 @@
 //! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time,
 //!   running a [`controller`] and reporting a [`summary`];
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
-//! - [`replay`]: a recorded bus log through the filter; [`plot`]: the run and curve PNGs;
+//! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
+//!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs;
 //!   [`bench`]: the simulator's throughput figures.
 //! - [`error`]: one error type with one-line, actionable messages; [`atomic`]: crash-safe
 //!   file and folder replacement (shared with host-train).
@@ -25,6 +26,7 @@ pub mod atomic;
 pub mod bench;
 pub mod bus_report;
 pub mod can;
+pub mod candump;
 pub mod closed_loop;
 pub mod controller;
 pub mod delay;

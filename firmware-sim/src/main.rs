@@ -67,6 +67,10 @@ struct RunArgs {
     /// health line). Default: unlimited.
     #[arg(long = "step-budget")]
     step_budget: Option<u32>,
+    /// Also write every frame the bus carried as a candump log (can-utils' `candump -l`
+    /// format: `(seconds) can0 ID#DATA`; the bus clock from 0). Needs a CAN delay model.
+    #[arg(long = "log-candump")]
+    log_candump: Option<PathBuf>,
 }
 
 /// A step budget as the command line gives it: at least filter-core's minimum.
@@ -86,9 +90,17 @@ enum Command {
     Run(RunArgs),
     /// Bus load analysis: per-message response times against the worst-case analysis.
     Bus {
-        /// Bus configuration: a TOML file or a preset such as can:500k:load=0.6.
-        #[arg(long, default_value = "can:500k:load=0.6")]
+        /// Bus configuration: a TOML file or a preset such as can:500k:load=0.6 (or a DBC
+        /// network: can:net.dbc, can:example-half-cheetah).
+        #[arg(long, default_value = "can:500k:load=0.6", conflicts_with = "dbc")]
         config: String,
+        /// A DBC network instead of --config: its messages, senders and cycle times, with
+        /// the mapping file --map.
+        #[arg(long)]
+        dbc: Option<PathBuf>,
+        /// The DBC's mapping file (default: NET.map.toml beside NET.dbc).
+        #[arg(long, requires = "dbc")]
+        map: Option<PathBuf>,
         /// Simulated seconds.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
@@ -110,9 +122,9 @@ enum Command {
         /// Weight blob (default: the built-in random model for --obs/--act).
         #[arg(long)]
         model: Option<PathBuf>,
-        /// The log.
-        #[arg(long)]
-        log: PathBuf,
+        /// The log (JSON lines, see README), or use --candump.
+        #[arg(long, required_unless_present = "candump")]
+        log: Option<PathBuf>,
         /// Output: per-tick belief features and actions, JSON lines.
         #[arg(long, default_value = "beliefs.jsonl")]
         out: PathBuf,
@@ -128,6 +140,31 @@ enum Command {
         /// The filter's step budget (as for run); default unlimited.
         #[arg(long = "step-budget")]
         step_budget: Option<u32>,
+        /// Read a candump log (can-utils' format) instead of --log, decoding the
+        /// observation messages with --dbc and its mapping.
+        #[arg(long, conflicts_with = "log", requires = "dbc")]
+        candump: Option<PathBuf>,
+        /// The DBC network of --candump.
+        #[arg(long)]
+        dbc: Option<PathBuf>,
+        /// Its mapping file (default: NET.map.toml beside NET.dbc).
+        #[arg(long, requires = "dbc")]
+        map: Option<PathBuf>,
+        /// How a candump frame's emission tick is found: from the mapping's counter signal
+        /// (exact; the default when the mapping names one) or from its timestamp (the
+        /// control period it was seen in; ignores delays).
+        #[arg(long, value_enum)]
+        emission: Option<firmware_sim::candump::Emission>,
+        /// Control period of a candump replay, milliseconds.
+        #[arg(long = "period-ms", default_value_t = 50.0)]
+        period_ms: f64,
+        /// Time of tick 0 in the candump log, seconds (default: 0, as run --log-candump
+        /// writes; the first frame's period for other logs).
+        #[arg(long)]
+        t0: Option<f64>,
+        /// The filter's window D (ticks).
+        #[arg(long = "max-delay")]
+        max_delay: Option<u32>,
     },
     /// Benchmark: plant steps/s, bus frames/s, closed-loop ticks/s (table and JSON).
     Bench {
@@ -236,7 +273,17 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         time_limit: None,
         step_budget,
         surprise: true,
+        log_bus: a.log_candump.is_some(),
     };
+    if let Some(p) = &a.log_candump {
+        if !matches!(cfg.delay, DelaySpec::Can(_) | DelaySpec::CanDbc(_)) {
+            return Err(SimError::BadInput(format!(
+                "--log-candump needs a CAN bus delay model (can:...), not `{}`",
+                a.delay
+            )));
+        }
+        check_writable(p)?;
+    }
     // The output folder is written as a unit: staged beside it, renamed in at the end. Check
     // it (and make the stage) before any simulation runs, so a bad --out fails at once.
     check_owned(&a.out, RUN_OUTPUTS)?;
@@ -272,6 +319,11 @@ fn run_into(a: &RunArgs, blob: &[u8], cfg: &RunConfig, stage: &Path) -> Result<(
     }
     replace_dir(stage, &a.out, RUN_OUTPUTS)?;
     println!("wrote {} in {}", written.join(", "), a.out.display());
+    if let Some(p) = &a.log_candump {
+        let text = firmware_sim::candump::format_log(&summary.bus_log, "can0");
+        write_atomic(p, text.as_bytes())?;
+        println!("wrote {} ({} frames)", p.display(), summary.bus_log.len());
+    }
     if summary.frames.delivered == 0 {
         // A run in which the filter never saw a frame tests nothing: say so, and fail.
         return Err(SimError::BadInput(format!(
@@ -287,15 +339,28 @@ fn run(cli: Cli) -> Result<(), SimError> {
     let command = cli.command.unwrap_or_else(|| Command::Run(RunArgs::parse_from_defaults()));
     match command {
         Command::Run(a) => run_command(a)?,
-        Command::Bus { config, seconds, obs, period_ms, seed, json } => {
+        Command::Bus { config, dbc, map, seconds, obs, period_ms, seed, json } => {
             if let Some(p) = &json {
                 check_writable(p)?;
+            }
+            if !(0.1..=10_000.0).contains(&period_ms) || !(1..=64).contains(&obs) {
+                return Err(SimError::BadInput(
+                    "--period-ms must be in 0.1..=10000 and --obs in 1..=64".into(),
+                ));
             }
             // A bare TOML path is accepted as well as can:PATH.toml and presets.
             let spec =
                 if config.starts_with("can:") { config.clone() } else { format!("can:{config}") };
-            let cfg = match DelaySpec::parse(&spec, u32::MAX)? {
+            let parsed = match &dbc {
+                Some(d) => DelaySpec::CanDbc(Box::new(firmware_sim::delay::DbcNetwork::load(
+                    d,
+                    map.as_deref(),
+                )?)),
+                None => DelaySpec::parse(&spec, u32::MAX)?,
+            };
+            let cfg = match parsed {
                 DelaySpec::Can(c) => *c,
+                DelaySpec::CanDbc(net) => net.bus_config(obs, period_ms * 1e-3)?,
                 _ => {
                     return Err(SimError::BadInput(format!(
                         "--config `{config}` is not a CAN bus (use a .toml file or can:...)"
@@ -321,13 +386,88 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 println!("wrote {}", p.display());
             }
         }
-        Command::Replay { model, log, out, obs, act, seed, step_budget } => {
+        Command::Replay {
+            model,
+            log,
+            out,
+            obs,
+            act,
+            seed,
+            step_budget,
+            candump,
+            dbc,
+            map,
+            emission,
+            period_ms,
+            t0,
+            max_delay,
+        } => {
             let step_budget = check_budget(step_budget)?;
             let blob = match &model {
                 Some(p) => models::read_blob_file(p)?,
                 None => models::default_blob(obs, act),
             };
-            let n = replay::run(&blob, &log, &out, seed, step_budget)?;
+            let window = max_delay.unwrap_or(replay::REPLAY_D);
+            if !models::SUPPORTED_D.contains(&window) {
+                return Err(SimError::BadInput(format!(
+                    "--max-delay {window}: the replay filter is compiled for D in {:?}",
+                    models::SUPPORTED_D
+                )));
+            }
+            let n = match (&candump, &log) {
+                (Some(path), _) => {
+                    if !(0.1..=10_000.0).contains(&period_ms) {
+                        return Err(SimError::BadInput(
+                            "--period-ms must be in 0.1..=10000".into(),
+                        ));
+                    }
+                    let dbc = dbc.as_deref().expect("clap requires --dbc with --candump");
+                    let net = firmware_sim::delay::DbcNetwork::load(dbc, map.as_deref())?;
+                    let obs_len = filter_core::Weights::parse(&blob)
+                        .map_err(|e| SimError::Blob(model.clone().unwrap_or_default(), e))?
+                        .dims
+                        .obs as usize;
+                    let cfg = net.bus_config(obs_len, period_ms * 1e-3)?;
+                    let sensors: Vec<(firmware_sim::can::signal::SensorFrameSpec, u64)> = cfg
+                        .nodes
+                        .iter()
+                        .flat_map(|n| n.frames.iter().map(move |f| (f.clone(), n.period_ticks)))
+                        .collect();
+                    let emission = emission.unwrap_or(if net.map.counter.is_some() {
+                        firmware_sim::candump::Emission::Counter
+                    } else {
+                        firmware_sim::candump::Emission::Timestamp
+                    });
+                    let frames = firmware_sim::candump::read_log(path)?;
+                    let t0 = t0.unwrap_or(0.0);
+                    let (ticks, summary) = firmware_sim::candump::ticks_from_log(
+                        &frames,
+                        &sensors,
+                        obs_len,
+                        period_ms * 1e-3,
+                        cfg.control_offset,
+                        t0,
+                        emission,
+                    )?;
+                    println!(
+                        "{}: {} frames, {} of the sensor messages, {} complete observations ({} incomplete); emission ticks from the {}",
+                        path.display(),
+                        summary.frames,
+                        summary.sensor_frames,
+                        summary.observations,
+                        summary.incomplete,
+                        match emission {
+                            firmware_sim::candump::Emission::Counter => "counter signal",
+                            firmware_sim::candump::Emission::Timestamp => "timestamps",
+                        }
+                    );
+                    replay::run_decoded(&blob, path, ticks, window, &out, seed, step_budget)?
+                }
+                (None, Some(log)) => {
+                    replay::run_ticks_window(&blob, log, window, &out, seed, step_budget)?
+                }
+                (None, None) => unreachable!("clap requires --log or --candump"),
+            };
             println!("wrote {} ({n} ticks)", out.display());
         }
         Command::Bench { quick, json } => {

@@ -1,4 +1,5 @@
-//! `firmware-sim replay`: a recorded bus log through the filter.
+//! `firmware-sim replay`: a recorded bus log through the filter (this JSON-lines format, or a
+//! candump log decoded with a DBC network, see [`crate::candump`]).
 //!
 //! Log format (JSON lines, one object per control tick, in tick order):
 //! `{"tick": 12, "frames": [{"tick": 9, "obs": [..]}, {"tick": 12, "obs": [..]}], "action": [..]}`
@@ -60,6 +61,9 @@ fn parse_line(line: &str, i: usize, expected: u64, path: &Path) -> Result<LogTic
 struct Replay<'a> {
     blob: &'a [u8],
     log: &'a Path,
+    /// Ticks decoded from a candump log (instead of reading `log` as JSON lines).
+    decoded: Option<Vec<LogTick>>,
+    window: u32,
     out: &'a mut dyn std::io::Write,
     seed: u64,
     step_budget: Option<u32>,
@@ -68,7 +72,7 @@ struct Replay<'a> {
 impl ModelVisitor for Replay<'_> {
     type Out = Result<usize, SimError>;
     fn visit<M: ModelDims>(self) -> Self::Out {
-        with_window::<M, _>(REPLAY_D, self)?
+        with_window::<M, _>(self.window, self)?
     }
 }
 
@@ -90,15 +94,30 @@ impl WindowVisitor for Replay<'_> {
             },
         );
         use std::io::BufRead;
-        let file =
-            std::fs::File::open(self.log).map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
-        let mut ticks = 0u64;
-        for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
-            let line = line.map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
-            if line.trim().is_empty() {
-                continue;
+        let source: Box<dyn Iterator<Item = Result<LogTick, SimError>>> = match self.decoded {
+            Some(ticks) => Box::new(ticks.into_iter().map(Ok)),
+            None => {
+                let file = std::fs::File::open(self.log)
+                    .map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
+                let log = self.log;
+                let mut expected = 0u64;
+                Box::new(
+                    std::io::BufReader::new(file)
+                        .lines()
+                        .enumerate()
+                        .filter(|(_, l)| l.as_ref().map_or(true, |l| !l.trim().is_empty()))
+                        .map(move |(i, line)| {
+                            let line = line.map_err(|e| SimError::Io(log.to_path_buf(), e))?;
+                            let t = parse_line(&line, i, expected, log)?;
+                            expected += 1;
+                            Ok(t)
+                        }),
+                )
             }
-            let t = &parse_line(&line, i, ticks, self.log)?;
+        };
+        let mut ticks = 0u64;
+        for t in source {
+            let t = &t?;
             ticks += 1;
             let mut receipts = Vec::new();
             for f in &t.frames {
@@ -147,13 +166,59 @@ pub fn run(
     seed: u64,
     step_budget: Option<u32>,
 ) -> Result<usize, SimError> {
+    run_ticks(blob, log_path, None, REPLAY_D, out, seed, step_budget)
+}
+
+/// A candump log's decoded ticks ([`crate::candump::ticks_from_log`]) through a window-D
+/// filter; otherwise as [`run`]. `log_path` names the log in errors.
+pub fn run_decoded(
+    blob: &[u8],
+    log_path: &Path,
+    ticks: Vec<crate::candump::ReplayTick>,
+    window: u32,
+    out: &Path,
+    seed: u64,
+    step_budget: Option<u32>,
+) -> Result<usize, SimError> {
+    let decoded = ticks
+        .into_iter()
+        .map(|t| LogTick {
+            tick: t.tick,
+            frames: t.frames.into_iter().map(|(tick, obs)| LogFrame { tick, obs }).collect(),
+            action: None,
+        })
+        .collect();
+    run_ticks(blob, log_path, Some(decoded), window, out, seed, step_budget)
+}
+
+/// A JSON-lines log through a window-`window` filter (as [`run`], another D).
+pub fn run_ticks_window(
+    blob: &[u8],
+    log_path: &Path,
+    window: u32,
+    out: &Path,
+    seed: u64,
+    step_budget: Option<u32>,
+) -> Result<usize, SimError> {
+    run_ticks(blob, log_path, None, window, out, seed, step_budget)
+}
+
+fn run_ticks(
+    blob: &[u8],
+    log_path: &Path,
+    decoded: Option<Vec<LogTick>>,
+    window: u32,
+    out: &Path,
+    seed: u64,
+    step_budget: Option<u32>,
+) -> Result<usize, SimError> {
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     if weights.input != filter_core::Input::Frames {
         return Err(SimError::BlobMismatch(
             "replay feeds frames to the delay filter; this blob takes stacked frames (method stack): run it with `firmware-sim run --agent stack`".into(),
         ));
     }
-    if !log_path.is_file() {
+    if decoded.is_none() && !log_path.is_file() {
         let e = std::fs::metadata(log_path).err().unwrap_or_else(|| {
             std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a regular file")
         });
@@ -166,7 +231,7 @@ pub fn run(
     let mut writer = std::io::BufWriter::new(file);
     let result = with_model(
         weights.dims,
-        Replay { blob, log: log_path, out: &mut writer, seed, step_budget },
+        Replay { blob, log: log_path, decoded, window, out: &mut writer, seed, step_budget },
     )
     .and_then(|r| r)
     .and_then(|n| {

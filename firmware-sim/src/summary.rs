@@ -94,6 +94,9 @@ pub struct RunSummary {
     pub bus: Option<crate::can::bus::BusCounters>,
     /// What makes the run's figures doubtful (a bus that delivers little or nothing).
     pub warnings: Vec<String>,
+    /// Every successful transmission on the bus, when `RunConfig::log_bus` asked for it.
+    #[serde(skip)]
+    pub bus_log: Vec<crate::can::LoggedFrame>,
 }
 
 /// The blob's identity.

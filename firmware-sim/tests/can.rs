@@ -1,6 +1,7 @@
 //! The CAN bus: frame times exact to the bit, and simulated response times against the
 //! worst-case analysis of Davis et al. (2007).
 
+use firmware_sim::can::CanId;
 use firmware_sim::can::bus::{MessageConfig, Payload};
 use firmware_sim::can::frame::{
     classic_frame_bits, classic_stuffable_bits, classic_worst_case_bits, crc15, fd_frame_bits,
@@ -81,7 +82,7 @@ fn random_frames_never_exceed_the_worst_case_formula() {
     // an upper bound that real frames need not reach).
     let cfg = BusConfig::default();
     for id in [0x010u32, 0x555, 0x7F0] {
-        let worst = firmware_sim::can::bus::worst_payload(&cfg, id, 8);
+        let worst = firmware_sim::can::bus::worst_payload(&cfg, CanId::new(id, false), 8);
         let f = classic_frame_bits(id, false, &worst);
         eprintln!(
             "id {id:#x}: worst payload {worst:02x?} -> {} bits ({} stuff)",
@@ -121,11 +122,13 @@ fn message_set(offsets: &[f64], payload: Payload) -> (BusConfig, Vec<RtaMessage>
             bytes: 8,
             payload,
             deadline_us: None,
+            extended: None,
+            sender: None,
         })
         .collect();
     let rta = messages
         .iter()
-        .map(|m| RtaMessage { id: m.id, c, t: m.period_us * 1e-6, j: 0.0 })
+        .map(|m| RtaMessage { id: CanId::new(m.id, false), c, t: m.period_us * 1e-6, j: 0.0 })
         .collect();
     // One sensor node that carries nothing keeps the bus happy about observation sizes.
     let cfg = BusConfig {
@@ -139,6 +142,8 @@ fn message_set(offsets: &[f64], payload: Payload) -> (BusConfig, Vec<RtaMessage>
             mailboxes: 1,
             fifo: true,
             period_ticks: 1,
+            extended: None,
+            frames: Vec::new(),
         }],
         ..BusConfig::default()
     };
@@ -150,7 +155,7 @@ fn simulated_max(cfg: BusConfig, seconds: f64) -> Vec<(u32, f64)> {
     bus.advance_to(seconds);
     bus.message_stats()
         .iter()
-        .map(|m| (m.id, m.response.iter().copied().fold(0.0, f64::max)))
+        .map(|m| (m.id.id, m.response.iter().copied().fold(0.0, f64::max)))
         .collect()
 }
 
@@ -177,8 +182,9 @@ fn exact_analysis(cfg: &BusConfig, rta: &[RtaMessage]) -> Vec<Option<f64>> {
         .iter()
         .zip(&cfg.messages)
         .map(|(m, msg)| {
-            let payload = firmware_sim::can::bus::worst_payload(cfg, msg.id, msg.bytes);
-            RtaMessage { c: cfg.seconds(cfg.frame_bits(msg.id, &payload)), ..*m }
+            let id = CanId::new(msg.id, false);
+            let payload = firmware_sim::can::bus::worst_payload(cfg, id, msg.bytes);
+            RtaMessage { c: cfg.seconds(cfg.frame_bits(id, &payload)), ..*m }
         })
         .collect();
     response_times(&exact, 1.0 / cfg.bitrate, 1.0)
@@ -337,6 +343,8 @@ fn slower_nodes_are_held_between_their_samples() {
         mailboxes: 3,
         fifo: false,
         period_ticks,
+        extended: None,
+        frames: Vec::new(),
     };
     let cfg = BusConfig {
         nodes: vec![node("fast", 0x100, 1), node("slow", 0x200, 3)],

@@ -14,9 +14,11 @@
 
 pub use super::config::{
     BusConfig, MAX_BACKGROUND_MESSAGES, MAX_NODES, MAX_PERIOD_TICKS, MAX_SIGNALS, MessageConfig,
-    NodeConfig, Payload,
+    NodeConfig, Payload, SkippedMessage,
 };
+pub use super::frame::CanId;
 use super::frame::fd_length;
+use super::signal::{SensorFrameSpec, SignalCodec, Slot};
 use crate::error::SimError;
 use crate::rng::SimRng;
 use serde::Serialize;
@@ -24,7 +26,7 @@ use std::collections::{BTreeMap, VecDeque};
 
 /// A beam search for the payload with the most stuff bits for this ID and length: the worst
 /// case for timing that real data can reach (the Davis formula is an upper bound on it).
-pub fn worst_payload(config: &BusConfig, id: u32, len: usize) -> Vec<u8> {
+pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     const BEAM: usize = 48;
     let mut beam: Vec<Vec<u8>> = vec![Vec::new()];
     for _ in 0..len {
@@ -38,7 +40,7 @@ pub fn worst_payload(config: &BusConfig, id: u32, len: usize) -> Vec<u8> {
                 let score = if config.fd {
                     config.frame_bits(id, &cand).stuff
                 } else {
-                    let bits = super::frame::classic_stuffable_bits(id, config.extended_ids, &cand);
+                    let bits = super::frame::classic_stuffable_bits(id.id, id.extended, &cand);
                     super::frame::stuff_count(&bits[..bits.len() - 15])
                 };
                 next.push((score, cand));
@@ -65,7 +67,8 @@ pub fn background_period(config: &BusConfig, k: usize) -> f64 {
     let mult = |i: usize| BACKGROUND_MULTIPLIERS[i % BACKGROUND_MULTIPLIERS.len()];
     let weight_sum: f64 = (0..m).map(|i| 1.0 / mult(i)).sum();
     let share = config.background_load * (1.0 / mult(k)) / weight_sum;
-    let frame = config.seconds(config.frame_bits(0x2AA, &[0x55; 8]));
+    let frame =
+        config.seconds(config.frame_bits(CanId::new(0x2AA, config.extended_ids), &[0x55; 8]));
     frame / share
 }
 
@@ -78,7 +81,7 @@ enum Source {
 
 #[derive(Clone, Debug)]
 struct TxFrame {
-    id: u32,
+    id: CanId,
     bytes: Vec<u8>,
     release: f64,
     source: Source,
@@ -97,16 +100,19 @@ struct Node {
     bus_off_until: f64,
     /// Per-node figures for the report.
     stats: NodeStats,
-    /// For sensor nodes: signal range; for background nodes: the message.
-    signals: std::ops::Range<usize>,
-    background: Option<Background>,
+    /// For sensor nodes: the observation components its frames carry, and the frames
+    /// (indices into the bus's sensor frames); for other nodes: their periodic messages.
+    signals: Vec<usize>,
+    frames: Vec<usize>,
+    background: Vec<Background>,
     next_seq: u64,
     last_rx_seq: Option<u64>,
 }
 
 #[derive(Clone, Debug)]
 struct Background {
-    id: u32,
+    id: CanId,
+    name: String,
     period: f64,
     jitter: f64,
     next_nominal: f64,
@@ -121,8 +127,8 @@ impl Node {
         name: String,
         capacity: usize,
         fifo: bool,
-        signals: std::ops::Range<usize>,
-        background: Option<Background>,
+        signals: Vec<usize>,
+        background: Vec<Background>,
     ) -> Node {
         Node {
             stats: NodeStats { name: name.clone(), ..NodeStats::default() },
@@ -134,6 +140,7 @@ impl Node {
             tec: 0,
             bus_off_until: 0.0,
             signals,
+            frames: Vec::new(),
             background,
             next_seq: 0,
             last_rx_seq: None,
@@ -155,7 +162,7 @@ impl Node {
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct MessageStats {
     /// CAN ID.
-    pub id: u32,
+    pub id: CanId,
     /// Sending node.
     pub node: String,
     /// Frames received.
@@ -186,9 +193,13 @@ pub struct NodeStats {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ConfiguredMessage {
     /// CAN ID.
-    pub id: u32,
+    pub id: CanId,
+    /// Message name.
+    pub name: String,
     /// Sending node.
     pub node: String,
+    /// Payload bytes.
+    pub bytes: usize,
     /// A sensor node's frame (released every control period it sends).
     pub sensor: bool,
 }
@@ -225,6 +236,28 @@ pub struct Delivery {
     pub obs: Vec<f32>,
 }
 
+/// A frame as a bus logger (candump) records it: every successful transmission.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoggedFrame {
+    /// End of the transmission on the bus clock, seconds.
+    pub time: f64,
+    /// Identifier.
+    pub id: CanId,
+    /// CAN FD frame (with bit-rate switch if `brs`).
+    pub fd: bool,
+    /// Bit-rate switch.
+    pub brs: bool,
+    /// Payload.
+    pub data: Vec<u8>,
+}
+
+/// A sensor frame of the bus: which node sends it and how it encodes its signals.
+#[derive(Clone, Debug)]
+struct SensorFrame {
+    spec: SensorFrameSpec,
+    node: usize,
+}
+
 #[derive(Clone, Debug)]
 struct Assembly {
     frames_left: usize,
@@ -246,8 +279,11 @@ pub struct CanBus {
     obs_len: usize,
     /// The latest received value of every signal, and the tick it was emitted at.
     held: Vec<(u64, f32)>,
-    stats: BTreeMap<u32, MessageStats>,
+    stats: BTreeMap<CanId, MessageStats>,
     counters: BusCounters,
+    sensor_frames: Vec<SensorFrame>,
+    /// Every successful transmission, when logging (`--log-candump`).
+    log: Option<Vec<LoggedFrame>>,
 }
 
 impl CanBus {
@@ -266,24 +302,74 @@ impl CanBus {
                     mailboxes: 3,
                     fifo: false,
                     period_ticks: 1,
+                    extended: None,
+                    frames: Vec::new(),
                 })
                 .collect();
         }
         let mut nodes = Vec::new();
+        let mut sensor_frames = Vec::new();
+        let per = (config.payload_bytes / 4).max(1);
         let mut start = 0;
+        let mut covered = vec![false; obs_len];
         for (i, n) in node_cfgs.iter().enumerate() {
-            let left = obs_len.saturating_sub(start);
-            let share = if n.signals > 0 {
-                n.signals.min(left)
+            let ni = nodes.len();
+            let (signals, specs): (Vec<usize>, Vec<SensorFrameSpec>) = if n.frames.is_empty() {
+                // The native layout: consecutive signals as f32, `per` to a frame, IDs from id.
+                let left = obs_len.saturating_sub(start);
+                let share = if n.signals > 0 {
+                    n.signals.min(left)
+                } else {
+                    left.div_ceil(node_cfgs.len() - i)
+                };
+                let signals: Vec<usize> = (start..start + share).collect();
+                start += share;
+                let ext = n.extended.unwrap_or(config.extended_ids);
+                let specs = signals
+                    .chunks(per)
+                    .enumerate()
+                    .map(|(k, chunk)| {
+                        let len = chunk.len() * 4;
+                        SensorFrameSpec {
+                            name: format!("{}_{k}", n.name),
+                            id: CanId::new(n.id + k as u32, ext),
+                            bytes: if config.fd { fd_length(len).unwrap_or(64) } else { len },
+                            slots: chunk
+                                .iter()
+                                .enumerate()
+                                .map(|(j, &o)| Slot {
+                                    obs: o,
+                                    codec: SignalCodec::f32_at(format!("obs{o}"), 4 * j),
+                                })
+                                .collect(),
+                            counter: None,
+                        }
+                    })
+                    .collect();
+                (signals, specs)
             } else {
-                left.div_ceil(node_cfgs.len() - i)
+                let mut signals: Vec<usize> =
+                    n.frames.iter().flat_map(|f| f.slots.iter().map(|s| s.obs)).collect();
+                signals.sort_unstable();
+                signals.dedup();
+                (signals, n.frames.clone())
             };
-            nodes.push(Node::new(n.name.clone(), n.mailboxes, n.fifo, start..start + share, None));
-            start += share;
+            for &o in &signals {
+                if let Some(c) = covered.get_mut(o) {
+                    *c = true;
+                }
+            }
+            let mut node = Node::new(n.name.clone(), n.mailboxes, n.fifo, signals, Vec::new());
+            for spec in specs {
+                node.frames.push(sensor_frames.len());
+                sensor_frames.push(SensorFrame { spec, node: ni });
+            }
+            nodes.push(node);
         }
-        if start < obs_len {
+        if let Some(missing) = covered.iter().position(|c| !c) {
+            let carried = covered.iter().filter(|c| **c).count();
             return Err(SimError::BadInput(format!(
-                "bus config: the sensor nodes carry {start} signals, the observation has {obs_len}"
+                "bus config: the sensor nodes carry {carried} signals, the observation has {obs_len} (component {missing} is carried by none)"
             )));
         }
         let sensor_nodes = nodes.len();
@@ -300,9 +386,10 @@ impl CanBus {
                     format!("bg{k}"),
                     1,
                     true,
-                    0..0,
-                    Some(Background {
-                        id,
+                    Vec::new(),
+                    vec![Background {
+                        id: CanId::new(id, config.extended_ids),
+                        name: format!("bg{k}"),
                         period,
                         jitter: config.background_jitter * period,
                         next_nominal: offset,
@@ -310,7 +397,7 @@ impl CanBus {
                         bytes: 8,
                         payload: Payload::Random,
                         worst: Vec::new(),
-                    }),
+                    }],
                 ));
             }
         }
@@ -322,22 +409,35 @@ impl CanBus {
                 )));
             }
             let bytes = if config.fd { fd_length(msg.bytes).unwrap_or(64) } else { msg.bytes };
-            nodes.push(Node::new(
-                msg.name.clone(),
-                1,
-                true,
-                0..0,
-                Some(Background {
-                    id: msg.id,
-                    period: msg.period_us * 1e-6,
-                    jitter: msg.jitter_us * 1e-6,
-                    next_nominal: msg.offset_us * 1e-6,
-                    next_release: msg.offset_us * 1e-6,
-                    bytes,
-                    payload: msg.payload,
-                    worst: worst_payload(&config, msg.id, bytes),
-                }),
-            ));
+            let id = msg.can_id(config.extended_ids);
+            let bg = Background {
+                id,
+                name: msg.name.clone(),
+                period: msg.period_us * 1e-6,
+                jitter: msg.jitter_us * 1e-6,
+                next_nominal: msg.offset_us * 1e-6,
+                next_release: msg.offset_us * 1e-6,
+                bytes,
+                payload: msg.payload,
+                worst: worst_payload(&config, id, bytes),
+            };
+            // Messages of one sender share its node: one mailbox per message.
+            let existing = msg.sender.as_ref().and_then(|s| {
+                nodes[sensor_nodes..].iter().position(|n| &n.name == s).map(|i| i + sensor_nodes)
+            });
+            match existing {
+                Some(i) => {
+                    nodes[i].background.push(bg);
+                    nodes[i].capacity += 1;
+                }
+                None => nodes.push(Node::new(
+                    msg.sender.clone().unwrap_or_else(|| msg.name.clone()),
+                    1,
+                    true,
+                    Vec::new(),
+                    vec![bg],
+                )),
+            }
         }
         Ok(CanBus {
             config,
@@ -351,7 +451,24 @@ impl CanBus {
             held: vec![(0, 0.0); obs_len],
             stats: BTreeMap::new(),
             counters: BusCounters::default(),
+            sensor_frames,
+            log: None,
         })
+    }
+
+    /// Starts recording every successful transmission ([`CanBus::take_log`]).
+    pub fn enable_log(&mut self) {
+        self.log.get_or_insert_with(Vec::new);
+    }
+
+    /// The transmissions recorded since the last call (empty unless logging).
+    pub fn take_log(&mut self) -> Vec<LoggedFrame> {
+        self.log.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// The sensor frames (observation messages) in the order the bus numbers them.
+    pub fn sensor_frame_specs(&self) -> Vec<&SensorFrameSpec> {
+        self.sensor_frames.iter().map(|f| &f.spec).collect()
     }
 
     /// The configuration.
@@ -366,26 +483,23 @@ impl CanBus {
 
     /// Frames per observation.
     pub fn frames_per_observation(&self) -> usize {
-        let per = self.config.payload_bytes / 4;
-        self.nodes[..self.sensor_nodes].iter().map(|n| n.signals.len().div_ceil(per)).sum()
+        self.sensor_frames.len()
     }
 
     /// Queues observation `tick`, sampled at `time` (seconds; each node adds its phase).
     pub fn emit(&mut self, tick: u64, time: f64, obs: &[f32]) {
-        let per = self.config.payload_bytes / 4;
         let period = |ni: usize| self.config.nodes.get(ni).map_or(1, |n| n.period_ticks.max(1));
         let scheduled: Vec<bool> =
             (0..self.sensor_nodes).map(|ni| tick.is_multiple_of(period(ni))).collect();
-        let frames: usize = self.nodes[..self.sensor_nodes]
-            .iter()
-            .zip(&scheduled)
-            .filter(|(_, s)| **s)
-            .map(|(n, _)| n.signals.len().div_ceil(per))
-            .sum();
+        let frames: usize = self.sensor_frames.iter().filter(|f| scheduled[f.node]).count();
         let mut sent = vec![false; self.obs_len];
         for (n, s) in self.nodes[..self.sensor_nodes].iter().zip(&scheduled) {
             if *s {
-                sent[n.signals.clone()].iter_mut().for_each(|v| *v = true);
+                for &o in &n.signals {
+                    if let Some(v) = sent.get_mut(o) {
+                        *v = true;
+                    }
+                }
             }
         }
         if frames > 0 {
@@ -402,30 +516,21 @@ impl CanBus {
         };
         // Frame numbers run over every node's frames, sent or not, so that a number always
         // names the same signals.
-        let mut index = 0;
-        for (ni, node) in self.nodes[..self.sensor_nodes].iter_mut().enumerate() {
-            let base = self.config.nodes.get(ni).map_or(0x100 + 0x40 * ni as u32, |n| n.id);
-            let signals = node.signals.clone();
-            for (k, chunk) in obs.get(signals).unwrap_or(&[]).chunks(per).enumerate() {
-                if !scheduled[ni] {
-                    index += 1;
-                    continue;
-                }
-                let mut bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
-                if self.config.fd {
-                    bytes.resize(fd_length(bytes.len()).unwrap_or(64), 0);
-                }
-                let seq = node.next_seq;
-                node.next_seq += 1;
-                node.queue.push_back(TxFrame {
-                    id: base + k as u32,
-                    bytes,
-                    release: time + phases[ni],
-                    source: Source::Sensor { tick, index },
-                    seq,
-                });
-                index += 1;
+        for (index, f) in self.sensor_frames.iter().enumerate() {
+            if !scheduled[f.node] {
+                continue;
             }
+            let bytes = f.spec.encode(tick, obs);
+            let node = &mut self.nodes[f.node];
+            let seq = node.next_seq;
+            node.next_seq += 1;
+            node.queue.push_back(TxFrame {
+                id: f.spec.id,
+                bytes,
+                release: time + phases[f.node],
+                source: Source::Sensor { tick, index },
+                seq,
+            });
         }
     }
 
@@ -445,7 +550,7 @@ impl CanBus {
     fn release_due(&mut self) {
         let now = self.now;
         for node in &mut self.nodes {
-            if let Some(bg) = &mut node.background {
+            for bg in &mut node.background {
                 while bg.next_release <= now {
                     let seq = node.next_seq;
                     node.next_seq += 1;
@@ -485,7 +590,7 @@ impl CanBus {
     fn next_event(&self) -> f64 {
         let mut t = f64::INFINITY;
         for n in &self.nodes {
-            if let Some(bg) = &n.background {
+            for bg in &n.background {
                 t = t.min(bg.next_release);
             }
             if let Some(f) = n.queue.front() {
@@ -571,6 +676,15 @@ impl CanBus {
         }
         node.last_rx_seq = Some(node.last_rx_seq.map_or(frame.seq, |s| s.max(frame.seq)));
         let name = node.name.clone();
+        if let Some(log) = &mut self.log {
+            log.push(LoggedFrame {
+                time: self.now,
+                id: frame.id,
+                fd: self.config.fd,
+                brs: self.config.fd && self.config.data_bitrate > self.config.bitrate,
+                data: frame.bytes.clone(),
+            });
+        }
         let st = self.stats.entry(frame.id).or_insert_with(|| MessageStats {
             id: frame.id,
             node: name,
@@ -584,19 +698,18 @@ impl CanBus {
             return;
         }
         if let Source::Sensor { tick, index } = frame.source {
-            let per = self.config.payload_bytes / 4;
             let now = self.now;
-            // Frame `index` carries signals start..start+per of the observation.
-            let start = self.frame_signal_start(index);
-            for (j, chunk) in frame.bytes.chunks_exact(4).take(per).enumerate() {
-                let v = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
-                if let Some(h) = self.held.get_mut(start + j)
+            // Frame `index` carries its slots' observation components.
+            let spec = &self.sensor_frames[index].spec;
+            for slot in &spec.slots {
+                let v = slot.codec.decode(&frame.bytes) as f32;
+                if let Some(h) = self.held.get_mut(slot.obs)
                     && h.0 <= tick
                 {
                     *h = (tick, v);
                 }
                 if let Some(a) = self.assembly.get_mut(&tick)
-                    && let Some(x) = a.obs.get_mut(start + j)
+                    && let Some(x) = a.obs.get_mut(slot.obs)
                 {
                     *x = v;
                 }
@@ -617,19 +730,6 @@ impl CanBus {
                 }
             }
         }
-    }
-
-    /// First signal of sensor frame number `index` (frames are numbered across nodes).
-    fn frame_signal_start(&self, mut index: usize) -> usize {
-        let per = self.config.payload_bytes / 4;
-        for n in &self.nodes[..self.sensor_nodes] {
-            let frames = n.signals.len().div_ceil(per);
-            if index < frames {
-                return n.signals.start + index * per;
-            }
-            index -= frames;
-        }
-        usize::MAX
     }
 
     fn break_observation(&mut self, source: Source) {
@@ -654,23 +754,29 @@ impl CanBus {
         self.nodes.iter().map(|n| NodeStats { tec: n.tec, ..n.stats.clone() }).collect()
     }
 
-    /// Every message the configuration can put on the bus, by ID, whether or not one has got
-    /// through (a starved message has none).
+    /// Every message the configuration can put on the bus, by priority, whether or not one
+    /// has got through (a starved message has none).
     pub fn configured_messages(&self) -> Vec<ConfiguredMessage> {
-        let per = (self.config.payload_bytes / 4).max(1);
-        let mut out = Vec::new();
-        for (ni, node) in self.nodes.iter().enumerate() {
-            if ni < self.sensor_nodes {
-                let base = self.config.nodes.get(ni).map_or(0x100 + 0x40 * ni as u32, |n| n.id);
-                for k in 0..node.signals.len().div_ceil(per) as u32 {
-                    out.push(ConfiguredMessage {
-                        id: base + k,
-                        node: node.name.clone(),
-                        sensor: true,
-                    });
-                }
-            } else if let Some(bg) = &node.background {
-                out.push(ConfiguredMessage { id: bg.id, node: node.name.clone(), sensor: false });
+        let mut out: Vec<ConfiguredMessage> = self
+            .sensor_frames
+            .iter()
+            .map(|f| ConfiguredMessage {
+                id: f.spec.id,
+                name: f.spec.name.clone(),
+                node: self.nodes[f.node].name.clone(),
+                bytes: f.spec.bytes,
+                sensor: true,
+            })
+            .collect();
+        for node in &self.nodes[self.sensor_nodes..] {
+            for bg in &node.background {
+                out.push(ConfiguredMessage {
+                    id: bg.id,
+                    name: bg.name.clone(),
+                    node: node.name.clone(),
+                    bytes: bg.bytes,
+                    sensor: false,
+                });
             }
         }
         out.sort_by_key(|m| m.id);

@@ -2,7 +2,8 @@
 //! sensor nodes and other ECUs' messages (a TOML file or a preset), and its validation:
 //! every range checked, every ID unique and within the 11- or 29-bit space.
 
-use super::frame::{FrameBits, classic_frame_bits, fd_frame_bits, fd_length};
+use super::frame::{CanId, FrameBits, classic_frame_bits, fd_frame_bits, fd_length};
+use super::signal::SensorFrameSpec;
 use crate::error::SimError;
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +33,13 @@ pub struct NodeConfig {
     /// values (sample-and-hold); a tick on which no node sends delivers nothing.
     #[serde(default = "default_period")]
     pub period_ticks: u64,
+    /// 29-bit identifiers for this node's frames (default: the bus's `extended_ids`).
+    #[serde(default)]
+    pub extended: Option<bool>,
+    /// The node's frames and their signals when they come from a DBC file (otherwise the
+    /// node packs its signals as `f32` into `payload_bytes` frames with IDs from `id`).
+    #[serde(skip)]
+    pub frames: Vec<SensorFrameSpec>,
 }
 
 fn default_mailboxes() -> usize {
@@ -72,6 +80,13 @@ pub struct BusConfig {
     pub nodes: Vec<NodeConfig>,
     /// Explicit periodic messages (other ECUs), in addition to `background_load`.
     pub messages: Vec<MessageConfig>,
+    /// Messages of an imported DBC network that are not simulated (event-driven ones), for
+    /// the report.
+    #[serde(skip)]
+    pub skipped: Vec<SkippedMessage>,
+    /// Where the configuration came from (a DBC import says which file), for the report.
+    #[serde(skip)]
+    pub source: Option<String>,
 }
 
 /// What a periodic message's payload holds.
@@ -112,6 +127,33 @@ pub struct MessageConfig {
     /// Deadline after each release, microseconds (default: the period, an implicit deadline).
     #[serde(default)]
     pub deadline_us: Option<f64>,
+    /// 29-bit identifier (default: the bus's `extended_ids`).
+    #[serde(default)]
+    pub extended: Option<bool>,
+    /// Sending node: messages with the same sender share one node (its mailboxes, error
+    /// counter and bus-off); default: a node of its own, named after the message.
+    #[serde(default)]
+    pub sender: Option<String>,
+}
+
+impl MessageConfig {
+    /// Its identifier on a bus with this default format.
+    pub fn can_id(&self, extended_default: bool) -> CanId {
+        CanId::new(self.id, self.extended.unwrap_or(extended_default))
+    }
+}
+
+/// A message of an imported network that the simulation leaves out, and why.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SkippedMessage {
+    /// Message name.
+    pub name: String,
+    /// Identifier (`0x123`, or 8 hex digits when extended).
+    pub id: String,
+    /// Sending node.
+    pub sender: String,
+    /// Why it is not simulated.
+    pub reason: String,
 }
 
 fn default_bytes() -> usize {
@@ -134,6 +176,8 @@ impl Default for BusConfig {
             control_offset: 0.9,
             nodes: Vec::new(),
             messages: Vec::new(),
+            skipped: Vec::new(),
+            source: None,
         }
     }
 }
@@ -189,7 +233,6 @@ impl BusConfig {
         if !(0.0..=1.0).contains(&self.background_jitter) {
             return bad(format!("background_jitter {} outside 0..1", self.background_jitter));
         }
-        let id_max = if self.extended_ids { 0x1FFF_FFFF } else { 0x7FF };
         if self.background_messages > MAX_BACKGROUND_MESSAGES {
             return bad(format!(
                 "background_messages {} is more than {MAX_BACKGROUND_MESSAGES}",
@@ -199,16 +242,18 @@ impl BusConfig {
         if self.nodes.len() > MAX_NODES {
             return bad(format!("{} sensor nodes is more than {MAX_NODES}", self.nodes.len()));
         }
+        let id_max_of = |ext: bool| if ext { 0x1FFF_FFFF } else { 0x7FF };
         for n in &self.nodes {
-            if n.id > id_max || n.mailboxes == 0 || !(n.phase_us >= 0.0 && n.phase_us.is_finite()) {
+            let ext = n.extended.unwrap_or(self.extended_ids);
+            let id_max = id_max_of(ext);
+            if (n.frames.is_empty() && n.id > id_max)
+                || n.mailboxes == 0
+                || !(n.phase_us >= 0.0 && n.phase_us.is_finite())
+            {
                 return bad(format!(
                     "node {}: id must be <= {id_max:#x}{}, mailboxes >= 1, phase_us >= 0",
                     n.name,
-                    if self.extended_ids {
-                        ""
-                    } else {
-                        " (set extended_ids = true for 29-bit IDs)"
-                    }
+                    if ext { "" } else { " (set extended_ids = true for 29-bit IDs)" }
                 ));
             }
             if n.period_ticks == 0 || n.period_ticks > MAX_PERIOD_TICKS {
@@ -223,40 +268,63 @@ impl BusConfig {
                     n.name, n.signals
                 ));
             }
+            let max_bytes = if self.fd { 64 } else { 8 };
+            for f in &n.frames {
+                if f.bytes > max_bytes || (self.fd && fd_length(f.bytes) != Some(f.bytes)) {
+                    return bad(format!(
+                        "node {}: message {} has {} bytes, which is not a {} frame length{}",
+                        n.name,
+                        f.name,
+                        f.bytes,
+                        if self.fd { "CAN FD" } else { "classic CAN" },
+                        if self.fd { "" } else { " (set fd = true for CAN FD)" }
+                    ));
+                }
+            }
         }
         // Arbitration needs every ID on the bus to be unique: a sensor node's frame k uses
-        // id + k, explicit messages their own id.
+        // id + k (or its DBC messages' IDs), explicit messages their own id. An 11-bit and a
+        // 29-bit ID of the same value are different identifiers.
         let per = self.payload_bytes / 4;
-        let mut ids: std::collections::BTreeMap<u32, String> = std::collections::BTreeMap::new();
-        let mut claim = |id: u32, who: String| -> Result<(), SimError> {
-            if id > id_max {
-                return bad(format!("{who} uses id {id:#x}, above {id_max:#x}"));
+        let mut ids: std::collections::BTreeMap<CanId, String> = std::collections::BTreeMap::new();
+        let mut claim = |id: CanId, who: String| -> Result<(), SimError> {
+            let id_max = id_max_of(id.extended);
+            if id.id > id_max {
+                return bad(format!("{who} uses id {:#x}, above {id_max:#x}", id.id));
             }
             match ids.insert(id, who.clone()) {
                 Some(other) => bad(format!(
-                    "{who} and {other} both use id {id:#x} (IDs must be unique on a bus)"
+                    "{who} and {other} both use id {} (IDs must be unique on a bus)",
+                    id.label()
                 )),
                 None => Ok(()),
             }
         };
         for n in &self.nodes {
+            if !n.frames.is_empty() {
+                for f in &n.frames {
+                    claim(f.id, format!("node {} message {}", n.name, f.name))?;
+                }
+                continue;
+            }
+            let ext = n.extended.unwrap_or(self.extended_ids);
             let frames = if n.signals > 0 { n.signals.div_ceil(per.max(1)) } else { 1 };
             for k in 0..frames as u32 {
-                claim(n.id + k, format!("node {} frame {k}", n.name))?;
+                claim(CanId::new(n.id + k, ext), format!("node {} frame {k}", n.name))?;
             }
         }
         for m in &self.messages {
-            claim(m.id, format!("message {}", m.name))?;
+            claim(m.can_id(self.extended_ids), format!("message {}", m.name))?;
         }
         Ok(())
     }
 
     /// Exact bits of a frame with this ID and payload under this configuration.
-    pub fn frame_bits(&self, id: u32, data: &[u8]) -> FrameBits {
+    pub fn frame_bits(&self, id: CanId, data: &[u8]) -> FrameBits {
         if self.fd {
-            fd_frame_bits(id, self.extended_ids, data, self.data_bitrate > self.bitrate)
+            fd_frame_bits(id.id, id.extended, data, self.data_bitrate > self.bitrate)
         } else {
-            classic_frame_bits(id, self.extended_ids, data)
+            classic_frame_bits(id.id, id.extended, data)
         }
     }
 

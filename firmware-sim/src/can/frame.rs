@@ -160,3 +160,54 @@ pub fn fd_frame_bits(id: u32, extended: bool, data: &[u8], brs: bool) -> FrameBi
         FrameBits { nominal: nominal + data_phase, data: 0, stuff: stuff_all + fixed_stuff }
     }
 }
+
+/// A CAN identifier: 11-bit (base) or 29-bit (extended). Ordered by arbitration priority:
+/// the bits on the wire decide, so a base frame beats an extended frame whose first 11 bits
+/// are equal (its RTR/RRS bit is dominant where the extended frame sends the recessive SRR),
+/// and IDs of one format compare by value.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize)]
+pub struct CanId {
+    /// The identifier's value (at most 0x7FF base, 0x1FFFFFFF extended).
+    pub id: u32,
+    /// 29-bit identifier.
+    pub extended: bool,
+}
+
+impl CanId {
+    /// An identifier of the given format.
+    pub fn new(id: u32, extended: bool) -> CanId {
+        CanId { id, extended }
+    }
+
+    /// The key arbitration compares (lower wins): the first 11 bits, then the SRR/IDE bits
+    /// (dominant for base frames), then the 18 extension bits.
+    pub fn priority(self) -> u64 {
+        if self.extended {
+            ((self.id as u64 >> 18) & 0x7FF) << 32 | 1 << 31 | (self.id as u64 & 0x3FFFF)
+        } else {
+            (self.id as u64 & 0x7FF) << 32
+        }
+    }
+
+    /// Hex as candump writes it: 3 digits for base IDs, 8 for extended.
+    pub fn hex(self) -> String {
+        if self.extended { format!("{:08X}", self.id) } else { format!("{:03X}", self.id) }
+    }
+
+    /// Hex for reports: `0x123` or `0x12345678` (extended).
+    pub fn label(self) -> String {
+        if self.extended { format!("{:#010x}", self.id) } else { format!("{:#05x}", self.id) }
+    }
+}
+
+impl PartialOrd for CanId {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for CanId {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.priority().cmp(&other.priority())
+    }
+}

@@ -1,9 +1,12 @@
 //! The CAN-like bus: its configuration ([`config`]), exact frame timing ([`frame`]), the
 //! discrete-event bus ([`bus`]), and the classic worst-case response-time analysis it is
-//! checked against ([`rta`]).
+//! checked against ([`rta`]), signals as DBC files encode them ([`signal`]) and DBC networks
+//! imported as bus configurations ([`dbc`]).
 pub mod bus;
 pub mod config;
+pub mod dbc;
 pub mod frame;
 pub mod rta;
+pub mod signal;
 
-pub use bus::{BusConfig, CanBus, Delivery, NodeConfig};
+pub use bus::{BusConfig, CanBus, CanId, Delivery, LoggedFrame, NodeConfig, SkippedMessage};

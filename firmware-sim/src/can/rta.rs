@@ -12,8 +12,8 @@
 /// One message of the set.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RtaMessage {
-    /// CAN ID (priority).
-    pub id: u32,
+    /// CAN ID (its arbitration priority orders the set).
+    pub id: crate::can::frame::CanId,
     /// Worst-case transmission time C, seconds.
     pub c: f64,
     /// Period T, seconds.

@@ -1,0 +1,352 @@
+//! A CAN engineer's network: a DBC file (parsed by the `can-dbc` crate) plus a small mapping
+//! file (TOML) turned into a bus configuration.
+//!
+//! - Messages keep their IDs (11-bit and 29-bit on one bus), lengths and senders; each
+//!   sender is a node (its mailboxes, error counter and bus-off).
+//! - Periods come from the message attribute `GenMsgCycleTime` (ms; the attribute default
+//!   applies when a message has no value of its own).
+//! - The mapping names the signal (`"Message.Signal"`) that carries each observation
+//!   component; messages with such signals are sensor frames, encoded as the DBC says
+//!   ([`super::signal`]), sampled at the control tick. A sensor message without a cycle
+//!   time is sent on every sample; with one, every `cycle / control period` ticks (a whole
+//!   number; all sensor messages of one sender share it).
+//! - Every other message with a cycle time is periodic traffic (random payload of its
+//!   length), including the controller's own (`controller = ["Node"]`: the controller's
+//!   commands load the bus; the closed loop applies actions directly). Messages without a
+//!   cycle time are event-driven and are not simulated; the report lists them as skipped.
+//!
+//! Mapping file:
+//! ```toml
+//! observation = ["BodyPose.RootZ", "BodyPose.RootPitch", "..."]  # one per component, in order
+//! controller = ["Controller"]          # DBC nodes that are the controller
+//! counter = "Counter"                  # optional: the rolling sampling-counter signal's name
+//! [bus]                                # bus keys of the TOML format (bitrate, fd, ...)
+//! bitrate = 500000
+//! [phase_us]                           # optional: sampling phase per sensor node
+//! BodyIMU = 0
+//! [mailboxes]                          # optional: transmit mailboxes per sensor node (3)
+//! [deadline_us]                        # optional: deadlines per message (default: period)
+//! EngineData = 5000
+//! ```
+
+use super::config::{BusConfig, MessageConfig, NodeConfig, Payload, SkippedMessage};
+use super::frame::CanId;
+use super::signal::{SensorFrameSpec, SignalCodec, Slot, ValueKind};
+use crate::error::SimError;
+use can_dbc::{
+    AttributeValue, ByteOrder, Dbc, Message, MessageId, MultiplexIndicator, NumericValue,
+    SignalExtendedValueType, ValueType,
+};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The mapping file.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DbcMap {
+    /// `"Message.Signal"` carrying each observation component, in observation order.
+    pub observation: Vec<String>,
+    /// DBC nodes that are the controller; their messages are its own.
+    #[serde(default)]
+    pub controller: Vec<String>,
+    /// Name of the rolling sampling-counter signal in sensor messages (emission tick modulo
+    /// 2^length), if the network has one.
+    pub counter: Option<String>,
+    /// Bus settings (the bus TOML keys; nodes and messages come from the DBC).
+    #[serde(default)]
+    pub bus: BusConfig,
+    /// Sampling phase of each sensor node, microseconds after the tick.
+    #[serde(default)]
+    pub phase_us: BTreeMap<String, f64>,
+    /// Transmit mailboxes of each sensor node (default 3).
+    #[serde(default)]
+    pub mailboxes: BTreeMap<String, usize>,
+    /// Deadlines of messages, microseconds (default: the period).
+    #[serde(default)]
+    pub deadline_us: BTreeMap<String, f64>,
+}
+
+/// The shipped example network: HalfCheetah's 17 observations in six messages of three
+/// sensor ECUs with rolling counters, the controller's command, a power ECU, a diagnostic
+/// message without a cycle time.
+pub const EXAMPLE_HALF_CHEETAH_DBC: &str = include_str!("../../networks/half-cheetah.dbc");
+/// Its mapping file.
+pub const EXAMPLE_HALF_CHEETAH_MAP: &str = include_str!("../../networks/half-cheetah.map.toml");
+
+fn bad(what: &str, m: String) -> SimError {
+    SimError::BadInput(format!("{what}: {m}"))
+}
+
+fn num(v: &NumericValue) -> f64 {
+    match *v {
+        NumericValue::Uint(u) => u as f64,
+        NumericValue::Int(i) => i as f64,
+        NumericValue::Double(d) => d,
+    }
+}
+
+/// A message's identifier.
+pub fn can_id(id: MessageId) -> CanId {
+    match id {
+        MessageId::Standard(v) => CanId::new(v as u32, false),
+        MessageId::Extended(v) => CanId::new(v, true),
+    }
+}
+
+/// Reads the DBC and mapping files.
+pub fn load(dbc: &Path, map: &Path) -> Result<(Dbc, DbcMap), SimError> {
+    let text = read_text(dbc)?;
+    let map_text = read_text(map)?;
+    parse(&text, &dbc.display().to_string(), &map_text, &map.display().to_string())
+}
+
+fn read_text(p: &Path) -> Result<String, SimError> {
+    let bytes = std::fs::read(p).map_err(|e| SimError::Io(p.to_path_buf(), e))?;
+    // DBC files are often cp1252; comments may hold non-UTF-8 bytes that nothing here uses.
+    Ok(String::from_utf8(bytes).unwrap_or_else(|e| {
+        e.into_bytes().iter().map(|&b| if b.is_ascii() { b as char } else { '?' }).collect()
+    }))
+}
+
+/// Parses DBC and mapping text (`dbc_name`, `map_name` name them in errors).
+pub fn parse(
+    dbc_text: &str,
+    dbc_name: &str,
+    map_text: &str,
+    map_name: &str,
+) -> Result<(Dbc, DbcMap), SimError> {
+    let dbc = Dbc::try_from(dbc_text).map_err(|e| bad(dbc_name, format!("not a DBC file: {e}")))?;
+    let map: DbcMap =
+        toml::from_str(map_text).map_err(|e| bad(map_name, e.message().to_string()))?;
+    if !map.bus.nodes.is_empty() || !map.bus.messages.is_empty() {
+        return Err(bad(
+            map_name,
+            "[bus] may not list nodes or messages: they come from the DBC".into(),
+        ));
+    }
+    Ok((dbc, map))
+}
+
+/// The message's cycle time in milliseconds, if it has one (0 counts as none).
+pub fn cycle_ms(dbc: &Dbc, m: &Message) -> Option<f64> {
+    match dbc.resolved_message_attribute(m.id, "GenMsgCycleTime")? {
+        AttributeValue::Uint(v) => Some(*v as f64),
+        AttributeValue::Int(v) => Some(*v as f64),
+        AttributeValue::Double(v) => Some(*v),
+        AttributeValue::String(_) => None,
+    }
+    .filter(|v| *v > 0.0)
+}
+
+/// A DBC signal's codec.
+pub fn codec(dbc: &Dbc, m: &Message, signal: &can_dbc::Signal) -> SignalCodec {
+    let kind = match dbc.extended_value_type_for_signal(m.id, &signal.name) {
+        Some(SignalExtendedValueType::IEEEfloat32Bit) => ValueKind::Float32,
+        Some(SignalExtendedValueType::IEEEdouble64bit) => ValueKind::Float64,
+        _ => match signal.value_type {
+            ValueType::Signed => ValueKind::Signed,
+            ValueType::Unsigned => ValueKind::Unsigned,
+        },
+    };
+    SignalCodec {
+        name: signal.name.clone(),
+        start_bit: signal.start_bit as u32,
+        size: signal.size as u32,
+        little_endian: signal.byte_order == ByteOrder::LittleEndian,
+        kind,
+        factor: signal.factor,
+        offset: signal.offset,
+        min: num(&signal.min),
+        max: num(&signal.max),
+    }
+}
+
+fn sender(m: &Message) -> String {
+    m.transmitter.clone().filter(|t| t != "Vector__XXX").unwrap_or_else(|| m.name.clone())
+}
+
+/// The bus configuration for `dbc` under `map` with observations of `obs_len` components and
+/// a control period of `period` seconds. `source` names the files (for the report).
+pub fn bus_config(
+    dbc: &Dbc,
+    map: &DbcMap,
+    obs_len: usize,
+    period: f64,
+    source: &str,
+) -> Result<BusConfig, SimError> {
+    let what = source;
+    if map.observation.len() != obs_len {
+        return Err(bad(
+            what,
+            format!(
+                "the mapping names {} observation signals, the task's observation has {obs_len}",
+                map.observation.len()
+            ),
+        ));
+    }
+    // Sensor messages: the messages the observation's signals are in, with their slots.
+    let mut slots: BTreeMap<String, Vec<Slot>> = BTreeMap::new();
+    for (i, path) in map.observation.iter().enumerate() {
+        let (mname, sname) = path.split_once('.').ok_or_else(|| {
+            bad(what, format!("observation[{i}] = `{path}`: write it as \"Message.Signal\""))
+        })?;
+        let m = dbc.messages.iter().find(|m| m.name == mname).ok_or_else(|| {
+            bad(what, format!("observation[{i}]: the DBC has no message `{mname}`"))
+        })?;
+        let s = m.signals.iter().find(|s| s.name == sname).ok_or_else(|| {
+            bad(what, format!("observation[{i}]: message {mname} has no signal `{sname}`"))
+        })?;
+        if s.multiplexer_indicator != MultiplexIndicator::Plain {
+            return Err(bad(
+                what,
+                format!("observation[{i}] = {path} is multiplexed, which is not supported"),
+            ));
+        }
+        if map.observation[..i].contains(path) {
+            return Err(bad(what, format!("observation[{i}] = {path} is listed twice")));
+        }
+        slots.entry(mname.to_string()).or_default().push(Slot { obs: i, codec: codec(dbc, m, s) });
+    }
+    let mut cfg = BusConfig {
+        nodes: Vec::new(),
+        messages: Vec::new(),
+        skipped: Vec::new(),
+        source: Some(source.to_string()),
+        ..map.bus.clone()
+    };
+    let max_bytes = if cfg.fd { 64 } else { 8 };
+    let mut sensor_nodes: Vec<NodeConfig> = Vec::new();
+    for m in &dbc.messages {
+        let id = can_id(m.id);
+        let from = sender(m);
+        let cycle = cycle_ms(dbc, m);
+        if m.size as usize > max_bytes {
+            return Err(bad(
+                what,
+                format!(
+                    "message {} has {} bytes; {}",
+                    m.name,
+                    m.size,
+                    if cfg.fd {
+                        "CAN FD carries at most 64"
+                    } else {
+                        "set fd = true in [bus] for CAN FD"
+                    }
+                ),
+            ));
+        }
+        if let Some(s) = slots.remove(&m.name) {
+            let ticks = match cycle {
+                None => 1,
+                Some(ms) => {
+                    let t = ms * 1e-3 / period;
+                    if (t - t.round()).abs() > 1e-6 || t.round() < 1.0 {
+                        return Err(bad(
+                            what,
+                            format!(
+                                "sensor message {}: GenMsgCycleTime {ms} ms is not a whole number of control periods ({} ms)",
+                                m.name,
+                                period * 1e3
+                            ),
+                        ));
+                    }
+                    t.round() as u64
+                }
+            };
+            let counter = map
+                .counter
+                .as_ref()
+                .and_then(|c| m.signals.iter().find(|s| &s.name == c).map(|s| codec(dbc, m, s)));
+            let spec = SensorFrameSpec {
+                name: m.name.clone(),
+                id,
+                bytes: m.size as usize,
+                slots: s,
+                counter,
+            };
+            for c in spec.slots.iter().map(|s| &s.codec).chain(spec.counter.iter()) {
+                if !c.fits(spec.bytes) {
+                    return Err(bad(
+                        what,
+                        format!(
+                            "signal {}.{} does not fit its {} bytes",
+                            m.name, c.name, spec.bytes
+                        ),
+                    ));
+                }
+            }
+            match sensor_nodes.iter_mut().find(|n| n.name == from) {
+                Some(n) => {
+                    if n.period_ticks != ticks {
+                        return Err(bad(
+                            what,
+                            format!(
+                                "sensor node {from} sends {} every {ticks} ticks but other messages every {} (one sampling period per sensor node)",
+                                m.name, n.period_ticks
+                            ),
+                        ));
+                    }
+                    n.frames.push(spec);
+                }
+                None => sensor_nodes.push(NodeConfig {
+                    name: from.clone(),
+                    id: id.id,
+                    signals: 0,
+                    phase_us: map.phase_us.get(&from).copied().unwrap_or(0.0),
+                    mailboxes: map.mailboxes.get(&from).copied().unwrap_or(3),
+                    fifo: false,
+                    period_ticks: ticks,
+                    extended: Some(id.extended),
+                    frames: vec![spec],
+                }),
+            }
+            continue;
+        }
+        match cycle {
+            Some(ms) => cfg.messages.push(MessageConfig {
+                name: m.name.clone(),
+                id: id.id,
+                period_us: ms * 1e3,
+                offset_us: 0.0,
+                jitter_us: 0.0,
+                bytes: m.size as usize,
+                payload: Payload::Random,
+                deadline_us: map.deadline_us.get(&m.name).copied(),
+                extended: Some(id.extended),
+                sender: Some(from),
+            }),
+            None => cfg.skipped.push(SkippedMessage {
+                name: m.name.clone(),
+                id: id.label(),
+                sender: from.clone(),
+                reason: if map.controller.contains(&from) {
+                    "the controller's, event-driven (no GenMsgCycleTime): not simulated".into()
+                } else {
+                    "event-driven (no GenMsgCycleTime): not simulated".into()
+                },
+            }),
+        }
+    }
+    for name in map.deadline_us.keys() {
+        if !dbc.messages.iter().any(|m| &m.name == name) {
+            return Err(bad(what, format!("[deadline_us] names `{name}`, not a DBC message")));
+        }
+    }
+    for name in map.phase_us.keys().chain(map.mailboxes.keys()) {
+        if !sensor_nodes.iter().any(|n| &n.name == name) {
+            return Err(bad(
+                what,
+                format!("`{name}` in [phase_us]/[mailboxes] is not a sensor node"),
+            ));
+        }
+    }
+    for c in &map.controller {
+        if !dbc.nodes.iter().any(|n| n.0 == *c) && !dbc.messages.iter().any(|m| sender(m) == *c) {
+            return Err(bad(what, format!("controller `{c}` is not a node of the DBC")));
+        }
+    }
+    cfg.nodes = sensor_nodes;
+    cfg.validate()?;
+    Ok(cfg)
+}

@@ -1,0 +1,372 @@
+//! DBC networks: import (IDs of both formats, senders, cycle times, skipped event-driven
+//! messages), signal encoding bit for bit against cantools, candump logs that can-utils'
+//! log2asc reads, and the round trip run --log-candump -> replay --candump.
+
+use firmware_sim::can::dbc::{can_id, codec};
+use firmware_sim::can::signal::{SensorFrameSpec, ValueKind};
+use firmware_sim::candump::{Emission, format_log, read_log, ticks_from_log};
+use firmware_sim::closed_loop::{RunConfig, run_recorded};
+use firmware_sim::delay::{DbcNetwork, DelaySpec};
+use firmware_sim::rng::SimRng;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn network(name: &str) -> (PathBuf, DbcNetwork) {
+    let dbc = root().join("firmware-sim/networks").join(format!("{name}.dbc"));
+    let net = DbcNetwork::load(&dbc, None).unwrap();
+    (dbc, net)
+}
+
+#[test]
+fn both_networks_import_with_their_ids_senders_and_periods() {
+    let (_, hc) = network("half-cheetah");
+    let cfg = hc.bus_config(17, 0.05).unwrap();
+    assert_eq!(cfg.nodes.len(), 3);
+    assert_eq!(cfg.nodes.iter().map(|n| n.frames.len()).sum::<usize>(), 6);
+    assert!(cfg.nodes.iter().all(|n| n.period_ticks == 1));
+    let names: Vec<&str> = cfg.messages.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names, ["ActuatorCmd", "PowerStatus"]);
+    assert_eq!(cfg.messages[1].period_us, 10_000.0);
+    assert_eq!(cfg.skipped.len(), 1);
+    assert_eq!(cfg.skipped[0].name, "Diagnostics");
+    // The built-in preset is the same network.
+    let DelaySpec::CanDbc(preset) = DelaySpec::parse("can:example-half-cheetah", 10).unwrap()
+    else {
+        panic!("not a DBC network")
+    };
+    let p = preset.bus_config(17, 0.05).unwrap();
+    assert_eq!((p.nodes, p.messages), (cfg.nodes.clone(), cfg.messages.clone()));
+
+    let (_, v) = network("vehicle");
+    let cfg = v.bus_config(17, 0.05).unwrap();
+    let ext = cfg.nodes.iter().flat_map(|n| &n.frames).filter(|f| f.id.extended).count();
+    assert_eq!(ext, 3, "three of the six sensor messages have 29-bit IDs");
+    assert!(cfg.messages.iter().any(|m| m.extended == Some(true)));
+    assert!(cfg.messages.iter().any(|m| m.extended == Some(false)));
+    assert_eq!(cfg.skipped.len(), 3);
+    assert_eq!(
+        cfg.messages.iter().find(|m| m.name == "AirbagStatus").unwrap().deadline_us,
+        Some(2000.0)
+    );
+    // The wrong observation size, a cycle time that is no multiple of the period, a
+    // misspelt signal: one clear error each.
+    assert!(v.bus_config(11, 0.05).unwrap_err().to_string().contains("observation has 11"));
+    assert!(
+        v.bus_config(17, 0.03).unwrap_err().to_string().contains("whole number of control periods")
+    );
+    let mut bad = v.clone();
+    bad.map.observation[3] = "RearJoints.BShinn".into();
+    assert!(bad.bus_config(17, 0.05).unwrap_err().to_string().contains("no signal `BShinn`"));
+}
+
+/// A random physical value the signal can carry (in its range when it has one).
+fn value(rng: &mut SimRng, c: &firmware_sim::can::signal::SignalCodec) -> f64 {
+    match c.kind {
+        ValueKind::Float32 => rng.range(-1e4, 1e4) as f32 as f64,
+        ValueKind::Float64 => rng.range(-1e6, 1e6),
+        _ => {
+            let (lo, hi) = if c.min < c.max {
+                (c.min, c.max)
+            } else {
+                let n = c.size as i32;
+                let (rlo, rhi) = if c.kind == ValueKind::Signed {
+                    (-(2f64.powi(n - 1)), 2f64.powi(n - 1) - 1.0)
+                } else {
+                    (0.0, 2f64.powi(n) - 1.0)
+                };
+                (rlo * c.factor + c.offset, rhi * c.factor + c.offset)
+            };
+            match rng.below(6) {
+                0 => lo,
+                1 => hi,
+                // A rounding tie where the factor makes one exact.
+                2 => (lo + (rng.below(16) as f64 + 0.5) * c.factor).min(hi),
+                _ => rng.range(lo, hi),
+            }
+        }
+    }
+}
+
+#[test]
+fn signal_encoding_equals_cantools_bit_for_bit() {
+    let python = root().join(".deps/venv/bin/python");
+    assert!(python.exists(), "{}: run scripts/setup.sh (it installs cantools)", python.display());
+    let tmp = tempfile::tempdir().unwrap();
+    let mut total = 0;
+    for name in ["half-cheetah", "vehicle"] {
+        let (path, net) = network(name);
+        let mut rng = SimRng::new(7, 0xCA7);
+        let mut cases = Vec::new();
+        for m in &net.dbc.messages {
+            for _ in 0..150 {
+                let mut data = vec![0u8; m.size as usize];
+                let mut values = serde_json::Map::new();
+                let mut decoded = serde_json::Map::new();
+                for s in &m.signals {
+                    let c = codec(&net.dbc, m, s);
+                    let v = value(&mut rng, &c);
+                    c.encode(v, &mut data);
+                    values.insert(s.name.clone(), serde_json::json!(v));
+                }
+                for s in &m.signals {
+                    decoded.insert(
+                        s.name.clone(),
+                        serde_json::json!(codec(&net.dbc, m, s).decode(&data)),
+                    );
+                }
+                let hex: String = data.iter().map(|b| format!("{b:02x}")).collect();
+                cases.push(serde_json::json!({"message": m.name, "values": values, "data": hex, "decoded": decoded}));
+            }
+        }
+        total += cases.len();
+        let spec = tmp.path().join(format!("{name}.json"));
+        std::fs::write(&spec, serde_json::json!({"dbc": path, "cases": cases}).to_string())
+            .unwrap();
+        let o = Command::new(&python)
+            .arg(root().join("scripts/cantools-check.py"))
+            .arg(&spec)
+            .output()
+            .unwrap();
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{name}: {out}{}", String::from_utf8_lossy(&o.stderr));
+        assert!(out.contains(", 0 mismatches"), "{out}");
+    }
+    assert!(total > 3000, "{total}");
+}
+
+#[test]
+fn clamped_and_quantised_values_are_what_the_ecu_sends() {
+    let (_, net) = network("half-cheetah");
+    let m = net.dbc.messages.iter().find(|m| m.name == "BodyPose").unwrap();
+    let z = codec(&net.dbc, m, m.signals.iter().find(|s| s.name == "RootZ").unwrap());
+    let mut d = [0u8; 8];
+    z.encode(12.0, &mut d); // above the range: the maximum
+    assert!((z.decode(&d) - 3.2767).abs() < 1e-12);
+    z.encode(0.123456, &mut d); // quantised to the 1e-4 step
+    assert!((z.decode(&d) - 0.1235).abs() < 1e-12);
+    z.encode(f64::NAN, &mut d); // no reading: raw 0, not garbage
+    assert_eq!(z.decode(&d), 0.0);
+}
+
+fn quick_logged_run(
+    delay: &str,
+    seed: u64,
+) -> (firmware_sim::closed_loop::RunSummary, Vec<firmware_sim::closed_loop::Episode>) {
+    let cfg = RunConfig {
+        seed,
+        log_bus: true,
+        time_limit: Some(200),
+        ..RunConfig::new("half-cheetah", delay, 10).unwrap()
+    };
+    let blob = firmware_sim::models::default_blob(17, 6);
+    let (s, _, eps) = run_recorded(&blob, &cfg).unwrap();
+    (s, eps)
+}
+
+#[test]
+fn a_logged_run_decodes_back_to_what_the_controller_received() {
+    for name in ["half-cheetah", "vehicle"] {
+        let (path, net) = network(name);
+        let spec = format!("can:{}", path.display());
+        let (summary, eps) = quick_logged_run(&spec, 3);
+        assert!(summary.bus_log.len() > 1000);
+        assert!(summary.bus_log.iter().any(|f| f.id.extended) == (name == "vehicle"));
+        // Through the text format and back.
+        let tmp = tempfile::tempdir().unwrap();
+        let log = tmp.path().join("bus.log");
+        std::fs::write(&log, format_log(&summary.bus_log, "can0")).unwrap();
+        let frames = read_log(&log).unwrap();
+        assert_eq!(frames.len(), summary.bus_log.len());
+        let cfg = net.bus_config(17, 0.05).unwrap();
+        let sensors: Vec<(SensorFrameSpec, u64)> = cfg
+            .nodes
+            .iter()
+            .flat_map(|n| n.frames.iter().map(move |f| (f.clone(), n.period_ticks)))
+            .collect();
+        let (ticks, report) =
+            ticks_from_log(&frames, &sensors, 17, 0.05, cfg.control_offset, 0.0, Emission::Counter)
+                .unwrap();
+        let ep = &eps[0];
+        // Every observation arrives at the tick the closed loop used it, with the values the
+        // DBC encoding carries (the sent f32 quantised and clamped).
+        let mut seen = 0;
+        for t in &ticks {
+            for (emitted, obs) in &t.frames {
+                let e = *emitted as usize;
+                assert_eq!(
+                    ep.delays[e],
+                    Some((t.tick - emitted) as u32),
+                    "{name}: obs {e} arrival"
+                );
+                for (spec, _) in &sensors {
+                    let data = spec.encode(*emitted, &ep.obs[e]);
+                    for s in &spec.slots {
+                        assert_eq!(
+                            obs[s.obs],
+                            s.codec.decode(&data) as f32,
+                            "{name}: obs {e}[{}]",
+                            s.obs
+                        );
+                    }
+                }
+                seen += 1;
+            }
+        }
+        let delivered = ep.delays.iter().filter(|d| d.is_some()).count();
+        assert_eq!(seen, delivered, "{name}: {report:?}");
+        assert!(
+            ep.delays.iter().flatten().any(|d| *d > 0),
+            "{name}: the test should see some delays"
+        );
+        // Timestamps instead of counters lose the delays: every frame lands in its period.
+        let (by_time, _) = ticks_from_log(
+            &frames,
+            &sensors,
+            17,
+            0.05,
+            cfg.control_offset,
+            0.0,
+            Emission::Timestamp,
+        )
+        .unwrap();
+        assert!(by_time.iter().flat_map(|t| &t.frames).count() >= delivered - 5);
+    }
+    // The IDs in the log are what the DBC says (standard and extended).
+    let id = can_id(can_dbc::MessageId::Extended(0x18FF1001));
+    assert_eq!(id.hex(), "18FF1001");
+}
+
+#[test]
+fn log2asc_reads_what_we_write() {
+    let (path, _) = network("vehicle");
+    let (summary, _) = quick_logged_run(&format!("can:{}", path.display()), 1);
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("bus.log");
+    let asc = tmp.path().join("bus.asc");
+    std::fs::write(&log, format_log(&summary.bus_log, "can0")).unwrap();
+    let o = Command::new("log2asc")
+        .arg("-I")
+        .arg(&log)
+        .arg("-O")
+        .arg(&asc)
+        .arg("can0")
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("log2asc: {e} (Debian's can-utils: scripts/setup.sh installs it)")
+        });
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&asc).unwrap();
+    let frames: Vec<&str> = text.lines().filter(|l| l.contains(" Rx ")).collect();
+    assert_eq!(frames.len(), summary.bus_log.len(), "{}", &text[..text.len().min(600)]);
+    // ASC marks extended IDs with a trailing x.
+    assert!(frames.iter().any(|l| l.contains("18FF1001x")), "{}", frames[..5].join("\n"));
+    assert!(frames.iter().any(|l| l.split_whitespace().nth(2) == Some("130")));
+}
+
+fn sim(args: &[&str], dir: &Path) -> String {
+    let o = Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{args:?}: {}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn run_log_candump_and_replay_candump_agree_tick_by_tick() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = root().join("firmware-sim/networks/vehicle.dbc");
+    let blob = root().join("models/half-cheetah-da-uniform-0-10.blob");
+    let (net, blob) = (net.to_str().unwrap(), blob.to_str().unwrap());
+    let delay = format!("can:{net}");
+    sim(
+        &[
+            "run",
+            "--model",
+            blob,
+            "--delay",
+            &delay,
+            "--episodes",
+            "1",
+            "--seed",
+            "4",
+            "--quiet",
+            "--out",
+            "run",
+            "--log-candump",
+            "bus.log",
+        ],
+        d,
+    );
+    let out = sim(
+        &[
+            "replay",
+            "--candump",
+            "bus.log",
+            "--dbc",
+            net,
+            "--model",
+            blob,
+            "--max-delay",
+            "10",
+            "--seed",
+            "4",
+            "--out",
+            "beliefs.jsonl",
+        ],
+        d,
+    );
+    assert!(out.contains("emission ticks from the counter signal"), "{out}");
+    let steps = std::fs::read_to_string(d.join("run/steps.csv")).unwrap();
+    let mut lines = steps.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    let (accepted, lag, action) = (col("accepted"), col("kappa_lag"), col("action_0"));
+    let replayed: Vec<serde_json::Value> = std::fs::read_to_string(d.join("beliefs.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let mut delayed = 0;
+    for (t, row) in lines.enumerate() {
+        let f: Vec<&str> = row.split(',').collect();
+        let r = &replayed[t];
+        let ok = r["receipts"].as_array().unwrap().iter().filter(|x| *x == "accepted").count();
+        assert_eq!(ok.to_string(), f[accepted], "tick {t}: frames accepted");
+        let kappa = r["kappa"].as_u64().unwrap();
+        assert_eq!((t as u64).saturating_sub(kappa).to_string(), f[lag], "tick {t}: kappa");
+        // The same frames at the same ticks give the same belief, so the same action: the
+        // replay's normalised action mapped to HalfCheetah's actuator range [-1, 1] as
+        // filter-core's to_actuator does, against the run's first actuator command.
+        let a = r["action"][0].as_f64().unwrap() as f32;
+        let (lo, hi) = (-1.0f32, 1.0f32);
+        let actuator = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+        assert_eq!(actuator, f[action].parse::<f64>().unwrap() as f32, "tick {t}: action");
+        // A late observation leaves one tick without a frame and gives the next two.
+        delayed += (ok != 1) as usize;
+    }
+    assert!(delayed > 10, "{delayed} ticks without exactly one frame");
+    // The bus report of the same network, as JSON: names, both ID formats, skipped messages.
+    sim(&["bus", "--dbc", net, "--seconds", "2", "--json", "bus.json"], d);
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("bus.json")).unwrap()).unwrap();
+    let msgs = j["messages"].as_array().unwrap();
+    assert_eq!(msgs.len(), 20);
+    assert!(
+        msgs.iter().any(|m| m["id"] == "0x18ff1001"
+            && m["extended"] == true
+            && m["name"] == "ChassisPose")
+    );
+    assert_eq!(j["skipped"].as_array().unwrap().len(), 3);
+}
