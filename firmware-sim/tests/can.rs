@@ -368,3 +368,45 @@ fn slower_nodes_are_held_between_their_samples() {
         );
     }
 }
+
+#[test]
+fn base_ids_win_arbitration_over_extended_ids_with_the_same_first_bits() {
+    let (base, ext) = (CanId::new(0x0C0, false), CanId::new(0x0300_0010, true));
+    assert_eq!(ext.id >> 18, base.id, "same first 11 bits");
+    assert!(base < ext && ext < CanId::new(0x0C1, false));
+    assert!(CanId::new(0x0300_0010, true) < CanId::new(0x0300_0011, true));
+    // On the bus, 11-bit and 29-bit messages released together (TOML `extended` per
+    // message): the base frame goes first, the extended one waits for it.
+    let cfg: BusConfig = toml::from_str(
+        r#"
+        bitrate = 125000
+        [[nodes]]
+        name = "none"
+        id = 0x700
+        [[messages]]
+        name = "ext"
+        id = 0x03000010
+        extended = true
+        period_us = 10000
+        [[messages]]
+        name = "base"
+        id = 0x0C0
+        period_us = 10000
+        "#,
+    )
+    .unwrap();
+    let mut bus = CanBus::new(cfg.clone(), 0, 0).unwrap();
+    bus.advance_to(0.5);
+    let stats = bus.message_stats();
+    let worst = |id: CanId| stats.iter().find(|s| s.id == id).unwrap().response.iter().copied().fold(0.0, f64::max);
+    let c = |id: CanId| cfg.seconds(cfg.frame_bits(id, &[0; 8]));
+    assert!(worst(base) < c(base) + c(ext), "the base frame never waits for the extended one");
+    assert!(worst(ext) > c(base), "the extended frame waits for the base one");
+    // Without the per-message flag, 0x03000010 does not fit 11 bits: refused with the reason.
+    let err = toml::from_str::<BusConfig>(&toml::to_string(&cfg).unwrap().replace("extended = true\n", ""))
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("0x3000010") && err.contains("0x7ff"), "{err}");
+}
