@@ -398,15 +398,19 @@ fn base_ids_win_arbitration_over_extended_ids_with_the_same_first_bits() {
     let mut bus = CanBus::new(cfg.clone(), 0, 0).unwrap();
     bus.advance_to(0.5);
     let stats = bus.message_stats();
-    let worst = |id: CanId| stats.iter().find(|s| s.id == id).unwrap().response.iter().copied().fold(0.0, f64::max);
+    let worst = |id: CanId| {
+        stats.iter().find(|s| s.id == id).unwrap().response.iter().copied().fold(0.0, f64::max)
+    };
     let c = |id: CanId| cfg.seconds(cfg.frame_bits(id, &[0; 8]));
     assert!(worst(base) < c(base) + c(ext), "the base frame never waits for the extended one");
     assert!(worst(ext) > c(base), "the extended frame waits for the base one");
     // Without the per-message flag, 0x03000010 does not fit 11 bits: refused with the reason.
-    let err = toml::from_str::<BusConfig>(&toml::to_string(&cfg).unwrap().replace("extended = true\n", ""))
-        .unwrap()
-        .validate()
-        .unwrap_err()
-        .to_string();
+    let err = toml::from_str::<BusConfig>(
+        &toml::to_string(&cfg).unwrap().replace("extended = true\n", ""),
+    )
+    .unwrap()
+    .validate()
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("0x3000010") && err.contains("0x7ff"), "{err}");
 }

@@ -284,89 +284,101 @@ fn sim(args: &[&str], dir: &Path) -> String {
 
 #[test]
 fn run_log_candump_and_replay_candump_agree_tick_by_tick() {
-    let tmp = tempfile::tempdir().unwrap();
-    let d = tmp.path();
-    let net = root().join("firmware-sim/networks/vehicle.dbc");
-    let blob = root().join("models/half-cheetah-da-uniform-0-10.blob");
-    let (net, blob) = (net.to_str().unwrap(), blob.to_str().unwrap());
-    let delay = format!("can:{net}");
-    sim(
-        &[
-            "run",
-            "--model",
-            blob,
-            "--delay",
-            &delay,
-            "--episodes",
-            "1",
-            "--seed",
-            "4",
-            "--quiet",
-            "--out",
-            "run",
-            "--log-candump",
-            "bus.log",
-        ],
-        d,
-    );
-    let out = sim(
-        &[
-            "replay",
-            "--candump",
-            "bus.log",
-            "--dbc",
-            net,
-            "--model",
-            blob,
-            "--max-delay",
-            "10",
-            "--seed",
-            "4",
-            "--out",
-            "beliefs.jsonl",
-        ],
-        d,
-    );
-    assert!(out.contains("emission ticks from the counter signal"), "{out}");
-    let steps = std::fs::read_to_string(d.join("run/steps.csv")).unwrap();
-    let mut lines = steps.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
-    let (accepted, lag, action) = (col("accepted"), col("kappa_lag"), col("action_0"));
-    let replayed: Vec<serde_json::Value> = std::fs::read_to_string(d.join("beliefs.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    let mut delayed = 0;
-    for (t, row) in lines.enumerate() {
-        let f: Vec<&str> = row.split(',').collect();
-        let r = &replayed[t];
-        let ok = r["receipts"].as_array().unwrap().iter().filter(|x| *x == "accepted").count();
-        assert_eq!(ok.to_string(), f[accepted], "tick {t}: frames accepted");
-        let kappa = r["kappa"].as_u64().unwrap();
-        assert_eq!((t as u64).saturating_sub(kappa).to_string(), f[lag], "tick {t}: kappa");
-        // The same frames at the same ticks give the same belief, so the same action: the
-        // replay's normalised action mapped to HalfCheetah's actuator range [-1, 1] as
-        // filter-core's to_actuator does, against the run's first actuator command.
-        let a = r["action"][0].as_f64().unwrap() as f32;
-        let (lo, hi) = (-1.0f32, 1.0f32);
-        let actuator = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
-        assert_eq!(actuator, f[action].parse::<f64>().unwrap() as f32, "tick {t}: action");
-        // A late observation leaves one tick without a frame and gives the next two.
-        delayed += (ok != 1) as usize;
+    // (network, bus messages listed, skipped): both example networks through run, replay
+    // --candump and bus.
+    for (name, listed, skipped) in [("half-cheetah", 20, 1), ("vehicle", 20, 3)] {
+        let tmp = tempfile::tempdir().unwrap();
+        let d = tmp.path();
+        let net = root().join(format!("firmware-sim/networks/{name}.dbc"));
+        let blob = root().join("models/half-cheetah-da-uniform-0-10.blob");
+        let (net, blob) = (net.to_str().unwrap(), blob.to_str().unwrap());
+        let delay = format!("can:{net}");
+        sim(
+            &[
+                "run",
+                "--model",
+                blob,
+                "--delay",
+                &delay,
+                "--episodes",
+                "1",
+                "--seed",
+                "4",
+                "--quiet",
+                "--out",
+                "run",
+                "--log-candump",
+                "bus.log",
+            ],
+            d,
+        );
+        let out = sim(
+            &[
+                "replay",
+                "--candump",
+                "bus.log",
+                "--dbc",
+                net,
+                "--model",
+                blob,
+                "--max-delay",
+                "10",
+                "--seed",
+                "4",
+                "--out",
+                "beliefs.jsonl",
+            ],
+            d,
+        );
+        assert!(out.contains("emission ticks from the counter signal"), "{out}");
+        let steps = std::fs::read_to_string(d.join("run/steps.csv")).unwrap();
+        let mut lines = steps.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+        let (accepted, lag, action) = (col("accepted"), col("kappa_lag"), col("action_0"));
+        let replayed: Vec<serde_json::Value> = std::fs::read_to_string(d.join("beliefs.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let mut irregular = 0;
+        for (t, row) in lines.enumerate() {
+            let f: Vec<&str> = row.split(',').collect();
+            let r = &replayed[t];
+            let ok = r["receipts"].as_array().unwrap().iter().filter(|x| *x == "accepted").count();
+            assert_eq!(ok.to_string(), f[accepted], "{name} tick {t}: frames accepted");
+            let kappa = r["kappa"].as_u64().unwrap();
+            assert_eq!(
+                (t as u64).saturating_sub(kappa).to_string(),
+                f[lag],
+                "{name} tick {t}: kappa"
+            );
+            // The same frames at the same ticks give the same belief, so the same action: the
+            // replay's normalised action mapped to HalfCheetah's actuator range [-1, 1] as
+            // filter-core's to_actuator does, against the run's first actuator command.
+            let a = r["action"][0].as_f64().unwrap() as f32;
+            let (lo, hi) = (-1.0f32, 1.0f32);
+            let actuator = lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo);
+            assert_eq!(
+                actuator,
+                f[action].parse::<f64>().unwrap() as f32,
+                "{name} tick {t}: action"
+            );
+            // A late observation leaves one tick without a frame and gives the next two.
+            irregular += (ok != 1) as usize;
+        }
+        assert!(irregular > 10, "{name}: {irregular} ticks without exactly one frame");
+        // The bus report of the same network, as JSON: names, ID formats, skipped messages.
+        sim(&["bus", "--dbc", net, "--seconds", "2", "--json", "bus.json"], d);
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("bus.json")).unwrap()).unwrap();
+        let msgs = j["messages"].as_array().unwrap();
+        assert_eq!(msgs.len(), listed, "{name}");
+        assert_eq!(j["skipped"].as_array().unwrap().len(), skipped, "{name}");
+        if name == "vehicle" {
+            assert!(msgs.iter().any(|m| m["id"] == "0x18ff1001"
+                && m["extended"] == true
+                && m["name"] == "ChassisPose"));
+        }
     }
-    assert!(delayed > 10, "{delayed} ticks without exactly one frame");
-    // The bus report of the same network, as JSON: names, both ID formats, skipped messages.
-    sim(&["bus", "--dbc", net, "--seconds", "2", "--json", "bus.json"], d);
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join("bus.json")).unwrap()).unwrap();
-    let msgs = j["messages"].as_array().unwrap();
-    assert_eq!(msgs.len(), 20);
-    assert!(
-        msgs.iter().any(|m| m["id"] == "0x18ff1001"
-            && m["extended"] == true
-            && m["name"] == "ChassisPose")
-    );
-    assert_eq!(j["skipped"].as_array().unwrap().len(), 3);
 }

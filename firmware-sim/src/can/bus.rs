@@ -1,7 +1,10 @@
 //! A seeded discrete-event simulation of one CAN bus on a virtual clock.
 //!
-//! Sensor nodes split each observation into frames (4-byte `f32` signals, classic 8-byte or
-//! CAN FD payloads) with consecutive IDs from the node's base ID. Background nodes send
+//! Sensor nodes split each observation into frames: natively 4-byte `f32` signals in classic
+//! 8-byte or CAN FD payloads with consecutive IDs from the node's base ID, or, for a DBC
+//! network ([`super::dbc`]), the DBC's messages with the signals encoded as it says
+//! ([`super::signal`]). Identifiers may be 11-bit or 29-bit per message; arbitration orders
+//! them by the bits on the wire ([`CanId`]). Background nodes send
 //! periodic frames (with release jitter) chosen to reach a target bus load. Whenever the bus
 //! goes idle, every node presents one frame from its transmit mailboxes (the lowest ID, or the
 //! oldest in FIFO mode) and the lowest ID wins arbitration; transmission is non-preemptive.
