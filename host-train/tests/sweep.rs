@@ -103,6 +103,13 @@ fn local_pool_runs_skips_resumes_and_collects() {
     assert_eq!(published.len(), 2, "{published:?}");
     ok(ht(&["sweep", "plan.toml", "--out", "pub", "--collect", "--quick"], d));
     assert_eq!(read(&d.join("pub/results.csv")), csv);
+    // A new sweep folder with the same publish folder (another machine, or the sweep folder
+    // lost): the published runs are not trained again.
+    let out = ok(ht(
+        &["sweep", "plan.toml", "--out", "c", "--jobs", "2", "--quick", "--publish", "pub"],
+        d,
+    ));
+    assert!(out.contains("0 finished now, 6 already finished"), "{out}");
 
     // Killed mid-run: the next sweep resumes from the checkpoints to the same numbers.
     let mut pool = Command::new(env!("CARGO_BIN_EXE_host-train"))

@@ -100,6 +100,7 @@ pub fn run_pool(
     let reached = |id: &str| -> u64 {
         match RunResult::read(&run_dir(sweep, id)) {
             Ok(Some(r)) if r.env_steps >= steps && r.quick == opts.quick => steps,
+            _ if report.skipped.iter().any(|s| s == id) => steps,
             _ => progress(&run_dir(sweep, id)).unwrap_or(0).min(steps),
         }
     };

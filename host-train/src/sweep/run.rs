@@ -132,7 +132,18 @@ pub fn run_dir(sweep: &Path, id: &str) -> PathBuf {
     sweep.join("runs").join(id)
 }
 
-/// The run's status from its folder.
+/// A run's published result when it is complete (trained to the plan's steps, every
+/// evaluation done): a sweep on another machine, or after the sweep folder was lost, need
+/// not train it again.
+fn published(grid: &Grid, spec: &RunSpec, opts: &RunOptions) -> Option<RunResult> {
+    let r = RunResult::read(&run_dir(opts.publish.as_ref()?, &spec.id)).ok()??;
+    (r.env_steps >= run_steps(grid, opts)
+        && r.quick == opts.quick
+        && spec.evals.iter().all(|e| r.eval(e).is_some()))
+    .then_some(r)
+}
+
+/// The run's status from its folder (or its published result).
 pub fn status(grid: &Grid, spec: &RunSpec, sweep: &Path, opts: &RunOptions) -> Status {
     let dir = run_dir(sweep, &spec.id);
     if let Ok(Some(r)) = RunResult::read(&dir)
@@ -144,6 +155,9 @@ pub fn status(grid: &Grid, spec: &RunSpec, sweep: &Path, opts: &RunOptions) -> S
         } else {
             Status::Evaluating
         };
+    }
+    if published(grid, spec, opts).is_some() {
+        return Status::Done;
     }
     match progress(&dir) {
         Some(s) if s > 0 => Status::Partial(s),
@@ -196,6 +210,9 @@ pub fn run_one(
     opts: &RunOptions,
     commit: &str,
 ) -> Result<Outcome, String> {
+    if let Some(r) = published(grid, spec, opts) {
+        return Ok(Outcome::Finished(r));
+    }
     let dir = run_dir(sweep, &spec.id);
     std::fs::create_dir_all(&dir)
         .map_err(|e| format!("{}: cannot create the run folder: {e}", dir.display()))?;
