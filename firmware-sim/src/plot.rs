@@ -22,16 +22,22 @@ fn register_font() -> Result<(), SimError> {
     .map_err(SimError::BadInput)
 }
 
+/// Registers the label font, creates `path`'s folder and returns the temporary file a PNG is
+/// drawn into before it is renamed over `path` (so a reader never sees half a PNG).
+fn png_staging(path: &Path, tag: &str) -> Result<std::path::PathBuf, SimError> {
+    register_font()?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    Ok(dir.join(format!(".{tag}.{}.tmp.png", std::process::id())))
+}
+
 fn plot_err<E: std::fmt::Display>(e: E) -> SimError {
     SimError::BadInput(format!("plot: {e}"))
 }
 
 /// Draws the run plot to `path` (PNG, written atomically).
 pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(), SimError> {
-    register_font()?;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
-    let tmp = dir.join(format!(".plot.{}.tmp.png", std::process::id()));
+    let tmp = png_staging(path, "plot")?;
     {
         let root = BitMapBackend::new(&tmp, (2000, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
@@ -181,10 +187,7 @@ pub fn write_curve(
     y_label: &str,
     series: &[(&str, Vec<(f64, f64)>)],
 ) -> Result<(), SimError> {
-    register_font()?;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
-    let tmp = dir.join(format!(".curve.{}.tmp.png", std::process::id()));
+    let tmp = png_staging(path, "curve")?;
     {
         let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
@@ -242,10 +245,7 @@ pub fn write_band_curve(
     y_label: &str,
     series: &[BandSeries],
 ) -> Result<(), SimError> {
-    register_font()?;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
-    let tmp = dir.join(format!(".band.{}.tmp.png", std::process::id()));
+    let tmp = png_staging(path, "band")?;
     {
         let root = BitMapBackend::new(&tmp, (1000, 600)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;

@@ -463,14 +463,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
     let bar = if quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         indicatif::ProgressBar::hidden()
     } else {
-        let b = indicatif::ProgressBar::new(t.cfg.steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} env steps  eta {eta}  {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b
+        host_train::train::steps_bar(t.cfg.steps)
     };
     let f = host_train::train::train_to_end(&mut t, &dir, &commit, &bar, &mut |_| Ok(()))?;
     let (sps, ups) = (f.steps_per_sec, f.updates_per_sec);

@@ -560,6 +560,16 @@ impl Rate {
     }
 }
 
+/// The trainer's progress bar over `len` environment steps (`train` and the sweep's runs).
+pub fn steps_bar(len: u64) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len);
+    b.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps  eta {eta}  {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b
+}
+
 /// What [`train_to_end`] reports.
 #[derive(Clone, Copy, Debug)]
 pub struct Finished {

@@ -279,14 +279,7 @@ fn train(
         Trainer::new(cfg)?
     };
     let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(t.cfg.steps);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} env steps  eta {eta}  {msg}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b
+        crate::train::steps_bar(t.cfg.steps)
     } else {
         indicatif::ProgressBar::hidden()
     };
