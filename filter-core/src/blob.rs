@@ -13,14 +13,15 @@ use crate::dims::Dims;
 pub use crate::tensor::Tensor;
 pub use crate::writer::{
     TensorSource, WriteError, random_init_value, write_blob, write_blob_with_input,
-    write_random_blob, write_random_blob_with_input,
+    write_random_blob, write_random_blob_with_input, write_trained_blob,
 };
 use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.
 pub const MAGIC: [u8; 4] = *b"DAFB";
-/// The newest format version this crate reads and writes (2: adds the [`Input`] kind).
-pub const FORMAT_VERSION: u16 = 2;
+/// The newest format version this crate reads and writes (2: adds the [`Input`] kind; 3:
+/// adds the [`Training`] settings).
+pub const FORMAT_VERSION: u16 = 3;
 /// The oldest format version this crate reads. A blob whose input is plain frames is
 /// written as version 1, so firmware built before version 2 still reads it, and refuses
 /// (by version) a stacked-input blob it could not run correctly.
@@ -47,6 +48,23 @@ pub struct Provenance<'a> {
     pub env_steps: u64,
     /// True when the weights are random, not trained.
     pub random_init: bool,
+}
+
+/// How the weights were trained, beyond [`Provenance`] (format version 3). Informational:
+/// the device does not use it, tools print it so a blob says which settings made it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Training<'a> {
+    /// Replayed steps per environment step (DreamerV3's train ratio):
+    /// `batch * seq_len` per update over the environment steps between updates. Finite and
+    /// positive.
+    pub train_ratio: f32,
+    /// Sequences per update.
+    pub batch: u32,
+    /// Steps per sequence.
+    pub seq_len: u32,
+    /// The actor-gradient estimator (`backprop` through the imagined dynamics, or
+    /// `reinforce`).
+    pub actor_grad: &'a str,
 }
 
 /// One tensor-table entry.
@@ -115,6 +133,17 @@ pub struct HeaderV2<'a> {
     pub base: Header<'a>,
     /// What the observation vector is.
     pub input: Input,
+}
+
+/// The version-3 header: the version-2 fields, then the training settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HeaderV3<'a> {
+    /// The version-2 fields.
+    #[serde(borrow)]
+    pub base: HeaderV2<'a>,
+    /// How the weights were trained.
+    #[serde(borrow)]
+    pub training: Training<'a>,
 }
 
 /// Why a blob was refused.
@@ -389,6 +418,8 @@ pub struct Weights<'a> {
     pub dims: Dims,
     /// Training provenance from the header.
     pub provenance: Provenance<'a>,
+    /// The training settings (format version 3; `None` in older blobs and random weights).
+    pub training: Option<Training<'a>>,
     /// What the observation vector is (frames unless the header says stacked).
     pub input: Input,
     /// Whether the optional observation decoder is present.
@@ -471,16 +502,29 @@ impl<'a> Weights<'a> {
         }
         let header_end = PREAMBLE_LEN.checked_add(header_len).ok_or(LoadError::BadHeader)?;
         let header_bytes = blob.get(PREAMBLE_LEN..header_end).ok_or(LoadError::BadHeader)?;
-        let (header, input, rest) = if version == 1 {
-            let (h, rest): (Header<'a>, &[u8]) =
-                postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
-            (h, Input::Frames, rest)
-        } else {
-            let (h, rest): (HeaderV2<'a>, &[u8]) =
-                postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
-            (h.base, h.input, rest)
+        let (header, input, training, rest) = match version {
+            1 => {
+                let (h, rest): (Header<'a>, &[u8]) =
+                    postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+                (h, Input::Frames, None, rest)
+            }
+            2 => {
+                let (h, rest): (HeaderV2<'a>, &[u8]) =
+                    postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+                (h.base, h.input, None, rest)
+            }
+            _ => {
+                let (h, rest): (HeaderV3<'a>, &[u8]) =
+                    postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+                (h.base.base, h.base.input, Some(h.training), rest)
+            }
         };
         if !rest.is_empty() {
+            return Err(LoadError::BadHeader);
+        }
+        if let Some(t) = training
+            && !(t.train_ratio.is_finite() && t.train_ratio > 0.0)
+        {
             return Err(LoadError::BadHeader);
         }
         // Data starts at the next multiple of 4; the padding must be zero.
@@ -565,6 +609,7 @@ impl<'a> Weights<'a> {
         let w = Weights {
             dims,
             provenance: header.provenance,
+            training,
             input,
             has_decoder,
             crc: stored,

@@ -3,8 +3,8 @@
 //! firmware tests and tools use when no trained blob is at hand.
 
 use crate::blob::{
-    DECODER_TENSORS, Header, HeaderV2, Input, MAGIC, MAX_TENSORS, PREAMBLE_LEN, Provenance,
-    REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, tensor_shape,
+    DECODER_TENSORS, Header, HeaderV2, HeaderV3, Input, MAGIC, MAX_TENSORS, PREAMBLE_LEN,
+    Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, Training, tensor_shape,
 };
 use crate::crc32::crc32;
 use crate::dims::Dims;
@@ -24,6 +24,9 @@ pub enum WriteError {
     Encode,
     /// The blob would exceed 4 GiB.
     TooLarge,
+    /// The training settings' train ratio is not finite and positive (a reader would refuse
+    /// the header).
+    BadTrainRatio,
 }
 
 impl core::fmt::Display for WriteError {
@@ -35,6 +38,9 @@ impl core::fmt::Display for WriteError {
             WriteError::TooManyTensors => write!(f, "more than {MAX_TENSORS} tensors"),
             WriteError::Encode => write!(f, "header encoding failed"),
             WriteError::TooLarge => write!(f, "blob would exceed 4 GiB"),
+            WriteError::BadTrainRatio => {
+                write!(f, "the train ratio must be finite and positive")
+            }
         }
     }
 }
@@ -96,7 +102,41 @@ pub fn write_blob_with_input(
     provenance: Provenance<'_>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
-    let version: u16 = if input == Input::Frames { 1 } else { 2 };
+    write_any(out, dims, input, provenance, None, tensors)
+}
+
+/// Like [`write_blob_with_input`], also recording how the weights were trained: always
+/// format version 3, the first that can say it (firmware built for versions 1-2 refuses
+/// the blob by version).
+pub fn write_trained_blob(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    provenance: Provenance<'_>,
+    training: Training<'_>,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    write_any(out, dims, input, provenance, Some(training), tensors)
+}
+
+fn write_any(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    provenance: Provenance<'_>,
+    training: Option<Training<'_>>,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    if let Some(t) = training
+        && !(t.train_ratio.is_finite() && t.train_ratio > 0.0)
+    {
+        return Err(WriteError::BadTrainRatio);
+    }
+    let version: u16 = match (training, input) {
+        (Some(_), _) => 3,
+        (None, Input::Frames) => 1,
+        (None, _) => 2,
+    };
     // Offsets are varints in the header, so the header length depends on them: iterate to a
     // fixed point on the data start (padding to 4 bytes absorbs most changes).
     let mut data_start = PREAMBLE_LEN;
@@ -104,11 +144,15 @@ pub fn write_blob_with_input(
     let mut rounds = 0;
     let (header_len, end) = loop {
         let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
-        let encoded_len = if version == 1 {
-            postcard::to_slice(&header, &mut scratch).map(|e| e.len())
-        } else {
-            postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch).map(|e| e.len())
+        let encoded_len = match training {
+            Some(training) => postcard::to_slice(
+                &HeaderV3 { base: HeaderV2 { base: header, input }, training },
+                &mut scratch,
+            ),
+            None if version == 1 => postcard::to_slice(&header, &mut scratch),
+            None => postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch),
         }
+        .map(|e| e.len())
         .map_err(|_| WriteError::Encode)?;
         let start = (PREAMBLE_LEN + encoded_len).next_multiple_of(4);
         if start == data_start {

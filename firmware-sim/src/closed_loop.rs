@@ -398,6 +398,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         task: w.provenance.task.to_string(),
         delay: w.provenance.delay.to_string(),
         crc: format!("{:08x}", w.crc),
+        train_ratio: w.training.map(|t| t.train_ratio),
     };
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
     let mut line = delay_line(&cfg.delay, cfg.max_delay, plant.dt(), plant.obs_dim(), cfg.seed)?;

@@ -112,6 +112,10 @@ pub struct ModelInfo {
     pub delay: String,
     /// Blob CRC.
     pub crc: String,
+    /// Replayed steps per environment step in training, if the blob records it (format
+    /// version 3).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_ratio: Option<f32>,
 }
 
 /// Frame counts over the run.

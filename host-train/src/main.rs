@@ -507,6 +507,13 @@ fn inspect(path: &Path) -> Result<(), String> {
         p.env_steps,
         if p.random_init { ", RANDOM WEIGHTS (not trained)" } else { "" }
     );
+    match w.training {
+        Some(t) => println!(
+            "training   train ratio {} (batch {} x {} steps), actor gradient {}",
+            t.train_ratio, t.batch, t.seq_len, t.actor_grad
+        ),
+        None => println!("training   not recorded (format version 1-2 or random weights)"),
+    }
     match w.input {
         filter_core::Input::Frames => println!("input      one frame per tick"),
         filter_core::Input::Stack { window } => println!(

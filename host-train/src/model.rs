@@ -8,7 +8,7 @@
 
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use filter_core::blob::{
-    self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TensorSource, Weights, tensor_shape,
+    self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TensorSource, Training, Weights, tensor_shape,
 };
 use filter_core::{Dims, Input, math};
 
@@ -141,8 +141,14 @@ impl HostModel {
         Ok(HostModel { dims, input: Input::Frames, vars, names, device })
     }
 
-    /// Writes the device blob (the first 33 tensors) with this provenance.
-    pub fn to_blob(&self, provenance: Provenance<'_>) -> std::result::Result<Vec<u8>, String> {
+    /// Writes the device blob (the first 33 tensors) with this provenance, and with the
+    /// training settings if given (format version 3; without them the lowest version that
+    /// can say the blob, as [`blob::write_blob_with_input`]).
+    pub fn to_blob(
+        &self,
+        provenance: Provenance<'_>,
+        training: Option<Training<'_>>,
+    ) -> std::result::Result<Vec<u8>, String> {
         let data: Vec<Vec<f32>> = self.vars[..TENSOR_NAMES.len()]
             .iter()
             .map(|v| row_major(v.as_tensor()))
@@ -160,8 +166,11 @@ impl HostModel {
                 TensorSource { name, rows, cols, values: fills[i].as_ref() }
             })
             .collect();
-        let write = |out: &mut [u8]| {
-            blob::write_blob_with_input(out, self.dims, self.input, provenance, &sources)
+        let write = |out: &mut [u8]| match training {
+            Some(t) => {
+                blob::write_trained_blob(out, self.dims, self.input, provenance, t, &sources)
+            }
+            None => blob::write_blob_with_input(out, self.dims, self.input, provenance, &sources),
         };
         let needed = match write(&mut []) {
             Err(blob::WriteError::BufferTooSmall { needed }) => needed,

@@ -9,7 +9,7 @@ use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
 use candle_core::Var;
-use filter_core::blob::Provenance;
+use filter_core::blob::{Provenance, Training};
 use filter_core::{Dims, Input};
 use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
 use firmware_sim::delay::DelaySpec;
@@ -325,15 +325,23 @@ impl Trainer {
 
     /// The blob of the current weights.
     pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
-        let blob = self.model.to_blob(Provenance {
-            task: &self.cfg.task,
-            delay: &self.cfg.delay,
-            method: self.cfg.method.name(),
-            seed: self.cfg.seed,
-            commit,
-            env_steps: self.env_steps,
-            random_init: false,
-        })?;
+        let blob = self.model.to_blob(
+            Provenance {
+                task: &self.cfg.task,
+                delay: &self.cfg.delay,
+                method: self.cfg.method.name(),
+                seed: self.cfg.seed,
+                commit,
+                env_steps: self.env_steps,
+                random_init: false,
+            },
+            Some(Training {
+                train_ratio: self.cfg.train_ratio() as f32,
+                batch: self.cfg.batch as u32,
+                seq_len: self.cfg.seq_len as u32,
+                actor_grad: if self.cfg.actor_backprop { "backprop" } else { "reinforce" },
+            }),
+        )?;
         // Never hand out a blob the device would refuse (NaN weights after a divergence).
         filter_core::Weights::parse(&blob).map_err(|e| {
             format!("the model's weights do not make a valid blob: {e} (did training diverge?)")

@@ -206,6 +206,33 @@ fn train_ratio_sets_updates_and_is_recorded() {
     assert_eq!(last["train_ratio"], 16.0);
     let (steps, updates) = (last["env_steps"].as_u64().unwrap(), last["updates"].as_u64().unwrap());
     assert!(updates > 0 && updates <= steps / 4 && updates + 16 >= steps / 4, "{steps} {updates}");
+    // The blob's provenance says it too (format version 3), and so do `inspect` and the
+    // simulator's summary.
+    let blob = std::fs::read(dir.path().join("run/model.blob")).unwrap();
+    assert_eq!(u16::from_le_bytes([blob[4], blob[5]]), 3);
+    let t = filter_core::Weights::parse(&blob).unwrap().training.unwrap();
+    assert_eq!((t.train_ratio, t.batch, t.seq_len, t.actor_grad), (16.0, 4, 16, "backprop"));
+    let o = ht(&["inspect", "run/model.blob"], dir.path());
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("train ratio 16 (batch 4 x 16 steps), actor gradient backprop"),
+        "{text}"
+    );
+    let cfg = firmware_sim::closed_loop::RunConfig {
+        time_limit: Some(20),
+        ..firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+    };
+    let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
+    assert_eq!(summary.model.train_ratio, Some(16.0));
+    let o = ht(
+        &["train", "--quick", "--steps", "50", "--actor-grad", "reinforce", "--out", "r2"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let blob = std::fs::read(dir.path().join("r2/model.blob")).unwrap();
+    let t = filter_core::Weights::parse(&blob).unwrap().training.unwrap();
+    // Quick runs: 4 x 16 steps every 10 environment steps.
+    assert_eq!((t.train_ratio, t.actor_grad), (6.4, "reinforce"));
 }
 
 /// A checkpoint whose weights went NaN is not exported as a blob the device would refuse.

@@ -98,7 +98,7 @@ fn export_round_trips_the_blob() {
         env_steps: 0,
         random_init: true,
     };
-    let again = host.to_blob(provenance).unwrap();
+    let again = host.to_blob(provenance, None).unwrap();
     assert_eq!(again, buf[..n].to_vec(), "import then export reproduces the blob byte for byte");
 }
 
@@ -159,5 +159,5 @@ fn stacked_input_models_agree_and_round_trip() {
         env_steps: 0,
         random_init: true,
     };
-    assert_eq!(host.to_blob(provenance).unwrap(), bytes.to_vec());
+    assert_eq!(host.to_blob(provenance, None).unwrap(), bytes.to_vec());
 }

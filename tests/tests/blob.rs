@@ -422,3 +422,157 @@ fn in_place_and_decoded_tensors_give_identical_results() {
     assert_eq!(checksum(decoded), want);
     assert_eq!(checksum(unaligned), want);
 }
+
+fn trained_blob(dims: Dims, input: Input, training: blob::Training<'_>) -> Vec<u8> {
+    let tensors = random_tensors(dims, 42, true);
+    let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
+        .iter()
+        .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
+        .collect();
+    let sources: Vec<blob::TensorSource<'_>> = tensors
+        .iter()
+        .zip(&fills)
+        .map(|((name, rows, cols, _), f)| blob::TensorSource {
+            name,
+            rows: *rows,
+            cols: *cols,
+            values: f.as_ref(),
+        })
+        .collect();
+    let mut out = vec![0u8; 1 << 16];
+    let n = blob::write_trained_blob(&mut out, dims, input, test_provenance(), training, &sources)
+        .unwrap();
+    out.truncate(n);
+    out
+}
+
+const TRAINING: blob::Training<'static> =
+    blob::Training { train_ratio: 128.0, batch: 16, seq_len: 64, actor_grad: "backprop" };
+
+#[test]
+fn trained_blobs_are_version_3_and_record_the_training_settings() {
+    let dims = Dims::of::<Tiny>();
+    let b = trained_blob(dims, Input::Frames, TRAINING);
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), 3);
+    assert_eq!(FORMAT_VERSION, 3);
+    let w = Weights::parse(&b).unwrap();
+    assert_eq!(w.training, Some(TRAINING));
+    assert_eq!((w.dims, w.provenance, w.input), (dims, test_provenance(), Input::Frames));
+    // The same tensors as the version-1 blob of the same weights, value for value.
+    let v1 = blob_from(dims, &random_tensors(dims, 42, true));
+    let w1 = Weights::parse(&v1).unwrap();
+    assert_eq!(w1.training, None);
+    for name in blob::TENSOR_NAMES {
+        let (a, b): (Vec<f32>, Vec<f32>) =
+            (w.tensor_by_name(name).iter().collect(), w1.tensor_by_name(name).iter().collect());
+        assert_eq!(a, b, "{name}");
+    }
+    Model::<Tiny>::from_blob(&b).unwrap();
+    // A stacked input keeps its window in version 3.
+    let s = trained_blob(
+        Dims { obs: 9, ..Dims::of::<Stacked3>() },
+        Input::Stack { window: 3 },
+        blob::Training { actor_grad: "reinforce", ..TRAINING },
+    );
+    let ws = Weights::parse(&s).unwrap();
+    assert_eq!(ws.input, Input::Stack { window: 3 });
+    assert_eq!(ws.training.unwrap().actor_grad, "reinforce");
+    // Relabelled versions: a version-3 body read as version 2 has trailing header bytes, a
+    // version-1 body read as version 3 lacks the input and training fields.
+    let mut r = b.clone();
+    r[4] = 2;
+    fix_crc(&mut r);
+    assert_eq!(Weights::parse(&r).unwrap_err(), LoadError::BadHeader);
+    let mut r = v1.clone();
+    r[4] = 3;
+    fix_crc(&mut r);
+    assert_eq!(Weights::parse(&r).unwrap_err(), LoadError::BadHeader);
+}
+
+#[test]
+fn a_train_ratio_that_is_not_finite_and_positive_is_refused_on_write_and_on_read() {
+    let dims = Dims::of::<Tiny>();
+    for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        let training = blob::Training { train_ratio: bad, ..TRAINING };
+        let tensors = random_tensors(dims, 1, false);
+        let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
+            .iter()
+            .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
+            .collect();
+        let sources: Vec<blob::TensorSource<'_>> = tensors
+            .iter()
+            .zip(&fills)
+            .map(|((name, rows, cols, _), f)| blob::TensorSource {
+                name,
+                rows: *rows,
+                cols: *cols,
+                values: f.as_ref(),
+            })
+            .collect();
+        let mut out = vec![0u8; 1 << 16];
+        assert_eq!(
+            blob::write_trained_blob(
+                &mut out,
+                dims,
+                Input::Frames,
+                test_provenance(),
+                training,
+                &sources
+            ),
+            Err(blob::WriteError::BadTrainRatio),
+            "{bad}"
+        );
+        // A reader refuses it too: write a good blob, then patch the ratio's four bytes
+        // (postcard stores an f32 as its little-endian bits) and fix the CRC.
+        let mut b = trained_blob(dims, Input::Frames, TRAINING);
+        let good = 128f32.to_le_bytes();
+        let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
+        let at = (PREAMBLE_LEN..PREAMBLE_LEN + header_len - 3)
+            .rev()
+            .find(|&i| b[i..i + 4] == good)
+            .expect("the ratio is in the header");
+        b[at..at + 4].copy_from_slice(&bad.to_le_bytes());
+        fix_crc(&mut b);
+        assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadHeader, "{bad}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(2000))]
+    /// Version-3 headers with arbitrary training fields (any ratio bits, any strings and
+    /// integers) never panic, and load exactly when the ratio is finite and positive.
+    #[test]
+    fn version_3_headers_with_arbitrary_training_fields_never_panic(
+        ratio_bits in any::<u32>(),
+        batch in any::<u32>(),
+        seq_len in any::<u32>(),
+        grad in "\\PC{0,12}",
+    ) {
+        let train_ratio = f32::from_bits(ratio_bits);
+        let dims = Dims::of::<Tiny>();
+        // Written with a valid ratio, then the ratio's four bytes (postcard stores an f32 as
+        // its little-endian bits, just before the fields that follow it) replaced.
+        let written = blob::Training { train_ratio: 1.0, batch, seq_len, actor_grad: &grad };
+        let mut b = trained_blob(dims, Input::Frames, written);
+        let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
+        let tail = postcard::to_allocvec(&(batch, seq_len, grad.as_str())).unwrap().len();
+        let at = PREAMBLE_LEN + header_len - tail - 4;
+        prop_assert_eq!(&b[at..at + 4], &1f32.to_le_bytes()[..]);
+        b[at..at + 4].copy_from_slice(&ratio_bits.to_le_bytes());
+        fix_crc(&mut b);
+        let training = blob::Training { train_ratio, ..written };
+        let ok = train_ratio.is_finite() && train_ratio > 0.0;
+        match Weights::parse(&b) {
+            Ok(w) => {
+                prop_assert!(ok);
+                let t = w.training.unwrap();
+                prop_assert_eq!((t.train_ratio.to_bits(), t.batch, t.seq_len, t.actor_grad),
+                    (training.train_ratio.to_bits(), batch, seq_len, grad.as_str()));
+            }
+            Err(e) => {
+                prop_assert!(!ok, "{e}");
+                prop_assert_eq!(e, LoadError::BadHeader);
+            }
+        }
+    }
+}

@@ -11,10 +11,12 @@ filter_core::model_dims! {
 
 fuzz_target!(|data: &[u8]| {
     let _ = Weights::parse(data);
-    // Also with a valid preamble and CRC, so the header and table parsers see the input.
+    // Also with a valid preamble and CRC, so the header and table parsers see the input;
+    // the second byte picks the format version, so every version's header parser does.
     let mut b = Vec::with_capacity(data.len() + 20);
     b.extend_from_slice(&blob::MAGIC);
-    b.extend_from_slice(&blob::FORMAT_VERSION.to_le_bytes());
+    let version = 1 + u16::from(data.get(1).copied().unwrap_or(0)) % blob::FORMAT_VERSION;
+    b.extend_from_slice(&version.to_le_bytes());
     b.extend_from_slice(&0u16.to_le_bytes());
     let hl = data.first().copied().unwrap_or(0) as u32 * 4;
     b.extend_from_slice(&hl.to_le_bytes());
