@@ -2,8 +2,8 @@
 //! builders, and the brute-force reference filter (the oracle).
 #![deny(missing_docs)]
 
-use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, tensor_shape};
-use filter_core::{Dims, Latent, Model, ModelDims, Sampling, StepKey, Vector};
+use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, Training, tensor_shape};
+use filter_core::{Dims, Input, Latent, Model, ModelDims, Sampling, StepKey, Vector};
 
 pub mod cycles;
 pub mod oracle;
@@ -48,6 +48,28 @@ pub fn test_provenance() -> Provenance<'static> {
 
 /// Writes a blob from explicit tensors `(name, rows, cols, values)`.
 pub fn blob_from(dims: Dims, tensors: &[(&str, u32, u32, Vec<f32>)]) -> Vec<u8> {
+    write_from(tensors, |out, sources| blob::write_blob(out, dims, test_provenance(), sources))
+        .expect("write")
+}
+
+/// Writes a trained blob (format version 3, with `training`) from explicit tensors; the
+/// writer's error if it refuses.
+pub fn trained_blob_from(
+    dims: Dims,
+    input: Input,
+    training: Training<'_>,
+    tensors: &[(&str, u32, u32, Vec<f32>)],
+) -> Result<Vec<u8>, blob::WriteError> {
+    write_from(tensors, |out, sources| {
+        blob::write_trained_blob(out, dims, input, test_provenance(), training, sources)
+    })
+}
+
+/// Runs a blob writer over explicit tensors: once to size the buffer, once to write.
+fn write_from(
+    tensors: &[(&str, u32, u32, Vec<f32>)],
+    write: impl Fn(&mut [u8], &[TensorSource<'_>]) -> Result<usize, blob::WriteError>,
+) -> Result<Vec<u8>, blob::WriteError> {
     let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
         .iter()
         .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
@@ -62,14 +84,15 @@ pub fn blob_from(dims: Dims, tensors: &[(&str, u32, u32, Vec<f32>)]) -> Vec<u8> 
             values: f.as_ref(),
         })
         .collect();
-    let needed = match blob::write_blob(&mut [], dims, test_provenance(), &sources) {
+    let needed = match write(&mut [], &sources) {
         Err(blob::WriteError::BufferTooSmall { needed }) => needed,
-        other => panic!("sizing failed: {other:?}"),
+        Err(e) => return Err(e),
+        Ok(n) => n,
     };
     let mut out = vec![0u8; needed];
-    let n = blob::write_blob(&mut out, dims, test_provenance(), &sources).expect("write");
+    let n = write(&mut out, &sources)?;
     out.truncate(n);
-    out
+    Ok(out)
 }
 
 /// The full tensor list of a random-init model of `dims`, as explicit values (to edit).

@@ -1,6 +1,8 @@
 //! The weight blob: round trip, and every corruption class gives its typed error.
 
-use da_tests::{Other, Tiny, blob_from, random_blob, random_tensors, test_provenance};
+use da_tests::{
+    Other, Tiny, blob_from, random_blob, random_tensors, test_provenance, trained_blob_from,
+};
 use filter_core::blob::{
     self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
 };
@@ -424,26 +426,7 @@ fn in_place_and_decoded_tensors_give_identical_results() {
 }
 
 fn trained_blob(dims: Dims, input: Input, training: blob::Training<'_>) -> Vec<u8> {
-    let tensors = random_tensors(dims, 42, true);
-    let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
-        .iter()
-        .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
-        .collect();
-    let sources: Vec<blob::TensorSource<'_>> = tensors
-        .iter()
-        .zip(&fills)
-        .map(|((name, rows, cols, _), f)| blob::TensorSource {
-            name,
-            rows: *rows,
-            cols: *cols,
-            values: f.as_ref(),
-        })
-        .collect();
-    let mut out = vec![0u8; 1 << 16];
-    let n = blob::write_trained_blob(&mut out, dims, input, test_provenance(), training, &sources)
-        .unwrap();
-    out.truncate(n);
-    out
+    trained_blob_from(dims, input, training, &random_tensors(dims, 42, true)).unwrap()
 }
 
 const TRAINING: blob::Training<'static> =
@@ -494,31 +477,8 @@ fn a_train_ratio_that_is_not_finite_and_positive_is_refused_on_write_and_on_read
     let dims = Dims::of::<Tiny>();
     for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
         let training = blob::Training { train_ratio: bad, ..TRAINING };
-        let tensors = random_tensors(dims, 1, false);
-        let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
-            .iter()
-            .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
-            .collect();
-        let sources: Vec<blob::TensorSource<'_>> = tensors
-            .iter()
-            .zip(&fills)
-            .map(|((name, rows, cols, _), f)| blob::TensorSource {
-                name,
-                rows: *rows,
-                cols: *cols,
-                values: f.as_ref(),
-            })
-            .collect();
-        let mut out = vec![0u8; 1 << 16];
         assert_eq!(
-            blob::write_trained_blob(
-                &mut out,
-                dims,
-                Input::Frames,
-                test_provenance(),
-                training,
-                &sources
-            ),
+            trained_blob_from(dims, Input::Frames, training, &random_tensors(dims, 1, false)),
             Err(blob::WriteError::BadTrainRatio),
             "{bad}"
         );
