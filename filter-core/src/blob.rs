@@ -67,6 +67,14 @@ pub struct Training<'a> {
     pub actor_grad: &'a str,
 }
 
+impl Training<'_> {
+    /// Whether the train ratio is finite and positive (readers refuse a header whose ratio
+    /// is not, and writers will not write one).
+    pub fn ratio_is_valid(&self) -> bool {
+        self.train_ratio.is_finite() && self.train_ratio > 0.0
+    }
+}
+
 /// One tensor-table entry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TableEntry<'a> {
@@ -522,9 +530,7 @@ impl<'a> Weights<'a> {
         if !rest.is_empty() {
             return Err(LoadError::BadHeader);
         }
-        if let Some(t) = training
-            && !(t.train_ratio.is_finite() && t.train_ratio > 0.0)
-        {
+        if training.is_some_and(|t| !t.ratio_is_valid()) {
             return Err(LoadError::BadHeader);
         }
         // Data starts at the next multiple of 4; the padding must be zero.

@@ -127,9 +127,7 @@ fn write_any(
     training: Option<Training<'_>>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
-    if let Some(t) = training
-        && !(t.train_ratio.is_finite() && t.train_ratio > 0.0)
-    {
+    if training.is_some_and(|t| !t.ratio_is_valid()) {
         return Err(WriteError::BadTrainRatio);
     }
     let version: u16 = match (training, input) {
