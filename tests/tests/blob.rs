@@ -17,6 +17,14 @@ fn fix_crc(b: &mut [u8]) {
     b[n - 4..].copy_from_slice(&crc.to_le_bytes());
 }
 
+/// `b` with its format version set to `version` and the CRC made valid again.
+fn relabelled(b: &[u8], version: u8) -> Vec<u8> {
+    let mut r = b.to_vec();
+    r[4] = version;
+    fix_crc(&mut r);
+    r
+}
+
 #[test]
 fn crc32_check_value() {
     assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
@@ -83,10 +91,7 @@ fn preamble_errors() {
     b[4] = 0;
     assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedVersion { found: 0 });
     // A version-1 body relabelled as version 2 lacks the input field.
-    let mut b = good.clone();
-    b[4] = 2;
-    fix_crc(&mut b);
-    assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::BadHeader);
+    assert_eq!(Weights::parse(&relabelled(&good, 2)).unwrap_err(), LoadError::BadHeader);
     let mut b = good.clone();
     b[6] = 1;
     assert_eq!(Weights::parse(&b).unwrap_err(), LoadError::UnsupportedFlags(1));
@@ -462,14 +467,8 @@ fn trained_blobs_are_version_3_and_record_the_training_settings() {
     assert_eq!(ws.training.unwrap().actor_grad, "reinforce");
     // Relabelled versions: a version-3 body read as version 2 has trailing header bytes, a
     // version-1 body read as version 3 lacks the input and training fields.
-    let mut r = b.clone();
-    r[4] = 2;
-    fix_crc(&mut r);
-    assert_eq!(Weights::parse(&r).unwrap_err(), LoadError::BadHeader);
-    let mut r = v1.clone();
-    r[4] = 3;
-    fix_crc(&mut r);
-    assert_eq!(Weights::parse(&r).unwrap_err(), LoadError::BadHeader);
+    assert_eq!(Weights::parse(&relabelled(&b, 2)).unwrap_err(), LoadError::BadHeader);
+    assert_eq!(Weights::parse(&relabelled(&v1, 3)).unwrap_err(), LoadError::BadHeader);
 }
 
 #[test]
