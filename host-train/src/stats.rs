@@ -1,5 +1,6 @@
-//! Small-sample statistics for comparing seeds: mean, 95% confidence interval (Student t)
-//! and Welch's unequal-variance t-test, from the regularised incomplete beta function.
+//! Small-sample statistics for comparing seeds: mean, 95% confidence interval (Student t),
+//! Welch's unequal-variance t-test and its generalisation to a contrast of several groups
+//! (the difference of two gaps), from the regularised incomplete beta function.
 //!
 //! Checked against SciPy (`scipy.stats.t.ppf`, `t.cdf`, `ttest_ind(equal_var=False)`) in the
 //! tests below.
@@ -35,17 +36,36 @@ pub fn summarise(xs: &[f64]) -> Summary {
 /// freedom and the two-sided p-value. `None` when either side has fewer than two values or
 /// both have zero variance.
 pub fn welch(a: &[f64], b: &[f64]) -> Option<(f64, f64, f64)> {
-    let (sa, sb) = (summarise(a), summarise(b));
-    if sa.n < 2 || sb.n < 2 {
-        return None;
+    contrast(&[(a, 1.0), (b, -1.0)])
+}
+
+/// The t-test of a contrast `sum c_i mean_i = 0` over independent groups with unequal
+/// variances (Welch-Satterthwaite): the statistic, degrees of freedom and two-sided p-value.
+/// With `[(a, 1), (b, -1)]` it is [`welch`]; with `[(a2, 1), (b2, -1), (a1, -1), (b1, 1)]` it
+/// tests whether the gap a - b differs between two settings. `None` when a group with a
+/// non-zero coefficient has fewer than two values, or the standard error is zero.
+pub fn contrast(groups: &[(&[f64], f64)]) -> Option<(f64, f64, f64)> {
+    let mut estimate = 0.0;
+    let mut se2 = 0.0;
+    let mut df_denominator = 0.0;
+    for &(xs, c) in groups {
+        if c == 0.0 {
+            continue;
+        }
+        let s = summarise(xs);
+        if s.n < 2 {
+            return None;
+        }
+        let v = c * c * s.std * s.std / s.n as f64;
+        estimate += c * s.mean;
+        se2 += v;
+        df_denominator += v * v / (s.n - 1) as f64;
     }
-    let (va, vb) = (sa.std * sa.std / sa.n as f64, sb.std * sb.std / sb.n as f64);
-    let se2 = va + vb;
     if se2 <= 0.0 || !se2.is_finite() {
         return None;
     }
-    let t = (sa.mean - sb.mean) / se2.sqrt();
-    let df = se2 * se2 / (va * va / (sa.n - 1) as f64 + vb * vb / (sb.n - 1) as f64);
+    let t = estimate / se2.sqrt();
+    let df = se2 * se2 / df_denominator;
     let p = 2.0 * t_cdf(-t.abs(), df);
     Some((t, df, p.min(1.0)))
 }
@@ -201,6 +221,27 @@ mod tests {
         }
         assert_eq!(welch(&[1.0], &[2.0, 3.0]), None);
         assert_eq!(welch(&[1.0, 1.0], &[2.0, 2.0]), None);
+    }
+
+    #[test]
+    fn contrast_of_four_groups_is_the_difference_of_gaps() {
+        // Equal sizes (3) and variances (1): se^2 = 4 / 3, df = (4/3)^2 / (4 (1/3)^2 / 2) = 8.
+        let (a1, b1) = ([1.0, 2.0, 3.0], [0.0, 1.0, 2.0]);
+        let (a2, b2) = ([5.0, 6.0, 7.0], [1.0, 2.0, 3.0]);
+        let (t, df, p) = contrast(&[(&a2, 1.0), (&b2, -1.0), (&a1, -1.0), (&b1, 1.0)]).unwrap();
+        let want_t = (4.0 - 1.0) / (4.0f64 / 3.0).sqrt();
+        assert!(close(t, want_t, 1e-12) && close(df, 8.0, 1e-12), "{t} {df}");
+        assert!(close(p, 2.0 * t_cdf(-want_t, 8.0), 1e-12));
+        // Closed form for even df (Abramowitz & Stegun 26.7.3): with theta = atan(t / sqrt 8),
+        // p = 1 - sin(theta) (1 + cos^2/2 + 3 cos^4/8 + 15 cos^6/48) = 0.031712487410019.
+        assert!(close(p, 0.031712487410019086, 1e-9), "{p}");
+        // The same gap in both settings: t = 0, p = 1.
+        let (t, _, p) = contrast(&[(&a1, 1.0), (&b1, -1.0), (&a1, -1.0), (&b1, 1.0)]).unwrap();
+        assert_eq!((t, p), (0.0, 1.0));
+        // Two groups are Welch's test; a group with coefficient 0 is ignored, even if empty.
+        let (a, b) = ([1.0, 2.0, 3.0], [4.0, 5.0, 6.5]);
+        assert_eq!(contrast(&[(&a, 1.0), (&b, -1.0), (&[], 0.0)]), welch(&a, &b));
+        assert_eq!(contrast(&[(&a, 1.0), (&b, -1.0), (&[7.0], 1.0)]), None);
     }
 
     #[test]

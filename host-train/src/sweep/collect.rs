@@ -6,13 +6,16 @@
 //! - `results.csv`: one row per part x cell x evaluation: seeds done, mean, 95% CI (Student t
 //!   over seeds), std, min, max, the Welch t-test against the part's reference (t, df, p), and
 //!   every seed's return;
-//! - `results.md`: the same as Markdown tables, one per part;
+//! - `results.md`: the same as Markdown tables, one per part, and a table of the plan's
+//!   differences of gaps;
+//! - `gaps.csv` (when the plan has `[[gap]]`s): each gap in both parts, their difference and
+//!   its Welch-Satterthwaite test over the four rows' seeds;
 //! - `curves-<task>.png`: the evaluation return during training, mean over seeds with the
 //!   seeds' range shaded, one curve per method and training delay.
 
-use super::plan::{Grid, Row, trains_undelayed};
+use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
-use crate::stats::{summarise, welch};
+use crate::stats::{contrast, summarise, welch};
 use firmware_sim::error::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
 use std::collections::BTreeMap;
@@ -37,11 +40,26 @@ pub struct RowStats {
     pub welch: Option<(f64, f64, f64)>,
 }
 
+/// One aggregated difference of gaps.
+#[derive(Clone, Debug)]
+pub struct GapStats {
+    /// The gap.
+    pub gap: Gap,
+    /// Mean of `a` minus mean of `b` in the base part (NaN while a row has no seed).
+    pub base_gap: f64,
+    /// The same in the other part.
+    pub part_gap: f64,
+    /// Test of `part_gap - base_gap = 0`: (t, df, p); `None` below two seeds in a row.
+    pub test: Option<(f64, f64, f64)>,
+}
+
 /// What a collection found and wrote.
 #[derive(Clone, Debug)]
 pub struct Collected {
     /// Rows, in plan order, with their stats.
     pub rows: Vec<(Row, RowStats)>,
+    /// Differences of gaps, in plan order.
+    pub gaps: Vec<GapStats>,
     /// Runs finished / in the plan.
     pub finished: usize,
     /// Runs in the plan.
@@ -131,6 +149,21 @@ pub fn collect(
             },
         ));
     }
+    let gaps: Vec<GapStats> = grid
+        .gaps
+        .iter()
+        .map(|gap| {
+            let xs: Vec<Vec<f64>> =
+                gap.rows.iter().map(|&i| rows[i].1.returns.iter().map(|v| v.1).collect()).collect();
+            let mean = |k: usize| rows[gap.rows[k]].1.mean;
+            GapStats {
+                gap: gap.clone(),
+                base_gap: mean(0) - mean(1),
+                part_gap: mean(2) - mean(3),
+                test: contrast(&[(&xs[2], 1.0), (&xs[3], -1.0), (&xs[0], -1.0), (&xs[1], 1.0)]),
+            }
+        })
+        .collect();
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let mut files = Vec::new();
 
@@ -219,6 +252,57 @@ pub fn collect(
             vs
         ));
     }
+    if !gaps.is_empty() {
+        md.push_str("\n**Differences of gaps** (a gap is the mean of `a` minus the mean of `b`; the test is gap in part - gap in base = 0, Welch-Satterthwaite over the four rows' seeds)\n\n");
+        md.push_str(
+            "| gap | a - b | evaluated on | base: gap | part: gap | difference | seeds | p |\n",
+        );
+        md.push_str("|---|---|---|---|---|---|---|---|\n");
+        let mut csv = String::from(
+            "name,a,b,eval_delay,base,part,base_gap,part_gap,difference,t,df,p_value,seeds\n",
+        );
+        for g in &gaps {
+            let r = |k: usize| &rows[g.gap.rows[k]];
+            let seeds: Vec<String> = (0..4).map(|k| r(k).1.done.to_string()).collect();
+            let (t, df, p) = g.test.map_or((String::new(), String::new(), String::new()), |w| {
+                (fmt(w.0, 3), fmt(w.1, 2), format!("{:.4}", w.2))
+            });
+            csv.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                g.gap.name,
+                label(&r(0).0),
+                label(&r(1).0),
+                r(0).0.eval.delay,
+                r(0).0.part,
+                r(2).0.part,
+                fmt(g.base_gap, 1),
+                fmt(g.part_gap, 1),
+                fmt(g.part_gap - g.base_gap, 1),
+                t,
+                df,
+                p,
+                seeds.join(" ")
+            ));
+            let cell = |v: f64| if v.is_finite() { fmt(v, 1) } else { "-".into() };
+            md.push_str(&format!(
+                "| {} | {} - {} | {} | {}: {} | {}: {} | {} | {} | {} |\n",
+                g.gap.name,
+                label(&r(0).0),
+                label(&r(1).0),
+                r(0).0.eval.delay,
+                r(0).0.part,
+                cell(g.base_gap),
+                r(2).0.part,
+                cell(g.part_gap),
+                cell(g.part_gap - g.base_gap),
+                seeds.join(", "),
+                g.test.map_or("n/a".into(), |w| p_text(w.2))
+            ));
+        }
+        let gaps_path = out.join("gaps.csv");
+        write_atomic(&gaps_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+        files.push(gaps_path);
+    }
     let md_path = out.join("results.md");
     write_atomic(&md_path, md.as_bytes()).map_err(|e| e.to_string())?;
     files.push(md_path);
@@ -279,7 +363,14 @@ pub fn collect(
         .map_err(|e| e.to_string())?;
         files.push(path);
     }
-    Ok(Collected { rows, finished: results.len(), planned: grid.runs.len(), markdown: md, files })
+    Ok(Collected {
+        rows,
+        gaps,
+        finished: results.len(),
+        planned: grid.runs.len(),
+        markdown: md,
+        files,
+    })
 }
 
 /// The delay a row's model was trained under (`none` for the undelayed-trained methods).
@@ -290,4 +381,110 @@ fn trained_on(row: &Row) -> String {
 /// `method@train` (the short name of a row's cell).
 fn label(row: &Row) -> String {
     format!("{}@{}", row.method.name(), row.train)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sweep::run::EvalResult;
+
+    const PLAN: &str = r#"
+name = "g"
+steps = 1000
+seeds = [0, 1, 2]
+[[part]]
+name = "full"
+task = "half-cheetah"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da", "memoryless"]
+[[part]]
+name = "hidden"
+task = "half-cheetah-pos"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da", "memoryless"]
+[[gap]]
+name = "hidden velocities"
+a = "da"
+b = "memoryless"
+base = "full"
+part = "hidden"
+"#;
+
+    /// Writes a finished run's result.json with one evaluation of mean `ret`.
+    fn finish(sweep: &Path, grid: &Grid, id: &str, ret: f64) {
+        let spec = grid.run(id).unwrap();
+        let e = &spec.evals[0];
+        let r = RunResult {
+            id: id.into(),
+            task: spec.task.clone(),
+            method: spec.method.name().into(),
+            delay: spec.delay.clone(),
+            max_delay: spec.max_delay,
+            seed: spec.seed,
+            env_steps: grid.plan.steps,
+            updates: 1,
+            train_ratio: 1.0,
+            quick: false,
+            commit: "test".into(),
+            train_seconds: 0.0,
+            evals: vec![EvalResult {
+                agent: e.agent.name().into(),
+                delay: e.delay.clone(),
+                episodes: 1,
+                seed: 0,
+                mean_return: ret,
+                ci95: None,
+                returns: vec![ret],
+            }],
+        };
+        let dir = run_dir(sweep, id);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("result.json"), serde_json::to_string(&r).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn collects_the_difference_of_gaps() {
+        let grid = Grid::parse(PLAN).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let opts = RunOptions::default();
+        // Every run but the last hidden memoryless seed.
+        let returns = [
+            ("half-cheetah.da.uniform-0-10", [1.0, 2.0, 3.0]),
+            ("half-cheetah.memoryless.uniform-0-10", [0.0, 1.0, 2.0]),
+            ("half-cheetah-pos.da.uniform-0-10", [5.0, 6.0, 7.0]),
+            ("half-cheetah-pos.memoryless.uniform-0-10", [1.0, 2.0, 3.0]),
+        ];
+        for (base, rs) in returns {
+            for (seed, r) in rs.iter().enumerate() {
+                if !(base.starts_with("half-cheetah-pos.memoryless") && seed == 2) {
+                    finish(d, &grid, &format!("{base}.s{seed}"), *r);
+                }
+            }
+        }
+        let c = collect(&grid, d, d, &opts).unwrap();
+        let g = &c.gaps[0];
+        assert_eq!((g.base_gap, g.part_gap), (1.0, 4.5));
+        // Hidden memoryless has seeds 0 and 1 (1, 2: variance 0.5, over 2): se^2 = 3 (1/3) + 0.25.
+        let (t, df, _) = g.test.unwrap();
+        let se2: f64 = 1.0 + 0.25;
+        assert!((t - 3.5 / se2.sqrt()).abs() < 1e-12, "{t}");
+        let want_df = se2 * se2 / (3.0 * (1.0f64 / 3.0).powi(2) / 2.0 + 0.25 * 0.25 / 1.0);
+        assert!((df - want_df).abs() < 1e-9, "{df} vs {want_df}");
+        assert!(c.markdown.contains(
+            "| hidden velocities | da@uniform:0:10 - memoryless@uniform:0:10 | uniform:0:10 | full: 1.0 | hidden: 4.5 | 3.5 | 3, 3, 3, 2 |"
+        ), "{}", c.markdown);
+        let csv = std::fs::read_to_string(d.join("gaps.csv")).unwrap();
+        assert!(csv.lines().nth(1).unwrap().starts_with(
+            "hidden velocities,da@uniform:0:10,memoryless@uniform:0:10,uniform:0:10,full,hidden,1.0,4.5,3.5,"
+        ), "{csv}");
+        // The last seed: the test now matches stats' equal-variance case (df = 8).
+        finish(d, &grid, "half-cheetah-pos.memoryless.uniform-0-10.s2", 3.0);
+        let c = collect(&grid, d, d, &opts).unwrap();
+        let (t, df, p) = c.gaps[0].test.unwrap();
+        assert!((df - 8.0).abs() < 1e-12 && (t - 3.0 / (4.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert!((p - 0.031712487410019086).abs() < 1e-9, "{p}");
+    }
 }

@@ -22,13 +22,22 @@
 //! [[part.cell]]              # a cell with its own training delay or evaluations
 //! method = "undelayed"
 //! eval = ["fixed:0"]
+//!
+//! [[gap]]                    # does da's lead over memoryless change from part to part?
+//! name = "hidden"
+//! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
+//! b = "memoryless"
+//! base = "delays"
+//! part = "hidden"            # (another [[part]], e.g. task = "half-cheetah-pos")
+//! eval = "uniform:0:10"      # needed only when a cell has several evaluations
 //! ```
 //!
 //! Each final blob is evaluated with its method's agent (`belief` for da, da-inference and
 //! undelayed; `memoryless`, `wait`, `stack` for those) under each evaluation delay, as
 //! `scripts/results.sh` does. Rows are compared (Welch) against the part's `reference`
 //! (`"METHOD"` or `"METHOD@TRAIN-DELAY"`; default `da` at the part's training delay) at the
-//! same evaluation delay.
+//! same evaluation delay. A `[[gap]]` tests whether `a - b` in `part` equals `a - b` in
+//! `base` (a Welch-Satterthwaite contrast over the four rows' seeds).
 
 use crate::train::Method;
 use firmware_sim::closed_loop::Agent;
@@ -61,6 +70,9 @@ pub struct Plan {
     /// The parts (tables) of the sweep.
     #[serde(rename = "part")]
     pub parts: Vec<Part>,
+    /// Differences of gaps between parts to test (`[[gap]]`).
+    #[serde(default, rename = "gap")]
+    pub gaps: Vec<GapSpec>,
 }
 
 fn default_steps() -> u64 {
@@ -147,6 +159,34 @@ pub struct CellSpec {
     pub max_delay: Option<u32>,
 }
 
+/// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
+/// part `part`? (The paper's "the gap grows where the observation hides the state".)
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GapSpec {
+    /// Name (its row in the gaps table).
+    pub name: String,
+    /// The leading cell, in both parts: `METHOD` or `METHOD@TRAIN-DELAY`.
+    pub a: String,
+    /// The trailing cell, in both parts.
+    pub b: String,
+    /// The part where the gap is measured first.
+    pub base: String,
+    /// The part where it is measured again; the test is gap(part) - gap(base) = 0.
+    pub part: String,
+    /// Evaluation delay of the four rows (needed only when a cell has several).
+    pub eval: Option<String>,
+}
+
+/// A resolved [`GapSpec`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gap {
+    /// Name.
+    pub name: String,
+    /// Row indices: `a` and `b` in the base part, then `a` and `b` in the other part.
+    pub rows: [usize; 4],
+}
+
 /// One evaluation of a final blob: agent and delay.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct EvalSpec {
@@ -212,6 +252,8 @@ pub struct Grid {
     pub runs: Vec<RunSpec>,
     /// Table rows, in plan order.
     pub rows: Vec<Row>,
+    /// Differences of gaps, in plan order.
+    pub gaps: Vec<Gap>,
 }
 
 /// Stands in for characters that do not belong in a folder name.
@@ -234,6 +276,22 @@ fn default_window(delay: &str) -> u32 {
         }
         _ => 10,
     }
+}
+
+/// A cell label, `METHOD` or `METHOD@TRAIN-DELAY`: the method, and the training delay
+/// (`default_train` when the label has none).
+fn parse_cell(label: &str, default_train: Option<&String>) -> Option<(Method, Option<String>)> {
+    let (m, t) = match label.split_once('@') {
+        Some((m, t)) => (m, Some(t.to_string())),
+        None => (label, default_train.cloned()),
+    };
+    let m = <Method as clap::ValueEnum>::from_str(m, false).ok()?;
+    Some((m, t))
+}
+
+/// Whether a row is the cell `(method, train)` (any training delay when `train` is `None`).
+fn is_cell(row: &Row, method: Method, train: Option<&String>) -> bool {
+    row.method == method && train.is_none_or(|t| &row.train == t)
 }
 
 /// Whether a method trains without delays (undelayed, and da-inference, which deploys that
@@ -293,6 +351,7 @@ impl Grid {
         let mut index: BTreeMap<String, usize> = BTreeMap::new();
         let mut rows: Vec<Row> = Vec::new();
         let mut part_names = Vec::new();
+        let mut part_rows: Vec<std::ops::Range<usize>> = Vec::new();
         for part in &plan.parts {
             if part_names.contains(&part.name) {
                 return Err(format!("part `{}` appears twice", part.name));
@@ -406,21 +465,12 @@ impl Grid {
             }
             // The reference cell: named, or da at the part's training delay.
             let (ref_method, ref_train) = match &part.reference {
-                Some(r) => {
-                    let (m, t) = match r.split_once('@') {
-                        Some((m, t)) => (m, Some(t.to_string())),
-                        None => (r.as_str(), part.train.clone()),
-                    };
-                    let m = <Method as clap::ValueEnum>::from_str(m, false).map_err(|_| {
-                        format!("part `{}`: reference `{r}` names no method", part.name)
-                    })?;
-                    (Some(m), t)
-                }
-                None => (Some(Method::Da), part.train.clone()),
+                Some(r) => parse_cell(r, part.train.as_ref()).ok_or_else(|| {
+                    format!("part `{}`: reference `{r}` names no method", part.name)
+                })?,
+                None => (Method::Da, part.train.clone()),
             };
-            let is_ref = |r: &Row| {
-                Some(r.method) == ref_method && ref_train.as_ref().is_none_or(|t| &r.train == t)
-            };
+            let is_ref = |r: &Row| is_cell(r, ref_method, ref_train.as_ref());
             if part.reference.is_some() && !rows[first_row..].iter().any(is_ref) {
                 return Err(format!(
                     "part `{}`: the reference `{}` is not one of its cells",
@@ -436,8 +486,62 @@ impl Grid {
                     rows[j].is_reference && rows[j].eval.delay == rows[i].eval.delay && j != i
                 });
             }
+            part_rows.push(first_row..rows.len());
         }
-        Ok(Grid { plan, runs, rows })
+        let mut gaps = Vec::new();
+        for spec in &plan.gaps {
+            let ctx = |e: String| format!("gap `{}`: {e}", spec.name);
+            let mut found = [0; 4];
+            for (k, (part_name, label)) in [
+                (&spec.base, &spec.a),
+                (&spec.base, &spec.b),
+                (&spec.part, &spec.a),
+                (&spec.part, &spec.b),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let p = plan
+                    .parts
+                    .iter()
+                    .position(|p| &p.name == part_name)
+                    .ok_or_else(|| ctx(format!("no part `{part_name}`")))?;
+                let (method, train) = parse_cell(label, plan.parts[p].train.as_ref())
+                    .ok_or_else(|| ctx(format!("`{label}` names no method")))?;
+                let matches: Vec<usize> = part_rows[p]
+                    .clone()
+                    .filter(|&j| {
+                        is_cell(&rows[j], method, train.as_ref())
+                            && spec.eval.as_ref().is_none_or(|e| &rows[j].eval.delay == e)
+                    })
+                    .collect();
+                found[k] = match matches.as_slice() {
+                    [j] => *j,
+                    [] => {
+                        return Err(ctx(format!(
+                            "part `{part_name}` has no cell `{label}`{}",
+                            spec.eval
+                                .as_ref()
+                                .map_or(String::new(), |e| format!(" evaluated under {e}"))
+                        )));
+                    }
+                    _ => {
+                        return Err(ctx(format!(
+                            "`{label}` in part `{part_name}` has {} rows; name one with `eval` or `METHOD@TRAIN-DELAY`",
+                            matches.len()
+                        )));
+                    }
+                };
+            }
+            if found[0] == found[1] {
+                return Err(ctx("`a` and `b` are the same cell".into()));
+            }
+            if spec.base == spec.part {
+                return Err(ctx("`base` and `part` are the same part".into()));
+            }
+            gaps.push(Gap { name: spec.name.clone(), rows: found });
+        }
+        Ok(Grid { plan, runs, rows, gaps })
     }
 
     /// The run with this id.
@@ -522,6 +626,49 @@ eval = ["uniform:0:10"]
         // shift: da@0:10 under 0:10 is tested against da@0:20 under 0:10.
         assert!(g.rows[4].is_reference && g.rows[5].is_reference);
         assert_eq!(g.rows[6].reference, Some(4));
+    }
+
+    const GAPS: &str = r#"
+[[part]]
+name = "hidden"
+task = "half-cheetah-pos"
+train = "uniform:0:10"
+eval = ["uniform:0:10"]
+methods = ["da", "memoryless"]
+
+[[gap]]
+name = "hidden velocities"
+a = "da"
+b = "memoryless"
+base = "delays"
+part = "hidden"
+"#;
+
+    #[test]
+    fn gaps_name_four_rows() {
+        let g = Grid::parse(&format!("{PLAN}{GAPS}")).unwrap();
+        // delays rows 0 (da) and 1 (memoryless); hidden rows 7 and 8 (after shift's 4..7).
+        assert_eq!(g.gaps, [Gap { name: "hidden velocities".into(), rows: [0, 1, 7, 8] }]);
+        assert_eq!(g.rows[7].task, "half-cheetah-pos");
+        assert_eq!(g.rows[8].method, Method::Memoryless);
+        // A cell with two evaluations needs `eval`: shift's da@0:20 against da@0:10.
+        let shift = format!(
+            "{PLAN}{GAPS}[[gap]]\nname = \"s\"\na = \"da@uniform:0:20\"\nb = \"da@uniform:0:10\"\nbase = \"shift\"\npart = \"delays\"\n"
+        );
+        let err = Grid::parse(&shift).unwrap_err();
+        assert!(err.contains("gap `s`") && err.contains("2 rows"), "{err}");
+        // With `eval` it resolves the base part, then finds no da@0:20 in delays.
+        let err = Grid::parse(&format!("{shift}eval = \"uniform:0:10\"\n")).unwrap_err();
+        assert!(err.contains("part `delays` has no cell `da@uniform:0:20`"), "{err}");
+        let bad = |from: &str, to: &str| {
+            Grid::parse(&format!("{PLAN}{}", GAPS.replacen(from, to, 1))).unwrap_err()
+        };
+        assert!(bad("base = \"delays\"", "base = \"delay\"").contains("no part `delay`"));
+        assert!(bad("b = \"memoryless\"", "b = \"memoryles\"").contains("names no method"));
+        assert!(bad("b = \"memoryless\"", "b = \"stack\"").contains("no cell `stack`"));
+        assert!(bad("b = \"memoryless\"", "b = \"da\"").contains("same cell"));
+        assert!(bad("base = \"delays\"", "base = \"hidden\"").contains("same part"));
+        assert!(bad("base = \"delays\"", "base = \"delays\"\nwhat = 1").contains("what"));
     }
 
     #[test]
