@@ -98,6 +98,26 @@ fn eval_curve(dir: &Path) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The seeds' curves as one band: the k-th evaluation of every curve, at the mean of their
+/// environment steps, with the mean, min and max return. Evaluations are aligned by number,
+/// not by step: a run evaluates at the first episode end after each `eval_every` steps, so
+/// on tasks whose episodes terminate early (Hopper) the seeds evaluate at different steps.
+/// Points past the shortest curve are left out.
+fn band(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64, f64)> {
+    let len = curves.iter().map(Vec::len).min().unwrap_or(0);
+    (0..len)
+        .map(|k| {
+            let n = curves.len() as f64;
+            let x = curves.iter().map(|c| c[k].0).sum::<f64>() / n;
+            let ys = curves.iter().map(|c| c[k].1);
+            let mean = ys.clone().sum::<f64>() / n;
+            let lo = ys.clone().fold(f64::INFINITY, f64::min);
+            let hi = ys.fold(f64::NEG_INFINITY, f64::max);
+            (x, mean, lo, hi)
+        })
+        .collect()
+}
+
 fn fmt(v: f64, digits: usize) -> String {
     if v.is_finite() { format!("{v:.digits$}") } else { String::new() }
 }
@@ -308,7 +328,7 @@ pub fn collect(
     files.push(md_path);
 
     // Learning curves: per task, per (method, training delay), over the seeds that have
-    // finished (their metrics.csv evaluation points, aligned by environment steps).
+    // finished (their metrics.csv evaluation points, aligned by evaluation number).
     let mut tasks: Vec<&str> = grid.runs.iter().map(|r| r.task.as_str()).collect();
     tasks.dedup();
     tasks.sort_unstable();
@@ -332,22 +352,8 @@ pub fn collect(
         let series: Vec<BandSeries> = groups
             .iter()
             .map(|(name, ids)| {
-                let mut at: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-                for id in ids {
-                    for (x, y) in eval_curve(&run_dir(sweep, id)) {
-                        at.entry(x as u64).or_default().push(y);
-                    }
-                }
-                let points = at
-                    .into_iter()
-                    .filter(|(_, ys)| ys.len() == ids.len())
-                    .map(|(x, ys)| {
-                        let mean = ys.iter().sum::<f64>() / ys.len() as f64;
-                        let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
-                        let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-                        (x as f64, mean, lo, hi)
-                    })
-                    .collect();
+                let curves: Vec<_> = ids.iter().map(|id| eval_curve(&run_dir(sweep, id))).collect();
+                let points = band(&curves);
                 BandSeries { name: format!("{name}, {} seeds", ids.len()), points }
             })
             .collect();
@@ -442,6 +448,15 @@ part = "hidden"
         let dir = run_dir(sweep, id);
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("result.json"), serde_json::to_string(&r).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn curves_align_by_evaluation_number() {
+        // Two seeds evaluating at different steps (episode ends), one a point short.
+        let a = vec![(5082.0, 10.0), (10069.0, 30.0), (15000.0, 50.0)];
+        let b = vec![(5028.0, 20.0), (10031.0, 10.0)];
+        assert_eq!(band(&[a, b]), [(5055.0, 15.0, 10.0, 20.0), (10050.0, 20.0, 10.0, 30.0)]);
+        assert!(band(&[]).is_empty());
     }
 
     #[test]

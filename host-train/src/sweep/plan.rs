@@ -672,6 +672,22 @@ part = "hidden"
     }
 
     #[test]
+    fn the_committed_evidence_plan_expands() {
+        let g = Grid::parse(include_str!("../../../plans/evidence.toml")).unwrap();
+        assert_eq!(g.runs.len(), 33);
+        assert_eq!(g.gaps.len(), 1);
+        let [a1, b1, a2, b2] = g.gaps[0].rows.map(|i| &g.rows[i]);
+        assert_eq!(
+            (a1.task.as_str(), a1.method, b1.method),
+            ("half-cheetah", Method::Da, Method::Memoryless)
+        );
+        assert_eq!(
+            (a2.task.as_str(), a2.method, b2.method),
+            ("half-cheetah-pos", Method::Da, Method::Memoryless)
+        );
+    }
+
+    #[test]
     fn refuses_bad_plans_with_the_reason() {
         let bad = |from: &str, to: &str| Grid::parse(&PLAN.replacen(from, to, 1)).unwrap_err();
         assert!(bad("seeds = [0, 1]", "seeds = []").contains("seeds"));
