@@ -122,6 +122,13 @@ fn fmt(v: f64, digits: usize) -> String {
     if v.is_finite() { format!("{v:.digits$}") } else { String::new() }
 }
 
+/// A t-test's (t, df, p) as CSV fields (empty when there is no test).
+fn test_fields(test: Option<(f64, f64, f64)>) -> (String, String, String) {
+    test.map_or((String::new(), String::new(), String::new()), |w| {
+        (fmt(w.0, 3), fmt(w.1, 2), format!("{:.4}", w.2))
+    })
+}
+
 fn p_text(p: f64) -> String {
     if p < 0.001 { "<0.001".into() } else { format!("{p:.3}") }
 }
@@ -196,9 +203,7 @@ pub fn collect(
             .iter()
             .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| (a.0.min(v.1), a.1.max(v.1)));
         let reference = row.reference.map(|j| label(&grid.rows[j])).unwrap_or_default();
-        let (t, df, p) = s.welch.map_or((String::new(), String::new(), String::new()), |w| {
-            (fmt(w.0, 3), fmt(w.1, 2), format!("{:.4}", w.2))
-        });
+        let (t, df, p) = test_fields(s.welch);
         let seeds: Vec<String> =
             s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
         csv.push_str(&format!(
@@ -284,9 +289,7 @@ pub fn collect(
         for g in &gaps {
             let r = |k: usize| &rows[g.gap.rows[k]];
             let seeds: Vec<String> = (0..4).map(|k| r(k).1.done.to_string()).collect();
-            let (t, df, p) = g.test.map_or((String::new(), String::new(), String::new()), |w| {
-                (fmt(w.0, 3), fmt(w.1, 2), format!("{:.4}", w.2))
-            });
+            let (t, df, p) = test_fields(g.test);
             csv.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 g.gap.name,
