@@ -12,6 +12,7 @@
 
 use crate::belief::BeliefKind;
 use crate::learn::{AcState, ImagConfig, bins, two_hot_values, uniforms};
+use crate::losses::{DYN_SCALE, FREE_NATS, REP_SCALE, WorldLoss};
 use crate::model::{HostModel, HostSampling};
 use crate::replay::Batch;
 use crate::tape::{Mat, Node, Tape};
@@ -34,6 +35,8 @@ pub struct Layout {
     reward: usize,
     cont: usize,
     critic: usize,
+    /// Hidden layers of the training-only heads (reward, continuation, critic).
+    head_layers: usize,
 }
 
 impl Layout {
@@ -55,6 +58,7 @@ impl Layout {
             reward: at("reward.w1"),
             cont: at("cont.w1"),
             critic: at("critic.w1"),
+            head_layers: m.heads.layers,
         }
     }
 }
@@ -104,13 +108,31 @@ impl Net<'_, '_> {
         self.t.add_bias(y, b2)
     }
 
-    /// A head with explicit (constant) parameters `[w1, g, b, w2, b2]` (the slow critic).
-    fn head_with(&mut self, x: Node, p: [Node; 5]) -> Node {
-        let y = self.t.matmul_t(x, p[0], 0);
-        let y = self.t.layer_norm(y, p[1], p[2], math::LN_EPS);
-        let h = self.t.silu(y);
-        let y = self.t.matmul_t(h, p[3], 0);
-        self.t.add_bias(y, p[4])
+    /// A training-only head (reward, continuation, critic) at `base`: `head_layers` hidden
+    /// layers of three tensors each, then the output `w2, b2`.
+    fn train_head(&mut self, x: Node, base: usize) -> Node {
+        let mut h = x;
+        for k in 0..self.l.head_layers {
+            h = self.dense(h, base + 3 * k, 0);
+        }
+        let out = base + 3 * self.l.head_layers;
+        let (w2, b2) = (self.t.param(out), self.t.param(out + 1));
+        let y = self.t.matmul_t(h, w2, 0);
+        self.t.add_bias(y, b2)
+    }
+
+    /// A training-only head with explicit (constant) parameters in
+    /// [`crate::model::HeadShape::names`] order (the slow critic, a frozen copy of the critic).
+    fn head_with(&mut self, x: Node, p: &[Node]) -> Node {
+        let hidden = (p.len() - 2) / 3;
+        let mut h = x;
+        for k in 0..hidden {
+            let y = self.t.matmul_t(h, p[3 * k], 0);
+            let y = self.t.layer_norm(y, p[3 * k + 1], p[3 * k + 2], math::LN_EPS);
+            h = self.t.silu(y);
+        }
+        let y = self.t.matmul_t(h, p[3 * hidden], 0);
+        self.t.add_bias(y, p[3 * hidden + 1])
     }
 
     /// The GRU transition `h_t` from `(h_{t-1}, z_{t-1}, a_{t-1})`.
@@ -188,8 +210,8 @@ fn prepare(obs: &[f32], shift: &[f32], scale: &[f32]) -> Vec<f32> {
 pub struct WorldStep {
     /// Total loss.
     pub loss: f32,
-    /// Decoder, reward, continuation, dynamics KL, representation KL (means).
-    pub parts: [f32; 5],
+    /// The loss parts (means).
+    pub parts: WorldLoss,
     /// Gradients of the world-model parameters ([`HostModel::vars`] order).
     pub grads: Vec<Option<Vec<f32>>>,
     /// Encoder embeddings, time-major `[len * b, hidden]`.
@@ -282,36 +304,36 @@ pub fn world_forward<'p>(
     let prior_sg = n.t.detach(prior_all);
     let dyn_kl = n.t.kl(post_sg, prior_all);
     let rep_kl = n.t.kl(post_all, prior_sg);
-    let dyn_free = n.t.at_least(dyn_kl, 1.0);
+    let dyn_free = n.t.at_least(dyn_kl, FREE_NATS);
     let dyn_loss = n.t.mean(dyn_free);
-    let rep_free = n.t.at_least(rep_kl, 1.0);
+    let rep_free = n.t.at_least(rep_kl, FREE_NATS);
     let rep_loss = n.t.mean(rep_free);
     let dec = n.head(feat, l.dec);
     let dec = n.t.sq_err(dec, target);
     let dec = n.t.mean(dec);
     let rewards: Vec<f32> = time_major(batch).map(|s| s.prev_reward).collect();
-    let rew = n.head(feat, l.reward);
+    let rew = n.train_head(feat, l.reward);
     let rew = n.t.softmax_xent(rew, two_hot_values(&rewards));
     let rew = n.t.mean(rew);
     let cont_target: Vec<f32> =
         time_major(batch).map(|s| if s.is_terminal { 0.0 } else { 1.0 }).collect();
-    let cont = n.head(feat, l.cont);
+    let cont = n.train_head(feat, l.cont);
     let cont = n.t.bce_logits(cont, cont_target);
     let cont = n.t.mean(cont);
     let a = n.t.add(dec, rew);
     let a = n.t.add(a, cont);
-    let dl = n.t.scale(dyn_loss, 0.5);
-    let rl = n.t.scale(rep_loss, 0.1);
+    let dl = n.t.scale(dyn_loss, DYN_SCALE);
+    let rl = n.t.scale(rep_loss, REP_SCALE);
     let kls = n.t.add(dl, rl);
     let loss = n.t.add(a, kls);
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-    let parts = [
-        tape.scalar(dec),
-        tape.scalar(rew),
-        tape.scalar(cont),
-        mean(tape.value(dyn_kl)),
-        mean(tape.value(rep_kl)),
-    ];
+    let parts = WorldLoss {
+        dec: tape.scalar(dec),
+        rew: tape.scalar(rew),
+        cont: tape.scalar(cont),
+        dyn_kl: mean(tape.value(dyn_kl)),
+        rep_kl: mean(tape.value(rep_kl)),
+    };
     let step = WorldStep {
         loss: tape.scalar(loss),
         parts,
@@ -593,6 +615,8 @@ pub struct AcStep {
     pub scale: f64,
     /// Seconds in the imagined rollout itself.
     pub imagine_secs: f64,
+    /// Entropy, advantages and imagined rewards.
+    pub diagnostics: Diagnostics,
 }
 
 /// One part's imagined rollout and heads, before the return scale is known.
@@ -604,8 +628,14 @@ struct Imagined<'p> {
     logps: Vec<Node>,
     /// The lambda-returns as a node (backprop: the actor's objective).
     rets: Option<Node>,
+    /// The critic's values at the first `h` steps as a node (backprop with a baseline).
+    baseline: Option<Node>,
     returns: Vec<f32>,
     values: Vec<f32>,
+    /// The slow critic's values at the first `h` steps (when the critic is regularised).
+    slow_values: Vec<f32>,
+    /// Predicted rewards of the `h` imagined steps.
+    rewards: Vec<f32>,
     w: Vec<f32>,
     count: usize,
     imagine_secs: f64,
@@ -624,6 +654,7 @@ struct StepDraws {
 fn imagine_part<'p>(
     m: &HostModel,
     params: &'p [Mat],
+    targets: &[Mat],
     slow: &[Mat],
     starts: &Latents,
     range: std::ops::Range<usize>,
@@ -635,8 +666,11 @@ fn imagine_part<'p>(
     let pick = |name: &str| name.starts_with("actor.") || name.starts_with("critic.");
     let mut tape = Tape::new(params, trainable(m, pick), threads);
     let mut n = Net { t: &mut tape, l, d };
-    let slow: [Node; 5] =
-        std::array::from_fn(|i| n.t.leaf(slow[i].rows, slow[i].cols, slow[i].data.clone()));
+    let consts = |t: &mut Tape<'p>, p: &[Mat]| -> Vec<Node> {
+        p.iter().map(|m| t.leaf(m.rows, m.cols, m.data.clone())).collect()
+    };
+    // The critic that bootstraps the returns (the slow one, or a frozen copy of the critic).
+    let targets = consts(n.t, targets);
     let (tdim, zdim, act) = (d.deter as usize, d.stoch() as usize, d.act as usize);
     let count = range.len();
     let mut deter =
@@ -659,7 +693,12 @@ fn imagine_part<'p>(
         let a = if cfg.backprop {
             let spread = n.t.mul_const(std, noise);
             let raw = n.t.add(mean, spread);
-            n.t.clamp(raw, -1.0, 1.0)
+            if cfg.action_rescale {
+                let f = crate::learn::rescale_factors(n.t.value(raw));
+                n.t.mul_const(raw, f)
+            } else {
+                n.t.clamp(raw, -1.0, 1.0)
+            }
         } else {
             let (mv, sv) = (n.t.value(mean), n.t.value(std));
             let raw: Vec<f32> = (0..count * act).map(|i| mv[i] + sv[i] * noise[i]).collect();
@@ -683,15 +722,27 @@ fn imagine_part<'p>(
     let imagine_secs = clock.elapsed().as_secs_f64();
     let all = n.t.cat_rows(&feats);
     let after = n.t.narrow_rows(all, count, h * count);
-    let rew = n.head(after, l.reward);
+    let rew = n.train_head(after, l.reward);
     let rewards = n.t.two_hot_mean(rew, bins());
-    let cont = n.head(after, l.cont);
+    let cont = n.train_head(after, l.cont);
     let conts = n.t.sigmoid(cont);
     let critic_in = if cfg.backprop { all } else { n.t.detach(all) };
-    let values = n.head_with(critic_in, slow);
+    let values = n.head_with(critic_in, &targets);
     let values = n.t.two_hot_mean(values, bins());
     let conts_v = n.t.value(conts).to_vec();
-    let w = crate::learn::continuation_weight_values(&conts_v, h, count);
+    let w = crate::learn::continuation_weight_values(&conts_v, h, count, cfg.weight_discount());
+    // The slow critic's values at the imagined steps, the critic's regulariser's targets.
+    let slow_values = if cfg.slowreg > 0.0 {
+        let slow = consts(n.t, slow);
+        let before = n.t.narrow_rows(all, 0, h * count);
+        let before = n.t.detach(before);
+        let v = n.head_with(before, &slow);
+        let v = n.t.two_hot_mean(v, bins());
+        n.t.value(v).to_vec()
+    } else {
+        Vec::new()
+    };
+    let rewards_v = n.t.value(rewards).to_vec();
     let values_v = n.t.value(values).to_vec();
     let (rets, returns) = if cfg.backprop {
         let at = |t: &mut Tape, x: Node, k: usize| t.narrow_rows(x, k * count, count);
@@ -726,7 +777,23 @@ fn imagine_part<'p>(
         }
         (None, returns)
     };
-    Imagined { tape, all, ents, logps, rets, returns, values: values_v, w, count, imagine_secs }
+    let baseline =
+        (cfg.backprop && cfg.actor_baseline).then(|| n.t.narrow_rows(values, 0, h * count));
+    Imagined {
+        tape,
+        all,
+        ents,
+        logps,
+        rets,
+        baseline,
+        returns,
+        values: values_v,
+        slow_values,
+        rewards: rewards_v,
+        w,
+        count,
+        imagine_secs,
+    }
 }
 
 /// A part's actor loss, critic loss and gradients.
@@ -749,7 +816,11 @@ fn finish_part(
     let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32 * share).collect());
     let a1 = match im.rets {
         Some(returns) => {
-            n.t.weighted_mean(returns, w.iter().map(|w| -w / scale as f32 * share).collect())
+            let objective = match im.baseline {
+                Some(base) => n.t.sub(returns, base),
+                None => returns,
+            };
+            n.t.weighted_mean(objective, w.iter().map(|w| -w / scale as f32 * share).collect())
         }
         None => {
             let adv: Vec<f32> = (0..h * count)
@@ -763,9 +834,15 @@ fn finish_part(
     // The critic learns on the (detached) features of the imagined steps.
     let before = n.t.narrow_rows(im.all, 0, h * count);
     let before = n.t.detach(before);
-    let logits = n.head(before, l.critic);
+    let logits = n.train_head(before, l.critic);
     let ce = n.t.softmax_xent(logits, two_hot_values(&im.returns));
-    let critic = n.t.weighted_mean(ce, w.iter().map(|w| w * share).collect());
+    let mut critic = n.t.weighted_mean(ce, w.iter().map(|w| w * share).collect());
+    if cfg.slowreg > 0.0 {
+        let reg = n.t.softmax_xent(logits, two_hot_values(&im.slow_values));
+        let k = cfg.slowreg as f32 * share;
+        let reg = n.t.weighted_mean(reg, w.iter().map(|w| w * k).collect());
+        critic = n.t.add(critic, reg);
+    }
     let total = n.t.add(actor, critic);
     (im.tape.scalar(actor), im.tape.scalar(critic), im.tape.backward(total))
 }
@@ -793,6 +870,13 @@ pub fn actor_critic(
             Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
         })
         .collect::<candle_core::Result<_>>()?;
+    // With fast targets the returns bootstrap from the critic being trained, as constants.
+    let targets: Vec<Mat> = if cfg.fast_targets {
+        let at = Layout::new(m).critic;
+        params[at..at + m.heads.tensors()].to_vec()
+    } else {
+        slow.clone()
+    };
     let (count, act, groups) = (starts.n, m.dims.act as usize, m.dims.groups as usize);
     let draws: Vec<StepDraws> = (0..cfg.horizon)
         .map(|_| StepDraws {
@@ -805,7 +889,9 @@ pub fn actor_critic(
         if half == 0 { std::iter::once(0..count).collect() } else { vec![0..half, half..count] };
     // Each part's matrix products run on its part's thread (gemm's own threads only
     // contend with the other part).
-    let run = |r: std::ops::Range<usize>| imagine_part(m, params, &slow, starts, r, &draws, cfg, 1);
+    let run = |r: std::ops::Range<usize>| {
+        imagine_part(m, params, &targets, &slow, starts, r, &draws, cfg, 1)
+    };
     let parts: Vec<Imagined<'_>> = if threads > 1 && ranges.len() == 2 {
         std::thread::scope(|s| {
             let second = s.spawn(|| run(ranges[1].clone()));
@@ -824,6 +910,7 @@ pub fn actor_critic(
     } else {
         parts.iter().map(|p| p.imagine_secs).sum()
     };
+    let diagnostics = Diagnostics::of(&parts, scale, m.dims.act as usize);
     let shares: Vec<f32> = parts.iter().map(|p| p.count as f32 / count as f32).collect();
     let finished: Vec<PartResult> = if threads > 1 && parts.len() == 2 {
         let mut it = parts.into_iter();
@@ -849,7 +936,49 @@ pub fn actor_critic(
             }
         }
     }
-    Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs })
+    Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs, diagnostics })
+}
+
+/// What an actor-critic step shows of the policy and of the imagination it learns from.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Diagnostics {
+    /// Mean entropy of the actor's Gaussian before the clamp, nats per action vector.
+    pub entropy: f32,
+    /// Mean of the normalised advantages `(R - V) / S`.
+    pub adv_mean: f32,
+    /// Standard deviation of the normalised advantages.
+    pub adv_std: f32,
+    /// Mean reward the reward head predicts per imagined step.
+    pub imag_reward: f32,
+}
+
+impl Diagnostics {
+    fn of(parts: &[Imagined<'_>], scale: f64, act: usize) -> Diagnostics {
+        let (mut ent, mut n_ent) = (0f64, 0usize);
+        let (mut rew, mut n_rew) = (0f64, 0usize);
+        let mut adv = Vec::new();
+        for p in parts {
+            for e in &p.ents {
+                let v = p.tape.value(*e);
+                ent += v.iter().map(|x| *x as f64).sum::<f64>();
+                n_ent += v.len();
+            }
+            rew += p.rewards.iter().map(|x| *x as f64).sum::<f64>();
+            n_rew += p.rewards.len();
+            adv.extend(p.returns.iter().zip(&p.values).map(|(r, v)| (r - v) as f64 / scale));
+        }
+        // A Gaussian's entropy: sum of log std plus half of ln(2 pi e) per dimension.
+        let gauss = 0.5 * act as f64 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
+        let mean = |s: f64, n: usize| if n == 0 { 0.0 } else { s / n as f64 };
+        let adv_mean = mean(adv.iter().sum(), adv.len());
+        let adv_var = mean(adv.iter().map(|a| (a - adv_mean).powi(2)).sum(), adv.len());
+        Diagnostics {
+            entropy: (mean(ent, n_ent) + gauss) as f32,
+            adv_mean: adv_mean as f32,
+            adv_std: adv_var.sqrt() as f32,
+            imag_reward: mean(rew, n_rew) as f32,
+        }
+    }
 }
 
 fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {

@@ -15,6 +15,7 @@
 //! loss with entropy bonus 3e-4; two-hot critic loss.
 
 pub use crate::belief::{BeliefKind, beliefs, pick_rows};
+use crate::losses::{DYN_SCALE, FREE_NATS, REP_SCALE, WorldLoss};
 use crate::model::{BINS, HostModel, HostSampling, LatentT};
 use crate::replay::Batch;
 use candle_core::{D, Result, Tensor};
@@ -80,8 +81,8 @@ fn kl(p: &Tensor, q: &Tensor) -> Result<Tensor> {
 pub struct WorldOut {
     /// Total loss (scalar).
     pub loss: Tensor,
-    /// Decoder, reward, continuation, dynamics KL, representation KL (means).
-    pub parts: [f32; 5],
+    /// The loss parts (means).
+    pub parts: WorldLoss,
     /// Posterior latents per step [B*L rows], detached, time-major per sequence.
     pub post: Vec<LatentT>,
     /// Encoder embeddings [B*L, H] (row i*len + t), detached.
@@ -166,7 +167,7 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
     let g = |p: &Tensor| p.reshape((rows, s, c));
     let dyn_kl = kl(&g(&post)?.detach(), &g(&prior)?)?.sum_keepdim(1)?.reshape((rows, 1))?;
     let rep_kl = kl(&g(&post)?, &g(&prior)?.detach())?.sum_keepdim(1)?.reshape((rows, 1))?;
-    let free = |k: &Tensor| k.maximum(1.0);
+    let free = |k: &Tensor| k.maximum(FREE_NATS as f64);
     let dyn_loss = free(&dyn_kl)?.mean_all()?;
     let rep_loss = free(&rep_kl)?.mean_all()?;
     let dec = (m.decode(&feat)? - &target)?.sqr()?.sum_keepdim(1)?.mean_all()?;
@@ -181,15 +182,16 @@ pub fn world_loss(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Result<Worl
     // BCE with logits: softplus(l) - y l, with softplus(l) = max(l, 0) + log(1 + exp(-|l|)).
     let softplus = (logit.maximum(0.0)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
     let cont = (softplus - ct.mul(&logit)?)?.mean_all()?;
-    let loss = (((&dec + &rew)? + &cont)? + ((&dyn_loss * 0.5)? + (&rep_loss * 0.1)?)?)?;
+    let kls = ((&dyn_loss * DYN_SCALE as f64)? + (&rep_loss * REP_SCALE as f64)?)?;
+    let loss = (((&dec + &rew)? + &cont)? + kls)?;
     let part = |t: &Tensor| t.to_scalar::<f32>();
-    let parts = [
-        part(&dec)?,
-        part(&rew)?,
-        part(&cont)?,
-        part(&dyn_kl.mean_all()?)?,
-        part(&rep_kl.mean_all()?)?,
-    ];
+    let parts = WorldLoss {
+        dec: part(&dec)?,
+        rew: part(&rew)?,
+        cont: part(&cont)?,
+        dyn_kl: part(&dyn_kl.mean_all()?)?,
+        rep_kl: part(&rep_kl.mean_all()?)?,
+    };
     Ok(WorldOut { loss, parts, post: states, embed: embed_all.detach(), draws })
 }
 
@@ -210,9 +212,25 @@ pub struct ImagConfig {
     /// Actor gradient: through the imagined dynamics (reparameterised actions,
     /// straight-through latents) instead of REINFORCE.
     pub backprop: bool,
+    /// The returns bootstrap from the critic being trained (held constant), as DreamerV3;
+    /// otherwise from the slow critic.
+    pub fast_targets: bool,
+    /// Weight of the critic's regulariser towards the slow critic: the critic's two-hot
+    /// cross-entropy on the slow critic's values (DreamerV3's `slowreg`, 1.0); 0 turns it off.
+    pub slowreg: f64,
+    /// Backprop actor objective `(R - V) / S` with the critic's value `V` of each imagined
+    /// state as baseline (DreamerV3 2023), instead of `R / S`.
+    pub actor_baseline: bool,
+    /// Backprop actions `a / sg(max(1, |a|))` (DreamerV3): the clamp's values with a gradient
+    /// that still flows for saturated actions; otherwise a clamp, whose gradient is zero there.
+    pub action_rescale: bool,
+    /// Imagination weights `prod (gamma c)`, with the discount (DreamerV3), instead of
+    /// `prod c`.
+    pub discount_weights: bool,
 }
 
 impl Default for ImagConfig {
+    /// The trainer's settings before the DreamerV3 critic and actor options existed.
     fn default() -> Self {
         ImagConfig {
             horizon: 15,
@@ -221,8 +239,26 @@ impl Default for ImagConfig {
             entropy: 3e-4,
             starts: 256,
             backprop: false,
+            fast_targets: false,
+            slowreg: 0.0,
+            actor_baseline: false,
+            action_rescale: false,
+            discount_weights: false,
         }
     }
+}
+
+impl ImagConfig {
+    /// The per-step factor of the imagination weights besides the continuation.
+    pub fn weight_discount(&self) -> f32 {
+        if self.discount_weights { self.gamma as f32 } else { 1.0 }
+    }
+}
+
+/// `1 / max(1, |a|)` of each action: multiplied in as a constant it gives the clamp's value
+/// and passes the gradient, scaled, for saturated actions.
+pub fn rescale_factors(a: &[f32]) -> Vec<f32> {
+    a.iter().map(|v| 1.0 / v.abs().max(1.0)).collect()
 }
 
 /// The expected value of two-hot logits [N, BINS] as a differentiable tensor [N, 1].
@@ -239,19 +275,26 @@ fn continuation_weights(
     conts: &[f32],
     h: usize,
     n: usize,
+    discount: f32,
     dev: &candle_core::Device,
 ) -> Result<Tensor> {
-    Tensor::from_vec(continuation_weight_values(conts, h, n), (h * n, 1), dev)
+    Tensor::from_vec(continuation_weight_values(conts, h, n, discount), (h * n, 1), dev)
 }
 
-/// [`continuation_weights`] as plain values, row `k * n + i`.
-pub(crate) fn continuation_weight_values(conts: &[f32], h: usize, n: usize) -> Vec<f32> {
+/// [`continuation_weights`] as plain values, row `k * n + i`: the product of
+/// `discount * c` over the steps before (`discount` 1 gives the continuations alone).
+pub(crate) fn continuation_weight_values(
+    conts: &[f32],
+    h: usize,
+    n: usize,
+    discount: f32,
+) -> Vec<f32> {
     let mut w = vec![0f32; h * n];
     for i in 0..n {
         let mut acc = 1.0f32;
         for k in 0..h {
             w[k * n + i] = acc;
-            acc *= conts[k * n + i];
+            acc *= discount * conts[k * n + i];
         }
     }
     w
@@ -268,10 +311,30 @@ pub(crate) fn update_return_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
 
 /// The critic's two-hot cross-entropy on the lambda-returns, at the (detached) features of
 /// the imagined steps, weighted by `w`.
-fn critic_loss(m: &HostModel, before: &Tensor, returns: &[f32], w: &Tensor) -> Result<Tensor> {
+fn critic_loss(
+    m: &HostModel,
+    before: &Tensor,
+    returns: &[f32],
+    w: &Tensor,
+    slow: &[Tensor],
+    cfg: &ImagConfig,
+) -> Result<Tensor> {
+    let logp = log_softmax(&m.critic_logits(before)?)?;
     let target = two_hot(returns, before.device())?;
-    let ce = (log_softmax(&m.critic_logits(before)?)? * target)?.sum_keepdim(1)?.neg()?;
+    let mut ce = (&logp * target)?.sum_keepdim(1)?.neg()?;
+    if cfg.slowreg > 0.0 {
+        // DreamerV3's `slowreg`: the log-likelihood of the slow critic's value.
+        let slow_values = decode_two_hot(&m.critic_logits_with(&before.detach(), slow)?)?;
+        let reg = (&logp * two_hot(&slow_values, before.device())?)?.sum_keepdim(1)?.neg()?;
+        ce = (ce + (reg * cfg.slowreg)?)?;
+    }
     ce.mul(w)?.mean_all()
+}
+
+/// The critic parameters that bootstrap the returns: a constant copy of the critic with
+/// [`ImagConfig::fast_targets`], else the slow critic.
+fn target_critic(m: &HostModel, ac: &AcState, cfg: &ImagConfig) -> Vec<Tensor> {
+    if cfg.fast_targets { m.critic_params() } else { ac.slow.clone() }
 }
 
 /// Actor loss by backpropagation through the imagined dynamics (Dreamer's continuous-action
@@ -297,7 +360,13 @@ fn actor_critic_backprop(
             (n, act),
             dev,
         )?;
-        let a = (mean + std.mul(&noise)?)?.clamp(-1.0f32, 1.0f32)?;
+        let raw = (mean + std.mul(&noise)?)?;
+        let a = if cfg.action_rescale {
+            let f = rescale_factors(&raw.flatten_all()?.to_vec1::<f32>()?);
+            raw.mul(&Tensor::from_vec(f, (n, act), dev)?)?
+        } else {
+            raw.clamp(-1.0f32, 1.0f32)?
+        };
         ents.push(std.log()?.sum_keepdim(1)?);
         let u = uniforms(rng, n, groups);
         x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
@@ -309,7 +378,8 @@ fn actor_critic_backprop(
     let after = Tensor::cat(&feats[1..], 0)?;
     let rewards = two_hot_mean(&m.reward_logits(&after)?)?; // [h*n, 1]
     let conts = crate::model::sigmoid(&m.cont_logit(&after)?)?;
-    let values = two_hot_mean(&m.critic_logits_with(&Tensor::cat(&feats, 0)?, &ac.slow)?)?;
+    let targets = target_critic(m, ac, cfg);
+    let values = two_hot_mean(&m.critic_logits_with(&Tensor::cat(&feats, 0)?, &targets)?)?;
     let at = |t: &Tensor, k: usize| t.narrow(0, k * n, n);
     let mut next = at(&values, h)?;
     let mut rets = vec![next.clone(); h];
@@ -320,13 +390,17 @@ fn actor_critic_backprop(
     }
     // Weights: cumulative continuation, not differentiated.
     let c = conts.detach().flatten_all()?.to_vec1::<f32>()?;
-    let w = continuation_weights(&c, h, n, dev)?;
+    let w = continuation_weights(&c, h, n, cfg.weight_discount(), dev)?;
     let returns = Tensor::cat(&rets, 0)?;
     let ret_vals = returns.detach().flatten_all()?.to_vec1::<f32>()?;
     let scale = update_return_scale(ac, &ret_vals);
     let ent = Tensor::cat(&ents, 0)?;
-    let actor = ((returns.mul(&w)? / scale)?.neg()? - (ent.mul(&w)? * cfg.entropy)?)?.mean_all()?;
-    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?.detach(), &ret_vals, &w)?;
+    let objective =
+        if cfg.actor_baseline { (&returns - values.narrow(0, 0, h * n)?)? } else { returns };
+    let actor =
+        ((objective.mul(&w)? / scale)?.neg()? - (ent.mul(&w)? * cfg.entropy)?)?.mean_all()?;
+    let before = Tensor::cat(&feats[..h], 0)?.detach();
+    let critic = critic_loss(m, &before, &ret_vals, &w, &ac.slow, cfg)?;
     let mean_return = ret_vals.iter().sum::<f32>() / ret_vals.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }
@@ -401,7 +475,7 @@ pub fn actor_critic(
     let conts: Vec<f32> =
         crate::model::sigmoid(&m.cont_logit(&after)?)?.flatten_all()?.to_vec1()?;
     let all = Tensor::cat(&feats, 0)?;
-    let values = decode_two_hot(&m.critic_logits_with(&all, &ac.slow)?)?;
+    let values = decode_two_hot(&m.critic_logits_with(&all, &target_critic(m, ac, cfg))?)?;
     let h = cfg.horizon;
     let at = |k: usize, i: usize| k * n + i;
     let mut returns = vec![0f32; h * n];
@@ -418,11 +492,11 @@ pub fn actor_critic(
     let adv: Vec<f32> =
         (0..h * n).map(|j| ((returns[j] - values[j]) as f64 / scale) as f32).collect();
     let adv = Tensor::from_vec(adv, (h * n, 1), dev)?;
-    let w = continuation_weights(&conts, h, n, dev)?;
+    let w = continuation_weights(&conts, h, n, cfg.weight_discount(), dev)?;
     let logp = Tensor::cat(&logps, 0)?;
     let ent = Tensor::cat(&ents, 0)?;
     let actor = ((logp.mul(&adv)?.neg()? - (ent * cfg.entropy)?)?.mul(&w)?).mean_all()?;
-    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?, &returns, &w)?;
+    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?, &returns, &w, &ac.slow, cfg)?;
     let mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
 }

@@ -15,6 +15,7 @@
 //!   hand-differentiated layers, `gemm` products and [`fastmath`]'s vectorisable `exp`), which
 //!   the trainer runs: every loss of an update at one parameter set, the world model's
 //!   backward pass beside the beliefs, the actor-critic in two parts on two threads.
+//! - [`losses`]: the world model's loss terms by name, their weights and free nats.
 //! - [`optim`]: Adam with global-norm clipping.
 //! - [`bench`]: per-update cost by part, for two model sizes.
 //! - [`train`]: the collect / update / evaluate loop and its outputs, for every method
@@ -32,6 +33,7 @@ pub mod compare;
 pub mod engine;
 pub mod fastmath;
 pub mod learn;
+pub mod losses;
 pub mod model;
 pub mod optim;
 pub mod replay;

@@ -166,7 +166,7 @@ struct SweepArgs {
     /// Print the grid: every run with its status.
     #[arg(long, conflicts_with_all = ["slurm", "collect", "run", "index"])]
     list: bool,
-    /// Also copy each finished run's result.json and metrics.csv to <DIR>/runs/<id>/ (a
+    /// Also copy each finished run's result.json, metrics.csv and model.blob to <DIR>/runs/<id>/ (a
     /// results folder to commit; --collect --out DIR rebuilds the tables from it).
     #[arg(long)]
     publish: Option<PathBuf>,
@@ -404,6 +404,18 @@ struct Overrides {
     /// choice for continuous actions) or reinforce (about 0.75x the update time).
     #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
     actor_grad: Option<String>,
+    /// Learner settings preset: legacy (the default), dv3 (DreamerV3's critic and actor,
+    /// 2 x 128-unit training-only heads), dv3-lr (dv3 with DreamerV3's learning rates), or one
+    /// group of dv3's changes on legacy: heads, critic, actor. README: "Learner settings".
+    #[arg(long, value_enum)]
+    learner: Option<host_train::train::LearnerPreset>,
+    /// Units of each hidden layer of the training-only heads (reward, continuation, critic;
+    /// 0 = the model's hidden width). Not in the blob: the device cost does not change.
+    #[arg(long = "head-units")]
+    head_units: Option<usize>,
+    /// Hidden layers of the training-only heads (1 to 4).
+    #[arg(long = "head-layers")]
+    head_layers: Option<usize>,
 }
 
 fn train(a: TrainArgs) -> Result<(), String> {
@@ -425,6 +437,13 @@ fn train(a: TrainArgs) -> Result<(), String> {
                     steps.unwrap_or(0)
                 ));
             }
+            if let Some(p) = o.learner {
+                cfg = cfg.with_preset(p);
+            }
+            cfg.learner.heads.units =
+                bounded("--head-units", o.head_units, cfg.learner.heads.units, 0, 1024)?;
+            cfg.learner.heads.layers =
+                bounded("--head-layers", o.head_layers, cfg.learner.heads.layers, 1, 4)?;
             cfg.max_delay = o.max_delay.unwrap_or(cfg.max_delay);
             cfg.batch = bounded("--batch", o.batch, cfg.batch, 1, MAX_BATCH)?;
             cfg.seq_len = bounded("--seq-len", o.seq_len, cfg.seq_len, 2, MAX_SEQ_LEN)?;

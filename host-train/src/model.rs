@@ -15,14 +15,65 @@ use filter_core::{Dims, Input, math};
 /// Bins of the two-hot symlog reward and value heads (DreamerV3).
 pub const BINS: usize = 255;
 
+/// The shape of the training-only heads (reward, continuation, critic): they never leave the
+/// host, so they may be wider and deeper than the device's layers. `units` 0 means the
+/// device's hidden width (the heads' size before they were sized on their own).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct HeadShape {
+    /// Units of every hidden layer (0: the model's `hidden`).
+    pub units: usize,
+    /// Hidden layers (at least 1).
+    pub layers: usize,
+}
+
+impl Default for HeadShape {
+    /// One layer at the device's hidden width.
+    fn default() -> Self {
+        HeadShape { units: 0, layers: 1 }
+    }
+}
+
+impl HeadShape {
+    /// The hidden width for a model of dimensions `d`.
+    pub fn width(&self, d: &Dims) -> usize {
+        if self.units == 0 { d.hidden as usize } else { self.units }
+    }
+
+    /// The tensor names of head `head`, in order: the first layer `w1, ln.g, ln.b`, each
+    /// further hidden layer `hK.w, hK.ln.g, hK.ln.b` (K = 2, 3, ...), then `w2, b2`.
+    pub fn names(&self, head: &str) -> Vec<String> {
+        let mut v = vec![format!("{head}.w1"), format!("{head}.ln.g"), format!("{head}.ln.b")];
+        for k in 2..=self.layers {
+            v.extend([
+                format!("{head}.h{k}.w"),
+                format!("{head}.h{k}.ln.g"),
+                format!("{head}.h{k}.ln.b"),
+            ]);
+        }
+        v.extend([format!("{head}.w2"), format!("{head}.b2")]);
+        v
+    }
+
+    /// Tensors per head: three per hidden layer and the output's two.
+    pub fn tensors(&self) -> usize {
+        3 * self.layers + 2
+    }
+}
+
 /// Names and shapes of the training-only heads, after the blob's tensors.
-pub fn extra_shapes(d: &Dims) -> Vec<(String, usize, usize)> {
-    let (h, f) = (d.hidden as usize, d.feat() as usize);
+pub fn extra_shapes(d: &Dims, heads: HeadShape) -> Vec<(String, usize, usize)> {
+    let (h, f) = (heads.width(d), d.feat() as usize);
     let mut v = Vec::new();
     for (head, out) in [("reward", BINS), ("cont", 1), ("critic", BINS)] {
-        v.push((format!("{head}.w1"), h, f));
-        v.push((format!("{head}.ln.g"), h, 1));
-        v.push((format!("{head}.ln.b"), h, 1));
+        let names = heads.names(head);
+        v.push((names[0].clone(), h, f));
+        v.push((names[1].clone(), h, 1));
+        v.push((names[2].clone(), h, 1));
+        for k in 1..heads.layers {
+            v.push((names[3 * k].clone(), h, h));
+            v.push((names[3 * k + 1].clone(), h, 1));
+            v.push((names[3 * k + 2].clone(), h, 1));
+        }
         v.push((format!("{head}.w2"), out, h));
         v.push((format!("{head}.b2"), out, 1));
     }
@@ -39,6 +90,8 @@ pub struct HostModel {
     pub vars: Vec<Var>,
     /// Parameter names, same order.
     pub names: Vec<String>,
+    /// The training-only heads' shape.
+    pub heads: HeadShape,
     /// Device (CPU).
     pub device: Device,
 }
@@ -80,12 +133,21 @@ impl HostModel {
 
     /// A model with every parameter taken from a blob (the training-only heads from `seed`).
     pub fn from_blob(bytes: &[u8], seed: u64) -> std::result::Result<HostModel, String> {
+        HostModel::from_blob_with_heads(bytes, HeadShape::default(), seed)
+    }
+
+    /// [`HostModel::from_blob`] with training-only heads of shape `heads`.
+    pub fn from_blob_with_heads(
+        bytes: &[u8],
+        heads: HeadShape,
+        seed: u64,
+    ) -> std::result::Result<HostModel, String> {
         let w = Weights::parse(bytes).map_err(|e| e.to_string())?;
         if !w.has_decoder {
             return Err("the blob has no decoder; host-train needs one to train".into());
         }
         let device = Device::Cpu;
-        let mut m = HostModel::random(w.dims, seed).map_err(|e| e.to_string())?;
+        let mut m = HostModel::random_with_heads(w.dims, heads, seed).map_err(|e| e.to_string())?;
         m.input = w.input;
         for (i, name) in TENSOR_NAMES.iter().enumerate() {
             let t = w.tensor(i);
@@ -100,6 +162,16 @@ impl HostModel {
     /// A model with DreamerV3-style initial weights (blob tensors as filter-core's random
     /// init, heads the same; the reward and critic output layers start at zero).
     pub fn random(dims: Dims, seed: u64) -> Result<HostModel> {
+        HostModel::random_with_heads(dims, HeadShape::default(), seed)
+    }
+
+    /// [`HostModel::random`] with training-only heads of shape `heads`. The default shape
+    /// gives the same numbers as [`HostModel::random`] (the heads' random streams are numbered
+    /// by tensor, and the default has the tensors it always had).
+    pub fn random_with_heads(dims: Dims, heads: HeadShape, seed: u64) -> Result<HostModel> {
+        if heads.layers == 0 {
+            candle_core::bail!("a head needs at least one hidden layer");
+        }
         let device = Device::Cpu;
         let mut vars = Vec::new();
         let mut names = Vec::new();
@@ -115,13 +187,16 @@ impl HostModel {
             )?)?);
             names.push(name.to_string());
         }
-        for (j, (name, rows, cols)) in extra_shapes(&dims).into_iter().enumerate() {
+        for (j, (name, rows, cols)) in extra_shapes(&dims, heads).into_iter().enumerate() {
             let zero_out = (name == "reward.w2" || name == "critic.w2") as u8;
             let v: Vec<f32> = (0..rows * cols)
                 .map(|k| {
                     if name.ends_with(".ln.g") {
                         1.0
-                    } else if name.ends_with(".w1") || (name.ends_with(".w2") && zero_out == 0) {
+                    } else if name.ends_with(".w1")
+                        || name.ends_with(".w")
+                        || (name.ends_with(".w2") && zero_out == 0)
+                    {
                         let u = filter_core::rng::uniform(
                             seed,
                             filter_core::rng::Stream::User,
@@ -138,7 +213,7 @@ impl HostModel {
             vars.push(Var::from_tensor(&Tensor::from_vec(v, (rows, cols), &device)?)?);
             names.push(name);
         }
-        Ok(HostModel { dims, input: Input::Frames, vars, names, device })
+        Ok(HostModel { dims, input: Input::Frames, vars, names, heads, device })
     }
 
     /// Writes the device blob (the first 33 tensors) with this provenance, and with the
@@ -205,6 +280,12 @@ impl HostModel {
     fn mlp_head(&self, x: &Tensor, head: &str) -> Result<Tensor> {
         let h = self.layer_norm(&self.linear(x, &format!("{head}.w1"))?, head)?.silu()?;
         self.bias(&self.linear(&h, &format!("{head}.w2"))?, &format!("{head}.b2"))
+    }
+
+    /// A training-only head: [`HeadShape::layers`] hidden layers, then the output layer.
+    fn train_head(&self, x: &Tensor, head: &str) -> Result<Tensor> {
+        let p: Vec<Tensor> = self.heads.names(head).iter().map(|n| self.p(n).clone()).collect();
+        head_with(x, &p)
     }
 
     /// Normalised, symlogged observations [B, O] -> encoder embedding [B, H].
@@ -330,36 +411,28 @@ impl HostModel {
 
     /// Reward head logits [B, BINS].
     pub fn reward_logits(&self, feat: &Tensor) -> Result<Tensor> {
-        self.mlp_head(feat, "reward")
+        self.train_head(feat, "reward")
     }
 
     /// Continuation logit [B, 1].
     pub fn cont_logit(&self, feat: &Tensor) -> Result<Tensor> {
-        self.mlp_head(feat, "cont")
+        self.train_head(feat, "cont")
     }
 
     /// Critic logits [B, BINS].
     pub fn critic_logits(&self, feat: &Tensor) -> Result<Tensor> {
-        self.mlp_head(feat, "critic")
+        self.train_head(feat, "critic")
     }
 
-    /// The critic's parameters (w1, ln.g, ln.b, w2, b2), e.g. to start a slow copy.
+    /// The critic's parameters in [`HeadShape::names`] order, detached (e.g. to start a slow
+    /// copy, or as constants).
     pub fn critic_params(&self) -> Vec<Tensor> {
-        ["critic.w1", "critic.ln.g", "critic.ln.b", "critic.w2", "critic.b2"]
-            .iter()
-            .map(|n| self.p(n).detach())
-            .collect()
+        self.heads.names("critic").iter().map(|n| self.p(n).detach()).collect()
     }
 
-    /// Critic logits with explicit parameters (the slow critic).
+    /// Critic logits with explicit parameters (the slow critic), in [`HeadShape::names`] order.
     pub fn critic_logits_with(&self, feat: &Tensor, p: &[Tensor]) -> Result<Tensor> {
-        let x = feat.matmul(&p[0].t()?)?;
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let d = x.broadcast_sub(&mean)?;
-        let inv = (d.sqr()?.mean_keepdim(D::Minus1)? + math::LN_EPS as f64)?.sqrt()?.recip()?;
-        let h =
-            d.broadcast_mul(&inv)?.broadcast_mul(&p[1].t()?)?.broadcast_add(&p[2].t()?)?.silu()?;
-        h.matmul(&p[3].t()?)?.broadcast_add(&p[4].t()?)
+        head_with(feat, p)
     }
 
     /// The initial latent for a batch of `b`.
@@ -382,6 +455,26 @@ impl HostModel {
     pub fn blob_tensors() -> std::ops::Range<usize> {
         0..REQUIRED_TENSORS + blob::DECODER_TENSORS
     }
+}
+
+/// `silu(LN(x w^T))` with explicit parameters `[w, g, b]`, composed.
+fn dense_with(x: &Tensor, p: &[Tensor]) -> Result<Tensor> {
+    let x = x.matmul(&p[0].t()?)?;
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let d = x.broadcast_sub(&mean)?;
+    let inv = (d.sqr()?.mean_keepdim(D::Minus1)? + math::LN_EPS as f64)?.sqrt()?.recip()?;
+    d.broadcast_mul(&inv)?.broadcast_mul(&p[1].t()?)?.broadcast_add(&p[2].t()?)?.silu()
+}
+
+/// A head with explicit parameters in [`HeadShape::names`] order: hidden layers of three
+/// tensors each, then `w2, b2`.
+fn head_with(x: &Tensor, p: &[Tensor]) -> Result<Tensor> {
+    let hidden = (p.len() - 2) / 3;
+    let mut h = x.clone();
+    for k in 0..hidden {
+        h = dense_with(&h, &p[3 * k..3 * k + 3])?;
+    }
+    h.matmul(&p[3 * hidden].t()?)?.broadcast_add(&p[3 * hidden + 1].t()?)
 }
 
 /// `1 / (1 + exp(-x))`, composed (gradients flow).

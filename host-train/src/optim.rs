@@ -32,6 +32,12 @@ impl Adam {
         Ok(Adam { lr, clip, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, vars, m, v: v2 })
     }
 
+    /// The same optimiser with Adam's epsilon `eps` (the denominator's floor).
+    pub fn with_eps(mut self, eps: f64) -> Adam {
+        self.eps = eps;
+        self
+    }
+
     /// Updates taken so far.
     pub fn steps(&self) -> u64 {
         self.step

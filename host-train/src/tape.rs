@@ -1132,27 +1132,63 @@ fn softmax_dot(row: &[f32], bins: &[f32], soft: &mut [f32]) -> f32 {
 mod tests {
     use super::*;
 
-    /// Every op's gradient against central differences of the same tape.
-    #[allow(clippy::needless_range_loop)]
+    /// Every op's gradient against central differences of the same tape, at small widths.
     #[test]
     fn ops_match_finite_differences() {
+        ops_against_finite_differences(3, 4, 2, None, 1e-3);
+    }
+
+    /// The same at widths of 8 and more, so that the 8-lane loops and their remainders run
+    /// (inner products of 11, rows of 18 and 54, 9-bin softmaxes), with the free-bits clip
+    /// (`at_least`) active on some rows and not on others.
+    #[test]
+    fn ops_match_finite_differences_at_lane_widths() {
+        // A wider step: this loss sums more terms, and the f32 rounding of the loss over a
+        // step of 1e-3 is a few percent of its smaller gradients (at 2e-3 some differences
+        // round to exactly 0); at 8e-3 the worst relative error is about 0.017.
+        ops_against_finite_differences(5, 11, 18, Some(()), 8e-3);
+    }
+
+    /// `r` rows, inner size `k`, GRU width `hd` (so `3 hd` gate columns). With `clip_mid`,
+    /// the `at_least` threshold sits between the middle two KL values of the first pass
+    /// (half the rows clipped); otherwise below all of them.
+    #[allow(clippy::needless_range_loop)]
+    fn ops_against_finite_differences(
+        r: usize,
+        k: usize,
+        hd: usize,
+        clip_mid: Option<()>,
+        eps: f32,
+    ) {
         let mut seed = 1u64;
         let mut rnd = move || {
             seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
-        let (r, k, n) = (3, 4, 6);
+        let n = 3 * hd;
+        // Columns of the Gaussian and two-hot heads: half of the 3 hd concatenated columns.
+        let c = 3 * hd / 2;
         let params = vec![
             Mat::new(r, k, (0..r * k).map(|_| rnd()).collect()),
             Mat::new(n, k + 2, (0..n * (k + 2)).map(|_| rnd()).collect()),
             Mat::new(n, 1, (0..n).map(|_| 1.0 + 0.3 * rnd()).collect()),
             Mat::new(n, 1, (0..n).map(|_| 0.3 * rnd()).collect()),
-            Mat::new(r, 2, (0..r * 2).map(|_| rnd()).collect()),
+            Mat::new(r, hd, (0..r * hd).map(|_| rnd()).collect()),
         ];
-        let noise: Vec<f32> = (0..r * 3).map(|_| rnd()).collect();
-        let target: Vec<f32> = (0..r * 3).map(|_| rnd().abs()).collect();
-        let bins: Vec<f32> = (0..3).map(|j| j as f32 - 1.0).collect();
-        let f = |params: &[Mat]| -> (f32, Vec<Option<Vec<f32>>>) {
+        let noise: Vec<f32> = (0..r * c).map(|_| rnd()).collect();
+        let target: Vec<f32> = (0..r * c).map(|_| rnd().abs()).collect();
+        // Cross-entropy targets that sum to one per row (as two-hot targets do), and bins in
+        // [-1, 1]: losses of order one, so that f32 central differences stay accurate.
+        let xent_target: Vec<f32> = target
+            .chunks(c)
+            .flat_map(|row| {
+                let s: f32 = row.iter().sum();
+                row.iter().map(move |v| v / s)
+            })
+            .collect();
+        let bins: Vec<f32> = (0..c).map(|j| 2.0 * j as f32 / (c - 1).max(1) as f32 - 1.0).collect();
+        let mut threshold = -10.0f32;
+        let kls = |params: &[Mat], threshold: f32| -> (f32, Vec<Option<Vec<f32>>>, Vec<f32>) {
             let mut t = Tape::new(params, vec![true; params.len()], 1);
             let (x, w, g, b, h) = (t.param(0), t.param(1), t.param(2), t.param(3), t.param(4));
             let y = t.matmul_t(x, w, 1);
@@ -1168,15 +1204,16 @@ mod tests {
             let q = t.sigmoid(gated);
             let q = t.probs(q, 3, 0.01);
             let k1 = t.kl(p, q);
-            let k1 = t.at_least(k1, -10.0);
-            let m = t.narrow_cols(gated, 0, 3);
-            let s = t.narrow_cols(gated, 3, 3);
+            let kl_values = t.value(k1).to_vec();
+            let k1 = t.at_least(k1, threshold);
+            let m = t.narrow_cols(gated, 0, c);
+            let s = t.narrow_cols(gated, c, c);
             let s = t.std_head(s);
             let lp = t.gauss_logp(m, s, noise.clone());
-            let xe = t.softmax_xent(m, target.clone());
+            let xe = t.softmax_xent(m, xent_target.clone());
             let th = t.two_hot_mean(s, bins.clone());
             let sq = t.sq_err(s, target.clone());
-            let bce = t.bce_logits(th, vec![1.0, 0.0, 1.0]);
+            let bce = t.bce_logits(th, (0..r).map(|i| (i % 2) as f32).collect());
             let cl = t.clamp(m, -0.3, 0.3);
             let cl = t.sum_cols(cl);
             let ls = t.log(s);
@@ -1191,10 +1228,21 @@ mod tests {
             let l1 = t.mean(a);
             let l2 = t.weighted_mean(part, (0..20).map(|i| i as f32 * 0.1).collect());
             let loss = t.add(l1, l2);
-            (t.scalar(loss), t.backward(loss))
+            (t.scalar(loss), t.backward(loss), kl_values)
+        };
+        if clip_mid.is_some() {
+            let mut v = kls(&params, threshold).2;
+            v.sort_by(f32::total_cmp);
+            let mid = v.len() / 2;
+            threshold = 0.5 * (v[mid - 1] + v[mid]);
+            assert!(v[mid] - v[mid - 1] > 1e-2, "the KL values are far from the kink");
+            assert!(v[0] < threshold && threshold < v[v.len() - 1], "some rows clip, some do not");
+        }
+        let f = |params: &[Mat]| {
+            let (l, g, _) = kls(params, threshold);
+            (l, g)
         };
         let (_, grads) = f(&params);
-        let eps = 1e-3f32;
         let mut worst = 0f32;
         for p in 0..params.len() {
             let g = grads[p].as_ref().expect("every parameter reaches the loss");

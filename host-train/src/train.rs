@@ -3,9 +3,10 @@
 //! delays, then update the world model and the actor-critic; evaluate periodically in the
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
-use crate::engine;
+use crate::engine::{self, Diagnostics};
 use crate::learn::{AcState, BeliefKind, ImagConfig, update_slow};
-use crate::model::{HostModel, HostSampling};
+use crate::losses::WorldLoss;
+use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::replay::Replay;
 use candle_core::Var;
@@ -20,8 +21,125 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
 
-/// One update's figures: world-model loss parts, actor loss, critic loss, imagined return.
-type UpdateFigures = ([f32; 5], f32, f32, f32);
+/// One update's figures.
+#[derive(Clone, Copy, Debug, Default)]
+struct UpdateFigures {
+    wm: WorldLoss,
+    actor: f32,
+    critic: f32,
+    imag_return: f32,
+    /// Global gradient norms before clipping: world model, actor, critic.
+    grad_norms: [f32; 3],
+    return_scale: f32,
+    diagnostics: Diagnostics,
+}
+
+/// Named sets of the learner's settings: how the actor-critic learns, and the size of the
+/// training-only heads. `legacy` is the trainer before these settings existed (runs saved
+/// then resume with it); `dv3` is every DreamerV3 setting below except the learning rates;
+/// the others change one group of settings from `legacy` (the ablation of
+/// `plans/learner.toml`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerPreset {
+    /// Slow-critic targets, no regulariser, `R / S`, clamped actions, weights without the
+    /// discount, Adam eps 1e-8, one 96-unit layer per training-only head.
+    #[default]
+    Legacy,
+    /// Every DreamerV3 change: `heads`, `critic`, `actor` and Adam eps 1e-5 for the actor
+    /// and critic; learning rates as `legacy`.
+    Dv3,
+    /// `dv3` with DreamerV3's (2023) learning rates: world model 1e-4, actor and critic 3e-5.
+    Dv3Lr,
+    /// `legacy` with training-only heads of 2 layers of 128 units (2 x 256 doubled the update
+    /// time: 2.29 against 4.50 updates/s on one thread, measured side by side).
+    Heads,
+    /// `legacy` with fast-critic targets and the slow-critic regulariser (1.0).
+    Critic,
+    /// `legacy` with the actor baseline, the stop-gradient action rescale and the discount
+    /// in the imagination weights.
+    Actor,
+}
+
+impl LearnerPreset {
+    /// The name used in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            LearnerPreset::Legacy => "legacy",
+            LearnerPreset::Dv3 => "dv3",
+            LearnerPreset::Dv3Lr => "dv3-lr",
+            LearnerPreset::Heads => "heads",
+            LearnerPreset::Critic => "critic",
+            LearnerPreset::Actor => "actor",
+        }
+    }
+
+    /// The preset's settings and its (world-model, actor-critic) learning rates.
+    pub fn settings(self) -> (Learner, f64, f64) {
+        let legacy = Learner::default();
+        let heads = Learner { heads: HeadShape { units: 128, layers: 2 }, ..legacy };
+        let critic = Learner { fast_targets: true, slowreg: 1.0, ..legacy };
+        let actor = Learner {
+            actor_baseline: true,
+            action_rescale: true,
+            discount_weights: true,
+            ..legacy
+        };
+        let dv3 = Learner {
+            heads: heads.heads,
+            fast_targets: true,
+            slowreg: 1.0,
+            actor_baseline: true,
+            action_rescale: true,
+            discount_weights: true,
+            ac_eps: 1e-5,
+        };
+        let (wm, ac) = (3e-4, 8e-5);
+        match self {
+            LearnerPreset::Legacy => (legacy, wm, ac),
+            LearnerPreset::Dv3 => (dv3, wm, ac),
+            LearnerPreset::Dv3Lr => (dv3, 1e-4, 3e-5),
+            LearnerPreset::Heads => (heads, wm, ac),
+            LearnerPreset::Critic => (critic, wm, ac),
+            LearnerPreset::Actor => (actor, wm, ac),
+        }
+    }
+}
+
+/// How the actor-critic learns and how large the training-only heads are (none of it
+/// changes the exported blob). Field documentation: [`ImagConfig`], [`HeadShape`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Learner {
+    /// Shape of the reward, continuation and critic heads.
+    pub heads: HeadShape,
+    /// [`ImagConfig::fast_targets`].
+    pub fast_targets: bool,
+    /// [`ImagConfig::slowreg`].
+    pub slowreg: f64,
+    /// [`ImagConfig::actor_baseline`].
+    pub actor_baseline: bool,
+    /// [`ImagConfig::action_rescale`].
+    pub action_rescale: bool,
+    /// [`ImagConfig::discount_weights`].
+    pub discount_weights: bool,
+    /// Adam's epsilon for the actor and critic (the world model's stays 1e-8).
+    pub ac_eps: f64,
+}
+
+impl Default for Learner {
+    /// The `legacy` settings.
+    fn default() -> Self {
+        Learner {
+            heads: HeadShape::default(),
+            fast_targets: false,
+            slowreg: 0.0,
+            actor_baseline: false,
+            action_rescale: false,
+            discount_weights: false,
+            ac_eps: 1e-8,
+        }
+    }
+}
 
 /// Training methods.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -119,6 +237,12 @@ pub struct TrainConfig {
     /// this option existed trained with REINFORCE, and resume so.
     #[serde(default)]
     pub actor_backprop: bool,
+    /// The preset the learner settings came from (runs saved before presets: `legacy`).
+    #[serde(default)]
+    pub preset: LearnerPreset,
+    /// The learner's settings (runs saved before they existed: `legacy`'s).
+    #[serde(default)]
+    pub learner: Learner,
 }
 
 impl TrainConfig {
@@ -133,6 +257,32 @@ impl TrainConfig {
             Input::Stack { window: self.max_delay + 1 }
         } else {
             Input::Frames
+        }
+    }
+
+    /// Applies a learner preset: its settings and learning rates.
+    pub fn with_preset(mut self, preset: LearnerPreset) -> TrainConfig {
+        let (learner, wm_lr, ac_lr) = preset.settings();
+        self.preset = preset;
+        self.learner = learner;
+        self.wm_lr = wm_lr;
+        self.ac_lr = ac_lr;
+        self
+    }
+
+    /// The imagination settings of an update.
+    pub fn imagination(&self) -> ImagConfig {
+        let l = &self.learner;
+        ImagConfig {
+            horizon: self.horizon,
+            starts: self.imag_starts,
+            backprop: self.actor_backprop,
+            fast_targets: l.fast_targets,
+            slowreg: l.slowreg,
+            actor_baseline: l.actor_baseline,
+            action_rescale: l.action_rescale,
+            discount_weights: l.discount_weights,
+            ..ImagConfig::default()
         }
     }
 
@@ -168,7 +318,10 @@ impl TrainConfig {
             // DreamerV3's estimator for continuous actions.
             actor_backprop: true,
             model: ModelSize::Reference,
+            preset: LearnerPreset::default(),
+            learner: Learner::default(),
         };
+        c = c.with_preset(LearnerPreset::default());
         if quick {
             c.steps = c.steps.min(QUICK_STEPS);
             c.batch = 4;
@@ -198,8 +351,8 @@ pub struct Metrics {
     pub train_return: f64,
     /// Mean evaluation return (when evaluated at this row).
     pub eval_return: Option<f64>,
-    /// World-model loss parts: decoder, reward, continuation, dyn KL, rep KL.
-    pub wm: [f32; 5],
+    /// World-model loss parts.
+    pub wm: WorldLoss,
     /// Actor loss.
     pub actor_loss: f32,
     /// Critic loss.
@@ -209,6 +362,81 @@ pub struct Metrics {
     /// The run's replay ratio (replayed steps per environment step).
     #[serde(default)]
     pub train_ratio: f64,
+    /// Global gradient norms of the last update before clipping: world model, actor, critic.
+    #[serde(default)]
+    pub grad_norms: [f32; 3],
+    /// Entropy of the actor's Gaussian in imagination (nats per action vector).
+    #[serde(default)]
+    pub actor_entropy: f32,
+    /// The return scale `S` (EMA of the 5th-95th percentile range, at least 1).
+    #[serde(default)]
+    pub return_scale: f32,
+    /// Mean of the normalised advantages `(R - V) / S`.
+    #[serde(default)]
+    pub adv_mean: f32,
+    /// Standard deviation of the normalised advantages.
+    #[serde(default)]
+    pub adv_std: f32,
+    /// Mean predicted reward per imagined step.
+    #[serde(default)]
+    pub imag_reward: f32,
+    /// Mean reward per step of the last collected episode.
+    #[serde(default)]
+    pub real_reward: f32,
+}
+
+impl Metrics {
+    /// Imagined over real reward per step: above 1 the policy finds more reward in its
+    /// model than in the plant (`None` while the real reward is not positive).
+    pub fn imag_real_ratio(&self) -> Option<f32> {
+        (self.real_reward > 0.0).then(|| self.imag_reward / self.real_reward)
+    }
+}
+
+/// metrics.csv's header and one row per [`Metrics`]: the one place its columns are named.
+pub fn metrics_csv(rows: &[Metrics]) -> String {
+    let mut cols: Vec<&str> =
+        vec!["env_steps", "updates", "episodes", "train_return", "eval_return"];
+    cols.extend(WorldLoss::COLUMNS);
+    cols.extend([
+        "actor_loss",
+        "critic_loss",
+        "imag_return",
+        "train_ratio",
+        "wm_grad_norm",
+        "actor_grad_norm",
+        "critic_grad_norm",
+        "actor_entropy",
+        "return_scale",
+        "adv_mean",
+        "adv_std",
+        "imag_reward",
+        "real_reward",
+        "imag_real_ratio",
+    ]);
+    let mut csv = cols.join(",") + "\n";
+    for m in rows {
+        let mut v: Vec<String> = vec![
+            m.env_steps.to_string(),
+            m.updates.to_string(),
+            m.episodes.to_string(),
+            m.train_return.to_string(),
+            m.eval_return.map_or(String::new(), |v| v.to_string()),
+        ];
+        v.extend(m.wm.values().iter().map(|x| x.to_string()));
+        v.extend([m.actor_loss, m.critic_loss, m.imag_return].iter().map(|x| x.to_string()));
+        v.push(m.train_ratio.to_string());
+        v.extend(m.grad_norms.iter().map(|x| x.to_string()));
+        v.extend(
+            [m.actor_entropy, m.return_scale, m.adv_mean, m.adv_std, m.imag_reward, m.real_reward]
+                .iter()
+                .map(|x| x.to_string()),
+        );
+        v.push(m.imag_real_ratio().map_or(String::new(), |r| r.to_string()));
+        debug_assert_eq!(v.len(), cols.len());
+        csv.push_str(&(v.join(",") + "\n"));
+    }
+    csv
 }
 
 /// The run's mutable state (all of it goes into a checkpoint).
@@ -297,14 +525,24 @@ impl Trainer {
             }
             dims.obs = window * (dims.obs + 1);
         }
-        let mut model = HostModel::random(dims, cfg.seed).map_err(err)?;
+        let heads = cfg.learner.heads;
+        if heads.layers == 0 || heads.layers > 4 || heads.units > 1024 {
+            return Err(format!(
+                "training-only heads of {} layers of {} units: use 1 to 4 layers of at most 1024 units (0: the model's hidden width)",
+                heads.layers, heads.units
+            ));
+        }
+        let mut model = HostModel::random_with_heads(dims, heads, cfg.seed).map_err(err)?;
         model.input = input;
         let wm_opt =
             Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0).map_err(err)?;
-        let actor_opt =
-            Adam::new(group(&model, |n| n.starts_with("actor.")), cfg.ac_lr, 100.0).map_err(err)?;
+        let eps = cfg.learner.ac_eps;
+        let actor_opt = Adam::new(group(&model, |n| n.starts_with("actor.")), cfg.ac_lr, 100.0)
+            .map_err(err)?
+            .with_eps(eps);
         let critic_opt = Adam::new(group(&model, |n| n.starts_with("critic.")), cfg.ac_lr, 100.0)
-            .map_err(err)?;
+            .map_err(err)?
+            .with_eps(eps);
         let ac = AcState { slow: model.critic_params(), range_ema: 0.0 };
         Ok(Trainer {
             rng: SimRng::new(cfg.seed, 0x7A1),
@@ -421,12 +659,7 @@ impl Trainer {
             &mut self.rng,
             threads,
         );
-        let imag = ImagConfig {
-            horizon: self.cfg.horizon,
-            starts: self.cfg.imag_starts,
-            backprop: self.cfg.actor_backprop,
-            ..ImagConfig::default()
-        };
+        let imag = self.cfg.imagination();
         let out = engine::actor_critic(
             &self.model,
             &params,
@@ -437,14 +670,22 @@ impl Trainer {
             threads,
         )
         .map_err(err)?;
-        self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
+        let wm_norm = self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         // Actor and critic gradients are disjoint (the critic learns on detached features,
-        // the actor's returns use the slow critic), so one backward pass serves both.
-        self.actor_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
-        self.critic_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
+        // the actor's returns use a constant critic), so one backward pass serves both.
+        let actor_norm = self.actor_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
+        let critic_norm = self.critic_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
         update_slow(&self.model, &mut self.ac).map_err(err)?;
         self.updates += 1;
-        Ok(Some((wm.parts, out.actor, out.critic, out.mean_return)))
+        Ok(Some(UpdateFigures {
+            wm: wm.parts,
+            actor: out.actor,
+            critic: out.critic,
+            imag_return: out.mean_return,
+            grad_norms: [wm_norm as f32, actor_norm as f32, critic_norm as f32],
+            return_scale: out.scale as f32,
+            diagnostics: out.diagnostics,
+        }))
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
@@ -458,7 +699,7 @@ impl Trainer {
         }
         self.episodes += 1;
         self.env_steps += summary.episodes.iter().map(|e| e.steps).sum::<u64>();
-        let mut last = ([0.0; 5], 0.0, 0.0, 0.0);
+        let mut last = UpdateFigures::default();
         while self.updates < self.env_steps / self.cfg.train_every {
             // Until the replay holds one window there is nothing to learn from; the updates
             // owed are made once it does.
@@ -475,17 +716,26 @@ impl Trainer {
         } else {
             None
         };
+        let steps: u64 = summary.episodes.iter().map(|e| e.steps).sum();
         let m = Metrics {
             env_steps: self.env_steps,
             updates: self.updates,
             episodes: self.episodes,
             train_return: summary.mean_return,
             eval_return,
-            wm: last.0,
-            actor_loss: last.1,
-            critic_loss: last.2,
-            imag_return: last.3,
+            wm: last.wm,
+            actor_loss: last.actor,
+            critic_loss: last.critic,
+            imag_return: last.imag_return,
             train_ratio: self.cfg.train_ratio(),
+            grad_norms: last.grad_norms,
+            actor_entropy: last.diagnostics.entropy,
+            return_scale: last.return_scale,
+            adv_mean: last.diagnostics.adv_mean,
+            adv_std: last.diagnostics.adv_std,
+            imag_reward: last.diagnostics.imag_reward,
+            real_reward: (summary.mean_return * summary.episodes.len() as f64 / steps.max(1) as f64)
+                as f32,
         };
         self.metrics.push(m.clone());
         Ok(m)
@@ -499,28 +749,7 @@ impl Trainer {
             .map(|m| serde_json::to_string(m).unwrap_or_default() + "\n")
             .collect();
         write_atomic(&dir.join("metrics.jsonl"), jsonl.as_bytes()).map_err(err)?;
-        let mut csv = String::from(
-            "env_steps,updates,episodes,train_return,eval_return,wm_dec,wm_rew,wm_cont,wm_dyn,wm_rep,actor_loss,critic_loss,imag_return,train_ratio\n",
-        );
-        for m in &self.metrics {
-            csv.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                m.env_steps,
-                m.updates,
-                m.episodes,
-                m.train_return,
-                m.eval_return.map_or(String::new(), |v| v.to_string()),
-                m.wm[0],
-                m.wm[1],
-                m.wm[2],
-                m.wm[3],
-                m.wm[4],
-                m.actor_loss,
-                m.critic_loss,
-                m.imag_return,
-                m.train_ratio
-            ));
-        }
+        let csv = metrics_csv(&self.metrics);
         write_atomic(&dir.join("metrics.csv"), csv.as_bytes()).map_err(err)?;
         let eval: Vec<(f64, f64)> = self
             .metrics
@@ -614,8 +843,8 @@ pub fn train_to_end(
         bar.set_message(format!(
             "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
             last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
-            m.wm[0],
-            m.wm[3],
+            m.wm.dec,
+            m.wm.dyn_kl,
             m.actor_loss,
             m.critic_loss
         ));

@@ -9,7 +9,7 @@ use firmware_sim::models::default_blob;
 use firmware_sim::rng::SimRng;
 use host_train::engine::{self, Latents};
 use host_train::learn::{self, AcState, BeliefKind, ImagConfig};
-use host_train::model::{HostModel, HostSampling, LatentT};
+use host_train::model::{HeadShape, HostModel, HostSampling, LatentT};
 use host_train::replay::{Batch, Replay};
 
 fn replay() -> Replay {
@@ -24,7 +24,15 @@ fn replay() -> Replay {
 }
 
 fn model() -> HostModel {
-    let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
+    model_with(HeadShape::default())
+}
+
+/// Training-only heads of two layers of 40 units (five 8-lane chunks): the layers the
+/// reference's one 96-unit layer does not have.
+const DEEP_HEADS: HeadShape = HeadShape { units: 40, layers: 2 };
+
+fn model_with(heads: HeadShape) -> HostModel {
+    let m = HostModel::from_blob_with_heads(&default_blob(17, 6), heads, 1).unwrap();
     // Non-zero output layers for the reward and critic heads (DreamerV3 starts them at zero,
     // which would leave their first layers without a gradient to compare).
     for name in ["reward.w2", "critic.w2"] {
@@ -62,6 +70,38 @@ fn batch(r: &Replay, seed: u64) -> Batch {
     r.sample(&mut SimRng::new(seed, 0), 8, 32).unwrap()
 }
 
+/// The world-model loss with two-layer training-only heads: loss, parts and every gradient
+/// as candle's.
+#[test]
+fn world_model_with_deep_heads_equals_candle() {
+    let r = replay();
+    let m = model_with(DEEP_HEADS);
+    assert!(m.names.iter().any(|n| n == "reward.h2.w"), "the heads have a second layer");
+    let params = engine::snapshot(&m).unwrap();
+    let batch = batch(&r, 13);
+    let mut rng_c = SimRng::new(4, 0);
+    let mut rng_t = rng_c.clone();
+    let out = learn::world_loss(&m, &batch, &mut rng_c).unwrap();
+    let grads = out.loss.backward().unwrap();
+    let step = engine::world_step(&m, &params, &batch, &mut rng_t, 1);
+    let loss = out.loss.to_scalar::<f32>().unwrap();
+    assert!((loss - step.loss).abs() < 1e-4 * loss.abs().max(1.0), "loss {loss} vs {}", step.loss);
+    let mut checked = 0;
+    for (i, name) in m.names.iter().enumerate() {
+        if !HostModel::is_world_model(name) {
+            continue;
+        }
+        let (Some(c), Some(t)) = (grads.get(m.vars[i].as_tensor()), step.grads[i].as_ref()) else {
+            panic!("{name}: gradient missing")
+        };
+        let e = rel(t, &flat(c));
+        assert!(e < 2e-3, "{name}: relative gradient error {e}");
+        checked += 1;
+    }
+    // Reward and continuation heads: 8 tensors each, with the device's world model.
+    assert!(checked >= 25 + 6, "{checked} world-model gradients compared");
+}
+
 #[test]
 fn world_model_loss_gradients_and_beliefs_equal_candle() {
     let r = replay();
@@ -77,7 +117,7 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
     let loss = out.loss.to_scalar::<f32>().unwrap();
     assert!((loss - step.loss).abs() < 1e-4 * loss.abs().max(1.0), "loss {loss} vs {}", step.loss);
     for k in 0..5 {
-        let (a, c) = (step.parts[k], out.parts[k]);
+        let (a, c) = (step.parts.values()[k], out.parts.values()[k]);
         assert!((a - c).abs() < 1e-4 * c.abs().max(1.0), "part {k}: {a} vs {c}");
     }
     let mut checked = 0;
@@ -157,8 +197,27 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
 }
 
 fn actor_critic_equal(backprop: bool) {
+    actor_critic_equal_with(ImagConfig { backprop, ..ImagConfig::default() }, HeadShape::default());
+}
+
+/// Every DreamerV3 option at once (fast targets, the slow regulariser, the baseline, the
+/// action rescale, the discounted weights) with two-layer heads.
+fn dv3(backprop: bool) -> ImagConfig {
+    ImagConfig {
+        backprop,
+        fast_targets: true,
+        slowreg: 1.0,
+        actor_baseline: true,
+        action_rescale: true,
+        discount_weights: true,
+        ..ImagConfig::default()
+    }
+}
+
+fn actor_critic_equal_with(base: ImagConfig, heads: HeadShape) {
+    let backprop = base.backprop;
     let r = replay();
-    let m = model();
+    let m = model_with(heads);
     let params = engine::snapshot(&m).unwrap();
     let batch = batch(&r, 12);
     let mut rng = SimRng::new(5, 0);
@@ -168,9 +227,12 @@ fn actor_critic_equal(backprop: bool) {
         learn::beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &rows)
             .unwrap();
     let latents = Latents { deter: flat(&starts.deter), stoch: flat(&starts.stoch), n: rows.len() };
-    let cfg = ImagConfig { starts: rows.len(), backprop, ..ImagConfig::default() };
-    let mut ac_c = AcState { slow: m.critic_params(), range_ema: 3.0 };
-    let mut ac_t = AcState { slow: m.critic_params(), range_ema: 3.0 };
+    let cfg = ImagConfig { starts: rows.len(), ..base };
+    // A slow critic that differs from the critic, so that fast and slow targets differ and
+    // the regulariser pulls somewhere.
+    let slow: Vec<Tensor> = m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect();
+    let mut ac_c = AcState { slow: slow.clone(), range_ema: 3.0 };
+    let mut ac_t = AcState { slow: slow.clone(), range_ema: 3.0 };
     let mut rc = SimRng::new(6, 0);
     let mut rt = rc.clone();
     let oc = learn::actor_critic(&m, &starts, &mut ac_c, &cfg, &mut rc).unwrap();
@@ -199,10 +261,12 @@ fn actor_critic_equal(backprop: bool) {
         assert!(e < 5e-3, "{name} (backprop {backprop}): relative gradient error {e}");
         checked += 1;
     }
-    assert_eq!(checked, 10);
+    let expected =
+        m.names.iter().filter(|n| n.starts_with("actor.") || n.starts_with("critic.")).count();
+    assert_eq!(checked, expected);
     assert_eq!(rc.uniform(), rt.uniform(), "random streams diverged");
     // Two threads give the same numbers as one (the parts are the same either way).
-    let mut ac_2 = AcState { slow: m.critic_params(), range_ema: 3.0 };
+    let mut ac_2 = AcState { slow, range_ema: 3.0 };
     let o2 =
         engine::actor_critic(&m, &params, &latents, &mut ac_2, &cfg, &mut SimRng::new(6, 0), 2)
             .unwrap();
@@ -219,4 +283,56 @@ fn reinforce_actor_critic_equals_candle() {
 #[test]
 fn backprop_actor_critic_equals_candle() {
     actor_critic_equal(true);
+}
+
+#[test]
+fn dv3_reinforce_actor_critic_equals_candle() {
+    actor_critic_equal_with(dv3(false), DEEP_HEADS);
+}
+
+#[test]
+fn dv3_backprop_actor_critic_equals_candle() {
+    actor_critic_equal_with(dv3(true), DEEP_HEADS);
+}
+
+/// Each DreamerV3 option changes the losses on its own (so the comparisons above are not
+/// comparisons of options that do nothing).
+#[test]
+fn each_option_changes_the_losses() {
+    let r = replay();
+    let m = model_with(DEEP_HEADS);
+    let params = engine::snapshot(&m).unwrap();
+    let batch = batch(&r, 12);
+    let mut rng = SimRng::new(5, 0);
+    let step = engine::world_step(&m, &params, &batch, &mut rng, 1);
+    let rows: Vec<usize> = (0..32).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
+    let starts = engine::beliefs(
+        &m,
+        &params,
+        &batch,
+        &step,
+        BeliefKind::Delayed(10),
+        HostSampling::Sample,
+        &rows,
+    );
+    let slow: Vec<Tensor> = m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect();
+    let run = |cfg: ImagConfig| {
+        let mut ac = AcState { slow: slow.clone(), range_ema: 3.0 };
+        let cfg = ImagConfig { starts: rows.len(), ..cfg };
+        engine::actor_critic(&m, &params, &starts, &mut ac, &cfg, &mut SimRng::new(6, 0), 1)
+            .unwrap()
+    };
+    let base = ImagConfig { backprop: true, ..ImagConfig::default() };
+    let b = run(base);
+    let options = [
+        ("fast_targets", ImagConfig { fast_targets: true, ..base }),
+        ("slowreg", ImagConfig { slowreg: 1.0, ..base }),
+        ("actor_baseline", ImagConfig { actor_baseline: true, ..base }),
+        ("action_rescale", ImagConfig { action_rescale: true, ..base }),
+        ("discount_weights", ImagConfig { discount_weights: true, ..base }),
+    ];
+    for (name, cfg) in options {
+        let o = run(cfg);
+        assert!(o.grads != b.grads, "{name} changes no gradient");
+    }
 }

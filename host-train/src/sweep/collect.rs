@@ -210,7 +210,7 @@ pub fn collect(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             row.part,
             row.task,
-            row.method.name(),
+            format!("{}{}", row.method.name(), learner_suffix(row.learner)),
             trained_on(row),
             row.eval.agent.name(),
             row.eval.delay,
@@ -265,7 +265,7 @@ pub fn collect(
         let seeds: Vec<String> = s.returns.iter().map(|(_, v)| format!("{v:.0}")).collect();
         md.push_str(&format!(
             "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} |\n",
-            row.method.name(),
+            format!("{}{}", row.method.name(), learner_suffix(row.learner)),
             trained_on(row),
             row.eval.delay,
             row.eval.agent.name(),
@@ -339,10 +339,11 @@ pub fn collect(
     for task in tasks {
         let mut groups: Vec<(String, Vec<&str>)> = Vec::new();
         for r in grid.runs.iter().filter(|r| r.task == task && results.contains_key(&r.id)) {
+            let method = format!("{}{}", r.method.name(), learner_suffix(r.learner));
             let name = if trains_undelayed(r.method) {
-                format!("{} (no delay)", r.method.name())
+                format!("{method} (no delay)")
             } else {
-                format!("{} ({})", r.method.name(), r.delay)
+                format!("{method} ({})", r.delay)
             };
             match groups.iter_mut().find(|g| g.0 == name) {
                 Some(g) => g.1.push(&r.id),
@@ -387,9 +388,19 @@ fn trained_on(row: &Row) -> String {
     if trains_undelayed(row.method) { "none".into() } else { row.train.clone() }
 }
 
-/// `method@train` (the short name of a row's cell).
+/// `method@train`, with `#learner` for a preset other than the default (the short name of
+/// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
-    format!("{}@{}", row.method.name(), row.train)
+    format!("{}@{}{}", row.method.name(), row.train, learner_suffix(row.learner))
+}
+
+/// `#name` of a learner preset other than the default, else nothing.
+fn learner_suffix(p: crate::train::LearnerPreset) -> String {
+    if p == crate::train::LearnerPreset::default() {
+        String::new()
+    } else {
+        format!("#{}", p.name())
+    }
 }
 
 #[cfg(test)]
@@ -435,6 +446,7 @@ part = "hidden"
             env_steps: grid.plan.steps,
             updates: 1,
             train_ratio: 1.0,
+            learner: spec.learner,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

@@ -23,6 +23,11 @@
 //! method = "undelayed"
 //! eval = ["fixed:0"]
 //!
+//! [[part.cell]]              # the same method with other learner settings
+//! method = "da"
+//! learner = "dv3"            # a `host-train train --learner` preset (default: the part's,
+//!                            # else the trainer's default)
+//!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
 //! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
@@ -37,9 +42,10 @@
 //! `scripts/results.sh` does. Rows are compared (Welch) against the part's `reference`
 //! (`"METHOD"` or `"METHOD@TRAIN-DELAY"`; default `da` at the part's training delay) at the
 //! same evaluation delay. A `[[gap]]` tests whether `a - b` in `part` equals `a - b` in
-//! `base` (a Welch-Satterthwaite contrast over the four rows' seeds).
+//! `base` (a Welch-Satterthwaite contrast over the four rows' seeds). A cell label may name
+//! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
-use crate::train::Method;
+use crate::train::{LearnerPreset, Method};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::Task;
@@ -138,6 +144,8 @@ pub struct Part {
     /// Methods with the part's defaults (shorthand for cells).
     #[serde(default)]
     pub methods: Vec<Method>,
+    /// Default learner preset of the part's cells (default: the trainer's).
+    pub learner: Option<LearnerPreset>,
     /// Cells with their own settings.
     #[serde(default, rename = "cell")]
     pub cells: Vec<CellSpec>,
@@ -157,6 +165,8 @@ pub struct CellSpec {
     pub eval: Option<Vec<String>>,
     /// Window D (default: 10, or the smallest supported window covering the delay's maximum).
     pub max_delay: Option<u32>,
+    /// Learner preset (default: the part's).
+    pub learner: Option<LearnerPreset>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -218,6 +228,8 @@ pub struct RunSpec {
     pub max_delay: u32,
     /// Seed.
     pub seed: u64,
+    /// Learner preset.
+    pub learner: LearnerPreset,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -233,6 +245,8 @@ pub struct Row {
     pub method: Method,
     /// Training delay.
     pub train: String,
+    /// Learner preset.
+    pub learner: LearnerPreset,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -278,20 +292,35 @@ fn default_window(delay: &str) -> u32 {
     }
 }
 
-/// A cell label, `METHOD` or `METHOD@TRAIN-DELAY`: the method, and the training delay
-/// (`default_train` when the label has none).
-fn parse_cell(label: &str, default_train: Option<&String>) -> Option<(Method, Option<String>)> {
+/// A parsed cell label.
+struct CellLabel {
+    method: Method,
+    /// Training delay (`None`: any).
+    train: Option<String>,
+    /// Learner preset (`None`: any).
+    learner: Option<LearnerPreset>,
+}
+
+/// A cell label, `METHOD`, `METHOD@TRAIN-DELAY`, either with `#LEARNER`: the method, the
+/// training delay (`default_train` when the label has none) and the learner preset.
+fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> {
+    let (label, learner) = match label.split_once('#') {
+        Some((l, p)) => (l, Some(<LearnerPreset as clap::ValueEnum>::from_str(p, false).ok()?)),
+        None => (label, None),
+    };
     let (m, t) = match label.split_once('@') {
         Some((m, t)) => (m, Some(t.to_string())),
         None => (label, default_train.cloned()),
     };
-    let m = <Method as clap::ValueEnum>::from_str(m, false).ok()?;
-    Some((m, t))
+    let method = <Method as clap::ValueEnum>::from_str(m, false).ok()?;
+    Some(CellLabel { method, train: t, learner })
 }
 
-/// Whether a row is the cell `(method, train)` (any training delay when `train` is `None`).
-fn is_cell(row: &Row, method: Method, train: Option<&String>) -> bool {
-    row.method == method && train.is_none_or(|t| &row.train == t)
+/// Whether a row is the cell (any training delay or learner where the label has none).
+fn is_cell(row: &Row, cell: &CellLabel) -> bool {
+    row.method == cell.method
+        && cell.train.as_ref().is_none_or(|t| &row.train == t)
+        && cell.learner.is_none_or(|p| row.learner == p)
 }
 
 /// Whether a method trains without delays (undelayed, and da-inference, which deploys that
@@ -362,7 +391,13 @@ impl Grid {
             let mut cells: Vec<CellSpec> = part
                 .methods
                 .iter()
-                .map(|&method| CellSpec { method, train: None, eval: None, max_delay: None })
+                .map(|&method| CellSpec {
+                    method,
+                    train: None,
+                    eval: None,
+                    max_delay: None,
+                    learner: None,
+                })
                 .collect();
             cells.extend(part.cells.iter().cloned());
             if cells.is_empty() {
@@ -386,6 +421,7 @@ impl Grid {
                     ));
                 }
                 let max_delay = cell.max_delay.unwrap_or_else(|| default_window(&train));
+                let learner = cell.learner.or(part.learner).unwrap_or_default();
                 let ctx = |e: String| format!("part `{}`, {}: {e}", part.name, cell.method.name());
                 if !firmware_sim::models::SUPPORTED_D.contains(&max_delay) {
                     return Err(ctx(format!(
@@ -418,6 +454,12 @@ impl Grid {
                     Some(d) if d != default_window(&train) => format!("{base}.d{d}"),
                     _ => base,
                 };
+                // Runs at the default preset keep the ids they had before presets existed.
+                let base = if learner == LearnerPreset::default() {
+                    base
+                } else {
+                    format!("{base}.{}", learner.name())
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -429,6 +471,7 @@ impl Grid {
                             delay: train.clone(),
                             max_delay,
                             seed,
+                            learner,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -441,9 +484,12 @@ impl Grid {
                     ids.push(id);
                 }
                 for e in evals {
-                    let dup = rows[first_row..]
-                        .iter()
-                        .any(|r| r.method == cell.method && r.train == train && r.eval == e);
+                    let dup = rows[first_row..].iter().any(|r| {
+                        r.method == cell.method
+                            && r.train == train
+                            && r.learner == learner
+                            && r.eval == e
+                    });
                     if dup {
                         return Err(ctx(format!(
                             "the cell {}@{train} evaluated under {} is listed twice",
@@ -456,6 +502,7 @@ impl Grid {
                         task: task.clone(),
                         method: cell.method,
                         train: train.clone(),
+                        learner,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -464,13 +511,17 @@ impl Grid {
                 }
             }
             // The reference cell: named, or da at the part's training delay.
-            let (ref_method, ref_train) = match &part.reference {
+            let reference = match &part.reference {
                 Some(r) => parse_cell(r, part.train.as_ref()).ok_or_else(|| {
                     format!("part `{}`: reference `{r}` names no method", part.name)
                 })?,
-                None => (Method::Da, part.train.clone()),
+                None => CellLabel {
+                    method: Method::Da,
+                    train: part.train.clone(),
+                    learner: Some(part.learner.unwrap_or_default()),
+                },
             };
-            let is_ref = |r: &Row| is_cell(r, ref_method, ref_train.as_ref());
+            let is_ref = |r: &Row| is_cell(r, &reference);
             if part.reference.is_some() && !rows[first_row..].iter().any(is_ref) {
                 return Err(format!(
                     "part `{}`: the reference `{}` is not one of its cells",
@@ -506,12 +557,12 @@ impl Grid {
                     .iter()
                     .position(|p| &p.name == part_name)
                     .ok_or_else(|| ctx(format!("no part `{part_name}`")))?;
-                let (method, train) = parse_cell(label, plan.parts[p].train.as_ref())
+                let cell = parse_cell(label, plan.parts[p].train.as_ref())
                     .ok_or_else(|| ctx(format!("`{label}` names no method")))?;
                 let matches: Vec<usize> = part_rows[p]
                     .clone()
                     .filter(|&j| {
-                        is_cell(&rows[j], method, train.as_ref())
+                        is_cell(&rows[j], &cell)
                             && spec.eval.as_ref().is_none_or(|e| &rows[j].eval.delay == e)
                     })
                     .collect();
@@ -527,7 +578,7 @@ impl Grid {
                     }
                     _ => {
                         return Err(ctx(format!(
-                            "`{label}` in part `{part_name}` has {} rows; name one with `eval` or `METHOD@TRAIN-DELAY`",
+                            "`{label}` in part `{part_name}` has {} rows; name one with `eval`, `METHOD@TRAIN-DELAY` or `METHOD#LEARNER`",
                             matches.len()
                         )));
                     }

@@ -63,6 +63,9 @@ pub struct RunResult {
     pub updates: u64,
     /// Replay ratio.
     pub train_ratio: f64,
+    /// Learner preset (runs before presets: `legacy`).
+    #[serde(default)]
+    pub learner: crate::train::LearnerPreset,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -102,7 +105,7 @@ impl RunResult {
 pub struct RunOptions {
     /// `--quick`: a few hundred steps, tiny batches, one short evaluation episode.
     pub quick: bool,
-    /// Also copy each finished run's `result.json` and `metrics.csv` here
+    /// Also copy each finished run's `result.json`, `metrics.csv` and `model.blob` here
     /// (`<publish>/runs/<id>/`), e.g. into the repository's results folder.
     pub publish: Option<PathBuf>,
     /// Show the trainer's progress bar.
@@ -235,7 +238,9 @@ pub fn run_one(
     if let Some(publish) = &opts.publish {
         let to = run_dir(publish, &spec.id);
         std::fs::create_dir_all(&to).map_err(|e| format!("{}: {e}", to.display()))?;
-        for f in ["result.json", "metrics.csv"] {
+        // The blob too, so that every number of a table can be re-evaluated from the
+        // published files (`firmware-sim run --model <published run>/model.blob`).
+        for f in ["result.json", "metrics.csv", "model.blob"] {
             let bytes = std::fs::read(dir.join(f)).map_err(|e| format!("{f}: {e}"))?;
             write_atomic(&to.join(f), &bytes).map_err(|e| e.to_string())?;
         }
@@ -258,23 +263,26 @@ fn train(
             || c.delay != spec.delay
             || c.seed != spec.seed
             || c.max_delay != spec.max_delay
+            || c.preset != spec.learner
             || c.time_limit.is_some() != opts.quick
         {
             return Err(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
                 c.delay,
                 c.seed,
                 c.max_delay,
+                c.preset.name(),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             ));
         }
         t
     } else {
         let mut cfg =
-            TrainConfig::new(&spec.task, &spec.delay, spec.method, steps, spec.seed, opts.quick);
+            TrainConfig::new(&spec.task, &spec.delay, spec.method, steps, spec.seed, opts.quick)
+                .with_preset(spec.learner);
         cfg.max_delay = spec.max_delay;
         Trainer::new(cfg)?
     };
@@ -306,6 +314,7 @@ fn train(
         env_steps: t.env_steps,
         updates: t.updates,
         train_ratio: t.cfg.train_ratio(),
+        learner: t.cfg.preset,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
