@@ -45,6 +45,55 @@ pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
     })
 }
 
+/// Reads `DIR` or `NAME=DIR`: one column of the run's metrics.csv (any of its columns, e.g.
+/// `imag_real_ratio`, `actor_grad_norm`, `actor_entropy`) against env steps, skipping rows
+/// where it is empty; with `until`, only rows at or before that many env steps. Works on a
+/// published sweep run too (it has metrics.csv and no checkpoints).
+pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve, String> {
+    let (name, dir) = match arg.split_once('=') {
+        Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
+        None => (None, PathBuf::from(arg)),
+    };
+    let path = dir.join("metrics.csv");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |c: &str| header.iter().position(|h| *h == c);
+    let (Some(steps_at), Some(at)) = (col("env_steps"), col(metric)) else {
+        return Err(format!(
+            "{}: no column `{metric}`; it has: {}",
+            path.display(),
+            header.join(", ")
+        ));
+    };
+    let mut points = Vec::new();
+    let mut last_steps = 0;
+    for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let cells: Vec<&str> = line.split(',').collect();
+        let bad = || format!("{} line {}: not a metrics row", path.display(), i + 2);
+        let steps: u64 = cells.get(steps_at).and_then(|c| c.parse().ok()).ok_or_else(bad)?;
+        if until.is_some_and(|u| steps > u) {
+            continue;
+        }
+        last_steps = steps;
+        match cells.get(at).copied() {
+            Some("") | None => {}
+            Some(c) => {
+                let v: f64 = c.parse().map_err(|_| bad())?;
+                if v.is_finite() {
+                    points.push((steps as f64, v));
+                }
+            }
+        }
+    }
+    let label = match name {
+        Some(n) => n,
+        None => method_of(&dir).unwrap_or_else(|| dir.display().to_string()),
+    };
+    Ok(Curve { label, env_steps: last_steps, eval: points })
+}
+
 /// The method named in the run's latest checkpoint.
 fn method_of(dir: &Path) -> Option<String> {
     let latest = std::fs::read_to_string(dir.join("latest")).ok()?;
@@ -80,19 +129,30 @@ pub fn table_csv(curves: &[Curve]) -> String {
     s
 }
 
-/// Reads the runs, writes the PNG and the CSV next to it, prints the table.
-pub fn run(args: &[String], out: &Path, until: Option<u64>) -> Result<(), String> {
-    let curves = args.iter().map(|a| read_curve(a, until)).collect::<Result<Vec<_>, _>>()?;
+/// Reads the runs, writes the PNG and the CSV next to it, prints the table: the evaluation
+/// return, or with `metric` that metrics.csv column (the table's "final" and "best" are then
+/// its last and largest value).
+pub fn run(
+    args: &[String],
+    out: &Path,
+    until: Option<u64>,
+    metric: Option<&str>,
+) -> Result<(), String> {
+    let curves = args
+        .iter()
+        .map(|a| match metric {
+            Some(m) => read_metric(a, m, until),
+            None => read_curve(a, until),
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let series: Vec<(&str, Vec<(f64, f64)>)> =
         curves.iter().map(|c| (c.label.as_str(), c.eval.clone())).collect();
-    firmware_sim::plot::write_curve(
-        out,
-        "evaluation return by method",
-        "environment steps",
-        "mean evaluation return",
-        &series,
-    )
-    .map_err(|e| e.to_string())?;
+    let (title, y) = match metric {
+        Some(m) => (format!("{m} by run"), m.to_string()),
+        None => ("evaluation return by method".into(), "mean evaluation return".into()),
+    };
+    firmware_sim::plot::write_curve(out, &title, "environment steps", &y, &series)
+        .map_err(|e| e.to_string())?;
     let csv = table_csv(&curves);
     let csv_path = out.with_extension("csv");
     write_atomic(&csv_path, csv.as_bytes()).map_err(|e| e.to_string())?;

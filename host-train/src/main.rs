@@ -61,6 +61,10 @@ enum Command {
         /// Only evaluations at or before this many env steps (compare equal budgets).
         #[arg(long)]
         until: Option<u64>,
+        /// Plot this metrics.csv column instead of the evaluation return (e.g.
+        /// imag_real_ratio, actor_entropy, return_scale, adv_std, actor_grad_norm, wm_dyn).
+        #[arg(long)]
+        metric: Option<String>,
     },
     /// Run a grid of trainings from a plan file (tasks x delays x methods x seeds), each
     /// final blob evaluated as the plan says; locally with --jobs workers, or as a Slurm job
@@ -614,7 +618,9 @@ fn main() {
             Ok(())
         }),
         Command::Inspect { blob } => inspect(&blob),
-        Command::Compare { runs, out, until } => host_train::compare::run(&runs, &out, until),
+        Command::Compare { runs, out, until, metric } => {
+            host_train::compare::run(&runs, &out, until, metric.as_deref())
+        }
         Command::Bench { reps, json, reference_only, tape_only, starts, .. } => {
             host_train::bench::run(reps.max(1), reference_only, tape_only, starts)
                 .map_err(|e| e.to_string())

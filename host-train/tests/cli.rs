@@ -267,3 +267,62 @@ fn resume_refuses_a_run_with_other_dims() {
     assert_eq!(o.status.code(), Some(2));
     assert!(err(&o).contains("dims"), "{}", err(&o));
 }
+
+/// A dv3-preset run (two-layer heads, DreamerV3's critic and actor): resumes exactly, writes
+/// the diagnostics into metrics.csv, and `compare --metric` plots any of its columns.
+#[test]
+fn dv3_learner_resumes_exactly_and_logs_its_diagnostics() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |out: &str, steps: &str| {
+        let args = ["train", "--quick", "--learner", "dv3", "--seed", "3", "--steps", steps];
+        let o = ht(&[&args[..], &["--out", out]].concat(), dir.path());
+        assert!(o.status.success(), "{}", err(&o));
+    };
+    run("a", "200");
+    run("b", "100");
+    let o = ht(&["train", "--resume", "b", "--steps", "200"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let read = |p: &str| std::fs::read(dir.path().join(p)).unwrap();
+    assert_eq!(read("a/model.blob"), read("b/model.blob"), "resumed dv3 run differs");
+    assert_eq!(read("a/metrics.csv"), read("b/metrics.csv"));
+    // Not the legacy run under another name.
+    let o = ht(&["train", "--quick", "--seed", "3", "--steps", "200", "--out", "l"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    assert_ne!(read("a/metrics.csv"), read("l/metrics.csv"));
+    let csv = String::from_utf8(read("a/metrics.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let last: Vec<&str> = csv.lines().last().unwrap().split(',').collect();
+    assert_eq!(header.len(), last.len());
+    for col in [
+        "wm_grad_norm",
+        "actor_grad_norm",
+        "critic_grad_norm",
+        "actor_entropy",
+        "return_scale",
+        "adv_mean",
+        "adv_std",
+        "imag_reward",
+        "real_reward",
+    ] {
+        let i = header.iter().position(|h| *h == col).unwrap_or_else(|| panic!("no {col}"));
+        let v: f64 = last[i].parse().unwrap_or_else(|_| panic!("{col}: {}", last[i]));
+        assert!(v.is_finite(), "{col} = {v}");
+        if col.ends_with("grad_norm") || col == "return_scale" {
+            assert!(v > 0.0, "{col} = {v}");
+        }
+    }
+    let o = ht(
+        &["compare", "a", "legacy=l", "--metric", "actor_entropy", "--out", "c/e.png"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let table = std::fs::read_to_string(dir.path().join("c/e.csv")).unwrap();
+    assert!(table.lines().nth(2).unwrap().starts_with("legacy,200,"), "{table}");
+    let o = ht(&["compare", "a", "--metric", "no_such_column", "--out", "c/x.png"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("no column `no_such_column`"), "{}", err(&o));
+    // Out-of-range head settings are refused before any work.
+    let o = ht(&["train", "--quick", "--head-layers", "0", "--out", "z"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("--head-layers 0 is out of range"), "{}", err(&o));
+}

@@ -95,12 +95,16 @@ fn local_pool_runs_skips_resumes_and_collects() {
     assert!(out.contains("0 finished now, 6 already finished"), "{out}");
     assert_eq!(before, read(&d.join("a/runs").join(RUNS[0]).join("result.json")));
 
-    // The published files alone (result.json + metrics.csv per run) collect to the same table.
-    let published: Vec<String> = std::fs::read_dir(d.join("pub/runs").join(RUNS[0]))
+    // The published files alone (result.json + metrics.csv per run) collect to the same table;
+    // the run's blob is published beside them, byte-equal to the run's own.
+    let mut published: Vec<String> = std::fs::read_dir(d.join("pub/runs").join(RUNS[0]))
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(published.len(), 2, "{published:?}");
+    published.sort();
+    assert_eq!(published, ["metrics.csv", "model.blob", "result.json"]);
+    let blob = |dir: &str| std::fs::read(d.join(dir).join("runs").join(RUNS[0]).join("model.blob"));
+    assert_eq!(blob("pub").unwrap(), blob("a").unwrap());
     ok(ht(&["sweep", "plan.toml", "--out", "pub", "--collect", "--quick"], d));
     assert_eq!(read(&d.join("pub/results.csv")), csv);
     // A new sweep folder with the same publish folder (another machine, or the sweep folder

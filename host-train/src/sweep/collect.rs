@@ -210,7 +210,7 @@ pub fn collect(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             row.part,
             row.task,
-            format!("{}{}", row.method.name(), learner_suffix(row.learner)),
+            method_label(row),
             trained_on(row),
             row.eval.agent.name(),
             row.eval.delay,
@@ -265,7 +265,7 @@ pub fn collect(
         let seeds: Vec<String> = s.returns.iter().map(|(_, v)| format!("{v:.0}")).collect();
         md.push_str(&format!(
             "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} |\n",
-            format!("{}{}", row.method.name(), learner_suffix(row.learner)),
+            method_label(row),
             trained_on(row),
             row.eval.delay,
             row.eval.agent.name(),
@@ -392,6 +392,11 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     format!("{}@{}{}", row.method.name(), row.train, learner_suffix(row.learner))
+}
+
+/// The method with its learner preset (`da`, `da#dv3`): the method column of the tables.
+fn method_label(row: &Row) -> String {
+    format!("{}{}", row.method.name(), learner_suffix(row.learner))
 }
 
 /// `#name` of a learner preset other than the default, else nothing.

@@ -738,6 +738,27 @@ part = "hidden"
         );
     }
 
+    /// Cells of one method with different learner presets are different runs and rows; the
+    /// default preset keeps the ids runs had before presets; `#PRESET` names a reference.
+    #[test]
+    fn the_committed_learner_plan_expands() {
+        let g = Grid::parse(include_str!("../../../plans/learner.toml")).unwrap();
+        assert_eq!(g.runs.len(), 18);
+        assert_eq!(g.runs[0].id, "half-cheetah.da.uniform-0-10.dv3.s0");
+        assert_eq!(g.runs[0].learner, LearnerPreset::Dv3);
+        assert_eq!(g.runs[3].id, "half-cheetah.da.uniform-0-10.s0");
+        assert_eq!(g.runs[3].learner, LearnerPreset::Legacy);
+        assert_eq!(g.rows.len(), 6);
+        let refs: Vec<LearnerPreset> =
+            g.rows.iter().filter(|r| r.is_reference).map(|r| r.learner).collect();
+        assert_eq!(refs, [LearnerPreset::Legacy]);
+        assert!(g.rows.iter().all(|r| r.is_reference || r.reference == Some(1)));
+        // An unknown preset in a label is refused with the label.
+        let bad =
+            include_str!("../../../plans/learner.toml").replace("\"da#legacy\"", "\"da#dv4\"");
+        assert!(Grid::parse(&bad).unwrap_err().contains("da#dv4"));
+    }
+
     #[test]
     fn refuses_bad_plans_with_the_reason() {
         let bad = |from: &str, to: &str| Grid::parse(&PLAN.replacen(from, to, 1)).unwrap_err();
