@@ -13,15 +13,15 @@ use crate::dims::Dims;
 pub use crate::tensor::Tensor;
 pub use crate::writer::{
     TensorSource, WriteError, random_init_value, write_blob, write_blob_with_input,
-    write_random_blob, write_random_blob_with_input, write_trained_blob,
+    write_learned_blob, write_random_blob, write_random_blob_with_input, write_trained_blob,
 };
 use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.
 pub const MAGIC: [u8; 4] = *b"DAFB";
 /// The newest format version this crate reads and writes (2: adds the [`Input`] kind; 3:
-/// adds the [`Training`] settings).
-pub const FORMAT_VERSION: u16 = 3;
+/// adds the [`Training`] settings; 4: adds the learner description).
+pub const FORMAT_VERSION: u16 = 4;
 /// The oldest format version this crate reads. A blob whose input is plain frames is
 /// written as version 1, so firmware built before version 2 still reads it, and refuses
 /// (by version) a stacked-input blob it could not run correctly.
@@ -152,6 +152,17 @@ pub struct HeaderV3<'a> {
     /// How the weights were trained.
     #[serde(borrow)]
     pub training: Training<'a>,
+}
+
+/// The version-4 header: the version-3 fields, then what trained beside the device tensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HeaderV4<'a> {
+    /// The version-3 fields.
+    #[serde(borrow)]
+    pub base: HeaderV3<'a>,
+    /// The learner's settings in words (preset, training-only head sizes, critic and actor
+    /// options): informational, like [`Training`].
+    pub learner: &'a str,
 }
 
 /// Why a blob was refused.
@@ -428,6 +439,8 @@ pub struct Weights<'a> {
     pub provenance: Provenance<'a>,
     /// The training settings (format version 3; `None` in older blobs and random weights).
     pub training: Option<Training<'a>>,
+    /// The learner's settings in words (format version 4; `None` in older blobs).
+    pub learner: Option<&'a str>,
     /// What the observation vector is (frames unless the header says stacked).
     pub input: Input,
     /// Whether the optional observation decoder is present.
@@ -510,6 +523,7 @@ impl<'a> Weights<'a> {
         }
         let header_end = PREAMBLE_LEN.checked_add(header_len).ok_or(LoadError::BadHeader)?;
         let header_bytes = blob.get(PREAMBLE_LEN..header_end).ok_or(LoadError::BadHeader)?;
+        let mut learner = None;
         let (header, input, training, rest) = match version {
             1 => {
                 let (h, rest): (Header<'a>, &[u8]) =
@@ -521,10 +535,16 @@ impl<'a> Weights<'a> {
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
                 (h.base, h.input, None, rest)
             }
-            _ => {
+            3 => {
                 let (h, rest): (HeaderV3<'a>, &[u8]) =
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
                 (h.base.base, h.base.input, Some(h.training), rest)
+            }
+            _ => {
+                let (h, rest): (HeaderV4<'a>, &[u8]) =
+                    postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+                learner = Some(h.learner);
+                (h.base.base.base, h.base.base.input, Some(h.base.training), rest)
             }
         };
         if !rest.is_empty() {
@@ -616,6 +636,7 @@ impl<'a> Weights<'a> {
             dims,
             provenance: header.provenance,
             training,
+            learner,
             input,
             has_decoder,
             crc: stored,

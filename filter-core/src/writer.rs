@@ -3,7 +3,7 @@
 //! firmware tests and tools use when no trained blob is at hand.
 
 use crate::blob::{
-    DECODER_TENSORS, Header, HeaderV2, HeaderV3, Input, MAGIC, MAX_TENSORS, PREAMBLE_LEN,
+    DECODER_TENSORS, Header, HeaderV2, HeaderV3, HeaderV4, Input, MAGIC, MAX_TENSORS, PREAMBLE_LEN,
     Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, Training, tensor_shape,
 };
 use crate::crc32::crc32;
@@ -102,7 +102,7 @@ pub fn write_blob_with_input(
     provenance: Provenance<'_>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
-    write_any(out, dims, input, provenance, None, tensors)
+    write_any(out, dims, input, provenance, None, None, tensors)
 }
 
 /// Like [`write_blob_with_input`], also recording how the weights were trained: always
@@ -116,7 +116,22 @@ pub fn write_trained_blob(
     training: Training<'_>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
-    write_any(out, dims, input, provenance, Some(training), tensors)
+    write_any(out, dims, input, provenance, Some(training), None, tensors)
+}
+
+/// Like [`write_trained_blob`], also describing the learner's settings in words (what
+/// trained beside the device tensors: training-only head sizes, critic and actor options):
+/// format version 4.
+pub fn write_learned_blob(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    provenance: Provenance<'_>,
+    training: Training<'_>,
+    learner: &str,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    write_any(out, dims, input, provenance, Some(training), Some(learner), tensors)
 }
 
 fn write_any(
@@ -125,15 +140,17 @@ fn write_any(
     input: Input,
     provenance: Provenance<'_>,
     training: Option<Training<'_>>,
+    learner: Option<&str>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
     if training.is_some_and(|t| !t.ratio_is_valid()) {
         return Err(WriteError::BadTrainRatio);
     }
-    let version: u16 = match (training, input) {
-        (Some(_), _) => 3,
-        (None, Input::Frames) => 1,
-        (None, _) => 2,
+    let version: u16 = match (training, learner, input) {
+        (Some(_), Some(_), _) => 4,
+        (Some(_), None, _) => 3,
+        (None, _, Input::Frames) => 1,
+        (None, _, _) => 2,
     };
     // Offsets are varints in the header, so the header length depends on them: iterate to a
     // fixed point on the data start (padding to 4 bytes absorbs most changes).
@@ -142,13 +159,20 @@ fn write_any(
     let mut rounds = 0;
     let (header_len, end) = loop {
         let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
-        let encoded_len = match training {
-            Some(training) => postcard::to_slice(
+        let encoded_len = match (training, learner) {
+            (Some(training), Some(learner)) => postcard::to_slice(
+                &HeaderV4 {
+                    base: HeaderV3 { base: HeaderV2 { base: header, input }, training },
+                    learner,
+                },
+                &mut scratch,
+            ),
+            (Some(training), None) => postcard::to_slice(
                 &HeaderV3 { base: HeaderV2 { base: header, input }, training },
                 &mut scratch,
             ),
-            None if version == 1 => postcard::to_slice(&header, &mut scratch),
-            None => postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch),
+            (None, _) if version == 1 => postcard::to_slice(&header, &mut scratch),
+            (None, _) => postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch),
         }
         .map(|e| e.len())
         .map_err(|_| WriteError::Encode)?;

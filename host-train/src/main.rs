@@ -537,6 +537,10 @@ fn inspect(path: &Path) -> Result<(), String> {
         ),
         None => println!("training   not recorded (format version 1-2 or random weights)"),
     }
+    match w.learner {
+        Some(l) => println!("learner    {l}"),
+        None => println!("learner    not recorded (format version 1-3)"),
+    }
     match w.input {
         filter_core::Input::Frames => println!("input      one frame per tick"),
         filter_core::Input::Stack { window } => println!(

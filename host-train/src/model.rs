@@ -224,6 +224,17 @@ impl HostModel {
         provenance: Provenance<'_>,
         training: Option<Training<'_>>,
     ) -> std::result::Result<Vec<u8>, String> {
+        self.to_blob_with_learner(provenance, training, None)
+    }
+
+    /// [`HostModel::to_blob`], with the learner's settings in words when both are given
+    /// (format version 4).
+    pub fn to_blob_with_learner(
+        &self,
+        provenance: Provenance<'_>,
+        training: Option<Training<'_>>,
+        learner: Option<&str>,
+    ) -> std::result::Result<Vec<u8>, String> {
         let data: Vec<Vec<f32>> = self.vars[..TENSOR_NAMES.len()]
             .iter()
             .map(|v| row_major(v.as_tensor()))
@@ -241,11 +252,13 @@ impl HostModel {
                 TensorSource { name, rows, cols, values: fills[i].as_ref() }
             })
             .collect();
-        let write = |out: &mut [u8]| match training {
-            Some(t) => {
-                blob::write_trained_blob(out, self.dims, self.input, provenance, t, &sources)
+        let (dims, input) = (self.dims, self.input);
+        let write = |out: &mut [u8]| match (training, learner) {
+            (Some(t), Some(l)) => {
+                blob::write_learned_blob(out, dims, input, provenance, t, l, &sources)
             }
-            None => blob::write_blob_with_input(out, self.dims, self.input, provenance, &sources),
+            (Some(t), None) => blob::write_trained_blob(out, dims, input, provenance, t, &sources),
+            (None, _) => blob::write_blob_with_input(out, dims, input, provenance, &sources),
         };
         let needed = match write(&mut []) {
             Err(blob::WriteError::BufferTooSmall { needed }) => needed,

@@ -270,6 +270,27 @@ impl TrainConfig {
         self
     }
 
+    /// The learner's settings in words, as the blob header records them (format version 4).
+    pub fn learner_summary(&self) -> String {
+        let l = &self.learner;
+        let units =
+            if l.heads.units == 0 { "hidden".to_string() } else { l.heads.units.to_string() };
+        let on = |b: bool| if b { "on" } else { "off" };
+        format!(
+            "{}: training-only heads {} x {units} units; critic targets {}, slowreg {}; actor baseline {}, action rescale {}, discounted weights {}; lr {:e} (world model) / {:e} (actor, critic), actor-critic Adam eps {:e}",
+            self.preset.name(),
+            l.heads.layers,
+            if l.fast_targets { "fast" } else { "slow" },
+            l.slowreg,
+            on(l.actor_baseline),
+            on(l.action_rescale),
+            on(l.discount_weights),
+            self.wm_lr,
+            self.ac_lr,
+            l.ac_eps
+        )
+    }
+
     /// The imagination settings of an update.
     pub fn imagination(&self) -> ImagConfig {
         let l = &self.learner;
@@ -563,7 +584,8 @@ impl Trainer {
 
     /// The blob of the current weights.
     pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
-        let blob = self.model.to_blob(
+        let learner = self.cfg.learner_summary();
+        let blob = self.model.to_blob_with_learner(
             Provenance {
                 task: &self.cfg.task,
                 delay: &self.cfg.delay,
@@ -579,6 +601,7 @@ impl Trainer {
                 seq_len: self.cfg.seq_len as u32,
                 actor_grad: if self.cfg.actor_backprop { "backprop" } else { "reinforce" },
             }),
+            Some(&learner),
         )?;
         // Never hand out a blob the device would refuse (NaN weights after a divergence).
         filter_core::Weights::parse(&blob).map_err(|e| {

@@ -206,11 +206,13 @@ fn train_ratio_sets_updates_and_is_recorded() {
     assert_eq!(last["train_ratio"], 16.0);
     let (steps, updates) = (last["env_steps"].as_u64().unwrap(), last["updates"].as_u64().unwrap());
     assert!(updates > 0 && updates <= steps / 4 && updates + 16 >= steps / 4, "{steps} {updates}");
-    // The blob's provenance says it too (format version 3), and so do `inspect` and the
-    // simulator's summary.
+    // The blob's provenance says it too (format version 4: with the learner), and so do
+    // `inspect` and the simulator's summary.
     let blob = std::fs::read(dir.path().join("run/model.blob")).unwrap();
-    assert_eq!(u16::from_le_bytes([blob[4], blob[5]]), 3);
-    let t = filter_core::Weights::parse(&blob).unwrap().training.unwrap();
+    assert_eq!(u16::from_le_bytes([blob[4], blob[5]]), 4);
+    let w = filter_core::Weights::parse(&blob).unwrap();
+    assert!(w.learner.unwrap().starts_with("legacy: training-only heads 1 x hidden units"));
+    let t = w.training.unwrap();
     assert_eq!((t.train_ratio, t.batch, t.seq_len, t.actor_grad), (16.0, 4, 16, "backprop"));
     let o = ht(&["inspect", "run/model.blob"], dir.path());
     let text = String::from_utf8_lossy(&o.stdout);
@@ -218,6 +220,7 @@ fn train_ratio_sets_updates_and_is_recorded() {
         text.contains("train ratio 16 (batch 4 x 16 steps), actor gradient backprop"),
         "{text}"
     );
+    assert!(text.contains("learner    legacy: training-only heads 1 x hidden units"), "{text}");
     let cfg = firmware_sim::closed_loop::RunConfig {
         time_limit: Some(20),
         ..firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
@@ -284,6 +287,13 @@ fn dv3_learner_resumes_exactly_and_logs_its_diagnostics() {
     assert!(o.status.success(), "{}", err(&o));
     let read = |p: &str| std::fs::read(dir.path().join(p)).unwrap();
     assert_eq!(read("a/model.blob"), read("b/model.blob"), "resumed dv3 run differs");
+    let blob = read("a/model.blob");
+    let learner = filter_core::Weights::parse(&blob).unwrap().learner.unwrap().to_string();
+    assert!(
+        learner
+            .starts_with("dv3: training-only heads 2 x 128 units; critic targets fast, slowreg 1"),
+        "{learner}"
+    );
     assert_eq!(read("a/metrics.csv"), read("b/metrics.csv"));
     // Not the legacy run under another name.
     let o = ht(&["train", "--quick", "--seed", "3", "--steps", "200", "--out", "l"], dir.path());

@@ -65,6 +65,27 @@ pub fn trained_blob_from(
     })
 }
 
+/// Writes a trained blob with a learner description (format version 4) from explicit
+/// tensors; the writer's error if it refuses.
+pub fn learned_blob_from(
+    dims: Dims,
+    training: Training<'_>,
+    learner: &str,
+    tensors: &[(&str, u32, u32, Vec<f32>)],
+) -> Result<Vec<u8>, blob::WriteError> {
+    write_from(tensors, |out, sources| {
+        blob::write_learned_blob(
+            out,
+            dims,
+            Input::Frames,
+            test_provenance(),
+            training,
+            learner,
+            sources,
+        )
+    })
+}
+
 /// Runs a blob writer over explicit tensors: once to size the buffer, once to write.
 fn write_from(
     tensors: &[(&str, u32, u32, Vec<f32>)],

@@ -1,7 +1,8 @@
 //! The weight blob: round trip, and every corruption class gives its typed error.
 
 use da_tests::{
-    Other, Tiny, blob_from, random_blob, random_tensors, test_provenance, trained_blob_from,
+    Other, Tiny, blob_from, learned_blob_from, random_blob, random_tensors, test_provenance,
+    trained_blob_from,
 };
 use filter_core::blob::{
     self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
@@ -442,7 +443,7 @@ fn trained_blobs_are_version_3_and_record_the_training_settings() {
     let dims = Dims::of::<Tiny>();
     let b = trained_blob(dims, Input::Frames, TRAINING);
     assert_eq!(u16::from_le_bytes([b[4], b[5]]), 3);
-    assert_eq!(FORMAT_VERSION, 3);
+    assert_eq!(FORMAT_VERSION, 4);
     let w = Weights::parse(&b).unwrap();
     assert_eq!(w.training, Some(TRAINING));
     assert_eq!((w.dims, w.provenance, w.input), (dims, test_provenance(), Input::Frames));
@@ -469,6 +470,49 @@ fn trained_blobs_are_version_3_and_record_the_training_settings() {
     // version-1 body read as version 3 lacks the input and training fields.
     assert_eq!(Weights::parse(&relabelled(&b, 2)).unwrap_err(), LoadError::BadHeader);
     assert_eq!(Weights::parse(&relabelled(&v1, 3)).unwrap_err(), LoadError::BadHeader);
+}
+
+/// Version 4: a trained blob that also describes its learner; the same tensors, the same
+/// training fields, and headers relabelled across versions 3 and 4 refused.
+#[test]
+fn learned_blobs_are_version_4_and_record_the_learner() {
+    let dims = Dims::of::<Tiny>();
+    let learner = "dv3: training-only heads 2 x 128 units; critic targets fast";
+    let tensors = random_tensors(dims, 42, true);
+    let b = learned_blob_from(dims, TRAINING, learner, &tensors).unwrap();
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), 4);
+    let w = Weights::parse(&b).unwrap();
+    assert_eq!((w.training, w.learner), (Some(TRAINING), Some(learner)));
+    let v3 = trained_blob(dims, Input::Frames, TRAINING);
+    let w3 = Weights::parse(&v3).unwrap();
+    assert_eq!(w3.learner, None);
+    for name in blob::TENSOR_NAMES {
+        let (a, c): (Vec<f32>, Vec<f32>) =
+            (w.tensor_by_name(name).iter().collect(), w3.tensor_by_name(name).iter().collect());
+        assert_eq!(a, c, "{name}");
+    }
+    Model::<Tiny>::from_blob(&b).unwrap();
+    // Read as version 3, the learner is trailing header bytes; a version-3 body read as
+    // version 4 lacks it.
+    assert_eq!(Weights::parse(&relabelled(&b, 3)).unwrap_err(), LoadError::BadHeader);
+    assert_eq!(Weights::parse(&relabelled(&v3, 4)).unwrap_err(), LoadError::BadHeader);
+    // The learner must not excuse a bad train ratio.
+    let bad = blob::Training { train_ratio: f32::NAN, ..TRAINING };
+    assert_eq!(
+        learned_blob_from(dims, bad, learner, &tensors),
+        Err(blob::WriteError::BadTrainRatio)
+    );
+    // Every single-byte corruption of the version-4 header is refused or parses to a valid
+    // blob, never a panic.
+    let header_len = u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize;
+    for at in PREAMBLE_LEN..PREAMBLE_LEN + header_len {
+        for flip in [0x01u8, 0x80, 0xff] {
+            let mut c = b.clone();
+            c[at] ^= flip;
+            fix_crc(&mut c);
+            let _ = Weights::parse(&c);
+        }
+    }
 }
 
 #[test]
