@@ -981,6 +981,64 @@ impl Diagnostics {
     }
 }
 
+/// The replay critic loss and its gradients (as [`crate::learn::replay_critic_loss`]) at the
+/// world model's posterior states `post` (time-major, as [`WorldStep::post`]).
+pub fn replay_critic(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    post: &Latents,
+    ac: &AcState,
+    cfg: &ImagConfig,
+    threads: usize,
+) -> candle_core::Result<(f32, Vec<Option<Vec<f32>>>)> {
+    let to_mats = |ts: &[candle_core::Tensor]| -> candle_core::Result<Vec<Mat>> {
+        ts.iter()
+            .map(|t| {
+                let (r, c) = t.dims2()?;
+                Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
+            })
+            .collect()
+    };
+    let slow = to_mats(&ac.slow)?;
+    let l = Layout::new(m);
+    let targets = if cfg.fast_targets {
+        params[l.critic..l.critic + m.heads.tensors()].to_vec()
+    } else {
+        slow.clone()
+    };
+    let mut tape = Tape::new(params, trainable(m, |n| n.starts_with("critic.")), threads);
+    let mut n = Net { t: &mut tape, l, d: m.dims };
+    let rows = batch.b * batch.len;
+    let (tdim, zdim) = (m.dims.deter as usize, m.dims.stoch() as usize);
+    let deter = n.t.leaf(rows, tdim, post.deter[..rows * tdim].to_vec());
+    let stoch = n.t.leaf(rows, zdim, post.stoch[..rows * zdim].to_vec());
+    let feat = n.t.cat_cols(&[deter, stoch]);
+    let consts = |t: &mut Tape<'_>, p: &[Mat]| -> Vec<Node> {
+        p.iter().map(|m| t.leaf(m.rows, m.cols, m.data.clone())).collect()
+    };
+    let target = consts(n.t, &targets);
+    let v = n.head_with(feat, &target);
+    let v = n.t.two_hot_mean(v, bins());
+    let values = n.t.value(v).to_vec();
+    let (ret, w) = crate::learn::replay_returns(&values, batch, cfg.gamma, cfg.lambda);
+    let logits = n.train_head(feat, l.critic);
+    let ce = n.t.softmax_xent(logits, two_hot_values(&ret));
+    let k = cfg.repval as f32;
+    let mut loss = n.t.weighted_mean(ce, w.iter().map(|w| w * k).collect());
+    if cfg.slowreg > 0.0 {
+        let slow = consts(n.t, &slow);
+        let sv = n.head_with(feat, &slow);
+        let sv = n.t.two_hot_mean(sv, bins());
+        let sv = n.t.value(sv).to_vec();
+        let reg = n.t.softmax_xent(logits, two_hot_values(&sv));
+        let k = (cfg.repval * cfg.slowreg) as f32;
+        let reg = n.t.weighted_mean(reg, w.iter().map(|w| w * k).collect());
+        loss = n.t.add(loss, reg);
+    }
+    Ok((tape.scalar(loss), tape.backward(loss)))
+}
+
 fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
     crate::learn::update_return_scale(ac, returns)
 }

@@ -227,6 +227,10 @@ pub struct ImagConfig {
     /// Imagination weights `prod (gamma c)`, with the discount (DreamerV3), instead of
     /// `prod c`.
     pub discount_weights: bool,
+    /// Weight of the replay critic loss (today's DreamerV3 `repval`, 0.3): the critic's
+    /// two-hot cross-entropy on lambda-returns of the replayed rewards at the posterior
+    /// states, bootstrapped by the target critic ([`replay_returns`]); 0 turns it off.
+    pub repval: f64,
 }
 
 impl Default for ImagConfig {
@@ -244,6 +248,7 @@ impl Default for ImagConfig {
             actor_baseline: false,
             action_rescale: false,
             discount_weights: false,
+            repval: 0.0,
         }
     }
 }
@@ -253,6 +258,66 @@ impl ImagConfig {
     pub fn weight_discount(&self) -> f32 {
         if self.discount_weights { self.gamma as f32 } else { 1.0 }
     }
+}
+
+/// Lambda-returns of replayed sequences and their weights, time-major (row `t * b + i`), from
+/// the target critic's values `values` at the posterior states of the same rows:
+/// `R_t = r_{t+1} + gamma c_{t+1} ((1 - lambda) V_{t+1} + lambda R_{t+1})`, where `r` and
+/// `c` are the replayed reward and continuation of arriving at `t + 1`. A sequence's last row,
+/// and a row whose successor starts a new episode, have no successor in the window: their
+/// return is their value and their weight 0; every other row weighs 1.
+pub fn replay_returns(
+    values: &[f32],
+    batch: &Batch,
+    gamma: f64,
+    lambda: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let (b, len) = (batch.b, batch.len);
+    let (mut ret, mut w) = (vec![0f32; b * len], vec![0f32; b * len]);
+    for i in 0..b {
+        let last = (len - 1) * b + i;
+        ret[last] = values[last];
+        for t in (0..len - 1).rev() {
+            let (row, next) = (t * b + i, (t + 1) * b + i);
+            let arrive = &batch.steps[i * len + t + 1];
+            if arrive.is_first {
+                ret[row] = values[row];
+                continue;
+            }
+            let c = if arrive.is_terminal { 0.0 } else { 1.0 };
+            let boot = (1.0 - lambda) * values[next] as f64 + lambda * ret[next] as f64;
+            ret[row] = (arrive.prev_reward as f64 + gamma * c * boot) as f32;
+            w[row] = 1.0;
+        }
+    }
+    (ret, w)
+}
+
+/// The replay critic loss ([`ImagConfig::repval`] times the weighted mean over all rows of
+/// the critic's cross-entropy on [`replay_returns`], plus [`ImagConfig::slowreg`] times its
+/// cross-entropy on the slow critic's values) at the world model's posterior states `out`.
+pub fn replay_critic_loss(
+    m: &HostModel,
+    batch: &Batch,
+    out: &WorldOut,
+    ac: &AcState,
+    cfg: &ImagConfig,
+) -> Result<Tensor> {
+    let dev = &m.device;
+    let feats: Vec<Tensor> = out.post.iter().map(|x| m.features(x)).collect::<Result<_>>()?;
+    let feat = Tensor::cat(&feats, 0)?.detach();
+    let values = decode_two_hot(&m.critic_logits_with(&feat, &target_critic(m, ac, cfg))?)?;
+    let (ret, w) = replay_returns(&values, batch, cfg.gamma, cfg.lambda);
+    let rows = ret.len();
+    let logp = log_softmax(&m.critic_logits(&feat)?)?;
+    let mut ce = (&logp * two_hot(&ret, dev)?)?.sum_keepdim(1)?.neg()?;
+    if cfg.slowreg > 0.0 {
+        let slow = decode_two_hot(&m.critic_logits_with(&feat, &ac.slow)?)?;
+        let reg = (&logp * two_hot(&slow, dev)?)?.sum_keepdim(1)?.neg()?;
+        ce = (ce + (reg * cfg.slowreg)?)?;
+    }
+    let w = Tensor::from_vec(w, (rows, 1), dev)?;
+    ce.mul(&w)?.mean_all()? * cfg.repval
 }
 
 /// `1 / max(1, |a|)` of each action: multiplied in as a constant it gives the clamp's value

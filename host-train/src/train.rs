@@ -32,6 +32,7 @@ struct UpdateFigures {
     grad_norms: [f32; 3],
     return_scale: f32,
     diagnostics: Diagnostics,
+    repval_loss: f32,
 }
 
 /// Named sets of the learner's settings: how the actor-critic learns, and the size of the
@@ -51,6 +52,8 @@ pub enum LearnerPreset {
     Dv3,
     /// `dv3` with DreamerV3's (2023) learning rates: world model 1e-4, actor and critic 3e-5.
     Dv3Lr,
+    /// `dv3` with today's DreamerV3 replay critic loss (`repval` 0.3).
+    Dv3Repval,
     /// `legacy` with training-only heads of 2 layers of 128 units (2 x 256 doubled the update
     /// time: 2.29 against 4.50 updates/s on one thread, measured side by side).
     Heads,
@@ -68,6 +71,7 @@ impl LearnerPreset {
             LearnerPreset::Legacy => "legacy",
             LearnerPreset::Dv3 => "dv3",
             LearnerPreset::Dv3Lr => "dv3-lr",
+            LearnerPreset::Dv3Repval => "dv3-repval",
             LearnerPreset::Heads => "heads",
             LearnerPreset::Critic => "critic",
             LearnerPreset::Actor => "actor",
@@ -93,12 +97,14 @@ impl LearnerPreset {
             action_rescale: true,
             discount_weights: true,
             ac_eps: 1e-5,
+            repval: 0.0,
         };
         let (wm, ac) = (3e-4, 8e-5);
         match self {
             LearnerPreset::Legacy => (legacy, wm, ac),
             LearnerPreset::Dv3 => (dv3, wm, ac),
             LearnerPreset::Dv3Lr => (dv3, 1e-4, 3e-5),
+            LearnerPreset::Dv3Repval => (Learner { repval: 0.3, ..dv3 }, wm, ac),
             LearnerPreset::Heads => (heads, wm, ac),
             LearnerPreset::Critic => (critic, wm, ac),
             LearnerPreset::Actor => (actor, wm, ac),
@@ -124,6 +130,9 @@ pub struct Learner {
     pub discount_weights: bool,
     /// Adam's epsilon for the actor and critic (the world model's stays 1e-8).
     pub ac_eps: f64,
+    /// [`ImagConfig::repval`] (runs saved before it existed: 0).
+    #[serde(default)]
+    pub repval: f64,
 }
 
 impl Default for Learner {
@@ -137,6 +146,7 @@ impl Default for Learner {
             action_rescale: false,
             discount_weights: false,
             ac_eps: 1e-8,
+            repval: 0.0,
         }
     }
 }
@@ -277,11 +287,12 @@ impl TrainConfig {
             if l.heads.units == 0 { "hidden".to_string() } else { l.heads.units.to_string() };
         let on = |b: bool| if b { "on" } else { "off" };
         format!(
-            "{}: training-only heads {} x {units} units; critic targets {}, slowreg {}; actor baseline {}, action rescale {}, discounted weights {}; lr {:e} (world model) / {:e} (actor, critic), actor-critic Adam eps {:e}",
+            "{}: training-only heads {} x {units} units; critic targets {}, slowreg {}, repval {}; actor baseline {}, action rescale {}, discounted weights {}; lr {:e} (world model) / {:e} (actor, critic), actor-critic Adam eps {:e}",
             self.preset.name(),
             l.heads.layers,
             if l.fast_targets { "fast" } else { "slow" },
             l.slowreg,
+            l.repval,
             on(l.actor_baseline),
             on(l.action_rescale),
             on(l.discount_weights),
@@ -303,6 +314,7 @@ impl TrainConfig {
             actor_baseline: l.actor_baseline,
             action_rescale: l.action_rescale,
             discount_weights: l.discount_weights,
+            repval: l.repval,
             ..ImagConfig::default()
         }
     }
@@ -404,6 +416,9 @@ pub struct Metrics {
     /// Mean reward per step of the last collected episode.
     #[serde(default)]
     pub real_reward: f32,
+    /// The replay critic loss (0 when `repval` is off).
+    #[serde(default)]
+    pub repval_loss: f32,
 }
 
 impl Metrics {
@@ -434,6 +449,7 @@ pub fn metrics_csv(rows: &[Metrics]) -> String {
         "imag_reward",
         "real_reward",
         "imag_real_ratio",
+        "repval_loss",
     ]);
     let mut csv = cols.join(",") + "\n";
     for m in rows {
@@ -454,6 +470,7 @@ pub fn metrics_csv(rows: &[Metrics]) -> String {
                 .map(|x| x.to_string()),
         );
         v.push(m.imag_real_ratio().map_or(String::new(), |r| r.to_string()));
+        v.push(m.repval_loss.to_string());
         debug_assert_eq!(v.len(), cols.len());
         csv.push_str(&(v.join(",") + "\n"));
     }
@@ -693,11 +710,33 @@ impl Trainer {
             threads,
         )
         .map_err(err)?;
+        let mut ac_grads = out.grads;
+        let mut repval_loss = 0.0;
+        if imag.repval > 0.0 {
+            let (loss, grads) = engine::replay_critic(
+                &self.model,
+                &params,
+                &batch,
+                &wm.post,
+                &self.ac,
+                &imag,
+                threads,
+            )
+            .map_err(err)?;
+            repval_loss = loss;
+            for (total, g) in ac_grads.iter_mut().zip(grads) {
+                match (total.as_mut(), g) {
+                    (Some(t), Some(g)) => t.iter_mut().zip(&g).for_each(|(t, g)| *t += g),
+                    (None, Some(g)) => *total = Some(g),
+                    _ => {}
+                }
+            }
+        }
         let wm_norm = self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         // Actor and critic gradients are disjoint (the critic learns on detached features,
         // the actor's returns use a constant critic), so one backward pass serves both.
-        let actor_norm = self.actor_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
-        let critic_norm = self.critic_opt.step_flat(&out.grads, &self.model.vars).map_err(err)?;
+        let actor_norm = self.actor_opt.step_flat(&ac_grads, &self.model.vars).map_err(err)?;
+        let critic_norm = self.critic_opt.step_flat(&ac_grads, &self.model.vars).map_err(err)?;
         update_slow(&self.model, &mut self.ac).map_err(err)?;
         self.updates += 1;
         Ok(Some(UpdateFigures {
@@ -708,6 +747,7 @@ impl Trainer {
             grad_norms: [wm_norm as f32, actor_norm as f32, critic_norm as f32],
             return_scale: out.scale as f32,
             diagnostics: out.diagnostics,
+            repval_loss,
         }))
     }
 
@@ -757,6 +797,7 @@ impl Trainer {
             adv_mean: last.diagnostics.adv_mean,
             adv_std: last.diagnostics.adv_std,
             imag_reward: last.diagnostics.imag_reward,
+            repval_loss: last.repval_loss,
             real_reward: (summary.mean_return * summary.episodes.len() as f64 / steps.max(1) as f64)
                 as f32,
         };

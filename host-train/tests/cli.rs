@@ -331,6 +331,14 @@ fn dv3_learner_resumes_exactly_and_logs_its_diagnostics() {
     let o = ht(&["compare", "a", "--metric", "no_such_column", "--out", "c/x.png"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     assert!(err(&o).contains("no column `no_such_column`"), "{}", err(&o));
+    // The replay critic loss runs in the trainer and is logged.
+    let o = ht(&["train", "--quick", "--learner", "dv3-repval", "--out", "rv"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let csv = String::from_utf8(read("rv/metrics.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let last: Vec<&str> = csv.lines().last().unwrap().split(',').collect();
+    let at = header.iter().position(|h| *h == "repval_loss").unwrap();
+    assert!(last[at].parse::<f64>().unwrap() > 0.0, "{}", last[at]);
     // Out-of-range head settings are refused before any work.
     let o = ht(&["train", "--quick", "--head-layers", "0", "--out", "z"], dir.path());
     assert_eq!(o.status.code(), Some(2));

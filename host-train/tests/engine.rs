@@ -336,3 +336,83 @@ fn each_option_changes_the_losses() {
         assert!(o.grads != b.grads, "{name} changes no gradient");
     }
 }
+
+/// The replay critic loss (today's DreamerV3 `repval`) with fast targets and the slow
+/// regulariser, on two-layer heads: the same loss and critic gradients as candle, and the
+/// tape's gradient against central differences of the tape's own loss (it is smooth in the
+/// critic's parameters: features and targets are constants).
+#[test]
+fn replay_critic_loss_equals_candle_and_finite_differences() {
+    let r = replay();
+    let m = model_with(DEEP_HEADS);
+    let params = engine::snapshot(&m).unwrap();
+    let batch = batch(&r, 14);
+    let mut rng_c = SimRng::new(4, 0);
+    let mut rng_t = rng_c.clone();
+    let out = learn::world_loss(&m, &batch, &mut rng_c).unwrap();
+    let step = engine::world_step(&m, &params, &batch, &mut rng_t, 1);
+    let slow: Vec<Tensor> = m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect();
+    let ac = AcState { slow, range_ema: 3.0 };
+    for (fast_targets, slowreg) in [(false, 0.0), (false, 1.0), (true, 1.0)] {
+        let cfg = ImagConfig { repval: 0.3, fast_targets, slowreg, ..ImagConfig::default() };
+        let lc = learn::replay_critic_loss(&m, &batch, &out, &ac, &cfg).unwrap();
+        let (lt, gt) =
+            engine::replay_critic(&m, &params, &batch, &step.post, &ac, &cfg, 1).unwrap();
+        let c = lc.to_scalar::<f32>().unwrap();
+        assert!(c > 0.0 && (c - lt).abs() < 1e-4 * c.abs().max(1.0), "loss {c} vs {lt}");
+        let gc = lc.backward().unwrap();
+        let mut checked = 0;
+        for (i, name) in m.names.iter().enumerate() {
+            if !name.starts_with("critic.") {
+                assert!(gt[i].is_none(), "{name}: the replay critic loss trains it");
+                continue;
+            }
+            let (Some(c), Some(t)) = (gc.get(m.vars[i].as_tensor()), gt[i].as_ref()) else {
+                panic!("{name}: gradient missing")
+            };
+            let e = rel(t, &flat(c));
+            assert!(e < 2e-3, "{name}: relative gradient error {e}");
+            checked += 1;
+        }
+        assert_eq!(checked, DEEP_HEADS.tensors());
+        // Central differences on a few entries of every critic tensor (with slow targets
+        // only: fast targets are the critic's own parameters, held constant by the loss but
+        // moved by a difference quotient).
+        if fast_targets {
+            continue;
+        }
+        for (i, name) in m.names.iter().enumerate().filter(|(_, n)| n.starts_with("critic.")) {
+            let g = gt[i].as_ref().unwrap();
+            for k in [0, params[i].data.len() / 2, params[i].data.len() - 1] {
+                let eps = 1e-2f32;
+                let loss_at = |d: f32| {
+                    let mut p = params.clone();
+                    p[i].data[k] += d;
+                    engine::replay_critic(&m, &p, &batch, &step.post, &ac, &cfg, 1).unwrap().0
+                };
+                let fd = (loss_at(eps) - loss_at(-eps)) / (2.0 * eps);
+                // The f32 loss (about 1.6, a mean of 256 rows of 255-bin cross-entropies)
+                // is rounded to about 1e-6: over a step of 2e-2 that is about 1e-4.
+                let tol = 3e-2 * fd.abs().max(g[k].abs()) + 1e-4;
+                assert!(
+                    (fd - g[k]).abs() < tol,
+                    "{name}[{k}]: finite difference {fd}, tape {}",
+                    g[k]
+                );
+            }
+        }
+    }
+    // The returns: a row whose successor starts an episode, and each sequence's last row,
+    // weigh 0 and return their value.
+    let values: Vec<f32> = (0..batch.b * batch.len).map(|k| k as f32 * 0.01).collect();
+    let (ret, w) = learn::replay_returns(&values, &batch, 0.997, 0.95);
+    for i in 0..batch.b {
+        let last = (batch.len - 1) * batch.b + i;
+        assert_eq!((ret[last], w[last]), (values[last], 0.0));
+        for t in 0..batch.len - 1 {
+            let row = t * batch.b + i;
+            let boundary = batch.steps[i * batch.len + t + 1].is_first;
+            assert_eq!(w[row] == 0.0, boundary, "row {row}");
+        }
+    }
+}

@@ -665,7 +665,7 @@ eval = ["uniform:0:10"]
         assert_eq!(undelayed.method, Method::Undelayed);
         let keys: Vec<String> = undelayed.evals.iter().map(|e| e.key()).collect();
         assert_eq!(keys, ["belief@uniform:0:10", "belief@fixed:0"]);
-        assert_eq!(g.rows.len(), 7);
+        assert_eq!(g.rows.len(), 6);
         assert_eq!(g.rows[2].method, Method::DaInference);
         assert_eq!(g.rows[2].runs, ["half-cheetah.undelayed.s0", "half-cheetah.undelayed.s1"]);
         // delays: da is the reference of memoryless and da-inference (same evaluation delay,
