@@ -23,7 +23,64 @@ pub fn rename(from: &Path, to: &Path) -> std::io::Result<()> {
         // A crash test: stop as abruptly as a kill would (no destructors, no clean-up).
         std::process::abort();
     }
+    // A rename replaces whatever has the name: a device node, a symlink or a socket would
+    // be destroyed (as root, a system file). Only regular files and directories we staged
+    // ourselves (replaced through `replace_dir`, which checks them) are replaced.
+    if let Ok(m) = std::fs::symlink_metadata(to)
+        && !(m.is_file()
+            || (m.is_dir() && std::fs::symlink_metadata(from).is_ok_and(|f| f.is_dir())))
+    {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "exists and is not a regular file: refusing to replace it",
+        ));
+    }
     std::fs::rename(from, to)
+}
+
+/// Refuses an output path that exists and is not a regular file (a directory, a device such
+/// as `/dev/full`, a symlink): atomic replacement would destroy it. Checked before any work.
+pub fn check_replaceable(path: &Path) -> Result<(), SimError> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if !m.is_file() => Err(SimError::BadInput(format!(
+            "{}: exists and is not a regular file (a directory, device or link); outputs replace regular files only",
+            path.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// `path` made absolute with its folder resolved (symlinks, `..`), so that two spellings of
+/// one file compare equal; the file itself need not exist.
+pub fn resolved(path: &Path) -> PathBuf {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    match std::fs::canonicalize(dir) {
+        Ok(d) => d.join(name),
+        Err(_) => path.to_path_buf(),
+    }
+}
+
+/// Refuses `output` when it names one of `inputs` (also through another spelling or a
+/// symlink to it): a command must not overwrite what it reads.
+pub fn check_not_an_input(
+    output: &Path,
+    what: &str,
+    inputs: &[(&str, &Path)],
+) -> Result<(), SimError> {
+    let out = resolved(output);
+    let out_real = std::fs::canonicalize(output).ok();
+    for (name, input) in inputs {
+        let same = resolved(input) == out
+            || (out_real.is_some() && std::fs::canonicalize(input).ok() == out_real);
+        if same {
+            return Err(SimError::BadInput(format!(
+                "{what} {} is also the {name}: a command does not overwrite its own input",
+                output.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// A fresh temporary path beside `path` (unique per process and call).

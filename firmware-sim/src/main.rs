@@ -158,8 +158,9 @@ enum Command {
         /// Control period of a candump replay, milliseconds.
         #[arg(long = "period-ms", default_value_t = 50.0)]
         period_ms: f64,
-        /// Time of tick 0 in the candump log, seconds (default: 0, as run --log-candump
-        /// writes; the first frame's period for other logs).
+        /// Time of tick 0 in the candump log, seconds (default: the start of the control
+        /// period of the log's first frame: 0 for run --log-candump's logs, the first
+        /// frame's period for `candump -l` logs with epoch timestamps).
         #[arg(long)]
         t0: Option<f64>,
         /// The filter's window D (ticks).
@@ -195,6 +196,7 @@ enum Command {
 /// Fails at once if `path`'s folder cannot be made or written (so a bad output path is
 /// reported before any work, not after it).
 fn check_writable(path: &Path) -> Result<(), SimError> {
+    firmware_sim::atomic::check_replaceable(path)?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
     let probe = temporary_for(path);
@@ -283,6 +285,15 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
             )));
         }
         check_writable(p)?;
+        // Not one of the run's own outputs, nor its model.
+        let outputs: Vec<PathBuf> = RUN_OUTPUTS.iter().map(|f| a.out.join(f)).collect();
+        let mut inputs: Vec<(&str, &Path)> =
+            outputs.iter().map(|o| ("run's output", o.as_path())).collect();
+        inputs.push(("--out folder", a.out.as_path()));
+        if let Some(m) = &a.model {
+            inputs.push(("--model", m.as_path()));
+        }
+        firmware_sim::atomic::check_not_an_input(p, "--log-candump", &inputs)?;
     }
     // The output folder is written as a unit: staged beside it, renamed in at the end. Check
     // it (and make the stage) before any simulation runs, so a bad --out fails at once.
@@ -403,6 +414,18 @@ fn run(cli: Cli) -> Result<(), SimError> {
             max_delay,
         } => {
             let step_budget = check_budget(step_budget)?;
+            // The output replaces a regular file only, and never one of the inputs.
+            firmware_sim::atomic::check_replaceable(&out)?;
+            let named: [(&str, &Option<PathBuf>); 5] = [
+                ("--model", &model),
+                ("--log", &log),
+                ("--candump log", &candump),
+                ("--dbc", &dbc),
+                ("--map", &map),
+            ];
+            let inputs: Vec<(&str, &Path)> =
+                named.iter().filter_map(|(n, p)| p.as_deref().map(|p| (*n, p))).collect();
+            firmware_sim::atomic::check_not_an_input(&out, "--out", &inputs)?;
             let blob = match &model {
                 Some(p) => models::read_blob_file(p)?,
                 None => models::default_blob(obs, act),
@@ -438,30 +461,49 @@ fn run(cli: Cli) -> Result<(), SimError> {
                     } else {
                         firmware_sim::candump::Emission::Timestamp
                     });
-                    let frames = firmware_sim::candump::read_log(path)?;
-                    let t0 = t0.unwrap_or(0.0);
-                    let (ticks, summary) = firmware_sim::candump::ticks_from_log(
-                        &frames,
-                        &sensors,
-                        obs_len,
-                        period_ms * 1e-3,
-                        cfg.control_offset,
-                        t0,
-                        emission,
+                    if !path.is_file() {
+                        let e = std::fs::metadata(path).err().unwrap_or_else(|| {
+                            std::io::Error::new(
+                                std::io::ErrorKind::InvalidInput,
+                                "not a regular file",
+                            )
+                        });
+                        return Err(SimError::Io(path.clone(), e));
+                    }
+                    let file =
+                        std::fs::File::open(path).map_err(|e| SimError::Io(path.clone(), e))?;
+                    let frames =
+                        firmware_sim::candump::frames_of(std::io::BufReader::new(file), path);
+                    let decoder = firmware_sim::candump::Decoder::new(
+                        frames,
+                        firmware_sim::candump::DecodeConfig {
+                            sensors,
+                            obs_len,
+                            period: period_ms * 1e-3,
+                            offset: cfg.control_offset,
+                            t0,
+                            emission,
+                        },
+                        &path.display().to_string(),
                     )?;
+                    let summary = decoder.summary();
+                    let n =
+                        replay::run_decoded(&blob, path, decoder, window, &out, seed, step_budget)?;
+                    let summary = summary.get();
                     println!(
-                        "{}: {} frames, {} of the sensor messages, {} complete observations ({} incomplete); emission ticks from the {}",
+                        "{}: {} frames, {} of the sensor messages, {} complete observations ({} incomplete); tick 0 at {:.6} s; emission ticks from the {}",
                         path.display(),
                         summary.frames,
                         summary.sensor_frames,
                         summary.observations,
                         summary.incomplete,
+                        summary.t0,
                         match emission {
                             firmware_sim::candump::Emission::Counter => "counter signal",
                             firmware_sim::candump::Emission::Timestamp => "timestamps",
                         }
                     );
-                    replay::run_decoded(&blob, path, ticks, window, &out, seed, step_budget)?
+                    n
                 }
                 (None, Some(log)) => {
                     replay::run_ticks_window(&blob, log, window, &out, seed, step_budget)?

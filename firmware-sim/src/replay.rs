@@ -56,13 +56,16 @@ fn parse_line(line: &str, i: usize, expected: u64, path: &Path) -> Result<LogTic
     Ok(t)
 }
 
+/// Ticks decoded from a candump log, one at a time.
+type DecodedTicks<'a> = Box<dyn Iterator<Item = Result<LogTick, SimError>> + 'a>;
+
 /// The replay's input and output, streamed: one tick read, filtered and written at a time,
 /// so a log of any length runs in constant memory.
 struct Replay<'a> {
     blob: &'a [u8],
     log: &'a Path,
-    /// Ticks decoded from a candump log (instead of reading `log` as JSON lines).
-    decoded: Option<Vec<LogTick>>,
+    /// Ticks decoded from a candump log, streamed (instead of reading `log` as JSON lines).
+    decoded: Option<DecodedTicks<'a>>,
     window: u32,
     out: &'a mut dyn std::io::Write,
     seed: u64,
@@ -95,7 +98,7 @@ impl WindowVisitor for Replay<'_> {
         );
         use std::io::BufRead;
         let source: Box<dyn Iterator<Item = Result<LogTick, SimError>>> = match self.decoded {
-            Some(ticks) => Box::new(ticks.into_iter().map(Ok)),
+            Some(ticks) => ticks,
             None => {
                 let file = std::fs::File::open(self.log)
                     .map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
@@ -171,24 +174,23 @@ pub fn run(
 
 /// A candump log's decoded ticks ([`crate::candump::ticks_from_log`]) through a window-D
 /// filter; otherwise as [`run`]. `log_path` names the log in errors.
-pub fn run_decoded(
-    blob: &[u8],
-    log_path: &Path,
-    ticks: Vec<crate::candump::ReplayTick>,
+pub fn run_decoded<'a>(
+    blob: &'a [u8],
+    log_path: &'a Path,
+    ticks: impl Iterator<Item = Result<crate::candump::ReplayTick, SimError>> + 'a,
     window: u32,
-    out: &Path,
+    out: &'a Path,
     seed: u64,
     step_budget: Option<u32>,
 ) -> Result<usize, SimError> {
-    let decoded = ticks
-        .into_iter()
-        .map(|t| LogTick {
+    let decoded = ticks.map(|t| {
+        t.map(|t| LogTick {
             tick: t.tick,
             frames: t.frames.into_iter().map(|(tick, obs)| LogFrame { tick, obs }).collect(),
             action: None,
         })
-        .collect();
-    run_ticks(blob, log_path, Some(decoded), window, out, seed, step_budget)
+    });
+    run_ticks(blob, log_path, Some(Box::new(decoded)), window, out, seed, step_budget)
 }
 
 /// A JSON-lines log through a window-`window` filter (as [`run`], another D).
@@ -203,10 +205,10 @@ pub fn run_ticks_window(
     run_ticks(blob, log_path, None, window, out, seed, step_budget)
 }
 
-fn run_ticks(
-    blob: &[u8],
-    log_path: &Path,
-    decoded: Option<Vec<LogTick>>,
+fn run_ticks<'a>(
+    blob: &'a [u8],
+    log_path: &'a Path,
+    decoded: Option<DecodedTicks<'a>>,
     window: u32,
     out: &Path,
     seed: u64,

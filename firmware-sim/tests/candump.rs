@@ -1,0 +1,175 @@
+//! `replay --candump` and `run --log-candump` on a CAN engineer's files: a real `candump -l`
+//! log (epoch timestamps) replays without options; every malformed or unbounded input is
+//! refused with one line naming it (exit 2), before anything is written; no command writes
+//! over its own input or over something that is not a regular file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn sim(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_firmware-sim")).args(args).current_dir(dir).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A one-episode run of the vehicle network with its candump log at `d/bus.log`.
+fn logged_run(d: &Path) -> String {
+    let net = root().join("firmware-sim/networks/vehicle.dbc");
+    let delay = format!("can:{}", net.display());
+    let o = sim(
+        &["run", "--delay", &delay, "--episodes", "1", "--seed", "2", "--quiet", "--out", "run"]
+            .iter()
+            .copied()
+            .chain(["--log-candump", "bus.log"])
+            .collect::<Vec<_>>(),
+        d,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    net.display().to_string()
+}
+
+fn replay(d: &Path, net: &str, log: &str, out: &str, extra: &[&str]) -> Output {
+    let mut args = vec!["replay", "--candump", log, "--dbc", net, "--out", out];
+    args.extend_from_slice(extra);
+    sim(&args, d)
+}
+
+/// `candump -l` writes epoch time: the same log shifted by 1.7e9 s replays, without --t0, to
+/// the same beliefs and actions as the simulator's own log.
+#[test]
+fn a_candump_log_with_epoch_timestamps_replays_without_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = logged_run(d);
+    let text = std::fs::read_to_string(d.join("bus.log")).unwrap();
+    let shift = 1_700_000_000.0;
+    let epoch: String = text
+        .lines()
+        .map(|l| {
+            let (ts, rest) = l.split_once(' ').unwrap();
+            let t: f64 = ts.trim_matches(|c| c == '(' || c == ')').parse().unwrap();
+            // As candump writes it: seconds and microseconds, from integers.
+            let us = (t * 1e6).round() as u64 + (shift * 1e6) as u64;
+            format!("({}.{:06}) {rest}\n", us / 1_000_000, us % 1_000_000)
+        })
+        .collect();
+    std::fs::write(d.join("epoch.log"), epoch).unwrap();
+    let a = replay(d, &net, "bus.log", "a.jsonl", &[]);
+    assert!(a.status.success(), "{}", stderr(&a));
+    let b = replay(d, &net, "epoch.log", "b.jsonl", &[]);
+    assert!(b.status.success(), "{}", stderr(&b));
+    assert!(String::from_utf8_lossy(&b.stdout).contains("tick 0 at 1700000000.000000 s"));
+    let (a, b) = (
+        std::fs::read_to_string(d.join("a.jsonl")).unwrap(),
+        std::fs::read_to_string(d.join("b.jsonl")).unwrap(),
+    );
+    assert!(a.lines().count() > 900, "{}", a.lines().count());
+    assert_eq!(a, b, "an epoch log replays as the same log from 0");
+    // CRLF line endings are a legitimate spelling of the same log.
+    let crlf = text.replace('\n', "\r\n");
+    std::fs::write(d.join("crlf.log"), crlf).unwrap();
+    let c = replay(d, &net, "crlf.log", "c.jsonl", &[]);
+    assert!(c.status.success(), "{}", stderr(&c));
+    assert_eq!(std::fs::read_to_string(d.join("c.jsonl")).unwrap(), a);
+}
+
+/// Each bad input: exit 2, one line naming the problem, no output written, the inputs
+/// unchanged.
+#[test]
+fn bad_candump_inputs_are_refused_with_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = logged_run(d);
+    let text = std::fs::read_to_string(d.join("bus.log")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let first = lines[0];
+    let (ts, rest) = first.split_once(' ').unwrap();
+    let with = |extra: &str| format!("{text}{extra}\n");
+    // (case, log text, extra replay options, what the message must contain)
+    let cases: Vec<(&str, String, Vec<&str>, &str)> = vec![
+        ("huge timestamp", format!("(1e300) {rest}\n{text}"), vec![], "not a timestamp"),
+        ("signed timestamp", format!("(-1.000000) {rest}\n"), vec![], "not a timestamp"),
+        ("t0 nan", text.clone(), vec!["--t0", "nan"], "--t0 NaN"),
+        ("t0 inf", text.clone(), vec!["--t0", "inf"], "--t0 inf"),
+        ("t0 negative", text.clone(), vec!["--t0=-1e300"], "--t0 -1"),
+        ("t0 after a frame", text.clone(), vec!["--t0", "1.0"], "is before --t0"),
+        ("frame far out", with(&format!("(100000.000000) {rest}")), vec![], "at most 1000000"),
+        ("empty log", String::new(), vec![], "no CAN frames"),
+        ("trailing garbage", format!("{first} hello world 123\n"), vec![], "unexpected `hello`"),
+        ("CR line endings", text.replace('\n', "\r"), vec![], "CR-only line endings"),
+        ("backwards", format!("{}\n{}\n", lines[5], lines[0]), vec![], "earlier than line 1"),
+        ("two logs", format!("{text}{text}"), vec![], "two logs concatenated"),
+        ("plus sign in data", format!("{ts} can0 123#+1\n"), vec![], "not hex data"),
+        ("plus sign in id", format!("{ts} can0 +23#11\n"), vec![], "not a hex CAN ID"),
+        ("FD length", format!("{ts} can0 123##1{}\n", "00".repeat(9)), vec![], "CAN FD length"),
+        ("no sensor frames", format!("{ts} can0 7FF#00\n"), vec![], "none of the network's"),
+        ("binary", "\u{0}\u{1}garbage\n".to_string(), vec![], "control character"),
+    ];
+    for (case, log, extra, want) in cases {
+        std::fs::write(d.join("bad.log"), &log).unwrap();
+        let o = replay(d, &net, "bad.log", "bad.jsonl", &extra);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{case}: {e}");
+        assert!(e.contains(want), "{case}: {e}");
+        assert_eq!(e.trim().lines().count(), 1, "{case}: {e}");
+        assert!(!e.contains('\u{0}'), "{case}: raw bytes echoed");
+        assert!(!d.join("bad.jsonl").exists(), "{case}: an output was written");
+        assert_eq!(std::fs::read_to_string(d.join("bad.log")).unwrap(), log, "{case}");
+    }
+    // Invalid UTF-8 is named, not echoed.
+    std::fs::write(d.join("bad.log"), b"(1.000000) can0 123#\xff\xfe\n").unwrap();
+    let o = replay(d, &net, "bad.log", "bad.jsonl", &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("line 1: not UTF-8"), "{}", stderr(&o));
+}
+
+/// No command writes over what it reads, or over a directory or device.
+#[test]
+fn outputs_never_overwrite_inputs_or_non_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = logged_run(d);
+    let log = std::fs::read(d.join("bus.log")).unwrap();
+    for (out, want) in [
+        ("bus.log", "also the --candump log"),
+        ("./sub/../bus.log", "also the --candump log"),
+        ("/dev/full", "not a regular file"),
+        ("run", "not a regular file"),
+    ] {
+        std::fs::create_dir_all(d.join("sub")).unwrap();
+        let o = replay(d, &net, "bus.log", out, &[]);
+        assert_eq!(o.status.code(), Some(2), "{out}: {}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{out}: {}", stderr(&o));
+        assert_eq!(std::fs::read(d.join("bus.log")).unwrap(), log, "{out}: the log changed");
+    }
+    let o = replay(d, &net, "bus.log", &net, &[]);
+    assert!(stderr(&o).contains("also the --dbc"), "{}", stderr(&o));
+    let meta = std::fs::symlink_metadata("/dev/full").unwrap();
+    assert!(!meta.is_file(), "/dev/full is still a device");
+    // run --log-candump into the run's own outputs, or onto a directory: refused before
+    // the run (no simulation output appears).
+    let summary = std::fs::read(d.join("run/summary.json")).unwrap();
+    let delay = format!("can:{net}");
+    for (target, want) in
+        [("run/summary.json", "also the run's output"), ("run", "not a regular file")]
+    {
+        let o = sim(
+            &["run", "--delay", &delay, "--episodes", "1", "--quiet", "--out", "run"]
+                .iter()
+                .copied()
+                .chain(["--log-candump", target])
+                .collect::<Vec<_>>(),
+            d,
+        );
+        assert_eq!(o.status.code(), Some(2), "{target}: {}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{target}: {}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).is_empty(), "{target}: it ran");
+        assert_eq!(std::fs::read(d.join("run/summary.json")).unwrap(), summary);
+    }
+}
