@@ -64,6 +64,10 @@ pub enum LearnerPreset {
     Actor,
 }
 
+/// The preset of a new run when none is given (`train`, and plan cells without `learner`).
+/// Files that predate presets read as `legacy` whatever this is.
+pub const TRAINER_DEFAULT: LearnerPreset = LearnerPreset::Legacy;
+
 impl LearnerPreset {
     /// The name used in files.
     pub fn name(self) -> &'static str {
@@ -351,10 +355,10 @@ impl TrainConfig {
             // DreamerV3's estimator for continuous actions.
             actor_backprop: true,
             model: ModelSize::Reference,
-            preset: LearnerPreset::default(),
+            preset: TRAINER_DEFAULT,
             learner: Learner::default(),
         };
-        c = c.with_preset(LearnerPreset::default());
+        c = c.with_preset(TRAINER_DEFAULT);
         if quick {
             c.steps = c.steps.min(QUICK_STEPS);
             c.batch = 4;

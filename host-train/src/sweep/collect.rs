@@ -399,13 +399,10 @@ fn method_label(row: &Row) -> String {
     format!("{}{}", row.method.name(), learner_suffix(row.learner))
 }
 
-/// `#name` of a learner preset other than the default, else nothing.
+/// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
+/// nothing.
 fn learner_suffix(p: crate::train::LearnerPreset) -> String {
-    if p == crate::train::LearnerPreset::default() {
-        String::new()
-    } else {
-        format!("#{}", p.name())
-    }
+    if p == crate::train::LearnerPreset::Legacy { String::new() } else { format!("#{}", p.name()) }
 }
 
 #[cfg(test)]

@@ -45,7 +45,7 @@
 //! `base` (a Welch-Satterthwaite contrast over the four rows' seeds). A cell label may name
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
-use crate::train::{LearnerPreset, Method};
+use crate::train::{LearnerPreset, Method, TRAINER_DEFAULT};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::Task;
@@ -421,7 +421,7 @@ impl Grid {
                     ));
                 }
                 let max_delay = cell.max_delay.unwrap_or_else(|| default_window(&train));
-                let learner = cell.learner.or(part.learner).unwrap_or_default();
+                let learner = cell.learner.or(part.learner).unwrap_or(TRAINER_DEFAULT);
                 let ctx = |e: String| format!("part `{}`, {}: {e}", part.name, cell.method.name());
                 if !firmware_sim::models::SUPPORTED_D.contains(&max_delay) {
                     return Err(ctx(format!(
@@ -454,8 +454,8 @@ impl Grid {
                     Some(d) if d != default_window(&train) => format!("{base}.d{d}"),
                     _ => base,
                 };
-                // Runs at the default preset keep the ids they had before presets existed.
-                let base = if learner == LearnerPreset::default() {
+                // `legacy` runs keep the ids they had before presets existed.
+                let base = if learner == LearnerPreset::Legacy {
                     base
                 } else {
                     format!("{base}.{}", learner.name())
@@ -518,7 +518,7 @@ impl Grid {
                 None => CellLabel {
                     method: Method::Da,
                     train: part.train.clone(),
-                    learner: Some(part.learner.unwrap_or_default()),
+                    learner: Some(part.learner.unwrap_or(TRAINER_DEFAULT)),
                 },
             };
             let is_ref = |r: &Row| is_cell(r, &reference);
@@ -665,7 +665,7 @@ eval = ["uniform:0:10"]
         assert_eq!(undelayed.method, Method::Undelayed);
         let keys: Vec<String> = undelayed.evals.iter().map(|e| e.key()).collect();
         assert_eq!(keys, ["belief@uniform:0:10", "belief@fixed:0"]);
-        assert_eq!(g.rows.len(), 6);
+        assert_eq!(g.rows.len(), 7);
         assert_eq!(g.rows[2].method, Method::DaInference);
         assert_eq!(g.rows[2].runs, ["half-cheetah.undelayed.s0", "half-cheetah.undelayed.s1"]);
         // delays: da is the reference of memoryless and da-inference (same evaluation delay,
