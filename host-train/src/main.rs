@@ -151,9 +151,9 @@ struct SweepArgs {
     /// Sweep folder (default: sweeps/<plan name>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Runs at once on this machine.
-    #[arg(long, default_value_t = 1)]
-    jobs: usize,
+    /// Runs at once on this machine (default 1; only for running the grid here).
+    #[arg(long, conflicts_with_all = ["slurm", "collect", "list", "run", "index"])]
+    jobs: Option<usize>,
     /// Threads per run (default: this machine's cores / --jobs, at least 1).
     #[arg(long)]
     threads: Option<usize>,
@@ -288,18 +288,19 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
             }
         };
     }
-    if a.jobs == 0 || a.jobs > MAX_THREADS {
-        return Err(format!("--jobs {} is out of range: it takes 1 to {MAX_THREADS}", a.jobs));
+    let jobs = a.jobs.unwrap_or(1);
+    if jobs == 0 || jobs > MAX_THREADS {
+        return Err(format!("--jobs {jobs} is out of range: it takes 1 to {MAX_THREADS}"));
     }
     writable(&out)?;
-    let threads = a.threads.unwrap_or((cores() / a.jobs).max(1));
+    let threads = a.threads.unwrap_or((cores() / jobs).max(1));
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     println!(
         "sweep {}: {} runs in {}, {} at a time with {} thread{} each",
         grid.plan.name,
         grid.runs.len(),
         out.display(),
-        a.jobs,
+        jobs,
         threads,
         if threads == 1 { "" } else { "s" }
     );
@@ -308,7 +309,7 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         &abs(&a.plan)?,
         &abs(&out)?,
         &opts,
-        a.jobs,
+        jobs,
         threads,
         &exe,
         opts.progress,

@@ -172,6 +172,23 @@ fn bad_plans_and_arguments_fail_with_one_line() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("the plan has 6 runs"), "{o:?}");
     let o = ht(&["sweep", "missing.toml"], d);
     assert!(String::from_utf8_lossy(&o.stderr).contains("missing.toml"), "{o:?}");
+    // --jobs means nothing where nothing runs here: refused, not ignored.
+    for mode in ["--list", "--slurm", "--collect"] {
+        let o = ht(&["sweep", "plan.toml", mode, "--jobs", "2"], d);
+        assert_eq!(o.status.code(), Some(2), "{mode}");
+        assert!(String::from_utf8_lossy(&o.stderr).contains("--jobs"), "{mode}: {o:?}");
+    }
+    // A Slurm setting that would add a line to the script is refused before it is written.
+    let bad = PLAN.replacen(
+        "[[part]]",
+        "[slurm]\ntime = \"01:00:00\\n#SBATCH --wrap=rm\"\n\n[[part]]",
+        1,
+    );
+    std::fs::write(d.join("bad.toml"), bad).unwrap();
+    let o = ht(&["sweep", "bad.toml", "--slurm", "--out", "s"], d);
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("time"), "{o:?}");
+    assert!(!d.join("s/sweep.sbatch").exists());
 }
 
 /// A single-node Slurm cluster in a temporary folder, stopped on drop.

@@ -270,6 +270,91 @@ pub struct Grid {
     pub gaps: Vec<Gap>,
 }
 
+/// Most environment steps of a plan's runs.
+pub const MAX_STEPS: u64 = 10_000_000;
+/// Most evaluation episodes per blob.
+pub const MAX_EVAL_EPISODES: usize = 10_000;
+/// Most threads per Slurm task (the trainer's `--threads` limit).
+pub const MAX_CPUS_PER_TASK: usize = 64;
+
+/// Refuses a name that is not a safe path component: 1 to 64 ASCII letters, digits, `-`,
+/// `_` or `.`, not starting with `.` (so no `..`, no hidden folders, no separators).
+fn safe_name(what: &str, s: &str) -> Result<(), String> {
+    let ok = (1..=64).contains(&s.len())
+        && !s.starts_with('.')
+        && s.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what} {:?} is not a safe folder name: use 1 to 64 letters, digits, `-`, `_` or `.`, not starting with `.`",
+            s.chars().take(40).collect::<String>()
+        ))
+    }
+}
+
+/// Whether `s` is a Slurm time limit: `M`, `M:S`, `H:M:S`, `D-H`, `D-H:M`, `D-H:M:S`
+/// (decimal numbers), `UNLIMITED` or `INFINITE`.
+fn is_slurm_time(s: &str) -> bool {
+    if matches!(s, "UNLIMITED" | "INFINITE") {
+        return true;
+    }
+    let num = |p: &str| (1..=6).contains(&p.len()) && p.bytes().all(|b| b.is_ascii_digit());
+    let (days, rest) = match s.split_once('-') {
+        Some((d, r)) => (Some(d), r),
+        None => (None, s),
+    };
+    let parts: Vec<&str> = rest.split(':').collect();
+    days.is_none_or(num) && (1..=3).contains(&parts.len()) && parts.iter().all(|p| num(p))
+}
+
+impl SlurmSettings {
+    /// Refuses settings that would not make a valid `#SBATCH` line (or would change the
+    /// script: newlines, spaces), each with one line naming the field.
+    fn check(&self) -> Result<(), String> {
+        if !(1..=MAX_CPUS_PER_TASK).contains(&self.cpus_per_task) {
+            return Err(format!(
+                "[slurm] cpus_per_task = {} is out of range: it takes 1 to {MAX_CPUS_PER_TASK} (the trainer's --threads)",
+                self.cpus_per_task
+            ));
+        }
+        if !is_slurm_time(&self.time) {
+            return Err(format!(
+                "[slurm] time = {:?} is not a Slurm time limit (MM, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS)",
+                self.time.chars().take(40).collect::<String>()
+            ));
+        }
+        if let Some(p) = &self.partition {
+            let ok = (1..=64).contains(&p.len())
+                && p.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b','));
+            if !ok {
+                return Err(format!(
+                    "[slurm] partition = {:?} is not a partition name (letters, digits, `-`, `_`, `.`; `,` between several)",
+                    p.chars().take(40).collect::<String>()
+                ));
+            }
+        }
+        if let Some(m) = &self.mem {
+            let digits = m.trim_end_matches(['K', 'M', 'G', 'T']);
+            let ok = m.len() - digits.len() <= 1
+                && (1..=12).contains(&digits.len())
+                && digits.bytes().all(|b| b.is_ascii_digit())
+                && digits.bytes().any(|b| b != b'0');
+            if !ok {
+                return Err(format!(
+                    "[slurm] mem = {:?} is not a Slurm memory size (a positive number, optionally K, M, G or T: `8G`)",
+                    m.chars().take(40).collect::<String>()
+                ));
+            }
+        }
+        if self.max_parallel == Some(0) {
+            return Err("[slurm] max_parallel = 0: at least one array task must run".into());
+        }
+        Ok(())
+    }
+}
+
 /// Stands in for characters that do not belong in a folder name.
 fn slug(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '-' }).collect()
@@ -355,6 +440,37 @@ impl Grid {
     }
 
     fn expand(plan: Plan) -> Result<Grid, String> {
+        safe_name("`name`", &plan.name)?;
+        if !(1..=MAX_STEPS).contains(&plan.steps) {
+            return Err(format!(
+                "`steps` = {} is out of range: it takes 1 to {MAX_STEPS}",
+                plan.steps
+            ));
+        }
+        if plan.eval_episodes > MAX_EVAL_EPISODES {
+            return Err(format!(
+                "`eval_episodes` = {} is out of range: it takes 1 to {MAX_EVAL_EPISODES}",
+                plan.eval_episodes
+            ));
+        }
+        plan.slurm.check()?;
+        let mut gap_names: Vec<&str> = Vec::new();
+        for g in &plan.gaps {
+            // A gap names a row of results.md and gaps.csv (not a path): printable text
+            // without the separators of those tables.
+            let ok = (1..=64).contains(&g.name.chars().count())
+                && !g.name.chars().any(|c| c.is_control() || matches!(c, ',' | '"' | '|'));
+            if !ok {
+                return Err(format!(
+                    "a gap's `name` {:?} must be 1 to 64 printable characters without `,`, `\"` or `|`",
+                    g.name.chars().take(40).collect::<String>()
+                ));
+            }
+            if gap_names.contains(&g.name.as_str()) {
+                return Err(format!("gap `{}` appears twice", g.name));
+            }
+            gap_names.push(&g.name);
+        }
         if plan.seeds.is_empty() {
             return Err("`seeds` is empty: every cell runs once per seed".into());
         }
@@ -373,15 +489,13 @@ impl Grid {
         if plan.parts.is_empty() {
             return Err("the plan has no [[part]]".into());
         }
-        if plan.slurm.cpus_per_task == 0 {
-            return Err("[slurm] cpus_per_task is 0".into());
-        }
         let mut runs: Vec<RunSpec> = Vec::new();
         let mut index: BTreeMap<String, usize> = BTreeMap::new();
         let mut rows: Vec<Row> = Vec::new();
         let mut part_names = Vec::new();
         let mut part_rows: Vec<std::ops::Range<usize>> = Vec::new();
         for part in &plan.parts {
+            safe_name("a part's `name`", &part.name)?;
             if part_names.contains(&part.name) {
                 return Err(format!("part `{}` appears twice", part.name));
             }
@@ -769,5 +883,59 @@ part = "hidden"
         assert!(bad("eval = [\"fixed:0\"]", "eval = [\"uniform:0:30\"]").contains("evaluation"));
         assert!(bad("da@uniform:0:20", "da@uniform:0:5").contains("reference"));
         assert!(bad("steps = 1000", "stepz = 1000").contains("stepz"));
+        // Names that would shape paths, and numbers without a bound.
+        assert!(bad("name = \"t\"", "name = \"../../../x\"").contains("safe folder name"));
+        assert!(bad("name = \"t\"", "name = \"\"").contains("safe folder name"));
+        assert!(bad("name = \"delays\"", "name = \"../x\"").contains("a part's `name`"));
+        assert!(bad("steps = 1000", "steps = 1000000000000").contains("`steps`"));
+        assert!(
+            bad("steps = 1000", "steps = 1000\neval_episodes = 1000000000")
+                .contains("eval_episodes")
+        );
+    }
+
+    /// Slurm settings go into `#SBATCH` lines: anything that is not Slurm's own spelling is
+    /// refused (a newline would add a line, a space another option).
+    #[test]
+    fn refuses_slurm_settings_that_would_change_the_script() {
+        let with = |slurm: &str| {
+            Grid::parse(&PLAN.replacen(
+                "seeds = [0, 1]",
+                &format!("seeds = [0, 1]\n[slurm]\n{slurm}"),
+                1,
+            ))
+        };
+        for ok in [
+            "time = \"30\"",
+            "time = \"1-12\"",
+            "time = \"2-03:04:05\"",
+            "time = \"UNLIMITED\"",
+            "mem = \"8G\"",
+            "partition = \"cpu,gpu\"",
+            "max_parallel = 2",
+            "cpus_per_task = 64",
+        ] {
+            with(ok).unwrap_or_else(|e| panic!("{ok}: {e}"));
+        }
+        for (bad, want) in [
+            ("time = \"02:00:00\\n#SBATCH --wrap=rm\"", "time"),
+            ("time = \"lots\"", "time"),
+            ("time = \"1:2:3:4\"", "time"),
+            ("partition = \"cpu --wrap=x\"", "partition"),
+            ("mem = \"lots\"", "mem"),
+            ("mem = \"0G\"", "mem"),
+            ("max_parallel = 0", "max_parallel"),
+            ("cpus_per_task = 100000", "cpus_per_task"),
+            ("cpus_per_task = 0", "cpus_per_task"),
+        ] {
+            let e = with(bad).unwrap_err();
+            assert!(e.contains(want) && !e.contains('\n'), "{bad}: {e}");
+        }
+        let two = format!(
+            "{PLAN}\n[[gap]]\nname = \"g\"\na = \"da\"\nb = \"memoryless\"\nbase = \"delays\"\npart = \"shift\"\n"
+        );
+        let _ = Grid::parse(&two);
+        let twice = format!("{two}{}", &two[PLAN.len()..]);
+        assert!(Grid::parse(&twice).unwrap_err().contains("appears twice"));
     }
 }
