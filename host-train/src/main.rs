@@ -101,6 +101,9 @@ fn writable(dir: &Path) -> Result<(), String> {
 const QUICK_MAX_STEPS: u64 = host_train::train::QUICK_STEPS;
 /// Largest `--batch`: 1024 sequences of 64 steps already need several GB for the graph.
 const MAX_BATCH: usize = 1024;
+/// `sweep --collect`'s exit status when the tables hold fewer runs than the plan has.
+const INCOMPLETE_EXIT: i32 = 3;
+
 /// Longest `--seq-len`.
 const MAX_SEQ_LEN: usize = 1024;
 /// Most `--threads` (this kind of machine has 2 cores; more threads only contend).
@@ -228,6 +231,19 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         print!("{}", c.markdown);
         for f in &c.files {
             println!("wrote {}", f.display());
+        }
+        if let Some(first) = c.problems.first() {
+            return Err(format!(
+                "{} result file(s) inconsistent with the plan and left out, first: {first}",
+                c.problems.len()
+            ));
+        }
+        if c.finished < c.planned {
+            eprintln!(
+                "host-train: the tables hold {} of the plan's {} runs (the rest are not finished)",
+                c.finished, c.planned
+            );
+            std::process::exit(INCOMPLETE_EXIT);
         }
         return Ok(());
     }

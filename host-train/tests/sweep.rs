@@ -107,6 +107,45 @@ fn local_pool_runs_skips_resumes_and_collects() {
     assert_eq!(blob("pub").unwrap(), blob("a").unwrap());
     ok(ht(&["sweep", "plan.toml", "--out", "pub", "--collect", "--quick"], d));
     assert_eq!(read(&d.join("pub/results.csv")), csv);
+    // Result files that do not fit the plan are named and left out (exit 2); a table with
+    // fewer runs than the plan says so (exit 3).
+    let copy = |to: &str| {
+        for id in RUNS {
+            let (from, to) = (d.join("pub/runs").join(id), d.join(to).join("runs").join(id));
+            std::fs::create_dir_all(&to).unwrap();
+            for f in ["result.json", "metrics.csv"] {
+                std::fs::copy(from.join(f), to.join(f)).unwrap();
+            }
+        }
+    };
+    let result = |dir: &str| d.join(dir).join("runs").join(RUNS[0]).join("result.json");
+    let text = read(&result("pub"));
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let mean = v["evals"][0]["mean_return"].as_f64().unwrap();
+    for (case, bad, want) in [
+        ("garbage", "{ not json".to_string(), "result.json"),
+        (
+            "mean",
+            text.replacen(&format!("\"mean_return\": {mean}"), "\"mean_return\": -99999.0", 1),
+            "not the mean of its returns",
+        ),
+        ("seed", text.replacen("\"seed\": 0,", "\"seed\": 7,", 1), "seed is \"7\""),
+        ("id", text.replacen(RUNS[0], RUNS[1], 1), "id is"),
+    ] {
+        copy("bad");
+        assert_ne!(bad, text, "{case}: the corruption changed nothing");
+        std::fs::write(result("bad"), &bad).unwrap();
+        let o = ht(&["sweep", "plan.toml", "--out", "bad", "--collect", "--quick"], d);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{case}: {e}");
+        assert!(e.contains(want), "{case}: {e}");
+        assert!(read(&d.join("bad/results.md")).contains("Result files left out"), "{case}");
+    }
+    copy("part");
+    std::fs::remove_dir_all(d.join("part/runs").join(RUNS[0])).unwrap();
+    let o = ht(&["sweep", "plan.toml", "--out", "part", "--collect", "--quick"], d);
+    assert_eq!(o.status.code(), Some(3), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("5 of the plan's 6 runs"), "{o:?}");
     // A new sweep folder with the same publish folder (another machine, or the sweep folder
     // lost): the published runs are not trained again.
     let out = ok(ht(

@@ -64,6 +64,9 @@ pub struct Collected {
     pub finished: usize,
     /// Runs in the plan.
     pub planned: usize,
+    /// What is wrong with the result files (unreadable, another run's, inconsistent); each
+    /// such run is left out of the tables.
+    pub problems: Vec<String>,
     /// The Markdown text (also in `results.md`).
     pub markdown: String,
     /// Files written.
@@ -71,10 +74,79 @@ pub struct Collected {
 }
 
 /// A run's result when it counts for this collection: trained to the plan's steps under the
-/// same `--quick` setting.
-fn finished(grid: &Grid, sweep: &Path, id: &str, opts: &RunOptions) -> Option<RunResult> {
-    let r = RunResult::read(&run_dir(sweep, id)).ok().flatten()?;
-    (r.env_steps >= run_steps(grid, opts) && r.quick == opts.quick).then_some(r)
+/// same `--quick` setting, and consistent with the plan ([`check_result`]). `Err` says what
+/// is wrong with a result file that is there.
+fn finished(
+    grid: &Grid,
+    sweep: &Path,
+    spec: &super::plan::RunSpec,
+    opts: &RunOptions,
+) -> Result<Option<RunResult>, String> {
+    let dir = run_dir(sweep, &spec.id);
+    let Some(r) = RunResult::read(&dir)? else { return Ok(None) };
+    if !(r.env_steps >= run_steps(grid, opts) && r.quick == opts.quick) {
+        return Ok(None);
+    }
+    let problems = check_result(grid, spec, &r, opts);
+    if !problems.is_empty() {
+        return Err(format!("{}: {}", dir.join("result.json").display(), problems.join("; ")));
+    }
+    if !dir.join("metrics.csv").is_file() {
+        return Err(format!("{}: no metrics.csv beside result.json", dir.display()));
+    }
+    Ok(Some(r))
+}
+
+/// What is inconsistent between a result file and the run the plan says it is: its id,
+/// task, method, delay, seed and learner, and each evaluation's episodes, seed and mean.
+pub fn check_result(
+    grid: &Grid,
+    spec: &super::plan::RunSpec,
+    r: &RunResult,
+    opts: &RunOptions,
+) -> Vec<String> {
+    let mut p = Vec::new();
+    let mut differ = |what: &str, got: String, want: String| {
+        if got != want {
+            p.push(format!("{what} is {got:?}, the plan says {want:?}"));
+        }
+    };
+    differ("id", r.id.clone(), spec.id.clone());
+    differ("task", r.task.clone(), spec.task.clone());
+    differ("method", r.method.clone(), spec.method.name().into());
+    differ("delay", r.delay.clone(), spec.delay.clone());
+    differ("seed", r.seed.to_string(), spec.seed.to_string());
+    differ("learner", r.learner.name().into(), spec.learner.name().into());
+    let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
+    for e in &r.evals {
+        let key = e.key();
+        if e.episodes != episodes || e.returns.len() != episodes {
+            p.push(format!(
+                "{key}: {} episodes ({} returns), the plan says {episodes}",
+                e.episodes,
+                e.returns.len()
+            ));
+        }
+        if e.seed != grid.plan.eval_seed {
+            p.push(format!(
+                "{key}: evaluation seed {}, the plan says {}",
+                e.seed, grid.plan.eval_seed
+            ));
+        }
+        let mean = e.returns.iter().sum::<f64>() / e.returns.len().max(1) as f64;
+        if !e.mean_return.is_finite() || e.returns.iter().any(|v| !v.is_finite()) {
+            p.push(format!("{key}: a return is not finite"));
+        } else if (e.mean_return - mean).abs() > 1e-6 * mean.abs().max(1.0) {
+            p.push(format!(
+                "{key}: mean {} is not the mean of its returns ({mean})",
+                e.mean_return
+            ));
+        }
+    }
+    if spec.evals.iter().any(|e| r.eval(e).is_none()) {
+        p.push("an evaluation the plan asks for is missing".into());
+    }
+    p
 }
 
 /// The `(env_steps, eval_return)` points of a run's metrics.csv.
@@ -140,11 +212,17 @@ pub fn collect(
     out: &Path,
     opts: &RunOptions,
 ) -> Result<Collected, String> {
-    let results: BTreeMap<String, RunResult> = grid
-        .runs
-        .iter()
-        .filter_map(|r| finished(grid, sweep, &r.id, opts).map(|res| (r.id.clone(), res)))
-        .collect();
+    let mut problems = Vec::new();
+    let mut results: BTreeMap<String, RunResult> = BTreeMap::new();
+    for spec in &grid.runs {
+        match finished(grid, sweep, spec, opts) {
+            Ok(Some(r)) => {
+                results.insert(spec.id.clone(), r);
+            }
+            Ok(None) => {}
+            Err(e) => problems.push(e),
+        }
+    }
     let values = |row: &Row| -> Vec<(u64, f64)> {
         row.runs
             .iter()
@@ -326,6 +404,12 @@ pub fn collect(
         write_atomic(&gaps_path, csv.as_bytes()).map_err(|e| e.to_string())?;
         files.push(gaps_path);
     }
+    if !problems.is_empty() {
+        md.push_str("\n**Result files left out** (the tables do not use them):\n\n");
+        for p in &problems {
+            md.push_str(&format!("- {p}\n"));
+        }
+    }
     let md_path = out.join("results.md");
     write_atomic(&md_path, md.as_bytes()).map_err(|e| e.to_string())?;
     files.push(md_path);
@@ -378,6 +462,7 @@ pub fn collect(
         gaps,
         finished: results.len(),
         planned: grid.runs.len(),
+        problems,
         markdown: md,
         files,
     })
@@ -455,16 +540,17 @@ part = "hidden"
             evals: vec![EvalResult {
                 agent: e.agent.name().into(),
                 delay: e.delay.clone(),
-                episodes: 1,
-                seed: 0,
+                episodes: grid.plan.eval_episodes,
+                seed: grid.plan.eval_seed,
                 mean_return: ret,
                 ci95: None,
-                returns: vec![ret],
+                returns: vec![ret; grid.plan.eval_episodes],
             }],
         };
         let dir = run_dir(sweep, id);
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("result.json"), serde_json::to_string(&r).unwrap()).unwrap();
+        std::fs::write(dir.join("metrics.csv"), "env_steps,eval_return\n").unwrap();
     }
 
     #[test]
