@@ -382,3 +382,132 @@ fn run_log_candump_and_replay_candump_agree_tick_by_tick() {
         }
     }
 }
+
+/// The network's meaning is checked after parsing: each bad DBC or mapping is refused with
+/// one line naming the message, signal or field (and the shipped networks pass).
+#[test]
+fn dbc_and_mapping_semantics_are_checked() {
+    use firmware_sim::can::dbc::{bus_config, parse};
+    let dbc = firmware_sim::can::dbc::EXAMPLE_HALF_CHEETAH_DBC;
+    let map = firmware_sim::can::dbc::EXAMPLE_HALF_CHEETAH_MAP;
+    let cfg = |d: &str, m: &str| -> Result<(), String> {
+        let (dbc, map) = parse(d, "net.dbc", m, "net.map.toml").map_err(|e| e.to_string())?;
+        bus_config(&dbc, &map, 17, 0.05, "net").map(|_| ()).map_err(|e| e.to_string())
+    };
+    cfg(dbc, map).unwrap();
+    // A UTF-8 byte-order mark is accepted.
+    cfg(&format!("\u{feff}{dbc}"), map).unwrap();
+    let d = |from: &str, to: &str| {
+        assert!(dbc.contains(from), "{from}");
+        dbc.replacen(from, to, 1)
+    };
+    let m = |from: &str, to: &str| {
+        assert!(map.contains(from), "{from}");
+        map.replacen(from, to, 1)
+    };
+    let cases: Vec<(&str, String, String, &str)> = vec![
+        (
+            "overlap",
+            d("SG_ RootPitch : 16|16@1-", "SG_ RootPitch : 8|16@1-"),
+            map.into(),
+            "RootZ and RootPitch overlap",
+        ),
+        (
+            "duplicate signal",
+            d("SG_ RootPitch : 16|16@1-", "SG_ RootZ : 16|16@1-"),
+            map.into(),
+            "two signals named RootZ",
+        ),
+        (
+            "factor 0",
+            d("(0.001,0) [-32.768|32.767] \"m/s\"", "(0,0) [-32.768|32.767] \"m/s\""),
+            map.into(),
+            "factor 0",
+        ),
+        ("cycle 10.5", d("BO_ 128 10;", "BO_ 128 10.5;"), map.into(), "GenMsgCycleTime"),
+        (
+            "cycle 1e20",
+            d("BO_ 128 10;", "BO_ 128 100000000000000000000;"),
+            map.into(),
+            "GenMsgCycleTime",
+        ),
+        ("cycle -10", d("BO_ 128 10;", "BO_ 128 -10;"), map.into(), "GenMsgCycleTime"),
+        (
+            "undeclared sender",
+            d("BO_ 128 PowerStatus: 8 PowerECU", "BO_ 128 PowerStatus: 8 PowrECU"),
+            map.into(),
+            "sender PowrECU is not declared",
+        ),
+        (
+            "sensor Vector__XXX",
+            d("BO_ 257 BodyPose: 8 BodyIMU", "BO_ 257 BodyPose: 8 Vector__XXX"),
+            map.into(),
+            "BodyPose has no sender",
+        ),
+        (
+            "controller sends sensor data",
+            d("BO_ 257 BodyPose: 8 BodyIMU", "BO_ 257 BodyPose: 8 Controller"),
+            map.into(),
+            "sent by the controller node",
+        ),
+        (
+            "no controller",
+            dbc.into(),
+            m("controller = [\"Controller\"]", "controller = []"),
+            "names no controller",
+        ),
+        (
+            "counter missing",
+            dbc.into(),
+            m("counter = \"Counter\"", "counter = \"NoCounter\""),
+            "counter = \"NoCounter\"",
+        ),
+        (
+            "counter empty",
+            dbc.into(),
+            m("counter = \"Counter\"", "counter = \"\""),
+            "counter = \"\"",
+        ),
+        (
+            "deadline 0",
+            dbc.into(),
+            format!("{map}\n[deadline_us]\nPowerStatus = 0\n"),
+            "[deadline_us] PowerStatus = 0",
+        ),
+        (
+            "deadline negative",
+            dbc.into(),
+            format!("{map}\n[deadline_us]\nPowerStatus = -100\n"),
+            "[deadline_us]",
+        ),
+        (
+            "deadline nan",
+            dbc.into(),
+            format!("{map}\n[deadline_us]\nPowerStatus = nan\n"),
+            "[deadline_us]",
+        ),
+        (
+            "phase past the period",
+            dbc.into(),
+            m("BodyIMU = 0", "BodyIMU = 1e12"),
+            "[phase_us] BodyIMU",
+        ),
+        (
+            "mailboxes 0",
+            dbc.into(),
+            format!("{map}\n[mailboxes]\nBodyIMU = 0\n"),
+            "[mailboxes] BodyIMU = 0",
+        ),
+    ];
+    for (case, dbc_text, map_text, want) in cases {
+        let e = cfg(&dbc_text, &map_text).expect_err(case);
+        assert!(e.contains(want), "{case}: {e}");
+        assert!(!e.contains('\n'), "{case}: more than one line: {e}");
+    }
+    // A mapping's TOML error is one line too.
+    let e = cfg(dbc, &format!("{map}\n[phase_us]\nBodyIMU = 1\n")).unwrap_err();
+    assert!(e.contains("duplicate key") && !e.contains('\n'), "{e}");
+    // A parser diagnostic is one printable line, whatever bytes the file holds.
+    let e = cfg("\u{0}\u{1}BO_ garbage\nmore\n", map).unwrap_err();
+    assert!(e.contains("not a DBC file") && !e.contains('\n') && !e.contains('\u{0}'), "{e}");
+}

@@ -3,7 +3,8 @@ use clap::{Parser, Subcommand};
 use host_train::train::{Method, TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 
-/// Delay-aware Dreamer training in candle (CPU); writes filter-core blobs. Errors print one
+/// Delay-aware Dreamer training on the CPU (a small tape autodiff, with candle as its test
+/// oracle); writes filter-core blobs. Errors print one
 /// line and exit with code 2.
 #[derive(Parser)]
 #[command(name = "host-train", version, about)]

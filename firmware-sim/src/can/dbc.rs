@@ -116,9 +116,23 @@ pub fn parse(
     map_text: &str,
     map_name: &str,
 ) -> Result<(Dbc, DbcMap), SimError> {
-    let dbc = Dbc::try_from(dbc_text).map_err(|e| bad(dbc_name, format!("not a DBC file: {e}")))?;
+    // A UTF-8 byte-order mark is an editor's, not part of the DBC grammar.
+    let dbc_text = dbc_text.strip_prefix('\u{feff}').unwrap_or(dbc_text);
+    let dbc = Dbc::try_from(dbc_text).map_err(|e| {
+        // The parser's diagnostic can span lines and quote raw input: one printable line.
+        let text = e.to_string();
+        let line: String = text
+            .lines()
+            .next()
+            .unwrap_or("")
+            .chars()
+            .map(|c| if c.is_control() { '?' } else { c })
+            .take(120)
+            .collect();
+        bad(dbc_name, format!("not a DBC file: {line}"))
+    })?;
     let map: DbcMap =
-        toml::from_str(map_text).map_err(|e| bad(map_name, e.message().to_string()))?;
+        toml::from_str(map_text).map_err(|e| bad(map_name, e.message().replace('\n', ": ")))?;
     if !map.bus.nodes.is_empty() || !map.bus.messages.is_empty() {
         return Err(bad(
             map_name,
@@ -126,6 +140,176 @@ pub fn parse(
         ));
     }
     Ok((dbc, map))
+}
+
+/// Longest cycle time a message may have, ms (an hour).
+pub const MAX_CYCLE_MS: f64 = 3_600_000.0;
+/// Most transmit mailboxes a node may have.
+pub const MAX_MAILBOXES: usize = 32;
+/// Longest deadline, microseconds (an hour).
+pub const MAX_DEADLINE_US: f64 = 3.6e9;
+
+/// The payload bits a signal occupies (Intel: upwards from the start bit; Motorola: the DBC
+/// start bit is the most significant bit, counting down within a byte and on into the next
+/// byte's top bit).
+fn signal_bits(s: &can_dbc::Signal) -> Vec<u32> {
+    let (start, size) = (s.start_bit as u32, (s.size as u32).min(512));
+    if s.byte_order == ByteOrder::LittleEndian {
+        (start..start + size).collect()
+    } else {
+        let mut bits = Vec::with_capacity(size as usize);
+        let mut pos = start;
+        for _ in 0..size {
+            bits.push(pos);
+            pos = if pos % 8 == 0 { pos + 15 } else { pos - 1 };
+        }
+        bits
+    }
+}
+
+/// The DBC's meaning checked against what the simulation needs, each problem one line
+/// naming the message, signal or mapping field: signals of one message with one name or
+/// overlapping bits, a zero or non-finite factor, cycle times that are not positive whole
+/// milliseconds, senders the DBC does not declare, a controller that also sends sensor data,
+/// a counter the sensor messages do not have, and mapping numbers outside their ranges.
+fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(), SimError> {
+    let declared = |n: &str| dbc.nodes.iter().any(|d| d.0 == n);
+    let sensor_messages: Vec<&str> =
+        map.observation.iter().filter_map(|p| p.split_once('.').map(|(m, _)| m)).collect();
+    for m in &dbc.messages {
+        let mut names: Vec<&str> = Vec::new();
+        for s in &m.signals {
+            if names.contains(&s.name.as_str()) {
+                return Err(bad(
+                    what,
+                    format!("message {} has two signals named {}", m.name, s.name),
+                ));
+            }
+            names.push(&s.name);
+            if s.factor == 0.0 || !s.factor.is_finite() || !s.offset.is_finite() {
+                return Err(bad(
+                    what,
+                    format!(
+                        "signal {}.{}: factor {} and offset {} (the factor must be finite and not 0)",
+                        m.name, s.name, s.factor, s.offset
+                    ),
+                ));
+            }
+        }
+        // Signals sent together (not multiplexed) must not share bits.
+        let plain: Vec<&can_dbc::Signal> = m
+            .signals
+            .iter()
+            .filter(|s| {
+                !matches!(s.multiplexer_indicator, MultiplexIndicator::MultiplexedSignal(_))
+            })
+            .collect();
+        let bits: Vec<Vec<u32>> = plain.iter().map(|s| signal_bits(s)).collect();
+        for i in 0..plain.len() {
+            for j in i + 1..plain.len() {
+                if let Some(b) = bits[i].iter().find(|b| bits[j].contains(b)) {
+                    return Err(bad(
+                        what,
+                        format!(
+                            "message {}: signals {} and {} overlap (both use bit {b})",
+                            m.name, plain[i].name, plain[j].name
+                        ),
+                    ));
+                }
+            }
+        }
+        if let Some(v) = dbc.resolved_message_attribute(m.id, "GenMsgCycleTime") {
+            let ms = match v {
+                AttributeValue::Uint(v) => Some(*v as f64),
+                AttributeValue::Int(v) => Some(*v as f64),
+                AttributeValue::Double(v) => Some(*v),
+                AttributeValue::String(_) => None,
+            };
+            let ok = ms.is_some_and(|ms| ms.fract() == 0.0 && (0.0..=MAX_CYCLE_MS).contains(&ms));
+            if !ok {
+                return Err(bad(
+                    what,
+                    format!(
+                        "message {}: GenMsgCycleTime {v:?} is not a whole number of milliseconds from 0 (event-driven) to {MAX_CYCLE_MS}",
+                        m.name
+                    ),
+                ));
+            }
+        }
+        let sensor = sensor_messages.contains(&m.name.as_str());
+        match m.transmitter.as_deref() {
+            None | Some("Vector__XXX") if sensor => {
+                return Err(bad(
+                    what,
+                    format!("sensor message {} has no sender (Vector__XXX): name its ECU", m.name),
+                ));
+            }
+            Some(t) if t != "Vector__XXX" && !declared(t) => {
+                return Err(bad(
+                    what,
+                    format!("message {}: sender {t} is not declared in BU_", m.name),
+                ));
+            }
+            _ => {}
+        }
+        if sensor && map.controller.iter().any(|c| Some(c.as_str()) == m.transmitter.as_deref()) {
+            return Err(bad(
+                what,
+                format!(
+                    "sensor message {} is sent by the controller node {}: sensor data comes from sensor nodes",
+                    m.name,
+                    m.transmitter.as_deref().unwrap_or("")
+                ),
+            ));
+        }
+    }
+    if map.controller.is_empty() {
+        return Err(bad(
+            what,
+            "the mapping names no controller node (controller = [\"Node\"])".into(),
+        ));
+    }
+    if let Some(c) = &map.counter {
+        let found = dbc
+            .messages
+            .iter()
+            .filter(|m| sensor_messages.contains(&m.name.as_str()))
+            .any(|m| m.signals.iter().any(|s| &s.name == c));
+        if !found {
+            return Err(bad(
+                what,
+                format!("counter = {c:?}: no sensor message has a signal of that name"),
+            ));
+        }
+    }
+    for (m, d) in &map.deadline_us {
+        if !(d.is_finite() && *d > 0.0 && *d <= MAX_DEADLINE_US) {
+            return Err(bad(
+                what,
+                format!("[deadline_us] {m} = {d}: a deadline is 0 < us <= {MAX_DEADLINE_US}"),
+            ));
+        }
+    }
+    let period_us = period * 1e6;
+    for (n, p) in &map.phase_us {
+        if !(p.is_finite() && *p >= 0.0 && *p < period_us) {
+            return Err(bad(
+                what,
+                format!(
+                    "[phase_us] {n} = {p}: a sampling phase is 0 <= us < the control period ({period_us} us)"
+                ),
+            ));
+        }
+    }
+    for (n, k) in &map.mailboxes {
+        if !(1..=MAX_MAILBOXES).contains(k) {
+            return Err(bad(
+                what,
+                format!("[mailboxes] {n} = {k}: a node has 1 to {MAX_MAILBOXES}"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The message's cycle time in milliseconds, if it has one (0 counts as none).
@@ -176,6 +360,7 @@ pub fn bus_config(
     source: &str,
 ) -> Result<BusConfig, SimError> {
     let what = source;
+    check_network(dbc, map, period, what)?;
     if map.observation.len() != obs_len {
         return Err(bad(
             what,
