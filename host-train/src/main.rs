@@ -101,12 +101,12 @@ fn writable(dir: &Path) -> Result<(), String> {
 /// Most environment steps of a `--quick` run.
 const QUICK_MAX_STEPS: u64 = host_train::train::QUICK_STEPS;
 /// Largest `--batch`: 1024 sequences of 64 steps already need several GB for the graph.
-const MAX_BATCH: usize = 1024;
+const MAX_BATCH: usize = host_train::train::MAX_BATCH;
 /// `sweep --collect`'s exit status when the tables hold fewer runs than the plan has.
 const INCOMPLETE_EXIT: i32 = 3;
 
 /// Longest `--seq-len`.
-const MAX_SEQ_LEN: usize = 1024;
+const MAX_SEQ_LEN: usize = host_train::train::MAX_SEQ_LEN;
 /// Most `--threads` (this kind of machine has 2 cores; more threads only contend).
 const MAX_THREADS: usize = 64;
 
@@ -123,28 +123,6 @@ fn bounded<T: PartialOrd + Copy + std::fmt::Display>(
         Some(v) if v >= lo && v <= hi => Ok(v),
         Some(v) => Err(format!("{name} {v} is out of range: it takes {lo} to {hi}")),
     }
-}
-
-/// Refuses settings under which training could not run (checked before any work).
-fn check_run(cfg: &TrainConfig) -> Result<(), String> {
-    if cfg.steps == 0 {
-        return Err("--steps 0: a run needs at least one environment step".into());
-    }
-    if (cfg.seq_len as u64) > cfg.steps {
-        return Err(format!(
-            "--seq-len {} exceeds the run's {} environment steps: no training window could ever be sampled",
-            cfg.seq_len, cfg.steps
-        ));
-    }
-    if let Some(limit) = cfg.time_limit
-        && cfg.seq_len > limit + 1
-    {
-        return Err(format!(
-            "--seq-len {} is longer than a --quick episode ({limit} steps)",
-            cfg.seq_len
-        ));
-    }
-    Ok(())
 }
 
 /// `host-train sweep` options.
@@ -493,7 +471,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
             cfg.model = o.model.unwrap_or(cfg.model);
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
-            check_run(&cfg)?;
+            cfg.check()?;
             writable(&out)?;
             host_train::checkpoint::clean_run_dir(&out);
             (Trainer::new(cfg)?, out)

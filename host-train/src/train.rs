@@ -201,6 +201,11 @@ pub enum ModelSize {
     Wide256,
 }
 
+/// Most sequences per batch.
+pub const MAX_BATCH: usize = 1024;
+/// Longest sequence.
+pub const MAX_SEQ_LEN: usize = 1024;
+
 /// Most environment steps of a `--quick` run.
 pub const QUICK_STEPS: u64 = 300;
 /// Episode length of a `--quick` run (ticks).
@@ -272,6 +277,58 @@ impl TrainConfig {
         } else {
             Input::Frames
         }
+    }
+
+    /// Refuses settings under which training could not run, one line naming the option
+    /// (`train` checks them before any work; [`Trainer::new`] checks every run, so a sweep's
+    /// runs get the same checks).
+    pub fn check(&self) -> Result<(), String> {
+        let range = |name: &str, v: u64, lo: u64, hi: u64| {
+            if (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("--{name} {v} is out of range: it takes {lo} to {hi}"))
+            }
+        };
+        if self.steps == 0 {
+            return Err("--steps 0: a run needs at least one environment step".into());
+        }
+        range("batch", self.batch as u64, 1, MAX_BATCH as u64)?;
+        range("seq-len", self.seq_len as u64, 2, MAX_SEQ_LEN as u64)?;
+        range("train-every", self.train_every, 1, u64::MAX)?;
+        range("eval-every", self.eval_every, 1, u64::MAX)?;
+        range("imag-starts", self.imag_starts as u64, 1, (self.batch * self.seq_len) as u64)?;
+        range("horizon", self.horizon as u64, 1, 1000)?;
+        range("eval-episodes", self.eval_episodes as u64, 1, 10_000)?;
+        if (self.seq_len as u64) > self.steps {
+            return Err(format!(
+                "--seq-len {} exceeds the run's {} environment steps: no training window could ever be sampled",
+                self.seq_len, self.steps
+            ));
+        }
+        if let Some(limit) = self.time_limit
+            && self.seq_len > limit + 1
+        {
+            return Err(format!(
+                "--seq-len {} is longer than a --quick episode ({limit} steps)",
+                self.seq_len
+            ));
+        }
+        let finite = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} {v} must be finite and positive"))
+            }
+        };
+        finite("the world-model learning rate", self.wm_lr)?;
+        finite("the actor-critic learning rate", self.ac_lr)?;
+        finite("the actor-critic Adam eps", self.learner.ac_eps)?;
+        let weight = |w: f64| w.is_finite() && w >= 0.0;
+        if !(weight(self.learner.slowreg) && weight(self.learner.repval)) {
+            return Err("slowreg and repval must be finite and not negative".into());
+        }
+        Ok(())
     }
 
     /// Applies a learner preset: its settings and learning rates.
@@ -529,6 +586,7 @@ pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> 
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer, String> {
+        cfg.check()?;
         let task = Task::parse(&cfg.task).map_err(err)?;
         DelaySpec::parse(&cfg.delay, cfg.max_delay).map_err(err)?;
         if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
@@ -928,4 +986,28 @@ pub fn train_to_end(
     t.write_outputs(dir, commit)?;
     let (steps_per_sec, updates_per_sec) = rate.rates(t);
     Ok(Finished { last_eval, steps_per_sec, updates_per_sec })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every run, however its config was made (the `train` command or a sweep), goes through
+    /// the same checks.
+    #[test]
+    fn trainer_new_checks_the_config() {
+        let ok = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 1000, 0, true);
+        ok.check().unwrap();
+        for (bad, want) in [
+            (TrainConfig { imag_starts: 0, ..ok.clone() }, "--imag-starts 0"),
+            (TrainConfig { batch: 5000, ..ok.clone() }, "--batch 5000"),
+            (TrainConfig { seq_len: 1, ..ok.clone() }, "--seq-len 1"),
+            (TrainConfig { train_every: 0, ..ok.clone() }, "--train-every 0"),
+            (TrainConfig { wm_lr: f64::NAN, ..ok.clone() }, "learning rate"),
+            (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
+        ] {
+            let e = Trainer::new(bad).err().expect(want);
+            assert!(e.contains(want), "{want}: {e}");
+        }
+    }
 }
