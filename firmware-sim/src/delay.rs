@@ -144,11 +144,17 @@ impl DelaySpec {
                 if joined == "example-half-cheetah" {
                     return Ok(DelaySpec::CanDbc(Box::new(DbcNetwork::example_half_cheetah()?)));
                 }
-                if let Some((dbc, map)) = joined
-                    .split_once(".dbc:map=")
-                    .map(|(d, m)| (format!("{d}.dbc"), Some(m.to_string())))
-                    .or_else(|| joined.ends_with(".dbc").then(|| (joined.clone(), None)))
+                // `NET.dbc` or `NET.DBC` (file names keep their case), optionally `:map=FILE`.
+                let lower = joined.to_ascii_lowercase();
+                let dbc_map = lower
+                    .find(".dbc:map=")
+                    .map(|at| (joined[..at + 4].to_string(), Some(joined[at + 9..].to_string())));
+                if let Some((dbc, map)) =
+                    dbc_map.or_else(|| lower.ends_with(".dbc").then(|| (joined.clone(), None)))
                 {
+                    if map.as_deref() == Some("") {
+                        return Err(bad("`:map=` names no file (can:NET.dbc:map=NET.map.toml)"));
+                    }
                     let net = DbcNetwork::load(Path::new(&dbc), map.as_deref().map(Path::new))?;
                     return Ok(DelaySpec::CanDbc(Box::new(net)));
                 }

@@ -221,6 +221,10 @@ fn bad_input_gives_one_line_and_exit_code_2() {
         ),
         (&["bus", "--json", "/proc/no-such-dir/bus.json"], "/proc/no-such-dir/bus.json"),
         (&["run", "--task", "walker2d", "--episodes", "1"], "no observation was delivered"),
+        // A DBC named in capitals is a DBC (the file is missing, not the bit rate unknown),
+        // and an empty `map=` says so.
+        (&["run", "--delay", "can:NO-SUCH.DBC"], "NO-SUCH.DBC"),
+        (&["run", "--delay", "can:net.dbc:map="], "`:map=` names no file"),
     ];
     for (args, needle) in table {
         if args.contains(&"walker2d") {

@@ -499,6 +499,24 @@ fn dbc_and_mapping_semantics_are_checked() {
             "[mailboxes] BodyIMU = 0",
         ),
     ];
+    let cases = [
+        cases,
+        vec![
+            (
+                "ID beyond 29 bits",
+                d("BO_ 128 PowerStatus", "BO_ 4294967295 PowerStatus"),
+                map.into(),
+                "BO_ 4294967295 is not a CAN ID",
+            ),
+            (
+                "11-bit ID beyond 0x7FF",
+                d("BO_ 128 PowerStatus", "BO_ 2048 PowerStatus"),
+                map.into(),
+                "BO_ 2048 is not a CAN ID",
+            ),
+        ],
+    ]
+    .concat();
     for (case, dbc_text, map_text, want) in cases {
         let e = cfg(&dbc_text, &map_text).expect_err(case);
         assert!(e.contains(want), "{case}: {e}");

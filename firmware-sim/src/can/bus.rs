@@ -32,31 +32,85 @@ use std::collections::{BTreeMap, VecDeque};
 pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     const BEAM: usize = 48;
     let mut beam: Vec<Vec<u8>> = vec![Vec::new()];
-    for _ in 0..len {
-        let mut next: Vec<(u32, Vec<u8>)> = Vec::with_capacity(beam.len() * 256);
-        for prefix in &beam {
-            for v in 0..=255u8 {
-                let mut cand = prefix.clone();
-                cand.push(v);
-                // Score the stuffing of the bits so far (SOF .. this byte), without the CRC,
-                // which depends on bytes not chosen yet.
-                let score = if config.fd {
-                    config.frame_bits(id, &cand).stuff
-                } else {
-                    let bits = super::frame::classic_stuffable_bits(id.id, id.extended, &cand);
-                    super::frame::stuff_count(&bits[..bits.len() - 15])
-                };
-                next.push((score, cand));
+    for j in 0..len {
+        // Candidates as (score, prefix, byte), ranked by score, then by the candidate's bytes
+        // (prefix order, then the byte: all prefixes have one length).
+        let mut next: Vec<(u32, usize, u8)> = Vec::with_capacity(beam.len() * 256);
+        let mut order: Vec<usize> = (0..beam.len()).collect();
+        order.sort_by(|&a, &b| beam[a].cmp(&beam[b]));
+        let mut rank = vec![0; beam.len()];
+        for (r, &i) in order.iter().enumerate() {
+            rank[i] = r;
+        }
+        for (i, prefix) in beam.iter().enumerate() {
+            if config.fd {
+                for v in 0..=255u8 {
+                    let mut cand = prefix.clone();
+                    cand.push(v);
+                    next.push((config.frame_bits(id, &cand).stuff, rank[i], v));
+                }
+            } else {
+                // The stuffing of the bits so far (SOF .. this byte, the DLC of a candidate
+                // of j + 1 bytes), without the CRC, which depends on bytes not chosen yet:
+                // the prefix's state once, then each byte's 8 bits from it.
+                let mut state = Stuffing::default();
+                let header =
+                    super::frame::classic_stuffable_bits(id.id, id.extended, &vec![0; j + 1]);
+                let header_len = header.len() - 15 - 8 * (j + 1).min(8);
+                header[..header_len].iter().for_each(|b| state.push(*b));
+                prefix.iter().for_each(|byte| state.push_byte(*byte));
+                for v in 0..=255u8 {
+                    let mut s = state;
+                    s.push_byte(v);
+                    next.push((s.count, rank[i], v));
+                }
             }
         }
-        next.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| a.1.cmp(&b.1)));
+        next.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| (a.1, a.2).cmp(&(b.1, b.2))));
         next.truncate(BEAM);
-        beam = next.into_iter().map(|(_, p)| p).collect();
+        beam = next
+            .into_iter()
+            .map(|(_, r, v)| {
+                let mut p = beam[order[r]].clone();
+                p.push(v);
+                p
+            })
+            .collect();
     }
     // The DLC differs for prefixes, so rank the complete candidates again.
     beam.into_iter()
         .max_by_key(|p| (config.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
         .unwrap_or_default()
+}
+
+/// The bit-stuffing state machine of [`super::frame::stuff_count`], fed one bit at a time.
+#[derive(Clone, Copy, Default)]
+struct Stuffing {
+    count: u32,
+    run: u32,
+    last: Option<bool>,
+}
+
+impl Stuffing {
+    fn push(&mut self, b: bool) {
+        if Some(b) == self.last {
+            self.run += 1;
+        } else {
+            self.run = 1;
+            self.last = Some(b);
+        }
+        if self.run == 5 {
+            self.count += 1;
+            self.last = Some(!b);
+            self.run = 1;
+        }
+    }
+
+    fn push_byte(&mut self, byte: u8) {
+        for i in (0..8).rev() {
+            self.push((byte >> i) & 1 == 1);
+        }
+    }
 }
 
 /// Period multipliers of the background messages (cycled): a mix of fast and slow messages,
@@ -794,5 +848,51 @@ impl CanBus {
     /// Observations whose frames are still on their way (emission ticks).
     pub fn pending_ticks(&self) -> Vec<u64> {
         self.assembly.keys().copied().collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The beam search as first written (every candidate's frame built and stuffed from
+    /// scratch): the incremental one must pick the same payloads.
+    fn worst_payload_reference(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
+        let mut beam: Vec<Vec<u8>> = vec![Vec::new()];
+        for _ in 0..len {
+            let mut next: Vec<(u32, Vec<u8>)> = Vec::new();
+            for prefix in &beam {
+                for v in 0..=255u8 {
+                    let mut cand = prefix.clone();
+                    cand.push(v);
+                    let bits =
+                        super::super::frame::classic_stuffable_bits(id.id, id.extended, &cand);
+                    next.push((super::super::frame::stuff_count(&bits[..bits.len() - 15]), cand));
+                }
+            }
+            next.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| a.1.cmp(&b.1)));
+            next.truncate(48);
+            beam = next.into_iter().map(|(_, p)| p).collect();
+        }
+        beam.into_iter()
+            .max_by_key(|p| (config.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
+            .unwrap_or_default()
+    }
+
+    #[test]
+    fn incremental_worst_payload_equals_the_reference() {
+        let config = BusConfig::default();
+        for (id, extended) in
+            [(0x000, false), (0x101, false), (0x7FF, false), (0x18FF1001, true), (0x0, true)]
+        {
+            for len in [0, 1, 3, 8] {
+                let id = CanId::new(id, extended);
+                assert_eq!(
+                    worst_payload(&config, id, len),
+                    worst_payload_reference(&config, id, len),
+                    "{id:?} {len}"
+                );
+            }
+        }
     }
 }

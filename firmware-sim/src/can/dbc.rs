@@ -118,6 +118,30 @@ pub fn parse(
 ) -> Result<(Dbc, DbcMap), SimError> {
     // A UTF-8 byte-order mark is an editor's, not part of the DBC grammar.
     let dbc_text = dbc_text.strip_prefix('\u{feff}').unwrap_or(dbc_text);
+    // The parser folds an identifier beyond 32 bits' extended flag + 29 bits into range
+    // (`BO_ 4294967295` became 0x1FFFFFFF): refuse it from the text.
+    for (i, line) in dbc_text.lines().enumerate() {
+        let Some(rest) = line.trim_start().strip_prefix("BO_ ") else { continue };
+        let id = rest.split_whitespace().next().unwrap_or("");
+        // 0xC0000000 is Vector's pseudo-message of unassigned signals
+        // (VECTOR__INDEPENDENT_SIG_MSG), not a frame.
+        if let Ok(v) = id.parse::<u64>()
+            && v != 0xC000_0000
+        {
+            let extended = v & 0x8000_0000 != 0;
+            let raw = v & !0x8000_0000;
+            if v > u32::MAX as u64 || (extended && raw > 0x1FFF_FFFF) || (!extended && raw > 0x7FF)
+            {
+                return Err(bad(
+                    dbc_name,
+                    format!(
+                        "line {}: BO_ {id} is not a CAN ID (11 bits, or 29 bits with the extended flag 0x80000000)",
+                        i + 1
+                    ),
+                ));
+            }
+        }
+    }
     let dbc = Dbc::try_from(dbc_text).map_err(|e| {
         // The parser's diagnostic can span lines and quote raw input: one printable line.
         let text = e.to_string();
