@@ -544,6 +544,24 @@ impl Grid {
                     )));
                 }
                 DelaySpec::parse(&train, max_delay).map_err(|e| ctx(e.to_string()))?;
+                if cell.method == Method::Stack {
+                    // Checked here, not when the run starts: the stacked model is compiled into
+                    // firmware-sim for some (frame, actions, window) shapes only.
+                    let plant = firmware_sim::plant::Plant::new(
+                        Task::parse(&task).map_err(|e| ctx(e.to_string()))?,
+                        &firmware_sim::plant::assets_dir().map_err(|e| ctx(e.to_string()))?,
+                    )
+                    .map_err(|e| ctx(e.to_string()))?;
+                    let shape = (plant.obs_dim() as u32, plant.act_dim() as u32, max_delay + 1);
+                    if !firmware_sim::models::STACK_SHAPES.contains(&shape) {
+                        return Err(ctx(format!(
+                            "method stack at D = {max_delay} is not compiled into firmware-sim for {task} (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
+                            shape.0,
+                            shape.1,
+                            firmware_sim::models::STACK_SHAPES
+                        )));
+                    }
+                }
                 let agent = agent_for(cell.method);
                 let evals: Vec<EvalSpec> = evals
                     .iter()
@@ -888,6 +906,16 @@ part = "hidden"
         assert!(bad("name = \"t\"", "name = \"\"").contains("safe folder name"));
         assert!(bad("name = \"delays\"", "name = \"../x\"").contains("a part's `name`"));
         assert!(bad("steps = 1000", "steps = 1000000000000").contains("`steps`"));
+        let stack =
+            PLAN.replacen("task = \"half-cheetah\"", "task = \"half-cheetah-pos\"", 1).replacen(
+                "methods = [\"da\", \"memoryless\", \"da-inference\"]",
+                "methods = [\"stack\"]",
+                1,
+            );
+        let e = Grid::parse(&stack).unwrap_err();
+        assert!(e.contains("method stack at D = 10 is not compiled"), "{e}");
+        // The same method where it is compiled expands.
+        Grid::parse(&stack.replacen("half-cheetah-pos", "hopper", 1)).unwrap();
         assert!(
             bad("steps = 1000", "steps = 1000\neval_episodes = 1000000000")
                 .contains("eval_episodes")
