@@ -875,12 +875,12 @@ part = "hidden"
     #[test]
     fn the_committed_learner_plan_expands() {
         let g = Grid::parse(include_str!("../../../plans/learner.toml")).unwrap();
-        assert_eq!(g.runs.len(), 18);
+        assert_eq!(g.runs.len(), 21);
         assert_eq!(g.runs[0].id, "half-cheetah.da.uniform-0-10.dv3.s0");
         assert_eq!(g.runs[0].learner, LearnerPreset::Dv3);
         assert_eq!(g.runs[3].id, "half-cheetah.da.uniform-0-10.s0");
         assert_eq!(g.runs[3].learner, LearnerPreset::Legacy);
-        assert_eq!(g.rows.len(), 6);
+        assert_eq!(g.rows.len(), 7);
         let refs: Vec<LearnerPreset> =
             g.rows.iter().filter(|r| r.is_reference).map(|r| r.learner).collect();
         assert_eq!(refs, [LearnerPreset::Legacy]);
