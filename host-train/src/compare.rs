@@ -19,10 +19,7 @@ pub struct Curve {
 /// Reads `DIR` or `NAME=DIR`: the run's metrics.jsonl, labelled by its method; with
 /// `until`, only the rows at or before that many env steps.
 pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
-    let (name, dir) = match arg.split_once('=') {
-        Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
-        None => (None, PathBuf::from(arg)),
-    };
+    let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
         .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
@@ -34,10 +31,7 @@ pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
             rows.push(m);
         }
     }
-    let label = match name {
-        Some(n) => n,
-        None => method_of(&dir).unwrap_or_else(|| dir.display().to_string()),
-    };
+    let label = label_of(name, &dir);
     Ok(Curve {
         label,
         env_steps: rows.last().map_or(0, |m| m.env_steps),
@@ -50,10 +44,7 @@ pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
 /// where it is empty; with `until`, only rows at or before that many env steps. Works on a
 /// published sweep run too (it has metrics.csv and no checkpoints).
 pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve, String> {
-    let (name, dir) = match arg.split_once('=') {
-        Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
-        None => (None, PathBuf::from(arg)),
-    };
+    let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.csv");
     let text = std::fs::read_to_string(&path)
         .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
@@ -87,11 +78,21 @@ pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve,
             }
         }
     }
-    let label = match name {
-        Some(n) => n,
-        None => method_of(&dir).unwrap_or_else(|| dir.display().to_string()),
-    };
+    let label = label_of(name, &dir);
     Ok(Curve { label, env_steps: last_steps, eval: points })
+}
+
+/// `NAME=DIR` or `DIR`.
+fn name_and_dir(arg: &str) -> (Option<String>, PathBuf) {
+    match arg.split_once('=') {
+        Some((n, d)) => (Some(n.to_string()), PathBuf::from(d)),
+        None => (None, PathBuf::from(arg)),
+    }
+}
+
+/// A curve's label: the given name, else the run's method, else its folder.
+fn label_of(name: Option<String>, dir: &Path) -> String {
+    name.unwrap_or_else(|| method_of(dir).unwrap_or_else(|| dir.display().to_string()))
 }
 
 /// The method named in the run's latest checkpoint.

@@ -928,15 +928,21 @@ pub fn actor_critic(
     for (a, c, g) in finished {
         actor += a;
         critic += c;
-        for (total, part) in grads.iter_mut().zip(g) {
-            match (total.as_mut(), part) {
-                (Some(t), Some(p)) => t.iter_mut().zip(&p).for_each(|(t, p)| *t += p),
-                (None, Some(p)) => *total = Some(p),
-                _ => {}
-            }
-        }
+        add_grads(&mut grads, g);
     }
     Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs, diagnostics })
+}
+
+/// Adds the gradients `part` into `total` (both indexed like [`HostModel::vars`]; a missing
+/// entry is no gradient).
+pub fn add_grads(total: &mut [Option<Vec<f32>>], part: Vec<Option<Vec<f32>>>) {
+    for (total, part) in total.iter_mut().zip(part) {
+        match (total.as_mut(), part) {
+            (Some(t), Some(p)) => t.iter_mut().zip(&p).for_each(|(t, p)| *t += p),
+            (None, Some(p)) => *total = Some(p),
+            _ => {}
+        }
+    }
 }
 
 /// What an actor-critic step shows of the policy and of the imagination it learns from.

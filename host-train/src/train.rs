@@ -786,13 +786,7 @@ impl Trainer {
             )
             .map_err(err)?;
             repval_loss = loss;
-            for (total, g) in ac_grads.iter_mut().zip(grads) {
-                match (total.as_mut(), g) {
-                    (Some(t), Some(g)) => t.iter_mut().zip(&g).for_each(|(t, g)| *t += g),
-                    (None, Some(g)) => *total = Some(g),
-                    _ => {}
-                }
-            }
+            engine::add_grads(&mut ac_grads, grads);
         }
         let wm_norm = self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
         // Actor and critic gradients are disjoint (the critic learns on detached features,
