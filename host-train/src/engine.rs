@@ -862,21 +862,7 @@ pub fn actor_critic(
     rng: &mut SimRng,
     threads: usize,
 ) -> candle_core::Result<AcStep> {
-    let slow: Vec<Mat> = ac
-        .slow
-        .iter()
-        .map(|t| {
-            let (r, c) = t.dims2()?;
-            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
-        })
-        .collect::<candle_core::Result<_>>()?;
-    // With fast targets the returns bootstrap from the critic being trained, as constants.
-    let targets: Vec<Mat> = if cfg.fast_targets {
-        let at = Layout::new(m).critic;
-        params[at..at + m.heads.tensors()].to_vec()
-    } else {
-        slow.clone()
-    };
+    let (targets, slow) = critic_constants(m, params, ac, cfg)?;
     let (count, act, groups) = (starts.n, m.dims.act as usize, m.dims.groups as usize);
     let draws: Vec<StepDraws> = (0..cfg.horizon)
         .map(|_| StepDraws {
@@ -931,6 +917,31 @@ pub fn actor_critic(
         add_grads(&mut grads, g);
     }
     Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs, diagnostics })
+}
+
+/// The critic parameters the returns bootstrap from (with fast targets the critic being
+/// trained, held constant; else the slow critic) and the slow critic's, as matrices.
+fn critic_constants(
+    m: &HostModel,
+    params: &[Mat],
+    ac: &AcState,
+    cfg: &ImagConfig,
+) -> candle_core::Result<(Vec<Mat>, Vec<Mat>)> {
+    let slow: Vec<Mat> = ac
+        .slow
+        .iter()
+        .map(|t| {
+            let (r, c) = t.dims2()?;
+            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let targets = if cfg.fast_targets {
+        let at = Layout::new(m).critic;
+        params[at..at + m.heads.tensors()].to_vec()
+    } else {
+        slow.clone()
+    };
+    Ok((targets, slow))
 }
 
 /// Adds the gradients `part` into `total` (both indexed like [`HostModel::vars`]; a missing
@@ -998,21 +1009,8 @@ pub fn replay_critic(
     cfg: &ImagConfig,
     threads: usize,
 ) -> candle_core::Result<(f32, Vec<Option<Vec<f32>>>)> {
-    let to_mats = |ts: &[candle_core::Tensor]| -> candle_core::Result<Vec<Mat>> {
-        ts.iter()
-            .map(|t| {
-                let (r, c) = t.dims2()?;
-                Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
-            })
-            .collect()
-    };
-    let slow = to_mats(&ac.slow)?;
+    let (targets, slow) = critic_constants(m, params, ac, cfg)?;
     let l = Layout::new(m);
-    let targets = if cfg.fast_targets {
-        params[l.critic..l.critic + m.heads.tensors()].to_vec()
-    } else {
-        slow.clone()
-    };
     let mut tape = Tape::new(params, trainable(m, |n| n.starts_with("critic.")), threads);
     let mut n = Net { t: &mut tape, l, d: m.dims };
     let rows = batch.b * batch.len;
