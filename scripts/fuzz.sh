@@ -9,9 +9,14 @@ command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 secs="${1:-60}"
 mkdir -p fuzz/target
 for target in blob_parse filter_ops; do
+  # The corpus grows in fuzz/corpus (not committed); fuzz/seeds holds committed starting
+  # inputs (a valid f32 and a valid int8 blob), so every run reaches past the CRC at once.
+  corpora=("fuzz/corpus/$target")
+  mkdir -p "${corpora[0]}"
+  [ -d "fuzz/seeds/$target" ] && corpora+=("fuzz/seeds/$target")
   # RUSTC_BOOTSTRAP lets cargo-fuzz pass its unstable flags to the stable compiler.
   # --all-features: the filter's selftest paths too, as the workspace tests build it.
-  if ! RUSTC_BOOTSTRAP=1 cargo fuzz run --all-features --sanitizer none "$target" -- \
+  if ! RUSTC_BOOTSTRAP=1 cargo fuzz run --all-features --sanitizer none "$target" "${corpora[@]}" -- \
       -max_total_time="$secs" -rss_limit_mb=2048 > "fuzz/target/fuzz-$target.log" 2>&1; then
     tail -n 30 "fuzz/target/fuzz-$target.log"
     echo "fuzz: $target failed (log: filter-core/fuzz/target/fuzz-$target.log)" >&2

@@ -10,18 +10,20 @@
 
 use crate::crc32::crc32;
 use crate::dims::Dims;
-pub use crate::tensor::Tensor;
+pub use crate::tensor::{Encoding, Tensor};
 pub use crate::writer::{
-    TensorSource, WriteError, random_init_value, write_blob, write_blob_with_input,
-    write_learned_blob, write_random_blob, write_random_blob_with_input, write_trained_blob,
+    BlobSpec, TensorSource, WriteError, random_init_value, write_blob, write_blob_as,
+    write_blob_with_input, write_learned_blob, write_random_blob, write_random_blob_as,
+    write_random_blob_with_input, write_trained_blob,
 };
 use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.
 pub const MAGIC: [u8; 4] = *b"DAFB";
 /// The newest format version this crate reads and writes (2: adds the [`Input`] kind; 3:
-/// adds the [`Training`] settings; 4: adds the learner description).
-pub const FORMAT_VERSION: u16 = 4;
+/// adds the [`Training`] settings; 4: adds the learner description; 5: int8 weight matrices,
+/// each table entry with its [`Encoding`]).
+pub const FORMAT_VERSION: u16 = 5;
 /// The oldest format version this crate reads. A blob whose input is plain frames is
 /// written as version 1, so firmware built before version 2 still reads it, and refuses
 /// (by version) a stacked-input blob it could not run correctly.
@@ -86,6 +88,21 @@ pub struct TableEntry<'a> {
     pub cols: u32,
     /// Byte offset from the start of the blob; a multiple of 4.
     pub offset: u32,
+}
+
+/// One tensor-table entry of format version 5: an entry with its [`Encoding`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TableEntryV5<'a> {
+    /// Tensor name (see [`TENSOR_NAMES`]).
+    pub name: &'a str,
+    /// Rows (output size for a weight matrix).
+    pub rows: u32,
+    /// Columns (input size; 1 for a vector).
+    pub cols: u32,
+    /// Byte offset from the start of the blob; a multiple of 4.
+    pub offset: u32,
+    /// How the elements are stored (only weight matrices may be int8).
+    pub encoding: Encoding,
 }
 
 /// What the model's observation vector is.
@@ -163,6 +180,28 @@ pub struct HeaderV4<'a> {
     /// The learner's settings in words (preset, training-only head sizes, critic and actor
     /// options): informational, like [`Training`].
     pub learner: &'a str,
+}
+
+/// The version-5 header: every field of version 4, the training settings and the learner
+/// optional, and a table whose entries carry their [`Encoding`]. Writers use it only for
+/// blobs with int8 weights, so f32 blobs keep the versions older firmware reads.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HeaderV5<'a> {
+    /// Model dimensions.
+    pub dims: Dims,
+    /// Training provenance.
+    #[serde(borrow)]
+    pub provenance: Provenance<'a>,
+    /// Tensor table.
+    #[serde(borrow)]
+    pub tensors: heapless::Vec<TableEntryV5<'a>, MAX_TENSORS>,
+    /// What the observation vector is.
+    pub input: Input,
+    /// How the weights were trained (`None` for random weights).
+    #[serde(borrow)]
+    pub training: Option<Training<'a>>,
+    /// The learner's settings in words (`None` if not recorded).
+    pub learner: Option<&'a str>,
 }
 
 /// Why a blob was refused.
@@ -247,6 +286,27 @@ pub enum LoadError {
         /// Element index.
         index: u32,
     },
+    /// A tensor that is not a weight matrix (a vector: normalisation, LayerNorm, bias,
+    /// action bounds) is stored as int8.
+    Int8NotAllowed(&'static str),
+    /// The weight matrices are not all of one encoding (the model runs all of them as
+    /// `f32` or all as int8); names the first that differs from the encoder's.
+    MixedEncodings(&'static str),
+    /// An int8 row scale is not finite, not positive, or so large that `127 * scale`
+    /// overflows.
+    BadRowScale {
+        /// Tensor name.
+        name: &'static str,
+        /// Row.
+        row: u32,
+    },
+    /// An int8 code is -128 (the codes are symmetric, `-127..=127`).
+    BadCode {
+        /// Tensor name.
+        name: &'static str,
+        /// Element index (row-major).
+        index: u32,
+    },
 }
 
 impl core::fmt::Display for LoadError {
@@ -290,6 +350,23 @@ impl core::fmt::Display for LoadError {
             }
             LoadError::BadScaling { name, index } => {
                 write!(f, "scaling tensor `{name}` element {index} is invalid")
+            }
+            LoadError::Int8NotAllowed(n) => {
+                write!(f, "tensor `{n}` is stored as int8, but only weight matrices may be")
+            }
+            LoadError::MixedEncodings(n) => write!(
+                f,
+                "weight matrix `{n}` is not stored like `enc.w`: a blob's matrices are all f32 or all int8"
+            ),
+            LoadError::BadRowScale { name, row } => write!(
+                f,
+                "tensor `{name}` row {row} has an int8 scale that is not finite and positive"
+            ),
+            LoadError::BadCode { name, index } => {
+                write!(
+                    f,
+                    "tensor `{name}` element {index} is the int8 code -128 (codes are -127..=127)"
+                )
             }
         }
     }
@@ -363,6 +440,12 @@ pub const fn tensor_shape(index: usize, d: &Dims) -> (u32, u32) {
         5 | 6 | 8 | 9 | 14 | 15 | 19 | 20 | 24 | 25 | 29 | 30 => (h, 1),
         _ => (0, 0),
     }
+}
+
+/// Whether tensor `index` of [`TENSOR_NAMES`] is a weight matrix (`*.w`, `*.w1`, `*.w2`):
+/// the tensors that may be stored as int8.
+pub const fn is_weight_matrix(index: usize) -> bool {
+    matches!(index, 4 | 7 | 10 | 13 | 16 | 18 | 21 | 23 | 26 | 28 | 31)
 }
 
 /// The tensors by name, in table order ([`TENSOR_NAMES`]); `id as usize` is the index.
@@ -447,8 +530,52 @@ pub struct Weights<'a> {
     pub has_decoder: bool,
     /// The blob's CRC-32 (identifies the exact weights).
     pub crc: u32,
+    /// How the weight matrices are stored (all alike; vectors are always `f32`).
+    pub encoding: Encoding,
+    /// The format version the blob was written in.
+    pub version: u16,
     in_place: bool,
     tensors: [Tensor<'a>; REQUIRED_TENSORS + DECODER_TENSORS],
+}
+
+/// The header fields every version has, its table in the version-5 form (older entries are
+/// `f32`).
+struct HeaderTable<'a> {
+    dims: Dims,
+    provenance: Provenance<'a>,
+    tensors: heapless::Vec<TableEntryV5<'a>, MAX_TENSORS>,
+}
+
+impl<'a> From<Header<'a>> for HeaderTable<'a> {
+    fn from(h: Header<'a>) -> Self {
+        let tensors = h
+            .tensors
+            .iter()
+            .map(|e| TableEntryV5 {
+                name: e.name,
+                rows: e.rows,
+                cols: e.cols,
+                offset: e.offset,
+                encoding: Encoding::F32,
+            })
+            .collect();
+        HeaderTable { dims: h.dims, provenance: h.provenance, tensors }
+    }
+}
+
+/// The int8 checks: every row scale finite and positive with `127 * scale` finite, no code
+/// -128.
+fn check_int8(t: &Tensor<'_>, name: &'static str) -> Result<(), LoadError> {
+    for row in 0..t.rows() {
+        let scale = t.row_scale(row).unwrap_or(f32::NAN);
+        if !(scale > 0.0 && (scale * f32::from(crate::tensor::INT8_MAX)).is_finite()) {
+            return Err(LoadError::BadRowScale { name, row: row as u32 });
+        }
+    }
+    if let Some(index) = (0..t.len()).position(|i| t.code(i) == Some(i8::MIN)) {
+        return Err(LoadError::BadCode { name, index: index as u32 });
+    }
+    Ok(())
 }
 
 fn read_u16(b: &[u8], at: usize) -> u16 {
@@ -528,23 +655,32 @@ impl<'a> Weights<'a> {
             1 => {
                 let (h, rest): (Header<'a>, &[u8]) =
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
-                (h, Input::Frames, None, rest)
+                (HeaderTable::from(h), Input::Frames, None, rest)
             }
             2 => {
                 let (h, rest): (HeaderV2<'a>, &[u8]) =
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
-                (h.base, h.input, None, rest)
+                (HeaderTable::from(h.base), h.input, None, rest)
             }
             3 => {
                 let (h, rest): (HeaderV3<'a>, &[u8]) =
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
-                (h.base.base, h.base.input, Some(h.training), rest)
+                (HeaderTable::from(h.base.base), h.base.input, Some(h.training), rest)
             }
-            _ => {
+            4 => {
                 let (h, rest): (HeaderV4<'a>, &[u8]) =
                     postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
                 learner = Some(h.learner);
-                (h.base.base.base, h.base.base.input, Some(h.base.training), rest)
+                let table = HeaderTable::from(h.base.base.base);
+                (table, h.base.base.input, Some(h.base.training), rest)
+            }
+            _ => {
+                let (h, rest): (HeaderV5<'a>, &[u8]) =
+                    postcard::take_from_bytes(header_bytes).map_err(|_| LoadError::BadHeader)?;
+                learner = h.learner;
+                let table =
+                    HeaderTable { dims: h.dims, provenance: h.provenance, tensors: h.tensors };
+                (table, h.input, h.training, rest)
             }
         };
         if !rest.is_empty() {
@@ -575,6 +711,12 @@ impl<'a> Weights<'a> {
 
         let mut tensors = [Tensor::default(); REQUIRED_TENSORS + DECODER_TENSORS];
         let mut found = [false; REQUIRED_TENSORS + DECODER_TENSORS];
+        // The encoder's encoding is the model's: every other matrix must match it.
+        let encoding = header
+            .tensors
+            .iter()
+            .find(|e| e.name == TensorId::EncW.name())
+            .map_or(Encoding::F32, |e| e.encoding);
         for entry in header.tensors.iter() {
             // Unknown names are skipped: a newer exporter may add tensors (e.g. reward
             // heads) that a device does not need.
@@ -601,17 +743,28 @@ impl<'a> Weights<'a> {
                     found: (entry.rows, entry.cols),
                 });
             }
-            let n = (entry.rows as usize)
-                .checked_mul(entry.cols as usize)
-                .and_then(|n| n.checked_mul(4))
-                .ok_or(LoadError::TensorRange(name))?;
+            if entry.encoding != Encoding::F32 && !is_weight_matrix(idx) {
+                return Err(LoadError::Int8NotAllowed(name));
+            }
+            if is_weight_matrix(idx) && entry.encoding != encoding {
+                return Err(LoadError::MixedEncodings(name));
+            }
+            let (rows, cols) = (entry.rows as usize, entry.cols as usize);
+            let n = entry.encoding.bytes(rows, cols).ok_or(LoadError::TensorRange(name))?;
             let start = entry.offset as usize;
             let end = start.checked_add(n).ok_or(LoadError::TensorRange(name))?;
             if !start.is_multiple_of(4) || start < data_start || end > data_end {
                 return Err(LoadError::TensorRange(name));
             }
             let bytes = blob.get(start..end).ok_or(LoadError::TensorRange(name))?;
-            *slot = Tensor::new(bytes, entry.rows as usize, entry.cols as usize, in_place);
+            *slot = match entry.encoding {
+                Encoding::F32 => Tensor::new(bytes, rows, cols, in_place),
+                Encoding::Int8Rows => {
+                    let t = Tensor::new_int8(bytes, rows, cols);
+                    check_int8(&t, name)?;
+                    t
+                }
+            };
         }
         for (i, seen) in found.iter().enumerate().take(REQUIRED_TENSORS) {
             if !seen {
@@ -626,7 +779,8 @@ impl<'a> Weights<'a> {
             let name = TENSOR_NAMES.get(REQUIRED_TENSORS + missing).copied();
             return Err(LoadError::MissingTensor(name.unwrap_or("?")));
         }
-        for (i, t) in tensors.iter().enumerate() {
+        // (int8 tensors are finite by their checked scales.)
+        for (i, t) in tensors.iter().enumerate().filter(|(_, t)| t.encoding() == Encoding::F32) {
             let name = TENSOR_NAMES.get(i).copied().unwrap_or("?");
             if let Some(index) = t.iter().position(|v| !v.is_finite()) {
                 return Err(LoadError::NonFinite { name, index: index as u32 });
@@ -640,6 +794,8 @@ impl<'a> Weights<'a> {
             input,
             has_decoder,
             crc: stored,
+            encoding,
+            version,
             in_place,
             tensors,
         };

@@ -10,7 +10,9 @@
 //! - [`blob`]: the versioned, CRC-checked weight file and its parser (`FORMAT.md` has the
 //!   byte layout); [`writer`] writes one without allocation.
 //! - [`tensor`]: a tensor's view of the blob (read in place as `f32` from flash, or decoded
-//!   word by word from a misaligned buffer) and the matrix-vector kernels.
+//!   word by word from a misaligned buffer; or int8 codes with one `f32` scale per row) and
+//!   the matrix-vector kernels, `f32` and int8 (exact integer sums, so host and device agree
+//!   bit for bit on both).
 //! - [`model`]: the RSSM step (encoder, GRU transition, prior and posterior heads), the actor
 //!   and the optional decoder, evaluated from the blob's tensors. Equations in its docs.
 //! - [`filter`]: the delay filter: checkpoint at `kappa - 1`, a `D`-slot ring of actions,

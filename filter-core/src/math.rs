@@ -4,8 +4,6 @@
 //! Cortex-M build compute bit-identical results (the QEMU checksum test depends on it).
 //! Sums run in index order from 0.0; nothing relies on fused multiply-add.
 
-use crate::tensor::Word;
-
 /// LayerNorm epsilon (DreamerV3 uses 1e-3).
 pub const LN_EPS: f32 = 1e-3;
 /// Uniform mixture weight on every categorical (1% unimix).
@@ -35,10 +33,14 @@ pub fn silu(x: f32) -> f32 {
     x * sigmoid(x)
 }
 
-/// In-place LayerNorm with gain `g` and bias `b` (`f32`, or little-endian words as stored
-/// in the blob): `y = (x - mean) * (1 / sqrt(var + LN_EPS)) * g + b`, with the biased
-/// variance.
-pub fn layer_norm<G: Word, B: Word>(x: &mut [f32], g: &[G], b: &[B]) {
+/// In-place LayerNorm with gain `g` and bias `b` (any source of `f32`: a slice's
+/// `iter().copied()`, a blob tensor's [`iter`](crate::tensor::Tensor::iter)):
+/// `y = (x - mean) * (1 / sqrt(var + LN_EPS)) * g + b`, with the biased variance.
+pub fn layer_norm(
+    x: &mut [f32],
+    g: impl IntoIterator<Item = f32>,
+    b: impl IntoIterator<Item = f32>,
+) {
     let n = x.len() as f32;
     let mut sum = 0.0f32;
     for v in x.iter() {
@@ -52,7 +54,7 @@ pub fn layer_norm<G: Word, B: Word>(x: &mut [f32], g: &[G], b: &[B]) {
     }
     let inv = 1.0 / libm::sqrtf(sq / n + LN_EPS);
     for ((v, g), b) in x.iter_mut().zip(g).zip(b) {
-        *v = (*v - mean) * inv * g.value() + b.value();
+        *v = (*v - mean) * inv * g + b;
     }
 }
 

@@ -25,6 +25,22 @@ pub fn write_firmware_blob(out: &mut [u8]) -> Result<usize, crate::blob::WriteEr
     crate::blob::write_random_blob(out, dims, FIRMWARE_BLOB_SEED, false, "qemu-firmware")
 }
 
+/// The same weights as [`write_firmware_blob`] with int8 matrices (format version 5): the
+/// firmware runs the scripted scenario on both.
+pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+    let dims = crate::Dims::of::<crate::RefModel>();
+    let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
+    crate::blob::write_random_blob_as(
+        out,
+        dims,
+        input,
+        FIRMWARE_BLOB_SEED,
+        false,
+        "qemu-firmware",
+        int8,
+    )
+}
+
 /// Seed of the firmware's scripted run.
 pub const FIRMWARE_RUN_SEED: u64 = 7;
 /// Ticks of the firmware's checksum run.

@@ -1,8 +1,8 @@
 //! A read-only view of one weight tensor in the blob, and the matrix-vector kernels that run
-//! on it.
+//! on it: `f32` tensors, and `int8` matrices with one `f32` scale per row ([`Encoding`]).
 //!
 //! # Two ways to read the words, chosen once at load
-//! The blob stores every tensor as 4-byte aligned little-endian `f32` (`FORMAT.md`). When the
+//! The blob stores `f32` tensors as 4-byte aligned little-endian words (`FORMAT.md`). When the
 //! blob itself starts on a 4-byte boundary and the target is little-endian (every Cortex-M and
 //! x86-64), [`bytemuck::try_cast_slice`] views the bytes as `&[f32]` in place: one load per
 //! weight, no copy, no `unsafe` here. Otherwise (a misaligned buffer, a big-endian host) the
@@ -17,6 +17,20 @@
 //! time through `as_chunks`, so the inner loop has no bounds checks. An input made of several
 //! vectors laid side by side in the row (the GRU's `[x, h]`, the posterior's `[h, e]`) runs in
 //! one pass over the rows, the accumulators staying in registers across the parts.
+//!
+//! # int8 matrices
+//! An [`Encoding::Int8Rows`] matrix stores `w[i, j] = scale[i] * q[i, j]`, `q` in
+//! `-127..=127`. Its kernels quantise each input vector once per product, in blocks of at most
+//! [`INT8_BLOCK`] elements, to `int16` with one scale per block (`x_j ~ s * p_j`, `|p_j| <=
+//! 32767`, `s = max|x| / 32767`), sum `q[i, j] * p_j` in `i32` and finish each row with one
+//! float multiply-add: `y_i += (scale[i] * s) * sum`. Why `int16` inputs and not `f32` ones:
+//! `f32` inputs would need a conversion and a float multiply-add per weight (more work than
+//! the `f32` kernel, which is what int8 is meant to cut), while `int16` inputs keep the
+//! input's error (below `max|x| / 65534` per element) far under the weights' own (up to
+//! `scale[i] / 2`), and integer sums are exact, so any order gives the same result: host
+//! and device agree bit for bit and the sparse kernel equals the dense one exactly. `int8`
+//! inputs (CMSIS-NN's `s8 x s8`) would put the inputs' error on a par with the weights'.
+//! `127 * 32767 * 512 < 2^31`, so no block's sum can overflow.
 
 /// A stored weight word: `f32` read in place, or 4 little-endian bytes decoded on use.
 pub trait Word: Copy + sealed::Sealed {
@@ -44,15 +58,62 @@ mod sealed {
     impl Sealed for [u8; 4] {}
 }
 
+/// How a tensor's elements are stored in the blob (`FORMAT.md`, format version 5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Encoding {
+    /// Little-endian `f32`, row-major.
+    F32,
+    /// A weight matrix as `int8` codes with one `f32` scale per row: `rows` little-endian
+    /// `f32` scales (finite, > 0), then `rows * cols` codes in `-127..=127`, row-major;
+    /// `w[i, j] = scale[i] * q[i, j]`.
+    Int8Rows,
+}
+
+impl Encoding {
+    /// Bytes of a `rows x cols` tensor in this encoding (`None` on overflow).
+    pub const fn bytes(self, rows: usize, cols: usize) -> Option<usize> {
+        let Some(n) = rows.checked_mul(cols) else {
+            return None;
+        };
+        match self {
+            Encoding::F32 => n.checked_mul(4),
+            Encoding::Int8Rows => match rows.checked_mul(4) {
+                Some(s) => s.checked_add(n),
+                None => None,
+            },
+        }
+    }
+
+    /// The name tools print (`f32`, `int8`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Encoding::F32 => "f32",
+            Encoding::Int8Rows => "int8",
+        }
+    }
+}
+
+/// Most input elements an int8 kernel quantises with one scale (see the module docs): the
+/// bound that keeps every `i32` row sum exact.
+pub const INT8_BLOCK: usize = 512;
+/// Largest `int8` code magnitude (`-128` is not a valid code: the range is symmetric).
+pub const INT8_MAX: i8 = 127;
+/// Largest magnitude of a quantised input element.
+const INPUT_MAX: f32 = 32767.0;
+
 #[derive(Clone, Copy, Debug)]
 enum Words<'a> {
     /// Aligned little-endian data viewed as `f32` in place.
     Native(&'a [f32]),
     /// Any other buffer: 4-byte words decoded one at a time.
     Bytes(&'a [[u8; 4]]),
+    /// int8 codes (read in place: any alignment) and their per-row scales (decoded on use,
+    /// one per row).
+    Int8 { scales: &'a [[u8; 4]], codes: &'a [i8] },
 }
 
-/// A read-only view of one tensor in the blob: row-major `f32`, `rows x cols`.
+/// A read-only view of one tensor in the blob: `rows x cols`, row-major, `f32` or (for
+/// weight matrices) `int8` with per-row scales.
 #[derive(Clone, Copy, Debug)]
 pub struct Tensor<'a> {
     words: Words<'a>,
@@ -66,20 +127,17 @@ impl Default for Tensor<'_> {
     }
 }
 
-/// Iterator over a tensor's elements (row-major).
+/// Iterator over a tensor's elements (row-major; int8 elements as `scale[row] * q`).
 #[derive(Clone, Debug)]
 pub struct Elements<'a> {
-    words: Words<'a>,
+    tensor: Tensor<'a>,
     at: usize,
 }
 
 impl Iterator for Elements<'_> {
     type Item = f32;
     fn next(&mut self) -> Option<f32> {
-        let v = match self.words {
-            Words::Native(w) => w.get(self.at).copied(),
-            Words::Bytes(w) => w.get(self.at).map(|b| b.value()),
-        }?;
+        let v = self.tensor.element(self.at)?;
         self.at += 1;
         Some(v)
     }
@@ -96,6 +154,53 @@ impl<'a> Tensor<'a> {
         Tensor { words, rows, cols }
     }
 
+    /// A view of an [`Encoding::Int8Rows`] tensor: `bytes` holds `rows` scales then
+    /// `rows * cols` codes ([`Encoding::bytes`]); a shorter slice gives a shorter tensor.
+    pub(crate) fn new_int8(bytes: &'a [u8], rows: usize, cols: usize) -> Self {
+        let (scales, codes) = bytes.split_at(rows.saturating_mul(4).min(bytes.len()));
+        let scales = scales.as_chunks::<4>().0;
+        let codes: &[i8] = bytemuck::cast_slice(codes);
+        let codes = codes.get(..rows.saturating_mul(cols)).unwrap_or(codes);
+        Tensor { words: Words::Int8 { scales, codes }, rows, cols }
+    }
+
+    /// How the elements are stored.
+    pub fn encoding(&self) -> Encoding {
+        match self.words {
+            Words::Int8 { .. } => Encoding::Int8Rows,
+            _ => Encoding::F32,
+        }
+    }
+
+    /// Row `i`'s scale of an int8 tensor (`None` for `f32` tensors or past the rows).
+    pub fn row_scale(&self, i: usize) -> Option<f32> {
+        match self.words {
+            Words::Int8 { scales, .. } => scales.get(i).map(|b| b.value()),
+            _ => None,
+        }
+    }
+
+    /// Code `i` (row-major) of an int8 tensor (`None` for `f32` tensors or past the end).
+    pub fn code(&self, i: usize) -> Option<i8> {
+        match self.words {
+            Words::Int8 { codes, .. } => codes.get(i).copied(),
+            _ => None,
+        }
+    }
+
+    /// Element `i` (row-major), `None` past the end.
+    fn element(&self, i: usize) -> Option<f32> {
+        match self.words {
+            Words::Native(w) => w.get(i).copied(),
+            Words::Bytes(w) => w.get(i).map(|b| b.value()),
+            Words::Int8 { scales, codes } => {
+                let q = *codes.get(i)?;
+                let scale = scales.get(i.checked_div(self.cols)?)?.value();
+                Some(scale * f32::from(q))
+            }
+        }
+    }
+
     /// Rows.
     pub fn rows(&self) -> usize {
         self.rows
@@ -109,26 +214,25 @@ impl<'a> Tensor<'a> {
         match self.words {
             Words::Native(w) => w.len(),
             Words::Bytes(w) => w.len(),
+            Words::Int8 { codes, .. } => codes.len(),
         }
     }
     /// True for an absent (empty) tensor.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
-    /// True when the elements are read in place as `f32`, false when decoded from bytes.
+    /// True when the elements are read in place (as `f32`, or as int8 codes), false when
+    /// decoded from bytes.
     pub fn is_in_place(&self) -> bool {
-        matches!(self.words, Words::Native(_))
+        matches!(self.words, Words::Native(_) | Words::Int8 { .. })
     }
-    /// Element `i` (row-major), or 0.0 past the end.
+    /// Element `i` (row-major; an int8 element as `scale[row] * q`), or 0.0 past the end.
     pub fn get(&self, i: usize) -> f32 {
-        match self.words {
-            Words::Native(w) => w.get(i).copied().unwrap_or(0.0),
-            Words::Bytes(w) => w.get(i).map_or(0.0, |b| b.value()),
-        }
+        self.element(i).unwrap_or(0.0)
     }
     /// Iterates the elements.
     pub fn iter(&self) -> Elements<'a> {
-        Elements { words: self.words, at: 0 }
+        Elements { tensor: *self, at: 0 }
     }
 
     /// `out[i] += sum_j W[i, col + j] * x[j]`, `j` ascending, for every row `i` (nothing if
@@ -146,27 +250,36 @@ impl<'a> Tensor<'a> {
         match self.words {
             Words::Native(w) => matvec_rows(w, self.cols, col, parts, out),
             Words::Bytes(w) => matvec_rows(w, self.cols, col, parts, out),
+            Words::Int8 { scales, codes } => {
+                let m = Int8Matrix { scales, codes, cols: self.cols };
+                for (x, at) in parts_at(col, parts) {
+                    m.matvec_acc(at, x, out, false);
+                }
+            }
         }
     }
 
     /// Like [`matvec_acc`](Self::matvec_acc) but skips exact zeros in `x` (one-hot latents).
     ///
-    /// Bit-identical to the dense version: the per-row sums still run in `j` order, and
-    /// adding `w * 0.0` to an accumulator that started at `+0.0` never changes it.
+    /// Bit-identical to the dense version: for `f32` the per-row sums still run in `j` order,
+    /// and adding `w * 0.0` to an accumulator that started at `+0.0` never changes it; for
+    /// int8 the quantised input is the same and integer sums are exact.
     #[inline]
     pub fn matvec_acc_sparse(&self, col: usize, x: &[f32], out: &mut [f32]) {
         match self.words {
             Words::Native(w) => matvec_sparse(w, self.cols, col, x, out),
             Words::Bytes(w) => matvec_sparse(w, self.cols, col, x, out),
+            Words::Int8 { scales, codes } => {
+                Int8Matrix { scales, codes, cols: self.cols }.matvec_acc(col, x, out, true)
+            }
         }
     }
 
     /// `out[i] += v[i]` (bias add).
     #[inline]
     pub fn add_to(&self, out: &mut [f32]) {
-        match self.words {
-            Words::Native(w) => add_words(w, out),
-            Words::Bytes(w) => add_words(w, out),
+        for (y, v) in out.iter_mut().zip(self.iter()) {
+            *y += v;
         }
     }
 
@@ -174,21 +287,20 @@ impl<'a> Tensor<'a> {
     /// ([`math::layer_norm`](crate::math::layer_norm)).
     #[inline]
     pub fn layer_norm(&self, bias: &Tensor<'_>, x: &mut [f32]) {
-        use crate::math::layer_norm;
-        match (self.words, bias.words) {
-            (Words::Native(g), Words::Native(b)) => layer_norm(x, g, b),
-            (Words::Bytes(g), Words::Bytes(b)) => layer_norm(x, g, b),
-            // Both views come from one blob, so they are of one kind; stay correct anyway.
-            (Words::Native(g), Words::Bytes(b)) => layer_norm(x, g, b),
-            (Words::Bytes(g), Words::Native(b)) => layer_norm(x, g, b),
-        }
+        crate::math::layer_norm(x, self.iter(), bias.iter());
     }
 }
 
-fn add_words<W: Word>(w: &[W], out: &mut [f32]) {
-    for (y, w) in out.iter_mut().zip(w) {
-        *y += w.value();
-    }
+/// Each part of a side-by-side input with the column it starts at.
+fn parts_at<'p>(
+    col: usize,
+    parts: &'p [&'p [f32]],
+) -> impl Iterator<Item = (&'p [f32], usize)> + 'p {
+    parts.iter().scan(col, |at, x| {
+        let start = *at;
+        *at = at.saturating_add(x.len());
+        Some((*x, start))
+    })
 }
 
 /// The row segment `[col, col + n)` of `row`, or empty if it does not fit.
@@ -318,4 +430,181 @@ fn matvec_sparse<W: Word>(w: &[W], cols: usize, col: usize, x: &[f32], out: &mut
             *y += wv.value() * *xv;
         }
     }
+}
+
+/// One input block quantised to `int16` with its scale: `x_j ~ scale * q_j`.
+struct QuantisedBlock {
+    q: [i16; INT8_BLOCK],
+    /// Elements in use.
+    len: usize,
+    /// `max|x| / 32767`; 0.0 when the block is all zeros.
+    scale: f32,
+}
+
+impl QuantisedBlock {
+    /// Quantises `x` (at most [`INT8_BLOCK`] elements; more are ignored). `None` if an
+    /// element is not finite.
+    fn new(x: &[f32]) -> Option<Self> {
+        let x = x.get(..INT8_BLOCK).unwrap_or(x);
+        let mut max = 0.0f32;
+        for v in x {
+            if !v.is_finite() {
+                return None;
+            }
+            max = max.max(libm::fabsf(*v));
+        }
+        let mut block = QuantisedBlock { q: [0; INT8_BLOCK], len: x.len(), scale: 0.0 };
+        if max > 0.0 {
+            let inv = INPUT_MAX / max;
+            for (q, v) in block.q.iter_mut().zip(x) {
+                // |v * inv| <= 32767 up to rounding; the clamp keeps the code in range.
+                *q = libm::roundf(*v * inv).clamp(-INPUT_MAX, INPUT_MAX) as i16;
+            }
+            block.scale = max / INPUT_MAX;
+        }
+        Some(block)
+    }
+
+    fn codes(&self) -> &[i16] {
+        self.q.get(..self.len).unwrap_or(&self.q)
+    }
+}
+
+/// An int8 matrix's codes and per-row scales.
+#[derive(Clone, Copy)]
+struct Int8Matrix<'a> {
+    scales: &'a [[u8; 4]],
+    codes: &'a [i8],
+    cols: usize,
+}
+
+/// Most nonzero inputs the sparse int8 kernel lists; a block with more runs dense (the
+/// same result: integer sums are exact).
+const SPARSE_MAX: usize = 64;
+
+impl Int8Matrix<'_> {
+    /// `out[i] += sum_j w[i, col + j] x[j]` block by block; nothing if the columns do not fit.
+    /// A non-finite input makes every output NaN (as it would poison every `f32` sum).
+    fn matvec_acc(&self, col: usize, x: &[f32], out: &mut [f32], sparse: bool) {
+        let cols = self.cols;
+        if cols == 0 || col.checked_add(x.len()).is_none_or(|end| end > cols) {
+            return;
+        }
+        for (b, xb) in x.chunks(INT8_BLOCK).enumerate() {
+            let at = col + b * INT8_BLOCK;
+            let Some(block) = QuantisedBlock::new(xb) else {
+                out.iter_mut().for_each(|y| *y = f32::NAN);
+                return;
+            };
+            if block.scale == 0.0 {
+                continue;
+            }
+            if sparse {
+                self.block_sparse(at, &block, out);
+            } else {
+                self.block_dense(at, &block, out);
+            }
+        }
+    }
+
+    /// `y_i += (scale[i] * s) * sum`: the one float multiply-add per row and block.
+    #[inline(always)]
+    fn finish(scale: &[u8; 4], block_scale: f32, sum: i32, y: &mut f32) {
+        *y += (scale.value() * block_scale) * sum as f32;
+    }
+
+    fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
+        let (cols, p) = (self.cols, block.codes());
+        let (out4, out_rest) = out.as_chunks_mut::<4>();
+        let (scales4, scales_rest) = self.scales.as_chunks::<4>();
+        let mut blocks = self.codes.chunks_exact(4 * cols);
+        for (y, s) in out4.iter_mut().zip(scales4) {
+            let Some(rows) = blocks.next() else {
+                return;
+            };
+            let (r0, rest) = rows.split_at(cols);
+            let (r1, rest) = rest.split_at(cols);
+            let (r2, r3) = rest.split_at(cols);
+            let n = p.len();
+            let sums = dot4_i8(
+                [segment(r0, at, n), segment(r1, at, n), segment(r2, at, n), segment(r3, at, n)],
+                p,
+            );
+            for ((y, s), sum) in y.iter_mut().zip(s).zip(sums) {
+                Self::finish(s, block.scale, sum, y);
+            }
+        }
+        let done = out4.len() * 4 * cols;
+        let rows = self.codes.get(done..).unwrap_or(&[]).chunks_exact(cols);
+        for ((row, y), s) in rows.zip(out_rest.iter_mut()).zip(scales_rest) {
+            Self::finish(s, block.scale, dot_i8(segment(row, at, p.len()), p), y);
+        }
+    }
+
+    fn block_sparse(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
+        let mut nonzero = [(0usize, 0i32); SPARSE_MAX];
+        let mut n = 0;
+        for (j, q) in block.codes().iter().enumerate() {
+            if *q != 0 {
+                let Some(slot) = nonzero.get_mut(n) else {
+                    return self.block_dense(at, block, out);
+                };
+                *slot = (at + j, i32::from(*q));
+                n += 1;
+            }
+        }
+        let nonzero = nonzero.get(..n).unwrap_or(&[]);
+        let rows = self.codes.chunks_exact(self.cols);
+        for ((row, y), s) in rows.zip(out.iter_mut()).zip(self.scales) {
+            let mut sum = 0i32;
+            for (j, q) in nonzero {
+                sum += i32::from(row.get(*j).copied().unwrap_or(0)) * *q;
+            }
+            Self::finish(s, block.scale, sum, y);
+        }
+    }
+}
+
+/// `sum_j w[j] * p[j]` in `i32` (exact: see [`INT8_BLOCK`]).
+#[inline(always)]
+fn dot_i8(w: &[i8], p: &[i16]) -> i32 {
+    let mut sum = 0i32;
+    for (w, p) in w.iter().zip(p) {
+        sum += i32::from(*w) * i32::from(*p);
+    }
+    sum
+}
+
+/// Four rows' integer dot products with one quantised input; each `p_j` is loaded once for
+/// the four sums.
+#[inline(always)]
+fn dot4_i8(rows: [&[i8]; 4], p: &[i16]) -> [i32; 4] {
+    let [r0, r1, r2, r3] = rows;
+    let (mut s0, mut s1, mut s2, mut s3) = (0i32, 0i32, 0i32, 0i32);
+    let (p4, p_rest) = p.as_chunks::<4>();
+    let (w0, w0_rest) = r0.as_chunks::<4>();
+    let (w1, w1_rest) = r1.as_chunks::<4>();
+    let (w2, w2_rest) = r2.as_chunks::<4>();
+    let (w3, w3_rest) = r3.as_chunks::<4>();
+    for ((((p, c0), c1), c2), c3) in p4.iter().zip(w0).zip(w1).zip(w2).zip(w3) {
+        let [p0, p1, p2, p3] = p.map(i32::from);
+        let row = |c: &[i8; 4]| {
+            let [a, b, c, d] = c.map(i32::from);
+            a * p0 + b * p1 + c * p2 + d * p3
+        };
+        s0 += row(c0);
+        s1 += row(c1);
+        s2 += row(c2);
+        s3 += row(c3);
+    }
+    for ((((p, c0), c1), c2), c3) in
+        p_rest.iter().zip(w0_rest).zip(w1_rest).zip(w2_rest).zip(w3_rest)
+    {
+        let p = i32::from(*p);
+        s0 += i32::from(*c0) * p;
+        s1 += i32::from(*c1) * p;
+        s2 += i32::from(*c2) * p;
+        s3 += i32::from(*c3) * p;
+    }
+    [s0, s1, s2, s3]
 }

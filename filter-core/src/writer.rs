@@ -3,11 +3,13 @@
 //! firmware tests and tools use when no trained blob is at hand.
 
 use crate::blob::{
-    DECODER_TENSORS, Header, HeaderV2, HeaderV3, HeaderV4, Input, MAGIC, MAX_TENSORS, PREAMBLE_LEN,
-    Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, Training, tensor_shape,
+    DECODER_TENSORS, Header, HeaderV2, HeaderV3, HeaderV4, HeaderV5, Input, MAGIC, MAX_TENSORS,
+    PREAMBLE_LEN, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, TableEntryV5, Training,
+    is_weight_matrix, tensor_shape,
 };
 use crate::crc32::crc32;
 use crate::dims::Dims;
+use crate::tensor::{Encoding, INT8_MAX};
 
 /// Why a blob could not be written.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -27,6 +29,8 @@ pub enum WriteError {
     /// The training settings' train ratio is not finite and positive (a reader would refuse
     /// the header).
     BadTrainRatio,
+    /// A weight to be stored as int8 is not finite (it has no int8 code).
+    NonFiniteWeight,
 }
 
 impl core::fmt::Display for WriteError {
@@ -40,6 +44,9 @@ impl core::fmt::Display for WriteError {
             WriteError::TooLarge => write!(f, "blob would exceed 4 GiB"),
             WriteError::BadTrainRatio => {
                 write!(f, "the train ratio must be finite and positive")
+            }
+            WriteError::NonFiniteWeight => {
+                write!(f, "a weight to be stored as int8 is not finite")
             }
         }
     }
@@ -59,26 +66,130 @@ pub struct TensorSource<'s> {
     pub values: &'s dyn Fn(usize) -> f32,
 }
 
-fn build_header<'s>(
-    dims: Dims,
-    provenance: Provenance<'s>,
+/// Everything a blob says besides its tensors.
+#[derive(Clone, Copy, Debug)]
+pub struct BlobSpec<'s> {
+    /// Model dimensions.
+    pub dims: Dims,
+    /// What the observation vector is.
+    pub input: Input,
+    /// Where the weights came from.
+    pub provenance: Provenance<'s>,
+    /// How they were trained (format version 3 and later).
+    pub training: Option<Training<'s>>,
+    /// The learner's settings in words (format version 4 and later).
+    pub learner: Option<&'s str>,
+    /// How to store the weight matrices: [`Encoding::Int8Rows`] quantises each row
+    /// symmetrically (`scale = max|w| / 127`, `q = round(w / scale)`) and writes format
+    /// version 5; vectors stay `f32`.
+    pub weights: Encoding,
+}
+
+impl BlobSpec<'_> {
+    /// The lowest format version that can say this blob.
+    pub fn version(&self) -> u16 {
+        match (self.weights, self.training, self.learner, self.input) {
+            (Encoding::Int8Rows, ..) => 5,
+            (_, Some(_), Some(_), _) => 4,
+            (_, Some(_), None, _) => 3,
+            (_, None, _, Input::Frames) => 1,
+            (_, None, _, _) => 2,
+        }
+    }
+}
+
+/// How tensor `t` is stored under `spec`: int8 only for known weight matrices.
+fn encoding_of(spec: &BlobSpec<'_>, t: &TensorSource<'_>) -> Encoding {
+    let matrix = TENSOR_NAMES.iter().position(|n| *n == t.name).is_some_and(is_weight_matrix);
+    if matrix { spec.weights } else { Encoding::F32 }
+}
+
+fn build_table<'s>(
+    spec: &BlobSpec<'_>,
     tensors: &[TensorSource<'s>],
     data_start: usize,
-) -> Result<(Header<'s>, usize), WriteError> {
+) -> Result<(heapless::Vec<TableEntryV5<'s>, MAX_TENSORS>, usize), WriteError> {
     let mut table = heapless::Vec::new();
     let mut at = data_start;
     for t in tensors {
         let offset = u32::try_from(at).map_err(|_| WriteError::TooLarge)?;
+        let encoding = encoding_of(spec, t);
         table
-            .push(TableEntry { name: t.name, rows: t.rows, cols: t.cols, offset })
+            .push(TableEntryV5 { name: t.name, rows: t.rows, cols: t.cols, offset, encoding })
             .map_err(|_| WriteError::TooManyTensors)?;
-        let bytes = (t.rows as usize)
-            .checked_mul(t.cols as usize)
-            .and_then(|n| n.checked_mul(4))
+        let bytes = encoding.bytes(t.rows as usize, t.cols as usize).ok_or(WriteError::TooLarge)?;
+        // Every tensor starts on a 4-byte boundary (int8 tensors may end anywhere).
+        at = at
+            .checked_add(bytes)
+            .and_then(|e| e.checked_next_multiple_of(4))
             .ok_or(WriteError::TooLarge)?;
-        at = at.checked_add(bytes).ok_or(WriteError::TooLarge)?;
     }
-    Ok((Header { dims, provenance, tensors: table }, at))
+    Ok((table, at))
+}
+
+/// The header of `spec` with `table`, postcard-encoded into `scratch`; its length.
+fn encode_header(
+    spec: &BlobSpec<'_>,
+    table: heapless::Vec<TableEntryV5<'_>, MAX_TENSORS>,
+    scratch: &mut [u8],
+) -> Result<usize, WriteError> {
+    let (dims, provenance, input) = (spec.dims, spec.provenance, spec.input);
+    if spec.version() == 5 {
+        let header = HeaderV5 {
+            dims,
+            provenance,
+            tensors: table,
+            input,
+            training: spec.training,
+            learner: spec.learner,
+        };
+        return postcard::to_slice(&header, scratch)
+            .map(|e| e.len())
+            .map_err(|_| WriteError::Encode);
+    }
+    let tensors = table
+        .iter()
+        .map(|e| TableEntry { name: e.name, rows: e.rows, cols: e.cols, offset: e.offset })
+        .collect();
+    let header = Header { dims, provenance, tensors };
+    match (spec.training, spec.learner) {
+        (Some(training), Some(learner)) => postcard::to_slice(
+            &HeaderV4 {
+                base: HeaderV3 { base: HeaderV2 { base: header, input }, training },
+                learner,
+            },
+            scratch,
+        ),
+        (Some(training), None) => postcard::to_slice(
+            &HeaderV3 { base: HeaderV2 { base: header, input }, training },
+            scratch,
+        ),
+        (None, _) if spec.version() == 1 => postcard::to_slice(&header, scratch),
+        (None, _) => postcard::to_slice(&HeaderV2 { base: header, input }, scratch),
+    }
+    .map(|e| e.len())
+    .map_err(|_| WriteError::Encode)
+}
+
+/// Row `row`'s int8 scale for the values `values(i)`: `max|w| / 127` (1.0 for an all-zero
+/// row, whose codes are all 0 whatever the scale).
+fn row_scale(t: &TensorSource<'_>, row: usize) -> Result<f32, WriteError> {
+    let cols = t.cols as usize;
+    let mut max = 0.0f32;
+    for j in 0..cols {
+        let v = (t.values)(row * cols + j);
+        if !v.is_finite() {
+            return Err(WriteError::NonFiniteWeight);
+        }
+        max = max.max(libm::fabsf(v));
+    }
+    Ok(if max > 0.0 { max / f32::from(INT8_MAX) } else { 1.0 })
+}
+
+/// The int8 code of `v` under `scale`: `round(v / scale)` in `-127..=127`.
+pub fn int8_code(v: f32, scale: f32) -> i8 {
+    let limit = f32::from(INT8_MAX);
+    libm::roundf(v / scale).clamp(-limit, limit) as i8
 }
 
 /// Writes a blob of a frame-input model into `out` and returns its length. Pass an empty
@@ -143,39 +254,30 @@ fn write_any(
     learner: Option<&str>,
     tensors: &[TensorSource<'_>],
 ) -> Result<usize, WriteError> {
-    if training.is_some_and(|t| !t.ratio_is_valid()) {
+    let spec = BlobSpec { dims, input, provenance, training, learner, weights: Encoding::F32 };
+    write_blob_as(out, &spec, tensors)
+}
+
+/// Writes a blob as `spec` says (any format version, f32 or int8 weights) into `out` and
+/// returns its length; an empty `out` gives [`WriteError::BufferTooSmall`] with the size.
+/// The other writers are this one with `f32` weights.
+pub fn write_blob_as(
+    out: &mut [u8],
+    spec: &BlobSpec<'_>,
+    tensors: &[TensorSource<'_>],
+) -> Result<usize, WriteError> {
+    if spec.training.is_some_and(|t| !t.ratio_is_valid()) {
         return Err(WriteError::BadTrainRatio);
     }
-    let version: u16 = match (training, learner, input) {
-        (Some(_), Some(_), _) => 4,
-        (Some(_), None, _) => 3,
-        (None, _, Input::Frames) => 1,
-        (None, _, _) => 2,
-    };
+    let version = spec.version();
     // Offsets are varints in the header, so the header length depends on them: iterate to a
     // fixed point on the data start (padding to 4 bytes absorbs most changes).
     let mut data_start = PREAMBLE_LEN;
     let mut scratch = [0u8; 4096];
     let mut rounds = 0;
     let (header_len, end) = loop {
-        let (header, data_end) = build_header(dims, provenance, tensors, data_start)?;
-        let encoded_len = match (training, learner) {
-            (Some(training), Some(learner)) => postcard::to_slice(
-                &HeaderV4 {
-                    base: HeaderV3 { base: HeaderV2 { base: header, input }, training },
-                    learner,
-                },
-                &mut scratch,
-            ),
-            (Some(training), None) => postcard::to_slice(
-                &HeaderV3 { base: HeaderV2 { base: header, input }, training },
-                &mut scratch,
-            ),
-            (None, _) if version == 1 => postcard::to_slice(&header, &mut scratch),
-            (None, _) => postcard::to_slice(&HeaderV2 { base: header, input }, &mut scratch),
-        }
-        .map(|e| e.len())
-        .map_err(|_| WriteError::Encode)?;
+        let (table, data_end) = build_table(spec, tensors, data_start)?;
+        let encoded_len = encode_header(spec, table, &mut scratch)?;
         let start = (PREAMBLE_LEN + encoded_len).next_multiple_of(4);
         if start == data_start {
             break (encoded_len, data_end);
@@ -207,9 +309,26 @@ fn write_any(
     put(out, PREAMBLE_LEN, header_bytes);
     let mut at = data_start;
     for t in tensors {
-        for i in 0..t.rows as usize * t.cols as usize {
-            put(out, at, &(t.values)(i).to_le_bytes());
-            at += 4;
+        let (rows, cols) = (t.rows as usize, t.cols as usize);
+        match encoding_of(spec, t) {
+            Encoding::F32 => {
+                for i in 0..rows * cols {
+                    put(out, at, &(t.values)(i).to_le_bytes());
+                    at += 4;
+                }
+            }
+            Encoding::Int8Rows => {
+                let codes_at = at + 4 * rows;
+                for row in 0..rows {
+                    let scale = row_scale(t, row)?;
+                    put(out, at + 4 * row, &scale.to_le_bytes());
+                    for j in 0..cols {
+                        let q = int8_code((t.values)(row * cols + j), scale);
+                        put(out, codes_at + row * cols + j, &q.to_le_bytes());
+                    }
+                }
+                at = (codes_at + rows * cols).next_multiple_of(4);
+            }
         }
     }
     let crc = crc32(out.get(..total - 4).unwrap_or(&[]));
@@ -255,6 +374,20 @@ pub fn write_random_blob_with_input(
     with_decoder: bool,
     commit: &str,
 ) -> Result<usize, WriteError> {
+    write_random_blob_as(out, dims, input, seed, with_decoder, commit, Encoding::F32)
+}
+
+/// [`write_random_blob_with_input`] with the weight matrices stored as `weights` (int8:
+/// the random `f32` weights quantised row by row, format version 5).
+pub fn write_random_blob_as(
+    out: &mut [u8],
+    dims: Dims,
+    input: Input,
+    seed: u64,
+    with_decoder: bool,
+    commit: &str,
+    weights: Encoding,
+) -> Result<usize, WriteError> {
     let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
     let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
         core::array::from_fn(|idx| move |i: usize| random_init_value(idx, &dims, seed, i));
@@ -275,5 +408,6 @@ pub fn write_random_blob_with_input(
         env_steps: 0,
         random_init: true,
     };
-    write_blob_with_input(out, dims, input, provenance, &sources)
+    let spec = BlobSpec { dims, input, provenance, training: None, learner: None, weights };
+    write_blob_as(out, &spec, &sources)
 }

@@ -19,6 +19,27 @@ filter_core::model_dims! {
     pub struct Other { obs: 4, act: 2, deter: 6, groups: 2, classes: 3, hidden: 5 }
 }
 
+/// [`random_blob`] with the weight matrices stored as `weights` (int8: quantised row by
+/// row, format version 5).
+pub fn random_blob_as<M: ModelDims>(
+    seed: u64,
+    with_decoder: bool,
+    weights: blob::Encoding,
+) -> Vec<u8> {
+    let (dims, input) = (Dims::of::<M>(), Input::Frames);
+    let write = |out: &mut [u8]| {
+        blob::write_random_blob_as(out, dims, input, seed, with_decoder, "test", weights)
+    };
+    let needed = match write(&mut []) {
+        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+        other => panic!("sizing the blob failed: {other:?}"),
+    };
+    let mut out = vec![0u8; needed];
+    let n = write(&mut out).expect("random blob fits its own size");
+    out.truncate(n);
+    out
+}
+
 /// A deterministic random-weight blob for `M` in a `Vec`.
 pub fn random_blob<M: ModelDims>(seed: u64, with_decoder: bool) -> Vec<u8> {
     let dims = Dims::of::<M>();
@@ -84,6 +105,14 @@ pub fn learned_blob_from(
             sources,
         )
     })
+}
+
+/// Writes a blob as `spec` says from explicit tensors; the writer's error if it refuses.
+pub fn blob_as_from(
+    spec: &blob::BlobSpec<'_>,
+    tensors: &[(&str, u32, u32, Vec<f32>)],
+) -> Result<Vec<u8>, blob::WriteError> {
+    write_from(tensors, |out, sources| blob::write_blob_as(out, spec, sources))
 }
 
 /// Runs a blob writer over explicit tensors: once to size the buffer, once to write.

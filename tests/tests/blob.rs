@@ -443,7 +443,7 @@ fn trained_blobs_are_version_3_and_record_the_training_settings() {
     let dims = Dims::of::<Tiny>();
     let b = trained_blob(dims, Input::Frames, TRAINING);
     assert_eq!(u16::from_le_bytes([b[4], b[5]]), 3);
-    assert_eq!(FORMAT_VERSION, 4);
+    assert_eq!(FORMAT_VERSION, 5);
     let w = Weights::parse(&b).unwrap();
     assert_eq!(w.training, Some(TRAINING));
     assert_eq!((w.dims, w.provenance, w.input), (dims, test_provenance(), Input::Frames));

@@ -12,10 +12,6 @@ filter_core::model_dims! {
     pub struct Golden { obs: 2, act: 1, deter: 2, groups: 1, classes: 2, hidden: 2 }
 }
 
-fn words(v: &[f32]) -> Vec<[u8; 4]> {
-    v.iter().map(|x| x.to_le_bytes()).collect()
-}
-
 fn close(got: &[f32], want: &[f64], tol: f64) {
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -26,7 +22,7 @@ fn close(got: &[f32], want: &[f64], tol: f64) {
 #[test]
 fn layer_norm_golden() {
     let mut x = [1.0f32, 2.0, 3.0, 4.0];
-    layer_norm(&mut x, &words(&[1.0; 4]), &words(&[0.0; 4]));
+    layer_norm(&mut x, [1.0; 4], [0.0; 4]);
     close(
         &x,
         &[-1.3411044519645503, -0.4470348173215168, 0.4470348173215168, 1.3411044519645503],
@@ -34,7 +30,7 @@ fn layer_norm_golden() {
     );
     // Gain and bias apply after normalisation.
     let mut y = [1.0f32, 2.0, 3.0, 4.0];
-    layer_norm(&mut y, &words(&[2.0; 4]), &words(&[0.5; 4]));
+    layer_norm(&mut y, [2.0; 4], [0.5; 4]);
     close(
         &y,
         &[-2.1822089039291006, -0.3940696346430336, 1.3940696346430336, 3.1822089039291006],

@@ -4,7 +4,7 @@
 //! recompute policies, and the step-budgeted filter's guarantee. 12,500 cases in all.
 
 use da_tests::oracle::Oracle;
-use da_tests::{Tiny, posterior_filter, random_blob};
+use da_tests::{Tiny, posterior_filter, random_blob, random_blob_as};
 use filter_core::{DelayFilter, FilterConfig, Model, Recompute, Sampling, Vector};
 use proptest::prelude::*;
 
@@ -88,8 +88,16 @@ fn check<const D: usize, const K: usize>(
     sampling: Sampling,
     recompute: Recompute,
 ) -> Result<(), TestCaseError> {
-    let blob = random_blob::<Tiny>(11, false);
-    let model = Model::<Tiny>::from_blob(&blob).expect("blob loads");
+    check_with::<D, K>(p, sampling, recompute, &random_blob::<Tiny>(11, false))
+}
+
+fn check_with<const D: usize, const K: usize>(
+    p: &Pattern,
+    sampling: Sampling,
+    recompute: Recompute,
+    blob: &[u8],
+) -> Result<(), TestCaseError> {
+    let model = Model::<Tiny>::from_blob(blob).expect("blob loads");
     let seed = 5;
     let mut filter = DelayFilter::<Tiny, D, K>::new(
         &model,
@@ -247,6 +255,16 @@ proptest! {
     #[test]
     fn d0_no_window(p in pattern(0)) {
         check::<0, 1>(&p, Sampling::Sample, Recompute::Incremental)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1500, ..ProptestConfig::default() })]
+    /// The same oracle with int8 weight matrices (the model is whatever the blob holds).
+    #[test]
+    fn d5_int8_weights_two_particles(p in pattern(5)) {
+        let blob = random_blob_as::<Tiny>(11, false, filter_core::blob::Encoding::Int8Rows);
+        check_with::<5, 2>(&p, Sampling::Sample, Recompute::Incremental, &blob)?;
     }
 }
 

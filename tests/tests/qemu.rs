@@ -24,21 +24,40 @@ fn firmware_checksum_equals_host_checksum() {
     assert_eq!(info["filter_bytes_d20"], info["formula_d20"]);
 
     let model = Model::<RefModel>::from_weights(weights).unwrap();
+    let f32_checksum = check_scripted_run(&out, "f32", &model);
+
+    // The same weights as int8 matrices (format version 5): integer sums are exact, so the
+    // device equals the host bit for bit on this path too; the beliefs differ from f32's.
+    let mut buf8 = vec![0u8; 1 << 20];
+    let n8 = filter_core::selftest::write_firmware_blob_int8(&mut buf8).unwrap();
+    let weights8 = Weights::parse(&buf8[..n8]).unwrap();
+    let info8 = &lines_with(&out, "DAFW8")[0];
+    assert_eq!(info8["blob_bytes"], n8.to_string());
+    assert_eq!(info8["blob_crc"], format!("{:08x}", weights8.crc));
+    assert_eq!((info8["version"].as_str(), info8["weights"].as_str()), ("5", "int8"));
+    let model8 = Model::<RefModel>::from_weights(weights8).unwrap();
+    let int8_checksum = check_scripted_run(&out, "int8", &model8);
+    assert_ne!(f32_checksum, int8_checksum);
+}
+
+/// Runs the scripted scenario on the host with `model` and checks the device's run line of
+/// `weights` against it: same work, same checksum. Returns the checksum.
+fn check_scripted_run(out: &str, weights: &str, model: &Model<'_, RefModel>) -> String {
     let config = FilterConfig { seed: FIRMWARE_RUN_SEED, ..FilterConfig::default() };
-    let mut run = ScriptedRun::<RefModel, 10, 1>::new(&model, config, Pattern::Scripted);
+    let mut run = ScriptedRun::<RefModel, 10, 1>::new(model, config, Pattern::Scripted);
     let mut steps = 0u64;
     for _ in 0..FIRMWARE_TICKS {
         steps += run.step().steps as u64;
     }
-    let runs = lines_with(&out, "RUN");
-    let device = runs.iter().find(|r| r["pattern"] == "scripted").expect("scripted run line");
+    let runs = lines_with(out, "RUN");
+    let device = runs
+        .iter()
+        .find(|r| r["pattern"] == "scripted" && r["weights"] == weights)
+        .unwrap_or_else(|| panic!("no scripted run line with {weights} weights:\n{out}"));
     assert_eq!(device["ticks"], FIRMWARE_TICKS.to_string());
-    assert_eq!(device["steps"], steps.to_string(), "same recompute work");
-    assert_eq!(
-        device["checksum"],
-        format!("{:08x}", run.checksum()),
-        "device and host beliefs differ"
-    );
+    assert_eq!(device["steps"], steps.to_string(), "same recompute work ({weights})");
+    let checksum = format!("{:08x}", run.checksum());
+    assert_eq!(device["checksum"], checksum, "device and host beliefs differ ({weights})");
     // The script exercised every path.
     let c = run.filter().counters();
     assert!(
@@ -49,4 +68,5 @@ fn firmware_checksum_equals_host_checksum() {
             && c.rejected_non_finite > 0,
         "{c:?}"
     );
+    checksum
 }

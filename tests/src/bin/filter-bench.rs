@@ -436,7 +436,8 @@ fn qemu_figures() -> Result<Value, String> {
         "\nPer tick (cycles and ms at 168 MHz from the mix; control period {CONTROL_PERIOD_MS} ms):"
     );
     println!(
-        "{:>3} {:<11} {:<15} {:>6} {:>6} {:>11} {:>11} {:>9} {:>9} {:>15} {:>6} {:>7} {:>7}",
+        "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11} {:>11} {:>9} {:>9} {:>15} {:>6} {:>7} {:>7}",
+        "weights",
         "D",
         "pattern",
         "recompute",
@@ -463,9 +464,15 @@ fn qemu_figures() -> Result<Value, String> {
         // The largest tick's MACs are not counted separately: bound its flash waits by the
         // largest tick's instructions at the mix's MACs per instruction.
         let max_macs = max_insn * traced_macs / mix.instructions as f64;
+        let weights = r.get("weights").map_or("f32", String::as_str);
+        let int8 = weights == "int8";
         let (lo, hi) = cycle_range(&mix, max_insn, max_macs);
         let (mean_lo, mean_hi) = cycle_range(&mix, insn_tick, macs_tick);
-        let meets = if ms(hi) <= CONTROL_PERIOD_MS {
+        // The cycle model is the f32 kernels' traced mix and flash waits; int8 rows report
+        // instructions only (their mix and their 16 weights per flash line are not modelled).
+        let meets = if int8 {
+            "-"
+        } else if ms(hi) <= CONTROL_PERIOD_MS {
             "yes"
         } else if ms(lo) <= CONTROL_PERIOD_MS {
             "maybe"
@@ -473,8 +480,11 @@ fn qemu_figures() -> Result<Value, String> {
             "no"
         };
         let mean_lag = num(&r, "lag_sum")? / ticks;
+        let tick_ms =
+            if int8 { "-".to_string() } else { format!("{:>7.1}-{:<7.1}", ms(lo), ms(hi)) };
         println!(
-            "{:>3} {:<11} {:<15} {:>6} {:>6} {:>11.0} {:>11.0} {:>9.0} {:>9.2} {:>7.1}-{:<7.1} {:>6} {:>7.2} {:>7}",
+            "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11.0} {:>11.0} {:>9.0} {:>9.2} {:>15} {:>6} {:>7.2} {:>7}",
+            weights,
             r["d"],
             r["pattern"],
             r["recompute"],
@@ -484,20 +494,21 @@ fn qemu_figures() -> Result<Value, String> {
             max_insn,
             macs_tick,
             insn_tick / macs_tick,
-            ms(lo),
-            ms(hi),
+            tick_ms,
             meets,
             mean_lag,
             r["dropped"]
         );
+        let cycles = |c: [f64; 2]| if int8 { Value::Null } else { json!(c) };
         rows.push(json!({
+            "weights": weights,
             "d": r["d"].parse::<u32>().unwrap_or(0), "pattern": r["pattern"], "recompute": r["recompute"],
             "step_budget": if budget == 0 { Value::Null } else { json!(budget) },
             "ticks": ticks, "steps_per_tick": steps as f64 / ticks, "instructions_per_tick": insn_tick,
             "max_instructions_per_tick": max_insn, "macs_per_tick": macs_tick,
             "instructions_per_mac": insn_tick / macs_tick, "checksum": r["checksum"],
-            "mean_tick_cycles": [mean_lo, mean_hi], "max_tick_cycles": [lo, hi],
-            "max_tick_ms_168mhz": [ms(lo), ms(hi)], "meets_50ms_period": meets,
+            "mean_tick_cycles": cycles([mean_lo, mean_hi]), "max_tick_cycles": cycles([lo, hi]),
+            "max_tick_ms_168mhz": cycles([ms(lo), ms(hi)]), "meets_50ms_period": meets,
             "mean_lag_ticks": mean_lag, "max_lag_ticks": num(&r, "max_lag")?,
             "budget_dropped": num(&r, "dropped")?,
         }));
@@ -509,8 +520,11 @@ fn qemu_figures() -> Result<Value, String> {
     }
     for p in prof.iter().filter(|p| p["part"] != "sink") {
         let per_call = num(p, "counts")? * insns_per_count / num(p, "calls")?;
-        println!("  {:<16} {:>9.0}", p["part"], per_call);
-        parts.push(json!({"part": p["part"], "instructions_per_call": per_call}));
+        let weights = p.get("weights").map_or("f32", String::as_str);
+        println!("  {:<5} {:<16} {:>9.0}", weights, p["part"], per_call);
+        parts.push(
+            json!({"weights": weights, "part": p["part"], "instructions_per_call": per_call}),
+        );
     }
     let load_insns = num(&info, "load_counts")? * insns_per_count;
     println!(
