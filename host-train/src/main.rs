@@ -18,14 +18,23 @@ enum Command {
     /// Train a world model and actor-critic; writes metrics, a learning curve, checkpoints and
     /// the final blob into --out.
     Train(Box<TrainArgs>),
-    /// Export a run's latest checkpoint as a blob.
+    /// Export a run's latest checkpoint as a blob, or write an existing blob again with other
+    /// weights (e.g. a shipped f32 blob as int8).
+    #[command(group(clap::ArgGroup::new("source").required(true).args(["run", "blob"])))]
     Export {
-        /// Run folder.
+        /// Run folder (its latest checkpoint).
         #[arg(long)]
-        run: PathBuf,
+        run: Option<PathBuf>,
+        /// An existing blob to write again (header kept, weights re-encoded).
+        #[arg(long)]
+        blob: Option<PathBuf>,
         /// Output blob.
         #[arg(long, default_value = "model.blob")]
         out: PathBuf,
+        /// How to store the weight matrices: f32, or int8 with one f32 scale per row
+        /// (post-training quantisation, format version 5; vectors stay f32).
+        #[arg(long, value_enum, default_value_t = WeightsArg::F32)]
+        weights: WeightsArg,
     },
     /// Benchmark: ms per world-model step, beliefs and actor-critic step; updates/s; for the
     /// device-sized and a 256-unit model (figures printed, JSON optional).
@@ -500,16 +509,90 @@ fn train(a: TrainArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// `--weights`: how `export` stores the weight matrices.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum WeightsArg {
+    /// `f32`, as trained.
+    F32,
+    /// int8 codes with one `f32` scale per row.
+    Int8,
+}
+
+impl From<WeightsArg> for filter_core::blob::Encoding {
+    fn from(w: WeightsArg) -> Self {
+        match w {
+            WeightsArg::F32 => filter_core::blob::Encoding::F32,
+            WeightsArg::Int8 => filter_core::blob::Encoding::Int8Rows,
+        }
+    }
+}
+
+/// `export`: a run's latest checkpoint, or an existing blob, written with `encoding`.
+fn export(
+    run: Option<PathBuf>,
+    blob: Option<PathBuf>,
+    out: &Path,
+    encoding: filter_core::blob::Encoding,
+) -> Result<(), String> {
+    use firmware_sim::atomic::{check_not_an_input, check_replaceable};
+    let mut inputs: Vec<(&str, &Path)> = Vec::new();
+    if let Some(b) = &blob {
+        inputs.push(("input blob", b));
+    }
+    check_not_an_input(out, "--out", &inputs).map_err(|e| e.to_string())?;
+    check_replaceable(out).map_err(|e| e.to_string())?;
+    let (f32_blob, source) = match (run, blob) {
+        (Some(run), _) => {
+            let t = Trainer::load(&run, None)?;
+            (t.blob(&commit())?, format!("{} env steps", t.env_steps))
+        }
+        (None, Some(b)) => (
+            firmware_sim::models::read_blob_file(&b).map_err(|e| e.to_string())?,
+            format!("from {}", b.display()),
+        ),
+        (None, None) => return Err("export needs --run DIR or --blob FILE".into()),
+    };
+    let weights = filter_core::Weights::parse(&f32_blob).map_err(|e| e.to_string())?;
+    let reencode = |buf: &mut [u8]| filter_core::blob::write_reencoded(buf, &weights, encoding);
+    let needed = match reencode(&mut []) {
+        Err(filter_core::blob::WriteError::BufferTooSmall { needed }) => needed,
+        Err(e) => return Err(format!("cannot write the blob: {e}")),
+        Ok(n) => n,
+    };
+    let mut bytes = vec![0u8; needed];
+    let n = reencode(&mut bytes).map_err(|e| format!("cannot write the blob: {e}"))?;
+    bytes.truncate(n);
+    // What quantisation did to the weights, so the user sees the cost before evaluating.
+    let written = filter_core::Weights::parse(&bytes).map_err(|e| e.to_string())?;
+    let (mut max_err, mut max_w) = (0.0f32, 0.0f32);
+    for i in 0..filter_core::blob::TENSOR_NAMES.len() {
+        for (a, b) in weights.tensor(i).iter().zip(written.tensor(i).iter()) {
+            max_err = max_err.max((a - b).abs());
+            max_w = max_w.max(a.abs());
+        }
+    }
+    firmware_sim::error::write_atomic(out, &bytes).map_err(|e| e.to_string())?;
+    println!(
+        "wrote {} ({} bytes, {} weights, format version {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
+        out.display(),
+        bytes.len(),
+        written.encoding.name(),
+        written.version,
+    );
+    Ok(())
+}
+
 fn inspect(path: &Path) -> Result<(), String> {
     let bytes = firmware_sim::models::read_blob_file(path).map_err(|e| e.to_string())?;
     let w = filter_core::Weights::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     let d = w.dims;
     println!(
-        "blob       {} ({} bytes, format version {}, crc {:08x})",
+        "blob       {} ({} bytes, format version {}, crc {:08x}, {} weights)",
         path.display(),
         bytes.len(),
-        u16::from_le_bytes([bytes[4], bytes[5]]),
-        w.crc
+        w.version,
+        w.crc,
+        w.encoding.name()
     );
     println!(
         "dims       obs {}, act {}, deter {}, latents {}x{}, hidden {}",
@@ -531,11 +614,11 @@ fn inspect(path: &Path) -> Result<(), String> {
             "training   train ratio {} (batch {} x {} steps), actor gradient {}",
             t.train_ratio, t.batch, t.seq_len, t.actor_grad
         ),
-        None => println!("training   not recorded (format version 1-2 or random weights)"),
+        None => println!("training   not recorded (random weights, or a format version 1-2 blob)"),
     }
     match w.learner {
         Some(l) => println!("learner    {l}"),
-        None => println!("learner    not recorded (format version 1-3)"),
+        None => println!("learner    not recorded"),
     }
     match w.input {
         filter_core::Input::Frames => println!("input      one frame per tick"),
@@ -547,8 +630,8 @@ fn inspect(path: &Path) -> Result<(), String> {
     }
     println!("decoder    {}", if w.has_decoder { "yes" } else { "no" });
     println!(
-        "{:<12} {:>10} {:>11} {:>11} {:>11} {:>11}",
-        "tensor", "shape", "min", "max", "mean", "std"
+        "{:<12} {:>10} {:>5} {:>11} {:>11} {:>11} {:>11}",
+        "tensor", "shape", "type", "min", "max", "mean", "std"
     );
     for (i, name) in filter_core::blob::TENSOR_NAMES.iter().enumerate() {
         let t = w.tensor(i);
@@ -562,9 +645,10 @@ fn inspect(path: &Path) -> Result<(), String> {
         let (lo, hi) =
             v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, x| (a.0.min(*x), a.1.max(*x)));
         println!(
-            "{:<12} {:>10} {:>11.4} {:>11.4} {:>11.4} {:>11.4}",
+            "{:<12} {:>10} {:>5} {:>11.4} {:>11.4} {:>11.4} {:>11.4}",
             name,
             format!("{}x{}", t.rows(), t.cols()),
+            t.encoding().name(),
             lo,
             hi,
             mean,
@@ -611,12 +695,7 @@ fn main() {
     let result = match cli.command {
         Command::Train(a) => train(*a),
         Command::Sweep(a) => sweep(a),
-        Command::Export { run, out } => Trainer::load(&run, None).and_then(|t| {
-            let blob = t.blob(&commit())?;
-            firmware_sim::error::write_atomic(&out, &blob).map_err(|e| e.to_string())?;
-            println!("wrote {} ({} bytes, {} env steps)", out.display(), blob.len(), t.env_steps);
-            Ok(())
-        }),
+        Command::Export { run, blob, out, weights } => export(run, blob, &out, weights.into()),
         Command::Inspect { blob } => inspect(&blob),
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())

@@ -52,6 +52,48 @@ fn quick_train_export_and_run_in_the_simulator() {
     let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
     assert!(!summary.model.random_init && summary.model.method == "da");
     assert!(summary.mean_return.is_finite());
+
+    // int8: from the run, and from the f32 blob; the two are the same bytes (one
+    // quantisation of the same weights), inspect says int8, and the blob runs the loop.
+    let o = ht(&["export", "--run", "runs/q", "--weights", "int8", "--out", "q8.blob"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(out.contains("int8 weights, format version 5"), "{out}");
+    let o = ht(
+        &["export", "--blob", "exported.blob", "--weights", "int8", "--out", "b8.blob"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    let q8 = std::fs::read(dir.path().join("q8.blob")).unwrap();
+    assert_eq!(q8, std::fs::read(dir.path().join("b8.blob")).unwrap());
+    assert!(q8.len() * 2 < blob.len(), "{} vs {}", q8.len(), blob.len());
+    let o = ht(&["inspect", "q8.blob"], dir.path());
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(text.contains("format version 5") && text.contains("int8 weights"), "{text}");
+    assert!(text.lines().any(|l| l.starts_with("gru.w") && l.contains("int8")), "{text}");
+    assert!(text.lines().any(|l| l.starts_with("gru.ln.g") && l.contains("f32")), "{text}");
+    let (summary8, _) = firmware_sim::closed_loop::run(&q8, &cfg).unwrap();
+    assert!(summary8.mean_return.is_finite() && summary8.model.method == "da");
+    // Back to f32: the dequantised values, the header kept.
+    let o =
+        ht(&["export", "--blob", "q8.blob", "--weights", "f32", "--out", "back.blob"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let back = std::fs::read(dir.path().join("back.blob")).unwrap();
+    let (w8, wb) =
+        (filter_core::Weights::parse(&q8).unwrap(), filter_core::Weights::parse(&back).unwrap());
+    assert_eq!(
+        (wb.encoding, wb.provenance, wb.training),
+        (filter_core::blob::Encoding::F32, w8.provenance, w8.training)
+    );
+    let gru = filter_core::blob::TensorId::GruW;
+    assert!(w8.get(gru).iter().zip(wb.get(gru).iter()).all(|(a, b)| a == b));
+    // The output may not be the input; a source is required.
+    let o =
+        ht(&["export", "--blob", "q8.blob", "--weights", "int8", "--out", "./q8.blob"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("its own input"), "{}", err(&o));
+    let o = ht(&["export", "--out", "x.blob"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
 }
 
 /// Every method trains (quick), exports a blob labelled with its method, and that blob runs

@@ -1,7 +1,9 @@
 //! Host (candle) and device (filter-core) forward passes agree on the same blob: beliefs and
 //! actions over 1,000 ticks of random delays (out of window, lost, duplicated, reordered).
 //! Tolerance: 1e-5 max abs difference on every belief feature and action. Also the `stack`
-//! baseline's stacked-input model.
+//! baseline's stacked-input model, and int8 weights: candle runs the blob's dequantised
+//! weights `scale * q` in f32, filter-core its int8 kernels, which also quantise each input
+//! vector to int16; tolerance [`TOL_INT8`].
 
 use filter_core::rng::{Stream, hash};
 use filter_core::{ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel, Sampling, blob};
@@ -9,6 +11,10 @@ use host_train::belief::HostFilter;
 use host_train::model::{HostModel, HostSampling};
 
 const TOL: f32 = 1e-5;
+/// Host and device on an int8 blob: the device's int16 inputs are off by up to
+/// `max|x| / 65534` per element. Measured over 1,000 ticks (random weights, probabilities):
+/// 7.0e-5 on the features, 5.0e-5 on the actions; the bound leaves a factor of about 7.
+const TOL_INT8: f32 = 5e-4;
 
 fn obs_at(tau: u64) -> [f32; 17] {
     let mut o = [0f32; 17];
@@ -19,8 +25,19 @@ fn obs_at(tau: u64) -> [f32; 17] {
 }
 
 fn parity(ticks: u64, device_mode: Sampling, host_mode: HostSampling) -> (f32, f32) {
+    parity_with(ticks, device_mode, host_mode, blob::Encoding::F32, TOL)
+}
+
+fn parity_with(
+    ticks: u64,
+    device_mode: Sampling,
+    host_mode: HostSampling,
+    weights: blob::Encoding,
+    tol: f32,
+) -> (f32, f32) {
     let mut buf = vec![0u8; 1 << 20];
-    let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 5, true, "parity").unwrap();
+    let (dims, input) = (Dims::of::<RefModel>(), filter_core::Input::Frames);
+    let n = blob::write_random_blob_as(&mut buf, dims, input, 5, true, "parity", weights).unwrap();
     let bytes = &buf[..n];
     let device = Model::<RefModel>::from_blob(bytes).unwrap();
     let host = HostModel::from_blob(bytes, 0).unwrap();
@@ -63,7 +80,7 @@ fn parity(ticks: u64, device_mode: Sampling, host_mode: HostSampling) -> (f32, f
             worst_act = worst_act.max((a - b).abs());
         }
         assert!(
-            worst_feat <= TOL && worst_act <= TOL,
+            worst_feat <= tol && worst_act <= tol,
             "tick {t}: feature diff {worst_feat}, action diff {worst_act}"
         );
         df.advance(act_d.as_slice()).unwrap();
@@ -76,6 +93,15 @@ fn parity(ticks: u64, device_mode: Sampling, host_mode: HostSampling) -> (f32, f
 fn beliefs_and_actions_agree_over_1000_ticks_probabilities() {
     let (f, a) = parity(1000, Sampling::Probs, HostSampling::Probs);
     eprintln!("probabilities: max |feature diff| {f:e}, max |action diff| {a:e}");
+}
+
+#[test]
+fn int8_blob_beliefs_and_actions_agree_over_1000_ticks() {
+    let int8 = blob::Encoding::Int8Rows;
+    let (f, a) = parity_with(1000, Sampling::Probs, HostSampling::Probs, int8, TOL_INT8);
+    eprintln!("int8 probabilities: max |feature diff| {f:e}, max |action diff| {a:e}");
+    // The device really ran int8 kernels: not the f32 numbers.
+    assert!(f > TOL || a > TOL, "int8 inputs quantised yet equal to f32 within 1e-5?");
 }
 
 #[test]
