@@ -14,7 +14,7 @@ pub use crate::tensor::{Encoding, Tensor};
 pub use crate::writer::{
     BlobSpec, TensorSource, WriteError, random_init_value, write_blob, write_blob_as,
     write_blob_with_input, write_learned_blob, write_random_blob, write_random_blob_as,
-    write_random_blob_with_input, write_trained_blob,
+    write_random_blob_with_input, write_reencoded, write_trained_blob,
 };
 use serde::{Deserialize, Serialize};
 

@@ -515,26 +515,21 @@ impl Int8Matrix<'_> {
 
     fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
         let (cols, p) = (self.cols, block.codes());
-        let (out4, out_rest) = out.as_chunks_mut::<4>();
-        let (scales4, scales_rest) = self.scales.as_chunks::<4>();
-        let mut blocks = self.codes.chunks_exact(4 * cols);
-        for (y, s) in out4.iter_mut().zip(scales4) {
+        let (out2, out_rest) = out.as_chunks_mut::<2>();
+        let (scales2, scales_rest) = self.scales.as_chunks::<2>();
+        let mut blocks = self.codes.chunks_exact(2 * cols);
+        for (y, s) in out2.iter_mut().zip(scales2) {
             let Some(rows) = blocks.next() else {
                 return;
             };
-            let (r0, rest) = rows.split_at(cols);
-            let (r1, rest) = rest.split_at(cols);
-            let (r2, r3) = rest.split_at(cols);
+            let (r0, r1) = rows.split_at(cols);
             let n = p.len();
-            let sums = dot4_i8(
-                [segment(r0, at, n), segment(r1, at, n), segment(r2, at, n), segment(r3, at, n)],
-                p,
-            );
+            let sums = dot2_i8([segment(r0, at, n), segment(r1, at, n)], p);
             for ((y, s), sum) in y.iter_mut().zip(s).zip(sums) {
                 Self::finish(s, block.scale, sum, y);
             }
         }
-        let done = out4.len() * 4 * cols;
+        let done = out2.len() * 2 * cols;
         let rows = self.codes.get(done..).unwrap_or(&[]).chunks_exact(cols);
         for ((row, y), s) in rows.zip(out_rest.iter_mut()).zip(scales_rest) {
             Self::finish(s, block.scale, dot_i8(segment(row, at, p.len()), p), y);
@@ -575,36 +570,34 @@ fn dot_i8(w: &[i8], p: &[i16]) -> i32 {
     sum
 }
 
-/// Four rows' integer dot products with one quantised input; each `p_j` is loaded once for
-/// the four sums.
+/// Two rows' integer dot products with one quantised input; each `p_j` is loaded once for
+/// both rows.
+///
+/// Why two rows and not four as in the `f32` kernel: on the Cortex-M4 each MAC compiles to
+/// `LDRSB` (load and sign-extend a code) plus `SMLABB`/`SMLATB` (16 x 16 + 32), and four
+/// rows' sums, pointers and codes exceed the registers, so LLVM spilled to the stack
+/// (measured under QEMU on the GRU product: 3.68 instructions per MAC with four rows, 3.24
+/// with two). The dual 16-bit MAC (`SMLAD`) with `SXTB16` that CMSIS-NN uses would halve
+/// that, but LLVM does not select them from plain integer code and their `core::arch`
+/// intrinsics are unstable and `unsafe`.
 #[inline(always)]
-fn dot4_i8(rows: [&[i8]; 4], p: &[i16]) -> [i32; 4] {
-    let [r0, r1, r2, r3] = rows;
-    let (mut s0, mut s1, mut s2, mut s3) = (0i32, 0i32, 0i32, 0i32);
-    let (p4, p_rest) = p.as_chunks::<4>();
-    let (w0, w0_rest) = r0.as_chunks::<4>();
-    let (w1, w1_rest) = r1.as_chunks::<4>();
-    let (w2, w2_rest) = r2.as_chunks::<4>();
-    let (w3, w3_rest) = r3.as_chunks::<4>();
-    for ((((p, c0), c1), c2), c3) in p4.iter().zip(w0).zip(w1).zip(w2).zip(w3) {
-        let [p0, p1, p2, p3] = p.map(i32::from);
-        let row = |c: &[i8; 4]| {
-            let [a, b, c, d] = c.map(i32::from);
-            a * p0 + b * p1 + c * p2 + d * p3
-        };
-        s0 += row(c0);
-        s1 += row(c1);
-        s2 += row(c2);
-        s3 += row(c3);
+fn dot2_i8(rows: [&[i8]; 2], p: &[i16]) -> [i32; 2] {
+    let [r0, r1] = rows;
+    let (mut s0, mut s1) = (0i32, 0i32);
+    let (p8, p_rest) = p.as_chunks::<8>();
+    let (w0, w0_rest) = r0.as_chunks::<8>();
+    let (w1, w1_rest) = r1.as_chunks::<8>();
+    for ((p, c0), c1) in p8.iter().zip(w0).zip(w1) {
+        for ((p, a), b) in p.iter().zip(c0).zip(c1) {
+            let p = i32::from(*p);
+            s0 += i32::from(*a) * p;
+            s1 += i32::from(*b) * p;
+        }
     }
-    for ((((p, c0), c1), c2), c3) in
-        p_rest.iter().zip(w0_rest).zip(w1_rest).zip(w2_rest).zip(w3_rest)
-    {
+    for ((p, c0), c1) in p_rest.iter().zip(w0_rest).zip(w1_rest) {
         let p = i32::from(*p);
         s0 += i32::from(*c0) * p;
         s1 += i32::from(*c1) * p;
-        s2 += i32::from(*c2) * p;
-        s3 += i32::from(*c3) * p;
     }
-    [s0, s1, s2, s3]
+    [s0, s1]
 }

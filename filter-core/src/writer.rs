@@ -5,7 +5,7 @@
 use crate::blob::{
     DECODER_TENSORS, Header, HeaderV2, HeaderV3, HeaderV4, HeaderV5, Input, MAGIC, MAX_TENSORS,
     PREAMBLE_LEN, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TableEntry, TableEntryV5, Training,
-    is_weight_matrix, tensor_shape,
+    Weights, is_weight_matrix, tensor_shape,
 };
 use crate::crc32::crc32;
 use crate::dims::Dims;
@@ -334,6 +334,40 @@ pub fn write_blob_as(
     let crc = crc32(out.get(..total - 4).unwrap_or(&[]));
     put(out, total - 4, &crc.to_le_bytes());
     Ok(total)
+}
+
+/// Writes the blob `weights` came from again with its weight matrices stored as `weights`'
+/// `encoding` argument: `Int8Rows` quantises the stored values row by row (post-training
+/// quantisation), `F32` writes an int8 blob's values `scale * q` back as `f32`. Every header
+/// field is kept (the format version follows from what is written); tensors the device does
+/// not know are not carried over.
+pub fn write_reencoded(
+    out: &mut [u8],
+    weights: &Weights<'_>,
+    encoding: Encoding,
+) -> Result<usize, WriteError> {
+    let count = REQUIRED_TENSORS + if weights.has_decoder { DECODER_TENSORS } else { 0 };
+    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] = core::array::from_fn(|idx| {
+        let t = weights.tensor(idx);
+        move |i: usize| t.get(i)
+    });
+    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
+    for (idx, fill) in fills.iter().enumerate().take(count) {
+        let (rows, cols) = tensor_shape(idx, &weights.dims);
+        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
+        sources
+            .push(TensorSource { name, rows, cols, values: fill })
+            .map_err(|_| WriteError::TooManyTensors)?;
+    }
+    let spec = BlobSpec {
+        dims: weights.dims,
+        input: weights.input,
+        provenance: weights.provenance,
+        training: weights.training,
+        learner: weights.learner,
+        weights: encoding,
+    };
+    write_blob_as(out, &spec, &sources)
 }
 
 /// Deterministic random initial value of element `i` of tensor `index` for `dims`:

@@ -171,7 +171,7 @@ fn profile(weights: &str, part: &str, n: u32, mut f: impl FnMut(u32)) {
 #[cfg(feature = "bench")]
 fn profile_parts(model: &Model<'_, RefModel>) {
     use filter_core::selftest::script_obs;
-    use filter_core::{ActionMode, Latent, Sampling, StepKey};
+    use filter_core::{ActionMode, Latent, Sampling, StepKey, TensorId};
     let obs = script_obs::<RefModel>(1, 3);
     let mut prev = Latent::<RefModel>::ZERO;
     prev.stoch.iter_mut().step_by(8).for_each(|v| *v = 1.0);
@@ -196,6 +196,22 @@ fn profile_parts(model: &Model<'_, RefModel>) {
     });
     let feat = model.features(&[prev]);
     profile(weights, "actor", n, |i| sink += model.act(&feat, ActionMode::Mean, i as u64)[0]);
+    // The kernels alone: the GRU's product (384 x 224 MACs, input [x, h]) and the prior's
+    // first layer (96 x 128), so instructions per MAC are the kernel's, without LayerNorm,
+    // activations or sampling.
+    let gru = model.weights().get(TensorId::GruW);
+    let (x, h) = ([0.3f32; 96], deter);
+    let mut g = [0.0f32; 384];
+    profile(weights, "matvec-gru", n, |_| {
+        gru.matvec_acc_parts(0, &[&x, &h], &mut g);
+        sink += g[0];
+    });
+    let prior = model.weights().get(TensorId::PriorW1);
+    let mut y = [0.0f32; 96];
+    profile(weights, "matvec-prior-w1", n, |_| {
+        prior.matvec_acc(0, &h, &mut y);
+        sink += y[0];
+    });
     // Keeps the results alive (the optimiser may not drop the calls).
     hprintln!("PROF weights={} part=sink calls=0 counts={}", weights, (sink != 1.2345) as u32);
 }
