@@ -156,3 +156,10 @@ crate::model_dims! {
     /// which fits an STM32F405's 1 MB of flash with the firmware.
     pub struct RefModel { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
 }
+
+crate::model_dims! {
+    /// The larger device model for int8 weights: a 256-unit GRU, 16 groups x 16 classes, 192
+    /// hidden units; 732k matrix weights (4.6x the reference's), 2.9 MB as `f32` but about
+    /// 750 KB as int8, which fits an STM32F405's 1 MB of flash with the firmware.
+    pub struct LargeModel { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 192 }
+}

@@ -78,7 +78,7 @@ pub mod tensor;
 pub mod writer;
 
 pub use blob::{Input, LoadError, TensorId, Weights};
-pub use dims::{Dims, ModelDims, RefModel, Vector};
+pub use dims::{Dims, LargeModel, ModelDims, RefModel, Vector};
 pub use filter::{
     Counters, DelayFilter, FilterConfig, FrameError, Health, MIN_STEP_BUDGET, Receipt, Recompute,
     state_bytes,

@@ -41,6 +41,23 @@ pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::blob::Wr
     )
 }
 
+/// The larger int8 model's blob for the `large` firmware build: deterministic random
+/// weights for [`LargeModel`](crate::LargeModel) with int8 matrices (no decoder: the device
+/// does not need it).
+pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+    let dims = crate::Dims::of::<crate::LargeModel>();
+    let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
+    crate::blob::write_random_blob_as(
+        out,
+        dims,
+        input,
+        FIRMWARE_BLOB_SEED,
+        false,
+        "qemu-firmware",
+        int8,
+    )
+}
+
 /// Seed of the firmware's scripted run.
 pub const FIRMWARE_RUN_SEED: u64 = 7;
 /// Ticks of the firmware's checksum run.

@@ -40,6 +40,38 @@ fn firmware_checksum_equals_host_checksum() {
     assert_ne!(f32_checksum, int8_checksum);
 }
 
+/// The larger int8 model (`--features large`): it fits in the F405's flash and RAM and
+/// computes the host's beliefs bit for bit.
+#[test]
+fn large_int8_firmware_checksum_equals_host_checksum() {
+    use da_tests::qemu::build_firmware_with;
+    use filter_core::LargeModel;
+    let elf = build_firmware_with(Some("large")).unwrap_or_else(|e| panic!("{e}"));
+    let out = run_firmware(&elf, Duration::from_secs(600)).unwrap_or_else(|e| panic!("{e}"));
+    assert!(out.contains("DONE"), "firmware output:\n{out}");
+    let mut buf = vec![0u8; 1 << 20];
+    let n = filter_core::selftest::write_large_firmware_blob(&mut buf).unwrap();
+    let weights = Weights::parse(&buf[..n]).unwrap();
+    let info = &lines_with(&out, "DAFW")[0];
+    assert_eq!(info["blob_bytes"], n.to_string());
+    assert_eq!(info["blob_crc"], format!("{:08x}", weights.crc));
+    assert_eq!(info["filter_bytes_d20"], info["formula_d20"]);
+    // RAM: the D = 20 filter and the stack fit the F405's 128 KB of SRAM (QEMU's RAM).
+    let stack = &lines_with(&out, "STACK")[0];
+    let used: usize = stack["used"].parse().unwrap();
+    assert!(used < 128 * 1024, "stack high-water {used} B");
+    let model = Model::<LargeModel>::from_weights(weights).unwrap();
+    let config = FilterConfig { seed: FIRMWARE_RUN_SEED, ..FilterConfig::default() };
+    let mut run = ScriptedRun::<LargeModel, 10, 1>::new(&model, config, Pattern::Scripted);
+    for _ in 0..FIRMWARE_TICKS {
+        run.step();
+    }
+    let runs = lines_with(&out, "RUN");
+    let device = runs.iter().find(|r| r["pattern"] == "scripted").expect("scripted run line");
+    assert_eq!(device["weights"], "int8");
+    assert_eq!(device["checksum"], format!("{:08x}", run.checksum()), "device and host differ");
+}
+
 /// Runs the scripted scenario on the host with `model` and checks the device's run line of
 /// `weights` against it: same work, same checksum. Returns the checksum.
 fn check_scripted_run(out: &str, weights: &str, model: &Model<'_, RefModel>) -> String {
