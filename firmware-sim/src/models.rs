@@ -18,6 +18,9 @@ macro_rules! shapes {
             if dims == WIDE_HALF_CHEETAH {
                 return Ok(v.visit::<Wide17x6>());
             }
+            if dims == LARGE_HALF_CHEETAH {
+                return Ok(v.visit::<filter_core::LargeModel>());
+            }
             if (dims.deter, dims.groups, dims.classes, dims.hidden) != (128, 8, 8, 96) {
                 return Err(unsupported(dims));
             }
@@ -51,6 +54,10 @@ filter_core::model_dims! {
     /// trained and evaluated in the closed loop, to see what model size buys.
     pub struct Wide17x6 { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 }
 }
+
+/// The dims of [`filter_core::LargeModel`], the larger device model for int8 weights
+/// (host-train `--model large`): a 256-unit GRU, 16 x 16 latents, 192 hidden units.
+pub const LARGE_HALF_CHEETAH: Dims = Dims::of::<filter_core::LargeModel>();
 
 /// The dims of [`Wide17x6`].
 pub const WIDE_HALF_CHEETAH: Dims =
@@ -129,7 +136,7 @@ pub const SUPPORTED_D: &[u32] = &[0, 1, 2, 3, 5, 10, 15, 20, 30, 40];
 
 fn unsupported(d: Dims) -> SimError {
     SimError::BlobMismatch(format!(
-        "the blob's model (obs {}, act {}, deter {}, {}x{} latents, hidden {}) is not compiled into firmware-sim; it runs deter 128, 8x8, hidden 96 with (obs, act) in {:?}, and deter 256, 16x16, hidden 256 with (17, 6)",
+        "the blob's model (obs {}, act {}, deter {}, {}x{} latents, hidden {}) is not compiled into firmware-sim; it runs deter 128, 8x8, hidden 96 with (obs, act) in {:?}, and deter 256, 16x16 with hidden 192 or 256 with (17, 6)",
         d.obs, d.act, d.deter, d.groups, d.classes, d.hidden, SHAPES
     ))
 }

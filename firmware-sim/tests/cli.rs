@@ -372,9 +372,20 @@ fn replay_matches_the_filter_fed_directly() {
         log.push('\n');
     }
     std::fs::write(dir.path().join("bus.jsonl"), &log).unwrap();
-    for budget in [None, Some(3u32)] {
-        let out = format!("beliefs-{budget:?}.jsonl");
+    // The default blob, and the same weights as int8 (format version 5).
+    let f32_blob = default_blob(17, 6);
+    let weights = filter_core::Weights::parse(&f32_blob).unwrap();
+    let mut int8_blob = vec![0u8; f32_blob.len()];
+    let int8 = filter_core::blob::Encoding::Int8Rows;
+    let n = filter_core::blob::write_reencoded(&mut int8_blob, &weights, int8).unwrap();
+    int8_blob.truncate(n);
+    std::fs::write(dir.path().join("q8.blob"), &int8_blob).unwrap();
+    for (budget, int8) in [(None, false), (Some(3u32), false), (None, true), (Some(3), true)] {
+        let out = format!("beliefs-{budget:?}-{int8}.jsonl");
         let mut args = vec!["replay", "--log", "bus.jsonl", "--out", &out];
+        if int8 {
+            args.extend(["--model", "q8.blob"]);
+        }
         let b = budget.map(|b| b.to_string());
         if let Some(b) = &b {
             args.extend(["--step-budget", b]);
@@ -388,8 +399,8 @@ fn replay_matches_the_filter_fed_directly() {
             .collect();
         assert_eq!(lines.len(), 30);
 
-        let blob = default_blob(17, 6);
-        let model = Model::<Obs17Act6>::from_blob(&blob).unwrap();
+        let blob = if int8 { &int8_blob } else { &f32_blob };
+        let model = Model::<Obs17Act6>::from_blob(blob).unwrap();
         let config =
             FilterConfig { max_steps_per_tick: budget, surprise: true, ..Default::default() };
         let mut f = DelayFilter::<Obs17Act6, 20, 1>::new(&model, config);

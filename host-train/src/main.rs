@@ -405,8 +405,9 @@ struct Overrides {
     /// Evaluate every this many environment steps (default 5000).
     #[arg(long = "eval-every")]
     eval_every: Option<u64>,
-    /// Model size: reference (device-sized, the default) or 256-unit (HalfCheetah and
-    /// Walker2d; does not fit the reference microcontroller).
+    /// Model size: reference (device-sized, the default), large (deter 256, 16 x 16, hidden
+    /// 192: the larger device model, which fits the microcontroller as int8) or 256-unit
+    /// (does not fit it). large and 256-unit: HalfCheetah and Walker2d.
     #[arg(long, value_enum)]
     model: Option<host_train::train::ModelSize>,
     /// Actor gradient: backprop (the default: through the imagined dynamics, DreamerV3's

@@ -199,6 +199,10 @@ pub enum ModelSize {
     #[value(name = "256-unit")]
     #[serde(rename = "256-unit")]
     Wide256,
+    /// The larger device model for int8 weights: deter 256, 16 x 16 latents, hidden 192
+    /// (HalfCheetah; fits the reference microcontroller's flash only as int8, `export
+    /// --weights int8`).
+    Large,
 }
 
 /// Most sequences per batch.
@@ -597,11 +601,15 @@ impl Trainer {
             ));
         }
         let mut dims = task_dims(task)?;
-        if cfg.model == ModelSize::Wide256 {
-            let wide = firmware_sim::models::WIDE_HALF_CHEETAH;
+        let sized = match cfg.model {
+            ModelSize::Reference => None,
+            ModelSize::Wide256 => Some(("256-unit", firmware_sim::models::WIDE_HALF_CHEETAH)),
+            ModelSize::Large => Some(("large", firmware_sim::models::LARGE_HALF_CHEETAH)),
+        };
+        if let Some((name, wide)) = sized {
             if (dims.obs, dims.act) != (wide.obs, wide.act) || cfg.method == Method::Stack {
                 return Err(format!(
-                    "--model 256-unit is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d); {} with method {} is not",
+                    "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d); {} with method {} is not",
                     wide.obs,
                     wide.act,
                     cfg.task,

@@ -96,6 +96,26 @@ fn quick_train_export_and_run_in_the_simulator() {
     assert_eq!(o.status.code(), Some(2), "{}", err(&o));
 }
 
+/// The larger device model (`--model large`) trains, exports as int8 (it fits the device
+/// only so), and runs in firmware-sim's closed loop.
+#[test]
+fn large_model_trains_and_runs_as_int8() {
+    let dir = tempfile::tempdir().unwrap();
+    let o =
+        ht(&["train", "--quick", "--model", "large", "--out", "big", "--steps", "120"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let o = ht(&["export", "--run", "big", "--weights", "int8", "--out", "big8.blob"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let blob = std::fs::read(dir.path().join("big8.blob")).unwrap();
+    let w = filter_core::Weights::parse(&blob).unwrap();
+    assert_eq!(w.dims, filter_core::Dims::of::<filter_core::LargeModel>());
+    assert_eq!(w.encoding, filter_core::blob::Encoding::Int8Rows);
+    let cfg =
+        firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap();
+    let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
+    assert!(summary.mean_return.is_finite());
+}
+
 /// Every method trains (quick), exports a blob labelled with its method, and that blob runs
 /// in firmware-sim's closed loop with the method's own agent.
 #[test]
