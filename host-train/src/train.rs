@@ -205,6 +205,17 @@ pub enum ModelSize {
     Large,
 }
 
+impl ModelSize {
+    /// The name `--model` and plan files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelSize::Reference => "reference",
+            ModelSize::Wide256 => "256-unit",
+            ModelSize::Large => "large",
+        }
+    }
+}
+
 /// Most sequences per batch.
 pub const MAX_BATCH: usize = 1024;
 /// Longest sequence.

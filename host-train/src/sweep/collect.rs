@@ -534,6 +534,7 @@ part = "hidden"
             updates: 1,
             train_ratio: 1.0,
             learner: spec.learner,
+            model: spec.model,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

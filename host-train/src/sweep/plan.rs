@@ -19,6 +19,8 @@
 //! train = "uniform:0:10"     # the part's default training delay
 //! eval = ["uniform:0:10"]    # the part's default evaluations (delay specs)
 //! methods = ["da", "memoryless"]
+//! # model = "large"          # model size of the part's runs (`train --model`; default the
+//! #                          # reference model); other sizes add `.SIZE` to the run ids
 //! [[part.cell]]              # a cell with its own training delay or evaluations
 //! method = "undelayed"
 //! eval = ["fixed:0"]
@@ -45,7 +47,7 @@
 //! `base` (a Welch-Satterthwaite contrast over the four rows' seeds). A cell label may name
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
-use crate::train::{LearnerPreset, Method, TRAINER_DEFAULT};
+use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::Task;
@@ -146,6 +148,9 @@ pub struct Part {
     pub methods: Vec<Method>,
     /// Default learner preset of the part's cells (default: the trainer's).
     pub learner: Option<LearnerPreset>,
+    /// Model size of every run of the part (default: the device-sized reference model);
+    /// other sizes add `.SIZE` to the run ids (`host-train train --model`).
+    pub model: Option<ModelSize>,
     /// Cells with their own settings.
     #[serde(default, rename = "cell")]
     pub cells: Vec<CellSpec>,
@@ -230,6 +235,8 @@ pub struct RunSpec {
     pub seed: u64,
     /// Learner preset.
     pub learner: LearnerPreset,
+    /// Model size.
+    pub model: ModelSize,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -592,6 +599,11 @@ impl Grid {
                 } else {
                     format!("{base}.{}", learner.name())
                 };
+                let model = part.model.unwrap_or_default();
+                let base = match model {
+                    ModelSize::Reference => base,
+                    other => format!("{base}.{}", other.name()),
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -604,6 +616,7 @@ impl Grid {
                             max_delay,
                             seed,
                             learner,
+                            model,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -868,6 +881,21 @@ part = "hidden"
             (a2.task.as_str(), a2.method, b2.method),
             ("half-cheetah-pos", Method::Da, Method::Memoryless)
         );
+    }
+
+    /// A part's model size reaches its runs and their ids; the reference model keeps the
+    /// ids it had.
+    #[test]
+    fn a_parts_model_size_names_its_runs() {
+        let text = "name = \"m\"\nsteps = 1000\nseeds = [0]\n\n[[part]]\nname = \"big\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmodel = \"large\"\nmethods = [\"da\"]\n\n[[part]]\nname = \"ref\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmethods = [\"da\"]\n";
+        let g = Grid::parse(text).unwrap();
+        assert_eq!(g.runs.len(), 2);
+        assert_eq!(g.runs[0].id, "half-cheetah.da.uniform-0-10.large.s0");
+        assert_eq!(g.runs[0].model, ModelSize::Large);
+        assert_eq!(g.runs[1].id, "half-cheetah.da.uniform-0-10.s0");
+        assert_eq!(g.runs[1].model, ModelSize::Reference);
+        let bad = text.replace("\"large\"", "\"huge\"");
+        assert!(Grid::parse(&bad).is_err());
     }
 
     /// Cells of one method with different learner presets are different runs and rows; the

@@ -66,6 +66,9 @@ pub struct RunResult {
     /// Learner preset (runs before presets: `legacy`).
     #[serde(default)]
     pub learner: crate::train::LearnerPreset,
+    /// Model size (runs before sizes were plan settings: the reference model).
+    #[serde(default)]
+    pub model: crate::train::ModelSize,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -264,10 +267,11 @@ fn train(
             || c.seed != spec.seed
             || c.max_delay != spec.max_delay
             || c.preset != spec.learner
+            || c.model != spec.model
             || c.time_limit.is_some() != opts.quick
         {
             return Err(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -275,6 +279,7 @@ fn train(
                 c.seed,
                 c.max_delay,
                 c.preset.name(),
+                c.model.name(),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             ));
         }
@@ -284,6 +289,7 @@ fn train(
             TrainConfig::new(&spec.task, &spec.delay, spec.method, steps, spec.seed, opts.quick)
                 .with_preset(spec.learner);
         cfg.max_delay = spec.max_delay;
+        cfg.model = spec.model;
         Trainer::new(cfg)?
     };
     let bar = if opts.progress {
@@ -315,6 +321,7 @@ fn train(
         updates: t.updates,
         train_ratio: t.cfg.train_ratio(),
         learner: t.cfg.preset,
+        model: t.cfg.model,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
