@@ -24,6 +24,7 @@
 //! | VDIV/VSQRT | 14 | 14 | |
 //! | branches (B, BL, BX, CBZ, ...) | 1 | 4 | 1 not taken; taken refills the 3-stage pipeline (1-3 more) |
 //! | flash wait per weight read | 0 | 1.25 | 5 wait states at 168 MHz; the ART accelerator's 128-bit line holds 4 weights, so at worst one miss per 4 weights (low: every line hits) |
+//! | flash wait per int8 weight read | 0 | 0.3125 | the same line holds 16 int8 weights: at worst one miss per 16 |
 //!
 //! Instruction fetches are taken as hidden by the ART's instruction cache (the hot loops are
 //! short), and RAM accesses have no wait states on the STM32F405.
@@ -107,6 +108,8 @@ impl Class {
             Class::Div
         } else if m.starts_with("mul")
             || m.starts_with("mla")
+            || m.starts_with("smla")
+            || m.starts_with("smul")
             || m.starts_with("mls")
             || m.ends_with("mull")
             || m.ends_with("mlal")
@@ -270,13 +273,23 @@ pub const FLASH_WAIT_PER_WEIGHT: (f64, f64) = (0.0, 1.25);
 /// Core clock of the STM32F405 the estimate is for.
 pub const CLOCK_HZ: f64 = 168e6;
 
-/// Cycle range for `instructions` with `macs` weight reads, at the traced mix's CPI.
+/// Flash wait cycles per int8 weight read: low, high (16 weights per 128-bit line).
+pub const FLASH_WAIT_PER_INT8_WEIGHT: (f64, f64) = (0.0, 1.25 / 4.0);
+
+/// Cycle range for `instructions` with `macs` f32 weight reads, at the traced mix's CPI.
 pub fn cycle_range(mix: &InstructionMix, instructions: f64, macs: f64) -> (f64, f64) {
+    cycle_range_with(mix, instructions, macs, FLASH_WAIT_PER_WEIGHT)
+}
+
+/// [`cycle_range`] with `wait` flash wait cycles (low, high) per weight read.
+pub fn cycle_range_with(
+    mix: &InstructionMix,
+    instructions: f64,
+    macs: f64,
+    wait: (f64, f64),
+) -> (f64, f64) {
     let (lo, hi) = mix.cpi();
-    (
-        instructions * lo + macs * FLASH_WAIT_PER_WEIGHT.0,
-        instructions * hi + macs * FLASH_WAIT_PER_WEIGHT.1,
-    )
+    (instructions * lo + macs * wait.0, instructions * hi + macs * wait.1)
 }
 
 #[cfg(test)]

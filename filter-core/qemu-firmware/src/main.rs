@@ -361,6 +361,11 @@ fn int8_reference() {
         profile_parts(&model8);
         for pattern in [Pattern::ZeroDelay, Pattern::Uniform, Pattern::WorstCase] {
             report::<10>(&model8, pattern, Recompute::Incremental, None, 150);
+            report::<20>(&model8, pattern, Recompute::Incremental, None, 150);
+        }
+        for budget in [4, 8] {
+            report::<10>(&model8, Pattern::Uniform, Recompute::Incremental, Some(budget), 150);
+            report::<20>(&model8, Pattern::Uniform, Recompute::Incremental, Some(budget), 150);
         }
     }
 }

@@ -3,10 +3,11 @@
 //! tick, instructions per MAC, flash and RAM; the stack baseline's cost beside the filter's.
 //! Prints a table, writes JSON. Figures are measured, never asserted.
 
-use da_tests::cycles::{CLOCK_HZ, InstructionMix, cycle_range};
+use da_tests::cycles::{
+    CLOCK_HZ, FLASH_WAIT_PER_INT8_WEIGHT, FLASH_WAIT_PER_WEIGHT, InstructionMix, cycle_range_with,
+};
 use da_tests::qemu::{
-    build_firmware, build_firmware_with, lines_with, run_firmware, run_firmware_logged,
-    section_sizes,
+    build_firmware_with, lines_with, run_firmware, run_firmware_logged, section_sizes,
 };
 use filter_core::rng::{Stream, hash};
 use filter_core::selftest::{Pattern, ScriptedRun};
@@ -80,10 +81,14 @@ struct HostFigures {
 }
 
 fn macs(steps: u64, posterior: u64, ticks: u64) -> f64 {
-    let post = Model::<RefModel>::step_macs(true, true);
-    let prior = Model::<RefModel>::step_macs(false, true);
-    (posterior * post + (steps - posterior) * prior + ticks * Model::<RefModel>::actor_macs())
-        as f64
+    macs_of::<RefModel>(steps, posterior, ticks)
+}
+
+/// MACs per tick of model `M` for `steps` steps (`posterior` of them posterior) over `ticks`.
+fn macs_of<M: ModelDims>(steps: u64, posterior: u64, ticks: u64) -> f64 {
+    let post = Model::<M>::step_macs(true, true);
+    let prior = Model::<M>::step_macs(false, true);
+    (posterior * post + (steps - posterior) * prior + ticks * Model::<M>::actor_macs()) as f64
         / ticks as f64
 }
 
@@ -369,12 +374,14 @@ fn symbol_address(elf: &std::path::Path, name: &str) -> Result<u64, String> {
         .ok_or(format!("symbol {name} not in the trace firmware"))
 }
 
-/// The instruction mix of a traced section of filter ticks (see `da_tests::cycles`).
-fn traced_mix() -> Result<(InstructionMix, f64), String> {
-    eprintln!("building the trace firmware and tracing 6 uniform-delay ticks ...");
-    let elf = build_firmware_with(Some("trace"))?;
+/// The instruction mix of a traced section of filter ticks (see `da_tests::cycles`): the
+/// reference model's f32 ticks (`trace`), or the larger model's int8 ticks (`trace,large`).
+fn traced_mix(large: bool) -> Result<(InstructionMix, f64), String> {
+    let what = if large { "the large int8 model's" } else { "the reference f32 model's" };
+    eprintln!("building the trace firmware and tracing 6 uniform-delay ticks of {what} ...");
+    let elf = build_firmware_with(Some(if large { "trace,large" } else { "trace" }))?;
     let log = elf.with_file_name("qemu-trace.log");
-    let out = run_firmware_logged(&elf, Some(&log), Duration::from_secs(600))?;
+    let out = run_firmware_logged(&elf, Some(&log), Duration::from_secs(1200))?;
     let info = lines_with(&out, "TRACE").into_iter().next().ok_or("no TRACE line")?;
     let field =
         |k: &str| info.get(k).and_then(|v| v.parse::<u64>().ok()).ok_or(format!("TRACE {k}"));
@@ -384,8 +391,11 @@ fn traced_mix() -> Result<(InstructionMix, f64), String> {
         symbol_address(&elf, "trace_end")?,
     )?;
     let _ = std::fs::remove_file(&log);
-    let macs =
-        macs(field("steps")?, field("posterior_steps")?, field("ticks")?) * field("ticks")? as f64;
+    let per_tick = |s, p, t| {
+        if large { macs_of::<filter_core::LargeModel>(s, p, t) } else { macs(s, p, t) }
+    };
+    let macs = per_tick(field("steps")?, field("posterior_steps")?, field("ticks")?)
+        * field("ticks")? as f64;
     Ok((mix, macs))
 }
 
@@ -393,11 +403,72 @@ fn ms(cycles: f64) -> f64 {
     cycles / CLOCK_HZ * 1e3
 }
 
+fn print_mix(title: &str, mix: &InstructionMix, macs: f64) {
+    println!(
+        "\nInstruction mix of 6 traced uniform-delay ticks at D = 10, {title} ({} instructions, {:.2} per MAC):",
+        mix.instructions,
+        mix.instructions as f64 / macs
+    );
+    for (class, n) in &mix.counts {
+        println!(
+            "  {:<22} {:>9} {:>6.1}%",
+            format!("{class:?}"),
+            n,
+            100.0 * *n as f64 / mix.instructions as f64
+        );
+    }
+    let (lo, hi) = mix.cpi();
+    println!("  => {lo:.2}-{hi:.2} cycles per instruction, plus flash waits (tests/src/cycles.rs)");
+}
+
+fn mix_json(mix: &InstructionMix, macs: f64, wait: (f64, f64)) -> Value {
+    let classes: serde_json::Map<String, Value> =
+        mix.counts.iter().map(|(c, n)| (format!("{c:?}"), json!(n))).collect();
+    let (lo, hi) = mix.cpi();
+    json!({"instructions": mix.instructions, "macs": macs, "classes": classes,
+           "cycles_per_instruction": [lo, hi], "flash_wait_cycles_per_weight": [wait.0, wait.1],
+           "clock_hz": CLOCK_HZ})
+}
+
 fn qemu_figures() -> Result<Value, String> {
-    eprintln!("building the firmware (bench feature) ...");
-    let elf = build_firmware(true)?;
+    let (f32_mix, f32_macs) = traced_mix(false)?;
+    let (int8_mix, int8_macs) = traced_mix(true)?;
+    print_mix("reference model, f32", &f32_mix, f32_macs);
+    print_mix("large model, int8", &int8_mix, int8_macs);
+    let mixes = Mixes { f32: &f32_mix, int8: &int8_mix };
+    let reference = firmware_figures("reference", "bench", &mixes, macs)?;
+    let large =
+        firmware_figures("large", "large,bench", &mixes, macs_of::<filter_core::LargeModel>)?;
+    Ok(json!({
+        "machine": "qemu-system-arm -M netduinoplus2 (STM32F405, Cortex-M4F), -icount shift=0",
+        "note": "instruction counts are measured; cycles are an estimate from the traced instruction mix of the same encoding (f32: the reference model, int8: the large model) and the cost model in tests/src/cycles.rs",
+        "instruction_mix_f32": mix_json(&f32_mix, f32_macs, FLASH_WAIT_PER_WEIGHT),
+        "instruction_mix_int8": mix_json(&int8_mix, int8_macs, FLASH_WAIT_PER_INT8_WEIGHT),
+        "control_period_ms": CONTROL_PERIOD_MS,
+        "reference_firmware": reference,
+        "large_firmware": large,
+    }))
+}
+
+/// The traced mixes that turn instructions into cycles, by weight encoding.
+struct Mixes<'a> {
+    f32: &'a InstructionMix,
+    int8: &'a InstructionMix,
+}
+
+/// Builds the bench firmware with `features`, runs it, and prints and returns its rows
+/// (one per RUN line: f32 and int8), its per-part profile, flash and RAM. `macs` gives the
+/// model's MACs per tick.
+fn firmware_figures(
+    label: &str,
+    features: &str,
+    mixes: &Mixes<'_>,
+    macs: fn(u64, u64, u64) -> f64,
+) -> Result<Value, String> {
+    eprintln!("building the {label} firmware ({features}) ...");
+    let elf = build_firmware_with(Some(features))?;
     eprintln!("running it under qemu-system-arm -M netduinoplus2 -icount shift=0 ...");
-    let out = run_firmware(&elf, Duration::from_secs(1200))?;
+    let out = run_firmware(&elf, Duration::from_secs(1800))?;
     let info = lines_with(&out, "DAFW").into_iter().next().ok_or("no DAFW line")?;
     let num = |m: &std::collections::BTreeMap<String, String>, k: &str| -> Result<f64, String> {
         m.get(k).ok_or(format!("missing {k}"))?.parse::<f64>().map_err(|e| format!("{k}: {e}"))
@@ -409,31 +480,12 @@ fn qemu_figures() -> Result<Value, String> {
     let sec = |n: &str| *sizes.get(n).unwrap_or(&0);
     let flash = sec(".vector_table") + sec(".text") + sec(".rodata") + sec(".data");
     let ram_static = sec(".data") + sec(".bss") + sec(".uninit");
-    let (mix, traced_macs) = traced_mix()?;
-    let (cpi_lo, cpi_hi) = mix.cpi();
 
     println!(
-        "\nCortex-M4F (QEMU netduinoplus2, -icount shift=0): {insns_per_count:.3} instructions per SysTick count (calibrated)"
+        "\n{label} firmware on the Cortex-M4F (QEMU netduinoplus2, -icount shift=0): {insns_per_count:.3} instructions per SysTick count (calibrated)"
     );
     println!(
-        "\nInstruction mix of 6 traced uniform-delay ticks at D = 10 ({} instructions, {:.2} per MAC):",
-        mix.instructions,
-        mix.instructions as f64 / traced_macs
-    );
-    for (class, n) in &mix.counts {
-        println!(
-            "  {:<22} {:>9} {:>6.1}%",
-            format!("{class:?}"),
-            n,
-            100.0 * *n as f64 / mix.instructions as f64
-        );
-    }
-    println!(
-        "  => {cpi_lo:.2}-{cpi_hi:.2} cycles per instruction, plus 0-{} flash wait cycles per weight read (cost model: tests/src/cycles.rs)",
-        da_tests::cycles::FLASH_WAIT_PER_WEIGHT.1
-    );
-    println!(
-        "\nPer tick (cycles and ms at 168 MHz from the mix; control period {CONTROL_PERIOD_MS} ms):"
+        "Per tick (cycles and ms at 168 MHz from the mix of the same encoding; control period {CONTROL_PERIOD_MS} ms):"
     );
     println!(
         "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11} {:>11} {:>9} {:>9} {:>15} {:>6} {:>7} {:>7}",
@@ -461,18 +513,18 @@ fn qemu_figures() -> Result<Value, String> {
         let max_insn = num(&r, "max_counts")? * insns_per_count;
         let macs_tick = macs(steps, post, ticks as u64);
         let budget = num(&r, "budget")? as u32;
-        // The largest tick's MACs are not counted separately: bound its flash waits by the
-        // largest tick's instructions at the mix's MACs per instruction.
-        let max_macs = max_insn * traced_macs / mix.instructions as f64;
         let weights = r.get("weights").map_or("f32", String::as_str);
-        let int8 = weights == "int8";
-        let (lo, hi) = cycle_range(&mix, max_insn, max_macs);
-        let (mean_lo, mean_hi) = cycle_range(&mix, insn_tick, macs_tick);
-        // The cycle model is the f32 kernels' traced mix and flash waits; int8 rows report
-        // instructions only (their mix and their 16 weights per flash line are not modelled).
-        let meets = if int8 {
-            "-"
-        } else if ms(hi) <= CONTROL_PERIOD_MS {
+        let (mix, wait) = if weights == "int8" {
+            (mixes.int8, FLASH_WAIT_PER_INT8_WEIGHT)
+        } else {
+            (mixes.f32, FLASH_WAIT_PER_WEIGHT)
+        };
+        // The largest tick's MACs are not counted separately: bound its flash waits by the
+        // largest tick's instructions at the mean tick's MACs per instruction.
+        let max_macs = max_insn * macs_tick / insn_tick;
+        let (lo, hi) = cycle_range_with(mix, max_insn, max_macs, wait);
+        let (mean_lo, mean_hi) = cycle_range_with(mix, insn_tick, macs_tick, wait);
+        let meets = if ms(hi) <= CONTROL_PERIOD_MS {
             "yes"
         } else if ms(lo) <= CONTROL_PERIOD_MS {
             "maybe"
@@ -480,10 +532,8 @@ fn qemu_figures() -> Result<Value, String> {
             "no"
         };
         let mean_lag = num(&r, "lag_sum")? / ticks;
-        let tick_ms =
-            if int8 { "-".to_string() } else { format!("{:>7.1}-{:<7.1}", ms(lo), ms(hi)) };
         println!(
-            "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11.0} {:>11.0} {:>9.0} {:>9.2} {:>15} {:>6} {:>7.2} {:>7}",
+            "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11.0} {:>11.0} {:>9.0} {:>9.2} {:>7.1}-{:<7.1} {:>6} {:>7.2} {:>7}",
             weights,
             r["d"],
             r["pattern"],
@@ -494,12 +544,12 @@ fn qemu_figures() -> Result<Value, String> {
             max_insn,
             macs_tick,
             insn_tick / macs_tick,
-            tick_ms,
+            ms(lo),
+            ms(hi),
             meets,
             mean_lag,
             r["dropped"]
         );
-        let cycles = |c: [f64; 2]| if int8 { Value::Null } else { json!(c) };
         rows.push(json!({
             "weights": weights,
             "d": r["d"].parse::<u32>().unwrap_or(0), "pattern": r["pattern"], "recompute": r["recompute"],
@@ -507,8 +557,8 @@ fn qemu_figures() -> Result<Value, String> {
             "ticks": ticks, "steps_per_tick": steps as f64 / ticks, "instructions_per_tick": insn_tick,
             "max_instructions_per_tick": max_insn, "macs_per_tick": macs_tick,
             "instructions_per_mac": insn_tick / macs_tick, "checksum": r["checksum"],
-            "mean_tick_cycles": cycles([mean_lo, mean_hi]), "max_tick_cycles": cycles([lo, hi]),
-            "max_tick_ms_168mhz": cycles([ms(lo), ms(hi)]), "meets_50ms_period": meets,
+            "mean_tick_cycles": [mean_lo, mean_hi], "max_tick_cycles": [lo, hi],
+            "max_tick_ms_168mhz": [ms(lo), ms(hi)], "meets_50ms_period": meets,
             "mean_lag_ticks": mean_lag, "max_lag_ticks": num(&r, "max_lag")?,
             "budget_dropped": num(&r, "dropped")?,
         }));
@@ -516,7 +566,7 @@ fn qemu_figures() -> Result<Value, String> {
     let mut parts = Vec::new();
     let prof = lines_with(&out, "PROF");
     if !prof.is_empty() {
-        println!("\nProfile of one call of each part (instructions):");
+        println!("Profile of one call of each part (instructions):");
     }
     for p in prof.iter().filter(|p| p["part"] != "sink") {
         let per_call = num(p, "counts")? * insns_per_count / num(p, "calls")?;
@@ -536,17 +586,9 @@ fn qemu_figures() -> Result<Value, String> {
         stack_used,
         load_insns
     );
-    let mix_json: serde_json::Map<String, Value> =
-        mix.counts.iter().map(|(c, n)| (format!("{c:?}"), json!(n))).collect();
     Ok(json!({
-        "machine": "qemu-system-arm -M netduinoplus2 (STM32F405, Cortex-M4F), -icount shift=0",
-        "note": "instruction counts are measured; cycles are an estimate from the traced instruction mix and the cost model in tests/src/cycles.rs",
+        "features": features,
         "instructions_per_systick_count": insns_per_count,
-        "instruction_mix": {"instructions": mix.instructions, "macs": traced_macs, "classes": mix_json,
-                             "cycles_per_instruction": [cpi_lo, cpi_hi],
-                             "flash_wait_cycles_per_weight": [da_tests::cycles::FLASH_WAIT_PER_WEIGHT.0, da_tests::cycles::FLASH_WAIT_PER_WEIGHT.1],
-                             "clock_hz": CLOCK_HZ},
-        "control_period_ms": CONTROL_PERIOD_MS,
         "rows": rows,
         "profile": parts,
         "flash_bytes": flash, "text_bytes": sec(".text"), "rodata_bytes": sec(".rodata"),
