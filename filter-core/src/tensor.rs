@@ -278,8 +278,10 @@ impl<'a> Tensor<'a> {
     /// `out[i] += v[i]` (bias add).
     #[inline]
     pub fn add_to(&self, out: &mut [f32]) {
-        for (y, v) in out.iter_mut().zip(self.iter()) {
-            *y += v;
+        match self.words {
+            Words::Native(w) => out.iter_mut().zip(w).for_each(|(y, w)| *y += *w),
+            Words::Bytes(w) => out.iter_mut().zip(w).for_each(|(y, w)| *y += w.value()),
+            Words::Int8 { .. } => out.iter_mut().zip(self.iter()).for_each(|(y, v)| *y += v),
         }
     }
 
@@ -287,7 +289,18 @@ impl<'a> Tensor<'a> {
     /// ([`math::layer_norm`](crate::math::layer_norm)).
     #[inline]
     pub fn layer_norm(&self, bias: &Tensor<'_>, x: &mut [f32]) {
-        crate::math::layer_norm(x, self.iter(), bias.iter());
+        use crate::math::layer_norm;
+        // Gains and biases are f32 vectors of one blob; slices keep the loop tight (the
+        // element iterator dispatches per element).
+        match (self.words, bias.words) {
+            (Words::Native(g), Words::Native(b)) => {
+                layer_norm(x, g.iter().copied(), b.iter().copied())
+            }
+            (Words::Bytes(g), Words::Bytes(b)) => {
+                layer_norm(x, g.iter().map(|w| w.value()), b.iter().map(|w| w.value()))
+            }
+            _ => layer_norm(x, self.iter(), bias.iter()),
+        }
     }
 }
 

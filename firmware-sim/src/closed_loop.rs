@@ -15,6 +15,7 @@
 //! The controllers live in [`crate::controller`], what a run reports in [`crate::summary`];
 //! this module holds the settings and the loop: a tick step and an episode end.
 
+pub use crate::agent::Agent;
 use crate::controller::{Controller, FrameController, StackController};
 use crate::delay::{DelayLine, DelaySpec, delay_line};
 use crate::error::SimError;
@@ -31,35 +32,8 @@ use filter_core::{
     ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Input, Model, ModelDims,
     Receipt, Sampling, Vector, Weights,
 };
-use serde::Serialize;
 use std::collections::BTreeMap;
 use std::time::Instant;
-
-/// Which controller runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Agent {
-    /// The delay-aware belief filter (the blob's policy).
-    Belief,
-    /// The newest frame as if it were current.
-    Memoryless,
-    /// The zero action until a newer frame arrives.
-    Wait,
-    /// The last D + 1 frames, zero-filled, with received flags (a `--method stack` blob).
-    Stack,
-}
-
-impl Agent {
-    /// The name on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Agent::Belief => "belief",
-            Agent::Memoryless => "memoryless",
-            Agent::Wait => "wait",
-            Agent::Stack => "stack",
-        }
-    }
-}
 
 /// A closed-loop run's settings.
 #[derive(Clone, Debug)]

@@ -3,7 +3,7 @@
 //!   filter; memoryless and wait act on the newest frame through a zero-window filter).
 //! - [`StackController`]: the stack agent (the last D + 1 frames as one observation).
 
-use crate::closed_loop::Agent;
+use crate::agent::Agent;
 use filter_core::{
     ActionMode, DelayFilter, FrameError, FrameStack, Health, Model, ModelDims, Receipt, Vector,
 };

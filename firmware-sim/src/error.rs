@@ -49,8 +49,6 @@ impl std::fmt::Display for SimError {
 
 impl std::error::Error for SimError {}
 
-pub use crate::atomic::write_atomic;
-
 /// Makes a panic (a bug, or an exhausted resource such as a thread that cannot start) one
 /// line on stderr, prefixed with the tool's name, and exit code 101, which marks it as the
 /// tool's fault rather than the input's; no backtrace.

@@ -13,7 +13,7 @@
 //!   and its response-time analysis; [`delay`] turns a delay spec (i.i.d. or a bus) into the
 //!   delay line the closed loop reads; [`bus_report`] is the `bus` command's analysis.
 //! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time,
-//!   running a [`controller`] and reporting a [`summary`];
+//!   running a [`controller`] (which one: [`agent`]) and reporting a [`summary`];
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
 //! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
 //!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs;
@@ -22,6 +22,7 @@
 //!   file and folder replacement (shared with host-train).
 #![deny(missing_docs)]
 
+pub mod agent;
 pub mod atomic;
 pub mod bench;
 pub mod bus_report;

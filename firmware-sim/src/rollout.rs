@@ -1,6 +1,7 @@
 //! `firmware-sim rollout`: logged actuator commands through the plant from a given state.
 
-use crate::error::{SimError, write_atomic};
+use crate::atomic::write_atomic;
+use crate::error::SimError;
 use crate::plant::{Plant, Task, assets_dir};
 use std::path::Path;
 

@@ -1,7 +1,7 @@
 //! What a closed-loop run reports: per-tick rows (steps.csv), per-episode results, the run
 //! summary (summary.json and the text the CLI prints) and the statistics behind them.
 
-use crate::closed_loop::Agent;
+use crate::agent::Agent;
 use filter_core::Health;
 use serde::Serialize;
 use std::collections::BTreeMap;

@@ -19,7 +19,7 @@ fn fixture(name: &str, obs: usize, act: usize) -> Vec<u8> {
     let path = dir().join("fixtures").join(name);
     let generated = default_blob(obs, act);
     if update() {
-        firmware_sim::error::write_atomic(&path, &generated).unwrap();
+        firmware_sim::atomic::write_atomic(&path, &generated).unwrap();
     }
     let committed = std::fs::read(&path)
         .unwrap_or_else(|e| panic!("{}: {e} (run scripts/regen-goldens.sh)", path.display()));
@@ -44,7 +44,7 @@ fn golden(name: &str, blob: &[u8], cfg: RunConfig) {
     value["steps_crc32"] = format!("{:08x}", filter_core::crc32::crc32(csv.as_bytes())).into();
     let path = dir().join("golden").join(format!("{name}.json"));
     if update() {
-        firmware_sim::error::write_atomic(
+        firmware_sim::atomic::write_atomic(
             &path,
             (serde_json::to_string_pretty(&value).unwrap() + "\n").as_bytes(),
         )

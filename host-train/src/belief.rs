@@ -11,7 +11,6 @@
 //! start is taken as fully received before it (its first state is the initial latent), a
 //! documented approximation.
 
-use crate::learn::WorldOut;
 use crate::model::{HostModel, HostSampling, LatentT};
 use crate::replay::Batch;
 use candle_core::{Result, Tensor};
@@ -97,6 +96,20 @@ impl<'m> HostFilter<'m> {
     }
 }
 
+/// What the world model's posterior pass over a batch leaves for the beliefs: the
+/// posterior latents per step (time-major per sequence), the encoder embeddings (row
+/// `i * len + t`) and the uniforms each posterior sample was drawn with (`[i * len +
+/// t][group]`). The candle oracle's [`crate::learn::WorldOut::pass`] gives it.
+#[derive(Clone, Copy)]
+pub struct PosteriorPass<'a> {
+    /// Posterior latents per step, detached.
+    pub post: &'a [LatentT],
+    /// Encoder embeddings `[B*L, H]`, detached.
+    pub embed: &'a Tensor,
+    /// The sampling uniforms of every posterior step.
+    pub draws: &'a [Vec<f32>],
+}
+
 /// Which beliefs the policy learns from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BeliefKind {
@@ -119,7 +132,7 @@ pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
 pub fn beliefs(
     m: &HostModel,
     batch: &Batch,
-    out: &WorldOut,
+    out: &PosteriorPass<'_>,
     kind: BeliefKind,
     sampling: HostSampling,
     rows: &[usize],
@@ -141,12 +154,12 @@ pub fn beliefs(
         Ok(LatentT { deter: x.deter.index_select(&idx, 0)?, stoch: x.stoch.index_select(&idx, 0)? })
     };
     let BeliefKind::Delayed(d) = kind else {
-        return select(&stack(&out.post)?, rows);
+        return select(&stack(out.post)?, rows);
     };
     let d = d as usize;
     // Keyed draws per (row, step), shared by the world-model pass, the final chain and the
     // window rolls, as filter-core keys its samples by tick.
-    let draws = &out.draws;
+    let draws = out.draws;
     let step = |i: usize, t: usize| &batch.steps[i * len + t];
     // Window start: a fresh latent (the step is marked first), as in the world-model pass.
     let usable = |i: usize, tau: usize, by: usize| -> bool {

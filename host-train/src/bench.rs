@@ -124,10 +124,10 @@ pub fn bench_model(
                 let w = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
-                let bel = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &rows)?;
+                let bel = beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, &rows)?;
                 let b = s.elapsed().as_secs_f64();
                 let s = Instant::now();
-                beliefs(&m, &batch, &out, kind, HostSampling::Sample, &every)?;
+                beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, &every)?;
                 let all = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;

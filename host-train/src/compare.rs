@@ -2,7 +2,7 @@
 //! each run's final and best evaluation return (stdout and CSV).
 
 use crate::train::Metrics;
-use firmware_sim::error::write_atomic;
+use firmware_sim::atomic::write_atomic;
 use std::path::{Path, PathBuf};
 
 /// One run's evaluation curve.

@@ -93,6 +93,13 @@ pub struct WorldOut {
     pub draws: Vec<Vec<f32>>,
 }
 
+impl WorldOut {
+    /// What the beliefs need of this pass ([`crate::belief::beliefs`]).
+    pub fn pass(&self) -> crate::belief::PosteriorPass<'_> {
+        crate::belief::PosteriorPass { post: &self.post, embed: &self.embed, draws: &self.draws }
+    }
+}
+
 fn rows_of(batch: &Batch, t: usize) -> Vec<usize> {
     (0..batch.b).map(|i| i * batch.len + t).collect()
 }

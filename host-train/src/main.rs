@@ -241,7 +241,7 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         let exe = std::env::current_exe().map_err(|e| e.to_string())?;
         let text = slurm::script(&grid, &exe, &abs(&a.plan)?, &abs(&out)?, a.quick);
         let path = out.join("sweep.sbatch");
-        firmware_sim::error::write_atomic(&path, text.as_bytes()).map_err(|e| e.to_string())?;
+        firmware_sim::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| e.to_string())?;
         println!(
             "wrote {} ({} array tasks); submit with: sbatch {}",
             path.display(),
@@ -572,7 +572,7 @@ fn export(
             max_w = max_w.max(a.abs());
         }
     }
-    firmware_sim::error::write_atomic(out, &bytes).map_err(|e| e.to_string())?;
+    firmware_sim::atomic::write_atomic(out, &bytes).map_err(|e| e.to_string())?;
     println!(
         "wrote {} ({} bytes, {} weights, format version {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
         out.display(),
@@ -709,7 +709,7 @@ fn main() {
                     if let Some(p) = json {
                         let text =
                             serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
-                        firmware_sim::error::write_atomic(&p, text.as_bytes())
+                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
                             .map_err(|e| e.to_string())?;
                         println!("wrote {}", p.display());
                     }

@@ -14,7 +14,7 @@ use filter_core::blob::{Provenance, Training};
 use filter_core::{Dims, Input};
 use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
 use firmware_sim::delay::DelaySpec;
-use firmware_sim::error::write_atomic;
+use firmware_sim::atomic::write_atomic;
 use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::rng::SimRng;
 use serde::{Deserialize, Serialize};

@@ -39,7 +39,7 @@ fn batched_beliefs_equal_the_filter_on_stored_delays() {
     let bel = beliefs(
         &m,
         &batch,
-        &out,
+        &out.pass(),
         BeliefKind::Delayed(10),
         HostSampling::Probs,
         &(0..2 * len).collect::<Vec<_>>(),
@@ -89,7 +89,7 @@ fn beliefs_of_chosen_rows_equal_those_rows_of_all() {
     let out = world_loss(&m, &batch, &mut SimRng::new(0, 0)).unwrap();
     let rebuild = |rows: &[usize]| {
         let kind = BeliefKind::Delayed(10);
-        let x = beliefs(&m, &batch, &out, kind, HostSampling::Sample, rows).unwrap();
+        let x = beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, rows).unwrap();
         m.features(&x).unwrap().to_vec2::<f32>().unwrap()
     };
     let all = rebuild(&(0..4 * 32).collect::<Vec<_>>());

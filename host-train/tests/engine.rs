@@ -158,7 +158,7 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
     ];
     for (kind, sampling) in cases {
         for rows in [&chosen, &every] {
-            let bc = learn::beliefs(&m, &batch, &out, kind, sampling, rows).unwrap();
+            let bc = learn::beliefs(&m, &batch, &out.pass(), kind, sampling, rows).unwrap();
             let bt = engine::beliefs(&m, &params, &batch, &step, kind, sampling, rows);
             if sampling == HostSampling::Sample {
                 let differ =
@@ -224,7 +224,7 @@ fn actor_critic_equal_with(base: ImagConfig, heads: HeadShape) {
     let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
     let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
     let starts =
-        learn::beliefs(&m, &batch, &out, BeliefKind::Delayed(10), HostSampling::Sample, &rows)
+        learn::beliefs(&m, &batch, &out.pass(), BeliefKind::Delayed(10), HostSampling::Sample, &rows)
             .unwrap();
     let latents = Latents { deter: flat(&starts.deter), stoch: flat(&starts.stoch), n: rows.len() };
     let cfg = ImagConfig { starts: rows.len(), ..base };

@@ -99,7 +99,7 @@ fn gradients_from_imagination(backprop: bool) {
     let out = world_loss(&m, &batch, &mut rng).unwrap();
     let rows = pick_rows(batch.b * batch.len, 32, &mut rng);
     let kind = BeliefKind::Delayed(10);
-    let starts = beliefs(&m, &batch, &out, kind, HostSampling::Sample, &rows).unwrap();
+    let starts = beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, &rows).unwrap();
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
     let imag = ImagConfig { starts: 32, horizon: 5, backprop, ..ImagConfig::default() };
     // The critic's output layer starts at zero: its first layer gets a gradient from the
