@@ -6,16 +6,12 @@
 //! [`LoadError`] naming the first problem. Tensors stay in the blob as [`Tensor`] views
 //! ([`crate::tensor`]: read in place as `f32`, or decoded word by word when the buffer is
 //! misaligned or the host big-endian, chosen once here). Writing lives in
-//! [`crate::writer`] (re-exported here): it fills a caller's buffer without allocation.
+//! [`crate::writer`], which imports this module's format types (not the reverse): it fills
+//! a caller's buffer without allocation.
 
 use crate::crc32::crc32;
 use crate::dims::Dims;
 pub use crate::tensor::{Encoding, Tensor};
-pub use crate::writer::{
-    BlobSpec, TensorSource, WriteError, random_init_value, write_blob, write_blob_as,
-    write_blob_with_input, write_learned_blob, write_random_blob, write_random_blob_as,
-    write_random_blob_with_input, write_reencoded, write_trained_blob,
-};
 use serde::{Deserialize, Serialize};
 
 /// The four bytes every blob starts with.

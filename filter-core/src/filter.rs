@@ -261,13 +261,13 @@ impl<M: ModelDims, const K: usize> Slot<M, K> {
 /// particles.
 ///
 /// ```
-/// use filter_core::{blob, DelayFilter, Dims, FilterConfig, Model, Receipt};
+/// use filter_core::{writer, DelayFilter, Dims, FilterConfig, Model, Receipt};
 /// filter_core::model_dims! {
 ///     /// Tiny.
 ///     pub struct Tiny { obs: 2, act: 1, deter: 4, groups: 2, classes: 3, hidden: 4 }
 /// }
 /// let mut buf = [0u8; 4096];
-/// let n = blob::write_random_blob(&mut buf, Dims::of::<Tiny>(), 1, false, "doc").unwrap();
+/// let n = writer::write_random_blob(&mut buf, Dims::of::<Tiny>(), 1, false, "doc").unwrap();
 /// let model = Model::<Tiny>::from_blob(&buf[..n]).unwrap();
 /// let mut filter = DelayFilter::<Tiny, 3, 1>::new(&model, FilterConfig::default());
 /// // Tick 0: nothing arrives yet.

@@ -43,10 +43,10 @@
 //!
 //! ## Use
 //! ```
-//! use filter_core::{blob, ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel};
+//! use filter_core::{writer, ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel};
 //! // On a device the blob comes from `include_bytes!`; here we make a random one.
 //! let mut buf = vec![0u8; 1 << 20];
-//! let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 0, false, "doc").unwrap();
+//! let n = writer::write_random_blob(&mut buf, Dims::of::<RefModel>(), 0, false, "doc").unwrap();
 //! let model = Model::<RefModel>::from_blob(&buf[..n]).unwrap();
 //! let mut filter = DelayFilter::<RefModel, 10, 1>::new(&model, FilterConfig::default());
 //! for tick in 0..5u64 {

@@ -155,13 +155,13 @@ impl<'a, M: ModelDims> Model<'a, M> {
     /// Parses a blob and checks it against the compile-time dimensions `M`.
     ///
     /// ```
-    /// use filter_core::{Dims, Model, blob};
+    /// use filter_core::{Dims, Model, writer};
     /// filter_core::model_dims! {
     ///     /// Tiny.
     ///     pub struct Tiny { obs: 3, act: 1, deter: 8, groups: 2, classes: 4, hidden: 8 }
     /// }
     /// let mut buf = [0u8; 8192];
-    /// let n = blob::write_random_blob(&mut buf, Dims::of::<Tiny>(), 7, false, "doc").unwrap();
+    /// let n = writer::write_random_blob(&mut buf, Dims::of::<Tiny>(), 7, false, "doc").unwrap();
     /// let model = Model::<Tiny>::from_blob(&buf[..n]).unwrap();
     /// assert!(model.weights().provenance.random_init);
     /// ```

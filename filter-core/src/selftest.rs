@@ -20,17 +20,17 @@ pub const MAX_SCRIPT_D: usize = 48;
 pub const FIRMWARE_BLOB_SEED: u64 = 2026;
 /// Writes the blob the QEMU firmware embeds (deterministic random weights for
 /// [`RefModel`](crate::RefModel), labelled `random_init`); returns its length.
-pub fn write_firmware_blob(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+pub fn write_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
     let dims = crate::Dims::of::<crate::RefModel>();
-    crate::blob::write_random_blob(out, dims, FIRMWARE_BLOB_SEED, false, "qemu-firmware")
+    crate::writer::write_random_blob(out, dims, FIRMWARE_BLOB_SEED, false, "qemu-firmware")
 }
 
 /// The same weights as [`write_firmware_blob`] with int8 matrices (format version 5): the
 /// firmware runs the scripted scenario on both.
-pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
     let dims = crate::Dims::of::<crate::RefModel>();
     let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
-    crate::blob::write_random_blob_as(
+    crate::writer::write_random_blob_as(
         out,
         dims,
         input,
@@ -44,10 +44,10 @@ pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::blob::Wr
 /// The larger int8 model's blob for the `large` firmware build: deterministic random
 /// weights for [`LargeModel`](crate::LargeModel) with int8 matrices (no decoder: the device
 /// does not need it).
-pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::blob::WriteError> {
+pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
     let dims = crate::Dims::of::<crate::LargeModel>();
     let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
-    crate::blob::write_random_blob_as(
+    crate::writer::write_random_blob_as(
         out,
         dims,
         input,

@@ -195,7 +195,7 @@ fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     let dims =
         Dims { obs: obs as u32, act: act as u32, deter: 128, groups: 8, classes: 8, hidden: 96 };
     let write = |buf: &mut [u8]| {
-        filter_core::blob::write_random_blob_with_input(
+        filter_core::writer::write_random_blob_with_input(
             buf,
             dims,
             input,
@@ -206,7 +206,7 @@ fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     };
     // Sized by the writer itself, so any observation size gets its blob.
     let needed = match write(&mut []) {
-        Err(filter_core::blob::WriteError::BufferTooSmall { needed }) => needed,
+        Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
         _ => 0,
     };
     let mut buf = vec![0u8; needed];

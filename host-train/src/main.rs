@@ -554,9 +554,9 @@ fn export(
         (None, None) => return Err("export needs --run DIR or --blob FILE".into()),
     };
     let weights = filter_core::Weights::parse(&f32_blob).map_err(|e| e.to_string())?;
-    let reencode = |buf: &mut [u8]| filter_core::blob::write_reencoded(buf, &weights, encoding);
+    let reencode = |buf: &mut [u8]| filter_core::writer::write_reencoded(buf, &weights, encoding);
     let needed = match reencode(&mut []) {
-        Err(filter_core::blob::WriteError::BufferTooSmall { needed }) => needed,
+        Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
         Err(e) => return Err(format!("cannot write the blob: {e}")),
         Ok(n) => n,
     };

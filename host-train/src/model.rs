@@ -8,8 +8,9 @@
 
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use filter_core::blob::{
-    self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, TensorSource, Training, Weights, tensor_shape,
+    self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, Training, Weights, tensor_shape,
 };
+use filter_core::writer::{self, TensorSource};
 use filter_core::{Dims, Input, math};
 
 /// Bins of the two-hot symlog reward and value heads (DreamerV3).
@@ -178,7 +179,7 @@ impl HostModel {
         for (i, name) in TENSOR_NAMES.iter().enumerate() {
             let (rows, cols) = tensor_shape(i, &dims);
             let v: Vec<f32> = (0..(rows * cols) as usize)
-                .map(|k| blob::random_init_value(i, &dims, seed, k))
+                .map(|k| writer::random_init_value(i, &dims, seed, k))
                 .collect();
             vars.push(Var::from_tensor(&Tensor::from_vec(
                 v,
@@ -218,7 +219,7 @@ impl HostModel {
 
     /// Writes the device blob (the first 33 tensors) with this provenance, and with the
     /// training settings if given (format version 3; without them the lowest version that
-    /// can say the blob, as [`blob::write_blob_with_input`]).
+    /// can say the blob, as [`writer::write_blob_with_input`]).
     pub fn to_blob(
         &self,
         provenance: Provenance<'_>,
@@ -255,13 +256,15 @@ impl HostModel {
         let (dims, input) = (self.dims, self.input);
         let write = |out: &mut [u8]| match (training, learner) {
             (Some(t), Some(l)) => {
-                blob::write_learned_blob(out, dims, input, provenance, t, l, &sources)
+                writer::write_learned_blob(out, dims, input, provenance, t, l, &sources)
             }
-            (Some(t), None) => blob::write_trained_blob(out, dims, input, provenance, t, &sources),
-            (None, _) => blob::write_blob_with_input(out, dims, input, provenance, &sources),
+            (Some(t), None) => {
+                writer::write_trained_blob(out, dims, input, provenance, t, &sources)
+            }
+            (None, _) => writer::write_blob_with_input(out, dims, input, provenance, &sources),
         };
         let needed = match write(&mut []) {
-            Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+            Err(writer::WriteError::BufferTooSmall { needed }) => needed,
             Err(e) => return Err(e.to_string()),
             Ok(_) => 0,
         };

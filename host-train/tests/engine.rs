@@ -223,9 +223,15 @@ fn actor_critic_equal_with(base: ImagConfig, heads: HeadShape) {
     let mut rng = SimRng::new(5, 0);
     let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
     let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
-    let starts =
-        learn::beliefs(&m, &batch, &out.pass(), BeliefKind::Delayed(10), HostSampling::Sample, &rows)
-            .unwrap();
+    let starts = learn::beliefs(
+        &m,
+        &batch,
+        &out.pass(),
+        BeliefKind::Delayed(10),
+        HostSampling::Sample,
+        &rows,
+    )
+    .unwrap();
     let latents = Latents { deter: flat(&starts.deter), stoch: flat(&starts.stoch), n: rows.len() };
     let cfg = ImagConfig { starts: rows.len(), ..base };
     // A slow critic that differs from the critic, so that fast and slow targets differ and

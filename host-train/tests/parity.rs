@@ -6,6 +6,7 @@
 //! vector to int16; tolerance [`TOL_INT8`].
 
 use filter_core::rng::{Stream, hash};
+use filter_core::writer;
 use filter_core::{ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel, Sampling, blob};
 use host_train::belief::HostFilter;
 use host_train::model::{HostModel, HostSampling};
@@ -37,7 +38,8 @@ fn parity_with(
 ) -> (f32, f32) {
     let mut buf = vec![0u8; 1 << 20];
     let (dims, input) = (Dims::of::<RefModel>(), filter_core::Input::Frames);
-    let n = blob::write_random_blob_as(&mut buf, dims, input, 5, true, "parity", weights).unwrap();
+    let n =
+        writer::write_random_blob_as(&mut buf, dims, input, 5, true, "parity", weights).unwrap();
     let bytes = &buf[..n];
     let device = Model::<RefModel>::from_blob(bytes).unwrap();
     let host = HostModel::from_blob(bytes, 0).unwrap();
@@ -113,7 +115,7 @@ fn beliefs_and_actions_agree_with_one_hot_modes() {
 #[test]
 fn export_round_trips_the_blob() {
     let mut buf = vec![0u8; 1 << 20];
-    let n = blob::write_random_blob(&mut buf, Dims::of::<RefModel>(), 9, true, "rt").unwrap();
+    let n = writer::write_random_blob(&mut buf, Dims::of::<RefModel>(), 9, true, "rt").unwrap();
     let host = HostModel::from_blob(&buf[..n], 0).unwrap();
     let provenance = filter_core::blob::Provenance {
         task: "none",
@@ -137,7 +139,7 @@ fn stacked_input_models_agree_and_round_trip() {
     let dims = Dims::of::<Stack17x6W11>();
     let mut buf = vec![0u8; 2 << 20];
     let input = Input::Stack { window: 11 };
-    let n = blob::write_random_blob_with_input(&mut buf, dims, input, 6, true, "p").unwrap();
+    let n = writer::write_random_blob_with_input(&mut buf, dims, input, 6, true, "p").unwrap();
     let bytes = &buf[..n];
     let device = Model::<Stack17x6W11>::from_blob(bytes).unwrap();
     let host = HostModel::from_blob(bytes, 0).unwrap();

@@ -2,7 +2,8 @@
 //! builders, and the brute-force reference filter (the oracle).
 #![deny(missing_docs)]
 
-use filter_core::blob::{self, Provenance, TENSOR_NAMES, TensorSource, Training, tensor_shape};
+use filter_core::blob::{self, Provenance, TENSOR_NAMES, Training, tensor_shape};
+use filter_core::writer::{self, TensorSource};
 use filter_core::{Dims, Input, Latent, Model, ModelDims, Sampling, StepKey, Vector};
 
 pub mod cycles;
@@ -28,10 +29,10 @@ pub fn random_blob_as<M: ModelDims>(
 ) -> Vec<u8> {
     let (dims, input) = (Dims::of::<M>(), Input::Frames);
     let write = |out: &mut [u8]| {
-        blob::write_random_blob_as(out, dims, input, seed, with_decoder, "test", weights)
+        writer::write_random_blob_as(out, dims, input, seed, with_decoder, "test", weights)
     };
     let needed = match write(&mut []) {
-        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+        Err(writer::WriteError::BufferTooSmall { needed }) => needed,
         other => panic!("sizing the blob failed: {other:?}"),
     };
     let mut out = vec![0u8; needed];
@@ -43,12 +44,12 @@ pub fn random_blob_as<M: ModelDims>(
 /// A deterministic random-weight blob for `M` in a `Vec`.
 pub fn random_blob<M: ModelDims>(seed: u64, with_decoder: bool) -> Vec<u8> {
     let dims = Dims::of::<M>();
-    let needed = match blob::write_random_blob(&mut [], dims, seed, with_decoder, "test") {
-        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+    let needed = match writer::write_random_blob(&mut [], dims, seed, with_decoder, "test") {
+        Err(writer::WriteError::BufferTooSmall { needed }) => needed,
         other => panic!("sizing the blob failed: {other:?}"),
     };
     let mut out = vec![0u8; needed];
-    let n = blob::write_random_blob(&mut out, dims, seed, with_decoder, "test")
+    let n = writer::write_random_blob(&mut out, dims, seed, with_decoder, "test")
         .expect("random blob fits its own size");
     out.truncate(n);
     out
@@ -69,7 +70,7 @@ pub fn test_provenance() -> Provenance<'static> {
 
 /// Writes a blob from explicit tensors `(name, rows, cols, values)`.
 pub fn blob_from(dims: Dims, tensors: &[(&str, u32, u32, Vec<f32>)]) -> Vec<u8> {
-    write_from(tensors, |out, sources| blob::write_blob(out, dims, test_provenance(), sources))
+    write_from(tensors, |out, sources| writer::write_blob(out, dims, test_provenance(), sources))
         .expect("write")
 }
 
@@ -80,9 +81,9 @@ pub fn trained_blob_from(
     input: Input,
     training: Training<'_>,
     tensors: &[(&str, u32, u32, Vec<f32>)],
-) -> Result<Vec<u8>, blob::WriteError> {
+) -> Result<Vec<u8>, writer::WriteError> {
     write_from(tensors, |out, sources| {
-        blob::write_trained_blob(out, dims, input, test_provenance(), training, sources)
+        writer::write_trained_blob(out, dims, input, test_provenance(), training, sources)
     })
 }
 
@@ -93,9 +94,9 @@ pub fn learned_blob_from(
     training: Training<'_>,
     learner: &str,
     tensors: &[(&str, u32, u32, Vec<f32>)],
-) -> Result<Vec<u8>, blob::WriteError> {
+) -> Result<Vec<u8>, writer::WriteError> {
     write_from(tensors, |out, sources| {
-        blob::write_learned_blob(
+        writer::write_learned_blob(
             out,
             dims,
             Input::Frames,
@@ -109,17 +110,17 @@ pub fn learned_blob_from(
 
 /// Writes a blob as `spec` says from explicit tensors; the writer's error if it refuses.
 pub fn blob_as_from(
-    spec: &blob::BlobSpec<'_>,
+    spec: &writer::BlobSpec<'_>,
     tensors: &[(&str, u32, u32, Vec<f32>)],
-) -> Result<Vec<u8>, blob::WriteError> {
-    write_from(tensors, |out, sources| blob::write_blob_as(out, spec, sources))
+) -> Result<Vec<u8>, writer::WriteError> {
+    write_from(tensors, |out, sources| writer::write_blob_as(out, spec, sources))
 }
 
 /// Runs a blob writer over explicit tensors: once to size the buffer, once to write.
 fn write_from(
     tensors: &[(&str, u32, u32, Vec<f32>)],
-    write: impl Fn(&mut [u8], &[TensorSource<'_>]) -> Result<usize, blob::WriteError>,
-) -> Result<Vec<u8>, blob::WriteError> {
+    write: impl Fn(&mut [u8], &[TensorSource<'_>]) -> Result<usize, writer::WriteError>,
+) -> Result<Vec<u8>, writer::WriteError> {
     let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = tensors
         .iter()
         .map(|(_, _, _, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32>)
@@ -135,7 +136,7 @@ fn write_from(
         })
         .collect();
     let needed = match write(&mut [], &sources) {
-        Err(blob::WriteError::BufferTooSmall { needed }) => needed,
+        Err(writer::WriteError::BufferTooSmall { needed }) => needed,
         Err(e) => return Err(e),
         Ok(n) => n,
     };
@@ -156,7 +157,7 @@ pub fn random_tensors(
         .map(|idx| {
             let (rows, cols) = tensor_shape(idx, &dims);
             let vals = (0..(rows * cols) as usize)
-                .map(|i| blob::random_init_value(idx, &dims, seed, i))
+                .map(|i| writer::random_init_value(idx, &dims, seed, i))
                 .collect();
             (TENSOR_NAMES[idx], rows, cols, vals)
         })

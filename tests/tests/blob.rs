@@ -8,6 +8,7 @@ use filter_core::blob::{
     self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
 };
 use filter_core::crc32::crc32;
+use filter_core::writer;
 use filter_core::{Dims, FrameStack, Input, Model, RefModel};
 use proptest::prelude::*;
 
@@ -227,8 +228,8 @@ fn every_single_byte_corruption_is_refused() {
 fn writer_reports_the_size_it_needs() {
     let dims = Dims::of::<Tiny>();
     let mut small = [0u8; 64];
-    match blob::write_random_blob(&mut small, dims, 0, false, "x") {
-        Err(blob::WriteError::BufferTooSmall { needed }) => {
+    match writer::write_random_blob(&mut small, dims, 0, false, "x") {
+        Err(writer::WriteError::BufferTooSmall { needed }) => {
             assert_eq!(needed, random_blob::<Tiny>(0, false).len())
         }
         other => panic!("{other:?}"),
@@ -353,7 +354,7 @@ fn stacked_blob(window: u32, obs: u32) -> Vec<u8> {
     let dims = Dims { obs, ..Dims::of::<Stacked3>() };
     let mut buf = vec![0u8; 1 << 16];
     let n =
-        blob::write_random_blob_with_input(&mut buf, dims, Input::Stack { window }, 3, true, "t")
+        writer::write_random_blob_with_input(&mut buf, dims, Input::Stack { window }, 3, true, "t")
             .unwrap();
     buf.truncate(n);
     buf
@@ -500,7 +501,7 @@ fn learned_blobs_are_version_4_and_record_the_learner() {
     let bad = blob::Training { train_ratio: f32::NAN, ..TRAINING };
     assert_eq!(
         learned_blob_from(dims, bad, learner, &tensors),
-        Err(blob::WriteError::BadTrainRatio)
+        Err(writer::WriteError::BadTrainRatio)
     );
     // Every single-byte corruption of the version-4 header is refused or parses to a valid
     // blob, never a panic.
@@ -522,7 +523,7 @@ fn a_train_ratio_that_is_not_finite_and_positive_is_refused_on_write_and_on_read
         let training = blob::Training { train_ratio: bad, ..TRAINING };
         assert_eq!(
             trained_blob_from(dims, Input::Frames, training, &random_tensors(dims, 1, false)),
-            Err(blob::WriteError::BadTrainRatio),
+            Err(writer::WriteError::BadTrainRatio),
             "{bad}"
         );
         // A reader refuses it too: write a good blob, then patch the ratio's four bytes

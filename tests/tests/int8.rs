@@ -3,11 +3,11 @@
 
 use da_tests::{Tiny, blob_as_from, random_blob, random_blob_as, random_tensors, test_provenance};
 use filter_core::blob::{
-    self, BlobSpec, Encoding, HeaderV5, LoadError, TENSOR_NAMES, TensorId, Weights,
-    is_weight_matrix,
+    Encoding, HeaderV5, LoadError, TENSOR_NAMES, TensorId, Weights, is_weight_matrix,
 };
 use filter_core::crc32::crc32;
 use filter_core::tensor::{INT8_BLOCK, Tensor};
+use filter_core::writer::{self, BlobSpec};
 use filter_core::{ActionMode, Dims, Input, Latent, Model, RefModel, Sampling, StepKey};
 
 filter_core::model_dims! {
@@ -337,7 +337,10 @@ fn the_writer_refuses_weights_it_cannot_quantise_and_keeps_f32_blobs_as_they_wer
         learner: None,
         weights,
     };
-    assert_eq!(blob_as_from(&spec(INT8), &tensors).unwrap_err(), blob::WriteError::NonFiniteWeight);
+    assert_eq!(
+        blob_as_from(&spec(INT8), &tensors).unwrap_err(),
+        writer::WriteError::NonFiniteWeight
+    );
     // An all-zero row gets scale 1 and zero codes.
     let mut tensors = random_tensors(dims, 1, false);
     let cols = tensors.iter().find(|t| t.0 == "enc.w").unwrap().2 as usize;

@@ -3,6 +3,7 @@
 //! frame stack: never panics, beliefs stay finite, no tick exceeds its budget.
 #![no_main]
 use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
+use filter_core::writer;
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 
@@ -20,7 +21,7 @@ fn blob() -> &'static [u8] {
     static B: OnceLock<Vec<u8>> = OnceLock::new();
     B.get_or_init(|| {
         let mut buf = vec![0u8; 1 << 16];
-        let n = blob::write_random_blob(&mut buf, Dims::of::<Small>(), 3, false, "fuzz").unwrap();
+        let n = writer::write_random_blob(&mut buf, Dims::of::<Small>(), 3, false, "fuzz").unwrap();
         buf.truncate(n);
         buf
     })

@@ -8,8 +8,8 @@
 
 use super::plan::{EvalSpec, Grid, RunSpec};
 use crate::train::{TrainConfig, Trainer, train_to_end};
-use firmware_sim::closed_loop::{RunConfig, run};
 use firmware_sim::atomic::write_atomic;
+use firmware_sim::closed_loop::{RunConfig, run};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -148,7 +148,7 @@ struct StackFigures {
 fn stack_run<M: ModelDims, const W: usize>(ticks: u64, repeats: usize) -> StackFigures {
     let mut buf = vec![0u8; 2 << 20];
     let input = Input::Stack { window: W as u32 };
-    let n = filter_core::blob::write_random_blob_with_input(
+    let n = filter_core::writer::write_random_blob_with_input(
         &mut buf,
         Dims::of::<M>(),
         input,
