@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Evaluates trained blobs with firmware-sim, as the README's results table does: each
+# Evaluates trained blobs with firmware-sim, as the results tables in docs/results.md do: each
 # (blob, agent, delay) for 10 episodes with seed 100. Writes results.csv and prints it.
 #
 #   scripts/results.sh OUT_DIR LABEL=BLOB:AGENT:DELAY [...]

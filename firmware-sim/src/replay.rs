@@ -40,7 +40,7 @@ struct LogTick {
 fn parse_line(line: &str, i: usize, expected: u64, path: &Path) -> Result<LogTick, SimError> {
     let t: LogTick = serde_json::from_str(line).map_err(|e| {
         SimError::BadInput(format!(
-            "{} line {}: {e} (see the log format in the README)",
+            "{} line {}: {e} (see the log format in docs/firmware-sim.md)",
             path.display(),
             i + 1
         ))

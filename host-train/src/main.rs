@@ -137,7 +137,7 @@ fn bounded<T: PartialOrd + Copy + std::fmt::Display>(
 /// `host-train sweep` options.
 #[derive(clap::Args)]
 struct SweepArgs {
-    /// The plan (TOML; format in the README and `host_train::sweep::plan`).
+    /// The plan (TOML; format in docs/training.md and `host_train::sweep::plan`).
     plan: PathBuf,
     /// Sweep folder (default: sweeps/<plan name>).
     #[arg(long)]
