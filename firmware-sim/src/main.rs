@@ -352,6 +352,16 @@ fn run(cli: Cli) -> Result<(), SimError> {
         Command::Run(a) => run_command(a)?,
         Command::Bus { config, dbc, map, seconds, obs, period_ms, seed, json } => {
             if let Some(p) = &json {
+                // The report may not replace the files it reads.
+                let config_file = Path::new(config.strip_prefix("can:").unwrap_or(&config));
+                let mut inputs: Vec<(&str, &Path)> = vec![("--config file", config_file)];
+                if let Some(d) = &dbc {
+                    inputs.push(("--dbc file", d));
+                }
+                if let Some(m) = &map {
+                    inputs.push(("--map file", m));
+                }
+                firmware_sim::atomic::check_not_an_input(p, "--json", &inputs)?;
                 check_writable(p)?;
             }
             if !(0.1..=10_000.0).contains(&period_ms) || !(1..=64).contains(&obs) {

@@ -220,6 +220,9 @@ fn bad_input_gives_one_line_and_exit_code_2() {
             "qpos[0]",
         ),
         (&["bus", "--json", "/proc/no-such-dir/bus.json"], "/proc/no-such-dir/bus.json"),
+        // The report does not replace the bus file it reads.
+        (&["bus", "--config", "dup.toml", "--json", "./dup.toml"], "is also the --config file"),
+        (&["bus", "--config", "can:dup.toml", "--json", "dup.toml"], "is also the --config file"),
         (&["run", "--task", "walker2d", "--episodes", "1"], "no observation was delivered"),
         // A DBC named in capitals is a DBC (the file is missing, not the bit rate unknown),
         // and an empty `map=` says so.
