@@ -212,22 +212,8 @@ impl DelaySpec {
     }
 }
 
-/// The default three sensor nodes with `mailboxes` each.
-pub fn default_nodes(mailboxes: usize, fifo: bool) -> Vec<crate::can::NodeConfig> {
-    (0..3)
-        .map(|i| crate::can::NodeConfig {
-            extended: None,
-            frames: Vec::new(),
-            name: format!("sensor{i}"),
-            id: 0x100 + 0x40 * i as u32,
-            signals: 0,
-            phase_us: 100.0 * i as f64,
-            mailboxes,
-            fifo,
-            period_ticks: 1,
-        })
-        .collect()
-}
+/// The default three sensor nodes with `mailboxes` each ([`crate::can::default_sensor_nodes`]).
+pub use crate::can::default_sensor_nodes as default_nodes;
 
 /// An observation that arrived at the controller.
 #[derive(Clone, Debug, PartialEq)]

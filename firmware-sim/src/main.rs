@@ -104,7 +104,8 @@ enum Command {
         /// Simulated seconds.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
-        /// Observation signals the sensor nodes carry.
+        /// Observation signals the sensor nodes carry (0: none; the bus carries only its other
+        /// messages).
         #[arg(long, default_value_t = 17)]
         obs: usize,
         /// Control (sampling) period, milliseconds.
@@ -364,9 +365,11 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 firmware_sim::atomic::check_not_an_input(p, "--json", &inputs)?;
                 check_writable(p)?;
             }
-            if !(0.1..=10_000.0).contains(&period_ms) || !(1..=64).contains(&obs) {
+            // `--obs 0`: no observation on the bus, only the other messages (a message set
+            // analysed on its own).
+            if !(0.1..=10_000.0).contains(&period_ms) || !(0..=64).contains(&obs) {
                 return Err(SimError::BadInput(
-                    "--period-ms must be in 0.1..=10000 and --obs in 1..=64".into(),
+                    "--period-ms must be in 0.1..=10000 and --obs in 0..=64".into(),
                 ));
             }
             // A bare TOML path is accepted as well as can:PATH.toml and presets.
@@ -393,11 +396,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                     "--seconds {seconds} must be in (0, {MAX_BUS_SECONDS}] (an hour of bus time)"
                 )));
             }
-            if !(0.1..=10_000.0).contains(&period_ms) || !(1..=64).contains(&obs) {
-                return Err(SimError::BadInput(
-                    "--period-ms must be in 0.1..=10000 and --obs in 1..=64".into(),
-                ));
-            }
+
             let report = bus_report::analyse(cfg, seconds, obs, period_ms * 1e-3, seed)?;
             print!("{}", bus_report::report_text(&report));
             if let Some(p) = json {

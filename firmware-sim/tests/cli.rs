@@ -355,6 +355,29 @@ bytes = 8
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
+/// `nodes = []` means no sensor nodes: with `--obs 0` the report lists the configured
+/// messages only; with an observation to carry it is refused, saying why. Without `nodes`
+/// the three default sensor nodes carry it, as before.
+#[test]
+fn an_explicit_empty_node_list_means_no_sensor_nodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let msg = "[[messages]]\nname = \"Engine\"\nid = 0x50\nperiod_us = 10000\nbytes = 8\n";
+    std::fs::write(dir.path().join("empty.toml"), format!("nodes = []\n{msg}")).unwrap();
+    std::fs::write(dir.path().join("default.toml"), msg).unwrap();
+    let o = sim(&["bus", "--config", "empty.toml", "--obs", "0", "--seconds", "1"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.lines().any(|l| l.starts_with("0x050") && l.contains("Engine")), "{text}");
+    assert!(!text.contains("0x100") && !text.contains("sensor0"), "{text}");
+    let o = sim(&["bus", "--config", "empty.toml", "--seconds", "1"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("`nodes = []` lists no sensor nodes"), "{}", stderr(&o));
+    let o = sim(&["bus", "--config", "default.toml", "--seconds", "1"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("0x100") && text.contains("0x050"), "{text}");
+}
+
 #[test]
 fn replay_matches_the_filter_fed_directly() {
     let dir = tempfile::tempdir().unwrap();

@@ -348,21 +348,11 @@ impl CanBus {
     pub fn new(config: BusConfig, obs_len: usize, seed: u64) -> Result<CanBus, SimError> {
         config.validate()?;
         let mut rng = SimRng::new(seed, 0xB05);
-        let mut node_cfgs = config.nodes.clone();
-        if node_cfgs.is_empty() {
-            node_cfgs = (0..3)
-                .map(|i| NodeConfig {
-                    name: format!("sensor{i}"),
-                    id: 0x100 + 0x40 * i as u32,
-                    signals: 0,
-                    phase_us: 100.0 * i as f64,
-                    mailboxes: 3,
-                    fifo: false,
-                    period_ticks: 1,
-                    extended: None,
-                    frames: Vec::new(),
-                })
-                .collect();
+        let node_cfgs = config.nodes.clone();
+        if node_cfgs.is_empty() && obs_len > 0 {
+            return Err(SimError::BadInput(format!(
+                "bus config: `nodes = []` lists no sensor nodes, but the observation has {obs_len} signals to carry (list the sensor nodes, or analyse the other messages alone with `bus --obs 0`)"
+            )));
         }
         let mut nodes = Vec::new();
         let mut sensor_frames = Vec::new();

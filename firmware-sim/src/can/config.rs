@@ -76,7 +76,9 @@ pub struct BusConfig {
     pub background_jitter: f64,
     /// When, within a control period, the controller reads what has arrived (fraction).
     pub control_offset: f64,
-    /// Sensor nodes; empty = three nodes sharing the observation (IDs 0x100, 0x140, 0x180).
+    /// Sensor nodes. Absent from a TOML file: three nodes sharing the observation
+    /// ([`default_sensor_nodes`], IDs 0x100, 0x140, 0x180); `nodes = []`: none (the bus
+    /// carries only its other messages, e.g. `bus --obs 0`).
     pub nodes: Vec<NodeConfig>,
     /// Explicit periodic messages (other ECUs), in addition to `background_load`.
     pub messages: Vec<MessageConfig>,
@@ -174,12 +176,31 @@ impl Default for BusConfig {
             background_messages: 12,
             background_jitter: 0.1,
             control_offset: 0.9,
-            nodes: Vec::new(),
+            nodes: default_sensor_nodes(3, false),
             messages: Vec::new(),
             skipped: Vec::new(),
             source: None,
         }
     }
+}
+
+/// The default sensor nodes: three ECUs (`sensor0..2`, IDs 0x100, 0x140, 0x180, sampled
+/// 0, 100 and 200 us after the tick) sharing the observation evenly, each with `mailboxes`
+/// transmit mailboxes, in FIFO order if `fifo`.
+pub fn default_sensor_nodes(mailboxes: usize, fifo: bool) -> Vec<NodeConfig> {
+    (0..3)
+        .map(|i| NodeConfig {
+            name: format!("sensor{i}"),
+            id: 0x100 + 0x40 * i as u32,
+            signals: 0,
+            phase_us: 100.0 * i as f64,
+            mailboxes,
+            fifo,
+            period_ticks: 1,
+            extended: None,
+            frames: Vec::new(),
+        })
+        .collect()
 }
 
 /// Most background messages a bus may have (the set-up is quadratic in them).

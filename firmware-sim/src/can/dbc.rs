@@ -157,7 +157,9 @@ pub fn parse(
     })?;
     let map: DbcMap =
         toml::from_str(map_text).map_err(|e| bad(map_name, e.message().replace('\n', ": ")))?;
-    if !map.bus.nodes.is_empty() || !map.bus.messages.is_empty() {
+    // `[bus]` holds the bus settings; its nodes (the defaults unless the file lists some)
+    // and messages come from the DBC.
+    if map.bus.nodes != super::default_sensor_nodes(3, false) || !map.bus.messages.is_empty() {
         return Err(bad(
             map_name,
             "[bus] may not list nodes or messages: they come from the DBC".into(),

@@ -10,3 +10,4 @@ pub mod rta;
 pub mod signal;
 
 pub use bus::{BusConfig, CanBus, CanId, Delivery, LoggedFrame, NodeConfig, SkippedMessage};
+pub use config::default_sensor_nodes;
