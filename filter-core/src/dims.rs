@@ -150,11 +150,53 @@ macro_rules! model_dims {
     };
 }
 
+/// The reference core's dimensions (everything but the task's observation and action
+/// sizes): the one place the numbers 128, 8, 8 and 96 are written. Every crate that builds
+/// a reference-core model type or checks a blob against the reference core uses these.
+pub mod reference {
+    use super::Dims;
+    /// GRU units.
+    pub const DETER: usize = 128;
+    /// Categorical groups.
+    pub const GROUPS: usize = 8;
+    /// Classes per group.
+    pub const CLASSES: usize = 8;
+    /// Hidden units of every MLP layer.
+    pub const HIDDEN: usize = 96;
+
+    /// The reference core for a task with `obs` observations and `act` actions.
+    pub const fn dims(obs: u32, act: u32) -> Dims {
+        Dims {
+            obs,
+            act,
+            deter: DETER as u32,
+            groups: GROUPS as u32,
+            classes: CLASSES as u32,
+            hidden: HIDDEN as u32,
+        }
+    }
+
+    /// Whether `d` has the reference core (any observation and action sizes).
+    pub const fn is_core(d: &Dims) -> bool {
+        d.deter == DETER as u32
+            && d.groups == GROUPS as u32
+            && d.classes == CLASSES as u32
+            && d.hidden == HIDDEN as u32
+    }
+}
+
 crate::model_dims! {
     /// The reference device model: HalfCheetah's 17 observations and 6 actions, a 128-unit
     /// GRU, 8 groups x 8 classes, 96 hidden units. About 180k parameters (720 KB of f32),
     /// which fits an STM32F405's 1 MB of flash with the firmware.
-    pub struct RefModel { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
+    pub struct RefModel {
+        obs: 17,
+        act: 6,
+        deter: reference::DETER,
+        groups: reference::GROUPS,
+        classes: reference::CLASSES,
+        hidden: reference::HIDDEN,
+    }
 }
 
 crate::model_dims! {

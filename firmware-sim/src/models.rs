@@ -10,7 +10,7 @@ macro_rules! shapes {
     ($($name:ident: $obs:literal x $act:literal),* $(,)?) => {
         $(filter_core::model_dims! {
             /// A reference-core model with this observation and action size.
-            pub struct $name { obs: $obs, act: $act, deter: 128, groups: 8, classes: 8, hidden: 96 }
+            pub struct $name { obs: $obs, act: $act, deter: filter_core::dims::reference::DETER, groups: filter_core::dims::reference::GROUPS, classes: filter_core::dims::reference::CLASSES, hidden: filter_core::dims::reference::HIDDEN }
         })*
 
         /// Calls `v` with the compile-time model matching `dims`.
@@ -21,7 +21,7 @@ macro_rules! shapes {
             if dims == LARGE_HALF_CHEETAH {
                 return Ok(v.visit::<filter_core::LargeModel>());
             }
-            if (dims.deter, dims.groups, dims.classes, dims.hidden) != (128, 8, 8, 96) {
+            if !filter_core::dims::reference::is_core(&dims) {
                 return Err(unsupported(dims));
             }
             match (dims.obs, dims.act) {
@@ -67,7 +67,7 @@ macro_rules! stack_shapes {
     ($($name:ident: $frame:literal x $act:literal, window $w:literal),* $(,)?) => {
         $(filter_core::model_dims! {
             /// A reference-core model on `window` stacked frames (`window * (frame + 1)`).
-            pub struct $name { obs: $w * ($frame + 1), act: $act, deter: 128, groups: 8, classes: 8, hidden: 96 }
+            pub struct $name { obs: $w * ($frame + 1), act: $act, deter: filter_core::dims::reference::DETER, groups: filter_core::dims::reference::GROUPS, classes: filter_core::dims::reference::CLASSES, hidden: filter_core::dims::reference::HIDDEN }
         })*
 
         /// Calls `v` with the compile-time stacked-input model for frames of `frame`
@@ -78,7 +78,7 @@ macro_rules! stack_shapes {
             window: u32,
             v: V,
         ) -> Result<V::Out, SimError> {
-            if (dims.deter, dims.groups, dims.classes, dims.hidden) != (128, 8, 8, 96)
+            if !filter_core::dims::reference::is_core(&dims)
                 || dims.obs != window * (frame + 1)
             {
                 return Err(unsupported_stack(dims, frame, window));
@@ -192,8 +192,7 @@ pub fn default_stack_blob(frame: usize, act: usize, window: u32) -> Vec<u8> {
 }
 
 fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
-    let dims =
-        Dims { obs: obs as u32, act: act as u32, deter: 128, groups: 8, classes: 8, hidden: 96 };
+    let dims = filter_core::dims::reference::dims(obs as u32, act as u32);
     let write = |buf: &mut [u8]| {
         filter_core::writer::write_random_blob_with_input(
             buf,

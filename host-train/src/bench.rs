@@ -217,7 +217,7 @@ pub fn bench_model(
 }
 
 /// The reference (device-sized) model.
-pub const REFERENCE: Dims = Dims { obs: 17, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 };
+pub const REFERENCE: Dims = filter_core::dims::reference::dims(17, 6);
 /// The 256-unit model.
 pub const BIG: Dims = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
 

@@ -129,11 +129,11 @@ fn host_run<const D: usize>(
 
 filter_core::model_dims! {
     /// The stack baseline's model for D = 10: 11 slots of 17 + 1.
-    struct StackD10 { obs: 11 * 18, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
+    struct StackD10 { obs: 11 * 18, act: 6, deter: filter_core::dims::reference::DETER, groups: filter_core::dims::reference::GROUPS, classes: filter_core::dims::reference::CLASSES, hidden: filter_core::dims::reference::HIDDEN }
 }
 filter_core::model_dims! {
     /// The stack baseline's model for D = 20: 21 slots of 17 + 1.
-    struct StackD20 { obs: 21 * 18, act: 6, deter: 128, groups: 8, classes: 8, hidden: 96 }
+    struct StackD20 { obs: 21 * 18, act: 6, deter: filter_core::dims::reference::DETER, groups: filter_core::dims::reference::GROUPS, classes: filter_core::dims::reference::CLASSES, hidden: filter_core::dims::reference::HIDDEN }
 }
 
 struct StackFigures {
