@@ -529,7 +529,7 @@ impl Int8Matrix<'_> {
     fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
         let (cols, p) = (self.cols, block.codes());
         let (out2, out_rest) = out.as_chunks_mut::<2>();
-        let (scales2, scales_rest) = self.scales.as_chunks::<2>();
+        let (scales2, _) = self.scales.as_chunks::<2>();
         let mut blocks = self.codes.chunks_exact(2 * cols);
         for (y, s) in out2.iter_mut().zip(scales2) {
             let Some(rows) = blocks.next() else {
@@ -542,8 +542,11 @@ impl Int8Matrix<'_> {
                 Self::finish(s, block.scale, sum, y);
             }
         }
-        let done = out2.len() * 2 * cols;
-        let rows = self.codes.get(done..).unwrap_or(&[]).chunks_exact(cols);
+        // The rows after the pairs: their scales follow the pairs' (`out` may be shorter
+        // than the matrix, so the scales' own remainder is not theirs).
+        let done = out2.len() * 2;
+        let rows = self.codes.get(done * cols..).unwrap_or(&[]).chunks_exact(cols);
+        let scales_rest = self.scales.get(done..).unwrap_or(&[]);
         for ((row, y), s) in rows.zip(out_rest.iter_mut()).zip(scales_rest) {
             Self::finish(s, block.scale, dot_i8(segment(row, at, p.len()), p), y);
         }

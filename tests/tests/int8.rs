@@ -152,6 +152,13 @@ fn int8_kernels_equal_the_reference_bit_for_bit() {
     reference_matvec(&gru, 0, &xa, &mut want);
     reference_matvec(&gru, 5, &xh, &mut want);
     assert_eq!(bits(&got), bits(&want));
+    // An output shorter than the matrix: its rows only, each with its own scale (3 of 5
+    // rows: one pair and a remainder row).
+    let x = pseudo_random(520, 9);
+    let (mut got, mut want) = (vec![0.0f32; 3], vec![0.0f32; 5]);
+    prior.matvec_acc(0, &x, &mut got);
+    reference_matvec(&prior, 0, &x, &mut want);
+    assert_eq!(bits(&got), bits(&want[..3]));
     // Columns that do not fit: nothing, as for f32.
     let mut untouched = vec![1.0f32; 5];
     prior.matvec_acc(10, &pseudo_random(520, 6), &mut untouched);
