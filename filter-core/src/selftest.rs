@@ -21,32 +21,30 @@ pub const FIRMWARE_BLOB_SEED: u64 = 2026;
 /// Writes the blob the QEMU firmware embeds (deterministic random weights for
 /// [`RefModel`](crate::RefModel), labelled `random_init`); returns its length.
 pub fn write_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
-    let dims = crate::Dims::of::<crate::RefModel>();
-    crate::writer::write_random_blob(out, dims, FIRMWARE_BLOB_SEED, false, "qemu-firmware")
+    firmware_blob(out, crate::Dims::of::<crate::RefModel>(), crate::blob::Encoding::F32)
 }
 
 /// The same weights as [`write_firmware_blob`] with int8 matrices (format version 5): the
 /// firmware runs the scripted scenario on both.
 pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
-    let dims = crate::Dims::of::<crate::RefModel>();
-    let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
-    crate::writer::write_random_blob_as(
-        out,
-        dims,
-        input,
-        FIRMWARE_BLOB_SEED,
-        false,
-        "qemu-firmware",
-        int8,
-    )
+    firmware_blob(out, crate::Dims::of::<crate::RefModel>(), crate::blob::Encoding::Int8Rows)
 }
 
 /// The larger int8 model's blob for the `large` firmware build: deterministic random
 /// weights for [`LargeModel`](crate::LargeModel) with int8 matrices (no decoder: the device
 /// does not need it).
 pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
-    let dims = crate::Dims::of::<crate::LargeModel>();
-    let (input, int8) = (crate::Input::Frames, crate::blob::Encoding::Int8Rows);
+    firmware_blob(out, crate::Dims::of::<crate::LargeModel>(), crate::blob::Encoding::Int8Rows)
+}
+
+/// A firmware blob: random weights of `dims` from [`FIRMWARE_BLOB_SEED`], frame input, no
+/// decoder, matrices stored as `weights`.
+fn firmware_blob(
+    out: &mut [u8],
+    dims: crate::Dims,
+    weights: crate::blob::Encoding,
+) -> Result<usize, crate::writer::WriteError> {
+    let input = crate::Input::Frames;
     crate::writer::write_random_blob_as(
         out,
         dims,
@@ -54,7 +52,7 @@ pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer:
         FIRMWARE_BLOB_SEED,
         false,
         "qemu-firmware",
-        int8,
+        weights,
     )
 }
 

@@ -346,19 +346,6 @@ pub fn write_reencoded(
     weights: &Weights<'_>,
     encoding: Encoding,
 ) -> Result<usize, WriteError> {
-    let count = REQUIRED_TENSORS + if weights.has_decoder { DECODER_TENSORS } else { 0 };
-    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] = core::array::from_fn(|idx| {
-        let t = weights.tensor(idx);
-        move |i: usize| t.get(i)
-    });
-    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
-    for (idx, fill) in fills.iter().enumerate().take(count) {
-        let (rows, cols) = tensor_shape(idx, &weights.dims);
-        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
-        sources
-            .push(TensorSource { name, rows, cols, values: fill })
-            .map_err(|_| WriteError::TooManyTensors)?;
-    }
     let spec = BlobSpec {
         dims: weights.dims,
         input: weights.input,
@@ -367,7 +354,34 @@ pub fn write_reencoded(
         learner: weights.learner,
         weights: encoding,
     };
-    write_blob_as(out, &spec, &sources)
+    let tensors: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
+        core::array::from_fn(|idx| weights.tensor(idx));
+    write_device_tensors(out, &spec, weights.has_decoder, |idx, i| {
+        tensors.get(idx).map_or(0.0, |t| t.get(i))
+    })
+}
+
+/// Writes a blob as `spec` says with the device's tensors for `spec.dims` in table order
+/// (the decoder's too if `with_decoder`), element `i` of tensor `idx` from `value(idx, i)`.
+fn write_device_tensors(
+    out: &mut [u8],
+    spec: &BlobSpec<'_>,
+    with_decoder: bool,
+    value: impl Fn(usize, usize) -> f32,
+) -> Result<usize, WriteError> {
+    let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
+    let value = &value;
+    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
+        core::array::from_fn(|idx| move |i: usize| value(idx, i));
+    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
+    for (idx, fill) in fills.iter().enumerate().take(count) {
+        let (rows, cols) = tensor_shape(idx, &spec.dims);
+        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
+        sources
+            .push(TensorSource { name, rows, cols, values: fill })
+            .map_err(|_| WriteError::TooManyTensors)?;
+    }
+    write_blob_as(out, spec, &sources)
 }
 
 /// Deterministic random initial value of element `i` of tensor `index` for `dims`:
@@ -422,17 +436,6 @@ pub fn write_random_blob_as(
     commit: &str,
     weights: Encoding,
 ) -> Result<usize, WriteError> {
-    let count = REQUIRED_TENSORS + if with_decoder { DECODER_TENSORS } else { 0 };
-    let fills: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
-        core::array::from_fn(|idx| move |i: usize| random_init_value(idx, &dims, seed, i));
-    let mut sources: heapless::Vec<TensorSource<'_>, MAX_TENSORS> = heapless::Vec::new();
-    for (idx, fill) in fills.iter().enumerate().take(count) {
-        let (rows, cols) = tensor_shape(idx, &dims);
-        let name = TENSOR_NAMES.get(idx).copied().unwrap_or("");
-        sources
-            .push(TensorSource { name, rows, cols, values: fill })
-            .map_err(|_| WriteError::TooManyTensors)?;
-    }
     let provenance = Provenance {
         task: "none",
         delay: "none",
@@ -443,5 +446,5 @@ pub fn write_random_blob_as(
         random_init: true,
     };
     let spec = BlobSpec { dims, input, provenance, training: None, learner: None, weights };
-    write_blob_as(out, &spec, &sources)
+    write_device_tensors(out, &spec, with_decoder, |idx, i| random_init_value(idx, &dims, seed, i))
 }

@@ -55,6 +55,26 @@ pub fn random_blob<M: ModelDims>(seed: u64, with_decoder: bool) -> Vec<u8> {
     out
 }
 
+/// Makes a blob's trailing CRC-32 valid again after an edit.
+pub fn fix_crc(b: &mut [u8]) {
+    let n = b.len();
+    let crc = filter_core::crc32::crc32(&b[..n - 4]);
+    b[n - 4..].copy_from_slice(&crc.to_le_bytes());
+}
+
+/// Flips every byte of `good` (a blob that loads), one at a time (all bits, and the low
+/// bit), and asserts that loading fails every time (CRC-32 detects every single-byte error).
+pub fn assert_every_single_byte_corruption_refused(good: &[u8]) {
+    assert!(filter_core::Weights::parse(good).is_ok());
+    for i in 0..good.len() {
+        for mask in [0xFFu8, 0x01] {
+            let mut b = good.to_vec();
+            b[i] ^= mask;
+            assert!(filter_core::Weights::parse(&b).is_err(), "byte {i} ^ {mask:#x} accepted");
+        }
+    }
+}
+
 /// Provenance used by the test blobs.
 pub fn test_provenance() -> Provenance<'static> {
     Provenance {

@@ -1,8 +1,8 @@
 //! The weight blob: round trip, and every corruption class gives its typed error.
 
 use da_tests::{
-    Other, Tiny, blob_from, learned_blob_from, random_blob, random_tensors, test_provenance,
-    trained_blob_from,
+    Other, Tiny, blob_from, fix_crc, learned_blob_from, random_blob, random_tensors,
+    test_provenance, trained_blob_from,
 };
 use filter_core::blob::{
     self, FORMAT_VERSION, Header, LoadError, MAGIC, PREAMBLE_LEN, TableEntry, Weights,
@@ -11,13 +11,6 @@ use filter_core::crc32::crc32;
 use filter_core::writer;
 use filter_core::{Dims, FrameStack, Input, Model, RefModel};
 use proptest::prelude::*;
-
-/// Rewrites the trailing CRC so that a deliberate edit reaches the later checks.
-fn fix_crc(b: &mut [u8]) {
-    let n = b.len();
-    let crc = crc32(&b[..n - 4]);
-    b[n - 4..].copy_from_slice(&crc.to_le_bytes());
-}
 
 /// `b` with its format version set to `version` and the CRC made valid again.
 fn relabelled(b: &[u8], version: u8) -> Vec<u8> {
@@ -214,14 +207,7 @@ fn tensor_outside_data_and_bad_header_are_refused() {
 #[test]
 fn every_single_byte_corruption_is_refused() {
     let good = random_blob::<Tiny>(3, false);
-    assert!(Weights::parse(&good).is_ok());
-    for i in 0..good.len() {
-        for mask in [0xFFu8, 0x01] {
-            let mut b = good.clone();
-            b[i] ^= mask;
-            assert!(Weights::parse(&b).is_err(), "byte {i} ^ {mask:#x} accepted");
-        }
-    }
+    da_tests::assert_every_single_byte_corruption_refused(&good);
 }
 
 #[test]

@@ -1,11 +1,12 @@
 //! int8 weight matrices (format version 5): the writer's quantisation, the reader's checks,
 //! the kernels against an independent reference, and the model's accuracy against `f32`.
 
-use da_tests::{Tiny, blob_as_from, random_blob, random_blob_as, random_tensors, test_provenance};
+use da_tests::{
+    Tiny, blob_as_from, fix_crc, random_blob, random_blob_as, random_tensors, test_provenance,
+};
 use filter_core::blob::{
     Encoding, HeaderV5, LoadError, TENSOR_NAMES, TensorId, Weights, is_weight_matrix,
 };
-use filter_core::crc32::crc32;
 use filter_core::tensor::{INT8_BLOCK, Tensor};
 use filter_core::writer::{self, BlobSpec};
 use filter_core::{ActionMode, Dims, Input, Latent, Model, RefModel, Sampling, StepKey};
@@ -17,12 +18,6 @@ filter_core::model_dims! {
 }
 
 const INT8: Encoding = Encoding::Int8Rows;
-
-fn fix_crc(b: &mut [u8]) {
-    let n = b.len();
-    let crc = crc32(&b[..n - 4]);
-    b[n - 4..].copy_from_slice(&crc.to_le_bytes());
-}
 
 fn header_len(b: &[u8]) -> usize {
     u32::from_le_bytes(b[8..12].try_into().unwrap()) as usize
@@ -314,14 +309,7 @@ fn bad_int8_data_is_refused_with_typed_errors() {
 #[test]
 fn every_single_byte_corruption_of_an_int8_blob_is_refused() {
     let good = random_blob_as::<Tiny>(3, false, INT8);
-    assert!(Weights::parse(&good).is_ok());
-    for i in 0..good.len() {
-        for mask in [0xFFu8, 0x01] {
-            let mut b = good.clone();
-            b[i] ^= mask;
-            assert!(Weights::parse(&b).is_err(), "byte {i} ^ {mask:#x} accepted");
-        }
-    }
+    da_tests::assert_every_single_byte_corruption_refused(&good);
     // An int8 blob relabelled as an older version does not decode.
     for version in 1..=4u8 {
         let mut b = good.clone();
