@@ -2,7 +2,7 @@
 
 use da_tests::qemu::{build_firmware, lines_with, run_firmware};
 use filter_core::selftest::{FIRMWARE_RUN_SEED, FIRMWARE_TICKS, Pattern, ScriptedRun};
-use filter_core::{FilterConfig, Model, RefModel, Weights};
+use filter_core::{FilterConfig, Model, ModelDims, RefModel, Weights};
 use std::time::Duration;
 
 #[test]
@@ -61,22 +61,14 @@ fn large_int8_firmware_checksum_equals_host_checksum() {
     let used: usize = stack["used"].parse().unwrap();
     assert!(used < 128 * 1024, "stack high-water {used} B");
     let model = Model::<LargeModel>::from_weights(weights).unwrap();
-    let config = FilterConfig { seed: FIRMWARE_RUN_SEED, ..FilterConfig::default() };
-    let mut run = ScriptedRun::<LargeModel, 10, 1>::new(&model, config, Pattern::Scripted);
-    for _ in 0..FIRMWARE_TICKS {
-        run.step();
-    }
-    let runs = lines_with(&out, "RUN");
-    let device = runs.iter().find(|r| r["pattern"] == "scripted").expect("scripted run line");
-    assert_eq!(device["weights"], "int8");
-    assert_eq!(device["checksum"], format!("{:08x}", run.checksum()), "device and host differ");
+    check_scripted_run(&out, "int8", &model);
 }
 
 /// Runs the scripted scenario on the host with `model` and checks the device's run line of
 /// `weights` against it: same work, same checksum. Returns the checksum.
-fn check_scripted_run(out: &str, weights: &str, model: &Model<'_, RefModel>) -> String {
+fn check_scripted_run<M: ModelDims>(out: &str, weights: &str, model: &Model<'_, M>) -> String {
     let config = FilterConfig { seed: FIRMWARE_RUN_SEED, ..FilterConfig::default() };
-    let mut run = ScriptedRun::<RefModel, 10, 1>::new(model, config, Pattern::Scripted);
+    let mut run = ScriptedRun::<M, 10, 1>::new(model, config, Pattern::Scripted);
     let mut steps = 0u64;
     for _ in 0..FIRMWARE_TICKS {
         steps += run.step().steps as u64;
