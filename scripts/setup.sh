@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs what the build and tests need, skipping what is already there:
 # the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes,
-# Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test, can-utils (log2asc), and
-# cantools (PyPI, in the venv) as the reference encoder of the DBC signal test.
+# Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test, can-utils (log2asc), Mesa's
+# EGL for the video, and cantools (PyPI, in the venv) as the reference encoder of the DBC
+# signal test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -18,6 +19,10 @@ command -v arm-none-eabi-size >/dev/null || need+=(binutils-arm-none-eabi)
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
 command -v slurmctld >/dev/null || need+=(slurm-wlm)  # host-train's sweep test: a real single-node Slurm
 command -v log2asc >/dev/null || need+=(can-utils)    # the candump log test runs log2asc
+# run --video renders headless through Mesa's EGL and its software rasteriser (no GPU, no X).
+compgen -G '/usr/lib/*/libEGL.so.1' >/dev/null || need+=(libegl1)
+compgen -G '/usr/lib/*/libEGL_mesa.so.0' >/dev/null || need+=(libegl-mesa0)
+compgen -G '/usr/lib/*/dri/swrast_dri.so' >/dev/null || need+=(libgl1-mesa-dri)
 if [ ${#need[@]} -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"

@@ -28,6 +28,7 @@ use crate::summary::{Compute, FrameCounts, HealthAcc, ModelInfo};
 pub use crate::summary::{
     EpisodeSummary, HealthSummary, RunSummary, StepRow, mean_ci, steps_csv, summary_text,
 };
+use crate::video::VideoTick;
 use filter_core::{
     ActionMode, DelayFilter, FilterConfig, FrameError, FrameStack, Input, Model, ModelDims,
     Receipt, Sampling, Vector, Weights,
@@ -67,6 +68,8 @@ pub struct RunConfig {
     pub surprise: bool,
     /// Record every bus transmission into `RunSummary::bus_log` (`--log-candump`).
     pub log_bus: bool,
+    /// Record this episode's states and belief into `RunSummary::video` (`--video`).
+    pub video_episode: Option<usize>,
 }
 
 impl RunConfig {
@@ -89,6 +92,7 @@ impl RunConfig {
             step_budget: None,
             surprise: true,
             log_bus: false,
+            video_episode: None,
         })
     }
 }
@@ -231,6 +235,7 @@ struct Loop<'a, 'm, M: ModelDims, C: Controller<M>> {
     total_ns: u128,
     health: HealthAcc,
     has_health: bool,
+    video: Vec<VideoTick>,
 }
 
 /// One episode's state.
@@ -241,6 +246,8 @@ struct EpisodeRun {
     /// Emission tick -> the tick its frame was first usable.
     used_at: BTreeMap<u64, u64>,
     newest_arrived: Option<u64>,
+    /// Delay of the newest frame received so far, when it arrived.
+    newest_delay: Option<u64>,
     ret: f64,
     t: u64,
 }
@@ -251,6 +258,8 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
     fn tick(&mut self, ep: &mut EpisodeRun) -> Result<crate::plant::StepResult, SimError> {
         let (cfg, model, t) = (self.cfg, self.model, ep.t);
         let signal_true = ep.obs.get(cfg.signal).copied().unwrap_or(f64::NAN);
+        let filmed = cfg.video_episode == Some(ep.index);
+        let qpos = if filmed { self.plant.state().0 } else { Vec::new() };
         let sent = to_f32(&ep.obs);
         self.line.emit(t, &sent);
         ep.rec.obs.push(sent);
@@ -265,6 +274,7 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
             }
             if ep.newest_arrived.is_none_or(|n| a.tick > n) {
                 fresh = true;
+                ep.newest_delay = Some(t - a.tick);
             }
             ep.newest_arrived = Some(ep.newest_arrived.map_or(a.tick, |n| n.max(a.tick)));
             match self.ctl.receive(a.tick, &a.obs) {
@@ -297,7 +307,8 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let recomputed = self.ctl.model_steps().saturating_sub(before);
         self.total_steps += recomputed as u64;
         self.total_ticks += 1;
-        let decoded = model.decode(&features).and_then(|o| o.as_slice().get(cfg.signal).copied());
+        let belief_obs = model.decode(&features);
+        let decoded = belief_obs.as_ref().and_then(|o| o.as_slice().get(cfg.signal).copied());
         self.rows.push(StepRow {
             episode: ep.index,
             tick: t,
@@ -317,6 +328,17 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
             action_0: cmd.first().copied().unwrap_or(0.0),
         });
         ep.ret += step.reward;
+        if filmed {
+            self.video.push(VideoTick {
+                tick: t,
+                qpos,
+                belief_obs: belief_obs.map(|o| o.as_slice().to_vec()),
+                newest_delay: ep.newest_delay,
+                staleness: ep.newest_arrived.map(|n| t - n),
+                kappa_lag,
+                return_so_far: ep.ret,
+            });
+        }
         ep.t += 1;
         Ok(step)
     }
@@ -394,6 +416,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         total_ns: 0,
         health: HealthAcc::default(),
         has_health: false,
+        video: Vec::new(),
     };
     let mut reset_rng = SimRng::new(cfg.seed, 1);
     let bar = progress_bar(cfg);
@@ -409,6 +432,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             rec: Episode::default(),
             used_at: BTreeMap::new(),
             newest_arrived: None,
+            newest_delay: None,
             ret: 0.0,
             t: 0,
         };
@@ -459,6 +483,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         bus: lp.line.bus().map(|b| b.counters().clone()),
         warnings: Vec::new(),
         bus_log: lp.line.take_log(),
+        video: std::mem::take(&mut lp.video),
     };
     let share = summary.frames.delivered as f64 / summary.frames.emitted.max(1) as f64;
     if summary.frames.delivered == 0 {

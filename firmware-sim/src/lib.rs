@@ -16,7 +16,8 @@
 //!   running a [`controller`] (which one: [`agent`]) and reporting a [`summary`];
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
 //! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
-//!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs;
+//!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs; [`video`]: an
+//!   episode rendered offscreen by MuJoCo with the belief as a ghost (`run --video`);
 //!   [`bench`]: the simulator's throughput figures.
 //! - [`error`]: one error type with one-line, actionable messages; [`atomic`]: crash-safe
 //!   file and folder replacement (shared with host-train).
@@ -39,6 +40,7 @@ pub mod replay;
 pub mod rng;
 pub mod rollout;
 pub mod summary;
+pub mod video;
 
 pub use error::SimError;
 pub use plant::{Plant, StepResult, Task};

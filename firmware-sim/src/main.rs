@@ -71,6 +71,44 @@ struct RunArgs {
     /// format: `(seconds) can0 ID#DATA`; the bus clock from 0). Needs a CAN delay model.
     #[arg(long = "log-candump")]
     log_candump: Option<PathBuf>,
+    /// Also write video.gif: one episode rendered headless by MuJoCo (EGL) from the task's
+    /// tracking camera, the filter's belief drawn as a translucent blue ghost (blobs with a
+    /// decoder), with tick, delay, staleness, lag and return on top.
+    #[arg(long)]
+    video: bool,
+    /// Video container: gif (no tool needed) or mp4 (needs ffmpeg on PATH).
+    #[arg(long = "video-format", value_enum, default_value = "gif", requires = "video")]
+    video_format: firmware_sim::video::VideoFormat,
+    /// Episode the video shows (0-based).
+    #[arg(long = "video-episode", default_value_t = 0, requires = "video")]
+    video_episode: usize,
+    /// Video frame size WIDTHxHEIGHT, 32x32 to 640x480.
+    #[arg(long = "video-size", default_value = "320x240", value_parser = firmware_sim::video::parse_size, requires = "video")]
+    video_size: (u32, u32),
+    /// Video frames per second, 1 to 50 (real time where --video-max-frames allows).
+    #[arg(long = "video-fps", default_value_t = 20, requires = "video")]
+    video_fps: u32,
+    /// At most this many video frames (1 to 3000); a longer episode is subsampled and
+    /// plays faster (the overlay says how much).
+    #[arg(long = "video-max-frames", default_value_t = 600, requires = "video")]
+    video_max_frames: usize,
+    /// Show only the episode's first SECONDS of plant time (default: the whole episode).
+    #[arg(long = "video-seconds", requires = "video")]
+    video_seconds: Option<f64>,
+}
+
+impl RunArgs {
+    /// The `--video*` options, if `--video` was given.
+    fn video(&self) -> Option<firmware_sim::video::VideoOptions> {
+        self.video.then_some(firmware_sim::video::VideoOptions {
+            format: self.video_format,
+            episode: self.video_episode,
+            size: self.video_size,
+            fps: self.video_fps,
+            max_frames: self.video_max_frames,
+            seconds: self.video_seconds,
+        })
+    }
 }
 
 /// A step budget as the command line gives it: at least filter-core's minimum.
@@ -277,6 +315,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         step_budget,
         surprise: true,
         log_bus: a.log_candump.is_some(),
+        video_episode: a.video().map(|v| v.episode),
     };
     if let Some(p) = &a.log_candump {
         if !matches!(cfg.delay, DelaySpec::Can(_) | DelaySpec::CanDbc(_)) {
@@ -299,12 +338,20 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     // The output folder is written as a unit: staged beside it, renamed in at the end. Check
     // it (and make the stage) before any simulation runs, so a bad --out fails at once.
     check_owned(&a.out, RUN_OUTPUTS)?;
+    // The renderer opens its GL context now, so a machine without EGL fails before the run.
+    let mut renderer = match a.video() {
+        Some(v) => {
+            v.check(a.episodes)?;
+            Some(firmware_sim::video::SceneRenderer::new(task, &assets_dir()?, v.size)?)
+        }
+        None => None,
+    };
     let parent = a.out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| SimError::Io(parent.to_path_buf(), e))?;
     clean_stale_temporaries_for(&a.out);
     let stage = temporary_for(&a.out);
     std::fs::create_dir(&stage).map_err(|e| SimError::Io(a.out.clone(), e))?;
-    let result = run_into(&a, &blob, &cfg, &stage);
+    let result = run_into(&a, &blob, &cfg, &stage, renderer.as_mut());
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&stage);
     }
@@ -312,9 +359,15 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
 }
 
 /// Files `run` writes into its output folder.
-const RUN_OUTPUTS: &[&str] = &["summary.json", "steps.csv", "plot.png"];
+const RUN_OUTPUTS: &[&str] = &["summary.json", "steps.csv", "plot.png", "video.gif", "video.mp4"];
 
-fn run_into(a: &RunArgs, blob: &[u8], cfg: &RunConfig, stage: &Path) -> Result<(), SimError> {
+fn run_into(
+    a: &RunArgs,
+    blob: &[u8],
+    cfg: &RunConfig,
+    stage: &Path,
+    renderer: Option<&mut firmware_sim::video::SceneRenderer>,
+) -> Result<(), SimError> {
     let (summary, rows) = closed_loop::run(blob, cfg).map_err(|e| match (e, &a.model) {
         (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),
         (e, _) => e,
@@ -328,6 +381,37 @@ fn run_into(a: &RunArgs, blob: &[u8], cfg: &RunConfig, stage: &Path) -> Result<(
     if a.plot {
         firmware_sim::plot::write_run_plot(&stage.join("plot.png"), &summary, &rows)?;
         written.push("plot.png");
+    }
+    if let (Some(v), Some(renderer)) = (a.video(), renderer) {
+        let dt = Plant::new(cfg.task, &assets_dir()?)?.dt();
+        let file = v.format.file_name();
+        let r = firmware_sim::video::write_video(
+            &stage.join(file),
+            renderer,
+            cfg.task,
+            dt,
+            &summary.video,
+            &v,
+            summary.model.random_init,
+        )?;
+        println!(
+            "video: episode {}, {} frames of {}x{} ({} of {} ticks{}), {:.1} frames/s rendered, {} KB{}",
+            v.episode,
+            r.timeline.frames,
+            v.size.0,
+            v.size.1,
+            r.timeline.shown,
+            summary.video.len(),
+            if r.timeline.speedup > 1.05 {
+                format!(", x{:.1} speed", r.timeline.speedup)
+            } else {
+                String::new()
+            },
+            r.render_fps,
+            r.bytes / 1024,
+            if r.has_decoder { "" } else { "; no ghost: the blob has no decoder" }
+        );
+        written.push(file);
     }
     replace_dir(stage, &a.out, RUN_OUTPUTS)?;
     println!("wrote {} in {}", written.join(", "), a.out.display());

@@ -134,6 +134,11 @@ impl Task {
         self.spec().gym_id
     }
 
+    /// The task's MuJoCo XML file (in [`assets_dir`]).
+    pub fn xml_file(&self) -> &'static str {
+        self.spec().xml
+    }
+
     /// MuJoCo steps per control tick.
     pub fn frame_skip(&self) -> usize {
         self.spec().frame_skip
@@ -142,6 +147,39 @@ impl Task {
     /// Time limit in control ticks (gymnasium's `max_episode_steps`).
     pub fn max_steps(&self) -> usize {
         self.spec().max_steps
+    }
+
+    /// The joint positions an observation describes: the inverse of the position part of
+    /// [`Plant::observe`]. Coordinates the observation leaves out (the root's x, and y for
+    /// Swimmer) come from `true_qpos`; angles observed as cosine and sine come back through
+    /// `atan2`. The video draws the filter's decoded belief this way. `None` if `obs` is
+    /// shorter than the observation's position part or `true_qpos` is not the task's qpos.
+    pub fn positions_from_obs(&self, obs: &[f64], true_qpos: &[f64]) -> Option<Vec<f64>> {
+        let nq = true_qpos.len();
+        let mut q = true_qpos.to_vec();
+        match self.family {
+            Family::HalfCheetah | Family::Hopper | Family::Walker2d => {
+                q.get_mut(1..)?.copy_from_slice(obs.get(..nq.checked_sub(1)?)?);
+            }
+            Family::Swimmer => q.get_mut(2..)?.copy_from_slice(obs.get(..nq.checked_sub(2)?)?),
+            Family::Reacher => {
+                // cos q0, cos q1, sin q0, sin q1, then the target's qpos.
+                let o = obs.get(..4 + nq.checked_sub(2)?)?;
+                *q.get_mut(0)? = o[2].atan2(o[0]);
+                *q.get_mut(1)? = o[3].atan2(o[1]);
+                q.get_mut(2..)?.copy_from_slice(&o[4..]);
+            }
+            Family::InvertedDoublePendulum => {
+                // The cart's x, sin of the hinges, cos of the hinges.
+                let hinges = nq.checked_sub(1)?;
+                let o = obs.get(..1 + 2 * hinges)?;
+                *q.get_mut(0)? = o[0];
+                for i in 0..hinges {
+                    *q.get_mut(1 + i)? = o[1 + i].atan2(o[1 + hinges + i]);
+                }
+            }
+        }
+        Some(q)
     }
 
     /// Whether the task defines success (`reward_threshold`-style): returns the per-episode

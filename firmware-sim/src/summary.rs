@@ -97,6 +97,9 @@ pub struct RunSummary {
     /// Every successful transmission on the bus, when `RunConfig::log_bus` asked for it.
     #[serde(skip)]
     pub bus_log: Vec<crate::can::LoggedFrame>,
+    /// The filmed episode's ticks, when `RunConfig::video_episode` asked for them.
+    #[serde(skip)]
+    pub video: Vec<crate::video::VideoTick>,
 }
 
 /// The blob's identity.

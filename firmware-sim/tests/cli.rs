@@ -61,6 +61,13 @@ fn help_explains_every_run_option() {
         "--plot",
         "--signal",
         "--quiet",
+        "--video",
+        "--video-format",
+        "--video-episode",
+        "--video-size",
+        "--video-fps",
+        "--video-max-frames",
+        "--video-seconds",
     ] {
         assert!(h.contains(opt), "{opt} missing from --help");
     }
