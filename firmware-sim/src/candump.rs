@@ -293,6 +293,30 @@ pub struct DecodeConfig {
     pub emission: Emission,
 }
 
+impl DecodeConfig {
+    /// How `replay --candump` decodes a log of a DBC network, given the bus configuration
+    /// the network makes for observations of `obs_len` values every `period` seconds: its
+    /// sensor messages and the controller's read point. `emission` defaults to the counter
+    /// signal where the mapping names one (`has_counter`), else timestamps.
+    pub fn for_bus(
+        bus: &crate::can::BusConfig,
+        has_counter: bool,
+        obs_len: usize,
+        period: f64,
+        t0: Option<f64>,
+        emission: Option<Emission>,
+    ) -> DecodeConfig {
+        let sensors = bus
+            .nodes
+            .iter()
+            .flat_map(|n| n.frames.iter().map(move |f| (f.clone(), n.period_ticks)))
+            .collect();
+        let emission =
+            emission.unwrap_or(if has_counter { Emission::Counter } else { Emission::Timestamp });
+        DecodeConfig { sensors, obs_len, period, offset: bus.control_offset, t0, emission }
+    }
+}
+
 struct Pending {
     obs: Vec<f32>,
     got: Vec<bool>,

@@ -43,17 +43,19 @@ pub struct DbcNetwork {
 }
 
 impl DbcNetwork {
-    /// Reads `dbc` with the mapping `map` (default: `<dbc without .dbc>.map.toml` beside it).
+    /// The mapping file a DBC has when none is named: `<dbc without .dbc>.map.toml`.
+    pub fn default_map(dbc: &Path) -> std::path::PathBuf {
+        let stem = dbc.to_string_lossy();
+        std::path::PathBuf::from(format!("{}.map.toml", stem.strip_suffix(".dbc").unwrap_or(&stem)))
+    }
+
+    /// Reads `dbc` with the mapping `map` (default: [`DbcNetwork::default_map`]).
     pub fn load(dbc: &Path, map: Option<&Path>) -> Result<DbcNetwork, SimError> {
         let default_map;
         let map = match map {
             Some(m) => m,
             None => {
-                let stem = dbc.to_string_lossy();
-                default_map = std::path::PathBuf::from(format!(
-                    "{}.map.toml",
-                    stem.strip_suffix(".dbc").unwrap_or(&stem)
-                ));
+                default_map = DbcNetwork::default_map(dbc);
                 &default_map
             }
         };
@@ -62,6 +64,16 @@ impl DbcNetwork {
             dbc: dbc_parsed,
             map: map_parsed,
             source: format!("{} with {}", dbc.display(), map.display()),
+        })
+    }
+
+    /// Reads `dbc` alone: its message set, analysed without a mapping (no observation, no
+    /// controller; see [`crate::can::dbc::DbcMap::message_set_only`]).
+    pub fn load_message_set(dbc: &Path) -> Result<DbcNetwork, SimError> {
+        Ok(DbcNetwork {
+            dbc: crate::can::dbc::load_dbc(dbc)?,
+            map: crate::can::dbc::DbcMap::message_set_only(),
+            source: format!("{} (its message set, no mapping file)", dbc.display()),
         })
     }
 

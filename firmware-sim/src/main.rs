@@ -136,7 +136,8 @@ enum Command {
         /// the mapping file --map.
         #[arg(long)]
         dbc: Option<PathBuf>,
-        /// The DBC's mapping file (default: NET.map.toml beside NET.dbc).
+        /// The DBC's mapping file (default: NET.map.toml beside NET.dbc; without one, the
+        /// DBC's periodic messages are analysed alone, with no observation).
         #[arg(long, requires = "dbc")]
         map: Option<PathBuf>,
         /// Simulated seconds.
@@ -459,12 +460,32 @@ fn run(cli: Cli) -> Result<(), SimError> {
             // A bare TOML path is accepted as well as can:PATH.toml and presets.
             let spec =
                 if config.starts_with("can:") { config.clone() } else { format!("can:{config}") };
+            // A DBC without a mapping file (none named, none beside it) is analysed as a
+            // message set: its periodic messages, no observation.
+            let message_set = dbc.as_deref().is_some_and(|d| {
+                map.is_none() && !firmware_sim::delay::DbcNetwork::default_map(d).exists()
+            });
             let parsed = match &dbc {
+                Some(d) if message_set => DelaySpec::CanDbc(Box::new(
+                    firmware_sim::delay::DbcNetwork::load_message_set(d)?,
+                )),
                 Some(d) => DelaySpec::CanDbc(Box::new(firmware_sim::delay::DbcNetwork::load(
                     d,
                     map.as_deref(),
                 )?)),
                 None => DelaySpec::parse(&spec, u32::MAX)?,
+            };
+            let obs = if message_set {
+                println!(
+                    "no mapping file ({} does not exist): the DBC's message set alone, no observation",
+                    firmware_sim::delay::DbcNetwork::default_map(
+                        dbc.as_deref().unwrap_or(Path::new(""))
+                    )
+                    .display()
+                );
+                0
+            } else {
+                obs
             };
             let cfg = match parsed {
                 DelaySpec::Can(c) => *c,
@@ -543,17 +564,15 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         .map_err(|e| SimError::Blob(model.clone().unwrap_or_default(), e))?
                         .dims
                         .obs as usize;
-                    let cfg = net.bus_config(obs_len, period_ms * 1e-3)?;
-                    let sensors: Vec<(firmware_sim::can::signal::SensorFrameSpec, u64)> = cfg
-                        .nodes
-                        .iter()
-                        .flat_map(|n| n.frames.iter().map(move |f| (f.clone(), n.period_ticks)))
-                        .collect();
-                    let emission = emission.unwrap_or(if net.map.counter.is_some() {
-                        firmware_sim::candump::Emission::Counter
-                    } else {
-                        firmware_sim::candump::Emission::Timestamp
-                    });
+                    let cfg = firmware_sim::candump::DecodeConfig::for_bus(
+                        &net.bus_config(obs_len, period_ms * 1e-3)?,
+                        net.map.counter.is_some(),
+                        obs_len,
+                        period_ms * 1e-3,
+                        t0,
+                        emission,
+                    );
+                    let emission = cfg.emission;
                     if !path.is_file() {
                         let e = std::fs::metadata(path).err().unwrap_or_else(|| {
                             std::io::Error::new(
@@ -569,14 +588,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         firmware_sim::candump::frames_of(std::io::BufReader::new(file), path);
                     let decoder = firmware_sim::candump::Decoder::new(
                         frames,
-                        firmware_sim::candump::DecodeConfig {
-                            sensors,
-                            obs_len,
-                            period: period_ms * 1e-3,
-                            offset: cfg.control_offset,
-                            t0,
-                            emission,
-                        },
+                        cfg,
                         &path.display().to_string(),
                     )?;
                     let summary = decoder.summary();

@@ -362,6 +362,34 @@ bytes = 8
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
+/// A DBC without a mapping file is a message set: `bus --dbc NET.dbc` analyses every
+/// periodic message (the sensor ECUs' too, as plain traffic) with no observation and says
+/// so; a closed loop over it still needs the mapping and names the file it looked for.
+#[test]
+fn bus_analyses_a_dbc_without_a_mapping_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let nets = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+    std::fs::copy(nets.join("vehicle.dbc"), dir.path().join("net.dbc")).unwrap();
+    let o = sim(&["bus", "--dbc", "net.dbc", "--seconds", "1"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("no mapping file (net.map.toml does not exist)"), "{text}");
+    for (id, name) in [("0x050", "AirbagStatus"), ("0x130", "RearJoints"), ("0x18ff1001", "ChassisPose")] {
+        assert!(text.lines().any(|l| l.starts_with(id) && l.contains(name)), "{name}: {text}");
+    }
+    assert!(text.contains("skipped    DiagRequest"), "{text}");
+    assert!(!text.contains("sensor0") && !text.contains("0x100 "), "{text}");
+    // With the mapping beside it, the sensor messages carry the observation again.
+    std::fs::copy(nets.join("vehicle.map.toml"), dir.path().join("net.map.toml")).unwrap();
+    let o = sim(&["bus", "--dbc", "net.dbc", "--seconds", "1"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("no mapping file"), "{}", stdout(&o));
+    std::fs::remove_file(dir.path().join("net.map.toml")).unwrap();
+    let o = sim(&["run", "--delay", "can:net.dbc", "--episodes", "1"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("net.map.toml"), "{}", stderr(&o));
+}
+
 /// `nodes = []` means no sensor nodes: with `--obs 0` the report lists the configured
 /// messages only; with an observation to carry it is refused, saying why. Without `nodes`
 /// the three default sensor nodes carry it, as before.

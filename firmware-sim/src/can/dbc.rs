@@ -65,6 +65,28 @@ pub struct DbcMap {
     /// Deadlines of messages, microseconds (default: the period).
     #[serde(default)]
     pub deadline_us: BTreeMap<String, f64>,
+    /// No mapping file: the DBC's message set analysed on its own (`bus --dbc NET.dbc`),
+    /// with no observation and no controller. Never read from a file.
+    #[serde(skip)]
+    pub message_set_only: bool,
+}
+
+impl DbcMap {
+    /// The mapping of a DBC analysed without a mapping file: no observation signals, no
+    /// controller, the bus TOML's default settings. Every message with a cycle time is
+    /// periodic traffic.
+    pub fn message_set_only() -> DbcMap {
+        DbcMap {
+            observation: Vec::new(),
+            controller: Vec::new(),
+            counter: None,
+            bus: BusConfig { nodes: Vec::new(), ..BusConfig::default() },
+            phase_us: BTreeMap::new(),
+            mailboxes: BTreeMap::new(),
+            deadline_us: BTreeMap::new(),
+            message_set_only: true,
+        }
+    }
 }
 
 /// The shipped example network: HalfCheetah's 17 observations in six messages of three
@@ -116,6 +138,28 @@ pub fn parse(
     map_text: &str,
     map_name: &str,
 ) -> Result<(Dbc, DbcMap), SimError> {
+    let dbc = parse_dbc(dbc_text, dbc_name)?;
+    let map: DbcMap =
+        toml::from_str(map_text).map_err(|e| bad(map_name, e.message().replace('\n', ": ")))?;
+    // `[bus]` holds the bus settings; its nodes (the defaults unless the file lists some)
+    // and messages come from the DBC.
+    if map.bus.nodes != super::default_sensor_nodes(3, false) || !map.bus.messages.is_empty() {
+        return Err(bad(
+            map_name,
+            "[bus] may not list nodes or messages: they come from the DBC".into(),
+        ));
+    }
+    Ok((dbc, map))
+}
+
+/// Reads a DBC file alone, for its message set without a mapping
+/// ([`DbcMap::message_set_only`]).
+pub fn load_dbc(dbc: &Path) -> Result<Dbc, SimError> {
+    parse_dbc(&read_text(dbc)?, &dbc.display().to_string())
+}
+
+/// Parses DBC text (`dbc_name` names it in errors).
+pub fn parse_dbc(dbc_text: &str, dbc_name: &str) -> Result<Dbc, SimError> {
     // A UTF-8 byte-order mark is an editor's, not part of the DBC grammar.
     let dbc_text = dbc_text.strip_prefix('\u{feff}').unwrap_or(dbc_text);
     // The parser folds an identifier beyond 32 bits' extended flag + 29 bits into range
@@ -155,17 +199,7 @@ pub fn parse(
             .collect();
         bad(dbc_name, format!("not a DBC file: {line}"))
     })?;
-    let map: DbcMap =
-        toml::from_str(map_text).map_err(|e| bad(map_name, e.message().replace('\n', ": ")))?;
-    // `[bus]` holds the bus settings; its nodes (the defaults unless the file lists some)
-    // and messages come from the DBC.
-    if map.bus.nodes != super::default_sensor_nodes(3, false) || !map.bus.messages.is_empty() {
-        return Err(bad(
-            map_name,
-            "[bus] may not list nodes or messages: they come from the DBC".into(),
-        ));
-    }
-    Ok((dbc, map))
+    Ok(dbc)
 }
 
 /// Longest cycle time a message may have, ms (an hour).
@@ -289,7 +323,7 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
             ));
         }
     }
-    if map.controller.is_empty() {
+    if map.controller.is_empty() && !map.message_set_only {
         return Err(bad(
             what,
             "the mapping names no controller node (controller = [\"Node\"])".into(),
