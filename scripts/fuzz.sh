@@ -1,26 +1,48 @@
 #!/usr/bin/env bash
-# Coverage-guided fuzzing of filter-core (libFuzzer via cargo-fuzz) on the stable toolchain:
-# the blob loader and arbitrary filter call sequences. scripts/test.sh runs it for a few
-# seconds per target as a smoke test; run it longer by hand. A crash fails the script.
+# Coverage-guided fuzzing (libFuzzer via cargo-fuzz) on the stable toolchain:
+# - filter-core: the blob loader and arbitrary filter call sequences;
+# - firmware-sim: a candump log as replay reads and decodes it, and a DBC file with its
+#   mapping as the CAN import parses, checks and builds it;
+# - host-train: a sweep plan, expanded and written as a Slurm script.
+# scripts/test.sh runs it for a few seconds per target as a smoke test; run it longer by
+# hand. A crash fails the script.
 # Usage: scripts/fuzz.sh [SECONDS_PER_TARGET] (default 60).
 set -euo pipefail
-cd "$(dirname "$0")/../filter-core"
+root="$(cd "$(dirname "$0")/.." && pwd)"
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 secs="${1:-60}"
-mkdir -p fuzz/target
-for target in blob_parse filter_ops; do
-  # The corpus grows in fuzz/corpus (not committed); fuzz/seeds holds committed starting
-  # inputs (a valid f32 and a valid int8 blob), so every run reaches past the CRC at once.
-  corpora=("fuzz/corpus/$target")
-  mkdir -p "${corpora[0]}"
-  [ -d "fuzz/seeds/$target" ] && corpora+=("fuzz/seeds/$target")
-  # RUSTC_BOOTSTRAP lets cargo-fuzz pass its unstable flags to the stable compiler.
-  # --all-features: the filter's selftest paths too, as the workspace tests build it.
-  if ! RUSTC_BOOTSTRAP=1 cargo fuzz run --all-features --sanitizer none "$target" "${corpora[@]}" -- \
-      -max_total_time="$secs" -rss_limit_mb=2048 > "fuzz/target/fuzz-$target.log" 2>&1; then
-    tail -n 30 "fuzz/target/fuzz-$target.log"
-    echo "fuzz: $target failed (log: filter-core/fuzz/target/fuzz-$target.log)" >&2
-    exit 1
-  fi
-  tail -n 1 "fuzz/target/fuzz-$target.log"
-done
+# firmware-sim and host-train link MuJoCo; the fuzz binaries have no rpath to it.
+export LD_LIBRARY_PATH="$root/.deps/mujoco-lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+
+# crate folder, cargo-fuzz features, targets
+fuzz_crate() {
+  local crate="$1" features="$2"
+  shift 2
+  cd "$root/$crate"
+  # firmware-sim and host-train share one target folder: host-train's build reuses
+  # firmware-sim's instrumented artifacts instead of compiling them twice.
+  local target_dir="$root/$crate/fuzz/target"
+  [ "$crate" = filter-core ] || target_dir="$root/target/fuzz"
+  mkdir -p fuzz/target
+  for target in "$@"; do
+    # The corpus grows in fuzz/corpus (not committed); fuzz/seeds holds committed starting
+    # inputs (valid blobs, logs, networks, plans), so every run starts past the easy errors.
+    local corpora=("fuzz/corpus/$target")
+    mkdir -p "${corpora[0]}"
+    [ -d "fuzz/seeds/$target" ] && corpora+=("fuzz/seeds/$target")
+    # RUSTC_BOOTSTRAP lets cargo-fuzz pass its unstable flags to the stable compiler.
+    if ! RUSTC_BOOTSTRAP=1 cargo fuzz run $features --sanitizer none --target-dir "$target_dir" \
+        "$target" "${corpora[@]}" -- -max_total_time="$secs" -rss_limit_mb=2048 \
+        > "fuzz/target/fuzz-$target.log" 2>&1; then
+      tail -n 30 "fuzz/target/fuzz-$target.log"
+      echo "fuzz: $target failed (log: $crate/fuzz/target/fuzz-$target.log)" >&2
+      exit 1
+    fi
+    echo "$crate/$target: $(tail -n 1 "fuzz/target/fuzz-$target.log")"
+  done
+}
+
+# --all-features: the filter's selftest paths too, as the workspace tests build it.
+fuzz_crate filter-core --all-features blob_parse filter_ops
+fuzz_crate firmware-sim "" candump_log dbc_import
+fuzz_crate host-train "" plan_parse
