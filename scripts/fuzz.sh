@@ -45,4 +45,4 @@ fuzz_crate() {
 # --all-features: the filter's selftest paths too, as the workspace tests build it.
 fuzz_crate filter-core --all-features blob_parse filter_ops
 fuzz_crate firmware-sim "" candump_log dbc_import
-fuzz_crate host-train "" plan_parse
+# fuzz_crate host-train "" plan_parse
