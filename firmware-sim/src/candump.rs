@@ -358,7 +358,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
             && !(t0.is_finite() && (0.0..=MAX_TIMESTAMP).contains(&t0))
         {
             return Err(SimError::BadInput(format!(
-                "--t0 {t0}: the time of tick 0 is a log timestamp, 0 to {MAX_TIMESTAMP} s"
+                "--t0 {t0:e}: the time of tick 0 is a log timestamp, 0 to {MAX_TIMESTAMP} s"
             )));
         }
         Ok(Decoder {

@@ -97,7 +97,7 @@ fn bad_candump_inputs_are_refused_with_one_line() {
         ("signed timestamp", format!("(-1.000000) {rest}\n"), vec![], "not a timestamp"),
         ("t0 nan", text.clone(), vec!["--t0", "nan"], "--t0 NaN"),
         ("t0 inf", text.clone(), vec!["--t0", "inf"], "--t0 inf"),
-        ("t0 negative", text.clone(), vec!["--t0=-1e300"], "--t0 -1"),
+        ("t0 negative", text.clone(), vec!["--t0=-1e300"], "--t0 -1e300: the time of tick 0"),
         ("t0 after a frame", text.clone(), vec!["--t0", "1.0"], "is before --t0"),
         ("frame far out", with(&format!("(100000.000000) {rest}")), vec![], "at most 1000000"),
         ("empty log", String::new(), vec![], "no CAN frames"),

@@ -374,7 +374,9 @@ fn bus_analyses_a_dbc_without_a_mapping_file() {
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
     assert!(text.contains("no mapping file (net.map.toml does not exist)"), "{text}");
-    for (id, name) in [("0x050", "AirbagStatus"), ("0x130", "RearJoints"), ("0x18ff1001", "ChassisPose")] {
+    for (id, name) in
+        [("0x050", "AirbagStatus"), ("0x130", "RearJoints"), ("0x18ff1001", "ChassisPose")]
+    {
         assert!(text.lines().any(|l| l.starts_with(id) && l.contains(name)), "{name}: {text}");
     }
     assert!(text.contains("skipped    DiagRequest"), "{text}");

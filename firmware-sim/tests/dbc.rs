@@ -528,4 +528,10 @@ fn dbc_and_mapping_semantics_are_checked() {
     // A parser diagnostic is one printable line, whatever bytes the file holds.
     let e = cfg("\u{0}\u{1}BO_ garbage\nmore\n", map).unwrap_err();
     assert!(e.contains("not a DBC file") && !e.contains('\n') && !e.contains('\u{0}'), "{e}");
+    let e = cfg("\u{1}BO_ garbage\nmore\n", map).unwrap_err();
+    assert!(e.contains("not a DBC file") && !e.contains('\n') && !e.contains('\u{1}'), "{e}");
+    // A UTF-16 file (NUL beside every ASCII letter) is named as such.
+    let utf16: String = dbc.chars().flat_map(|c| [c, '\0']).collect();
+    let e = cfg(&utf16, map).unwrap_err();
+    assert!(e.contains("a NUL byte at offset 1 (UTF-16?"), "{e}");
 }

@@ -160,6 +160,15 @@ pub fn load_dbc(dbc: &Path) -> Result<Dbc, SimError> {
 
 /// Parses DBC text (`dbc_name` names it in errors).
 pub fn parse_dbc(dbc_text: &str, dbc_name: &str) -> Result<Dbc, SimError> {
+    // UTF-16 (what some Windows tools save) puts a NUL byte beside every ASCII letter.
+    if let Some(at) = dbc_text.find('\0') {
+        return Err(bad(
+            dbc_name,
+            format!(
+                "not a DBC file: a NUL byte at offset {at} (UTF-16? save the DBC as UTF-8 or cp1252)"
+            ),
+        ));
+    }
     // A UTF-8 byte-order mark is an editor's, not part of the DBC grammar.
     let dbc_text = dbc_text.strip_prefix('\u{feff}').unwrap_or(dbc_text);
     // The parser folds an identifier beyond 32 bits' extended flag + 29 bits into range
