@@ -530,6 +530,17 @@ fn dbc_and_mapping_semantics_are_checked() {
     assert!(e.contains("not a DBC file") && !e.contains('\n') && !e.contains('\u{0}'), "{e}");
     let e = cfg("\u{1}BO_ garbage\nmore\n", map).unwrap_err();
     assert!(e.contains("not a DBC file") && !e.contains('\n') && !e.contains('\u{1}'), "{e}");
+    // More messages than one bus carries: refused before any per-message work.
+    let many: String = (0..2049)
+        .map(|i| {
+            format!(
+                "BO_ {} Extra{i}: 8 PowerECU\n SG_ V : 0|8@1+ (1,0) [0|255] \"\" Controller\n",
+                0x8001_0000u32 + i
+            )
+        })
+        .collect();
+    let e = cfg(&dbc.replacen("BO_ ", &format!("{many}\nBO_ "), 1), map).unwrap_err();
+    assert!(e.contains("2058 messages; one network has at most 2048"), "{e}");
     // A UTF-16 file (NUL beside every ASCII letter) is named as such.
     let utf16: String = dbc.chars().flat_map(|c| [c, '\0']).collect();
     let e = cfg(&utf16, map).unwrap_err();

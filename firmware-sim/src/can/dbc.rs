@@ -123,8 +123,28 @@ pub fn load(dbc: &Path, map: &Path) -> Result<(Dbc, DbcMap), SimError> {
     parse(&text, &dbc.display().to_string(), &map_text, &map.display().to_string())
 }
 
+/// Largest DBC or mapping file read (vehicle-wide DBCs reach a few MB).
+pub const MAX_FILE_BYTES: u64 = 16 << 20;
+/// Most messages a DBC network may have: a bus of 11-bit IDs has 2,048; more is several
+/// networks in one file (and each message costs the analysis a few milliseconds).
+pub const MAX_MESSAGES: usize = 2048;
+
 fn read_text(p: &Path) -> Result<String, SimError> {
-    let bytes = std::fs::read(p).map_err(|e| SimError::Io(p.to_path_buf(), e))?;
+    use std::io::Read;
+    let io = |e| SimError::Io(p.to_path_buf(), e);
+    let file = std::fs::File::open(p).map_err(io)?;
+    let mut bytes = Vec::new();
+    // A device such as /dev/zero has no length: read one byte past the limit to tell.
+    file.take(MAX_FILE_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > MAX_FILE_BYTES {
+        return Err(bad(
+            &p.display().to_string(),
+            format!(
+                "larger than {} MiB: not a DBC or mapping file of one network",
+                MAX_FILE_BYTES >> 20
+            ),
+        ));
+    }
     // DBC files are often cp1252; comments may hold non-UTF-8 bytes that nothing here uses.
     Ok(String::from_utf8(bytes).unwrap_or_else(|e| {
         e.into_bytes().iter().map(|&b| if b.is_ascii() { b as char } else { '?' }).collect()
@@ -242,6 +262,15 @@ fn signal_bits(s: &can_dbc::Signal) -> Vec<u32> {
 /// milliseconds, senders the DBC does not declare, a controller that also sends sensor data,
 /// a counter the sensor messages do not have, and mapping numbers outside their ranges.
 fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(), SimError> {
+    if dbc.messages.len() > MAX_MESSAGES {
+        return Err(bad(
+            what,
+            format!(
+                "{} messages; one network has at most {MAX_MESSAGES} (split the DBC per bus)",
+                dbc.messages.len()
+            ),
+        ));
+    }
     let declared = |n: &str| dbc.nodes.iter().any(|d| d.0 == n);
     let sensor_messages: Vec<&str> =
         map.observation.iter().filter_map(|p| p.split_once('.').map(|(m, _)| m)).collect();
