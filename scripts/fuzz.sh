@@ -22,7 +22,12 @@ fuzz_crate() {
   # firmware-sim and host-train share one target folder: host-train's build reuses
   # firmware-sim's instrumented artifacts instead of compiling them twice.
   local target_dir="$root/$crate/fuzz/target"
-  [ "$crate" = filter-core ] || target_dir="$root/target/fuzz"
+  if [ "$crate" != filter-core ]; then
+    target_dir="$root/target/fuzz"
+    # The workspace's lock file: the same dependency versions the tests use, and the same
+    # for both crates, so the shared target folder holds one build of each.
+    cp "$root/Cargo.lock" fuzz/Cargo.lock
+  fi
   mkdir -p fuzz/target
   for target in "$@"; do
     # The corpus grows in fuzz/corpus (not committed); fuzz/seeds holds committed starting
@@ -45,4 +50,4 @@ fuzz_crate() {
 # --all-features: the filter's selftest paths too, as the workspace tests build it.
 fuzz_crate filter-core --all-features blob_parse filter_ops
 fuzz_crate firmware-sim "" candump_log dbc_import
-# fuzz_crate host-train "" plan_parse
+fuzz_crate host-train "" plan_parse
