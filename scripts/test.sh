@@ -15,7 +15,8 @@ cargo clippy --workspace --all-targets --all-features -- -D warnings
 echo "== cargo test"
 cargo test --workspace --all-features
 
-# A short coverage-guided fuzz of the blob parser and of filter call sequences (step budgets
-# included): libFuzzer through cargo-fuzz, FUZZ_SECONDS per target (default 10).
+# A short coverage-guided fuzz of the blob parser, filter call sequences (step budgets
+# included), candump logs, DBC networks and sweep plans: libFuzzer through cargo-fuzz,
+# FUZZ_SECONDS per target (default 10).
 echo "== fuzz smoke (cargo fuzz, ${FUZZ_SECONDS:-10} s per target)"
 scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
