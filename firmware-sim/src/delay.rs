@@ -2,18 +2,14 @@
 //! an emitted observation into arrivals at later ticks.
 //!
 //! Specs: `fixed:N`, `uniform:A:B` (i.i.d. on A..=B), `gauss:MU:SIGMA` (i.i.d., rounded,
-//! truncated to [0, D]), and the CAN bus: `can:PATH.toml` or a preset
-//! `can:RATE[:opt...]` with RATE `125k`, `250k`, `500k` or `1m` and options `load=F`
-//! (background load), `ber=F` (bit error rate), `drop=F` (frame drop probability), `fd`
-//! (CAN FD, 64-byte payloads), `data=RATE` (FD data rate), `mb=N` (mailboxes per node),
-//! `fifo` (FIFO mailboxes), `offset=F` (when in the period the controller reads), `ext`
-//! (29-bit IDs).
+//! truncated to [0, D]), and the CAN bus, `can:...`, whose grammar (presets, bus TOML
+//! files, DBC networks) is [`crate::can::preset`]'s.
 
+use crate::can::preset::{CanSpec, PresetError};
 use crate::can::{BusConfig, CanBus};
 use crate::error::SimError;
 use crate::rng::SimRng;
 use std::collections::BTreeMap;
-use std::path::Path;
 
 /// A parsed delay model.
 #[derive(Clone, Debug, PartialEq)]
@@ -29,86 +25,6 @@ pub enum DelaySpec {
     /// The simulated CAN bus carrying a DBC network; the bus configuration is built when the
     /// task's observation size and control period are known ([`DbcNetwork::bus_config`]).
     CanDbc(Box<DbcNetwork>),
-}
-
-/// A DBC network and its mapping, as given to `can:NET.dbc`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DbcNetwork {
-    /// The parsed DBC.
-    pub dbc: can_dbc::Dbc,
-    /// The mapping.
-    pub map: crate::can::dbc::DbcMap,
-    /// The files (for reports): `net.dbc with net.map.toml`.
-    pub source: String,
-}
-
-impl DbcNetwork {
-    /// The mapping file a DBC has when none is named: `<dbc without .dbc>.map.toml`.
-    pub fn default_map(dbc: &Path) -> std::path::PathBuf {
-        let stem = dbc.to_string_lossy();
-        std::path::PathBuf::from(format!("{}.map.toml", stem.strip_suffix(".dbc").unwrap_or(&stem)))
-    }
-
-    /// Reads `dbc` with the mapping `map` (default: [`DbcNetwork::default_map`]).
-    pub fn load(dbc: &Path, map: Option<&Path>) -> Result<DbcNetwork, SimError> {
-        let default_map;
-        let map = match map {
-            Some(m) => m,
-            None => {
-                default_map = DbcNetwork::default_map(dbc);
-                &default_map
-            }
-        };
-        let (dbc_parsed, map_parsed) = crate::can::dbc::load(dbc, map)?;
-        Ok(DbcNetwork {
-            dbc: dbc_parsed,
-            map: map_parsed,
-            source: format!("{} with {}", dbc.display(), map.display()),
-        })
-    }
-
-    /// Reads `dbc` alone: its message set, analysed without a mapping (no observation, no
-    /// controller; see [`crate::can::dbc::DbcMap::message_set_only`]).
-    pub fn load_message_set(dbc: &Path) -> Result<DbcNetwork, SimError> {
-        Ok(DbcNetwork {
-            dbc: crate::can::dbc::load_dbc(dbc)?,
-            map: crate::can::dbc::DbcMap::message_set_only(),
-            source: format!("{} (its message set, no mapping file)", dbc.display()),
-        })
-    }
-
-    /// The shipped HalfCheetah example network (`firmware-sim/networks/half-cheetah.dbc`).
-    pub fn example_half_cheetah() -> Result<DbcNetwork, SimError> {
-        let (dbc, map) = crate::can::dbc::parse(
-            crate::can::dbc::EXAMPLE_HALF_CHEETAH_DBC,
-            "half-cheetah.dbc",
-            crate::can::dbc::EXAMPLE_HALF_CHEETAH_MAP,
-            "half-cheetah.map.toml",
-        )?;
-        Ok(DbcNetwork {
-            dbc,
-            map,
-            source: "the built-in example network half-cheetah.dbc with half-cheetah.map.toml"
-                .into(),
-        })
-    }
-
-    /// The bus configuration for observations of `obs_len` components every `period` seconds.
-    pub fn bus_config(&self, obs_len: usize, period: f64) -> Result<BusConfig, SimError> {
-        crate::can::dbc::bus_config(&self.dbc, &self.map, obs_len, period, &self.source)
-    }
-}
-
-fn parse_rate(s: &str) -> Option<f64> {
-    let s = s.to_ascii_lowercase();
-    let (num, mul) = if let Some(n) = s.strip_suffix('k') {
-        (n, 1e3)
-    } else if let Some(n) = s.strip_suffix('m') {
-        (n, 1e6)
-    } else {
-        (s.as_str(), 1.0)
-    };
-    num.parse::<f64>().ok().map(|v| v * mul)
 }
 
 impl DelaySpec {
@@ -152,78 +68,20 @@ impl DelaySpec {
                 Ok(DelaySpec::Gauss(mu, sigma))
             }
             ["can", rest @ ..] if !rest.is_empty() => {
-                let joined = rest.join(":");
-                if joined == "example-half-cheetah" {
-                    return Ok(DelaySpec::CanDbc(Box::new(DbcNetwork::example_half_cheetah()?)));
+                match crate::can::preset::parse(&rest.join(":")) {
+                    Ok(CanSpec::Bus(cfg)) => Ok(DelaySpec::Can(cfg)),
+                    Ok(CanSpec::Dbc(net)) => Ok(DelaySpec::CanDbc(net)),
+                    Err(PresetError::Spec(why)) => Err(bad(&why)),
+                    Err(PresetError::Input(e)) => Err(e),
                 }
-                // `NET.dbc` or `NET.DBC` (file names keep their case), optionally `:map=FILE`.
-                let lower = joined.to_ascii_lowercase();
-                let dbc_map = lower
-                    .find(".dbc:map=")
-                    .map(|at| (joined[..at + 4].to_string(), Some(joined[at + 9..].to_string())));
-                if let Some((dbc, map)) =
-                    dbc_map.or_else(|| lower.ends_with(".dbc").then(|| (joined.clone(), None)))
-                {
-                    if map.as_deref() == Some("") {
-                        return Err(bad("`:map=` names no file (can:NET.dbc:map=NET.map.toml)"));
-                    }
-                    let net = DbcNetwork::load(Path::new(&dbc), map.as_deref().map(Path::new))?;
-                    return Ok(DelaySpec::CanDbc(Box::new(net)));
-                }
-                if joined.ends_with(".toml") {
-                    let path = Path::new(&joined);
-                    let text = std::fs::read_to_string(path)
-                        .map_err(|e| SimError::Io(path.to_path_buf(), e))?;
-                    let cfg: BusConfig = toml::from_str(&text).map_err(|e| {
-                        SimError::BadInput(format!("{}: {}", path.display(), e.message()))
-                    })?;
-                    cfg.validate()?;
-                    return Ok(DelaySpec::Can(Box::new(cfg)));
-                }
-                let mut cfg = BusConfig {
-                    bitrate: parse_rate(rest[0]).ok_or_else(|| bad("unknown bit rate"))?,
-                    ..BusConfig::default()
-                };
-                let mut seen = std::collections::BTreeSet::new();
-                for opt in &rest[1..] {
-                    let key = opt.split_once('=').map_or(*opt, |(k, _)| k);
-                    if !seen.insert(key) {
-                        return Err(bad(&format!("CAN option `{key}` given twice")));
-                    }
-                    match opt.split_once('=') {
-                        Some(("load", v)) => cfg.background_load = float(v)?,
-                        Some(("ber", v)) => cfg.bit_error_rate = float(v)?,
-                        Some(("drop", v)) => cfg.drop_probability = float(v)?,
-                        Some(("data", v)) => {
-                            cfg.data_bitrate =
-                                parse_rate(v).ok_or_else(|| bad("unknown data rate"))?
-                        }
-                        Some(("mb", v)) => {
-                            let n = int(v)? as usize;
-                            cfg.nodes = default_nodes(n, false);
-                        }
-                        Some(("offset", v)) => cfg.control_offset = float(v)?,
-                        Some(("payload", v)) => cfg.payload_bytes = int(v)? as usize,
-                        None if *opt == "fd" => {
-                            cfg.fd = true;
-                            cfg.payload_bytes = 64;
-                        }
-                        None if *opt == "fifo" => {
-                            let mb = cfg.nodes.first().map_or(3, |n| n.mailboxes);
-                            cfg.nodes = default_nodes(mb, true);
-                        }
-                        None if *opt == "ext" => cfg.extended_ids = true,
-                        _ => return Err(bad(&format!("unknown CAN option `{opt}`"))),
-                    }
-                }
-                cfg.validate().map_err(|e| bad(&e.to_string()))?;
-                Ok(DelaySpec::Can(Box::new(cfg)))
             }
             _ => Err(bad("unknown delay model")),
         }
     }
 }
 
+/// A DBC network and its mapping ([`crate::can::dbc::DbcNetwork`]), as `can:NET.dbc` gives it.
+pub use crate::can::dbc::DbcNetwork;
 /// The default three sensor nodes with `mailboxes` each ([`crate::can::default_sensor_nodes`]).
 pub use crate::can::default_sensor_nodes as default_nodes;
 

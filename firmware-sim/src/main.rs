@@ -457,44 +457,38 @@ fn run(cli: Cli) -> Result<(), SimError> {
                     "--period-ms must be in 0.1..=10000 and --obs in 0..=64".into(),
                 ));
             }
-            // A bare TOML path is accepted as well as can:PATH.toml and presets.
-            let spec =
-                if config.starts_with("can:") { config.clone() } else { format!("can:{config}") };
+            use firmware_sim::can::dbc::DbcNetwork;
+            use firmware_sim::can::preset::{self, CanSpec, PresetError};
             // A DBC without a mapping file (none named, none beside it) is analysed as a
             // message set: its periodic messages, no observation.
-            let message_set = dbc.as_deref().is_some_and(|d| {
-                map.is_none() && !firmware_sim::delay::DbcNetwork::default_map(d).exists()
-            });
-            let parsed = match &dbc {
-                Some(d) if message_set => DelaySpec::CanDbc(Box::new(
-                    firmware_sim::delay::DbcNetwork::load_message_set(d)?,
-                )),
-                Some(d) => DelaySpec::CanDbc(Box::new(firmware_sim::delay::DbcNetwork::load(
-                    d,
-                    map.as_deref(),
-                )?)),
-                None => DelaySpec::parse(&spec, u32::MAX)?,
+            let message_set = dbc
+                .as_deref()
+                .is_some_and(|d| map.is_none() && !DbcNetwork::default_map(d).exists());
+            let network = match &dbc {
+                Some(d) if message_set => CanSpec::Dbc(Box::new(DbcNetwork::load_message_set(d)?)),
+                Some(d) => CanSpec::Dbc(Box::new(DbcNetwork::load(d, map.as_deref())?)),
+                // `--config` is what follows `can:` in a delay spec; the prefix is optional.
+                None => preset::parse(config.strip_prefix("can:").unwrap_or(&config)).map_err(
+                    |e| match e {
+                        PresetError::Input(e) => e,
+                        why => SimError::BadInput(format!(
+                            "--config `{config}`: {why}; a bus is a preset RATE[:opt...], a bus TOML file or a DBC network (see --help)"
+                        )),
+                    },
+                )?,
             };
             let obs = if message_set {
                 println!(
                     "no mapping file ({} does not exist): the DBC's message set alone, no observation",
-                    firmware_sim::delay::DbcNetwork::default_map(
-                        dbc.as_deref().unwrap_or(Path::new(""))
-                    )
-                    .display()
+                    DbcNetwork::default_map(dbc.as_deref().unwrap_or(Path::new(""))).display()
                 );
                 0
             } else {
                 obs
             };
-            let cfg = match parsed {
-                DelaySpec::Can(c) => *c,
-                DelaySpec::CanDbc(net) => net.bus_config(obs, period_ms * 1e-3)?,
-                _ => {
-                    return Err(SimError::BadInput(format!(
-                        "--config `{config}` is not a CAN bus (use a .toml file or can:...)"
-                    )));
-                }
+            let cfg = match network {
+                CanSpec::Bus(c) => *c,
+                CanSpec::Dbc(net) => net.bus_config(obs, period_ms * 1e-3)?,
             };
             if !(seconds > 0.0 && seconds <= MAX_BUS_SECONDS) {
                 return Err(SimError::BadInput(format!(
@@ -559,7 +553,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         ));
                     }
                     let dbc = dbc.as_deref().expect("clap requires --dbc with --candump");
-                    let net = firmware_sim::delay::DbcNetwork::load(dbc, map.as_deref())?;
+                    let net = firmware_sim::can::dbc::DbcNetwork::load(dbc, map.as_deref())?;
                     let obs_len = filter_core::Weights::parse(&blob)
                         .map_err(|e| SimError::Blob(model.clone().unwrap_or_default(), e))?
                         .dims

@@ -4,7 +4,7 @@
 //! or decode, never panic, and never allocate by what a timestamp says.
 #![no_main]
 use firmware_sim::candump::{DecodeConfig, Decoder, Emission, frames_of, parse_line};
-use firmware_sim::delay::DbcNetwork;
+use firmware_sim::can::dbc::DbcNetwork;
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;
 use std::sync::OnceLock;

@@ -96,6 +96,74 @@ pub const EXAMPLE_HALF_CHEETAH_DBC: &str = include_str!("../../networks/half-che
 /// Its mapping file.
 pub const EXAMPLE_HALF_CHEETAH_MAP: &str = include_str!("../../networks/half-cheetah.map.toml");
 
+/// A DBC network and its mapping, as given to `can:NET.dbc`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DbcNetwork {
+    /// The parsed DBC.
+    pub dbc: can_dbc::Dbc,
+    /// The mapping.
+    pub map: DbcMap,
+    /// The files (for reports): `net.dbc with net.map.toml`.
+    pub source: String,
+}
+
+impl DbcNetwork {
+    /// The mapping file a DBC has when none is named: `<dbc without .dbc>.map.toml`.
+    pub fn default_map(dbc: &Path) -> std::path::PathBuf {
+        let stem = dbc.to_string_lossy();
+        std::path::PathBuf::from(format!("{}.map.toml", stem.strip_suffix(".dbc").unwrap_or(&stem)))
+    }
+
+    /// Reads `dbc` with the mapping `map` (default: [`DbcNetwork::default_map`]).
+    pub fn load(dbc: &Path, map: Option<&Path>) -> Result<DbcNetwork, SimError> {
+        let default_map;
+        let map = match map {
+            Some(m) => m,
+            None => {
+                default_map = DbcNetwork::default_map(dbc);
+                &default_map
+            }
+        };
+        let (dbc_parsed, map_parsed) = load(dbc, map)?;
+        Ok(DbcNetwork {
+            dbc: dbc_parsed,
+            map: map_parsed,
+            source: format!("{} with {}", dbc.display(), map.display()),
+        })
+    }
+
+    /// Reads `dbc` alone: its message set, analysed without a mapping (no observation, no
+    /// controller; see [`DbcMap::message_set_only`]).
+    pub fn load_message_set(dbc: &Path) -> Result<DbcNetwork, SimError> {
+        Ok(DbcNetwork {
+            dbc: load_dbc(dbc)?,
+            map: DbcMap::message_set_only(),
+            source: format!("{} (its message set, no mapping file)", dbc.display()),
+        })
+    }
+
+    /// The shipped HalfCheetah example network (`firmware-sim/networks/half-cheetah.dbc`).
+    pub fn example_half_cheetah() -> Result<DbcNetwork, SimError> {
+        let (dbc, map) = parse(
+            EXAMPLE_HALF_CHEETAH_DBC,
+            "half-cheetah.dbc",
+            EXAMPLE_HALF_CHEETAH_MAP,
+            "half-cheetah.map.toml",
+        )?;
+        Ok(DbcNetwork {
+            dbc,
+            map,
+            source: "the built-in example network half-cheetah.dbc with half-cheetah.map.toml"
+                .into(),
+        })
+    }
+
+    /// The bus configuration for observations of `obs_len` components every `period` seconds.
+    pub fn bus_config(&self, obs_len: usize, period: f64) -> Result<BusConfig, SimError> {
+        bus_config(&self.dbc, &self.map, obs_len, period, &self.source)
+    }
+}
+
 fn bad(what: &str, m: String) -> SimError {
     SimError::BadInput(format!("{what}: {m}"))
 }

@@ -1,11 +1,13 @@
 //! The CAN-like bus: its configuration ([`config`]), exact frame timing ([`frame`]), the
 //! discrete-event bus ([`bus`]), and the classic worst-case response-time analysis it is
-//! checked against ([`rta`]), signals as DBC files encode them ([`signal`]) and DBC networks
-//! imported as bus configurations ([`dbc`]).
+//! checked against ([`rta`]), signals as DBC files encode them ([`signal`]), DBC networks
+//! imported as bus configurations ([`dbc`]), and the `can:...` spec grammar that names a bus
+//! ([`preset`]).
 pub mod bus;
 pub mod config;
 pub mod dbc;
 pub mod frame;
+pub mod preset;
 pub mod rta;
 pub mod signal;
 
