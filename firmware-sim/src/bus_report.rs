@@ -9,7 +9,7 @@
 //! counter) and bus-wide load, errors, drops and reorderings.
 
 use crate::can::bus::{BusCounters, NodeStats};
-use crate::can::frame::{classic_worst_case_bits, fd_frame_bits};
+use crate::can::frame::classic_worst_case_bits;
 use crate::can::rta::{RtaMessage, response_times};
 use crate::can::{BusConfig, CanBus};
 use crate::rng::SimRng;
@@ -107,8 +107,8 @@ pub fn analyse(
             let worst = crate::can::bus::worst_payload(&config, id, bytes);
             // FD: the exact frame of the most-stuffed payload (the analysis of classic CAN's
             // bit formula does not carry over to FD).
-            let f = fd_frame_bits(id.id, id.extended, &worst, config.data_bitrate > config.bitrate);
-            f.seconds(config.bitrate, config.data_bitrate)
+            let timing = config.timing();
+            timing.seconds(timing.frame_bits(id, &worst))
         } else {
             classic_worst_case_bits(id.extended, bytes as u32) as f64 * tau
         }

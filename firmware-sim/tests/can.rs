@@ -184,7 +184,7 @@ fn exact_analysis(cfg: &BusConfig, rta: &[RtaMessage]) -> Vec<Option<f64>> {
         .map(|(m, msg)| {
             let id = CanId::new(msg.id, false);
             let payload = firmware_sim::can::bus::worst_payload(cfg, id, msg.bytes);
-            RtaMessage { c: cfg.seconds(cfg.frame_bits(id, &payload)), ..*m }
+            RtaMessage { c: cfg.timing().seconds(cfg.timing().frame_bits(id, &payload)), ..*m }
         })
         .collect();
     response_times(&exact, 1.0 / cfg.bitrate, 1.0)
@@ -401,7 +401,7 @@ fn base_ids_win_arbitration_over_extended_ids_with_the_same_first_bits() {
     let worst = |id: CanId| {
         stats.iter().find(|s| s.id == id).unwrap().response.iter().copied().fold(0.0, f64::max)
     };
-    let c = |id: CanId| cfg.seconds(cfg.frame_bits(id, &[0; 8]));
+    let c = |id: CanId| cfg.timing().seconds(cfg.timing().frame_bits(id, &[0; 8]));
     assert!(worst(base) < c(base) + c(ext), "the base frame never waits for the extended one");
     assert!(worst(ext) > c(base), "the extended frame waits for the base one");
     // Without the per-message flag, 0x03000010 does not fit 11 bits: refused with the reason.

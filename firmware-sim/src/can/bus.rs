@@ -31,6 +31,7 @@ use std::collections::{BTreeMap, VecDeque};
 /// case for timing that real data can reach (the Davis formula is an upper bound on it).
 pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     const BEAM: usize = 48;
+    let timing = config.timing();
     let mut beam: Vec<Vec<u8>> = vec![Vec::new()];
     for j in 0..len {
         // Candidates as (score, prefix, byte), ranked by score, then by the candidate's bytes
@@ -43,11 +44,11 @@ pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
             rank[i] = r;
         }
         for (i, prefix) in beam.iter().enumerate() {
-            if config.fd {
+            if timing.fd {
                 for v in 0..=255u8 {
                     let mut cand = prefix.clone();
                     cand.push(v);
-                    next.push((config.frame_bits(id, &cand).stuff, rank[i], v));
+                    next.push((timing.frame_bits(id, &cand).stuff, rank[i], v));
                 }
             } else {
                 // The stuffing of the bits so far (SOF .. this byte, the DLC of a candidate
@@ -79,7 +80,7 @@ pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     }
     // The DLC differs for prefixes, so rank the complete candidates again.
     beam.into_iter()
-        .max_by_key(|p| (config.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
+        .max_by_key(|p| (timing.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
         .unwrap_or_default()
 }
 
@@ -124,8 +125,9 @@ pub fn background_period(config: &BusConfig, k: usize) -> f64 {
     let mult = |i: usize| BACKGROUND_MULTIPLIERS[i % BACKGROUND_MULTIPLIERS.len()];
     let weight_sum: f64 = (0..m).map(|i| 1.0 / mult(i)).sum();
     let share = config.background_load * (1.0 / mult(k)) / weight_sum;
+    let timing = config.timing();
     let frame =
-        config.seconds(config.frame_bits(CanId::new(0x2AA, config.extended_ids), &[0x55; 8]));
+        timing.seconds(timing.frame_bits(CanId::new(0x2AA, config.extended_ids), &[0x55; 8]));
     frame / share
 }
 
@@ -678,9 +680,10 @@ impl CanBus {
 
     fn transmit(&mut self, ni: usize, mi: usize) {
         let frame = self.nodes[ni].mailboxes[mi].clone();
-        let bits = self.config.frame_bits(frame.id, &frame.bytes);
+        let timing = self.config.timing();
+        let bits = timing.frame_bits(frame.id, &frame.bytes);
         let total_bits = bits.nominal + bits.data;
-        let duration = self.config.seconds(bits);
+        let duration = timing.seconds(bits);
         let p_err = 1.0 - (1.0 - self.config.bit_error_rate).powi(total_bits as i32);
         let start = self.now;
         if self.config.bit_error_rate > 0.0 && self.rng.chance(p_err) {
@@ -865,7 +868,7 @@ mod tests {
             beam = next.into_iter().map(|(_, p)| p).collect();
         }
         beam.into_iter()
-            .max_by_key(|p| (config.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
+            .max_by_key(|p| (config.timing().frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
             .unwrap_or_default()
     }
 

@@ -2,7 +2,7 @@
 //! sensor nodes and other ECUs' messages (a TOML file or a preset), and its validation:
 //! every range checked, every ID unique and within the 11- or 29-bit space.
 
-use super::frame::{CanId, FrameBits, classic_frame_bits, fd_frame_bits, fd_length};
+use super::frame::{BitTiming, CanId, fd_length};
 use super::signal::SensorFrameSpec;
 use crate::error::SimError;
 use serde::{Deserialize, Serialize};
@@ -340,17 +340,8 @@ impl BusConfig {
         Ok(())
     }
 
-    /// Exact bits of a frame with this ID and payload under this configuration.
-    pub fn frame_bits(&self, id: CanId, data: &[u8]) -> FrameBits {
-        if self.fd {
-            fd_frame_bits(id.id, id.extended, data, self.data_bitrate > self.bitrate)
-        } else {
-            classic_frame_bits(id.id, id.extended, data)
-        }
-    }
-
-    /// Duration of a frame under this configuration's bit rates.
-    pub fn seconds(&self, bits: FrameBits) -> f64 {
-        bits.seconds(self.bitrate, self.data_bitrate)
+    /// How this bus times its frames ([`BitTiming::frame_bits`], [`BitTiming::seconds`]).
+    pub fn timing(&self) -> BitTiming {
+        BitTiming { fd: self.fd, nominal_rate: self.bitrate, data_rate: self.data_bitrate }
     }
 }

@@ -29,6 +29,35 @@ impl FrameBits {
     }
 }
 
+/// How a bus times its frames: classic or FD, and the bit rates. Everything a frame's
+/// length and duration depend on besides its ID and payload (a bus configuration hands it
+/// out once: `BusConfig::timing`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BitTiming {
+    /// CAN FD frames (else classic).
+    pub fd: bool,
+    /// Nominal (arbitration) bit rate, bits per second.
+    pub nominal_rate: f64,
+    /// Data-phase bit rate (CAN FD); the bit-rate switch is on when it exceeds the nominal.
+    pub data_rate: f64,
+}
+
+impl BitTiming {
+    /// Exact bits of a frame with this ID and payload.
+    pub fn frame_bits(&self, id: CanId, data: &[u8]) -> FrameBits {
+        if self.fd {
+            fd_frame_bits(id.id, id.extended, data, self.data_rate > self.nominal_rate)
+        } else {
+            classic_frame_bits(id.id, id.extended, data)
+        }
+    }
+
+    /// Duration of a frame of `bits`, seconds.
+    pub fn seconds(&self, bits: FrameBits) -> f64 {
+        bits.seconds(self.nominal_rate, self.data_rate)
+    }
+}
+
 fn push_bits(out: &mut Vec<bool>, value: u64, n: u32) {
     for i in (0..n).rev() {
         out.push((value >> i) & 1 == 1);
