@@ -6,7 +6,9 @@
 # - host-train: a sweep plan, expanded and written as a Slurm script.
 # scripts/test.sh runs it for a few seconds per target as a smoke test; run it longer by
 # hand. A crash fails the script.
-# Usage: scripts/fuzz.sh [SECONDS_PER_TARGET] (default 60).
+# Usage: scripts/fuzz.sh [SECONDS_PER_TARGET] (default 60). FUZZ_STD_DEV=1 builds the
+# firmware-sim and host-train targets without optimisation (and with overflow checks): half
+# the build time of the full dependency tree, for the smoke test; fuzz long runs optimised.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
@@ -19,13 +21,14 @@ fuzz_crate() {
   local crate="$1" features="$2"
   shift 2
   cd "$root/$crate"
-  # firmware-sim and host-train share one target folder: host-train's build reuses
-  # firmware-sim's instrumented artifacts instead of compiling them twice.
-  local target_dir="$root/$crate/fuzz/target"
+  # firmware-sim and host-train share one target folder and the workspace's lock file, so
+  # the dependencies both build alike are compiled once (features host-train adds rebuild
+  # the rest).
+  local target_dir="$root/$crate/fuzz/target" profile=""
   if [ "$crate" != filter-core ]; then
     target_dir="$root/target/fuzz"
-    # The workspace's lock file: the same dependency versions the tests use, and the same
-    # for both crates, so the shared target folder holds one build of each.
+    [ "${FUZZ_STD_DEV:-0}" = 1 ] && profile="--dev"
+    # The workspace's lock file: the dependency versions the tests use.
     cp "$root/Cargo.lock" fuzz/Cargo.lock
   fi
   mkdir -p fuzz/target
@@ -36,7 +39,7 @@ fuzz_crate() {
     mkdir -p "${corpora[0]}"
     [ -d "fuzz/seeds/$target" ] && corpora+=("fuzz/seeds/$target")
     # RUSTC_BOOTSTRAP lets cargo-fuzz pass its unstable flags to the stable compiler.
-    if ! RUSTC_BOOTSTRAP=1 cargo fuzz run $features --sanitizer none --target-dir "$target_dir" \
+    if ! RUSTC_BOOTSTRAP=1 cargo fuzz run $features $profile --sanitizer none --target-dir "$target_dir" \
         "$target" "${corpora[@]}" -- -max_total_time="$secs" -rss_limit_mb=2048 \
         > "fuzz/target/fuzz-$target.log" 2>&1; then
       tail -n 30 "fuzz/target/fuzz-$target.log"

@@ -17,7 +17,8 @@
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
 //! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
 //!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs; [`video`]: an
-//!   episode rendered offscreen by MuJoCo with the belief as a ghost (`run --video`);
+//!   episode rendered offscreen by MuJoCo with the belief as a ghost (`run --video`); both
+//!   draw their text in [`font`];
 //!   [`bench`]: the simulator's throughput figures.
 //! - [`error`]: one error type with one-line, actionable messages; [`atomic`]: crash-safe
 //!   file and folder replacement (shared with host-train).
@@ -33,6 +34,7 @@ pub mod closed_loop;
 pub mod controller;
 pub mod delay;
 pub mod error;
+pub mod font;
 pub mod models;
 pub mod plant;
 pub mod plot;

@@ -3,24 +3,9 @@
 
 use crate::closed_loop::{RunSummary, StepRow};
 use crate::error::SimError;
+use crate::font::register_font;
 use plotters::prelude::*;
 use std::path::Path;
-
-const FONT_PATHS: [&str; 2] =
-    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
-
-pub(crate) fn register_font() -> Result<(), SimError> {
-    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
-    DONE.get_or_init(|| {
-        let bytes = FONT_PATHS.iter().find_map(|p| std::fs::read(p).ok()).ok_or_else(|| {
-            "no DejaVuSans.ttf for plot labels; install Debian's fonts-dejavu-core (scripts/setup.sh does)".to_string()
-        })?;
-        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| "DejaVuSans.ttf is not a usable font".to_string())
-    })
-    .clone()
-    .map_err(SimError::BadInput)
-}
 
 /// Registers the label font, creates `path`'s folder and returns the temporary file a PNG is
 /// drawn into before it is renamed over `path` (so a reader never sees half a PNG).

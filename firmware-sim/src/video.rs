@@ -288,7 +288,7 @@ fn draw_overlay(
     lines: &[(String, [u8; 3])],
 ) -> Result<(), SimError> {
     use plotters::prelude::*;
-    crate::plot::register_font()?;
+    crate::font::register_font()?;
     let err = |e: &dyn std::fmt::Display| SimError::BadInput(format!("video overlay: {e}"));
     let font_px = (size.1 / 20).clamp(8, 24);
     let line_px = font_px as i32 + 3;
