@@ -19,4 +19,4 @@ cargo test --workspace --all-features
 # included), candump logs, DBC networks and sweep plans: libFuzzer through cargo-fuzz,
 # FUZZ_SECONDS per target (default 10).
 echo "== fuzz smoke (cargo fuzz, ${FUZZ_SECONDS:-10} s per target)"
-scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
+FUZZ_STD_DEV=1 scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
