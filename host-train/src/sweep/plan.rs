@@ -47,7 +47,7 @@
 //! `base` (a Welch-Satterthwaite contrast over the four rows' seeds). A cell label may name
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
-use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT};
+use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT, TrainConfig};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::Task;
@@ -239,6 +239,19 @@ pub struct RunSpec {
     pub model: ModelSize,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
+}
+
+impl RunSpec {
+    /// The run's training settings for `steps` environment steps (`quick`: the smoke test's
+    /// short episodes), as `train` would take them; the sweep trains with these.
+    pub fn train_config(&self, steps: u64, quick: bool) -> TrainConfig {
+        let mut cfg =
+            TrainConfig::new(&self.task, &self.delay, self.method, steps, self.seed, quick)
+                .with_preset(self.learner);
+        cfg.max_delay = self.max_delay;
+        cfg.model = self.model;
+        cfg
+    }
 }
 
 /// One row of a results table: a cell at one evaluation, over the seeds.
@@ -737,6 +750,10 @@ impl Grid {
             }
             gaps.push(Gap { name: spec.name.clone(), rows: found });
         }
+        // Every run's training settings pass the checks `train` applies, before any work.
+        for r in &runs {
+            r.train_config(plan.steps, false).check().map_err(|e| format!("run {}: {e}", r.id))?;
+        }
         Ok(Grid { plan, runs, rows, gaps })
     }
 
@@ -948,6 +965,10 @@ part = "hidden"
             bad("steps = 1000", "steps = 1000\neval_episodes = 1000000000")
                 .contains("eval_episodes")
         );
+        // Each run's training settings get `train`'s checks at expansion: 10 steps cannot
+        // hold one 64-step training window.
+        let e = bad("steps = 1000", "steps = 10");
+        assert!(e.contains("run half-cheetah.da.uniform-0-10.s0: --seq-len 64 exceeds"), "{e}");
     }
 
     /// Slurm settings go into `#SBATCH` lines: anything that is not Slurm's own spelling is

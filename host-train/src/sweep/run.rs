@@ -7,7 +7,7 @@
 //! on the same folder skips the run instead of training it twice.
 
 use super::plan::{EvalSpec, Grid, RunSpec};
-use crate::train::{TrainConfig, Trainer, train_to_end};
+use crate::train::{Trainer, train_to_end};
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
 use serde::{Deserialize, Serialize};
@@ -285,12 +285,7 @@ fn train(
         }
         t
     } else {
-        let mut cfg =
-            TrainConfig::new(&spec.task, &spec.delay, spec.method, steps, spec.seed, opts.quick)
-                .with_preset(spec.learner);
-        cfg.max_delay = spec.max_delay;
-        cfg.model = spec.model;
-        Trainer::new(cfg)?
+        Trainer::new(spec.train_config(steps, opts.quick))?
     };
     let bar = if opts.progress {
         crate::train::steps_bar(t.cfg.steps)
