@@ -36,15 +36,8 @@ impl DelaySpec {
             ))
         };
         let parts: Vec<&str> = spec.split(':').collect();
-        let int = |s: &str| {
-            s.parse::<u32>().map_err(|_| bad(&format!("`{s}` is not a whole number of ticks")))
-        };
-        let float = |s: &str| {
-            s.parse::<f64>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| bad(&format!("`{s}` is not a number")))
-        };
+        let int = |s: &str| crate::can::preset::whole_number(s).map_err(|why| bad(&why));
+        let float = |s: &str| crate::can::preset::finite_number(s).map_err(|why| bad(&why));
         match parts.as_slice() {
             ["fixed", n] => {
                 let n = int(n)?;

@@ -343,7 +343,8 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     let mut renderer = match a.video() {
         Some(v) => {
             v.check(a.episodes)?;
-            Some(firmware_sim::video::SceneRenderer::new(task, &assets_dir()?, v.size)?)
+            let renderer = firmware_sim::video::SceneRenderer::new(task, &assets_dir()?, v.size)?;
+            Some((renderer, plant.dt()))
         }
         None => None,
     };
@@ -367,7 +368,7 @@ fn run_into(
     blob: &[u8],
     cfg: &RunConfig,
     stage: &Path,
-    renderer: Option<&mut firmware_sim::video::SceneRenderer>,
+    video: Option<&mut (firmware_sim::video::SceneRenderer, f64)>,
 ) -> Result<(), SimError> {
     let (summary, rows) = closed_loop::run(blob, cfg).map_err(|e| match (e, &a.model) {
         (SimError::Blob(_, err), Some(p)) => SimError::Blob(p.clone(), err),
@@ -383,14 +384,14 @@ fn run_into(
         firmware_sim::plot::write_run_plot(&stage.join("plot.png"), &summary, &rows)?;
         written.push("plot.png");
     }
-    if let (Some(v), Some(renderer)) = (a.video(), renderer) {
-        let dt = Plant::new(cfg.task, &assets_dir()?)?.dt();
+    // The renderer, and the plant's control period (seconds per tick).
+    if let (Some(v), Some((renderer, dt))) = (a.video(), video) {
         let file = v.format.file_name();
         let r = firmware_sim::video::write_video(
             &stage.join(file),
             renderer,
             cfg.task,
-            dt,
+            *dt,
             &summary.video,
             &v,
             summary.model.random_init,
@@ -410,7 +411,7 @@ fn run_into(
             },
             r.render_fps,
             r.bytes / 1024,
-            if r.has_decoder { "" } else { "; no ghost: the blob has no decoder" }
+            if r.ghost_frames > 0 { "" } else { "; no ghost: the blob has no decoder" }
         );
         written.push(file);
     }
@@ -461,11 +462,14 @@ fn run(cli: Cli) -> Result<(), SimError> {
             use firmware_sim::can::preset::{self, CanSpec, PresetError};
             // A DBC without a mapping file (none named, none beside it) is analysed as a
             // message set: its periodic messages, no observation.
-            let message_set = dbc
-                .as_deref()
-                .is_some_and(|d| map.is_none() && !DbcNetwork::default_map(d).exists());
+            let missing_map = match (&dbc, &map) {
+                (Some(d), None) => Some(DbcNetwork::default_map(d)).filter(|m| !m.exists()),
+                _ => None,
+            };
             let network = match &dbc {
-                Some(d) if message_set => CanSpec::Dbc(Box::new(DbcNetwork::load_message_set(d)?)),
+                Some(d) if missing_map.is_some() => {
+                    CanSpec::Dbc(Box::new(DbcNetwork::load_message_set(d)?))
+                }
                 Some(d) => CanSpec::Dbc(Box::new(DbcNetwork::load(d, map.as_deref())?)),
                 // `--config` is what follows `can:` in a delay spec; the prefix is optional.
                 None => preset::parse(config.strip_prefix("can:").unwrap_or(&config)).map_err(
@@ -477,14 +481,15 @@ fn run(cli: Cli) -> Result<(), SimError> {
                     },
                 )?,
             };
-            let obs = if message_set {
-                println!(
-                    "no mapping file ({} does not exist): the DBC's message set alone, no observation",
-                    DbcNetwork::default_map(dbc.as_deref().unwrap_or(Path::new(""))).display()
-                );
-                0
-            } else {
-                obs
+            let obs = match &missing_map {
+                Some(m) => {
+                    println!(
+                        "no mapping file ({} does not exist): the DBC's message set alone, no observation",
+                        m.display()
+                    );
+                    0
+                }
+                None => obs,
             };
             let cfg = match network {
                 CanSpec::Bus(c) => *c,

@@ -189,11 +189,7 @@ impl Timeline {
     /// Plans `ticks` ticks of `dt` seconds: real time at the frame rate where the frame
     /// budget allows, else subsampled to fit it.
     pub fn plan(ticks: usize, dt: f64, opts: &VideoOptions) -> Timeline {
-        let shown = match opts.seconds {
-            Some(s) => ((s / dt).ceil() as usize).clamp(1, ticks.max(1)),
-            None => ticks.max(1),
-        }
-        .min(ticks);
+        let shown = opts.seconds.map_or(ticks, |s| ((s / dt).ceil() as usize).max(1)).min(ticks);
         let real_time = ((1.0 / (dt * opts.fps as f64)).round() as usize).max(1);
         let stride = real_time.max(shown.div_ceil(opts.max_frames));
         let frames = shown.div_ceil(stride);
@@ -309,7 +305,7 @@ fn draw_overlay(
 fn overlay_lines(
     t: &VideoTick,
     episode_ticks: usize,
-    ghost: Ghost,
+    ghost: bool,
     random_weights: bool,
     speedup: f64,
 ) -> Vec<(String, [u8; 3])> {
@@ -340,10 +336,11 @@ fn overlay_lines(
             WHITE,
         ),
     ];
-    lines.push(match ghost {
-        Ghost::Drawn => ("blue ghost: the filter's belief".into(), [150, 190, 255]),
-        Ghost::NoDecoder => ("no ghost: the blob has no decoder".into(), [200, 200, 200]),
-        Ghost::NotYet => ("no ghost: no belief yet".into(), [200, 200, 200]),
+    // The closed loop records a decoded belief at every tick or, without a decoder, at none.
+    lines.push(if ghost {
+        ("blue ghost: the filter's belief".into(), [150, 190, 255])
+    } else {
+        ("no ghost: the blob has no decoder".into(), [200, 200, 200])
     });
     if random_weights {
         lines.push(("RANDOM WEIGHTS (untrained)".into(), [255, 80, 80]));
@@ -351,22 +348,13 @@ fn overlay_lines(
     lines
 }
 
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Ghost {
-    Drawn,
-    NoDecoder,
-    NotYet,
-}
-
 /// What writing a video measured.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VideoReport {
     /// The plan of ticks to frames.
     pub timeline: Timeline,
-    /// Frames in which the ghost was drawn.
+    /// Frames in which the ghost was drawn (none: the blob has no decoder).
     pub ghost_frames: usize,
-    /// Whether the blob has a decoder (so a ghost could be drawn at all).
-    pub has_decoder: bool,
     /// Rendered frames per second (MuJoCo and the overlay, without encoding).
     pub render_fps: f64,
     /// Size of the file in bytes.
@@ -386,7 +374,6 @@ pub fn write_video(
 ) -> Result<VideoReport, SimError> {
     let timeline = Timeline::plan(ticks.len(), dt, opts);
     let size = renderer.size();
-    let has_decoder = ticks.iter().any(|t| t.belief_obs.is_some());
     let mut sink = match opts.format {
         VideoFormat::Gif => Sink::gif(path, size, opts.fps)?,
         VideoFormat::Mp4 => Sink::mp4(path, size, opts.fps)?,
@@ -398,12 +385,8 @@ pub fn write_video(
         let belief: Option<Vec<f64>> =
             t.belief_obs.as_ref().map(|o| o.iter().map(|v| *v as f64).collect());
         let ghost_qpos = belief.and_then(|o| task.positions_from_obs(&o, &t.qpos));
-        let ghost = match (&ghost_qpos, has_decoder) {
-            (Some(_), _) => Ghost::Drawn,
-            (None, false) => Ghost::NoDecoder,
-            (None, true) => Ghost::NotYet,
-        };
-        ghost_frames += usize::from(ghost == Ghost::Drawn);
+        let ghost = ghost_qpos.is_some();
+        ghost_frames += usize::from(ghost);
         frame.clear();
         frame.extend_from_slice(renderer.render(&t.qpos, ghost_qpos.as_deref())?);
         let lines = overlay_lines(t, ticks.len(), ghost, random_weights, timeline.speedup);
@@ -416,7 +399,6 @@ pub fn write_video(
     Ok(VideoReport {
         timeline,
         ghost_frames,
-        has_decoder,
         render_fps: timeline.frames as f64 / render_secs.max(1e-9),
         bytes,
     })
@@ -562,12 +544,12 @@ mod tests {
         let text = |g, random, speed| -> Vec<String> {
             overlay_lines(&t, 1000, g, random, speed).into_iter().map(|(l, _)| l).collect()
         };
-        let lines = text(Ghost::NoDecoder, true, 2.0);
+        let lines = text(false, true, 2.0);
         assert_eq!(lines[0], "tick 7/1000   return 12.3   x2.0 speed");
         assert_eq!(lines[1], "newest frame (ticks): delay 3  stale -  lag 4");
         assert_eq!(lines[2], "no ghost: the blob has no decoder");
         assert_eq!(lines[3], "RANDOM WEIGHTS (untrained)");
-        let lines = text(Ghost::Drawn, false, 1.0);
+        let lines = text(true, false, 1.0);
         assert_eq!(lines.len(), 3);
         assert_eq!(lines[0], "tick 7/1000   return 12.3");
         assert_eq!(lines[2], "blue ghost: the filter's belief");

@@ -51,6 +51,16 @@ impl From<SimError> for PresetError {
     }
 }
 
+/// A field of a spec that counts ticks (or mailboxes, bytes): a whole number, or why not.
+pub(crate) fn whole_number(s: &str) -> Result<u32, String> {
+    s.parse::<u32>().map_err(|_| format!("`{s}` is not a whole number of ticks"))
+}
+
+/// A field of a spec that is a finite number, or why not.
+pub(crate) fn finite_number(s: &str) -> Result<f64, String> {
+    s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| format!("`{s}` is not a number"))
+}
+
 /// A bit rate: `125k`, `1m`, `500000`.
 fn parse_rate(s: &str) -> Option<f64> {
     let s = s.to_ascii_lowercase();
@@ -94,15 +104,8 @@ pub fn parse(spec: &str) -> Result<CanSpec, PresetError> {
         return Ok(CanSpec::Bus(Box::new(cfg)));
     }
     let parts: Vec<&str> = spec.split(':').collect();
-    let int = |s: &str| {
-        s.parse::<u32>().map_err(|_| bad(&format!("`{s}` is not a whole number of ticks")))
-    };
-    let float = |s: &str| {
-        s.parse::<f64>()
-            .ok()
-            .filter(|v| v.is_finite())
-            .ok_or_else(|| bad(&format!("`{s}` is not a number")))
-    };
+    let int = |s: &str| whole_number(s).map_err(PresetError::Spec);
+    let float = |s: &str| finite_number(s).map_err(PresetError::Spec);
     let mut cfg = BusConfig {
         bitrate: parse_rate(parts[0]).ok_or_else(|| bad("unknown bit rate"))?,
         ..BusConfig::default()
