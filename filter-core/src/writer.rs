@@ -171,13 +171,28 @@ fn encode_header(
     .map_err(|_| WriteError::Encode)
 }
 
-/// Row `row`'s int8 scale for the values `values(i)`: `max|w| / 127` (1.0 for an all-zero
-/// row, whose codes are all 0 whatever the scale).
+/// Row `row`'s int8 scale for the values `values(i)` ([`int8_row_scale`]).
 fn row_scale(t: &TensorSource<'_>, row: usize) -> Result<f32, WriteError> {
     let cols = t.cols as usize;
+    int8_row_scale((0..cols).map(|j| (t.values)(row * cols + j)))
+}
+
+/// The int8 scale of one matrix row: `max|w| / 127` (1.0 for an all-zero row, whose codes
+/// are all 0 whatever the scale). With [`int8_code`] this is the whole quantisation rule:
+/// the row is stored as `scale * int8_code(w, scale)`, which is also what quantisation-aware
+/// training rounds to.
+///
+/// ```
+/// use filter_core::writer::{int8_code, int8_row_scale};
+/// let row = [254.0f32, -63.0, 0.4];
+/// let scale = int8_row_scale(row).unwrap();
+/// assert_eq!(scale, 2.0);
+/// assert_eq!(row.map(|w| int8_code(w, scale)), [127, -32, 0]);
+/// assert!(int8_row_scale([f32::NAN]).is_err());
+/// ```
+pub fn int8_row_scale(row: impl IntoIterator<Item = f32>) -> Result<f32, WriteError> {
     let mut max = 0.0f32;
-    for j in 0..cols {
-        let v = (t.values)(row * cols + j);
+    for v in row {
         if !v.is_finite() {
             return Err(WriteError::NonFiniteWeight);
         }

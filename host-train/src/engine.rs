@@ -74,6 +74,34 @@ pub fn snapshot(m: &HostModel) -> candle_core::Result<Vec<Mat>> {
         .collect()
 }
 
+/// Rounds the device's weight matrices in `params` (a [`snapshot`]) to the values an int8
+/// blob stores, `scale * q` row by row with filter-core's rule
+/// ([`filter_core::writer::int8_row_scale`], [`filter_core::writer::int8_code`]), so that
+/// `export --weights int8` of the same weights gives these values bit for bit. Quantisation-
+/// aware training takes an update's losses at these values and applies the gradients to the
+/// `f32` weights unchanged (the straight-through estimator: rounding counts as the identity
+/// in the backward pass). Vectors and the training-only tensors stay as they are.
+pub fn round_device_matrices_to_int8(params: &mut [Mat]) -> Result<(), String> {
+    let device = filter_core::blob::TENSOR_NAMES.len();
+    for (idx, m) in params.iter_mut().enumerate().take(device) {
+        if !filter_core::blob::is_weight_matrix(idx) || m.cols == 0 {
+            continue;
+        }
+        for row in m.data.chunks_exact_mut(m.cols) {
+            let scale = filter_core::writer::int8_row_scale(row.iter().copied()).map_err(|e| {
+                format!(
+                    "{}: {e} (did training diverge?)",
+                    filter_core::blob::TENSOR_NAMES.get(idx).copied().unwrap_or("?")
+                )
+            })?;
+            for w in row.iter_mut() {
+                *w = scale * f32::from(filter_core::writer::int8_code(*w, scale));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Which parameters a loss trains.
 pub fn trainable(m: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<bool> {
     m.names.iter().map(|n| pick(n)).collect()

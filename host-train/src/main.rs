@@ -376,6 +376,13 @@ struct TrainArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Quantisation-aware training for int8 weights: from here on every update takes its
+    /// losses at the device's weight matrices rounded as `export --weights int8` rounds them
+    /// (gradients pass straight through to the f32 weights), and the run's blobs are int8.
+    /// With --resume it fine-tunes a trained run from its checkpoint (the blob header records
+    /// the step it began at).
+    #[arg(long)]
+    qat: bool,
     #[command(flatten)]
     overrides: Overrides,
 }
@@ -430,13 +437,28 @@ struct Overrides {
 
 fn train(a: TrainArgs) -> Result<(), String> {
     let TrainArgs {
-        task, delay, method, steps, seed, out, quick, resume, quiet, overrides: o, ..
+        task,
+        delay,
+        method,
+        steps,
+        seed,
+        out,
+        quick,
+        resume,
+        quiet,
+        qat,
+        overrides: o,
+        ..
     } = a;
     let (mut t, dir) = match resume {
         Some(dir) => {
             // What a killed run left behind (temporaries) goes before anything is read.
             host_train::checkpoint::clean_run_dir(&dir);
-            (Trainer::load(&dir, steps)?, dir)
+            let mut t = Trainer::load(&dir, steps)?;
+            if qat && t.cfg.qat_from.is_none() {
+                t.cfg.qat_from = Some(t.env_steps);
+            }
+            (t, dir)
         }
         None => {
             let mut cfg =
@@ -481,6 +503,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
             cfg.model = o.model.unwrap_or(cfg.model);
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
+            cfg.qat_from = qat.then_some(0);
             cfg.check()?;
             writable(&out)?;
             host_train::checkpoint::clean_run_dir(&out);
@@ -554,15 +577,7 @@ fn export(
         (None, None) => return Err("export needs --run DIR or --blob FILE".into()),
     };
     let weights = filter_core::Weights::parse(&f32_blob).map_err(|e| e.to_string())?;
-    let reencode = |buf: &mut [u8]| filter_core::writer::write_reencoded(buf, &weights, encoding);
-    let needed = match reencode(&mut []) {
-        Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
-        Err(e) => return Err(format!("cannot write the blob: {e}")),
-        Ok(n) => n,
-    };
-    let mut bytes = vec![0u8; needed];
-    let n = reencode(&mut bytes).map_err(|e| format!("cannot write the blob: {e}"))?;
-    bytes.truncate(n);
+    let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding)?;
     // What quantisation did to the weights, so the user sees the cost before evaluating.
     let written = filter_core::Weights::parse(&bytes).map_err(|e| e.to_string())?;
     let (mut max_err, mut max_w) = (0.0f32, 0.0f32);

@@ -274,6 +274,26 @@ impl HostModel {
         Ok(out)
     }
 
+    /// Writes `blob` again with its weight matrices stored as `encoding` (int8 rows: post-
+    /// training quantisation, `export --weights int8`; f32: an int8 blob's values written
+    /// back), every header field kept ([`writer::write_reencoded`]).
+    pub fn reencode_blob(
+        blob: &[u8],
+        encoding: filter_core::blob::Encoding,
+    ) -> std::result::Result<Vec<u8>, String> {
+        let weights = Weights::parse(blob).map_err(|e| e.to_string())?;
+        let write = |out: &mut [u8]| writer::write_reencoded(out, &weights, encoding);
+        let needed = match write(&mut []) {
+            Err(writer::WriteError::BufferTooSmall { needed }) => needed,
+            Err(e) => return Err(format!("cannot write the blob: {e}")),
+            Ok(n) => n,
+        };
+        let mut out = vec![0u8; needed];
+        let n = write(&mut out).map_err(|e| format!("cannot write the blob: {e}"))?;
+        out.truncate(n);
+        Ok(out)
+    }
+
     fn linear(&self, x: &Tensor, w: &str) -> Result<Tensor> {
         x.matmul(&self.p(w).t()?)
     }

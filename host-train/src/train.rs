@@ -277,6 +277,12 @@ pub struct TrainConfig {
     /// The learner's settings (runs saved before they existed: `legacy`'s).
     #[serde(default)]
     pub learner: Learner,
+    /// Quantisation-aware training after this environment step (`None`: f32 throughout):
+    /// every later update takes its losses at the device's weight matrices rounded to int8 rows
+    /// ([`engine::round_device_matrices_to_int8`]), the gradients go to the f32 weights
+    /// straight through, and the run's blobs (evaluation, collection, `model.blob`) are int8.
+    #[serde(default)]
+    pub qat_from: Option<u64>,
 }
 
 impl TrainConfig {
@@ -429,6 +435,7 @@ impl TrainConfig {
             model: ModelSize::Reference,
             preset: TRAINER_DEFAULT,
             learner: Learner::default(),
+            qat_from: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -682,7 +689,11 @@ impl Trainer {
 
     /// The blob of the current weights.
     pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
-        let learner = self.cfg.learner_summary();
+        let mut learner = self.cfg.learner_summary();
+        if let (true, Some(s)) = (self.quantisation_aware(), self.cfg.qat_from) {
+            learner +=
+                &format!("; quantisation-aware (int8 rows, straight-through) from env step {s}");
+        }
         let blob = self.model.to_blob_with_learner(
             Provenance {
                 task: &self.cfg.task,
@@ -705,7 +716,18 @@ impl Trainer {
         filter_core::Weights::parse(&blob).map_err(|e| {
             format!("the model's weights do not make a valid blob: {e} (did training diverge?)")
         })?;
+        if self.quantisation_aware() {
+            // A quantisation-aware run is trained for, evaluated and shipped as int8.
+            return HostModel::reencode_blob(&blob, filter_core::blob::Encoding::Int8Rows);
+        }
         Ok(blob)
+    }
+
+    /// Whether updates and blobs are quantisation-aware now ([`TrainConfig::qat_from`]):
+    /// past the step, so that a run stopped at that step (its last update, evaluation and
+    /// checkpoint all f32) continues exactly as one that ran through it.
+    pub fn quantisation_aware(&self) -> bool {
+        self.cfg.qat_from.is_some_and(|s| self.env_steps > s)
     }
 
     fn run_config(
@@ -763,7 +785,10 @@ impl Trainer {
         let threads = crate::tape::threads();
         // As DreamerV3, every loss of an update is taken at the same parameters (the world
         // model's, the beliefs' and imagination's), and the optimisers step afterwards.
-        let params = engine::snapshot(&self.model).map_err(err)?;
+        let mut params = engine::snapshot(&self.model).map_err(err)?;
+        if self.quantisation_aware() {
+            engine::round_device_matrices_to_int8(&mut params)?;
+        }
         let kind = if matches!(self.cfg.method, Method::Da) {
             BeliefKind::Delayed(self.cfg.max_delay)
         } else {

@@ -385,3 +385,54 @@ fn da_inference_trains_exactly_as_undelayed() {
     // Their training curves differ: da-inference evaluates under delays.
     assert_ne!(read(&d.join("undelayed/metrics.csv")), read(&d.join("da-inference/metrics.csv")));
 }
+
+/// A quantisation-aware cell (`qat_from`): an f32 run's checkpoint copied into its folder is
+/// continued quantisation-aware from that step, to the same blob as the cell trained from
+/// scratch (f32 up to the step, then quantisation-aware); its blob is int8 and says so, and
+/// its row names it (`da+qat100`).
+#[test]
+fn a_quantisation_aware_cell_continues_a_copied_f32_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plan = |steps: u64, qat: bool| {
+        let cell = if qat { "[[part.cell]]\nmethod = \"da\"\nqat_from = 100\n" } else { "" };
+        format!(
+            "name = \"q\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmethods = [\"da\"]\n{cell}"
+        )
+    };
+    std::fs::write(d.join("f32.toml"), plan(100, false)).unwrap();
+    std::fs::write(d.join("qat.toml"), plan(300, true)).unwrap();
+    ok(ht(&["sweep", "f32.toml", "--out", "a", "--quick"], d));
+    let (f32_run, qat_run) =
+        ("half-cheetah.da.uniform-0-10.s0", "half-cheetah.da.uniform-0-10.qat100.s0");
+    let from = d.join("a/runs").join(f32_run);
+    let to = d.join("b/runs").join(qat_run);
+    std::fs::create_dir_all(&to).unwrap();
+    let ckpt = read(&from.join("latest"));
+    let copied = Command::new("cp")
+        .arg("-r")
+        .args([from.join("latest"), from.join(ckpt.trim())])
+        .arg(&to)
+        .status()
+        .unwrap();
+    assert!(copied.success());
+    let out = ok(ht(&["sweep", "qat.toml", "--out", "b", "--quick", "--run", qat_run], d));
+    assert!(out.contains(qat_run), "{out}");
+    ok(ht(&["sweep", "qat.toml", "--out", "c", "--quick", "--run", qat_run], d));
+    let blob = |s: &str| std::fs::read(d.join(s).join("runs").join(qat_run).join("model.blob"));
+    let (copied_blob, fresh_blob) = (blob("b").unwrap(), blob("c").unwrap());
+    let metrics = |s: &str| read(&d.join(s).join("runs").join(qat_run).join("metrics.csv"));
+    assert_eq!(metrics("b"), metrics("c"));
+    assert!(copied_blob == fresh_blob, "the copied f32 run continued differs from a fresh one");
+    let w = filter_core::Weights::parse(&copied_blob).unwrap();
+    assert_eq!(w.encoding, filter_core::blob::Encoding::Int8Rows);
+    let learner = w.learner.unwrap().to_string();
+    assert!(learner.ends_with("from env step 100"), "{learner}");
+    let result = read(&to.join("result.json"));
+    assert!(result.contains("\"qat_from\": 100"), "{result}");
+    // Exit 3: the plan's f32 run is not in this sweep folder.
+    let o = ht(&["sweep", "qat.toml", "--out", "b", "--quick", "--collect"], d);
+    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = read(&d.join("b/results.md"));
+    assert!(md.contains("| da+qat100 | uniform:0:10 |"), "{md}");
+}

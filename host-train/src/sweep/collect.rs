@@ -117,6 +117,7 @@ pub fn check_result(
     differ("delay", r.delay.clone(), spec.delay.clone());
     differ("seed", r.seed.to_string(), spec.seed.to_string());
     differ("learner", r.learner.name().into(), spec.learner.name().into());
+    differ("qat_from", format!("{:?}", r.qat_from), format!("{:?}", spec.qat_from));
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
     for e in &r.evals {
         let key = e.key();
@@ -423,7 +424,12 @@ pub fn collect(
     for task in tasks {
         let mut groups: Vec<(String, Vec<&str>)> = Vec::new();
         for r in grid.runs.iter().filter(|r| r.task == task && results.contains_key(&r.id)) {
-            let method = format!("{}{}", r.method.name(), learner_suffix(r.learner));
+            let method = format!(
+                "{}{}{}",
+                r.method.name(),
+                learner_suffix(r.learner),
+                qat_suffix(r.qat_from)
+            );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
             } else {
@@ -476,12 +482,19 @@ fn trained_on(row: &Row) -> String {
 /// `method@train`, with `#learner` for a preset other than the default (the short name of
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
-    format!("{}@{}{}", row.method.name(), row.train, learner_suffix(row.learner))
+    let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
+    format!("{method}@{train}{learner}{}", qat_suffix(row.qat_from))
 }
 
-/// The method with its learner preset (`da`, `da#dv3`): the method column of the tables.
+/// The method with its learner preset (`da`, `da#dv3`) and quantisation-aware step
+/// (`da+qat95000`): the method column of the tables.
 fn method_label(row: &Row) -> String {
-    format!("{}{}", row.method.name(), learner_suffix(row.learner))
+    format!("{}{}{}", row.method.name(), learner_suffix(row.learner), qat_suffix(row.qat_from))
+}
+
+/// `+qatN` for a run quantisation-aware from step N, else nothing.
+fn qat_suffix(qat_from: Option<u64>) -> String {
+    qat_from.map_or(String::new(), |q| format!("+qat{q}"))
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -535,6 +548,7 @@ part = "hidden"
             train_ratio: 1.0,
             learner: spec.learner,
             model: spec.model,
+            qat_from: spec.qat_from,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

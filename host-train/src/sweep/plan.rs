@@ -30,6 +30,10 @@
 //! learner = "dv3"            # a `host-train train --learner` preset (default: the part's,
 //!                            # else the trainer's default)
 //!
+//! [[part.cell]]              # quantisation-aware from step 95000 on (`train --qat`): the
+//! method = "da"              # run id gains `.qat95000`, its blob is int8; an f32 run's
+//! qat_from = 95000           # folder copied in before that step is continued
+//!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
 //! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
@@ -172,6 +176,9 @@ pub struct CellSpec {
     pub max_delay: Option<u32>,
     /// Learner preset (default: the part's).
     pub learner: Option<LearnerPreset>,
+    /// Quantisation-aware training from this environment step on (`train --qat`;
+    /// [`TrainConfig::qat_from`]); below the plan's `steps`.
+    pub qat_from: Option<u64>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -237,6 +244,8 @@ pub struct RunSpec {
     pub learner: LearnerPreset,
     /// Model size.
     pub model: ModelSize,
+    /// Quantisation-aware from this environment step on.
+    pub qat_from: Option<u64>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -250,6 +259,7 @@ impl RunSpec {
                 .with_preset(self.learner);
         cfg.max_delay = self.max_delay;
         cfg.model = self.model;
+        cfg.qat_from = self.qat_from;
         cfg
     }
 }
@@ -267,6 +277,8 @@ pub struct Row {
     pub train: String,
     /// Learner preset.
     pub learner: LearnerPreset,
+    /// Quantisation-aware from this environment step on.
+    pub qat_from: Option<u64>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -421,9 +433,11 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
     Some(CellLabel { method, train: t, learner })
 }
 
-/// Whether a row is the cell (any training delay or learner where the label has none).
+/// Whether a row is the cell (any training delay or learner where the label has none; a
+/// label never names a quantisation-aware row, which is compared with its f32 reference).
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
-    row.method == cell.method
+    row.qat_from.is_none()
+        && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
 }
@@ -531,6 +545,7 @@ impl Grid {
                     eval: None,
                     max_delay: None,
                     learner: None,
+                    qat_from: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -564,6 +579,12 @@ impl Grid {
                     )));
                 }
                 DelaySpec::parse(&train, max_delay).map_err(|e| ctx(e.to_string()))?;
+                if let Some(q) = cell.qat_from.filter(|&q| q >= plan.steps) {
+                    return Err(ctx(format!(
+                        "qat_from = {q} is not below the plan's steps ({}): no update would be quantisation-aware",
+                        plan.steps
+                    )));
+                }
                 if cell.method == Method::Stack {
                     // Checked here, not when the run starts: the stacked model is compiled into
                     // firmware-sim for some (frame, actions, window) shapes only.
@@ -617,6 +638,10 @@ impl Grid {
                     ModelSize::Reference => base,
                     other => format!("{base}.{}", other.name()),
                 };
+                let base = match cell.qat_from {
+                    Some(q) => format!("{base}.qat{q}"),
+                    None => base,
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -630,6 +655,7 @@ impl Grid {
                             seed,
                             learner,
                             model,
+                            qat_from: cell.qat_from,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -646,6 +672,7 @@ impl Grid {
                         r.method == cell.method
                             && r.train == train
                             && r.learner == learner
+                            && r.qat_from == cell.qat_from
                             && r.eval == e
                     });
                     if dup {
@@ -661,6 +688,7 @@ impl Grid {
                         method: cell.method,
                         train: train.clone(),
                         learner,
+                        qat_from: cell.qat_from,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -913,6 +941,35 @@ part = "hidden"
         assert_eq!(g.runs[1].model, ModelSize::Reference);
         let bad = text.replace("\"large\"", "\"huge\"");
         assert!(Grid::parse(&bad).is_err());
+    }
+
+    /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32
+    /// cell as its reference; it reaches the run's training settings; a step the plan never
+    /// reaches is refused.
+    #[test]
+    fn the_committed_large_model_plan_has_a_quantisation_aware_cell() {
+        let text = include_str!("../../../plans/large-int8.toml");
+        let g = Grid::parse(text).unwrap();
+        let ids: Vec<&str> = g.runs.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "half-cheetah.da.uniform-0-10.large.s0",
+                "half-cheetah.da.uniform-0-10.large.qat95000.s0"
+            ]
+        );
+        assert_eq!(g.runs[1].train_config(100_000, false).qat_from, Some(95_000));
+        assert_eq!(g.runs[0].train_config(100_000, false).qat_from, None);
+        assert_eq!(g.rows.len(), 4);
+        for r in &g.rows {
+            assert_eq!(r.is_reference, r.qat_from.is_none());
+            if r.qat_from.is_some() {
+                assert_eq!(g.rows[r.reference.unwrap()].eval, r.eval);
+            }
+        }
+        let late = text.replace("qat_from = 95000", "qat_from = 100000");
+        let e = Grid::parse(&late).unwrap_err();
+        assert!(e.contains("qat_from = 100000 is not below the plan's steps (100000)"), "{e}");
     }
 
     /// Cells of one method with different learner presets are different runs and rows; the

@@ -69,6 +69,9 @@ pub struct RunResult {
     /// Model size (runs before sizes were plan settings: the reference model).
     #[serde(default)]
     pub model: crate::train::ModelSize,
+    /// Quantisation-aware from this environment step on (`None`: f32 throughout).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qat_from: Option<u64>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -202,7 +205,7 @@ impl RunLock {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Outcome {
     /// The run is finished (now, or it already was).
-    Finished(RunResult),
+    Finished(Box<RunResult>),
     /// Another process holds the run folder's lock.
     Busy,
 }
@@ -217,7 +220,7 @@ pub fn run_one(
     commit: &str,
 ) -> Result<Outcome, String> {
     if let Some(r) = published(grid, spec, opts) {
-        return Ok(Outcome::Finished(r));
+        return Ok(Outcome::Finished(Box::new(r)));
     }
     let dir = run_dir(sweep, &spec.id);
     std::fs::create_dir_all(&dir)
@@ -248,7 +251,7 @@ pub fn run_one(
             write_atomic(&to.join(f), &bytes).map_err(|e| e.to_string())?;
         }
     }
-    Ok(Outcome::Finished(result))
+    Ok(Outcome::Finished(Box::new(result)))
 }
 
 fn train(
@@ -259,7 +262,12 @@ fn train(
     commit: &str,
 ) -> Result<RunResult, String> {
     let mut t = if dir.join("latest").is_file() {
-        let t = Trainer::load(dir, Some(steps))?;
+        let mut t = Trainer::load(dir, Some(steps))?;
+        // An f32 run copied in before the cell's quantisation-aware step continues as the
+        // cell says (the plan's way to fine-tune a trained run: plans/large-int8.toml).
+        if t.cfg.qat_from.is_none() && spec.qat_from.is_some_and(|q| t.env_steps <= q) {
+            t.cfg.qat_from = spec.qat_from;
+        }
         let c = &t.cfg;
         if c.task != spec.task
             || c.method != spec.method
@@ -268,10 +276,11 @@ fn train(
             || c.max_delay != spec.max_delay
             || c.preset != spec.learner
             || c.model != spec.model
+            || c.qat_from != spec.qat_from
             || c.time_limit.is_some() != opts.quick
         {
             return Err(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -280,6 +289,7 @@ fn train(
                 c.max_delay,
                 c.preset.name(),
                 c.model.name(),
+                c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             ));
         }
@@ -317,6 +327,7 @@ fn train(
         train_ratio: t.cfg.train_ratio(),
         learner: t.cfg.preset,
         model: t.cfg.model,
+        qat_from: t.cfg.qat_from,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
