@@ -7,8 +7,9 @@
 //! ## Architecture
 //! - [`dims`]: compile-time model dimensions ([`ModelDims`], [`model_dims!`]); every buffer
 //!   is an array sized by them.
-//! - [`blob`]: the versioned, CRC-checked weight file and its parser (`FORMAT.md` has the
-//!   byte layout); [`writer`] writes one without allocation.
+//! - [`blob`]: the versioned, CRC-checked weight file (`FORMAT.md` has the byte layout): the
+//!   format types, the parser in stages (preamble, header, tensor table, values) and its
+//!   errors; [`writer`] writes one without allocation.
 //! - [`tensor`]: a tensor's view of the blob (read in place as `f32` from flash, or decoded
 //!   word by word from a misaligned buffer; or int8 codes with one `f32` scale per row) and
 //!   the matrix-vector kernels, `f32` and int8 (exact integer sums, so host and device agree
@@ -16,7 +17,8 @@
 //! - [`model`]: the RSSM step (encoder, GRU transition, prior and posterior heads), the actor
 //!   and the optional decoder, evaluated from the blob's tensors. Equations in its docs.
 //! - [`filter`]: the delay filter: checkpoint at `kappa - 1`, a `D`-slot ring of actions,
-//!   received frames and cached beliefs, incremental recompute, loss and rejection rules.
+//!   received frames and cached beliefs, incremental recompute, loss and rejection rules;
+//!   its settings, refusals and health figures each in a submodule of their own.
 //! - [`stack`]: the `stack` baseline's input (the last `D + 1` frames, zero-filled, with
 //!   received flags), fed to a zero-window filter; its blobs say so in their header.
 //! - [`rng`]: counter-based random numbers keyed by (seed, tick, particle), so recomputed
