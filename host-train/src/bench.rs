@@ -3,12 +3,12 @@
 //! model, on synthetic replay data of the task's shape, plus collection through filter-core.
 
 use crate::engine;
-use crate::learn::{
-    AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows, update_slow, world_loss,
-};
+use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
-use crate::replay::Replay;
+use crate::reference::belief::beliefs;
+use crate::reference::learn::{actor_critic, world_loss};
+use crate::replay::{BeliefKind, Replay, pick_rows};
 use filter_core::Dims;
 use firmware_sim::closed_loop::Episode;
 use firmware_sim::rng::SimRng;
@@ -19,7 +19,7 @@ use std::time::Instant;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Engine {
-    /// candle's autograd ([`crate::learn`], [`crate::belief`]): the baseline and oracle.
+    /// candle's autograd ([`crate::reference::learn`], [`crate::reference::belief`]): the baseline and oracle.
     Candle,
     /// The tape engine ([`crate::engine`]) the trainer uses.
     Tape,
@@ -108,7 +108,7 @@ pub fn bench_model(
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
     let imag = ImagConfig { starts, backprop, ..ImagConfig::default() };
-    let threads = crate::tape::threads();
+    let threads = crate::engine::tape::threads();
     let kind = BeliefKind::Delayed(10);
     let mut overlapped = false;
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =

@@ -4,20 +4,24 @@
 //! filter-core blobs.
 //!
 //! ## Architecture
-//! - [`model`]: filter-core's RSSM, actor and decoder in candle, layer by layer, plus the
-//!   training-only reward, continuation and critic heads; blob import and export.
-//! - [`belief`]: beliefs computed as filter-core computes them, on the host.
-//! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows.
-//! - [`learn`]: DreamerV3's world-model losses on that architecture, the beliefs rebuilt
-//!   from stored delays, and the imagination actor-critic, in candle: the reference
-//!   implementation (and the oracle of the tape engine's tests).
-//! - [`engine`]: the same update on [`tape`] (a small reverse-mode autodiff with fused,
-//!   hand-differentiated layers, `gemm` products and [`fastmath`]'s vectorisable `exp`), which
-//!   the trainer runs: every loss of an update at one parameter set, the world model's
-//!   backward pass beside the beliefs, the actor-critic in two parts on two threads.
-//! - [`losses`]: the world model's loss terms by name, their weights and free nats.
-//! - [`optim`]: Adam with global-norm clipping.
-//! - [`bench`]: per-update cost by part, for two model sizes.
+//! From the bottom up; no module imports one above it.
+//! - [`model`]: the parameters (candle `Var`s named as in the blob): filter-core's RSSM, actor
+//!   and decoder layer by layer, plus the training-only reward, continuation and critic
+//!   heads; blob import and export.
+//! - [`replay`]: episodes with per-observation delays, sampled as fixed-length windows, and
+//!   where each row's belief window starts under those delays.
+//! - [`losses`]: the world model's loss terms by name, their weights and free nats;
+//!   [`imagination`]: the imagination settings, actor-critic state and return arithmetic;
+//!   [`optim`]: Adam with global-norm clipping. All three serve both implementations below.
+//! - [`engine`]: the update the trainer runs, on [`engine::tape`] (a small reverse-mode
+//!   autodiff with fused, hand-differentiated layers, `gemm` products and
+//!   [`engine::fastmath`]'s vectorisable `exp`): every loss of an update at one parameter
+//!   set, the world model's backward pass beside the beliefs, the actor-critic in two parts
+//!   on two threads.
+//! - [`reference`](mod@reference): the same update in candle ([`reference::learn`],
+//!   [`reference::belief`]):
+//!   the oracle the engine's tests compare with, and the baseline of [`bench`](mod@bench) (per-update
+//!   cost by part, for two model sizes).
 //! - [`train`]: the collect / update / evaluate loop and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
 //!   crash-safe save and exact resume.
@@ -26,18 +30,16 @@
 //!   local process pool or a Slurm job array, aggregated over seeds with [`stats`].
 #![deny(missing_docs)]
 
-pub mod belief;
 pub mod bench;
 pub mod checkpoint;
 pub mod compare;
 pub mod engine;
-pub mod fastmath;
-pub mod learn;
+pub mod imagination;
 pub mod losses;
 pub mod model;
 pub mod optim;
+pub mod reference;
 pub mod replay;
 pub mod stats;
 pub mod sweep;
-pub mod tape;
 pub mod train;

@@ -1,5 +1,5 @@
 //! The world model's loss terms by name, their weights and the free nats: one home for what
-//! both engines ([`crate::learn`], the candle oracle, and [`crate::engine`], the tape that
+//! both engines ([`crate::reference::learn`], the candle oracle, and [`crate::engine`], the tape that
 //! trains) and the metrics files say about them. A new term is a field here, one line in
 //! each engine, and a column in [`WorldLoss::COLUMNS`].
 

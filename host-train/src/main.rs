@@ -703,7 +703,7 @@ fn main() {
         // SAFETY: set before any thread is started.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
     }
-    host_train::tape::set_threads(threads);
+    host_train::engine::tape::set_threads(threads);
     // MuJoCo warnings go to the (silent) log crate; see firmware-sim.
     // SAFETY: called once, before MuJoCo is used or other threads exist.
     unsafe { mujoco_rs::prelude::install_logging_hook() };

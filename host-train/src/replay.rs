@@ -1,6 +1,8 @@
 //! The replay buffer: complete, time-ordered episodes with each observation's delay, stored
 //! as one flat sequence of steps (episodes back to back, marked by `is_first`), from which
-//! fixed-length windows are sampled (DreamerV3's layout).
+//! fixed-length windows are sampled (DreamerV3's layout); which beliefs a batch's rows are
+//! learnt from ([`BeliefKind`]), the imagination starts drawn from them ([`pick_rows`]) and
+//! where each row's belief window starts under the stored delays ([`windows`]).
 
 use filter_core::Input;
 use firmware_sim::closed_loop::Episode;
@@ -121,4 +123,63 @@ pub fn stacked_at(steps: &[Step], i: usize, window: usize) -> Vec<f32> {
         }
     }
     v
+}
+
+/// Which beliefs the policy learns from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BeliefKind {
+    /// The delay-aware belief rebuilt from the stored delays (window `d`).
+    Delayed(u32),
+    /// The posterior (every frame on time): undelayed Dreamer.
+    Posterior,
+}
+
+/// `count` rows drawn uniformly with replacement from `0..total` (imagination starts).
+pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
+    (0..count.min(total)).map(|_| rng.below(total as u64) as usize).collect()
+}
+
+/// Where each chosen row's window roll starts.
+pub struct Windows {
+    /// The most recent window start (`is_first`, or the sequence's first step) at or before
+    /// the row's step.
+    pub starts: Vec<usize>,
+    /// `kappa`: the oldest step of the row's window not usable by the row's step (the step
+    /// after it when every frame is in).
+    pub kappa: Vec<usize>,
+    /// The batch row of the checkpoint `chain[kappa - 1]` (0, unused, at a window start).
+    pub init_rows: Vec<usize>,
+}
+
+/// [`Windows`] for batch rows `rows` (batch-major `i * len + t`) with window `d`.
+pub fn windows(batch: &Batch, d: usize, rows: &[usize]) -> Windows {
+    let (b, len) = (batch.b, batch.len);
+    let step = |i: usize, t: usize| &batch.steps[i * len + t];
+    let usable = |i: usize, tau: usize, by: usize| -> bool {
+        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
+    };
+    let mut start_of = vec![0usize; b * len];
+    for i in 0..b {
+        let mut s = 0;
+        for t in 0..len {
+            if step(i, t).is_first {
+                s = t;
+            }
+            start_of[i * len + t] = s;
+        }
+    }
+    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
+    let kappa: Vec<usize> = rows
+        .iter()
+        .zip(&starts)
+        .map(|(row, start)| {
+            let (i, t) = (row / len, row % len);
+            let lo = (*start).max(t.saturating_sub(d));
+            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
+        })
+        .collect();
+    let init_rows = (0..rows.len())
+        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
+        .collect();
+    Windows { starts, kappa, init_rows }
 }

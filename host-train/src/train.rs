@@ -4,10 +4,11 @@
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
 use crate::engine::{self, Diagnostics};
-use crate::learn::{AcState, BeliefKind, ImagConfig, update_slow};
+use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::losses::WorldLoss;
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
+use crate::replay::BeliefKind;
 use crate::replay::Replay;
 use candle_core::Var;
 use filter_core::blob::{Provenance, Training};
@@ -780,9 +781,9 @@ impl Trainer {
         ) else {
             return Ok(None);
         };
-        // The tape engine (crate::engine); crate::learn is the candle oracle it is tested
+        // The tape engine (crate::engine); crate::reference::learn is the candle oracle it is tested
         // against.
-        let threads = crate::tape::threads();
+        let threads = crate::engine::tape::threads();
         // As DreamerV3, every loss of an update is taken at the same parameters (the world
         // model's, the beliefs' and imagination's), and the optimisers step afterwards.
         let mut params = engine::snapshot(&self.model).map_err(err)?;

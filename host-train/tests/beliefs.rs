@@ -4,10 +4,10 @@
 use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
 use firmware_sim::rng::SimRng;
-use host_train::belief::HostFilter;
-use host_train::learn::{BeliefKind, beliefs, world_loss};
 use host_train::model::{HostModel, HostSampling};
-use host_train::replay::{Batch, Replay};
+use host_train::reference::belief::{HostFilter, beliefs};
+use host_train::reference::learn::world_loss;
+use host_train::replay::{Batch, BeliefKind, Replay};
 
 #[test]
 fn batched_beliefs_equal_the_filter_on_stored_delays() {

@@ -8,9 +8,10 @@ use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
 use firmware_sim::rng::SimRng;
 use host_train::engine::{self, Latents};
-use host_train::learn::{self, AcState, BeliefKind, ImagConfig};
+use host_train::imagination::{self, AcState, ImagConfig};
 use host_train::model::{HeadShape, HostModel, HostSampling, LatentT};
-use host_train::replay::{Batch, Replay};
+use host_train::reference::{belief, learn};
+use host_train::replay::{Batch, BeliefKind, Replay};
 
 fn replay() -> Replay {
     let cfg =
@@ -158,7 +159,7 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
     ];
     for (kind, sampling) in cases {
         for rows in [&chosen, &every] {
-            let bc = learn::beliefs(&m, &batch, &out.pass(), kind, sampling, rows).unwrap();
+            let bc = belief::beliefs(&m, &batch, &out.pass(), kind, sampling, rows).unwrap();
             let bt = engine::beliefs(&m, &params, &batch, &step, kind, sampling, rows);
             if sampling == HostSampling::Sample {
                 let differ =
@@ -185,7 +186,7 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
     assert_eq!(r1.uniform(), r2.uniform());
     let mut r3 = SimRng::new(4, 0);
     let _ = engine::world_step(&m, &params, &batch, &mut r3, 1);
-    let rows3 = host_train::learn::pick_rows(b * len, 64, &mut r3);
+    let rows3 = host_train::replay::pick_rows(b * len, 64, &mut r3);
     let l3 = engine::beliefs(&m, &params, &batch, &step, kind, sampling, &rows3);
     assert_eq!(l3, l1);
     // The comparison is not trivially true: lost frames change the beliefs.
@@ -223,7 +224,7 @@ fn actor_critic_equal_with(base: ImagConfig, heads: HeadShape) {
     let mut rng = SimRng::new(5, 0);
     let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
     let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
-    let starts = learn::beliefs(
+    let starts = belief::beliefs(
         &m,
         &batch,
         &out.pass(),
@@ -411,7 +412,7 @@ fn replay_critic_loss_equals_candle_and_finite_differences() {
     // The returns: a row whose successor starts an episode, and each sequence's last row,
     // weigh 0 and return their value.
     let values: Vec<f32> = (0..batch.b * batch.len).map(|k| k as f32 * 0.01).collect();
-    let (ret, w) = learn::replay_returns(&values, &batch, 0.997, 0.95);
+    let (ret, w) = imagination::replay_returns(&values, &batch, 0.997, 0.95);
     for i in 0..batch.b {
         let last = (batch.len - 1) * batch.b + i;
         assert_eq!((ret[last], w[last]), (values[last], 0.0));

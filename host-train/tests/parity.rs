@@ -8,8 +8,8 @@
 use filter_core::rng::{Stream, hash};
 use filter_core::writer;
 use filter_core::{ActionMode, DelayFilter, Dims, FilterConfig, Model, RefModel, Sampling, blob};
-use host_train::belief::HostFilter;
 use host_train::model::{HostModel, HostSampling};
+use host_train::reference::belief::HostFilter;
 
 const TOL: f32 = 1e-5;
 /// Host and device on an int8 blob: the device's int16 inputs are off by up to

@@ -4,9 +4,9 @@
 use firmware_sim::closed_loop::{RunConfig, run_recorded};
 use firmware_sim::models::default_blob;
 use firmware_sim::rng::SimRng;
-use host_train::learn::world_loss;
 use host_train::model::HostModel;
 use host_train::optim::Adam;
+use host_train::reference::learn::world_loss;
 use host_train::replay::Replay;
 
 fn replay() -> Replay {
@@ -90,8 +90,10 @@ fn actor_and_critic_get_gradients_through_the_dynamics() {
 }
 
 fn gradients_from_imagination(backprop: bool) {
-    use host_train::learn::{AcState, BeliefKind, ImagConfig, actor_critic, beliefs, pick_rows};
+    use host_train::imagination::{AcState, ImagConfig};
     use host_train::model::HostSampling;
+    use host_train::reference::{belief::beliefs, learn::actor_critic};
+    use host_train::replay::{BeliefKind, pick_rows};
     let r = replay();
     let m = HostModel::from_blob(&default_blob(17, 6), 1).unwrap();
     let mut rng = SimRng::new(2, 0);

@@ -177,7 +177,7 @@ fn gemm_strided(
     }
 }
 
-use crate::fastmath::{exp, sigmoid, tanh};
+use crate::engine::fastmath::{exp, sigmoid, tanh};
 
 fn add_into(dst: &mut Vec<f32>, len: usize, f: impl Fn(usize) -> f32) {
     if dst.is_empty() {

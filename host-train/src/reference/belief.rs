@@ -12,9 +12,8 @@
 //! documented approximation.
 
 use crate::model::{HostModel, HostSampling, LatentT};
-use crate::replay::Batch;
+use crate::replay::{Batch, BeliefKind, Windows, windows};
 use candle_core::{Result, Tensor};
-use firmware_sim::rng::SimRng;
 
 /// A single-sequence host filter.
 pub struct HostFilter<'m> {
@@ -99,7 +98,7 @@ impl<'m> HostFilter<'m> {
 /// What the world model's posterior pass over a batch leaves for the beliefs: the
 /// posterior latents per step (time-major per sequence), the encoder embeddings (row
 /// `i * len + t`) and the uniforms each posterior sample was drawn with (`[i * len +
-/// t][group]`). The candle oracle's [`crate::learn::WorldOut::pass`] gives it.
+/// t][group]`). The candle oracle's [`crate::reference::learn::WorldOut::pass`] gives it.
 #[derive(Clone, Copy)]
 pub struct PosteriorPass<'a> {
     /// Posterior latents per step, detached.
@@ -108,20 +107,6 @@ pub struct PosteriorPass<'a> {
     pub embed: &'a Tensor,
     /// The sampling uniforms of every posterior step.
     pub draws: &'a [Vec<f32>],
-}
-
-/// Which beliefs the policy learns from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BeliefKind {
-    /// The delay-aware belief rebuilt from the stored delays (window `d`).
-    Delayed(u32),
-    /// The posterior (every frame on time): undelayed Dreamer.
-    Posterior,
-}
-
-/// `count` rows drawn uniformly with replacement from `0..total` (imagination starts).
-pub fn pick_rows(total: usize, count: usize, rng: &mut SimRng) -> Vec<usize> {
-    (0..count.min(total)).map(|_| rng.below(total as u64) as usize).collect()
 }
 
 /// The beliefs at batch rows `rows` (batch-major `i * len + t`, in that order, repeats
@@ -233,51 +218,6 @@ pub fn beliefs(
         };
     }
     Ok(LatentT { deter: state.deter.detach(), stoch: state.stoch.detach() })
-}
-
-/// Where each chosen row's window roll starts.
-pub(crate) struct Windows {
-    /// The most recent window start (`is_first`, or the sequence's first step) at or before
-    /// the row's step.
-    pub starts: Vec<usize>,
-    /// `kappa`: the oldest step of the row's window not usable by the row's step (the step
-    /// after it when every frame is in).
-    pub kappa: Vec<usize>,
-    /// The batch row of the checkpoint `chain[kappa - 1]` (0, unused, at a window start).
-    pub init_rows: Vec<usize>,
-}
-
-/// [`Windows`] for batch rows `rows` (batch-major `i * len + t`) with window `d`.
-pub(crate) fn windows(batch: &Batch, d: usize, rows: &[usize]) -> Windows {
-    let (b, len) = (batch.b, batch.len);
-    let step = |i: usize, t: usize| &batch.steps[i * len + t];
-    let usable = |i: usize, tau: usize, by: usize| -> bool {
-        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
-    };
-    let mut start_of = vec![0usize; b * len];
-    for i in 0..b {
-        let mut s = 0;
-        for t in 0..len {
-            if step(i, t).is_first {
-                s = t;
-            }
-            start_of[i * len + t] = s;
-        }
-    }
-    let starts: Vec<usize> = rows.iter().map(|row| start_of[*row]).collect();
-    let kappa: Vec<usize> = rows
-        .iter()
-        .zip(&starts)
-        .map(|(row, start)| {
-            let (i, t) = (row / len, row % len);
-            let lo = (*start).max(t.saturating_sub(d));
-            (lo..=t).find(|tau| !usable(i, *tau, t)).unwrap_or(t + 1)
-        })
-        .collect();
-    let init_rows = (0..rows.len())
-        .map(|k| if kappa[k] > starts[k] { rows[k] - rows[k] % len + kappa[k] - 1 } else { 0 })
-        .collect();
-    Windows { starts, kappa, init_rows }
 }
 
 /// One step for a batch where row `k` uses the posterior iff `mask[k] == 1`, sampled with the

@@ -1,0 +1,457 @@
+//! The actor-critic update in imagination (two parts on two threads), the replay critic
+//! loss, and the diagnostics an update reports.
+
+use super::layers::{Layout, Net, trainable};
+use super::tape::{Mat, Node, Tape};
+use super::world::Latents;
+use crate::imagination::{AcState, ImagConfig, bins, two_hot_values, uniforms};
+use crate::model::{HostModel, HostSampling};
+use crate::replay::Batch;
+use firmware_sim::rng::SimRng;
+
+/// The actor-critic step's results.
+pub struct AcStep {
+    /// Actor loss.
+    pub actor: f32,
+    /// Critic loss.
+    pub critic: f32,
+    /// Gradients of the actor's and critic's parameters.
+    pub grads: Vec<Option<Vec<f32>>>,
+    /// Mean imagined lambda-return.
+    pub mean_return: f32,
+    /// Return scale used.
+    pub scale: f64,
+    /// Seconds in the imagined rollout itself.
+    pub imagine_secs: f64,
+    /// Entropy, advantages and imagined rewards.
+    pub diagnostics: Diagnostics,
+}
+
+/// One part's imagined rollout and heads, before the return scale is known.
+struct Imagined<'p> {
+    tape: Tape<'p>,
+    /// Features of every imagined step, `[(h + 1) * count, feat]`, step-major.
+    all: Node,
+    ents: Vec<Node>,
+    logps: Vec<Node>,
+    /// The lambda-returns as a node (backprop: the actor's objective).
+    rets: Option<Node>,
+    /// The critic's values at the first `h` steps as a node (backprop with a baseline).
+    baseline: Option<Node>,
+    returns: Vec<f32>,
+    values: Vec<f32>,
+    /// The slow critic's values at the first `h` steps (when the critic is regularised).
+    slow_values: Vec<f32>,
+    /// Predicted rewards of the `h` imagined steps.
+    rewards: Vec<f32>,
+    w: Vec<f32>,
+    count: usize,
+    imagine_secs: f64,
+}
+
+/// The random draws of one imagined step for every start, in the order the sequential
+/// rollout takes them: the actions' normals, then the latents' uniforms.
+struct StepDraws {
+    noise: Vec<f32>,
+    uniforms: Vec<Vec<f32>>,
+}
+
+/// Imagination and heads for the starts `range` (forward only; the losses wait for the
+/// return scale of all parts).
+#[allow(clippy::too_many_arguments)]
+fn imagine_part<'p>(
+    m: &HostModel,
+    params: &'p [Mat],
+    targets: &[Mat],
+    slow: &[Mat],
+    starts: &Latents,
+    range: std::ops::Range<usize>,
+    draws: &[StepDraws],
+    cfg: &ImagConfig,
+    threads: usize,
+) -> Imagined<'p> {
+    let (d, l) = (m.dims, Layout::new(m));
+    let pick = |name: &str| name.starts_with("actor.") || name.starts_with("critic.");
+    let mut tape = Tape::new(params, trainable(m, pick), threads);
+    let mut n = Net { t: &mut tape, l, d };
+    let consts = |t: &mut Tape<'p>, p: &[Mat]| -> Vec<Node> {
+        p.iter().map(|m| t.leaf(m.rows, m.cols, m.data.clone())).collect()
+    };
+    // The critic that bootstraps the returns (the slow one, or a frozen copy of the critic).
+    let targets = consts(n.t, targets);
+    let (tdim, zdim, act) = (d.deter as usize, d.stoch() as usize, d.act as usize);
+    let count = range.len();
+    let mut deter =
+        n.t.leaf(count, tdim, starts.deter[range.start * tdim..range.end * tdim].to_vec());
+    let mut stoch =
+        n.t.leaf(count, zdim, starts.stoch[range.start * zdim..range.end * zdim].to_vec());
+    let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
+    let clock = std::time::Instant::now();
+    let h = cfg.horizon;
+    for step in draws.iter().take(h) {
+        let feat = n.t.cat_cols(&[deter, stoch]);
+        let y = n.head(feat, l.actor);
+        let mean = n.t.narrow_cols(y, 0, act);
+        let mean = n.t.tanh(mean);
+        let std = n.t.narrow_cols(y, act, act);
+        let std = n.t.std_head(std);
+        let noise = step.noise[range.start * act..range.end * act].to_vec();
+        let log_std = n.t.log(std);
+        ents.push(n.t.sum_cols(log_std));
+        let a = if cfg.backprop {
+            let spread = n.t.mul_const(std, noise);
+            let raw = n.t.add(mean, spread);
+            if cfg.action_rescale {
+                let f = crate::imagination::rescale_factors(n.t.value(raw));
+                n.t.mul_const(raw, f)
+            } else {
+                n.t.clamp(raw, -1.0, 1.0)
+            }
+        } else {
+            let (mv, sv) = (n.t.value(mean), n.t.value(std));
+            let raw: Vec<f32> = (0..count * act).map(|i| mv[i] + sv[i] * noise[i]).collect();
+            logps.push(n.t.gauss_logp(mean, std, raw.clone()));
+            let clamped = raw.iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+            n.t.leaf(count, act, clamped)
+        };
+        let u = &step.uniforms[range.clone()];
+        let next = n.transition(deter, stoch, a);
+        let prior = n.head(next, l.prior);
+        let prior = n.probs(prior);
+        stoch = n.stoch(prior, HostSampling::Sample, Some(u));
+        deter = next;
+        if !cfg.backprop {
+            deter = n.t.detach(deter);
+            stoch = n.t.detach(stoch);
+        }
+        feats.push(feat);
+    }
+    feats.push(n.t.cat_cols(&[deter, stoch]));
+    let imagine_secs = clock.elapsed().as_secs_f64();
+    let all = n.t.cat_rows(&feats);
+    let after = n.t.narrow_rows(all, count, h * count);
+    let rew = n.train_head(after, l.reward);
+    let rewards = n.t.two_hot_mean(rew, bins());
+    let cont = n.train_head(after, l.cont);
+    let conts = n.t.sigmoid(cont);
+    let critic_in = if cfg.backprop { all } else { n.t.detach(all) };
+    let values = n.head_with(critic_in, &targets);
+    let values = n.t.two_hot_mean(values, bins());
+    let conts_v = n.t.value(conts).to_vec();
+    let w =
+        crate::imagination::continuation_weight_values(&conts_v, h, count, cfg.weight_discount());
+    // The slow critic's values at the imagined steps, the critic's regulariser's targets.
+    let slow_values = if cfg.slowreg > 0.0 {
+        let slow = consts(n.t, slow);
+        let before = n.t.narrow_rows(all, 0, h * count);
+        let before = n.t.detach(before);
+        let v = n.head_with(before, &slow);
+        let v = n.t.two_hot_mean(v, bins());
+        n.t.value(v).to_vec()
+    } else {
+        Vec::new()
+    };
+    let rewards_v = n.t.value(rewards).to_vec();
+    let values_v = n.t.value(values).to_vec();
+    let (rets, returns) = if cfg.backprop {
+        let at = |t: &mut Tape, x: Node, k: usize| t.narrow_rows(x, k * count, count);
+        let mut next = at(n.t, values, h);
+        let mut rets = vec![next; h];
+        for k in (0..h).rev() {
+            let v = at(n.t, values, k + 1);
+            let v = n.t.scale(v, (1.0 - cfg.lambda) as f32);
+            let nl = n.t.scale(next, cfg.lambda as f32);
+            let boot = n.t.add(v, nl);
+            let c = at(n.t, conts, k);
+            let cb = n.t.mul(c, boot);
+            let cb = n.t.scale(cb, cfg.gamma as f32);
+            let r = at(n.t, rewards, k);
+            next = n.t.add(r, cb);
+            rets[k] = next;
+        }
+        let returns = n.t.cat_rows(&rets);
+        (Some(returns), n.t.value(returns).to_vec())
+    } else {
+        let (rv, vv, cv) = (n.t.value(rewards), &values_v, &conts_v);
+        let mut returns = vec![0f32; h * count];
+        for i in 0..count {
+            let mut next = vv[h * count + i];
+            for k in (0..h).rev() {
+                let c = cv[k * count + i] as f64;
+                let boot =
+                    (1.0 - cfg.lambda) * vv[(k + 1) * count + i] as f64 + cfg.lambda * next as f64;
+                next = (rv[k * count + i] as f64 + cfg.gamma * c * boot) as f32;
+                returns[k * count + i] = next;
+            }
+        }
+        (None, returns)
+    };
+    let baseline =
+        (cfg.backprop && cfg.actor_baseline).then(|| n.t.narrow_rows(values, 0, h * count));
+    Imagined {
+        tape,
+        all,
+        ents,
+        logps,
+        rets,
+        baseline,
+        returns,
+        values: values_v,
+        slow_values,
+        rewards: rewards_v,
+        w,
+        count,
+        imagine_secs,
+    }
+}
+
+/// A part's actor loss, critic loss and gradients.
+type PartResult = (f32, f32, Vec<Option<Vec<f32>>>);
+
+/// One part's losses at the common return scale, each weighted by the part's share of the
+/// starts (so that the parts' losses and gradients add up to those of one whole batch), and
+/// their gradients.
+fn finish_part(
+    m: &HostModel,
+    mut im: Imagined<'_>,
+    scale: f64,
+    share: f32,
+    cfg: &ImagConfig,
+) -> PartResult {
+    let (d, l) = (m.dims, Layout::new(m));
+    let n = &mut Net { t: &mut im.tape, l, d };
+    let (h, count, w) = (cfg.horizon, im.count, &im.w);
+    let ent = n.t.cat_rows(&im.ents);
+    let a2 = n.t.weighted_mean(ent, w.iter().map(|w| -w * cfg.entropy as f32 * share).collect());
+    let a1 = match im.rets {
+        Some(returns) => {
+            let objective = match im.baseline {
+                Some(base) => n.t.sub(returns, base),
+                None => returns,
+            };
+            n.t.weighted_mean(objective, w.iter().map(|w| -w / scale as f32 * share).collect())
+        }
+        None => {
+            let adv: Vec<f32> = (0..h * count)
+                .map(|j| ((im.returns[j] - im.values[j]) as f64 / scale) as f32)
+                .collect();
+            let logp = n.t.cat_rows(&im.logps);
+            n.t.weighted_mean(logp, (0..h * count).map(|j| -adv[j] * w[j] * share).collect())
+        }
+    };
+    let actor = n.t.add(a1, a2);
+    // The critic learns on the (detached) features of the imagined steps.
+    let before = n.t.narrow_rows(im.all, 0, h * count);
+    let before = n.t.detach(before);
+    let logits = n.train_head(before, l.critic);
+    let ce = n.t.softmax_xent(logits, two_hot_values(&im.returns));
+    let mut critic = n.t.weighted_mean(ce, w.iter().map(|w| w * share).collect());
+    if cfg.slowreg > 0.0 {
+        let reg = n.t.softmax_xent(logits, two_hot_values(&im.slow_values));
+        let k = cfg.slowreg as f32 * share;
+        let reg = n.t.weighted_mean(reg, w.iter().map(|w| w * k).collect());
+        critic = n.t.add(critic, reg);
+    }
+    let total = n.t.add(actor, critic);
+    (im.tape.scalar(actor), im.tape.scalar(critic), im.tape.backward(total))
+}
+
+/// Imagines `cfg.horizon` steps from every start and returns the actor's and critic's losses
+/// and gradients (as [`crate::reference::learn::actor_critic`], whose random draws it repeats in order).
+///
+/// The starts are split into two parts that run on two threads when `threads > 1` (in turn
+/// otherwise, with the same result): the rollouts and heads first, then, with the return
+/// scale of all returns, each part's losses and backward pass; the gradients are summed.
+pub fn actor_critic(
+    m: &HostModel,
+    params: &[Mat],
+    starts: &Latents,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+    threads: usize,
+) -> candle_core::Result<AcStep> {
+    let (targets, slow) = critic_constants(m, params, ac, cfg)?;
+    let (count, act, groups) = (starts.n, m.dims.act as usize, m.dims.groups as usize);
+    let draws: Vec<StepDraws> = (0..cfg.horizon)
+        .map(|_| StepDraws {
+            noise: (0..count * act).map(|_| rng.normal() as f32).collect(),
+            uniforms: uniforms(rng, count, groups),
+        })
+        .collect();
+    let half = count / 2;
+    let ranges: Vec<std::ops::Range<usize>> =
+        if half == 0 { std::iter::once(0..count).collect() } else { vec![0..half, half..count] };
+    // Each part's matrix products run on its part's thread (gemm's own threads only
+    // contend with the other part).
+    let run = |r: std::ops::Range<usize>| {
+        imagine_part(m, params, &targets, &slow, starts, r, &draws, cfg, 1)
+    };
+    let parts: Vec<Imagined<'_>> = if threads > 1 && ranges.len() == 2 {
+        std::thread::scope(|s| {
+            let second = s.spawn(|| run(ranges[1].clone()));
+            let first = run(ranges[0].clone());
+            vec![first, second.join().expect("imagination thread")]
+        })
+    } else {
+        ranges.iter().map(|r| run(r.clone())).collect()
+    };
+    // The return scale and the mean return over all parts, returns step-major within each.
+    let all_returns: Vec<f32> = parts.iter().flat_map(|p| p.returns.iter().copied()).collect();
+    let scale = update_scale(ac, &all_returns);
+    let mean_return = all_returns.iter().sum::<f32>() / all_returns.len() as f32;
+    let imagine_secs = if threads > 1 {
+        parts.iter().map(|p| p.imagine_secs).fold(0.0, f64::max)
+    } else {
+        parts.iter().map(|p| p.imagine_secs).sum()
+    };
+    let diagnostics = Diagnostics::of(&parts, scale, m.dims.act as usize);
+    let shares: Vec<f32> = parts.iter().map(|p| p.count as f32 / count as f32).collect();
+    let finished: Vec<PartResult> = if threads > 1 && parts.len() == 2 {
+        let mut it = parts.into_iter();
+        let (p0, p1) = (it.next().expect("two parts"), it.next().expect("two parts"));
+        std::thread::scope(|s| {
+            let second = s.spawn(|| finish_part(m, p1, scale, shares[1], cfg));
+            let first = finish_part(m, p0, scale, shares[0], cfg);
+            vec![first, second.join().expect("actor-critic thread")]
+        })
+    } else {
+        parts.into_iter().zip(&shares).map(|(p, s)| finish_part(m, p, scale, *s, cfg)).collect()
+    };
+    let (mut actor, mut critic) = (0.0, 0.0);
+    let mut grads: Vec<Option<Vec<f32>>> = vec![None; m.vars.len()];
+    for (a, c, g) in finished {
+        actor += a;
+        critic += c;
+        add_grads(&mut grads, g);
+    }
+    Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs, diagnostics })
+}
+
+/// The critic parameters the returns bootstrap from (with fast targets the critic being
+/// trained, held constant; else the slow critic) and the slow critic's, as matrices.
+fn critic_constants(
+    m: &HostModel,
+    params: &[Mat],
+    ac: &AcState,
+    cfg: &ImagConfig,
+) -> candle_core::Result<(Vec<Mat>, Vec<Mat>)> {
+    let slow: Vec<Mat> = ac
+        .slow
+        .iter()
+        .map(|t| {
+            let (r, c) = t.dims2()?;
+            Ok(Mat::new(r, c, t.flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let targets = if cfg.fast_targets {
+        let at = Layout::new(m).critic;
+        params[at..at + m.heads.tensors()].to_vec()
+    } else {
+        slow.clone()
+    };
+    Ok((targets, slow))
+}
+
+/// Adds the gradients `part` into `total` (both indexed like [`HostModel::vars`]; a missing
+/// entry is no gradient).
+pub fn add_grads(total: &mut [Option<Vec<f32>>], part: Vec<Option<Vec<f32>>>) {
+    for (total, part) in total.iter_mut().zip(part) {
+        match (total.as_mut(), part) {
+            (Some(t), Some(p)) => t.iter_mut().zip(&p).for_each(|(t, p)| *t += p),
+            (None, Some(p)) => *total = Some(p),
+            _ => {}
+        }
+    }
+}
+
+/// What an actor-critic step shows of the policy and of the imagination it learns from.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Diagnostics {
+    /// Mean entropy of the actor's Gaussian before the clamp, nats per action vector.
+    pub entropy: f32,
+    /// Mean of the normalised advantages `(R - V) / S`.
+    pub adv_mean: f32,
+    /// Standard deviation of the normalised advantages.
+    pub adv_std: f32,
+    /// Mean reward the reward head predicts per imagined step.
+    pub imag_reward: f32,
+}
+
+impl Diagnostics {
+    fn of(parts: &[Imagined<'_>], scale: f64, act: usize) -> Diagnostics {
+        let (mut ent, mut n_ent) = (0f64, 0usize);
+        let (mut rew, mut n_rew) = (0f64, 0usize);
+        let mut adv = Vec::new();
+        for p in parts {
+            for e in &p.ents {
+                let v = p.tape.value(*e);
+                ent += v.iter().map(|x| *x as f64).sum::<f64>();
+                n_ent += v.len();
+            }
+            rew += p.rewards.iter().map(|x| *x as f64).sum::<f64>();
+            n_rew += p.rewards.len();
+            adv.extend(p.returns.iter().zip(&p.values).map(|(r, v)| (r - v) as f64 / scale));
+        }
+        // A Gaussian's entropy: sum of log std plus half of ln(2 pi e) per dimension.
+        let gauss = 0.5 * act as f64 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
+        let mean = |s: f64, n: usize| if n == 0 { 0.0 } else { s / n as f64 };
+        let adv_mean = mean(adv.iter().sum(), adv.len());
+        let adv_var = mean(adv.iter().map(|a| (a - adv_mean).powi(2)).sum(), adv.len());
+        Diagnostics {
+            entropy: (mean(ent, n_ent) + gauss) as f32,
+            adv_mean: adv_mean as f32,
+            adv_std: adv_var.sqrt() as f32,
+            imag_reward: mean(rew, n_rew) as f32,
+        }
+    }
+}
+
+/// The replay critic loss and its gradients (as [`crate::reference::learn::replay_critic_loss`]) at the
+/// world model's posterior states `post` (time-major, as [`WorldStep::post`](super::WorldStep::post)).
+pub fn replay_critic(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    post: &Latents,
+    ac: &AcState,
+    cfg: &ImagConfig,
+    threads: usize,
+) -> candle_core::Result<(f32, Vec<Option<Vec<f32>>>)> {
+    let (targets, slow) = critic_constants(m, params, ac, cfg)?;
+    let l = Layout::new(m);
+    let mut tape = Tape::new(params, trainable(m, |n| n.starts_with("critic.")), threads);
+    let mut n = Net { t: &mut tape, l, d: m.dims };
+    let rows = batch.b * batch.len;
+    let (tdim, zdim) = (m.dims.deter as usize, m.dims.stoch() as usize);
+    let deter = n.t.leaf(rows, tdim, post.deter[..rows * tdim].to_vec());
+    let stoch = n.t.leaf(rows, zdim, post.stoch[..rows * zdim].to_vec());
+    let feat = n.t.cat_cols(&[deter, stoch]);
+    let consts = |t: &mut Tape<'_>, p: &[Mat]| -> Vec<Node> {
+        p.iter().map(|m| t.leaf(m.rows, m.cols, m.data.clone())).collect()
+    };
+    let target = consts(n.t, &targets);
+    let v = n.head_with(feat, &target);
+    let v = n.t.two_hot_mean(v, bins());
+    let values = n.t.value(v).to_vec();
+    let (ret, w) = crate::imagination::replay_returns(&values, batch, cfg.gamma, cfg.lambda);
+    let logits = n.train_head(feat, l.critic);
+    let ce = n.t.softmax_xent(logits, two_hot_values(&ret));
+    let k = cfg.repval as f32;
+    let mut loss = n.t.weighted_mean(ce, w.iter().map(|w| w * k).collect());
+    if cfg.slowreg > 0.0 {
+        let slow = consts(n.t, &slow);
+        let sv = n.head_with(feat, &slow);
+        let sv = n.t.two_hot_mean(sv, bins());
+        let sv = n.t.value(sv).to_vec();
+        let reg = n.t.softmax_xent(logits, two_hot_values(&sv));
+        let k = (cfg.repval * cfg.slowreg) as f32;
+        let reg = n.t.weighted_mean(reg, w.iter().map(|w| w * k).collect());
+        loss = n.t.add(loss, reg);
+    }
+    Ok((tape.scalar(loss), tape.backward(loss)))
+}
+
+fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
+    crate::imagination::update_return_scale(ac, returns)
+}
