@@ -414,3 +414,49 @@ fn base_ids_win_arbitration_over_extended_ids_with_the_same_first_bits() {
     .to_string();
     assert!(err.contains("0x3000010") && err.contains("0x7ff"), "{err}");
 }
+
+/// Every refusal of a bus config comes from one pass before the bus exists: `validate` for
+/// the config alone (a message's period and length among them), `sensor_layout` for what
+/// depends on the observation; `CanBus::new` refuses exactly what `sensor_layout` refuses.
+#[test]
+fn a_bus_config_is_checked_in_one_pass_before_the_bus_exists() {
+    let with_message = |line: &str| {
+        toml::from_str::<BusConfig>(&format!(
+            "bitrate = 125000\n[[nodes]]\nname = \"s\"\nid = 0x100\n[[messages]]\nname = \"m\"\nid = 0x200\n{line}\n"
+        ))
+        .unwrap()
+    };
+    for line in [
+        "period_us = 0",
+        "period_us = -5",
+        "period_us = nan",
+        "period_us = inf",
+        "period_us = 1000\nbytes = 9",
+    ] {
+        let err = with_message(line).validate().unwrap_err().to_string();
+        assert_eq!(
+            err, "bus config: message m: period_us must be > 0 and bytes fit one frame",
+            "{line}"
+        );
+        let bus = CanBus::new(with_message(line), 3, 0).err().map(|e| e.to_string());
+        assert_eq!(bus.as_deref(), Some(err.as_str()), "{line}");
+    }
+    let ok = with_message("period_us = 1000");
+    ok.validate().unwrap();
+    let layout = ok.sensor_layout(3).unwrap();
+    assert_eq!(layout.len(), 1);
+    assert_eq!(layout[0].signals, [0, 1, 2]);
+    let ids: Vec<u32> = layout[0].frames.iter().map(|f| f.id.id).collect();
+    assert_eq!(ids, [0x100, 0x101], "two f32 signals to a classic frame, consecutive IDs");
+    // Observation-dependent: a node that carries 2 of 3 signals, and no nodes at all.
+    let short: BusConfig =
+        toml::from_str("bitrate = 125000\n[[nodes]]\nname = \"s\"\nid = 0x100\nsignals = 2\n")
+            .unwrap();
+    short.validate().unwrap();
+    let err = short.sensor_layout(3).unwrap_err().to_string();
+    assert!(err.contains("carry 2 signals, the observation has 3 (component 2"), "{err}");
+    assert_eq!(CanBus::new(short, 3, 0).err().map(|e| e.to_string()), Some(err));
+    let none: BusConfig = toml::from_str("bitrate = 125000\nnodes = []\n").unwrap();
+    assert!(none.sensor_layout(0).unwrap().is_empty());
+    assert!(none.sensor_layout(1).unwrap_err().to_string().contains("`nodes = []`"));
+}

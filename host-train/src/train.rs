@@ -589,17 +589,12 @@ pub(crate) fn err<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
-/// The task's (obs, act) sizes.
+/// The reference model's dimensions (filter-core's [`filter_core::RefModel`]) with the
+/// task's observation and action sizes.
 pub fn task_dims(task: Task) -> Result<Dims, String> {
     let plant = Plant::new(task, &assets_dir().map_err(err)?).map_err(err)?;
-    Ok(Dims {
-        obs: plant.obs_dim() as u32,
-        act: plant.act_dim() as u32,
-        deter: 128,
-        groups: 8,
-        classes: 8,
-        hidden: 96,
-    })
+    let obs = plant.obs_dim() as u32;
+    Ok(Dims { obs, act: plant.act_dim() as u32, ..Dims::of::<filter_core::RefModel>() })
 }
 
 pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> {

@@ -21,7 +21,7 @@ pub use super::config::{
 };
 pub use super::frame::CanId;
 use super::frame::fd_length;
-use super::signal::{SensorFrameSpec, SignalCodec, Slot};
+use super::signal::SensorFrameSpec;
 use crate::error::SimError;
 use crate::rng::SimRng;
 use serde::Serialize;
@@ -348,78 +348,19 @@ pub struct CanBus {
 impl CanBus {
     /// A bus carrying observations of `obs_len` signals, seeded by `seed`.
     pub fn new(config: BusConfig, obs_len: usize, seed: u64) -> Result<CanBus, SimError> {
-        config.validate()?;
+        let layouts = config.sensor_layout(obs_len)?;
         let mut rng = SimRng::new(seed, 0xB05);
-        let node_cfgs = config.nodes.clone();
-        if node_cfgs.is_empty() && obs_len > 0 {
-            return Err(SimError::BadInput(format!(
-                "bus config: `nodes = []` lists no sensor nodes, but the observation has {obs_len} signals to carry (list the sensor nodes, or analyse the other messages alone with `bus --obs 0`)"
-            )));
-        }
         let mut nodes = Vec::new();
         let mut sensor_frames = Vec::new();
-        let per = (config.payload_bytes / 4).max(1);
-        let mut start = 0;
-        let mut covered = vec![false; obs_len];
-        for (i, n) in node_cfgs.iter().enumerate() {
+        for (n, layout) in config.nodes.iter().zip(layouts) {
             let ni = nodes.len();
-            let (signals, specs): (Vec<usize>, Vec<SensorFrameSpec>) = if n.frames.is_empty() {
-                // The native layout: consecutive signals as f32, `per` to a frame, IDs from id.
-                let left = obs_len.saturating_sub(start);
-                let share = if n.signals > 0 {
-                    n.signals.min(left)
-                } else {
-                    left.div_ceil(node_cfgs.len() - i)
-                };
-                let signals: Vec<usize> = (start..start + share).collect();
-                start += share;
-                let ext = n.extended.unwrap_or(config.extended_ids);
-                let specs = signals
-                    .chunks(per)
-                    .enumerate()
-                    .map(|(k, chunk)| {
-                        let len = chunk.len() * 4;
-                        SensorFrameSpec {
-                            name: format!("{}_{k}", n.name),
-                            id: CanId::new(n.id + k as u32, ext),
-                            bytes: if config.fd { fd_length(len).unwrap_or(64) } else { len },
-                            slots: chunk
-                                .iter()
-                                .enumerate()
-                                .map(|(j, &o)| Slot {
-                                    obs: o,
-                                    codec: SignalCodec::f32_at(format!("obs{o}"), 4 * j),
-                                })
-                                .collect(),
-                            counter: None,
-                        }
-                    })
-                    .collect();
-                (signals, specs)
-            } else {
-                let mut signals: Vec<usize> =
-                    n.frames.iter().flat_map(|f| f.slots.iter().map(|s| s.obs)).collect();
-                signals.sort_unstable();
-                signals.dedup();
-                (signals, n.frames.clone())
-            };
-            for &o in &signals {
-                if let Some(c) = covered.get_mut(o) {
-                    *c = true;
-                }
-            }
-            let mut node = Node::new(n.name.clone(), n.mailboxes, n.fifo, signals, Vec::new());
-            for spec in specs {
+            let mut node =
+                Node::new(n.name.clone(), n.mailboxes, n.fifo, layout.signals, Vec::new());
+            for spec in layout.frames {
                 node.frames.push(sensor_frames.len());
                 sensor_frames.push(SensorFrame { spec, node: ni });
             }
             nodes.push(node);
-        }
-        if let Some(missing) = covered.iter().position(|c| !c) {
-            let carried = covered.iter().filter(|c| **c).count();
-            return Err(SimError::BadInput(format!(
-                "bus config: the sensor nodes carry {carried} signals, the observation has {obs_len} (component {missing} is carried by none)"
-            )));
         }
         let sensor_nodes = nodes.len();
         // Background messages: IDs spread over the ID space (some above, some below the
@@ -451,12 +392,6 @@ impl CanBus {
             }
         }
         for msg in &config.messages {
-            if msg.period_us <= 0.0 || msg.bytes > if config.fd { 64 } else { 8 } {
-                return Err(SimError::BadInput(format!(
-                    "bus config: message {}: period_us must be > 0 and bytes fit one frame",
-                    msg.name
-                )));
-            }
             let bytes = if config.fd { fd_length(msg.bytes).unwrap_or(64) } else { msg.bytes };
             let id = msg.can_id(config.extended_ids);
             let bg = Background {

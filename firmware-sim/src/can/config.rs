@@ -3,7 +3,7 @@
 //! every range checked, every ID unique and within the 11- or 29-bit space.
 
 use super::frame::{BitTiming, CanId, fd_length};
-use super::signal::SensorFrameSpec;
+use super::signal::{SensorFrameSpec, SignalCodec, Slot};
 use crate::error::SimError;
 use serde::{Deserialize, Serialize};
 
@@ -212,7 +212,90 @@ pub const MAX_PERIOD_TICKS: u64 = 1000;
 /// Most signals one node can carry (the largest task observation is Walker2d's 17).
 pub const MAX_SIGNALS: usize = 64;
 
+/// What one sensor node carries: its observation signals and the frames they go in.
+#[derive(Clone, Debug)]
+pub struct SensorLayout {
+    /// Observation components, ascending.
+    pub signals: Vec<usize>,
+    /// The node's frames, in send order.
+    pub frames: Vec<SensorFrameSpec>,
+}
+
 impl BusConfig {
+    /// [`validate`](Self::validate)s the config, then lays out an observation of `obs_len`
+    /// signals on the sensor nodes, one [`SensorLayout`] per node in order: natively,
+    /// consecutive `f32` signals, `payload_bytes / 4` to a frame with consecutive IDs from the
+    /// node's `id` (a node's `signals` of them, or an equal share of what is left); a node
+    /// with its own messages (a DBC network) carries what they map. Refused: no sensor node
+    /// for a non-empty observation, or a component no node carries. Every check of a bus
+    /// config is here or in `validate`; the bus itself refuses nothing.
+    pub fn sensor_layout(&self, obs_len: usize) -> Result<Vec<SensorLayout>, SimError> {
+        self.validate()?;
+        if self.nodes.is_empty() && obs_len > 0 {
+            return Err(SimError::BadInput(format!(
+                "bus config: `nodes = []` lists no sensor nodes, but the observation has {obs_len} signals to carry (list the sensor nodes, or analyse the other messages alone with `bus --obs 0`)"
+            )));
+        }
+        let per = (self.payload_bytes / 4).max(1);
+        let mut start = 0;
+        let mut covered = vec![false; obs_len];
+        let mut layouts = Vec::with_capacity(self.nodes.len());
+        for (i, n) in self.nodes.iter().enumerate() {
+            let layout = if n.frames.is_empty() {
+                let left = obs_len.saturating_sub(start);
+                let share = if n.signals > 0 {
+                    n.signals.min(left)
+                } else {
+                    left.div_ceil(self.nodes.len() - i)
+                };
+                let signals: Vec<usize> = (start..start + share).collect();
+                start += share;
+                let ext = n.extended.unwrap_or(self.extended_ids);
+                let frames = signals
+                    .chunks(per)
+                    .enumerate()
+                    .map(|(k, chunk)| {
+                        let len = chunk.len() * 4;
+                        SensorFrameSpec {
+                            name: format!("{}_{k}", n.name),
+                            id: CanId::new(n.id + k as u32, ext),
+                            bytes: if self.fd { fd_length(len).unwrap_or(64) } else { len },
+                            slots: chunk
+                                .iter()
+                                .enumerate()
+                                .map(|(j, &o)| Slot {
+                                    obs: o,
+                                    codec: SignalCodec::f32_at(format!("obs{o}"), 4 * j),
+                                })
+                                .collect(),
+                            counter: None,
+                        }
+                    })
+                    .collect();
+                SensorLayout { signals, frames }
+            } else {
+                let mut signals: Vec<usize> =
+                    n.frames.iter().flat_map(|f| f.slots.iter().map(|s| s.obs)).collect();
+                signals.sort_unstable();
+                signals.dedup();
+                SensorLayout { signals, frames: n.frames.clone() }
+            };
+            for &o in &layout.signals {
+                if let Some(c) = covered.get_mut(o) {
+                    *c = true;
+                }
+            }
+            layouts.push(layout);
+        }
+        if let Some(missing) = covered.iter().position(|c| !c) {
+            let carried = covered.iter().filter(|c| **c).count();
+            return Err(SimError::BadInput(format!(
+                "bus config: the sensor nodes carry {carried} signals, the observation has {obs_len} (component {missing} is carried by none)"
+            )));
+        }
+        Ok(layouts)
+    }
+
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), SimError> {
         let bad = |m: String| Err(SimError::BadInput(format!("bus config: {m}")));
@@ -334,7 +417,14 @@ impl BusConfig {
                 claim(CanId::new(n.id + k, ext), format!("node {} frame {k}", n.name))?;
             }
         }
+        let max_bytes = if self.fd { 64 } else { 8 };
         for m in &self.messages {
+            if !(m.period_us > 0.0 && m.period_us.is_finite()) || m.bytes > max_bytes {
+                return bad(format!(
+                    "message {}: period_us must be > 0 and bytes fit one frame",
+                    m.name
+                ));
+            }
             claim(m.can_id(self.extended_ids), format!("message {}", m.name))?;
         }
         Ok(())
