@@ -42,7 +42,7 @@ pub fn rename(from: &Path, to: &Path) -> std::io::Result<()> {
 /// as `/dev/full`, a symlink): atomic replacement would destroy it. Checked before any work.
 pub fn check_replaceable(path: &Path) -> Result<(), SimError> {
     match std::fs::symlink_metadata(path) {
-        Ok(m) if !m.is_file() => Err(SimError::BadInput(format!(
+        Ok(m) if !m.is_file() => Err(SimError::OutputRefused(format!(
             "{}: exists and is not a regular file (a directory, device or link); outputs replace regular files only",
             path.display()
         ))),
@@ -74,7 +74,7 @@ pub fn check_not_an_input(
         let same = resolved(input) == out
             || (out_real.is_some() && std::fs::canonicalize(input).ok() == out_real);
         if same {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::OutputRefused(format!(
                 "{what} {} is also the {name}: a command does not overwrite its own input",
                 output.display()
             )));
@@ -165,7 +165,7 @@ pub fn check_owned(target: &Path, owned: &[&str]) -> Result<(), SimError> {
         return Ok(());
     }
     if !target.is_dir() {
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::OutputRefused(format!(
             "{}: exists and is not a folder; pick another --out",
             target.display()
         )));
@@ -176,7 +176,7 @@ pub fn check_owned(target: &Path, owned: &[&str]) -> Result<(), SimError> {
         let ours =
             owned.contains(&name.as_str()) || name.starts_with('.') && name.ends_with(".tmp");
         if !ours {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::OutputRefused(format!(
                 "{}: holds `{name}`, which this command did not write; the output folder is replaced as a whole, so pick an empty or new --out",
                 target.display()
             )));

@@ -204,7 +204,7 @@ pub fn frames_of<R: std::io::BufRead>(
         if failed {
             return None;
         }
-        let at = |e: String| SimError::BadInput(format!("{} line {}: {e}", path.display(), i + 1));
+        let at = |e: String| SimError::BadLog(format!("{} line {}: {e}", path.display(), i + 1));
         let r = (|| {
             let mut bytes = line.map_err(|e| SimError::Io(path.clone(), e))?;
             if bytes.last() == Some(&b'\r') {
@@ -349,7 +349,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
         if cfg.emission == Emission::Counter
             && let Some((s, _)) = cfg.sensors.iter().find(|(s, _)| s.counter.is_none())
         {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--emission counter: sensor message {} has no counter signal (name one with `counter` in the mapping, or use --emission timestamp)",
                 s.name
             )));
@@ -357,7 +357,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
         if let Some(t0) = cfg.t0
             && !(t0.is_finite() && (0.0..=MAX_TIMESTAMP).contains(&t0))
         {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--t0 {t0:e}: the time of tick 0 is a log timestamp, 0 to {MAX_TIMESTAMP} s"
             )));
         }
@@ -385,7 +385,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
     }
 
     fn bad(&self, line: usize, e: String) -> SimError {
-        SimError::BadInput(format!("{} line {line}: {e}", self.name))
+        SimError::BadLog(format!("{} line {line}: {e}", self.name))
     }
 
     fn take(&mut self, line: usize, f: DumpFrame) -> Result<(), SimError> {
@@ -528,7 +528,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Iterator for Deco
                     self.done = true;
                     let mut summary = self.summary.get();
                     if summary.frames == 0 {
-                        return Some(Err(SimError::BadInput(format!(
+                        return Some(Err(SimError::BadLog(format!(
                             "{}: no CAN frames in the log",
                             self.name
                         ))));
@@ -536,7 +536,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Iterator for Deco
                     if summary.sensor_frames == 0 {
                         let ids: Vec<String> =
                             self.cfg.sensors.iter().map(|(s, _)| s.id.hex()).collect();
-                        return Some(Err(SimError::BadInput(format!(
+                        return Some(Err(SimError::BadLog(format!(
                             "{}: none of the network's sensor messages ({}) is in the log",
                             self.name,
                             ids.join(", ")

@@ -17,8 +17,29 @@ pub enum SimError {
     Mujoco(String),
     /// A file could not be read or written.
     Io(PathBuf, std::io::Error),
-    /// A file or value is malformed.
+    /// A value handed to the library is malformed (a state or action of the wrong length, or
+    /// not finite).
     BadInput(String),
+    /// A command-line option's value is refused (out of range, or not compiled in).
+    BadOption(String),
+    /// A tool or file the command needs is not installed (the message names the Debian
+    /// package).
+    MissingTool(String),
+    /// A bus configuration (a preset's options or a bus TOML file) is refused.
+    BadBusConfig(String),
+    /// A DBC network or its observation mapping is refused.
+    BadNetwork(String),
+    /// A candump log is refused, or decodes to nothing usable.
+    BadLog(String),
+    /// An input file (a state, actions, a replay log, a blob file's size) is malformed.
+    BadFile(String),
+    /// An output path is refused: it is a command's own input, or not a regular file or
+    /// folder the command may replace.
+    OutputRefused(String),
+    /// An output (plot, video, JSON) could not be made.
+    OutputFailed(String),
+    /// The run delivered no observation at all (the outputs are written first).
+    NothingDelivered(String),
     /// The weight blob was refused.
     Blob(PathBuf, filter_core::LoadError),
     /// The blob's model does not fit the task.
@@ -40,7 +61,16 @@ impl std::fmt::Display for SimError {
             ),
             SimError::Mujoco(m) => write!(f, "MuJoCo: {m}"),
             SimError::Io(p, e) => write!(f, "{}: {e}", p.display()),
-            SimError::BadInput(m) => write!(f, "{m}"),
+            SimError::BadInput(m)
+            | SimError::BadOption(m)
+            | SimError::MissingTool(m)
+            | SimError::BadBusConfig(m)
+            | SimError::BadNetwork(m)
+            | SimError::BadLog(m)
+            | SimError::BadFile(m)
+            | SimError::OutputRefused(m)
+            | SimError::OutputFailed(m)
+            | SimError::NothingDelivered(m) => write!(f, "{m}"),
             SimError::Blob(p, e) => write!(f, "{}: {e}", p.display()),
             SimError::BlobMismatch(m) => write!(f, "{m}"),
         }

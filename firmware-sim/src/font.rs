@@ -19,5 +19,5 @@ pub fn register_font() -> Result<(), SimError> {
         plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| "DejaVuSans.ttf is not a usable font".to_string())
     })
     .clone()
-    .map_err(SimError::BadInput)
+    .map_err(SimError::MissingTool)
 }

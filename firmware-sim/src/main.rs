@@ -114,7 +114,7 @@ impl RunArgs {
 /// A step budget as the command line gives it: at least filter-core's minimum.
 fn check_budget(budget: Option<u32>) -> Result<Option<u32>, SimError> {
     match budget {
-        Some(b) if b < filter_core::MIN_STEP_BUDGET => Err(SimError::BadInput(format!(
+        Some(b) if b < filter_core::MIN_STEP_BUDGET => Err(SimError::BadOption(format!(
             "--step-budget {b} is below the minimum of {} (one step carries the belief forward, one keeps pace with the new tick, one catches up)",
             filter_core::MIN_STEP_BUDGET
         ))),
@@ -254,7 +254,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     let task = Task::parse(&a.task)?;
     let step_budget = check_budget(a.step_budget)?;
     if !(1..=MAX_EPISODES).contains(&a.episodes) {
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::BadOption(format!(
             "--episodes {} is out of range: it takes 1 to {MAX_EPISODES}",
             a.episodes
         )));
@@ -288,13 +288,13 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     let max_delay = a.max_delay.unwrap_or(window.map_or(10, |w| w.saturating_sub(1)));
     let delay = DelaySpec::parse(&a.delay, max_delay)?;
     if !models::SUPPORTED_D.contains(&max_delay) {
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::BadOption(format!(
             "--max-delay {max_delay} is not compiled in; use one of {:?}",
             models::SUPPORTED_D
         )));
     }
     if a.signal >= plant.obs_dim() {
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::BadOption(format!(
             "--signal {} but {} has {} observations",
             a.signal,
             task.name(),
@@ -320,7 +320,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
     };
     if let Some(p) = &a.log_candump {
         if !matches!(cfg.delay, DelaySpec::Can(_) | DelaySpec::CanDbc(_)) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--log-candump needs a CAN bus delay model (can:...), not `{}`",
                 a.delay
             )));
@@ -375,8 +375,8 @@ fn run_into(
         (e, _) => e,
     })?;
     print!("{}", closed_loop::summary_text(&summary));
-    let json =
-        serde_json::to_string_pretty(&summary).map_err(|e| SimError::BadInput(e.to_string()))?;
+    let json = serde_json::to_string_pretty(&summary)
+        .map_err(|e| SimError::OutputFailed(e.to_string()))?;
     write_atomic(&stage.join("summary.json"), json.as_bytes())?;
     write_atomic(&stage.join("steps.csv"), closed_loop::steps_csv(&rows).as_bytes())?;
     let mut written = vec!["summary.json", "steps.csv"];
@@ -424,7 +424,7 @@ fn run_into(
     }
     if summary.frames.delivered == 0 {
         // A run in which the filter never saw a frame tests nothing: say so, and fail.
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::NothingDelivered(format!(
             "no observation was delivered in the whole run ({} emitted; the bus is saturated or drops everything); outputs are in {}",
             summary.frames.emitted,
             a.out.display()
@@ -454,7 +454,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             // `--obs 0`: no observation on the bus, only the other messages (a message set
             // analysed on its own).
             if !(0.1..=10_000.0).contains(&period_ms) || !(0..=64).contains(&obs) {
-                return Err(SimError::BadInput(
+                return Err(SimError::BadOption(
                     "--period-ms must be in 0.1..=10000 and --obs in 0..=64".into(),
                 ));
             }
@@ -475,7 +475,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 None => preset::parse(config.strip_prefix("can:").unwrap_or(&config)).map_err(
                     |e| match e {
                         PresetError::Input(e) => e,
-                        why => SimError::BadInput(format!(
+                        why => SimError::BadOption(format!(
                             "--config `{config}`: {why}; a bus is a preset RATE[:opt...], a bus TOML file or a DBC network (see --help)"
                         )),
                     },
@@ -496,7 +496,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 CanSpec::Dbc(net) => net.bus_config(obs, period_ms * 1e-3)?,
             };
             if !(seconds > 0.0 && seconds <= MAX_BUS_SECONDS) {
-                return Err(SimError::BadInput(format!(
+                return Err(SimError::BadOption(format!(
                     "--seconds {seconds} must be in (0, {MAX_BUS_SECONDS}] (an hour of bus time)"
                 )));
             }
@@ -505,7 +505,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             print!("{}", bus_report::report_text(&report));
             if let Some(p) = json {
                 let text = serde_json::to_string_pretty(&report)
-                    .map_err(|e| SimError::BadInput(e.to_string()))?;
+                    .map_err(|e| SimError::OutputFailed(e.to_string()))?;
                 write_atomic(&p, text.as_bytes())?;
                 println!("wrote {}", p.display());
             }
@@ -545,7 +545,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             };
             let window = max_delay.unwrap_or(replay::REPLAY_D);
             if !models::SUPPORTED_D.contains(&window) {
-                return Err(SimError::BadInput(format!(
+                return Err(SimError::BadOption(format!(
                     "--max-delay {window}: the replay filter is compiled for D in {:?}",
                     models::SUPPORTED_D
                 )));
@@ -553,7 +553,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             let n = match (&candump, &log) {
                 (Some(path), _) => {
                     if !(0.1..=10_000.0).contains(&period_ms) {
-                        return Err(SimError::BadInput(
+                        return Err(SimError::BadOption(
                             "--period-ms must be in 0.1..=10000".into(),
                         ));
                     }
@@ -624,7 +624,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             print!("{}", firmware_sim::bench::text(&r));
             if let Some(p) = json {
                 let text = serde_json::to_string_pretty(&r)
-                    .map_err(|e| SimError::BadInput(e.to_string()))?;
+                    .map_err(|e| SimError::OutputFailed(e.to_string()))?;
                 write_atomic(&p, text.as_bytes())?;
                 println!("wrote {}", p.display());
             }

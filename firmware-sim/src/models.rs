@@ -171,7 +171,7 @@ pub fn with_window<M: ModelDims, V: WindowVisitor>(d: u32, v: V) -> Result<V::Ou
         30 => v.visit::<M, 30>(),
         40 => v.visit::<M, 40>(),
         _ => {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "max delay {d} is not compiled in; use one of {SUPPORTED_D:?}"
             )));
         }
@@ -236,7 +236,7 @@ pub fn read_blob_file(path: &std::path::Path) -> Result<Vec<u8>, SimError> {
     let io = |e| SimError::Io(path.to_path_buf(), e);
     let file = std::fs::File::open(path).map_err(io)?;
     let too_big = || {
-        SimError::BadInput(format!(
+        SimError::BadFile(format!(
             "{}: larger than {} MiB, not a weight blob",
             path.display(),
             MAX_BLOB_BYTES >> 20

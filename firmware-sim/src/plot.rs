@@ -17,7 +17,7 @@ fn png_staging(path: &Path, tag: &str) -> Result<std::path::PathBuf, SimError> {
 }
 
 fn plot_err<E: std::fmt::Display>(e: E) -> SimError {
-    SimError::BadInput(format!("plot: {e}"))
+    SimError::OutputFailed(format!("plot: {e}"))
 }
 
 /// Draws the run plot to `path` (PNG, written atomically).

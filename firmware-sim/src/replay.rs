@@ -39,14 +39,14 @@ struct LogTick {
 /// Parses line `i` (0-based) of the log, which must be tick `expected`.
 fn parse_line(line: &str, i: usize, expected: u64, path: &Path) -> Result<LogTick, SimError> {
     let t: LogTick = serde_json::from_str(line).map_err(|e| {
-        SimError::BadInput(format!(
+        SimError::BadFile(format!(
             "{} line {}: {e} (see the log format in docs/firmware-sim.md)",
             path.display(),
             i + 1
         ))
     })?;
     if t.tick != expected {
-        return Err(SimError::BadInput(format!(
+        return Err(SimError::BadFile(format!(
             "{} line {}: tick {} out of sequence, expected {expected} (one line per tick from 0)",
             path.display(),
             i + 1,
@@ -148,12 +148,12 @@ impl WindowVisitor for Replay<'_> {
                     "surprise": h.surprise, "surprise_tick": h.surprise_tick,
                 },
             });
-            let write_err = |e| SimError::BadInput(format!("writing the replay output: {e}"));
+            let write_err = |e| SimError::OutputFailed(format!("writing the replay output: {e}"));
             serde_json::to_writer(&mut *self.out, &line).map_err(|e| write_err(e.into()))?;
             self.out.write_all(b"\n").map_err(write_err)?;
             filter
                 .advance(&action)
-                .map_err(|e| SimError::BadInput(format!("tick {}: action refused: {e}", t.tick)))?;
+                .map_err(|e| SimError::BadFile(format!("tick {}: action refused: {e}", t.tick)))?;
         }
         Ok(ticks as usize)
     }

@@ -19,7 +19,7 @@ pub struct StateFile {
 pub fn read_state(path: &Path) -> Result<StateFile, SimError> {
     let text = std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
     let state: StateFile = serde_json::from_str(&text).map_err(|e| {
-        SimError::BadInput(format!(
+        SimError::BadFile(format!(
             "{}: not a {{\"qpos\": [...], \"qvel\": [...]}} state: {e}",
             path.display()
         ))
@@ -27,7 +27,7 @@ pub fn read_state(path: &Path) -> Result<StateFile, SimError> {
     // MuJoCo silently resets a state it cannot integrate; refuse absurd ones up front.
     for (name, v) in [("qpos", &state.qpos), ("qvel", &state.qvel)] {
         if let Some(i) = v.iter().position(|x| !(x.is_finite() && x.abs() <= MAX_STATE)) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadFile(format!(
                 "{}: {name}[{i}] = {:e} is not a finite value within +-{MAX_STATE:e}",
                 path.display(),
                 v[i]
@@ -50,9 +50,9 @@ pub fn read_actions(path: &Path, act_dim: usize) -> Result<Vec<Vec<f64>>, SimErr
         }
         let row: Result<Vec<f64>, _> = line.split(',').map(|v| v.trim().parse::<f64>()).collect();
         let row =
-            row.map_err(|e| SimError::BadInput(format!("{} line {}: {e}", path.display(), i + 1)))?;
+            row.map_err(|e| SimError::BadFile(format!("{} line {}: {e}", path.display(), i + 1)))?;
         if row.len() != act_dim {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadFile(format!(
                 "{} line {}: {} values, the task has {act_dim} actuators",
                 path.display(),
                 i + 1,

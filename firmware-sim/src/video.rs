@@ -103,35 +103,35 @@ impl VideoOptions {
     pub fn check(&self, episodes: usize) -> Result<(), SimError> {
         let (w, h) = self.size;
         if !(MIN_SIDE..=MAX_SIZE.0).contains(&w) || !(MIN_SIDE..=MAX_SIZE.1).contains(&h) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-size {w}x{h} is out of range: {MIN_SIDE}x{MIN_SIDE} to {}x{} (MuJoCo's offscreen buffer)",
                 MAX_SIZE.0, MAX_SIZE.1
             )));
         }
         if self.format == VideoFormat::Mp4 && (w % 2 == 1 || h % 2 == 1) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-size {w}x{h}: an MP4 (H.264, 4:2:0) needs an even width and height"
             )));
         }
         if !(1..=MAX_FPS).contains(&self.fps) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-fps {} is out of range: 1 to {MAX_FPS}",
                 self.fps
             )));
         }
         if !(1..=MAX_FRAMES).contains(&self.max_frames) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-max-frames {} is out of range: 1 to {MAX_FRAMES}",
                 self.max_frames
             )));
         }
         if let Some(s) = self.seconds.filter(|s| !(*s > 0.0 && *s <= MAX_SECONDS)) {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-seconds {s} is out of range: more than 0, at most {MAX_SECONDS}"
             )));
         }
         if self.episode >= episodes {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadOption(format!(
                 "--video-episode {} is out of range: the run has {episodes} episode{} (0 to {})",
                 self.episode,
                 if episodes == 1 { "" } else { "s" },
@@ -139,7 +139,7 @@ impl VideoOptions {
             )));
         }
         if self.format == VideoFormat::Mp4 && find_on_path("ffmpeg").is_none() {
-            return Err(SimError::BadInput(
+            return Err(SimError::MissingTool(
                 "--video-format mp4 needs ffmpeg, which is not on PATH (Debian: apt-get install ffmpeg); the default gif needs no tool".into(),
             ));
         }
@@ -285,7 +285,7 @@ fn draw_overlay(
 ) -> Result<(), SimError> {
     use plotters::prelude::*;
     crate::font::register_font()?;
-    let err = |e: &dyn std::fmt::Display| SimError::BadInput(format!("video overlay: {e}"));
+    let err = |e: &dyn std::fmt::Display| SimError::OutputFailed(format!("video overlay: {e}"));
     let font_px = (size.1 / 20).clamp(8, 24);
     let line_px = font_px as i32 + 3;
     let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
@@ -422,7 +422,7 @@ impl Sink {
     fn gif(path: &Path, size: (u32, u32), fps: u32) -> Result<Sink, SimError> {
         let io = |e: std::io::Error| SimError::Io(path.to_path_buf(), e);
         let gif_err =
-            |e: gif::EncodingError| SimError::BadInput(format!("{}: GIF: {e}", path.display()));
+            |e: gif::EncodingError| SimError::OutputFailed(format!("{}: GIF: {e}", path.display()));
         let file = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
         let mut encoder =
             gif::Encoder::new(file, size.0 as u16, size.1 as u16, &[]).map_err(gif_err)?;
@@ -433,7 +433,7 @@ impl Sink {
 
     fn mp4(path: &Path, size: (u32, u32), fps: u32) -> Result<Sink, SimError> {
         let ffmpeg = find_on_path("ffmpeg").ok_or_else(|| {
-            SimError::BadInput("--video-format mp4 needs ffmpeg, which is not on PATH".into())
+            SimError::MissingTool("--video-format mp4 needs ffmpeg, which is not on PATH".into())
         })?;
         // One thread and bit-exact flags: the same frames give the same file.
         let child = std::process::Command::new(ffmpeg)
@@ -459,11 +459,11 @@ impl Sink {
                 frame.delay = *delay_cs;
                 encoder
                     .write_frame(&frame)
-                    .map_err(|e| SimError::BadInput(format!("{}: GIF: {e}", path.display())))
+                    .map_err(|e| SimError::OutputFailed(format!("{}: GIF: {e}", path.display())))
             }
             Sink::Mp4 { child, path } => {
                 let stdin = child.stdin.as_mut().ok_or_else(|| {
-                    SimError::BadInput(format!("{}: ffmpeg has no input pipe", path.display()))
+                    SimError::OutputFailed(format!("{}: ffmpeg has no input pipe", path.display()))
                 })?;
                 stdin.write_all(rgb).map_err(|e| SimError::Io(path.to_path_buf(), e))
             }
@@ -484,7 +484,7 @@ impl Sink {
                 if out.status.success() {
                     Ok(())
                 } else {
-                    Err(SimError::BadInput(format!(
+                    Err(SimError::OutputFailed(format!(
                         "{}: ffmpeg failed ({}): {}",
                         path.display(),
                         out.status,
@@ -526,7 +526,7 @@ mod tests {
             VideoOptions { format: VideoFormat::Mp4, size: (321, 240), ..ok.clone() },
         ];
         for b in bad {
-            assert!(matches!(b.check(1), Err(SimError::BadInput(_))), "{b:?} passed");
+            assert!(matches!(b.check(1), Err(SimError::BadOption(_))), "{b:?} passed");
         }
     }
 

@@ -232,7 +232,7 @@ impl BusConfig {
     pub fn sensor_layout(&self, obs_len: usize) -> Result<Vec<SensorLayout>, SimError> {
         self.validate()?;
         if self.nodes.is_empty() && obs_len > 0 {
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadBusConfig(format!(
                 "bus config: `nodes = []` lists no sensor nodes, but the observation has {obs_len} signals to carry (list the sensor nodes, or analyse the other messages alone with `bus --obs 0`)"
             )));
         }
@@ -289,7 +289,7 @@ impl BusConfig {
         }
         if let Some(missing) = covered.iter().position(|c| !c) {
             let carried = covered.iter().filter(|c| **c).count();
-            return Err(SimError::BadInput(format!(
+            return Err(SimError::BadBusConfig(format!(
                 "bus config: the sensor nodes carry {carried} signals, the observation has {obs_len} (component {missing} is carried by none)"
             )));
         }
@@ -298,7 +298,7 @@ impl BusConfig {
 
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), SimError> {
-        let bad = |m: String| Err(SimError::BadInput(format!("bus config: {m}")));
+        let bad = |m: String| Err(SimError::BadBusConfig(format!("bus config: {m}")));
         if !(10_000.0..=1_000_000.0).contains(&self.bitrate) {
             return bad(format!("bitrate {} outside 10k..1M", self.bitrate));
         }

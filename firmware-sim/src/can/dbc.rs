@@ -165,7 +165,7 @@ impl DbcNetwork {
 }
 
 fn bad(what: &str, m: String) -> SimError {
-    SimError::BadInput(format!("{what}: {m}"))
+    SimError::BadNetwork(format!("{what}: {m}"))
 }
 
 fn num(v: &NumericValue) -> f64 {

@@ -99,7 +99,7 @@ pub fn parse(spec: &str) -> Result<CanSpec, PresetError> {
         let text =
             std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
         let cfg: BusConfig = toml::from_str(&text)
-            .map_err(|e| SimError::BadInput(format!("{}: {}", path.display(), e.message())))?;
+            .map_err(|e| SimError::BadBusConfig(format!("{}: {}", path.display(), e.message())))?;
         cfg.validate()?;
         return Ok(CanSpec::Bus(Box::new(cfg)));
     }
