@@ -135,7 +135,7 @@ macro_rules! model_dims {
         $(#[$meta])*
         #[derive(Clone, Copy, Debug, PartialEq, Eq)]
         $vis struct $name;
-        impl $crate::ModelDims for $name {
+        impl $crate::dims::ModelDims for $name {
             type Obs = [f32; $obs];
             type Act = [f32; $act];
             type Deter = [f32; $deter];
@@ -185,7 +185,7 @@ pub mod reference {
     }
 }
 
-crate::model_dims! {
+model_dims! {
     /// The reference device model: HalfCheetah's 17 observations and 6 actions, a 128-unit
     /// GRU, 8 groups x 8 classes, 96 hidden units. About 180k parameters (720 KB of f32),
     /// which fits an STM32F405's 1 MB of flash with the firmware.
@@ -199,7 +199,7 @@ crate::model_dims! {
     }
 }
 
-crate::model_dims! {
+model_dims! {
     /// The larger device model for int8 weights: a 256-unit GRU, 16 groups x 16 classes, 192
     /// hidden units; 732k matrix weights (4.6x the reference's), 2.9 MB as `f32` but about
     /// 750 KB as int8, which fits an STM32F405's 1 MB of flash with the firmware.
