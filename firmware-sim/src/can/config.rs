@@ -372,9 +372,8 @@ impl BusConfig {
                     n.name, n.signals
                 ));
             }
-            let max_bytes = if self.fd { 64 } else { 8 };
             for f in &n.frames {
-                if f.bytes > max_bytes || (self.fd && fd_length(f.bytes) != Some(f.bytes)) {
+                if f.bytes > max_payload || (self.fd && fd_length(f.bytes) != Some(f.bytes)) {
                     return bad(format!(
                         "node {}: message {} has {} bytes, which is not a {} frame length{}",
                         n.name,
@@ -417,9 +416,8 @@ impl BusConfig {
                 claim(CanId::new(n.id + k, ext), format!("node {} frame {k}", n.name))?;
             }
         }
-        let max_bytes = if self.fd { 64 } else { 8 };
         for m in &self.messages {
-            if !(m.period_us > 0.0 && m.period_us.is_finite()) || m.bytes > max_bytes {
+            if !(m.period_us > 0.0 && m.period_us.is_finite()) || m.bytes > max_payload {
                 return bad(format!(
                     "message {}: period_us must be > 0 and bytes fit one frame",
                     m.name
