@@ -214,10 +214,12 @@ fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     buf
 }
 
-/// The trained HalfCheetah model shipped in `models/` (see `models/README.md` for the command,
-/// seed and commit that made it).
+/// The trained HalfCheetah model shipped in `models/`: the larger device model
+/// ([`filter_core::LargeModel`]) with int8 weight matrices, as it would be flashed (see
+/// `models/README.md` for the commands, seed and commit that made it, and for the reference
+/// model's blob it replaced).
 pub const SHIPPED_HALF_CHEETAH: &[u8] =
-    include_bytes!("../../models/half-cheetah-da-uniform-0-10.blob");
+    include_bytes!("../../models/half-cheetah-da-uniform-0-10.large-int8.blob");
 
 /// The shipped trained model for a task, if there is one (HalfCheetah with velocities).
 pub fn shipped_blob(task: crate::plant::Task) -> Option<&'static [u8]> {

@@ -23,6 +23,14 @@ fn shipped_blob() -> Vec<u8> {
         .to_vec()
 }
 
+/// The reference model's trained blob (`models/`, the default before the larger int8 model).
+fn reference_blob() -> Vec<u8> {
+    std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/half-cheetah-da-uniform-0-10.blob"),
+    )
+    .unwrap()
+}
+
 /// Mean absolute difference per channel value between our frame and the Python package's
 /// on the same model, state, camera and size.
 fn difference_to_mujoco_python(task: &str, size: (u32, u32)) -> f64 {
@@ -74,13 +82,13 @@ fn a_frame_equals_mujocos_own_renderer() {
 }
 
 /// Mean absolute difference between the ghost's joint positions and the plant's, per tick.
-fn ghost_errors(delay: &str, ticks: usize) -> (Vec<f64>, Vec<f64>) {
+fn ghost_errors(blob: &[u8], delay: &str, ticks: usize) -> (Vec<f64>, Vec<f64>) {
     let cfg = RunConfig {
         time_limit: Some(ticks),
         video_episode: Some(0),
         ..RunConfig::new("half-cheetah", delay, 10).unwrap()
     };
-    let (summary, rows) = closed_loop::run(&shipped_blob(), &cfg).unwrap();
+    let (summary, rows) = closed_loop::run(blob, &cfg).unwrap();
     assert_eq!(summary.video.len(), ticks);
     let task = cfg.task;
     let mut ghost = Vec::new();
@@ -104,25 +112,39 @@ fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
-#[test]
-fn the_ghost_is_the_belief_and_drifts_when_every_frame_is_late() {
+/// Mean ghost joint errors (rad) of `blob`: delays off; all frames late, ticks 0-9 (no frame
+/// yet) and 10-199. Delays off, the ghost must be the decoded posterior.
+fn ghost_drift(blob: &[u8]) -> (f64, f64, f64) {
     // Delays off: every frame arrives at once and the ghost is the decoded posterior.
-    let (ghost, decoder) = ghost_errors("fixed:0", 200);
+    let (ghost, decoder) = ghost_errors(blob, "fixed:0", 200);
     for (g, d) in ghost.iter().zip(&decoder) {
         assert!((g - d).abs() < 1e-6, "ghost error {g} is not the decoder's error {d}");
     }
     let on_time = mean(&ghost);
     // All frames late (every one by D = 10 ticks): each tick's belief rests on the prior for
     // its last 10 steps (and on the prior alone before the first frame lands at tick 10).
-    let (late, _) = ghost_errors("fixed:10", 200);
+    let (late, _) = ghost_errors(blob, "fixed:10", 200);
     let (blind, lagged) = (mean(&late[..10]), mean(&late[10..]));
     println!(
         "ghost joint error (rad): on time {on_time:.4}; all late: ticks 0-9 {blind:.4}, 10-199 {lagged:.4}"
     );
-    // Measured: 0.0433 on time; 0.413 and 0.115 all late.
+    (on_time, blind, lagged)
+}
+
+#[test]
+fn the_ghost_is_the_belief_and_drifts_when_every_frame_is_late() {
+    // The reference model. Measured: 0.0433 on time; 0.413 and 0.115 all late.
+    let (on_time, blind, lagged) = ghost_drift(&reference_blob());
     assert!(on_time < 0.1, "delays off: mean joint error {on_time} rad");
     assert!(lagged > 2.0 * on_time, "all late: {lagged} against {on_time} on time");
     assert!(blind > 2.0 * lagged, "with no frame at all: {blind} against {lagged}");
+    // The shipped (larger, int8) model. Measured: 0.0304 on time; 0.0988 and 0.0788 all late.
+    // Its prior from the reset state is much better than the reference's, so the blind ticks
+    // are worse than the lagged ones by less.
+    let (on_time, blind, lagged) = ghost_drift(&shipped_blob());
+    assert!(on_time < 0.1, "delays off: mean joint error {on_time} rad");
+    assert!(lagged > 2.0 * on_time, "all late: {lagged} against {on_time} on time");
+    assert!(blind > lagged, "with no frame at all: {blind} against {lagged}");
 }
 
 #[test]
