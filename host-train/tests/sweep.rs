@@ -436,3 +436,29 @@ fn a_quantisation_aware_cell_continues_a_copied_f32_run() {
     let md = read(&d.join("b/results.md"));
     assert!(md.contains("| da+qat100 | uniform:0:10 |"), "{md}");
 }
+
+#[test]
+fn every_committed_plan_loads_and_names_its_runs() {
+    // The plans in plans/ are what results/ were made with: each must still parse and expand
+    // (a renamed setting or a tightened bound would otherwise surface only when rerun).
+    let plans = Path::new(env!("CARGO_MANIFEST_DIR")).join("../plans");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&plans).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        let grid = host_train::sweep::plan::Grid::load(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(!grid.runs.is_empty(), "{}: no runs", path.display());
+        let name = path.file_stem().unwrap().to_str().unwrap();
+        assert_eq!(
+            grid.plan.name,
+            name,
+            "{}: the sweep folder follows the plan's name",
+            path.display()
+        );
+        n += 1;
+    }
+    assert!(n >= 5, "{n} plans in {}", plans.display());
+}
