@@ -26,7 +26,7 @@ use crate::plant::{Plant, Task, assets_dir};
 use crate::rng::SimRng;
 use crate::summary::{Compute, FrameCounts, HealthAcc, ModelInfo};
 pub use crate::summary::{
-    EpisodeSummary, HealthSummary, RunSummary, StepRow, mean_ci, steps_csv, summary_text,
+    EpisodeSummary, HealthSummary, RunSummary, StepRow, steps_csv, summary_text,
 };
 use crate::video::VideoTick;
 use filter_core::{
@@ -455,7 +455,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
     let mut frames = lp.frames;
     frames.lost = frames.emitted - frames.delivered;
     let returns: Vec<f64> = episodes.iter().map(|e| e.ret).collect();
-    let (mean_return, ci95) = mean_ci(&returns);
+    let crate::stats::Summary { mean: mean_return, ci95, .. } = crate::stats::summarise(&returns);
     let success_rate = cfg.task.success_threshold().map(|_| {
         episodes.iter().filter(|e| e.success == Some(true)).count() as f64
             / episodes.len().max(1) as f64

@@ -13,7 +13,8 @@
 //!   and its response-time analysis; [`delay`] turns a delay spec (i.i.d. or a bus) into the
 //!   delay line the closed loop reads; [`bus_report`] is the `bus` command's analysis.
 //! - [`closed_loop`]: plant -> delay line -> filter-core -> actuators, one tick at a time,
-//!   running a [`controller`] (which one: [`agent`]) and reporting a [`summary`];
+//!   running a [`controller`] (which one: [`agent`]) and reporting a [`summary`] (its
+//!   intervals from [`stats`], which host-train's sweep tables use too);
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
 //! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
 //!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs; [`video`]: an
@@ -41,6 +42,7 @@ pub mod plot;
 pub mod replay;
 pub mod rng;
 pub mod rollout;
+pub mod stats;
 pub mod summary;
 pub mod video;
 

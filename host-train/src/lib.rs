@@ -40,6 +40,5 @@ pub mod model;
 pub mod optim;
 pub mod reference;
 pub mod replay;
-pub mod stats;
 pub mod sweep;
 pub mod train;

@@ -15,9 +15,9 @@
 
 use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
-use crate::stats::{contrast, summarise, welch};
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
+use firmware_sim::stats::{contrast, summarise, welch};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,8 @@
-//! Small-sample statistics for comparing seeds: mean, 95% confidence interval (Student t),
+//! Small-sample statistics for episodes and seeds: mean, 95% confidence interval (Student t),
 //! Welch's unequal-variance t-test and its generalisation to a contrast of several groups
-//! (the difference of two gaps), from the regularised incomplete beta function.
+//! (the difference of two gaps), from the regularised incomplete beta function. The one home
+//! of the interval both CLIs print: `firmware-sim run`'s return and `host-train sweep`'s
+//! tables.
 //!
 //! Checked against SciPy (`scipy.stats.t.ppf`, `t.cdf`, `ttest_ind(equal_var=False)`) in the
 //! tests below.
