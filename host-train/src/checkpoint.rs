@@ -10,16 +10,17 @@
 //! and [`clean_run_dir`] removes the temporaries a kill leaves. The crash test stops a quick
 //! run at every rename and checks that resuming ends byte-equal to an uninterrupted run.
 
+use crate::error::{Result, TrainError};
 use crate::model::HostModel;
-use crate::train::{TrainConfig, Trainer, err, group};
+use crate::train::{TrainConfig, Trainer, group};
 use candle_core::Tensor;
 use firmware_sim::atomic::{clean_stale_temporaries, rename, temporary_for, write_atomic};
 use std::path::Path;
 
 /// The checkpoint folder names in `dir`, oldest first.
-fn checkpoints(dir: &Path) -> Result<Vec<String>, String> {
+fn checkpoints(dir: &Path) -> Result<Vec<String>> {
     let mut names: Vec<String> = std::fs::read_dir(dir)
-        .map_err(err)?
+        .map_err(|e| TrainError::io_at(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .filter(|n| n.starts_with("ckpt-"))
         .collect();
@@ -51,25 +52,25 @@ pub fn clean_run_dir(dir: &Path) -> usize {
 impl Trainer {
     /// Writes a checkpoint into `dir` (see the module docs for the order that makes it
     /// crash-safe).
-    pub fn save(&self, dir: &Path) -> Result<(), String> {
+    pub fn save(&self, dir: &Path) -> Result<()> {
         let name = fresh_name(dir, self.episodes);
         let tmp = temporary_for(&dir.join(&name));
-        std::fs::create_dir_all(&tmp).map_err(err)?;
+        std::fs::create_dir_all(&tmp).map_err(TrainError::io)?;
         let mut tensors: Vec<Tensor> =
             self.model.vars.iter().map(|v| v.as_tensor().clone()).collect();
-        tensors.extend(self.wm_opt.moments().map_err(err)?);
-        tensors.extend(self.actor_opt.moments().map_err(err)?);
-        tensors.extend(self.critic_opt.moments().map_err(err)?);
+        tensors.extend(self.wm_opt.moments()?);
+        tensors.extend(self.actor_opt.moments()?);
+        tensors.extend(self.critic_opt.moments()?);
         tensors.extend(self.ac.slow.iter().cloned());
         let mut bytes = Vec::new();
         let mut shapes = Vec::new();
         for t in &tensors {
             shapes.push(t.dims().to_vec());
-            for v in t.flatten_all().map_err(err)?.to_vec1::<f32>().map_err(err)? {
+            for v in t.flatten_all()?.to_vec1::<f32>()? {
                 bytes.extend_from_slice(&v.to_le_bytes());
             }
         }
-        std::fs::write(tmp.join("tensors.bin"), &bytes).map_err(err)?;
+        std::fs::write(tmp.join("tensors.bin"), &bytes).map_err(TrainError::io)?;
         let state = serde_json::json!({
             "config": self.cfg,
             "dims": [self.model.dims.obs, self.model.dims.act, self.model.dims.deter, self.model.dims.groups, self.model.dims.classes, self.model.dims.hidden],
@@ -83,14 +84,20 @@ impl Trainer {
             "next_eval": self.next_eval,
             "metrics": self.metrics,
         });
-        std::fs::write(tmp.join("state.json"), serde_json::to_string(&state).map_err(err)?)
-            .map_err(err)?;
-        std::fs::write(tmp.join("replay.json"), serde_json::to_string(&self.replay).map_err(err)?)
-            .map_err(err)?;
+        std::fs::write(
+            tmp.join("state.json"),
+            serde_json::to_string(&state).map_err(TrainError::io)?,
+        )
+        .map_err(TrainError::io)?;
+        std::fs::write(
+            tmp.join("replay.json"),
+            serde_json::to_string(&self.replay).map_err(TrainError::io)?,
+        )
+        .map_err(TrainError::io)?;
         // The new folder goes in under a name no checkpoint has, then `latest` names it, and
         // only then do old checkpoints go: `latest` always names a complete folder.
-        rename(&tmp, &dir.join(&name)).map_err(err)?;
-        write_atomic(&dir.join("latest"), name.as_bytes()).map_err(err)?;
+        rename(&tmp, &dir.join(&name)).map_err(TrainError::io)?;
+        write_atomic(&dir.join("latest"), name.as_bytes()).map_err(TrainError::io)?;
         // Keep the two newest checkpoints, never the one `latest` names.
         let mut old = checkpoints(dir)?;
         old.retain(|n| *n != name);
@@ -101,57 +108,64 @@ impl Trainer {
     }
 
     /// Loads the latest checkpoint of `dir`; `steps` may extend the run.
-    pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer, String> {
-        let name = std::fs::read_to_string(dir.join("latest"))
-            .map_err(|e| format!("{}: no checkpoint to resume ({e})", dir.display()))?;
+    pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer> {
+        let name = std::fs::read_to_string(dir.join("latest")).map_err(|e| {
+            TrainError::BadRun(format!("{}: no checkpoint to resume ({e})", dir.display()))
+        })?;
         let ck = dir.join(name.trim());
         if !ck.join("replay.json").is_file() {
-            return Err(format!(
+            return Err(TrainError::BadRun(format!(
                 "{}: `latest` names {}, which is not a complete checkpoint",
                 dir.display(),
                 ck.display()
-            ));
+            )));
         }
-        let state: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).map_err(err)?)
-                .map_err(err)?;
-        let mut cfg: TrainConfig = serde_json::from_value(state["config"].clone()).map_err(err)?;
+        let state: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(ck.join("state.json")).map_err(TrainError::io)?,
+        )
+        .map_err(TrainError::bad_run)?;
+        let mut cfg: TrainConfig =
+            serde_json::from_value(state["config"].clone()).map_err(TrainError::bad_run)?;
         if let Some(s) = steps {
             cfg.steps = s;
         }
         let mut t = Trainer::new(cfg)?;
-        let dims: Vec<u32> = serde_json::from_value(state["dims"].clone()).map_err(err)?;
+        let dims: Vec<u32> =
+            serde_json::from_value(state["dims"].clone()).map_err(TrainError::bad_run)?;
         let d = t.model.dims;
         if dims != vec![d.obs, d.act, d.deter, d.groups, d.classes, d.hidden] {
-            return Err(format!(
+            return Err(TrainError::BadRun(format!(
                 "{}: the checkpoint's model dims {dims:?} differ from this build's",
                 dir.display()
-            ));
+            )));
         }
         let shapes: Vec<Vec<usize>> =
-            serde_json::from_value(state["shapes"].clone()).map_err(err)?;
-        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(err)?;
+            serde_json::from_value(state["shapes"].clone()).map_err(TrainError::bad_run)?;
+        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(TrainError::io)?;
         let mut at = 0;
         let mut tensors = Vec::new();
         for s in &shapes {
             let n: usize = s.iter().product();
-            let chunk = bytes.get(at..at + 4 * n).ok_or("checkpoint tensors.bin is truncated")?;
+            let chunk = bytes
+                .get(at..at + 4 * n)
+                .ok_or_else(|| TrainError::BadRun("checkpoint tensors.bin is truncated".into()))?;
             let v: Vec<f32> = chunk
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect();
-            tensors.push(Tensor::from_vec(v, s.as_slice(), &t.model.device).map_err(err)?);
+            tensors.push(Tensor::from_vec(v, s.as_slice(), &t.model.device)?);
             at += 4 * n;
         }
         let nv = t.model.vars.len();
         if tensors.len() < nv {
-            return Err("checkpoint holds fewer tensors than the model".into());
+            return Err(TrainError::BadRun("checkpoint holds fewer tensors than the model".into()));
         }
         let mut it = tensors.into_iter();
         for var in &t.model.vars {
-            var.set(&it.next().ok_or("truncated")?).map_err(err)?;
+            var.set(&it.next().ok_or_else(|| TrainError::BadRun("truncated".into()))?)?;
         }
-        let steps3: Vec<u64> = serde_json::from_value(state["steps"].clone()).map_err(err)?;
+        let steps3: Vec<u64> =
+            serde_json::from_value(state["steps"].clone()).map_err(TrainError::bad_run)?;
         let take = |it: &mut std::vec::IntoIter<Tensor>, n: usize| -> Vec<Tensor> {
             it.by_ref().take(n).collect()
         };
@@ -160,20 +174,22 @@ impl Trainer {
             group(&t.model, |n| n.starts_with("actor.")).len(),
             group(&t.model, |n| n.starts_with("critic.")).len(),
         );
-        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a)).map_err(err)?;
-        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b)).map_err(err)?;
-        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c)).map_err(err)?;
+        t.wm_opt.restore(steps3[0], take(&mut it, 2 * a))?;
+        t.actor_opt.restore(steps3[1], take(&mut it, 2 * b))?;
+        t.critic_opt.restore(steps3[2], take(&mut it, 2 * c))?;
         t.ac.slow = it.collect();
         t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
-        t.rng = serde_json::from_value(state["rng"].clone()).map_err(err)?;
+        t.rng = serde_json::from_value(state["rng"].clone()).map_err(TrainError::bad_run)?;
         t.env_steps = state["env_steps"].as_u64().unwrap_or(0);
         t.updates = state["updates"].as_u64().unwrap_or(0);
         t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
         t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
-        t.metrics = serde_json::from_value(state["metrics"].clone()).map_err(err)?;
-        t.replay =
-            serde_json::from_str(&std::fs::read_to_string(ck.join("replay.json")).map_err(err)?)
-                .map_err(err)?;
+        t.metrics =
+            serde_json::from_value(state["metrics"].clone()).map_err(TrainError::bad_run)?;
+        t.replay = serde_json::from_str(
+            &std::fs::read_to_string(ck.join("replay.json")).map_err(TrainError::io)?,
+        )
+        .map_err(TrainError::bad_run)?;
         Ok(t)
     }
 }

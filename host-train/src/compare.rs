@@ -1,6 +1,7 @@
 //! `host-train compare`: the evaluation curves of several runs in one PNG, and a table of
 //! each run's final and best evaluation return (stdout and CSV).
 
+use crate::error::{Result, TrainError};
 use crate::train::Metrics;
 use firmware_sim::atomic::write_atomic;
 use std::path::{Path, PathBuf};
@@ -18,15 +19,15 @@ pub struct Curve {
 
 /// Reads `DIR` or `NAME=DIR`: the run's metrics.jsonl, labelled by its method; with
 /// `until`, only the rows at or before that many env steps.
-pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
+pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve> {
     let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
-        .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
+        .map_err(|e| TrainError::BadRun(format!("{}: {e} (not a run folder?)", path.display())))?;
     let mut rows = Vec::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let m: Metrics = serde_json::from_str(line)
-            .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1))?;
+            .map_err(|e| TrainError::BadRun(format!("{} line {}: {e}", path.display(), i + 1)))?;
         if until.is_none_or(|u| m.env_steps <= u) {
             rows.push(m);
         }
@@ -43,26 +44,27 @@ pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve, String> {
 /// `imag_real_ratio`, `actor_grad_norm`, `actor_entropy`) against env steps, skipping rows
 /// where it is empty; with `until`, only rows at or before that many env steps. Works on a
 /// published sweep run too (it has metrics.csv and no checkpoints).
-pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve, String> {
+pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve> {
     let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.csv");
     let text = std::fs::read_to_string(&path)
-        .map_err(|e| format!("{}: {e} (not a run folder?)", path.display()))?;
+        .map_err(|e| TrainError::BadRun(format!("{}: {e} (not a run folder?)", path.display())))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |c: &str| header.iter().position(|h| *h == c);
     let (Some(steps_at), Some(at)) = (col("env_steps"), col(metric)) else {
-        return Err(format!(
+        return Err(TrainError::BadRun(format!(
             "{}: no column `{metric}`; it has: {}",
             path.display(),
             header.join(", ")
-        ));
+        )));
     };
     let mut points = Vec::new();
     let mut last_steps = 0;
     for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let cells: Vec<&str> = line.split(',').collect();
-        let bad = || format!("{} line {}: not a metrics row", path.display(), i + 2);
+        let bad =
+            || TrainError::BadRun(format!("{} line {}: not a metrics row", path.display(), i + 2));
         let steps: u64 = cells.get(steps_at).and_then(|c| c.parse().ok()).ok_or_else(bad)?;
         if until.is_some_and(|u| steps > u) {
             continue;
@@ -133,12 +135,7 @@ pub fn table_csv(curves: &[Curve]) -> String {
 /// Reads the runs, writes the PNG and the CSV next to it, prints the table: the evaluation
 /// return, or with `metric` that metrics.csv column (the table's "final" and "best" are then
 /// its last and largest value).
-pub fn run(
-    args: &[String],
-    out: &Path,
-    until: Option<u64>,
-    metric: Option<&str>,
-) -> Result<(), String> {
+pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>) -> Result<()> {
     let curves = args
         .iter()
         .map(|a| match metric {
@@ -152,11 +149,10 @@ pub fn run(
         Some(m) => (format!("{m} by run"), m.to_string()),
         None => ("evaluation return by method".into(), "mean evaluation return".into()),
     };
-    firmware_sim::plot::write_curve(out, &title, "environment steps", &y, &series)
-        .map_err(|e| e.to_string())?;
+    firmware_sim::plot::write_curve(out, &title, "environment steps", &y, &series)?;
     let csv = table_csv(&curves);
     let csv_path = out.with_extension("csv");
-    write_atomic(&csv_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+    write_atomic(&csv_path, csv.as_bytes())?;
     println!(
         "{:<16} {:>10} {:>6} {:>12} {:>12}",
         "run", "env steps", "evals", "final eval", "best eval"

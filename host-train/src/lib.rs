@@ -5,6 +5,8 @@
 //!
 //! ## Architecture
 //! From the bottom up; no module imports one above it.
+//! - [`error`]: the one error type; its kind says what went wrong (a setting, a plan, a run
+//!   folder, a blob, a file, the simulator, the tensor code).
 //! - [`model`]: the parameters (candle `Var`s named as in the blob): filter-core's RSSM, actor
 //!   and decoder layer by layer, plus the training-only reward, continuation and critic
 //!   heads; blob import and export.
@@ -27,13 +29,17 @@
 //!   crash-safe save and exact resume.
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
 //! - [`sweep`]: a grid of runs (tasks x delays x methods x seeds) from a plan file, run by a
-//!   local process pool or a Slurm job array, aggregated over seeds with [`stats`].
+//!   local process pool or a Slurm job array, aggregated over seeds with
+//!   [`firmware_sim::stats`] (the interval `firmware-sim run` prints too).
+
 #![deny(missing_docs)]
 
 pub mod bench;
 pub mod checkpoint;
 pub mod compare;
 pub mod engine;
+pub mod error;
+pub use error::TrainError;
 pub mod imagination;
 pub mod losses;
 pub mod model;

@@ -1,5 +1,6 @@
 //! The `host-train` command line.
 use clap::{Parser, Subcommand};
+use host_train::error::{Result, TrainError};
 use host_train::train::{Method, TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 
@@ -98,11 +99,13 @@ fn commit() -> String {
     env!("DA_BUILD_COMMIT").to_string()
 }
 
-fn writable(dir: &Path) -> Result<(), String> {
-    std::fs::create_dir_all(dir)
-        .map_err(|e| format!("{}: cannot create the run folder: {e}", dir.display()))?;
+fn writable(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| {
+        TrainError::Io(format!("{}: cannot create the run folder: {e}", dir.display()))
+    })?;
     let probe = dir.join(".write-test");
-    std::fs::write(&probe, b"").map_err(|e| format!("{}: not writable: {e}", dir.display()))?;
+    std::fs::write(&probe, b"")
+        .map_err(|e| TrainError::Io(format!("{}: not writable: {e}", dir.display())))?;
     let _ = std::fs::remove_file(probe);
     Ok(())
 }
@@ -126,11 +129,13 @@ fn bounded<T: PartialOrd + Copy + std::fmt::Display>(
     default: T,
     lo: T,
     hi: T,
-) -> Result<T, String> {
+) -> Result<T> {
     match given {
         None => Ok(default),
         Some(v) if v >= lo && v <= hi => Ok(v),
-        Some(v) => Err(format!("{name} {v} is out of range: it takes {lo} to {hi}")),
+        Some(v) => Err(TrainError::BadSetting(format!(
+            "{name} {v} is out of range: it takes {lo} to {hi}"
+        ))),
     }
 }
 
@@ -181,7 +186,7 @@ fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-fn sweep(a: SweepArgs) -> Result<(), String> {
+fn sweep(a: SweepArgs) -> Result<()> {
     use host_train::sweep::{collect, plan::Grid, pool, run, slurm};
     let grid = Grid::load(&a.plan)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from("sweeps").join(&grid.plan.name));
@@ -190,7 +195,7 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         publish: a.publish.clone(),
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };
-    let abs = |p: &Path| std::path::absolute(p).map_err(|e| format!("{}: {e}", p.display()));
+    let abs = |p: &Path| std::path::absolute(p).map_err(|e| TrainError::io_at(p, e));
     if a.list {
         println!(
             "{} runs, {} environment steps each:",
@@ -221,10 +226,10 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
             println!("wrote {}", f.display());
         }
         if let Some(first) = c.problems.first() {
-            return Err(format!(
+            return Err(TrainError::BadRun(format!(
                 "{} result file(s) inconsistent with the plan and left out, first: {first}",
                 c.problems.len()
-            ));
+            )));
         }
         if c.finished < c.planned {
             eprintln!(
@@ -237,11 +242,11 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
     }
     if a.slurm {
         writable(&out)?;
-        std::fs::create_dir_all(out.join("slurm")).map_err(|e| e.to_string())?;
-        let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(out.join("slurm")).map_err(TrainError::io)?;
+        let exe = std::env::current_exe().map_err(TrainError::io)?;
         let text = slurm::script(&grid, &exe, &abs(&a.plan)?, &abs(&out)?, a.quick);
         let path = out.join("sweep.sbatch");
-        firmware_sim::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| e.to_string())?;
+        firmware_sim::atomic::write_atomic(&path, text.as_bytes())?;
         println!(
             "wrote {} ({} array tasks); submit with: sbatch {}",
             path.display(),
@@ -256,16 +261,15 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         return Ok(());
     }
     let one = match (&a.run, a.index) {
-        (Some(id), _) => Some(
-            grid.run(id)
-                .ok_or_else(|| format!("--run {id}: no such run in the plan (see --list)"))?,
-        ),
+        (Some(id), _) => Some(grid.run(id).ok_or_else(|| {
+            TrainError::BadSetting(format!("--run {id}: no such run in the plan (see --list)"))
+        })?),
         (None, Some(i)) => Some(grid.runs.get(i).ok_or_else(|| {
-            format!(
+            TrainError::BadSetting(format!(
                 "--index {i}: the plan has {} runs (0 to {})",
                 grid.runs.len(),
                 grid.runs.len().saturating_sub(1)
-            )
+            ))
         })?),
         (None, None) => None,
     };
@@ -294,11 +298,13 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
     }
     let jobs = a.jobs.unwrap_or(1);
     if jobs == 0 || jobs > MAX_THREADS {
-        return Err(format!("--jobs {jobs} is out of range: it takes 1 to {MAX_THREADS}"));
+        return Err(TrainError::BadSetting(format!(
+            "--jobs {jobs} is out of range: it takes 1 to {MAX_THREADS}"
+        )));
     }
     writable(&out)?;
     let threads = a.threads.unwrap_or((cores() / jobs).max(1));
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let exe = std::env::current_exe().map_err(TrainError::io)?;
     println!(
         "sweep {}: {} runs in {}, {} at a time with {} thread{} each",
         grid.plan.name,
@@ -331,11 +337,11 @@ fn sweep(a: SweepArgs) -> Result<(), String> {
         println!("wrote {}", f.display());
     }
     if let Some((id, log)) = report.failed.first() {
-        return Err(format!(
+        return Err(TrainError::RunFailed(format!(
             "{} run(s) failed, first {id}: see {}",
             report.failed.len(),
             log.display()
-        ));
+        )));
     }
     Ok(())
 }
@@ -435,7 +441,7 @@ struct Overrides {
     head_layers: Option<usize>,
 }
 
-fn train(a: TrainArgs) -> Result<(), String> {
+fn train(a: TrainArgs) -> Result<()> {
     let TrainArgs {
         task,
         delay,
@@ -464,10 +470,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
             let mut cfg =
                 TrainConfig::new(&task, &delay, method, steps.unwrap_or(100_000), seed, quick);
             if quick && steps.is_some_and(|s| s > QUICK_MAX_STEPS) {
-                return Err(format!(
+                return Err(TrainError::BadSetting(format!(
                     "--quick runs at most {QUICK_MAX_STEPS} environment steps; drop --quick for --steps {}",
                     steps.unwrap_or(0)
-                ));
+                )));
             }
             if let Some(p) = o.learner {
                 cfg = cfg.with_preset(p);
@@ -485,10 +491,10 @@ fn train(a: TrainArgs) -> Result<(), String> {
             if let Some(ratio) = o.train_ratio {
                 let ratio = bounded("--train-ratio", Some(ratio), 1, 1, replayed)?;
                 if !replayed.is_multiple_of(ratio) {
-                    return Err(format!(
+                    return Err(TrainError::BadSetting(format!(
                         "--train-ratio {ratio} does not divide batch x seq-len = {replayed}: \
                          an update replays {replayed} steps, so the ratio must be {replayed} / N"
-                    ));
+                    )));
                 }
                 cfg.train_every = replayed / ratio;
             }
@@ -557,29 +563,30 @@ fn export(
     blob: Option<PathBuf>,
     out: &Path,
     encoding: filter_core::blob::Encoding,
-) -> Result<(), String> {
+) -> Result<()> {
     use firmware_sim::atomic::{check_not_an_input, check_replaceable};
     let mut inputs: Vec<(&str, &Path)> = Vec::new();
     if let Some(b) = &blob {
         inputs.push(("input blob", b));
     }
-    check_not_an_input(out, "--out", &inputs).map_err(|e| e.to_string())?;
-    check_replaceable(out).map_err(|e| e.to_string())?;
+    check_not_an_input(out, "--out", &inputs)?;
+    check_replaceable(out)?;
     let (f32_blob, source) = match (run, blob) {
         (Some(run), _) => {
             let t = Trainer::load(&run, None)?;
             (t.blob(&commit())?, format!("{} env steps", t.env_steps))
         }
-        (None, Some(b)) => (
-            firmware_sim::models::read_blob_file(&b).map_err(|e| e.to_string())?,
-            format!("from {}", b.display()),
-        ),
-        (None, None) => return Err("export needs --run DIR or --blob FILE".into()),
+        (None, Some(b)) => {
+            (firmware_sim::models::read_blob_file(&b)?, format!("from {}", b.display()))
+        }
+        (None, None) => {
+            return Err(TrainError::BadSetting("export needs --run DIR or --blob FILE".into()));
+        }
     };
-    let weights = filter_core::Weights::parse(&f32_blob).map_err(|e| e.to_string())?;
+    let weights = filter_core::Weights::parse(&f32_blob)?;
     let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding)?;
     // What quantisation did to the weights, so the user sees the cost before evaluating.
-    let written = filter_core::Weights::parse(&bytes).map_err(|e| e.to_string())?;
+    let written = filter_core::Weights::parse(&bytes)?;
     let (mut max_err, mut max_w) = (0.0f32, 0.0f32);
     for i in 0..filter_core::blob::TENSOR_NAMES.len() {
         for (a, b) in weights.tensor(i).iter().zip(written.tensor(i).iter()) {
@@ -587,7 +594,7 @@ fn export(
             max_w = max_w.max(a.abs());
         }
     }
-    firmware_sim::atomic::write_atomic(out, &bytes).map_err(|e| e.to_string())?;
+    firmware_sim::atomic::write_atomic(out, &bytes)?;
     println!(
         "wrote {} ({} bytes, {} weights, format version {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
         out.display(),
@@ -598,9 +605,10 @@ fn export(
     Ok(())
 }
 
-fn inspect(path: &Path) -> Result<(), String> {
-    let bytes = firmware_sim::models::read_blob_file(path).map_err(|e| e.to_string())?;
-    let w = filter_core::Weights::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+fn inspect(path: &Path) -> Result<()> {
+    let bytes = firmware_sim::models::read_blob_file(path)?;
+    let w = filter_core::Weights::parse(&bytes)
+        .map_err(|e| TrainError::BadBlob(format!("{}: {e}", path.display())))?;
     let d = w.dims;
     println!(
         "blob       {} ({} bytes, format version {}, crc {:08x}, {} weights)",
@@ -718,14 +726,13 @@ fn main() {
         }
         Command::Bench { reps, json, reference_only, tape_only, starts, .. } => {
             host_train::bench::run(reps.max(1), reference_only, tape_only, starts)
-                .map_err(|e| e.to_string())
+                .map_err(TrainError::from)
                 .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));
                     if let Some(p) = json {
-                        let text =
-                            serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
+                        let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
                         firmware_sim::atomic::write_atomic(&p, text.as_bytes())
-                            .map_err(|e| e.to_string())?;
+                            .map_err(TrainError::io)?;
                         println!("wrote {}", p.display());
                     }
                     Ok(())

@@ -6,6 +6,7 @@
 //! ops so that every parameter gets a gradient (`candle_nn::LayerNorm`'s fast path and
 //! `softmax_last_dim` record none).
 
+use crate::error::TrainError;
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use filter_core::blob::{
     self, Provenance, REQUIRED_TENSORS, TENSOR_NAMES, Training, Weights, tensor_shape,
@@ -133,7 +134,7 @@ impl HostModel {
     }
 
     /// A model with every parameter taken from a blob (the training-only heads from `seed`).
-    pub fn from_blob(bytes: &[u8], seed: u64) -> std::result::Result<HostModel, String> {
+    pub fn from_blob(bytes: &[u8], seed: u64) -> crate::error::Result<HostModel> {
         HostModel::from_blob_with_heads(bytes, HeadShape::default(), seed)
     }
 
@@ -142,20 +143,21 @@ impl HostModel {
         bytes: &[u8],
         heads: HeadShape,
         seed: u64,
-    ) -> std::result::Result<HostModel, String> {
-        let w = Weights::parse(bytes).map_err(|e| e.to_string())?;
+    ) -> crate::error::Result<HostModel> {
+        let w = Weights::parse(bytes)?;
         if !w.has_decoder {
-            return Err("the blob has no decoder; host-train needs one to train".into());
+            return Err(TrainError::BadBlob(
+                "the blob has no decoder; host-train needs one to train".into(),
+            ));
         }
         let device = Device::Cpu;
-        let mut m = HostModel::random_with_heads(w.dims, heads, seed).map_err(|e| e.to_string())?;
+        let mut m = HostModel::random_with_heads(w.dims, heads, seed)?;
         m.input = w.input;
         for (i, name) in TENSOR_NAMES.iter().enumerate() {
             let t = w.tensor(i);
             let values: Vec<f32> = t.iter().collect();
-            let tensor = Tensor::from_vec(values, (t.rows(), t.cols()), &device)
-                .map_err(|e| e.to_string())?;
-            m.vars[i].set(&tensor).map_err(|e| format!("{name}: {e}"))?;
+            let tensor = Tensor::from_vec(values, (t.rows(), t.cols()), &device)?;
+            m.vars[i].set(&tensor).map_err(|e| TrainError::BadBlob(format!("{name}: {e}")))?;
         }
         Ok(m)
     }
@@ -224,7 +226,7 @@ impl HostModel {
         &self,
         provenance: Provenance<'_>,
         training: Option<Training<'_>>,
-    ) -> std::result::Result<Vec<u8>, String> {
+    ) -> crate::error::Result<Vec<u8>> {
         self.to_blob_with_learner(provenance, training, None)
     }
 
@@ -235,12 +237,11 @@ impl HostModel {
         provenance: Provenance<'_>,
         training: Option<Training<'_>>,
         learner: Option<&str>,
-    ) -> std::result::Result<Vec<u8>, String> {
+    ) -> crate::error::Result<Vec<u8>> {
         let data: Vec<Vec<f32>> = self.vars[..TENSOR_NAMES.len()]
             .iter()
             .map(|v| row_major(v.as_tensor()))
-            .collect::<Result<_>>()
-            .map_err(|e| e.to_string())?;
+            .collect::<Result<_>>()?;
         let fills: Vec<Box<dyn Fn(usize) -> f32 + '_>> = data
             .iter()
             .map(|d| Box::new(move |i: usize| d[i]) as Box<dyn Fn(usize) -> f32>)
@@ -265,11 +266,11 @@ impl HostModel {
         };
         let needed = match write(&mut []) {
             Err(writer::WriteError::BufferTooSmall { needed }) => needed,
-            Err(e) => return Err(e.to_string()),
+            Err(e) => return Err(e.into()),
             Ok(_) => 0,
         };
         let mut out = vec![0u8; needed];
-        let n = write(&mut out).map_err(|e| e.to_string())?;
+        let n = write(&mut out)?;
         out.truncate(n);
         Ok(out)
     }
@@ -280,16 +281,17 @@ impl HostModel {
     pub fn reencode_blob(
         blob: &[u8],
         encoding: filter_core::blob::Encoding,
-    ) -> std::result::Result<Vec<u8>, String> {
-        let weights = Weights::parse(blob).map_err(|e| e.to_string())?;
+    ) -> crate::error::Result<Vec<u8>> {
+        let weights = Weights::parse(blob)?;
         let write = |out: &mut [u8]| writer::write_reencoded(out, &weights, encoding);
         let needed = match write(&mut []) {
             Err(writer::WriteError::BufferTooSmall { needed }) => needed,
-            Err(e) => return Err(format!("cannot write the blob: {e}")),
+            Err(e) => return Err(TrainError::BadBlob(format!("cannot write the blob: {e}"))),
             Ok(n) => n,
         };
         let mut out = vec![0u8; needed];
-        let n = write(&mut out).map_err(|e| format!("cannot write the blob: {e}"))?;
+        let n = write(&mut out)
+            .map_err(|e| TrainError::BadBlob(format!("cannot write the blob: {e}")))?;
         out.truncate(n);
         Ok(out)
     }

@@ -4,6 +4,7 @@
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
 use crate::engine::{self, Diagnostics};
+use crate::error::{Result, TrainError};
 use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::losses::WorldLoss;
 use crate::model::{HeadShape, HostModel, HostSampling};
@@ -304,16 +305,20 @@ impl TrainConfig {
     /// Refuses settings under which training could not run, one line naming the option
     /// (`train` checks them before any work; [`Trainer::new`] checks every run, so a sweep's
     /// runs get the same checks).
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<()> {
         let range = |name: &str, v: u64, lo: u64, hi: u64| {
             if (lo..=hi).contains(&v) {
                 Ok(())
             } else {
-                Err(format!("--{name} {v} is out of range: it takes {lo} to {hi}"))
+                Err(TrainError::BadSetting(format!(
+                    "--{name} {v} is out of range: it takes {lo} to {hi}"
+                )))
             }
         };
         if self.steps == 0 {
-            return Err("--steps 0: a run needs at least one environment step".into());
+            return Err(TrainError::BadSetting(
+                "--steps 0: a run needs at least one environment step".into(),
+            ));
         }
         range("batch", self.batch as u64, 1, MAX_BATCH as u64)?;
         range("seq-len", self.seq_len as u64, 2, MAX_SEQ_LEN as u64)?;
@@ -323,24 +328,24 @@ impl TrainConfig {
         range("horizon", self.horizon as u64, 1, 1000)?;
         range("eval-episodes", self.eval_episodes as u64, 1, 10_000)?;
         if (self.seq_len as u64) > self.steps {
-            return Err(format!(
+            return Err(TrainError::BadSetting(format!(
                 "--seq-len {} exceeds the run's {} environment steps: no training window could ever be sampled",
                 self.seq_len, self.steps
-            ));
+            )));
         }
         if let Some(limit) = self.time_limit
             && self.seq_len > limit + 1
         {
-            return Err(format!(
+            return Err(TrainError::BadSetting(format!(
                 "--seq-len {} is longer than a --quick episode ({limit} steps)",
                 self.seq_len
-            ));
+            )));
         }
         let finite = |name: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(format!("{name} {v} must be finite and positive"))
+                Err(TrainError::BadSetting(format!("{name} {v} must be finite and positive")))
             }
         };
         finite("the world-model learning rate", self.wm_lr)?;
@@ -348,7 +353,9 @@ impl TrainConfig {
         finite("the actor-critic Adam eps", self.learner.ac_eps)?;
         let weight = |w: f64| w.is_finite() && w >= 0.0;
         if !(weight(self.learner.slowreg) && weight(self.learner.repval)) {
-            return Err("slowreg and repval must be finite and not negative".into());
+            return Err(TrainError::BadSetting(
+                "slowreg and repval must be finite and not negative".into(),
+            ));
         }
         Ok(())
     }
@@ -585,14 +592,10 @@ pub struct Trainer {
     pub(crate) next_eval: u64,
 }
 
-pub(crate) fn err<E: std::fmt::Display>(e: E) -> String {
-    e.to_string()
-}
-
 /// The reference model's dimensions (filter-core's [`filter_core::RefModel`]) with the
 /// task's observation and action sizes.
-pub fn task_dims(task: Task) -> Result<Dims, String> {
-    let plant = Plant::new(task, &assets_dir().map_err(err)?).map_err(err)?;
+pub fn task_dims(task: Task) -> Result<Dims> {
+    let plant = Plant::new(task, &assets_dir()?)?;
     let obs = plant.obs_dim() as u32;
     Ok(Dims { obs, act: plant.act_dim() as u32, ..Dims::of::<filter_core::RefModel>() })
 }
@@ -603,16 +606,16 @@ pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> 
 
 impl Trainer {
     /// A fresh run.
-    pub fn new(cfg: TrainConfig) -> Result<Trainer, String> {
+    pub fn new(cfg: TrainConfig) -> Result<Trainer> {
         cfg.check()?;
-        let task = Task::parse(&cfg.task).map_err(err)?;
-        DelaySpec::parse(&cfg.delay, cfg.max_delay).map_err(err)?;
+        let task = Task::parse(&cfg.task)?;
+        DelaySpec::parse(&cfg.delay, cfg.max_delay)?;
         if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
-            return Err(format!(
+            return Err(TrainError::BadSetting(format!(
                 "--max-delay {} is not compiled into firmware-sim; use one of {:?}",
                 cfg.max_delay,
                 firmware_sim::models::SUPPORTED_D
-            ));
+            )));
         }
         let mut dims = task_dims(task)?;
         let sized = match cfg.model {
@@ -622,13 +625,13 @@ impl Trainer {
         };
         if let Some((name, wide)) = sized {
             if (dims.obs, dims.act) != (wide.obs, wide.act) || cfg.method == Method::Stack {
-                return Err(format!(
+                return Err(TrainError::BadSetting(format!(
                     "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d); {} with method {} is not",
                     wide.obs,
                     wide.act,
                     cfg.task,
                     cfg.method.name()
-                ));
+                )));
             }
             dims = wide;
         }
@@ -636,35 +639,32 @@ impl Trainer {
         if let Input::Stack { window } = input {
             let shape = (dims.obs, dims.act, window);
             if !firmware_sim::models::STACK_SHAPES.contains(&shape) {
-                return Err(format!(
+                return Err(TrainError::BadSetting(format!(
                     "method stack for {} at --max-delay {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
                     cfg.task,
                     cfg.max_delay,
                     dims.obs,
                     dims.act,
                     firmware_sim::models::STACK_SHAPES
-                ));
+                )));
             }
             dims.obs = window * (dims.obs + 1);
         }
         let heads = cfg.learner.heads;
         if heads.layers == 0 || heads.layers > 4 || heads.units > 1024 {
-            return Err(format!(
+            return Err(TrainError::BadSetting(format!(
                 "training-only heads of {} layers of {} units: use 1 to 4 layers of at most 1024 units (0: the model's hidden width)",
                 heads.layers, heads.units
-            ));
+            )));
         }
-        let mut model = HostModel::random_with_heads(dims, heads, cfg.seed).map_err(err)?;
+        let mut model = HostModel::random_with_heads(dims, heads, cfg.seed)?;
         model.input = input;
-        let wm_opt =
-            Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0).map_err(err)?;
+        let wm_opt = Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0)?;
         let eps = cfg.learner.ac_eps;
-        let actor_opt = Adam::new(group(&model, |n| n.starts_with("actor.")), cfg.ac_lr, 100.0)
-            .map_err(err)?
-            .with_eps(eps);
-        let critic_opt = Adam::new(group(&model, |n| n.starts_with("critic.")), cfg.ac_lr, 100.0)
-            .map_err(err)?
-            .with_eps(eps);
+        let actor_opt =
+            Adam::new(group(&model, |n| n.starts_with("actor.")), cfg.ac_lr, 100.0)?.with_eps(eps);
+        let critic_opt =
+            Adam::new(group(&model, |n| n.starts_with("critic.")), cfg.ac_lr, 100.0)?.with_eps(eps);
         let ac = AcState { slow: model.critic_params(), range_ema: 0.0 };
         Ok(Trainer {
             rng: SimRng::new(cfg.seed, 0x7A1),
@@ -684,7 +684,7 @@ impl Trainer {
     }
 
     /// The blob of the current weights.
-    pub fn blob(&self, commit: &str) -> Result<Vec<u8>, String> {
+    pub fn blob(&self, commit: &str) -> Result<Vec<u8>> {
         let mut learner = self.cfg.learner_summary();
         if let (true, Some(s)) = (self.quantisation_aware(), self.cfg.qat_from) {
             learner +=
@@ -710,7 +710,9 @@ impl Trainer {
         )?;
         // Never hand out a blob the device would refuse (NaN weights after a divergence).
         filter_core::Weights::parse(&blob).map_err(|e| {
-            format!("the model's weights do not make a valid blob: {e} (did training diverge?)")
+            TrainError::BadBlob(format!(
+                "the model's weights do not make a valid blob: {e} (did training diverge?)"
+            ))
         })?;
         if self.quantisation_aware() {
             // A quantisation-aware run is trained for, evaluated and shipped as int8.
@@ -732,7 +734,7 @@ impl Trainer {
         explore: bool,
         episodes: usize,
         seed: u64,
-    ) -> Result<RunConfig, String> {
+    ) -> Result<RunConfig> {
         let delay = if delayed { self.cfg.delay.clone() } else { "fixed:0".to_string() };
         let agent = match self.cfg.method {
             Method::Memoryless => Agent::Memoryless,
@@ -748,7 +750,7 @@ impl Trainer {
             time_limit: self.cfg.time_limit,
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
-            ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay).map_err(err)?
+            ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
         })
     }
 
@@ -758,16 +760,16 @@ impl Trainer {
     }
 
     /// Evaluates in the delayed task (the undelayed reference is evaluated undelayed).
-    pub fn evaluate(&self) -> Result<f64, String> {
+    pub fn evaluate(&self) -> Result<f64> {
         let blob = self.blob("eval")?;
         let delayed = self.cfg.method != Method::Undelayed;
         let seed = self.cfg.seed.wrapping_mul(7919).wrapping_add(1_000_000 + self.env_steps);
         let rc = self.run_config(delayed, false, self.cfg.eval_episodes, seed)?;
-        let (summary, _, _) = run_recorded(&blob, &rc).map_err(err)?;
+        let (summary, _, _) = run_recorded(&blob, &rc)?;
         Ok(summary.mean_return)
     }
 
-    fn update(&mut self) -> Result<Option<UpdateFigures>, String> {
+    fn update(&mut self) -> Result<Option<UpdateFigures>> {
         let Some(batch) = self.replay.sample_as(
             &mut self.rng,
             self.cfg.batch,
@@ -781,7 +783,7 @@ impl Trainer {
         let threads = crate::engine::tape::threads();
         // As DreamerV3, every loss of an update is taken at the same parameters (the world
         // model's, the beliefs' and imagination's), and the optimisers step afterwards.
-        let mut params = engine::snapshot(&self.model).map_err(err)?;
+        let mut params = engine::snapshot(&self.model)?;
         if self.quantisation_aware() {
             engine::round_device_matrices_to_int8(&mut params)?;
         }
@@ -810,8 +812,7 @@ impl Trainer {
             &imag,
             &mut self.rng,
             threads,
-        )
-        .map_err(err)?;
+        )?;
         let mut ac_grads = out.grads;
         let mut repval_loss = 0.0;
         if imag.repval > 0.0 {
@@ -823,17 +824,16 @@ impl Trainer {
                 &self.ac,
                 &imag,
                 threads,
-            )
-            .map_err(err)?;
+            )?;
             repval_loss = loss;
             engine::add_grads(&mut ac_grads, grads);
         }
-        let wm_norm = self.wm_opt.step_flat(&wm.grads, &self.model.vars).map_err(err)?;
+        let wm_norm = self.wm_opt.step_flat(&wm.grads, &self.model.vars)?;
         // Actor and critic gradients are disjoint (the critic learns on detached features,
         // the actor's returns use a constant critic), so one backward pass serves both.
-        let actor_norm = self.actor_opt.step_flat(&ac_grads, &self.model.vars).map_err(err)?;
-        let critic_norm = self.critic_opt.step_flat(&ac_grads, &self.model.vars).map_err(err)?;
-        update_slow(&self.model, &mut self.ac).map_err(err)?;
+        let actor_norm = self.actor_opt.step_flat(&ac_grads, &self.model.vars)?;
+        let critic_norm = self.critic_opt.step_flat(&ac_grads, &self.model.vars)?;
+        update_slow(&self.model, &mut self.ac)?;
         self.updates += 1;
         Ok(Some(UpdateFigures {
             wm: wm.parts,
@@ -848,11 +848,11 @@ impl Trainer {
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
-    pub fn episode(&mut self) -> Result<Metrics, String> {
+    pub fn episode(&mut self) -> Result<Metrics> {
         let blob = self.blob("training")?;
         let seed = self.cfg.seed.wrapping_mul(1_000_003).wrapping_add(self.episodes as u64);
         let rc = self.run_config(self.collects_delayed(), true, 1, seed)?;
-        let (summary, _, eps) = run_recorded(&blob, &rc).map_err(err)?;
+        let (summary, _, eps) = run_recorded(&blob, &rc)?;
         for e in &eps {
             self.replay.push(e);
         }
@@ -902,15 +902,15 @@ impl Trainer {
     }
 
     /// Writes metrics.jsonl, metrics.csv, the learning curve and the final blob into `dir`.
-    pub fn write_outputs(&self, dir: &Path, commit: &str) -> Result<(), String> {
+    pub fn write_outputs(&self, dir: &Path, commit: &str) -> Result<()> {
         let jsonl: String = self
             .metrics
             .iter()
             .map(|m| serde_json::to_string(m).unwrap_or_default() + "\n")
             .collect();
-        write_atomic(&dir.join("metrics.jsonl"), jsonl.as_bytes()).map_err(err)?;
+        write_atomic(&dir.join("metrics.jsonl"), jsonl.as_bytes()).map_err(TrainError::io)?;
         let csv = metrics_csv(&self.metrics);
-        write_atomic(&dir.join("metrics.csv"), csv.as_bytes()).map_err(err)?;
+        write_atomic(&dir.join("metrics.csv"), csv.as_bytes()).map_err(TrainError::io)?;
         let eval: Vec<(f64, f64)> = self
             .metrics
             .iter()
@@ -931,9 +931,8 @@ impl Trainer {
             "environment steps",
             "return",
             &[("eval (delayed task)", eval), ("training episodes", train)],
-        )
-        .map_err(err)?;
-        write_atomic(&dir.join("model.blob"), &self.blob(commit)?).map_err(err)?;
+        )?;
+        write_atomic(&dir.join("model.blob"), &self.blob(commit)?).map_err(TrainError::io)?;
         Ok(())
     }
 }
@@ -988,8 +987,8 @@ pub fn train_to_end(
     dir: &Path,
     commit: &str,
     bar: &indicatif::ProgressBar,
-    on_episode: &mut dyn FnMut(&Trainer) -> Result<(), String>,
-) -> Result<Finished, String> {
+    on_episode: &mut dyn FnMut(&Trainer) -> Result<()>,
+) -> Result<Finished> {
     bar.set_position(t.env_steps);
     let rate = Rate::new(t);
     let mut last_eval = None;
@@ -1041,7 +1040,8 @@ mod tests {
             (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
         ] {
             let e = Trainer::new(bad).err().expect(want);
-            assert!(e.contains(want), "{want}: {e}");
+            assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
+            assert!(e.to_string().contains(want), "{want}: {e}");
         }
     }
 }

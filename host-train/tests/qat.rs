@@ -59,7 +59,8 @@ fn the_updates_rounding_is_the_int8_exports_rounding() {
     let gru = TENSOR_NAMES.iter().position(|n| *n == "gru.w").unwrap();
     rounded[gru].data[3] = f32::NAN;
     let e = engine::round_device_matrices_to_int8(&mut rounded).unwrap_err();
-    assert!(e.starts_with("gru.w: "), "{e}");
+    assert!(matches!(e, host_train::TrainError::BadBlob(_)), "{e:?}");
+    assert!(e.to_string().starts_with("gru.w: "), "{e}");
 }
 
 /// `--resume RUN --qat` fine-tunes an f32 run: the result is an int8 blob whose header says

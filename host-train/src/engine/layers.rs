@@ -3,6 +3,7 @@
 //! rows for quantisation-aware training).
 
 use super::tape::{Mat, Node, Tape};
+use crate::error::{Result, TrainError};
 use crate::model::{HostModel, HostSampling};
 use filter_core::{Dims, math};
 
@@ -68,7 +69,7 @@ pub fn snapshot(m: &HostModel) -> candle_core::Result<Vec<Mat>> {
 /// aware training takes an update's losses at these values and applies the gradients to the
 /// `f32` weights unchanged (the straight-through estimator: rounding counts as the identity
 /// in the backward pass). Vectors and the training-only tensors stay as they are.
-pub fn round_device_matrices_to_int8(params: &mut [Mat]) -> Result<(), String> {
+pub fn round_device_matrices_to_int8(params: &mut [Mat]) -> Result<()> {
     let device = filter_core::blob::TENSOR_NAMES.len();
     for (idx, m) in params.iter_mut().enumerate().take(device) {
         if !filter_core::blob::is_weight_matrix(idx) || m.cols == 0 {
@@ -76,10 +77,11 @@ pub fn round_device_matrices_to_int8(params: &mut [Mat]) -> Result<(), String> {
         }
         for row in m.data.chunks_exact_mut(m.cols) {
             let scale = filter_core::writer::int8_row_scale(row.iter().copied()).map_err(|e| {
-                format!(
+                // Not a valid int8 blob row, as the export would find (non-finite weights).
+                TrainError::BadBlob(format!(
                     "{}: {e} (did training diverge?)",
                     filter_core::blob::TENSOR_NAMES.get(idx).copied().unwrap_or("?")
-                )
+                ))
             })?;
             for w in row.iter_mut() {
                 *w = scale * f32::from(filter_core::writer::int8_code(*w, scale));

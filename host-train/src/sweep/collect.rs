@@ -15,6 +15,7 @@
 
 use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
+use crate::error::{Result, TrainError};
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
 use firmware_sim::stats::{contrast, summarise, welch};
@@ -81,7 +82,7 @@ fn finished(
     sweep: &Path,
     spec: &super::plan::RunSpec,
     opts: &RunOptions,
-) -> Result<Option<RunResult>, String> {
+) -> Result<Option<RunResult>> {
     let dir = run_dir(sweep, &spec.id);
     let Some(r) = RunResult::read(&dir)? else { return Ok(None) };
     if !(r.env_steps >= run_steps(grid, opts) && r.quick == opts.quick) {
@@ -89,10 +90,17 @@ fn finished(
     }
     let problems = check_result(grid, spec, &r, opts);
     if !problems.is_empty() {
-        return Err(format!("{}: {}", dir.join("result.json").display(), problems.join("; ")));
+        return Err(TrainError::BadRun(format!(
+            "{}: {}",
+            dir.join("result.json").display(),
+            problems.join("; ")
+        )));
     }
     if !dir.join("metrics.csv").is_file() {
-        return Err(format!("{}: no metrics.csv beside result.json", dir.display()));
+        return Err(TrainError::BadRun(format!(
+            "{}: no metrics.csv beside result.json",
+            dir.display()
+        )));
     }
     Ok(Some(r))
 }
@@ -207,12 +215,7 @@ fn p_text(p: f64) -> String {
 }
 
 /// Aggregates the sweep folder `sweep` into `out` (often the same folder).
-pub fn collect(
-    grid: &Grid,
-    sweep: &Path,
-    out: &Path,
-    opts: &RunOptions,
-) -> Result<Collected, String> {
+pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Result<Collected> {
     let mut problems = Vec::new();
     let mut results: BTreeMap<String, RunResult> = BTreeMap::new();
     for spec in &grid.runs {
@@ -221,7 +224,7 @@ pub fn collect(
                 results.insert(spec.id.clone(), r);
             }
             Ok(None) => {}
-            Err(e) => problems.push(e),
+            Err(e) => problems.push(e.to_string()),
         }
     }
     let values = |row: &Row| -> Vec<(u64, f64)> {
@@ -270,7 +273,7 @@ pub fn collect(
             }
         })
         .collect();
-    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::Io(format!("{}: {e}", out.display())))?;
     let mut files = Vec::new();
 
     let mut csv = String::from(
@@ -308,7 +311,7 @@ pub fn collect(
         ));
     }
     let csv_path = out.join("results.csv");
-    write_atomic(&csv_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+    write_atomic(&csv_path, csv.as_bytes())?;
     files.push(csv_path);
 
     let mut md = String::new();
@@ -402,7 +405,7 @@ pub fn collect(
             ));
         }
         let gaps_path = out.join("gaps.csv");
-        write_atomic(&gaps_path, csv.as_bytes()).map_err(|e| e.to_string())?;
+        write_atomic(&gaps_path, csv.as_bytes())?;
         files.push(gaps_path);
     }
     if !problems.is_empty() {
@@ -412,7 +415,7 @@ pub fn collect(
         }
     }
     let md_path = out.join("results.md");
-    write_atomic(&md_path, md.as_bytes()).map_err(|e| e.to_string())?;
+    write_atomic(&md_path, md.as_bytes())?;
     files.push(md_path);
 
     // Learning curves: per task, per (method, training delay), over the seeds that have
@@ -459,8 +462,7 @@ pub fn collect(
             "environment steps",
             "return",
             &series,
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         files.push(path);
     }
     Ok(Collected {

@@ -51,6 +51,7 @@
 //! `base` (a Welch-Satterthwaite contrast over the four rows' seeds). A cell label may name
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
+use crate::error::{Result, TrainError};
 use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT, TrainConfig};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
@@ -311,17 +312,17 @@ pub const MAX_CPUS_PER_TASK: usize = 64;
 
 /// Refuses a name that is not a safe path component: 1 to 64 ASCII letters, digits, `-`,
 /// `_` or `.`, not starting with `.` (so no `..`, no hidden folders, no separators).
-fn safe_name(what: &str, s: &str) -> Result<(), String> {
+fn safe_name(what: &str, s: &str) -> Result<()> {
     let ok = (1..=64).contains(&s.len())
         && !s.starts_with('.')
         && s.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'));
     if ok {
         Ok(())
     } else {
-        Err(format!(
+        Err(TrainError::BadPlan(format!(
             "{what} {:?} is not a safe folder name: use 1 to 64 letters, digits, `-`, `_` or `.`, not starting with `.`",
             s.chars().take(40).collect::<String>()
-        ))
+        )))
     }
 }
 
@@ -343,28 +344,28 @@ fn is_slurm_time(s: &str) -> bool {
 impl SlurmSettings {
     /// Refuses settings that would not make a valid `#SBATCH` line (or would change the
     /// script: newlines, spaces), each with one line naming the field.
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<()> {
         if !(1..=MAX_CPUS_PER_TASK).contains(&self.cpus_per_task) {
-            return Err(format!(
+            return Err(TrainError::BadPlan(format!(
                 "[slurm] cpus_per_task = {} is out of range: it takes 1 to {MAX_CPUS_PER_TASK} (the trainer's --threads)",
                 self.cpus_per_task
-            ));
+            )));
         }
         if !is_slurm_time(&self.time) {
-            return Err(format!(
+            return Err(TrainError::BadPlan(format!(
                 "[slurm] time = {:?} is not a Slurm time limit (MM, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS)",
                 self.time.chars().take(40).collect::<String>()
-            ));
+            )));
         }
         if let Some(p) = &self.partition {
             let ok = (1..=64).contains(&p.len())
                 && p.bytes()
                     .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b','));
             if !ok {
-                return Err(format!(
+                return Err(TrainError::BadPlan(format!(
                     "[slurm] partition = {:?} is not a partition name (letters, digits, `-`, `_`, `.`; `,` between several)",
                     p.chars().take(40).collect::<String>()
-                ));
+                )));
             }
         }
         if let Some(m) = &self.mem {
@@ -374,14 +375,16 @@ impl SlurmSettings {
                 && digits.bytes().all(|b| b.is_ascii_digit())
                 && digits.bytes().any(|b| b != b'0');
             if !ok {
-                return Err(format!(
+                return Err(TrainError::BadPlan(format!(
                     "[slurm] mem = {:?} is not a Slurm memory size (a positive number, optionally K, M, G or T: `8G`)",
                     m.chars().take(40).collect::<String>()
-                ));
+                )));
             }
         }
         if self.max_parallel == Some(0) {
-            return Err("[slurm] max_parallel = 0: at least one array task must run".into());
+            return Err(TrainError::BadPlan(
+                "[slurm] max_parallel = 0: at least one array task must run".into(),
+            ));
         }
         Ok(())
     }
@@ -460,32 +463,34 @@ pub fn agent_for(method: Method) -> Agent {
 
 impl Grid {
     /// Reads and expands a plan file.
-    pub fn load(path: &Path) -> Result<Grid, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("{}: cannot read the plan: {e}", path.display()))?;
-        Grid::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn load(path: &Path) -> Result<Grid> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            TrainError::Io(format!("{}: cannot read the plan: {e}", path.display()))
+        })?;
+        Grid::parse(&text).map_err(|e| TrainError::BadPlan(format!("{}: {e}", path.display())))
     }
 
     /// Parses and expands plan text; every task, delay and method is checked here, before
     /// any work starts.
-    pub fn parse(text: &str) -> Result<Grid, String> {
-        let plan: Plan = toml::from_str(text).map_err(|e| e.message().to_string())?;
+    pub fn parse(text: &str) -> Result<Grid> {
+        let plan: Plan =
+            toml::from_str(text).map_err(|e| TrainError::BadPlan(e.message().to_string()))?;
         Grid::expand(plan)
     }
 
-    fn expand(plan: Plan) -> Result<Grid, String> {
+    fn expand(plan: Plan) -> Result<Grid> {
         safe_name("`name`", &plan.name)?;
         if !(1..=MAX_STEPS).contains(&plan.steps) {
-            return Err(format!(
+            return Err(TrainError::BadPlan(format!(
                 "`steps` = {} is out of range: it takes 1 to {MAX_STEPS}",
                 plan.steps
-            ));
+            )));
         }
         if plan.eval_episodes > MAX_EVAL_EPISODES {
-            return Err(format!(
+            return Err(TrainError::BadPlan(format!(
                 "`eval_episodes` = {} is out of range: it takes 1 to {MAX_EVAL_EPISODES}",
                 plan.eval_episodes
-            ));
+            )));
         }
         plan.slurm.check()?;
         let mut gap_names: Vec<&str> = Vec::new();
@@ -495,33 +500,37 @@ impl Grid {
             let ok = (1..=64).contains(&g.name.chars().count())
                 && !g.name.chars().any(|c| c.is_control() || matches!(c, ',' | '"' | '|'));
             if !ok {
-                return Err(format!(
+                return Err(TrainError::BadPlan(format!(
                     "a gap's `name` {:?} must be 1 to 64 printable characters without `,`, `\"` or `|`",
                     g.name.chars().take(40).collect::<String>()
-                ));
+                )));
             }
             if gap_names.contains(&g.name.as_str()) {
-                return Err(format!("gap `{}` appears twice", g.name));
+                return Err(TrainError::BadPlan(format!("gap `{}` appears twice", g.name)));
             }
             gap_names.push(&g.name);
         }
         if plan.seeds.is_empty() {
-            return Err("`seeds` is empty: every cell runs once per seed".into());
+            return Err(TrainError::BadPlan(
+                "`seeds` is empty: every cell runs once per seed".into(),
+            ));
         }
         let mut seen_seeds = plan.seeds.clone();
         seen_seeds.sort_unstable();
         seen_seeds.dedup();
         if seen_seeds.len() != plan.seeds.len() {
-            return Err("`seeds` lists a seed twice".into());
+            return Err(TrainError::BadPlan("`seeds` lists a seed twice".into()));
         }
         if plan.steps == 0 {
-            return Err("`steps` is 0: a run needs at least one environment step".into());
+            return Err(TrainError::BadPlan(
+                "`steps` is 0: a run needs at least one environment step".into(),
+            ));
         }
         if plan.eval_episodes == 0 {
-            return Err("`eval_episodes` is 0".into());
+            return Err(TrainError::BadPlan("`eval_episodes` is 0".into()));
         }
         if plan.parts.is_empty() {
-            return Err("the plan has no [[part]]".into());
+            return Err(TrainError::BadPlan("the plan has no [[part]]".into()));
         }
         let mut runs: Vec<RunSpec> = Vec::new();
         let mut index: BTreeMap<String, usize> = BTreeMap::new();
@@ -531,10 +540,11 @@ impl Grid {
         for part in &plan.parts {
             safe_name("a part's `name`", &part.name)?;
             if part_names.contains(&part.name) {
-                return Err(format!("part `{}` appears twice", part.name));
+                return Err(TrainError::BadPlan(format!("part `{}` appears twice", part.name)));
             }
             part_names.push(part.name.clone());
-            let task = Task::parse(&part.task).map_err(|e| format!("part `{}`: {e}", part.name))?;
+            let task = Task::parse(&part.task)
+                .map_err(|e| TrainError::BadPlan(format!("part `{}`: {e}", part.name)))?;
             let task = task.name();
             let mut cells: Vec<CellSpec> = part
                 .methods
@@ -550,28 +560,37 @@ impl Grid {
                 .collect();
             cells.extend(part.cells.iter().cloned());
             if cells.is_empty() {
-                return Err(format!("part `{}` has no methods or cells", part.name));
+                return Err(TrainError::BadPlan(format!(
+                    "part `{}` has no methods or cells",
+                    part.name
+                )));
             }
             let first_row = rows.len();
             for cell in &cells {
                 let train = cell.train.clone().or_else(|| part.train.clone()).ok_or_else(|| {
-                    format!(
+                    TrainError::BadPlan(format!(
                         "part `{}`: {} has no training delay (set `train` on the part or the cell)",
                         part.name,
                         cell.method.name()
-                    )
+                    ))
                 })?;
                 let evals = cell.eval.clone().unwrap_or_else(|| part.eval.clone());
                 if evals.is_empty() {
-                    return Err(format!(
+                    return Err(TrainError::BadPlan(format!(
                         "part `{}`: {} has no evaluations (set `eval` on the part or the cell)",
                         part.name,
                         cell.method.name()
-                    ));
+                    )));
                 }
                 let max_delay = cell.max_delay.unwrap_or_else(|| default_window(&train));
                 let learner = cell.learner.or(part.learner).unwrap_or(TRAINER_DEFAULT);
-                let ctx = |e: String| format!("part `{}`, {}: {e}", part.name, cell.method.name());
+                let ctx = |e: String| {
+                    TrainError::BadPlan(format!(
+                        "part `{}`, {}: {e}",
+                        part.name,
+                        cell.method.name()
+                    ))
+                };
                 if !firmware_sim::models::SUPPORTED_D.contains(&max_delay) {
                     return Err(ctx(format!(
                         "window D = {max_delay} is not one firmware-sim compiles ({:?})",
@@ -611,7 +630,7 @@ impl Grid {
                             .map_err(|e| ctx(format!("evaluation: {e}")))?;
                         Ok(EvalSpec { agent, delay: d.clone() })
                     })
-                    .collect::<Result<_, String>>()?;
+                    .collect::<Result<_>>()?;
                 // da-inference trains exactly as undelayed (the same code path and random
                 // stream: only its periodic evaluations run under delays), so both cells share
                 // the undelayed run, whose final blob is evaluated with each one's agent and
@@ -699,7 +718,10 @@ impl Grid {
             // The reference cell: named, or da at the part's training delay.
             let reference = match &part.reference {
                 Some(r) => parse_cell(r, part.train.as_ref()).ok_or_else(|| {
-                    format!("part `{}`: reference `{r}` names no method", part.name)
+                    TrainError::BadPlan(format!(
+                        "part `{}`: reference `{r}` names no method",
+                        part.name
+                    ))
                 })?,
                 None => CellLabel {
                     method: Method::Da,
@@ -709,11 +731,11 @@ impl Grid {
             };
             let is_ref = |r: &Row| is_cell(r, &reference);
             if part.reference.is_some() && !rows[first_row..].iter().any(is_ref) {
-                return Err(format!(
+                return Err(TrainError::BadPlan(format!(
                     "part `{}`: the reference `{}` is not one of its cells",
                     part.name,
                     part.reference.as_deref().unwrap_or("")
-                ));
+                )));
             }
             for row in &mut rows[first_row..] {
                 row.is_reference = is_ref(row);
@@ -727,7 +749,7 @@ impl Grid {
         }
         let mut gaps = Vec::new();
         for spec in &plan.gaps {
-            let ctx = |e: String| format!("gap `{}`: {e}", spec.name);
+            let ctx = |e: String| TrainError::BadPlan(format!("gap `{}`: {e}", spec.name));
             let mut found = [0; 4];
             for (k, (part_name, label)) in [
                 (&spec.base, &spec.a),
@@ -780,7 +802,9 @@ impl Grid {
         }
         // Every run's training settings pass the checks `train` applies, before any work.
         for r in &runs {
-            r.train_config(plan.steps, false).check().map_err(|e| format!("run {}: {e}", r.id))?;
+            r.train_config(plan.steps, false)
+                .check()
+                .map_err(|e| TrainError::BadPlan(format!("run {}: {e}", r.id)))?;
         }
         Ok(Grid { plan, runs, rows, gaps })
     }
@@ -886,6 +910,19 @@ part = "hidden"
 "#;
 
     #[test]
+    fn every_plan_error_is_a_bad_plan() {
+        // A run's settings are checked by the trainer's own check, and still reported as the
+        // plan's fault, with the run named.
+        let too_short = PLAN.replacen("steps = 1000", "steps = 10", 1);
+        for text in ["not toml [", "name = \"x\"", &too_short] {
+            match Grid::parse(text) {
+                Err(TrainError::BadPlan(_)) => {}
+                other => panic!("{text:?}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
     fn gaps_name_four_rows() {
         let g = Grid::parse(&format!("{PLAN}{GAPS}")).unwrap();
         // delays rows 0 (da) and 1 (memoryless); hidden rows 7 and 8 (after shift's 4..7).
@@ -896,13 +933,14 @@ part = "hidden"
         let shift = format!(
             "{PLAN}{GAPS}[[gap]]\nname = \"s\"\na = \"da@uniform:0:20\"\nb = \"da@uniform:0:10\"\nbase = \"shift\"\npart = \"delays\"\n"
         );
-        let err = Grid::parse(&shift).unwrap_err();
+        let err = Grid::parse(&shift).unwrap_err().to_string();
         assert!(err.contains("gap `s`") && err.contains("2 rows"), "{err}");
         // With `eval` it resolves the base part, then finds no da@0:20 in delays.
-        let err = Grid::parse(&format!("{shift}eval = \"uniform:0:10\"\n")).unwrap_err();
+        let err =
+            Grid::parse(&format!("{shift}eval = \"uniform:0:10\"\n")).unwrap_err().to_string();
         assert!(err.contains("part `delays` has no cell `da@uniform:0:20`"), "{err}");
         let bad = |from: &str, to: &str| {
-            Grid::parse(&format!("{PLAN}{}", GAPS.replacen(from, to, 1))).unwrap_err()
+            Grid::parse(&format!("{PLAN}{}", GAPS.replacen(from, to, 1))).unwrap_err().to_string()
         };
         assert!(bad("base = \"delays\"", "base = \"delay\"").contains("no part `delay`"));
         assert!(bad("b = \"memoryless\"", "b = \"memoryles\"").contains("names no method"));
@@ -968,7 +1006,7 @@ part = "hidden"
             }
         }
         let late = text.replace("qat_from = 95000", "qat_from = 100000");
-        let e = Grid::parse(&late).unwrap_err();
+        let e = Grid::parse(&late).unwrap_err().to_string();
         assert!(e.contains("qat_from = 100000 is not below the plan's steps (100000)"), "{e}");
     }
 
@@ -990,12 +1028,14 @@ part = "hidden"
         // An unknown preset in a label is refused with the label.
         let bad =
             include_str!("../../../plans/learner.toml").replace("\"da#legacy\"", "\"da#dv4\"");
-        assert!(Grid::parse(&bad).unwrap_err().contains("da#dv4"));
+        assert!(Grid::parse(&bad).unwrap_err().to_string().contains("da#dv4"));
     }
 
     #[test]
     fn refuses_bad_plans_with_the_reason() {
-        let bad = |from: &str, to: &str| Grid::parse(&PLAN.replacen(from, to, 1)).unwrap_err();
+        let bad = |from: &str, to: &str| {
+            Grid::parse(&PLAN.replacen(from, to, 1)).unwrap_err().to_string()
+        };
         assert!(bad("seeds = [0, 1]", "seeds = []").contains("seeds"));
         assert!(bad("seeds = [0, 1]", "seeds = [1, 1]").contains("twice"));
         assert!(bad("\"memoryless\"", "\"memoryles\"").contains("memoryles"));
@@ -1014,7 +1054,7 @@ part = "hidden"
                 "methods = [\"stack\"]",
                 1,
             );
-        let e = Grid::parse(&stack).unwrap_err();
+        let e = Grid::parse(&stack).unwrap_err().to_string();
         assert!(e.contains("method stack at D = 10 is not compiled"), "{e}");
         // The same method where it is compiled expands.
         Grid::parse(&stack.replacen("half-cheetah-pos", "hopper", 1)).unwrap();
@@ -1062,7 +1102,7 @@ part = "hidden"
             ("cpus_per_task = 100000", "cpus_per_task"),
             ("cpus_per_task = 0", "cpus_per_task"),
         ] {
-            let e = with(bad).unwrap_err();
+            let e = with(bad).unwrap_err().to_string();
             assert!(e.contains(want) && !e.contains('\n'), "{bad}: {e}");
         }
         let two = format!(
@@ -1070,6 +1110,6 @@ part = "hidden"
         );
         let _ = Grid::parse(&two);
         let twice = format!("{two}{}", &two[PLAN.len()..]);
-        assert!(Grid::parse(&twice).unwrap_err().contains("appears twice"));
+        assert!(Grid::parse(&twice).unwrap_err().to_string().contains("appears twice"));
     }
 }

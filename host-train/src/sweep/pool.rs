@@ -9,6 +9,7 @@
 
 use super::plan::Grid;
 use super::run::{RunOptions, RunResult, Status, progress, run_dir, run_steps, status};
+use crate::error::{Result, TrainError};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -72,7 +73,7 @@ pub fn run_pool(
     threads: usize,
     exe: &Path,
     show_progress: bool,
-) -> Result<PoolReport, String> {
+) -> Result<PoolReport> {
     let mut report = PoolReport::default();
     let steps = run_steps(grid, opts);
     let mut queue: Vec<String> = Vec::new();
@@ -111,14 +112,15 @@ pub fn run_pool(
             && let Some(id) = queue.pop()
         {
             let dir = run_dir(sweep, &id);
-            std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            std::fs::create_dir_all(&dir)
+                .map_err(|e| TrainError::Io(format!("{}: {e}", dir.display())))?;
             let log = dir.join("worker.log");
             let out = std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)
                 .open(&log)
-                .map_err(|e| format!("{}: {e}", log.display()))?;
-            let err = out.try_clone().map_err(|e| e.to_string())?;
+                .map_err(|e| TrainError::Io(format!("{}: {e}", log.display())))?;
+            let err = out.try_clone().map_err(TrainError::io)?;
             let mut cmd = Command::new(exe);
             cmd.arg("sweep")
                 .arg(plan)
@@ -135,9 +137,9 @@ pub fn run_pool(
             if let Some(p) = &opts.publish {
                 cmd.arg("--publish").arg(p);
             }
-            let child = cmd
-                .spawn()
-                .map_err(|e| format!("{}: cannot start a worker: {e}", exe.display()))?;
+            let child = cmd.spawn().map_err(|e| {
+                TrainError::Io(format!("{}: cannot start a worker: {e}", exe.display()))
+            })?;
             running.push(Worker { id, child, log, started: Instant::now() });
         }
         if running.is_empty() {
@@ -146,7 +148,7 @@ pub fn run_pool(
         std::thread::sleep(Duration::from_millis(if show_progress { 1000 } else { 200 }));
         let mut still = Vec::new();
         for mut w in running {
-            match w.child.try_wait().map_err(|e| e.to_string())? {
+            match w.child.try_wait().map_err(TrainError::io)? {
                 None => still.push(w),
                 Some(st) if st.success() => {
                     let line = match RunResult::read(&run_dir(sweep, &w.id)) {

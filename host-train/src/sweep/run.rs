@@ -7,6 +7,7 @@
 //! on the same folder skips the run instead of training it twice.
 
 use super::plan::{EvalSpec, Grid, RunSpec};
+use crate::error::{Result, TrainError};
 use crate::train::{Trainer, train_to_end};
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
@@ -84,20 +85,20 @@ pub struct RunResult {
 
 impl RunResult {
     /// Reads `result.json` from a run folder (`None` when absent).
-    pub fn read(dir: &Path) -> Result<Option<RunResult>, String> {
+    pub fn read(dir: &Path) -> Result<Option<RunResult>> {
         let path = dir.join("result.json");
         match std::fs::read_to_string(&path) {
             Ok(text) => serde_json::from_str(&text)
                 .map(Some)
-                .map_err(|e| format!("{}: {e}", path.display())),
+                .map_err(|e| TrainError::BadRun(format!("{}: {e}", path.display()))),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(format!("{}: {e}", path.display())),
+            Err(e) => Err(TrainError::io_at(&path, e)),
         }
     }
 
-    fn write(&self, dir: &Path) -> Result<(), String> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| e.to_string())? + "\n";
-        write_atomic(&dir.join("result.json"), text.as_bytes()).map_err(|e| e.to_string())
+    fn write(&self, dir: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(TrainError::io)? + "\n";
+        write_atomic(&dir.join("result.json"), text.as_bytes()).map_err(TrainError::io)
     }
 
     /// The evaluation with this key.
@@ -186,7 +187,7 @@ struct RunLock {
 }
 
 impl RunLock {
-    fn acquire(dir: &Path) -> Result<Option<RunLock>, String> {
+    fn acquire(dir: &Path) -> Result<Option<RunLock>> {
         use std::os::fd::AsRawFd;
         let path = dir.join(".lock");
         let file = std::fs::OpenOptions::new()
@@ -194,7 +195,7 @@ impl RunLock {
             .truncate(false)
             .write(true)
             .open(&path)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+            .map_err(|e| TrainError::Io(format!("{}: {e}", path.display())))?;
         // SAFETY: flock on a file descriptor this function owns; no memory is involved.
         let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
         Ok((rc == 0).then_some(RunLock { _file: file }))
@@ -218,13 +219,14 @@ pub fn run_one(
     sweep: &Path,
     opts: &RunOptions,
     commit: &str,
-) -> Result<Outcome, String> {
+) -> Result<Outcome> {
     if let Some(r) = published(grid, spec, opts) {
         return Ok(Outcome::Finished(Box::new(r)));
     }
     let dir = run_dir(sweep, &spec.id);
-    std::fs::create_dir_all(&dir)
-        .map_err(|e| format!("{}: cannot create the run folder: {e}", dir.display()))?;
+    std::fs::create_dir_all(&dir).map_err(|e| {
+        TrainError::Io(format!("{}: cannot create the run folder: {e}", dir.display()))
+    })?;
     let Some(_lock) = RunLock::acquire(&dir)? else {
         return Ok(Outcome::Busy);
     };
@@ -243,12 +245,14 @@ pub fn run_one(
     }
     if let Some(publish) = &opts.publish {
         let to = run_dir(publish, &spec.id);
-        std::fs::create_dir_all(&to).map_err(|e| format!("{}: {e}", to.display()))?;
+        std::fs::create_dir_all(&to)
+            .map_err(|e| TrainError::Io(format!("{}: {e}", to.display())))?;
         // The blob too, so that every number of a table can be re-evaluated from the
         // published files (`firmware-sim run --model <published run>/model.blob`).
         for f in ["result.json", "metrics.csv", "model.blob"] {
-            let bytes = std::fs::read(dir.join(f)).map_err(|e| format!("{f}: {e}"))?;
-            write_atomic(&to.join(f), &bytes).map_err(|e| e.to_string())?;
+            let bytes =
+                std::fs::read(dir.join(f)).map_err(|e| TrainError::Io(format!("{f}: {e}")))?;
+            write_atomic(&to.join(f), &bytes)?;
         }
     }
     Ok(Outcome::Finished(Box::new(result)))
@@ -260,7 +264,7 @@ fn train(
     steps: u64,
     opts: &RunOptions,
     commit: &str,
-) -> Result<RunResult, String> {
+) -> Result<RunResult> {
     let mut t = if dir.join("latest").is_file() {
         let mut t = Trainer::load(dir, Some(steps))?;
         // An f32 run copied in before the cell's quantisation-aware step continues as the
@@ -279,7 +283,7 @@ fn train(
             || c.qat_from != spec.qat_from
             || c.time_limit.is_some() != opts.quick
         {
-            return Err(format!(
+            return Err(TrainError::BadRun(format!(
                 "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
@@ -291,7 +295,7 @@ fn train(
                 c.model.name(),
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
                 if c.time_limit.is_some() { ", quick" } else { "" }
-            ));
+            )));
         }
         t
     } else {
@@ -307,11 +311,11 @@ fn train(
     let progress_file = dir.join("progress");
     let mut on_episode = |t: &Trainer| {
         write_atomic(&progress_file, format!("{}\n", t.env_steps).as_bytes())
-            .map_err(|e| e.to_string())?;
+            .map_err(TrainError::io)?;
         // Training time so far, so that a resumed run reports the whole.
         let secs = before + started.elapsed().as_secs_f64();
         write_atomic(&dir.join("train-seconds"), format!("{secs:.1}\n").as_bytes())
-            .map_err(|e| e.to_string())
+            .map_err(TrainError::io)
     };
     train_to_end(&mut t, dir, commit, &bar, &mut on_episode)?;
     on_episode(&t)?;
@@ -351,19 +355,18 @@ fn evaluate(
     dir: &Path,
     e: &EvalSpec,
     opts: &RunOptions,
-) -> Result<EvalResult, String> {
-    let blob =
-        firmware_sim::models::read_blob_file(&dir.join("model.blob")).map_err(|e| e.to_string())?;
+) -> Result<EvalResult> {
+    let blob = firmware_sim::models::read_blob_file(&dir.join("model.blob"))?;
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
     let cfg = RunConfig {
         episodes,
         seed: grid.plan.eval_seed,
         agent: e.agent,
         time_limit: opts.quick.then_some(crate::train::QUICK_TIME_LIMIT),
-        ..RunConfig::new(&spec.task, &e.delay, spec.max_delay).map_err(|e| e.to_string())?
+        ..RunConfig::new(&spec.task, &e.delay, spec.max_delay)?
     };
-    let (summary, _) =
-        run(&blob, &cfg).map_err(|err| format!("{}: evaluating {}: {err}", spec.id, e.key()))?;
+    let (summary, _) = run(&blob, &cfg)
+        .map_err(|err| TrainError::Sim(format!("{}: evaluating {}: {err}", spec.id, e.key())))?;
     Ok(EvalResult {
         agent: e.agent.name().into(),
         delay: e.delay.clone(),
