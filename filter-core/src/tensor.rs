@@ -445,13 +445,27 @@ fn matvec_sparse<W: Word>(w: &[W], cols: usize, col: usize, x: &[f32], out: &mut
     }
 }
 
-/// One input block quantised to `int16` with its scale: `x_j ~ scale * q_j`.
+/// One input block quantised to `int16` with its scale: `x_j ~ scale * q_j`, the codes
+/// stored two to a word so that the dense kernel loads two inputs with one 32-bit load.
 struct QuantisedBlock {
-    q: [i16; INT8_BLOCK],
+    /// `q_{2k}` in the low half of word `k`, `q_{2k+1}` in the high half (0 past the end).
+    pairs: [u32; INT8_BLOCK / 2],
     /// Elements in use.
     len: usize,
     /// `max|x| / 32767`; 0.0 when the block is all zeros.
     scale: f32,
+}
+
+/// The code in the low half of a word of [`QuantisedBlock::pairs`].
+#[inline(always)]
+fn low(word: u32) -> i32 {
+    ((word << 16) as i32) >> 16
+}
+
+/// The code in the high half of a word of [`QuantisedBlock::pairs`].
+#[inline(always)]
+fn high(word: u32) -> i32 {
+    (word as i32) >> 16
 }
 
 impl QuantisedBlock {
@@ -466,20 +480,30 @@ impl QuantisedBlock {
             }
             max = max.max(libm::fabsf(*v));
         }
-        let mut block = QuantisedBlock { q: [0; INT8_BLOCK], len: x.len(), scale: 0.0 };
+        let mut block = QuantisedBlock { pairs: [0; INT8_BLOCK / 2], len: x.len(), scale: 0.0 };
         if max > 0.0 {
             let inv = INPUT_MAX / max;
-            for (q, v) in block.q.iter_mut().zip(x) {
-                // |v * inv| <= 32767 up to rounding; the clamp keeps the code in range.
-                *q = libm::roundf(*v * inv).clamp(-INPUT_MAX, INPUT_MAX) as i16;
+            // |v * inv| <= 32767 up to rounding; the clamp keeps the code in range.
+            let code = |v: &f32| libm::roundf(*v * inv).clamp(-INPUT_MAX, INPUT_MAX) as i16 as u16;
+            for (word, v) in block.pairs.iter_mut().zip(x.chunks(2)) {
+                let lo = v.first().map_or(0, code);
+                let hi = v.get(1).map_or(0, code);
+                *word = u32::from(lo) | (u32::from(hi) << 16);
             }
             block.scale = max / INPUT_MAX;
         }
         Some(block)
     }
 
-    fn codes(&self) -> &[i16] {
-        self.q.get(..self.len).unwrap_or(&self.q)
+    /// The words holding the block's codes.
+    fn words(&self) -> &[u32] {
+        self.pairs.get(..self.len.div_ceil(2)).unwrap_or(&self.pairs)
+    }
+
+    /// Code `j` (0 past the end).
+    fn code(&self, j: usize) -> i32 {
+        let word = self.pairs.get(j / 2).copied().unwrap_or(0);
+        if j.is_multiple_of(2) { low(word) } else { high(word) }
     }
 }
 
@@ -527,7 +551,7 @@ impl Int8Matrix<'_> {
     }
 
     fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
-        let (cols, p) = (self.cols, block.codes());
+        let (cols, n, words) = (self.cols, block.len, block.words());
         let (out2, out_rest) = out.as_chunks_mut::<2>();
         let (scales2, _) = self.scales.as_chunks::<2>();
         let mut blocks = self.codes.chunks_exact(2 * cols);
@@ -536,8 +560,7 @@ impl Int8Matrix<'_> {
                 return;
             };
             let (r0, r1) = rows.split_at(cols);
-            let n = p.len();
-            let sums = dot2_i8([segment(r0, at, n), segment(r1, at, n)], p);
+            let sums = dot2_i8([segment(r0, at, n), segment(r1, at, n)], words);
             for ((y, s), sum) in y.iter_mut().zip(s).zip(sums) {
                 Self::finish(s, block.scale, sum, y);
             }
@@ -548,19 +571,20 @@ impl Int8Matrix<'_> {
         let rows = self.codes.get(done * cols..).unwrap_or(&[]).chunks_exact(cols);
         let scales_rest = self.scales.get(done..).unwrap_or(&[]);
         for ((row, y), s) in rows.zip(out_rest.iter_mut()).zip(scales_rest) {
-            Self::finish(s, block.scale, dot_i8(segment(row, at, p.len()), p), y);
+            Self::finish(s, block.scale, dot_i8(segment(row, at, n), words), y);
         }
     }
 
     fn block_sparse(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
         let mut nonzero = [(0usize, 0i32); SPARSE_MAX];
         let mut n = 0;
-        for (j, q) in block.codes().iter().enumerate() {
-            if *q != 0 {
+        for j in 0..block.len {
+            let q = block.code(j);
+            if q != 0 {
                 let Some(slot) = nonzero.get_mut(n) else {
                     return self.block_dense(at, block, out);
                 };
-                *slot = (at + j, i32::from(*q));
+                *slot = (at + j, q);
                 n += 1;
             }
         }
@@ -576,44 +600,54 @@ impl Int8Matrix<'_> {
     }
 }
 
-/// `sum_j w[j] * p[j]` in `i32` (exact: see [`INT8_BLOCK`]).
+/// `sum_j w[j] * q_j` in `i32` (exact: see [`INT8_BLOCK`]), the codes `q` two to a word.
 #[inline(always)]
-fn dot_i8(w: &[i8], p: &[i16]) -> i32 {
+fn dot_i8(w: &[i8], words: &[u32]) -> i32 {
+    let (w2, w_rest) = w.as_chunks::<2>();
     let mut sum = 0i32;
-    for (w, p) in w.iter().zip(p) {
-        sum += i32::from(*w) * i32::from(*p);
+    for (word, w) in words.iter().zip(w2) {
+        sum += i32::from(w[0]) * low(*word) + i32::from(w[1]) * high(*word);
+    }
+    if let (Some(w), Some(word)) = (w_rest.first(), words.get(w2.len())) {
+        sum += i32::from(*w) * low(*word);
     }
     sum
 }
 
-/// Two rows' integer dot products with one quantised input; each `p_j` is loaded once for
-/// both rows.
+/// Two rows' integer dot products with one quantised input, its codes two to a word
+/// ([`QuantisedBlock::pairs`]); each word is loaded once for both rows.
 ///
-/// Why two rows and not four as in the `f32` kernel: on the Cortex-M4 each MAC compiles to
-/// `LDRSB` (load and sign-extend a code) plus `SMLABB`/`SMLATB` (16 x 16 + 32), and four
-/// rows' sums, pointers and codes exceed the registers, so LLVM spilled to the stack
-/// (measured under QEMU on the GRU product: 3.68 instructions per MAC with four rows, 3.24
-/// with two). The dual 16-bit MAC (`SMLAD`) with `SXTB16` that CMSIS-NN uses would halve
-/// that, but LLVM does not select them from plain integer code and their `core::arch`
-/// intrinsics are unstable and `unsafe`.
+/// On the Cortex-M4 each MAC compiles to `LDRSB` (load and sign-extend a code) plus
+/// `SMLABB`/`SMLATB` (16 x 16 + 32, reading the bottom or top half of the input word), and
+/// one 32-bit load serves two columns of both rows: 81 instructions for 32 MACs in the
+/// inner loop. With the inputs as `i16`, LLVM loads each with its own `LDRSH` (88 for 32),
+/// and it turns a word assembled from two `i16` in this loop back into two halfword loads:
+/// hence words built once per block, when the input is quantised.
+///
+/// Why two rows and not four as in the `f32` kernel: four rows' sums, pointers and codes
+/// exceed the registers, so LLVM spilled to the stack (measured under QEMU on the GRU
+/// product: 3.68 instructions per MAC with four rows, 3.24 with two). The dual 16-bit MAC
+/// (`SMLAD`) with `SXTB16` that CMSIS-NN uses would halve the MACs' share, but LLVM does not
+/// select them from plain integer code and their `core::arch` intrinsics are unstable and
+/// `unsafe`.
 #[inline(always)]
-fn dot2_i8(rows: [&[i8]; 2], p: &[i16]) -> [i32; 2] {
+fn dot2_i8(rows: [&[i8]; 2], words: &[u32]) -> [i32; 2] {
     let [r0, r1] = rows;
     let (mut s0, mut s1) = (0i32, 0i32);
-    let (p8, p_rest) = p.as_chunks::<8>();
     let (w0, w0_rest) = r0.as_chunks::<8>();
     let (w1, w1_rest) = r1.as_chunks::<8>();
-    for ((p, c0), c1) in p8.iter().zip(w0).zip(w1) {
-        for ((p, a), b) in p.iter().zip(c0).zip(c1) {
-            let p = i32::from(*p);
-            s0 += i32::from(*a) * p;
-            s1 += i32::from(*b) * p;
+    let (words4, words_rest) = words.as_chunks::<4>();
+    for ((words, c0), c1) in words4.iter().zip(w0).zip(w1) {
+        let (a2, _) = c0.as_chunks::<2>();
+        let (b2, _) = c1.as_chunks::<2>();
+        for ((word, a), b) in words.iter().zip(a2).zip(b2) {
+            let (lo, hi) = (low(*word), high(*word));
+            s0 += i32::from(a[0]) * lo + i32::from(a[1]) * hi;
+            s1 += i32::from(b[0]) * lo + i32::from(b[1]) * hi;
         }
     }
-    for ((p, c0), c1) in p_rest.iter().zip(w0_rest).zip(w1_rest) {
-        let p = i32::from(*p);
-        s0 += i32::from(*c0) * p;
-        s1 += i32::from(*c1) * p;
-    }
-    [s0, s1]
+    // The columns after the last full eight (words_rest starts at column 8 * w0.len()
+    // exactly when every full chunk of the rows had its four words).
+    let words_rest = words.get(4 * w0.len()..).unwrap_or(words_rest);
+    [s0 + dot_i8(w0_rest, words_rest), s1 + dot_i8(w1_rest, words_rest)]
 }

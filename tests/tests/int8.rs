@@ -132,6 +132,13 @@ fn int8_kernels_equal_the_reference_bit_for_bit() {
     actor.matvec_acc(7, &x, &mut got);
     reference_matvec(&actor, 7, &x, &mut want);
     assert_eq!(bits(&got), bits(&want));
+    // Full chunks of eight columns and an odd tail (13 = 8 + 5): the tail's last code sits
+    // alone in the low half of its word.
+    let x = pseudo_random(13, 8);
+    let (mut got, mut want) = (vec![0.0f32; 5], vec![0.0f32; 5]);
+    actor.matvec_acc(3, &x, &mut got);
+    reference_matvec(&actor, 3, &x, &mut want);
+    assert_eq!(bits(&got), bits(&want));
     let dec = w.get(TensorId::DecW2);
     let x = pseudo_random(5, 3);
     let (mut got, mut want) = (vec![0.0f32; 3], vec![0.0f32; 3]);
