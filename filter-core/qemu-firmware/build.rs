@@ -1,7 +1,8 @@
 //! Generates the embedded blobs (deterministic random weights for the reference model, as
-//! f32 and as int8) and puts `memory.x` on the linker path.
+//! f32 and as int8; with the `large` feature the shipped, trained larger int8 model without
+//! its decoder) and puts `memory.x` on the linker path.
 use filter_core::selftest::{
-    write_firmware_blob, write_firmware_blob_int8, write_large_firmware_blob,
+    SHIPPED_LARGE_BLOB, write_firmware_blob, write_firmware_blob_int8, write_large_firmware_blob,
 };
 use std::{env, fs, path::PathBuf};
 
@@ -9,9 +10,15 @@ fn main() {
     let out = PathBuf::from(env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
     let mut buf = vec![0u8; 1 << 20];
     if env::var_os("CARGO_FEATURE_LARGE").is_some() {
-        // The larger model exists only as int8 on the device.
-        let n = write_large_firmware_blob(&mut buf).expect("large int8 blob fits in 1 MiB");
+        // The larger model exists only as int8 on the device: the shipped HalfCheetah blob,
+        // as it would be flashed (no decoder).
+        let root = PathBuf::from(env::var("CARGO_MANIFEST_DIR").expect("cargo sets it"));
+        let path = root.join("../..").join(SHIPPED_LARGE_BLOB);
+        let shipped = fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let n = write_large_firmware_blob(&shipped, &mut buf)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         fs::write(out.join("model.blob"), &buf[..n]).expect("write blob");
+        println!("cargo:rerun-if-changed={}", path.display());
     } else {
         let n = write_firmware_blob(&mut buf).expect("reference blob fits in 1 MiB");
         fs::write(out.join("model.blob"), &buf[..n]).expect("write blob");

@@ -30,11 +30,64 @@ pub fn write_firmware_blob_int8(out: &mut [u8]) -> Result<usize, crate::writer::
     firmware_blob(out, crate::Dims::of::<crate::RefModel>(), crate::blob::Encoding::Int8Rows)
 }
 
-/// The larger int8 model's blob for the `large` firmware build: deterministic random
-/// weights for [`LargeModel`](crate::LargeModel) with int8 matrices (no decoder: the device
-/// does not need it).
-pub fn write_large_firmware_blob(out: &mut [u8]) -> Result<usize, crate::writer::WriteError> {
-    firmware_blob(out, crate::Dims::of::<crate::LargeModel>(), crate::blob::Encoding::Int8Rows)
+/// The shipped HalfCheetah blob of [`LargeModel`](crate::LargeModel) (int8, trained by
+/// host-train, with its decoder), relative to the workspace root: the `large` firmware build
+/// flashes its device tensors ([`write_large_firmware_blob`]).
+pub const SHIPPED_LARGE_BLOB: &str = "models/half-cheetah-da-uniform-0-10.large-int8.blob";
+
+/// Why the shipped blob cannot become the large firmware's blob.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum FirmwareBlobError {
+    /// The shipped blob does not load.
+    Load(crate::LoadError),
+    /// It is not a [`LargeModel`](crate::LargeModel) blob with int8 matrices.
+    NotLargeInt8,
+    /// The device blob does not fit `out`, or cannot be written.
+    Write(crate::writer::WriteError),
+    /// The written blob does not load (a writer bug).
+    Refused(crate::LoadError),
+    /// Re-writing changed a device tensor's values (this index in the tensor table).
+    TensorChanged(usize),
+}
+
+impl core::fmt::Display for FirmwareBlobError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::Load(e) => write!(f, "the shipped blob does not load: {e}"),
+            Self::NotLargeInt8 => f.write_str("the shipped blob is not the larger model as int8"),
+            Self::Write(e) => write!(f, "cannot write the firmware blob: {e}"),
+            Self::Refused(e) => write!(f, "the written firmware blob is refused: {e}"),
+            Self::TensorChanged(i) => write!(f, "re-writing changed device tensor {i}"),
+        }
+    }
+}
+
+impl core::error::Error for FirmwareBlobError {}
+
+/// Writes the `large` firmware's blob into `out` and returns its length: the trained
+/// `shipped` blob ([`SHIPPED_LARGE_BLOB`]) as it would be flashed, its decoder left out (the
+/// device never runs it; 105 KB), every device tensor bit-equal to `shipped`'s (checked).
+pub fn write_large_firmware_blob(
+    shipped: &[u8],
+    out: &mut [u8],
+) -> Result<usize, FirmwareBlobError> {
+    let weights = crate::Weights::parse(shipped).map_err(FirmwareBlobError::Load)?;
+    let int8 = crate::blob::Encoding::Int8Rows;
+    if weights.dims != crate::Dims::of::<crate::LargeModel>() || weights.encoding != int8 {
+        return Err(FirmwareBlobError::NotLargeInt8);
+    }
+    let n = crate::writer::write_reencoded(out, &weights, int8, false)
+        .map_err(FirmwareBlobError::Write)?;
+    let written =
+        crate::Weights::parse(out.get(..n).unwrap_or(&[])).map_err(FirmwareBlobError::Refused)?;
+    for i in 0..crate::blob::REQUIRED_TENSORS {
+        let (a, b) = (weights.tensor(i), written.tensor(i));
+        if a.len() != b.len() || a.iter().zip(b.iter()).any(|(x, y)| x.to_bits() != y.to_bits()) {
+            return Err(FirmwareBlobError::TensorChanged(i));
+        }
+    }
+    Ok(n)
 }
 
 /// A firmware blob: random weights of `dims` from [`FIRMWARE_BLOB_SEED`], frame input, no

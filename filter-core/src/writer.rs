@@ -355,11 +355,32 @@ pub fn write_blob_as(
 /// `encoding` argument: `Int8Rows` quantises the stored values row by row (post-training
 /// quantisation), `F32` writes an int8 blob's values `scale * q` back as `f32`. Every header
 /// field is kept (the format version follows from what is written); tensors the device does
-/// not know are not carried over.
+/// not know are not carried over, and the decoder only if `keep_decoder` (the device never
+/// runs it: a blob for flashing can leave it out; firmware-sim's belief ghost needs it).
+///
+/// Re-encoding an int8 blob as int8 recomputes each row's scale from the stored values
+/// `scale * q`; the codes come out the same, and the shipped blobs' scales too (tested), but
+/// a scale may in general move by a rounding step.
+///
+/// ```
+/// use filter_core::{RefModel, Dims, Input, Weights, blob::Encoding, writer};
+/// let mut buf = vec![0u8; 1 << 20];
+/// let n = writer::write_random_blob_as(
+///     &mut buf, Dims::of::<RefModel>(), Input::Frames, 1, true, "doc", Encoding::F32,
+/// )
+/// .unwrap();
+/// let full = Weights::parse(&buf[..n]).unwrap();
+/// let mut device = vec![0u8; n];
+/// let m = writer::write_reencoded(&mut device, &full, Encoding::Int8Rows, false).unwrap();
+/// let device = Weights::parse(&device[..m]).unwrap();
+/// assert!(full.has_decoder && !device.has_decoder);
+/// assert!(m < n / 3);
+/// ```
 pub fn write_reencoded(
     out: &mut [u8],
     weights: &Weights<'_>,
     encoding: Encoding,
+    keep_decoder: bool,
 ) -> Result<usize, WriteError> {
     let spec = BlobSpec {
         dims: weights.dims,
@@ -371,7 +392,7 @@ pub fn write_reencoded(
     };
     let tensors: [_; REQUIRED_TENSORS + DECODER_TENSORS] =
         core::array::from_fn(|idx| weights.tensor(idx));
-    write_device_tensors(out, &spec, weights.has_decoder, |idx, i| {
+    write_device_tensors(out, &spec, weights.has_decoder && keep_decoder, |idx, i| {
         tensors.get(idx).map_or(0.0, |t| t.get(i))
     })
 }

@@ -440,7 +440,7 @@ fn replay_matches_the_filter_fed_directly() {
     let weights = filter_core::Weights::parse(&f32_blob).unwrap();
     let mut int8_blob = vec![0u8; f32_blob.len()];
     let int8 = filter_core::blob::Encoding::Int8Rows;
-    let n = filter_core::writer::write_reencoded(&mut int8_blob, &weights, int8).unwrap();
+    let n = filter_core::writer::write_reencoded(&mut int8_blob, &weights, int8, true).unwrap();
     int8_blob.truncate(n);
     std::fs::write(dir.path().join("q8.blob"), &int8_blob).unwrap();
     for (budget, int8) in [(None, false), (Some(3u32), false), (None, true), (Some(3), true)] {

@@ -36,6 +36,11 @@ enum Command {
         /// (post-training quantisation, format version 5; vectors stay f32).
         #[arg(long, value_enum, default_value_t = WeightsArg::F32)]
         weights: WeightsArg,
+        /// Leave the decoder out: a blob for flashing (the device never runs the decoder;
+        /// the larger model's blob is 105 KB smaller). firmware-sim runs it too, but its
+        /// `--video` ghost needs the decoder.
+        #[arg(long)]
+        no_decoder: bool,
     },
     /// Benchmark: ms per world-model step, beliefs and actor-critic step; updates/s; for the
     /// device-sized and a 256-unit model (figures printed, JSON optional).
@@ -563,6 +568,7 @@ fn export(
     blob: Option<PathBuf>,
     out: &Path,
     encoding: filter_core::blob::Encoding,
+    keep_decoder: bool,
 ) -> Result<()> {
     use firmware_sim::atomic::{check_not_an_input, check_replaceable};
     let mut inputs: Vec<(&str, &Path)> = Vec::new();
@@ -584,11 +590,16 @@ fn export(
         }
     };
     let weights = filter_core::Weights::parse(&f32_blob)?;
-    let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding)?;
+    let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding, keep_decoder)?;
     // What quantisation did to the weights, so the user sees the cost before evaluating.
     let written = filter_core::Weights::parse(&bytes)?;
     let (mut max_err, mut max_w) = (0.0f32, 0.0f32);
-    for i in 0..filter_core::blob::TENSOR_NAMES.len() {
+    let tensors = if written.has_decoder {
+        filter_core::blob::TENSOR_NAMES.len()
+    } else {
+        filter_core::blob::REQUIRED_TENSORS
+    };
+    for i in 0..tensors {
         for (a, b) in weights.tensor(i).iter().zip(written.tensor(i).iter()) {
             max_err = max_err.max((a - b).abs());
             max_w = max_w.max(a.abs());
@@ -596,11 +607,12 @@ fn export(
     }
     firmware_sim::atomic::write_atomic(out, &bytes)?;
     println!(
-        "wrote {} ({} bytes, {} weights, format version {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
+        "wrote {} ({} bytes, {} weights, format version {}, {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
         out.display(),
         bytes.len(),
         written.encoding.name(),
         written.version,
+        if written.has_decoder { "with its decoder" } else { "no decoder" },
     );
     Ok(())
 }
@@ -719,7 +731,9 @@ fn main() {
     let result = match cli.command {
         Command::Train(a) => train(*a),
         Command::Sweep(a) => sweep(a),
-        Command::Export { run, blob, out, weights } => export(run, blob, &out, weights.into()),
+        Command::Export { run, blob, out, weights, no_decoder } => {
+            export(run, blob, &out, weights.into(), !no_decoder)
+        }
         Command::Inspect { blob } => inspect(&blob),
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())

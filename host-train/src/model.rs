@@ -277,13 +277,15 @@ impl HostModel {
 
     /// Writes `blob` again with its weight matrices stored as `encoding` (int8 rows: post-
     /// training quantisation, `export --weights int8`; f32: an int8 blob's values written
-    /// back), every header field kept ([`writer::write_reencoded`]).
+    /// back), every header field kept, the decoder too if `keep_decoder`
+    /// ([`writer::write_reencoded`]).
     pub fn reencode_blob(
         blob: &[u8],
         encoding: filter_core::blob::Encoding,
+        keep_decoder: bool,
     ) -> crate::error::Result<Vec<u8>> {
         let weights = Weights::parse(blob)?;
-        let write = |out: &mut [u8]| writer::write_reencoded(out, &weights, encoding);
+        let write = |out: &mut [u8]| writer::write_reencoded(out, &weights, encoding, keep_decoder);
         let needed = match write(&mut []) {
             Err(writer::WriteError::BufferTooSmall { needed }) => needed,
             Err(e) => return Err(TrainError::BadBlob(format!("cannot write the blob: {e}"))),

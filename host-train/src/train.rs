@@ -716,7 +716,7 @@ impl Trainer {
         })?;
         if self.quantisation_aware() {
             // A quantisation-aware run is trained for, evaluated and shipped as int8.
-            return HostModel::reencode_blob(&blob, filter_core::blob::Encoding::Int8Rows);
+            return HostModel::reencode_blob(&blob, filter_core::blob::Encoding::Int8Rows, true);
         }
         Ok(blob)
     }

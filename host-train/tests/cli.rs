@@ -74,6 +74,31 @@ fn quick_train_export_and_run_in_the_simulator() {
     assert!(text.lines().any(|l| l.starts_with("gru.ln.g") && l.contains("f32")), "{text}");
     let (summary8, _) = firmware_sim::closed_loop::run(&q8, &cfg).unwrap();
     assert!(summary8.mean_return.is_finite() && summary8.model.method == "da");
+    // A blob for flashing: the decoder left out, every device tensor the same bits, the same
+    // closed loop (the controller never runs the decoder).
+    let o = ht(
+        &["export", "--blob", "q8.blob", "--weights", "int8", "--no-decoder", "--out", "d8.blob"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", err(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("no decoder"));
+    let d8 = std::fs::read(dir.path().join("d8.blob")).unwrap();
+    let wd = filter_core::Weights::parse(&d8).unwrap();
+    let wq = filter_core::Weights::parse(&q8).unwrap();
+    assert!(wq.has_decoder && !wd.has_decoder && d8.len() < q8.len());
+    assert_eq!(
+        (wd.encoding, wd.provenance, wd.training),
+        (wq.encoding, wq.provenance, wq.training)
+    );
+    for i in 0..filter_core::blob::REQUIRED_TENSORS {
+        let (a, b) = (wq.tensor(i), wd.tensor(i));
+        assert_eq!(a.len(), b.len(), "tensor {i}");
+        assert!(a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits()), "tensor {i}");
+    }
+    let o = ht(&["inspect", "d8.blob"], dir.path());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("decoder    no"));
+    let (summary_d8, _) = firmware_sim::closed_loop::run(&d8, &cfg).unwrap();
+    assert_eq!(summary_d8.mean_return.to_bits(), summary8.mean_return.to_bits());
     // Back to f32: the dequantised values, the header kept.
     let o =
         ht(&["export", "--blob", "q8.blob", "--weights", "f32", "--out", "back.blob"], dir.path());

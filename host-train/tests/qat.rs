@@ -39,7 +39,7 @@ fn the_updates_rounding_is_the_int8_exports_rounding() {
     let mut rounded = before.clone();
     engine::round_device_matrices_to_int8(&mut rounded).unwrap();
     let f32_blob = model.to_blob(provenance(), None).unwrap();
-    let int8_blob = HostModel::reencode_blob(&f32_blob, Encoding::Int8Rows).unwrap();
+    let int8_blob = HostModel::reencode_blob(&f32_blob, Encoding::Int8Rows, true).unwrap();
     let stored = Weights::parse(&int8_blob).unwrap();
     assert_eq!(stored.encoding, Encoding::Int8Rows);
     let mut changed = 0;
@@ -84,7 +84,7 @@ fn a_run_fine_tuned_quantisation_aware_differs_and_ships_int8() {
         learner.ends_with("; quantisation-aware (int8 rows, straight-through) from env step 100"),
         "{learner}"
     );
-    let ptq = HostModel::reencode_blob(&read("f/model.blob"), Encoding::Int8Rows).unwrap();
+    let ptq = HostModel::reencode_blob(&read("f/model.blob"), Encoding::Int8Rows, true).unwrap();
     let ptq = Weights::parse(&ptq).unwrap();
     let differ = (0..TENSOR_NAMES.len())
         .filter(|&i| is_weight_matrix(i))

@@ -358,3 +358,51 @@ fn the_writer_refuses_weights_it_cannot_quantise_and_keeps_f32_blobs_as_they_wer
         da_tests::blob_from(dims, &tensors)
     );
 }
+
+/// The large firmware's blob is the shipped trained model as flashed: no decoder, the device
+/// tensors bit-equal, the same actions; what is not the larger int8 model is refused.
+#[test]
+fn large_firmware_blob_is_the_shipped_model_without_its_decoder() {
+    use filter_core::LargeModel;
+    use filter_core::selftest::{FirmwareBlobError, SHIPPED_LARGE_BLOB, write_large_firmware_blob};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let shipped = std::fs::read(root.join(SHIPPED_LARGE_BLOB)).unwrap();
+    let mut out = vec![0u8; 1 << 20];
+    let n = write_large_firmware_blob(&shipped, &mut out).unwrap();
+    let (full, flashed) = (Weights::parse(&shipped).unwrap(), Weights::parse(&out[..n]).unwrap());
+    assert!(full.has_decoder && !flashed.has_decoder);
+    assert_eq!((flashed.encoding, flashed.provenance), (INT8, full.provenance));
+    assert!(n < 800_000 && shipped.len() > 850_000, "{n} of {}", shipped.len());
+    // The same policy: equal actions from equal beliefs over a few ticks of observations.
+    let (a, b) = (
+        Model::<LargeModel>::from_weights(full).unwrap(),
+        Model::<LargeModel>::from_weights(flashed).unwrap(),
+    );
+    let (mut la, mut lb) = (Latent::<LargeModel>::ZERO, Latent::<LargeModel>::ZERO);
+    let act = [0.0f32; 6];
+    for tick in 0..5u64 {
+        let obs: [f32; 17] = core::array::from_fn(|i| ((i as f32) * 0.37 + tick as f32).sin());
+        let key = StepKey { seed: 3, tick, particle: 0 };
+        la = a.step(&la, &act, Some(&obs), Sampling::Sample, key);
+        lb = b.step(&lb, &act, Some(&obs), Sampling::Sample, key);
+        assert!(la == lb, "tick {tick}");
+        let (fa, fb) = (a.features(&[la]), b.features(&[lb]));
+        assert_eq!(a.act(&fa, ActionMode::Mean, tick), b.act(&fb, ActionMode::Mean, tick));
+    }
+    // Refusals: a reference-model blob, a corrupt one, an output too small.
+    let reference = random_blob_as::<RefModel>(1, false, INT8);
+    assert_eq!(
+        write_large_firmware_blob(&reference, &mut out),
+        Err(FirmwareBlobError::NotLargeInt8)
+    );
+    let mut corrupt = shipped.clone();
+    corrupt[shipped.len() / 2] ^= 0x10;
+    assert!(matches!(
+        write_large_firmware_blob(&corrupt, &mut out),
+        Err(FirmwareBlobError::Load(LoadError::BadCrc { .. }))
+    ));
+    assert!(matches!(
+        write_large_firmware_blob(&shipped, &mut out[..1000]),
+        Err(FirmwareBlobError::Write(writer::WriteError::BufferTooSmall { .. }))
+    ));
+}

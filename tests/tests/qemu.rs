@@ -40,8 +40,8 @@ fn firmware_checksum_equals_host_checksum() {
     assert_ne!(f32_checksum, int8_checksum);
 }
 
-/// The larger int8 model (`--features large`): it fits in the F405's flash and RAM and
-/// computes the host's beliefs bit for bit.
+/// The larger int8 model (`--features large`), the shipped trained blob without its decoder:
+/// it fits in the F405's flash and RAM and computes the host's beliefs bit for bit.
 #[test]
 fn large_int8_firmware_checksum_equals_host_checksum() {
     use da_tests::qemu::build_firmware_with;
@@ -50,8 +50,14 @@ fn large_int8_firmware_checksum_equals_host_checksum() {
     let out = run_firmware(&elf, Duration::from_secs(600)).unwrap_or_else(|e| panic!("{e}"));
     assert!(out.contains("DONE"), "firmware output:\n{out}");
     let mut buf = vec![0u8; 1 << 20];
-    let n = filter_core::selftest::write_large_firmware_blob(&mut buf).unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let shipped = std::fs::read(root.join(filter_core::selftest::SHIPPED_LARGE_BLOB)).unwrap();
+    let n = filter_core::selftest::write_large_firmware_blob(&shipped, &mut buf).unwrap();
     let weights = Weights::parse(&buf[..n]).unwrap();
+    // Trained weights, as flashed: the shipped blob's provenance, no decoder.
+    let full = Weights::parse(&shipped).unwrap();
+    assert!(!weights.has_decoder && full.has_decoder && n + 100_000 < shipped.len());
+    assert_eq!((weights.provenance, full.provenance.method), (full.provenance, "da"));
     let info = &lines_with(&out, "DAFW")[0];
     assert_eq!(info["blob_bytes"], n.to_string());
     assert_eq!(info["blob_crc"], format!("{:08x}", weights.crc));

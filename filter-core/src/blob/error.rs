@@ -1,6 +1,6 @@
 //! Why a blob was refused: one variant per check of the parser, each naming what failed.
 
-use super::{FORMAT_VERSION, MIN_FORMAT_VERSION};
+use super::preamble::{FORMAT_VERSION, MIN_FORMAT_VERSION};
 
 /// Why a blob was refused.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -13,7 +13,7 @@ pub enum LoadError {
         /// Bytes present.
         len: usize,
     },
-    /// The blob does not start with [`MAGIC`](super::MAGIC).
+    /// The blob does not start with [`MAGIC`](super::preamble::MAGIC).
     BadMagic,
     /// The format version is not in [`MIN_FORMAT_VERSION`]`..=`[`FORMAT_VERSION`].
     UnsupportedVersion {

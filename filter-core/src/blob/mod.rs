@@ -1,14 +1,14 @@
 //! The weight blob: one versioned, CRC-checked file that the host exports and the device
 //! reads in place from flash. The byte layout is specified in `FORMAT.md`.
 //!
-//! This module holds the format (magic, versions, header, tensor table, [`TensorId`]) and
-//! [`Weights`]; `parse` is the parser, in stages (preamble, header, tensor table, values):
-//! [`Weights::parse`] checks everything before any tensor is used and returns a
-//! [`LoadError`] (`error`) naming the first problem. Tensors stay in the blob as [`Tensor`] views
-//! ([`crate::tensor`]: read in place as `f32`, or decoded word by word when the buffer is
-//! misaligned or the host big-endian, chosen once here). Writing lives in
-//! [`crate::writer`], which imports this module's format types (not the reverse): it fills
-//! a caller's buffer without allocation.
+//! This module holds the format (header, tensor table, [`TensorId`]) and [`Weights`];
+//! `preamble` the fixed first bytes (magic, versions, length); `parse` is the parser, in
+//! stages (preamble, header, tensor table, values): [`Weights::parse`] checks everything
+//! before any tensor is used and returns a [`LoadError`] (`error`) naming the first problem.
+//! Tensors stay in the blob as [`Tensor`] views ([`crate::tensor`]: read in place as `f32`,
+//! or decoded word by word when the buffer is misaligned or the host big-endian, chosen once
+//! here). Writing lives in [`crate::writer`], which imports this module's format types (not
+//! the reverse): it fills a caller's buffer without allocation.
 
 use crate::dims::Dims;
 pub use crate::tensor::{Encoding, Tensor};
@@ -16,21 +16,11 @@ use serde::{Deserialize, Serialize};
 
 mod error;
 mod parse;
+mod preamble;
 
 pub use error::LoadError;
+pub use preamble::{FORMAT_VERSION, MAGIC, MIN_FORMAT_VERSION, PREAMBLE_LEN};
 
-/// The four bytes every blob starts with.
-pub const MAGIC: [u8; 4] = *b"DAFB";
-/// The newest format version this crate reads and writes (2: adds the [`Input`] kind; 3:
-/// adds the [`Training`] settings; 4: adds the learner description; 5: int8 weight matrices,
-/// each table entry with its [`Encoding`]).
-pub const FORMAT_VERSION: u16 = 5;
-/// The oldest format version this crate reads. A blob whose input is plain frames is
-/// written as version 1, so firmware built before version 2 still reads it, and refuses
-/// (by version) a stacked-input blob it could not run correctly.
-pub const MIN_FORMAT_VERSION: u16 = 1;
-/// Size of the fixed preamble (magic, version, flags, header length, total length).
-pub const PREAMBLE_LEN: usize = 16;
 /// Most tensor-table entries a blob may have.
 pub const MAX_TENSORS: usize = 48;
 
