@@ -359,8 +359,8 @@ pub fn write_blob_as(
 /// runs it: a blob for flashing can leave it out; firmware-sim's belief ghost needs it).
 ///
 /// Re-encoding an int8 blob as int8 recomputes each row's scale from the stored values
-/// `scale * q`; the codes come out the same, and the shipped blobs' scales too (tested), but
-/// a scale may in general move by a rounding step.
+/// `scale * q`; the codes come out the same, and so do the shipped int8 blob's scales
+/// (`tests/tests/int8.rs`), but a scale may in general move by a rounding step.
 ///
 /// ```
 /// use filter_core::{RefModel, Dims, Input, Weights, blob::Encoding, writer};
