@@ -453,7 +453,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             }
             // `--obs 0`: no observation on the bus, only the other messages (a message set
             // analysed on its own).
-            if !(0.1..=10_000.0).contains(&period_ms) || !(0..=64).contains(&obs) {
+            if !PERIOD_MS.contains(&period_ms) || !(0..=64).contains(&obs) {
                 return Err(SimError::BadOption(
                     "--period-ms must be in 0.1..=10000 and --obs in 0..=64".into(),
                 ));
@@ -552,7 +552,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             }
             let n = match (&candump, &log) {
                 (Some(path), _) => {
-                    if !(0.1..=10_000.0).contains(&period_ms) {
+                    if !PERIOD_MS.contains(&period_ms) {
                         return Err(SimError::BadOption(
                             "--period-ms must be in 0.1..=10000".into(),
                         ));
@@ -652,6 +652,9 @@ impl DefaultArgs for RunArgs {
         Only::parse_from(["firmware-sim"]).run
     }
 }
+
+/// `--period-ms`'s range (ms), one check for `bus` and `replay --candump`.
+const PERIOD_MS: std::ops::RangeInclusive<f64> = 0.1..=10_000.0;
 
 fn main() {
     let cli = Cli::parse();
