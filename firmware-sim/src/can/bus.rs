@@ -34,41 +34,35 @@ pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     let timing = config.timing();
     let mut beam: Vec<Vec<u8>> = vec![Vec::new()];
     for j in 0..len {
-        // Candidates as (score, prefix, byte), ranked by score, then by the candidate's bytes
-        // (prefix order, then the byte: all prefixes have one length).
+        // Candidates as (score, prefix rank, byte), made in (prefix rank, byte) order: the
+        // prefixes in the order of their bytes, then each byte (all prefixes have one length).
         let mut next: Vec<(u32, usize, u8)> = Vec::with_capacity(beam.len() * 256);
         let mut order: Vec<usize> = (0..beam.len()).collect();
         order.sort_by(|&a, &b| beam[a].cmp(&beam[b]));
-        let mut rank = vec![0; beam.len()];
-        for (r, &i) in order.iter().enumerate() {
-            rank[i] = r;
-        }
-        for (i, prefix) in beam.iter().enumerate() {
+        for (rank, prefix) in order.iter().map(|&i| &beam[i]).enumerate() {
             if timing.fd {
                 for v in 0..=255u8 {
                     let mut cand = prefix.clone();
                     cand.push(v);
-                    next.push((timing.frame_bits(id, &cand).stuff, rank[i], v));
+                    next.push((timing.frame_bits(id, &cand).stuff, rank, v));
                 }
             } else {
                 // The stuffing of the bits so far (SOF .. this byte, the DLC of a candidate
                 // of j + 1 bytes), without the CRC, which depends on bytes not chosen yet:
-                // the prefix's state once, then each byte's 8 bits from it.
+                // the prefix's state once, then each byte's step from it.
                 let mut state = Stuffing::default();
                 let header =
                     super::frame::classic_stuffable_bits(id.id, id.extended, &vec![0; j + 1]);
                 let header_len = header.len() - 15 - 8 * (j + 1).min(8);
                 header[..header_len].iter().for_each(|b| state.push(*b));
                 prefix.iter().for_each(|byte| state.push_byte(*byte));
+                let after = &Stuffing::byte_steps()[state.index()];
                 for v in 0..=255u8 {
-                    let mut s = state;
-                    s.push_byte(v);
-                    next.push((s.count, rank[i], v));
+                    next.push((state.count + after[usize::from(v)].count, rank, v));
                 }
             }
         }
-        next.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| (a.1, a.2).cmp(&(b.1, b.2))));
-        next.truncate(BEAM);
+        keep_best(&mut next, BEAM);
         beam = next
             .into_iter()
             .map(|(_, r, v)| {
@@ -82,6 +76,30 @@ pub fn worst_payload(config: &BusConfig, id: CanId, len: usize) -> Vec<u8> {
     beam.into_iter()
         .max_by_key(|p| (timing.frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
         .unwrap_or_default()
+}
+
+/// Keeps the `beam` candidates with the highest scores, ties in the order they are in, sorted
+/// so: what a stable sort by score (highest first) and a truncation keep, in linear time. The
+/// scores are stuff-bit counts, small integers, so a histogram finds the lowest score kept.
+fn keep_best(candidates: &mut Vec<(u32, usize, u8)>, beam: usize) {
+    let top = candidates.iter().map(|c| c.0 as usize).max().unwrap_or(0);
+    let mut per_score = vec![0usize; top + 1];
+    candidates.iter().for_each(|c| per_score[c.0 as usize] += 1);
+    // `lowest`: the lowest score kept; `above`: how many score higher (always < beam).
+    let (mut lowest, mut above) = (top, 0);
+    while lowest > 0 && above + per_score[lowest] < beam {
+        above += per_score[lowest];
+        lowest -= 1;
+    }
+    let mut room_at_lowest = beam - above;
+    candidates.retain(|c| {
+        let keep = c.0 as usize > lowest || (c.0 as usize == lowest && room_at_lowest > 0);
+        if c.0 as usize == lowest && keep {
+            room_at_lowest -= 1;
+        }
+        keep
+    });
+    candidates.sort_by_key(|c| std::cmp::Reverse(c.0));
 }
 
 /// The bit-stuffing state machine of [`super::frame::stuff_count`], fed one bit at a time.
@@ -111,6 +129,40 @@ impl Stuffing {
         for i in (0..8).rev() {
             self.push((byte >> i) & 1 == 1);
         }
+    }
+
+    /// The state without its count: which of the `STATES` (run, last bit) pairs it is in.
+    fn index(&self) -> usize {
+        let last = match self.last {
+            None => 0,
+            Some(false) => 1,
+            Some(true) => 2,
+        };
+        self.run as usize * 3 + last
+    }
+
+    /// Runs 0 to 4 (5 is stuffed at once) times the three last-bit cases.
+    const STATES: usize = 15;
+
+    /// Every byte from every state: `byte_steps()[state.index()][byte]` is the state after
+    /// the byte from a count of 0, so the beam search adds one count per candidate instead
+    /// of feeding it eight bits (the search's candidates share 15 start states).
+    fn byte_steps() -> &'static [[Stuffing; 256]; Self::STATES] {
+        static STEPS: std::sync::OnceLock<[[Stuffing; 256]; Stuffing::STATES]> =
+            std::sync::OnceLock::new();
+        STEPS.get_or_init(|| {
+            let mut steps = [[Stuffing::default(); 256]; Self::STATES];
+            for run in 0..5 {
+                for last in [None, Some(false), Some(true)] {
+                    let start = Stuffing { count: 0, run, last };
+                    for (byte, after) in steps[start.index()].iter_mut().enumerate() {
+                        *after = start;
+                        after.push_byte(byte as u8);
+                    }
+                }
+            }
+            steps
+        })
     }
 }
 
@@ -805,6 +857,48 @@ mod tests {
         beam.into_iter()
             .max_by_key(|p| (config.timing().frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
             .unwrap_or_default()
+    }
+
+    #[test]
+    fn keep_best_keeps_what_a_stable_sort_and_truncate_keep() {
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        for (n, spread) in [(0, 4), (5, 4), (48, 1), (49, 3), (300, 1), (12_288, 6), (12_288, 40)] {
+            let candidates: Vec<(u32, usize, u8)> = (0..n)
+                .map(|k| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    ((x % spread) as u32, k / 256, (k % 256) as u8)
+                })
+                .collect();
+            let mut sorted = candidates.clone();
+            sorted.sort_by_key(|c| std::cmp::Reverse(c.0));
+            sorted.truncate(48);
+            let mut kept = candidates;
+            keep_best(&mut kept, 48);
+            assert_eq!(kept, sorted, "{n} candidates, scores 0..{spread}");
+        }
+    }
+
+    #[test]
+    fn byte_steps_equal_feeding_the_bits() {
+        for run in 0..5 {
+            for last in [None, Some(false), Some(true)] {
+                for count in [0, 7] {
+                    let start = Stuffing { count, run, last };
+                    for byte in 0..=255u8 {
+                        let mut fed = start;
+                        fed.push_byte(byte);
+                        let step = Stuffing::byte_steps()[start.index()][usize::from(byte)];
+                        assert_eq!(
+                            (start.count + step.count, step.run, step.last),
+                            (fed.count, fed.run, fed.last),
+                            "run {run}, last {last:?}, byte {byte:#04x}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
