@@ -81,13 +81,10 @@ pub fn write_large_firmware_blob(
         .map_err(FirmwareBlobError::Write)?;
     let written =
         crate::Weights::parse(out.get(..n).unwrap_or(&[])).map_err(FirmwareBlobError::Refused)?;
-    for i in 0..crate::blob::REQUIRED_TENSORS {
-        let (a, b) = (weights.tensor(i), written.tensor(i));
-        if a.len() != b.len() || a.iter().zip(b.iter()).any(|(x, y)| x.to_bits() != y.to_bits()) {
-            return Err(FirmwareBlobError::TensorChanged(i));
-        }
+    match weights.first_changed_device_tensor(&written) {
+        Some(i) => Err(FirmwareBlobError::TensorChanged(i)),
+        None => Ok(n),
     }
-    Ok(n)
 }
 
 /// A firmware blob: random weights of `dims` from [`FIRMWARE_BLOB_SEED`], frame input, no

@@ -234,6 +234,12 @@ impl<'a> Tensor<'a> {
     pub fn iter(&self) -> Elements<'a> {
         Elements { tensor: *self, at: 0 }
     }
+    /// True when `other` has this shape and every element's bits (so `-0.0` differs from
+    /// `0.0`, and a NaN equals itself): what a re-written blob must keep.
+    pub fn bit_equal(&self, other: &Tensor<'_>) -> bool {
+        (self.rows, self.cols, self.len()) == (other.rows, other.cols, other.len())
+            && self.iter().zip(other.iter()).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
 
     /// `out[i] += sum_j W[i, col + j] * x[j]`, `j` ascending, for every row `i` (nothing if
     /// `col + x.len()` exceeds the columns).

@@ -90,11 +90,7 @@ fn quick_train_export_and_run_in_the_simulator() {
         (wd.encoding, wd.provenance, wd.training),
         (wq.encoding, wq.provenance, wq.training)
     );
-    for i in 0..filter_core::blob::REQUIRED_TENSORS {
-        let (a, b) = (wq.tensor(i), wd.tensor(i));
-        assert_eq!(a.len(), b.len(), "tensor {i}");
-        assert!(a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits()), "tensor {i}");
-    }
+    assert_eq!(wq.first_changed_device_tensor(&wd), None);
     let o = ht(&["inspect", "d8.blob"], dir.path());
     assert!(String::from_utf8_lossy(&o.stdout).contains("decoder    no"));
     let (summary_d8, _) = firmware_sim::closed_loop::run(&d8, &cfg).unwrap();

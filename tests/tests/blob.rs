@@ -566,3 +566,31 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn first_changed_device_tensor_finds_one_changed_bit_and_ignores_the_decoder() {
+    let dims = Dims::of::<Tiny>();
+    let tensors = random_tensors(dims, 42, true);
+    let b = blob_from(dims, &tensors);
+    let w = Weights::parse(&b).unwrap();
+    assert_eq!(w.first_changed_device_tensor(&w), None);
+    // Read in place or decoded word by word: the same bits.
+    assert_eq!(w.first_changed_device_tensor(&Weights::parse_decoded(&b).unwrap()), None);
+    let index = |name: &str| blob::TENSOR_NAMES.iter().position(|n| *n == name).unwrap();
+    let mut device_changed = 0;
+    for (k, (name, ..)) in tensors.iter().enumerate() {
+        // One element's lowest bit, in this tensor only.
+        let mut changed = tensors.clone();
+        let v = &mut changed[k].3[0];
+        *v = f32::from_bits(v.to_bits() ^ 1);
+        let c = blob_from(dims, &changed);
+        let got = w.first_changed_device_tensor(&Weights::parse(&c).unwrap());
+        if index(name) < blob::REQUIRED_TENSORS {
+            assert_eq!(got, Some(index(name)), "{name}");
+            device_changed += 1;
+        } else {
+            assert_eq!(got, None, "{name} is the decoder's");
+        }
+    }
+    assert_eq!(device_changed, blob::REQUIRED_TENSORS);
+}

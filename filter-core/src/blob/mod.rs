@@ -393,6 +393,13 @@ impl<'a> Weights<'a> {
         self.tensors.get(index).copied().unwrap_or_default()
     }
 
+    /// The first device tensor (index below [`REQUIRED_TENSORS`]) that is not
+    /// [bit-equal](Tensor::bit_equal) to `other`'s, `None` when the device would compute
+    /// the same with either blob (the optional decoder is not compared).
+    pub fn first_changed_device_tensor(&self, other: &Weights<'_>) -> Option<usize> {
+        (0..REQUIRED_TENSORS).find(|&i| !self.tensor(i).bit_equal(&other.tensor(i)))
+    }
+
     /// Tensor by name (empty if absent or unknown).
     pub fn tensor_by_name(&self, name: &str) -> Tensor<'a> {
         TENSOR_NAMES
