@@ -394,8 +394,9 @@ impl<'a> Weights<'a> {
     }
 
     /// The first device tensor (index below [`REQUIRED_TENSORS`]) that is not
-    /// [bit-equal](Tensor::bit_equal) to `other`'s, `None` when the device would compute
-    /// the same with either blob (the optional decoder is not compared).
+    /// [bit-equal](Tensor::bit_equal) to `other`'s, `None` when every device tensor holds
+    /// the same element values bit for bit (an int8 element's value is `scale * code`; the
+    /// optional decoder is not compared).
     pub fn first_changed_device_tensor(&self, other: &Weights<'_>) -> Option<usize> {
         (0..REQUIRED_TENSORS).find(|&i| !self.tensor(i).bit_equal(&other.tensor(i)))
     }
