@@ -1,6 +1,6 @@
 //! # filter-core
 //!
-//! A `no_std`, allocation-free, `unsafe`-free runtime that keeps a belief over the *current*
+//! A `no_std`, allocation-free runtime that keeps a belief over the *current*
 //! latent state of a Dreamer-style RSSM world model while sensor frames arrive late, out of
 //! order or not at all, and picks actions from that belief (DA-Dreamer's inference mode).
 //!
@@ -25,6 +25,11 @@
 //!   steps draw the same samples.
 //! - [`math`], [`crc32`]: the shared numerics (all through `libm`, so host and device agree
 //!   bit for bit) and the blob checksum.
+//! - `dsp` (Armv7E-M targets only, `thumbv7em-*`): `SXTB16` and `SMLAD` as register-only
+//!   inline assembly for the int8 kernel, bit-equal to the portable kernel every other target
+//!   runs. It is the crate's only `unsafe`: the crate is `#![deny(unsafe_code)]` and that
+//!   module alone allows it, because LLVM does not select these instructions from plain code
+//!   and their `core::arch::arm` intrinsics are unstable; each block touches registers only.
 //!
 //! ## Why `libm`, and not micromath or nalgebra
 //! The design first suggested micromath (fast approximations) and nalgebra (matrix types).
@@ -63,12 +68,14 @@
 //! assert_eq!(filter.counters().received, 3);
 //! ```
 #![no_std]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod blob;
 pub mod crc32;
 pub mod dims;
+#[cfg(filter_core_dsp)]
+mod dsp;
 pub mod filter;
 pub mod math;
 pub mod model;

@@ -7,6 +7,8 @@
 //! 1-2 ticks past the window (refused as too late), lost frames, duplicates, a frame from
 //! the future, NaN frames, random arrival order, and a bus-off burst with no frames at all.
 
+pub use crate::tensor::{KernelCheck, KernelMismatch, int8_kernel_check};
+
 use crate::crc32::Crc32;
 use crate::dims::{ModelDims, Vector};
 use crate::filter::{Counters, DelayFilter, FilterConfig, FrameError, Receipt};

@@ -452,9 +452,16 @@ fn matvec_sparse<W: Word>(w: &[W], cols: usize, col: usize, x: &[f32], out: &mut
 }
 
 /// One input block quantised to `int16` with its scale: `x_j ~ scale * q_j`, the codes
-/// stored two to a word so that the dense kernel loads two inputs with one 32-bit load.
+/// stored two to a word in the order the DSP kernel's `SMLAD` reads them.
+///
+/// Each group of four codes `q_{4g}..q_{4g+3}` takes two words: word `2g` holds `q_{4g}`
+/// (low half) and `q_{4g+2}` (high half), word `2g + 1` holds `q_{4g+1}` and `q_{4g+3}`.
+/// Four weight codes read as one little-endian word split the same way (`SXTB16` gives bytes
+/// 0 and 2, `SXTB16 ROR #8` bytes 1 and 3), so one `SMLAD` per word pair does two
+/// multiply-accumulates without reordering the blob's rows. The portable kernel reads the
+/// same words with one 32-bit load per two columns.
 struct QuantisedBlock {
-    /// `q_{2k}` in the low half of word `k`, `q_{2k+1}` in the high half (0 past the end).
+    /// Two words per group of four codes (0 past the end).
     pairs: [u32; INT8_BLOCK / 2],
     /// Elements in use.
     len: usize,
@@ -486,30 +493,50 @@ impl QuantisedBlock {
             }
             max = max.max(libm::fabsf(*v));
         }
-        let mut block = QuantisedBlock { pairs: [0; INT8_BLOCK / 2], len: x.len(), scale: 0.0 };
-        if max > 0.0 {
-            let inv = INPUT_MAX / max;
-            // |v * inv| <= 32767 up to rounding; the clamp keeps the code in range.
-            let code = |v: &f32| libm::roundf(*v * inv).clamp(-INPUT_MAX, INPUT_MAX) as i16 as u16;
-            for (word, v) in block.pairs.iter_mut().zip(x.chunks(2)) {
-                let lo = v.first().map_or(0, code);
-                let hi = v.get(1).map_or(0, code);
-                *word = u32::from(lo) | (u32::from(hi) << 16);
-            }
-            block.scale = max / INPUT_MAX;
+        if max == 0.0 {
+            return Some(QuantisedBlock::packed(x.len(), 0.0, |_| 0));
         }
-        Some(block)
+        let inv = INPUT_MAX / max;
+        // |v * inv| <= 32767 up to rounding; the clamp keeps the code in range.
+        let code = |j: usize| {
+            x.get(j).map_or(0, |v| libm::roundf(*v * inv).clamp(-INPUT_MAX, INPUT_MAX) as i16)
+        };
+        Some(QuantisedBlock::packed(x.len(), max / INPUT_MAX, code))
     }
 
-    /// The words holding the block's codes.
+    /// Packs the codes `code(0..len)` two to a word in the kernels' order.
+    #[inline(always)]
+    fn packed(len: usize, scale: f32, code: impl Fn(usize) -> i16) -> Self {
+        let len = len.min(INT8_BLOCK);
+        let mut block = QuantisedBlock { pairs: [0; INT8_BLOCK / 2], len, scale };
+        if scale == 0.0 {
+            return block;
+        }
+        let word = |lo: i16, hi: i16| u32::from(lo as u16) | (u32::from(hi as u16) << 16);
+        let (words, _) = block.pairs.as_chunks_mut::<2>();
+        for (g, w) in words.iter_mut().enumerate().take(len.div_ceil(4)) {
+            let j = 4 * g;
+            *w = [word(code(j), code(j + 2)), word(code(j + 1), code(j + 3))];
+        }
+        block
+    }
+
+    /// A block of given codes (scale 1), for the kernel check.
+    #[cfg(feature = "selftest")]
+    fn from_codes(codes: &[i16]) -> Self {
+        QuantisedBlock::packed(codes.len(), 1.0, |j| codes.get(j).copied().unwrap_or(0))
+    }
+
+    /// The words holding the block's codes (two per group of four, the last group padded
+    /// with zeros).
     fn words(&self) -> &[u32] {
-        self.pairs.get(..self.len.div_ceil(2)).unwrap_or(&self.pairs)
+        self.pairs.get(..2 * self.len.div_ceil(4)).unwrap_or(&self.pairs)
     }
 
     /// Code `j` (0 past the end).
     fn code(&self, j: usize) -> i32 {
-        let word = self.pairs.get(j / 2).copied().unwrap_or(0);
-        if j.is_multiple_of(2) { low(word) } else { high(word) }
+        let word = self.pairs.get(j / 4 * 2 + j % 2).copied().unwrap_or(0);
+        if j % 4 < 2 { low(word) } else { high(word) }
     }
 }
 
@@ -556,6 +583,7 @@ impl Int8Matrix<'_> {
         *y += (scale.value() * block_scale) * sum as f32;
     }
 
+    #[inline(never)]
     fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
         let (cols, n, words) = (self.cols, block.len, block.words());
         let (out2, out_rest) = out.as_chunks_mut::<2>();
@@ -606,54 +634,261 @@ impl Int8Matrix<'_> {
     }
 }
 
-/// `sum_j w[j] * q_j` in `i32` (exact: see [`INT8_BLOCK`]), the codes `q` two to a word.
+/// `sum_j w[j] * q_j` in `i32` (exact: see [`INT8_BLOCK`]), the codes `q` as
+/// [`QuantisedBlock::words`] holds them; `w` at most as long as the block.
 #[inline(always)]
 fn dot_i8(w: &[i8], words: &[u32]) -> i32 {
-    let (w2, w_rest) = w.as_chunks::<2>();
-    let mut sum = 0i32;
-    for (word, w) in words.iter().zip(w2) {
-        sum += i32::from(w[0]) * low(*word) + i32::from(w[1]) * high(*word);
-    }
-    if let (Some(w), Some(word)) = (w_rest.first(), words.get(w2.len())) {
-        sum += i32::from(*w) * low(*word);
-    }
-    sum
+    #[cfg(filter_core_dsp)]
+    return dsp_kernel::dot(w, words);
+    #[cfg(not(filter_core_dsp))]
+    return portable::dot(w, words);
 }
 
-/// Two rows' integer dot products with one quantised input, its codes two to a word
-/// ([`QuantisedBlock::pairs`]); each word is loaded once for both rows.
-///
-/// On the Cortex-M4 each MAC compiles to `LDRSB` (load and sign-extend a code) plus
-/// `SMLABB`/`SMLATB` (16 x 16 + 32, reading the bottom or top half of the input word), and
-/// one 32-bit load serves two columns of both rows: 81 instructions for 32 MACs in the
-/// inner loop. With the inputs as `i16`, LLVM loads each with its own `LDRSH` (88 for 32),
-/// and it turns a word assembled from two `i16` in this loop back into two halfword loads:
-/// hence words built once per block, when the input is quantised.
-///
-/// Why two rows and not four as in the `f32` kernel: four rows' sums, pointers and codes
-/// exceed the registers, so LLVM spilled to the stack (measured under QEMU on the GRU
-/// product: 3.68 instructions per MAC with four rows, 3.24 with two). The dual 16-bit MAC
-/// (`SMLAD`) with `SXTB16` that CMSIS-NN uses would halve the MACs' share, but LLVM does not
-/// select them from plain integer code and their `core::arch` intrinsics are unstable and
-/// `unsafe`.
+/// Two rows' [`dot_i8`] with one quantised input.
 #[inline(always)]
 fn dot2_i8(rows: [&[i8]; 2], words: &[u32]) -> [i32; 2] {
-    let [r0, r1] = rows;
-    let (mut s0, mut s1) = (0i32, 0i32);
-    let (w0, w0_rest) = r0.as_chunks::<8>();
-    let (w1, w1_rest) = r1.as_chunks::<8>();
-    let (words4, words_rest) = words.as_chunks::<4>();
-    for ((words, c0), c1) in words4.iter().zip(w0).zip(w1) {
-        let (a2, _) = c0.as_chunks::<2>();
-        let (b2, _) = c1.as_chunks::<2>();
-        for ((word, a), b) in words.iter().zip(a2).zip(b2) {
-            let (lo, hi) = (low(*word), high(*word));
-            s0 += i32::from(a[0]) * lo + i32::from(a[1]) * hi;
-            s1 += i32::from(b[0]) * lo + i32::from(b[1]) * hi;
+    #[cfg(filter_core_dsp)]
+    return dsp_kernel::dot2(rows, words);
+    #[cfg(not(filter_core_dsp))]
+    return portable::dot2(rows, words);
+}
+
+/// The columns past the last full group of four: `sum w[j] * q_{at + j}`.
+#[inline(always)]
+fn tail_i8(w: &[i8], at: usize, words: &[u32]) -> i32 {
+    let group = words.get(at / 2..).unwrap_or(&[]);
+    let (a, b) = (group.first().copied().unwrap_or(0), group.get(1).copied().unwrap_or(0));
+    let q = [low(a), low(b), high(a)];
+    w.iter().zip(q).map(|(w, q)| i32::from(*w) * q).sum()
+}
+
+/// The int8 kernel every target can run, and the reference the DSP kernel is tested against.
+///
+/// On the Cortex-M4 each MAC compiles to `LDRSB` (load and sign-extend a code) plus
+/// `SMLABB`/`SMLATB` (16 x 16 + 32, reading the bottom or top half of an input word), and
+/// one 32-bit load serves two columns of both rows. Why two rows and not four as in the
+/// `f32` kernel: four rows' sums, pointers and codes exceed the registers, so LLVM spilled
+/// to the stack (measured under QEMU on the GRU product: 3.68 instructions per MAC with four
+/// rows, 3.24 with two).
+#[cfg_attr(all(filter_core_dsp, not(feature = "selftest")), allow(dead_code))]
+pub(crate) mod portable {
+    use super::{high, low, tail_i8};
+
+    /// One group of four columns: `w0 q0 + w1 q1 + w2 q2 + w3 q3`, the codes in the words
+    /// `a = (q0, q2)` and `b = (q1, q3)`.
+    #[inline(always)]
+    fn group(w: &[i8; 4], a: u32, b: u32) -> i32 {
+        i32::from(w[0]) * low(a)
+            + i32::from(w[1]) * low(b)
+            + i32::from(w[2]) * high(a)
+            + i32::from(w[3]) * high(b)
+    }
+
+    /// [`super::dot_i8`], portably.
+    #[inline(always)]
+    pub(crate) fn dot(w: &[i8], words: &[u32]) -> i32 {
+        let (w4, w_rest) = w.as_chunks::<4>();
+        let (pairs, _) = words.as_chunks::<2>();
+        let mut sum = 0i32;
+        for (w, [a, b]) in w4.iter().zip(pairs) {
+            sum += group(w, *a, *b);
+        }
+        sum + tail_i8(w_rest, 4 * w4.len(), words)
+    }
+
+    /// [`super::dot2_i8`], portably.
+    #[inline(always)]
+    pub(crate) fn dot2(rows: [&[i8]; 2], words: &[u32]) -> [i32; 2] {
+        let [r0, r1] = rows;
+        let (mut s0, mut s1) = (0i32, 0i32);
+        let (w0, w0_rest) = r0.as_chunks::<4>();
+        let (w1, w1_rest) = r1.as_chunks::<4>();
+        let (pairs, _) = words.as_chunks::<2>();
+        for ((c0, c1), [a, b]) in w0.iter().zip(w1).zip(pairs) {
+            s0 += group(c0, *a, *b);
+            s1 += group(c1, *a, *b);
+        }
+        let at = 4 * w0.len();
+        [s0 + tail_i8(w0_rest, at, words), s1 + tail_i8(w1_rest, at, words)]
+    }
+}
+
+/// The int8 kernel on Armv7E-M: four weight codes per 32-bit load, split by `SXTB16` and
+/// summed by `SMLAD` against the matching input words ([`crate::dsp`] has the instructions
+/// and why they are sound; the results equal [`portable`]'s bit for bit).
+#[cfg(filter_core_dsp)]
+pub(crate) mod dsp_kernel {
+    use super::tail_i8;
+    use crate::dsp::{smlad, sxtb16, sxtb16_ror8};
+
+    /// Four codes as one little-endian word (one unaligned `LDR`: Armv7-M allows it).
+    #[inline(always)]
+    fn word(w: &[i8; 4]) -> u32 {
+        u32::from_le_bytes([w[0] as u8, w[1] as u8, w[2] as u8, w[3] as u8])
+    }
+
+    /// One group of four columns added to `acc`.
+    #[inline(always)]
+    fn group(acc: i32, w: u32, a: u32, b: u32) -> i32 {
+        smlad(sxtb16_ror8(w), b, smlad(sxtb16(w), a, acc))
+    }
+
+    /// [`super::dot_i8`] with `SMLAD`.
+    #[inline(always)]
+    pub(crate) fn dot(w: &[i8], words: &[u32]) -> i32 {
+        let (w4, w_rest) = w.as_chunks::<4>();
+        let (pairs, _) = words.as_chunks::<2>();
+        let mut sum = 0i32;
+        for (w, [a, b]) in w4.iter().zip(pairs) {
+            sum = group(sum, word(w), *a, *b);
+        }
+        sum + tail_i8(w_rest, 4 * w4.len(), words)
+    }
+
+    /// Columns per iteration of [`dot2`]'s main loop.
+    const UNROLL: usize = 16;
+
+    /// [`super::dot2_i8`] with `SMLAD`: each input word pair loaded once for both rows,
+    /// sixteen columns per iteration (four groups unrolled, so the loop's pointer updates
+    /// and branch are spread over 32 multiply-accumulates), then four at a time.
+    #[inline(always)]
+    pub(crate) fn dot2(rows: [&[i8]; 2], words: &[u32]) -> [i32; 2] {
+        let [r0, r1] = rows;
+        let (mut s0, mut s1) = (0i32, 0i32);
+        let (w0, _) = r0.as_chunks::<UNROLL>();
+        let (w1, _) = r1.as_chunks::<UNROLL>();
+        let (x8, _) = words.as_chunks::<{ UNROLL / 2 }>();
+        for ((c0, c1), x) in w0.iter().zip(w1).zip(x8) {
+            let (g0, _) = c0.as_chunks::<4>();
+            let (g1, _) = c1.as_chunks::<4>();
+            let (xg, _) = x.as_chunks::<2>();
+            for ((g0, g1), [a, b]) in g0.iter().zip(g1).zip(xg) {
+                s0 = group(s0, word(g0), *a, *b);
+                s1 = group(s1, word(g1), *a, *b);
+            }
+        }
+        let done = UNROLL * w0.len();
+        if done == r0.len() && done == r1.len() {
+            // Every column in full chunks (the GRU's and the heads' parts): no tail work.
+            return [s0, s1];
+        }
+        let (r0, r1) = (r0.get(done..).unwrap_or(&[]), r1.get(done..).unwrap_or(&[]));
+        let words = words.get(done / 2..).unwrap_or(&[]);
+        let (w0, w0_rest) = r0.as_chunks::<4>();
+        let (w1, w1_rest) = r1.as_chunks::<4>();
+        let (pairs, _) = words.as_chunks::<2>();
+        for ((c0, c1), [a, b]) in w0.iter().zip(w1).zip(pairs) {
+            s0 = group(s0, word(c0), *a, *b);
+            s1 = group(s1, word(c1), *a, *b);
+        }
+        let at = 4 * w0.len();
+        [s0 + tail_i8(w0_rest, at, words), s1 + tail_i8(w1_rest, at, words)]
+    }
+}
+
+/// A disagreement found by [`int8_kernel_check`].
+#[cfg(feature = "selftest")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KernelMismatch {
+    /// The case that disagreed (0-based).
+    pub case: u32,
+    /// Its block length.
+    pub len: usize,
+    /// The exact sum (`i64`, in `j` order).
+    pub expected: i64,
+    /// What the kernel under test gave.
+    pub got: i64,
+}
+
+/// What [`int8_kernel_check`] ran.
+#[cfg(feature = "selftest")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KernelCheck {
+    /// Cases checked (each: a one-row and a two-row product).
+    pub cases: u32,
+    /// Multiply-accumulates checked, over every kernel.
+    pub macs: u64,
+    /// Whether the DSP kernel ran beside the portable one (Armv7E-M targets).
+    pub dsp: bool,
+}
+
+/// Checks the int8 dot products on `cases` random shapes against an exact `i64` sum: the
+/// portable kernel everywhere, and on Armv7E-M the `SMLAD` kernel too, bit for bit.
+///
+/// The shapes cover every tail (lengths 1 to 9 and random ones up to [`INT8_BLOCK`]),
+/// weight rows at every byte offset (so the DSP kernel's word loads are unaligned), and the
+/// largest block the accumulator allows at full magnitude (`512 x 127 x 32767`, both signs).
+/// The QEMU firmware runs it at start and the host's tests run it too.
+#[cfg(feature = "selftest")]
+pub fn int8_kernel_check(cases: u32, seed: u64) -> Result<KernelCheck, KernelMismatch> {
+    let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
+    let mut next = move || {
+        // xorshift64*: the shapes and values only need to be varied and repeatable.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 32) as u32
+    };
+    let mut weights = [0i8; INT8_BLOCK + 8];
+    let mut weights2 = [0i8; INT8_BLOCK + 8];
+    let mut codes = [0i16; INT8_BLOCK];
+    let mut macs = 0u64;
+    for case in 0..cases {
+        let len = match case % 4 {
+            0 => 1 + (case as usize / 4) % 9,
+            1 => INT8_BLOCK,
+            _ => 1 + next() as usize % INT8_BLOCK,
+        };
+        // Every fourth full-length case at the accumulator's bound: all products at +-max.
+        let extreme = case % 8 == 1;
+        let sign = if case % 16 == 1 { 1 } else { -1 };
+        for j in 0..INT8_BLOCK {
+            let (w, w2, q) = if extreme {
+                (127 * sign, -127 * sign, 32767)
+            } else {
+                let r = next();
+                (
+                    (r % 255) as i32 - 127,
+                    ((r >> 8) % 255) as i32 - 127,
+                    ((r >> 12) % 65535) as i32 - 32767,
+                )
+            };
+            if let Some(c) = codes.get_mut(j) {
+                *c = q as i16;
+            }
+            if let (Some(a), Some(b)) = (weights.get_mut(j), weights2.get_mut(j)) {
+                (*a, *b) = (w as i8, w2 as i8);
+            }
+        }
+        let off = (case as usize) % 4;
+        weights.copy_within(0..INT8_BLOCK, off);
+        weights2.copy_within(0..INT8_BLOCK, (off + 1) % 4);
+        let r0 = weights.get(off..off + len).unwrap_or(&[]);
+        let r1 = weights2.get((off + 1) % 4..(off + 1) % 4 + len).unwrap_or(&[]);
+        let block = QuantisedBlock::from_codes(codes.get(..len).unwrap_or(&[]));
+        let words = block.words();
+        let exact = |w: &[i8]| -> i64 {
+            w.iter().zip(&codes).map(|(w, q)| i64::from(*w) * i64::from(*q)).sum()
+        };
+        let (e0, e1) = (exact(r0), exact(r1));
+        let mismatch =
+            |expected: i64, got: i32| KernelMismatch { case, len, expected, got: got.into() };
+        let mut check = |got: [i32; 2]| {
+            for (e, g) in [e0, e1].into_iter().zip(got) {
+                if e != i64::from(g) {
+                    return Err(mismatch(e, g));
+                }
+            }
+            macs += 2 * len as u64;
+            Ok(())
+        };
+        check(portable::dot2([r0, r1], words))?;
+        check([portable::dot(r0, words), portable::dot(r1, words)])?;
+        #[cfg(filter_core_dsp)]
+        {
+            check(dsp_kernel::dot2([r0, r1], words))?;
+            check([dsp_kernel::dot(r0, words), dsp_kernel::dot(r1, words)])?;
         }
     }
-    // The columns after the last full eight (words_rest starts at column 8 * w0.len()
-    // exactly when every full chunk of the rows had its four words).
-    let words_rest = words.get(4 * w0.len()..).unwrap_or(words_rest);
-    [s0 + dot_i8(w0_rest, words_rest), s1 + dot_i8(w1_rest, words_rest)]
+    Ok(KernelCheck { cases, macs, dsp: cfg!(filter_core_dsp) })
 }

@@ -3,12 +3,14 @@
 //! model, on synthetic replay data of the task's shape, plus collection through filter-core.
 
 use crate::engine;
+use crate::error::TrainError;
 use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::model::{HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::reference::belief::beliefs;
 use crate::reference::learn::{actor_critic, world_loss};
 use crate::replay::{BeliefKind, Replay, pick_rows};
+use crate::train::ModelSize;
 use filter_core::Dims;
 use firmware_sim::closed_loop::Episode;
 use firmware_sim::rng::SimRng;
@@ -61,6 +63,12 @@ pub struct ModelBench {
     pub total_ms: f64,
     /// Updates per second (1 / total).
     pub updates_per_s: f64,
+    /// Matrix-product FLOP of one whole update (world model, beliefs, imagination,
+    /// actor-critic; counted `2 m n k` per product; 0 for candle, whose products are not
+    /// counted).
+    pub gflop_per_update: f64,
+    /// `gflop_per_update / total`, GFLOP/s.
+    pub gflops: f64,
 }
 
 fn synthetic_replay(dims: Dims, steps: usize, rng: &mut SimRng) -> Replay {
@@ -113,8 +121,11 @@ pub fn bench_model(
     let mut overlapped = false;
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut t_flops = Vec::new();
     for rep in 0..reps + 1 {
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
+        let flops0 = engine::tape::flops();
+        let mut all_rows_flops = 0;
         let every: Vec<usize> = (0..batch.b * batch.len).collect();
         let (w, b, all, a, imagine) = match engine {
             Engine::Candle => {
@@ -170,7 +181,9 @@ pub fn bench_model(
                     }
                 };
                 let s = Instant::now();
+                let f = engine::tape::flops();
                 engine::beliefs(&m, &params, &batch, &out, kind, sampling, &every);
+                all_rows_flops = engine::tape::flops() - f;
                 let all = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 let o = engine::actor_critic(&m, &params, &bel, &mut ac, &imag, &mut rng, threads)?;
@@ -185,7 +198,11 @@ pub fn bench_model(
             }
         };
         update_slow(&m, &mut ac)?;
+        // The all-rows beliefs are a baseline, not part of the update: their products are
+        // counted, so the update's count is taken from a run without them (below).
+        let update_flops = engine::tape::flops() - flops0 - all_rows_flops;
         if rep > 0 {
+            t_flops.push(update_flops as f64);
             // The first repetition warms caches and allocators.
             t_wm.push(w);
             t_bel.push(b);
@@ -196,6 +213,8 @@ pub fn bench_model(
     }
     let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
     let i = median(t_imag) * 1e3;
+    let total_ms = w + if overlapped { 0.0 } else { b } + i + a;
+    let gflop = median(t_flops) / 1e9;
     Ok(ModelBench {
         model: label.into(),
         engine,
@@ -211,8 +230,10 @@ pub fn bench_model(
         imagination_ms: i,
         actor_critic_ms: a,
         beliefs_overlap: overlapped,
-        total_ms: w + if overlapped { 0.0 } else { b } + i + a,
-        updates_per_s: 1e3 / (w + if overlapped { 0.0 } else { b } + i + a),
+        total_ms,
+        updates_per_s: 1e3 / total_ms,
+        gflop_per_update: gflop,
+        gflops: gflop / (total_ms / 1e3),
     })
 }
 
@@ -221,25 +242,51 @@ pub const REFERENCE: Dims = filter_core::dims::reference::dims(17, 6);
 /// The 256-unit model.
 pub const BIG: Dims = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
 
+/// The HalfCheetah dims of a `--model` size.
+fn size_dims(size: ModelSize) -> Dims {
+    match size {
+        ModelSize::Reference => REFERENCE,
+        ModelSize::Wide256 => firmware_sim::models::WIDE_HALF_CHEETAH,
+        ModelSize::Large => firmware_sim::models::LARGE_HALF_CHEETAH,
+    }
+}
+
 /// The whole benchmark: both sizes at 256 and 1024 imagination starts; per size and count the
 /// candle baseline (REINFORCE, as the JAX reference), then the tape engine with REINFORCE and
 /// with backpropagation through the dynamics, back to back in one process.
 /// `reference_only` skips the 256-unit model, `tape_only` the candle baseline; `starts`
 /// measures one imagination-start count instead of 256 and 1024.
+/// `model` measures that one size instead, at 256 starts unless `starts` says otherwise.
 pub fn run(
     reps: usize,
     reference_only: bool,
     tape_only: bool,
     starts: Option<usize>,
-) -> candle_core::Result<Vec<ModelBench>> {
+    model: Option<ModelSize>,
+) -> Result<Vec<ModelBench>, TrainError> {
+    if starts == Some(0) {
+        return Err(TrainError::BadSetting(
+            "--starts 0: it takes 1 to 1024 (the batch's 16 x 64 rows)".into(),
+        ));
+    }
+    if let Some(s) = starts.filter(|s| *s > 16 * 64) {
+        return Err(TrainError::BadSetting(format!(
+            "--starts {s} is out of range: it takes 1 to 1024 (the batch's 16 x 64 rows)"
+        )));
+    }
     let mut rows = Vec::new();
-    let models: &[(&str, Dims)] = if reference_only {
-        &[("reference (device)", REFERENCE)]
-    } else {
-        &[("reference (device)", REFERENCE), ("256-unit", BIG)]
+    let one;
+    let models: &[(&str, Dims)] = match model {
+        Some(size) => {
+            one = [(size.name(), size_dims(size))];
+            &one
+        }
+        None if reference_only => &[("reference (device)", REFERENCE)],
+        None => &[("reference (device)", REFERENCE), ("256-unit", BIG)],
     };
     for (label, dims) in models {
-        let counts = starts.map_or(vec![256, 1024], |s| vec![s]);
+        let default_counts = if model.is_some() { vec![256] } else { vec![256, 1024] };
+        let counts = starts.map_or(default_counts, |s| vec![s]);
         for starts in counts {
             if !tape_only {
                 rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false)?);
@@ -251,10 +298,72 @@ pub fn run(
     Ok(rows)
 }
 
+/// This machine's peak `f32` FLOP rate, from what the CPU reports at run time.
+#[derive(Clone, Debug, Serialize)]
+pub struct CpuPeak {
+    /// `model name` from /proc/cpuinfo.
+    pub cpu: String,
+    /// Cores the process may use.
+    pub cores: usize,
+    /// Widest FMA vector the CPU reports (`avx512f`, `avx2+fma`, or none).
+    pub vector: String,
+    /// `f32` lanes per vector.
+    pub lanes: u32,
+    /// FMA pipes per core taken (2: AMD Zen 2 to Zen 5 and Intel since Haswell issue two
+    /// vector FMAs per cycle; it cannot be read from the CPU).
+    pub fma_pipes: u32,
+    /// Clock, GHz: the highest `cpu MHz` in /proc/cpuinfo (a VM reports its nominal clock).
+    pub ghz: f64,
+    /// `cores x fma_pipes x lanes x 2 (multiply and add) x ghz`.
+    pub gflops: f64,
+}
+
+/// Reads [`CpuPeak`] off this machine.
+pub fn cpu_peak() -> CpuPeak {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .filter(|l| l.starts_with(name))
+            .filter_map(|l| l.split_once(':').map(|(_, v)| v.trim().to_string()))
+            .collect::<Vec<_>>()
+    };
+    let cpu = field("model name").into_iter().next().unwrap_or_else(|| "unknown".into());
+    let mhz = field("cpu MHz").iter().filter_map(|v| v.parse::<f64>().ok()).fold(0.0, f64::max);
+    #[cfg(target_arch = "x86_64")]
+    let (vector, lanes) = if std::arch::is_x86_feature_detected!("avx512f") {
+        ("avx512f", 16)
+    } else if std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        ("avx2+fma", 8)
+    } else {
+        ("sse2 (no fma)", 4)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let (vector, lanes) = ("unknown", 4);
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let ghz = mhz / 1e3;
+    let fma_pipes = 2;
+    CpuPeak {
+        cpu,
+        cores,
+        vector: vector.into(),
+        lanes,
+        fma_pipes,
+        ghz,
+        gflops: cores as f64 * fma_pipes as f64 * lanes as f64 * 2.0 * ghz,
+    }
+}
+
 /// As a table.
 pub fn text(rows: &[ModelBench]) -> String {
+    let peak = cpu_peak();
     let mut s = format!(
-        "{:<20} {:>7} {:>10} {:>9} {:>8} {:>11} {:>11} {:>8} {:>9} {:>7} {:>20}\n",
+        "CPU: {} ({} cores, {}: {} f32 lanes, {} FMA pipes taken, {:.2} GHz): peak {:.0} GFLOP/s = cores x pipes x lanes x 2 x GHz\n",
+        peak.cpu, peak.cores, peak.vector, peak.lanes, peak.fma_pipes, peak.ghz, peak.gflops
+    );
+    s += &format!(
+        "{:<20} {:>7} {:>10} {:>9} {:>8} {:>11} {:>11} {:>8} {:>9} {:>7} {:>9} {:>8} {:>6} {:>20}\n",
         "model",
         "engine",
         "actor grad",
@@ -265,11 +374,14 @@ pub fn text(rows: &[ModelBench]) -> String {
         "ac ms",
         "total ms",
         "upd/s",
+        "GFLOP/upd",
+        "GFLOP/s",
+        "%peak",
         "beliefs all rows ms"
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>11.1} ({:.1}x)\n",
+            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>9} {:>8} {:>6} {:>11.1} ({:.1}x)\n",
             r.model,
             match r.engine {
                 Engine::Candle => "candle",
@@ -283,6 +395,9 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.actor_critic_ms,
             r.total_ms,
             r.updates_per_s,
+            if r.gflops > 0.0 { format!("{:.2}", r.gflop_per_update) } else { "-".into() },
+            if r.gflops > 0.0 { format!("{:.0}", r.gflops) } else { "-".into() },
+            if r.gflops > 0.0 { format!("{:.0}%", 100.0 * r.gflops / peak.gflops) } else { "-".into() },
             r.beliefs_all_rows_ms,
             r.beliefs_all_rows_ms / r.beliefs_ms
         ));

@@ -61,9 +61,13 @@ enum Command {
         /// Only the tape engine (skip the candle baseline).
         #[arg(long)]
         tape_only: bool,
-        /// One imagination-start count (default: 256 and 1024).
+        /// One imagination-start count (default: 256 and 1024; 256 with --model).
         #[arg(long)]
         starts: Option<usize>,
+        /// One model size instead of the reference and 256-unit pair: `large` is the shipped
+        /// device model at the trainer's settings (16 x 64 batch, 256 starts, horizon 15).
+        #[arg(long, value_enum)]
+        model: Option<host_train::train::ModelSize>,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -738,8 +742,8 @@ fn main() {
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }
-        Command::Bench { reps, json, reference_only, tape_only, starts, .. } => {
-            host_train::bench::run(reps.max(1), reference_only, tape_only, starts)
+        Command::Bench { reps, json, reference_only, tape_only, starts, model, .. } => {
+            host_train::bench::run(reps.max(1), reference_only, tape_only, starts, model)
                 .map_err(TrainError::from)
                 .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));

@@ -406,3 +406,15 @@ fn large_firmware_blob_is_the_shipped_model_without_its_decoder() {
         Err(FirmwareBlobError::Write(writer::WriteError::BufferTooSmall { .. }))
     ));
 }
+
+/// The portable int8 kernels (one row and two rows) equal an exact `i64` sum on random
+/// shapes: every tail length, weight rows at every byte offset, full blocks at the
+/// accumulator's bound (the QEMU test runs the same check with the DSP kernel beside them).
+#[test]
+fn int8_kernels_equal_exact_sums() {
+    for seed in 0..4 {
+        let c = filter_core::selftest::int8_kernel_check(500, seed).unwrap();
+        assert_eq!(c.cases, 500);
+        assert!(c.macs > 500 * 2 * 2, "{c:?}");
+    }
+}

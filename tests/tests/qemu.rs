@@ -22,6 +22,7 @@ fn firmware_checksum_equals_host_checksum() {
     // The state-size formula holds on the 32-bit target too.
     assert_eq!(info["filter_bytes_d10"], info["formula_d10"]);
     assert_eq!(info["filter_bytes_d20"], info["formula_d20"]);
+    check_kernel_line(&out);
 
     let model = Model::<RefModel>::from_weights(weights).unwrap();
     let f32_checksum = check_scripted_run(&out, "f32", &model);
@@ -40,6 +41,18 @@ fn firmware_checksum_equals_host_checksum() {
     assert_ne!(f32_checksum, int8_checksum);
 }
 
+/// The firmware's int8 kernel check ran with the DSP kernel (Armv7E-M) beside the portable
+/// one and found them equal to the exact sums on every case; the host's run of the same
+/// check (portable only) covers the same shapes.
+fn check_kernel_line(out: &str) {
+    let k = &lines_with(out, "KERNEL")[0];
+    assert_eq!(k["dsp"], "1", "the Cortex-M build runs the SMLAD kernel:\n{out}");
+    let host = filter_core::selftest::int8_kernel_check(k["cases"].parse().unwrap(), 7).unwrap();
+    assert!(!host.dsp, "the host runs the portable kernel only");
+    // Two kernels on the device, one on the host: the device checked twice the MACs.
+    assert_eq!(k["macs"], (2 * host.macs).to_string());
+}
+
 /// The larger int8 model (`--features large`), the shipped trained blob without its decoder:
 /// it fits in the F405's flash and RAM and computes the host's beliefs bit for bit.
 #[test]
@@ -49,6 +62,7 @@ fn large_int8_firmware_checksum_equals_host_checksum() {
     let elf = build_firmware_with(Some("large")).unwrap_or_else(|e| panic!("{e}"));
     let out = run_firmware(&elf, Duration::from_secs(600)).unwrap_or_else(|e| panic!("{e}"));
     assert!(out.contains("DONE"), "firmware output:\n{out}");
+    check_kernel_line(&out);
     let mut buf = vec![0u8; 1 << 20];
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let shipped = std::fs::read(root.join(filter_core::selftest::SHIPPED_LARGE_BLOB)).unwrap();

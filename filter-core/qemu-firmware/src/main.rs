@@ -308,6 +308,7 @@ fn main() -> ! {
         core::mem::size_of::<DelayFilter<'static, M, 20, 1>>(),
         state_bytes::<M, 20, 1>()
     );
+    kernel_check();
     report::<10>(&model, Pattern::Scripted, Recompute::Incremental, None, FIRMWARE_TICKS);
     #[cfg(not(feature = "large"))]
     int8_reference();
@@ -369,6 +370,28 @@ fn int8_reference() {
         }
     }
 }
+
+/// The int8 dot products (the DSP kernel on this target, and the portable one) against an
+/// exact sum on random shapes: every tail, unaligned weight rows, the largest block at full
+/// magnitude.
+fn kernel_check() {
+    match filter_core::selftest::int8_kernel_check(KERNEL_CASES, 7) {
+        Ok(c) => hprintln!("KERNEL cases={} macs={} dsp={}", c.cases, c.macs, c.dsp as u8),
+        Err(m) => {
+            hprintln!(
+                "KERNEL mismatch case={} len={} expected={} got={}",
+                m.case,
+                m.len,
+                m.expected,
+                m.got
+            );
+            fail("int8 kernel mismatch")
+        }
+    }
+}
+
+/// Cases of the kernel check (each: up to 512 columns, two rows, every kernel).
+const KERNEL_CASES: u32 = 96;
 
 fn fail(msg: &str) -> ! {
     hprintln!("FAIL {}", msg);

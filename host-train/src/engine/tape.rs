@@ -22,6 +22,15 @@ pub fn set_threads(n: usize) {
     THREADS.store(n.max(1), std::sync::atomic::Ordering::Relaxed);
 }
 
+/// Floating-point operations of every matrix product run so far (`2 m n k` each, all
+/// threads): the bench's FLOP count.
+static FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// The matrix products' floating-point operations counted so far (see [`FLOPS`]).
+pub fn flops() -> u64 {
+    FLOPS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// The thread count set by [`set_threads`].
 pub fn threads() -> usize {
     THREADS.load(std::sync::atomic::Ordering::Relaxed)
@@ -140,6 +149,7 @@ fn gemm_strided(
     }
     let (l, l_off, l_rs, l_cs) = lhs;
     let (r, r_off, r_rs, r_cs) = rhs;
+    FLOPS.fetch_add(2 * (m * n * k) as u64, std::sync::atomic::Ordering::Relaxed);
     assert!(reach(l_off, m, k, l_rs, l_cs) < l.len(), "gemm lhs out of bounds");
     assert!(reach(r_off, k, n, r_rs, r_cs) < r.len(), "gemm rhs out of bounds");
     // Two threads only pay for themselves on large products (and collapse when another
