@@ -892,3 +892,35 @@ pub fn int8_kernel_check(cases: u32, seed: u64) -> Result<KernelCheck, KernelMis
     }
     Ok(KernelCheck { cases, macs, dsp: cfg!(filter_core_dsp) })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::Tensor;
+
+    /// The int8 test vector of `FORMAT.md` ("int8 arithmetic, exactly"): a 3 x 6 matrix on
+    /// an input of two parts (4 and 2 elements, each quantised with its own scale), added to
+    /// `y = [0.5, 0, -0.25]`. The bits below were checked against the file's rules by an
+    /// independent float32 implementation of them.
+    #[test]
+    fn int8_test_vector_of_format_md() {
+        let scales = [0.012_f32, 0.02, 0.0031];
+        let codes: [i8; 18] = [
+            1, -2, 3, -4, 5, 6, //
+            127, -127, 0, 64, -1, 2, //
+            -50, 25, 77, -3, 0, 100,
+        ];
+        let mut bytes = [0u8; 3 * 4 + 18];
+        for (chunk, s) in bytes.chunks_exact_mut(4).zip(scales) {
+            chunk.copy_from_slice(&s.to_le_bytes());
+        }
+        for (b, q) in bytes[12..].iter_mut().zip(codes) {
+            *b = q as u8;
+        }
+        let w = Tensor::new_int8(&bytes, 3, 6);
+        let x = [0.1_f32, -0.7, 0.33, 1.5];
+        let h = [-0.2_f32, 0.05];
+        let mut y = [0.5_f32, 0.0, -0.25];
+        w.matvec_acc_parts(0, &[&x, &h], &mut y);
+        assert_eq!(y.map(f32::to_bits), [0x3ee6_223d, 0x407d_4e7a, 0xbe75_2ae5], "{y:?}");
+    }
+}

@@ -307,7 +307,9 @@ pub struct CpuPeak {
     pub cores: usize,
     /// Widest FMA vector the CPU reports (`avx512f`, `avx2+fma`, or none).
     pub vector: String,
-    /// `f32` lanes per vector.
+    /// `f32` lanes each FMA pipe retires per cycle: the vector's width, capped by the
+    /// microarchitecture's datapath (AMD family 0x19, Zen 3 and Zen 4, runs AVX-512 on
+    /// 256-bit pipes, two passes per instruction: 8 lanes; family 0x1A, Zen 5, 16).
     pub lanes: u32,
     /// FMA pipes per core taken (2: AMD Zen 2 to Zen 5 and Intel since Haswell issue two
     /// vector FMAs per cycle; it cannot be read from the CPU).
@@ -341,13 +343,23 @@ pub fn cpu_peak() -> CpuPeak {
     };
     #[cfg(not(target_arch = "x86_64"))]
     let (vector, lanes) = ("unknown", 4);
+    // The datapath: AMD's family number says which Zen it is; Intel parts with AVX-512
+    // are taken at full width.
+    let amd = field("vendor_id").first().is_some_and(|v| v == "AuthenticAMD");
+    let family = field("cpu family").first().and_then(|v| v.parse::<u32>().ok()).unwrap_or(0);
+    let datapath_lanes = match (amd, family) {
+        (true, 0x17 | 0x19) => 8,
+        _ => 16,
+    };
+    let lanes = lanes.min(datapath_lanes);
+    let vector = if amd { format!("{vector}, AMD family {family:#x}") } else { vector.to_string() };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let ghz = mhz / 1e3;
     let fma_pipes = 2;
     CpuPeak {
         cpu,
         cores,
-        vector: vector.into(),
+        vector,
         lanes,
         fma_pipes,
         ghz,
@@ -359,7 +371,7 @@ pub fn cpu_peak() -> CpuPeak {
 pub fn text(rows: &[ModelBench]) -> String {
     let peak = cpu_peak();
     let mut s = format!(
-        "CPU: {} ({} cores, {}: {} f32 lanes, {} FMA pipes taken, {:.2} GHz): peak {:.0} GFLOP/s = cores x pipes x lanes x 2 x GHz\n",
+        "CPU: {} ({} cores, {}: {} f32 lanes per FMA pipe, {} pipes taken, {:.2} GHz): peak {:.0} GFLOP/s = cores x pipes x lanes x 2 x GHz\n",
         peak.cpu, peak.cores, peak.vector, peak.lanes, peak.fma_pipes, peak.ghz, peak.gflops
     );
     s += &format!(
