@@ -34,15 +34,17 @@ pub fn build_firmware_with(feature: Option<&str>) -> Result<PathBuf, String> {
     if let Some(f) = feature {
         cmd.args(["--features", f]);
     }
+    if is_m7(feature) {
+        // The Cortex-M7 profile: the same target, scheduled for the M7 (the firmware's
+        // .cargo/config.toml names cortex-m4; these flags replace its list).
+        cmd.env("CARGO_ENCODED_RUSTFLAGS", "-Clink-arg=-Tlink.x\x1f-Ctarget-cpu=cortex-m7");
+    }
     // The outer cargo's settings must not leak into the firmware build.
-    for var in [
-        "RUSTFLAGS",
-        "CARGO_ENCODED_RUSTFLAGS",
-        "CARGO_BUILD_RUSTFLAGS",
-        "CARGO_TARGET_DIR",
-        "CARGO_BUILD_TARGET",
-    ] {
+    for var in ["RUSTFLAGS", "CARGO_BUILD_RUSTFLAGS", "CARGO_TARGET_DIR", "CARGO_BUILD_TARGET"] {
         cmd.env_remove(var);
+    }
+    if !is_m7(feature) {
+        cmd.env_remove("CARGO_ENCODED_RUSTFLAGS");
     }
     let out = cmd.output().map_err(|e| format!("cannot run cargo: {e}"))?;
     if !out.status.success() {
@@ -54,10 +56,26 @@ pub fn build_firmware_with(feature: Option<&str>) -> Result<PathBuf, String> {
     Ok(target_dir.join("thumbv7em-none-eabihf").join("release").join("filter-core-qemu-firmware"))
 }
 
+/// Whether a firmware feature list selects the Cortex-M7 profile (`m7`).
+pub fn is_m7(features: Option<&str>) -> bool {
+    features.is_some_and(|f| f.split(',').any(|f| f.trim() == "m7"))
+}
+
+/// The QEMU machine a firmware build runs on: `mps2-an500` (Cortex-M7) for the `m7`
+/// profile, `netduinoplus2` (STM32F405, Cortex-M4F) otherwise.
+pub fn machine_for(features: Option<&str>) -> &'static str {
+    if is_m7(features) { "mps2-an500" } else { "netduinoplus2" }
+}
+
 /// Runs the ELF under `qemu-system-arm -M netduinoplus2 -icount shift=0` with semihosting
 /// and returns its standard output. Fails on a non-zero exit or after `timeout`.
 pub fn run_firmware(elf: &Path, timeout: Duration) -> Result<String, String> {
     run_firmware_logged(elf, None, timeout)
+}
+
+/// Like [`run_firmware`] on another QEMU machine ([`machine_for`]).
+pub fn run_firmware_on(elf: &Path, machine: &str, timeout: Duration) -> Result<String, String> {
+    run_firmware_logged_on(elf, machine, None, timeout)
 }
 
 /// Like [`run_firmware`], and with `log` also writes QEMU's translation and execution log
@@ -68,12 +86,22 @@ pub fn run_firmware_logged(
     log: Option<&Path>,
     timeout: Duration,
 ) -> Result<String, String> {
+    run_firmware_logged_on(elf, "netduinoplus2", log, timeout)
+}
+
+/// [`run_firmware_logged`] on the QEMU machine `machine`.
+pub fn run_firmware_logged_on(
+    elf: &Path,
+    machine: &str,
+    log: Option<&Path>,
+    timeout: Duration,
+) -> Result<String, String> {
     let mut cmd = Command::new("qemu-system-arm");
     if let Some(log) = log {
         cmd.args(["-d", "in_asm,exec,nochain", "-D"]).arg(log);
     }
     let mut child = cmd
-        .args(["-M", "netduinoplus2", "-nographic", "-monitor", "none", "-serial", "none"])
+        .args(["-M", machine, "-nographic", "-monitor", "none", "-serial", "none"])
         .args(["-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel"])
         .arg(elf)
         .stdin(Stdio::null())

@@ -57,11 +57,28 @@ fn check_kernel_line(out: &str) {
 /// it fits in the F405's flash and RAM and computes the host's beliefs bit for bit.
 #[test]
 fn large_int8_firmware_checksum_equals_host_checksum() {
-    use da_tests::qemu::build_firmware_with;
+    check_large_firmware("large", 128 * 1024);
+}
+
+/// The Cortex-M7 profile (`--features large,m7`, QEMU `mps2-an500`, linked for an STM32H7's
+/// 2 MiB of flash and 1 MiB of RAM, scheduled for the M7): the same shipped model, the same
+/// beliefs and actions bit for bit, the DSP kernel checked there too.
+#[test]
+fn m7_large_int8_firmware_checksum_equals_host_checksum() {
+    check_large_firmware("large,m7", 1024 * 1024);
+}
+
+/// Builds the firmware with `features` (the larger model), runs it on the machine those
+/// features select, and checks the kernel line, the flashed blob, RAM under `ram` bytes
+/// and the scripted run against the host.
+fn check_large_firmware(features: &str, ram: usize) {
+    use da_tests::qemu::{build_firmware_with, machine_for, run_firmware_on};
     use filter_core::LargeModel;
-    let elf = build_firmware_with(Some("large")).unwrap_or_else(|e| panic!("{e}"));
-    let out = run_firmware(&elf, Duration::from_secs(600)).unwrap_or_else(|e| panic!("{e}"));
-    assert!(out.contains("DONE"), "firmware output:\n{out}");
+    let elf = build_firmware_with(Some(features)).unwrap_or_else(|e| panic!("{e}"));
+    let machine = machine_for(Some(features));
+    let out =
+        run_firmware_on(&elf, machine, Duration::from_secs(600)).unwrap_or_else(|e| panic!("{e}"));
+    assert!(out.contains("DONE"), "firmware output ({machine}):\n{out}");
     check_kernel_line(&out);
     let mut buf = vec![0u8; 1 << 20];
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -76,10 +93,12 @@ fn large_int8_firmware_checksum_equals_host_checksum() {
     assert_eq!(info["blob_bytes"], n.to_string());
     assert_eq!(info["blob_crc"], format!("{:08x}", weights.crc));
     assert_eq!(info["filter_bytes_d20"], info["formula_d20"]);
-    // RAM: the D = 20 filter and the stack fit the F405's 128 KB of SRAM (QEMU's RAM).
+    // RAM: the D = 20 filter and the stack fit the board's RAM (the F405's 128 KB; the
+    // M7 profile's 1 MiB).
     let stack = &lines_with(&out, "STACK")[0];
     let used: usize = stack["used"].parse().unwrap();
-    assert!(used < 128 * 1024, "stack high-water {used} B");
+    let available: usize = stack["available"].parse().unwrap();
+    assert!(used < available && available <= ram, "stack high-water {used} B of {available}");
     let model = Model::<LargeModel>::from_weights(weights).unwrap();
     check_scripted_run(&out, "int8", &model);
 }
