@@ -292,6 +292,30 @@ pub fn cycle_range_with(
     (instructions * lo + macs * wait.0, instructions * hi + macs * wait.1)
 }
 
+/// The Cortex-M7 profile's clock: an STM32H7 at 480 MHz.
+pub const M7_CLOCK_HZ: f64 = 480e6;
+
+/// Flash wait cycles per int8 weight on the Cortex-M7 profile: low, high. Low: every weight
+/// hits the 16 KB L1 data cache or sits in TCM. High: every 32-byte cache line of 32 codes
+/// misses and costs about 16 core cycles to fill from the STM32H7's flash (a 256-bit flash
+/// word at 2-3 wait states of its 240 MHz AXI clock, RM0433, plus the bus), 0.5 per weight.
+pub const M7_FLASH_WAIT_PER_INT8_WEIGHT: (f64, f64) = (0.0, 0.5);
+
+/// Cycle range on the Cortex-M7 profile for `instructions` with `macs` int8 weight reads.
+///
+/// The M7 (ARM Cortex-M7 TRM, r1p2) has a six-stage, dual-issue pipeline: two instructions
+/// retire per cycle when they pair (e.g. a load with an ALU or multiply-accumulate
+/// instruction, as the int8 kernel's LDR, SXTB16 and SMLAD do), single-cycle SMLAD/SXTB16,
+/// and 64-bit loads. Low: every instruction pairs, 0.5 cycles each, no waits. High: no
+/// instruction pairs and each costs what it costs on the Cortex-M4 (the traced M4 mix's
+/// upper CPI, which already charges taken branches 4 cycles), plus
+/// [`M7_FLASH_WAIT_PER_INT8_WEIGHT`]. Published figures put the M7 near 2.1 DMIPS/MHz
+/// against the M4's 1.25, so the truth sits inside this range, nearer the low end.
+pub fn m7_cycle_range(mix: &InstructionMix, instructions: f64, macs: f64) -> (f64, f64) {
+    let hi = cycle_range_with(mix, instructions, macs, M7_FLASH_WAIT_PER_INT8_WEIGHT).1;
+    (0.5 * instructions, hi)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

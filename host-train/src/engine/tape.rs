@@ -36,6 +36,17 @@ pub fn threads() -> usize {
     THREADS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
+/// Rows `rows` of the row-major `src` (`width` values each), one after another: a copy per
+/// row, not per element.
+pub fn gather(src: &[f32], width: usize, rows: impl IntoIterator<Item = usize>) -> Vec<f32> {
+    let rows = rows.into_iter();
+    let mut out = Vec::with_capacity(rows.size_hint().0 * width);
+    for k in rows {
+        out.extend_from_slice(&src[k * width..(k + 1) * width]);
+    }
+    out
+}
+
 /// A handle to a value recorded on a [`Tape`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Node(usize);
@@ -510,8 +521,10 @@ impl<'p> Tape<'p> {
         let (r, c) = self.shape(x);
         assert!(start + len <= c, "narrow_cols range");
         let v = self.value(x);
-        let out = (0..r).flat_map(|i| v[i * c + start..i * c + start + len].iter().copied());
-        let out = out.collect();
+        let mut out = Vec::with_capacity(r * len);
+        for row in v.chunks_exact(c.max(1)).take(r) {
+            out.extend_from_slice(&row[start..start + len]);
+        }
         self.push(r, len, out, Op::NarrowCols { x, start }, &[x])
     }
 
@@ -555,9 +568,13 @@ impl<'p> Tape<'p> {
         let mut out = self.value(x).to_vec();
         for group in out.chunks_exact_mut(classes) {
             let max = group.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0.0;
+            // The exponentials first (a loop LLVM vectorises), then their sum in the same
+            // order as before (a serial chain it must not reorder).
             for v in group.iter_mut() {
                 *v = exp(*v - max);
+            }
+            let mut sum = 0.0;
+            for v in group.iter() {
                 sum += *v;
             }
             for v in group.iter_mut() {

@@ -3,7 +3,7 @@
 //! delays.
 
 use super::layers::{Layout, Net, prepare, trainable};
-use super::tape::{Mat, Node, Tape};
+use super::tape::{Mat, Node, Tape, gather};
 use crate::imagination::{two_hot_values, uniforms};
 use crate::losses::{DYN_SCALE, FREE_NATS, REP_SCALE, WorldLoss};
 use crate::model::{HostModel, HostSampling};
@@ -225,12 +225,10 @@ fn masked_step(
             continue;
         }
         let hv = n.t.value(h);
-        let rows: Vec<f32> =
-            pick.iter().flat_map(|k| hv[k * tdim..(k + 1) * tdim].to_vec()).collect();
+        let rows: Vec<f32> = gather(hv, tdim, pick.iter().copied());
         let hs = n.t.leaf(pick.len(), tdim, rows);
         let p = if posterior {
-            let e: Vec<f32> =
-                pick.iter().flat_map(|k| embed[k * hdim..(k + 1) * hdim].to_vec()).collect();
+            let e: Vec<f32> = gather(&embed, hdim, pick.iter().copied());
             let e = n.t.leaf(pick.len(), hdim, e);
             let ep = n.embed_part(e);
             n.post_logits(hs, ep)
@@ -273,14 +271,8 @@ pub fn beliefs(
     );
     let tm = |row: usize| (row % len) * b + row / len;
     let select = |x: &Latents, rows: &[usize]| Latents {
-        deter: rows
-            .iter()
-            .flat_map(|r| x.deter[tm(*r) * tdim..(tm(*r) + 1) * tdim].to_vec())
-            .collect(),
-        stoch: rows
-            .iter()
-            .flat_map(|r| x.stoch[tm(*r) * zdim..(tm(*r) + 1) * zdim].to_vec())
-            .collect(),
+        deter: gather(&x.deter, tdim, rows.iter().map(|r| tm(*r))),
+        stoch: gather(&x.stoch, zdim, rows.iter().map(|r| tm(*r))),
         n: rows.len(),
     };
     let BeliefKind::Delayed(d) = kind else {
@@ -384,16 +376,8 @@ pub fn beliefs(
             .map(|k| taus[*k].is_some_and(|tau| usable(rows[*k] / len, tau, rows[*k] % len)))
             .collect();
         let u: Vec<Vec<f32>> = src.iter().map(|s| draws[*s].clone()).collect();
-        let dn = n.t.leaf(
-            live.len(),
-            tdim,
-            live.iter().flat_map(|k| state_d[k * tdim..(k + 1) * tdim].to_vec()).collect(),
-        );
-        let zn = n.t.leaf(
-            live.len(),
-            zdim,
-            live.iter().flat_map(|k| state_z[k * zdim..(k + 1) * zdim].to_vec()).collect(),
-        );
+        let dn = n.t.leaf(live.len(), tdim, gather(&state_d, tdim, live.iter().copied()));
+        let zn = n.t.leaf(live.len(), zdim, gather(&state_z, zdim, live.iter().copied()));
         let (h, z) = masked_step(&mut n, dn, zn, a, e, &mask, sampling, &u);
         for (row, k) in live.iter().enumerate() {
             state_d[k * tdim..(k + 1) * tdim]

@@ -4,10 +4,12 @@
 //! Prints a table, writes JSON. Figures are measured, never asserted.
 
 use da_tests::cycles::{
-    CLOCK_HZ, FLASH_WAIT_PER_INT8_WEIGHT, FLASH_WAIT_PER_WEIGHT, InstructionMix, cycle_range_with,
+    CLOCK_HZ, FLASH_WAIT_PER_INT8_WEIGHT, FLASH_WAIT_PER_WEIGHT, InstructionMix, M7_CLOCK_HZ,
+    cycle_range_with, m7_cycle_range,
 };
 use da_tests::qemu::{
-    build_firmware_with, lines_with, run_firmware, run_firmware_logged, section_sizes,
+    build_firmware_with, is_m7, lines_with, machine_for, run_firmware_logged, run_firmware_on,
+    section_sizes,
 };
 use filter_core::rng::{Stream, hash};
 use filter_core::selftest::{Pattern, ScriptedRun};
@@ -399,10 +401,6 @@ fn traced_mix(large: bool) -> Result<(InstructionMix, f64), String> {
     Ok((mix, macs))
 }
 
-fn ms(cycles: f64) -> f64 {
-    cycles / CLOCK_HZ * 1e3
-}
-
 fn print_mix(title: &str, mix: &InstructionMix, macs: f64) {
     println!(
         "\nInstruction mix of 6 traced uniform-delay ticks at D = 10, {title} ({} instructions, {:.2} per MAC):",
@@ -439,6 +437,12 @@ fn qemu_figures() -> Result<Value, String> {
     let reference = firmware_figures("reference", "bench", &mixes, macs)?;
     let large =
         firmware_figures("large", "large,bench", &mixes, macs_of::<filter_core::LargeModel>)?;
+    let large_m7 = firmware_figures(
+        "large (Cortex-M7)",
+        "large,bench,m7",
+        &mixes,
+        macs_of::<filter_core::LargeModel>,
+    )?;
     Ok(json!({
         "machine": "qemu-system-arm -M netduinoplus2 (STM32F405, Cortex-M4F), -icount shift=0",
         "note": "instruction counts are measured; cycles are an estimate from the traced instruction mix of the same encoding (f32: the reference model, int8: the large model) and the cost model in tests/src/cycles.rs",
@@ -447,6 +451,7 @@ fn qemu_figures() -> Result<Value, String> {
         "control_period_ms": CONTROL_PERIOD_MS,
         "reference_firmware": reference,
         "large_firmware": large,
+        "large_firmware_m7": large_m7,
     }))
 }
 
@@ -467,8 +472,18 @@ fn firmware_figures(
 ) -> Result<Value, String> {
     eprintln!("building the {label} firmware ({features}) ...");
     let elf = build_firmware_with(Some(features))?;
-    eprintln!("running it under qemu-system-arm -M netduinoplus2 -icount shift=0 ...");
-    let out = run_firmware(&elf, Duration::from_secs(1800))?;
+    let m7 = is_m7(Some(features));
+    let machine = machine_for(Some(features));
+    eprintln!("running it under qemu-system-arm -M {machine} -icount shift=0 ...");
+    let out = run_firmware_on(&elf, machine, Duration::from_secs(1800))?;
+    // The board's clock and cycle model: the STM32F405 (Cortex-M4F, 168 MHz) or the
+    // Cortex-M7 profile (480 MHz, tests/src/cycles.rs: m7_cycle_range).
+    let (clock_hz, core) = if m7 {
+        (M7_CLOCK_HZ, "Cortex-M7 profile (QEMU mps2-an500; cycles for an STM32H7 at 480 MHz)")
+    } else {
+        (CLOCK_HZ, "Cortex-M4F (QEMU netduinoplus2; cycles for an STM32F405 at 168 MHz)")
+    };
+    let ms = |cycles: f64| cycles / clock_hz * 1e3;
     let info = lines_with(&out, "DAFW").into_iter().next().ok_or("no DAFW line")?;
     let num = |m: &std::collections::BTreeMap<String, String>, k: &str| -> Result<f64, String> {
         m.get(k).ok_or(format!("missing {k}"))?.parse::<f64>().map_err(|e| format!("{k}: {e}"))
@@ -482,10 +497,11 @@ fn firmware_figures(
     let ram_static = sec(".data") + sec(".bss") + sec(".uninit");
 
     println!(
-        "\n{label} firmware on the Cortex-M4F (QEMU netduinoplus2, -icount shift=0): {insns_per_count:.3} instructions per SysTick count (calibrated)"
+        "\n{label} firmware on the {core}, -icount shift=0: {insns_per_count:.3} instructions per SysTick count (calibrated)"
     );
     println!(
-        "Per tick (cycles and ms at 168 MHz from the mix of the same encoding; control period {CONTROL_PERIOD_MS} ms):"
+        "Per tick (cycles and ms at {:.0} MHz from the mix of the same encoding; control period {CONTROL_PERIOD_MS} ms):",
+        clock_hz / 1e6
     );
     println!(
         "{:<7} {:>3} {:<11} {:<15} {:>6} {:>6} {:>11} {:>11} {:>9} {:>9} {:>15} {:>6} {:>7} {:>7}",
@@ -522,8 +538,15 @@ fn firmware_figures(
         // The largest tick's MACs are not counted separately: bound its flash waits by the
         // largest tick's instructions at the mean tick's MACs per instruction.
         let max_macs = max_insn * macs_tick / insn_tick;
-        let (lo, hi) = cycle_range_with(mix, max_insn, max_macs, wait);
-        let (mean_lo, mean_hi) = cycle_range_with(mix, insn_tick, macs_tick, wait);
+        let range = |insn: f64, macs: f64| {
+            if m7 {
+                m7_cycle_range(mix, insn, macs)
+            } else {
+                cycle_range_with(mix, insn, macs, wait)
+            }
+        };
+        let (lo, hi) = range(max_insn, max_macs);
+        let (mean_lo, mean_hi) = range(insn_tick, macs_tick);
         let meets = if ms(hi) <= CONTROL_PERIOD_MS {
             "yes"
         } else if ms(lo) <= CONTROL_PERIOD_MS {
@@ -558,7 +581,7 @@ fn firmware_figures(
             "max_instructions_per_tick": max_insn, "macs_per_tick": macs_tick,
             "instructions_per_mac": insn_tick / macs_tick, "checksum": r["checksum"],
             "mean_tick_cycles": [mean_lo, mean_hi], "max_tick_cycles": [lo, hi],
-            "max_tick_ms_168mhz": [ms(lo), ms(hi)], "meets_50ms_period": meets,
+            "max_tick_ms": [ms(lo), ms(hi)], "clock_hz": clock_hz, "meets_50ms_period": meets,
             "mean_lag_ticks": mean_lag, "max_lag_ticks": num(&r, "max_lag")?,
             "budget_dropped": num(&r, "dropped")?,
         }));
@@ -588,6 +611,8 @@ fn firmware_figures(
     );
     Ok(json!({
         "features": features,
+        "machine": machine,
+        "clock_hz": clock_hz,
         "instructions_per_systick_count": insns_per_count,
         "rows": rows,
         "profile": parts,
