@@ -743,9 +743,8 @@ fn main() {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }
         Command::Bench { reps, json, reference_only, tape_only, starts, model, .. } => {
-            host_train::bench::run(reps.max(1), reference_only, tape_only, starts, model)
-                .map_err(TrainError::from)
-                .and_then(|rows| {
+            host_train::bench::run(reps.max(1), reference_only, tape_only, starts, model).and_then(
+                |rows| {
                     print!("{}", host_train::bench::text(&rows));
                     if let Some(p) = json {
                         let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
@@ -754,7 +753,8 @@ fn main() {
                         println!("wrote {}", p.display());
                     }
                     Ok(())
-                })
+                },
+            )
         }
     };
     if let Err(e) = result {

@@ -427,3 +427,17 @@ fn dv3_learner_resumes_exactly_and_logs_its_diagnostics() {
     assert_eq!(o.status.code(), Some(2));
     assert!(err(&o).contains("--head-layers 0 is out of range"), "{}", err(&o));
 }
+
+/// `bench --starts` out of its range is refused with one line and exit code 2 (0 used to
+/// panic with an index out of bounds; 100,000,000 was clamped without a word).
+#[test]
+fn bench_refuses_start_counts_out_of_range() {
+    let dir = tempfile::tempdir().unwrap();
+    for starts in ["0", "1025", "100000000"] {
+        let o = ht(&["bench", "--model", "large", "--tape-only", "--starts", starts], dir.path());
+        assert_eq!(o.status.code(), Some(2), "--starts {starts}: {}", err(&o));
+        let e = err(&o);
+        assert!(e.contains(&format!("--starts {starts}")) && e.contains("1 to 1024"), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+    }
+}
