@@ -35,6 +35,13 @@ pub fn rename(from: &Path, to: &Path) -> std::io::Result<()> {
             "exists and is not a regular file: refusing to replace it",
         ));
     }
+    // No output replaces a file this process read ([`crate::inputs`]).
+    if crate::inputs::is_input(to) {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            crate::inputs::OVER_AN_INPUT,
+        ));
+    }
     std::fs::rename(from, to)
 }
 
@@ -92,8 +99,10 @@ pub fn temporary_for(path: &Path) -> PathBuf {
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, then a rename, so a crash
-/// never leaves a half-written output.
+/// never leaves a half-written output. Refused when `path` is a file the process read as an
+/// input ([`crate::inputs`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SimError> {
+    crate::inputs::check_output(path)?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
     let tmp = temporary_for(path);
@@ -175,6 +184,13 @@ pub fn check_owned(target: &Path, owned: &[&str]) -> Result<(), SimError> {
         let name = e.file_name().to_string_lossy().into_owned();
         let ours =
             owned.contains(&name.as_str()) || name.starts_with('.') && name.ends_with(".tmp");
+        if ours && crate::inputs::is_input(&e.path()) {
+            return Err(SimError::OutputRefused(format!(
+                "{}: {}",
+                e.path().display(),
+                crate::inputs::OVER_AN_INPUT
+            )));
+        }
         if !ours {
             return Err(SimError::OutputRefused(format!(
                 "{}: holds `{name}`, which this command did not write; the output folder is replaced as a whole, so pick an empty or new --out",

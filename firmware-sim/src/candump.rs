@@ -226,7 +226,7 @@ pub fn frames_of<R: std::io::BufRead>(
 
 /// Reads a whole log file (tests and small logs; `replay` streams with [`frames_of`]).
 pub fn read_log(path: &Path) -> Result<Vec<DumpFrame>, SimError> {
-    let file = std::fs::File::open(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+    let file = crate::inputs::open(path)?;
     frames_of(std::io::BufReader::new(file), path).map(|r| r.map(|(_, f)| f)).collect()
 }
 

@@ -22,7 +22,9 @@
 //!   draw their text in [`font`];
 //!   [`bench`]: the simulator's throughput figures.
 //! - [`error`]: one error type with one-line, actionable messages; [`atomic`]: crash-safe
-//!   file and folder replacement (shared with host-train).
+//!   file and folder replacement (shared with host-train); [`inputs`]: reading the files a
+//!   command is given (regular files only, and no output replaces one);
+//!   [`printable`]: file text escaped for the terminal.
 #![deny(missing_docs)]
 
 pub mod agent;
@@ -36,9 +38,11 @@ pub mod controller;
 pub mod delay;
 pub mod error;
 pub mod font;
+pub mod inputs;
 pub mod models;
 pub mod plant;
 pub mod plot;
+pub mod printable;
 pub mod replay;
 pub mod rng;
 pub mod rollout;

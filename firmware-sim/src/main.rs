@@ -572,17 +572,8 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         emission,
                     );
                     let emission = cfg.emission;
-                    if !path.is_file() {
-                        let e = std::fs::metadata(path).err().unwrap_or_else(|| {
-                            std::io::Error::new(
-                                std::io::ErrorKind::InvalidInput,
-                                "not a regular file",
-                            )
-                        });
-                        return Err(SimError::Io(path.clone(), e));
-                    }
-                    let file =
-                        std::fs::File::open(path).map_err(|e| SimError::Io(path.clone(), e))?;
+                    // A regular file only (a FIFO, directory or device is refused).
+                    let file = firmware_sim::inputs::open(path)?;
                     let frames =
                         firmware_sim::candump::frames_of(std::io::BufReader::new(file), path);
                     let decoder = firmware_sim::candump::Decoder::new(
@@ -670,7 +661,8 @@ fn main() {
     unsafe { mujoco_rs::prelude::install_logging_hook() };
     firmware_sim::error::install_error_logger("firmware-sim");
     if let Err(e) = run(cli) {
-        eprintln!("firmware-sim: error: {e}");
+        // One line, whatever the message quotes from the input (control characters escaped).
+        eprintln!("firmware-sim: error: {}", firmware_sim::printable::escaped(&e.to_string()));
         std::process::exit(2);
     }
 }

@@ -236,7 +236,7 @@ pub const MAX_BLOB_BYTES: u64 = 64 << 20;
 pub fn read_blob_file(path: &std::path::Path) -> Result<Vec<u8>, SimError> {
     use std::io::Read;
     let io = |e| SimError::Io(path.to_path_buf(), e);
-    let file = std::fs::File::open(path).map_err(io)?;
+    let file = crate::inputs::open(path)?;
     let too_big = || {
         SimError::BadFile(format!(
             "{}: larger than {} MiB, not a weight blob",

@@ -100,8 +100,7 @@ impl WindowVisitor for Replay<'_> {
         let source: Box<dyn Iterator<Item = Result<LogTick, SimError>>> = match self.decoded {
             Some(ticks) => ticks,
             None => {
-                let file = std::fs::File::open(self.log)
-                    .map_err(|e| SimError::Io(self.log.to_path_buf(), e))?;
+                let file = crate::inputs::open(self.log)?;
                 let log = self.log;
                 let mut expected = 0u64;
                 Box::new(
@@ -220,11 +219,10 @@ fn run_ticks<'a>(
             "replay feeds frames to the delay filter; this blob takes stacked frames (method stack): run it with `firmware-sim run --agent stack`".into(),
         ));
     }
-    if decoded.is_none() && !log_path.is_file() {
-        let e = std::fs::metadata(log_path).err().unwrap_or_else(|| {
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a regular file")
-        });
-        return Err(SimError::Io(log_path.to_path_buf(), e));
+    if decoded.is_none() {
+        // A regular file only (a FIFO, directory or device is refused), checked before the
+        // output is created.
+        drop(crate::inputs::open(log_path)?);
     }
     let dir = out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;

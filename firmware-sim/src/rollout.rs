@@ -17,7 +17,7 @@ pub struct StateFile {
 
 /// Reads a state JSON file.
 pub fn read_state(path: &Path) -> Result<StateFile, SimError> {
-    let text = std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+    let text = crate::inputs::read_to_string(path)?;
     let state: StateFile = serde_json::from_str(&text).map_err(|e| {
         SimError::BadFile(format!(
             "{}: not a {{\"qpos\": [...], \"qvel\": [...]}} state: {e}",
@@ -42,7 +42,7 @@ pub const MAX_STATE: f64 = 1e6;
 
 /// Reads an actions CSV: one row per step, comma-separated, no header.
 pub fn read_actions(path: &Path, act_dim: usize) -> Result<Vec<Vec<f64>>, SimError> {
-    let text = std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+    let text = crate::inputs::read_to_string(path)?;
     let mut rows = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {

@@ -254,9 +254,13 @@ pub fn summary_text(s: &RunSummary) -> String {
     let label = if s.model.random_init {
         "RANDOM WEIGHTS (not trained: a deterministic random-init blob)".to_string()
     } else {
+        // The blob's own strings: escaped, a blob may hold anything.
+        use crate::printable::escaped;
         format!(
             "trained: method {}, task {}, delay {}",
-            s.model.method, s.model.task, s.model.delay
+            escaped(&s.model.method),
+            escaped(&s.model.task),
+            escaped(&s.model.delay)
         )
     };
     out.push_str(&format!("model      {label}, crc {}\n", s.model.crc));

@@ -173,3 +173,64 @@ fn outputs_never_overwrite_inputs_or_non_files() {
         assert_eq!(std::fs::read(d.join("run/summary.json")).unwrap(), summary);
     }
 }
+
+fn mkfifo(p: &Path) {
+    let st = Command::new("mkfifo").arg(p).status().expect("mkfifo (coreutils)");
+    assert!(st.success());
+}
+
+/// The general rule behind the named cases: no output replaces any file the command read,
+/// the implicit ones included (the map beside a DBC), under any name (a hard link too), and
+/// the input is left as it was.
+#[test]
+fn no_output_replaces_an_implicit_input_or_a_link_to_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let _ = logged_run(d);
+    // The network copied here, so its map (read from beside it) can be an output path.
+    let src = root().join("firmware-sim/networks");
+    std::fs::copy(src.join("vehicle.dbc"), d.join("vehicle.dbc")).unwrap();
+    std::fs::copy(src.join("vehicle.map.toml"), d.join("vehicle.map.toml")).unwrap();
+    std::fs::hard_link(d.join("vehicle.map.toml"), d.join("map-link.toml")).unwrap();
+    let map = std::fs::read(d.join("vehicle.map.toml")).unwrap();
+    for out in ["vehicle.map.toml", "map-link.toml"] {
+        let o = replay(d, "vehicle.dbc", "bus.log", out, &[]);
+        assert_eq!(o.status.code(), Some(2), "replay --out {out}: {}", stderr(&o));
+        assert!(stderr(&o).contains("command reads"), "{out}: {}", stderr(&o));
+        assert_eq!(std::fs::read(d.join("vehicle.map.toml")).unwrap(), map, "{out}");
+    }
+    // bus --json over the map read beside the DBC.
+    let o = sim(&["bus", "--dbc", "vehicle.dbc", "--seconds", "1", "--json", "map-link.toml"], d);
+    assert_eq!(o.status.code(), Some(2), "bus --json: {}", stderr(&o));
+    assert!(stderr(&o).contains("command reads"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(d.join("vehicle.map.toml")).unwrap(), map);
+}
+
+/// A FIFO with no writer where a file is read is refused at once, naming the path and what
+/// it is (it used to block `open` forever).
+#[test]
+fn a_fifo_is_refused_where_a_file_is_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    mkfifo(&d.join("pipe"));
+    let src = root().join("firmware-sim/networks");
+    std::fs::copy(src.join("vehicle.dbc"), d.join("vehicle.dbc")).unwrap();
+    std::fs::copy(src.join("vehicle.map.toml"), d.join("vehicle.map.toml")).unwrap();
+    let cases: Vec<Vec<&str>> = vec![
+        vec!["run", "--model", "pipe", "--episodes", "1"],
+        vec!["run", "--delay", "can:pipe.toml", "--episodes", "1"],
+        vec!["bus", "--dbc", "pipe", "--seconds", "1"],
+        vec!["replay", "--candump", "pipe", "--dbc", "vehicle.dbc", "--out", "o.jsonl"],
+        vec!["rollout", "--task", "half-cheetah", "--state", "pipe", "--actions", "pipe"],
+    ];
+    std::fs::rename(d.join("pipe"), d.join("pipe.toml")).unwrap();
+    mkfifo(&d.join("pipe"));
+    for args in cases {
+        let start = std::time::Instant::now();
+        let o = sim(&args, d);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(e.contains("FIFO") && e.contains("pipe"), "{args:?}: {e}");
+        assert!(start.elapsed() < std::time::Duration::from_secs(60), "{args:?} took long");
+    }
+}

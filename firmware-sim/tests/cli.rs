@@ -209,7 +209,7 @@ fn bad_input_gives_one_line_and_exit_code_2() {
     // Hardening: every class of bad input refused up front, one line, exit 2.
     let table: &[(&[&str], &str)] = &[
         (&["run", "--episodes", "0"], "--episodes 0"),
-        (&["run", "--model", "/dev/zero"], "larger than 64 MiB"),
+        (&["run", "--model", "/dev/zero"], "is a character device, not a regular file"),
         (&["run", "--out", "busy", "--episodes", "1"], "notes.txt"),
         (&["run", "--delay", "can:125k:load=0.8:load=0.1"], "`load` given twice"),
         (&["run", "--delay", "can:dup.toml"], "both use id 0x101"),
@@ -528,4 +528,56 @@ fn output_folder_is_replaced_as_a_unit() {
     assert!(summary.contains("\"seed\": 3"), "{summary}");
     assert!(dir.path().join(".mine.tmp").exists(), "another program's temporary is kept");
     assert!(!dir.path().join(".sim-out.1.2.tmp").exists(), "a stale stage is cleaned");
+}
+
+/// The default random blob's weights under another provenance (strings a file may carry).
+fn blob_with_provenance(task: &str, method: &str, delay: &str, commit: &str) -> Vec<u8> {
+    use filter_core::blob::{Provenance, TENSOR_NAMES};
+    use filter_core::writer::{TensorSource, write_blob};
+    let base = default_blob(17, 6);
+    let w = filter_core::Weights::parse(&base).unwrap();
+    let tensors: Vec<_> = (0..TENSOR_NAMES.len()).map(|i| w.tensor(i)).collect();
+    let values: Vec<Box<dyn Fn(usize) -> f32>> =
+        tensors.iter().map(|t| Box::new(move |i| t.get(i)) as Box<dyn Fn(usize) -> f32>).collect();
+    let sources: Vec<TensorSource<'_>> = TENSOR_NAMES
+        .iter()
+        .zip(&tensors)
+        .zip(&values)
+        .filter(|((_, t), _)| t.rows() > 0)
+        .map(|((name, t), v)| TensorSource {
+            name,
+            rows: t.rows() as u32,
+            cols: t.cols() as u32,
+            values: v.as_ref(),
+        })
+        .collect();
+    let p = Provenance { task, delay, method, seed: 1, commit, env_steps: 10, random_init: false };
+    let mut out = vec![0u8; base.len() + 4096];
+    let n = write_blob(&mut out, w.dims, p, &sources).unwrap();
+    out.truncate(n);
+    out
+}
+
+/// A blob's provenance strings with ESC sequences and newlines reach the terminal escaped:
+/// `run` prints no control character of theirs and no forged line, and an error quoting
+/// them stays one line.
+#[test]
+fn control_characters_from_a_blob_are_escaped() {
+    let dir = tempfile::tempdir().unwrap();
+    let evil = blob_with_provenance("half-cheetah", "da\x1b[2J\nFORGED line", "u\x1b]0;t\x07", "c");
+    std::fs::write(dir.path().join("evil.blob"), &evil).unwrap();
+    let o = sim(&["run", "--model", "evil.blob", "--episodes", "1", "--out", "o"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(!out.contains('\x1b') && !out.contains('\x07'), "{out:?}");
+    assert!(!out.lines().any(|l| l.starts_with("FORGED")), "{out}");
+    assert!(out.contains("da\\u{1b}[2J\\nFORGED line"), "{out}");
+    // A task mismatch quotes the blob's task in the error: one line, escaped.
+    let other = blob_with_provenance("hop\x1b[31mper\nX", "da", "none", "c");
+    std::fs::write(dir.path().join("other.blob"), &other).unwrap();
+    let o = sim(&["run", "--model", "other.blob", "--episodes", "1", "--out", "o2"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert_eq!(e.lines().count(), 1, "{e:?}");
+    assert!(!e.contains('\x1b') && e.contains("hop\\u{1b}[31mper\\nX"), "{e:?}");
 }

@@ -109,9 +109,10 @@ impl Trainer {
 
     /// Loads the latest checkpoint of `dir`; `steps` may extend the run.
     pub fn load(dir: &Path, steps: Option<u64>) -> Result<Trainer> {
-        let name = std::fs::read_to_string(dir.join("latest")).map_err(|e| {
-            TrainError::BadRun(format!("{}: no checkpoint to resume ({e})", dir.display()))
-        })?;
+        let name =
+            firmware_sim::inputs::read_state_to_string(&dir.join("latest")).map_err(|e| {
+                TrainError::BadRun(format!("{}: no checkpoint to resume ({e})", dir.display()))
+            })?;
         let ck = dir.join(name.trim());
         if !ck.join("replay.json").is_file() {
             return Err(TrainError::BadRun(format!(
@@ -121,7 +122,7 @@ impl Trainer {
             )));
         }
         let state: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(ck.join("state.json")).map_err(TrainError::io)?,
+            &firmware_sim::inputs::read_state_to_string(&ck.join("state.json"))?,
         )
         .map_err(TrainError::bad_run)?;
         let mut cfg: TrainConfig =
@@ -141,7 +142,7 @@ impl Trainer {
         }
         let shapes: Vec<Vec<usize>> =
             serde_json::from_value(state["shapes"].clone()).map_err(TrainError::bad_run)?;
-        let bytes = std::fs::read(ck.join("tensors.bin")).map_err(TrainError::io)?;
+        let bytes = firmware_sim::inputs::read_state(&ck.join("tensors.bin"))?;
         let mut at = 0;
         let mut tensors = Vec::new();
         for s in &shapes {
@@ -186,10 +187,29 @@ impl Trainer {
         t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
         t.metrics =
             serde_json::from_value(state["metrics"].clone()).map_err(TrainError::bad_run)?;
-        t.replay = serde_json::from_str(
-            &std::fs::read_to_string(ck.join("replay.json")).map_err(TrainError::io)?,
-        )
+        t.replay = serde_json::from_str(&firmware_sim::inputs::read_state_to_string(
+            &ck.join("replay.json"),
+        )?)
         .map_err(TrainError::bad_run)?;
         Ok(t)
+    }
+}
+
+/// Remembers every file of the run folder `dir` and of its checkpoint folders as inputs
+/// ([`firmware_sim::inputs::remember`]), so that a command reading the run (`export`) does
+/// not write its output over one of them.
+pub fn remember_as_inputs(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            for f in std::fs::read_dir(&p).into_iter().flatten().flatten() {
+                firmware_sim::inputs::remember(&f.path());
+            }
+        } else {
+            firmware_sim::inputs::remember(&p);
+        }
     }
 }

@@ -22,8 +22,8 @@ pub struct Curve {
 pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve> {
     let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.jsonl");
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| TrainError::BadRun(format!("{}: {e} (not a run folder?)", path.display())))?;
+    let text = firmware_sim::inputs::read_to_string(&path)
+        .map_err(|e| TrainError::BadRun(format!("{e} (not a run folder?)")))?;
     let mut rows = Vec::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let m: Metrics = serde_json::from_str(line)
@@ -47,8 +47,8 @@ pub fn read_curve(arg: &str, until: Option<u64>) -> Result<Curve> {
 pub fn read_metric(arg: &str, metric: &str, until: Option<u64>) -> Result<Curve> {
     let (name, dir) = name_and_dir(arg);
     let path = dir.join("metrics.csv");
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| TrainError::BadRun(format!("{}: {e} (not a run folder?)", path.display())))?;
+    let text = firmware_sim::inputs::read_to_string(&path)
+        .map_err(|e| TrainError::BadRun(format!("{e} (not a run folder?)")))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |c: &str| header.iter().position(|h| *h == c);

@@ -99,7 +99,8 @@ enum Command {
 }
 
 fn fail(msg: impl std::fmt::Display) -> ! {
-    eprintln!("host-train: error: {msg}");
+    // One line, whatever the message quotes from the input (control characters escaped).
+    eprintln!("host-train: error: {}", firmware_sim::printable::escaped(&msg.to_string()));
     std::process::exit(2)
 }
 
@@ -359,29 +360,30 @@ fn sweep(a: SweepArgs) -> Result<()> {
 #[derive(clap::Args)]
 struct TrainArgs {
     /// Task (as firmware-sim: half-cheetah, hopper, ..., -pos variants).
-    #[arg(long, default_value = "half-cheetah")]
+    #[arg(long, default_value = "half-cheetah", conflicts_with = "resume")]
     task: String,
     /// Delay model of the delayed task (firmware-sim's specs).
-    #[arg(long, default_value = "uniform:0:10")]
+    #[arg(long, default_value = "uniform:0:10", conflicts_with = "resume")]
     delay: String,
     /// Method: da (delay-aware), undelayed, memoryless, stack (last D + 1 frames + received
     /// flags as the input), wait, da-inference (trained undelayed, run with the filter).
-    #[arg(long, value_enum, default_value_t = Method::Da)]
+    #[arg(long, value_enum, default_value_t = Method::Da, conflicts_with = "resume")]
     method: Method,
     /// Environment steps (default 100000; with --resume, the run's own unless given).
     #[arg(long)]
     steps: Option<u64>,
     /// Seed: same seed, same run.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
     seed: u64,
     /// Run folder.
-    #[arg(long, default_value = "runs/default")]
+    #[arg(long, default_value = "runs/default", conflicts_with = "resume")]
     out: PathBuf,
     /// A few hundred steps with tiny batches (tests, smoke runs).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     quick: bool,
     /// Continue the run in this folder from its latest checkpoint (same result as an
-    /// uninterrupted run); --steps may extend it, other options are taken from the run.
+    /// uninterrupted run); --steps may extend it and --qat, --threads, --quiet apply; every
+    /// other option is the run's own, and giving one is refused (it would be ignored).
     #[arg(long)]
     resume: Option<PathBuf>,
     /// Threads (1 to 64): with 2 an update runs its world-model backward pass beside the
@@ -406,47 +408,47 @@ struct TrainArgs {
 #[derive(clap::Args)]
 struct Overrides {
     /// Max delay D of the filter (ticks).
-    #[arg(long = "max-delay")]
+    #[arg(long = "max-delay", conflicts_with = "resume")]
     max_delay: Option<u32>,
     /// Sequences per batch (default 16; quick 4).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     batch: Option<usize>,
     /// Sequence length (default 64; quick 16).
-    #[arg(long = "seq-len")]
+    #[arg(long = "seq-len", conflicts_with = "resume")]
     seq_len: Option<usize>,
     /// One update per this many environment steps (default 8). See --train-ratio.
-    #[arg(long = "train-every", conflicts_with = "train_ratio")]
+    #[arg(long = "train-every", conflicts_with_all = ["train_ratio", "resume"])]
     train_every: Option<u64>,
     /// Replay ratio: replayed steps (batch x seq-len per update) per environment step,
     /// DreamerV3's `train_ratio`; sets --train-every to batch x seq-len / ratio (default 128).
-    #[arg(long = "train-ratio")]
+    #[arg(long = "train-ratio", conflicts_with = "resume")]
     train_ratio: Option<u64>,
     /// Imagination starts per update, drawn from the replayed beliefs (default 256).
-    #[arg(long = "imag-starts")]
+    #[arg(long = "imag-starts", conflicts_with = "resume")]
     imag_starts: Option<usize>,
     /// Evaluate every this many environment steps (default 5000).
-    #[arg(long = "eval-every")]
+    #[arg(long = "eval-every", conflicts_with = "resume")]
     eval_every: Option<u64>,
     /// Model size: reference (device-sized, the default), large (deter 256, 16 x 16, hidden
     /// 192: the larger device model, which fits the microcontroller as int8) or 256-unit
     /// (does not fit it). large and 256-unit: HalfCheetah and Walker2d.
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     model: Option<host_train::train::ModelSize>,
     /// Actor gradient: backprop (the default: through the imagined dynamics, DreamerV3's
     /// choice for continuous actions) or reinforce (about 0.75x the update time).
-    #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"])]
+    #[arg(long = "actor-grad", value_parser = ["backprop", "reinforce"], conflicts_with = "resume")]
     actor_grad: Option<String>,
     /// Learner settings preset: legacy (the default), dv3 (DreamerV3's critic and actor,
     /// 2 x 128-unit training-only heads), dv3-lr (dv3 with DreamerV3's learning rates), or one
     /// group of dv3's changes on legacy: heads, critic, actor. README: "Learner settings".
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "resume")]
     learner: Option<host_train::train::LearnerPreset>,
     /// Units of each hidden layer of the training-only heads (reward, continuation, critic;
     /// 0 = the model's hidden width). Not in the blob: the device cost does not change.
-    #[arg(long = "head-units")]
+    #[arg(long = "head-units", conflicts_with = "resume")]
     head_units: Option<usize>,
     /// Hidden layers of the training-only heads (1 to 4).
-    #[arg(long = "head-layers")]
+    #[arg(long = "head-layers", conflicts_with = "resume")]
     head_layers: Option<usize>,
 }
 
@@ -520,6 +522,17 @@ fn train(a: TrainArgs) -> Result<()> {
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             cfg.qat_from = qat.then_some(0);
             cfg.check()?;
+            // A folder that holds a run (its pointer or its blob) is that run's: training
+            // from scratch there would replace its model.blob and metrics.
+            if let Some(f) =
+                ["latest", "model.blob", "metrics.jsonl"].into_iter().find(|f| out.join(f).exists())
+            {
+                return Err(TrainError::BadSetting(format!(
+                    "{}: holds a run already ({f}); continue it with --resume {}, or train into another --out",
+                    out.display(),
+                    out.display()
+                )));
+            }
             writable(&out)?;
             host_train::checkpoint::clean_run_dir(&out);
             (Trainer::new(cfg)?, out)
@@ -584,6 +597,8 @@ fn export(
     let (f32_blob, source) = match (run, blob) {
         (Some(run), _) => {
             let t = Trainer::load(&run, None)?;
+            // The run's pointer and checkpoint files are this command's inputs too.
+            host_train::checkpoint::remember_as_inputs(&run);
             (t.blob(&commit())?, format!("{} env steps", t.env_steps))
         }
         (None, Some(b)) => {
@@ -639,13 +654,15 @@ fn inspect(path: &Path) -> Result<()> {
         d.obs, d.act, d.deter, d.groups, d.classes, d.hidden
     );
     let p = w.provenance;
+    // The blob's own strings: escaped, a blob may hold anything.
+    use firmware_sim::printable::escaped;
     println!(
         "provenance task {}, delay {}, method {}, seed {}, commit {}, env steps {}{}",
-        p.task,
-        p.delay,
-        p.method,
+        escaped(p.task),
+        escaped(p.delay),
+        escaped(p.method),
         p.seed,
-        p.commit,
+        escaped(p.commit),
         p.env_steps,
         if p.random_init { ", RANDOM WEIGHTS (not trained)" } else { "" }
     );
@@ -657,7 +674,7 @@ fn inspect(path: &Path) -> Result<()> {
         None => println!("training   not recorded (random weights, or a format version 1-2 blob)"),
     }
     match w.learner {
-        Some(l) => println!("learner    {l}"),
+        Some(l) => println!("learner    {}", escaped(l)),
         None => println!("learner    not recorded"),
     }
     match w.input {

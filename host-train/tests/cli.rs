@@ -243,8 +243,12 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
         (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
-        (vec!["inspect", "/dev/zero"], "larger than 64 MiB"),
+        (vec!["inspect", "/dev/zero"], "is a character device, not a regular file"),
+        // A regular file past the blob limit (sparse: no disk used) is refused unread.
+        (vec!["inspect", "huge.blob"], "larger than 64 MiB"),
     ] {
+        let huge = std::fs::File::create(dir.path().join("huge.blob")).unwrap();
+        huge.set_len(65 << 20).unwrap();
         let o = ht(&args, dir.path());
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
         let e = err(&o);
@@ -439,5 +443,99 @@ fn bench_refuses_start_counts_out_of_range() {
         let e = err(&o);
         assert!(e.contains(&format!("--starts {starts}")) && e.contains("1 to 1024"), "{e}");
         assert_eq!(e.lines().count(), 1, "{e}");
+    }
+}
+
+/// `train --resume RUN` takes the run's own settings: an option that would be ignored
+/// (`--task`, `--seed`, a learner override) is refused, not ignored.
+#[test]
+fn resume_refuses_options_it_would_ignore() {
+    let dir = tempfile::tempdir().unwrap();
+    for extra in [["--task", "hopper"], ["--seed", "3"], ["--batch", "8"], ["--out", "x"]] {
+        let mut args = vec!["train", "--resume", "r"];
+        args.extend(extra);
+        let o = ht(&args, dir.path());
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", err(&o));
+        let e = err(&o);
+        assert!(e.contains("--resume") && e.contains(extra[0]), "{e}");
+    }
+}
+
+/// `inspect` prints a blob's free-text provenance with its control characters escaped.
+#[test]
+fn inspect_escapes_control_characters_of_a_blob() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut buf = vec![0u8; 1 << 20];
+    let dims = filter_core::dims::reference::dims(17, 6);
+    let n = filter_core::writer::write_random_blob(&mut buf, dims, 0, false, "c\x1b[2J\nFORGED")
+        .unwrap();
+    std::fs::write(dir.path().join("e.blob"), &buf[..n]).unwrap();
+    let o = ht(&["inspect", "e.blob"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(!out.contains('\x1b') && !out.lines().any(|l| l.starts_with("FORGED")), "{out}");
+    assert!(out.contains("c\\u{1b}[2J\\nFORGED"), "{out}");
+}
+
+fn mkfifo(p: &Path) {
+    let st = Command::new("mkfifo").arg(p).status().expect("mkfifo (coreutils)");
+    assert!(st.success());
+}
+
+/// The general rule behind the named cases: no output replaces a file the command read,
+/// the implicit ones included (a run's pointer and checkpoints when `export` reads the run,
+/// a run's metrics when `compare` reads them), and `train` does not start a new run over a
+/// folder that holds one.
+#[test]
+fn no_output_replaces_an_input_of_the_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--out", "r", "--seed", "1"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let r = dir.path().join("r");
+    let latest = std::fs::read_to_string(r.join("latest")).unwrap();
+    let ck = format!("r/{}/state.json", latest.trim());
+    for out in ["r/latest", ck.as_str()] {
+        let before = std::fs::read(dir.path().join(out)).unwrap();
+        let o = ht(&["export", "--run", "r", "--out", out], dir.path());
+        assert_eq!(o.status.code(), Some(2), "export --out {out}: {}", err(&o));
+        assert!(err(&o).contains("command reads"), "{out}: {}", err(&o));
+        assert_eq!(std::fs::read(dir.path().join(out)).unwrap(), before, "{out} changed");
+    }
+    // compare --metric reads metrics.csv; its CSV goes beside --out's PNG.
+    let csv = std::fs::read(r.join("metrics.csv")).unwrap();
+    let o = ht(&["compare", "r", "--metric", "eval_return", "--out", "r/metrics.png"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "compare: {}", err(&o));
+    assert!(err(&o).contains("command reads"), "{}", err(&o));
+    assert_eq!(std::fs::read(r.join("metrics.csv")).unwrap(), csv);
+    // A new run into a folder holding one: refused, its blob untouched.
+    let blob = std::fs::read(r.join("model.blob")).unwrap();
+    let o = ht(&["train", "--quick", "--out", "r", "--seed", "2"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "train over a run: {}", err(&o));
+    assert!(err(&o).contains("holds a run") && err(&o).contains("--resume"), "{}", err(&o));
+    assert_eq!(std::fs::read(r.join("model.blob")).unwrap(), blob);
+}
+
+/// A FIFO with no writer where host-train reads a file (a plan, a blob, a run's pointer, a
+/// compared run's metrics) is refused at once with its path (it used to hang).
+#[test]
+fn a_fifo_is_refused_where_host_train_reads_a_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    mkfifo(&d.join("plan.toml"));
+    mkfifo(&d.join("b.blob"));
+    std::fs::create_dir_all(d.join("run")).unwrap();
+    mkfifo(&d.join("run/latest"));
+    mkfifo(&d.join("run/metrics.jsonl"));
+    let cases: [&[&str]; 5] = [
+        &["sweep", "plan.toml", "--list"],
+        &["export", "--blob", "b.blob", "--out", "x.blob"],
+        &["inspect", "b.blob"],
+        &["train", "--resume", "run"],
+        &["compare", "run", "--out", "c.png"],
+    ];
+    for args in cases {
+        let o = ht(args, d);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
+        assert!(err(&o).contains("FIFO"), "{args:?}: {}", err(&o));
     }
 }

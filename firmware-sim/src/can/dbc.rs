@@ -200,7 +200,7 @@ pub const MAX_MESSAGES: usize = 2048;
 fn read_text(p: &Path) -> Result<String, SimError> {
     use std::io::Read;
     let io = |e| SimError::Io(p.to_path_buf(), e);
-    let file = std::fs::File::open(p).map_err(io)?;
+    let file = crate::inputs::open(p)?;
     let mut bytes = Vec::new();
     // A device such as /dev/zero has no length: read one byte past the limit to tell.
     file.take(MAX_FILE_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;

@@ -96,8 +96,7 @@ pub fn parse(spec: &str) -> Result<CanSpec, PresetError> {
     }
     if spec.ends_with(".toml") {
         let path = Path::new(spec);
-        let text =
-            std::fs::read_to_string(path).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
+        let text = crate::inputs::read_to_string(path)?;
         let cfg: BusConfig = toml::from_str(&text)
             .map_err(|e| SimError::BadBusConfig(format!("{}: {}", path.display(), e.message())))?;
         cfg.validate()?;

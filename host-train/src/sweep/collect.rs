@@ -160,7 +160,7 @@ pub fn check_result(
 
 /// The `(env_steps, eval_return)` points of a run's metrics.csv.
 fn eval_curve(dir: &Path) -> Vec<(f64, f64)> {
-    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else {
+    let Ok(text) = firmware_sim::inputs::read_to_string(&dir.join("metrics.csv")) else {
         return Vec::new();
     };
     let mut lines = text.lines();

@@ -464,9 +464,8 @@ pub fn agent_for(method: Method) -> Agent {
 impl Grid {
     /// Reads and expands a plan file.
     pub fn load(path: &Path) -> Result<Grid> {
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            TrainError::Io(format!("{}: cannot read the plan: {e}", path.display()))
-        })?;
+        let text = firmware_sim::inputs::read_to_string(path)
+            .map_err(|e| TrainError::Io(format!("cannot read the plan: {e}")))?;
         Grid::parse(&text).map_err(|e| TrainError::BadPlan(format!("{}: {e}", path.display())))
     }
 
