@@ -251,6 +251,7 @@ fn sweep(a: SweepArgs) -> Result<()> {
         return Ok(());
     }
     if a.slurm {
+        slurm::check_output_dir(&abs(&out)?)?;
         writable(&out)?;
         std::fs::create_dir_all(out.join("slurm")).map_err(TrainError::io)?;
         let exe = std::env::current_exe().map_err(TrainError::io)?;

@@ -228,6 +228,20 @@ fn bad_plans_and_arguments_fail_with_one_line() {
     assert_eq!(o.status.code(), Some(2), "{o:?}");
     assert!(String::from_utf8_lossy(&o.stderr).contains("time"), "{o:?}");
     assert!(!d.join("s/sweep.sbatch").exists());
+    // The sweep folder from the command line reaches `#SBATCH --output=` unquoted: a path
+    // that would end the value early, use Slurm's `%` patterns or add a line is refused, and
+    // nothing is written.
+    for out in ["s p", "s\n#SBATCH --wrap=rm", "s%A", "s'q", "s#c"] {
+        let o = ht(&["sweep", "plan.toml", "--slurm", "--out", out], d);
+        assert_eq!(o.status.code(), Some(2), "{out:?}: {o:?}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("#SBATCH --output") && e.lines().count() == 1, "{out:?}: {e}");
+        assert!(!d.join(out).exists(), "{out:?} was created");
+    }
+    // A plain path still works.
+    let o = ht(&["sweep", "plan.toml", "--slurm", "--out", "plain-dir"], d);
+    assert!(o.status.success(), "{o:?}");
+    assert!(d.join("plain-dir/sweep.sbatch").exists());
 }
 
 /// A single-node Slurm cluster in a temporary folder, stopped on drop.

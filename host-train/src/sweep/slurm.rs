@@ -13,6 +13,27 @@ fn sh(s: &str) -> String {
     format!("'{}'", s.replace('\'', "'\\''"))
 }
 
+/// Refuses a sweep folder whose path cannot stand in the script's `#SBATCH --output=` line as
+/// it is: Slurm reads that line itself (no shell quoting applies), so whitespace would end the
+/// value, a quote or `#` would be read as such, `%` is Slurm's filename pattern (`%A`, `%j`),
+/// and a newline would add a line of its own to the script.
+pub fn check_output_dir(out: &Path) -> crate::error::Result<()> {
+    let text = out.to_string_lossy();
+    let bad = text.chars().find(|c| {
+        c.is_whitespace()
+            || c.is_control()
+            || matches!(c, '\'' | '"' | '#' | '%' | '\\' | '$' | '`')
+    });
+    match bad {
+        None => Ok(()),
+        Some(c) => Err(crate::error::TrainError::BadSetting(format!(
+            "--out {:?}: the sweep folder's path goes into the script's #SBATCH --output line, which Slurm reads without shell quoting; it may not hold {} (whitespace, quotes, `#`, `%`, `\\`, `$`, backquotes and control characters are refused); pick a plain path",
+            text.chars().take(200).collect::<String>(),
+            c.escape_debug()
+        ))),
+    }
+}
+
 /// The job-array script for `grid`, run by `exe` on `plan` into the sweep folder `out`
 /// (all three absolute: the tasks start in Slurm's working directory).
 pub fn script(grid: &Grid, exe: &Path, plan: &Path, out: &Path, quick: bool) -> String {
