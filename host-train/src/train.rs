@@ -260,7 +260,7 @@ pub struct TrainConfig {
     pub ac_lr: f64,
     /// Evaluate every this many environment steps.
     pub eval_every: u64,
-    /// Evaluation episodes.
+    /// Evaluation episodes during training (default 10; quick runs 1).
     pub eval_episodes: usize,
     /// Episode time limit override (quick runs), ticks.
     pub time_limit: Option<usize>,
@@ -435,7 +435,10 @@ impl TrainConfig {
             wm_lr: 3e-4,
             ac_lr: 8e-5,
             eval_every: 5_000,
-            eval_episodes: 3,
+            // 10: with 3 a fixed policy's mean swung by about +-650 on the reference model,
+            // most of the "swings" seen in learning curves. Evaluation draws from its own seed
+            // (`evaluate`), so the training itself does not change with this number.
+            eval_episodes: 10,
             time_limit: None,
             checkpoint_every: 5,
             // DreamerV3's estimator for continuous actions.
@@ -1043,5 +1046,15 @@ mod tests {
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
             assert!(e.to_string().contains(want), "{want}: {e}");
         }
+    }
+
+    /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a
+    /// quick run; the number does not change the training's random draws.
+    #[test]
+    fn training_evaluates_ten_episodes_by_default() {
+        let full = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 100_000, 0, false);
+        assert_eq!(full.eval_episodes, 10);
+        let quick = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true);
+        assert_eq!(quick.eval_episodes, 1);
     }
 }

@@ -476,3 +476,47 @@ fn every_committed_plan_loads_and_names_its_runs() {
     }
     assert!(n >= 5, "{n} plans in {}", plans.display());
 }
+
+/// Before it starts, the pool says what is left and, once runs of the sweep have finished, how
+/// long the rest takes at their speed; stopped by SIGINT it stops its workers and prints each
+/// unfinished run's resume command (exit code 130).
+#[test]
+fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let first = ok(ht(&["sweep", "plan.toml", "--out", "i", "--run", RUNS[0], "--quick"], d));
+    let _ = first;
+    let pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
+        .args(["sweep", "plan.toml", "--out", "i", "--jobs", "1", "--quick", "--quiet"])
+        .current_dir(d)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until a run other than the finished one has moved.
+    let moving = |id: &&str| d.join("i/runs").join(id).join("progress").exists();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !RUNS[1..].iter().any(moving) {
+        assert!(Instant::now() < deadline, "no run started");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // SAFETY: kill with a child's pid and a signal number; no memory involved.
+    assert_eq!(unsafe { libc::kill(pool.id() as i32, libc::SIGINT) }, 0);
+    let o = pool.wait_with_output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(130), "{out}");
+    assert!(
+        out.contains("5 runs to run or resume")
+            && out.contains("at the speed of this sweep's finished runs"),
+        "{out}"
+    );
+    assert!(out.contains("interrupted: 5 runs not finished"), "{out}");
+    // The pool names the plan and the sweep folder by their absolute paths.
+    let (plan, sweep) = (d.join("plan.toml"), d.join("i"));
+    let prefix = format!("host-train sweep {} --out {}", plan.display(), sweep.display());
+    for id in &RUNS[1..] {
+        let cmd = format!("resume it with: {prefix} --run {id} --quick");
+        assert!(out.lines().any(|l| l.contains(id) && l.ends_with(&cmd)), "{id}: {out}");
+    }
+    assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 --quick")), "{out}");
+}

@@ -59,7 +59,61 @@ struct Worker {
 
 fn hms(secs: f64) -> String {
     let s = secs.max(0.0) as u64;
+    if s < 60 {
+        return format!("{s}s");
+    }
     format!("{}h{:02}m", s / 3600, (s / 60) % 60)
+}
+
+/// Set by SIGINT or SIGTERM while a pool runs (see [`run_pool`]).
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_interrupt(_: libc::c_int) {
+    // Only an atomic store: async-signal-safe.
+    INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Exit code of a pool stopped by SIGINT or SIGTERM (128 + SIGINT, as shells report it).
+pub const INTERRUPTED_EXIT: i32 = 130;
+
+/// What the pool says before it starts: how much is left and, at the speed this sweep's
+/// finished runs trained at (their recorded training seconds), how long that takes.
+fn start_estimate(
+    grid: &Grid,
+    sweep: &Path,
+    opts: &RunOptions,
+    steps: u64,
+    left: u64,
+    jobs: usize,
+    runs: usize,
+) -> String {
+    let (mut secs, mut done_steps) = (0.0, 0u64);
+    for r in &grid.runs {
+        if let Ok(Some(res)) = RunResult::read(&run_dir(sweep, &r.id))
+            && res.quick == opts.quick
+            && res.train_seconds > 0.0
+        {
+            secs += res.train_seconds;
+            done_steps += res.env_steps;
+        }
+    }
+    let head = format!("{runs} runs to run or resume, {left} env steps left ({steps} per run)");
+    if runs == 0 {
+        return format!("{head}: nothing to do");
+    }
+    if done_steps == 0 {
+        return format!(
+            "{head}; no run of this sweep has finished yet, so there is no measured speed: the progress line estimates the time left once runs move"
+        );
+    }
+    let per_step = secs / done_steps as f64;
+    let workers = jobs.min(runs).max(1) as f64;
+    format!(
+        "{head}; at the speed of this sweep's finished runs ({} per {steps} env steps, one worker each) that is about {} with {} workers",
+        hms(per_step * steps as f64),
+        hms(per_step * left as f64 / workers),
+        workers as usize
+    )
 }
 
 /// Runs the unfinished runs of `grid` in `sweep` with `jobs` workers of `threads` threads.
@@ -106,6 +160,14 @@ pub fn run_pool(
         }
     };
     let at_start: u64 = grid.runs.iter().map(|r| reached(&r.id)).sum();
+    // Ctrl-C or a scheduler's SIGTERM: stop the workers (each resumes from its last
+    // checkpoint) and say how to continue, instead of dying without a word.
+    // SAFETY: installs a handler that only stores to an atomic; no other thread handles these.
+    unsafe {
+        libc::signal(libc::SIGINT, on_interrupt as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_interrupt as *const () as libc::sighandler_t);
+    }
+    say(start_estimate(grid, sweep, opts, steps, total - at_start.min(total), jobs, queue.len()));
     let mut running: Vec<Worker> = Vec::new();
     loop {
         while running.len() < jobs
@@ -144,6 +206,30 @@ pub fn run_pool(
         }
         if running.is_empty() {
             break;
+        }
+        if INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst) {
+            bar.finish_and_clear();
+            for w in &mut running {
+                let _ = w.child.kill();
+                let _ = w.child.wait();
+            }
+            let plan = plan.display();
+            let sweep_dir = sweep.display();
+            let mut unfinished: Vec<&str> = running.iter().map(|w| w.id.as_str()).collect();
+            unfinished.extend(queue.iter().rev().map(String::as_str));
+            println!("interrupted: {} runs not finished", unfinished.len());
+            for id in &unfinished {
+                let at = progress(&run_dir(sweep, id)).unwrap_or(0).min(steps);
+                println!(
+                    "  {id}: {at} of {steps} env steps reached (it continues from its last checkpoint); resume it with: host-train sweep {plan} --out {sweep_dir} --run {id}{}",
+                    if opts.quick { " --quick" } else { "" }
+                );
+            }
+            println!(
+                "or the whole sweep: host-train sweep {plan} --out {sweep_dir} --jobs {jobs}{}",
+                if opts.quick { " --quick" } else { "" }
+            );
+            std::process::exit(INTERRUPTED_EXIT);
         }
         std::thread::sleep(Duration::from_millis(if show_progress { 1000 } else { 200 }));
         let mut still = Vec::new();
