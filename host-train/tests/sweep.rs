@@ -520,3 +520,38 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     }
     assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 --quick")), "{out}");
 }
+
+/// `--publish` loads the blob before it copies it (a corrupt model.blob is not published),
+/// and a `--quick` run does not replace a full run's published result of the same id.
+#[test]
+fn publish_checks_the_blob_and_keeps_full_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let id = RUNS[0];
+    let run = |publish: &str| {
+        ht(&["sweep", "plan.toml", "--out", "s", "--run", id, "--quick", "--publish", publish], d)
+    };
+    ok(run("pub"));
+    let published = d.join("pub/runs").join(id);
+    assert!(published.join("model.blob").is_file());
+    // A full run's result in the publish folder (as `--publish` of a full sweep leaves it).
+    let result = std::fs::read_to_string(published.join("result.json")).unwrap();
+    let mut full: serde_json::Value = serde_json::from_str(&result).unwrap();
+    full["quick"] = serde_json::Value::Bool(false);
+    let full = full.to_string();
+    std::fs::write(published.join("result.json"), &full).unwrap();
+    let o = run("pub");
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("full run"), "{o:?}");
+    assert_eq!(std::fs::read_to_string(published.join("result.json")).unwrap(), full);
+    // A corrupt blob in the run folder: refused, nothing published.
+    let blob = d.join("s/runs").join(id).join("model.blob");
+    let mut bytes = std::fs::read(&blob).unwrap();
+    bytes[100] ^= 0xff;
+    std::fs::write(&blob, bytes).unwrap();
+    let o = run("pub2");
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("does not load"), "{o:?}");
+    assert!(!d.join("pub2/runs").join(id).join("model.blob").exists());
+}

@@ -245,6 +245,25 @@ pub fn run_one(
     }
     if let Some(publish) = &opts.publish {
         let to = run_dir(publish, &spec.id);
+        // A --quick run does not replace a full published result of the same id, and a
+        // blob that does not load is not published (a table's numbers must re-evaluate).
+        if opts.quick
+            && let Ok(Some(old)) = RunResult::read(&to)
+            && !old.quick
+        {
+            return Err(TrainError::BadSetting(format!(
+                "{}: holds the published result of a full run of {}; a --quick run does not replace it (publish quick runs elsewhere)",
+                to.display(),
+                spec.id
+            )));
+        }
+        let blob = firmware_sim::inputs::read_state(&dir.join("model.blob"))?;
+        filter_core::Weights::parse(&blob).map_err(|e| {
+            TrainError::BadBlob(format!(
+                "{}: does not load ({e}); not published",
+                dir.join("model.blob").display()
+            ))
+        })?;
         std::fs::create_dir_all(&to)
             .map_err(|e| TrainError::Io(format!("{}: {e}", to.display())))?;
         // The blob too, so that every number of a table can be re-evaluated from the
