@@ -105,6 +105,20 @@ fn finished(
     Ok(Some(r))
 }
 
+/// Largest episode return `--collect` believes: far beyond any task's (HalfCheetah's best
+/// are about 1e4), well inside `f64`, so sums of thousands of returns stay finite.
+pub const MAX_PLAUSIBLE_RETURN: f64 = 1e12;
+
+/// One CSV field: quoted (RFC 4180) when it holds a comma, a quote or a line break, so a
+/// delay spec such as `mix:0.5,uniform:0:10` keeps its column.
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
 /// What is inconsistent between a result file and the run the plan says it is: its id,
 /// task, method, delay, seed and learner, and each evaluation's episodes, seed and mean.
 pub fn check_result(
@@ -126,9 +140,23 @@ pub fn check_result(
     differ("seed", r.seed.to_string(), spec.seed.to_string());
     differ("learner", r.learner.name().into(), spec.learner.name().into());
     differ("qat_from", format!("{:?}", r.qat_from), format!("{:?}", spec.qat_from));
+    differ("model", r.model.name().into(), spec.model.name().into());
+    differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
+    let mut seen = std::collections::BTreeSet::new();
     for e in &r.evals {
         let key = e.key();
+        if !seen.insert(key.clone()) {
+            p.push(format!("{key}: listed twice"));
+        }
+        // No episode of any task returns anything near this; a sum of such values
+        // overflows to infinity and every figure built on it would be meaningless.
+        if let Some(v) = e.returns.iter().find(|v| v.abs() > MAX_PLAUSIBLE_RETURN) {
+            p.push(format!(
+                "{key}: a return of {v:e} is out of range (|return| <= {MAX_PLAUSIBLE_RETURN:e})"
+            ));
+            continue;
+        }
         if e.episodes != episodes || e.returns.len() != episodes {
             p.push(format!(
                 "{key}: {} episodes ({} returns), the plan says {episodes}",
@@ -290,12 +318,12 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
         csv.push_str(&format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            row.part,
-            row.task,
-            method_label(row),
-            trained_on(row),
+            csv_field(&row.part),
+            csv_field(&row.task),
+            csv_field(&method_label(row)),
+            csv_field(&trained_on(row)),
             row.eval.agent.name(),
-            row.eval.delay,
+            csv_field(&row.eval.delay),
             s.done,
             s.planned,
             fmt(s.mean, 1),
@@ -303,7 +331,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             fmt(s.std, 1),
             fmt(lo, 1),
             fmt(hi, 1),
-            reference,
+            csv_field(&reference),
             t,
             df,
             p,
@@ -374,12 +402,12 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             let (t, df, p) = test_fields(g.test);
             csv.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                g.gap.name,
-                label(&r(0).0),
-                label(&r(1).0),
-                r(0).0.eval.delay,
-                r(0).0.part,
-                r(2).0.part,
+                csv_field(&g.gap.name),
+                csv_field(&label(&r(0).0)),
+                csv_field(&label(&r(1).0)),
+                csv_field(&r(0).0.eval.delay),
+                csv_field(&r(0).0.part),
+                csv_field(&r(2).0.part),
                 fmt(g.base_gap, 1),
                 fmt(g.part_gap, 1),
                 fmt(g.part_gap - g.base_gap, 1),
@@ -621,5 +649,50 @@ part = "hidden"
         let (t, df, p) = c.gaps[0].test.unwrap();
         assert!((df - 8.0).abs() < 1e-12 && (t - 3.0 / (4.0f64 / 3.0).sqrt()).abs() < 1e-12);
         assert!((p - 0.031712487410019086).abs() < 1e-9, "{p}");
+    }
+
+    /// `--collect` checks what a result file claims: its model and window against the plan,
+    /// each evaluation once, returns in range (1.7e308 used to overflow the sums); and a
+    /// value with a comma keeps its CSV column.
+    #[test]
+    fn collect_refuses_results_that_do_not_match_and_quotes_csv_fields() {
+        let grid = Grid::parse(PLAN).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let opts = RunOptions::default();
+        let ids = [
+            "half-cheetah.da.uniform-0-10.s0",
+            "half-cheetah.da.uniform-0-10.s1",
+            "half-cheetah.da.uniform-0-10.s2",
+            "half-cheetah.memoryless.uniform-0-10.s0",
+        ];
+        for id in ids {
+            finish(d, &grid, id, 100.0);
+        }
+        let edit = |id: &str, f: &dyn Fn(&mut RunResult)| {
+            let dir = run_dir(d, id);
+            let mut r = RunResult::read(&dir).unwrap().unwrap();
+            f(&mut r);
+            std::fs::write(dir.join("result.json"), serde_json::to_string(&r).unwrap()).unwrap();
+        };
+        edit(ids[0], &|r| r.model = crate::train::ModelSize::Large);
+        edit(ids[1], &|r| r.max_delay = 20);
+        edit(ids[2], &|r| {
+            let e = r.evals[0].clone();
+            r.evals.push(e);
+        });
+        edit(ids[3], &|r| {
+            r.evals[0].returns = vec![1.7e308; r.evals[0].returns.len()];
+            r.evals[0].mean_return = 1.7e308;
+        });
+        let c = collect(&grid, d, d, &opts).unwrap();
+        let all = c.problems.join("\n");
+        for want in ["model is", "window D is", "listed twice", "out of range"] {
+            assert!(all.contains(want), "{want}: {all}");
+        }
+        assert_eq!(c.problems.len(), 4, "{all}");
+        assert_eq!(csv_field("mix:0.5,uniform:0:10"), "\"mix:0.5,uniform:0:10\"");
+        assert_eq!(csv_field("a\"b"), "\"a\"\"b\"");
+        assert_eq!(csv_field("uniform:0:10"), "uniform:0:10");
     }
 }
