@@ -263,6 +263,11 @@ pub struct LogSummary {
     pub incomplete: usize,
     /// Time of tick 0, seconds.
     pub t0: f64,
+    /// Sensor-message frames not decoded because they are malformed for the network: shorter
+    /// than the DBC's message, or CAN FD on a classic network.
+    pub malformed: usize,
+    /// Frames on interfaces other than the one decoded (with `--interface`).
+    pub other_interface: usize,
 }
 
 /// Most control ticks a candump replay covers, from t0 to its last frame (at 50 ms, 13.9
@@ -291,6 +296,10 @@ pub struct DecodeConfig {
     pub t0: Option<f64>,
     /// How a frame's emission tick is found.
     pub emission: Emission,
+    /// The interface whose frames are decoded (`None`: the log must hold one).
+    pub interface: Option<String>,
+    /// Whether the network is CAN FD (a classic network's frames are never FD).
+    pub fd: bool,
 }
 
 impl DecodeConfig {
@@ -313,7 +322,16 @@ impl DecodeConfig {
             .collect();
         let emission =
             emission.unwrap_or(if has_counter { Emission::Counter } else { Emission::Timestamp });
-        DecodeConfig { sensors, obs_len, period, offset: bus.control_offset, t0, emission }
+        DecodeConfig {
+            sensors,
+            obs_len,
+            period,
+            offset: bus.control_offset,
+            t0,
+            emission,
+            interface: None,
+            fd: bus.fd,
+        }
     }
 }
 
@@ -341,6 +359,8 @@ pub struct Decoder<I> {
     done: bool,
     summary: std::rc::Rc<std::cell::Cell<LogSummary>>,
     name: String,
+    /// The interface of the log's first frame (when no `--interface` is named).
+    interface: Option<String>,
 }
 
 impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
@@ -375,6 +395,7 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
             done: false,
             summary: Default::default(),
             name: name.to_string(),
+            interface: None,
         })
     }
 
@@ -391,6 +412,26 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
     fn take(&mut self, line: usize, f: DumpFrame) -> Result<(), SimError> {
         let mut summary = self.summary.get();
         summary.frames += 1;
+        // One bus: the named interface, or else the one the log holds (a log of two is
+        // refused, not decoded as one bus).
+        match (&self.cfg.interface, &self.interface) {
+            (Some(want), _) if *want != f.iface => {
+                summary.other_interface += 1;
+                self.summary.set(summary);
+                return Ok(());
+            }
+            (None, Some(first)) if *first != f.iface => {
+                return Err(self.bad(
+                    line,
+                    format!(
+                        "a frame on {}, where the log began on {first}: a replay decodes one bus; name it with --interface {first} (or {})",
+                        f.iface, f.iface
+                    ),
+                ));
+            }
+            (None, None) => self.interface = Some(f.iface.clone()),
+            _ => {}
+        }
         if let Some((prev, prev_line)) = self.previous
             && f.time < prev
         {
@@ -436,6 +477,14 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
         if let Some(k) = self.cfg.sensors.iter().position(|(s, _)| s.id == f.id) {
             summary.sensor_frames += 1;
             let spec = &self.cfg.sensors[k].0;
+            // A frame shorter than the DBC's message (its signals would read bytes it does
+            // not have) or an FD frame on a classic network is not this message: counted,
+            // not decoded.
+            if f.data.len() < spec.bytes || (f.fd && !self.cfg.fd) {
+                summary.malformed += 1;
+                self.summary.set(summary);
+                return Ok(());
+            }
             let tick = match self.cfg.emission {
                 Emission::Timestamp => ((f.time - t0) / period).floor().max(0.0) as u64,
                 Emission::Counter => {
@@ -562,8 +611,16 @@ pub fn ticks_from_log(
     t0: f64,
     emission: Emission,
 ) -> Result<(Vec<ReplayTick>, LogSummary), SimError> {
-    let cfg =
-        DecodeConfig { sensors: sensors.to_vec(), obs_len, period, offset, t0: Some(t0), emission };
+    let cfg = DecodeConfig {
+        sensors: sensors.to_vec(),
+        obs_len,
+        period,
+        offset,
+        t0: Some(t0),
+        emission,
+        interface: None,
+        fd: true,
+    };
     let frames = log.iter().cloned().enumerate().map(|(i, f)| Ok((i + 1, f)));
     let decoder = Decoder::new(frames, cfg, "log")?;
     let summary = decoder.summary();

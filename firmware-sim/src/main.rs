@@ -203,6 +203,10 @@ enum Command {
         /// frame's period for `candump -l` logs with epoch timestamps).
         #[arg(long)]
         t0: Option<f64>,
+        /// The interface of a candump log to decode (e.g. can1): frames on others are
+        /// skipped and counted. Without it a log holding two interfaces is refused.
+        #[arg(long, requires = "candump")]
+        interface: Option<String>,
         /// The filter's window D (ticks).
         #[arg(long = "max-delay")]
         max_delay: Option<u32>,
@@ -524,6 +528,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             emission,
             period_ms,
             t0,
+            interface,
             max_delay,
         } => {
             let step_budget = check_budget(step_budget)?;
@@ -563,7 +568,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         .map_err(|e| SimError::Blob(model.clone().unwrap_or_default(), e))?
                         .dims
                         .obs as usize;
-                    let cfg = firmware_sim::candump::DecodeConfig::for_bus(
+                    let mut cfg = firmware_sim::candump::DecodeConfig::for_bus(
                         &net.bus_config(obs_len, period_ms * 1e-3)?,
                         net.map.counter.is_some(),
                         obs_len,
@@ -571,6 +576,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         t0,
                         emission,
                     );
+                    cfg.interface = interface.clone();
                     let emission = cfg.emission;
                     // A regular file only (a FIFO, directory or device is refused).
                     let file = firmware_sim::inputs::open(path)?;
@@ -586,10 +592,18 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         replay::run_decoded(&blob, path, decoder, window, &out, seed, step_budget)?;
                     let summary = summary.get();
                     println!(
-                        "{}: {} frames, {} of the sensor messages, {} complete observations ({} incomplete); tick 0 at {:.6} s; emission ticks from the {}",
+                        "{}: {} frames{}, {} of the sensor messages ({} malformed: shorter than the DBC's message or CAN FD on a classic network, not decoded), {} complete observations ({} incomplete); tick 0 at {:.6} s; emission ticks from the {}",
                         path.display(),
                         summary.frames,
+                        match &interface {
+                            Some(i) => format!(
+                                " ({} on other interfaces than {i}, skipped)",
+                                summary.other_interface
+                            ),
+                            None => String::new(),
+                        },
                         summary.sensor_frames,
+                        summary.malformed,
                         summary.observations,
                         summary.incomplete,
                         summary.t0,

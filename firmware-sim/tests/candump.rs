@@ -234,3 +234,64 @@ fn a_fifo_is_refused_where_a_file_is_read() {
         assert!(start.elapsed() < std::time::Duration::from_secs(60), "{args:?} took long");
     }
 }
+
+/// What a CAN engineer's logs hold: a second interface (refused unless one is named with
+/// `--interface`, then the other's frames are skipped and counted), sensor frames shorter
+/// than the DBC's message and CAN FD frames on a classic network (counted as malformed in
+/// the summary, not decoded).
+#[test]
+fn interfaces_short_frames_and_fd_frames_on_a_classic_network() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = logged_run(d);
+    let text = std::fs::read_to_string(d.join("bus.log")).unwrap();
+    let edit = |name: &str, f: &dyn Fn(&str) -> String| {
+        let t: String = text
+            .lines()
+            .enumerate()
+            .map(|(i, l)| if i % 2 == 1 { f(l) } else { l.to_string() } + "\n")
+            .collect();
+        std::fs::write(d.join(name), t).unwrap();
+    };
+    let stdout = |o: &Output| String::from_utf8_lossy(&o.stdout).into_owned();
+    // Every other frame on can1.
+    edit("two.log", &|l| l.replace(" can0 ", " can1 "));
+    let o = replay(d, &net, "two.log", "two.jsonl", &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("can1") && stderr(&o).contains("--interface can0"),
+        "{}",
+        stderr(&o)
+    );
+    let o = replay(d, &net, "two.log", "two.jsonl", &["--interface", "can0"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let half = text.lines().count() / 2;
+    assert!(
+        stdout(&o).contains(&format!("({half} on other interfaces than can0, skipped)")),
+        "{}",
+        stdout(&o)
+    );
+    // Every other frame cut to its first 4 bytes (DLC 4 of the DBC's 8).
+    edit("short.log", &|l| {
+        let (head, data) = l.rsplit_once('#').unwrap();
+        format!("{head}#{}", &data[..data.len().min(8)])
+    });
+    let o = replay(d, &net, "short.log", "short.jsonl", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let line = stdout(&o);
+    let malformed: usize = line
+        .split(" malformed")
+        .next()
+        .and_then(|s| s.rsplit('(').next())
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no malformed count: {line}"));
+    assert!(malformed > 0, "{line}");
+    // Every other frame as CAN FD (`##` and a flags digit) on the classic network.
+    edit("fd.log", &|l| l.replacen('#', "##0", 1));
+    let o = replay(d, &net, "fd.log", "fd.jsonl", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("(0 malformed"), "{}", stdout(&o));
+    // The unmodified log has none.
+    let o = replay(d, &net, "bus.log", "ok.jsonl", &[]);
+    assert!(stdout(&o).contains("(0 malformed"), "{}", stdout(&o));
+}
