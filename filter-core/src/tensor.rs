@@ -583,7 +583,6 @@ impl Int8Matrix<'_> {
         *y += (scale.value() * block_scale) * sum as f32;
     }
 
-    #[inline(never)]
     fn block_dense(&self, at: usize, block: &QuantisedBlock, out: &mut [f32]) {
         let (cols, n, words) = (self.cols, block.len, block.words());
         let (out2, out_rest) = out.as_chunks_mut::<2>();

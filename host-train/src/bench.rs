@@ -264,12 +264,7 @@ pub fn run(
     starts: Option<usize>,
     model: Option<ModelSize>,
 ) -> Result<Vec<ModelBench>, TrainError> {
-    if starts == Some(0) {
-        return Err(TrainError::BadSetting(
-            "--starts 0: it takes 1 to 1024 (the batch's 16 x 64 rows)".into(),
-        ));
-    }
-    if let Some(s) = starts.filter(|s| *s > 16 * 64) {
+    if let Some(s) = starts.filter(|s| !(1..=16 * 64).contains(s)) {
         return Err(TrainError::BadSetting(format!(
             "--starts {s} is out of range: it takes 1 to 1024 (the batch's 16 x 64 rows)"
         )));
