@@ -514,6 +514,90 @@ fn dbc_and_mapping_semantics_are_checked() {
                 map.into(),
                 "BO_ 2048 is not a CAN ID",
             ),
+            (
+                "ID after a tab",
+                d("BO_ 128 PowerStatus", "BO_\t4294967295 PowerStatus"),
+                map.into(),
+                "BO_ 4294967295 is not a CAN ID",
+            ),
+            (
+                "signal past the payload of a message that is not a sensor's",
+                d("SG_ BatteryVoltage : 0|32@1-", "SG_ BatteryVoltage : 40|32@1-"),
+                map.into(),
+                "signal PowerStatus.BatteryVoltage: bits 40|32@1 reach bit 64, past the message's 8 bytes",
+            ),
+            (
+                "Motorola signal past the payload",
+                d("SG_ Counter : 63|8@0+", "SG_ Counter : 63|16@0+"),
+                map.into(),
+                "signal RearLegPos.Counter: bits 63|16@0 reach bit 71",
+            ),
+            (
+                "start bit 2^32 (0 when narrowed to 32 bits)",
+                d("SG_ BatteryVoltage : 0|32@1-", "SG_ BatteryVoltage : 4294967296|32@1-"),
+                map.into(),
+                "start bit 4294967296 is past the message's 8 bytes",
+            ),
+            (
+                "length 2^32 + 8 (8 when narrowed to 32 bits)",
+                d("SG_ BatteryVoltage : 0|32@1-", "SG_ BatteryVoltage : 0|4294967304@1-"),
+                map.into(),
+                "signal PowerStatus.BatteryVoltage: 4294967304 bits long",
+            ),
+            (
+                "length 0",
+                d("SG_ BatteryVoltage : 0|32@1-", "SG_ BatteryVoltage : 0|0@1-"),
+                map.into(),
+                "0 bits long",
+            ),
+            (
+                "a 16-bit signal typed as a 32-bit float",
+                format!("{dbc}\nSIG_VALTYPE_ 128 Current : 1;\n"),
+                map.into(),
+                "signal PowerStatus.Current: SIG_VALTYPE_ makes it a 32-bit float, but it is 16 bits long",
+            ),
+            (
+                "0-byte message with signals",
+                d("BO_ 128 PowerStatus: 8 PowerECU", "BO_ 128 PowerStatus: 0 PowerECU"),
+                map.into(),
+                "message PowerStatus has 0 bytes but declares signal BatteryVoltage",
+            ),
+            (
+                "more than 64 bytes",
+                d("BO_ 128 PowerStatus: 8 PowerECU", "BO_ 128 PowerStatus: 65 PowerECU"),
+                map.into(),
+                "message PowerStatus has 65 bytes; a CAN FD frame carries at most 64",
+            ),
+            (
+                "two messages with one name",
+                d("BO_ 512 ActuatorCmd:", "BO_ 512 PowerStatus:"),
+                map.into(),
+                "two messages are named PowerStatus",
+            ),
+            (
+                "multiplexed signal over its multiplexor",
+                d(
+                    "SG_ BatteryVoltage : 0|32@1-",
+                    "SG_ Mode M : 0|8@1+ (1,0) [0|255] \"\" Controller\n SG_ BatteryVoltage m0 : 4|32@1-",
+                ),
+                map.into(),
+                "message PowerStatus: signals Mode and BatteryVoltage overlap (both use bit 4)",
+            ),
+            (
+                "multiplexed signals of one value over each other",
+                d(
+                    "SG_ BatteryVoltage : 0|32@1-",
+                    "SG_ Mode M : 0|8@1+ (1,0) [0|255] \"\" Controller\n SG_ Load m1 : 8|16@1+ (1,0) [0|0] \"A\" Controller\n SG_ BatteryVoltage m1 : 16|32@1-",
+                ),
+                map.into(),
+                "signals Load and BatteryVoltage overlap (both use bit 16)",
+            ),
+            (
+                "the rolling counter as an observation",
+                dbc.into(),
+                m("\"BodyPose.RootZ\"", "\"BodyPose.Counter\""),
+                "observation[0] = BodyPose.Counter is the rolling counter",
+            ),
         ],
     ]
     .concat();
@@ -522,6 +606,24 @@ fn dbc_and_mapping_semantics_are_checked() {
         assert!(e.contains(want), "{case}: {e}");
         assert!(!e.contains('\n'), "{case}: more than one line: {e}");
     }
+    // Multiplexed signals of different multiplexor values share bits by design, and Vector's
+    // pseudo-message of independent signals has 0 bytes and signals: both accepted.
+    cfg(
+        &d(
+            "SG_ StateOfCharge : 48|8@1+",
+            "SG_ Mode M : 48|2@1+ (1,0) [0|3] \"\" Controller\n SG_ Load m1 : 50|6@1+ (1,0) [0|0] \"A\" Controller\n SG_ StateOfCharge m0 : 50|6@1+",
+        ),
+        map,
+    )
+    .unwrap();
+    cfg(
+        &d(
+            "BO_ 128 PowerStatus",
+            "BO_ 3221225472 VECTOR__INDEPENDENT_SIG_MSG: 0 Vector__XXX\n SG_ Spare : 0|8@1+ (1,0) [0|0] \"\" Vector__XXX\n\nBO_ 128 PowerStatus",
+        ),
+        map,
+    )
+    .unwrap();
     // A mapping's TOML error is one line too.
     let e = cfg(dbc, &format!("{map}\n[phase_us]\nBodyIMU = 1\n")).unwrap_err();
     assert!(e.contains("duplicate key") && !e.contains('\n'), "{e}");

@@ -262,7 +262,12 @@ pub fn parse_dbc(dbc_text: &str, dbc_name: &str) -> Result<Dbc, SimError> {
     // The parser folds an identifier beyond 32 bits' extended flag + 29 bits into range
     // (`BO_ 4294967295` became 0x1FFFFFFF): refuse it from the text.
     for (i, line) in dbc_text.lines().enumerate() {
-        let Some(rest) = line.trim_start().strip_prefix("BO_ ") else { continue };
+        // `BO_` and the ID may be separated by any blanks (a tab as well as spaces); the
+        // parser read `BO_<tab>4294967295` as another ID than the text says.
+        let Some(rest) = line.trim_start().strip_prefix("BO_") else { continue };
+        if !rest.starts_with([' ', '\t']) {
+            continue; // BO_TX_BU_ and other keywords that begin with BO_
+        }
         let id = rest.split_whitespace().next().unwrap_or("");
         // 0xC0000000 is Vector's pseudo-message of unassigned signals
         // (VECTOR__INDEPENDENT_SIG_MSG), not a frame.
@@ -306,19 +311,75 @@ pub const MAX_MAILBOXES: usize = 32;
 /// Longest deadline, microseconds (an hour).
 pub const MAX_DEADLINE_US: f64 = 3.6e9;
 
+/// Most bytes a CAN FD frame carries.
+const MAX_FRAME_BYTES: u64 = 64;
+/// Longest signal, bits (the DBC's signals are at most 64-bit integers or doubles).
+const MAX_SIGNAL_BITS: u64 = 64;
+
+/// Vector's pseudo-message holding signals not sent in any frame (`BO_ 3221225472
+/// VECTOR__INDEPENDENT_SIG_MSG: 0 Vector__XXX`): 0 bytes with signals, by design.
+fn is_independent_signals(m: &Message) -> bool {
+    m.name == "VECTOR__INDEPENDENT_SIG_MSG"
+}
+
+/// Why a signal's bits do not lie in its message's payload, if they do not: its length is 1 to
+/// 64 bits, its start bit and every bit it occupies inside the message's `size` bytes. Checked
+/// on the DBC's own 64-bit numbers, before anything narrows them.
+fn signal_outside_payload(m: &Message, s: &can_dbc::Signal) -> Option<String> {
+    let payload_bits = m.size.min(MAX_FRAME_BYTES) * 8;
+    if !(1..=MAX_SIGNAL_BITS).contains(&s.size) {
+        return Some(format!("{} bits long (a signal has 1 to {MAX_SIGNAL_BITS})", s.size));
+    }
+    if s.start_bit >= payload_bits {
+        return Some(format!(
+            "start bit {} is past the message's {} bytes (bits 0 to {})",
+            s.start_bit,
+            m.size,
+            payload_bits.saturating_sub(1)
+        ));
+    }
+    signal_bits(s).into_iter().find(|&b| u64::from(b) >= payload_bits).map(|b| {
+        format!(
+            "bits {}|{}@{} reach bit {b}, past the message's {} bytes",
+            s.start_bit,
+            s.size,
+            if s.byte_order == ByteOrder::LittleEndian { 1 } else { 0 },
+            m.size
+        )
+    })
+}
+
+/// Whether two signals of one message can be in one frame together: always, unless both are
+/// multiplexed and their multiplexor values differ. With extended multiplexing (a signal that
+/// is both multiplexed and a multiplexor) which multiplexor a value belongs to is in
+/// `SG_MUL_VAL_`, so there only the signals in every frame are checked against the others.
+fn sent_together(a: &can_dbc::Signal, b: &can_dbc::Signal, extended_mux: bool) -> bool {
+    use MultiplexIndicator::{MultiplexedSignal, MultiplexorAndMultiplexedSignal};
+    let value = |s: &can_dbc::Signal| match s.multiplexer_indicator {
+        MultiplexedSignal(v) | MultiplexorAndMultiplexedSignal(v) => Some(v),
+        _ => None,
+    };
+    match (value(a), value(b)) {
+        (Some(x), Some(y)) => !extended_mux && x == y,
+        _ => true,
+    }
+}
+
 /// The payload bits a signal occupies (Intel: upwards from the start bit; Motorola: the DBC
 /// start bit is the most significant bit, counting down within a byte and on into the next
-/// byte's top bit).
+/// byte's top bit). Only for a signal [`signal_outside_payload`] has no objection to beyond
+/// the payload's end (its start and length then fit in 32 bits).
 fn signal_bits(s: &can_dbc::Signal) -> Vec<u32> {
-    let (start, size) = (s.start_bit as u32, (s.size as u32).min(512));
+    let start = u32::try_from(s.start_bit).unwrap_or(u32::MAX);
+    let size = u32::try_from(s.size.min(MAX_SIGNAL_BITS)).unwrap_or(0);
     if s.byte_order == ByteOrder::LittleEndian {
-        (start..start + size).collect()
+        (start..start.saturating_add(size)).collect()
     } else {
         let mut bits = Vec::with_capacity(size as usize);
         let mut pos = start;
         for _ in 0..size {
             bits.push(pos);
-            pos = if pos % 8 == 0 { pos + 15 } else { pos - 1 };
+            pos = if pos % 8 == 0 { pos.saturating_add(15) } else { pos - 1 };
         }
         bits
     }
@@ -342,7 +403,50 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
     let declared = |n: &str| dbc.nodes.iter().any(|d| d.0 == n);
     let sensor_messages: Vec<&str> =
         map.observation.iter().filter_map(|p| p.split_once('.').map(|(m, _)| m)).collect();
+    let mut message_names: std::collections::BTreeSet<&str> = std::collections::BTreeSet::new();
     for m in &dbc.messages {
+        if !message_names.insert(m.name.as_str()) {
+            return Err(bad(
+                what,
+                format!("two messages are named {} (the mapping names messages)", m.name),
+            ));
+        }
+        if m.size > MAX_FRAME_BYTES {
+            return Err(bad(
+                what,
+                format!(
+                    "message {} has {} bytes; a CAN FD frame carries at most {MAX_FRAME_BYTES}",
+                    m.name, m.size
+                ),
+            ));
+        }
+        if !is_independent_signals(m) {
+            if let (0, Some(s)) = (m.size, m.signals.first()) {
+                return Err(bad(
+                    what,
+                    format!("message {} has 0 bytes but declares signal {}", m.name, s.name),
+                ));
+            }
+            for s in &m.signals {
+                if let Some(why) = signal_outside_payload(m, s) {
+                    return Err(bad(what, format!("signal {}.{}: {why}", m.name, s.name)));
+                }
+                let float_bits = match dbc.extended_value_type_for_signal(m.id, &s.name) {
+                    Some(SignalExtendedValueType::IEEEfloat32Bit) => Some(32),
+                    Some(SignalExtendedValueType::IEEEdouble64bit) => Some(64),
+                    _ => None,
+                };
+                if let Some(bits) = float_bits.filter(|&bits| s.size != bits) {
+                    return Err(bad(
+                        what,
+                        format!(
+                            "signal {}.{}: SIG_VALTYPE_ makes it a {bits}-bit float, but it is {} bits long",
+                            m.name, s.name, s.size
+                        ),
+                    ));
+                }
+            }
+        }
         let mut names: Vec<&str> = Vec::new();
         for s in &m.signals {
             if names.contains(&s.name.as_str()) {
@@ -362,23 +466,29 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
                 ));
             }
         }
-        // Signals sent together (not multiplexed) must not share bits.
-        let plain: Vec<&can_dbc::Signal> = m
-            .signals
-            .iter()
-            .filter(|s| {
-                !matches!(s.multiplexer_indicator, MultiplexIndicator::MultiplexedSignal(_))
-            })
-            .collect();
-        let bits: Vec<Vec<u32>> = plain.iter().map(|s| signal_bits(s)).collect();
-        for i in 0..plain.len() {
-            for j in i + 1..plain.len() {
-                if let Some(b) = bits[i].iter().find(|b| bits[j].contains(b)) {
+        // Signals sent in one frame must not share bits: the plain signals and the multiplexor
+        // with each other and with every multiplexed signal, and the multiplexed signals of one
+        // multiplexor value with each other. (The independent-signals pseudo-message is not a
+        // frame.)
+        let extended_mux = m.signals.iter().any(|s| {
+            matches!(
+                s.multiplexer_indicator,
+                MultiplexIndicator::MultiplexorAndMultiplexedSignal(_)
+            )
+        });
+        let bits: Vec<Vec<u32>> = m.signals.iter().map(signal_bits).collect();
+        let signals = if is_independent_signals(m) { &[][..] } else { &m.signals[..] };
+        for (i, a) in signals.iter().enumerate() {
+            for (j, b) in signals.iter().enumerate().skip(i + 1) {
+                if !sent_together(a, b, extended_mux) {
+                    continue;
+                }
+                if let Some(bit) = bits[i].iter().find(|bit| bits[j].contains(bit)) {
                     return Err(bad(
                         what,
                         format!(
-                            "message {}: signals {} and {} overlap (both use bit {b})",
-                            m.name, plain[i].name, plain[j].name
+                            "message {}: signals {} and {} overlap (both use bit {bit})",
+                            m.name, a.name, b.name
                         ),
                     ));
                 }
@@ -436,6 +546,20 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
         ));
     }
     if let Some(c) = &map.counter {
+        // The counter says when a frame was sampled; it is no part of the plant's state.
+        if let Some((i, path)) = map
+            .observation
+            .iter()
+            .enumerate()
+            .find(|(_, p)| p.split_once('.').is_some_and(|(_, signal)| signal == c))
+        {
+            return Err(bad(
+                what,
+                format!(
+                    "observation[{i}] = {path} is the rolling counter (counter = {c:?}), not an observation"
+                ),
+            ));
+        }
         let found = dbc
             .messages
             .iter()
