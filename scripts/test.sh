@@ -8,15 +8,44 @@ scripts/setup.sh
 echo "== filter-core for thumbv7em-none-eabihf (release, -D warnings)"
 RUSTFLAGS="-D warnings" cargo build -p filter-core --target thumbv7em-none-eabihf --release
 
-echo "== clippy (-D warnings)"
-cargo clippy --workspace --all-targets --all-features -- -D warnings
+echo "== clippy of the QEMU firmware (-D warnings)"
 (cd filter-core/qemu-firmware && cargo clippy --release -- -D warnings)
 
-echo "== cargo test"
-cargo test --workspace --all-features
+# Clippy and the test build in one pass: `cargo clippy` is a check build of the whole
+# dependency tree that the test build cannot reuse (5-6 of the command's minutes on 2 cores).
+# Here clippy's driver compiles the workspace's own crates in the test build itself, as
+# `cargo clippy` runs it (RUSTC_WORKSPACE_WRAPPER, the lint arguments in CLIPPY_ARGS): the
+# same lints on the same targets (libraries, binaries, unit and integration tests), failing
+# the build on any warning; the dependencies are compiled by rustc once, for the tests.
+# The two variables stay set for the test run (or cargo would compile the crates again without
+# the driver) and are unset before the fuzz builds.
+clippy_driver="$(rustc --print sysroot)/bin/clippy-driver"
+if [ -x "$clippy_driver" ]; then
+  echo "== clippy (-D warnings) and the test build"
+  export RUSTC_WORKSPACE_WRAPPER="$clippy_driver"
+  export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+else
+  echo "== clippy (-D warnings)"
+  cargo clippy --workspace --all-targets --all-features -- -D warnings
+  echo "== the test build"
+fi
+cargo test --workspace --all-features --no-run
+
+# cargo-nextest (on the machine image; not installed here) runs the tests of all binaries side
+# by side, where `cargo test` runs one binary after another (the QEMU, crash and CLI tests
+# each hold a core for a minute); it does not run doc tests, so they run after it.
+if cargo nextest --version >/dev/null 2>&1; then
+  echo "== tests (cargo nextest) and doc tests"
+  cargo nextest run --workspace --all-features --no-fail-fast
+  cargo test --workspace --all-features --doc
+else
+  echo "== cargo test"
+  cargo test --workspace --all-features
+fi
 
 # A short coverage-guided fuzz of the blob parser, filter call sequences (step budgets
-# included), candump logs, DBC networks and sweep plans: libFuzzer through cargo-fuzz,
-# FUZZ_SECONDS per target (default 10).
-echo "== fuzz smoke (cargo fuzz, ${FUZZ_SECONDS:-10} s per target)"
+# included), candump logs, DBC networks and sweep plans: libFuzzer, FUZZ_SECONDS per target
+# (default 10).
+unset RUSTC_WORKSPACE_WRAPPER CLIPPY_ARGS
+echo "== fuzz smoke (libFuzzer, ${FUZZ_SECONDS:-10} s per target)"
 FUZZ_STD_DEV=1 scripts/fuzz.sh "${FUZZ_SECONDS:-10}"

@@ -40,7 +40,16 @@ pub fn build_firmware_with(feature: Option<&str>) -> Result<PathBuf, String> {
         cmd.env("CARGO_ENCODED_RUSTFLAGS", "-Clink-arg=-Tlink.x\x1f-Ctarget-cpu=cortex-m7");
     }
     // The outer cargo's settings must not leak into the firmware build.
-    for var in ["RUSTFLAGS", "CARGO_BUILD_RUSTFLAGS", "CARGO_TARGET_DIR", "CARGO_BUILD_TARGET"] {
+    // (scripts/test.sh builds the workspace with clippy's driver as RUSTC_WORKSPACE_WRAPPER; the
+    // firmware is compiled by rustc, as the device build is.)
+    for var in [
+        "RUSTFLAGS",
+        "CARGO_BUILD_RUSTFLAGS",
+        "CARGO_TARGET_DIR",
+        "CARGO_BUILD_TARGET",
+        "RUSTC_WORKSPACE_WRAPPER",
+        "CLIPPY_ARGS",
+    ] {
         cmd.env_remove(var);
     }
     if !is_m7(feature) {
