@@ -2,7 +2,9 @@
 //! return an error or a model, never panic; a model that loads runs a posterior step, the
 //! actor and the decoder on the fuzzed weights (f32 or int8 kernels).
 #![no_main]
-use filter_core::{ActionMode, Dims, Latent, Model, Sampling, StepKey, Weights, blob, crc32::crc32};
+use filter_core::{
+    ActionMode, Dims, Latent, Model, Sampling, StepKey, Weights, blob, crc32::crc32,
+};
 use libfuzzer_sys::fuzz_target;
 
 filter_core::model_dims! {

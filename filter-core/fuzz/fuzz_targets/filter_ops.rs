@@ -2,8 +2,8 @@
 //! with any action, belief, reset, with or without a step budget), and the same frames into a
 //! frame stack: never panics, beliefs stay finite, no tick exceeds its budget.
 #![no_main]
-use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
 use filter_core::writer;
+use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 
@@ -47,14 +47,23 @@ fuzz_target!(|data: &[u8]| {
     let mut stack = FrameStack::<Stacked, 5>::new();
     let mut it = data.iter().skip(1);
     let val = |it: &mut std::iter::Skip<std::slice::Iter<u8>>| -> f32 {
-        let b = [*it.next().unwrap_or(&0), *it.next().unwrap_or(&0), *it.next().unwrap_or(&0), *it.next().unwrap_or(&0)];
+        let b = [
+            *it.next().unwrap_or(&0),
+            *it.next().unwrap_or(&0),
+            *it.next().unwrap_or(&0),
+            *it.next().unwrap_or(&0),
+        ];
         f32::from_le_bytes(b)
     };
     while let Some(op) = it.next() {
         match op % 5 {
             0 | 1 => {
                 let rel = (*it.next().unwrap_or(&0) as i64) - 8;
-                let tick = if op % 5 == 0 { (f.now() as i64 + rel).max(0) as u64 } else { u64::MAX - rel.unsigned_abs() };
+                let tick = if op % 5 == 0 {
+                    (f.now() as i64 + rel).max(0) as u64
+                } else {
+                    u64::MAX - rel.unsigned_abs()
+                };
                 let len = (*it.next().unwrap_or(&3) % 5) as usize;
                 let v: Vec<f32> = (0..len).map(|_| val(&mut it)).collect();
                 let _ = f.receive(tick, &v);

@@ -3,8 +3,8 @@
 //! first byte choosing the emission rule and whether t0 comes from the log. It must refuse
 //! or decode, never panic, and never allocate by what a timestamp says.
 #![no_main]
-use firmware_sim::candump::{DecodeConfig, Decoder, Emission, frames_of, parse_line};
 use firmware_sim::can::dbc::DbcNetwork;
+use firmware_sim::candump::{DecodeConfig, Decoder, Emission, frames_of, parse_line};
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;
 use std::sync::OnceLock;

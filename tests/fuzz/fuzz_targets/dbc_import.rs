@@ -9,7 +9,9 @@ use libfuzzer_sys::fuzz_target;
 fuzz_target!(|data: &[u8]| {
     let split = data.iter().position(|b| *b == 0).unwrap_or(data.len());
     // As the loader reads files: non-UTF-8 bytes become `?`.
-    let text = |b: &[u8]| b.iter().map(|&c| if c.is_ascii() { c as char } else { '?' }).collect::<String>();
+    let text = |b: &[u8]| {
+        b.iter().map(|&c| if c.is_ascii() { c as char } else { '?' }).collect::<String>()
+    };
     let (dbc_text, map_text) = (text(&data[..split]), text(data.get(split + 1..).unwrap_or(&[])));
     // The DBC alone, as `bus --dbc NET.dbc` analyses it without a mapping file.
     if let Ok(net) = dbc::parse_dbc(&dbc_text, "fuzz.dbc")

@@ -14,7 +14,13 @@ fuzz_target!(|data: &[u8]| {
     for run in &grid.runs {
         assert!(grid.run(&run.id).is_some());
     }
-    let script = slurm::script(&grid, Path::new("/opt/host-train"), Path::new("plan.toml"), Path::new("out"), false);
+    let script = slurm::script(
+        &grid,
+        Path::new("/opt/host-train"),
+        Path::new("plan.toml"),
+        Path::new("out"),
+        false,
+    );
     for line in script.lines().filter(|l| l.starts_with("#SBATCH")) {
         // One option per #SBATCH line, as the script writes them.
         assert!(!line.contains("--wrap"), "an injected option: {line}");
