@@ -48,4 +48,4 @@ fi
 # (default 10).
 unset RUSTC_WORKSPACE_WRAPPER CLIPPY_ARGS
 echo "== fuzz smoke (libFuzzer, ${FUZZ_SECONDS:-10} s per target)"
-FUZZ_STD_DEV=1 scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
+FUZZ_SMOKE=1 scripts/fuzz.sh "${FUZZ_SECONDS:-10}"
