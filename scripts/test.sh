@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command: set-up, the embedded build with -D warnings, clippy, and every
-# test (including the QEMU firmware checksum test and the 10,000-case oracle property test).
+# test (including the QEMU firmware checksum test and the 10,000-case oracle property test),
+# then the fuzz smoke. About 15 minutes on a fresh clone of a 2-core machine (README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh

@@ -311,11 +311,6 @@ impl<'p> Tape<'p> {
         Tape { params, trainable, nodes: Vec::with_capacity(4096), threads }
     }
 
-    /// Threads for this tape's large products from now on (the backward pass included).
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads;
-    }
-
     /// The values of `n`.
     pub fn value(&self, n: Node) -> &[f32] {
         match self.nodes[n.0].op {

@@ -168,10 +168,7 @@ pub fn world_step_and_starts(
     rng: &mut SimRng,
     threads: usize,
 ) -> (WorldStep, Latents, f64) {
-    // The forward pass has the cores to itself: its products over all B x T rows (encoder,
-    // heads, decoder) take `threads` threads; the backward pass beside the beliefs takes one.
-    let (mut tape, loss, mut step) = world_forward(m, params, batch, rng, threads);
-    tape.set_threads(1);
+    let (tape, loss, mut step) = world_forward(m, params, batch, rng, 1);
     let rows = crate::replay::pick_rows(batch.b * batch.len, starts, rng);
     let timed_beliefs = |step: &WorldStep| {
         let clock = std::time::Instant::now();
