@@ -569,6 +569,15 @@ fn dbc_and_mapping_semantics_are_checked() {
                 "message PowerStatus has 65 bytes; a CAN FD frame carries at most 64",
             ),
             (
+                "two messages with one ID, one of them event-driven",
+                d(
+                    "BO_ 128 PowerStatus: 8 PowerECU",
+                    "BO_ 128 PowerStatus: 8 PowerECU\n SG_ Spare : 0|8@1+ (1,0) [0|0] \"\" Controller\n\nBO_ 128 PowerDiag: 8 PowerECU",
+                ),
+                map.into(),
+                "messages PowerStatus and PowerDiag have one ID, 0x080",
+            ),
+            (
                 "two messages with one name",
                 d("BO_ 512 ActuatorCmd:", "BO_ 512 PowerStatus:"),
                 map.into(),

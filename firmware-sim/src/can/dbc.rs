@@ -404,11 +404,27 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
     let sensor_messages: Vec<&str> =
         map.observation.iter().filter_map(|p| p.split_once('.').map(|(m, _)| m)).collect();
     let mut message_names: std::collections::BTreeSet<&str> = std::collections::BTreeSet::new();
+    // Every frame's identifier, event-driven messages' too (the bus configuration checks
+    // only the messages it simulates).
+    let mut ids: BTreeMap<(u32, bool), &str> = BTreeMap::new();
     for m in &dbc.messages {
         if !message_names.insert(m.name.as_str()) {
             return Err(bad(
                 what,
                 format!("two messages are named {} (the mapping names messages)", m.name),
+            ));
+        }
+        let id = can_id(m.id);
+        if !is_independent_signals(m)
+            && let Some(other) = ids.insert((id.id, id.extended), m.name.as_str())
+        {
+            return Err(bad(
+                what,
+                format!(
+                    "messages {other} and {} have one ID, {} (a CAN ID names one message)",
+                    m.name,
+                    id.label()
+                ),
             ));
         }
         if m.size > MAX_FRAME_BYTES {
