@@ -33,8 +33,9 @@ fi
 cargo test --workspace --all-features --no-run
 
 # cargo-nextest (on the machine image; not installed here) runs the tests of all binaries side
-# by side, where `cargo test` runs one binary after another (the QEMU, crash and CLI tests
-# each hold a core for a minute); it does not run doc tests, so they run after it.
+# by side, where `cargo test` runs one binary after another; the phase is CPU-bound on 2
+# cores (the three QEMU tests and the crash test take 40-65 s each), so it gains little but
+# never leaves a core idle. It does not run doc tests, so they run after it.
 if cargo nextest --version >/dev/null 2>&1; then
   echo "== tests (cargo nextest) and doc tests"
   cargo nextest run --workspace --all-features --no-fail-fast
