@@ -333,7 +333,13 @@ fn sweep(a: SweepArgs) -> Result<()> {
         jobs,
         threads,
         &exe,
-        opts.progress,
+        if a.quiet {
+            pool::Progress::Quiet
+        } else if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            pool::Progress::Bar
+        } else {
+            pool::Progress::Lines
+        },
     )?;
     println!(
         "{} finished now, {} already finished, {} busy elsewhere, {} failed",

@@ -65,6 +65,11 @@ fn local_pool_runs_skips_resumes_and_collects() {
         d,
     ));
     assert!(out.contains("6 finished now, 0 already finished"), "{out}");
+    // Not a terminal: plain progress lines instead of a bar, while runs are going.
+    assert!(
+        out.lines().any(|l| l.starts_with("progress: ") && l.contains(" env steps (")),
+        "{out}"
+    );
     let csv = read(&d.join("a/results.csv"));
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 5, "{csv}");

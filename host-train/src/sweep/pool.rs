@@ -116,6 +116,21 @@ fn start_estimate(
     )
 }
 
+/// How the pool reports its progress.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Progress {
+    /// A progress bar (standard error is a terminal).
+    Bar,
+    /// Plain lines, for a log file or a scheduler's output: one at each tenth of the sweep's
+    /// env steps and at least every [`PLAIN_PROGRESS_EVERY`].
+    Lines,
+    /// Only the start, each run's end and the summary (`--quiet`).
+    Quiet,
+}
+
+/// Longest time between two plain progress lines ([`Progress::Lines`]).
+pub const PLAIN_PROGRESS_EVERY: Duration = Duration::from_secs(600);
+
 /// Runs the unfinished runs of `grid` in `sweep` with `jobs` workers of `threads` threads.
 #[allow(clippy::too_many_arguments)]
 pub fn run_pool(
@@ -126,8 +141,9 @@ pub fn run_pool(
     jobs: usize,
     threads: usize,
     exe: &Path,
-    show_progress: bool,
+    progress_kind: Progress,
 ) -> Result<PoolReport> {
+    let show_progress = progress_kind == Progress::Bar;
     let mut report = PoolReport::default();
     let steps = run_steps(grid, opts);
     let mut queue: Vec<String> = Vec::new();
@@ -160,6 +176,8 @@ pub fn run_pool(
         }
     };
     let at_start: u64 = grid.runs.iter().map(|r| reached(&r.id)).sum();
+    // The last plain progress line: when, and at which tenth of the steps.
+    let mut last_line = (Instant::now(), at_start * 10 / total.max(1));
     // Ctrl-C or a scheduler's SIGTERM: stop the workers (each resumes from its last
     // checkpoint) and say how to continue, instead of dying without a word.
     // SAFETY: installs a handler that only stores to an atomic; no other thread handles these.
@@ -267,13 +285,25 @@ pub fn run_pool(
         let now: u64 = grid.runs.iter().map(|r| reached(&r.id)).sum();
         let rate = (now - at_start.min(now)) as f64 / started.elapsed().as_secs_f64().max(1e-9);
         let eta = if rate > 0.0 { hms((total - now.min(total)) as f64 / rate) } else { "-".into() };
-        bar.set_position(now);
-        bar.set_message(format!(
+        let message = format!(
             "{} of {} runs done, {} running | left ~{eta}",
             report.skipped.len() + report.finished.len(),
             grid.runs.len(),
             running.len()
-        ));
+        );
+        let tenth = now * 10 / total.max(1);
+        if progress_kind == Progress::Lines
+            && !running.is_empty()
+            && (tenth > last_line.1 || last_line.0.elapsed() >= PLAIN_PROGRESS_EVERY)
+        {
+            println!(
+                "progress: {now} of {total} env steps ({:.0}%), {message}",
+                100.0 * now as f64 / total.max(1) as f64
+            );
+            last_line = (Instant::now(), tenth);
+        }
+        bar.set_position(now);
+        bar.set_message(message);
     }
     bar.finish_and_clear();
     Ok(report)
