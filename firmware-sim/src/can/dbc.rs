@@ -447,9 +447,10 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
                 if let Some(why) = signal_outside_payload(m, s) {
                     return Err(bad(what, format!("signal {}.{}: {why}", m.name, s.name)));
                 }
-                let float_bits = match dbc.extended_value_type_for_signal(m.id, &s.name) {
-                    Some(SignalExtendedValueType::IEEEfloat32Bit) => Some(32),
-                    Some(SignalExtendedValueType::IEEEdouble64bit) => Some(64),
+                // The codec's reading of SIG_VALTYPE_ (one mapping for both).
+                let float_bits = match codec(dbc, m, s).kind {
+                    ValueKind::Float32 => Some(32),
+                    ValueKind::Float64 => Some(64),
                     _ => None,
                 };
                 if let Some(bits) = float_bits.filter(|&bits| s.size != bits) {
