@@ -69,6 +69,40 @@ pub struct ModelBench {
     pub gflop_per_update: f64,
     /// `gflop_per_update / total`, GFLOP/s.
     pub gflops: f64,
+    /// With `--products`: the update's matrix products by shape, the costliest first.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub products: Vec<ProductRow>,
+}
+
+/// One shape's matrix products in one update (`host-train bench --products`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ProductRow {
+    /// `m x n x k`: `[m x k] * [k x n]`.
+    pub shape: String,
+    /// How `gemm` reads the operands: `rows` (contiguous along `k` for the left operand,
+    /// along `n` for the right one) or `cols`.
+    pub layout: String,
+    /// Calls per update.
+    pub calls: f64,
+    /// Milliseconds per update inside `gemm`, summed over threads.
+    pub ms: f64,
+    /// The rate those calls ran at, GFLOP/s (one thread each).
+    pub gflops: f64,
+}
+
+fn product_rows(updates: usize) -> Vec<ProductRow> {
+    let per = updates.max(1) as f64;
+    let read = |by_rows: bool| if by_rows { "rows" } else { "cols" };
+    engine::tape::products::take()
+        .into_iter()
+        .map(|(s, t)| ProductRow {
+            shape: format!("{}x{}x{}", s.m, s.n, s.k),
+            layout: format!("{}/{}", read(s.lhs_by_rows), read(s.rhs_by_rows)),
+            calls: t.calls as f64 / per,
+            ms: t.seconds * 1e3 / per,
+            gflops: if t.seconds > 0.0 { t.flop / t.seconds / 1e9 } else { 0.0 },
+        })
+        .collect()
 }
 
 fn synthetic_replay(dims: Dims, steps: usize, rng: &mut SimRng) -> Replay {
@@ -99,6 +133,7 @@ pub fn bench_model(
     reps: usize,
     engine: Engine,
     backprop: bool,
+    products: bool,
 ) -> candle_core::Result<ModelBench> {
     let mut rng = SimRng::new(0, 0);
     let m = HostModel::random(dims, 0)?;
@@ -122,7 +157,11 @@ pub fn bench_model(
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut t_flops = Vec::new();
+    engine::tape::products::take();
     for rep in 0..reps + 1 {
+        // The products of the timed repetitions only (not the warm-up, not the all-rows
+        // baseline).
+        engine::tape::products::set_recording(products && rep > 0);
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
         let flops0 = engine::tape::flops();
         let mut all_rows_flops = 0;
@@ -182,7 +221,9 @@ pub fn bench_model(
                 };
                 let s = Instant::now();
                 let f = engine::tape::flops();
+                engine::tape::products::set_recording(false);
                 engine::beliefs(&m, &params, &batch, &out, kind, sampling, &every);
+                engine::tape::products::set_recording(products && rep > 0);
                 all_rows_flops = engine::tape::flops() - f;
                 let all = s.elapsed().as_secs_f64();
                 let s = Instant::now();
@@ -211,6 +252,8 @@ pub fn bench_model(
             t_imag.push(imagine);
         }
     }
+    engine::tape::products::set_recording(false);
+    let products = if products { product_rows(reps) } else { Vec::new() };
     let (w, b, a) = (median(t_wm) * 1e3, median(t_bel) * 1e3, median(t_ac) * 1e3);
     let i = median(t_imag) * 1e3;
     let total_ms = w + if overlapped { 0.0 } else { b } + i + a;
@@ -234,6 +277,7 @@ pub fn bench_model(
         updates_per_s: 1e3 / total_ms,
         gflop_per_update: gflop,
         gflops: gflop / (total_ms / 1e3),
+        products,
     })
 }
 
@@ -263,6 +307,7 @@ pub fn run(
     tape_only: bool,
     starts: Option<usize>,
     model: Option<ModelSize>,
+    products: bool,
 ) -> Result<Vec<ModelBench>, TrainError> {
     if let Some(s) = starts.filter(|s| !(1..=16 * 64).contains(s)) {
         return Err(TrainError::BadSetting(format!(
@@ -284,10 +329,19 @@ pub fn run(
         let counts = starts.map_or(default_counts, |s| vec![s]);
         for starts in counts {
             if !tape_only {
-                rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false)?);
+                rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false, false)?);
             }
-            rows.push(bench_model(label, *dims, starts, reps, Engine::Tape, false)?);
-            rows.push(bench_model(label, *dims, starts, reps, Engine::Tape, true)?);
+            for backprop in [false, true] {
+                rows.push(bench_model(
+                    label,
+                    *dims,
+                    starts,
+                    reps,
+                    Engine::Tape,
+                    backprop,
+                    products,
+                )?);
+            }
         }
     }
     Ok(rows)
@@ -412,5 +466,35 @@ pub fn text(rows: &[ModelBench]) -> String {
     if rows.iter().any(|r| r.beliefs_overlap) {
         s.push_str("(beliefs in parentheses ran beside the world model's backward pass, on the second thread: inside wm ms, not added to the total)\n");
     }
+    for r in rows.iter().filter(|r| !r.products.is_empty()) {
+        let total: f64 = r.products.iter().map(|p| p.ms).sum();
+        s += &format!(
+            "\nmatrix products of one update, {} {} {}: {:.1} ms in gemm (summed over threads), the costliest {} shapes of {}\n",
+            r.model,
+            r.actor_grad,
+            r.imagination,
+            total,
+            r.products.len().min(PRODUCT_LINES),
+            r.products.len()
+        );
+        s += &format!(
+            "{:>16} {:>10} {:>8} {:>9} {:>8} {:>7}\n",
+            "m x n x k", "lhs/rhs", "calls", "ms", "GFLOP/s", "share"
+        );
+        for p in r.products.iter().take(PRODUCT_LINES) {
+            s += &format!(
+                "{:>16} {:>10} {:>8.1} {:>9.2} {:>8.1} {:>6.1}%\n",
+                p.shape,
+                p.layout,
+                p.calls,
+                p.ms,
+                p.gflops,
+                100.0 * p.ms / total.max(f64::MIN_POSITIVE)
+            );
+        }
+    }
     s
 }
+
+/// Shapes printed per row by [`text`] (the JSON has all of them).
+const PRODUCT_LINES: usize = 16;

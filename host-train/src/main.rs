@@ -68,6 +68,10 @@ enum Command {
         /// device model at the trainer's settings (16 x 64 batch, 256 starts, horizon 15).
         #[arg(long, value_enum)]
         model: Option<host_train::train::ModelSize>,
+        /// Also time the tape's matrix products by shape and operand layout (per update,
+        /// after each row; in the JSON too).
+        #[arg(long)]
+        products: bool,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -766,9 +770,12 @@ fn main() {
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }
-        Command::Bench { reps, json, reference_only, tape_only, starts, model, .. } => {
-            host_train::bench::run(reps.max(1), reference_only, tape_only, starts, model).and_then(
-                |rows| {
+        Command::Bench {
+            reps, json, reference_only, tape_only, starts, model, products, ..
+        } => {
+            let reps = reps.max(1);
+            host_train::bench::run(reps, reference_only, tape_only, starts, model, products)
+                .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));
                     if let Some(p) = json {
                         let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
@@ -777,8 +784,7 @@ fn main() {
                         println!("wrote {}", p.display());
                     }
                     Ok(())
-                },
-            )
+                })
         }
     };
     if let Err(e) = result {

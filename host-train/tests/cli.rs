@@ -446,6 +446,37 @@ fn bench_refuses_start_counts_out_of_range() {
     }
 }
 
+/// `bench --products` times the update's matrix products by shape: per row, in the text
+/// and the JSON, and the products listed are the update's products (their `2 m n k` per
+/// call add up to the row's GFLOP per update).
+#[test]
+fn bench_products_account_for_the_updates_flop() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["bench", "--reference-only", "--tape-only", "--reps", "1", "--starts", "16"];
+    let mut args = args.to_vec();
+    args.extend(["--threads", "1", "--products", "--json", "b.json"]);
+    let o = ht(&args, dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(text.matches("matrix products of one update").count(), 2, "{text}");
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("b.json")).unwrap()).unwrap();
+    for row in rows.as_array().unwrap() {
+        let products = row["products"].as_array().expect("products in the JSON");
+        let flop: f64 = products
+            .iter()
+            .map(|p| {
+                let dims: Vec<f64> =
+                    p["shape"].as_str().unwrap().split('x').map(|d| d.parse().unwrap()).collect();
+                p["calls"].as_f64().unwrap() * 2.0 * dims[0] * dims[1] * dims[2]
+            })
+            .sum();
+        let want = row["gflop_per_update"].as_f64().unwrap() * 1e9;
+        assert!((flop - want).abs() <= 1e-9 * want, "{flop} vs {want}");
+        assert!(products.iter().all(|p| p["ms"].as_f64().unwrap() >= 0.0));
+    }
+}
+
 /// `train --resume RUN` takes the run's own settings: an option that would be ignored
 /// (`--task`, `--seed`, a learner override) is refused, not ignored.
 #[test]

@@ -126,6 +126,31 @@ pub struct Tape<'p> {
     trainable: Vec<bool>,
     nodes: Vec<Entry>,
     threads: usize,
+    /// Parameter `i` transposed (`[cols, rows]`, row-major), made the first time a product
+    /// of this tape reads it. `gemm` copies a weight read by columns into its own layout on
+    /// every call (at the recurrence's 16 rows that copy costs about what the multiply
+    /// does: 45 GFLOP/s for `16 x 768 x 448` against 97 with the weight read by rows), so
+    /// each weight is transposed once per tape instead of once per step. The tape borrows
+    /// the parameters, so the copies cannot go stale.
+    transposed: Vec<Option<Vec<f32>>>,
+}
+
+/// `src` (`rows x cols`, row-major) transposed, in square blocks so that both sides stay
+/// in cache.
+fn transpose(src: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const BLOCK: usize = 32;
+    let mut out = vec![0f32; rows * cols];
+    for i0 in (0..rows).step_by(BLOCK) {
+        for j0 in (0..cols).step_by(BLOCK) {
+            for i in i0..(i0 + BLOCK).min(rows) {
+                let row = &src[i * cols..(i + 1) * cols];
+                for j in j0..(j0 + BLOCK).min(cols) {
+                    out[j * rows + i] = row[j];
+                }
+            }
+        }
+    }
+    out
 }
 
 /// `dst[m x n] (+)= lhs[m x k] * rhs[k x n]`, each operand given as (values, offset, row
@@ -173,6 +198,7 @@ fn gemm_strided(
     // SAFETY: the asserts above bound every element gemm reads or writes (offsets plus
     // (extent - 1) * stride for both dimensions, strides non-negative) inside the slices,
     // `dst` is borrowed mutably and so does not alias `lhs` or `rhs`.
+    let clock = products::recording().then(std::time::Instant::now);
     unsafe {
         gemm::gemm(
             m,
@@ -195,6 +221,73 @@ fn gemm_strided(
             false,
             parallelism,
         )
+    }
+    if let Some(clock) = clock {
+        products::record(m, n, k, l_cs == 1, r_cs == 1, clock.elapsed().as_secs_f64());
+    }
+}
+
+/// Time spent in the matrix products, by shape (`host-train bench --products`): off unless
+/// [`products::set_recording`] turned it on, so a training pays one relaxed load per product.
+pub mod products {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    static ON: AtomicBool = AtomicBool::new(false);
+    static TABLE: Mutex<Option<HashMap<Shape, Totals>>> = Mutex::new(None);
+
+    /// A product's shape: `[m x k] * [k x n]`, and whether each operand is read by rows
+    /// (its `k` or `n` values contiguous) or by columns.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+    pub struct Shape {
+        /// Rows of the result.
+        pub m: usize,
+        /// Columns of the result.
+        pub n: usize,
+        /// The summed dimension.
+        pub k: usize,
+        /// The left operand's rows are contiguous.
+        pub lhs_by_rows: bool,
+        /// The right operand's rows are contiguous.
+        pub rhs_by_rows: bool,
+    }
+
+    /// What the products of one shape cost so far.
+    #[derive(Clone, Copy, Debug, Default, PartialEq)]
+    pub struct Totals {
+        /// Calls.
+        pub calls: u64,
+        /// Seconds inside `gemm`, summed over threads.
+        pub seconds: f64,
+        /// Floating-point operations (`2 m n k` per call).
+        pub flop: f64,
+    }
+
+    /// Starts (`true`) or pauses (`false`) recording.
+    pub fn set_recording(on: bool) {
+        ON.store(on, Ordering::Relaxed);
+    }
+
+    pub(super) fn recording() -> bool {
+        ON.load(Ordering::Relaxed)
+    }
+
+    pub(super) fn record(m: usize, n: usize, k: usize, lhs: bool, rhs: bool, seconds: f64) {
+        let shape = Shape { m, n, k, lhs_by_rows: lhs, rhs_by_rows: rhs };
+        let mut table = TABLE.lock().unwrap_or_else(|e| e.into_inner());
+        let t = table.get_or_insert_with(HashMap::new).entry(shape).or_default();
+        t.calls += 1;
+        t.seconds += seconds;
+        t.flop += 2.0 * (m * n * k) as f64;
+    }
+
+    /// Everything recorded, the costliest shape first; the table starts again empty.
+    pub fn take() -> Vec<(Shape, Totals)> {
+        let mut table = TABLE.lock().unwrap_or_else(|e| e.into_inner());
+        let mut rows: Vec<_> = table.take().unwrap_or_default().into_iter().collect();
+        rows.sort_by(|a, b| b.1.seconds.total_cmp(&a.1.seconds));
+        rows
     }
 }
 
@@ -308,7 +401,8 @@ impl<'p> Tape<'p> {
     /// A tape over `params`; `trainable[i]` says whether parameter `i` gets a gradient.
     pub fn new(params: &'p [Mat], trainable: Vec<bool>, threads: usize) -> Tape<'p> {
         assert_eq!(params.len(), trainable.len());
-        Tape { params, trainable, nodes: Vec::with_capacity(4096), threads }
+        let transposed = vec![None; params.len()];
+        Tape { params, trainable, nodes: Vec::with_capacity(4096), threads, transposed }
     }
 
     /// The values of `n`.
@@ -364,17 +458,21 @@ impl<'p> Tape<'p> {
         let (n, wc) = self.shape(w);
         assert!(col0 + k <= wc, "matmul_t: weight has {wc} columns, needs {}", col0 + k);
         let mut out = vec![0f32; r * n];
-        gemm_strided(
-            r,
-            n,
-            k,
-            &mut out,
-            n,
-            false,
-            (self.value(x), 0, k, 1),
-            (self.value(w), col0, 1, wc),
-            self.threads,
-        );
+        // A parameter is read through its transposed copy (by rows: no per-call copy in
+        // gemm); any other weight node, used once, as it is.
+        let (nodes, params) = (&self.nodes, self.params);
+        let rhs = match nodes[w.0].op {
+            Op::Param(i) => {
+                let t = self.transposed[i].get_or_insert_with(|| transpose(&params[i].data, n, wc));
+                (t.as_slice(), col0 * n, n, 1)
+            }
+            _ => (nodes[w.0].value.as_slice(), col0, 1, wc),
+        };
+        let lhs = match nodes[x.0].op {
+            Op::Param(i) => &params[i].data,
+            _ => &nodes[x.0].value,
+        };
+        gemm_strided(r, n, k, &mut out, n, false, (lhs, 0, k, 1), rhs, self.threads);
         self.push(r, n, out, Op::MatMulT { x, w, col0 }, &[x, w])
     }
 
@@ -1158,6 +1256,52 @@ fn softmax_dot(row: &[f32], bins: &[f32], soft: &mut [f32]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn transpose_is_the_transpose_across_block_edges() {
+        for (rows, cols) in [(1, 1), (3, 70), (37, 33), (64, 32), (65, 97)] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let t = transpose(&src, rows, cols);
+            for i in 0..rows {
+                for j in 0..cols {
+                    assert_eq!(t[j * rows + i], src[i * cols + j], "{rows} x {cols} at {i}, {j}");
+                }
+            }
+        }
+    }
+
+    /// A parameter weight is read through the tape's transposed copy, any other node in
+    /// place: both give the same product bit for bit (gemm sums along `k` in the same
+    /// order either way), with and without a column offset, at the recurrence's and the
+    /// heads' row counts; and the gradients through both agree.
+    #[test]
+    fn products_read_a_transposed_parameter_as_the_weight_in_place() {
+        let (n, wc) = (67, 90);
+        let w: Vec<f32> = (0..n * wc).map(|i| ((i * 7919) % 1013) as f32 / 500.0 - 1.0).collect();
+        let params = vec![Mat::new(n, wc, w.clone())];
+        for (r, k, col0) in [(16, 90, 0), (16, 41, 49), (300, 90, 0), (5, 30, 17)] {
+            let x: Vec<f32> =
+                (0..r * k).map(|i| ((i * 104729) % 997) as f32 / 400.0 - 1.2).collect();
+            let mut tape = Tape::new(&params, vec![true], 1);
+            let xp = tape.leaf(r, k, x.clone());
+            let wp = tape.param(0);
+            let by_copy = tape.matmul_t(xp, wp, col0);
+            let xl = tape.leaf(r, k, x);
+            let wl = tape.leaf(n, wc, w.clone());
+            let in_place = tape.matmul_t(xl, wl, col0);
+            assert_eq!(tape.value(by_copy), tape.value(in_place), "{r} x {k} at column {col0}");
+            let sum = tape.sum_cols(by_copy);
+            let loss = tape.weighted_mean(sum, vec![1.0; r]);
+            let grads = tape.backward(loss);
+            let g = grads[0].as_ref().expect("the weight's gradient");
+            // d loss / d w[j, col0 + c] = mean over rows of x[i, c].
+            for c in 0..k {
+                let want: f32 = (0..r).map(|i| tape.value(xp)[i * k + c]).sum::<f32>() / r as f32;
+                let got = g[col0 + c];
+                assert!((got - want).abs() <= 1e-5 * want.abs().max(1.0), "{got} vs {want}");
+            }
+        }
+    }
 
     /// Every op's gradient against central differences of the same tape, at small widths.
     #[test]
