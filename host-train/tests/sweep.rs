@@ -526,6 +526,48 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 --quick")), "{out}");
 }
 
+/// Before any run has finished, the estimate comes from the unfinished runs' progress so far
+/// (their recorded training seconds over the env steps they reached): two runs at 100 of
+/// 300 steps after 10 s and 20 s give 45 s per 300 steps, and 6 runs with 1,600 steps left
+/// on one worker about 240 s.
+#[test]
+fn the_pool_estimates_the_time_left_from_unfinished_runs() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    for (id, secs) in [(RUNS[0], "10.0"), (RUNS[1], "20.0")] {
+        let run = d.join("i/runs").join(id);
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::write(run.join("progress"), "100\n").unwrap();
+        std::fs::write(run.join("train-seconds"), format!("{secs}\n")).unwrap();
+    }
+    let mut pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
+        .args(["sweep", "plan.toml", "--out", "i", "--jobs", "1", "--quick", "--quiet"])
+        .current_dir(d)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The pool names the sweep, then gives the estimate, before it starts a worker.
+    let mut line = String::new();
+    let mut out = std::io::BufReader::new(pool.stdout.take().unwrap());
+    while !line.contains("env steps left") {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "no estimate");
+    }
+    // SAFETY: kill with a child's pid and a signal number; no memory involved.
+    assert_eq!(unsafe { libc::kill(pool.id() as i32, libc::SIGINT) }, 0);
+    let _ = pool.wait();
+    assert!(
+        line.contains("6 runs to run or resume, 1600 env steps left")
+            && line.contains(
+                "at the speed of this sweep's unfinished runs so far (45s per 300 env steps"
+            )
+            && line.contains("about 0h04m with 1 workers"),
+        "{line}"
+    );
+}
+
 /// `--publish` loads the blob before it copies it (a corrupt model.blob is not published),
 /// and a `--quick` run does not replace a full run's published result of the same id.
 #[test]

@@ -8,7 +8,9 @@
 //! next sweep resumes from there.
 
 use super::plan::Grid;
-use super::run::{RunOptions, RunResult, Status, progress, run_dir, run_steps, status};
+use super::run::{
+    RunOptions, RunResult, Status, progress, recorded_train_seconds, run_dir, run_steps, status,
+};
 use crate::error::{Result, TrainError};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -77,7 +79,10 @@ extern "C" fn on_interrupt(_: libc::c_int) {
 pub const INTERRUPTED_EXIT: i32 = 130;
 
 /// What the pool says before it starts: how much is left and, at the speed this sweep's
-/// finished runs trained at (their recorded training seconds), how long that takes.
+/// runs trained at (their recorded training seconds), how long that takes. Finished runs
+/// give the speed when there are any; else the unfinished runs' progress so far (training
+/// seconds over env steps reached), so that a sweep resumed before its first run finishes
+/// still gets an estimate.
 fn start_estimate(
     grid: &Grid,
     sweep: &Path,
@@ -87,29 +92,40 @@ fn start_estimate(
     jobs: usize,
     runs: usize,
 ) -> String {
-    let (mut secs, mut done_steps) = (0.0, 0u64);
+    let (mut done_secs, mut done_steps) = (0.0, 0u64);
+    let (mut part_secs, mut part_steps) = (0.0, 0u64);
     for r in &grid.runs {
-        if let Ok(Some(res)) = RunResult::read(&run_dir(sweep, &r.id))
-            && res.quick == opts.quick
-            && res.train_seconds > 0.0
+        let dir = run_dir(sweep, &r.id);
+        if let Ok(Some(res)) = RunResult::read(&dir) {
+            if res.quick == opts.quick && res.train_seconds > 0.0 {
+                done_secs += res.train_seconds;
+                done_steps += res.env_steps;
+            }
+        } else if let (Some(at), Some(secs)) = (progress(&dir), recorded_train_seconds(&dir))
+            && at > 0
+            && secs > 0.0
         {
-            secs += res.train_seconds;
-            done_steps += res.env_steps;
+            part_secs += secs;
+            part_steps += at;
         }
     }
     let head = format!("{runs} runs to run or resume, {left} env steps left ({steps} per run)");
     if runs == 0 {
         return format!("{head}: nothing to do");
     }
-    if done_steps == 0 {
+    let (secs, measured, whose) = if done_steps > 0 {
+        (done_secs, done_steps, "this sweep's finished runs")
+    } else if part_steps > 0 {
+        (part_secs, part_steps, "this sweep's unfinished runs so far")
+    } else {
         return format!(
-            "{head}; no run of this sweep has finished yet, so there is no measured speed: the progress line estimates the time left once runs move"
+            "{head}; no run of this sweep has trained yet, so there is no measured speed: the progress line estimates the time left once runs move"
         );
-    }
-    let per_step = secs / done_steps as f64;
+    };
+    let per_step = secs / measured as f64;
     let workers = jobs.min(runs).max(1) as f64;
     format!(
-        "{head}; at the speed of this sweep's finished runs ({} per {steps} env steps, one worker each) that is about {} with {} workers",
+        "{head}; at the speed of {whose} ({} per {steps} env steps, one worker each) that is about {} with {} workers",
         hms(per_step * steps as f64),
         hms(per_step * left as f64 / workers),
         workers as usize

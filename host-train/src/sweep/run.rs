@@ -362,10 +362,13 @@ fn train(
 
 /// Training seconds recorded by earlier stretches of this run.
 fn previous_seconds(dir: &Path) -> f64 {
-    std::fs::read_to_string(dir.join("train-seconds"))
-        .ok()
-        .and_then(|s| s.trim().parse().ok())
-        .unwrap_or(0.0)
+    recorded_train_seconds(dir).unwrap_or(0.0)
+}
+
+/// The training seconds a run folder records so far (its `train-seconds` file, written
+/// with `progress` every episode), if any.
+pub fn recorded_train_seconds(dir: &Path) -> Option<f64> {
+    std::fs::read_to_string(dir.join("train-seconds")).ok()?.trim().parse().ok()
 }
 
 fn evaluate(
