@@ -69,6 +69,13 @@ pub struct ModelBench {
     pub gflop_per_update: f64,
     /// `gflop_per_update / total`, GFLOP/s.
     pub gflops: f64,
+    /// Processor time of one update, all threads (the all-rows baseline not included), ms.
+    /// Time the process waited, or that a virtual machine's host gave to another guest
+    /// (steal), is not in it: on a shared machine it is the steadier figure for comparing
+    /// two builds.
+    pub cpu_ms: f64,
+    /// `cpu_ms / total_ms`: how many cores the update kept busy on average.
+    pub cores_busy: f64,
     /// With `--products`: the update's matrix products by shape, the costliest first.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub products: Vec<ProductRow>,
@@ -103,6 +110,17 @@ fn product_rows(updates: usize) -> Vec<ProductRow> {
             gflops: if t.seconds > 0.0 { t.flop / t.seconds / 1e9 } else { 0.0 },
         })
         .collect()
+}
+
+/// Processor seconds this process has used so far, all threads (`CLOCK_PROCESS_CPUTIME_ID`).
+fn process_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a pointer to a live local.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 fn synthetic_replay(dims: Dims, steps: usize, rng: &mut SimRng) -> Replay {
@@ -156,7 +174,7 @@ pub fn bench_model(
     let mut overlapped = false;
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut t_flops = Vec::new();
+    let (mut t_flops, mut t_cpu) = (Vec::new(), Vec::new());
     engine::tape::products::take();
     for rep in 0..reps + 1 {
         // The products of the timed repetitions only (not the warm-up, not the all-rows
@@ -164,6 +182,8 @@ pub fn bench_model(
         engine::tape::products::set_recording(products && rep > 0);
         let batch = replay.sample(&mut rng, 16, 64).expect("enough steps");
         let flops0 = engine::tape::flops();
+        let cpu0 = process_cpu_seconds();
+        let all_rows_cpu;
         let mut all_rows_flops = 0;
         let every: Vec<usize> = (0..batch.b * batch.len).collect();
         let (w, b, all, a, imagine) = match engine {
@@ -176,9 +196,10 @@ pub fn bench_model(
                 let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
                 let bel = beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, &rows)?;
                 let b = s.elapsed().as_secs_f64();
-                let s = Instant::now();
+                let (s, c) = (Instant::now(), process_cpu_seconds());
                 beliefs(&m, &batch, &out.pass(), kind, HostSampling::Sample, &every)?;
                 let all = s.elapsed().as_secs_f64();
+                all_rows_cpu = process_cpu_seconds() - c;
                 let s = Instant::now();
                 let o = actor_critic(&m, &bel, &mut ac, &imag, &mut rng)?;
                 a_opt.step(&o.actor.backward()?)?;
@@ -219,13 +240,14 @@ pub fn bench_model(
                         (bel, s.elapsed().as_secs_f64())
                     }
                 };
-                let s = Instant::now();
+                let (s, c) = (Instant::now(), process_cpu_seconds());
                 let f = engine::tape::flops();
                 engine::tape::products::set_recording(false);
                 engine::beliefs(&m, &params, &batch, &out, kind, sampling, &every);
                 engine::tape::products::set_recording(products && rep > 0);
                 all_rows_flops = engine::tape::flops() - f;
                 let all = s.elapsed().as_secs_f64();
+                all_rows_cpu = process_cpu_seconds() - c;
                 let s = Instant::now();
                 let o = engine::actor_critic(&m, &params, &bel, &mut ac, &imag, &mut rng, threads)?;
                 let a = s.elapsed().as_secs_f64();
@@ -239,11 +261,13 @@ pub fn bench_model(
             }
         };
         update_slow(&m, &mut ac)?;
+        let cpu = process_cpu_seconds() - cpu0 - all_rows_cpu;
         // The all-rows beliefs are a baseline, not part of the update: their products are
         // counted, so the update's count is taken from a run without them (below).
         let update_flops = engine::tape::flops() - flops0 - all_rows_flops;
         if rep > 0 {
             t_flops.push(update_flops as f64);
+            t_cpu.push(cpu);
             // The first repetition warms caches and allocators.
             t_wm.push(w);
             t_bel.push(b);
@@ -258,6 +282,7 @@ pub fn bench_model(
     let i = median(t_imag) * 1e3;
     let total_ms = w + if overlapped { 0.0 } else { b } + i + a;
     let gflop = median(t_flops) / 1e9;
+    let cpu_ms = median(t_cpu) * 1e3;
     Ok(ModelBench {
         model: label.into(),
         engine,
@@ -277,6 +302,8 @@ pub fn bench_model(
         updates_per_s: 1e3 / total_ms,
         gflop_per_update: gflop,
         gflops: gflop / (total_ms / 1e3),
+        cpu_ms,
+        cores_busy: cpu_ms / total_ms,
         products,
     })
 }
@@ -424,7 +451,7 @@ pub fn text(rows: &[ModelBench]) -> String {
         peak.cpu, peak.cores, peak.vector, peak.lanes, peak.fma_pipes, peak.ghz, peak.gflops
     );
     s += &format!(
-        "{:<20} {:>7} {:>10} {:>9} {:>8} {:>11} {:>11} {:>8} {:>9} {:>7} {:>9} {:>8} {:>6} {:>20}\n",
+        "{:<20} {:>7} {:>10} {:>9} {:>8} {:>11} {:>11} {:>8} {:>9} {:>8} {:>6} {:>7} {:>9} {:>8} {:>6} {:>20}\n",
         "model",
         "engine",
         "actor grad",
@@ -434,6 +461,8 @@ pub fn text(rows: &[ModelBench]) -> String {
         "imagine ms",
         "ac ms",
         "total ms",
+        "cpu ms",
+        "cores",
         "upd/s",
         "GFLOP/upd",
         "GFLOP/s",
@@ -442,7 +471,7 @@ pub fn text(rows: &[ModelBench]) -> String {
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11} {:>11.1} {:>8.1} {:>9.1} {:>7.2} {:>9} {:>8} {:>6} {:>11.1} ({:.1}x)\n",
+            "{:<20} {:>7} {:>10} {:>9} {:>8.1} {:>11} {:>11.1} {:>8.1} {:>9.1} {:>8.1} {:>6.2} {:>7.2} {:>9} {:>8} {:>6} {:>11.1} ({:.1}x)\n",
             r.model,
             match r.engine {
                 Engine::Candle => "candle",
@@ -455,6 +484,8 @@ pub fn text(rows: &[ModelBench]) -> String {
             r.imagination_ms,
             r.actor_critic_ms,
             r.total_ms,
+            r.cpu_ms,
+            r.cores_busy,
             r.updates_per_s,
             if r.gflops > 0.0 { format!("{:.2}", r.gflop_per_update) } else { "-".into() },
             if r.gflops > 0.0 { format!("{:.0}", r.gflops) } else { "-".into() },
@@ -466,6 +497,7 @@ pub fn text(rows: &[ModelBench]) -> String {
     if rows.iter().any(|r| r.beliefs_overlap) {
         s.push_str("(beliefs in parentheses ran beside the world model's backward pass, on the second thread: inside wm ms, not added to the total)\n");
     }
+    s.push_str("(cpu ms: processor time of the update, all threads, without time the process waited or the host gave another guest; cores = cpu ms / total ms)\n");
     for r in rows.iter().filter(|r| !r.products.is_empty()) {
         let total: f64 = r.products.iter().map(|p| p.ms).sum();
         s += &format!(
