@@ -484,7 +484,7 @@ fn every_committed_plan_loads_and_names_its_runs() {
 
 /// Before it starts, the pool says what is left and, once runs of the sweep have finished, how
 /// long the rest takes at their speed; stopped by SIGINT it stops its workers and prints each
-/// unfinished run's resume command (exit code 130).
+/// unfinished run's resume command with the pool's options (exit code 130).
 #[test]
 fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted() {
     let dir = tempfile::tempdir().unwrap();
@@ -494,6 +494,7 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     let _ = first;
     let pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
         .args(["sweep", "plan.toml", "--out", "i", "--jobs", "1", "--quick", "--quiet"])
+        .args(["--threads", "1", "--publish", "pub"])
         .current_dir(d)
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -519,11 +520,13 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     // The pool names the plan and the sweep folder by their absolute paths.
     let (plan, sweep) = (d.join("plan.toml"), d.join("i"));
     let prefix = format!("host-train sweep {} --out {}", plan.display(), sweep.display());
+    // They carry the pool's options (the publish folder by its absolute path).
+    let same = format!("--threads 1 --quick --publish {}", d.join("pub").display());
     for id in &RUNS[1..] {
-        let cmd = format!("resume it with: {prefix} --run {id} --quick");
+        let cmd = format!("resume it with: {prefix} --run {id} {same}");
         assert!(out.lines().any(|l| l.contains(id) && l.ends_with(&cmd)), "{id}: {out}");
     }
-    assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 --quick")), "{out}");
+    assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 {same}")), "{out}");
 }
 
 /// Before any run has finished, the estimate comes from the unfinished runs' progress so far

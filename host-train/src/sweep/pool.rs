@@ -251,17 +251,25 @@ pub fn run_pool(
             let sweep_dir = sweep.display();
             let mut unfinished: Vec<&str> = running.iter().map(|w| w.id.as_str()).collect();
             unfinished.extend(queue.iter().rev().map(String::as_str));
+            // The commands carry what this pool gave its workers, so that following them
+            // trains, and publishes, as this pool would have.
+            let mut same = format!(" --threads {threads}");
+            if opts.quick {
+                same += " --quick";
+            }
+            if let Some(p) = &opts.publish {
+                let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
+                same += &format!(" --publish {}", p.display());
+            }
             println!("interrupted: {} runs not finished", unfinished.len());
             for id in &unfinished {
                 let at = progress(&run_dir(sweep, id)).unwrap_or(0).min(steps);
                 println!(
-                    "  {id}: {at} of {steps} env steps reached (it continues from its last checkpoint); resume it with: host-train sweep {plan} --out {sweep_dir} --run {id}{}",
-                    if opts.quick { " --quick" } else { "" }
+                    "  {id}: {at} of {steps} env steps reached (it continues from its last checkpoint); resume it with: host-train sweep {plan} --out {sweep_dir} --run {id}{same}"
                 );
             }
             println!(
-                "or the whole sweep: host-train sweep {plan} --out {sweep_dir} --jobs {jobs}{}",
-                if opts.quick { " --quick" } else { "" }
+                "or the whole sweep: host-train sweep {plan} --out {sweep_dir} --jobs {jobs}{same}"
             );
             std::process::exit(INTERRUPTED_EXIT);
         }
