@@ -127,13 +127,23 @@ pub struct Tape<'p> {
     nodes: Vec<Entry>,
     threads: usize,
     /// Parameter `i` transposed (`[cols, rows]`, row-major), made the first time a product
-    /// of this tape reads it. `gemm` copies a weight read by columns into its own layout on
+    /// of this tape of at most [`TRANSPOSED_ROWS`] rows reads it. `gemm` copies a weight read by columns into its own layout on
     /// every call (at the recurrence's 16 rows that copy costs about what the multiply
     /// does: 45 GFLOP/s for `16 x 768 x 448` against 97 with the weight read by rows), so
     /// each weight is transposed once per tape instead of once per step. The tape borrows
     /// the parameters, so the copies cannot go stale.
     transposed: Vec<Option<Vec<f32>>>,
 }
+
+/// Products of at most this many rows read a parameter weight through the tape's transposed
+/// copy: the world model's and the beliefs' recurrences (16 rows and fewer). Measured one
+/// thread, `bench --products`: by rows `16 x 768 x 448` ran at 87 GFLOP/s against 45 by
+/// columns. At the imagination's 128 rows the copy gained nothing over the whole rollout
+/// (`128 x 768 x 448` at 83 either way; two threads, the actor-critic step was no faster),
+/// and from about 1,000 rows on, where gemm's copy of the weight is shared by many rows,
+/// reading it by columns was the faster one (`1920 x 192 x 512` 98 against 90,
+/// `1920 x 255 x 192` 99 against 85). Both give the same bits.
+const TRANSPOSED_ROWS: usize = 64;
 
 /// `src` (`rows x cols`, row-major) transposed, in square blocks so that both sides stay
 /// in cache.
@@ -458,14 +468,16 @@ impl<'p> Tape<'p> {
         let (n, wc) = self.shape(w);
         assert!(col0 + k <= wc, "matmul_t: weight has {wc} columns, needs {}", col0 + k);
         let mut out = vec![0f32; r * n];
-        // A parameter is read through its transposed copy (by rows: no per-call copy in
-        // gemm); any other weight node, used once, as it is.
+        // A parameter in a product of few rows is read through its transposed copy (by
+        // rows: no per-call copy in gemm); any other weight node, and any product of many
+        // rows, as it is.
         let (nodes, params) = (&self.nodes, self.params);
         let rhs = match nodes[w.0].op {
-            Op::Param(i) => {
+            Op::Param(i) if r <= TRANSPOSED_ROWS => {
                 let t = self.transposed[i].get_or_insert_with(|| transpose(&params[i].data, n, wc));
                 (t.as_slice(), col0 * n, n, 1)
             }
+            Op::Param(i) => (params[i].data.as_slice(), col0, 1, wc),
             _ => (nodes[w.0].value.as_slice(), col0, 1, wc),
         };
         let lhs = match nodes[x.0].op {
@@ -1270,8 +1282,9 @@ mod tests {
         }
     }
 
-    /// A parameter weight is read through the tape's transposed copy, any other node in
-    /// place: both give the same product bit for bit (gemm sums along `k` in the same
+    /// A parameter weight in a product of few rows is read through the tape's transposed
+    /// copy, any other node (and any product of many rows) in place: both give the same
+    /// product bit for bit (gemm sums along `k` in the same
     /// order either way), with and without a column offset, at the recurrence's and the
     /// heads' row counts; and the gradients through both agree.
     #[test]
@@ -1279,13 +1292,17 @@ mod tests {
         let (n, wc) = (67, 90);
         let w: Vec<f32> = (0..n * wc).map(|i| ((i * 7919) % 1013) as f32 / 500.0 - 1.0).collect();
         let params = vec![Mat::new(n, wc, w.clone())];
-        for (r, k, col0) in [(16, 90, 0), (16, 41, 49), (300, 90, 0), (5, 30, 17)] {
+        for (r, k, col0) in
+            [(16, 90, 0), (16, 41, 49), (64, 90, 0), (65, 90, 0), (300, 90, 0), (5, 30, 17)]
+        {
             let x: Vec<f32> =
                 (0..r * k).map(|i| ((i * 104729) % 997) as f32 / 400.0 - 1.2).collect();
             let mut tape = Tape::new(&params, vec![true], 1);
             let xp = tape.leaf(r, k, x.clone());
             let wp = tape.param(0);
             let by_copy = tape.matmul_t(xp, wp, col0);
+            // Only products of few rows go through the copy.
+            assert_eq!(tape.transposed[0].is_some(), r <= TRANSPOSED_ROWS, "{r} rows");
             let xl = tape.leaf(r, k, x);
             let wl = tape.leaf(n, wc, w.clone());
             let in_place = tape.matmul_t(xl, wl, col0);
