@@ -127,11 +127,11 @@ pub struct Tape<'p> {
     nodes: Vec<Entry>,
     threads: usize,
     /// Parameter `i` transposed (`[cols, rows]`, row-major), made the first time a product
-    /// of this tape of at most [`TRANSPOSED_ROWS`] rows reads it. `gemm` copies a weight read by columns into its own layout on
-    /// every call (at the recurrence's 16 rows that copy costs about what the multiply
-    /// does: 45 GFLOP/s for `16 x 768 x 448` against 97 with the weight read by rows), so
-    /// each weight is transposed once per tape instead of once per step. The tape borrows
-    /// the parameters, so the copies cannot go stale.
+    /// of this tape of at most [`TRANSPOSED_ROWS`] rows reads it. `gemm` copies a weight
+    /// read by columns into its own layout on every call (at the recurrence's 16 rows that
+    /// copy costs about what the multiply does: 45 GFLOP/s for `16 x 768 x 448` against 87
+    /// with the weight read by rows), so each weight is transposed once per tape instead of
+    /// once per step. The tape borrows the parameters, so the copies cannot go stale.
     transposed: Vec<Option<Vec<f32>>>,
 }
 
@@ -205,10 +205,10 @@ fn gemm_strided(
     } else {
         gemm::Parallelism::None
     };
+    let clock = products::recording().then(std::time::Instant::now);
     // SAFETY: the asserts above bound every element gemm reads or writes (offsets plus
     // (extent - 1) * stride for both dimensions, strides non-negative) inside the slices,
     // `dst` is borrowed mutably and so does not alias `lhs` or `rhs`.
-    let clock = products::recording().then(std::time::Instant::now);
     unsafe {
         gemm::gemm(
             m,
