@@ -250,6 +250,8 @@ struct EpisodeRun {
     newest_delay: Option<u64>,
     ret: f64,
     t: u64,
+    /// Ticks that ended with the torso upside down ([`crate::plant::Plant::upside_down`]).
+    upside_down_ticks: u64,
 }
 
 impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
@@ -298,6 +300,9 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let actuator = model.to_actuator(&action);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;
+        if self.plant.upside_down() == Some(true) {
+            ep.upside_down_ticks += 1;
+        }
         ep.rec.actions.push(action.as_slice().to_vec());
         ep.rec.rewards.push(step.reward);
         self.ctl.advance(action.as_slice());
@@ -363,7 +368,10 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
             (0..=ep.t).map(|tau| ep.used_at.get(&tau).map(|at| (at - tau) as u32)).collect();
         ep.rec.terminated = terminated;
         let success = self.cfg.task.success_threshold().map(|th| ep.ret >= th);
-        (ep.rec, EpisodeSummary { ret: ep.ret, steps: ep.t, terminated, success })
+        let upside_down =
+            self.cfg.task.pitch_qpos().map(|_| ep.upside_down_ticks as f64 / ep.t.max(1) as f64);
+        let summary = EpisodeSummary { ret: ep.ret, steps: ep.t, terminated, success, upside_down };
+        (ep.rec, summary)
     }
 }
 
@@ -435,6 +443,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             newest_delay: None,
             ret: 0.0,
             t: 0,
+            upside_down_ticks: 0,
         };
         let terminated = loop {
             let step = lp.tick(&mut ep)?;

@@ -182,6 +182,17 @@ impl Task {
         Some(q)
     }
 
+    /// The qpos index of the torso's pitch joint, for the tasks whose torso can turn over and
+    /// go on without the episode ending (HalfCheetah's `rooty`): a policy can learn to run on
+    /// its back there, a known local optimum of the forward-speed reward that the return
+    /// alone does not show. Hopper and Walker2d end an episode before the torso turns over.
+    pub fn pitch_qpos(&self) -> Option<usize> {
+        match self.family {
+            Family::HalfCheetah => Some(2),
+            _ => None,
+        }
+    }
+
     /// Whether the task defines success (`reward_threshold`-style): returns the per-episode
     /// return threshold, if any. Reacher's is gymnasium's registered threshold.
     pub fn success_threshold(&self) -> Option<f64> {
@@ -289,6 +300,13 @@ impl Plant {
     /// Control period in seconds (`timestep * frame_skip`).
     pub fn dt(&self) -> f64 {
         self.model.opt().timestep * self.task.frame_skip() as f64
+    }
+
+    /// Whether the torso is upside down (its pitch past a quarter turn either way, any
+    /// number of turns), for the tasks with a [`Task::pitch_qpos`]; `None` for the others.
+    pub fn upside_down(&self) -> Option<bool> {
+        let i = self.task.pitch_qpos()?;
+        self.data.qpos().get(i).map(|pitch| pitch.cos() < 0.0)
     }
 
     /// Current qpos and qvel.

@@ -55,6 +55,24 @@ pub struct EpisodeSummary {
     pub terminated: bool,
     /// Reached the task's success threshold, where the task defines one.
     pub success: Option<bool>,
+    /// Share of the episode's ticks that ended with the torso upside down, for the tasks
+    /// whose torso can turn over without ending the episode (HalfCheetah): a policy that
+    /// runs on its back scores about half of one that runs upright, and only this shows why.
+    pub upside_down: Option<f64>,
+}
+
+/// Episodes that spent more than half their ticks upside down, and the share of all ticks
+/// upside down, for a task that measures it (`None` otherwise).
+pub fn upside_down(episodes: &[EpisodeSummary]) -> Option<(usize, f64)> {
+    let shares: Vec<(f64, u64)> =
+        episodes.iter().map(|e| e.upside_down.map(|u| (u, e.steps))).collect::<Option<_>>()?;
+    if shares.is_empty() {
+        return None;
+    }
+    let mostly = shares.iter().filter(|(u, _)| *u > 0.5).count();
+    let ticks: u64 = shares.iter().map(|(_, n)| n).sum();
+    let down: f64 = shares.iter().map(|(u, n)| u * *n as f64).sum();
+    Some((mostly, down / ticks.max(1) as f64))
 }
 
 /// Everything a run reports.
@@ -283,6 +301,13 @@ pub fn summary_text(s: &RunSummary) -> String {
     }
     if let Some(r) = s.success_rate {
         out.push_str(&format!("success    {:.0}% of episodes\n", 100.0 * r));
+    }
+    if let Some((mostly, share)) = upside_down(&s.episodes) {
+        out.push_str(&format!(
+            "posture    torso upside down in {:.1}% of ticks; {mostly} of {} episodes mostly upside down\n",
+            100.0 * share,
+            s.episodes.len()
+        ));
     }
     let f = &s.frames;
     out.push_str(&format!(

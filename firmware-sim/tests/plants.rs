@@ -89,3 +89,33 @@ fn time_limit_truncates() {
         assert_eq!(r.truncated, i == 50, "step {i}");
     }
 }
+
+#[test]
+fn the_torso_is_upside_down_past_a_quarter_turn_either_way() {
+    let assets = assets_dir().unwrap();
+    let mut cheetah = Plant::new(Task::parse("half-cheetah").unwrap(), &assets).unwrap();
+    let (qpos, qvel) = cheetah.state();
+    let pitch = Task::parse("half-cheetah").unwrap().pitch_qpos().unwrap();
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    for (angle, down) in [
+        (0.0, false),
+        (half_pi - 0.01, false),
+        (half_pi + 0.01, true),
+        (std::f64::consts::PI, true),
+        (-half_pi - 0.01, true),
+        (-half_pi + 0.01, false),
+        (2.0 * std::f64::consts::PI + 0.3, false),
+        (3.0 * std::f64::consts::PI, true),
+    ] {
+        let mut q = qpos.clone();
+        q[pitch] = angle;
+        let obs = cheetah.set_state(&q, &qvel).unwrap();
+        // The observation's second entry is the same joint (what steps.csv's --signal 1 shows).
+        assert_eq!(obs[1], angle);
+        assert_eq!(cheetah.upside_down(), Some(down), "pitch {angle}");
+    }
+    for name in ["hopper", "walker2d", "reacher", "swimmer", "inverted-double-pendulum"] {
+        let plant = Plant::new(Task::parse(name).unwrap(), &assets).unwrap();
+        assert_eq!(plant.upside_down(), None, "{name} has no pitch that can turn over");
+    }
+}

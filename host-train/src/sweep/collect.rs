@@ -39,6 +39,9 @@ pub struct RowStats {
     pub std: f64,
     /// Welch t-test against the reference row: (t, df, p).
     pub welch: Option<(f64, f64, f64)>,
+    /// Each finished seed's episodes that ran mostly upside down, of its episodes, where the
+    /// task measures it: (seed, episodes more than half upside down, episodes).
+    pub upside_down: Vec<(u64, usize, usize)>,
 }
 
 /// One aggregated difference of gaps.
@@ -264,6 +267,17 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             })
             .collect()
     };
+    let upside_down = |row: &Row| -> Vec<(u64, usize, usize)> {
+        row.runs
+            .iter()
+            .filter_map(|id| {
+                let r = results.get(id)?;
+                let shares = &r.eval(&row.eval)?.upside_down;
+                let mostly = shares.iter().filter(|u| **u > 0.5).count();
+                (!shares.is_empty()).then_some((r.seed, mostly, shares.len()))
+            })
+            .collect()
+    };
     let mut rows: Vec<(Row, RowStats)> = Vec::new();
     for row in &grid.rows {
         let returns = values(row);
@@ -283,6 +297,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 ci95: s.ci95,
                 std: s.std,
                 welch,
+                upside_down: upside_down(row),
             },
         ));
     }
@@ -305,7 +320,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
     let mut files = Vec::new();
 
     let mut csv = String::from(
-        "part,task,method,train_delay,agent,eval_delay,seeds_done,seeds_planned,mean,ci95,std,min,max,reference,welch_t,welch_df,p_value,returns\n",
+        "part,task,method,train_delay,agent,eval_delay,seeds_done,seeds_planned,mean,ci95,std,min,max,reference,welch_t,welch_df,p_value,returns,upside_down\n",
     );
     for (row, s) in &rows {
         let (lo, hi) = s
@@ -316,8 +331,10 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
         let (t, df, p) = test_fields(s.welch);
         let seeds: Vec<String> =
             s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
+        let flipped: Vec<String> =
+            s.upside_down.iter().map(|(seed, k, n)| format!("{seed}:{k}/{n}")).collect();
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             csv_field(&row.part),
             csv_field(&row.task),
             csv_field(&method_label(row)),
@@ -335,7 +352,8 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             t,
             df,
             p,
-            seeds.join(" ")
+            seeds.join(" "),
+            flipped.join(" ")
         ));
     }
     let csv_path = out.join("results.csv");
@@ -354,7 +372,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
         grid.plan.eval_seed,
         if opts.quick { ", QUICK (not a result)" } else { "" }
     ));
-    md.push_str("Mean over seeds of each seed's mean evaluation return, 95% CI (Student t over seeds), Welch t-test against the part's reference row under the same evaluation delay.\n");
+    md.push_str("Mean over seeds of each seed's mean evaluation return, 95% CI (Student t over seeds), Welch t-test against the part's reference row under the same evaluation delay; a seed's return is followed by how many of its episodes ran mostly upside down, when any did (HalfCheetah).\n");
     let mut part = String::new();
     for (row, s) in &rows {
         if row.part != part {
@@ -372,7 +390,15 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 (None, _) => String::new(),
             }
         };
-        let seeds: Vec<String> = s.returns.iter().map(|(_, v)| format!("{v:.0}")).collect();
+        // A seed whose policy ran on its back in some episodes says so beside its return.
+        let seeds: Vec<String> = s
+            .returns
+            .iter()
+            .map(|(seed, v)| match s.upside_down.iter().find(|u| u.0 == *seed) {
+                Some((_, k, n)) if *k > 0 => format!("{v:.0} ({k} of {n} upside down)"),
+                _ => format!("{v:.0}"),
+            })
+            .collect();
         md.push_str(&format!(
             "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} |\n",
             method_label(row),
@@ -590,12 +616,39 @@ part = "hidden"
                 mean_return: ret,
                 ci95: None,
                 returns: vec![ret; grid.plan.eval_episodes],
+                upside_down: Vec::new(),
             }],
         };
         let dir = run_dir(sweep, id);
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("result.json"), serde_json::to_string(&r).unwrap()).unwrap();
         std::fs::write(dir.join("metrics.csv"), "env_steps,eval_return\n").unwrap();
+    }
+
+    #[test]
+    fn seeds_that_ran_upside_down_say_so_in_both_tables() {
+        let grid = Grid::parse(PLAN).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let id = |seed: u64| format!("half-cheetah.da.uniform-0-10.s{seed}");
+        for (seed, shares) in [(0, vec![0.0, 0.1, 0.0]), (1, vec![0.98, 0.2, 0.51])] {
+            finish(d, &grid, &id(seed), 100.0 * (seed + 1) as f64);
+            let path = run_dir(d, &id(seed)).join("result.json");
+            let mut r: RunResult =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            r.evals[0].upside_down = shares;
+            std::fs::write(&path, serde_json::to_string(&r).unwrap()).unwrap();
+        }
+        // Seed 2 was written before the measure existed: no field, nothing claimed for it.
+        finish(d, &grid, &id(2), 300.0);
+        let path = run_dir(d, &id(2)).join("result.json");
+        assert!(!std::fs::read_to_string(&path).unwrap().contains("upside_down"));
+        let c = collect(&grid, d, d, &RunOptions::default()).unwrap();
+        assert_eq!(c.rows[0].1.upside_down, [(0, 0, 3), (1, 2, 3)]);
+        assert!(c.markdown.contains("| 100, 200 (2 of 3 upside down), 300 |"), "{}", c.markdown);
+        let csv = std::fs::read_to_string(d.join("results.csv")).unwrap();
+        assert!(csv.lines().next().unwrap().ends_with(",returns,upside_down"), "{csv}");
+        assert!(csv.lines().nth(1).unwrap().ends_with(",0:100.0 1:200.0 2:300.0,0:0/3 1:2/3"));
     }
 
     #[test]

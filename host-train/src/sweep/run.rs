@@ -32,6 +32,11 @@ pub struct EvalResult {
     pub ci95: Option<f64>,
     /// Every episode's return.
     pub returns: Vec<f64>,
+    /// Every episode's share of ticks with the torso upside down, for a task that measures it
+    /// (firmware-sim's `EpisodeSummary::upside_down`; empty for the others and in results
+    /// written before it was measured).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub upside_down: Vec<f64>,
 }
 
 impl EvalResult {
@@ -397,5 +402,6 @@ fn evaluate(
         mean_return: summary.mean_return,
         ci95: summary.ci95.is_finite().then_some(summary.ci95),
         returns: summary.episodes.iter().map(|ep| ep.ret).collect(),
+        upside_down: summary.episodes.iter().filter_map(|ep| ep.upside_down).collect(),
     })
 }
