@@ -99,3 +99,30 @@ fn hopper_wait_gauss() {
     let blob = fixture("hopper-11x3-random.blob", 11, 3);
     golden("hopper-wait-gauss-3-2", &blob, config("hopper", "gauss:3:2", 5, Agent::Wait, 3));
 }
+
+/// The posture measure on trained policies: the larger model's seed 1 runs upright and its
+/// seed 2 on its back (published in `results/large-seeds/`, docs/results.md), from the first
+/// tenth of an episode on.
+#[test]
+fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    for (seed, on_its_back) in [(1, false), (2, true)] {
+        let path = root.join(format!(
+            "results/large-seeds/runs/half-cheetah.da.uniform-0-10.large.s{seed}/model.blob"
+        ));
+        let blob = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let cfg = RunConfig {
+            episodes: 1,
+            seed: 100,
+            time_limit: Some(100),
+            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        };
+        let (summary, _) = run(&blob, &cfg).unwrap();
+        let share = summary.episodes[0].upside_down.expect("HalfCheetah measures its posture");
+        if on_its_back {
+            assert!(share > 0.5, "seed {seed}: upside down in {share} of 100 ticks");
+        } else {
+            assert_eq!(share, 0.0, "seed {seed}");
+        }
+    }
+}

@@ -513,6 +513,14 @@ pub struct Metrics {
     /// The replay critic loss (0 when `repval` is off).
     #[serde(default)]
     pub repval_loss: f32,
+    /// Share of the collected episode's ticks with the torso upside down, for a task that
+    /// measures it (HalfCheetah; firmware-sim's `EpisodeSummary::upside_down`): a run whose
+    /// policy learns to run on its back shows it here within its first episodes.
+    #[serde(default)]
+    pub train_upside_down: Option<f64>,
+    /// The same over the evaluation episodes (when evaluated at this row).
+    #[serde(default)]
+    pub eval_upside_down: Option<f64>,
 }
 
 impl Metrics {
@@ -544,6 +552,8 @@ pub fn metrics_csv(rows: &[Metrics]) -> String {
         "real_reward",
         "imag_real_ratio",
         "repval_loss",
+        "train_upside_down",
+        "eval_upside_down",
     ]);
     let mut csv = cols.join(",") + "\n";
     for m in rows {
@@ -565,6 +575,9 @@ pub fn metrics_csv(rows: &[Metrics]) -> String {
         );
         v.push(m.imag_real_ratio().map_or(String::new(), |r| r.to_string()));
         v.push(m.repval_loss.to_string());
+        for share in [m.train_upside_down, m.eval_upside_down] {
+            v.push(share.map_or(String::new(), |u| u.to_string()));
+        }
         debug_assert_eq!(v.len(), cols.len());
         csv.push_str(&(v.join(",") + "\n"));
     }
@@ -762,14 +775,16 @@ impl Trainer {
         !matches!(self.cfg.method, Method::Undelayed | Method::DaInference)
     }
 
-    /// Evaluates in the delayed task (the undelayed reference is evaluated undelayed).
-    pub fn evaluate(&self) -> Result<f64> {
+    /// Evaluates in the delayed task (the undelayed reference is evaluated undelayed): the
+    /// mean return, and the share of ticks upside down where the task measures it.
+    pub fn evaluate(&self) -> Result<(f64, Option<f64>)> {
         let blob = self.blob("eval")?;
         let delayed = self.cfg.method != Method::Undelayed;
         let seed = self.cfg.seed.wrapping_mul(7919).wrapping_add(1_000_000 + self.env_steps);
         let rc = self.run_config(delayed, false, self.cfg.eval_episodes, seed)?;
         let (summary, _, _) = run_recorded(&blob, &rc)?;
-        Ok(summary.mean_return)
+        let upside_down = firmware_sim::summary::upside_down(&summary.episodes).map(|u| u.1);
+        Ok((summary.mean_return, upside_down))
     }
 
     fn update(&mut self) -> Result<Option<UpdateFigures>> {
@@ -870,14 +885,16 @@ impl Trainer {
                 None => break,
             }
         }
-        let eval_return = if self.env_steps >= self.next_eval || self.env_steps >= self.cfg.steps {
-            while self.next_eval <= self.env_steps {
-                self.next_eval += self.cfg.eval_every;
-            }
-            Some(self.evaluate()?)
-        } else {
-            None
-        };
+        let (eval_return, eval_upside_down) =
+            if self.env_steps >= self.next_eval || self.env_steps >= self.cfg.steps {
+                while self.next_eval <= self.env_steps {
+                    self.next_eval += self.cfg.eval_every;
+                }
+                let (ret, upside_down) = self.evaluate()?;
+                (Some(ret), upside_down)
+            } else {
+                (None, None)
+            };
         let steps: u64 = summary.episodes.iter().map(|e| e.steps).sum();
         let m = Metrics {
             env_steps: self.env_steps,
@@ -899,6 +916,8 @@ impl Trainer {
             repval_loss: last.repval_loss,
             real_reward: (summary.mean_return * summary.episodes.len() as f64 / steps.max(1) as f64)
                 as f32,
+            train_upside_down: firmware_sim::summary::upside_down(&summary.episodes).map(|u| u.1),
+            eval_upside_down,
         };
         self.metrics.push(m.clone());
         Ok(m)
@@ -1056,5 +1075,28 @@ mod tests {
         assert_eq!(full.eval_episodes, 10);
         let quick = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true);
         assert_eq!(quick.eval_episodes, 1);
+    }
+
+    /// Every row of a HalfCheetah run records its collected episode's posture, and a row
+    /// with an evaluation the evaluation's; a task without a pitch that turns over records
+    /// none (an empty cell, not a zero).
+    #[test]
+    fn metrics_record_the_posture_where_the_task_measures_it() {
+        for (task, measured) in [("half-cheetah", true), ("hopper", false)] {
+            let mut cfg = TrainConfig::new(task, "uniform:0:10", Method::Da, 200, 0, true);
+            cfg.eval_every = 1;
+            let mut t = Trainer::new(cfg).unwrap();
+            let m = t.episode().unwrap();
+            assert!(m.eval_return.is_some(), "{task}: the quick run evaluates");
+            for share in [m.train_upside_down, m.eval_upside_down] {
+                assert_eq!(share.is_some(), measured, "{task}");
+                assert!(share.is_none_or(|u| (0.0..=1.0).contains(&u)), "{task}: {share:?}");
+            }
+            let csv = metrics_csv(&t.metrics);
+            let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+            let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+            let at = |c: &str| row[header.iter().position(|h| *h == c).unwrap()];
+            assert_eq!(at("eval_upside_down").is_empty(), !measured, "{task}");
+        }
     }
 }

@@ -12,10 +12,12 @@ for path, label in [("results/large-int8/runs/half-cheetah.da.uniform-0-10.large
     for e in r["evals"]:
         rs = e["returns"]
         m = e["mean_return"]
-        cells.append(f"{m:.1f} +- {e['ci95']:.1f} | {min(rs)/m:.2f}")
+        ud = e.get("upside_down")
+        down = f"{sum(u > 0.5 for u in ud)} of {len(ud)}" if ud else "not measured"
+        cells.append(f"{m:.1f} +- {e['ci95']:.1f} | {min(rs)/m:.2f} | {down}")
     rows.append((label, r, cells))
-print("| seed | U{0,10}, 20 episodes | worst episode / mean | CAN preset, 20 episodes | worst episode / mean | train minutes |")
-print("|---|---|---|---|---|---|")
+print("| seed | U{0,10}, 20 episodes | worst episode / mean | episodes upside down | CAN preset, 20 episodes | worst episode / mean | episodes upside down | train minutes |")
+print("|---|---|---|---|---|---|---|---|")
 means = []
 for label, r, cells in rows:
     means.append(r["evals"][0]["mean_return"])
