@@ -44,6 +44,13 @@ fn fresh_name(dir: &Path, episodes: usize) -> String {
     name
 }
 
+/// The environment steps of the checkpoint `latest` names in `dir`, if it has a readable one.
+pub fn latest_env_steps(dir: &Path) -> Option<u64> {
+    let name = std::fs::read_to_string(dir.join("latest")).ok()?;
+    let state = std::fs::read_to_string(dir.join(name.trim()).join("state.json")).ok()?;
+    serde_json::from_str::<serde_json::Value>(&state).ok()?["env_steps"].as_u64()
+}
+
 /// Removes what a killed run left in its folder: temporary files and folders.
 pub fn clean_run_dir(dir: &Path) -> usize {
     clean_stale_temporaries(dir)

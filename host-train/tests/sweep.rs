@@ -3,11 +3,23 @@
 //! on a real single-node slurmctld + slurmd (Debian's slurm-wlm, `scripts/setup.sh`).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 fn ht(args: &[&str], dir: &Path) -> Output {
     Command::new(env!("CARGO_BIN_EXE_host-train")).args(args).current_dir(dir).output().unwrap()
+}
+
+/// Starts a local pool of quick runs in `dir` (`host-train sweep plan.toml --out OUT --jobs 1
+/// --quick --quiet`, then `extra`), one worker at a time, its standard output to `stdout`.
+fn spawn_pool(dir: &Path, out: &str, extra: &[&str], stdout: Stdio) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_host-train"))
+        .args(["sweep", "plan.toml", "--out", out, "--jobs", "1", "--quick", "--quiet"])
+        .args(extra)
+        .current_dir(dir)
+        .stdout(stdout)
+        .spawn()
+        .unwrap()
 }
 
 fn ok(o: Output) -> String {
@@ -160,12 +172,7 @@ fn local_pool_runs_skips_resumes_and_collects() {
     assert!(out.contains("0 finished now, 6 already finished"), "{out}");
 
     // Killed mid-run: the next sweep resumes from the checkpoints to the same numbers.
-    let mut pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
-        .args(["sweep", "plan.toml", "--out", "b", "--jobs", "1", "--quick", "--quiet"])
-        .current_dir(d)
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut pool = spawn_pool(d, "b", &[], Stdio::null());
     // Any run caught between its first checkpoint and its result.
     let mid_run = |id: &&&str| {
         let r = d.join("b/runs").join(id);
@@ -492,13 +499,7 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     std::fs::write(d.join("plan.toml"), PLAN).unwrap();
     let first = ok(ht(&["sweep", "plan.toml", "--out", "i", "--run", RUNS[0], "--quick"], d));
     let _ = first;
-    let pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
-        .args(["sweep", "plan.toml", "--out", "i", "--jobs", "1", "--quick", "--quiet"])
-        .args(["--threads", "1", "--publish", "pub"])
-        .current_dir(d)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let pool = spawn_pool(d, "i", &["--threads", "1", "--publish", "pub"], Stdio::piped());
     // Wait until a run other than the finished one has moved.
     let moving = |id: &&str| d.join("i/runs").join(id).join("progress").exists();
     let deadline = Instant::now() + Duration::from_secs(120);
@@ -532,25 +533,27 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
 /// Before any run has finished, the estimate comes from the unfinished runs' progress so far
 /// (their recorded training seconds over the env steps they reached): two runs at 100 of
 /// 300 steps after 10 s and 20 s give 45 s per 300 steps, and 6 runs with 1,600 steps left
-/// on one worker about 240 s.
+/// on one worker about 240 s. The second run is a checkpoint copied into its folder, with
+/// no progress file yet: its steps are the checkpoint's.
 #[test]
 fn the_pool_estimates_the_time_left_from_unfinished_runs() {
     use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     std::fs::write(d.join("plan.toml"), PLAN).unwrap();
-    for (id, secs) in [(RUNS[0], "10.0"), (RUNS[1], "20.0")] {
+    for (id, secs, copied) in [(RUNS[0], "10.0", false), (RUNS[1], "20.0", true)] {
         let run = d.join("i/runs").join(id);
         std::fs::create_dir_all(&run).unwrap();
-        std::fs::write(run.join("progress"), "100\n").unwrap();
+        if copied {
+            std::fs::create_dir_all(run.join("ckpt-000001")).unwrap();
+            std::fs::write(run.join("ckpt-000001/state.json"), r#"{"env_steps": 100}"#).unwrap();
+            std::fs::write(run.join("latest"), "ckpt-000001").unwrap();
+        } else {
+            std::fs::write(run.join("progress"), "100\n").unwrap();
+        }
         std::fs::write(run.join("train-seconds"), format!("{secs}\n")).unwrap();
     }
-    let mut pool = Command::new(env!("CARGO_BIN_EXE_host-train"))
-        .args(["sweep", "plan.toml", "--out", "i", "--jobs", "1", "--quick", "--quiet"])
-        .current_dir(d)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut pool = spawn_pool(d, "i", &[], Stdio::piped());
     // The pool names the sweep, then gives the estimate, before it starts a worker.
     let mut line = String::new();
     let mut out = std::io::BufReader::new(pool.stdout.take().unwrap());

@@ -180,10 +180,16 @@ pub fn status(grid: &Grid, spec: &RunSpec, sweep: &Path, opts: &RunOptions) -> S
     }
 }
 
-/// The environment steps a run folder has reached (its progress file, written every
-/// episode), if any.
+/// The environment steps a run folder has reached: its progress file (written every
+/// episode), else its latest checkpoint's, if any. A checkpoint copied into a fresh folder
+/// (plans/large-200k.toml continues a run so) has no progress file until its first episode,
+/// and counting it from 0 made the pool read the checkpoint's steps as trained in the first
+/// minute and estimate the time left from that.
 pub fn progress(dir: &Path) -> Option<u64> {
-    std::fs::read_to_string(dir.join("progress")).ok()?.trim().parse().ok()
+    match std::fs::read_to_string(dir.join("progress")) {
+        Ok(text) => text.trim().parse().ok(),
+        Err(_) => crate::checkpoint::latest_env_steps(dir),
+    }
 }
 
 /// An exclusive lock on a run folder, released when dropped or when the process dies.
