@@ -144,7 +144,6 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Benchmarks one model size with one engine and actor-gradient estimator.
-#[allow(clippy::too_many_arguments)]
 pub fn bench_model(
     label: &str,
     dims: Dims,
@@ -153,7 +152,6 @@ pub fn bench_model(
     engine: Engine,
     backprop: bool,
     products: bool,
-    split: engine::WorldSplit,
 ) -> candle_core::Result<ModelBench> {
     let mut rng = SimRng::new(0, 0);
     let m = HostModel::random(dims, 0)?;
@@ -213,7 +211,7 @@ pub fn bench_model(
                 let s = Instant::now();
                 let params = engine::snapshot(&m)?;
                 let sampling = HostSampling::Sample;
-                let (out, bel) = if threads > 1 || split == engine::WorldSplit::Halves {
+                let (out, bel) = if threads > 1 {
                     // The world model's backward pass beside the beliefs (as the trainer).
                     let r = engine::world_step_and_starts(
                         &m,
@@ -222,7 +220,6 @@ pub fn bench_model(
                         kind,
                         sampling,
                         imag.starts,
-                        split,
                         &mut rng,
                         threads,
                     );
@@ -287,10 +284,7 @@ pub fn bench_model(
     let gflop = median(t_flops) / 1e9;
     let cpu_ms = median(t_cpu) * 1e3;
     Ok(ModelBench {
-        model: match split {
-            engine::WorldSplit::Halves => format!("{label}, world halves"),
-            engine::WorldSplit::Whole => label.into(),
-        },
+        model: label.into(),
         engine,
         actor_grad: if backprop { "backprop" } else { "reinforce" }.into(),
         deter: dims.deter,
@@ -341,7 +335,6 @@ pub fn run(
     starts: Option<usize>,
     model: Option<ModelSize>,
     products: bool,
-    split: engine::WorldSplit,
 ) -> Result<Vec<ModelBench>, TrainError> {
     if let Some(s) = starts.filter(|s| !(1..=16 * 64).contains(s)) {
         return Err(TrainError::BadSetting(format!(
@@ -363,16 +356,7 @@ pub fn run(
         let counts = starts.map_or(default_counts, |s| vec![s]);
         for starts in counts {
             if !tape_only {
-                rows.push(bench_model(
-                    label,
-                    *dims,
-                    starts,
-                    reps,
-                    Engine::Candle,
-                    false,
-                    false,
-                    engine::WorldSplit::Whole,
-                )?);
+                rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false, false)?);
             }
             for backprop in [false, true] {
                 rows.push(bench_model(
@@ -383,7 +367,6 @@ pub fn run(
                     Engine::Tape,
                     backprop,
                     products,
-                    split,
                 )?);
             }
         }

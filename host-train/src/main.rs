@@ -72,10 +72,6 @@ enum Command {
         /// after each row; in the JSON too).
         #[arg(long)]
         products: bool,
-        /// Take the world-model step over the batch's two halves of sequences, side by side on
-        /// two threads (the trainer's `world_halves` setting; the row's label says so).
-        #[arg(long)]
-        world_halves: bool,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -775,23 +771,10 @@ fn main() {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }
         Command::Bench {
-            reps,
-            json,
-            reference_only,
-            tape_only,
-            starts,
-            model,
-            products,
-            world_halves,
-            ..
+            reps, json, reference_only, tape_only, starts, model, products, ..
         } => {
             let reps = reps.max(1);
-            let split = if world_halves {
-                host_train::engine::WorldSplit::Halves
-            } else {
-                host_train::engine::WorldSplit::Whole
-            };
-            host_train::bench::run(reps, reference_only, tape_only, starts, model, products, split)
+            host_train::bench::run(reps, reference_only, tape_only, starts, model, products)
                 .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));
                     if let Some(p) = json {

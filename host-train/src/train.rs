@@ -70,10 +70,6 @@ pub enum LearnerPreset {
 /// Files that predate presets read as `legacy` whatever this is.
 pub const TRAINER_DEFAULT: LearnerPreset = LearnerPreset::Legacy;
 
-/// Whether a new run takes the world-model step over the batch's halves
-/// ([`TrainConfig::world_halves`]); checkpoints that predate the setting resume without.
-pub const WORLD_HALVES_DEFAULT: bool = false;
-
 impl LearnerPreset {
     /// The name used in files.
     pub fn name(self) -> &'static str {
@@ -289,11 +285,6 @@ pub struct TrainConfig {
     /// straight through, and the run's blobs (evaluation, collection, `model.blob`) are int8.
     #[serde(default)]
     pub qat_from: Option<u64>,
-    /// The world-model step in two passes over the batch's halves of sequences, side by side
-    /// on two threads ([`engine::WorldSplit::Halves`]); its gradients differ from one pass's in
-    /// their last bits, so a checkpoint written before the setting existed resumes without it.
-    #[serde(default)]
-    pub world_halves: bool,
 }
 
 impl TrainConfig {
@@ -456,7 +447,6 @@ impl TrainConfig {
             preset: TRAINER_DEFAULT,
             learner: Learner::default(),
             qat_from: None,
-            world_halves: WORLD_HALVES_DEFAULT,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -821,11 +811,6 @@ impl Trainer {
             BeliefKind::Posterior
         };
         // Only the imagination starts' beliefs are rebuilt.
-        let split = if self.cfg.world_halves {
-            engine::WorldSplit::Halves
-        } else {
-            engine::WorldSplit::Whole
-        };
         let (wm, starts, _) = engine::world_step_and_starts(
             &self.model,
             &params,
@@ -833,7 +818,6 @@ impl Trainer {
             kind,
             HostSampling::Sample,
             self.cfg.imag_starts,
-            split,
             &mut self.rng,
             threads,
         );

@@ -176,12 +176,11 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
     let kind = BeliefKind::Delayed(3);
     let sampling = HostSampling::Sample;
     let mut r1 = SimRng::new(4, 0);
-    let whole = engine::WorldSplit::Whole;
     let (s1, l1, _) =
-        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, whole, &mut r1, 1);
+        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, &mut r1, 1);
     let mut r2 = SimRng::new(4, 0);
     let (s2, l2, _) =
-        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, whole, &mut r2, 2);
+        engine::world_step_and_starts(&m, &params, &batch, kind, sampling, 64, &mut r2, 2);
     assert_eq!((s1.grads, s1.loss), (s2.grads, s2.loss));
     assert_eq!(l1, l2);
     assert_eq!(r1.uniform(), r2.uniform());
@@ -196,74 +195,6 @@ fn world_model_loss_gradients_and_beliefs_equal_candle() {
         engine::beliefs(&m, &params, &batch, &step, BeliefKind::Delayed(3), sampling, &every);
     let post = engine::beliefs(&m, &params, &batch, &step, BeliefKind::Posterior, sampling, &every);
     assert_ne!(delayed.deter, post.deter);
-}
-
-/// The world-model step over the batch's two halves of sequences: loss, parts, gradients,
-/// embeddings and posteriors equal candle's whole-batch pass within the one pass's
-/// tolerances; the same numbers with one thread and two; the same random draws as the one
-/// pass; and beliefs equal to the one pass's at the same rows.
-#[test]
-fn world_model_over_the_batch_halves_equals_candle_on_every_thread_count() {
-    let r = replay();
-    let m = model();
-    let params = engine::snapshot(&m).unwrap();
-    let batch = batch(&r, 11);
-    let (b, len) = (batch.b, batch.len);
-    let mut rng_c = SimRng::new(4, 0);
-    let out = learn::world_loss(&m, &batch, &mut rng_c).unwrap();
-    let grads = out.loss.backward().unwrap();
-    let loss = out.loss.to_scalar::<f32>().unwrap();
-    let (kind, sampling) = (BeliefKind::Delayed(3), HostSampling::Sample);
-    let run = |split, threads| {
-        let mut rng = SimRng::new(4, 0);
-        let (step, starts, _) = engine::world_step_and_starts(
-            &m, &params, &batch, kind, sampling, 64, split, &mut rng, threads,
-        );
-        (step, starts, rng.uniform())
-    };
-    let (step, starts, next) = run(engine::WorldSplit::Halves, 1);
-    let (step2, starts2, next2) = run(engine::WorldSplit::Halves, 2);
-    assert_eq!((&step.grads, step.loss, &step.embed), (&step2.grads, step2.loss, &step2.embed));
-    assert_eq!((&starts, next), (&starts2, next2), "the same whatever the threads");
-    let (one, one_starts, one_next) = run(engine::WorldSplit::Whole, 1);
-    assert_eq!(next, one_next, "the halves draw what the one pass draws");
-    assert_eq!(step.draws, one.draws);
-    assert!((loss - step.loss).abs() < 1e-4 * loss.abs().max(1.0), "loss {loss} vs {}", step.loss);
-    for k in 0..5 {
-        let (a, c) = (step.parts.values()[k], out.parts.values()[k]);
-        assert!((a - c).abs() < 1e-4 * c.abs().max(1.0), "part {k}: {a} vs {c}");
-    }
-    let mut checked = 0;
-    for (i, name) in m.names.iter().enumerate() {
-        let tape = step.grads[i].as_ref();
-        if !HostModel::is_world_model(name) {
-            assert!(tape.is_none(), "{name}: the world-model loss trains it");
-            continue;
-        }
-        let (Some(c), Some(t)) = (grads.get(m.vars[i].as_tensor()), tape) else {
-            panic!("{name}: gradient missing")
-        };
-        let e = rel(t, &flat(c));
-        assert!(e < 2e-3, "{name}: relative gradient error {e}");
-        checked += 1;
-    }
-    assert!(checked >= 25, "{checked} world-model gradients compared");
-    // The halves' outputs back in the whole batch's time-major order.
-    let emb_c = out.embed.to_vec2::<f32>().unwrap();
-    let emb_c: Vec<f32> = (0..len)
-        .flat_map(|t| (0..b).flat_map(|i| emb_c[i * len + t].clone()).collect::<Vec<_>>())
-        .collect();
-    assert!(rel(&step.embed, &emb_c) < 1e-5);
-    let post_c = candle_posteriors(&out);
-    assert_eq!(step.post.n, b * len);
-    let differ = step.post.stoch.iter().zip(&post_c.stoch).filter(|(a, b)| a != b).count();
-    assert_eq!(differ, 0, "posterior samples differ");
-    assert!(rel(&step.post.deter, &post_c.deter) < 1e-5);
-    // The beliefs (chain and windows on two threads) are the one pass's at the same rows.
-    let differ = starts.stoch.iter().zip(&one_starts.stoch).filter(|(a, b)| a != b).count();
-    assert_eq!(differ, 0, "belief samples differ");
-    assert!(rel(&starts.deter, &one_starts.deter) < 1e-5);
-    assert_eq!(starts.n, 64);
 }
 
 fn actor_critic_equal(backprop: bool) {

@@ -22,7 +22,4 @@ mod world;
 
 pub use imagine::{AcStep, Diagnostics, actor_critic, add_grads, replay_critic};
 pub use layers::{Layout, round_device_matrices_to_int8, snapshot, trainable};
-pub use world::{
-    Latents, WorldSplit, WorldStep, belief_chain, belief_windows, beliefs, world_forward,
-    world_step, world_step_and_starts,
-};
+pub use world::{Latents, WorldStep, beliefs, world_forward, world_step, world_step_and_starts};

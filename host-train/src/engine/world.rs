@@ -9,7 +9,6 @@ use crate::losses::{DYN_SCALE, FREE_NATS, REP_SCALE, WorldLoss};
 use crate::model::{HostModel, HostSampling};
 use crate::replay::{Batch, BeliefKind};
 use firmware_sim::rng::SimRng;
-use std::ops::Range;
 
 /// The world model's update: gradients and what the beliefs reuse.
 pub struct WorldStep {
@@ -28,9 +27,8 @@ pub struct WorldStep {
     pub draws: Vec<Vec<f32>>,
 }
 
-/// The steps of sequences `seqs` in time-major order (row `t * seqs.len() + i`).
-fn time_major(batch: &Batch, seqs: Range<usize>) -> impl Iterator<Item = &crate::replay::Step> {
-    (0..batch.len).flat_map(move |t| seqs.clone().map(move |i| &batch.steps[i * batch.len + t]))
+fn time_major(batch: &Batch) -> impl Iterator<Item = &crate::replay::Step> {
+    (0..batch.len).flat_map(move |t| (0..batch.b).map(move |i| &batch.steps[i * batch.len + t]))
 }
 
 /// The world-model loss and its gradients (as [`crate::reference::learn::world_loss`], whose random draws
@@ -56,37 +54,14 @@ pub fn world_forward<'p>(
     rng: &mut SimRng,
     threads: usize,
 ) -> (Tape<'p>, Node, WorldStep) {
-    let u = posterior_uniforms(m, batch, rng);
-    world_forward_part(m, params, batch, 0..batch.b, &u, threads)
-}
-
-/// The uniforms of every posterior sample of the world-model pass, `[t][i][group]`, drawn in
-/// the order the one-pass forward draws them (step by step, each step's sequences in turn),
-/// so that any split of the sequences takes the same draws.
-fn posterior_uniforms(m: &HostModel, batch: &Batch, rng: &mut SimRng) -> Vec<Vec<Vec<f32>>> {
-    (0..batch.len).map(|_| uniforms(rng, batch.b, m.dims.groups as usize)).collect()
-}
-
-/// The world-model pass over sequences `seqs` of the batch (its losses are means over their
-/// rows; its outputs are theirs alone, time-major over `seqs.len()` sequences), with the
-/// batch's predrawn uniforms `u` ([`posterior_uniforms`]).
-fn world_forward_part<'p>(
-    m: &HostModel,
-    params: &'p [Mat],
-    batch: &Batch,
-    seqs: Range<usize>,
-    u_all: &[Vec<Vec<f32>>],
-    threads: usize,
-) -> (Tape<'p>, Node, WorldStep) {
     let (d, l) = (m.dims, Layout::new(m));
-    let (b, len, first) = (seqs.len(), batch.len, seqs.start);
+    let (b, len) = (batch.b, batch.len);
     let rows = b * len;
     let (tdim, zdim, odim, adim) =
         (d.deter as usize, d.stoch() as usize, d.obs as usize, d.act as usize);
     let mut tape = Tape::new(params, trainable(m, HostModel::is_world_model), threads);
     let mut n = Net { t: &mut tape, l, d };
-    let obs: Vec<f32> =
-        time_major(batch, seqs.clone()).flat_map(|s| s.obs.iter().copied()).collect();
+    let obs: Vec<f32> = time_major(batch).flat_map(|s| s.obs.iter().copied()).collect();
     let target = prepare(&obs, &params[l.obs_shift].data, &params[l.obs_scale].data);
     let x = n.t.leaf(rows, odim, target.clone());
     let embed = n.dense(x, l.enc, 0);
@@ -96,7 +71,7 @@ fn world_forward_part<'p>(
     let (mut deters, mut stochs, mut posts) = (Vec::new(), Vec::new(), Vec::new());
     let mut draws = vec![Vec::new(); rows];
     for t in 0..len {
-        let step = |i: usize| &batch.steps[(first + i) * len + t];
+        let step = |i: usize| &batch.steps[i * len + t];
         let keep: Vec<f32> = (0..b).map(|i| if step(i).is_first { 0.0 } else { 1.0 }).collect();
         if keep.contains(&0.0) {
             deter = n.t.scale_rows(deter, keep.clone());
@@ -113,7 +88,7 @@ fn world_forward_part<'p>(
         let ep = n.t.narrow_rows(embed_part, t * b, b);
         let logits = n.post_logits(h, ep);
         let post = n.probs(logits);
-        let u = u_all[t][first..first + b].to_vec();
+        let u = uniforms(rng, b, d.groups as usize);
         stoch = n.stoch(post, HostSampling::Sample, Some(&u));
         for (i, ui) in u.into_iter().enumerate() {
             draws[i * len + t] = ui;
@@ -140,12 +115,12 @@ fn world_forward_part<'p>(
     let dec = n.head(feat, l.dec);
     let dec = n.t.sq_err(dec, target);
     let dec = n.t.mean(dec);
-    let rewards: Vec<f32> = time_major(batch, seqs.clone()).map(|s| s.prev_reward).collect();
+    let rewards: Vec<f32> = time_major(batch).map(|s| s.prev_reward).collect();
     let rew = n.train_head(feat, l.reward);
     let rew = n.t.softmax_xent(rew, two_hot_values(&rewards));
     let rew = n.t.mean(rew);
     let cont_target: Vec<f32> =
-        time_major(batch, seqs).map(|s| if s.is_terminal { 0.0 } else { 1.0 }).collect();
+        time_major(batch).map(|s| if s.is_terminal { 0.0 } else { 1.0 }).collect();
     let cont = n.train_head(feat, l.cont);
     let cont = n.t.bce_logits(cont, cont_target);
     let cont = n.t.mean(cont);
@@ -178,26 +153,10 @@ fn world_forward_part<'p>(
     (tape, loss, step)
 }
 
-/// How the world-model step goes over the batch: in one pass, or in two passes over its two
-/// halves of sequences (on two threads side by side). The halves' gradients are the one
-/// pass's up to the order of their sums, so runs with and without differ in their last bits:
-/// a run keeps the setting it started with ([`crate::train::TrainConfig::world_halves`]);
-/// every thread count gives the same numbers for either.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum WorldSplit {
-    /// One pass over all sequences (the trainer before the halves; old checkpoints).
-    Whole,
-    /// Two passes over the two halves of the sequences.
-    Halves,
-}
-
 /// The world-model step and the beliefs of `starts` imagination starts drawn from its rows
 /// (as [`world_step`], [`crate::replay::pick_rows`] and [`beliefs`] in turn, same random
-/// draws, for [`WorldSplit::Whole`]), with the work on two threads when `threads > 1`:
-/// `Whole` runs the world model's backward pass beside the beliefs; `Halves` runs the halves'
-/// forward passes side by side, then one thread takes half 0's backward pass and the beliefs'
-/// windows, the other the beliefs' chain and half 1's backward pass. Also the seconds the
-/// beliefs took (chain and windows).
+/// draws), with the world model's backward pass on a second thread beside the beliefs when
+/// `threads > 1`; also the seconds the beliefs took.
 #[allow(clippy::too_many_arguments)]
 pub fn world_step_and_starts(
     m: &HostModel,
@@ -206,146 +165,29 @@ pub fn world_step_and_starts(
     kind: BeliefKind,
     sampling: HostSampling,
     starts: usize,
-    split: WorldSplit,
     rng: &mut SimRng,
     threads: usize,
 ) -> (WorldStep, Latents, f64) {
-    let u = posterior_uniforms(m, batch, rng);
-    let b = batch.b;
-    if split == WorldSplit::Whole || b < 2 {
-        let (tape, loss, mut step) = world_forward_part(m, params, batch, 0..b, &u, 1);
-        let rows = crate::replay::pick_rows(b * batch.len, starts, rng);
-        let timed_beliefs = |step: &WorldStep| {
-            let clock = std::time::Instant::now();
-            let latents = beliefs(m, params, batch, step, kind, sampling, &rows);
-            (latents, clock.elapsed().as_secs_f64())
-        };
-        if threads > 1 {
-            let (grads, (latents, secs)) = std::thread::scope(|s| {
-                let backward = s.spawn(|| tape.backward(loss));
-                let latents = timed_beliefs(&step);
-                (backward.join().expect("world-model backward thread"), latents)
-            });
-            step.grads = grads;
-            return (step, latents, secs);
-        }
+    let (tape, loss, mut step) = world_forward(m, params, batch, rng, 1);
+    let rows = crate::replay::pick_rows(batch.b * batch.len, starts, rng);
+    let timed_beliefs = |step: &WorldStep| {
+        let clock = std::time::Instant::now();
+        let latents = beliefs(m, params, batch, step, kind, sampling, &rows);
+        (latents, clock.elapsed().as_secs_f64())
+    };
+    if threads > 1 {
+        let (grads, (latents, secs)) = std::thread::scope(|s| {
+            let backward = s.spawn(|| tape.backward(loss));
+            let latents = timed_beliefs(&step);
+            (backward.join().expect("world-model backward thread"), latents)
+        });
+        step.grads = grads;
+        (step, latents, secs)
+    } else {
         step.grads = tape.backward(loss);
         let (latents, secs) = timed_beliefs(&step);
-        return (step, latents, secs);
+        (step, latents, secs)
     }
-    let halves = [0..b / 2, b / 2..b];
-    let forward = |seqs: Range<usize>| world_forward_part(m, params, batch, seqs, &u, 1);
-    let [(tape0, loss0, step0), (tape1, loss1, step1)] = if threads > 1 {
-        std::thread::scope(|s| {
-            let second = s.spawn(|| forward(halves[1].clone()));
-            let first = forward(halves[0].clone());
-            [first, second.join().expect("world-model forward thread")]
-        })
-    } else {
-        [forward(halves[0].clone()), forward(halves[1].clone())]
-    };
-    let mut step = merge_halves(step0, step1, batch.len);
-    let rows = crate::replay::pick_rows(b * batch.len, starts, rng);
-    let d = match kind {
-        BeliefKind::Delayed(d) => Some(d as usize),
-        BeliefKind::Posterior => None,
-    };
-    let timed = |f: &dyn Fn() -> Latents| {
-        let clock = std::time::Instant::now();
-        let x = f();
-        (x, clock.elapsed().as_secs_f64())
-    };
-    let step_ref = &step;
-    let chain = |d: usize| timed(&|| belief_chain(m, params, batch, step_ref, d, sampling));
-    let windows = |chain: &Latents, d: usize| {
-        timed(&|| belief_windows(m, params, batch, step_ref, chain, d, sampling, &rows))
-    };
-    let (grads0, grads1, latents, secs) = match d {
-        None => {
-            let (latents, secs) = timed(&|| select_rows(&step_ref.post, batch, &rows));
-            (tape0.backward(loss0), tape1.backward(loss1), latents, secs)
-        }
-        Some(d) if threads > 1 => std::thread::scope(|s| {
-            let (send, recv) = std::sync::mpsc::channel();
-            let other = s.spawn(move || {
-                let (c, secs) = chain(d);
-                // The windows start from the chain: hand it over before the backward pass.
-                let _ = send.send((c, secs));
-                tape1.backward(loss1)
-            });
-            let grads0 = tape0.backward(loss0);
-            let (c, chain_secs) = recv.recv().expect("beliefs' chain thread");
-            let (latents, window_secs) = windows(&c, d);
-            let grads1 = other.join().expect("world-model backward thread");
-            (grads0, grads1, latents, chain_secs + window_secs)
-        }),
-        Some(d) => {
-            let (grads0, grads1) = (tape0.backward(loss0), tape1.backward(loss1));
-            let (c, chain_secs) = chain(d);
-            let (latents, window_secs) = windows(&c, d);
-            (grads0, grads1, latents, chain_secs + window_secs)
-        }
-    };
-    step.grads = sum_halves(grads0, grads1, halves[0].len(), halves[1].len());
-    (step, latents, secs)
-}
-
-/// The whole batch's world-model outputs from its two halves' (sequences `0..b0` and
-/// `b0..b`): each loss the mean over all rows (each half's is the mean over its own), the
-/// embeddings and posteriors back in time-major order, the draws in batch-major order.
-fn merge_halves(first: WorldStep, second: WorldStep, len: usize) -> WorldStep {
-    let (b0, b1) = (first.post.n / len, second.post.n / len);
-    let (w0, w1) = (b0 as f32 / (b0 + b1) as f32, b1 as f32 / (b0 + b1) as f32);
-    let mix = |x: f32, y: f32| w0 * x + w1 * y;
-    let interleave = |x: &[f32], y: &[f32]| -> Vec<f32> {
-        let w = x.len() / (b0 * len);
-        (0..len)
-            .flat_map(|t| {
-                x[t * b0 * w..(t + 1) * b0 * w].iter().chain(&y[t * b1 * w..(t + 1) * b1 * w])
-            })
-            .copied()
-            .collect()
-    };
-    let (p, q) = (first.parts, second.parts);
-    WorldStep {
-        loss: mix(first.loss, second.loss),
-        parts: WorldLoss {
-            dec: mix(p.dec, q.dec),
-            rew: mix(p.rew, q.rew),
-            cont: mix(p.cont, q.cont),
-            dyn_kl: mix(p.dyn_kl, q.dyn_kl),
-            rep_kl: mix(p.rep_kl, q.rep_kl),
-        },
-        grads: Vec::new(),
-        embed: interleave(&first.embed, &second.embed),
-        post: Latents {
-            deter: interleave(&first.post.deter, &second.post.deter),
-            stoch: interleave(&first.post.stoch, &second.post.stoch),
-            n: first.post.n + second.post.n,
-        },
-        draws: first.draws.into_iter().chain(second.draws).collect(),
-    }
-}
-
-/// The gradient of the whole batch's mean loss from its two halves' (`b0` and `b1`
-/// sequences): the halves' gradients weighted by their shares of the rows.
-fn sum_halves(
-    first: Vec<Option<Vec<f32>>>,
-    second: Vec<Option<Vec<f32>>>,
-    b0: usize,
-    b1: usize,
-) -> Vec<Option<Vec<f32>>> {
-    let (w0, w1) = (b0 as f32 / (b0 + b1) as f32, b1 as f32 / (b0 + b1) as f32);
-    first
-        .into_iter()
-        .zip(second)
-        .map(|(x, y)| match (x, y) {
-            (Some(x), Some(y)) => Some(x.iter().zip(&y).map(|(a, b)| w0 * a + w1 * b).collect()),
-            (Some(x), None) => Some(x.iter().map(|a| w0 * a).collect()),
-            (None, Some(y)) => Some(y.iter().map(|b| w1 * b).collect()),
-            (None, None) => None,
-        })
-        .collect()
 }
 
 /// A batch of latent states as plain rows.
@@ -409,8 +251,7 @@ fn masked_step(
 /// forward only from the world-model step's embeddings, posteriors and draws. `params` must
 /// be the parameters that step ran with: then the final chain (posterior where a frame was
 /// ever usable, prior where it was lost) is the world model's posterior chain until a
-/// sequence's first lost frame, and only the sequences past one are stepped. In two parts,
-/// [`belief_chain`] (over every sequence) then [`belief_windows`] (per row).
+/// sequence's first lost frame, and only the sequences past one are stepped.
 #[allow(clippy::too_many_arguments)]
 pub fn beliefs(
     m: &HostModel,
@@ -421,42 +262,30 @@ pub fn beliefs(
     sampling: HostSampling,
     rows: &[usize],
 ) -> Latents {
-    let BeliefKind::Delayed(d) = kind else {
-        return select_rows(&wm.post, batch, rows);
-    };
-    let chain = belief_chain(m, params, batch, wm, d as usize, sampling);
-    belief_windows(m, params, batch, wm, &chain, d as usize, sampling, rows)
-}
-
-/// Rows `rows` (batch-major) of the time-major latents `x` of `batch`.
-fn select_rows(x: &Latents, batch: &Batch, rows: &[usize]) -> Latents {
     let (b, len) = (batch.b, batch.len);
+    let (tdim, zdim, hdim, adim) = (
+        m.dims.deter as usize,
+        m.dims.stoch() as usize,
+        m.dims.hidden as usize,
+        m.dims.act as usize,
+    );
     let tm = |row: usize| (row % len) * b + row / len;
-    let (tdim, zdim) = (x.deter.len() / x.n.max(1), x.stoch.len() / x.n.max(1));
-    Latents {
+    let select = |x: &Latents, rows: &[usize]| Latents {
         deter: gather(&x.deter, tdim, rows.iter().map(|r| tm(*r))),
         stoch: gather(&x.stoch, zdim, rows.iter().map(|r| tm(*r))),
         n: rows.len(),
-    }
-}
-
-/// The beliefs' final chain over every sequence of the batch (time-major) with window `d`:
-/// the states the windows of [`belief_windows`] start from.
-pub fn belief_chain(
-    m: &HostModel,
-    params: &[Mat],
-    batch: &Batch,
-    wm: &WorldStep,
-    d: usize,
-    sampling: HostSampling,
-) -> Latents {
-    let (b, len) = (batch.b, batch.len);
-    let (tdim, zdim, hdim) =
-        (m.dims.deter as usize, m.dims.stoch() as usize, m.dims.hidden as usize);
+    };
+    let BeliefKind::Delayed(d) = kind else {
+        return select(&wm.post, rows);
+    };
+    let d = d as usize;
     let mut tape = Tape::new(params, vec![false; params.len()], 1);
     let mut n = Net { t: &mut tape, l: Layout::new(m), d: m.dims };
     let draws = &wm.draws;
     let step = |i: usize, t: usize| &batch.steps[i * len + t];
+    let usable = |i: usize, tau: usize, by: usize| -> bool {
+        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
+    };
     let embed_row = |i: usize, t: usize| &wm.embed[(t * b + i) * hdim..(t * b + i + 1) * hdim];
     // The final chain (time-major): the world model's chain while a sequence has lost no
     // frame since its start (same parameters, inputs and draws); stepped past a loss. With
@@ -509,43 +338,11 @@ pub fn belief_chain(
                 .copy_from_slice(&n.t.value(z)[k * zdim..(k + 1) * zdim]);
         }
     }
-    chain
-}
-
-/// The beliefs at batch rows `rows` (batch-major) with window `d`, each rolled from the
-/// final `chain` ([`belief_chain`]) over its own window.
-#[allow(clippy::too_many_arguments)]
-pub fn belief_windows(
-    m: &HostModel,
-    params: &[Mat],
-    batch: &Batch,
-    wm: &WorldStep,
-    chain: &Latents,
-    d: usize,
-    sampling: HostSampling,
-    rows: &[usize],
-) -> Latents {
-    let len = batch.len;
-    let (tdim, zdim, hdim, adim) = (
-        m.dims.deter as usize,
-        m.dims.stoch() as usize,
-        m.dims.hidden as usize,
-        m.dims.act as usize,
-    );
-    let b = batch.b;
-    let mut tape = Tape::new(params, vec![false; params.len()], 1);
-    let mut n = Net { t: &mut tape, l: Layout::new(m), d: m.dims };
-    let draws = &wm.draws;
-    let step = |i: usize, t: usize| &batch.steps[i * len + t];
-    let usable = |i: usize, tau: usize, by: usize| -> bool {
-        step(i, tau).delay.is_some_and(|dl| dl as usize <= d && tau + dl as usize <= by)
-    };
-    let embed_row = |i: usize, t: usize| &wm.embed[(t * b + i) * hdim..(t * b + i + 1) * hdim];
     let r = rows.len();
     let crate::replay::Windows { starts, kappa, init_rows } =
         crate::replay::windows(batch, d, rows);
     let keep0: Vec<f32> = (0..r).map(|k| if kappa[k] <= starts[k] { 0.0 } else { 1.0 }).collect();
-    let init = select_rows(chain, batch, &init_rows);
+    let init = select(&chain, &init_rows);
     let mut state_d = init.deter;
     let mut state_z = init.stoch;
     for k in 0..r {
