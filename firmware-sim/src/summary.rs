@@ -61,15 +61,19 @@ pub struct EpisodeSummary {
     pub upside_down: Option<f64>,
 }
 
-/// Episodes that spent more than half their ticks upside down, and the share of all ticks
-/// upside down, for a task that measures it (`None` otherwise).
+/// The share of an episode's ticks upside down above which it counts as run upside down
+/// (the summary's "mostly upside down", host-train's sweep tables).
+pub const MOSTLY_UPSIDE_DOWN: f64 = 0.5;
+
+/// Episodes that spent more than half their ticks upside down ([`MOSTLY_UPSIDE_DOWN`]), and
+/// the share of all ticks upside down, for a task that measures it (`None` otherwise).
 pub fn upside_down(episodes: &[EpisodeSummary]) -> Option<(usize, f64)> {
     let shares: Vec<(f64, u64)> =
         episodes.iter().map(|e| e.upside_down.map(|u| (u, e.steps))).collect::<Option<_>>()?;
     if shares.is_empty() {
         return None;
     }
-    let mostly = shares.iter().filter(|(u, _)| *u > 0.5).count();
+    let mostly = shares.iter().filter(|(u, _)| *u > MOSTLY_UPSIDE_DOWN).count();
     let ticks: u64 = shares.iter().map(|(_, n)| n).sum();
     let down: f64 = shares.iter().map(|(u, n)| u * *n as f64).sum();
     Some((mostly, down / ticks.max(1) as f64))

@@ -273,7 +273,10 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             .filter_map(|id| {
                 let r = results.get(id)?;
                 let shares = &r.eval(&row.eval)?.upside_down;
-                let mostly = shares.iter().filter(|u| **u > 0.5).count();
+                let mostly = shares
+                    .iter()
+                    .filter(|u| **u > firmware_sim::summary::MOSTLY_UPSIDE_DOWN)
+                    .count();
                 (!shares.is_empty()).then_some((r.seed, mostly, shares.len()))
             })
             .collect()
