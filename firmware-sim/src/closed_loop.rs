@@ -61,6 +61,12 @@ pub struct RunConfig {
     pub explore: bool,
     /// End episodes after this many ticks (truncation), if shorter than the task's limit.
     pub time_limit: Option<usize>,
+    /// End an episode (truncation, not termination: the task's reward and values are
+    /// unchanged) once the torso has been upside down ([`crate::plant::Plant::upside_down`])
+    /// for this many ticks in a row. For collecting training data on tasks with a posture
+    /// measure (HalfCheetah), where a policy that turns over early would otherwise fill the
+    /// replay with running on its back; `None` (the default): never.
+    pub truncate_upside_down: Option<usize>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -89,6 +95,7 @@ impl RunConfig {
             progress: false,
             explore: false,
             time_limit: None,
+            truncate_upside_down: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
@@ -252,6 +259,8 @@ struct EpisodeRun {
     t: u64,
     /// Ticks that ended with the torso upside down ([`crate::plant::Plant::upside_down`]).
     upside_down_ticks: u64,
+    /// Of those, how many in a row up to now (for [`RunConfig::truncate_upside_down`]).
+    upside_down_streak: u64,
 }
 
 impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
@@ -302,6 +311,9 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let step = self.plant.step(&cmd)?;
         if self.plant.upside_down() == Some(true) {
             ep.upside_down_ticks += 1;
+            ep.upside_down_streak += 1;
+        } else {
+            ep.upside_down_streak = 0;
         }
         ep.rec.actions.push(action.as_slice().to_vec());
         ep.rec.rewards.push(step.reward);
@@ -444,13 +456,16 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             ret: 0.0,
             t: 0,
             upside_down_ticks: 0,
+            upside_down_streak: 0,
         };
         let terminated = loop {
             let step = lp.tick(&mut ep)?;
             ep.obs = step.obs;
             bar.inc(1);
             let limit = cfg.time_limit.is_some_and(|l| ep.t as usize >= l);
-            if step.terminated || step.truncated || limit {
+            let turned_over =
+                cfg.truncate_upside_down.is_some_and(|l| ep.upside_down_streak as usize >= l);
+            if step.terminated || step.truncated || limit || turned_over {
                 break step.terminated;
             }
         };

@@ -126,3 +126,45 @@ fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
         }
     }
 }
+
+/// `truncate_upside_down` ends an episode (truncated, not terminated) once the torso has been
+/// upside down that many ticks in a row, and never ends an upright one: the published seed-2
+/// policy (on its back) is cut short, seed 1's (upright) runs to the time limit, and the
+/// recorded episode is as long as its summary says.
+#[test]
+fn truncate_upside_down_ends_only_episodes_that_stay_turned_over() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    for (seed, on_its_back) in [(1, false), (2, true)] {
+        let path = root.join(format!(
+            "results/large-seeds/runs/half-cheetah.da.uniform-0-10.large.s{seed}/model.blob"
+        ));
+        let blob = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let base = RunConfig {
+            episodes: 1,
+            seed: 100,
+            time_limit: Some(150),
+            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        };
+        let cut = RunConfig { truncate_upside_down: Some(20), ..base.clone() };
+        let (whole, _, whole_rec) = firmware_sim::closed_loop::run_recorded(&blob, &base).unwrap();
+        let (summary, _, recorded) = firmware_sim::closed_loop::run_recorded(&blob, &cut).unwrap();
+        let ep = &summary.episodes[0];
+        assert!(!ep.terminated, "seed {seed}: a truncation is not a termination");
+        assert_eq!(recorded[0].actions.len() as u64, ep.steps, "seed {seed}");
+        assert!(!recorded[0].terminated, "seed {seed}");
+        if on_its_back {
+            assert!(ep.steps < 150, "seed {seed}: ran {} ticks on its back uncut", ep.steps);
+            // The last 20 ticks were upside down, so at least 20 of them were.
+            let upside = ep.upside_down.unwrap() * ep.steps as f64;
+            assert!(upside >= 19.5, "seed {seed}: {upside} ticks upside down before the cut");
+            // Up to the cut, the episode is the uncut one's, tick for tick.
+            let n = ep.steps as usize;
+            assert!(n < whole.episodes[0].steps as usize);
+            assert_eq!(recorded[0].rewards[..], whole_rec[0].rewards[..n], "seed {seed}");
+            assert_eq!(recorded[0].obs[..], whole_rec[0].obs[..=n], "seed {seed}");
+        } else {
+            assert_eq!(ep.steps, 150, "seed {seed}: an upright episode was cut");
+            assert_eq!(ep.ret, whole.episodes[0].ret, "seed {seed}");
+        }
+    }
+}

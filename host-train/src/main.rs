@@ -461,6 +461,12 @@ struct Overrides {
     /// Hidden layers of the training-only heads (1 to 4).
     #[arg(long = "head-layers", conflicts_with = "resume")]
     head_layers: Option<usize>,
+    /// End a training episode once HalfCheetah's torso has been upside down this many ticks
+    /// in a row (truncated, as at the time limit: the reward and the evaluations are the
+    /// task's). A policy that turns over early otherwise fills the replay with running on its
+    /// back, a local optimum (docs/results.md). Default: never.
+    #[arg(long = "truncate-upside-down", value_name = "TICKS", conflicts_with = "resume")]
+    truncate_upside_down: Option<u32>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -532,6 +538,7 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             cfg.qat_from = qat.then_some(0);
+            cfg.truncate_upside_down = o.truncate_upside_down;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

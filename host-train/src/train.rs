@@ -285,6 +285,12 @@ pub struct TrainConfig {
     /// straight through, and the run's blobs (evaluation, collection, `model.blob`) are int8.
     #[serde(default)]
     pub qat_from: Option<u64>,
+    /// Collection only: end a training episode (truncated, not terminated: the reward, the
+    /// continuation targets and the evaluations are the task's) once the torso has been upside
+    /// down this many ticks in a row (`firmware_sim::closed_loop::RunConfig::truncate_upside_down`;
+    /// tasks with a posture measure, HalfCheetah). `None`, the default: never.
+    #[serde(default)]
+    pub truncate_upside_down: Option<u32>,
 }
 
 impl TrainConfig {
@@ -348,6 +354,17 @@ impl TrainConfig {
                 Err(TrainError::BadSetting(format!("{name} {v} must be finite and positive")))
             }
         };
+        if let Some(ticks) = self.truncate_upside_down {
+            let task =
+                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
+            if task.pitch_qpos().is_none() {
+                return Err(TrainError::BadSetting(format!(
+                    "--truncate-upside-down {ticks}: {} has no posture measure (HalfCheetah has)",
+                    task.name()
+                )));
+            }
+            range("truncate-upside-down", ticks as u64, 1, task.max_steps() as u64)?;
+        }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
         finite("the actor-critic Adam eps", self.learner.ac_eps)?;
@@ -447,6 +464,7 @@ impl TrainConfig {
             preset: TRAINER_DEFAULT,
             learner: Learner::default(),
             qat_from: None,
+            truncate_upside_down: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -764,6 +782,12 @@ impl Trainer {
             agent,
             explore,
             time_limit: self.cfg.time_limit,
+            // Training episodes only: evaluations run the task as it is.
+            truncate_upside_down: if explore {
+                self.cfg.truncate_upside_down.map(|t| t as usize)
+            } else {
+                None
+            },
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1060,11 +1084,32 @@ mod tests {
             (TrainConfig { train_every: 0, ..ok.clone() }, "--train-every 0"),
             (TrainConfig { wm_lr: f64::NAN, ..ok.clone() }, "learning rate"),
             (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
+            (
+                TrainConfig { truncate_upside_down: Some(0), ..ok.clone() },
+                "--truncate-upside-down 0",
+            ),
+            (
+                TrainConfig { truncate_upside_down: Some(5), task: "hopper".into(), ..ok.clone() },
+                "--truncate-upside-down 5: hopper has no posture measure",
+            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
             assert!(e.to_string().contains(want), "{want}: {e}");
         }
+    }
+
+    /// Upside-down truncation reaches the training episodes' closed loop only: evaluations
+    /// run the task as it is.
+    #[test]
+    fn upside_down_truncation_applies_to_collection_not_evaluation() {
+        let cfg = TrainConfig {
+            truncate_upside_down: Some(50),
+            ..TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true)
+        };
+        let t = Trainer::new(cfg).unwrap();
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().truncate_upside_down, Some(50));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().truncate_upside_down, None);
     }
 
     /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a

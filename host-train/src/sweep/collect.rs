@@ -143,6 +143,11 @@ pub fn check_result(
     differ("seed", r.seed.to_string(), spec.seed.to_string());
     differ("learner", r.learner.name().into(), spec.learner.name().into());
     differ("qat_from", format!("{:?}", r.qat_from), format!("{:?}", spec.qat_from));
+    differ(
+        "truncate_upside_down",
+        format!("{:?}", r.truncate_upside_down),
+        format!("{:?}", spec.truncate_upside_down),
+    );
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -488,7 +493,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                qat_suffix(r.qat_from)
+                variant_suffix(r.qat_from, r.truncate_upside_down)
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -542,18 +547,26 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
-    format!("{method}@{train}{learner}{}", qat_suffix(row.qat_from))
+    format!("{method}@{train}{learner}{}", variant_suffix(row.qat_from, row.truncate_upside_down))
 }
 
-/// The method with its learner preset (`da`, `da#dv3`) and quantisation-aware step
-/// (`da+qat95000`): the method column of the tables.
+/// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
+/// (`da+qat95000`) and upside-down truncation (`da+flipcut50`): the method column of the tables.
 fn method_label(row: &Row) -> String {
-    format!("{}{}{}", row.method.name(), learner_suffix(row.learner), qat_suffix(row.qat_from))
+    format!(
+        "{}{}{}",
+        row.method.name(),
+        learner_suffix(row.learner),
+        variant_suffix(row.qat_from, row.truncate_upside_down)
+    )
 }
 
-/// `+qatN` for a run quantisation-aware from step N, else nothing.
-fn qat_suffix(qat_from: Option<u64>) -> String {
-    qat_from.map_or(String::new(), |q| format!("+qat{q}"))
+/// `+qatN` for a run quantisation-aware from step N, `+flipcutT` for one whose training
+/// episodes end after T ticks upside down; nothing for a plain run.
+fn variant_suffix(qat_from: Option<u64>, truncate_upside_down: Option<u32>) -> String {
+    let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
+    let cut = truncate_upside_down.map_or(String::new(), |t| format!("+flipcut{t}"));
+    qat + &cut
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -608,6 +621,7 @@ part = "hidden"
             learner: spec.learner,
             model: spec.model,
             qat_from: spec.qat_from,
+            truncate_upside_down: spec.truncate_upside_down,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

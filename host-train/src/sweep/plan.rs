@@ -34,6 +34,10 @@
 //! method = "da"              # run id gains `.qat95000`, its blob is int8; an f32 run's
 //! qat_from = 95000           # folder copied in before that step is continued
 //!
+//! [[part.cell]]              # training episodes end once the torso has been upside down
+//! method = "da"              # 50 ticks in a row (`train --truncate-upside-down`); the run
+//! truncate_upside_down = 50  # id gains `.flipcut50`
+//!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
 //! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
@@ -180,6 +184,9 @@ pub struct CellSpec {
     /// Quantisation-aware training from this environment step on (`train --qat`;
     /// [`TrainConfig::qat_from`]); below the plan's `steps`.
     pub qat_from: Option<u64>,
+    /// Training episodes end once the torso has been upside down this many ticks in a row
+    /// (`train --truncate-upside-down`; [`TrainConfig::truncate_upside_down`]).
+    pub truncate_upside_down: Option<u32>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -247,6 +254,8 @@ pub struct RunSpec {
     pub model: ModelSize,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
+    /// Training episodes truncated after this many ticks upside down in a row.
+    pub truncate_upside_down: Option<u32>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -261,6 +270,7 @@ impl RunSpec {
         cfg.max_delay = self.max_delay;
         cfg.model = self.model;
         cfg.qat_from = self.qat_from;
+        cfg.truncate_upside_down = self.truncate_upside_down;
         cfg
     }
 }
@@ -280,6 +290,8 @@ pub struct Row {
     pub learner: LearnerPreset,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
+    /// Training episodes truncated after this many ticks upside down in a row.
+    pub truncate_upside_down: Option<u32>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -437,9 +449,11 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 }
 
 /// Whether a row is the cell (any training delay or learner where the label has none; a
-/// label never names a quantisation-aware row, which is compared with its f32 reference).
+/// label never names a quantisation-aware or upside-down-truncated row, which is compared with
+/// the plain run's reference).
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
+        && row.truncate_upside_down.is_none()
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -555,6 +569,7 @@ impl Grid {
                     max_delay: None,
                     learner: None,
                     qat_from: None,
+                    truncate_upside_down: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -660,6 +675,10 @@ impl Grid {
                     Some(q) => format!("{base}.qat{q}"),
                     None => base,
                 };
+                let base = match cell.truncate_upside_down {
+                    Some(t) => format!("{base}.flipcut{t}"),
+                    None => base,
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -674,6 +693,7 @@ impl Grid {
                             learner,
                             model,
                             qat_from: cell.qat_from,
+                            truncate_upside_down: cell.truncate_upside_down,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -691,6 +711,7 @@ impl Grid {
                             && r.train == train
                             && r.learner == learner
                             && r.qat_from == cell.qat_from
+                            && r.truncate_upside_down == cell.truncate_upside_down
                             && r.eval == e
                     });
                     if dup {
@@ -707,6 +728,7 @@ impl Grid {
                         train: train.clone(),
                         learner,
                         qat_from: cell.qat_from,
+                        truncate_upside_down: cell.truncate_upside_down,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -978,6 +1000,34 @@ part = "hidden"
         assert_eq!(g.runs[1].model, ModelSize::Reference);
         let bad = text.replace("\"large\"", "\"huge\"");
         assert!(Grid::parse(&bad).is_err());
+    }
+
+    /// A cell whose training episodes end upside down is its own run and row
+    /// (`.flipcutT`), compared with the plain cell as its reference, and reaches the run's
+    /// training settings; the plain run keeps its id and never truncates.
+    #[test]
+    fn an_upside_down_truncation_cell_is_its_own_run_beside_the_plain_one() {
+        let text = "name = \"f\"\nsteps = 30000\nseeds = [2, 3]\n\n[[part]]\nname = \"large\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmodel = \"large\"\nmethods = [\"da\"]\n\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n";
+        let g = Grid::parse(text).unwrap();
+        let ids: Vec<&str> = g.runs.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "half-cheetah.da.uniform-0-10.large.s2",
+                "half-cheetah.da.uniform-0-10.large.s3",
+                "half-cheetah.da.uniform-0-10.large.flipcut50.s2",
+                "half-cheetah.da.uniform-0-10.large.flipcut50.s3",
+            ]
+        );
+        assert_eq!(g.runs[0].train_config(30_000, false).truncate_upside_down, None);
+        assert_eq!(g.runs[2].train_config(30_000, false).truncate_upside_down, Some(50));
+        assert_eq!(g.rows.len(), 2);
+        assert!(g.rows[0].is_reference && !g.rows[1].is_reference);
+        assert_eq!(g.rows[1].reference, Some(0));
+        assert_eq!(g.rows[1].truncate_upside_down, Some(50));
+        // The same cell twice is refused, as any duplicate cell.
+        let twice = format!("{text}\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n");
+        assert!(Grid::parse(&twice).unwrap_err().to_string().contains("listed twice"));
     }
 
     /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32
