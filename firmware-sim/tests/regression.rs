@@ -100,17 +100,21 @@ fn hopper_wait_gauss() {
     golden("hopper-wait-gauss-3-2", &blob, config("hopper", "gauss:3:2", 5, Agent::Wait, 3));
 }
 
+/// The published blob of the larger model's seed 1 or 2 (`results/large-seeds/`).
+fn published_large_seed(seed: u64) -> Vec<u8> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!(
+        "../results/large-seeds/runs/half-cheetah.da.uniform-0-10.large.s{seed}/model.blob"
+    ));
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 /// The posture measure on trained policies: the larger model's seed 1 runs upright and its
 /// seed 2 on its back (published in `results/large-seeds/`, docs/results.md), from the first
 /// tenth of an episode on.
 #[test]
 fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     for (seed, on_its_back) in [(1, false), (2, true)] {
-        let path = root.join(format!(
-            "results/large-seeds/runs/half-cheetah.da.uniform-0-10.large.s{seed}/model.blob"
-        ));
-        let blob = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let blob = published_large_seed(seed);
         let cfg = RunConfig {
             episodes: 1,
             seed: 100,
@@ -133,12 +137,8 @@ fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
 /// recorded episode is as long as its summary says.
 #[test]
 fn truncate_upside_down_ends_only_episodes_that_stay_turned_over() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     for (seed, on_its_back) in [(1, false), (2, true)] {
-        let path = root.join(format!(
-            "results/large-seeds/runs/half-cheetah.da.uniform-0-10.large.s{seed}/model.blob"
-        ));
-        let blob = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let blob = published_large_seed(seed);
         let base = RunConfig {
             episodes: 1,
             seed: 100,
