@@ -1012,6 +1012,23 @@ pub fn steps_bar(len: u64) -> indicatif::ProgressBar {
     b
 }
 
+/// Where [`train_to_end`] keeps the blob of each periodic evaluation: `evaluated/` in the
+/// run folder, `model-STEPS.blob` (steps zero-padded to 7 digits, so that names sort by step).
+pub fn evaluated_blob_path(dir: &Path, env_steps: u64) -> std::path::PathBuf {
+    dir.join("evaluated").join(format!("model-{env_steps:07}.blob"))
+}
+
+/// Keeps the blob just evaluated: a run's checkpoints are only its newest two, so without
+/// these its earlier policies (a 150k policy of a run that later turns over) are gone; with
+/// them any of them can be evaluated again or shipped (`firmware-sim run --model`).
+fn write_evaluated_blob(t: &Trainer, dir: &Path, commit: &str) -> Result<()> {
+    let path = evaluated_blob_path(dir, t.env_steps);
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| TrainError::io_at(parent, e))?;
+    }
+    write_atomic(&path, &t.blob(commit)?).map_err(TrainError::io)
+}
+
 /// What [`train_to_end`] reports.
 #[derive(Clone, Copy, Debug)]
 pub struct Finished {
@@ -1042,6 +1059,7 @@ pub fn train_to_end(
         let m = t.episode()?;
         if m.eval_return.is_some() {
             last_eval = m.eval_return;
+            write_evaluated_blob(t, dir, commit)?;
         }
         let (sps, ups) = rate.rates(t);
         bar.set_position(t.env_steps);

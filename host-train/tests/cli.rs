@@ -20,6 +20,24 @@ fn quick_train_export_and_run_in_the_simulator() {
     for f in ["model.blob", "metrics.jsonl", "metrics.csv", "learning-curve.png", "latest"] {
         assert!(dir.path().join("runs/q").join(f).exists(), "{f}");
     }
+    // The blob of every periodic evaluation is kept, named by its step; the last is the final one.
+    let evaluated = evaluated_blobs(&dir.path().join("runs/q"));
+    let csv = std::fs::read_to_string(dir.path().join("runs/q/metrics.csv")).unwrap();
+    let eval_steps: Vec<String> = csv
+        .lines()
+        .skip(1)
+        .filter(|l| !l.split(',').nth(4).unwrap().is_empty())
+        .map(|l| format!("model-{:07}.blob", l.split(',').next().unwrap().parse::<u64>().unwrap()))
+        .collect();
+    assert!(eval_steps.len() >= 3, "{csv}");
+    assert_eq!(evaluated.iter().map(|e| e.0.clone()).collect::<Vec<_>>(), eval_steps);
+    assert_eq!(
+        evaluated.last().unwrap().1,
+        std::fs::read(dir.path().join("runs/q/model.blob")).unwrap()
+    );
+    for (name, blob) in &evaluated {
+        filter_core::Weights::parse(blob).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
     let o = ht(&["export", "--run", "runs/q", "--out", "exported.blob"], dir.path());
     assert!(o.status.success(), "{}", err(&o));
     let o = ht(&["inspect", "exported.blob"], dir.path());
@@ -198,6 +216,22 @@ fn resume_continues_exactly_for(method: &str) {
     let a = std::fs::read(dir.path().join("a/model.blob")).unwrap();
     let b = std::fs::read(dir.path().join("b/model.blob")).unwrap();
     assert_eq!(a, b, "{method}: an interrupted and resumed run ends with the same weights");
+    let (ea, eb) = (evaluated_blobs(&dir.path().join("a")), evaluated_blobs(&dir.path().join("b")));
+    assert!(!ea.is_empty());
+    assert_eq!(ea, eb, "{method}: the evaluated blobs of an interrupted and resumed run");
+}
+
+/// `evaluated/` of a run folder: (file name, bytes), sorted by name.
+fn evaluated_blobs(run: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(run.join("evaluated"))
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())
+        })
+        .collect();
+    v.sort();
+    v
 }
 
 #[test]
