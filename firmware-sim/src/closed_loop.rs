@@ -61,12 +61,11 @@ pub struct RunConfig {
     pub explore: bool,
     /// End episodes after this many ticks (truncation), if shorter than the task's limit.
     pub time_limit: Option<usize>,
-    /// End an episode (truncation, not termination: the task's reward and values are
-    /// unchanged) once the torso has been upside down ([`crate::plant::Plant::upside_down`])
-    /// for this many ticks in a row. For collecting training data on tasks with a posture
-    /// measure (HalfCheetah), where a policy that turns over early would otherwise fill the
-    /// replay with running on its back; `None` (the default): never.
-    pub truncate_upside_down: Option<usize>,
+    /// End an episode once the torso has been upside down ([`crate::plant::Plant::upside_down`])
+    /// for some ticks in a row ([`UpsideDownEnd`]): for collecting training data on tasks with
+    /// a posture measure (HalfCheetah), where a policy that turns over early would otherwise
+    /// fill the replay with running on its back. `None` (the default): never.
+    pub end_upside_down: Option<UpsideDownEnd>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -95,13 +94,24 @@ impl RunConfig {
             progress: false,
             explore: false,
             time_limit: None,
-            truncate_upside_down: None,
+            end_upside_down: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
             video_episode: None,
         })
     }
+}
+
+/// How [`RunConfig::end_upside_down`] ends an episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct UpsideDownEnd {
+    /// Ticks upside down in a row that end the episode (at least 1).
+    pub ticks: usize,
+    /// End it as a termination (the recorded episode's `terminated`: no return after it, as
+    /// gymnasium's Hopper ends when unhealthy), else as a truncation (as at the time limit:
+    /// the task's returns unchanged).
+    pub terminate: bool,
 }
 
 /// One recorded episode, complete and time-ordered, with each observation's delay: what
@@ -259,7 +269,7 @@ struct EpisodeRun {
     t: u64,
     /// Ticks that ended with the torso upside down ([`crate::plant::Plant::upside_down`]).
     upside_down_ticks: u64,
-    /// Of those, how many in a row up to now (for [`RunConfig::truncate_upside_down`]).
+    /// Of those, how many in a row up to now (for [`RunConfig::end_upside_down`]).
     upside_down_streak: u64,
 }
 
@@ -464,9 +474,9 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             bar.inc(1);
             let limit = cfg.time_limit.is_some_and(|l| ep.t as usize >= l);
             let turned_over =
-                cfg.truncate_upside_down.is_some_and(|l| ep.upside_down_streak as usize >= l);
-            if step.terminated || step.truncated || limit || turned_over {
-                break step.terminated;
+                cfg.end_upside_down.filter(|e| ep.upside_down_streak as usize >= e.ticks);
+            if step.terminated || step.truncated || limit || turned_over.is_some() {
+                break step.terminated || turned_over.is_some_and(|e| e.terminate);
             }
         };
         let ret = ep.ret;

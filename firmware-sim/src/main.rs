@@ -317,7 +317,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         explore: false,
         time_limit: None,
-        truncate_upside_down: None,
+        end_upside_down: None,
         step_budget,
         surprise: true,
         log_bus: a.log_candump.is_some(),

@@ -131,12 +131,13 @@ fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
     }
 }
 
-/// `truncate_upside_down` ends an episode (truncated, not terminated) once the torso has been
-/// upside down that many ticks in a row, and never ends an upright one: the published seed-2
-/// policy (on its back) is cut short, seed 1's (upright) runs to the time limit, and the
-/// recorded episode is as long as its summary says.
+/// `end_upside_down` ends an episode once the torso has been upside down that many ticks in a
+/// row, as a truncation or (`terminate`) a termination, and never ends an upright one: the
+/// published seed-2 policy (on its back) is cut short, seed 1's (upright) runs to the time
+/// limit, and the recorded episode is the uncut one's tick for tick up to the cut.
 #[test]
-fn truncate_upside_down_ends_only_episodes_that_stay_turned_over() {
+fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
+    use firmware_sim::closed_loop::{UpsideDownEnd, run_recorded};
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
         let base = RunConfig {
@@ -145,26 +146,27 @@ fn truncate_upside_down_ends_only_episodes_that_stay_turned_over() {
             time_limit: Some(150),
             ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
         };
-        let cut = RunConfig { truncate_upside_down: Some(20), ..base.clone() };
-        let (whole, _, whole_rec) = firmware_sim::closed_loop::run_recorded(&blob, &base).unwrap();
-        let (summary, _, recorded) = firmware_sim::closed_loop::run_recorded(&blob, &cut).unwrap();
-        let ep = &summary.episodes[0];
-        assert!(!ep.terminated, "seed {seed}: a truncation is not a termination");
-        assert_eq!(recorded[0].actions.len() as u64, ep.steps, "seed {seed}");
-        assert!(!recorded[0].terminated, "seed {seed}");
-        if on_its_back {
-            assert!(ep.steps < 150, "seed {seed}: ran {} ticks on its back uncut", ep.steps);
-            // The last 20 ticks were upside down, so at least 20 of them were.
-            let upside = ep.upside_down.unwrap() * ep.steps as f64;
-            assert!(upside >= 19.5, "seed {seed}: {upside} ticks upside down before the cut");
-            // Up to the cut, the episode is the uncut one's, tick for tick.
-            let n = ep.steps as usize;
-            assert!(n < whole.episodes[0].steps as usize);
-            assert_eq!(recorded[0].rewards[..], whole_rec[0].rewards[..n], "seed {seed}");
-            assert_eq!(recorded[0].obs[..], whole_rec[0].obs[..=n], "seed {seed}");
-        } else {
-            assert_eq!(ep.steps, 150, "seed {seed}: an upright episode was cut");
-            assert_eq!(ep.ret, whole.episodes[0].ret, "seed {seed}");
+        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
+        for terminate in [false, true] {
+            let end = UpsideDownEnd { ticks: 20, terminate };
+            let cut = RunConfig { end_upside_down: Some(end), ..base.clone() };
+            let (summary, _, recorded) = run_recorded(&blob, &cut).unwrap();
+            let (ep, rec) = (&summary.episodes[0], &recorded[0]);
+            assert_eq!(rec.actions.len() as u64, ep.steps, "seed {seed}");
+            if on_its_back {
+                assert!(ep.steps < 150, "seed {seed}: ran {} ticks on its back uncut", ep.steps);
+                assert_eq!((ep.terminated, rec.terminated), (terminate, terminate), "{end:?}");
+                // The last 20 ticks were upside down, so at least 20 of them were.
+                let upside = ep.upside_down.unwrap() * ep.steps as f64;
+                assert!(upside >= 19.5, "seed {seed}: {upside} ticks upside down before the cut");
+                let n = ep.steps as usize;
+                assert_eq!(rec.rewards[..], whole_rec[0].rewards[..n], "seed {seed}");
+                assert_eq!(rec.obs[..], whole_rec[0].obs[..=n], "seed {seed}");
+            } else {
+                assert_eq!(ep.steps, 150, "seed {seed}: an upright episode was cut");
+                assert!(!ep.terminated && !rec.terminated, "seed {seed}");
+                assert_eq!(ep.ret, whole.episodes[0].ret, "seed {seed}");
+            }
         }
     }
 }

@@ -467,6 +467,15 @@ struct Overrides {
     /// back, a local optimum (docs/results.md). Default: never.
     #[arg(long = "truncate-upside-down", value_name = "TICKS", conflicts_with = "resume")]
     truncate_upside_down: Option<u32>,
+    /// End a training episode as a termination (no return after it, as gymnasium's Hopper
+    /// when unhealthy) once HalfCheetah's torso has been upside down this many ticks in a row:
+    /// training then maximises the return before turning over; evaluations are the task's.
+    #[arg(
+        long = "terminate-upside-down",
+        value_name = "TICKS",
+        conflicts_with_all = ["resume", "truncate_upside_down"]
+    )]
+    terminate_upside_down: Option<u32>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -539,6 +548,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             cfg.qat_from = qat.then_some(0);
             cfg.truncate_upside_down = o.truncate_upside_down;
+            cfg.terminate_upside_down = o.terminate_upside_down;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

@@ -15,7 +15,7 @@ use candle_core::Var;
 use filter_core::blob::{Provenance, Training};
 use filter_core::{Dims, Input};
 use firmware_sim::atomic::write_atomic;
-use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
+use firmware_sim::closed_loop::{Agent, RunConfig, UpsideDownEnd, run_recorded};
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::rng::SimRng;
@@ -291,9 +291,25 @@ pub struct TrainConfig {
     /// tasks with a posture measure, HalfCheetah). `None`, the default: never.
     #[serde(default)]
     pub truncate_upside_down: Option<u32>,
+    /// Collection only: end a training episode as a termination (no return after it, as
+    /// gymnasium's Hopper ends when unhealthy; the replay's continuation target 0 there) once
+    /// the torso has been upside down this many ticks in a row. Unlike the truncation this
+    /// changes what training maximises (the return until the torso stays upside down); the
+    /// evaluations are still whole episodes of the task. `None`, the default: never.
+    #[serde(default)]
+    pub terminate_upside_down: Option<u32>,
 }
 
 impl TrainConfig {
+    /// How a training episode ends upside down ([`TrainConfig::truncate_upside_down`],
+    /// [`TrainConfig::terminate_upside_down`]), if it does.
+    pub fn upside_down_end(&self) -> Option<UpsideDownEnd> {
+        let end = |ticks: u32, terminate| UpsideDownEnd { ticks: ticks as usize, terminate };
+        self.truncate_upside_down
+            .map(|t| end(t, false))
+            .or(self.terminate_upside_down.map(|t| end(t, true)))
+    }
+
     /// Replayed steps per environment step (DreamerV3's `train_ratio`).
     pub fn train_ratio(&self) -> f64 {
         (self.batch * self.seq_len) as f64 / self.train_every as f64
@@ -354,16 +370,25 @@ impl TrainConfig {
                 Err(TrainError::BadSetting(format!("{name} {v} must be finite and positive")))
             }
         };
-        if let Some(ticks) = self.truncate_upside_down {
+        if self.truncate_upside_down.is_some() && self.terminate_upside_down.is_some() {
+            return Err(TrainError::BadSetting(
+                "--truncate-upside-down and --terminate-upside-down: a training episode ends one way; pick one".into(),
+            ));
+        }
+        for (name, ticks) in [
+            ("truncate-upside-down", self.truncate_upside_down),
+            ("terminate-upside-down", self.terminate_upside_down),
+        ] {
+            let Some(ticks) = ticks else { continue };
             let task =
                 Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
             if task.pitch_qpos().is_none() {
                 return Err(TrainError::BadSetting(format!(
-                    "--truncate-upside-down {ticks}: {} has no posture measure (HalfCheetah has)",
+                    "--{name} {ticks}: {} has no posture measure (HalfCheetah has)",
                     task.name()
                 )));
             }
-            range("truncate-upside-down", ticks as u64, 1, task.max_steps() as u64)?;
+            range(name, ticks as u64, 1, task.max_steps() as u64)?;
         }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
@@ -465,6 +490,7 @@ impl TrainConfig {
             learner: Learner::default(),
             qat_from: None,
             truncate_upside_down: None,
+            terminate_upside_down: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -783,11 +809,7 @@ impl Trainer {
             explore,
             time_limit: self.cfg.time_limit,
             // Training episodes only: evaluations run the task as it is.
-            truncate_upside_down: if explore {
-                self.cfg.truncate_upside_down.map(|t| t as usize)
-            } else {
-                None
-            },
+            end_upside_down: if explore { self.cfg.upside_down_end() } else { None },
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1110,6 +1132,18 @@ mod tests {
                 TrainConfig { truncate_upside_down: Some(5), task: "hopper".into(), ..ok.clone() },
                 "--truncate-upside-down 5: hopper has no posture measure",
             ),
+            (
+                TrainConfig { terminate_upside_down: Some(5), task: "hopper".into(), ..ok.clone() },
+                "--terminate-upside-down 5: hopper has no posture measure",
+            ),
+            (
+                TrainConfig {
+                    truncate_upside_down: Some(5),
+                    terminate_upside_down: Some(5),
+                    ..ok.clone()
+                },
+                "pick one",
+            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
@@ -1117,17 +1151,24 @@ mod tests {
         }
     }
 
-    /// Upside-down truncation reaches the training episodes' closed loop only: evaluations
-    /// run the task as it is.
+    /// Upside-down truncation and termination reach the training episodes' closed loop only:
+    /// evaluations run the task as it is.
     #[test]
     fn upside_down_truncation_applies_to_collection_not_evaluation() {
         let cfg = TrainConfig {
             truncate_upside_down: Some(50),
             ..TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true)
         };
+        let t = Trainer::new(cfg.clone()).unwrap();
+        let cut = UpsideDownEnd { ticks: 50, terminate: false };
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(cut));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
+        let cfg =
+            TrainConfig { truncate_upside_down: None, terminate_upside_down: Some(20), ..cfg };
         let t = Trainer::new(cfg).unwrap();
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().truncate_upside_down, Some(50));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().truncate_upside_down, None);
+        let end = UpsideDownEnd { ticks: 20, terminate: true };
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
     }
 
     /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a

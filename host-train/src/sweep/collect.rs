@@ -148,6 +148,11 @@ pub fn check_result(
         format!("{:?}", r.truncate_upside_down),
         format!("{:?}", spec.truncate_upside_down),
     );
+    differ(
+        "terminate_upside_down",
+        format!("{:?}", r.terminate_upside_down),
+        format!("{:?}", spec.terminate_upside_down),
+    );
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -493,7 +498,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(r.qat_from, r.truncate_upside_down)
+                variant_suffix(r.qat_from, r.truncate_upside_down, r.terminate_upside_down)
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -547,7 +552,10 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
-    format!("{method}@{train}{learner}{}", variant_suffix(row.qat_from, row.truncate_upside_down))
+    format!(
+        "{method}@{train}{learner}{}",
+        variant_suffix(row.qat_from, row.truncate_upside_down, row.terminate_upside_down)
+    )
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
@@ -557,16 +565,18 @@ fn method_label(row: &Row) -> String {
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(row.qat_from, row.truncate_upside_down)
+        variant_suffix(row.qat_from, row.truncate_upside_down, row.terminate_upside_down)
     )
 }
 
-/// `+qatN` for a run quantisation-aware from step N, `+flipcutT` for one whose training
-/// episodes end after T ticks upside down; nothing for a plain run.
-fn variant_suffix(qat_from: Option<u64>, truncate_upside_down: Option<u32>) -> String {
+/// `+qatN` for a run quantisation-aware from step N, `+flipcutT` (`+flipendT`) for one whose
+/// training episodes are truncated (terminated) after T ticks upside down; nothing for a plain
+/// run.
+fn variant_suffix(qat_from: Option<u64>, truncate: Option<u32>, terminate: Option<u32>) -> String {
     let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
-    let cut = truncate_upside_down.map_or(String::new(), |t| format!("+flipcut{t}"));
-    qat + &cut
+    let cut = truncate.map_or(String::new(), |t| format!("+flipcut{t}"));
+    let end = terminate.map_or(String::new(), |t| format!("+flipend{t}"));
+    qat + &cut + &end
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -622,6 +632,7 @@ part = "hidden"
             model: spec.model,
             qat_from: spec.qat_from,
             truncate_upside_down: spec.truncate_upside_down,
+            terminate_upside_down: spec.terminate_upside_down,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

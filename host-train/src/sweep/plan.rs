@@ -36,7 +36,8 @@
 //!
 //! [[part.cell]]              # training episodes end once the torso has been upside down
 //! method = "da"              # 50 ticks in a row (`train --truncate-upside-down`); the run
-//! truncate_upside_down = 50  # id gains `.flipcut50`
+//! truncate_upside_down = 50  # id gains `.flipcut50`; `terminate_upside_down = 20` ends them
+//!                            # as terminations (`train --terminate-upside-down`, `.flipend20`)
 //!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
@@ -187,6 +188,9 @@ pub struct CellSpec {
     /// Training episodes end once the torso has been upside down this many ticks in a row
     /// (`train --truncate-upside-down`; [`TrainConfig::truncate_upside_down`]).
     pub truncate_upside_down: Option<u32>,
+    /// Training episodes end as terminations once the torso has been upside down this many
+    /// ticks in a row (`train --terminate-upside-down`; [`TrainConfig::terminate_upside_down`]).
+    pub terminate_upside_down: Option<u32>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -256,6 +260,8 @@ pub struct RunSpec {
     pub qat_from: Option<u64>,
     /// Training episodes truncated after this many ticks upside down in a row.
     pub truncate_upside_down: Option<u32>,
+    /// Training episodes terminated after this many ticks upside down in a row.
+    pub terminate_upside_down: Option<u32>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -271,6 +277,7 @@ impl RunSpec {
         cfg.model = self.model;
         cfg.qat_from = self.qat_from;
         cfg.truncate_upside_down = self.truncate_upside_down;
+        cfg.terminate_upside_down = self.terminate_upside_down;
         cfg
     }
 }
@@ -292,6 +299,8 @@ pub struct Row {
     pub qat_from: Option<u64>,
     /// Training episodes truncated after this many ticks upside down in a row.
     pub truncate_upside_down: Option<u32>,
+    /// Training episodes terminated after this many ticks upside down in a row.
+    pub terminate_upside_down: Option<u32>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -454,6 +463,7 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
         && row.truncate_upside_down.is_none()
+        && row.terminate_upside_down.is_none()
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -570,6 +580,7 @@ impl Grid {
                     learner: None,
                     qat_from: None,
                     truncate_upside_down: None,
+                    terminate_upside_down: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -675,9 +686,15 @@ impl Grid {
                     Some(q) => format!("{base}.qat{q}"),
                     None => base,
                 };
-                let base = match cell.truncate_upside_down {
-                    Some(t) => format!("{base}.flipcut{t}"),
-                    None => base,
+                let base = match (cell.truncate_upside_down, cell.terminate_upside_down) {
+                    (Some(_), Some(_)) => {
+                        return Err(ctx(
+                            "truncate_upside_down and terminate_upside_down: a training episode ends one way; set one".into(),
+                        ));
+                    }
+                    (Some(t), None) => format!("{base}.flipcut{t}"),
+                    (None, Some(t)) => format!("{base}.flipend{t}"),
+                    (None, None) => base,
                 };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
@@ -694,6 +711,7 @@ impl Grid {
                             model,
                             qat_from: cell.qat_from,
                             truncate_upside_down: cell.truncate_upside_down,
+                            terminate_upside_down: cell.terminate_upside_down,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -712,6 +730,7 @@ impl Grid {
                             && r.learner == learner
                             && r.qat_from == cell.qat_from
                             && r.truncate_upside_down == cell.truncate_upside_down
+                            && r.terminate_upside_down == cell.terminate_upside_down
                             && r.eval == e
                     });
                     if dup {
@@ -729,6 +748,7 @@ impl Grid {
                         learner,
                         qat_from: cell.qat_from,
                         truncate_upside_down: cell.truncate_upside_down,
+                        terminate_upside_down: cell.terminate_upside_down,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -1028,6 +1048,18 @@ part = "hidden"
         // The same cell twice is refused, as any duplicate cell.
         let twice = format!("{text}\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n");
         assert!(Grid::parse(&twice).unwrap_err().to_string().contains("listed twice"));
+        // Termination is another cell (`.flipendT`); one cell cannot have both.
+        let end = format!("{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 20\n");
+        let g = Grid::parse(&end).unwrap();
+        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend20.s2");
+        let cfg = g.runs[4].train_config(30_000, false);
+        assert_eq!((cfg.truncate_upside_down, cfg.terminate_upside_down), (None, Some(20)));
+        assert_eq!(g.rows[2].reference, Some(0));
+        let both = text.replace(
+            "truncate_upside_down = 50",
+            "truncate_upside_down = 50\nterminate_upside_down = 20",
+        );
+        assert!(Grid::parse(&both).unwrap_err().to_string().contains("set one"));
     }
 
     /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32

@@ -81,6 +81,9 @@ pub struct RunResult {
     /// Training episodes truncated after this many ticks upside down in a row (`None`: never).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub truncate_upside_down: Option<u32>,
+    /// Training episodes terminated after this many ticks upside down in a row (`None`: never).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminate_upside_down: Option<u32>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -315,10 +318,11 @@ fn train(
             || c.model != spec.model
             || c.qat_from != spec.qat_from
             || c.truncate_upside_down != spec.truncate_upside_down
+            || c.terminate_upside_down != spec.terminate_upside_down
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -330,6 +334,8 @@ fn train(
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
                 c.truncate_upside_down
                     .map_or(String::new(), |t| format!(" truncated after {t} ticks upside down")),
+                c.terminate_upside_down
+                    .map_or(String::new(), |t| format!(" terminated after {t} ticks upside down")),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -369,6 +375,7 @@ fn train(
         model: t.cfg.model,
         qat_from: t.cfg.qat_from,
         truncate_upside_down: t.cfg.truncate_upside_down,
+        terminate_upside_down: t.cfg.terminate_upside_down,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
