@@ -5,7 +5,7 @@ For each published run: its final blob's evaluation (plan's 10 episodes, seed 10
 many episodes ran mostly upside down (> 0.5 of their ticks, firmware-sim's
 summary::MOSTLY_UPSIDE_DOWN), the periodic evaluations' share of ticks upside down, and its
 training episodes over the last 10k steps: how many, how many were cut short (fewer ticks than
-the task's 1000: the `flipcut` cell's truncation) and their share of ticks upside down.
+the task's 1000: the `flipcut` cell's truncation, the `flipend` cell's termination) and their share of ticks upside down.
 """
 import csv, glob, json, os
 
@@ -19,7 +19,11 @@ for d in sorted(glob.glob("results/flip-screen/runs/*")):
     except FileNotFoundError:
         continue
     seed = result["seed"]
-    cell = "da+flipcut%d" % result["truncate_upside_down"] if result.get("truncate_upside_down") else "da"
+    cell = "da"
+    if result.get("truncate_upside_down"):
+        cell += "+flipcut%d" % result["truncate_upside_down"]
+    if result.get("terminate_upside_down"):
+        cell += "+flipend%d" % result["terminate_upside_down"]
     steps = result["env_steps"]
     ev = result["evals"][0] if result["evals"] else None
     final = "not evaluated"
