@@ -559,7 +559,8 @@ fn label(row: &Row) -> String {
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
-/// (`da+qat95000`) and upside-down truncation (`da+flipcut50`): the method column of the tables.
+/// (`da+qat95000`) and upside-down truncation or termination (`da+flipcut50`, `da+flipend50`):
+/// the method column of the tables.
 fn method_label(row: &Row) -> String {
     format!(
         "{}{}{}",

@@ -458,8 +458,8 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 }
 
 /// Whether a row is the cell (any training delay or learner where the label has none; a
-/// label never names a quantisation-aware or upside-down-truncated row, which is compared with
-/// the plain run's reference).
+/// label never names a quantisation-aware row or one whose training episodes end upside down,
+/// which is compared with the plain run's reference).
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
         && row.truncate_upside_down.is_none()
