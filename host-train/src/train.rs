@@ -287,7 +287,7 @@ pub struct TrainConfig {
     pub qat_from: Option<u64>,
     /// Collection only: end a training episode (truncated, not terminated: the reward, the
     /// continuation targets and the evaluations are the task's) once the torso has been upside
-    /// down this many ticks in a row (`firmware_sim::closed_loop::RunConfig::truncate_upside_down`;
+    /// down this many ticks in a row (`firmware_sim::closed_loop::RunConfig::end_upside_down`;
     /// tasks with a posture measure, HalfCheetah). `None`, the default: never.
     #[serde(default)]
     pub truncate_upside_down: Option<u32>,
