@@ -3,7 +3,7 @@
 //! frame stack: never panics, beliefs stay finite, no tick exceeds its budget.
 #![no_main]
 use filter_core::writer;
-use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling, blob};
+use filter_core::{DelayFilter, Dims, FilterConfig, FrameStack, Model, Sampling};
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 
