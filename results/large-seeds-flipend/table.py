@@ -1,0 +1,38 @@
+#!/usr/bin/env python3
+"""The larger model's seeds 0-2 at 100k steps, plain (results/large-int8, results/large-seeds)
+and with training episodes terminated after 50 ticks upside down (this folder): the final
+blob's 20-episode evaluations from the published result.json files, and each run's
+10-episode evaluations during training (run from the repository root)."""
+import csv, json
+
+MOSTLY = 0.5  # firmware_sim::summary::MOSTLY_UPSIDE_DOWN
+RUN = "half-cheetah.da.uniform-0-10.large"
+runs = [("plain", 0, f"results/large-int8/runs/{RUN}.s0"),
+        ("plain", 1, f"results/large-seeds/runs/{RUN}.s1"),
+        ("plain", 2, f"results/large-seeds/runs/{RUN}.s2")] + \
+       [("flipend50", s, f"results/large-seeds-flipend/runs/{RUN}.flipend50.s{s}") for s in (0, 1, 2)]
+print("| cell | seed | U{0,10}, 20 episodes | worst / mean | upside down | CAN preset, 20 episodes | worst / mean | upside down | train minutes |")
+print("|---|---|---|---|---|---|---|---|---|")
+means, curves = {}, []
+for cell, seed, d in runs:
+    try:
+        r = json.load(open(f"{d}/result.json"))
+        metrics = list(csv.DictReader(open(f"{d}/metrics.csv")))
+    except FileNotFoundError:
+        continue
+    cells = []
+    for e in r["evals"]:
+        rs, m, ud = e["returns"], e["mean_return"], e.get("upside_down")
+        down = f"{sum(u > MOSTLY for u in ud)} of {len(ud)}" if ud else "not measured"
+        cells.append(f"{m:.1f} +- {e['ci95']:.1f} | {min(rs) / m:.2f} | {down}")
+    means.setdefault(cell, []).append(r["evals"][0]["mean_return"])
+    print(f"| {cell} | {seed} | {cells[0]} | {cells[1]} | {r['train_seconds'] / 60:.0f} |")
+    curve = ", ".join(f"{int(x['env_steps']) // 1000}k {float(x['eval_return']):.0f}"
+                      for x in metrics if x["eval_return"])
+    curves.append(f"- {cell} seed {seed}: {curve}")
+print()
+for cell, ms in means.items():
+    if len(ms) > 1:
+        print(f"{cell}: worst / best seed under U{{0,10}} {min(ms) / max(ms):.2f}, mean over seeds {sum(ms) / len(ms):.1f}.")
+print("\nEvaluations during training (10 episodes, U{0,10}):")
+print("\n".join(curves))
