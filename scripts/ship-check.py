@@ -14,8 +14,9 @@ falls below 0.8 x its mean. The goal for a shipped policy (>= 4,000 on every del
 beside the verdict, not part of it.
 
 Writes OUT/ship-check.json and OUT/ship-check.md (the table) and prints the table; each
-run's summary.json stays in OUT/<blob>/<delay>/seed-<seed>/. Exit status 0 whether or not the
-candidate ships; non-zero only when a command fails.
+run's summary.json stays in OUT/<blob>/<delay>/seed-<seed>/ and is reused when it is of the
+same blob (its CRC), delay, seed and episode count, so a stopped check continues. Exit
+status 0 whether or not the candidate ships; non-zero only when a command fails.
 """
 import argparse, json, os, subprocess, sys
 
@@ -30,18 +31,26 @@ def run(cmd):
     subprocess.run(cmd, check=True)
 
 
-def is_int8(path):
-    """Whether `host-train inspect` names the blob's weights int8 (its first line)."""
+def header(path):
+    """`host-train inspect`'s first line: size, format, crc, weight type."""
     out = subprocess.run(["target/release/host-train", "inspect", path], check=True,
                          capture_output=True, text=True).stdout
-    return "int8 weights" in out.splitlines()[0]
+    return out.splitlines()[0]
+
+
+def crc(path):
+    words = header(path).replace(",", " ").split()
+    return words[words.index("crc") + 1]
 
 
 def evaluate(name, blob, delay, seed, episodes, out):
     folder = os.path.join(out, name, delay[0].replace("{", "").replace("}", "").replace(",", "-"),
                           f"seed-{seed}")
     summary = os.path.join(folder, "summary.json")
-    if not os.path.exists(summary):
+    def same(s):  # a summary of this very run (blob, delay, seed, episodes), to reuse
+        return (s["model"]["crc"] == crc(blob) and s["delay"] == delay[1]
+                and s["seed"] == seed and len(s["episodes"]) == episodes)
+    if not (os.path.exists(summary) and same(json.load(open(summary)))):
         run(["target/release/firmware-sim", "run", "--model", blob, "--delay", delay[1],
              "--episodes", str(episodes), "--seed", str(seed), "--out", folder, "--quiet"])
     s = json.load(open(summary))
@@ -69,7 +78,7 @@ def main():
         sys.exit("--episodes: at least 10 (fewer let the noise pass for a result)")
     os.makedirs(a.out, exist_ok=True)
     candidate = a.candidate
-    if not is_int8(candidate):
+    if "int8 weights" not in header(candidate):
         candidate = os.path.join(a.out, "candidate.ptq-int8.blob")
         run(["target/release/host-train", "export", "--blob", a.candidate, "--weights", "int8",
              "--out", candidate])
