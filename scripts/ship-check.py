@@ -43,12 +43,12 @@ def crc(path):
     return words[words.index("crc") + 1]
 
 
-def evaluate(name, blob, delay, seed, episodes, out):
+def evaluate(name, blob, blob_crc, delay, seed, episodes, out):
     folder = os.path.join(out, name, delay[0].replace("{", "").replace("}", "").replace(",", "-"),
                           f"seed-{seed}")
     summary = os.path.join(folder, "summary.json")
     def same(s):  # a summary of this very run (blob, delay, seed, episodes), to reuse
-        return (s["model"]["crc"] == crc(blob) and s["delay"] == delay[1]
+        return (s["model"]["crc"] == blob_crc and s["delay"] == delay[1]
                 and s["seed"] == seed and len(s["episodes"]) == episodes)
     if not (os.path.exists(summary) and same(json.load(open(summary)))):
         run(["target/release/firmware-sim", "run", "--model", blob, "--delay", delay[1],
@@ -82,11 +82,12 @@ def main():
         candidate = os.path.join(a.out, "candidate.ptq-int8.blob")
         run(["target/release/host-train", "export", "--blob", a.candidate, "--weights", "int8",
              "--out", candidate])
+    crcs = {candidate: crc(candidate), a.default: crc(a.default)}
     rows = []
     for delay in DELAYS:
         for seed in a.seeds:
-            c = evaluate("candidate", candidate, delay, seed, a.episodes, a.out)
-            d = evaluate("default", a.default, delay, seed, a.episodes, a.out)
+            c = evaluate("candidate", candidate, crcs[candidate], delay, seed, a.episodes, a.out)
+            d = evaluate("default", a.default, crcs[a.default], delay, seed, a.episodes, a.out)
             rows.append({"delay": delay[0], "seed": seed, "candidate": c, "default": d,
                          "beats": c["mean"] > d["mean"],
                          "no_collapse": c["worst_over_mean"] >= WORST_OVER_MEAN})
