@@ -1,5 +1,7 @@
 #!/usr/bin/env python3
-"""The flip screen's posture table (issue 31), from the published runs (run from the repository root).
+"""The flip screens' posture table (issue 31), from the published runs (run from the repository root).
+
+    python3 results/flip-screen/posture.py [RESULTS_DIR ...]   # default results/flip-screen
 
 For each published run: its final blob's evaluation (plan's 10 episodes, seed 100) with how
 many episodes ran mostly upside down (> 0.5 of their ticks, firmware-sim's
@@ -7,11 +9,12 @@ summary::MOSTLY_UPSIDE_DOWN), the periodic evaluations' share of ticks upside do
 training episodes over the last 10k steps: how many, how many were cut short (fewer ticks than
 the task's 1000: the `flipcut` cell's truncation, the `flipend` cell's termination) and their share of ticks upside down.
 """
-import csv, glob, json, os
+import csv, glob, json, os, sys
 
 MOSTLY = 0.5  # firmware_sim::summary::MOSTLY_UPSIDE_DOWN
 rows = []
-for d in sorted(glob.glob("results/flip-screen/runs/*")):
+dirs = sys.argv[1:] or ["results/flip-screen"]
+for d in sorted(d for top in dirs for d in glob.glob(f"{top}/runs/*")):
     rid = os.path.basename(d)
     try:
         result = json.load(open(f"{d}/result.json"))
