@@ -66,6 +66,12 @@ pub struct RunConfig {
     /// a posture measure (HalfCheetah), where a policy that turns over early would otherwise
     /// fill the replay with running on its back. `None` (the default): never.
     pub end_upside_down: Option<UpsideDownEnd>,
+    /// Subtracted from the recorded reward ([`Episode::rewards`], what host-train's replay
+    /// learns from) of every tick that ends with the torso upside down; the episode's return
+    /// ([`EpisodeSummary::ret`]) stays the task's. For collecting training data on tasks with
+    /// a posture measure: the cost of turning over then reaches the reward model on every tick
+    /// spent on the back. `None` (the default): the task's rewards.
+    pub upside_down_penalty: Option<f64>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -95,6 +101,7 @@ impl RunConfig {
             explore: false,
             time_limit: None,
             end_upside_down: None,
+            upside_down_penalty: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
@@ -319,14 +326,16 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let actuator = model.to_actuator(&action);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;
-        if self.plant.upside_down() == Some(true) {
+        let upside_down = self.plant.upside_down() == Some(true);
+        if upside_down {
             ep.upside_down_ticks += 1;
             ep.upside_down_streak += 1;
         } else {
             ep.upside_down_streak = 0;
         }
+        let penalty = cfg.upside_down_penalty.filter(|_| upside_down).unwrap_or(0.0);
         ep.rec.actions.push(action.as_slice().to_vec());
-        ep.rec.rewards.push(step.reward);
+        ep.rec.rewards.push(step.reward - penalty);
         self.ctl.advance(action.as_slice());
         let kappa_lag = self.ctl.kappa_lag(t);
         self.frames.delivered += accepted as u64;

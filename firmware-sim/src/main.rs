@@ -318,6 +318,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         explore: false,
         time_limit: None,
         end_upside_down: None,
+        upside_down_penalty: None,
         step_budget,
         surprise: true,
         log_bus: a.log_candump.is_some(),

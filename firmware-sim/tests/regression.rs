@@ -170,3 +170,39 @@ fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
         }
     }
 }
+
+/// `upside_down_penalty` lowers the recorded reward of exactly the ticks that end upside down
+/// and changes nothing else: the published seed-2 policy (on its back within 20-50 ticks) and
+/// seed 1's (upright) run the same episode with and without it, action for action, with the
+/// task's return, and each recorded reward differs by the penalty where the next observation's
+/// pitch (HalfCheetah's observation 1, qpos 2) is past a quarter turn, by nothing elsewhere.
+#[test]
+fn upside_down_penalty_lowers_only_the_recorded_rewards_of_ticks_upside_down() {
+    use firmware_sim::closed_loop::run_recorded;
+    const PENALTY: f64 = 5.0;
+    for (seed, on_its_back) in [(1, false), (2, true)] {
+        let blob = published_large_seed(seed);
+        let base = RunConfig {
+            episodes: 1,
+            seed: 100,
+            time_limit: Some(150),
+            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        };
+        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
+        let penalised = RunConfig { upside_down_penalty: Some(PENALTY), ..base.clone() };
+        let (summary, _, recorded) = run_recorded(&blob, &penalised).unwrap();
+        let (plain, rec) = (&whole_rec[0], &recorded[0]);
+        assert_eq!(summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}: the return");
+        assert_eq!((&rec.actions, &rec.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let mut penalised_ticks = 0;
+        for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
+            let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
+            let expected = if upside_down { want - PENALTY } else { *want };
+            assert_eq!(*got, expected, "seed {seed} tick {t}");
+            penalised_ticks += upside_down as usize;
+        }
+        let share = summary.episodes[0].upside_down.unwrap();
+        assert_eq!(penalised_ticks, (share * 150.0).round() as usize, "seed {seed}");
+        assert_eq!(penalised_ticks > 50, on_its_back, "seed {seed}: {penalised_ticks} ticks");
+    }
+}

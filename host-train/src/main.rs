@@ -476,6 +476,12 @@ struct Overrides {
         conflicts_with_all = ["resume", "truncate_upside_down"]
     )]
     terminate_upside_down: Option<u32>,
+    /// Subtract this from the replay's reward of every training tick that ends with
+    /// HalfCheetah's torso upside down, so that the world model's reward head prices each tick
+    /// on the back; the evaluations and the reported returns are the task's. Combines with
+    /// --truncate-upside-down or --terminate-upside-down. Default: the task's rewards.
+    #[arg(long = "upside-down-penalty", value_name = "REWARD", conflicts_with = "resume")]
+    upside_down_penalty: Option<f64>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -549,6 +555,7 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.qat_from = qat.then_some(0);
             cfg.truncate_upside_down = o.truncate_upside_down;
             cfg.terminate_upside_down = o.terminate_upside_down;
+            cfg.upside_down_penalty = o.upside_down_penalty;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

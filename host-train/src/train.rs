@@ -298,6 +298,15 @@ pub struct TrainConfig {
     /// evaluations are still whole episodes of the task. `None`, the default: never.
     #[serde(default)]
     pub terminate_upside_down: Option<u32>,
+    /// Collection only: subtracted from the replay's reward of every training tick that ends
+    /// with the torso upside down (`firmware_sim::closed_loop::RunConfig::upside_down_penalty`),
+    /// so that the reward model, and through it the imagination, prices every tick on the back
+    /// (a termination reaches the imagination only through the continuation head, from one
+    /// target per episode). Changes what training maximises; the evaluations and the training
+    /// returns reported are the task's. Combines with the truncation or termination. `None`,
+    /// the default: the task's rewards.
+    #[serde(default)]
+    pub upside_down_penalty: Option<f64>,
 }
 
 impl TrainConfig {
@@ -389,6 +398,17 @@ impl TrainConfig {
                 )));
             }
             range(name, ticks as u64, 1, task.max_steps() as u64)?;
+        }
+        if let Some(p) = self.upside_down_penalty {
+            finite("--upside-down-penalty", p)?;
+            let task =
+                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
+            if task.pitch_qpos().is_none() {
+                return Err(TrainError::BadSetting(format!(
+                    "--upside-down-penalty {p}: {} has no posture measure (HalfCheetah has)",
+                    task.name()
+                )));
+            }
         }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
@@ -491,6 +511,7 @@ impl TrainConfig {
             qat_from: None,
             truncate_upside_down: None,
             terminate_upside_down: None,
+            upside_down_penalty: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -810,6 +831,7 @@ impl Trainer {
             time_limit: self.cfg.time_limit,
             // Training episodes only: evaluations run the task as it is.
             end_upside_down: if explore { self.cfg.upside_down_end() } else { None },
+            upside_down_penalty: if explore { self.cfg.upside_down_penalty } else { None },
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1144,6 +1166,18 @@ mod tests {
                 },
                 "pick one",
             ),
+            (
+                TrainConfig { upside_down_penalty: Some(f64::NAN), ..ok.clone() },
+                "--upside-down-penalty NaN must be finite and positive",
+            ),
+            (
+                TrainConfig { upside_down_penalty: Some(-1.0), ..ok.clone() },
+                "--upside-down-penalty -1 must be finite and positive",
+            ),
+            (
+                TrainConfig { upside_down_penalty: Some(5.0), task: "hopper".into(), ..ok.clone() },
+                "--upside-down-penalty 5: hopper has no posture measure",
+            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
@@ -1165,10 +1199,14 @@ mod tests {
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
         let cfg =
             TrainConfig { truncate_upside_down: None, terminate_upside_down: Some(20), ..cfg };
-        let t = Trainer::new(cfg).unwrap();
+        let t = Trainer::new(cfg.clone()).unwrap();
         let end = UpsideDownEnd { ticks: 20, terminate: true };
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
+        let cfg = TrainConfig { upside_down_penalty: Some(5.0), ..cfg };
+        let t = Trainer::new(cfg).unwrap();
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
     }
 
     /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a

@@ -153,6 +153,11 @@ pub fn check_result(
         format!("{:?}", r.terminate_upside_down),
         format!("{:?}", spec.terminate_upside_down),
     );
+    differ(
+        "upside_down_penalty",
+        format!("{:?}", r.upside_down_penalty),
+        format!("{:?}", spec.upside_down_penalty),
+    );
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -498,7 +503,12 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(r.qat_from, r.truncate_upside_down, r.terminate_upside_down)
+                variant_suffix(
+                    r.qat_from,
+                    r.truncate_upside_down,
+                    r.terminate_upside_down,
+                    r.upside_down_penalty
+                )
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -554,30 +564,47 @@ fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
     format!(
         "{method}@{train}{learner}{}",
-        variant_suffix(row.qat_from, row.truncate_upside_down, row.terminate_upside_down)
+        variant_suffix(
+            row.qat_from,
+            row.truncate_upside_down,
+            row.terminate_upside_down,
+            row.upside_down_penalty
+        )
     )
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
-/// (`da+qat95000`) and upside-down truncation or termination (`da+flipcut50`, `da+flipend50`):
+/// (`da+qat95000`) and upside-down truncation, termination or penalty (`da+flipcut50`,
+/// `da+flipend50`, `da+flippen5`):
 /// the method column of the tables.
 fn method_label(row: &Row) -> String {
     format!(
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(row.qat_from, row.truncate_upside_down, row.terminate_upside_down)
+        variant_suffix(
+            row.qat_from,
+            row.truncate_upside_down,
+            row.terminate_upside_down,
+            row.upside_down_penalty
+        )
     )
 }
 
 /// `+qatN` for a run quantisation-aware from step N, `+flipcutT` (`+flipendT`) for one whose
-/// training episodes are truncated (terminated) after T ticks upside down; nothing for a plain
-/// run.
-fn variant_suffix(qat_from: Option<u64>, truncate: Option<u32>, terminate: Option<u32>) -> String {
+/// training episodes are truncated (terminated) after T ticks upside down, `+flippenP` for one
+/// whose replay takes P off each tick upside down; nothing for a plain run.
+fn variant_suffix(
+    qat_from: Option<u64>,
+    truncate: Option<u32>,
+    terminate: Option<u32>,
+    penalty: Option<f64>,
+) -> String {
     let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
     let cut = truncate.map_or(String::new(), |t| format!("+flipcut{t}"));
     let end = terminate.map_or(String::new(), |t| format!("+flipend{t}"));
-    qat + &cut + &end
+    let pen = penalty.map_or(String::new(), |p| format!("+flippen{p}"));
+    qat + &cut + &end + &pen
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -634,6 +661,7 @@ part = "hidden"
             qat_from: spec.qat_from,
             truncate_upside_down: spec.truncate_upside_down,
             terminate_upside_down: spec.terminate_upside_down,
+            upside_down_penalty: spec.upside_down_penalty,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

@@ -37,7 +37,9 @@
 //! [[part.cell]]              # training episodes end once the torso has been upside down
 //! method = "da"              # 50 ticks in a row (`train --truncate-upside-down`); the run
 //! truncate_upside_down = 50  # id gains `.flipcut50`; `terminate_upside_down = 20` ends them
-//!                            # as terminations (`train --terminate-upside-down`, `.flipend20`)
+//!                            # as terminations (`train --terminate-upside-down`, `.flipend20`);
+//!                            # `upside_down_penalty = 5` takes 5 off the replay's reward of
+//!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`)
 //!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
@@ -191,6 +193,9 @@ pub struct CellSpec {
     /// Training episodes end as terminations once the torso has been upside down this many
     /// ticks in a row (`train --terminate-upside-down`; [`TrainConfig::terminate_upside_down`]).
     pub terminate_upside_down: Option<u32>,
+    /// Subtracted from the replay's reward of every training tick upside down
+    /// (`train --upside-down-penalty`; [`TrainConfig::upside_down_penalty`]).
+    pub upside_down_penalty: Option<f64>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -262,6 +267,8 @@ pub struct RunSpec {
     pub truncate_upside_down: Option<u32>,
     /// Training episodes terminated after this many ticks upside down in a row.
     pub terminate_upside_down: Option<u32>,
+    /// Subtracted from the replay's reward of every training tick upside down.
+    pub upside_down_penalty: Option<f64>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -278,6 +285,7 @@ impl RunSpec {
         cfg.qat_from = self.qat_from;
         cfg.truncate_upside_down = self.truncate_upside_down;
         cfg.terminate_upside_down = self.terminate_upside_down;
+        cfg.upside_down_penalty = self.upside_down_penalty;
         cfg
     }
 }
@@ -301,6 +309,8 @@ pub struct Row {
     pub truncate_upside_down: Option<u32>,
     /// Training episodes terminated after this many ticks upside down in a row.
     pub terminate_upside_down: Option<u32>,
+    /// Subtracted from the replay's reward of every training tick upside down.
+    pub upside_down_penalty: Option<f64>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -464,6 +474,7 @@ fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
         && row.truncate_upside_down.is_none()
         && row.terminate_upside_down.is_none()
+        && row.upside_down_penalty.is_none()
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -581,6 +592,7 @@ impl Grid {
                     qat_from: None,
                     truncate_upside_down: None,
                     terminate_upside_down: None,
+                    upside_down_penalty: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -696,6 +708,15 @@ impl Grid {
                     (None, Some(t)) => format!("{base}.flipend{t}"),
                     (None, None) => base,
                 };
+                let base = match cell.upside_down_penalty {
+                    Some(p) if !(p.is_finite() && p > 0.0) => {
+                        return Err(ctx(format!(
+                            "upside_down_penalty = {p}: must be finite and positive"
+                        )));
+                    }
+                    Some(p) => format!("{base}.flippen{p}"),
+                    None => base,
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -712,6 +733,7 @@ impl Grid {
                             qat_from: cell.qat_from,
                             truncate_upside_down: cell.truncate_upside_down,
                             terminate_upside_down: cell.terminate_upside_down,
+                            upside_down_penalty: cell.upside_down_penalty,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -731,6 +753,7 @@ impl Grid {
                             && r.qat_from == cell.qat_from
                             && r.truncate_upside_down == cell.truncate_upside_down
                             && r.terminate_upside_down == cell.terminate_upside_down
+                            && r.upside_down_penalty == cell.upside_down_penalty
                             && r.eval == e
                     });
                     if dup {
@@ -749,6 +772,7 @@ impl Grid {
                         qat_from: cell.qat_from,
                         truncate_upside_down: cell.truncate_upside_down,
                         terminate_upside_down: cell.terminate_upside_down,
+                        upside_down_penalty: cell.upside_down_penalty,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -1060,6 +1084,23 @@ part = "hidden"
             "truncate_upside_down = 50\nterminate_upside_down = 20",
         );
         assert!(Grid::parse(&both).unwrap_err().to_string().contains("set one"));
+        // The penalty is another cell (`.flippenP`), alone or with a termination.
+        let pen = format!(
+            "{text}\n[[part.cell]]\nmethod = \"da\"\nupside_down_penalty = 2.5\n\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupside_down_penalty = 5\n"
+        );
+        let g = Grid::parse(&pen).unwrap();
+        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flippen2.5.s2");
+        assert_eq!(g.runs[6].id, "half-cheetah.da.uniform-0-10.large.flipend10.flippen5.s2");
+        let cfg = g.runs[6].train_config(30_000, false);
+        assert_eq!((cfg.terminate_upside_down, cfg.upside_down_penalty), (Some(10), Some(5.0)));
+        assert_eq!(g.runs[0].train_config(30_000, false).upside_down_penalty, None);
+        assert_eq!((g.rows[2].upside_down_penalty, g.rows[2].reference), (Some(2.5), Some(0)));
+        for bad in ["0", "-1", "nan", "inf"] {
+            let text =
+                pen.replace("upside_down_penalty = 2.5", &format!("upside_down_penalty = {bad}"));
+            let e = Grid::parse(&text).unwrap_err().to_string();
+            assert!(e.contains("must be finite and positive"), "{bad}: {e}");
+        }
     }
 
     /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32

@@ -84,6 +84,10 @@ pub struct RunResult {
     /// Training episodes terminated after this many ticks upside down in a row (`None`: never).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub terminate_upside_down: Option<u32>,
+    /// Subtracted from the replay's reward of every training tick upside down (`None`: the
+    /// task's rewards).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upside_down_penalty: Option<f64>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -319,10 +323,11 @@ fn train(
             || c.qat_from != spec.qat_from
             || c.truncate_upside_down != spec.truncate_upside_down
             || c.terminate_upside_down != spec.terminate_upside_down
+            || c.upside_down_penalty != spec.upside_down_penalty
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -336,6 +341,8 @@ fn train(
                     .map_or(String::new(), |t| format!(" truncated after {t} ticks upside down")),
                 c.terminate_upside_down
                     .map_or(String::new(), |t| format!(" terminated after {t} ticks upside down")),
+                c.upside_down_penalty
+                    .map_or(String::new(), |p| format!(" penalised {p} per tick upside down")),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -376,6 +383,7 @@ fn train(
         qat_from: t.cfg.qat_from,
         truncate_upside_down: t.cfg.truncate_upside_down,
         terminate_upside_down: t.cfg.terminate_upside_down,
+        upside_down_penalty: t.cfg.upside_down_penalty,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
