@@ -131,6 +131,17 @@ fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
     }
 }
 
+/// The episode the posture options are tested on: one of 150 ticks of HalfCheetah under
+/// U{0,10}, seed 100 (the published seed-2 policy is on its back within 20-50 ticks of it).
+fn posture_episode() -> RunConfig {
+    RunConfig {
+        episodes: 1,
+        seed: 100,
+        time_limit: Some(150),
+        ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+    }
+}
+
 /// `end_upside_down` ends an episode once the torso has been upside down that many ticks in a
 /// row, as a truncation or (`terminate`) a termination, and never ends an upright one: the
 /// published seed-2 policy (on its back) is cut short, seed 1's (upright) runs to the time
@@ -140,12 +151,7 @@ fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
     use firmware_sim::closed_loop::{UpsideDownEnd, run_recorded};
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
-        let base = RunConfig {
-            episodes: 1,
-            seed: 100,
-            time_limit: Some(150),
-            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
-        };
+        let base = posture_episode();
         let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
         for terminate in [false, true] {
             let end = UpsideDownEnd { ticks: 20, terminate };
@@ -182,12 +188,7 @@ fn upside_down_penalty_lowers_only_the_recorded_rewards_of_ticks_upside_down() {
     const PENALTY: f64 = 5.0;
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
-        let base = RunConfig {
-            episodes: 1,
-            seed: 100,
-            time_limit: Some(150),
-            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
-        };
+        let base = posture_episode();
         let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
         let penalised = RunConfig { upside_down_penalty: Some(PENALTY), ..base.clone() };
         let (summary, _, recorded) = run_recorded(&blob, &penalised).unwrap();

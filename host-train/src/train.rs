@@ -384,31 +384,30 @@ impl TrainConfig {
                 "--truncate-upside-down and --terminate-upside-down: a training episode ends one way; pick one".into(),
             ));
         }
+        // The posture options act on HalfCheetah's posture measure; `option` is the flag as
+        // given, for the error.
+        let posture_task = |option: String| {
+            let task =
+                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
+            if task.pitch_qpos().is_none() {
+                return Err(TrainError::BadSetting(format!(
+                    "{option}: {} has no posture measure (HalfCheetah has)",
+                    task.name()
+                )));
+            }
+            Ok(task)
+        };
         for (name, ticks) in [
             ("truncate-upside-down", self.truncate_upside_down),
             ("terminate-upside-down", self.terminate_upside_down),
         ] {
             let Some(ticks) = ticks else { continue };
-            let task =
-                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
-            if task.pitch_qpos().is_none() {
-                return Err(TrainError::BadSetting(format!(
-                    "--{name} {ticks}: {} has no posture measure (HalfCheetah has)",
-                    task.name()
-                )));
-            }
+            let task = posture_task(format!("--{name} {ticks}"))?;
             range(name, ticks as u64, 1, task.max_steps() as u64)?;
         }
         if let Some(p) = self.upside_down_penalty {
             finite("--upside-down-penalty", p)?;
-            let task =
-                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
-            if task.pitch_qpos().is_none() {
-                return Err(TrainError::BadSetting(format!(
-                    "--upside-down-penalty {p}: {} has no posture measure (HalfCheetah has)",
-                    task.name()
-                )));
-            }
+            posture_task(format!("--upside-down-penalty {p}"))?;
         }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
