@@ -482,6 +482,11 @@ struct Overrides {
     /// --truncate-upside-down or --terminate-upside-down. Default: the task's rewards.
     #[arg(long = "upside-down-penalty", value_name = "REWARD", conflicts_with = "resume")]
     upside_down_penalty: Option<f64>,
+    /// Apply the posture options above only to the training episodes that start before this
+    /// environment step (a start-up aid against the back-running optimum of the first
+    /// policies); later episodes are the task's. Default: throughout.
+    #[arg(long = "upside-down-until", value_name = "STEP", conflicts_with = "resume")]
+    upside_down_until: Option<u64>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -556,6 +561,7 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.truncate_upside_down = o.truncate_upside_down;
             cfg.terminate_upside_down = o.terminate_upside_down;
             cfg.upside_down_penalty = o.upside_down_penalty;
+            cfg.upside_down_until = o.upside_down_until;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

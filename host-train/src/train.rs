@@ -307,6 +307,13 @@ pub struct TrainConfig {
     /// the default: the task's rewards.
     #[serde(default)]
     pub upside_down_penalty: Option<f64>,
+    /// The posture options above apply only to the training episodes that start before this
+    /// environment step; later episodes are the task's (a start-up aid: it can keep a run off
+    /// the back-running optimum of its first policies without pricing the posture for the
+    /// rest of the run). A run stopped at or before the step is the same run as one without
+    /// it. `None`, the default: throughout.
+    #[serde(default)]
+    pub upside_down_until: Option<u64>,
 }
 
 impl TrainConfig {
@@ -408,6 +415,14 @@ impl TrainConfig {
         if let Some(p) = self.upside_down_penalty {
             finite("--upside-down-penalty", p)?;
             posture_task(format!("--upside-down-penalty {p}"))?;
+        }
+        if let Some(n) = self.upside_down_until {
+            if self.upside_down_end().is_none() && self.upside_down_penalty.is_none() {
+                return Err(TrainError::BadSetting(format!(
+                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down or --upside-down-penalty); none is set"
+                )));
+            }
+            range("upside-down-until", n, 1, self.steps)?;
         }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
@@ -511,6 +526,7 @@ impl TrainConfig {
             truncate_upside_down: None,
             terminate_upside_down: None,
             upside_down_penalty: None,
+            upside_down_until: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -808,6 +824,12 @@ impl Trainer {
         self.cfg.qat_from.is_some_and(|s| self.env_steps > s)
     }
 
+    /// The environment step at which the last collected training episode started (0 before
+    /// any): each episode adds one metrics row at its end.
+    pub fn last_episode_start(&self) -> u64 {
+        self.metrics.iter().rev().nth(1).map_or(0, |m| m.env_steps)
+    }
+
     fn run_config(
         &self,
         delayed: bool,
@@ -816,6 +838,9 @@ impl Trainer {
         seed: u64,
     ) -> Result<RunConfig> {
         let delay = if delayed { self.cfg.delay.clone() } else { "fixed:0".to_string() };
+        // Training episodes only (evaluations run the task as it is), and only those that
+        // start before the posture options' last step.
+        let posture = explore && self.cfg.upside_down_until.is_none_or(|n| self.env_steps < n);
         let agent = match self.cfg.method {
             Method::Memoryless => Agent::Memoryless,
             Method::Wait => Agent::Wait,
@@ -828,9 +853,8 @@ impl Trainer {
             agent,
             explore,
             time_limit: self.cfg.time_limit,
-            // Training episodes only: evaluations run the task as it is.
-            end_upside_down: if explore { self.cfg.upside_down_end() } else { None },
-            upside_down_penalty: if explore { self.cfg.upside_down_penalty } else { None },
+            end_upside_down: if posture { self.cfg.upside_down_end() } else { None },
+            upside_down_penalty: if posture { self.cfg.upside_down_penalty } else { None },
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1177,6 +1201,18 @@ mod tests {
                 TrainConfig { upside_down_penalty: Some(5.0), task: "hopper".into(), ..ok.clone() },
                 "--upside-down-penalty 5: hopper has no posture measure",
             ),
+            (
+                TrainConfig { upside_down_until: Some(100), ..ok.clone() },
+                "--upside-down-until 100: limits a posture option",
+            ),
+            (
+                TrainConfig {
+                    upside_down_until: Some(0),
+                    terminate_upside_down: Some(10),
+                    ..ok.clone()
+                },
+                "--upside-down-until 0 is out of range",
+            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
@@ -1203,9 +1239,19 @@ mod tests {
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
         let cfg = TrainConfig { upside_down_penalty: Some(5.0), ..cfg };
-        let t = Trainer::new(cfg).unwrap();
+        let t = Trainer::new(cfg.clone()).unwrap();
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
+        // With a last step, the episodes that start before it have both options, later ones
+        // neither.
+        let mut t = Trainer::new(TrainConfig { upside_down_until: Some(200), ..cfg }).unwrap();
+        for (at, on) in [(0, true), (199, true), (200, false), (250, false)] {
+            t.env_steps = at;
+            let rc = t.run_config(true, true, 1, 0).unwrap();
+            assert_eq!(rc.end_upside_down, on.then_some(end), "step {at}");
+            assert_eq!(rc.upside_down_penalty, on.then_some(5.0), "step {at}");
+            assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
+        }
     }
 
     /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a

@@ -463,6 +463,67 @@ fn a_quantisation_aware_cell_continues_a_copied_f32_run() {
     assert!(md.contains("| da+qat100 | uniform:0:10 |"), "{md}");
 }
 
+/// A cell whose posture option stops at a step (`upside_down_until`): a run of the cell with
+/// the option throughout, copied into its folder before that step, is continued as the cell's
+/// run, to the same blob and metrics as the cell trained from scratch; its result and row name
+/// the step (`da+flipend10+until100`). A run copied in past the step is refused.
+#[test]
+fn a_posture_cell_with_a_last_step_continues_a_copied_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plan = |steps: u64, until: &str| {
+        format!(
+            "name = \"u\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\n{until}"
+        )
+    };
+    std::fs::write(d.join("throughout.toml"), plan(100, "")).unwrap();
+    std::fs::write(d.join("until.toml"), plan(300, "upside_down_until = 100\n")).unwrap();
+    std::fs::write(d.join("early.toml"), plan(300, "upside_down_until = 50\n")).unwrap();
+    ok(ht(&["sweep", "throughout.toml", "--out", "a", "--quick"], d));
+    let (from_run, until_run) = (
+        "half-cheetah.da.uniform-0-10.flipend10.s0",
+        "half-cheetah.da.uniform-0-10.flipend10.until100.s0",
+    );
+    let from = d.join("a/runs").join(from_run);
+    let copy_to = |folder: &str, run: &str| {
+        let to = d.join(folder).join("runs").join(run);
+        std::fs::create_dir_all(&to).unwrap();
+        let ckpt = read(&from.join("latest"));
+        let copied = Command::new("cp")
+            .arg("-r")
+            .args([from.join("latest"), from.join(ckpt.trim())])
+            .arg(&to)
+            .status()
+            .unwrap();
+        assert!(copied.success());
+        to
+    };
+    let to = copy_to("b", until_run);
+    let out = ok(ht(&["sweep", "until.toml", "--out", "b", "--quick", "--run", until_run], d));
+    assert!(out.contains(until_run), "{out}");
+    ok(ht(&["sweep", "until.toml", "--out", "c", "--quick", "--run", until_run], d));
+    let file = |s: &str, f: &str| std::fs::read(d.join(s).join("runs").join(until_run).join(f));
+    assert!(file("b", "metrics.csv").unwrap() == file("c", "metrics.csv").unwrap());
+    assert!(
+        file("b", "model.blob").unwrap() == file("c", "model.blob").unwrap(),
+        "the copied run continued differs from the cell trained from scratch"
+    );
+    let result = read(&to.join("result.json"));
+    assert!(result.contains("\"upside_down_until\": 100"), "{result}");
+    let o = ht(&["sweep", "until.toml", "--out", "b", "--quick", "--collect"], d);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = read(&d.join("b/results.md"));
+    assert!(md.contains("| da+flipend10+until100 | uniform:0:10 |"), "{md}");
+    // The copied run has collected episodes from step 50 on with the option: not the run of a
+    // cell that stops it at 50.
+    let early_run = "half-cheetah.da.uniform-0-10.flipend10.until50.s0";
+    copy_to("e", early_run);
+    let o = ht(&["sweep", "early.toml", "--out", "e", "--quick", "--run", early_run], d);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("holds a different run"), "{err}");
+}
+
 #[test]
 fn every_committed_plan_loads_and_names_its_runs() {
     // The plans in plans/ are what results/ were made with: each must still parse and expand

@@ -158,6 +158,11 @@ pub fn check_result(
         format!("{:?}", r.upside_down_penalty),
         format!("{:?}", spec.upside_down_penalty),
     );
+    differ(
+        "upside_down_until",
+        format!("{:?}", r.upside_down_until),
+        format!("{:?}", spec.upside_down_until),
+    );
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -507,7 +512,8 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                     r.qat_from,
                     r.truncate_upside_down,
                     r.terminate_upside_down,
-                    r.upside_down_penalty
+                    r.upside_down_penalty,
+                    r.upside_down_until
                 )
             );
             let name = if trains_undelayed(r.method) {
@@ -568,14 +574,15 @@ fn label(row: &Row) -> String {
             row.qat_from,
             row.truncate_upside_down,
             row.terminate_upside_down,
-            row.upside_down_penalty
+            row.upside_down_penalty,
+            row.upside_down_until
         )
     )
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
 /// (`da+qat95000`) and upside-down truncation, termination or penalty (`da+flipcut50`,
-/// `da+flipend50`, `da+flippen5`):
+/// `da+flipend50`, `da+flippen5`, `da+flipend10+until30000`):
 /// the method column of the tables.
 fn method_label(row: &Row) -> String {
     format!(
@@ -586,25 +593,29 @@ fn method_label(row: &Row) -> String {
             row.qat_from,
             row.truncate_upside_down,
             row.terminate_upside_down,
-            row.upside_down_penalty
+            row.upside_down_penalty,
+            row.upside_down_until
         )
     )
 }
 
 /// `+qatN` for a run quantisation-aware from step N, `+flipcutT` (`+flipendT`) for one whose
 /// training episodes are truncated (terminated) after T ticks upside down, `+flippenP` for one
-/// whose replay takes P off each tick upside down; nothing for a plain run.
+/// whose replay takes P off each tick upside down, `+untilN` when those apply to the training
+/// episodes that start before step N only; nothing for a plain run.
 fn variant_suffix(
     qat_from: Option<u64>,
     truncate: Option<u32>,
     terminate: Option<u32>,
     penalty: Option<f64>,
+    until: Option<u64>,
 ) -> String {
     let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
     let cut = truncate.map_or(String::new(), |t| format!("+flipcut{t}"));
     let end = terminate.map_or(String::new(), |t| format!("+flipend{t}"));
     let pen = penalty.map_or(String::new(), |p| format!("+flippen{p}"));
-    qat + &cut + &end + &pen
+    let until = until.map_or(String::new(), |n| format!("+until{n}"));
+    qat + &cut + &end + &pen + &until
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -662,6 +673,7 @@ part = "hidden"
             truncate_upside_down: spec.truncate_upside_down,
             terminate_upside_down: spec.terminate_upside_down,
             upside_down_penalty: spec.upside_down_penalty,
+            upside_down_until: spec.upside_down_until,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

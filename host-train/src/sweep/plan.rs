@@ -39,7 +39,11 @@
 //! truncate_upside_down = 50  # id gains `.flipcut50`; `terminate_upside_down = 20` ends them
 //!                            # as terminations (`train --terminate-upside-down`, `.flipend20`);
 //!                            # `upside_down_penalty = 5` takes 5 off the replay's reward of
-//!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`)
+//!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`);
+//!                            # `upside_down_until = 30000` keeps them to the training episodes
+//!                            # that start before step 30000 (`train --upside-down-until`,
+//!                            # `.until30000`); a run's folder copied in from a cell without it,
+//!                            # stopped before that step, is continued
 //!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
@@ -196,6 +200,9 @@ pub struct CellSpec {
     /// Subtracted from the replay's reward of every training tick upside down
     /// (`train --upside-down-penalty`; [`TrainConfig::upside_down_penalty`]).
     pub upside_down_penalty: Option<f64>,
+    /// The posture options apply to the training episodes that start before this step
+    /// (`train --upside-down-until`; [`TrainConfig::upside_down_until`]).
+    pub upside_down_until: Option<u64>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -269,6 +276,8 @@ pub struct RunSpec {
     pub terminate_upside_down: Option<u32>,
     /// Subtracted from the replay's reward of every training tick upside down.
     pub upside_down_penalty: Option<f64>,
+    /// The posture options apply to the training episodes that start before this step.
+    pub upside_down_until: Option<u64>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -286,6 +295,7 @@ impl RunSpec {
         cfg.truncate_upside_down = self.truncate_upside_down;
         cfg.terminate_upside_down = self.terminate_upside_down;
         cfg.upside_down_penalty = self.upside_down_penalty;
+        cfg.upside_down_until = self.upside_down_until;
         cfg
     }
 }
@@ -311,6 +321,8 @@ pub struct Row {
     pub terminate_upside_down: Option<u32>,
     /// Subtracted from the replay's reward of every training tick upside down.
     pub upside_down_penalty: Option<f64>,
+    /// The posture options apply to the training episodes that start before this step.
+    pub upside_down_until: Option<u64>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -593,6 +605,7 @@ impl Grid {
                     truncate_upside_down: None,
                     terminate_upside_down: None,
                     upside_down_penalty: None,
+                    upside_down_until: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -717,6 +730,25 @@ impl Grid {
                     Some(p) => format!("{base}.flippen{p}"),
                     None => base,
                 };
+                let base = match cell.upside_down_until {
+                    Some(n)
+                        if cell.truncate_upside_down.is_none()
+                            && cell.terminate_upside_down.is_none()
+                            && cell.upside_down_penalty.is_none() =>
+                    {
+                        return Err(ctx(format!(
+                            "upside_down_until = {n}: limits a posture option (truncate_upside_down, terminate_upside_down or upside_down_penalty); none is set"
+                        )));
+                    }
+                    Some(n) if n == 0 || n > plan.steps => {
+                        return Err(ctx(format!(
+                            "upside_down_until = {n}: must be 1 to the plan's steps ({})",
+                            plan.steps
+                        )));
+                    }
+                    Some(n) => format!("{base}.until{n}"),
+                    None => base,
+                };
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -734,6 +766,7 @@ impl Grid {
                             truncate_upside_down: cell.truncate_upside_down,
                             terminate_upside_down: cell.terminate_upside_down,
                             upside_down_penalty: cell.upside_down_penalty,
+                            upside_down_until: cell.upside_down_until,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -754,6 +787,7 @@ impl Grid {
                             && r.truncate_upside_down == cell.truncate_upside_down
                             && r.terminate_upside_down == cell.terminate_upside_down
                             && r.upside_down_penalty == cell.upside_down_penalty
+                            && r.upside_down_until == cell.upside_down_until
                             && r.eval == e
                     });
                     if dup {
@@ -773,6 +807,7 @@ impl Grid {
                         truncate_upside_down: cell.truncate_upside_down,
                         terminate_upside_down: cell.terminate_upside_down,
                         upside_down_penalty: cell.upside_down_penalty,
+                        upside_down_until: cell.upside_down_until,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -1100,6 +1135,25 @@ part = "hidden"
                 pen.replace("upside_down_penalty = 2.5", &format!("upside_down_penalty = {bad}"));
             let e = Grid::parse(&text).unwrap_err().to_string();
             assert!(e.contains("must be finite and positive"), "{bad}: {e}");
+        }
+        // A last step for the posture options is another cell (`.untilN`), and needs one.
+        let until = format!(
+            "{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupside_down_until = 20000\n"
+        );
+        let g = Grid::parse(&until).unwrap();
+        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend10.until20000.s2");
+        let cfg = g.runs[4].train_config(30_000, false);
+        assert_eq!((cfg.terminate_upside_down, cfg.upside_down_until), (Some(10), Some(20_000)));
+        assert_eq!(g.runs[2].train_config(30_000, false).upside_down_until, None);
+        assert_eq!((g.rows[2].upside_down_until, g.rows[2].reference), (Some(20_000), Some(0)));
+        for (cell, want) in [
+            ("upside_down_until = 100", "limits a posture option"),
+            ("terminate_upside_down = 10\nupside_down_until = 0", "must be 1 to the plan's steps"),
+            ("terminate_upside_down = 10\nupside_down_until = 30001", "(30000)"),
+        ] {
+            let text = format!("{text}\n[[part.cell]]\nmethod = \"da\"\n{cell}\n");
+            let e = Grid::parse(&text).unwrap_err().to_string();
+            assert!(e.contains(want), "{cell}: {e}");
         }
     }
 

@@ -88,6 +88,10 @@ pub struct RunResult {
     /// task's rewards).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub upside_down_penalty: Option<f64>,
+    /// The posture options applied to the training episodes that started before this step
+    /// (`None`: throughout).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upside_down_until: Option<u64>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -312,6 +316,14 @@ fn train(
         if t.cfg.qat_from.is_none() && spec.qat_from.is_some_and(|q| t.env_steps <= q) {
             t.cfg.qat_from = spec.qat_from;
         }
+        // Likewise a run with the posture options throughout, copied in while every training
+        // episode it collected started before the cell's last step for them, is that cell's
+        // run so far (plans/large-seeds-early-flipend10.toml continues the 30k screens).
+        if t.cfg.upside_down_until.is_none()
+            && spec.upside_down_until.is_some_and(|n| t.last_episode_start() < n)
+        {
+            t.cfg.upside_down_until = spec.upside_down_until;
+        }
         let c = &t.cfg;
         if c.task != spec.task
             || c.method != spec.method
@@ -324,10 +336,11 @@ fn train(
             || c.truncate_upside_down != spec.truncate_upside_down
             || c.terminate_upside_down != spec.terminate_upside_down
             || c.upside_down_penalty != spec.upside_down_penalty
+            || c.upside_down_until != spec.upside_down_until
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -343,6 +356,9 @@ fn train(
                     .map_or(String::new(), |t| format!(" terminated after {t} ticks upside down")),
                 c.upside_down_penalty
                     .map_or(String::new(), |p| format!(" penalised {p} per tick upside down")),
+                c.upside_down_until.map_or(String::new(), |n| format!(
+                    " (for the training episodes that start before step {n})"
+                )),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -384,6 +400,7 @@ fn train(
         truncate_upside_down: t.cfg.truncate_upside_down,
         terminate_upside_down: t.cfg.terminate_upside_down,
         upside_down_penalty: t.cfg.upside_down_penalty,
+        upside_down_until: t.cfg.upside_down_until,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),
