@@ -422,7 +422,13 @@ impl TrainConfig {
                     "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down or --upside-down-penalty); none is set"
                 )));
             }
-            range("upside-down-until", n, 1, self.steps)?;
+            // Past the run's steps it is the option throughout (a `--quick` smoke run of a
+            // plan caps the steps); 0 would be no option at all.
+            if n == 0 {
+                return Err(TrainError::BadSetting(
+                    "--upside-down-until 0: no training episode would have the posture option; leave the posture option out".into(),
+                ));
+            }
         }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
@@ -1211,7 +1217,7 @@ mod tests {
                     terminate_upside_down: Some(10),
                     ..ok.clone()
                 },
-                "--upside-down-until 0 is out of range",
+                "--upside-down-until 0: no training episode would have the posture option",
             ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
