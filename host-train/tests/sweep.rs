@@ -51,6 +51,20 @@ fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
+/// Copies a run folder's latest checkpoint (and its `latest` pointer) into the run folder `to`,
+/// as a plan's header tells a user to continue a run under another cell.
+fn copy_latest_checkpoint(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    let ckpt = read(&from.join("latest"));
+    let copied = Command::new("cp")
+        .arg("-r")
+        .args([from.join("latest"), from.join(ckpt.trim())])
+        .arg(to)
+        .status()
+        .unwrap();
+    assert!(copied.success());
+}
+
 /// A run's evaluation results without its wall-clock time.
 fn evals(sweep: &Path, id: &str) -> serde_json::Value {
     let v: serde_json::Value =
@@ -431,17 +445,8 @@ fn a_quantisation_aware_cell_continues_a_copied_f32_run() {
     ok(ht(&["sweep", "f32.toml", "--out", "a", "--quick"], d));
     let (f32_run, qat_run) =
         ("half-cheetah.da.uniform-0-10.s0", "half-cheetah.da.uniform-0-10.qat100.s0");
-    let from = d.join("a/runs").join(f32_run);
     let to = d.join("b/runs").join(qat_run);
-    std::fs::create_dir_all(&to).unwrap();
-    let ckpt = read(&from.join("latest"));
-    let copied = Command::new("cp")
-        .arg("-r")
-        .args([from.join("latest"), from.join(ckpt.trim())])
-        .arg(&to)
-        .status()
-        .unwrap();
-    assert!(copied.success());
+    copy_latest_checkpoint(&d.join("a/runs").join(f32_run), &to);
     let out = ok(ht(&["sweep", "qat.toml", "--out", "b", "--quick", "--run", qat_run], d));
     assert!(out.contains(qat_run), "{out}");
     ok(ht(&["sweep", "qat.toml", "--out", "c", "--quick", "--run", qat_run], d));
@@ -487,15 +492,7 @@ fn a_posture_cell_with_a_last_step_continues_a_copied_run() {
     let from = d.join("a/runs").join(from_run);
     let copy_to = |folder: &str, run: &str| {
         let to = d.join(folder).join("runs").join(run);
-        std::fs::create_dir_all(&to).unwrap();
-        let ckpt = read(&from.join("latest"));
-        let copied = Command::new("cp")
-            .arg("-r")
-            .args([from.join("latest"), from.join(ckpt.trim())])
-            .arg(&to)
-            .status()
-            .unwrap();
-        assert!(copied.success());
+        copy_latest_checkpoint(&from, &to);
         to
     };
     let to = copy_to("b", until_run);
