@@ -29,6 +29,8 @@ for d in sorted(d for top in dirs for d in glob.glob(f"{top}/runs/*")):
         cell += "+flipend%d" % result["terminate_upside_down"]
     if result.get("upside_down_penalty"):
         cell += "+flippen%g" % result["upside_down_penalty"]
+    if result.get("upside_down_until"):
+        cell += "+until%d" % result["upside_down_until"]
     steps = result["env_steps"]
     ev = result["evals"][0] if result["evals"] else None
     final = "not evaluated"
