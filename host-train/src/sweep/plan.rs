@@ -711,38 +711,25 @@ impl Grid {
                     Some(q) => format!("{base}.qat{q}"),
                     None => base,
                 };
-                let base = match (cell.truncate_upside_down, cell.terminate_upside_down) {
-                    (Some(_), Some(_)) => {
-                        return Err(ctx(
-                            "truncate_upside_down and terminate_upside_down: a training episode ends one way; set one".into(),
-                        ));
-                    }
-                    (Some(t), None) => format!("{base}.flipcut{t}"),
-                    (None, Some(t)) => format!("{base}.flipend{t}"),
-                    (None, None) => base,
+                // The posture options' own checks (one way to end an episode, a finite
+                // penalty, a last step that limits an option) are the trainer's, applied to
+                // every run below; the plan adds only what depends on its steps.
+                let base = match cell.truncate_upside_down {
+                    Some(t) => format!("{base}.flipcut{t}"),
+                    None => base,
+                };
+                let base = match cell.terminate_upside_down {
+                    Some(t) => format!("{base}.flipend{t}"),
+                    None => base,
                 };
                 let base = match cell.upside_down_penalty {
-                    Some(p) if !(p.is_finite() && p > 0.0) => {
-                        return Err(ctx(format!(
-                            "upside_down_penalty = {p}: must be finite and positive"
-                        )));
-                    }
                     Some(p) => format!("{base}.flippen{p}"),
                     None => base,
                 };
                 let base = match cell.upside_down_until {
-                    Some(n)
-                        if cell.truncate_upside_down.is_none()
-                            && cell.terminate_upside_down.is_none()
-                            && cell.upside_down_penalty.is_none() =>
-                    {
+                    Some(n) if n > plan.steps => {
                         return Err(ctx(format!(
-                            "upside_down_until = {n}: limits a posture option (truncate_upside_down, terminate_upside_down or upside_down_penalty); none is set"
-                        )));
-                    }
-                    Some(n) if n == 0 || n > plan.steps => {
-                        return Err(ctx(format!(
-                            "upside_down_until = {n}: must be 1 to the plan's steps ({})",
+                            "upside_down_until = {n} is past the plan's steps ({}): the option would apply throughout; leave upside_down_until out",
                             plan.steps
                         )));
                     }
@@ -902,9 +889,12 @@ impl Grid {
         }
         // Every run's training settings pass the checks `train` applies, before any work.
         for r in &runs {
-            r.train_config(plan.steps, false)
-                .check()
-                .map_err(|e| TrainError::BadPlan(format!("run {}: {e}", r.id)))?;
+            r.train_config(plan.steps, false).check().map_err(|e| {
+                TrainError::BadPlan(format!(
+                    "run {}: {e} (a cell's key is the flag's name with `_` for `-`)",
+                    r.id
+                ))
+            })?;
         }
         Ok(Grid { plan, runs, rows, gaps })
     }
@@ -1118,7 +1108,7 @@ part = "hidden"
             "truncate_upside_down = 50",
             "truncate_upside_down = 50\nterminate_upside_down = 20",
         );
-        assert!(Grid::parse(&both).unwrap_err().to_string().contains("set one"));
+        assert!(Grid::parse(&both).unwrap_err().to_string().contains("ends one way"));
         // The penalty is another cell (`.flippenP`), alone or with a termination.
         let pen = format!(
             "{text}\n[[part.cell]]\nmethod = \"da\"\nupside_down_penalty = 2.5\n\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupside_down_penalty = 5\n"
@@ -1148,13 +1138,23 @@ part = "hidden"
         assert_eq!((g.rows[2].upside_down_until, g.rows[2].reference), (Some(20_000), Some(0)));
         for (cell, want) in [
             ("upside_down_until = 100", "limits a posture option"),
-            ("terminate_upside_down = 10\nupside_down_until = 0", "must be 1 to the plan's steps"),
-            ("terminate_upside_down = 10\nupside_down_until = 30001", "(30000)"),
+            ("terminate_upside_down = 10\nupside_down_until = 0", "no training episode would"),
+            (
+                "terminate_upside_down = 10\nupside_down_until = 30001",
+                "past the plan's steps (30000)",
+            ),
+            // The trainer's own checks reach the plan's cells: ticks past an episode, and a
+            // task without a posture measure.
+            ("terminate_upside_down = 0", "it takes 1 to 1000"),
+            ("truncate_upside_down = 1001", "it takes 1 to 1000"),
         ] {
             let text = format!("{text}\n[[part.cell]]\nmethod = \"da\"\n{cell}\n");
             let e = Grid::parse(&text).unwrap_err().to_string();
             assert!(e.contains(want), "{cell}: {e}");
         }
+        let hopper = text.replace("half-cheetah", "hopper").replace("model = \"large\"\n", "");
+        let e = Grid::parse(&hopper).unwrap_err().to_string();
+        assert!(e.contains("hopper has no posture measure"), "{e}");
     }
 
     /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32
