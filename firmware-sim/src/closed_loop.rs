@@ -72,6 +72,13 @@ pub struct RunConfig {
     /// a posture measure: the cost of turning over then reaches the reward model on every tick
     /// spent on the back. `None` (the default): the task's rewards.
     pub upside_down_penalty: Option<f64>,
+    /// Added to the recorded reward of every tick that ends with the torso upright (the
+    /// complement of [`RunConfig::upside_down_penalty`]; the return stays the task's), as
+    /// gymnasium's Hopper pays `healthy_reward` on every tick alive: beside an episode that
+    /// ends upside down as a termination ([`UpsideDownEnd::terminate`]) it makes turning over
+    /// cost the rest of the episode's rewards, where with negative rewards alone ending
+    /// early would be worth more than going on. `None` (the default): the task's rewards.
+    pub upright_reward: Option<f64>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -102,6 +109,7 @@ impl RunConfig {
             time_limit: None,
             end_upside_down: None,
             upside_down_penalty: None,
+            upright_reward: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
@@ -326,16 +334,21 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let actuator = model.to_actuator(&action);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;
-        let upside_down = self.plant.upside_down() == Some(true);
+        let posture = self.plant.upside_down();
+        let upside_down = posture == Some(true);
         if upside_down {
             ep.upside_down_ticks += 1;
             ep.upside_down_streak += 1;
         } else {
             ep.upside_down_streak = 0;
         }
-        let penalty = cfg.upside_down_penalty.filter(|_| upside_down).unwrap_or(0.0);
+        let shaping = match posture {
+            Some(true) => -cfg.upside_down_penalty.unwrap_or(0.0),
+            Some(false) => cfg.upright_reward.unwrap_or(0.0),
+            None => 0.0,
+        };
         ep.rec.actions.push(action.as_slice().to_vec());
-        ep.rec.rewards.push(step.reward - penalty);
+        ep.rec.rewards.push(step.reward + shaping);
         self.ctl.advance(action.as_slice());
         let kappa_lag = self.ctl.kappa_lag(t);
         self.frames.delivered += accepted as u64;

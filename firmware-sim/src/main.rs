@@ -319,6 +319,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         time_limit: None,
         end_upside_down: None,
         upside_down_penalty: None,
+        upright_reward: None,
         step_budget,
         surprise: true,
         log_bus: a.log_candump.is_some(),

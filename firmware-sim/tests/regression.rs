@@ -177,15 +177,17 @@ fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
     }
 }
 
-/// `upside_down_penalty` lowers the recorded reward of exactly the ticks that end upside down
-/// and changes nothing else: the published seed-2 policy (on its back within 20-50 ticks) and
-/// seed 1's (upright) run the same episode with and without it, action for action, with the
-/// task's return, and each recorded reward differs by the penalty where the next observation's
-/// pitch (HalfCheetah's observation 1, qpos 2) is past a quarter turn, by nothing elsewhere.
+/// `upside_down_penalty` lowers the recorded reward of exactly the ticks that end upside down,
+/// `upright_reward` raises that of the others, and neither changes anything else: the
+/// published seed-2 policy (on its back within 20-50 ticks) and seed 1's (upright) run the
+/// same episode with and without them, action for action, with the task's return, and each
+/// recorded reward differs by the penalty where the next observation's pitch (HalfCheetah's
+/// observation 1, qpos 2) is past a quarter turn, by the upright reward elsewhere.
 #[test]
-fn upside_down_penalty_lowers_only_the_recorded_rewards_of_ticks_upside_down() {
+fn the_posture_rewards_shape_only_the_recorded_rewards_of_their_ticks() {
     use firmware_sim::closed_loop::run_recorded;
     const PENALTY: f64 = 5.0;
+    const UPRIGHT: f64 = 0.75;
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
         let base = posture_episode();
@@ -195,11 +197,18 @@ fn upside_down_penalty_lowers_only_the_recorded_rewards_of_ticks_upside_down() {
         let (plain, rec) = (&whole_rec[0], &recorded[0]);
         assert_eq!(summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}: the return");
         assert_eq!((&rec.actions, &rec.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let shaped = RunConfig { upright_reward: Some(UPRIGHT), ..penalised.clone() };
+        let (shaped_summary, _, shaped_rec) = run_recorded(&blob, &shaped).unwrap();
+        let both = &shaped_rec[0];
+        assert_eq!(shaped_summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}");
+        assert_eq!((&both.actions, &both.obs), (&plain.actions, &plain.obs), "seed {seed}");
         let mut penalised_ticks = 0;
         for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
             let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
             let expected = if upside_down { want - PENALTY } else { *want };
             assert_eq!(*got, expected, "seed {seed} tick {t}");
+            let expected = if upside_down { want - PENALTY } else { want + UPRIGHT };
+            assert_eq!(both.rewards[t], expected, "seed {seed} tick {t}: with the upright reward");
             penalised_ticks += upside_down as usize;
         }
         let share = summary.episodes[0].upside_down.unwrap();

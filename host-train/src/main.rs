@@ -482,6 +482,14 @@ struct Overrides {
     /// --truncate-upside-down or --terminate-upside-down. Default: the task's rewards.
     #[arg(long = "upside-down-penalty", value_name = "REWARD", conflicts_with = "resume")]
     upside_down_penalty: Option<f64>,
+    /// Add this to the replay's reward of every training tick that ends with HalfCheetah's
+    /// torso upright, as gymnasium's Hopper pays `healthy_reward` beside its termination:
+    /// with --terminate-upside-down, turning over then costs the rest of the episode's
+    /// rewards (without it, while the rewards are negative, ending early is worth more than
+    /// going on). The evaluations and the reported returns are the task's. Default: the
+    /// task's rewards.
+    #[arg(long = "upright-reward", value_name = "REWARD", conflicts_with = "resume")]
+    upright_reward: Option<f64>,
     /// Apply the posture options above only to the training episodes that start before this
     /// environment step (a start-up aid against the back-running optimum of the first
     /// policies); later episodes are the task's. Default: throughout.
@@ -561,6 +569,7 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.truncate_upside_down = o.truncate_upside_down;
             cfg.terminate_upside_down = o.terminate_upside_down;
             cfg.upside_down_penalty = o.upside_down_penalty;
+            cfg.upright_reward = o.upright_reward;
             cfg.upside_down_until = o.upside_down_until;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training

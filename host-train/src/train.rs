@@ -307,6 +307,16 @@ pub struct TrainConfig {
     /// the default: the task's rewards.
     #[serde(default)]
     pub upside_down_penalty: Option<f64>,
+    /// Collection only: added to the replay's reward of every training tick that ends with
+    /// the torso upright (`firmware_sim::closed_loop::RunConfig::upright_reward`), as
+    /// gymnasium's Hopper pays `healthy_reward` beside its termination. With a termination
+    /// upside down and the first policies' negative rewards, an episode that ends is worth
+    /// more than one that goes on, and runs learned to turn over to end them
+    /// (docs/results.md); a reward for each tick upright makes the termination cost the rest
+    /// of the episode instead. Changes what training maximises; the evaluations and the
+    /// training returns reported are the task's. `None`, the default: the task's rewards.
+    #[serde(default)]
+    pub upright_reward: Option<f64>,
     /// The posture options above apply only to the training episodes that start before this
     /// environment step; later episodes are the task's (a start-up aid: it can keep a run off
     /// the back-running optimum of its first policies without pricing the posture for the
@@ -412,14 +422,21 @@ impl TrainConfig {
             let task = posture_task(format!("--{name} {ticks}"))?;
             range(name, ticks as u64, 1, task.max_steps() as u64)?;
         }
-        if let Some(p) = self.upside_down_penalty {
-            finite("--upside-down-penalty", p)?;
-            posture_task(format!("--upside-down-penalty {p}"))?;
+        for (name, reward) in [
+            ("--upside-down-penalty", self.upside_down_penalty),
+            ("--upright-reward", self.upright_reward),
+        ] {
+            let Some(r) = reward else { continue };
+            finite(name, r)?;
+            posture_task(format!("{name} {r}"))?;
         }
         if let Some(n) = self.upside_down_until {
-            if self.upside_down_end().is_none() && self.upside_down_penalty.is_none() {
+            if self.upside_down_end().is_none()
+                && self.upside_down_penalty.is_none()
+                && self.upright_reward.is_none()
+            {
                 return Err(TrainError::BadSetting(format!(
-                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down or --upside-down-penalty); none is set"
+                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty or --upright-reward); none is set"
                 )));
             }
             // Past the run's steps it is the option throughout (a `--quick` smoke run of a
@@ -532,6 +549,7 @@ impl TrainConfig {
             truncate_upside_down: None,
             terminate_upside_down: None,
             upside_down_penalty: None,
+            upright_reward: None,
             upside_down_until: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
@@ -861,6 +879,7 @@ impl Trainer {
             time_limit: self.cfg.time_limit,
             end_upside_down: if posture { self.cfg.upside_down_end() } else { None },
             upside_down_penalty: if posture { self.cfg.upside_down_penalty } else { None },
+            upright_reward: if posture { self.cfg.upright_reward } else { None },
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1208,6 +1227,14 @@ mod tests {
                 "--upside-down-penalty 5: hopper has no posture measure",
             ),
             (
+                TrainConfig { upright_reward: Some(0.0), ..ok.clone() },
+                "--upright-reward 0 must be finite and positive",
+            ),
+            (
+                TrainConfig { upright_reward: Some(1.0), task: "hopper".into(), ..ok.clone() },
+                "--upright-reward 1: hopper has no posture measure",
+            ),
+            (
                 TrainConfig { upside_down_until: Some(100), ..ok.clone() },
                 "--upside-down-until 100: limits a posture option",
             ),
@@ -1244,18 +1271,21 @@ mod tests {
         let end = UpsideDownEnd { ticks: 20, terminate: true };
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let cfg = TrainConfig { upside_down_penalty: Some(5.0), ..cfg };
+        let cfg = TrainConfig { upside_down_penalty: Some(5.0), upright_reward: Some(1.0), ..cfg };
         let t = Trainer::new(cfg.clone()).unwrap();
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
-        // With a last step, the episodes that start before it have both options, later ones
-        // neither.
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().upright_reward, Some(1.0));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().upright_reward, None);
+        // With a last step, the episodes that start before it have the options, later ones
+        // none.
         let mut t = Trainer::new(TrainConfig { upside_down_until: Some(200), ..cfg }).unwrap();
         for (at, on) in [(0, true), (199, true), (200, false), (250, false)] {
             t.env_steps = at;
             let rc = t.run_config(true, true, 1, 0).unwrap();
             assert_eq!(rc.end_upside_down, on.then_some(end), "step {at}");
             assert_eq!(rc.upside_down_penalty, on.then_some(5.0), "step {at}");
+            assert_eq!(rc.upright_reward, on.then_some(1.0), "step {at}");
             assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
         }
     }

@@ -159,6 +159,11 @@ pub fn check_result(
         format!("{:?}", spec.upside_down_penalty),
     );
     differ(
+        "upright_reward",
+        format!("{:?}", r.upright_reward),
+        format!("{:?}", spec.upright_reward),
+    );
+    differ(
         "upside_down_until",
         format!("{:?}", r.upside_down_until),
         format!("{:?}", spec.upside_down_until),
@@ -513,6 +518,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                     r.truncate_upside_down,
                     r.terminate_upside_down,
                     r.upside_down_penalty,
+                    r.upright_reward,
                     r.upside_down_until
                 )
             );
@@ -575,6 +581,7 @@ fn label(row: &Row) -> String {
             row.truncate_upside_down,
             row.terminate_upside_down,
             row.upside_down_penalty,
+            row.upright_reward,
             row.upside_down_until
         )
     )
@@ -594,6 +601,7 @@ fn method_label(row: &Row) -> String {
             row.truncate_upside_down,
             row.terminate_upside_down,
             row.upside_down_penalty,
+            row.upright_reward,
             row.upside_down_until
         )
     )
@@ -601,21 +609,24 @@ fn method_label(row: &Row) -> String {
 
 /// `+qatN` for a run quantisation-aware from step N, `+flipcutT` (`+flipendT`) for one whose
 /// training episodes are truncated (terminated) after T ticks upside down, `+flippenP` for one
-/// whose replay takes P off each tick upside down, `+untilN` when those apply to the training
+/// whose replay takes P off each tick upside down, `+uprightR` for one whose replay adds R to
+/// each tick upright, `+untilN` when those apply to the training
 /// episodes that start before step N only; nothing for a plain run.
 fn variant_suffix(
     qat_from: Option<u64>,
     truncate: Option<u32>,
     terminate: Option<u32>,
     penalty: Option<f64>,
+    upright: Option<f64>,
     until: Option<u64>,
 ) -> String {
     let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
     let cut = truncate.map_or(String::new(), |t| format!("+flipcut{t}"));
     let end = terminate.map_or(String::new(), |t| format!("+flipend{t}"));
     let pen = penalty.map_or(String::new(), |p| format!("+flippen{p}"));
+    let upright = upright.map_or(String::new(), |r| format!("+upright{r}"));
     let until = until.map_or(String::new(), |n| format!("+until{n}"));
-    qat + &cut + &end + &pen + &until
+    qat + &cut + &end + &pen + &upright + &until
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -673,6 +684,7 @@ part = "hidden"
             truncate_upside_down: spec.truncate_upside_down,
             terminate_upside_down: spec.terminate_upside_down,
             upside_down_penalty: spec.upside_down_penalty,
+            upright_reward: spec.upright_reward,
             upside_down_until: spec.upside_down_until,
             quick: false,
             commit: "test".into(),

@@ -40,6 +40,8 @@
 //!                            # as terminations (`train --terminate-upside-down`, `.flipend20`);
 //!                            # `upside_down_penalty = 5` takes 5 off the replay's reward of
 //!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`);
+//!                            # `upright_reward = 1` adds 1 to that of each tick upright
+//!                            # (`train --upright-reward`, `.upright1`);
 //!                            # `upside_down_until = 30000` keeps them to the training episodes
 //!                            # that start before step 30000 (`train --upside-down-until`,
 //!                            # `.until30000`); a run's folder copied in from a cell without it,
@@ -200,6 +202,9 @@ pub struct CellSpec {
     /// Subtracted from the replay's reward of every training tick upside down
     /// (`train --upside-down-penalty`; [`TrainConfig::upside_down_penalty`]).
     pub upside_down_penalty: Option<f64>,
+    /// Added to the replay's reward of every training tick upright
+    /// (`train --upright-reward`; [`TrainConfig::upright_reward`]).
+    pub upright_reward: Option<f64>,
     /// The posture options apply to the training episodes that start before this step
     /// (`train --upside-down-until`; [`TrainConfig::upside_down_until`]).
     pub upside_down_until: Option<u64>,
@@ -276,6 +281,8 @@ pub struct RunSpec {
     pub terminate_upside_down: Option<u32>,
     /// Subtracted from the replay's reward of every training tick upside down.
     pub upside_down_penalty: Option<f64>,
+    /// Added to the replay's reward of every training tick upright.
+    pub upright_reward: Option<f64>,
     /// The posture options apply to the training episodes that start before this step.
     pub upside_down_until: Option<u64>,
     /// Evaluations of its final blob.
@@ -295,6 +302,7 @@ impl RunSpec {
         cfg.truncate_upside_down = self.truncate_upside_down;
         cfg.terminate_upside_down = self.terminate_upside_down;
         cfg.upside_down_penalty = self.upside_down_penalty;
+        cfg.upright_reward = self.upright_reward;
         cfg.upside_down_until = self.upside_down_until;
         cfg
     }
@@ -321,6 +329,8 @@ pub struct Row {
     pub terminate_upside_down: Option<u32>,
     /// Subtracted from the replay's reward of every training tick upside down.
     pub upside_down_penalty: Option<f64>,
+    /// Added to the replay's reward of every training tick upright.
+    pub upright_reward: Option<f64>,
     /// The posture options apply to the training episodes that start before this step.
     pub upside_down_until: Option<u64>,
     /// Evaluation.
@@ -487,6 +497,7 @@ fn is_cell(row: &Row, cell: &CellLabel) -> bool {
         && row.truncate_upside_down.is_none()
         && row.terminate_upside_down.is_none()
         && row.upside_down_penalty.is_none()
+        && row.upright_reward.is_none()
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -605,6 +616,7 @@ impl Grid {
                     truncate_upside_down: None,
                     terminate_upside_down: None,
                     upside_down_penalty: None,
+                    upright_reward: None,
                     upside_down_until: None,
                 })
                 .collect();
@@ -726,6 +738,10 @@ impl Grid {
                     Some(p) => format!("{base}.flippen{p}"),
                     None => base,
                 };
+                let base = match cell.upright_reward {
+                    Some(r) => format!("{base}.upright{r}"),
+                    None => base,
+                };
                 let base = match cell.upside_down_until {
                     Some(n) if n > plan.steps => {
                         return Err(ctx(format!(
@@ -753,6 +769,7 @@ impl Grid {
                             truncate_upside_down: cell.truncate_upside_down,
                             terminate_upside_down: cell.terminate_upside_down,
                             upside_down_penalty: cell.upside_down_penalty,
+                            upright_reward: cell.upright_reward,
                             upside_down_until: cell.upside_down_until,
                             evals: Vec::new(),
                         });
@@ -774,6 +791,7 @@ impl Grid {
                             && r.truncate_upside_down == cell.truncate_upside_down
                             && r.terminate_upside_down == cell.terminate_upside_down
                             && r.upside_down_penalty == cell.upside_down_penalty
+                            && r.upright_reward == cell.upright_reward
                             && r.upside_down_until == cell.upside_down_until
                             && r.eval == e
                     });
@@ -794,6 +812,7 @@ impl Grid {
                         truncate_upside_down: cell.truncate_upside_down,
                         terminate_upside_down: cell.terminate_upside_down,
                         upside_down_penalty: cell.upside_down_penalty,
+                        upright_reward: cell.upright_reward,
                         upside_down_until: cell.upside_down_until,
                         eval: e,
                         runs: ids.clone(),
@@ -1152,6 +1171,22 @@ part = "hidden"
             let e = Grid::parse(&text).unwrap_err().to_string();
             assert!(e.contains(want), "{cell}: {e}");
         }
+        // The upright reward is another cell (`.uprightR`), with a termination and a last step.
+        let upright = format!(
+            "{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupright_reward = 1\nupside_down_until = 20000\n"
+        );
+        let g = Grid::parse(&upright).unwrap();
+        assert_eq!(
+            g.runs[4].id,
+            "half-cheetah.da.uniform-0-10.large.flipend10.upright1.until20000.s2"
+        );
+        let cfg = g.runs[4].train_config(30_000, false);
+        assert_eq!((cfg.terminate_upside_down, cfg.upright_reward), (Some(10), Some(1.0)));
+        assert_eq!(g.runs[2].train_config(30_000, false).upright_reward, None);
+        assert_eq!((g.rows[2].upright_reward, g.rows[2].reference), (Some(1.0), Some(0)));
+        let bad = upright.replace("upright_reward = 1", "upright_reward = -1");
+        let e = Grid::parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("--upright-reward -1 must be finite and positive"), "{e}");
         let hopper = text.replace("half-cheetah", "hopper").replace("model = \"large\"\n", "");
         let e = Grid::parse(&hopper).unwrap_err().to_string();
         assert!(e.contains("hopper has no posture measure"), "{e}");

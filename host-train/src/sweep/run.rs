@@ -88,6 +88,10 @@ pub struct RunResult {
     /// task's rewards).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub upside_down_penalty: Option<f64>,
+    /// Added to the replay's reward of every training tick upright (`None`: the task's
+    /// rewards).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upright_reward: Option<f64>,
     /// The posture options applied to the training episodes that started before this step
     /// (`None`: throughout).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -336,11 +340,12 @@ fn train(
             || c.truncate_upside_down != spec.truncate_upside_down
             || c.terminate_upside_down != spec.terminate_upside_down
             || c.upside_down_penalty != spec.upside_down_penalty
+            || c.upright_reward != spec.upright_reward
             || c.upside_down_until != spec.upside_down_until
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -356,6 +361,8 @@ fn train(
                     .map_or(String::new(), |t| format!(" terminated after {t} ticks upside down")),
                 c.upside_down_penalty
                     .map_or(String::new(), |p| format!(" penalised {p} per tick upside down")),
+                c.upright_reward
+                    .map_or(String::new(), |r| format!(" rewarded {r} per tick upright")),
                 c.upside_down_until.map_or(String::new(), |n| format!(
                     " (for the training episodes that start before step {n})"
                 )),
@@ -400,6 +407,7 @@ fn train(
         truncate_upside_down: t.cfg.truncate_upside_down,
         terminate_upside_down: t.cfg.terminate_upside_down,
         upside_down_penalty: t.cfg.upside_down_penalty,
+        upright_reward: t.cfg.upright_reward,
         upside_down_until: t.cfg.upside_down_until,
         quick: opts.quick,
         commit: commit.into(),
