@@ -3,7 +3,7 @@
 
     python3 results/flip-screen/posture.py [RESULTS_DIR ...]   # default results/flip-screen
 
-For each published run: its final blob's evaluation (plan's 10 episodes, seed 100) with how
+For each published run: its final blob's evaluation (the plan's episodes, seed 100) with how
 many episodes ran mostly upside down (> 0.5 of their ticks, firmware-sim's
 summary::MOSTLY_UPSIDE_DOWN), the periodic evaluations' share of ticks upside down, and its
 training episodes over the last 10k steps: how many, how many were cut short (fewer ticks than
@@ -51,7 +51,7 @@ for d in sorted(d for top in dirs for d in glob.glob(f"{top}/runs/*")):
     share = sum(n * u for n, u in late) / ticks if ticks else float("nan")
     cut = sum(n < 1000 for n, _ in late)
     rows.append((seed, cell, steps, final, periodic, len(late), cut, share))
-print("| seed | cell | steps | final blob, 10 episodes (mostly upside down) | evaluations' share of ticks upside down | training episodes, last 10k steps | of them cut | their ticks upside down |")
+print("| seed | cell | steps | final blob (episodes mostly upside down) | evaluations' share of ticks upside down | training episodes, last 10k steps | of them cut | their ticks upside down |")
 print("|---|---|---|---|---|---|---|---|")
 for seed, cell, steps, final, periodic, n, cut, share in sorted(rows, key=lambda r: (r[1], r[0])):
     print(f"| {seed} | {cell} | {steps // 1000}k | {final} | {periodic} | {n} | {cut} | {share:.2f} |")
