@@ -29,6 +29,8 @@ for d in sorted(d for top in dirs for d in glob.glob(f"{top}/runs/*")):
         cell += "+flipend%d" % result["terminate_upside_down"]
     if result.get("upside_down_penalty"):
         cell += "+flippen%g" % result["upside_down_penalty"]
+    if result.get("upright_reward"):
+        cell += "+upright%g" % result["upright_reward"]
     if result.get("upside_down_until"):
         cell += "+until%d" % result["upside_down_until"]
     steps = result["env_steps"]
