@@ -18,51 +18,29 @@ run's summary.json stays in OUT/<blob>/<delay>/seed-<seed>/ and is reused when i
 same blob (its CRC), delay, seed and episode count, so a stopped check continues. Exit
 status 0 whether or not the candidate ships; non-zero only when a command fails.
 """
-import argparse, json, os, subprocess, sys
+import argparse, json, os, sys
 
-DELAYS = [("U{0,10}", "uniform:0:10"), ("CAN", "can:125k:load=0.8:offset=0.25:ber=2e-5")]
+from evaluation import (CAN_PRESET, UNIFORM_0_10, check_episodes, crc, evaluate, header, run,
+                        upside_down_episodes)
+
+DELAYS = [("U{0,10}", UNIFORM_0_10), ("CAN", CAN_PRESET)]
 WORST_OVER_MEAN = 0.8  # no episode below this share of its run's mean
 GOAL = 4000.0  # the shipped policy's goal on every delay
-MOSTLY_UPSIDE_DOWN = 0.5  # firmware_sim::summary::MOSTLY_UPSIDE_DOWN
 
 
-def run(cmd):
-    print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
-    subprocess.run(cmd, check=True)
-
-
-def header(path):
-    """`host-train inspect`'s first line: size, format, crc, weight type."""
-    out = subprocess.run(["target/release/host-train", "inspect", path], check=True,
-                         capture_output=True, text=True).stdout
-    return out.splitlines()[0]
-
-
-def crc(path):
-    words = header(path).replace(",", " ").split()
-    return words[words.index("crc") + 1]
-
-
-def evaluate(name, blob, blob_crc, delay, seed, episodes, out):
+def judge(name, blob, blob_crc, delay, seed, episodes, out):
+    """One evaluation of BLOB (into OUT/NAME/<delay>/seed-SEED/) and its figures."""
     folder = os.path.join(out, name, delay[0].replace("{", "").replace("}", "").replace(",", "-"),
                           f"seed-{seed}")
-    summary = os.path.join(folder, "summary.json")
-    def same(s):  # a summary of this very run (blob, delay, seed, episodes), to reuse
-        return (s["model"]["crc"] == blob_crc and s["delay"] == delay[1]
-                and s["seed"] == seed and len(s["episodes"]) == episodes)
-    if not (os.path.exists(summary) and same(json.load(open(summary)))):
-        run(["target/release/firmware-sim", "run", "--model", blob, "--delay", delay[1],
-             "--episodes", str(episodes), "--seed", str(seed), "--out", folder, "--quiet"])
-    s = json.load(open(summary))
+    s = evaluate(blob, blob_crc, delay[1], seed, episodes, folder)
     returns = [e["return"] for e in s["episodes"]]
-    ups = [e.get("upside_down") for e in s["episodes"]]
     mean = s["mean_return"]
     return {
         "blob": blob, "delay": delay[1], "seed": seed, "episodes": len(returns),
         "mean": mean, "ci95": s["ci95"], "worst": min(returns),
         "worst_over_mean": min(returns) / mean if mean > 0 else float("nan"),
-        "upside_down": None if None in ups else sum(u > MOSTLY_UPSIDE_DOWN for u in ups),
-        "summary": summary,
+        "upside_down": upside_down_episodes(s),
+        "summary": os.path.join(folder, "summary.json"),
     }
 
 
@@ -74,8 +52,7 @@ def main():
     p.add_argument("--seeds", type=int, nargs="+", default=[100, 200])
     p.add_argument("--out", default="ship-check")
     a = p.parse_args()
-    if a.episodes < 10:
-        sys.exit("--episodes: at least 10 (fewer let the noise pass for a result)")
+    check_episodes(a.episodes)
     os.makedirs(a.out, exist_ok=True)
     candidate = a.candidate
     if "int8 weights" not in header(candidate):
@@ -86,8 +63,8 @@ def main():
     rows = []
     for delay in DELAYS:
         for seed in a.seeds:
-            c = evaluate("candidate", candidate, crcs[candidate], delay, seed, a.episodes, a.out)
-            d = evaluate("default", a.default, crcs[a.default], delay, seed, a.episodes, a.out)
+            c = judge("candidate", candidate, crcs[candidate], delay, seed, a.episodes, a.out)
+            d = judge("default", a.default, crcs[a.default], delay, seed, a.episodes, a.out)
             rows.append({"delay": delay[0], "seed": seed, "candidate": c, "default": d,
                          "beats": c["mean"] > d["mean"],
                          "no_collapse": c["worst_over_mean"] >= WORST_OVER_MEAN})
