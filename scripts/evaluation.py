@@ -34,19 +34,23 @@ def crc(blob):
     return words[words.index("crc") + 1]
 
 
-def evaluate(blob, blob_crc, delay, seed, episodes, folder, keep_steps=True):
+def evaluate(blob, blob_crc, delay, seed, episodes, folder, keep_steps=True,
+             sample_actions=False):
     """`firmware-sim run` of BLOB on DELAY (a `--delay` spec), eval seed SEED, EPISODES
     episodes, into FOLDER; returns its summary.json. A summary already in FOLDER of this very
-    run (blob CRC, delay, seed, episode count) is returned as it is. keep_steps=False drops the
-    per-tick steps.csv (2.4 MB for 20 episodes)."""
+    run (blob CRC, delay, seed, episode count, action choice) is returned as it is.
+    keep_steps=False drops the per-tick steps.csv (2.4 MB for 20 episodes); sample_actions
+    acts on samples of the actor (`--sample-actions`) instead of its mean."""
     summary = os.path.join(folder, "summary.json")
     if os.path.exists(summary):
         s = json.load(open(summary))
         if (s["model"]["crc"] == blob_crc and s["delay"] == delay and s["seed"] == seed
-                and len(s["episodes"]) == episodes):
+                and len(s["episodes"]) == episodes
+                and s.get("sample_actions", False) == sample_actions):
             return s
     run(["target/release/firmware-sim", "run", "--model", blob, "--delay", delay,
-         "--episodes", str(episodes), "--seed", str(seed), "--out", folder, "--quiet"])
+         "--episodes", str(episodes), "--seed", str(seed), "--out", folder, "--quiet"]
+        + (["--sample-actions"] if sample_actions else []))
     if not keep_steps:
         os.remove(os.path.join(folder, "steps.csv"))
     return json.load(open(summary))

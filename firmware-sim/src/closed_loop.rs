@@ -523,6 +523,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         max_delay: cfg.max_delay,
         agent: cfg.agent,
         seed: cfg.seed,
+        sample_actions: cfg.explore,
         signal: cfg.signal,
         model: info,
         episodes,

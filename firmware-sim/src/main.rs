@@ -62,6 +62,11 @@ struct RunArgs {
     /// Run a trained blob on a task other than the one its provenance names.
     #[arg(long)]
     force: bool,
+    /// Act on a sample of the actor's distribution (keyed by --seed, as the trainer's
+    /// collection acts) instead of its mean: the policy the training episodes ran, for
+    /// comparing it with the mean-action policy a device runs. Recorded in summary.json.
+    #[arg(long = "sample-actions")]
+    sample_actions: bool,
     /// The delay filter's step budget: at most N model steps in a tick (N >= 3); late
     /// frames that need more recompute are caught up over the next ticks (see the summary's
     /// health line). Default: unlimited.
@@ -315,7 +320,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         agent,
         signal: a.signal,
         progress: !a.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        explore: false,
+        explore: a.sample_actions,
         time_limit: None,
         end_upside_down: None,
         upside_down_penalty: None,

@@ -92,6 +92,10 @@ pub struct RunSummary {
     pub agent: Agent,
     /// Seed.
     pub seed: u64,
+    /// The actions were samples of the actor's distribution (`RunConfig::explore`), not its
+    /// mean; written only when true, so mean-action summaries read as before.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub sample_actions: bool,
     /// Observation index recorded as the signal (steps.csv, the plot).
     pub signal: usize,
     /// The model's provenance, as the blob states it.
@@ -295,6 +299,9 @@ pub fn summary_text(s: &RunSummary) -> String {
         s.seed,
         s.episodes.len()
     ));
+    if s.sample_actions {
+        out.push_str("actions    sampled from the actor (as in training), not its mean\n");
+    }
     if s.ci95.is_finite() {
         out.push_str(&format!("return     {:.2} +- {:.2} (mean, 95% CI)\n", s.mean_return, s.ci95));
     } else {

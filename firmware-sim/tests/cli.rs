@@ -61,6 +61,7 @@ fn help_explains_every_run_option() {
         "--plot",
         "--signal",
         "--quiet",
+        "--sample-actions",
         "--video",
         "--video-format",
         "--video-episode",
@@ -71,6 +72,38 @@ fn help_explains_every_run_option() {
     ] {
         assert!(h.contains(opt), "{opt} missing from --help");
     }
+}
+
+/// `--sample-actions` runs the policy as the trainer's collection does (a seeded sample of the
+/// actor's distribution): other actions than the mean's, the same ones again for the same
+/// seed, and said in the summary, so that an evaluation of one cannot pass for the other.
+#[test]
+fn sampled_actions_differ_from_the_mean_repeat_per_seed_and_are_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |out: &str, sample: bool| {
+        let mut args = vec!["run", "--delay", "uniform:0:3", "--episodes", "1", "--seed", "7"];
+        args.extend(["--quiet", "--out", out]);
+        if sample {
+            args.push("--sample-actions");
+        }
+        let o = sim(&args, dir.path());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let text = std::fs::read_to_string(dir.path().join(out).join("summary.json")).unwrap();
+        let summary: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let steps = std::fs::read_to_string(dir.path().join(out).join("steps.csv")).unwrap();
+        (stdout(&o), summary, steps)
+    };
+    let (mean_text, mean, mean_steps) = run("mean", false);
+    let (text, sampled, steps) = run("sampled", true);
+    let (_, again, steps_again) = run("again", true);
+    assert!(text.contains("sampled from the actor"), "{text}");
+    assert!(!mean_text.contains("sampled from the actor"), "{mean_text}");
+    assert_eq!(sampled["sample_actions"], true);
+    assert!(mean.get("sample_actions").is_none(), "mean-action summaries read as before");
+    assert_ne!(steps, mean_steps, "sampled actions are not the mean's");
+    assert_ne!(sampled["mean_return"], mean["mean_return"]);
+    assert_eq!(steps, steps_again, "same seed, same samples");
+    assert_eq!(sampled["mean_return"], again["mean_return"]);
 }
 
 #[test]

@@ -10,7 +10,11 @@ episodes each, the same rules as the sweep's table (run from the repository root
 A run is picked and judged on seed 100's episodes; these are episodes it was not picked on.
 Each summary.json is kept in RESULTS/eval-seed-SEED/<run>/<delay>/ (steps.csv is dropped: 2.4 MB
 per evaluation) and reused when it is of the same blob (its CRC), delay, seed and episode
-count, so a stopped call continues. Prints one table row per run."""
+count, so a stopped call continues. Prints one table row per run.
+
+--sample-actions evaluates the policy the training episodes ran instead (a seeded sample of the
+actor's distribution, `firmware-sim run --sample-actions`), into RESULTS/eval-seed-SEED-sampled/;
+--delays U010 (or CAN) evaluates on that delay only."""
 import argparse, glob, os, sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
@@ -30,19 +34,27 @@ def main():
     p.add_argument("results", nargs="+")
     p.add_argument("--seed", type=int, default=200)
     p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--sample-actions", action="store_true")
+    p.add_argument("--delays", nargs="+", choices=[label for label, _ in DELAYS],
+                   default=[label for label, _ in DELAYS])
     a = p.parse_args()
     check_episodes(a.episodes)
-    print(f"| run | U{{0,10}}, seed {a.seed} | worst / mean | upside down | CAN, seed {a.seed} | worst / mean | upside down |")
-    print("|---|---|---|---|---|---|---|")
+    delays = [(label, delay) for label, delay in DELAYS if label in a.delays]
+    folder = f"eval-seed-{a.seed}" + ("-sampled" if a.sample_actions else "")
+    actions = ", sampled" if a.sample_actions else ""
+    names = {"U010": "U{0,10}", "CAN": "CAN"}
+    print("| run | " + " | ".join(f"{names[label]}, seed {a.seed}{actions} | worst / mean | upside down"
+                                  for label, _ in delays) + " |")
+    print("|---|" + "---|---|---|" * len(delays))
     for results in a.results:
         for run in sorted(glob.glob(f"{results}/runs/*/model.blob")):
             name = os.path.basename(os.path.dirname(run))
             blob_crc = crc(run)
             cells = [cell(evaluate(run, blob_crc, delay, a.seed, a.episodes,
-                                   os.path.join(results, f"eval-seed-{a.seed}", name, label),
-                                   keep_steps=False))
-                     for label, delay in DELAYS]
-            print(f"| {name} | {cells[0]} | {cells[1]} |", flush=True)
+                                   os.path.join(results, folder, name, label),
+                                   keep_steps=False, sample_actions=a.sample_actions))
+                     for label, delay in delays]
+            print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
