@@ -291,6 +291,14 @@ fn sweep(a: SweepArgs) -> Result<()> {
     if let Some(spec) = one {
         host_train::sweep::pool::die_with_parent();
         writable(&out)?;
+        pool::resume_on_interrupt(
+            &abs(&a.plan)?,
+            &abs(&out)?,
+            &spec.id,
+            run::run_steps(&grid, &opts),
+            a.threads.unwrap_or(1),
+            &opts,
+        );
         return match run::run_one(&grid, spec, &out, &opts, &commit())? {
             run::Outcome::Finished(r) => {
                 for e in &r.evals {

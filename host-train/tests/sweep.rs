@@ -588,6 +588,46 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     assert!(out.contains(&format!("or the whole sweep: {prefix} --jobs 1 {same}")), "{out}");
 }
 
+/// One run started on its own (`--run`, as the plans' comments give it), stopped by SIGTERM,
+/// prints its resume command with its own options and exits with 130; following the command
+/// finishes the run.
+#[test]
+fn a_single_run_prints_its_resume_command_when_interrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let id = RUNS[1];
+    let args = ["sweep", "plan.toml", "--out", "i", "--run", id, "--quick", "--quiet"];
+    let run = Command::new(env!("CARGO_BIN_EXE_host-train"))
+        .args(args)
+        .args(["--threads", "1"])
+        .current_dir(d)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !d.join("i/runs").join(id).join("progress").exists() {
+        assert!(Instant::now() < deadline, "the run did not start");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // SAFETY: kill with a child's pid and a signal number; no memory involved.
+    assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGTERM) }, 0);
+    let o = run.wait_with_output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(130), "{out}");
+    let (plan, sweep) = (d.join("plan.toml"), d.join("i"));
+    let cmd = format!(
+        "resume it with: host-train sweep {} --out {} --run {id} --threads 1 --quick",
+        plan.display(),
+        sweep.display()
+    );
+    assert!(out.contains("interrupted: 1 run not finished"), "{out}");
+    assert!(out.lines().any(|l| l.contains(id) && l.ends_with(&cmd)), "{out}");
+    let resume: Vec<&str> = cmd["resume it with: host-train ".len()..].split(' ').collect();
+    ok(ht(&resume, d));
+    assert!(d.join("i/runs").join(id).join("result.json").exists(), "the resumed run finished");
+}
+
 /// Before any run has finished, the estimate comes from the unfinished runs' progress so far
 /// (their recorded training seconds over the env steps they reached): two runs at 100 of
 /// 300 steps after 10 s and 20 s give 45 s per 300 steps, and 6 runs with 1,600 steps left

@@ -78,6 +78,67 @@ extern "C" fn on_interrupt(_: libc::c_int) {
 /// Exit code of a pool stopped by SIGINT or SIGTERM (128 + SIGINT, as shells report it).
 pub const INTERRUPTED_EXIT: i32 = 130;
 
+/// The options a resume command repeats: ` --threads N`, ` --quick`, ` --publish DIR` (by
+/// its absolute path), as the interrupted invocation ran.
+fn same_options(threads: usize, opts: &RunOptions) -> String {
+    let mut same = format!(" --threads {threads}");
+    if opts.quick {
+        same += " --quick";
+    }
+    if let Some(p) = &opts.publish {
+        let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
+        same += &format!(" --publish {}", p.display());
+    }
+    same
+}
+
+/// One unfinished run's line: how far it got and the command that continues it.
+fn resume_line(plan: &Path, sweep: &Path, id: &str, steps: u64, same: &str) -> String {
+    let at = progress(&run_dir(sweep, id)).unwrap_or(0).min(steps);
+    format!(
+        "  {id}: {at} of {steps} env steps reached (it continues from its last checkpoint); resume it with: host-train sweep {} --out {} --run {id}{same}",
+        plan.display(),
+        sweep.display()
+    )
+}
+
+/// For one run started on its own (`--run`, `--index`): on SIGINT or SIGTERM it prints the
+/// run's resume command, as the pool does for its workers, and exits with
+/// [`INTERRUPTED_EXIT`]. A pool's worker is left to the pool. Ending at once is as safe as
+/// the kill a pool gives its workers: a checkpoint is staged and renamed in, so an end at
+/// any instant leaves the last one whole and the run continues from it.
+pub fn resume_on_interrupt(
+    plan: &Path,
+    sweep: &Path,
+    id: &str,
+    steps: u64,
+    threads: usize,
+    opts: &RunOptions,
+) {
+    if std::env::var_os(PARENT_ENV).is_some() {
+        return;
+    }
+    let line = {
+        let (plan, sweep) = (plan.to_path_buf(), sweep.to_path_buf());
+        let (id, same) = (id.to_string(), same_options(threads, opts));
+        move || resume_line(&plan, &sweep, &id, steps, &same)
+    };
+    // SAFETY: installs a handler that only stores to an atomic.
+    unsafe {
+        libc::signal(libc::SIGINT, on_interrupt as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_interrupt as *const () as libc::sighandler_t);
+    }
+    // The handler may only store; a thread of its own does the printing.
+    std::thread::spawn(move || {
+        while !INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        println!("interrupted: 1 run not finished");
+        println!("{}", line());
+        std::process::exit(INTERRUPTED_EXIT);
+    });
+}
+
 /// What the pool says before it starts: how much is left and, at the speed this sweep's
 /// runs trained at (their recorded training seconds), how long that takes. Finished runs
 /// give the speed when there are any; else the unfinished runs' progress so far (training
@@ -247,29 +308,19 @@ pub fn run_pool(
                 let _ = w.child.kill();
                 let _ = w.child.wait();
             }
-            let plan = plan.display();
-            let sweep_dir = sweep.display();
             let mut unfinished: Vec<&str> = running.iter().map(|w| w.id.as_str()).collect();
             unfinished.extend(queue.iter().rev().map(String::as_str));
             // The commands carry what this pool gave its workers, so that following them
             // trains, and publishes, as this pool would have.
-            let mut same = format!(" --threads {threads}");
-            if opts.quick {
-                same += " --quick";
-            }
-            if let Some(p) = &opts.publish {
-                let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
-                same += &format!(" --publish {}", p.display());
-            }
+            let same = same_options(threads, opts);
             println!("interrupted: {} runs not finished", unfinished.len());
             for id in &unfinished {
-                let at = progress(&run_dir(sweep, id)).unwrap_or(0).min(steps);
-                println!(
-                    "  {id}: {at} of {steps} env steps reached (it continues from its last checkpoint); resume it with: host-train sweep {plan} --out {sweep_dir} --run {id}{same}"
-                );
+                println!("{}", resume_line(plan, sweep, id, steps, &same));
             }
             println!(
-                "or the whole sweep: host-train sweep {plan} --out {sweep_dir} --jobs {jobs}{same}"
+                "or the whole sweep: host-train sweep {} --out {} --jobs {jobs}{same}",
+                plan.display(),
+                sweep.display()
             );
             std::process::exit(INTERRUPTED_EXIT);
         }
