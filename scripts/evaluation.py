@@ -1,7 +1,7 @@
 """What the evaluation scripts share (`scripts/ship-check.py`,
 `results/large-seeds-flipend/second-seed.py`): a blob's CRC as `host-train inspect` reads it,
 and one `firmware-sim run` evaluation whose summary.json is reused when it is of the same blob,
-delay, seed and episode count, so a stopped script continues where it stopped.
+delay, seed, episode count and action choice, so a stopped script continues where it stopped.
 
 Run from the repository root after `cargo build --release` (the binaries in target/release/)."""
 import json, os, subprocess, sys

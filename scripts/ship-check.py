@@ -18,7 +18,7 @@ run's summary.json stays in OUT/<blob>/<delay>/seed-<seed>/ and is reused when i
 same blob (its CRC), delay, seed and episode count, so a stopped check continues. Exit
 status 0 whether or not the candidate ships; non-zero only when a command fails.
 """
-import argparse, json, os, sys
+import argparse, json, os
 
 from evaluation import (CAN_PRESET, UNIFORM_0_10, check_episodes, crc, evaluate, header, run,
                         upside_down_episodes)
