@@ -26,7 +26,9 @@ DELAYS = [("U010", UNIFORM_0_10), ("CAN", CAN_PRESET)]
 def cell(s):
     rs = [e["return"] for e in s["episodes"]]
     m = s["mean_return"]
-    return f"{m:.1f} +- {s['ci95']:.1f} | {min(rs) / m:.2f} | {upside_down_episodes(s)} of {len(rs)}"
+    ud = upside_down_episodes(s)
+    ud = "not measured" if ud is None else f"{ud} of {len(rs)}"
+    return f"{m:.1f} +- {s['ci95']:.1f} | {min(rs) / m:.2f} | {ud}"
 
 
 def main():
