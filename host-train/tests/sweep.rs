@@ -22,6 +22,22 @@ fn spawn_pool(dir: &Path, out: &str, extra: &[&str], stdout: Stdio) -> Child {
         .unwrap()
 }
 
+/// Polls `done` every `poll_ms` milliseconds until it holds; fails with `what()` after `secs`
+/// seconds.
+fn wait_until(secs: u64, poll_ms: u64, mut done: impl FnMut() -> bool, what: impl Fn() -> String) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !done() {
+        assert!(Instant::now() < deadline, "{}", what());
+        std::thread::sleep(Duration::from_millis(poll_ms));
+    }
+}
+
+/// Sends `signal` to a child process.
+fn send(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill with a child's pid and a signal number; no memory involved.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+}
+
 fn ok(o: Output) -> String {
     assert!(
         o.status.success(),
@@ -205,15 +221,11 @@ fn local_pool_runs_skips_resumes_and_collects() {
     pool.wait().unwrap();
     // The worker died with the pool: its run folder's lock is free.
     let lock = std::fs::File::open(first.join(".lock")).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
     // SAFETY: flock on a file this test owns.
-    while unsafe {
-        libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX | libc::LOCK_NB)
-    } != 0
-    {
-        assert!(Instant::now() < deadline, "the worker outlived the killed sweep");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let locked = || unsafe {
+        libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX | libc::LOCK_NB) == 0
+    };
+    wait_until(10, 20, locked, || "the worker outlived the killed sweep".into());
     drop(lock);
     assert!(!first.join("result.json").exists());
     let out = ok(ht(&["sweep", "plan.toml", "--out", "b", "--jobs", "2", "--quick"], d));
@@ -322,11 +334,8 @@ impl Slurm {
             });
             assert!(st.success(), "{daemon} did not start: {}", s.log());
         }
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while s.run("sinfo", &["-h", "-o", "%T"]) != "idle" {
-            assert!(Instant::now() < deadline, "the node never became idle: {}", s.log());
-            std::thread::sleep(Duration::from_millis(250));
-        }
+        let idle = || s.run("sinfo", &["-h", "-o", "%T"]) == "idle";
+        wait_until(60, 250, idle, || format!("the node never became idle: {}", s.log()));
         s
     }
 
@@ -380,11 +389,8 @@ methods = ["da"]
         slurm.run("sbatch", &["--parsable", &d.join("s/sweep.sbatch").to_string_lossy()]);
     let job: String = submitted.chars().take_while(|c| c.is_ascii_digit()).collect();
     assert!(!job.is_empty(), "sbatch printed `{submitted}`: {}", slurm.log());
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !slurm.run("squeue", &["-h", "-j", &job]).is_empty() {
-        assert!(Instant::now() < deadline, "the array did not finish: {}", slurm.log());
-        std::thread::sleep(Duration::from_millis(500));
-    }
+    let done = || slurm.run("squeue", &["-h", "-j", &job]).is_empty();
+    wait_until(300, 500, done, || format!("the array did not finish: {}", slurm.log()));
     let out = ok(ht(&["sweep", "plan.toml", "--out", "s", "--collect", "--quick"], d));
     assert!(out.contains("2 of 2 runs finished"), "{out}\n{}", slurm.log());
     assert!(out.contains("| da | uniform:0:10 | uniform:0:10 (belief) | 2/2 |"), "{out}");
@@ -560,13 +566,8 @@ fn the_pool_estimates_the_time_left_and_prints_resume_commands_when_interrupted(
     let pool = spawn_pool(d, "i", &["--threads", "1", "--publish", "pub"], Stdio::piped());
     // Wait until a run other than the finished one has moved.
     let moving = |id: &&str| d.join("i/runs").join(id).join("progress").exists();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !RUNS[1..].iter().any(moving) {
-        assert!(Instant::now() < deadline, "no run started");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    // SAFETY: kill with a child's pid and a signal number; no memory involved.
-    assert_eq!(unsafe { libc::kill(pool.id() as i32, libc::SIGINT) }, 0);
+    wait_until(120, 5, || RUNS[1..].iter().any(moving), || "no run started".into());
+    send(&pool, libc::SIGINT);
     let o = pool.wait_with_output().unwrap();
     let out = String::from_utf8_lossy(&o.stdout);
     assert_eq!(o.status.code(), Some(130), "{out}");
@@ -605,13 +606,9 @@ fn a_single_run_prints_its_resume_command_when_interrupted() {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !d.join("i/runs").join(id).join("progress").exists() {
-        assert!(Instant::now() < deadline, "the run did not start");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    // SAFETY: kill with a child's pid and a signal number; no memory involved.
-    assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGTERM) }, 0);
+    let started = || d.join("i/runs").join(id).join("progress").exists();
+    wait_until(120, 5, started, || "the run did not start".into());
+    send(&run, libc::SIGTERM);
     let o = run.wait_with_output().unwrap();
     let out = String::from_utf8_lossy(&o.stdout);
     assert_eq!(o.status.code(), Some(130), "{out}");
@@ -659,8 +656,7 @@ fn the_pool_estimates_the_time_left_from_unfinished_runs() {
         line.clear();
         assert!(out.read_line(&mut line).unwrap() > 0, "no estimate");
     }
-    // SAFETY: kill with a child's pid and a signal number; no memory involved.
-    assert_eq!(unsafe { libc::kill(pool.id() as i32, libc::SIGINT) }, 0);
+    send(&pool, libc::SIGINT);
     let _ = pool.wait();
     assert!(
         line.contains("6 runs to run or resume, 1600 env steps left")
