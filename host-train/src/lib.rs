@@ -26,7 +26,8 @@
 //!   cost by part, for two model sizes).
 //! - [`train`]: the collect / update / evaluate loop and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
-//!   crash-safe save and exact resume.
+//!   crash-safe save and exact resume; [`posture`]: the aids that change how HalfCheetah's
+//!   training episodes treat the torso upside down, one value from plan to `result.json`.
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
 //! - [`sweep`]: a grid of runs (tasks x delays x methods x seeds) from a plan file, run by a
 //!   local process pool or a Slurm job array, aggregated over seeds with
@@ -44,6 +45,7 @@ pub mod imagination;
 pub mod losses;
 pub mod model;
 pub mod optim;
+pub mod posture;
 pub mod reference;
 pub mod replay;
 pub mod sweep;

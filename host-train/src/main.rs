@@ -574,11 +574,13 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             cfg.qat_from = qat.then_some(0);
-            cfg.truncate_upside_down = o.truncate_upside_down;
-            cfg.terminate_upside_down = o.terminate_upside_down;
-            cfg.upside_down_penalty = o.upside_down_penalty;
-            cfg.upright_reward = o.upright_reward;
-            cfg.upside_down_until = o.upside_down_until;
+            cfg.posture = host_train::posture::PostureAid {
+                truncate_upside_down: o.truncate_upside_down,
+                terminate_upside_down: o.terminate_upside_down,
+                upside_down_penalty: o.upside_down_penalty,
+                upright_reward: o.upright_reward,
+                upside_down_until: o.upside_down_until,
+            };
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

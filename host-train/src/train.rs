@@ -9,13 +9,14 @@ use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::losses::WorldLoss;
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
+use crate::posture::PostureAid;
 use crate::replay::BeliefKind;
 use crate::replay::Replay;
 use candle_core::Var;
 use filter_core::blob::{Provenance, Training};
 use filter_core::{Dims, Input};
 use firmware_sim::atomic::write_atomic;
-use firmware_sim::closed_loop::{Agent, RunConfig, UpsideDownEnd, run_recorded};
+use firmware_sim::closed_loop::{Agent, RunConfig, run_recorded};
 use firmware_sim::delay::DelaySpec;
 use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::rng::SimRng;
@@ -285,57 +286,14 @@ pub struct TrainConfig {
     /// straight through, and the run's blobs (evaluation, collection, `model.blob`) are int8.
     #[serde(default)]
     pub qat_from: Option<u64>,
-    /// Collection only: end a training episode (truncated, not terminated: the reward, the
-    /// continuation targets and the evaluations are the task's) once the torso has been upside
-    /// down this many ticks in a row (`firmware_sim::closed_loop::RunConfig::end_upside_down`;
-    /// tasks with a posture measure, HalfCheetah). `None`, the default: never.
-    #[serde(default)]
-    pub truncate_upside_down: Option<u32>,
-    /// Collection only: end a training episode as a termination (no return after it, as
-    /// gymnasium's Hopper ends when unhealthy; the replay's continuation target 0 there) once
-    /// the torso has been upside down this many ticks in a row. Unlike the truncation this
-    /// changes what training maximises (the return until the torso stays upside down); the
-    /// evaluations are still whole episodes of the task. `None`, the default: never.
-    #[serde(default)]
-    pub terminate_upside_down: Option<u32>,
-    /// Collection only: subtracted from the replay's reward of every training tick that ends
-    /// with the torso upside down (`firmware_sim::closed_loop::RunConfig::upside_down_penalty`),
-    /// so that the reward model, and through it the imagination, prices every tick on the back
-    /// (a termination reaches the imagination only through the continuation head, from one
-    /// target per episode). Changes what training maximises; the evaluations and the training
-    /// returns reported are the task's. Combines with the truncation or termination. `None`,
-    /// the default: the task's rewards.
-    #[serde(default)]
-    pub upside_down_penalty: Option<f64>,
-    /// Collection only: added to the replay's reward of every training tick that ends with
-    /// the torso upright (`firmware_sim::closed_loop::RunConfig::upright_reward`), as
-    /// gymnasium's Hopper pays `healthy_reward` beside its termination. With a termination
-    /// upside down and the first policies' negative rewards, an episode that ends is worth
-    /// more than one that goes on, and runs learned to turn over to end them
-    /// (docs/results.md); a reward for each tick upright makes the termination cost the rest
-    /// of the episode instead. Changes what training maximises; the evaluations and the
-    /// training returns reported are the task's. `None`, the default: the task's rewards.
-    #[serde(default)]
-    pub upright_reward: Option<f64>,
-    /// The posture options above apply only to the training episodes that start before this
-    /// environment step; later episodes are the task's (a start-up aid: it can keep a run off
-    /// the back-running optimum of its first policies without pricing the posture for the
-    /// rest of the run). A run stopped at or before the step is the same run as one without
-    /// it. `None`, the default: throughout.
-    #[serde(default)]
-    pub upside_down_until: Option<u64>,
+    /// How the training episodes treat the torso upside down (HalfCheetah; collection
+    /// only: the evaluations and the training returns reported are the task's). The
+    /// default: the task as it is.
+    #[serde(flatten)]
+    pub posture: PostureAid,
 }
 
 impl TrainConfig {
-    /// How a training episode ends upside down ([`TrainConfig::truncate_upside_down`],
-    /// [`TrainConfig::terminate_upside_down`]), if it does.
-    pub fn upside_down_end(&self) -> Option<UpsideDownEnd> {
-        let end = |ticks: u32, terminate| UpsideDownEnd { ticks: ticks as usize, terminate };
-        self.truncate_upside_down
-            .map(|t| end(t, false))
-            .or(self.terminate_upside_down.map(|t| end(t, true)))
-    }
-
     /// Replayed steps per environment step (DreamerV3's `train_ratio`).
     pub fn train_ratio(&self) -> f64 {
         (self.batch * self.seq_len) as f64 / self.train_every as f64
@@ -396,57 +354,7 @@ impl TrainConfig {
                 Err(TrainError::BadSetting(format!("{name} {v} must be finite and positive")))
             }
         };
-        if self.truncate_upside_down.is_some() && self.terminate_upside_down.is_some() {
-            return Err(TrainError::BadSetting(
-                "--truncate-upside-down and --terminate-upside-down: a training episode ends one way; pick one".into(),
-            ));
-        }
-        // The posture options act on HalfCheetah's posture measure; `option` is the flag as
-        // given, for the error.
-        let posture_task = |option: String| {
-            let task =
-                Task::parse(&self.task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
-            if task.pitch_qpos().is_none() {
-                return Err(TrainError::BadSetting(format!(
-                    "{option}: {} has no posture measure (HalfCheetah has)",
-                    task.name()
-                )));
-            }
-            Ok(task)
-        };
-        for (name, ticks) in [
-            ("truncate-upside-down", self.truncate_upside_down),
-            ("terminate-upside-down", self.terminate_upside_down),
-        ] {
-            let Some(ticks) = ticks else { continue };
-            let task = posture_task(format!("--{name} {ticks}"))?;
-            range(name, ticks as u64, 1, task.max_steps() as u64)?;
-        }
-        for (name, reward) in [
-            ("--upside-down-penalty", self.upside_down_penalty),
-            ("--upright-reward", self.upright_reward),
-        ] {
-            let Some(r) = reward else { continue };
-            finite(name, r)?;
-            posture_task(format!("{name} {r}"))?;
-        }
-        if let Some(n) = self.upside_down_until {
-            if self.upside_down_end().is_none()
-                && self.upside_down_penalty.is_none()
-                && self.upright_reward.is_none()
-            {
-                return Err(TrainError::BadSetting(format!(
-                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty or --upright-reward); none is set"
-                )));
-            }
-            // Past the run's steps it is the option throughout (a `--quick` smoke run of a
-            // plan caps the steps); 0 would be no option at all.
-            if n == 0 {
-                return Err(TrainError::BadSetting(
-                    "--upside-down-until 0: no training episode would have the posture option; leave the posture option out".into(),
-                ));
-            }
-        }
+        self.posture.check(&self.task)?;
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
         finite("the actor-critic Adam eps", self.learner.ac_eps)?;
@@ -546,11 +454,7 @@ impl TrainConfig {
             preset: TRAINER_DEFAULT,
             learner: Learner::default(),
             qat_from: None,
-            truncate_upside_down: None,
-            terminate_upside_down: None,
-            upside_down_penalty: None,
-            upright_reward: None,
-            upside_down_until: None,
+            posture: PostureAid::default(),
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -864,7 +768,11 @@ impl Trainer {
         let delay = if delayed { self.cfg.delay.clone() } else { "fixed:0".to_string() };
         // Training episodes only (evaluations run the task as it is), and only those that
         // start before the posture options' last step.
-        let posture = explore && self.cfg.upside_down_until.is_none_or(|n| self.env_steps < n);
+        let posture = if explore {
+            self.cfg.posture.for_episode_at(self.env_steps)
+        } else {
+            PostureAid::default()
+        };
         let agent = match self.cfg.method {
             Method::Memoryless => Agent::Memoryless,
             Method::Wait => Agent::Wait,
@@ -877,9 +785,9 @@ impl Trainer {
             agent,
             explore,
             time_limit: self.cfg.time_limit,
-            end_upside_down: if posture { self.cfg.upside_down_end() } else { None },
-            upside_down_penalty: if posture { self.cfg.upside_down_penalty } else { None },
-            upright_reward: if posture { self.cfg.upright_reward } else { None },
+            end_upside_down: posture.end(),
+            upside_down_penalty: posture.upside_down_penalty,
+            upright_reward: posture.upright_reward,
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1180,6 +1088,7 @@ pub fn train_to_end(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use firmware_sim::closed_loop::UpsideDownEnd;
 
     /// Every run, however its config was made (the `train` command or a sweep), goes through
     /// the same checks.
@@ -1195,53 +1104,96 @@ mod tests {
             (TrainConfig { wm_lr: f64::NAN, ..ok.clone() }, "learning rate"),
             (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
             (
-                TrainConfig { truncate_upside_down: Some(0), ..ok.clone() },
+                TrainConfig {
+                    posture: PostureAid { truncate_upside_down: Some(0), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--truncate-upside-down 0",
             ),
             (
-                TrainConfig { truncate_upside_down: Some(5), task: "hopper".into(), ..ok.clone() },
+                TrainConfig {
+                    task: "hopper".into(),
+                    posture: PostureAid { truncate_upside_down: Some(5), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--truncate-upside-down 5: hopper has no posture measure",
             ),
             (
-                TrainConfig { terminate_upside_down: Some(5), task: "hopper".into(), ..ok.clone() },
+                TrainConfig {
+                    task: "hopper".into(),
+                    posture: PostureAid { terminate_upside_down: Some(5), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--terminate-upside-down 5: hopper has no posture measure",
             ),
             (
                 TrainConfig {
-                    truncate_upside_down: Some(5),
-                    terminate_upside_down: Some(5),
+                    posture: PostureAid {
+                        truncate_upside_down: Some(5),
+                        terminate_upside_down: Some(5),
+                        ..PostureAid::default()
+                    },
                     ..ok.clone()
                 },
                 "pick one",
             ),
             (
-                TrainConfig { upside_down_penalty: Some(f64::NAN), ..ok.clone() },
+                TrainConfig {
+                    posture: PostureAid {
+                        upside_down_penalty: Some(f64::NAN),
+                        ..PostureAid::default()
+                    },
+                    ..ok.clone()
+                },
                 "--upside-down-penalty NaN must be finite and positive",
             ),
             (
-                TrainConfig { upside_down_penalty: Some(-1.0), ..ok.clone() },
+                TrainConfig {
+                    posture: PostureAid {
+                        upside_down_penalty: Some(-1.0),
+                        ..PostureAid::default()
+                    },
+                    ..ok.clone()
+                },
                 "--upside-down-penalty -1 must be finite and positive",
             ),
             (
-                TrainConfig { upside_down_penalty: Some(5.0), task: "hopper".into(), ..ok.clone() },
+                TrainConfig {
+                    task: "hopper".into(),
+                    posture: PostureAid { upside_down_penalty: Some(5.0), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--upside-down-penalty 5: hopper has no posture measure",
             ),
             (
-                TrainConfig { upright_reward: Some(0.0), ..ok.clone() },
+                TrainConfig {
+                    posture: PostureAid { upright_reward: Some(0.0), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--upright-reward 0 must be finite and positive",
             ),
             (
-                TrainConfig { upright_reward: Some(1.0), task: "hopper".into(), ..ok.clone() },
+                TrainConfig {
+                    task: "hopper".into(),
+                    posture: PostureAid { upright_reward: Some(1.0), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--upright-reward 1: hopper has no posture measure",
             ),
             (
-                TrainConfig { upside_down_until: Some(100), ..ok.clone() },
+                TrainConfig {
+                    posture: PostureAid { upside_down_until: Some(100), ..PostureAid::default() },
+                    ..ok.clone()
+                },
                 "--upside-down-until 100: limits a posture option",
             ),
             (
                 TrainConfig {
-                    upside_down_until: Some(0),
-                    terminate_upside_down: Some(10),
+                    posture: PostureAid {
+                        upside_down_until: Some(0),
+                        terminate_upside_down: Some(10),
+                        ..PostureAid::default()
+                    },
                     ..ok.clone()
                 },
                 "--upside-down-until 0: no training episode would have the posture option",
@@ -1257,29 +1209,29 @@ mod tests {
     /// evaluations run the task as it is.
     #[test]
     fn upside_down_truncation_applies_to_collection_not_evaluation() {
-        let cfg = TrainConfig {
-            truncate_upside_down: Some(50),
-            ..TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true)
-        };
-        let t = Trainer::new(cfg.clone()).unwrap();
+        let base = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true);
+        let with = |posture| TrainConfig { posture, ..base.clone() };
+        let cut = PostureAid { truncate_upside_down: Some(50), ..PostureAid::default() };
+        let t = Trainer::new(with(cut)).unwrap();
         let cut = UpsideDownEnd { ticks: 50, terminate: false };
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(cut));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let cfg =
-            TrainConfig { truncate_upside_down: None, terminate_upside_down: Some(20), ..cfg };
-        let t = Trainer::new(cfg.clone()).unwrap();
+        let ends = PostureAid { terminate_upside_down: Some(20), ..PostureAid::default() };
+        let t = Trainer::new(with(ends)).unwrap();
         let end = UpsideDownEnd { ticks: 20, terminate: true };
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let cfg = TrainConfig { upside_down_penalty: Some(5.0), upright_reward: Some(1.0), ..cfg };
-        let t = Trainer::new(cfg.clone()).unwrap();
+        let priced =
+            PostureAid { upside_down_penalty: Some(5.0), upright_reward: Some(1.0), ..ends };
+        let t = Trainer::new(with(priced)).unwrap();
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upright_reward, Some(1.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upright_reward, None);
         // With a last step, the episodes that start before it have the options, later ones
         // none.
-        let mut t = Trainer::new(TrainConfig { upside_down_until: Some(200), ..cfg }).unwrap();
+        let mut t =
+            Trainer::new(with(PostureAid { upside_down_until: Some(200), ..priced })).unwrap();
         for (at, on) in [(0, true), (199, true), (200, false), (250, false)] {
             t.env_steps = at;
             let rc = t.run_config(true, true, 1, 0).unwrap();

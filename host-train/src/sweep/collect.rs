@@ -16,6 +16,7 @@
 use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
 use crate::error::{Result, TrainError};
+use crate::posture::PostureAid;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
 use firmware_sim::stats::{contrast, summarise, welch};
@@ -143,31 +144,9 @@ pub fn check_result(
     differ("seed", r.seed.to_string(), spec.seed.to_string());
     differ("learner", r.learner.name().into(), spec.learner.name().into());
     differ("qat_from", format!("{:?}", r.qat_from), format!("{:?}", spec.qat_from));
-    differ(
-        "truncate_upside_down",
-        format!("{:?}", r.truncate_upside_down),
-        format!("{:?}", spec.truncate_upside_down),
-    );
-    differ(
-        "terminate_upside_down",
-        format!("{:?}", r.terminate_upside_down),
-        format!("{:?}", spec.terminate_upside_down),
-    );
-    differ(
-        "upside_down_penalty",
-        format!("{:?}", r.upside_down_penalty),
-        format!("{:?}", spec.upside_down_penalty),
-    );
-    differ(
-        "upright_reward",
-        format!("{:?}", r.upright_reward),
-        format!("{:?}", spec.upright_reward),
-    );
-    differ(
-        "upside_down_until",
-        format!("{:?}", r.upside_down_until),
-        format!("{:?}", spec.upside_down_until),
-    );
+    for (what, got, want) in r.posture.differences(&spec.posture) {
+        differ(what, got, want);
+    }
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -513,14 +492,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(
-                    r.qat_from,
-                    r.truncate_upside_down,
-                    r.terminate_upside_down,
-                    r.upside_down_penalty,
-                    r.upright_reward,
-                    r.upside_down_until
-                )
+                variant_suffix(r.qat_from, &r.posture)
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -574,17 +546,7 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
-    format!(
-        "{method}@{train}{learner}{}",
-        variant_suffix(
-            row.qat_from,
-            row.truncate_upside_down,
-            row.terminate_upside_down,
-            row.upside_down_penalty,
-            row.upright_reward,
-            row.upside_down_until
-        )
-    )
+    format!("{method}@{train}{learner}{}", variant_suffix(row.qat_from, &row.posture))
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
@@ -596,37 +558,15 @@ fn method_label(row: &Row) -> String {
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(
-            row.qat_from,
-            row.truncate_upside_down,
-            row.terminate_upside_down,
-            row.upside_down_penalty,
-            row.upright_reward,
-            row.upside_down_until
-        )
+        variant_suffix(row.qat_from, &row.posture)
     )
 }
 
-/// `+qatN` for a run quantisation-aware from step N, `+flipcutT` (`+flipendT`) for one whose
-/// training episodes are truncated (terminated) after T ticks upside down, `+flippenP` for one
-/// whose replay takes P off each tick upside down, `+uprightR` for one whose replay adds R to
-/// each tick upright, `+untilN` when those apply to the training
-/// episodes that start before step N only; nothing for a plain run.
-fn variant_suffix(
-    qat_from: Option<u64>,
-    truncate: Option<u32>,
-    terminate: Option<u32>,
-    penalty: Option<f64>,
-    upright: Option<f64>,
-    until: Option<u64>,
-) -> String {
-    let qat = qat_from.map_or(String::new(), |q| format!("+qat{q}"));
-    let cut = truncate.map_or(String::new(), |t| format!("+flipcut{t}"));
-    let end = terminate.map_or(String::new(), |t| format!("+flipend{t}"));
-    let pen = penalty.map_or(String::new(), |p| format!("+flippen{p}"));
-    let upright = upright.map_or(String::new(), |r| format!("+upright{r}"));
-    let until = until.map_or(String::new(), |n| format!("+until{n}"));
-    qat + &cut + &end + &pen + &upright + &until
+/// `+qatN` for a run quantisation-aware from step N, then its posture aid
+/// ([`PostureAid::suffix`]: `+flipcut50`, `+flipend10+upright1+until30000`); nothing for a
+/// plain run.
+fn variant_suffix(qat_from: Option<u64>, posture: &PostureAid) -> String {
+    qat_from.map_or(String::new(), |q| format!("+qat{q}")) + &posture.suffix('+')
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -681,11 +621,7 @@ part = "hidden"
             learner: spec.learner,
             model: spec.model,
             qat_from: spec.qat_from,
-            truncate_upside_down: spec.truncate_upside_down,
-            terminate_upside_down: spec.terminate_upside_down,
-            upside_down_penalty: spec.upside_down_penalty,
-            upright_reward: spec.upright_reward,
-            upside_down_until: spec.upside_down_until,
+            posture: spec.posture,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

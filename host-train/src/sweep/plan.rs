@@ -65,6 +65,7 @@
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
 use crate::error::{Result, TrainError};
+use crate::posture::PostureAid;
 use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT, TrainConfig};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
@@ -194,20 +195,33 @@ pub struct CellSpec {
     /// [`TrainConfig::qat_from`]); below the plan's `steps`.
     pub qat_from: Option<u64>,
     /// Training episodes end once the torso has been upside down this many ticks in a row
-    /// (`train --truncate-upside-down`; [`TrainConfig::truncate_upside_down`]).
+    /// (`train --truncate-upside-down`; [`PostureAid::truncate_upside_down`]).
     pub truncate_upside_down: Option<u32>,
     /// Training episodes end as terminations once the torso has been upside down this many
-    /// ticks in a row (`train --terminate-upside-down`; [`TrainConfig::terminate_upside_down`]).
+    /// ticks in a row (`train --terminate-upside-down`; [`PostureAid::terminate_upside_down`]).
     pub terminate_upside_down: Option<u32>,
     /// Subtracted from the replay's reward of every training tick upside down
-    /// (`train --upside-down-penalty`; [`TrainConfig::upside_down_penalty`]).
+    /// (`train --upside-down-penalty`; [`PostureAid::upside_down_penalty`]).
     pub upside_down_penalty: Option<f64>,
     /// Added to the replay's reward of every training tick upright
-    /// (`train --upright-reward`; [`TrainConfig::upright_reward`]).
+    /// (`train --upright-reward`; [`PostureAid::upright_reward`]).
     pub upright_reward: Option<f64>,
     /// The posture options apply to the training episodes that start before this step
-    /// (`train --upside-down-until`; [`TrainConfig::upside_down_until`]).
+    /// (`train --upside-down-until`; [`PostureAid::upside_down_until`]).
     pub upside_down_until: Option<u64>,
+}
+
+impl CellSpec {
+    /// The cell's posture settings (the plan file writes them flat, as `train` takes them).
+    pub fn posture(&self) -> PostureAid {
+        PostureAid {
+            truncate_upside_down: self.truncate_upside_down,
+            terminate_upside_down: self.terminate_upside_down,
+            upside_down_penalty: self.upside_down_penalty,
+            upright_reward: self.upright_reward,
+            upside_down_until: self.upside_down_until,
+        }
+    }
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -275,16 +289,8 @@ pub struct RunSpec {
     pub model: ModelSize,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
-    /// Training episodes truncated after this many ticks upside down in a row.
-    pub truncate_upside_down: Option<u32>,
-    /// Training episodes terminated after this many ticks upside down in a row.
-    pub terminate_upside_down: Option<u32>,
-    /// Subtracted from the replay's reward of every training tick upside down.
-    pub upside_down_penalty: Option<f64>,
-    /// Added to the replay's reward of every training tick upright.
-    pub upright_reward: Option<f64>,
-    /// The posture options apply to the training episodes that start before this step.
-    pub upside_down_until: Option<u64>,
+    /// How its training episodes treat the torso upside down.
+    pub posture: PostureAid,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -299,11 +305,7 @@ impl RunSpec {
         cfg.max_delay = self.max_delay;
         cfg.model = self.model;
         cfg.qat_from = self.qat_from;
-        cfg.truncate_upside_down = self.truncate_upside_down;
-        cfg.terminate_upside_down = self.terminate_upside_down;
-        cfg.upside_down_penalty = self.upside_down_penalty;
-        cfg.upright_reward = self.upright_reward;
-        cfg.upside_down_until = self.upside_down_until;
+        cfg.posture = self.posture;
         cfg
     }
 }
@@ -323,16 +325,8 @@ pub struct Row {
     pub learner: LearnerPreset,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
-    /// Training episodes truncated after this many ticks upside down in a row.
-    pub truncate_upside_down: Option<u32>,
-    /// Training episodes terminated after this many ticks upside down in a row.
-    pub terminate_upside_down: Option<u32>,
-    /// Subtracted from the replay's reward of every training tick upside down.
-    pub upside_down_penalty: Option<f64>,
-    /// Added to the replay's reward of every training tick upright.
-    pub upright_reward: Option<f64>,
-    /// The posture options apply to the training episodes that start before this step.
-    pub upside_down_until: Option<u64>,
+    /// How its training episodes treat the torso upside down.
+    pub posture: PostureAid,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -494,10 +488,7 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 /// which is compared with the plain run's reference).
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
-        && row.truncate_upside_down.is_none()
-        && row.terminate_upside_down.is_none()
-        && row.upside_down_penalty.is_none()
-        && row.upright_reward.is_none()
+        && row.posture.is_none()
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -726,32 +717,14 @@ impl Grid {
                 // The posture options' own checks (one way to end an episode, a finite
                 // penalty, a last step that limits an option) are the trainer's, applied to
                 // every run below; the plan adds only what depends on its steps.
-                let base = match cell.truncate_upside_down {
-                    Some(t) => format!("{base}.flipcut{t}"),
-                    None => base,
-                };
-                let base = match cell.terminate_upside_down {
-                    Some(t) => format!("{base}.flipend{t}"),
-                    None => base,
-                };
-                let base = match cell.upside_down_penalty {
-                    Some(p) => format!("{base}.flippen{p}"),
-                    None => base,
-                };
-                let base = match cell.upright_reward {
-                    Some(r) => format!("{base}.upright{r}"),
-                    None => base,
-                };
-                let base = match cell.upside_down_until {
-                    Some(n) if n > plan.steps => {
-                        return Err(ctx(format!(
-                            "upside_down_until = {n} is past the plan's steps ({}): the option would apply throughout; leave upside_down_until out",
-                            plan.steps
-                        )));
-                    }
-                    Some(n) => format!("{base}.until{n}"),
-                    None => base,
-                };
+                let posture = cell.posture();
+                if let Some(n) = posture.upside_down_until.filter(|&n| n > plan.steps) {
+                    return Err(ctx(format!(
+                        "upside_down_until = {n} is past the plan's steps ({}): the option would apply throughout; leave upside_down_until out",
+                        plan.steps
+                    )));
+                }
+                let base = base + &posture.suffix('.');
                 let mut ids = Vec::new();
                 for &seed in &plan.seeds {
                     let id = format!("{base}.s{seed}");
@@ -766,11 +739,7 @@ impl Grid {
                             learner,
                             model,
                             qat_from: cell.qat_from,
-                            truncate_upside_down: cell.truncate_upside_down,
-                            terminate_upside_down: cell.terminate_upside_down,
-                            upside_down_penalty: cell.upside_down_penalty,
-                            upright_reward: cell.upright_reward,
-                            upside_down_until: cell.upside_down_until,
+                            posture,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -788,11 +757,7 @@ impl Grid {
                             && r.train == train
                             && r.learner == learner
                             && r.qat_from == cell.qat_from
-                            && r.truncate_upside_down == cell.truncate_upside_down
-                            && r.terminate_upside_down == cell.terminate_upside_down
-                            && r.upside_down_penalty == cell.upside_down_penalty
-                            && r.upright_reward == cell.upright_reward
-                            && r.upside_down_until == cell.upside_down_until
+                            && r.posture == posture
                             && r.eval == e
                     });
                     if dup {
@@ -809,11 +774,7 @@ impl Grid {
                         train: train.clone(),
                         learner,
                         qat_from: cell.qat_from,
-                        truncate_upside_down: cell.truncate_upside_down,
-                        terminate_upside_down: cell.terminate_upside_down,
-                        upside_down_penalty: cell.upside_down_penalty,
-                        upright_reward: cell.upright_reward,
-                        upside_down_until: cell.upside_down_until,
+                        posture,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -1107,12 +1068,12 @@ part = "hidden"
                 "half-cheetah.da.uniform-0-10.large.flipcut50.s3",
             ]
         );
-        assert_eq!(g.runs[0].train_config(30_000, false).truncate_upside_down, None);
-        assert_eq!(g.runs[2].train_config(30_000, false).truncate_upside_down, Some(50));
+        assert_eq!(g.runs[0].train_config(30_000, false).posture.truncate_upside_down, None);
+        assert_eq!(g.runs[2].train_config(30_000, false).posture.truncate_upside_down, Some(50));
         assert_eq!(g.rows.len(), 2);
         assert!(g.rows[0].is_reference && !g.rows[1].is_reference);
         assert_eq!(g.rows[1].reference, Some(0));
-        assert_eq!(g.rows[1].truncate_upside_down, Some(50));
+        assert_eq!(g.rows[1].posture.truncate_upside_down, Some(50));
         // The same cell twice is refused, as any duplicate cell.
         let twice = format!("{text}\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n");
         assert!(Grid::parse(&twice).unwrap_err().to_string().contains("listed twice"));
@@ -1121,7 +1082,10 @@ part = "hidden"
         let g = Grid::parse(&end).unwrap();
         assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend20.s2");
         let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!((cfg.truncate_upside_down, cfg.terminate_upside_down), (None, Some(20)));
+        assert_eq!(
+            (cfg.posture.truncate_upside_down, cfg.posture.terminate_upside_down),
+            (None, Some(20))
+        );
         assert_eq!(g.rows[2].reference, Some(0));
         let both = text.replace(
             "truncate_upside_down = 50",
@@ -1136,9 +1100,15 @@ part = "hidden"
         assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flippen2.5.s2");
         assert_eq!(g.runs[6].id, "half-cheetah.da.uniform-0-10.large.flipend10.flippen5.s2");
         let cfg = g.runs[6].train_config(30_000, false);
-        assert_eq!((cfg.terminate_upside_down, cfg.upside_down_penalty), (Some(10), Some(5.0)));
-        assert_eq!(g.runs[0].train_config(30_000, false).upside_down_penalty, None);
-        assert_eq!((g.rows[2].upside_down_penalty, g.rows[2].reference), (Some(2.5), Some(0)));
+        assert_eq!(
+            (cfg.posture.terminate_upside_down, cfg.posture.upside_down_penalty),
+            (Some(10), Some(5.0))
+        );
+        assert_eq!(g.runs[0].train_config(30_000, false).posture.upside_down_penalty, None);
+        assert_eq!(
+            (g.rows[2].posture.upside_down_penalty, g.rows[2].reference),
+            (Some(2.5), Some(0))
+        );
         for bad in ["0", "-1", "nan", "inf"] {
             let text =
                 pen.replace("upside_down_penalty = 2.5", &format!("upside_down_penalty = {bad}"));
@@ -1152,9 +1122,15 @@ part = "hidden"
         let g = Grid::parse(&until).unwrap();
         assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend10.until20000.s2");
         let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!((cfg.terminate_upside_down, cfg.upside_down_until), (Some(10), Some(20_000)));
-        assert_eq!(g.runs[2].train_config(30_000, false).upside_down_until, None);
-        assert_eq!((g.rows[2].upside_down_until, g.rows[2].reference), (Some(20_000), Some(0)));
+        assert_eq!(
+            (cfg.posture.terminate_upside_down, cfg.posture.upside_down_until),
+            (Some(10), Some(20_000))
+        );
+        assert_eq!(g.runs[2].train_config(30_000, false).posture.upside_down_until, None);
+        assert_eq!(
+            (g.rows[2].posture.upside_down_until, g.rows[2].reference),
+            (Some(20_000), Some(0))
+        );
         for (cell, want) in [
             ("upside_down_until = 100", "limits a posture option"),
             ("terminate_upside_down = 10\nupside_down_until = 0", "no training episode would"),
@@ -1181,9 +1157,12 @@ part = "hidden"
             "half-cheetah.da.uniform-0-10.large.flipend10.upright1.until20000.s2"
         );
         let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!((cfg.terminate_upside_down, cfg.upright_reward), (Some(10), Some(1.0)));
-        assert_eq!(g.runs[2].train_config(30_000, false).upright_reward, None);
-        assert_eq!((g.rows[2].upright_reward, g.rows[2].reference), (Some(1.0), Some(0)));
+        assert_eq!(
+            (cfg.posture.terminate_upside_down, cfg.posture.upright_reward),
+            (Some(10), Some(1.0))
+        );
+        assert_eq!(g.runs[2].train_config(30_000, false).posture.upright_reward, None);
+        assert_eq!((g.rows[2].posture.upright_reward, g.rows[2].reference), (Some(1.0), Some(0)));
         let bad = upright.replace("upright_reward = 1", "upright_reward = -1");
         let e = Grid::parse(&bad).unwrap_err().to_string();
         assert!(e.contains("--upright-reward -1 must be finite and positive"), "{e}");

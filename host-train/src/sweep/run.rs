@@ -8,6 +8,7 @@
 
 use super::plan::{EvalSpec, Grid, RunSpec};
 use crate::error::{Result, TrainError};
+use crate::posture::PostureAid;
 use crate::train::{Trainer, train_to_end};
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
@@ -78,24 +79,10 @@ pub struct RunResult {
     /// Quantisation-aware from this environment step on (`None`: f32 throughout).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qat_from: Option<u64>,
-    /// Training episodes truncated after this many ticks upside down in a row (`None`: never).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub truncate_upside_down: Option<u32>,
-    /// Training episodes terminated after this many ticks upside down in a row (`None`: never).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub terminate_upside_down: Option<u32>,
-    /// Subtracted from the replay's reward of every training tick upside down (`None`: the
-    /// task's rewards).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub upside_down_penalty: Option<f64>,
-    /// Added to the replay's reward of every training tick upright (`None`: the task's
-    /// rewards).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub upright_reward: Option<f64>,
-    /// The posture options applied to the training episodes that started before this step
-    /// (`None`: throughout).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub upside_down_until: Option<u64>,
+    /// How its training episodes treated the torso upside down (flat: the five keys, each
+    /// written only when set).
+    #[serde(flatten)]
+    pub posture: PostureAid,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -323,10 +310,10 @@ fn train(
         // Likewise a run with the posture options throughout, copied in while every training
         // episode it collected started before the cell's last step for them, is that cell's
         // run so far (plans/large-seeds-early-flipend10.toml continues the 30k screens).
-        if t.cfg.upside_down_until.is_none()
-            && spec.upside_down_until.is_some_and(|n| t.last_episode_start() < n)
+        if t.cfg.posture.upside_down_until.is_none()
+            && spec.posture.upside_down_until.is_some_and(|n| t.last_episode_start() < n)
         {
-            t.cfg.upside_down_until = spec.upside_down_until;
+            t.cfg.posture.upside_down_until = spec.posture.upside_down_until;
         }
         let c = &t.cfg;
         if c.task != spec.task
@@ -337,15 +324,11 @@ fn train(
             || c.preset != spec.learner
             || c.model != spec.model
             || c.qat_from != spec.qat_from
-            || c.truncate_upside_down != spec.truncate_upside_down
-            || c.terminate_upside_down != spec.terminate_upside_down
-            || c.upside_down_penalty != spec.upside_down_penalty
-            || c.upright_reward != spec.upright_reward
-            || c.upside_down_until != spec.upside_down_until
+            || c.posture != spec.posture
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}{}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -355,17 +338,7 @@ fn train(
                 c.preset.name(),
                 c.model.name(),
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
-                c.truncate_upside_down
-                    .map_or(String::new(), |t| format!(" truncated after {t} ticks upside down")),
-                c.terminate_upside_down
-                    .map_or(String::new(), |t| format!(" terminated after {t} ticks upside down")),
-                c.upside_down_penalty
-                    .map_or(String::new(), |p| format!(" penalised {p} per tick upside down")),
-                c.upright_reward
-                    .map_or(String::new(), |r| format!(" rewarded {r} per tick upright")),
-                c.upside_down_until.map_or(String::new(), |n| format!(
-                    " (for the training episodes that start before step {n})"
-                )),
+                c.posture.describe(),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -404,11 +377,7 @@ fn train(
         learner: t.cfg.preset,
         model: t.cfg.model,
         qat_from: t.cfg.qat_from,
-        truncate_upside_down: t.cfg.truncate_upside_down,
-        terminate_upside_down: t.cfg.terminate_upside_down,
-        upside_down_penalty: t.cfg.upside_down_penalty,
-        upright_reward: t.cfg.upright_reward,
-        upside_down_until: t.cfg.upside_down_until,
+        posture: t.cfg.posture,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: before + started.elapsed().as_secs_f64(),

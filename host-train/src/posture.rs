@@ -1,0 +1,269 @@
+//! The posture aids: how a run's *training* episodes treat the torso turned upside down, on
+//! tasks with a posture measure (HalfCheetah, whose runs can settle on the back-running
+//! optimum of gymnasium's reward in their first policy-driven episodes; docs/results.md).
+//!
+//! One value of [`PostureAid`] goes with a run from the plan to its trainer, checkpoint and
+//! `result.json`, so the five settings are named, checked, compared and printed in one place.
+//! Every aid acts on the collected data only: evaluations and the training returns reported
+//! are the task's.
+
+use crate::error::{Result, TrainError};
+use firmware_sim::closed_loop::UpsideDownEnd;
+use firmware_sim::plant::Task;
+use serde::{Deserialize, Serialize};
+
+/// How training episodes treat the torso upside down; the default is the task as it is.
+///
+/// Serialised flat (the five keys beside a run's other settings, absent when unset), so the
+/// checkpoints and `result.json` files written before this type existed read the same.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PostureAid {
+    /// End a training episode, truncated (as at the time limit: the reward, the continuation
+    /// targets and the evaluations are the task's), once the torso has been upside down this
+    /// many ticks in a row (`firmware_sim::closed_loop::RunConfig::end_upside_down`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truncate_upside_down: Option<u32>,
+    /// End a training episode as a termination (no return after it, as gymnasium's Hopper
+    /// ends when unhealthy; the replay's continuation target 0 there) once the torso has
+    /// been upside down this many ticks in a row. Unlike the truncation this changes what
+    /// training maximises (the return until the torso stays upside down).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminate_upside_down: Option<u32>,
+    /// Subtracted from the replay's reward of every training tick that ends with the torso
+    /// upside down (`firmware_sim::closed_loop::RunConfig::upside_down_penalty`), so that the
+    /// reward model, and through it the imagination, prices every tick on the back (a
+    /// termination reaches the imagination only through the continuation head, from one
+    /// target per episode). Combines with the truncation or termination.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upside_down_penalty: Option<f64>,
+    /// Added to the replay's reward of every training tick that ends with the torso upright
+    /// (`firmware_sim::closed_loop::RunConfig::upright_reward`), as gymnasium's Hopper pays
+    /// `healthy_reward` beside its termination. With a termination upside down and the first
+    /// policies' negative rewards, an episode that ends is worth more than one that goes on,
+    /// and runs learned to turn over to end them (docs/results.md); a reward for each tick
+    /// upright makes the termination cost the rest of the episode instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upright_reward: Option<f64>,
+    /// The aids above apply only to the training episodes that start before this
+    /// environment step; later episodes are the task's (a start-up aid: it can keep a run off
+    /// the back-running optimum of its first policies without pricing the posture for the
+    /// rest of the run). A run stopped at or before the step is the same run as one without
+    /// it. `None`: throughout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upside_down_until: Option<u64>,
+}
+
+impl PostureAid {
+    /// No aid: the task as it is.
+    pub fn is_none(&self) -> bool {
+        *self == PostureAid::default()
+    }
+
+    /// How a training episode ends upside down, if it does.
+    pub fn end(&self) -> Option<UpsideDownEnd> {
+        let end = |ticks: u32, terminate| UpsideDownEnd { ticks: ticks as usize, terminate };
+        self.truncate_upside_down
+            .map(|t| end(t, false))
+            .or(self.terminate_upside_down.map(|t| end(t, true)))
+    }
+
+    /// The aid for a training episode that starts at environment step `step`: all of it
+    /// before [`PostureAid::upside_down_until`], none from then on.
+    pub fn for_episode_at(&self, step: u64) -> PostureAid {
+        if self.upside_down_until.is_none_or(|n| step < n) { *self } else { PostureAid::default() }
+    }
+
+    /// Refuses settings that could not act on `task` or contradict each other, one line
+    /// naming the `train` flag as given.
+    pub fn check(&self, task: &str) -> Result<()> {
+        fn bad<T>(message: String) -> Result<T> {
+            Err(TrainError::BadSetting(message))
+        }
+        if self.truncate_upside_down.is_some() && self.terminate_upside_down.is_some() {
+            return bad("--truncate-upside-down and --terminate-upside-down: a training episode ends one way; pick one".into());
+        }
+        // Every aid acts on HalfCheetah's posture measure; `option` is the flag as given.
+        let posture_task = |option: String| {
+            let task = Task::parse(task).map_err(|e| TrainError::BadSetting(e.to_string()))?;
+            match task.pitch_qpos() {
+                Some(_) => Ok(task),
+                None => bad(format!(
+                    "{option}: {} has no posture measure (HalfCheetah has)",
+                    task.name()
+                )),
+            }
+        };
+        for (name, ticks) in [
+            ("truncate-upside-down", self.truncate_upside_down),
+            ("terminate-upside-down", self.terminate_upside_down),
+        ] {
+            let Some(ticks) = ticks else { continue };
+            let task = posture_task(format!("--{name} {ticks}"))?;
+            let most = task.max_steps() as u64;
+            if !(1..=most).contains(&(ticks as u64)) {
+                return bad(format!("--{name} {ticks} is out of range: it takes 1 to {most}"));
+            }
+        }
+        for (name, reward) in [
+            ("--upside-down-penalty", self.upside_down_penalty),
+            ("--upright-reward", self.upright_reward),
+        ] {
+            let Some(r) = reward else { continue };
+            if !(r.is_finite() && r > 0.0) {
+                return bad(format!("{name} {r} must be finite and positive"));
+            }
+            posture_task(format!("{name} {r}"))?;
+        }
+        if let Some(n) = self.upside_down_until {
+            if (PostureAid { upside_down_until: None, ..*self }).is_none() {
+                return bad(format!(
+                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty or --upright-reward); none is set"
+                ));
+            }
+            // Past the run's steps it is the option throughout (a `--quick` smoke run of a
+            // plan caps the steps); 0 would be no option at all.
+            if n == 0 {
+                return bad("--upside-down-until 0: no training episode would have the posture option; leave the posture option out".into());
+            }
+        }
+        Ok(())
+    }
+
+    /// The aid's part of a run id or a table label, each setting behind `sep`: `.flipcut50`,
+    /// `+flipend10+upright1+until30000`; nothing for no aid.
+    pub fn suffix(&self, sep: char) -> String {
+        let mut s = String::new();
+        let mut add = |name: &str, v: Option<String>| {
+            if let Some(v) = v {
+                s.push(sep);
+                s.push_str(name);
+                s.push_str(&v);
+            }
+        };
+        add("flipcut", self.truncate_upside_down.map(|t| t.to_string()));
+        add("flipend", self.terminate_upside_down.map(|t| t.to_string()));
+        add("flippen", self.upside_down_penalty.map(|p| p.to_string()));
+        add("upright", self.upright_reward.map(|r| r.to_string()));
+        add("until", self.upside_down_until.map(|n| n.to_string()));
+        s
+    }
+
+    /// The aid in words, each setting behind a space (`" terminated after 10 ticks upside
+    /// down (for the training episodes that start before step 30000)"`); nothing for none.
+    pub fn describe(&self) -> String {
+        let mut s = String::new();
+        if let Some(t) = self.truncate_upside_down {
+            s += &format!(" truncated after {t} ticks upside down");
+        }
+        if let Some(t) = self.terminate_upside_down {
+            s += &format!(" terminated after {t} ticks upside down");
+        }
+        if let Some(p) = self.upside_down_penalty {
+            s += &format!(" penalised {p} per tick upside down");
+        }
+        if let Some(r) = self.upright_reward {
+            s += &format!(" rewarded {r} per tick upright");
+        }
+        if let Some(n) = self.upside_down_until {
+            s += &format!(" (for the training episodes that start before step {n})");
+        }
+        s
+    }
+
+    /// The settings in which `self` differs from `want`, by their plan-file names:
+    /// `(name, self's, want's)` in `Debug` form.
+    pub fn differences(&self, want: &PostureAid) -> Vec<(&'static str, String, String)> {
+        let pair =
+            |a: &dyn std::fmt::Debug, b: &dyn std::fmt::Debug| (format!("{a:?}"), format!("{b:?}"));
+        [
+            ("truncate_upside_down", pair(&self.truncate_upside_down, &want.truncate_upside_down)),
+            (
+                "terminate_upside_down",
+                pair(&self.terminate_upside_down, &want.terminate_upside_down),
+            ),
+            ("upside_down_penalty", pair(&self.upside_down_penalty, &want.upside_down_penalty)),
+            ("upright_reward", pair(&self.upright_reward, &want.upright_reward)),
+            ("upside_down_until", pair(&self.upside_down_until, &want.upside_down_until)),
+        ]
+        .into_iter()
+        .filter(|(_, (a, b))| a != b)
+        .map(|(name, (a, b))| (name, a, b))
+        .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flipend10_until() -> PostureAid {
+        PostureAid {
+            terminate_upside_down: Some(10),
+            upright_reward: Some(1.0),
+            upside_down_until: Some(30_000),
+            ..PostureAid::default()
+        }
+    }
+
+    #[test]
+    fn names_and_words_list_each_setting_in_one_order() {
+        assert_eq!(PostureAid::default().suffix('.'), "");
+        assert_eq!(PostureAid::default().describe(), "");
+        let a = flipend10_until();
+        assert_eq!(a.suffix('.'), ".flipend10.upright1.until30000");
+        assert_eq!(a.suffix('+'), "+flipend10+upright1+until30000");
+        let cut = PostureAid {
+            truncate_upside_down: Some(50),
+            upside_down_penalty: Some(2.5),
+            ..PostureAid::default()
+        };
+        assert_eq!(cut.suffix('.'), ".flipcut50.flippen2.5");
+        assert_eq!(
+            a.describe(),
+            " terminated after 10 ticks upside down rewarded 1 per tick upright (for the training episodes that start before step 30000)"
+        );
+    }
+
+    #[test]
+    fn the_last_step_turns_the_aid_off_for_later_episodes() {
+        let a = flipend10_until();
+        assert_eq!(a.for_episode_at(29_999), a);
+        assert!(a.for_episode_at(30_000).is_none());
+        let always = PostureAid { upside_down_until: None, ..a };
+        assert_eq!(always.for_episode_at(u64::MAX), always);
+        assert_eq!(a.end(), Some(UpsideDownEnd { ticks: 10, terminate: true }));
+        assert_eq!(PostureAid::default().end(), None);
+    }
+
+    #[test]
+    fn differences_name_only_the_settings_that_differ() {
+        let a = flipend10_until();
+        let b = PostureAid { upright_reward: None, ..a };
+        assert_eq!(a.differences(&a), vec![]);
+        assert_eq!(a.differences(&b), vec![("upright_reward", "Some(1.0)".into(), "None".into())]);
+    }
+
+    /// Flat and absent when unset: a `result.json` or checkpoint written before the type
+    /// existed (every key at the top level, `null` or missing) reads the same.
+    #[test]
+    fn serialises_flat_and_reads_the_older_files() {
+        #[derive(Serialize, Deserialize, PartialEq, Debug)]
+        struct Outer {
+            seed: u64,
+            #[serde(flatten)]
+            posture: PostureAid,
+        }
+        let o = Outer { seed: 3, posture: flipend10_until() };
+        let text = serde_json::to_string(&o).unwrap();
+        assert_eq!(
+            text,
+            r#"{"seed":3,"terminate_upside_down":10,"upright_reward":1.0,"upside_down_until":30000}"#
+        );
+        assert_eq!(serde_json::from_str::<Outer>(&text).unwrap(), o);
+        let older = r#"{"seed":3,"truncate_upside_down":null,"terminate_upside_down":10,"upside_down_penalty":null,"upright_reward":1.0,"upside_down_until":30000}"#;
+        assert_eq!(serde_json::from_str::<Outer>(older).unwrap(), o);
+        let none = Outer { seed: 3, posture: PostureAid::default() };
+        assert_eq!(serde_json::to_string(&none).unwrap(), r#"{"seed":3}"#);
+        assert_eq!(serde_json::from_str::<Outer>(r#"{"seed":3}"#).unwrap(), none);
+    }
+}
