@@ -89,6 +89,7 @@ impl Trainer {
             "updates": self.updates,
             "episodes": self.episodes,
             "next_eval": self.next_eval,
+            "train_seconds": self.train_seconds,
             "metrics": self.metrics,
         });
         std::fs::write(
@@ -192,6 +193,7 @@ impl Trainer {
         t.updates = state["updates"].as_u64().unwrap_or(0);
         t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
         t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
+        t.train_seconds = state["train_seconds"].as_f64();
         t.metrics =
             serde_json::from_value(state["metrics"].clone()).map_err(TrainError::bad_run)?;
         t.replay = serde_json::from_str(&firmware_sim::inputs::read_state_to_string(

@@ -614,6 +614,11 @@ pub struct Trainer {
     /// Metrics so far.
     pub metrics: Vec<Metrics>,
     pub(crate) next_eval: u64,
+    /// Wall-clock seconds of training that this state holds ([`train_to_end`] adds each
+    /// episode's): a resumed run continues from its checkpoint's figure, so the work redone
+    /// after a kill counts once. `None`: loaded from a checkpoint written before the figure
+    /// was saved with it.
+    pub train_seconds: Option<f64>,
 }
 
 /// The reference model's dimensions (filter-core's [`filter_core::RefModel`]) with the
@@ -693,6 +698,7 @@ impl Trainer {
         Ok(Trainer {
             rng: SimRng::new(cfg.seed, 0x7A1),
             next_eval: cfg.eval_every,
+            train_seconds: Some(0.0),
             cfg,
             model,
             wm_opt,
@@ -1054,9 +1060,11 @@ pub fn train_to_end(
 ) -> Result<Finished> {
     bar.set_position(t.env_steps);
     let rate = Rate::new(t);
+    let (started, before) = (Instant::now(), t.train_seconds);
     let mut last_eval = None;
     while t.env_steps < t.cfg.steps {
         let m = t.episode()?;
+        t.train_seconds = before.map(|b| b + started.elapsed().as_secs_f64());
         if m.eval_return.is_some() {
             last_eval = m.eval_return;
             write_evaluated_blob(t, dir, commit)?;

@@ -527,6 +527,61 @@ fn a_posture_cell_with_a_last_step_continues_a_copied_run() {
     assert!(err.contains("holds a different run"), "{err}");
 }
 
+/// A run's training seconds are those its checkpoint holds: work a kill lost after the last
+/// checkpoint (the folder's `train-seconds`, written every episode) is redone on resume and
+/// counted once. A checkpoint written before it kept the figure continues from the folder's.
+#[test]
+fn a_resumed_run_counts_the_training_its_checkpoint_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plan = |steps: u64| {
+        format!(
+            "name = \"s\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmethods = [\"memoryless\"]\n"
+        )
+    };
+    std::fs::write(d.join("short.toml"), plan(100)).unwrap();
+    std::fs::write(d.join("long.toml"), plan(300)).unwrap();
+    let id = "half-cheetah.memoryless.uniform-0-10.s0";
+    let seconds = |sweep: &str| -> f64 {
+        let v: serde_json::Value =
+            serde_json::from_str(&read(&d.join(sweep).join("runs").join(id).join("result.json")))
+                .unwrap();
+        v["train_seconds"].as_f64().unwrap()
+    };
+    // A lost stretch far longer than any quick run: the folder says 100,000 s, the checkpoint
+    // less than the short run's whole wall clock.
+    let lost = 100_000.0;
+    for (sweep, keeps_its_figure) in [("a", true), ("b", false)] {
+        let started = Instant::now();
+        ok(ht(&["sweep", "short.toml", "--out", sweep, "--quick", "--run", id], d));
+        let short_wall = started.elapsed().as_secs_f64();
+        let run = d.join(sweep).join("runs").join(id);
+        let state_path = run.join(read(&run.join("latest")).trim()).join("state.json");
+        let mut state: serde_json::Value = serde_json::from_str(&read(&state_path)).unwrap();
+        let at_checkpoint = state["train_seconds"].as_f64().expect("the checkpoint's seconds");
+        assert!(at_checkpoint > 0.0 && at_checkpoint <= short_wall, "{at_checkpoint}");
+        assert!((seconds(sweep) - at_checkpoint).abs() < 1.0, "{}", seconds(sweep));
+        if !keeps_its_figure {
+            state.as_object_mut().unwrap().remove("train_seconds");
+            std::fs::write(&state_path, state.to_string()).unwrap();
+        }
+        std::fs::write(run.join("train-seconds"), format!("{lost:.1}\n")).unwrap();
+        let started = Instant::now();
+        ok(ht(&["sweep", "long.toml", "--out", sweep, "--quick", "--run", id], d));
+        let long_wall = started.elapsed().as_secs_f64();
+        let total = seconds(sweep);
+        if keeps_its_figure {
+            assert!(
+                total > at_checkpoint && total <= at_checkpoint + long_wall,
+                "{total} s: the checkpoint's {at_checkpoint} s plus at most {long_wall} s"
+            );
+        } else {
+            assert!(total > lost && total <= lost + long_wall, "{total} s");
+        }
+        assert_eq!(read(&run.join("train-seconds")).trim(), format!("{total:.1}"));
+    }
+}
+
 #[test]
 fn every_committed_plan_loads_and_names_its_runs() {
     // The plans in plans/ are what results/ were made with: each must still parse and expand

@@ -14,7 +14,6 @@ use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 /// A finished evaluation of a run's final blob.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -87,7 +86,8 @@ pub struct RunResult {
     pub quick: bool,
     /// The commit of the binary that finished the training.
     pub commit: String,
-    /// Wall-clock seconds of the training stretches that ended in this result.
+    /// Wall-clock seconds of the training stretches that ended in this result (the work a
+    /// kill lost after a checkpoint, redone on resume, counts once).
     pub train_seconds: f64,
     /// Evaluations done so far.
     pub evals: Vec<EvalResult>,
@@ -351,14 +351,16 @@ fn train(
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let started = Instant::now();
-    let before = previous_seconds(dir);
+    // A checkpoint written before it kept its own figure continues from the folder's, which
+    // also counts the work redone since that checkpoint.
+    if t.train_seconds.is_none() {
+        t.train_seconds = Some(recorded_train_seconds(dir).unwrap_or(0.0));
+    }
     let progress_file = dir.join("progress");
     let mut on_episode = |t: &Trainer| {
         write_atomic(&progress_file, format!("{}\n", t.env_steps).as_bytes())
             .map_err(TrainError::io)?;
-        // Training time so far, so that a resumed run reports the whole.
-        let secs = before + started.elapsed().as_secs_f64();
+        let secs = t.train_seconds.unwrap_or(0.0);
         write_atomic(&dir.join("train-seconds"), format!("{secs:.1}\n").as_bytes())
             .map_err(TrainError::io)
     };
@@ -380,16 +382,11 @@ fn train(
         posture: t.cfg.posture,
         quick: opts.quick,
         commit: commit.into(),
-        train_seconds: before + started.elapsed().as_secs_f64(),
+        train_seconds: t.train_seconds.unwrap_or(0.0),
         evals: Vec::new(),
     };
     result.write(dir)?;
     Ok(result)
-}
-
-/// Training seconds recorded by earlier stretches of this run.
-fn previous_seconds(dir: &Path) -> f64 {
-    recorded_train_seconds(dir).unwrap_or(0.0)
 }
 
 /// The training seconds a run folder records so far (its `train-seconds` file, written
