@@ -79,6 +79,15 @@ pub struct RunConfig {
     /// cost the rest of the episode's rewards, where with negative rewards alone ending
     /// early would be worth more than going on. `None` (the default): the task's rewards.
     pub upright_reward: Option<f64>,
+    /// Subtracted from the recorded reward of each tick on which the torso turns upside down
+    /// (upright at the tick before, or at the start), and added back on each tick on which it
+    /// turns upright again (the return stays the task's). This is a shaping by the potential
+    /// `-cost` upside down and 0 upright: an episode's recorded rewards sum to the task's
+    /// return less `cost` if it ends upside down, and no tick is priced for the posture it
+    /// keeps, so neither running upright nor running on the back gains or loses per tick;
+    /// only the turning over is priced, and the turning back paid. `None` (the default): the
+    /// task's rewards.
+    pub turn_over_cost: Option<f64>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -110,6 +119,7 @@ impl RunConfig {
             end_upside_down: None,
             upside_down_penalty: None,
             upright_reward: None,
+            turn_over_cost: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
@@ -336,17 +346,24 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let step = self.plant.step(&cmd)?;
         let posture = self.plant.upside_down();
         let upside_down = posture == Some(true);
+        let was_upside_down = ep.upside_down_streak > 0;
         if upside_down {
             ep.upside_down_ticks += 1;
             ep.upside_down_streak += 1;
         } else {
             ep.upside_down_streak = 0;
         }
-        let shaping = match posture {
+        let per_tick = match posture {
             Some(true) => -cfg.upside_down_penalty.unwrap_or(0.0),
             Some(false) => cfg.upright_reward.unwrap_or(0.0),
             None => 0.0,
         };
+        let turn = match (was_upside_down, posture) {
+            (false, Some(true)) => -cfg.turn_over_cost.unwrap_or(0.0),
+            (true, Some(false)) => cfg.turn_over_cost.unwrap_or(0.0),
+            _ => 0.0,
+        };
+        let shaping = per_tick + turn;
         ep.rec.actions.push(action.as_slice().to_vec());
         ep.rec.rewards.push(step.reward + shaping);
         self.ctl.advance(action.as_slice());

@@ -325,6 +325,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         end_upside_down: None,
         upside_down_penalty: None,
         upright_reward: None,
+        turn_over_cost: None,
         step_budget,
         surprise: true,
         log_bus: a.log_candump.is_some(),

@@ -216,3 +216,42 @@ fn the_posture_rewards_shape_only_the_recorded_rewards_of_their_ticks() {
         assert_eq!(penalised_ticks > 50, on_its_back, "seed {seed}: {penalised_ticks} ticks");
     }
 }
+
+/// `turn_over_cost` prices the turning over, not the posture kept: each recorded reward
+/// differs from the task's by `-cost` on a tick whose observation turns upside down after an
+/// upright one (or the start), by `+cost` on one that turns upright again, by nothing
+/// elsewhere, so an episode's shaping sums to `-cost` if it ends upside down and to 0 if it
+/// ends upright; the actions, observations and return are the task's. The published seed-2
+/// policy turns over within 20-50 ticks; seed 1's runs upright and is not priced at all.
+#[test]
+fn the_turn_over_cost_prices_only_the_ticks_that_change_the_posture() {
+    use firmware_sim::closed_loop::run_recorded;
+    const COST: f64 = 20.0;
+    for (seed, on_its_back) in [(1, false), (2, true)] {
+        let blob = published_large_seed(seed);
+        let base = posture_episode();
+        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
+        let cfg = RunConfig { turn_over_cost: Some(COST), ..base.clone() };
+        let (summary, _, recorded) = run_recorded(&blob, &cfg).unwrap();
+        let (plain, rec) = (&whole_rec[0], &recorded[0]);
+        assert_eq!(summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}: the return");
+        assert_eq!((&rec.actions, &rec.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let (mut was, mut turns, mut sum) = (false, 0, 0.0);
+        for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
+            let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
+            let expected = match (was, upside_down) {
+                (false, true) => want - COST,
+                (true, false) => want + COST,
+                _ => *want,
+            };
+            assert_eq!(*got, expected, "seed {seed} tick {t}");
+            turns += (was != upside_down) as usize;
+            sum += got - want;
+            was = upside_down;
+        }
+        let ends_upside_down = was;
+        assert!((sum + if ends_upside_down { COST } else { 0.0 }).abs() < 1e-9, "{sum}");
+        assert_eq!(turns > 0, on_its_back, "seed {seed}: {turns} turns");
+        assert_eq!(ends_upside_down, on_its_back, "seed {seed}");
+    }
+}

@@ -498,6 +498,13 @@ struct Overrides {
     /// task's rewards.
     #[arg(long = "upright-reward", value_name = "REWARD", conflicts_with = "resume")]
     upright_reward: Option<f64>,
+    /// Subtract this from the replay's reward of each training tick on which HalfCheetah's
+    /// torso turns upside down, and add it back on each on which it turns upright again: a
+    /// shaping by a potential of the posture, so running upright and running on the back are
+    /// each the task's per tick, and only turning over is priced. The evaluations and the
+    /// reported returns are the task's. Default: the task's rewards.
+    #[arg(long = "turn-over-cost", value_name = "REWARD", conflicts_with = "resume")]
+    turn_over_cost: Option<f64>,
     /// Apply the posture options above only to the training episodes that start before this
     /// environment step (a start-up aid against the back-running optimum of the first
     /// policies); later episodes are the task's. Default: throughout.
@@ -579,6 +586,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 terminate_upside_down: o.terminate_upside_down,
                 upside_down_penalty: o.upside_down_penalty,
                 upright_reward: o.upright_reward,
+                turn_over_cost: o.turn_over_cost,
                 upside_down_until: o.upside_down_until,
             };
             cfg.check()?;

@@ -44,6 +44,15 @@ pub struct PostureAid {
     /// upright makes the termination cost the rest of the episode instead.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub upright_reward: Option<f64>,
+    /// Subtracted from the replay's reward of each training tick on which the torso turns
+    /// upside down, added back on each on which it turns upright again
+    /// (`firmware_sim::closed_loop::RunConfig::turn_over_cost`): a shaping by a potential of
+    /// the posture, so no tick is priced for the posture it keeps. The other aids price the
+    /// back per tick, or end the episode there, and so change what every run learns; this one
+    /// costs a run that stays upright nothing, and a run that turns over pays once, within
+    /// the imagination's horizon, and is paid back for turning upright again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_over_cost: Option<f64>,
     /// The aids above apply only to the training episodes that start before this
     /// environment step; later episodes are the task's (a start-up aid: it can keep a run off
     /// the back-running optimum of its first policies without pricing the posture for the
@@ -107,6 +116,7 @@ impl PostureAid {
         for (name, reward) in [
             ("--upside-down-penalty", self.upside_down_penalty),
             ("--upright-reward", self.upright_reward),
+            ("--turn-over-cost", self.turn_over_cost),
         ] {
             let Some(r) = reward else { continue };
             if !(r.is_finite() && r > 0.0) {
@@ -117,7 +127,7 @@ impl PostureAid {
         if let Some(n) = self.upside_down_until {
             if (PostureAid { upside_down_until: None, ..*self }).is_none() {
                 return bad(format!(
-                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty or --upright-reward); none is set"
+                    "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty, --upright-reward or --turn-over-cost); none is set"
                 ));
             }
             // Past the run's steps it is the option throughout (a `--quick` smoke run of a
@@ -144,6 +154,7 @@ impl PostureAid {
         add("flipend", self.terminate_upside_down.map(|t| t.to_string()));
         add("flippen", self.upside_down_penalty.map(|p| p.to_string()));
         add("upright", self.upright_reward.map(|r| r.to_string()));
+        add("turnover", self.turn_over_cost.map(|c| c.to_string()));
         add("until", self.upside_down_until.map(|n| n.to_string()));
         s
     }
@@ -164,6 +175,9 @@ impl PostureAid {
         if let Some(r) = self.upright_reward {
             s += &format!(" rewarded {r} per tick upright");
         }
+        if let Some(c) = self.turn_over_cost {
+            s += &format!(" charged {c} per turn upside down");
+        }
         if let Some(n) = self.upside_down_until {
             s += &format!(" (for the training episodes that start before step {n})");
         }
@@ -183,6 +197,7 @@ impl PostureAid {
             ),
             ("upside_down_penalty", pair(&self.upside_down_penalty, &want.upside_down_penalty)),
             ("upright_reward", pair(&self.upright_reward, &want.upright_reward)),
+            ("turn_over_cost", pair(&self.turn_over_cost, &want.turn_over_cost)),
             ("upside_down_until", pair(&self.upside_down_until, &want.upside_down_until)),
         ]
         .into_iter()
@@ -218,6 +233,9 @@ mod tests {
             ..PostureAid::default()
         };
         assert_eq!(cut.suffix('.'), ".flipcut50.flippen2.5");
+        let turn = PostureAid { turn_over_cost: Some(20.0), ..PostureAid::default() };
+        assert_eq!(turn.suffix('+'), "+turnover20");
+        assert_eq!(turn.describe(), " charged 20 per turn upside down");
         assert_eq!(
             a.describe(),
             " terminated after 10 ticks upside down rewarded 1 per tick upright (for the training episodes that start before step 30000)"

@@ -794,6 +794,7 @@ impl Trainer {
             end_upside_down: posture.end(),
             upside_down_penalty: posture.upside_down_penalty,
             upright_reward: posture.upright_reward,
+            turn_over_cost: posture.turn_over_cost,
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
@@ -1190,6 +1191,16 @@ mod tests {
             ),
             (
                 TrainConfig {
+                    posture: PostureAid {
+                        turn_over_cost: Some(f64::INFINITY),
+                        ..PostureAid::default()
+                    },
+                    ..ok.clone()
+                },
+                "--turn-over-cost inf must be finite and positive",
+            ),
+            (
+                TrainConfig {
                     posture: PostureAid { upside_down_until: Some(100), ..PostureAid::default() },
                     ..ok.clone()
                 },
@@ -1229,13 +1240,19 @@ mod tests {
         let end = UpsideDownEnd { ticks: 20, terminate: true };
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let priced =
-            PostureAid { upside_down_penalty: Some(5.0), upright_reward: Some(1.0), ..ends };
+        let priced = PostureAid {
+            upside_down_penalty: Some(5.0),
+            upright_reward: Some(1.0),
+            turn_over_cost: Some(20.0),
+            ..ends
+        };
         let t = Trainer::new(with(priced)).unwrap();
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
         assert_eq!(t.run_config(true, true, 1, 0).unwrap().upright_reward, Some(1.0));
         assert_eq!(t.run_config(true, false, 10, 0).unwrap().upright_reward, None);
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().turn_over_cost, Some(20.0));
+        assert_eq!(t.run_config(true, false, 10, 0).unwrap().turn_over_cost, None);
         // With a last step, the episodes that start before it have the options, later ones
         // none.
         let mut t =
@@ -1246,6 +1263,7 @@ mod tests {
             assert_eq!(rc.end_upside_down, on.then_some(end), "step {at}");
             assert_eq!(rc.upside_down_penalty, on.then_some(5.0), "step {at}");
             assert_eq!(rc.upright_reward, on.then_some(1.0), "step {at}");
+            assert_eq!(rc.turn_over_cost, on.then_some(20.0), "step {at}");
             assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
         }
     }

@@ -42,6 +42,9 @@
 //!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`);
 //!                            # `upright_reward = 1` adds 1 to that of each tick upright
 //!                            # (`train --upright-reward`, `.upright1`);
+//!                            # `turn_over_cost = 20` takes 20 off the tick that turns it
+//!                            # upside down and gives 20 to the one that turns it back
+//!                            # (`train --turn-over-cost`, `.turnover20`);
 //!                            # `upside_down_until = 30000` keeps them to the training episodes
 //!                            # that start before step 30000 (`train --upside-down-until`,
 //!                            # `.until30000`); a run's folder copied in from a cell without it,
@@ -206,6 +209,10 @@ pub struct CellSpec {
     /// Added to the replay's reward of every training tick upright
     /// (`train --upright-reward`; [`PostureAid::upright_reward`]).
     pub upright_reward: Option<f64>,
+    /// Subtracted from the replay's reward of each training tick that turns the torso upside
+    /// down, added on each that turns it upright (`train --turn-over-cost`;
+    /// [`PostureAid::turn_over_cost`]).
+    pub turn_over_cost: Option<f64>,
     /// The posture options apply to the training episodes that start before this step
     /// (`train --upside-down-until`; [`PostureAid::upside_down_until`]).
     pub upside_down_until: Option<u64>,
@@ -219,6 +226,7 @@ impl CellSpec {
             terminate_upside_down: self.terminate_upside_down,
             upside_down_penalty: self.upside_down_penalty,
             upright_reward: self.upright_reward,
+            turn_over_cost: self.turn_over_cost,
             upside_down_until: self.upside_down_until,
         }
     }
@@ -608,6 +616,7 @@ impl Grid {
                     terminate_upside_down: None,
                     upside_down_penalty: None,
                     upright_reward: None,
+                    turn_over_cost: None,
                     upside_down_until: None,
                 })
                 .collect();
@@ -1166,6 +1175,16 @@ part = "hidden"
         let bad = upright.replace("upright_reward = 1", "upright_reward = -1");
         let e = Grid::parse(&bad).unwrap_err().to_string();
         assert!(e.contains("--upright-reward -1 must be finite and positive"), "{e}");
+        // The turn-over cost is a cell of its own (`.turnoverC`), positive and finite.
+        let turn = format!("{text}\n[[part.cell]]\nmethod = \"da\"\nturn_over_cost = 20\n");
+        let g = Grid::parse(&turn).unwrap();
+        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.turnover20.s2");
+        assert_eq!(g.runs[4].train_config(30_000, false).posture.turn_over_cost, Some(20.0));
+        assert_eq!(g.runs[2].train_config(30_000, false).posture.turn_over_cost, None);
+        assert_eq!((g.rows[2].posture.turn_over_cost, g.rows[2].reference), (Some(20.0), Some(0)));
+        let bad = turn.replace("turn_over_cost = 20", "turn_over_cost = 0");
+        let e = Grid::parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("--turn-over-cost 0 must be finite and positive"), "{e}");
         let hopper = text.replace("half-cheetah", "hopper").replace("model = \"large\"\n", "");
         let e = Grid::parse(&hopper).unwrap_err().to_string();
         assert!(e.contains("hopper has no posture measure"), "{e}");
