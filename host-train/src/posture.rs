@@ -3,7 +3,7 @@
 //! optimum of gymnasium's reward in their first policy-driven episodes; docs/results.md).
 //!
 //! One value of [`PostureAid`] goes with a run from the plan to its trainer, checkpoint and
-//! `result.json`, so the five settings are named, checked, compared and printed in one place.
+//! `result.json`, so its settings are named, checked, compared and printed in one place.
 //! Every aid acts on the collected data only: evaluations and the training returns reported
 //! are the task's.
 
@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 /// How training episodes treat the torso upside down; the default is the task as it is.
 ///
-/// Serialised flat (the five keys beside a run's other settings, absent when unset), so the
+/// Serialised flat (its keys beside a run's other settings, absent when unset), so the
 /// checkpoints and `result.json` files written before this type existed read the same.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PostureAid {

@@ -78,7 +78,7 @@ pub struct RunResult {
     /// Quantisation-aware from this environment step on (`None`: f32 throughout).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qat_from: Option<u64>,
-    /// How its training episodes treated the torso upside down (flat: the five keys, each
+    /// How its training episodes treated the torso upside down (flat: its keys, each
     /// written only when set).
     #[serde(flatten)]
     pub posture: PostureAid,
