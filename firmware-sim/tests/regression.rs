@@ -177,6 +177,22 @@ fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
     }
 }
 
+/// Runs `cfg` (the plain episode `plain` with some reward shaping) on `blob` and checks that
+/// only its recorded rewards differ: the same actions, observations and return. Returns its
+/// run summary and recording.
+fn shaped_run(
+    blob: &[u8],
+    cfg: &RunConfig,
+    plain: &firmware_sim::closed_loop::Outcome,
+    seed: u64,
+) -> (firmware_sim::summary::RunSummary, firmware_sim::closed_loop::Episode) {
+    let (summary, _, mut recorded) = firmware_sim::closed_loop::run_recorded(blob, cfg).unwrap();
+    let (rec, base) = (recorded.remove(0), &plain.2[0]);
+    assert_eq!(summary.episodes[0].ret, plain.0.episodes[0].ret, "seed {seed}: the return");
+    assert_eq!((&rec.actions, &rec.obs), (&base.actions, &base.obs), "seed {seed}");
+    (summary, rec)
+}
+
 /// `upside_down_penalty` lowers the recorded reward of exactly the ticks that end upside down,
 /// `upright_reward` raises that of the others, and neither changes anything else: the
 /// published seed-2 policy (on its back within 20-50 ticks) and seed 1's (upright) run the
@@ -191,17 +207,12 @@ fn the_posture_rewards_shape_only_the_recorded_rewards_of_their_ticks() {
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
         let base = posture_episode();
-        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
+        let whole = run_recorded(&blob, &base).unwrap();
         let penalised = RunConfig { upside_down_penalty: Some(PENALTY), ..base.clone() };
-        let (summary, _, recorded) = run_recorded(&blob, &penalised).unwrap();
-        let (plain, rec) = (&whole_rec[0], &recorded[0]);
-        assert_eq!(summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}: the return");
-        assert_eq!((&rec.actions, &rec.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let (summary, rec) = shaped_run(&blob, &penalised, &whole, seed);
+        let plain = &whole.2[0];
         let shaped = RunConfig { upright_reward: Some(UPRIGHT), ..penalised.clone() };
-        let (shaped_summary, _, shaped_rec) = run_recorded(&blob, &shaped).unwrap();
-        let both = &shaped_rec[0];
-        assert_eq!(shaped_summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}");
-        assert_eq!((&both.actions, &both.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let (_, both) = shaped_run(&blob, &shaped, &whole, seed);
         let mut penalised_ticks = 0;
         for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
             let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
@@ -230,12 +241,10 @@ fn the_turn_over_cost_prices_only_the_ticks_that_change_the_posture() {
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
         let base = posture_episode();
-        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
+        let whole = run_recorded(&blob, &base).unwrap();
         let cfg = RunConfig { turn_over_cost: Some(COST), ..base.clone() };
-        let (summary, _, recorded) = run_recorded(&blob, &cfg).unwrap();
-        let (plain, rec) = (&whole_rec[0], &recorded[0]);
-        assert_eq!(summary.episodes[0].ret, whole.episodes[0].ret, "seed {seed}: the return");
-        assert_eq!((&rec.actions, &rec.obs), (&plain.actions, &plain.obs), "seed {seed}");
+        let (_, rec) = shaped_run(&blob, &cfg, &whole, seed);
+        let plain = &whole.2[0];
         let (mut was, mut turns, mut sum) = (false, 0, 0.0);
         for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
             let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
