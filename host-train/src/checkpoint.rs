@@ -51,6 +51,20 @@ pub fn latest_env_steps(dir: &Path) -> Option<u64> {
     serde_json::from_str::<serde_json::Value>(&state).ok()?["env_steps"].as_u64()
 }
 
+/// Removes every checkpoint of `dir` but the one `latest` names (after a restart of the run,
+/// whose new attempt's checkpoints would otherwise sort before the old attempt's).
+pub fn remove_all_but_latest(dir: &Path) -> Result<()> {
+    let latest =
+        std::fs::read_to_string(dir.join("latest")).map_err(|e| TrainError::io_at(dir, e))?;
+    for name in checkpoints(dir)? {
+        if name != latest.trim() {
+            let path = dir.join(&name);
+            std::fs::remove_dir_all(&path).map_err(|e| TrainError::io_at(&path, e))?;
+        }
+    }
+    Ok(())
+}
+
 /// Removes what a killed run left in its folder: temporary files and folders.
 pub fn clean_run_dir(dir: &Path) -> usize {
     clean_stale_temporaries(dir)
@@ -90,6 +104,8 @@ impl Trainer {
             "episodes": self.episodes,
             "next_eval": self.next_eval,
             "train_seconds": self.train_seconds,
+            "attempt": self.attempt,
+            "restarts": self.restarts,
             "metrics": self.metrics,
         });
         std::fs::write(
@@ -194,6 +210,12 @@ impl Trainer {
         t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
         t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
         t.train_seconds = state["train_seconds"].as_f64();
+        // Checkpoints written before the posture gate existed: attempt 0, no restarts.
+        t.attempt = state["attempt"].as_u64().unwrap_or(0) as u32;
+        t.restarts = match state.get("restarts") {
+            Some(r) => serde_json::from_value(r.clone()).map_err(TrainError::bad_run)?,
+            None => Vec::new(),
+        };
         t.metrics =
             serde_json::from_value(state["metrics"].clone()).map_err(TrainError::bad_run)?;
         t.replay = serde_json::from_str(&firmware_sim::inputs::read_state_to_string(

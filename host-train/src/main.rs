@@ -510,6 +510,20 @@ struct Overrides {
     /// policies); later episodes are the task's. Default: throughout.
     #[arg(long = "upside-down-until", value_name = "STEP", conflicts_with = "resume")]
     upside_down_until: Option<u64>,
+    /// The posture gate: at the first periodic evaluation at or after this environment step,
+    /// if the last two evaluations spent on average at least --restart-upside-down-share of
+    /// their ticks upside down (HalfCheetah on its back), start the run over from scratch
+    /// with the next seed of its sequence (attempt 0 is --seed itself, so a run that passes
+    /// is the run without the gate). The ended attempt's metrics and blobs stay in
+    /// OUT/attempt-K/. Default: no gate.
+    #[arg(long = "restart-upside-down-at", value_name = "STEP", conflicts_with = "resume")]
+    restart_upside_down_at: Option<u64>,
+    /// The gate's share of ticks upside down (default 0.25).
+    #[arg(long = "restart-upside-down-share", value_name = "SHARE", conflicts_with = "resume")]
+    restart_upside_down_share: Option<f64>,
+    /// The most restarts; the last attempt trains to the end (default 3).
+    #[arg(long = "restart-attempts", value_name = "N", conflicts_with = "resume")]
+    restart_attempts: Option<u32>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -588,6 +602,9 @@ fn train(a: TrainArgs) -> Result<()> {
                 upright_reward: o.upright_reward,
                 turn_over_cost: o.turn_over_cost,
                 upside_down_until: o.upside_down_until,
+                restart_upside_down_at: o.restart_upside_down_at,
+                restart_upside_down_share: o.restart_upside_down_share,
+                restart_attempts: o.restart_attempts,
             };
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training

@@ -6,8 +6,16 @@
 //! `result.json`, so its settings are named, checked, compared and printed in one place.
 //! Every aid acts on the collected data only: evaluations and the training returns reported
 //! are the task's.
+//!
+//! One setting acts on the run instead: the restart ([`PostureAid::restart_upside_down_at`]).
+//! A run whose evaluations at a step show it running on its back starts over with the next
+//! seed of its sequence ([`attempt_seed`]); attempt 0 is the run of the seed itself, so a run
+//! that passes is the run without the setting, number for number, and each later attempt is
+//! the plain run of its own seed. What a restart ends is kept ([`Restart`], and the attempt's
+//! metrics in `attempt-K/` of the run folder).
 
 use crate::error::{Result, TrainError};
+use crate::train::Metrics;
 use firmware_sim::closed_loop::UpsideDownEnd;
 use firmware_sim::plant::Task;
 use serde::{Deserialize, Serialize};
@@ -60,6 +68,55 @@ pub struct PostureAid {
     /// it. `None`: throughout.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub upside_down_until: Option<u64>,
+    /// The run's gate: at its first periodic evaluation at or after this environment step, a
+    /// run whose last two evaluations spent on average at least
+    /// [`PostureAid::restart_upside_down_share`] of their ticks upside down starts over
+    /// from scratch with the next seed of its sequence ([`attempt_seed`]), at most
+    /// [`PostureAid::restart_attempts`] times. The back-running optimum is entered in the
+    /// first policies and, once settled (by about 30k steps), kept to 100k (docs/results.md):
+    /// a restart spends the gate's steps again instead of changing what any run learns.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart_upside_down_at: Option<u64>,
+    /// The gate's share of ticks upside down ([`RESTART_SHARE`] when unset; 0 restarts every
+    /// attempt that reaches the gate, for tests).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart_upside_down_share: Option<f64>,
+    /// The most restarts of a run ([`RESTART_ATTEMPTS`] when unset): the last attempt trains
+    /// to the end whatever its posture.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart_attempts: Option<u32>,
+}
+
+/// The restart gate's share of ticks upside down when a run sets none: a quarter, which the
+/// runs that settled on their backs exceed from their first evaluations on (0.86-0.98) and
+/// the seeds that reached 3,000 upright stayed under.
+pub const RESTART_SHARE: f64 = 0.25;
+
+/// The most restarts of a run when it sets none.
+pub const RESTART_ATTEMPTS: u32 = 3;
+
+/// The seed attempt `attempt` of a run of seed `seed` trains with: the seed itself for
+/// attempt 0 (a run that never restarts is the run without the gate), then a sequence that
+/// no small seed of another run meets (the golden-ratio increment of splitmix64).
+pub fn attempt_seed(seed: u64, attempt: u32) -> u64 {
+    seed.wrapping_add(u64::from(attempt).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// An attempt the restart gate ended: what it reached and why it stopped.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Restart {
+    /// The attempt (0 is the run's own seed).
+    pub attempt: u32,
+    /// The seed it trained with ([`attempt_seed`]).
+    pub seed: u64,
+    /// Environment steps it trained.
+    pub env_steps: u64,
+    /// Its last evaluation's mean return.
+    pub eval_return: f64,
+    /// The gate's figure: the mean share of ticks upside down of its last two evaluations.
+    pub upside_down: f64,
+    /// Training seconds of the run up to its end (all attempts so far).
+    pub train_seconds: f64,
 }
 
 impl PostureAid {
@@ -124,8 +181,33 @@ impl PostureAid {
             }
             posture_task(format!("{name} {r}"))?;
         }
+        if let Some(at) = self.restart_upside_down_at {
+            posture_task(format!("--restart-upside-down-at {at}"))?;
+            if at == 0 {
+                return bad("--restart-upside-down-at 0: the gate reads the evaluations at or after its step; 0 has none before it".into());
+            }
+        } else if self.restart_upside_down_share.is_some() || self.restart_attempts.is_some() {
+            return bad("--restart-upside-down-share and --restart-attempts set the gate of --restart-upside-down-at; it is not set".into());
+        }
+        if let Some(share) = self.restart_upside_down_share
+            && !(0.0..=1.0).contains(&share)
+        {
+            return bad(format!(
+                "--restart-upside-down-share {share} is a share of ticks: it takes 0 to 1"
+            ));
+        }
+        if self.restart_attempts == Some(0) {
+            return bad("--restart-attempts 0: the gate would never restart; leave --restart-upside-down-at out".into());
+        }
         if let Some(n) = self.upside_down_until {
-            if (PostureAid { upside_down_until: None, ..*self }).is_none() {
+            let aids = PostureAid {
+                upside_down_until: None,
+                restart_upside_down_at: None,
+                restart_upside_down_share: None,
+                restart_attempts: None,
+                ..*self
+            };
+            if aids.is_none() {
                 return bad(format!(
                     "--upside-down-until {n}: limits a posture option (--truncate-upside-down, --terminate-upside-down, --upside-down-penalty, --upright-reward or --turn-over-cost); none is set"
                 ));
@@ -156,7 +238,44 @@ impl PostureAid {
         add("upright", self.upright_reward.map(|r| r.to_string()));
         add("turnover", self.turn_over_cost.map(|c| c.to_string()));
         add("until", self.upside_down_until.map(|n| n.to_string()));
+        add("restart", self.restart_upside_down_at.map(|n| n.to_string()));
+        add("share", self.restart_upside_down_share.map(|x| x.to_string()));
+        add("attempts", self.restart_attempts.map(|n| n.to_string()));
         s
+    }
+
+    /// The restart gate, if set: (step, share, most restarts).
+    pub fn restart_gate(&self) -> Option<(u64, f64, u32)> {
+        self.restart_upside_down_at.map(|at| {
+            (
+                at,
+                self.restart_upside_down_share.unwrap_or(RESTART_SHARE),
+                self.restart_attempts.unwrap_or(RESTART_ATTEMPTS),
+            )
+        })
+    }
+
+    /// Whether attempt `attempt`, whose metrics so far are `metrics` (the last row just
+    /// collected), stops here and starts over: `Some(figure)` with the gate's figure (the
+    /// mean share of ticks upside down of the last two evaluations) when the last row holds
+    /// the attempt's first evaluation at or after the gate's step, the figure is at least the
+    /// gate's share and restarts are left; `None` otherwise.
+    pub fn restart_due(&self, metrics: &[Metrics], attempt: u32) -> Option<f64> {
+        let (at, share, attempts) = self.restart_gate()?;
+        let last = metrics.last()?;
+        last.eval_return?;
+        let evals: Vec<&Metrics> = metrics.iter().filter(|m| m.eval_return.is_some()).collect();
+        let first_past = evals.iter().filter(|m| m.env_steps >= at).count() == 1;
+        if !first_past || last.env_steps < at || attempt >= attempts {
+            return None;
+        }
+        let recent: Vec<f64> =
+            evals.iter().rev().take(2).filter_map(|m| m.eval_upside_down).collect();
+        if recent.is_empty() {
+            return None;
+        }
+        let figure = recent.iter().sum::<f64>() / recent.len() as f64;
+        (figure >= share).then_some(figure)
     }
 
     /// The aid in words, each setting behind a space (`" terminated after 10 ticks upside
@@ -181,6 +300,11 @@ impl PostureAid {
         if let Some(n) = self.upside_down_until {
             s += &format!(" (for the training episodes that start before step {n})");
         }
+        if let Some((at, share, attempts)) = self.restart_gate() {
+            s += &format!(
+                " restarted with the next seed (at most {attempts} times) when its evaluations at step {at} spend {share} of their ticks upside down"
+            );
+        }
         s
     }
 
@@ -199,6 +323,15 @@ impl PostureAid {
             ("upright_reward", pair(&self.upright_reward, &want.upright_reward)),
             ("turn_over_cost", pair(&self.turn_over_cost, &want.turn_over_cost)),
             ("upside_down_until", pair(&self.upside_down_until, &want.upside_down_until)),
+            (
+                "restart_upside_down_at",
+                pair(&self.restart_upside_down_at, &want.restart_upside_down_at),
+            ),
+            (
+                "restart_upside_down_share",
+                pair(&self.restart_upside_down_share, &want.restart_upside_down_share),
+            ),
+            ("restart_attempts", pair(&self.restart_attempts, &want.restart_attempts)),
         ]
         .into_iter()
         .filter(|(_, (a, b))| a != b)
@@ -259,6 +392,99 @@ mod tests {
         let b = PostureAid { upright_reward: None, ..a };
         assert_eq!(a.differences(&a), vec![]);
         assert_eq!(a.differences(&b), vec![("upright_reward", "Some(1.0)".into(), "None".into())]);
+    }
+
+    /// Rows of evaluations at `steps`, each with its share of ticks upside down, and a row
+    /// without an evaluation between each two.
+    fn evaluations(rows: &[(u64, f64)]) -> Vec<Metrics> {
+        let mut m = Vec::new();
+        for &(env_steps, share) in rows {
+            m.push(Metrics { env_steps: env_steps - 1, ..Metrics::default() });
+            m.push(Metrics {
+                env_steps,
+                eval_return: Some(100.0),
+                eval_upside_down: Some(share),
+                ..Metrics::default()
+            });
+        }
+        m
+    }
+
+    #[test]
+    fn the_gate_reads_the_first_evaluation_past_its_step_and_the_one_before() {
+        let gate = PostureAid { restart_upside_down_at: Some(30), ..PostureAid::default() };
+        assert_eq!(gate.restart_gate(), Some((30, RESTART_SHARE, RESTART_ATTEMPTS)));
+        let on_back = evaluations(&[(10, 0.0), (20, 0.9), (30, 0.7)]);
+        assert_eq!(gate.restart_due(&on_back, 0), Some(0.8));
+        // Before the gate, on a row without an evaluation, and at the evaluations after the
+        // first one past the step it says nothing.
+        assert_eq!(gate.restart_due(&on_back[..4], 0), None);
+        assert_eq!(gate.restart_due(&on_back[..5], 0), None);
+        let later = evaluations(&[(10, 0.0), (20, 0.9), (30, 0.1), (40, 0.9)]);
+        assert_eq!(gate.restart_due(&later, 0), None);
+        // The figure is a mean of two evaluations against the share, "at least" included.
+        let fifth = evaluations(&[(20, 0.4), (30, 0.0)]);
+        assert_eq!(gate.restart_due(&fifth, 0), None);
+        let share = |x| PostureAid { restart_upside_down_share: Some(x), ..gate };
+        assert_eq!(share(0.2).restart_due(&fifth, 0), Some(0.2));
+        assert_eq!(share(0.0).restart_due(&evaluations(&[(30, 0.0)]), 0), Some(0.0));
+        // Restarts run out; the last attempt trains on whatever its posture.
+        assert_eq!(gate.restart_due(&on_back, RESTART_ATTEMPTS - 1), Some(0.8));
+        assert_eq!(gate.restart_due(&on_back, RESTART_ATTEMPTS), None);
+        let once = PostureAid { restart_attempts: Some(1), ..gate };
+        assert_eq!(once.restart_due(&on_back, 1), None);
+        assert_eq!(PostureAid::default().restart_due(&on_back, 0), None);
+    }
+
+    #[test]
+    fn attempt_zero_is_the_runs_own_seed_and_later_attempts_meet_no_small_seed() {
+        assert_eq!(attempt_seed(4, 0), 4);
+        let seeds: Vec<u64> =
+            (0..100).flat_map(|s| (0..4).map(move |a| attempt_seed(s, a))).collect();
+        let mut unique = seeds.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), seeds.len());
+        assert!(
+            (0..100).flat_map(|s| (1..4).map(move |a| attempt_seed(s, a))).all(|x| x > 1 << 32)
+        );
+    }
+
+    #[test]
+    fn the_gate_is_named_described_and_checked() {
+        let gate = PostureAid { restart_upside_down_at: Some(30_000), ..PostureAid::default() };
+        assert_eq!(gate.suffix('.'), ".restart30000");
+        let set =
+            PostureAid { restart_upside_down_share: Some(0.5), restart_attempts: Some(2), ..gate };
+        assert_eq!(set.suffix('+'), "+restart30000+share0.5+attempts2");
+        assert_eq!(
+            set.describe(),
+            " restarted with the next seed (at most 2 times) when its evaluations at step 30000 spend 0.5 of their ticks upside down"
+        );
+        assert!(gate.check("half-cheetah").is_ok());
+        let refused = |a: PostureAid, task: &str, says: &str| {
+            let e = a.check(task).unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        };
+        refused(gate, "hopper", "has no posture measure");
+        refused(
+            PostureAid { restart_upside_down_at: Some(0), ..gate },
+            "half-cheetah",
+            "0 has none",
+        );
+        refused(PostureAid { restart_attempts: Some(0), ..gate }, "half-cheetah", "never restart");
+        refused(
+            PostureAid { restart_upside_down_share: Some(1.5), ..gate },
+            "half-cheetah",
+            "takes 0 to 1",
+        );
+        refused(
+            PostureAid { restart_attempts: Some(2), ..PostureAid::default() },
+            "half-cheetah",
+            "it is not set",
+        );
+        // The gate is no aid that --upside-down-until could limit.
+        refused(PostureAid { upside_down_until: Some(10), ..gate }, "half-cheetah", "none is set");
     }
 
     /// Flat and absent when unset: a `result.json` or checkpoint written before the type

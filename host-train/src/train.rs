@@ -9,7 +9,7 @@ use crate::imagination::{AcState, ImagConfig, update_slow};
 use crate::losses::WorldLoss;
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
-use crate::posture::PostureAid;
+use crate::posture::{PostureAid, Restart, attempt_seed};
 use crate::replay::BeliefKind;
 use crate::replay::Replay;
 use candle_core::Var;
@@ -474,7 +474,7 @@ impl TrainConfig {
 }
 
 /// One metrics row.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Metrics {
     /// Environment steps so far.
     pub env_steps: u64,
@@ -619,6 +619,11 @@ pub struct Trainer {
     /// after a kill counts once. `None`: loaded from a checkpoint written before the figure
     /// was saved with it.
     pub train_seconds: Option<f64>,
+    /// Which attempt of the run this is (0 unless the posture gate restarted it,
+    /// [`PostureAid::restart_upside_down_at`]); it trains with [`Trainer::seed`].
+    pub attempt: u32,
+    /// The attempts the posture gate ended, oldest first.
+    pub restarts: Vec<Restart>,
 }
 
 /// The reference model's dimensions (filter-core's [`filter_core::RefModel`]) with the
@@ -636,7 +641,18 @@ pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> 
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer> {
+        Trainer::new_attempt(cfg, 0)
+    }
+
+    /// The seed this attempt trains with: the run's own for attempt 0 ([`attempt_seed`]).
+    pub fn seed(&self) -> u64 {
+        attempt_seed(self.cfg.seed, self.attempt)
+    }
+
+    /// Attempt `attempt` of a run from scratch: the fresh run of the attempt's seed.
+    fn new_attempt(cfg: TrainConfig, attempt: u32) -> Result<Trainer> {
         cfg.check()?;
+        let seed = attempt_seed(cfg.seed, attempt);
         let task = Task::parse(&cfg.task)?;
         DelaySpec::parse(&cfg.delay, cfg.max_delay)?;
         if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
@@ -686,7 +702,7 @@ impl Trainer {
                 heads.layers, heads.units
             )));
         }
-        let mut model = HostModel::random_with_heads(dims, heads, cfg.seed)?;
+        let mut model = HostModel::random_with_heads(dims, heads, seed)?;
         model.input = input;
         let wm_opt = Adam::new(group(&model, HostModel::is_world_model), cfg.wm_lr, 1000.0)?;
         let eps = cfg.learner.ac_eps;
@@ -696,9 +712,11 @@ impl Trainer {
             Adam::new(group(&model, |n| n.starts_with("critic.")), cfg.ac_lr, 100.0)?.with_eps(eps);
         let ac = AcState { slow: model.critic_params(), range_ema: 0.0 };
         Ok(Trainer {
-            rng: SimRng::new(cfg.seed, 0x7A1),
+            rng: SimRng::new(seed, 0x7A1),
             next_eval: cfg.eval_every,
             train_seconds: Some(0.0),
+            attempt,
+            restarts: Vec::new(),
             cfg,
             model,
             wm_opt,
@@ -725,7 +743,7 @@ impl Trainer {
                 task: &self.cfg.task,
                 delay: &self.cfg.delay,
                 method: self.cfg.method.name(),
-                seed: self.cfg.seed,
+                seed: self.seed(),
                 commit,
                 env_steps: self.env_steps,
                 random_init: false,
@@ -811,7 +829,7 @@ impl Trainer {
     pub fn evaluate(&self) -> Result<(f64, Option<f64>)> {
         let blob = self.blob("eval")?;
         let delayed = self.cfg.method != Method::Undelayed;
-        let seed = self.cfg.seed.wrapping_mul(7919).wrapping_add(1_000_000 + self.env_steps);
+        let seed = self.seed().wrapping_mul(7919).wrapping_add(1_000_000 + self.env_steps);
         let rc = self.run_config(delayed, false, self.cfg.eval_episodes, seed)?;
         let (summary, _, _) = run_recorded(&blob, &rc)?;
         let upside_down = firmware_sim::summary::upside_down(&summary.episodes).map(|u| u.1);
@@ -899,7 +917,7 @@ impl Trainer {
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
     pub fn episode(&mut self) -> Result<Metrics> {
         let blob = self.blob("training")?;
-        let seed = self.cfg.seed.wrapping_mul(1_000_003).wrapping_add(self.episodes as u64);
+        let seed = self.seed().wrapping_mul(1_000_003).wrapping_add(self.episodes as u64);
         let rc = self.run_config(self.collects_delayed(), true, 1, seed)?;
         let (summary, _, eps) = run_recorded(&blob, &rc)?;
         for e in &eps {
@@ -971,8 +989,12 @@ impl Trainer {
             .collect();
         let train: Vec<(f64, f64)> =
             self.metrics.iter().map(|m| (m.env_steps as f64, m.train_return)).collect();
+        let attempt = match self.attempt {
+            0 => String::new(),
+            k => format!(" (attempt {k}: seed {})", self.seed()),
+        };
         let title = format!(
-            "{} | {} | method {} | seed {}",
+            "{} | {} | method {} | seed {}{attempt}",
             self.cfg.task,
             self.cfg.delay,
             self.cfg.method.name(),
@@ -987,6 +1009,51 @@ impl Trainer {
         )?;
         write_atomic(&dir.join("model.blob"), &self.blob(commit)?).map_err(TrainError::io)?;
         Ok(())
+    }
+
+    /// Environment steps trained over all attempts: this one's and those the posture gate
+    /// ended (what the training seconds were spent on).
+    pub fn trained_steps(&self) -> u64 {
+        self.env_steps + self.restarts.iter().map(|r| r.env_steps).sum::<u64>()
+    }
+
+    /// Where the attempt `attempt` of the run in `dir` keeps what its restart ended: its
+    /// metrics, curve, last blob and evaluated blobs.
+    pub fn attempt_dir(dir: &Path, attempt: u32) -> std::path::PathBuf {
+        dir.join(format!("attempt-{attempt}"))
+    }
+
+    /// Ends this attempt (the gate's figure `upside_down`) and starts the next from scratch
+    /// in `dir`: this attempt's outputs and evaluated blobs go to [`Trainer::attempt_dir`],
+    /// the next attempt's first checkpoint replaces this attempt's. The training seconds go
+    /// on counting. A kill before the new checkpoint resumes this attempt from its last one,
+    /// which reaches the gate again with the same numbers.
+    pub fn restart(&mut self, dir: &Path, commit: &str, upside_down: f64) -> Result<()> {
+        let ended = Trainer::attempt_dir(dir, self.attempt);
+        std::fs::create_dir_all(&ended).map_err(|e| TrainError::io_at(&ended, e))?;
+        self.write_outputs(&ended, commit)?;
+        let evaluated = dir.join("evaluated");
+        if evaluated.is_dir() {
+            let to = ended.join("evaluated");
+            if to.exists() {
+                std::fs::remove_dir_all(&to).map_err(|e| TrainError::io_at(&to, e))?;
+            }
+            std::fs::rename(&evaluated, &to).map_err(|e| TrainError::io_at(&evaluated, e))?;
+        }
+        let mut next = Trainer::new_attempt(self.cfg.clone(), self.attempt + 1)?;
+        next.train_seconds = self.train_seconds;
+        next.restarts = std::mem::take(&mut self.restarts);
+        next.restarts.push(Restart {
+            attempt: self.attempt,
+            seed: self.seed(),
+            env_steps: self.env_steps,
+            eval_return: self.metrics.iter().rev().find_map(|m| m.eval_return).unwrap_or(0.0),
+            upside_down,
+            train_seconds: self.train_seconds.unwrap_or(0.0),
+        });
+        *self = next;
+        self.save(dir)?;
+        crate::checkpoint::remove_all_but_latest(dir)
     }
 }
 
@@ -1005,7 +1072,9 @@ impl Rate {
     /// (env steps/s, updates/s) since the start.
     pub fn rates(&self, t: &Trainer) -> (f64, f64) {
         let s = self.start.elapsed().as_secs_f64().max(1e-9);
-        ((t.env_steps - self.steps0) as f64 / s, (t.updates - self.updates0) as f64 / s)
+        let (steps, updates) =
+            (t.env_steps.saturating_sub(self.steps0), t.updates.saturating_sub(self.updates0));
+        (steps as f64 / s, updates as f64 / s)
     }
 }
 
@@ -1060,7 +1129,7 @@ pub fn train_to_end(
     on_episode: &mut dyn FnMut(&Trainer) -> Result<()>,
 ) -> Result<Finished> {
     bar.set_position(t.env_steps);
-    let rate = Rate::new(t);
+    let mut rate = Rate::new(t);
     let (started, before) = (Instant::now(), t.train_seconds);
     let mut last_eval = None;
     while t.env_steps < t.cfg.steps {
@@ -1070,10 +1139,28 @@ pub fn train_to_end(
             last_eval = m.eval_return;
             write_evaluated_blob(t, dir, commit)?;
         }
+        if let Some(upside_down) = t.cfg.posture.restart_due(&t.metrics, t.attempt) {
+            bar.println(format!(
+                "attempt {} (seed {}) at {} steps: its last two evaluations spent {upside_down:.2} of their ticks upside down; starting attempt {} (seed {})",
+                t.attempt,
+                t.seed(),
+                t.env_steps,
+                t.attempt + 1,
+                attempt_seed(t.cfg.seed, t.attempt + 1)
+            ));
+            t.restart(dir, commit, upside_down)?;
+            rate = Rate::new(t);
+            last_eval = None;
+            bar.set_position(0);
+            on_episode(t)?;
+            continue;
+        }
         let (sps, ups) = rate.rates(t);
         bar.set_position(t.env_steps);
+        let attempt =
+            if t.attempt > 0 { format!("attempt {} | ", t.attempt) } else { String::new() };
         bar.set_message(format!(
-            "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
+            "{attempt}{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
             last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
             m.wm.dec,
             m.wm.dyn_kl,

@@ -757,3 +757,68 @@ fn publish_checks_the_blob_and_keeps_full_results() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("does not load"), "{o:?}");
     assert!(!d.join("pub2/runs").join(id).join("model.blob").exists());
 }
+
+/// The posture gate (`restart_upside_down_at`): a run that reaches the gate with the share met
+/// (0 here, so every attempt does) ends that attempt and starts over with the next seed of its
+/// sequence. Attempt 0 up to the gate is the plain run of the seed, number for number; the last
+/// attempt is the plain run of its own seed (`train --seed`), also when the sweep resumes it
+/// after the restart; the ended attempt's metrics are published beside the result, which
+/// names it.
+#[test]
+fn the_posture_gate_restarts_a_run_as_the_plain_run_of_the_next_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plan = |steps: u64| {
+        format!(
+            "name = \"g\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\n[[part.cell]]\nmethod = \"da\"\nrestart_upside_down_at = 100\nrestart_upside_down_share = 0\nrestart_attempts = 1\n"
+        )
+    };
+    std::fs::write(d.join("short.toml"), plan(200)).unwrap();
+    std::fs::write(d.join("long.toml"), plan(300)).unwrap();
+    let id = "half-cheetah.da.uniform-0-10.restart100.share0.attempts1.s0";
+    ok(ht(&["sweep", "short.toml", "--out", "a", "--quick", "--run", id], d));
+    ok(ht(&["sweep", "long.toml", "--out", "a", "--quick", "--run", id, "--publish", "pub"], d));
+    // The next seed of seed 0's sequence, as `host_train::posture::attempt_seed(0, 1)`.
+    let next = host_train::posture::attempt_seed(0, 1).to_string();
+    let plain = |seed: &str, steps: &str, out: &str| {
+        ok(ht(&["train", "--quick", "--seed", seed, "--steps", steps, "--out", out, "--quiet"], d));
+        std::fs::read(d.join(out).join("metrics.csv")).unwrap()
+    };
+    let run = d.join("a/runs").join(id);
+    let file = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    assert!(
+        file(run.join("attempt-0/metrics.csv")) == plain("0", "100", "seed0"),
+        "attempt 0 up to the gate differs from the plain run of seed 0"
+    );
+    assert!(
+        file(run.join("metrics.csv")) == plain(&next, "300", "next"),
+        "the attempt after the restart, resumed, differs from the plain run of its seed"
+    );
+    let published = d.join("pub/runs").join(id);
+    assert!(
+        file(published.join("attempt-0/metrics.csv")) == file(run.join("attempt-0/metrics.csv"))
+    );
+    let result: serde_json::Value =
+        serde_json::from_str(&read(&published.join("result.json"))).unwrap();
+    let restarts = result["restarts"].as_array().expect("result.json lists the restarts");
+    assert_eq!(restarts.len(), 1, "{result}");
+    assert_eq!((restarts[0]["attempt"].as_u64(), restarts[0]["seed"].as_u64()), (Some(0), Some(0)));
+    assert_eq!(restarts[0]["env_steps"].as_u64(), Some(100));
+    assert_eq!(result["env_steps"].as_u64(), Some(300));
+    // The training seconds count both attempts, so the steps they were spent on are both's.
+    assert_eq!(read(&run.join("trained-steps")).trim(), "400");
+    // The ended attempt's blobs stay in its folder; the run's checkpoints are the last
+    // attempt's alone.
+    assert!(run.join("attempt-0/evaluated").is_dir());
+    let checkpoints: Vec<String> = std::fs::read_dir(&run)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with("ckpt-"))
+        .collect();
+    assert!(checkpoints.len() <= 2, "{checkpoints:?}");
+    let md = {
+        ok(ht(&["sweep", "long.toml", "--out", "pub", "--quick", "--collect"], d));
+        read(&d.join("pub/results.md"))
+    };
+    assert!(md.contains("| da+restart100+share0+attempts1 | uniform:0:10 |"), "{md}");
+}

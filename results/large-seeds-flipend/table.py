@@ -22,7 +22,7 @@ for folder in sys.argv[1:] or ["results/large-seeds-flipend"]:
             runs.append((cell, int(seed), d))
 print("| cell | seed | U{0,10}, 20 episodes | worst / mean | upside down | CAN preset, 20 episodes | worst / mean | upside down | train minutes |")
 print("|---|---|---|---|---|---|---|---|---|")
-means, curves = {}, []
+means, curves, restarts = {}, [], []
 for cell, seed, d in runs:
     try:
         r = json.load(open(f"{d}/result.json"))
@@ -35,7 +35,14 @@ for cell, seed, d in runs:
         down = f"{sum(u > MOSTLY for u in ud)} of {len(ud)}" if ud else "not measured"
         cells.append(f"{m:.1f} +- {e['ci95']:.1f} | {min(rs) / m:.2f} | {down}")
     means.setdefault(cell, []).append(r["evals"][0]["mean_return"])
-    print(f"| {cell} | {seed} | {cells[0]} | {cells[1]} | {r['train_seconds'] / 60:.0f} |")
+    # A run the posture gate restarted is its last attempt (`restarts` in result.json).
+    ended = r.get("restarts", [])
+    at = f" (attempt {len(ended)})" if ended else ""
+    print(f"| {cell} | {seed}{at} | {cells[0]} | {cells[1]} | {r['train_seconds'] / 60:.0f} |")
+    for x in ended:
+        restarts.append(f"- {cell} seed {seed}: attempt {x['attempt']} (seed {x['seed']}) ended at "
+                        f"{x['env_steps'] // 1000}k, its last evaluation {x['eval_return']:.0f}, "
+                        f"{x['upside_down']:.2f} of the gate's evaluation ticks upside down")
     curve = ", ".join(f"{int(x['env_steps']) // 1000}k {float(x['eval_return']):.0f}"
                       for x in metrics if x["eval_return"])
     curves.append(f"- {cell} seed {seed}: {curve}")
@@ -43,5 +50,8 @@ print()
 for cell, ms in means.items():
     if len(ms) > 1:
         print(f"{cell}: worst / best seed under U{{0,10}} {min(ms) / max(ms):.2f}, mean over seeds {sum(ms) / len(ms):.1f}.")
+if restarts:
+    print("\nAttempts the posture gate ended (their metrics in attempt-K/metrics.csv):")
+    print("\n".join(restarts))
 print("\nEvaluations during training (10 episodes, U{0,10}):")
 print("\n".join(curves))

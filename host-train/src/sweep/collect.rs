@@ -625,6 +625,7 @@ part = "hidden"
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,
+            restarts: Vec::new(),
             evals: vec![EvalResult {
                 agent: e.agent.name().into(),
                 delay: e.delay.clone(),

@@ -50,6 +50,13 @@
 //!                            # `.until30000`); a run's folder copied in from a cell without it,
 //!                            # stopped before that step, is continued
 //!
+//! [[part.cell]]              # the posture gate (`train --restart-upside-down-at`): a run
+//! method = "da"              # whose evaluations at step 30000 and the one before spend at
+//! restart_upside_down_at = 30000 # least a quarter of their ticks upside down starts over
+//!                            # with the next seed of its sequence, at most 3 times
+//!                            # (`restart_upside_down_share`, `restart_attempts`); the id
+//!                            # gains `.restart30000`
+//!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
 //! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
@@ -216,6 +223,13 @@ pub struct CellSpec {
     /// The posture options apply to the training episodes that start before this step
     /// (`train --upside-down-until`; [`PostureAid::upside_down_until`]).
     pub upside_down_until: Option<u64>,
+    /// The posture gate's step: a run on its back there starts over with the next seed
+    /// (`train --restart-upside-down-at`; [`PostureAid::restart_upside_down_at`]).
+    pub restart_upside_down_at: Option<u64>,
+    /// The gate's share of ticks upside down (`train --restart-upside-down-share`).
+    pub restart_upside_down_share: Option<f64>,
+    /// The most restarts (`train --restart-attempts`).
+    pub restart_attempts: Option<u32>,
 }
 
 impl CellSpec {
@@ -228,6 +242,9 @@ impl CellSpec {
             upright_reward: self.upright_reward,
             turn_over_cost: self.turn_over_cost,
             upside_down_until: self.upside_down_until,
+            restart_upside_down_at: self.restart_upside_down_at,
+            restart_upside_down_share: self.restart_upside_down_share,
+            restart_attempts: self.restart_attempts,
         }
     }
 }
@@ -618,6 +635,9 @@ impl Grid {
                     upright_reward: None,
                     turn_over_cost: None,
                     upside_down_until: None,
+                    restart_upside_down_at: None,
+                    restart_upside_down_share: None,
+                    restart_attempts: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -730,6 +750,12 @@ impl Grid {
                 if let Some(n) = posture.upside_down_until.filter(|&n| n > plan.steps) {
                     return Err(ctx(format!(
                         "upside_down_until = {n} is past the plan's steps ({}): the option would apply throughout; leave upside_down_until out",
+                        plan.steps
+                    )));
+                }
+                if let Some(n) = posture.restart_upside_down_at.filter(|&n| n >= plan.steps) {
+                    return Err(ctx(format!(
+                        "restart_upside_down_at = {n} is not before the plan's steps ({}): no run would reach the gate with steps left to train",
                         plan.steps
                     )));
                 }

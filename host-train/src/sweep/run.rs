@@ -89,6 +89,11 @@ pub struct RunResult {
     /// Wall-clock seconds of the training stretches that ended in this result (the work a
     /// kill lost after a checkpoint, redone on resume, counts once).
     pub train_seconds: f64,
+    /// The attempts the posture gate ended before the one this result is of
+    /// ([`PostureAid::restart_upside_down_at`]; their metrics in `attempt-K/metrics.csv`);
+    /// absent when it ended none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub restarts: Vec<crate::posture::Restart>,
     /// Evaluations done so far.
     pub evals: Vec<EvalResult>,
 }
@@ -197,6 +202,23 @@ pub fn progress(dir: &Path) -> Option<u64> {
     }
 }
 
+/// The environment steps a run folder's training seconds were spent on: its `progress`, or
+/// after a restart by the posture gate the steps of every attempt (`trained-steps`).
+pub fn trained_steps(dir: &Path) -> Option<u64> {
+    match std::fs::read_to_string(dir.join("trained-steps")) {
+        Ok(text) => text.trim().parse().ok(),
+        Err(_) => progress(dir),
+    }
+}
+
+impl RunResult {
+    /// Environment steps trained over all attempts (the result's and those the posture gate
+    /// ended).
+    pub fn trained_steps(&self) -> u64 {
+        self.env_steps + self.restarts.iter().map(|r| r.env_steps).sum::<u64>()
+    }
+}
+
 /// An exclusive lock on a run folder, released when dropped or when the process dies.
 struct RunLock {
     _file: std::fs::File,
@@ -289,6 +311,16 @@ pub fn run_one(
                 std::fs::read(dir.join(f)).map_err(|e| TrainError::Io(format!("{f}: {e}")))?;
             write_atomic(&to.join(f), &bytes)?;
         }
+        // The metrics of the attempts the posture gate ended, so that its decisions can be
+        // checked from the published files.
+        for r in &result.restarts {
+            let f = Trainer::attempt_dir(Path::new(""), r.attempt).join("metrics.csv");
+            let bytes = std::fs::read(dir.join(&f))
+                .map_err(|e| TrainError::Io(format!("{}: {e}", f.display())))?;
+            std::fs::create_dir_all(to.join(&f).parent().unwrap_or(&to))
+                .map_err(|e| TrainError::Io(format!("{}: {e}", to.display())))?;
+            write_atomic(&to.join(&f), &bytes)?;
+        }
     }
     Ok(Outcome::Finished(Box::new(result)))
 }
@@ -362,7 +394,13 @@ fn train(
             .map_err(TrainError::io)?;
         let secs = t.train_seconds.unwrap_or(0.0);
         write_atomic(&dir.join("train-seconds"), format!("{secs:.1}\n").as_bytes())
-            .map_err(TrainError::io)
+            .map_err(TrainError::io)?;
+        // After a restart the seconds count more steps than `progress` (the attempt's).
+        if !t.restarts.is_empty() {
+            write_atomic(&dir.join("trained-steps"), format!("{}\n", t.trained_steps()).as_bytes())
+                .map_err(TrainError::io)?;
+        }
+        Ok(())
     };
     train_to_end(&mut t, dir, commit, &bar, &mut on_episode)?;
     on_episode(&t)?;
@@ -383,6 +421,7 @@ fn train(
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: t.train_seconds.unwrap_or(0.0),
+        restarts: t.restarts.clone(),
         evals: Vec::new(),
     };
     result.write(dir)?;
