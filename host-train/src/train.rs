@@ -1032,13 +1032,19 @@ impl Trainer {
         let ended = Trainer::attempt_dir(dir, self.attempt);
         std::fs::create_dir_all(&ended).map_err(|e| TrainError::io_at(&ended, e))?;
         self.write_outputs(&ended, commit)?;
-        let evaluated = dir.join("evaluated");
+        // Blob by blob, so that after a kill and a second pass to the gate the first pass's
+        // blobs stay beside the second's (the same names, the same bytes).
+        let (evaluated, to) = (dir.join("evaluated"), ended.join("evaluated"));
         if evaluated.is_dir() {
-            let to = ended.join("evaluated");
-            if to.exists() {
-                std::fs::remove_dir_all(&to).map_err(|e| TrainError::io_at(&to, e))?;
+            std::fs::create_dir_all(&to).map_err(|e| TrainError::io_at(&to, e))?;
+            for entry in
+                std::fs::read_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))?
+            {
+                let from = entry.map_err(|e| TrainError::io_at(&evaluated, e))?.path();
+                let name = from.file_name().unwrap_or_default();
+                std::fs::rename(&from, to.join(name)).map_err(|e| TrainError::io_at(&from, e))?;
             }
-            std::fs::rename(&evaluated, &to).map_err(|e| TrainError::io_at(&evaluated, e))?;
+            std::fs::remove_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))?;
         }
         let mut next = Trainer::new_attempt(self.cfg.clone(), self.attempt + 1)?;
         next.train_seconds = self.train_seconds;
