@@ -87,9 +87,10 @@ pub struct PostureAid {
     pub restart_attempts: Option<u32>,
 }
 
-/// The restart gate's share of ticks upside down when a run sets none: a quarter, which the
-/// runs that settled on their backs exceed from their first evaluations on (0.86-0.98) and
-/// the seeds that reached 3,000 upright stayed under.
+/// The restart gate's share of ticks upside down when a run sets none: a quarter, far below
+/// the 0.86-0.98 of the runs that settled on their backs (seeds 2 and 4 from 10k on). Whether
+/// the seeds that reached 3,000 stayed under it at 25-30k was not measured (their runs
+/// predate the posture measure); their gate runs say.
 pub const RESTART_SHARE: f64 = 0.25;
 
 /// The most restarts of a run when it sets none.
