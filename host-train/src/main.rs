@@ -524,6 +524,11 @@ struct Overrides {
     /// The most restarts; the last attempt trains to the end (default 3).
     #[arg(long = "restart-attempts", value_name = "N", conflicts_with = "resume")]
     restart_attempts: Option<u32>,
+    /// Start at attempt K of the gate's sequence (its seed, from scratch): the run the gate
+    /// gives after K restarts, for a seed whose earlier attempts were trained already and
+    /// failed the gate. Default 0.
+    #[arg(long = "restart-first-attempt", value_name = "K", conflicts_with = "resume")]
+    restart_first_attempt: Option<u32>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -605,6 +610,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 restart_upside_down_at: o.restart_upside_down_at,
                 restart_upside_down_share: o.restart_upside_down_share,
                 restart_attempts: o.restart_attempts,
+                restart_first_attempt: o.restart_first_attempt,
             };
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training

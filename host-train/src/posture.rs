@@ -85,6 +85,13 @@ pub struct PostureAid {
     /// to the end whatever its posture.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub restart_attempts: Option<u32>,
+    /// The attempt the run starts at (0 when unset): attempt K trains with
+    /// `attempt_seed(seed, K)` from scratch, so a run started at K is, number for number, the
+    /// gated run after K restarts. For a seed whose earlier attempts were trained already (its
+    /// plain run published, its evaluations at the gate's step on the back), so that they are
+    /// not trained again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart_first_attempt: Option<u32>,
 }
 
 /// The restart gate's share of ticks upside down when a run sets none: a quarter, far below
@@ -101,6 +108,18 @@ pub const RESTART_ATTEMPTS: u32 = 3;
 /// no small seed of another run meets (the golden-ratio increment of splitmix64).
 pub fn attempt_seed(seed: u64, attempt: u32) -> u64 {
     seed.wrapping_add(u64::from(attempt).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// Environment steps trained over every attempt of a run: the current attempt's `env_steps`
+/// and those of the attempts the gate ended (what the run's training seconds were spent on).
+pub fn steps_over_attempts(env_steps: u64, restarts: &[Restart]) -> u64 {
+    env_steps + restarts.iter().map(|r| r.env_steps).sum::<u64>()
+}
+
+/// The folder, relative to its run's folder, where attempt `attempt` keeps what its restart
+/// ended: its metrics, curve, last blob and evaluated blobs.
+pub fn attempt_folder(attempt: u32) -> std::path::PathBuf {
+    std::path::PathBuf::from(format!("attempt-{attempt}"))
 }
 
 /// An attempt the restart gate ended: what it reached and why it stopped.
@@ -187,8 +206,11 @@ impl PostureAid {
             if at == 0 {
                 return bad("--restart-upside-down-at 0: the gate reads the evaluations at or after its step; 0 has none before it".into());
             }
-        } else if self.restart_upside_down_share.is_some() || self.restart_attempts.is_some() {
-            return bad("--restart-upside-down-share and --restart-attempts set the gate of --restart-upside-down-at; it is not set".into());
+        } else if self.restart_upside_down_share.is_some()
+            || self.restart_attempts.is_some()
+            || self.restart_first_attempt.is_some()
+        {
+            return bad("--restart-upside-down-share, --restart-attempts and --restart-first-attempt set the gate of --restart-upside-down-at; it is not set".into());
         }
         if let Some(share) = self.restart_upside_down_share
             && !(0.0..=1.0).contains(&share)
@@ -200,12 +222,21 @@ impl PostureAid {
         if self.restart_attempts == Some(0) {
             return bad("--restart-attempts 0: the gate would never restart; leave --restart-upside-down-at out".into());
         }
+        if let (Some(first), Some((_, _, attempts))) =
+            (self.restart_first_attempt, self.restart_gate())
+            && first > attempts
+        {
+            return bad(format!(
+                "--restart-first-attempt {first}: the gate has attempts 0 to {attempts} (--restart-attempts {attempts})"
+            ));
+        }
         if let Some(n) = self.upside_down_until {
             let aids = PostureAid {
                 upside_down_until: None,
                 restart_upside_down_at: None,
                 restart_upside_down_share: None,
                 restart_attempts: None,
+                restart_first_attempt: None,
                 ..*self
             };
             if aids.is_none() {
@@ -242,7 +273,14 @@ impl PostureAid {
         add("restart", self.restart_upside_down_at.map(|n| n.to_string()));
         add("share", self.restart_upside_down_share.map(|x| x.to_string()));
         add("attempts", self.restart_attempts.map(|n| n.to_string()));
+        add("from", self.restart_first_attempt.map(|n| n.to_string()));
         s
+    }
+
+    /// The attempt a run of this setting starts at (0 unless
+    /// [`PostureAid::restart_first_attempt`] says otherwise).
+    pub fn first_attempt(&self) -> u32 {
+        self.restart_first_attempt.unwrap_or(0)
     }
 
     /// The restart gate, if set: (step, share, most restarts).
@@ -305,6 +343,9 @@ impl PostureAid {
             s += &format!(
                 " restarted with the next seed (at most {attempts} times) when its evaluations at step {at} spend {share} of their ticks upside down"
             );
+            if let Some(first) = self.restart_first_attempt {
+                s += &format!(", starting at attempt {first}");
+            }
         }
         s
     }
@@ -333,6 +374,10 @@ impl PostureAid {
                 pair(&self.restart_upside_down_share, &want.restart_upside_down_share),
             ),
             ("restart_attempts", pair(&self.restart_attempts, &want.restart_attempts)),
+            (
+                "restart_first_attempt",
+                pair(&self.restart_first_attempt, &want.restart_first_attempt),
+            ),
         ]
         .into_iter()
         .filter(|(_, (a, b))| a != b)
@@ -352,6 +397,21 @@ mod tests {
             upside_down_until: Some(30_000),
             ..PostureAid::default()
         }
+    }
+
+    #[test]
+    fn steps_over_attempts_add_every_ended_attempt_to_the_current_one() {
+        let ended = |attempt, env_steps| Restart {
+            attempt,
+            seed: attempt_seed(7, attempt),
+            env_steps,
+            eval_return: 0.0,
+            upside_down: 0.9,
+            train_seconds: 0.0,
+        };
+        assert_eq!(steps_over_attempts(1_200, &[]), 1_200);
+        assert_eq!(steps_over_attempts(1_200, &[ended(0, 30_000), ended(1, 30_500)]), 61_700);
+        assert_eq!(attempt_folder(2), std::path::Path::new("attempt-2"));
     }
 
     #[test]
@@ -486,6 +546,24 @@ mod tests {
         );
         // The gate is no aid that --upside-down-until could limit.
         refused(PostureAid { upside_down_until: Some(10), ..gate }, "half-cheetah", "none is set");
+        // Starting at a later attempt: named, and only within the gate's attempts.
+        let from1 = PostureAid { restart_first_attempt: Some(1), ..gate };
+        assert_eq!(from1.suffix('.'), ".restart30000.from1");
+        assert_eq!((gate.first_attempt(), from1.first_attempt()), (0, 1));
+        assert!(from1.describe().ends_with(", starting at attempt 1"), "{}", from1.describe());
+        assert!(
+            PostureAid { restart_first_attempt: Some(3), ..gate }.check("half-cheetah").is_ok()
+        );
+        refused(
+            PostureAid { restart_first_attempt: Some(4), ..gate },
+            "half-cheetah",
+            "attempts 0 to 3",
+        );
+        refused(
+            PostureAid { restart_first_attempt: Some(1), ..PostureAid::default() },
+            "half-cheetah",
+            "it is not set",
+        );
     }
 
     /// Flat and absent when unset: a `result.json` or checkpoint written before the type

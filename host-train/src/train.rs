@@ -641,7 +641,8 @@ pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> 
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer> {
-        Trainer::new_attempt(cfg, 0)
+        let first = cfg.posture.first_attempt();
+        Trainer::new_attempt(cfg, first)
     }
 
     /// The seed this attempt trains with: the run's own for attempt 0 ([`attempt_seed`]).
@@ -1014,13 +1015,13 @@ impl Trainer {
     /// Environment steps trained over all attempts: this one's and those the posture gate
     /// ended (what the training seconds were spent on).
     pub fn trained_steps(&self) -> u64 {
-        self.env_steps + self.restarts.iter().map(|r| r.env_steps).sum::<u64>()
+        crate::posture::steps_over_attempts(self.env_steps, &self.restarts)
     }
 
-    /// Where the attempt `attempt` of the run in `dir` keeps what its restart ended: its
-    /// metrics, curve, last blob and evaluated blobs.
+    /// Where the attempt `attempt` of the run in `dir` keeps what its restart ended
+    /// ([`crate::posture::attempt_folder`] in `dir`).
     pub fn attempt_dir(dir: &Path, attempt: u32) -> std::path::PathBuf {
-        dir.join(format!("attempt-{attempt}"))
+        dir.join(crate::posture::attempt_folder(attempt))
     }
 
     /// Ends this attempt (the gate's figure `upside_down`) and starts the next from scratch

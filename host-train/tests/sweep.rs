@@ -790,10 +790,22 @@ fn the_posture_gate_restarts_a_run_as_the_plain_run_of_the_next_seed() {
         file(run.join("attempt-0/metrics.csv")) == plain("0", "100", "seed0"),
         "attempt 0 up to the gate differs from the plain run of seed 0"
     );
+    let next_plain = plain(&next, "300", "next");
     assert!(
-        file(run.join("metrics.csv")) == plain(&next, "300", "next"),
+        file(run.join("metrics.csv")) == next_plain,
         "the attempt after the restart, resumed, differs from the plain run of its seed"
     );
+    // A run started at attempt 1 (its attempt 0 trained already) is that attempt from
+    // scratch, and with no restart left it trains to the end.
+    let gate = ["--restart-upside-down-at", "100", "--restart-upside-down-share", "0"];
+    let from1 = ["--restart-attempts", "1", "--restart-first-attempt", "1", "--quiet"];
+    let args = ["train", "--quick", "--seed", "0", "--steps", "300", "--out", "from1"];
+    ok(ht(&[&args[..], &gate, &from1].concat(), d));
+    assert!(
+        file(d.join("from1/metrics.csv")) == next_plain,
+        "a run started at attempt 1 differs from the plain run of that attempt's seed"
+    );
+    assert!(!d.join("from1/attempt-0").exists() && !d.join("from1/attempt-1").exists());
     let published = d.join("pub/runs").join(id);
     assert!(
         file(published.join("attempt-0/metrics.csv")) == file(run.join("attempt-0/metrics.csv"))

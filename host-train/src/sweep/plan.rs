@@ -55,7 +55,9 @@
 //! restart_upside_down_at = 30000 # least a quarter of their ticks upside down starts over
 //!                            # with the next seed of its sequence, at most 3 times
 //!                            # (`restart_upside_down_share`, `restart_attempts`); the id
-//!                            # gains `.restart30000`
+//!                            # gains `.restart30000`; `restart_first_attempt = K`
+//!                            # (`.fromK`) starts at attempt K, the earlier ones trained
+//!                            # already
 //!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
@@ -230,6 +232,9 @@ pub struct CellSpec {
     pub restart_upside_down_share: Option<f64>,
     /// The most restarts (`train --restart-attempts`).
     pub restart_attempts: Option<u32>,
+    /// The attempt the run starts at (`train --restart-first-attempt`;
+    /// [`PostureAid::restart_first_attempt`]).
+    pub restart_first_attempt: Option<u32>,
 }
 
 impl CellSpec {
@@ -245,6 +250,7 @@ impl CellSpec {
             restart_upside_down_at: self.restart_upside_down_at,
             restart_upside_down_share: self.restart_upside_down_share,
             restart_attempts: self.restart_attempts,
+            restart_first_attempt: self.restart_first_attempt,
         }
     }
 }
@@ -638,6 +644,7 @@ impl Grid {
                     restart_upside_down_at: None,
                     restart_upside_down_share: None,
                     restart_attempts: None,
+                    restart_first_attempt: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());

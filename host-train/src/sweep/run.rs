@@ -215,7 +215,7 @@ impl RunResult {
     /// Environment steps trained over all attempts (the result's and those the posture gate
     /// ended).
     pub fn trained_steps(&self) -> u64 {
-        self.env_steps + self.restarts.iter().map(|r| r.env_steps).sum::<u64>()
+        crate::posture::steps_over_attempts(self.env_steps, &self.restarts)
     }
 }
 
@@ -314,7 +314,7 @@ pub fn run_one(
         // The metrics of the attempts the posture gate ended, so that its decisions can be
         // checked from the published files.
         for r in &result.restarts {
-            let f = Trainer::attempt_dir(Path::new(""), r.attempt).join("metrics.csv");
+            let f = crate::posture::attempt_folder(r.attempt).join("metrics.csv");
             let bytes = std::fs::read(dir.join(&f))
                 .map_err(|e| TrainError::Io(format!("{}: {e}", f.display())))?;
             std::fs::create_dir_all(to.join(&f).parent().unwrap_or(&to))
