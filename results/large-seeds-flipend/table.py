@@ -17,7 +17,9 @@ for folder in sys.argv[1:] or ["results/large-seeds-flipend"]:
         # The run id's options between the model and the seed name the cell (flipend10, ...);
         # a run id without options is a plain run (results/large-seeds-more).
         cell, seed = ("plain." + os.path.basename(d)[len(RUN) + 1:]).rsplit(".s", 1)
-        cell = cell.removeprefix("plain.")
+        # A gated run started at attempt K (`.fromK`) is the gated run after K restarts: the
+        # same cell.
+        cell = cell.removeprefix("plain.").split(".from")[0]
         if seed.isdigit() and (cell, int(seed)) not in [(c, s) for c, s, _ in runs]:
             runs.append((cell, int(seed), d))
 print("| cell | seed | U{0,10}, 20 episodes | worst / mean | upside down | CAN preset, 20 episodes | worst / mean | upside down | train minutes |")
@@ -37,7 +39,8 @@ for cell, seed, d in runs:
     means.setdefault(cell, []).append(r["evals"][0]["mean_return"])
     # A run the posture gate restarted is its last attempt (`restarts` in result.json).
     ended = r.get("restarts", [])
-    at = f" (attempt {len(ended)})" if ended else ""
+    attempt = r.get("restart_first_attempt", 0) + len(ended)
+    at = f" (attempt {attempt})" if attempt else ""
     print(f"| {cell} | {seed}{at} | {cells[0]} | {cells[1]} | {r['train_seconds'] / 60:.0f} |")
     for x in ended:
         restarts.append(f"- {cell} seed {seed}: attempt {x['attempt']} (seed {x['seed']}) ended at "
