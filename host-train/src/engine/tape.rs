@@ -26,7 +26,8 @@ pub fn set_threads(n: usize) {
 /// threads): the bench's FLOP count.
 static FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
-/// The matrix products' floating-point operations counted so far (see [`FLOPS`]).
+/// The matrix products' floating-point operations counted so far: `2 m n k` each, all
+/// threads (the bench's FLOP count).
 pub fn flops() -> u64 {
     FLOPS.load(std::sync::atomic::Ordering::Relaxed)
 }
