@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Return and posture of the larger model's published 100k blobs across delay laws (issue 31),
+"""Return and posture of the larger model's published blobs (the 100k runs and the 200k one)
+across delay laws (issue 31),
 run from the repository root after `cargo build --release -p firmware-sim`:
 
     python3 results/large-seeds-delays/sweep.py            # writes results.csv, prints results.md
