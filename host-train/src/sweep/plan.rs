@@ -25,6 +25,10 @@
 //! method = "undelayed"
 //! eval = ["fixed:0"]
 //!
+//! [[part.cell]]              # a baseline at fewer seeds than the plan's (its row says
+//! method = "stack"           # 3/3 seeds; Welch's test takes unequal counts)
+//! seeds = [0, 1, 2]
+//!
 //! [[part.cell]]              # the same method with other learner settings
 //! method = "da"
 //! learner = "dv3"            # a `host-train train --learner` preset (default: the part's,
@@ -201,6 +205,9 @@ pub struct CellSpec {
     pub eval: Option<Vec<String>>,
     /// Window D (default: 10, or the smallest supported window covering the delay's maximum).
     pub max_delay: Option<u32>,
+    /// Seeds of this cell (default: the plan's `seeds`): a baseline run at fewer seeds than
+    /// the cell it is compared with, in one table.
+    pub seeds: Option<Vec<u64>>,
     /// Learner preset (default: the part's).
     pub learner: Option<LearnerPreset>,
     /// Quantisation-aware training from this environment step on (`train --qat`;
@@ -404,6 +411,21 @@ fn safe_name(what: &str, s: &str) -> Result<()> {
     }
 }
 
+/// Refuses an empty seed list or one that names a seed twice (the error completes
+/// "`seeds` ...").
+fn check_seeds(seeds: &[u64]) -> std::result::Result<(), String> {
+    if seeds.is_empty() {
+        return Err("is empty: every cell runs once per seed".into());
+    }
+    let mut seen = seeds.to_vec();
+    seen.sort_unstable();
+    seen.dedup();
+    if seen.len() != seeds.len() {
+        return Err("lists a seed twice".into());
+    }
+    Ok(())
+}
+
 /// Whether `s` is a Slurm time limit: `M`, `M:S`, `H:M:S`, `D-H`, `D-H:M`, `D-H:M:S`
 /// (decimal numbers), `UNLIMITED` or `INFINITE`.
 fn is_slurm_time(s: &str) -> bool {
@@ -589,17 +611,7 @@ impl Grid {
             }
             gap_names.push(&g.name);
         }
-        if plan.seeds.is_empty() {
-            return Err(TrainError::BadPlan(
-                "`seeds` is empty: every cell runs once per seed".into(),
-            ));
-        }
-        let mut seen_seeds = plan.seeds.clone();
-        seen_seeds.sort_unstable();
-        seen_seeds.dedup();
-        if seen_seeds.len() != plan.seeds.len() {
-            return Err(TrainError::BadPlan("`seeds` lists a seed twice".into()));
-        }
+        check_seeds(&plan.seeds).map_err(|e| TrainError::BadPlan(format!("`seeds` {e}")))?;
         if plan.steps == 0 {
             return Err(TrainError::BadPlan(
                 "`steps` is 0: a run needs at least one environment step".into(),
@@ -633,6 +645,7 @@ impl Grid {
                     train: None,
                     eval: None,
                     max_delay: None,
+                    seeds: None,
                     learner: None,
                     qat_from: None,
                     truncate_upside_down: None,
@@ -767,8 +780,15 @@ impl Grid {
                     )));
                 }
                 let base = base + &posture.suffix('.');
+                let seeds = match &cell.seeds {
+                    Some(s) => {
+                        check_seeds(s).map_err(|e| ctx(format!("`seeds` {e}")))?;
+                        s
+                    }
+                    None => &plan.seeds,
+                };
                 let mut ids = Vec::new();
-                for &seed in &plan.seeds {
+                for &seed in seeds {
                     let id = format!("{base}.s{seed}");
                     let at = *index.entry(id.clone()).or_insert_with(|| {
                         runs.push(RunSpec {
@@ -959,6 +979,39 @@ method = "da"
 train = "uniform:0:10"
 eval = ["uniform:0:10"]
 "#;
+
+    #[test]
+    fn a_cell_runs_its_own_seeds() {
+        let plan = PLAN.replacen(
+            "method = \"undelayed\"\neval = [\"fixed:0\"]",
+            "method = \"undelayed\"\neval = [\"fixed:0\"]\nseeds = [1, 7]",
+            1,
+        );
+        let g = Grid::parse(&plan).unwrap();
+        let undelayed: Vec<&str> = g
+            .runs
+            .iter()
+            .filter(|r| r.method == Method::Undelayed)
+            .map(|r| r.id.as_str())
+            .collect();
+        // da-inference shares the undelayed run at the plan's seeds; the cell adds seed 7.
+        assert_eq!(
+            undelayed,
+            ["half-cheetah.undelayed.s0", "half-cheetah.undelayed.s1", "half-cheetah.undelayed.s7"]
+        );
+        let row = g.rows.iter().find(|r| r.method == Method::Undelayed).unwrap();
+        assert_eq!(row.runs, ["half-cheetah.undelayed.s1", "half-cheetah.undelayed.s7"]);
+        assert_eq!(g.run("half-cheetah.undelayed.s7").unwrap().seed, 7);
+        for (bad, says) in [("[]", "is empty"), ("[2, 2]", "lists a seed twice")] {
+            let plan = PLAN.replacen(
+                "method = \"undelayed\"\neval = [\"fixed:0\"]",
+                &format!("method = \"undelayed\"\neval = [\"fixed:0\"]\nseeds = {bad}"),
+                1,
+            );
+            let e = Grid::parse(&plan).unwrap_err().to_string();
+            assert!(e.contains("undelayed") && e.contains(says), "{e}");
+        }
+    }
 
     #[test]
     fn expands_dedups_and_links_references() {
