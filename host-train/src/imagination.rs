@@ -37,6 +37,143 @@ pub fn uniforms(rng: &mut SimRng, rows: usize, groups: usize) -> Vec<Vec<f32>> {
     (0..rows).map(|_| (0..groups).map(|_| rng.uniform() as f32).collect()).collect()
 }
 
+/// Where imagination starts and what the actor acts on in it.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImagMode {
+    /// The imagined world starts at the delay filter's belief of the start's tick and the
+    /// actor acts on the imagined state (the paper's method; every run before the belief
+    /// branch existed).
+    #[default]
+    FilterStart,
+    /// The world starts at the posterior of the start's tick, the actor acts on it (the
+    /// ablation that separates the start from the belief branch).
+    PosteriorStart,
+    /// The world starts at the posterior; the actor acts on a belief branch that sees the
+    /// imagined world's frames late, by delays drawn from the batch's stored ones
+    /// ([`belief_schedule`]); the critic sees the world and the belief.
+    Belief,
+}
+
+impl ImagMode {
+    /// The name `--imagination` and plan files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            ImagMode::FilterStart => "filter-start",
+            ImagMode::PosteriorStart => "posterior-start",
+            ImagMode::Belief => "belief",
+        }
+    }
+
+    /// The run id's suffix (none for the default).
+    pub fn suffix(self) -> &'static str {
+        match self {
+            ImagMode::FilterStart => "",
+            ImagMode::PosteriorStart => ".imagpost",
+            ImagMode::Belief => ".imagbelief",
+        }
+    }
+}
+
+/// The tick whose state a belief is rolled from: an offset from the start's tick `t`
+/// (`<= 0`: a real tick, anchored at its posterior; `k > 0`: imagined step `k`, anchored at
+/// the imagined world's state there), or, when no frame has arrived at all, the delay
+/// filter's belief at `t` itself.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Anchor {
+    /// Tick `t + offset`.
+    Tick(i64),
+    /// No frame of the window has arrived: the filter's belief at `t`.
+    Filter,
+}
+
+/// Which anchor each start's belief is rolled from at every imagined step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BeliefSchedule {
+    /// `newest[s][k]`, `k` in `0..=horizon`: the anchor of start `s`'s belief at imagined
+    /// step `k` (tick `t + k`).
+    pub newest: Vec<Vec<Anchor>>,
+    /// The delay of each start's imagined frames, `delays[s][k - 1]` for step `k` in
+    /// `1..=horizon` (`None`: lost or beyond the window).
+    pub delays: Vec<Vec<Option<u32>>>,
+}
+
+/// A keyed random stream of the belief branch: `(key, start, tick offset, what)` (outside
+/// the trainer's main stream, so that a run without the branch draws nothing from it).
+pub fn belief_rng(key: u64, start: usize, offset: i64, what: u64) -> SimRng {
+    let stream = ((start as u64) << 24) ^ (((offset + (1 << 12)) as u64) << 4) ^ what;
+    SimRng::new(key, stream.wrapping_add(0x5EED_BE11_EF00_0000))
+}
+
+/// The uniforms of the belief branch's prior sample into tick `t + offset` of start `start`
+/// (one per latent group).
+pub fn belief_uniforms(key: u64, start: usize, offset: i64, groups: usize) -> Vec<f32> {
+    let mut rng = belief_rng(key, start, offset, 1);
+    (0..groups).map(|_| rng.uniform() as f32).collect()
+}
+
+/// The belief branch's arrivals for starts at batch rows `rows` (batch-major `i * len + t`)
+/// with window `d` over `horizon` imagined steps. A frame of tick `j` serves the action of
+/// tick `k` iff `j + d_j <= k` and `d_j <= d` (as [`crate::replay::windows`]); real ticks
+/// from the row's window start to `t` keep their stored delays, imagined ticks draw theirs
+/// from the batch's stored delays (a step chosen uniformly, keyed by `key`, start and tick;
+/// a lost frame never arrives). The anchor at each step is the newest frame that has arrived.
+pub fn belief_schedule(
+    batch: &Batch,
+    rows: &[usize],
+    d: u32,
+    horizon: usize,
+    key: u64,
+) -> BeliefSchedule {
+    let len = batch.len;
+    let total = batch.steps.len() as u64;
+    let mut newest = Vec::with_capacity(rows.len());
+    let mut delays = Vec::with_capacity(rows.len());
+    for (s, &row) in rows.iter().enumerate() {
+        let (i, t) = (row / len, row % len);
+        let start = (0..=t).rev().find(|&u| batch.steps[i * len + u].is_first).unwrap_or(0);
+        let drawn: Vec<Option<u32>> = (1..=horizon as i64)
+            .map(|k| {
+                let mut rng = belief_rng(key, s, k, 2);
+                batch.steps[rng.below(total) as usize].delay.filter(|&x| x <= d)
+            })
+            .collect();
+        // Arrival tick (offset from t) of each frame from the window start on.
+        let arrival = |o: i64| -> Option<i64> {
+            let dl = if o <= 0 {
+                batch.steps[(i as i64 * len as i64 + t as i64 + o) as usize]
+                    .delay
+                    .filter(|&x| x <= d)
+            } else {
+                drawn[(o - 1) as usize]
+            };
+            dl.map(|x| o + x as i64)
+        };
+        let lo = start as i64 - t as i64;
+        let per_step: Vec<Anchor> = (0..=horizon as i64)
+            .map(|k| {
+                (lo..=k)
+                    .rev()
+                    .find(|&o| arrival(o).is_some_and(|a| a <= k))
+                    .map_or(Anchor::Filter, Anchor::Tick)
+            })
+            .collect();
+        newest.push(per_step);
+        delays.push(drawn);
+    }
+    BeliefSchedule { newest, delays }
+}
+
 /// Imagination settings.
 #[derive(Clone, Copy, Debug)]
 pub struct ImagConfig {
@@ -73,6 +210,13 @@ pub struct ImagConfig {
     /// two-hot cross-entropy on lambda-returns of the replayed rewards at the posterior
     /// states, bootstrapped by the target critic ([`replay_returns`]); 0 turns it off.
     pub repval: f64,
+    /// Where imagination starts and what the actor acts on.
+    pub mode: ImagMode,
+    /// Window D of the belief branch ([`ImagMode::Belief`]).
+    pub max_delay: u32,
+    /// The belief branch passes no gradient (an ablation): the actor's return reaches it
+    /// through the world's dynamics only.
+    pub detach_belief: bool,
 }
 
 impl Default for ImagConfig {
@@ -91,6 +235,9 @@ impl Default for ImagConfig {
             action_rescale: false,
             discount_weights: false,
             repval: 0.0,
+            mode: ImagMode::FilterStart,
+            max_delay: 10,
+            detach_belief: false,
         }
     }
 }
@@ -184,4 +331,88 @@ pub fn update_slow(m: &HostModel, ac: &mut AcState) -> Result<()> {
         *s = ((&*s * 0.98)? + (c * 0.02)?)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::Step;
+
+    fn batch(delays: &[Option<u32>]) -> Batch {
+        let steps = delays
+            .iter()
+            .enumerate()
+            .map(|(t, d)| Step {
+                obs: vec![0.0],
+                prev_action: vec![0.0],
+                prev_reward: 0.0,
+                is_first: t == 0,
+                is_terminal: false,
+                delay: *d,
+            })
+            .collect();
+        Batch { b: 1, len: delays.len(), steps }
+    }
+
+    #[test]
+    fn the_newest_arrived_frame_anchors_each_step() {
+        // Ticks 0-5; the start is tick 5. Frame 3 arrived at 3, frame 4 arrives at 7, frame
+        // 5 at 7, frame 2 is lost, frame 1 too late for the window (delay 11 > D = 10).
+        let b = batch(&[Some(0), Some(11), None, Some(0), Some(3), Some(2)]);
+        let s = belief_schedule(&b, &[5], 10, 3, 42);
+        let n = &s.newest[0];
+        assert_eq!(n[0], Anchor::Tick(-2), "frame 3 is the newest at tick 5");
+        // Later steps: real frames 4 and 5 land at tick 7 (offset 2); an imagined frame of
+        // step j lands at j + its drawn delay. The newest landed one is the anchor.
+        let real = [
+            (-5i64, Some(0u32)),
+            (-4, None),
+            (-3, None),
+            (-2, Some(0)),
+            (-1, Some(3)),
+            (0, Some(2)),
+        ];
+        for k in 1..=3i64 {
+            let imagined = (1..=k).map(|j| (j, s.delays[0][(j - 1) as usize]));
+            let want = real
+                .iter()
+                .copied()
+                .chain(imagined)
+                .filter(|(o, d)| d.is_some_and(|d| o + d as i64 <= k))
+                .map(|(o, _)| o)
+                .max()
+                .map_or(Anchor::Filter, Anchor::Tick);
+            assert_eq!(n[k as usize], want, "step {k}");
+        }
+        assert!(n[2] >= Anchor::Tick(0), "frame 5 has landed by tick 7");
+        // Imagined frames are drawn from the batch's stored delays (lost and too-late ones
+        // never arrive).
+        assert!(s.delays[0].iter().all(|d| d.is_none_or(|d| [0, 3, 2].contains(&d))));
+    }
+
+    #[test]
+    fn fresh_frames_make_every_step_its_own_anchor() {
+        let b = batch(&[Some(0); 8]);
+        let s = belief_schedule(&b, &[2, 7, 0], 10, 5, 1);
+        for steps in &s.newest {
+            assert_eq!(steps, &(0..=5).map(Anchor::Tick).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn nothing_arrived_falls_back_to_the_filter_and_draws_are_keyed() {
+        let b = batch(&[None, None, None]);
+        let s = belief_schedule(&b, &[2, 1], 10, 4, 9);
+        // Every stored frame is lost, so are the drawn ones.
+        assert!(s.newest.iter().flatten().all(|a| *a == Anchor::Filter));
+        // The same key draws the same; another key other delays (over many starts).
+        let b = batch(&(0..64).map(|t| Some(t % 9)).collect::<Vec<_>>());
+        let rows: Vec<usize> = (0..64).collect();
+        let one = belief_schedule(&b, &rows, 10, 15, 5);
+        assert_eq!(one, belief_schedule(&b, &rows, 10, 15, 5));
+        assert_ne!(one.delays, belief_schedule(&b, &rows, 10, 15, 6).delays);
+        assert_eq!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 3, 2, 4));
+        assert_ne!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 4, 2, 4));
+        assert_ne!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 3, 1, 4));
+    }
 }

@@ -28,6 +28,8 @@
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
 //!   crash-safe save and exact resume; [`posture`]: the aids that change how HalfCheetah's
 //!   training episodes treat the torso upside down, one value from plan to `result.json`.
+//! - [`gap`]: `belief-gap`, how stale beliefs are by age on a blob's own replayed episodes
+//!   (filter, open loop, imagination).
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
 //! - [`sweep`]: a grid of runs (tasks x delays x methods x seeds) from a plan file, run by a
 //!   local process pool or a Slurm job array, aggregated over seeds with
@@ -40,6 +42,7 @@ pub mod checkpoint;
 pub mod compare;
 pub mod engine;
 pub mod error;
+pub mod gap;
 pub use error::TrainError;
 pub mod imagination;
 pub mod losses;

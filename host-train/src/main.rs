@@ -95,6 +95,35 @@ enum Command {
     /// array (--slurm); --collect aggregates what has finished. Resumable: finished runs are
     /// skipped, unfinished ones resumed from their last checkpoint.
     Sweep(SweepArgs),
+    /// The belief gap by the newest frame's age on a blob's own episodes: the delay filter's
+    /// belief against the posterior, the open-loop prediction on real data, and two imagined
+    /// rolls from one state (forward only; table on stdout, JSON optional).
+    BeliefGap {
+        /// A trained blob with its decoder (a run's model.blob).
+        #[arg(long)]
+        blob: PathBuf,
+        /// Task of the episodes.
+        #[arg(long, default_value = "half-cheetah")]
+        task: String,
+        /// Delay law the episodes are collected under.
+        #[arg(long, default_value = "uniform:0:10")]
+        delay: String,
+        /// Window D.
+        #[arg(long, default_value_t = 10)]
+        max_delay: u32,
+        /// Episodes collected (the blob's belief agent, exploring as in training).
+        #[arg(long, default_value_t = 5)]
+        episodes: usize,
+        /// Batches of 16 x 64 steps replayed.
+        #[arg(long, default_value_t = 20)]
+        batches: usize,
+        /// Seed of the episodes and every draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the table as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
         /// The blob.
@@ -529,6 +558,17 @@ struct Overrides {
     /// failed the gate. Default 0.
     #[arg(long = "restart-first-attempt", value_name = "K", conflicts_with = "resume")]
     restart_first_attempt: Option<u32>,
+    /// Imagination (method da): filter-start (the default, the paper's: the imagined world
+    /// starts at the delay filter's belief and the actor acts on it), belief (the world
+    /// starts at the posterior and the actor acts on a belief that sees the imagined world's
+    /// frames late, by delays drawn from the replay's; the critic sees both; run id
+    /// `.imagbelief`) or posterior-start (the ablation: posterior start, actor on the world;
+    /// `.imagpost`). docs/training.md: "Delay-aware imagination".
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    imagination: Option<host_train::imagination::ImagMode>,
+    /// With --imagination belief: the belief branch passes no gradient (an ablation).
+    #[arg(long = "detach-belief", conflicts_with = "resume")]
+    detach_belief: bool,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -612,6 +652,8 @@ fn train(a: TrainArgs) -> Result<()> {
                 restart_attempts: o.restart_attempts,
                 restart_first_attempt: o.restart_first_attempt,
             };
+            cfg.imagination = o.imagination.unwrap_or(cfg.imagination);
+            cfg.detach_belief = o.detach_belief;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.
@@ -847,6 +889,29 @@ fn main() {
             export(run, blob, &out, weights.into(), !no_decoder)
         }
         Command::Inspect { blob } => inspect(&blob),
+        Command::BeliefGap { blob, task, delay, max_delay, episodes, batches, seed, json } => {
+            let cfg =
+                host_train::gap::GapConfig { task, delay, max_delay, episodes, batches, seed };
+            // The JSON may not replace the blob: refused before any work.
+            firmware_sim::inputs::remember(&blob);
+            json.as_deref()
+                .map_or(Ok(()), firmware_sim::inputs::check_output)
+                .map_err(TrainError::from)
+                .and_then(|()| host_train::gap::run(&blob, &cfg))
+                .and_then(|report| {
+                    print!("{}", host_train::gap::text(&report));
+                    if let Some(p) = json {
+                        let text = serde_json::to_string_pretty(&report).map_err(TrainError::io)?;
+                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
+                            .map_err(TrainError::io)?;
+                        println!(
+                            "wrote {}",
+                            firmware_sim::printable::escaped(&p.display().to_string())
+                        );
+                    }
+                    Ok(())
+                })
+        }
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }

@@ -26,12 +26,16 @@ pub struct HeadShape {
     pub units: usize,
     /// Hidden layers (at least 1).
     pub layers: usize,
+    /// The critic takes the belief's features beside the world's (twice the model's feature
+    /// width in): imagination with a belief branch ([`crate::imagination::ImagMode::Belief`]).
+    #[serde(default)]
+    pub critic_belief: bool,
 }
 
 impl Default for HeadShape {
     /// One layer at the device's hidden width.
     fn default() -> Self {
-        HeadShape { units: 0, layers: 1 }
+        HeadShape { units: 0, layers: 1, critic_belief: false }
     }
 }
 
@@ -68,7 +72,8 @@ pub fn extra_shapes(d: &Dims, heads: HeadShape) -> Vec<(String, usize, usize)> {
     let mut v = Vec::new();
     for (head, out) in [("reward", BINS), ("cont", 1), ("critic", BINS)] {
         let names = heads.names(head);
-        v.push((names[0].clone(), h, f));
+        let inputs = if head == "critic" && heads.critic_belief { 2 * f } else { f };
+        v.push((names[0].clone(), h, inputs));
         v.push((names[1].clone(), h, 1));
         v.push((names[2].clone(), h, 1));
         for k in 1..heads.layers {

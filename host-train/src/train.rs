@@ -3,9 +3,9 @@
 //! delays, then update the world model and the actor-critic; evaluate periodically in the
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
-use crate::engine::{self, Diagnostics};
+use crate::engine::{self, BeliefBranch, Diagnostics, ImagStarts};
 use crate::error::{Result, TrainError};
-use crate::imagination::{AcState, ImagConfig, update_slow};
+use crate::imagination::{AcState, ImagConfig, ImagMode, update_slow};
 use crate::losses::WorldLoss;
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
@@ -88,7 +88,8 @@ impl LearnerPreset {
     /// The preset's settings and its (world-model, actor-critic) learning rates.
     pub fn settings(self) -> (Learner, f64, f64) {
         let legacy = Learner::default();
-        let heads = Learner { heads: HeadShape { units: 128, layers: 2 }, ..legacy };
+        let heads =
+            Learner { heads: HeadShape { units: 128, layers: 2, critic_belief: false }, ..legacy };
         let critic = Learner { fast_targets: true, slowreg: 1.0, ..legacy };
         let actor = Learner {
             actor_baseline: true,
@@ -291,6 +292,13 @@ pub struct TrainConfig {
     /// default: the task as it is.
     #[serde(flatten)]
     pub posture: PostureAid,
+    /// Where imagination starts and what the actor acts on in it (`da` only; runs saved
+    /// before the setting existed: the filter-start imagination they trained with).
+    #[serde(default)]
+    pub imagination: ImagMode,
+    /// The belief branch passes no gradient ([`ImagConfig::detach_belief`]).
+    #[serde(default)]
+    pub detach_belief: bool,
 }
 
 impl TrainConfig {
@@ -355,6 +363,24 @@ impl TrainConfig {
             }
         };
         self.posture.check(&self.task)?;
+        if self.imagination != ImagMode::FilterStart && self.method != Method::Da {
+            return Err(TrainError::BadSetting(format!(
+                "--imagination {}: only method da imagines from delayed beliefs (method {} imagines from the posterior already)",
+                self.imagination.name(),
+                self.method.name()
+            )));
+        }
+        if self.detach_belief && self.imagination != ImagMode::Belief {
+            return Err(TrainError::BadSetting(
+                "--detach-belief: detaches the belief branch of --imagination belief, which is not set".into(),
+            ));
+        }
+        if self.imagination == ImagMode::Belief && self.learner.repval > 0.0 {
+            return Err(TrainError::BadSetting(format!(
+                "--imagination belief with repval {}: the replay critic would need the filter's belief at every replayed row beside the posterior (V(s, b)); use a preset without repval",
+                self.learner.repval
+            )));
+        }
         finite("the world-model learning rate", self.wm_lr)?;
         finite("the actor-critic learning rate", self.ac_lr)?;
         finite("the actor-critic Adam eps", self.learner.ac_eps)?;
@@ -412,6 +438,9 @@ impl TrainConfig {
             action_rescale: l.action_rescale,
             discount_weights: l.discount_weights,
             repval: l.repval,
+            mode: self.imagination,
+            max_delay: self.max_delay,
+            detach_belief: self.detach_belief,
             ..ImagConfig::default()
         }
     }
@@ -455,6 +484,8 @@ impl TrainConfig {
             learner: Learner::default(),
             qat_from: None,
             posture: PostureAid::default(),
+            imagination: ImagMode::FilterStart,
+            detach_belief: false,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -696,7 +727,8 @@ impl Trainer {
             }
             dims.obs = window * (dims.obs + 1);
         }
-        let heads = cfg.learner.heads;
+        let heads =
+            HeadShape { critic_belief: cfg.imagination == ImagMode::Belief, ..cfg.learner.heads };
         if heads.layers == 0 || heads.layers > 4 || heads.units > 1024 {
             return Err(TrainError::BadSetting(format!(
                 "training-only heads of {} layers of {} units: use 1 to 4 layers of at most 1024 units (0: the model's hidden width)",
@@ -855,13 +887,15 @@ impl Trainer {
         if self.quantisation_aware() {
             engine::round_device_matrices_to_int8(&mut params)?;
         }
-        let kind = if matches!(self.cfg.method, Method::Da) {
+        let imag = self.cfg.imagination();
+        let kind = if matches!(self.cfg.method, Method::Da) && imag.mode != ImagMode::PosteriorStart
+        {
             BeliefKind::Delayed(self.cfg.max_delay)
         } else {
             BeliefKind::Posterior
         };
         // Only the imagination starts' beliefs are rebuilt.
-        let (wm, starts, _) = engine::world_step_and_starts(
+        let (wm, filter, rows, _) = engine::world_step_and_start_rows(
             &self.model,
             &params,
             &batch,
@@ -871,8 +905,25 @@ impl Trainer {
             &mut self.rng,
             threads,
         );
-        let imag = self.cfg.imagination();
-        let out = engine::actor_critic(
+        let starts = match imag.mode {
+            ImagMode::FilterStart | ImagMode::PosteriorStart => {
+                ImagStarts { world: filter, branch: None }
+            }
+            // The world starts at the posterior; the belief branch anchors there and at the
+            // filter's belief while nothing has arrived. Its draws are keyed by the run's
+            // seed and the update, outside the main stream.
+            ImagMode::Belief => ImagStarts {
+                world: engine::rows_of(&wm.post, &batch, &rows),
+                branch: Some(BeliefBranch {
+                    batch: &batch,
+                    rows: &rows,
+                    post: &wm.post,
+                    filter: &filter,
+                    key: self.seed().wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.updates,
+                }),
+            },
+        };
+        let out = engine::actor_critic_from(
             &self.model,
             &params,
             &starts,

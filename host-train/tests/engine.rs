@@ -30,7 +30,7 @@ fn model() -> HostModel {
 
 /// Training-only heads of two layers of 40 units (five 8-lane chunks): the layers the
 /// reference's one 96-unit layer does not have.
-const DEEP_HEADS: HeadShape = HeadShape { units: 40, layers: 2 };
+const DEEP_HEADS: HeadShape = HeadShape { units: 40, layers: 2, critic_belief: false };
 
 fn model_with(heads: HeadShape) -> HostModel {
     let m = HostModel::from_blob_with_heads(&default_blob(17, 6), heads, 1).unwrap();
@@ -422,4 +422,85 @@ fn replay_critic_loss_equals_candle_and_finite_differences() {
             assert_eq!(w[row] == 0.0, boundary, "row {row}");
         }
     }
+}
+
+/// One actor-critic step from the posterior at 64 starts of a batch collected under
+/// `delay`: without a branch (the posterior-start ablation, `belief = None`) or with the
+/// belief branch (`Some(detach)`), each with its own critic shape.
+fn posterior_start_step(delay: &str, belief: Option<bool>) -> engine::AcStep {
+    let cfg = RunConfig {
+        explore: true,
+        episodes: 1,
+        seed: 4,
+        time_limit: Some(300),
+        ..RunConfig::new("half-cheetah", delay, 10).unwrap()
+    };
+    let (_, _, episodes) = run_recorded(&default_blob(17, 6), &cfg).unwrap();
+    let mut r = Replay::default();
+    r.push(&episodes[0]);
+    let batch = r.sample(&mut SimRng::new(2, 0), 8, 32).unwrap();
+    let heads = HeadShape { critic_belief: belief.is_some(), ..HeadShape::default() };
+    let m = model_with(heads);
+    let params = engine::snapshot(&m).unwrap();
+    let (wm, filter, rows, _) = engine::world_step_and_start_rows(
+        &m,
+        &params,
+        &batch,
+        BeliefKind::Delayed(10),
+        HostSampling::Sample,
+        64,
+        &mut SimRng::new(3, 0),
+        1,
+    );
+    let world = engine::rows_of(&wm.post, &batch, &rows);
+    let mode = if belief.is_some() {
+        imagination::ImagMode::Belief
+    } else {
+        imagination::ImagMode::PosteriorStart
+    };
+    let cfg = ImagConfig {
+        horizon: 6,
+        backprop: true,
+        mode,
+        detach_belief: belief == Some(true),
+        ..ImagConfig::default()
+    };
+    let branch = belief.map(|_| engine::BeliefBranch {
+        batch: &batch,
+        rows: &rows,
+        post: &wm.post,
+        filter: &filter,
+        key: 11,
+    });
+    let starts = engine::ImagStarts { world, branch };
+    let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
+    engine::actor_critic_from(&m, &params, &starts, &mut ac, &cfg, &mut SimRng::new(6, 0), 1)
+        .unwrap()
+}
+
+/// With every frame on time the belief is the imagined world at every step: the actor takes
+/// the same actions, so the imagined rewards and entropies are the posterior start's to the
+/// bit (the critics differ: one sees world and belief). Under U{0,10} the belief lags the
+/// world and they differ; detaching the branch changes the actor's gradient, not the step.
+#[test]
+fn belief_branch_on_fresh_frames_is_the_world_and_lags_it_under_delays() {
+    let plain = posterior_start_step("fixed:0", None);
+    let branch = posterior_start_step("fixed:0", Some(false));
+    assert_eq!(plain.diagnostics.imag_reward, branch.diagnostics.imag_reward);
+    assert_eq!(plain.diagnostics.entropy, branch.diagnostics.entropy);
+
+    let plain = posterior_start_step("uniform:0:10", None);
+    let branch = posterior_start_step("uniform:0:10", Some(false));
+    let detached = posterior_start_step("uniform:0:10", Some(true));
+    assert_ne!(plain.diagnostics.imag_reward, branch.diagnostics.imag_reward);
+    assert_eq!(branch.diagnostics.imag_reward, detached.diagnostics.imag_reward);
+    assert_eq!(branch.actor, detached.actor);
+    let m = model();
+    let actor: Vec<usize> =
+        (0..m.names.len()).filter(|&i| m.names[i].starts_with("actor.")).collect();
+    let grad = |s: &engine::AcStep| -> Vec<f32> {
+        actor.iter().flat_map(|&i| s.grads[i].clone().unwrap()).collect()
+    };
+    let (g, gd) = (grad(&branch), grad(&detached));
+    assert!(g.iter().all(|v| v.is_finite()) && g != gd, "the branch carries a gradient");
 }

@@ -2,9 +2,13 @@
 //! loss, and the diagnostics an update reports.
 
 use super::layers::{Layout, Net, trainable};
+use super::tape::gather;
 use super::tape::{Mat, Node, Tape};
 use super::world::Latents;
-use crate::imagination::{AcState, ImagConfig, bins, two_hot_values, uniforms};
+use crate::imagination::{
+    AcState, Anchor, BeliefSchedule, ImagConfig, belief_schedule, belief_uniforms, bins,
+    two_hot_values, uniforms,
+};
 use crate::model::{HostModel, HostSampling};
 use crate::replay::Batch;
 use firmware_sim::rng::SimRng;
@@ -30,8 +34,9 @@ pub struct AcStep {
 /// One part's imagined rollout and heads, before the return scale is known.
 struct Imagined<'p> {
     tape: Tape<'p>,
-    /// Features of every imagined step, `[(h + 1) * count, feat]`, step-major.
-    all: Node,
+    /// The critic's input at every imagined step, `[(h + 1) * count, _]`, step-major: the
+    /// world's features, and with the belief branch the belief's beside them.
+    critic_feats: Node,
     ents: Vec<Node>,
     logps: Vec<Node>,
     /// The lambda-returns as a node (backprop: the actor's objective).
@@ -64,7 +69,8 @@ fn imagine_part<'p>(
     params: &'p [Mat],
     targets: &[Mat],
     slow: &[Mat],
-    starts: &Latents,
+    starts: &ImagStarts<'_>,
+    schedule: Option<&BeliefSchedule>,
     range: std::ops::Range<usize>,
     draws: &[StepDraws],
     cfg: &ImagConfig,
@@ -81,16 +87,29 @@ fn imagine_part<'p>(
     let targets = consts(n.t, targets);
     let (tdim, zdim, act) = (d.deter as usize, d.stoch() as usize, d.act as usize);
     let count = range.len();
+    let world = &starts.world;
     let mut deter =
-        n.t.leaf(count, tdim, starts.deter[range.start * tdim..range.end * tdim].to_vec());
+        n.t.leaf(count, tdim, world.deter[range.start * tdim..range.end * tdim].to_vec());
     let mut stoch =
-        n.t.leaf(count, zdim, starts.stoch[range.start * zdim..range.end * zdim].to_vec());
+        n.t.leaf(count, zdim, world.stoch[range.start * zdim..range.end * zdim].to_vec());
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
     let clock = std::time::Instant::now();
+    let mut chains = match (&starts.branch, schedule) {
+        (Some(b), Some(sched)) => Some(Chains::new(&mut n, params, b, sched, range.clone())),
+        _ => None,
+    };
+    let detach_branch = !cfg.backprop || cfg.detach_belief;
+    let mut bfeats = Vec::new();
     let h = cfg.horizon;
-    for step in draws.iter().take(h) {
+    for (k, step) in draws.iter().take(h).enumerate() {
         let feat = n.t.cat_cols(&[deter, stoch]);
-        let y = n.head(feat, l.actor);
+        // The actor acts on the belief where there is a branch, else on the world.
+        let seen = match &chains {
+            Some(c) => c.belief(&mut n, k),
+            None => feat,
+        };
+        bfeats.push(seen);
+        let y = n.head(seen, l.actor);
         let mean = n.t.narrow_cols(y, 0, act);
         let mean = n.t.tanh(mean);
         let std = n.t.narrow_cols(y, act, act);
@@ -124,17 +143,31 @@ fn imagine_part<'p>(
             deter = n.t.detach(deter);
             stoch = n.t.detach(stoch);
         }
+        if let Some(c) = chains.as_mut() {
+            c.step(&mut n, k, a, deter, stoch, detach_branch);
+        }
         feats.push(feat);
     }
     feats.push(n.t.cat_cols(&[deter, stoch]));
+    if let Some(c) = &chains {
+        bfeats.push(c.belief(&mut n, h));
+    }
     let imagine_secs = clock.elapsed().as_secs_f64();
     let all = n.t.cat_rows(&feats);
+    // The critic sees the world's state and, with the branch, the belief beside it: a value
+    // of the world alone is biased for a policy that acts on beliefs.
+    let critic_feats = if chains.is_some() {
+        let beliefs = n.t.cat_rows(&bfeats);
+        n.t.cat_cols(&[all, beliefs])
+    } else {
+        all
+    };
     let after = n.t.narrow_rows(all, count, h * count);
     let rew = n.train_head(after, l.reward);
     let rewards = n.t.two_hot_mean(rew, bins());
     let cont = n.train_head(after, l.cont);
     let conts = n.t.sigmoid(cont);
-    let critic_in = if cfg.backprop { all } else { n.t.detach(all) };
+    let critic_in = if cfg.backprop { critic_feats } else { n.t.detach(critic_feats) };
     let values = n.head_with(critic_in, &targets);
     let values = n.t.two_hot_mean(values, bins());
     let conts_v = n.t.value(conts).to_vec();
@@ -143,7 +176,7 @@ fn imagine_part<'p>(
     // The slow critic's values at the imagined steps, the critic's regulariser's targets.
     let slow_values = if cfg.slowreg > 0.0 {
         let slow = consts(n.t, slow);
-        let before = n.t.narrow_rows(all, 0, h * count);
+        let before = n.t.narrow_rows(critic_feats, 0, h * count);
         let before = n.t.detach(before);
         let v = n.head_with(before, &slow);
         let v = n.t.two_hot_mean(v, bins());
@@ -190,7 +223,7 @@ fn imagine_part<'p>(
         (cfg.backprop && cfg.actor_baseline).then(|| n.t.narrow_rows(values, 0, h * count));
     Imagined {
         tape,
-        all,
+        critic_feats,
         ents,
         logps,
         rets,
@@ -241,7 +274,7 @@ fn finish_part(
     };
     let actor = n.t.add(a1, a2);
     // The critic learns on the (detached) features of the imagined steps.
-    let before = n.t.narrow_rows(im.all, 0, h * count);
+    let before = n.t.narrow_rows(im.critic_feats, 0, h * count);
     let before = n.t.detach(before);
     let logits = n.train_head(before, l.critic);
     let ce = n.t.softmax_xent(logits, two_hot_values(&im.returns));
@@ -271,8 +304,52 @@ pub fn actor_critic(
     rng: &mut SimRng,
     threads: usize,
 ) -> candle_core::Result<AcStep> {
+    let starts = ImagStarts { world: starts.clone(), branch: None };
+    actor_critic_from(m, params, &starts, ac, cfg, rng, threads)
+}
+
+/// What imagination starts from: the world's state at each start and, for the belief
+/// branch ([`crate::imagination::ImagMode::Belief`]), what its anchors are taken from.
+pub struct ImagStarts<'a> {
+    /// The imagined world's state at each start.
+    pub world: Latents,
+    /// The belief branch's inputs, if the actor acts on a belief.
+    pub branch: Option<BeliefBranch<'a>>,
+}
+
+/// The belief branch's inputs ([`belief_schedule`]).
+pub struct BeliefBranch<'a> {
+    /// The replayed batch (stored delays and actions).
+    pub batch: &'a Batch,
+    /// The starts' batch rows (batch-major `i * len + t`).
+    pub rows: &'a [usize],
+    /// The world model's posterior states of every row, time-major (real ticks' anchors).
+    pub post: &'a Latents,
+    /// The delay filter's belief at each start (the anchor while no frame has arrived).
+    pub filter: &'a Latents,
+    /// The key of the branch's draws (the update's; see [`crate::imagination::belief_rng`]).
+    pub key: u64,
+}
+
+/// [`actor_critic`] from [`ImagStarts`]: with a belief branch the actor acts on the belief
+/// and the critic sees world and belief; rewards, continuation and bootstrap stay on the
+/// world. The branch draws from its own keyed streams only, so the main stream `rng` is
+/// drawn exactly as without it.
+pub fn actor_critic_from(
+    m: &HostModel,
+    params: &[Mat],
+    starts: &ImagStarts<'_>,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+    threads: usize,
+) -> candle_core::Result<AcStep> {
     let (targets, slow) = critic_constants(m, params, ac, cfg)?;
-    let (count, act, groups) = (starts.n, m.dims.act as usize, m.dims.groups as usize);
+    let (count, act, groups) = (starts.world.n, m.dims.act as usize, m.dims.groups as usize);
+    let schedule = starts
+        .branch
+        .as_ref()
+        .map(|b| belief_schedule(b.batch, b.rows, cfg.max_delay, cfg.horizon, b.key));
     let draws: Vec<StepDraws> = (0..cfg.horizon)
         .map(|_| StepDraws {
             noise: (0..count * act).map(|_| rng.normal() as f32).collect(),
@@ -285,7 +362,7 @@ pub fn actor_critic(
     // Each part's matrix products run on its part's thread (gemm's own threads only
     // contend with the other part).
     let run = |r: std::ops::Range<usize>| {
-        imagine_part(m, params, &targets, &slow, starts, r, &draws, cfg, 1)
+        imagine_part(m, params, &targets, &slow, starts, schedule.as_ref(), r, &draws, cfg, 1)
     };
     let parts: Vec<Imagined<'_>> = if threads > 1 && ranges.len() == 2 {
         std::thread::scope(|s| {
@@ -454,4 +531,209 @@ pub fn replay_critic(
 
 fn update_scale(ac: &mut AcState, returns: &[f32]) -> f64 {
     crate::imagination::update_return_scale(ac, returns)
+}
+
+/// The belief branch of one part's starts: chains of belief states, each rolled with the
+/// prior from one anchor (a real tick's posterior, an imagined world state, or the filter's
+/// belief), kept only while its anchor is or will be a start's newest arrived frame. Every
+/// live chain of the part takes one batched prior step per imagined step.
+struct Chains {
+    /// The part's first start (global index: the key of the draws).
+    first: usize,
+    /// Each local start's anchor at every step (`0..=horizon`).
+    newest: Vec<Vec<Anchor>>,
+    /// Each chain's local start, anchor, first step alive and last step used.
+    start_of: Vec<usize>,
+    anchor: Vec<Anchor>,
+    birth: Vec<usize>,
+    last: Vec<usize>,
+    /// The chains alive at the current step, in the row order of `deter` and `stoch`.
+    live: Vec<usize>,
+    deter: Node,
+    stoch: Node,
+    key: u64,
+    groups: usize,
+}
+
+impl Chains {
+    /// The chains of starts `range` and their states at the start's tick (real anchors are
+    /// rolled to it with the replayed actions, forward only: they are constants).
+    fn new(
+        n: &mut Net<'_, '_>,
+        params: &[Mat],
+        b: &BeliefBranch<'_>,
+        sched: &BeliefSchedule,
+        range: std::ops::Range<usize>,
+    ) -> Chains {
+        let (tdim, zdim, groups) = (n.d.deter as usize, n.d.stoch() as usize, n.d.groups as usize);
+        let (bsz, len) = (b.batch.b, b.batch.len);
+        let newest: Vec<Vec<Anchor>> = sched.newest[range.clone()].to_vec();
+        let (mut start_of, mut anchor, mut birth, mut last) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (s, steps) in newest.iter().enumerate() {
+            let mut mine: Vec<Anchor> = Vec::new();
+            for (k, a) in steps.iter().enumerate() {
+                match mine.iter().position(|x| x == a) {
+                    Some(c) => {
+                        let base = last.len() - mine.len();
+                        last[base + c] = k;
+                    }
+                    None => {
+                        mine.push(*a);
+                        start_of.push(s);
+                        anchor.push(*a);
+                        birth.push(match a {
+                            Anchor::Tick(o) if *o > 0 => *o as usize,
+                            _ => 0,
+                        });
+                        last.push(k);
+                    }
+                }
+            }
+        }
+        // States at the start's tick of the chains alive at step 0, forward only.
+        let live: Vec<usize> = (0..anchor.len()).filter(|&c| birth[c] == 0).collect();
+        let mut sd = Vec::with_capacity(live.len() * tdim);
+        let mut sz = Vec::with_capacity(live.len() * zdim);
+        for &c in &live {
+            let g = range.start + start_of[c];
+            let (i, t) = (b.rows[g] / len, b.rows[g] % len);
+            let (src, row) = match anchor[c] {
+                Anchor::Filter => (b.filter, g),
+                Anchor::Tick(o) => (b.post, (t as i64 + o) as usize * bsz + i),
+            };
+            sd.extend_from_slice(&src.deter[row * tdim..(row + 1) * tdim]);
+            sz.extend_from_slice(&src.stoch[row * zdim..(row + 1) * zdim]);
+        }
+        let oldest = live
+            .iter()
+            .filter_map(|&c| match anchor[c] {
+                Anchor::Tick(o) => Some(o),
+                Anchor::Filter => None,
+            })
+            .min()
+            .unwrap_or(0);
+        if oldest < 0 {
+            let mut tape = Tape::new(params, vec![false; params.len()], 1);
+            let mut f = Net { t: &mut tape, l: n.l, d: n.d };
+            for q in oldest + 1..=0 {
+                // The chains anchored before tick t + q step into it.
+                let rolling: Vec<usize> = (0..live.len())
+                    .filter(|&r| matches!(anchor[live[r]], Anchor::Tick(o) if o < q))
+                    .collect();
+                let step_of = |r: usize| {
+                    let g = range.start + start_of[live[r]];
+                    let (i, t) = (b.rows[g] / len, b.rows[g] % len);
+                    &b.batch.steps[i * len + (t as i64 + q) as usize]
+                };
+                let acts: Vec<f32> =
+                    rolling.iter().flat_map(|&r| step_of(r).prev_action.clone()).collect();
+                let u: Vec<Vec<f32>> = rolling
+                    .iter()
+                    .map(|&r| belief_uniforms(b.key, range.start + start_of[live[r]], q, groups))
+                    .collect();
+                let rows = rolling.len();
+                let dn = f.t.leaf(rows, tdim, gather(&sd, tdim, rolling.iter().copied()));
+                let zn = f.t.leaf(rows, zdim, gather(&sz, zdim, rolling.iter().copied()));
+                let a = f.t.leaf(rows, n.d.act as usize, acts);
+                let (hn, znext) = prior_step(&mut f, dn, zn, a, &u);
+                let (hv, zv) = (f.t.value(hn), f.t.value(znext));
+                for (j, &r) in rolling.iter().enumerate() {
+                    sd[r * tdim..(r + 1) * tdim].copy_from_slice(&hv[j * tdim..(j + 1) * tdim]);
+                    sz[r * zdim..(r + 1) * zdim].copy_from_slice(&zv[j * zdim..(j + 1) * zdim]);
+                }
+            }
+        }
+        let deter = n.t.leaf(live.len(), tdim, sd);
+        let stoch = n.t.leaf(live.len(), zdim, sz);
+        Chains {
+            first: range.start,
+            newest,
+            start_of,
+            anchor,
+            birth,
+            last,
+            live,
+            deter,
+            stoch,
+            key: b.key,
+            groups,
+        }
+    }
+
+    /// The features of every start's belief at step `k` (one row per start).
+    fn belief(&self, n: &mut Net<'_, '_>, k: usize) -> Node {
+        let rows: Vec<usize> = self
+            .newest
+            .iter()
+            .enumerate()
+            .map(|(s, steps)| {
+                self.live
+                    .iter()
+                    .position(|&c| self.start_of[c] == s && self.anchor[c] == steps[k])
+                    .expect("the newest anchor's chain is alive")
+            })
+            .collect();
+        let d = n.t.gather_rows(self.deter, &rows);
+        let z = n.t.gather_rows(self.stoch, &rows);
+        n.t.cat_cols(&[d, z])
+    }
+
+    /// Steps the chains still needed from step `k` to `k + 1` with the starts' actions
+    /// `action`, and starts those anchored at the world's new state (`deter`, `stoch`).
+    fn step(
+        &mut self,
+        n: &mut Net<'_, '_>,
+        k: usize,
+        action: Node,
+        deter: Node,
+        stoch: Node,
+        detach: bool,
+    ) {
+        let keep: Vec<usize> =
+            (0..self.live.len()).filter(|&r| self.last[self.live[r]] > k).collect();
+        let born: Vec<usize> = (0..self.anchor.len()).filter(|&c| self.birth[c] == k + 1).collect();
+        let (mut ds, mut zs) = (Vec::new(), Vec::new());
+        if !keep.is_empty() {
+            let dn = n.t.gather_rows(self.deter, &keep);
+            let zn = n.t.gather_rows(self.stoch, &keep);
+            let starts: Vec<usize> = keep.iter().map(|&r| self.start_of[self.live[r]]).collect();
+            let a = n.t.gather_rows(action, &starts);
+            let u: Vec<Vec<f32>> = starts
+                .iter()
+                .map(|&s| belief_uniforms(self.key, self.first + s, k as i64 + 1, self.groups))
+                .collect();
+            let (h, z) = prior_step(n, dn, zn, a, &u);
+            ds.push(h);
+            zs.push(z);
+        }
+        if !born.is_empty() {
+            let starts: Vec<usize> = born.iter().map(|&c| self.start_of[c]).collect();
+            ds.push(n.t.gather_rows(deter, &starts));
+            zs.push(n.t.gather_rows(stoch, &starts));
+        }
+        let mut live: Vec<usize> = keep.iter().map(|&r| self.live[r]).collect();
+        live.extend(born);
+        self.live = live;
+        self.deter = if ds.len() == 1 { ds[0] } else { n.t.cat_rows(&ds) };
+        self.stoch = if zs.len() == 1 { zs[0] } else { n.t.cat_rows(&zs) };
+        if detach {
+            self.deter = n.t.detach(self.deter);
+            self.stoch = n.t.detach(self.stoch);
+        }
+    }
+}
+
+/// One prior step: the transition with `action`, the prior's sample drawn with `u`.
+fn prior_step(
+    n: &mut Net<'_, '_>,
+    deter: Node,
+    stoch: Node,
+    action: Node,
+    u: &[Vec<f32>],
+) -> (Node, Node) {
+    let next = n.transition(deter, stoch, action);
+    let prior = n.head(next, n.l.prior);
+    let prior = n.probs(prior);
+    (next, n.stoch(prior, HostSampling::Sample, Some(u)))
 }

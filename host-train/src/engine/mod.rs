@@ -4,7 +4,8 @@
 //! outputs as the candle implementation in [`crate::reference`] (the oracle the tests compare
 //! with). From the bottom up: [`tape`] and [`fastmath`]; `layers` (the model's layers on the
 //! tape, the parameter layout and snapshot); `world` (the world-model losses and the beliefs);
-//! `imagine` (the actor-critic and the replay critic).
+//! `imagine` (the actor-critic and the replay critic); `gap` (the belief gap by age, a
+//! forward-only check).
 //!
 //! Layout: the world-model pass is time-major (row `t * b + i`), so step `t`'s rows are one
 //! contiguous block; everything outside the recurrence runs once on all `b * len` rows: the
@@ -16,10 +17,18 @@
 pub mod fastmath;
 pub mod tape;
 
+mod gap;
 mod imagine;
 mod layers;
 mod world;
 
-pub use imagine::{AcStep, Diagnostics, actor_critic, add_grads, replay_critic};
+pub use gap::{BeliefGap, GapSums, belief_gap};
+pub use imagine::{
+    AcStep, BeliefBranch, Diagnostics, ImagStarts, actor_critic, actor_critic_from, add_grads,
+    replay_critic,
+};
 pub use layers::{Layout, round_device_matrices_to_int8, snapshot, trainable};
-pub use world::{Latents, WorldStep, beliefs, world_forward, world_step, world_step_and_starts};
+pub use world::{
+    Latents, WorldStep, beliefs, rows_of, world_forward, world_step, world_step_and_start_rows,
+    world_step_and_starts,
+};

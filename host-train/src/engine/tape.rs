@@ -98,6 +98,7 @@ enum Op {
     NarrowCols { x: Node, start: usize },
     CatRows(Vec<Node>),
     NarrowRows { x: Node, start: usize },
+    GatherRows { x: Node, rows: Vec<usize> },
     Gru { g: Node, h: Node },
     Probs { x: Node, classes: usize, unimix: f32 },
     StraightThrough(Node),
@@ -660,6 +661,15 @@ impl<'p> Tape<'p> {
         self.push(len, c, out, Op::NarrowRows { x, start }, &[x])
     }
 
+    /// Rows `rows` of `x`, in that order, repeats allowed (the backward pass adds each
+    /// row's gradient into the row it was taken from).
+    pub fn gather_rows(&mut self, x: Node, rows: &[usize]) -> Node {
+        let (r, c) = self.shape(x);
+        assert!(rows.iter().all(|k| *k < r), "gather_rows index");
+        let out = gather(self.value(x), c, rows.iter().copied());
+        self.push(rows.len(), c, out, Op::GatherRows { x, rows: rows.to_vec() }, &[x])
+    }
+
     /// The GRU update from the LayerNormed gate pre-activations `g = [reset, cand, update]`
     /// and the previous state `h`: `u * tanh(sigmoid(g_r) * g_c) + (1 - u) * h` with
     /// `u = sigmoid(g_u - 1)` (filter-core's equations).
@@ -1093,6 +1103,21 @@ impl<'p> Tape<'p> {
                     }
                 }
             }
+            Op::GatherRows { x, rows } => {
+                if self.needs(*x) {
+                    let xr = self.shape(*x).0;
+                    let g = &mut grads[x.0];
+                    if g.is_empty() {
+                        g.resize(xr * c, 0.0);
+                    }
+                    for (i, k) in rows.iter().enumerate() {
+                        for (a, b) in g[k * c..(k + 1) * c].iter_mut().zip(&dy[i * c..(i + 1) * c])
+                        {
+                            *a += b;
+                        }
+                    }
+                }
+            }
             Op::Gru { g, h } => {
                 let t = c;
                 let (gv, hv) = (self.value(*g), self.value(*h));
@@ -1328,8 +1353,10 @@ mod tests {
     }
 
     /// The same at widths of 8 and more, so that the 8-lane loops and their remainders run
-    /// (inner products of 11, rows of 18 and 54, 9-bin softmaxes), with the free-bits clip
-    /// (`at_least`) active on some rows and not on others.
+    /// (inner products of 11, rows of 18 and 54, groups of 9 classes in `probs`, 27-column
+    /// heads), with the free-bits clip (`at_least`) active on some rows and not on others.
+    /// Every row of every op's output reaches the loss (`gather_rows` takes them all, some
+    /// twice).
     #[test]
     fn ops_match_finite_differences_at_lane_widths() {
         // A wider step: this loss sums more terms, and the f32 rounding of the loss over a
@@ -1355,6 +1382,9 @@ mod tests {
             ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
         let n = 3 * hd;
+        // Classes per group of `probs` over the 3 hd concatenated columns: 9 at lane widths.
+        let classes = if hd >= 8 { 9 } else { 3 };
+        assert_eq!((3 * hd) % classes, 0);
         // Columns of the Gaussian and two-hot heads: half of the 3 hd concatenated columns.
         let c = 3 * hd / 2;
         let params = vec![
@@ -1388,10 +1418,10 @@ mod tests {
             let y = t.mul(y2, y3);
             let gated = t.gru(y, h);
             let gated = t.cat_cols(&[gated, gated, h]);
-            let p = t.probs(gated, 3, 0.01);
+            let p = t.probs(gated, classes, 0.01);
             let p = t.straight_through(p, t.value(p).to_vec());
             let q = t.sigmoid(gated);
-            let q = t.probs(q, 3, 0.01);
+            let q = t.probs(q, classes, 0.01);
             let k1 = t.kl(p, q);
             let kl_values = t.value(k1).to_vec();
             let k1 = t.at_least(k1, threshold);
@@ -1408,14 +1438,18 @@ mod tests {
             let ls = t.log(s);
             let ls = t.sum_cols(ls);
             let rows = t.cat_rows(&[k1, lp, xe, th, sq, bce, cl, ls]);
-            let part = t.narrow_rows(rows, 2, 20);
-            let sc = t.scale_rows(part, (0..20).map(|i| 0.5 + i as f32 * 0.1).collect());
-            let sc = t.mul_const(sc, (0..20).map(|i| 1.0 - i as f32 * 0.03).collect());
-            let d = t.sub(sc, part);
+            // Every row (8 r of them), three of them twice, in another order.
+            let picks: Vec<usize> = (0..8 * r).rev().chain([1, 8 * r - 1, 1]).collect();
+            let np = picks.len();
+            let all = t.gather_rows(rows, &picks);
+            let part = t.narrow_rows(rows, 2, 8 * r - 4);
+            let sc = t.scale_rows(all, (0..np).map(|i| 0.5 + i as f32 * 0.1).collect());
+            let sc = t.mul_const(sc, (0..np).map(|i| 1.0 - i as f32 * 0.03).collect());
+            let d = t.sub(sc, all);
             let d = t.scale(d, 0.7);
-            let a = t.add(d, part);
+            let a = t.add(d, all);
             let l1 = t.mean(a);
-            let l2 = t.weighted_mean(part, (0..20).map(|i| i as f32 * 0.1).collect());
+            let l2 = t.weighted_mean(part, (0..8 * r - 4).map(|i| i as f32 * 0.1).collect());
             let loss = t.add(l1, l2);
             (t.scalar(loss), t.backward(loss), kl_values)
         };

@@ -168,6 +168,24 @@ pub fn world_step_and_starts(
     rng: &mut SimRng,
     threads: usize,
 ) -> (WorldStep, Latents, f64) {
+    let (step, latents, _, secs) =
+        world_step_and_start_rows(m, params, batch, kind, sampling, starts, rng, threads);
+    (step, latents, secs)
+}
+
+/// [`world_step_and_starts`], also returning the starts' batch rows (batch-major
+/// `i * len + t`, as [`crate::replay::pick_rows`] drew them).
+#[allow(clippy::too_many_arguments)]
+pub fn world_step_and_start_rows(
+    m: &HostModel,
+    params: &[Mat],
+    batch: &Batch,
+    kind: BeliefKind,
+    sampling: HostSampling,
+    starts: usize,
+    rng: &mut SimRng,
+    threads: usize,
+) -> (WorldStep, Latents, Vec<usize>, f64) {
     let (tape, loss, mut step) = world_forward(m, params, batch, rng, 1);
     let rows = crate::replay::pick_rows(batch.b * batch.len, starts, rng);
     let timed_beliefs = |step: &WorldStep| {
@@ -182,11 +200,22 @@ pub fn world_step_and_starts(
             (backward.join().expect("world-model backward thread"), latents)
         });
         step.grads = grads;
-        (step, latents, secs)
+        (step, latents, rows, secs)
     } else {
         step.grads = tape.backward(loss);
         let (latents, secs) = timed_beliefs(&step);
-        (step, latents, secs)
+        (step, latents, rows, secs)
+    }
+}
+
+/// Rows `rows` (batch-major `i * len + t`) of the time-major states `x` of `batch`.
+pub fn rows_of(x: &Latents, batch: &Batch, rows: &[usize]) -> Latents {
+    let (tdim, zdim) = (x.deter.len() / x.n.max(1), x.stoch.len() / x.n.max(1));
+    let tm = |row: usize| (row % batch.len) * batch.b + row / batch.len;
+    Latents {
+        deter: gather(&x.deter, tdim, rows.iter().map(|r| tm(*r))),
+        stoch: gather(&x.stoch, zdim, rows.iter().map(|r| tm(*r))),
+        n: rows.len(),
     }
 }
 

@@ -16,6 +16,7 @@
 use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
 use crate::error::{Result, TrainError};
+use crate::imagination::ImagMode;
 use crate::posture::PostureAid;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
@@ -147,6 +148,8 @@ pub fn check_result(
     for (what, got, want) in r.posture.differences(&spec.posture) {
         differ(what, got, want);
     }
+    differ("imagination", r.imagination.name().into(), spec.imagination.name().into());
+    differ("detach_belief", r.detach_belief.to_string(), spec.detach_belief.to_string());
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -492,7 +495,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(r.qat_from, &r.posture)
+                variant_suffix(r.qat_from, &r.posture, r.imagination, r.detach_belief)
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -546,7 +549,10 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
-    format!("{method}@{train}{learner}{}", variant_suffix(row.qat_from, &row.posture))
+    format!(
+        "{method}@{train}{learner}{}",
+        variant_suffix(row.qat_from, &row.posture, row.imagination, row.detach_belief)
+    )
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
@@ -558,15 +564,23 @@ fn method_label(row: &Row) -> String {
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(row.qat_from, &row.posture)
+        variant_suffix(row.qat_from, &row.posture, row.imagination, row.detach_belief)
     )
 }
 
 /// `+qatN` for a run quantisation-aware from step N, then its posture aid
-/// ([`PostureAid::suffix`]: `+flipcut50`, `+flipend10+upright1+until30000`); nothing for a
-/// plain run.
-fn variant_suffix(qat_from: Option<u64>, posture: &PostureAid) -> String {
-    qat_from.map_or(String::new(), |q| format!("+qat{q}")) + &posture.suffix('+')
+/// ([`PostureAid::suffix`]: `+flipcut50`, `+flipend10+upright1+until30000`), then its
+/// imagination (`+imagbelief`, `+imagpost`, `+detached`); nothing for a plain run.
+fn variant_suffix(
+    qat_from: Option<u64>,
+    posture: &PostureAid,
+    imagination: ImagMode,
+    detach_belief: bool,
+) -> String {
+    qat_from.map_or(String::new(), |q| format!("+qat{q}"))
+        + &posture.suffix('+')
+        + &imagination.suffix().replace('.', "+")
+        + if detach_belief { "+detached" } else { "" }
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -622,6 +636,8 @@ part = "hidden"
             model: spec.model,
             qat_from: spec.qat_from,
             posture: spec.posture,
+            imagination: spec.imagination,
+            detach_belief: spec.detach_belief,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

@@ -81,6 +81,7 @@
 //! a learner preset with `#`: `da#dv3`, `da@uniform:0:20#legacy`.
 
 use crate::error::{Result, TrainError};
+use crate::imagination::ImagMode;
 use crate::posture::PostureAid;
 use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT, TrainConfig};
 use firmware_sim::closed_loop::Agent;
@@ -242,6 +243,11 @@ pub struct CellSpec {
     /// The attempt the run starts at (`train --restart-first-attempt`;
     /// [`PostureAid::restart_first_attempt`]).
     pub restart_first_attempt: Option<u32>,
+    /// Imagination (`train --imagination`; da only): the run id gains `.imagbelief` or
+    /// `.imagpost`.
+    pub imagination: Option<ImagMode>,
+    /// The belief branch passes no gradient (`train --detach-belief`; id `.detached`).
+    pub detach_belief: Option<bool>,
 }
 
 impl CellSpec {
@@ -329,6 +335,10 @@ pub struct RunSpec {
     pub qat_from: Option<u64>,
     /// How its training episodes treat the torso upside down.
     pub posture: PostureAid,
+    /// Imagination.
+    pub imagination: ImagMode,
+    /// The belief branch passes no gradient.
+    pub detach_belief: bool,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -344,6 +354,8 @@ impl RunSpec {
         cfg.model = self.model;
         cfg.qat_from = self.qat_from;
         cfg.posture = self.posture;
+        cfg.imagination = self.imagination;
+        cfg.detach_belief = self.detach_belief;
         cfg
     }
 }
@@ -365,6 +377,10 @@ pub struct Row {
     pub qat_from: Option<u64>,
     /// How its training episodes treat the torso upside down.
     pub posture: PostureAid,
+    /// Imagination.
+    pub imagination: ImagMode,
+    /// The belief branch passes no gradient.
+    pub detach_belief: bool,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -542,6 +558,8 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 fn is_cell(row: &Row, cell: &CellLabel) -> bool {
     row.qat_from.is_none()
         && row.posture.is_none()
+        && row.imagination == ImagMode::FilterStart
+        && !row.detach_belief
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -658,6 +676,8 @@ impl Grid {
                     restart_upside_down_share: None,
                     restart_attempts: None,
                     restart_first_attempt: None,
+                    imagination: None,
+                    detach_belief: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -780,6 +800,21 @@ impl Grid {
                     )));
                 }
                 let base = base + &posture.suffix('.');
+                let imagination = cell.imagination.unwrap_or_default();
+                let detach_belief = cell.detach_belief.unwrap_or(false);
+                if imagination != ImagMode::FilterStart && cell.method != Method::Da {
+                    return Err(ctx(format!(
+                        "imagination = \"{}\" is for method da only",
+                        imagination.name()
+                    )));
+                }
+                if detach_belief && imagination != ImagMode::Belief {
+                    return Err(ctx(
+                        "detach_belief = true detaches the belief branch of imagination = \"belief\", which the cell does not set".into(),
+                    ));
+                }
+                let base =
+                    base + imagination.suffix() + if detach_belief { ".detached" } else { "" };
                 let seeds = match &cell.seeds {
                     Some(s) => {
                         check_seeds(s).map_err(|e| ctx(format!("`seeds` {e}")))?;
@@ -802,6 +837,8 @@ impl Grid {
                             model,
                             qat_from: cell.qat_from,
                             posture,
+                            imagination,
+                            detach_belief,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -820,6 +857,8 @@ impl Grid {
                             && r.learner == learner
                             && r.qat_from == cell.qat_from
                             && r.posture == posture
+                            && r.imagination == imagination
+                            && r.detach_belief == detach_belief
                             && r.eval == e
                     });
                     if dup {
@@ -837,6 +876,8 @@ impl Grid {
                         learner,
                         qat_from: cell.qat_from,
                         posture,
+                        imagination,
+                        detach_belief,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -979,6 +1020,43 @@ method = "da"
 train = "uniform:0:10"
 eval = ["uniform:0:10"]
 "#;
+
+    #[test]
+    fn imagination_cells_have_their_own_ids_rows_and_checks() {
+        let plan = PLAN.replacen(
+            "method = \"undelayed\"\neval = [\"fixed:0\"]",
+            "method = \"undelayed\"\neval = [\"fixed:0\"]\n[[part.cell]]\nmethod = \"da\"\nimagination = \"belief\"\n[[part.cell]]\nmethod = \"da\"\nimagination = \"belief\"\ndetach_belief = true\n[[part.cell]]\nmethod = \"da\"\nimagination = \"posterior-start\"",
+            1,
+        );
+        let g = Grid::parse(&plan).unwrap();
+        for (id, mode, detach) in [
+            ("half-cheetah.da.uniform-0-10.imagbelief.s1", ImagMode::Belief, false),
+            ("half-cheetah.da.uniform-0-10.imagbelief.detached.s0", ImagMode::Belief, true),
+            ("half-cheetah.da.uniform-0-10.imagpost.s0", ImagMode::PosteriorStart, false),
+            ("half-cheetah.da.uniform-0-10.s0", ImagMode::FilterStart, false),
+        ] {
+            let r = g.run(id).unwrap_or_else(|| panic!("{id}"));
+            let c = r.train_config(1000, false);
+            assert_eq!((c.imagination, c.detach_belief), (mode, detach), "{id}");
+        }
+        // Plain da stays the part's reference; the belief cell is tested against it.
+        let belief =
+            g.rows.iter().find(|r| r.imagination == ImagMode::Belief && !r.detach_belief).unwrap();
+        let reference = &g.rows[belief.reference.unwrap()];
+        assert_eq!((reference.method, reference.imagination), (Method::Da, ImagMode::FilterStart));
+        for (cell, says) in [
+            ("method = \"memoryless\"\nimagination = \"belief\"", "for method da only"),
+            ("method = \"da\"\ndetach_belief = true", "does not set"),
+        ] {
+            let plan = PLAN.replacen(
+                "method = \"undelayed\"\neval = [\"fixed:0\"]",
+                &format!("method = \"undelayed\"\neval = [\"fixed:0\"]\n[[part.cell]]\n{cell}"),
+                1,
+            );
+            let e = Grid::parse(&plan).unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        }
+    }
 
     #[test]
     fn a_cell_runs_its_own_seeds() {

@@ -8,6 +8,7 @@
 
 use super::plan::{EvalSpec, Grid, RunSpec};
 use crate::error::{Result, TrainError};
+use crate::imagination::ImagMode;
 use crate::posture::PostureAid;
 use crate::train::{Trainer, train_to_end};
 use firmware_sim::atomic::write_atomic;
@@ -82,6 +83,12 @@ pub struct RunResult {
     /// written only when set).
     #[serde(flatten)]
     pub posture: PostureAid,
+    /// Its imagination (runs before the setting existed: the filter-start default).
+    #[serde(default, skip_serializing_if = "is_default_imagination")]
+    pub imagination: ImagMode,
+    /// Its belief branch passed no gradient.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub detach_belief: bool,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -96,6 +103,10 @@ pub struct RunResult {
     pub restarts: Vec<crate::posture::Restart>,
     /// Evaluations done so far.
     pub evals: Vec<EvalResult>,
+}
+
+fn is_default_imagination(m: &ImagMode) -> bool {
+    *m == ImagMode::FilterStart
 }
 
 impl RunResult {
@@ -357,10 +368,12 @@ fn train(
             || c.model != spec.model
             || c.qat_from != spec.qat_from
             || c.posture != spec.posture
+            || c.imagination != spec.imagination
+            || c.detach_belief != spec.detach_belief
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}, imagination {}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -371,6 +384,8 @@ fn train(
                 c.model.name(),
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
                 c.posture.describe(),
+                c.imagination.name(),
+                if c.detach_belief { " detached" } else { "" },
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -418,6 +433,8 @@ fn train(
         model: t.cfg.model,
         qat_from: t.cfg.qat_from,
         posture: t.cfg.posture,
+        imagination: t.cfg.imagination,
+        detach_belief: t.cfg.detach_belief,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: t.train_seconds.unwrap_or(0.0),
