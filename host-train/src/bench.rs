@@ -4,8 +4,9 @@
 
 use crate::engine;
 use crate::error::TrainError;
+use crate::imagination::ImagMode;
 use crate::imagination::{AcState, ImagConfig, update_slow};
-use crate::model::{HostModel, HostSampling};
+use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::reference::belief::beliefs;
 use crate::reference::learn::{actor_critic, world_loss};
@@ -144,6 +145,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Benchmarks one model size with one engine and actor-gradient estimator.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_model(
     label: &str,
     dims: Dims,
@@ -152,9 +154,11 @@ pub fn bench_model(
     engine: Engine,
     backprop: bool,
     products: bool,
+    mode: ImagMode,
 ) -> candle_core::Result<ModelBench> {
     let mut rng = SimRng::new(0, 0);
-    let m = HostModel::random(dims, 0)?;
+    let heads = HeadShape { critic_belief: mode == ImagMode::Belief, ..HeadShape::default() };
+    let m = HostModel::random_with_heads(dims, heads, 0)?;
     let replay = synthetic_replay(dims, 4000, &mut rng);
     let group = |pick: &dyn Fn(&str) -> bool| {
         m.names
@@ -168,9 +172,13 @@ pub fn bench_model(
     let mut a_opt = Adam::new(group(&|n: &str| n.starts_with("actor.")), 8e-5, 100.0)?;
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
-    let imag = ImagConfig { starts, backprop, ..ImagConfig::default() };
+    let imag = ImagConfig { starts, backprop, mode, ..ImagConfig::default() };
     let threads = crate::engine::tape::threads();
-    let kind = BeliefKind::Delayed(10);
+    let kind = if mode == ImagMode::PosteriorStart {
+        BeliefKind::Posterior
+    } else {
+        BeliefKind::Delayed(10)
+    };
     let mut overlapped = false;
     let (mut t_wm, mut t_bel, mut t_ac, mut t_all, mut t_imag) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -213,7 +221,7 @@ pub fn bench_model(
                 let sampling = HostSampling::Sample;
                 let (out, bel) = if threads > 1 {
                     // The world model's backward pass beside the beliefs (as the trainer).
-                    let r = engine::world_step_and_starts(
+                    let r = engine::world_step_and_start_rows(
                         &m,
                         &params,
                         &batch,
@@ -223,21 +231,21 @@ pub fn bench_model(
                         &mut rng,
                         threads,
                     );
-                    (r.0, Some((r.1, r.2)))
+                    (r.0, Some((r.1, r.2, r.3)))
                 } else {
                     (engine::world_step(&m, &params, &batch, &mut rng, 1), None)
                 };
                 let w = s.elapsed().as_secs_f64();
-                let (bel, b) = match bel {
-                    Some((bel, secs)) => {
+                let (bel, start_rows, b) = match bel {
+                    Some((bel, rows, secs)) => {
                         overlapped = true;
-                        (bel, secs)
+                        (bel, rows, secs)
                     }
                     None => {
                         let s = Instant::now();
                         let rows = pick_rows(batch.b * batch.len, imag.starts, &mut rng);
                         let bel = engine::beliefs(&m, &params, &batch, &out, kind, sampling, &rows);
-                        (bel, s.elapsed().as_secs_f64())
+                        (bel, rows, s.elapsed().as_secs_f64())
                     }
                 };
                 let (s, c) = (Instant::now(), process_cpu_seconds());
@@ -249,7 +257,23 @@ pub fn bench_model(
                 let all = s.elapsed().as_secs_f64();
                 all_rows_cpu = process_cpu_seconds() - c;
                 let s = Instant::now();
-                let o = engine::actor_critic(&m, &params, &bel, &mut ac, &imag, &mut rng, threads)?;
+                // As the trainer: the belief branch starts the world at the posterior.
+                let starts = match mode {
+                    ImagMode::Belief => engine::ImagStarts {
+                        world: engine::rows_of(&out.post, &batch, &start_rows),
+                        branch: Some(engine::BeliefBranch {
+                            batch: &batch,
+                            rows: &start_rows,
+                            post: &out.post,
+                            filter: &bel,
+                            key: rep as u64,
+                        }),
+                    },
+                    _ => engine::ImagStarts { world: bel.clone(), branch: None },
+                };
+                let o = engine::actor_critic_from(
+                    &m, &params, &starts, &mut ac, &imag, &mut rng, threads,
+                )?;
                 let a = s.elapsed().as_secs_f64();
                 let s = Instant::now();
                 wm_opt.step_flat(&out.grads, &m.vars)?;
@@ -284,7 +308,10 @@ pub fn bench_model(
     let gflop = median(t_flops) / 1e9;
     let cpu_ms = median(t_cpu) * 1e3;
     Ok(ModelBench {
-        model: label.into(),
+        model: match mode {
+            ImagMode::FilterStart => label.to_string(),
+            other => format!("{label} {}", other.name()),
+        },
         engine,
         actor_grad: if backprop { "backprop" } else { "reinforce" }.into(),
         deter: dims.deter,
@@ -335,6 +362,7 @@ pub fn run(
     starts: Option<usize>,
     model: Option<ModelSize>,
     products: bool,
+    imagination: Option<ImagMode>,
 ) -> Result<Vec<ModelBench>, TrainError> {
     if let Some(s) = starts.filter(|s| !(1..=16 * 64).contains(s)) {
         return Err(TrainError::BadSetting(format!(
@@ -356,18 +384,34 @@ pub fn run(
         let counts = starts.map_or(default_counts, |s| vec![s]);
         for starts in counts {
             if !tape_only {
-                rows.push(bench_model(label, *dims, starts, reps, Engine::Candle, false, false)?);
-            }
-            for backprop in [false, true] {
                 rows.push(bench_model(
                     label,
                     *dims,
                     starts,
                     reps,
-                    Engine::Tape,
-                    backprop,
-                    products,
+                    Engine::Candle,
+                    false,
+                    false,
+                    ImagMode::FilterStart,
                 )?);
+            }
+            // With --imagination, each tape row of today's update is followed by the same
+            // update with that imagination (back to back, one process).
+            let modes: Vec<ImagMode> =
+                std::iter::once(ImagMode::FilterStart).chain(imagination).collect();
+            for backprop in [false, true] {
+                for &mode in &modes {
+                    rows.push(bench_model(
+                        label,
+                        *dims,
+                        starts,
+                        reps,
+                        Engine::Tape,
+                        backprop,
+                        products,
+                        mode,
+                    )?);
+                }
             }
         }
     }

@@ -72,6 +72,10 @@ enum Command {
         /// after each row; in the JSON too).
         #[arg(long)]
         products: bool,
+        /// Also time each tape update with this imagination, right after today's (e.g.
+        /// `belief`: the delay-aware imagination's cost against the default's).
+        #[arg(long, value_enum)]
+        imagination: Option<host_train::imagination::ImagMode>,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -916,20 +920,36 @@ fn main() {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }
         Command::Bench {
-            reps, json, reference_only, tape_only, starts, model, products, ..
+            reps,
+            json,
+            reference_only,
+            tape_only,
+            starts,
+            model,
+            products,
+            imagination,
+            ..
         } => {
             let reps = reps.max(1);
-            host_train::bench::run(reps, reference_only, tape_only, starts, model, products)
-                .and_then(|rows| {
-                    print!("{}", host_train::bench::text(&rows));
-                    if let Some(p) = json {
-                        let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
-                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
-                            .map_err(TrainError::io)?;
-                        println!("wrote {}", p.display());
-                    }
-                    Ok(())
-                })
+            host_train::bench::run(
+                reps,
+                reference_only,
+                tape_only,
+                starts,
+                model,
+                products,
+                imagination,
+            )
+            .and_then(|rows| {
+                print!("{}", host_train::bench::text(&rows));
+                if let Some(p) = json {
+                    let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
+                    firmware_sim::atomic::write_atomic(&p, text.as_bytes())
+                        .map_err(TrainError::io)?;
+                    println!("wrote {}", p.display());
+                }
+                Ok(())
+            })
         }
     };
     if let Err(e) = result {

@@ -504,3 +504,135 @@ fn belief_branch_on_fresh_frames_is_the_world_and_lags_it_under_delays() {
     let (g, gd) = (grad(&branch), grad(&detached));
     assert!(g.iter().all(|v| v.is_finite()) && g != gd, "the branch carries a gradient");
 }
+
+/// The belief branch: the tape engine's chains (each anchor rolled once, every live chain
+/// stepped per tick) against the candle reference's exact version (every belief rolled afresh
+/// from its anchor at every step), from the same posterior starts, filter beliefs and keyed
+/// draws, under U{0,10} with lost frames: losses, returns and every actor and critic
+/// gradient agree, for both actor estimators, with and without the branch's gradient.
+fn belief_branch_equal(backprop: bool, detach_belief: bool) {
+    let r = replay();
+    let heads = HeadShape { critic_belief: true, ..HeadShape::default() };
+    let m = model_with(heads);
+    let params = engine::snapshot(&m).unwrap();
+    let mut batch = batch(&r, 12);
+    // Some frames lost (they never arrive), besides U{0,10}'s late ones.
+    for s in batch.steps.iter_mut().step_by(13) {
+        s.delay = None;
+    }
+    assert!(batch.steps.iter().any(|s| s.delay.is_some_and(|d| d >= 5)));
+    let mut rng = SimRng::new(5, 0);
+    let out = learn::world_loss(&m, &batch, &mut rng).unwrap();
+    let rows: Vec<usize> = (0..48).map(|k| (k * 53 + 3) % (batch.b * batch.len)).collect();
+    let filter = belief::beliefs(
+        &m,
+        &batch,
+        &out.pass(),
+        BeliefKind::Delayed(10),
+        HostSampling::Sample,
+        &rows,
+    )
+    .unwrap();
+    let post = candle_posteriors(&out);
+    let post = Latents { n: batch.b * batch.len, ..post };
+    let world = engine::rows_of(&post, &batch, &rows);
+    let world_c = LatentT {
+        deter: Tensor::from_vec(
+            world.deter.clone(),
+            (rows.len(), m.dims.deter as usize),
+            &m.device,
+        )
+        .unwrap(),
+        stoch: Tensor::from_vec(
+            world.stoch.clone(),
+            (rows.len(), m.dims.stoch() as usize),
+            &m.device,
+        )
+        .unwrap(),
+    };
+    let filter_t =
+        Latents { deter: flat(&filter.deter), stoch: flat(&filter.stoch), n: rows.len() };
+    let cfg = ImagConfig {
+        starts: rows.len(),
+        horizon: 8,
+        backprop,
+        detach_belief,
+        mode: imagination::ImagMode::Belief,
+        ..ImagConfig::default()
+    };
+    let slow: Vec<Tensor> = m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect();
+    let mut ac_c = AcState { slow: slow.clone(), range_ema: 3.0 };
+    let mut ac_t = AcState { slow, range_ema: 3.0 };
+    let key = 77;
+    let branch_c = learn::RefBranch {
+        batch: &batch,
+        rows: &rows,
+        post_deter: &post.deter,
+        post_stoch: &post.stoch,
+        filter: &filter,
+        key,
+    };
+    let starts = engine::ImagStarts {
+        world,
+        branch: Some(engine::BeliefBranch {
+            batch: &batch,
+            rows: &rows,
+            post: &post,
+            filter: &filter_t,
+            key,
+        }),
+    };
+    let (mut rc, mut rt) = (SimRng::new(6, 0), SimRng::new(6, 0));
+    let oc =
+        learn::actor_critic_from(&m, &world_c, Some(&branch_c), &mut ac_c, &cfg, &mut rc).unwrap();
+    let ot = engine::actor_critic_from(&m, &params, &starts, &mut ac_t, &cfg, &mut rt, 1).unwrap();
+    let (a, c) = (oc.actor.to_scalar::<f32>().unwrap(), oc.critic.to_scalar::<f32>().unwrap());
+    assert!((a - ot.actor).abs() < 1e-3 * a.abs().max(1e-2), "actor loss {a} vs {}", ot.actor);
+    assert!((c - ot.critic).abs() < 1e-4 * c.abs().max(1.0), "critic loss {c} vs {}", ot.critic);
+    assert!((oc.mean_return - ot.mean_return).abs() < 1e-4 * oc.mean_return.abs().max(1.0));
+    let ga = oc.actor.backward().unwrap();
+    let gc = oc.critic.backward().unwrap();
+    for (i, name) in m.names.iter().enumerate() {
+        let candle = if name.starts_with("actor.") {
+            ga.get(m.vars[i].as_tensor())
+        } else if name.starts_with("critic.") {
+            gc.get(m.vars[i].as_tensor())
+        } else {
+            continue;
+        };
+        let (Some(c), Some(t)) = (candle, ot.grads[i].as_ref()) else {
+            panic!("{name}: gradient missing")
+        };
+        let e = rel(t, &flat(c));
+        assert!(
+            e < 5e-3,
+            "{name} (backprop {backprop}, detached {detach_belief}): relative gradient error {e}"
+        );
+    }
+    assert_eq!(rc.uniform(), rt.uniform(), "main random streams diverged");
+    // Two threads (two parts of the starts, each with its own chains) give the same numbers.
+    let mut ac_2 = AcState {
+        slow: m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect(),
+        range_ema: 3.0,
+    };
+    let o2 =
+        engine::actor_critic_from(&m, &params, &starts, &mut ac_2, &cfg, &mut SimRng::new(6, 0), 2)
+            .unwrap();
+    assert_eq!((o2.actor, o2.critic, o2.mean_return), (ot.actor, ot.critic, ot.mean_return));
+    assert_eq!(o2.grads, ot.grads);
+}
+
+#[test]
+fn belief_branch_backprop_equals_candle() {
+    belief_branch_equal(true, false);
+}
+
+#[test]
+fn belief_branch_reinforce_equals_candle() {
+    belief_branch_equal(false, false);
+}
+
+#[test]
+fn belief_branch_detached_equals_candle() {
+    belief_branch_equal(true, true);
+}

@@ -15,8 +15,9 @@
 //! loss with entropy bonus 3e-4; two-hot critic loss.
 
 use crate::imagination::{
-    AcState, ImagConfig, bins, continuation_weight_values, replay_returns, rescale_factors,
-    two_hot_values, uniforms, update_return_scale,
+    AcState, Anchor, BeliefSchedule, ImagConfig, belief_schedule, belief_uniforms, bins,
+    continuation_weight_values, replay_returns, rescale_factors, two_hot_values, uniforms,
+    update_return_scale,
 };
 use crate::losses::{DYN_SCALE, FREE_NATS, REP_SCALE, WorldLoss};
 use crate::model::{BINS, HostModel, HostSampling, LatentT};
@@ -261,6 +262,7 @@ fn target_critic(m: &HostModel, ac: &AcState, cfg: &ImagConfig) -> Vec<Tensor> {
 fn actor_critic_backprop(
     m: &HostModel,
     starts: &LatentT,
+    branch: Option<&RefBranch<'_>>,
     ac: &mut AcState,
     cfg: &ImagConfig,
     rng: &mut SimRng,
@@ -270,10 +272,17 @@ fn actor_critic_backprop(
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut ents) = (Vec::new(), Vec::new());
+    let sched = branch.map(|b| b.schedule(cfg));
+    let (mut worlds, mut acts, mut seens) = (vec![x.clone()], Vec::new(), Vec::new());
     let clock = std::time::Instant::now();
-    for _ in 0..cfg.horizon {
+    for k in 0..cfg.horizon {
         let feat = m.features(&x)?;
-        let (mean, std) = m.actor(&feat)?;
+        let seen = match (branch, &sched) {
+            (Some(b), Some(sc)) => b.belief(m, sc, k, &worlds, &acts, cfg)?,
+            _ => feat.clone(),
+        };
+        let (mean, std) = m.actor(&seen)?;
+        seens.push(seen);
         let noise = Tensor::from_vec(
             (0..n * act).map(|_| rng.normal() as f32).collect::<Vec<_>>(),
             (n, act),
@@ -288,17 +297,28 @@ fn actor_critic_backprop(
         };
         ents.push(std.log()?.sum_keepdim(1)?);
         let u = uniforms(rng, n, groups);
+        acts.push(a.clone());
         x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
+        worlds.push(x.clone());
         feats.push(feat);
     }
     feats.push(m.features(&x)?);
+    if let (Some(b), Some(sc)) = (branch, &sched) {
+        seens.push(b.belief(m, sc, cfg.horizon, &worlds, &acts, cfg)?);
+    }
     let imagine_secs = clock.elapsed().as_secs_f64();
     let h = cfg.horizon;
     let after = Tensor::cat(&feats[1..], 0)?;
     let rewards = two_hot_mean(&m.reward_logits(&after)?)?; // [h*n, 1]
     let conts = crate::model::sigmoid(&m.cont_logit(&after)?)?;
     let targets = target_critic(m, ac, cfg);
-    let values = two_hot_mean(&m.critic_logits_with(&Tensor::cat(&feats, 0)?, &targets)?)?;
+    // The critic sees world and belief with a branch.
+    let critic_in: Vec<Tensor> = if branch.is_some() {
+        feats.iter().zip(&seens).map(|(f, b)| Tensor::cat(&[f, b], 1)).collect::<Result<_>>()?
+    } else {
+        feats.clone()
+    };
+    let values = two_hot_mean(&m.critic_logits_with(&Tensor::cat(&critic_in, 0)?, &targets)?)?;
     let at = |t: &Tensor, k: usize| t.narrow(0, k * n, n);
     let mut next = at(&values, h)?;
     let mut rets = vec![next.clone(); h];
@@ -318,7 +338,7 @@ fn actor_critic_backprop(
         if cfg.actor_baseline { (&returns - values.narrow(0, 0, h * n)?)? } else { returns };
     let actor =
         ((objective.mul(&w)? / scale)?.neg()? - (ent.mul(&w)? * cfg.entropy)?)?.mean_all()?;
-    let before = Tensor::cat(&feats[..h], 0)?.detach();
+    let before = Tensor::cat(&critic_in[..h], 0)?.detach();
     let critic = critic_loss(m, &before, &ret_vals, &w, &ac.slow, cfg)?;
     let mean_return = ret_vals.iter().sum::<f32>() / ret_vals.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
@@ -346,18 +366,38 @@ pub fn actor_critic(
     cfg: &ImagConfig,
     rng: &mut SimRng,
 ) -> Result<AcOut> {
+    actor_critic_from(m, starts, None, ac, cfg, rng)
+}
+
+/// [`actor_critic`] with the belief branch `branch` (the actor acts on the belief, the
+/// critic sees world and belief), or without one.
+pub fn actor_critic_from(
+    m: &HostModel,
+    starts: &LatentT,
+    branch: Option<&RefBranch<'_>>,
+    ac: &mut AcState,
+    cfg: &ImagConfig,
+    rng: &mut SimRng,
+) -> Result<AcOut> {
     if cfg.backprop {
-        return actor_critic_backprop(m, starts, ac, cfg, rng);
+        return actor_critic_backprop(m, starts, branch, ac, cfg, rng);
     }
     let dev = &m.device;
     let (mut x, n) = (starts.clone(), starts.deter.dims2()?.0);
     let act = m.dims.act as usize;
     let groups = m.dims.groups as usize;
     let (mut feats, mut logps, mut ents) = (Vec::new(), Vec::new(), Vec::new());
+    let sched = branch.map(|b| b.schedule(cfg));
+    let (mut worlds, mut acts, mut seens) = (vec![x.clone()], Vec::new(), Vec::new());
     let clock = std::time::Instant::now();
-    for _ in 0..cfg.horizon {
+    for k in 0..cfg.horizon {
         let feat = m.features(&x)?.detach();
-        let (mean, std) = m.actor(&feat)?;
+        let seen = match (branch, &sched) {
+            (Some(b), Some(sc)) => b.belief(m, sc, k, &worlds, &acts, cfg)?.detach(),
+            _ => feat.clone(),
+        };
+        let (mean, std) = m.actor(&seen)?;
+        seens.push(seen);
         let noise: Vec<f32> = (0..n * act).map(|_| rng.normal() as f32).collect();
         let noise = Tensor::from_vec(noise, (n, act), dev)?;
         let raw = (mean.detach() + std.detach().mul(&noise)?)?;
@@ -369,18 +409,28 @@ pub fn actor_critic(
         logps.push(logp);
         let a = raw.clamp(-1.0f32, 1.0f32)?;
         let u = uniforms(rng, n, groups);
+        acts.push(a.clone());
         x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
         x = LatentT { deter: x.deter.detach(), stoch: x.stoch.detach() };
+        worlds.push(x.clone());
         feats.push(feat);
     }
     feats.push(m.features(&x)?.detach());
+    if let (Some(b), Some(sc)) = (branch, &sched) {
+        seens.push(b.belief(m, sc, cfg.horizon, &worlds, &acts, cfg)?.detach());
+    }
+    let critic_in: Vec<Tensor> = if branch.is_some() {
+        feats.iter().zip(&seens).map(|(f, b)| Tensor::cat(&[f, b], 1)).collect::<Result<_>>()?
+    } else {
+        feats.clone()
+    };
     let imagine_secs = clock.elapsed().as_secs_f64();
     // Rewards and continuation of arriving at h+1; slow-critic values at every h.
     let after = Tensor::cat(&feats[1..], 0)?;
     let rewards = decode_two_hot(&m.reward_logits(&after)?)?;
     let conts: Vec<f32> =
         crate::model::sigmoid(&m.cont_logit(&after)?)?.flatten_all()?.to_vec1()?;
-    let all = Tensor::cat(&feats, 0)?;
+    let all = Tensor::cat(&critic_in, 0)?;
     let values = decode_two_hot(&m.critic_logits_with(&all, &target_critic(m, ac, cfg))?)?;
     let h = cfg.horizon;
     let at = |k: usize, i: usize| k * n + i;
@@ -402,7 +452,98 @@ pub fn actor_critic(
     let logp = Tensor::cat(&logps, 0)?;
     let ent = Tensor::cat(&ents, 0)?;
     let actor = ((logp.mul(&adv)?.neg()? - (ent * cfg.entropy)?)?.mul(&w)?).mean_all()?;
-    let critic = critic_loss(m, &Tensor::cat(&feats[..h], 0)?, &returns, &w, &ac.slow, cfg)?;
+    let critic = critic_loss(m, &Tensor::cat(&critic_in[..h], 0)?, &returns, &w, &ac.slow, cfg)?;
     let mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
     Ok(AcOut { actor, critic, mean_return, scale, imagine_secs })
+}
+
+/// The belief branch's inputs for the reference ([`crate::imagination::belief_schedule`]):
+/// the batch, the starts' rows, the world model's posterior states of every row
+/// (time-major, plain values) and the delay filter's belief at each start.
+pub struct RefBranch<'a> {
+    /// The replayed batch.
+    pub batch: &'a Batch,
+    /// The starts' batch rows (batch-major).
+    pub rows: &'a [usize],
+    /// Posterior deterministic states, time-major `[len * b, deter]`.
+    pub post_deter: &'a [f32],
+    /// Posterior stochastic states, time-major.
+    pub post_stoch: &'a [f32],
+    /// The filter's belief at each start.
+    pub filter: &'a LatentT,
+    /// The key of the branch's draws.
+    pub key: u64,
+}
+
+impl RefBranch<'_> {
+    fn schedule(&self, cfg: &ImagConfig) -> BeliefSchedule {
+        belief_schedule(self.batch, self.rows, cfg.max_delay, cfg.horizon, self.key)
+    }
+
+    /// Every start's belief features at step `k`, each rolled afresh from its anchor (the
+    /// exact version: as many prior steps as the newest frame's age, not the trainer's
+    /// chains): real ticks' posteriors rolled with the replayed actions, imagined world
+    /// states `worlds[o]` or the filter's belief with the imagined `actions`.
+    fn belief(
+        &self,
+        m: &HostModel,
+        sched: &BeliefSchedule,
+        k: usize,
+        worlds: &[LatentT],
+        actions: &[Tensor],
+        cfg: &ImagConfig,
+    ) -> Result<Tensor> {
+        let dev = &m.device;
+        let (tdim, zdim) = (m.dims.deter as usize, m.dims.stoch() as usize);
+        let (b, len, groups) = (self.batch.b, self.batch.len, m.dims.groups as usize);
+        let mut rows = Vec::with_capacity(self.rows.len());
+        for (s, &row) in self.rows.iter().enumerate() {
+            let (i, t) = (row / len, row % len);
+            let one = |x: &Tensor| x.narrow(0, s, 1);
+            let (mut state, from) = match sched.newest[s][k] {
+                Anchor::Tick(o) if o > 0 => {
+                    let w = &worlds[o as usize];
+                    (LatentT { deter: one(&w.deter)?, stoch: one(&w.stoch)? }, o)
+                }
+                Anchor::Tick(o) => {
+                    let r = (t as i64 + o) as usize * b + i;
+                    let mut x = LatentT {
+                        deter: Tensor::from_slice(
+                            &self.post_deter[r * tdim..(r + 1) * tdim],
+                            (1, tdim),
+                            dev,
+                        )?,
+                        stoch: Tensor::from_slice(
+                            &self.post_stoch[r * zdim..(r + 1) * zdim],
+                            (1, zdim),
+                            dev,
+                        )?,
+                    };
+                    for q in o + 1..=0 {
+                        let step = &self.batch.steps[i * len + (t as i64 + q) as usize];
+                        let a = Tensor::from_slice(
+                            &step.prev_action,
+                            (1, step.prev_action.len()),
+                            dev,
+                        )?;
+                        let u = [belief_uniforms(self.key, s, q, groups)];
+                        x = m.step(&x, &a, None, HostSampling::Sample, Some(&u))?;
+                    }
+                    (x, 0)
+                }
+                Anchor::Filter => (
+                    LatentT { deter: one(&self.filter.deter)?, stoch: one(&self.filter.stoch)? },
+                    0,
+                ),
+            };
+            for q in from + 1..=k as i64 {
+                let a = actions[(q - 1) as usize].narrow(0, s, 1)?;
+                let u = [belief_uniforms(self.key, s, q, groups)];
+                state = m.step(&state, &a, None, HostSampling::Sample, Some(&u))?;
+            }
+            let f = m.features(&state)?;
+            rows.push(if cfg.detach_belief { f.detach() } else { f });
+        }
+        Tensor::cat(&rows, 0)
+    }
 }
