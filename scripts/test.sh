@@ -6,6 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 
+echo "== dead links in README.md, docs/ and results/README.md"
+python3 scripts/check-links.py
+
 echo "== filter-core for thumbv7em-none-eabihf (release, -D warnings)"
 RUSTFLAGS="-D warnings" cargo build -p filter-core --target thumbv7em-none-eabihf --release
 

@@ -272,6 +272,7 @@ struct Loop<'a, 'm, M: ModelDims, C: Controller<M>> {
     rows: Vec<StepRow>,
     frames: FrameCounts,
     hist: BTreeMap<u64, u64>,
+    newest_age: crate::summary::NewestAge,
     total_steps: u64,
     total_ticks: u64,
     total_ns: u128,
@@ -288,6 +289,8 @@ struct EpisodeRun {
     /// Emission tick -> the tick its frame was first usable.
     used_at: BTreeMap<u64, u64>,
     newest_arrived: Option<u64>,
+    /// Emission tick of the newest frame accepted so far.
+    newest_accepted: Option<u64>,
     /// Delay of the newest frame received so far, when it arrived.
     newest_delay: Option<u64>,
     ret: f64,
@@ -327,6 +330,7 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
                 Ok(Receipt::Accepted) => {
                     accepted += 1;
                     *self.hist.entry(t - a.tick).or_default() += 1;
+                    ep.newest_accepted = Some(ep.newest_accepted.map_or(a.tick, |n| n.max(a.tick)));
                     ep.used_at.insert(a.tick, t);
                 }
                 Ok(Receipt::Duplicate) => self.frames.duplicate += 1,
@@ -334,6 +338,7 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
                 Err(_) => {}
             }
         }
+        self.newest_age.add(ep.newest_accepted.map(|n| t - n));
         let (action, features) = self.ctl.act(model, self.mode, fresh);
         self.total_ns += start.elapsed().as_nanos();
         let health = self.ctl.health();
@@ -480,6 +485,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         rows: Vec::new(),
         frames: FrameCounts::default(),
         hist: BTreeMap::new(),
+        newest_age: Default::default(),
         total_steps: 0,
         total_ticks: 0,
         total_ns: 0,
@@ -501,6 +507,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             rec: Episode::default(),
             used_at: BTreeMap::new(),
             newest_arrived: None,
+            newest_accepted: None,
             newest_delay: None,
             ret: 0.0,
             t: 0,
@@ -549,6 +556,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         success_rate,
         frames,
         delay_histogram: lp.hist,
+        newest_age: std::mem::take(&mut lp.newest_age).finish(),
         compute: Compute {
             steps_per_tick: lp.total_steps as f64 / ticks,
             host_ns_per_tick: lp.total_ns as f64 / ticks,

@@ -78,6 +78,9 @@ macro_rules! stack_shapes {
             window: u32,
             v: V,
         ) -> Result<V::Out, SimError> {
+            if dims == Dims::of::<LargeStack17x6W11>() && (frame, window) == (17, 11) {
+                return Ok(v.visit::<LargeStack17x6W11, 11>());
+            }
             if !filter_core::dims::reference::is_core(&dims)
                 || dims.obs != window * (frame + 1)
             {
@@ -113,13 +116,24 @@ stack_shapes! {
     Stack9x1W21: 9 x 1, window 21,
 }
 
+filter_core::model_dims! {
+    /// The larger device model ([`filter_core::LargeModel`]'s core) on 11 stacked
+    /// HalfCheetah frames: the `stack` baseline at D = 10 at the size that ships (host-train
+    /// `--model large --method stack`).
+    pub struct LargeStack17x6W11 { obs: 11 * (17 + 1), act: 6, deter: 256, groups: 16, classes: 16, hidden: 192 }
+}
+
+/// (frame, act, window) triples with a compiled stacked-input model of the larger core.
+pub const LARGE_STACK_SHAPES: &[(u32, u32, u32)] = &[(17, 6, 11)];
+
 fn unsupported_stack(d: Dims, frame: u32, window: u32) -> SimError {
     SimError::BlobMismatch(format!(
-        "the stack agent is not compiled for frames of {frame} with {} actions at max delay {} (blob obs {}); it runs the full-observation tasks at --max-delay 5, 10 or 20 with the reference core: (frame, actions, window D + 1) in {:?}",
+        "the stack agent is not compiled for frames of {frame} with {} actions at max delay {} (blob obs {}); it runs the full-observation tasks at --max-delay 5, 10 or 20 with the reference core: (frame, actions, window D + 1) in {:?}, and the larger core (deter 256, 16x16 latents, hidden 192) in {:?}",
         d.act,
         window.saturating_sub(1),
         d.obs,
-        STACK_SHAPES
+        STACK_SHAPES,
+        LARGE_STACK_SHAPES
     ))
 }
 

@@ -112,6 +112,8 @@ pub struct RunSummary {
     pub frames: FrameCounts,
     /// Accepted frames by delay in ticks.
     pub delay_histogram: BTreeMap<u64, u64>,
+    /// The age of the newest accepted frame, tick by tick (its law per run).
+    pub newest_age: NewestAge,
     /// Filter work per tick.
     pub compute: Compute,
     /// The delay filter's health figures over the run (none for the stack agent).
@@ -162,6 +164,41 @@ pub struct FrameCounts {
     pub reordered: u64,
     /// Duplicates ignored.
     pub duplicate: u64,
+}
+
+/// The age of the newest frame accepted so far (`t` minus its emission tick), tick by tick:
+/// how old the latest observation a belief (or the newest-frame agent) has seen is. Not the
+/// filter's staleness (`t - kappa`, the oldest frame still missing): under i.i.d. U{0,10}
+/// this averages about 2.85 ticks, the staleness about 6.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct NewestAge {
+    /// Mean over the ticks that had a frame.
+    pub mean: f64,
+    /// Largest.
+    pub max: u64,
+    /// Ticks by age.
+    pub histogram: BTreeMap<u64, u64>,
+    /// Ticks before an episode's first accepted frame.
+    pub none: u64,
+}
+
+impl NewestAge {
+    /// Counts one tick: `age`, or `None` before any frame.
+    pub(crate) fn add(&mut self, age: Option<u64>) {
+        match age {
+            Some(a) => *self.histogram.entry(a).or_default() += 1,
+            None => self.none += 1,
+        }
+    }
+
+    /// Sets the mean and the largest age from the histogram.
+    pub(crate) fn finish(mut self) -> NewestAge {
+        let n: u64 = self.histogram.values().sum();
+        let sum: u64 = self.histogram.iter().map(|(a, c)| a * c).sum();
+        self.mean = if n == 0 { 0.0 } else { sum as f64 / n as f64 };
+        self.max = self.histogram.keys().max().copied().unwrap_or(0);
+        self
+    }
 }
 
 /// Filter compute.
@@ -335,6 +372,20 @@ pub fn summary_text(s: &RunSummary) -> String {
             "#".repeat((share * 50.0).round() as usize)
         ));
     }
+    let a = &s.newest_age;
+    let ticks: u64 = a.histogram.values().sum();
+    let law: Vec<String> = a
+        .histogram
+        .iter()
+        .map(|(age, n)| format!("{age}: {:.0}%", 100.0 * *n as f64 / ticks.max(1) as f64))
+        .collect();
+    out.push_str(&format!(
+        "newest     frame's age {:.2} mean, {} max ticks ({} ticks before a first frame); law {}\n",
+        a.mean,
+        a.max,
+        a.none,
+        law.join(", ")
+    ));
     out.push_str(&format!(
         "compute    {:.2} model steps per tick, {:.1} us per tick on this host\n",
         s.compute.steps_per_tick,

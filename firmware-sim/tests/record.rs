@@ -40,3 +40,50 @@ fn recorded_episodes_carry_the_delays_the_filter_saw() {
     assert!(episodes.iter().any(|e| e.delays.contains(&None)), "delays 11 and 12 are lost");
     assert_eq!(rows.len() as u64, summary.episodes.iter().map(|e| e.steps).sum::<u64>());
 }
+
+/// The summary's newest-frame age: a fixed delay gives that age on every tick after the
+/// first frames; i.i.d. U{0,10} gives the law `P(age <= a) = 1 - prod_{i<=a} (1 - (i+1)/11)`
+/// (mean about 2.85), and each tick's age is rebuilt from the recorded delays.
+#[test]
+fn the_newest_frames_age_follows_its_law() {
+    let run = |delay: &str, episodes: usize| {
+        let cfg = RunConfig {
+            episodes,
+            seed: 9,
+            time_limit: Some(400),
+            ..RunConfig::new("half-cheetah", delay, 10).unwrap()
+        };
+        run_recorded(&default_blob(17, 6), &cfg).unwrap()
+    };
+    let (fixed, _, _) = run("fixed:3", 2);
+    let a = &fixed.newest_age;
+    assert_eq!(a.none, 2 * 3, "three ticks per episode before the first frame");
+    assert_eq!(a.histogram.keys().copied().collect::<Vec<_>>(), [3]);
+    assert_eq!((a.mean, a.max), (3.0, 3));
+
+    let (summary, _, episodes) = run("uniform:0:10", 10);
+    // Each tick's age from the recorded delays: the newest tick whose frame has arrived.
+    let mut hist = std::collections::BTreeMap::<u64, u64>::new();
+    let mut none = 0;
+    for e in &episodes {
+        for t in 0..e.actions.len() {
+            let newest = (0..=t).rev().find(|&j| e.delays[j].is_some_and(|d| j + d as usize <= t));
+            match newest {
+                Some(j) => *hist.entry((t - j) as u64).or_default() += 1,
+                None => none += 1,
+            }
+        }
+    }
+    let a = &summary.newest_age;
+    assert_eq!((&a.histogram, a.none), (&hist, none));
+    let ticks: u64 = a.histogram.values().sum();
+    let mut below = 0;
+    let mut missing = 1.0;
+    for age in 0..=6u64 {
+        below += a.histogram.get(&age).copied().unwrap_or(0);
+        missing *= 1.0 - (age as f64 + 1.0) / 11.0;
+        let (got, want) = (below as f64 / ticks as f64, 1.0 - missing);
+        assert!((got - want).abs() < 0.03, "P(age <= {age}) = {got:.3}, the law says {want:.3}");
+    }
+    assert!((a.mean - 2.85).abs() < 0.2, "mean age {}", a.mean);
+}

@@ -2,7 +2,7 @@
 //! each run's final and best evaluation return (stdout and CSV).
 
 use crate::error::{Result, TrainError};
-use crate::train::Metrics;
+use crate::metrics::Metrics;
 use firmware_sim::atomic::write_atomic;
 use std::path::{Path, PathBuf};
 

@@ -24,10 +24,13 @@
 //!   [`reference::belief`]):
 //!   the oracle the engine's tests compare with, and the baseline of [`bench`](mod@bench) (per-update
 //!   cost by part, for two model sizes).
-//! - [`train`]: the collect / update / evaluate loop and its outputs, for every method
+//! - [`metrics`]: one row of a run's training metrics and `metrics.csv`; [`posture`]: the
+//!   aids that change how HalfCheetah's training episodes treat the torso upside down, one
+//!   value from plan to `result.json`.
+//! - [`train`]: the collect / update / evaluate step and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
-//!   crash-safe save and exact resume; [`posture`]: the aids that change how HalfCheetah's
-//!   training episodes treat the torso upside down, one value from plan to `result.json`.
+//!   crash-safe save and exact resume; [`driver`]: a run to its last step (progress,
+//!   checkpoints, evaluated blobs, the posture gate's restarts).
 //! - [`gap`]: `belief-gap`, how stale beliefs are by age on a blob's own replayed episodes
 //!   (filter, open loop, imagination).
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
@@ -40,12 +43,14 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod compare;
+pub mod driver;
 pub mod engine;
 pub mod error;
 pub mod gap;
 pub use error::TrainError;
 pub mod imagination;
 pub mod losses;
+pub mod metrics;
 pub mod model;
 pub mod optim;
 pub mod posture;

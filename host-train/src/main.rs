@@ -680,9 +680,9 @@ fn train(a: TrainArgs) -> Result<()> {
     let bar = if quiet || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         indicatif::ProgressBar::hidden()
     } else {
-        host_train::train::steps_bar(t.cfg.steps)
+        host_train::driver::steps_bar(t.cfg.steps)
     };
-    let f = host_train::train::train_to_end(&mut t, &dir, &commit, &bar, &mut |_| Ok(()))?;
+    let f = host_train::driver::train_to_end(&mut t, &dir, &commit, &bar, &mut |_| Ok(()))?;
     let (sps, ups) = (f.steps_per_sec, f.updates_per_sec);
     let last_eval = f.last_eval;
     println!(

@@ -15,7 +15,7 @@
 //! metrics in `attempt-K/` of the run folder).
 
 use crate::error::{Result, TrainError};
-use crate::train::Metrics;
+use crate::metrics::Metrics;
 use firmware_sim::closed_loop::UpsideDownEnd;
 use firmware_sim::plant::Task;
 use serde::{Deserialize, Serialize};

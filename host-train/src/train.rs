@@ -7,6 +7,7 @@ use crate::engine::{self, BeliefBranch, Diagnostics, ImagStarts};
 use crate::error::{Result, TrainError};
 use crate::imagination::{AcState, ImagConfig, ImagMode, update_slow};
 use crate::losses::WorldLoss;
+use crate::metrics::{Metrics, metrics_csv};
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
 use crate::posture::{PostureAid, Restart, attempt_seed};
@@ -22,7 +23,6 @@ use firmware_sim::plant::{Plant, Task, assets_dir};
 use firmware_sim::rng::SimRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::time::Instant;
 
 /// One update's figures.
 #[derive(Clone, Copy, Debug, Default)]
@@ -504,125 +504,6 @@ impl TrainConfig {
     }
 }
 
-/// One metrics row.
-#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
-pub struct Metrics {
-    /// Environment steps so far.
-    pub env_steps: u64,
-    /// Updates so far.
-    pub updates: u64,
-    /// Episodes collected.
-    pub episodes: usize,
-    /// Last collected episode's return.
-    pub train_return: f64,
-    /// Mean evaluation return (when evaluated at this row).
-    pub eval_return: Option<f64>,
-    /// World-model loss parts.
-    pub wm: WorldLoss,
-    /// Actor loss.
-    pub actor_loss: f32,
-    /// Critic loss.
-    pub critic_loss: f32,
-    /// Mean imagined return.
-    pub imag_return: f32,
-    /// The run's replay ratio (replayed steps per environment step).
-    #[serde(default)]
-    pub train_ratio: f64,
-    /// Global gradient norms of the last update before clipping: world model, actor, critic.
-    #[serde(default)]
-    pub grad_norms: [f32; 3],
-    /// Entropy of the actor's Gaussian in imagination (nats per action vector).
-    #[serde(default)]
-    pub actor_entropy: f32,
-    /// The return scale `S` (EMA of the 5th-95th percentile range, at least 1).
-    #[serde(default)]
-    pub return_scale: f32,
-    /// Mean of the normalised advantages `(R - V) / S`.
-    #[serde(default)]
-    pub adv_mean: f32,
-    /// Standard deviation of the normalised advantages.
-    #[serde(default)]
-    pub adv_std: f32,
-    /// Mean predicted reward per imagined step.
-    #[serde(default)]
-    pub imag_reward: f32,
-    /// Mean reward per step of the last collected episode.
-    #[serde(default)]
-    pub real_reward: f32,
-    /// The replay critic loss (0 when `repval` is off).
-    #[serde(default)]
-    pub repval_loss: f32,
-    /// Share of the collected episode's ticks with the torso upside down, for a task that
-    /// measures it (HalfCheetah; firmware-sim's `EpisodeSummary::upside_down`): a run whose
-    /// policy learns to run on its back shows it here within its first episodes.
-    #[serde(default)]
-    pub train_upside_down: Option<f64>,
-    /// The same over the evaluation episodes (when evaluated at this row).
-    #[serde(default)]
-    pub eval_upside_down: Option<f64>,
-}
-
-impl Metrics {
-    /// Imagined over real reward per step: above 1 the policy finds more reward in its
-    /// model than in the plant (`None` while the real reward is not positive).
-    pub fn imag_real_ratio(&self) -> Option<f32> {
-        (self.real_reward > 0.0).then(|| self.imag_reward / self.real_reward)
-    }
-}
-
-/// metrics.csv's header and one row per [`Metrics`]: the one place its columns are named.
-pub fn metrics_csv(rows: &[Metrics]) -> String {
-    let mut cols: Vec<&str> =
-        vec!["env_steps", "updates", "episodes", "train_return", "eval_return"];
-    cols.extend(WorldLoss::COLUMNS);
-    cols.extend([
-        "actor_loss",
-        "critic_loss",
-        "imag_return",
-        "train_ratio",
-        "wm_grad_norm",
-        "actor_grad_norm",
-        "critic_grad_norm",
-        "actor_entropy",
-        "return_scale",
-        "adv_mean",
-        "adv_std",
-        "imag_reward",
-        "real_reward",
-        "imag_real_ratio",
-        "repval_loss",
-        "train_upside_down",
-        "eval_upside_down",
-    ]);
-    let mut csv = cols.join(",") + "\n";
-    for m in rows {
-        let mut v: Vec<String> = vec![
-            m.env_steps.to_string(),
-            m.updates.to_string(),
-            m.episodes.to_string(),
-            m.train_return.to_string(),
-            m.eval_return.map_or(String::new(), |v| v.to_string()),
-        ];
-        v.extend(m.wm.values().iter().map(|x| x.to_string()));
-        v.extend([m.actor_loss, m.critic_loss, m.imag_return].iter().map(|x| x.to_string()));
-        v.push(m.train_ratio.to_string());
-        v.extend(m.grad_norms.iter().map(|x| x.to_string()));
-        v.extend(
-            [m.actor_entropy, m.return_scale, m.adv_mean, m.adv_std, m.imag_reward, m.real_reward]
-                .iter()
-                .map(|x| x.to_string()),
-        );
-        v.push(m.imag_real_ratio().map_or(String::new(), |r| r.to_string()));
-        v.push(m.repval_loss.to_string());
-        for share in [m.train_upside_down, m.eval_upside_down] {
-            v.push(share.map_or(String::new(), |u| u.to_string()));
-        }
-        debug_assert_eq!(v.len(), cols.len());
-        csv.push_str(&(v.join(",") + "\n"));
-    }
-    csv
-}
-
 /// The run's mutable state (all of it goes into a checkpoint).
 pub struct Trainer {
     /// Settings.
@@ -645,7 +526,7 @@ pub struct Trainer {
     /// Metrics so far.
     pub metrics: Vec<Metrics>,
     pub(crate) next_eval: u64,
-    /// Wall-clock seconds of training that this state holds ([`train_to_end`] adds each
+    /// Wall-clock seconds of training that this state holds ([`crate::driver::train_to_end`] adds each
     /// episode's): a resumed run continues from its checkpoint's figure, so the work redone
     /// after a kill counts once. `None`: loaded from a checkpoint written before the figure
     /// was saved with it.
@@ -682,7 +563,7 @@ impl Trainer {
     }
 
     /// Attempt `attempt` of a run from scratch: the fresh run of the attempt's seed.
-    fn new_attempt(cfg: TrainConfig, attempt: u32) -> Result<Trainer> {
+    pub(crate) fn new_attempt(cfg: TrainConfig, attempt: u32) -> Result<Trainer> {
         cfg.check()?;
         let seed = attempt_seed(cfg.seed, attempt);
         let task = Task::parse(&cfg.task)?;
@@ -701,9 +582,11 @@ impl Trainer {
             ModelSize::Large => Some(("large", firmware_sim::models::LARGE_HALF_CHEETAH)),
         };
         if let Some((name, wide)) = sized {
-            if (dims.obs, dims.act) != (wide.obs, wide.act) || cfg.method == Method::Stack {
+            // The larger model runs the stack baseline too (at D = 10, below); 256-unit not.
+            let stack_refused = cfg.method == Method::Stack && cfg.model != ModelSize::Large;
+            if (dims.obs, dims.act) != (wide.obs, wide.act) || stack_refused {
                 return Err(TrainError::BadSetting(format!(
-                    "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d); {} with method {} is not",
+                    "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d; the larger model also with method stack at --max-delay 10); {} with method {} is not",
                     wide.obs,
                     wide.act,
                     cfg.task,
@@ -715,14 +598,20 @@ impl Trainer {
         let input = cfg.input();
         if let Input::Stack { window } = input {
             let shape = (dims.obs, dims.act, window);
-            if !firmware_sim::models::STACK_SHAPES.contains(&shape) {
+            let compiled = if cfg.model == ModelSize::Large {
+                firmware_sim::models::LARGE_STACK_SHAPES
+            } else {
+                firmware_sim::models::STACK_SHAPES
+            };
+            if !compiled.contains(&shape) {
                 return Err(TrainError::BadSetting(format!(
-                    "method stack for {} at --max-delay {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
+                    "method stack for {} at --max-delay {} with --model {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
                     cfg.task,
                     cfg.max_delay,
+                    cfg.model.name(),
                     dims.obs,
                     dims.act,
-                    firmware_sim::models::STACK_SHAPES
+                    compiled
                 )));
             }
             dims.obs = window * (dims.obs + 1);
@@ -1074,169 +963,6 @@ impl Trainer {
     pub fn attempt_dir(dir: &Path, attempt: u32) -> std::path::PathBuf {
         dir.join(crate::posture::attempt_folder(attempt))
     }
-
-    /// Ends this attempt (the gate's figure `upside_down`) and starts the next from scratch
-    /// in `dir`: this attempt's outputs and evaluated blobs go to [`Trainer::attempt_dir`],
-    /// the next attempt's first checkpoint replaces this attempt's. The training seconds go
-    /// on counting. A kill before the new checkpoint resumes this attempt from its last one,
-    /// which reaches the gate again with the same numbers.
-    pub fn restart(&mut self, dir: &Path, commit: &str, upside_down: f64) -> Result<()> {
-        let ended = Trainer::attempt_dir(dir, self.attempt);
-        std::fs::create_dir_all(&ended).map_err(|e| TrainError::io_at(&ended, e))?;
-        self.write_outputs(&ended, commit)?;
-        // Blob by blob, so that after a kill and a second pass to the gate the first pass's
-        // blobs stay beside the second's (the same names, the same bytes).
-        let (evaluated, to) = (dir.join("evaluated"), ended.join("evaluated"));
-        if evaluated.is_dir() {
-            std::fs::create_dir_all(&to).map_err(|e| TrainError::io_at(&to, e))?;
-            for entry in
-                std::fs::read_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))?
-            {
-                let from = entry.map_err(|e| TrainError::io_at(&evaluated, e))?.path();
-                let name = from.file_name().unwrap_or_default();
-                std::fs::rename(&from, to.join(name)).map_err(|e| TrainError::io_at(&from, e))?;
-            }
-            std::fs::remove_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))?;
-        }
-        let mut next = Trainer::new_attempt(self.cfg.clone(), self.attempt + 1)?;
-        next.train_seconds = self.train_seconds;
-        next.restarts = std::mem::take(&mut self.restarts);
-        next.restarts.push(Restart {
-            attempt: self.attempt,
-            seed: self.seed(),
-            env_steps: self.env_steps,
-            eval_return: self.metrics.iter().rev().find_map(|m| m.eval_return).unwrap_or(0.0),
-            upside_down,
-            train_seconds: self.train_seconds.unwrap_or(0.0),
-        });
-        *self = next;
-        self.save(dir)?;
-        crate::checkpoint::remove_all_but_latest(dir)
-    }
-}
-
-/// Progress figures for the bar.
-pub struct Rate {
-    start: Instant,
-    steps0: u64,
-    updates0: u64,
-}
-
-impl Rate {
-    /// Starts timing at these counters.
-    pub fn new(t: &Trainer) -> Rate {
-        Rate { start: Instant::now(), steps0: t.env_steps, updates0: t.updates }
-    }
-    /// (env steps/s, updates/s) since the start.
-    pub fn rates(&self, t: &Trainer) -> (f64, f64) {
-        let s = self.start.elapsed().as_secs_f64().max(1e-9);
-        let (steps, updates) =
-            (t.env_steps.saturating_sub(self.steps0), t.updates.saturating_sub(self.updates0));
-        (steps as f64 / s, updates as f64 / s)
-    }
-}
-
-/// The trainer's progress bar over `len` environment steps (`train` and the sweep's runs).
-pub fn steps_bar(len: u64) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(len);
-    b.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps  eta {eta}  {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    b
-}
-
-/// Where [`train_to_end`] keeps the blob of each periodic evaluation: `evaluated/` in the
-/// run folder, `model-STEPS.blob` (steps zero-padded to 7 digits, so that names sort by step).
-pub fn evaluated_blob_path(dir: &Path, env_steps: u64) -> std::path::PathBuf {
-    dir.join("evaluated").join(format!("model-{env_steps:07}.blob"))
-}
-
-/// Keeps the blob just evaluated: a run's checkpoints are only its newest two, so without
-/// these its earlier policies (a 150k policy of a run that later turns over) are gone; with
-/// them any of them can be evaluated again or shipped (`firmware-sim run --model`).
-fn write_evaluated_blob(t: &Trainer, dir: &Path, commit: &str) -> Result<()> {
-    let path = evaluated_blob_path(dir, t.env_steps);
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| TrainError::io_at(parent, e))?;
-    }
-    write_atomic(&path, &t.blob(commit)?).map_err(TrainError::io)
-}
-
-/// What [`train_to_end`] reports.
-#[derive(Clone, Copy, Debug)]
-pub struct Finished {
-    /// The last evaluation return of this stretch, if it evaluated.
-    pub last_eval: Option<f64>,
-    /// Environment steps per second over this stretch.
-    pub steps_per_sec: f64,
-    /// Updates per second over this stretch.
-    pub updates_per_sec: f64,
-}
-
-/// Trains `t` to its step budget: collects episodes (each with its updates), shows progress
-/// on `bar`, checkpoints into `dir` every `checkpoint_every` episodes together with the
-/// curve and blob so far, and saves at the end. `on_episode` runs after every episode (the
-/// sweep writes its progress file there). Stopping the process at any point loses at most
-/// the work since the last checkpoint.
-pub fn train_to_end(
-    t: &mut Trainer,
-    dir: &Path,
-    commit: &str,
-    bar: &indicatif::ProgressBar,
-    on_episode: &mut dyn FnMut(&Trainer) -> Result<()>,
-) -> Result<Finished> {
-    bar.set_position(t.env_steps);
-    let mut rate = Rate::new(t);
-    let (started, before) = (Instant::now(), t.train_seconds);
-    let mut last_eval = None;
-    while t.env_steps < t.cfg.steps {
-        let m = t.episode()?;
-        t.train_seconds = before.map(|b| b + started.elapsed().as_secs_f64());
-        if m.eval_return.is_some() {
-            last_eval = m.eval_return;
-            write_evaluated_blob(t, dir, commit)?;
-        }
-        if let Some(upside_down) = t.cfg.posture.restart_due(&t.metrics, t.attempt) {
-            bar.println(format!(
-                "attempt {} (seed {}) at {} steps: its last two evaluations spent {upside_down:.2} of their ticks upside down; starting attempt {} (seed {})",
-                t.attempt,
-                t.seed(),
-                t.env_steps,
-                t.attempt + 1,
-                attempt_seed(t.cfg.seed, t.attempt + 1)
-            ));
-            t.restart(dir, commit, upside_down)?;
-            rate = Rate::new(t);
-            last_eval = None;
-            bar.set_position(0);
-            on_episode(t)?;
-            continue;
-        }
-        let (sps, ups) = rate.rates(t);
-        bar.set_position(t.env_steps);
-        let attempt =
-            if t.attempt > 0 { format!("attempt {} | ", t.attempt) } else { String::new() };
-        bar.set_message(format!(
-            "{attempt}{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
-            last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
-            m.wm.dec,
-            m.wm.dyn_kl,
-            m.actor_loss,
-            m.critic_loss
-        ));
-        if t.episodes.is_multiple_of(t.cfg.checkpoint_every) {
-            t.save(dir)?;
-            // The curve and blob so far, so that a run stopped early still shows its result.
-            t.write_outputs(dir, commit)?;
-        }
-        on_episode(t)?;
-    }
-    bar.finish_and_clear();
-    t.save(dir)?;
-    t.write_outputs(dir, commit)?;
-    let (steps_per_sec, updates_per_sec) = rate.rates(t);
-    Ok(Finished { last_eval, steps_per_sec, updates_per_sec })
 }
 
 #[cfg(test)]

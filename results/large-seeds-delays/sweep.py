@@ -19,9 +19,9 @@ BLOBS = [
     ("plain seed 1", f"results/large-seeds/runs/{RUN}.s1/model.blob"),
     ("plain seed 2", f"results/large-seeds/runs/{RUN}.s2/model.blob"),
     ("plain seed 1 at 200k", f"results/large-200k/runs/{RUN}.s1/model.blob"),
-    ("gate seed 0", f"results/large-seeds-gate/runs/{RUN}.restart30000.s0/model.blob"),
-    ("gate seed 3 (attempt 1)", f"results/large-seeds-gate-from1/runs/{RUN}.restart30000.from1.s3/model.blob"),
-    ("gate seed 4 (attempt 2)", f"results/large-seeds-gate-from2/runs/{RUN}.restart30000.from2.s4/model.blob"),
+    ("gate seed 0", f"results/posture/large-seeds-gate/runs/{RUN}.restart30000.s0/model.blob"),
+    ("gate seed 3 (attempt 1)", f"results/posture/large-seeds-gate-from1/runs/{RUN}.restart30000.from1.s3/model.blob"),
+    ("gate seed 4 (attempt 2)", f"results/posture/large-seeds-gate-from2/runs/{RUN}.restart30000.from2.s4/model.blob"),
 ]
 DELAYS = ["fixed:0", "uniform:0:3", "uniform:0:6", "uniform:0:10", "fixed:5", "fixed:10"]
 EPISODES, SEED, MOSTLY = 20, 100, 0.5

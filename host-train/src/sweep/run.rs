@@ -7,10 +7,11 @@
 //! on the same folder skips the run instead of training it twice.
 
 use super::plan::{EvalSpec, Grid, RunSpec};
+use crate::driver::train_to_end;
 use crate::error::{Result, TrainError};
 use crate::imagination::ImagMode;
 use crate::posture::PostureAid;
-use crate::train::{Trainer, train_to_end};
+use crate::train::Trainer;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
 use serde::{Deserialize, Serialize};
@@ -394,7 +395,7 @@ fn train(
         Trainer::new(spec.train_config(steps, opts.quick))?
     };
     let bar = if opts.progress {
-        crate::train::steps_bar(t.cfg.steps)
+        crate::driver::steps_bar(t.cfg.steps)
     } else {
         indicatif::ProgressBar::hidden()
     };

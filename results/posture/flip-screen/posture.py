@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The flip screens' posture table (issue 31), from the published runs (run from the repository root).
 
-    python3 results/flip-screen/posture.py [RESULTS_DIR ...]   # default results/flip-screen
+    python3 results/posture/flip-screen/posture.py [RESULTS_DIR ...]   # default results/posture/flip-screen
 
 For each published run: its final blob's evaluation (the plan's episodes, seed 100) with how
 many episodes ran mostly upside down (> 0.5 of their ticks, firmware-sim's
@@ -13,7 +13,7 @@ import csv, glob, json, os, sys
 
 MOSTLY = 0.5  # firmware_sim::summary::MOSTLY_UPSIDE_DOWN
 rows = []
-dirs = sys.argv[1:] or ["results/flip-screen"]
+dirs = sys.argv[1:] or ["results/posture/flip-screen"]
 for d in sorted(d for top in dirs for d in glob.glob(f"{top}/runs/*")):
     rid = os.path.basename(d)
     try:

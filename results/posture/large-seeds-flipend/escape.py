@@ -5,7 +5,7 @@ T`), from their metrics.csv (one row per training episode), per 5k steps: how ma
 (terminated: shorter than the task's 1,000 ticks) and their mean return, against the whole
 episodes of the same 5k. Run from the repository root:
 
-    python3 results/large-seeds-flipend/escape.py results/flipend10-screen results/large-seeds-flipend
+    python3 results/posture/large-seeds-flipend/escape.py results/posture/flipend10-screen results/posture/large-seeds-flipend
 
 While the policy collects negative rewards, an episode that ends is worth more than one that
 goes on; with a termination and no reward for staying upright, turning over fast is then the

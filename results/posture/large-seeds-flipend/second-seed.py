@@ -5,7 +5,7 @@ final `model.blob` in RESULTS/runs/ (the sweep's plans evaluate on eval seed 100
 episodes each, the same rules as the sweep's table (run from the repository root after
 `cargo build --release`):
 
-    python3 results/large-seeds-flipend/second-seed.py results/large-seeds-early-flipend10
+    python3 results/posture/large-seeds-flipend/second-seed.py results/posture/large-seeds-early-flipend10
 
 A run is picked and judged on seed 100's episodes; these are episodes it was not picked on.
 Each summary.json is kept in RESULTS/eval-seed-SEED/<run>/<delay>/ (steps.csv is dropped: 2.4 MB
@@ -17,7 +17,7 @@ actor's distribution, `firmware-sim run --sample-actions`), into RESULTS/eval-se
 --delays U010 (or CAN) evaluates on that delay only."""
 import argparse, glob, os, sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "scripts"))
 from evaluation import CAN_PRESET, UNIFORM_0_10, check_episodes, crc, evaluate, upside_down_episodes
 
 DELAYS = [("U010", UNIFORM_0_10), ("CAN", CAN_PRESET)]

@@ -8,7 +8,7 @@ episodes ran mostly upside down, the standard deviation of the pitch over the up
 (how far the gait rocks), the belief's mean pitch error on upright ticks and on those past
 0.8 rad, and the ticks of the first turn-over per episode.
 
-    python3 results/large-seeds-flipend/flips.py [--episodes 10] [--seed 100] [--out flips] BLOB...
+    python3 results/posture/large-seeds-flipend/flips.py [--episodes 10] [--seed 100] [--out flips] BLOB...
 """
 import argparse, csv, math, os, subprocess, collections
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The larger model's seeds 0-2 at 100k steps, plain (results/large-int8, results/large-seeds)
 and with a posture remedy (by default this folder, training episodes terminated after 50 ticks
-upside down; or the results folders given, e.g. results/large-seeds-flipend10), or more plain
+upside down; or the results folders given, e.g. results/posture/large-seeds-flipend10), or more plain
 seeds (results/large-seeds-more): the final
 blob's 20-episode evaluations from the published result.json files, and each run's
 10-episode evaluations during training (run from the repository root)."""
@@ -12,7 +12,7 @@ RUN = "half-cheetah.da.uniform-0-10.large"
 runs = [("plain", 0, f"results/large-int8/runs/{RUN}.s0"),
         ("plain", 1, f"results/large-seeds/runs/{RUN}.s1"),
         ("plain", 2, f"results/large-seeds/runs/{RUN}.s2")]
-for folder in sys.argv[1:] or ["results/large-seeds-flipend"]:
+for folder in sys.argv[1:] or ["results/posture/large-seeds-flipend"]:
     for d in sorted(glob.glob(f"{folder}/runs/{RUN}.*s*")):
         # The run id's options between the model and the seed name the cell (flipend10, ...);
         # a run id without options is a plain run (results/large-seeds-more).

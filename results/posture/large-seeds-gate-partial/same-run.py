@@ -4,7 +4,7 @@ have, except the evaluation columns when --no-eval is given (a `train --steps N`
 at its end, where a longer run does not). Prints the rows and columns compared and the first
 difference; exits 1 if there is one.
 
-  python3 results/large-seeds-gate-partial/same-run.py A/metrics.csv B/metrics.csv [--no-eval]
+  python3 results/posture/large-seeds-gate-partial/same-run.py A/metrics.csv B/metrics.csv [--no-eval]
 """
 import csv
 import sys
