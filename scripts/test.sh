@@ -15,6 +15,9 @@ RUSTFLAGS="-D warnings" cargo build -p filter-core --target thumbv7em-none-eabih
 echo "== clippy of the QEMU firmware (-D warnings)"
 (cd filter-core/qemu-firmware && cargo clippy --release -- -D warnings)
 
+echo "== clippy of the CAN node firmware (STM32F405, bxCAN; -D warnings)"
+(cd filter-core/can-node && cargo clippy --release -- -D warnings)
+
 # Clippy and the test build in one pass: `cargo clippy` is a check build of the whole
 # dependency tree that the test build cannot reuse (5-6 of the command's minutes on 2 cores).
 # Here clippy's driver compiles the workspace's own crates in the test build itself, as

@@ -21,6 +21,8 @@
 //!   its settings, refusals and health figures each in a submodule of their own.
 //! - [`stack`]: the `stack` baseline's input (the last `D + 1` frames, zero-filled, with
 //!   received flags), fed to a zero-window filter; its blobs say so in their header.
+//! - [`can`]: CAN frame signals on the device (DBC layouts, decode into the observation,
+//!   encode actuator frames, rolling-counter unwrap), for signal tables generated on the host.
 //! - [`rng`]: counter-based random numbers keyed by (seed, tick, particle), so recomputed
 //!   steps draw the same samples.
 //! - [`math`], [`crc32`]: the shared numerics (all through `libm`, so host and device agree
@@ -72,6 +74,7 @@
 #![deny(missing_docs)]
 
 pub mod blob;
+pub mod can;
 pub mod crc32;
 pub mod dims;
 #[cfg(filter_core_dsp)]

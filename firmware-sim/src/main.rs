@@ -240,6 +240,22 @@ enum Command {
         #[arg(long, default_value = "obs.csv")]
         out: PathBuf,
     },
+    /// A CAN node's signal table from a DBC and its mapping, as Rust constants of
+    /// filter_core::can's types (sensor messages decoding into the observation, the mapping's
+    /// actuator messages, the bitrate): what the node firmware includes.
+    CanTable {
+        /// The DBC network.
+        dbc: PathBuf,
+        /// Its mapping file (default: NET.map.toml beside NET.dbc).
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Task whose observation and action the mapping carries (as for run).
+        #[arg(long, default_value = "half-cheetah")]
+        task: String,
+        /// Output Rust file.
+        #[arg(long, default_value = "signals.rs")]
+        out: PathBuf,
+    },
 }
 
 /// Fails at once if `path`'s folder cannot be made or written (so a bad output path is
@@ -642,6 +658,28 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 write_atomic(&p, text.as_bytes())?;
                 println!("wrote {}", p.display());
             }
+        }
+        Command::CanTable { dbc, map, task, out } => {
+            check_writable(&out)?;
+            let plant = firmware_sim::plant::Plant::new(
+                firmware_sim::plant::Task::parse(&task)?,
+                &firmware_sim::plant::assets_dir()?,
+            )?;
+            let net = firmware_sim::can::dbc::DbcNetwork::load(&dbc, map.as_deref())?;
+            let command = format!(
+                "firmware-sim can-table {}{} --task {task}",
+                dbc.display(),
+                map.as_ref().map_or(String::new(), |m| format!(" --map {}", m.display()))
+            );
+            let text = firmware_sim::can::table::generate(
+                &net,
+                plant.obs_dim(),
+                plant.act_dim(),
+                plant.dt(),
+                &command,
+            )?;
+            firmware_sim::atomic::write_atomic(&out, text.as_bytes())?;
+            println!("wrote {}", firmware_sim::printable::escaped(&out.display().to_string()));
         }
         Command::Rollout { task, state, actions, out } => {
             check_writable(&out)?;

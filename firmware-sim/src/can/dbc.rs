@@ -50,6 +50,10 @@ pub struct DbcMap {
     /// DBC nodes that are the controller; their messages are its own.
     #[serde(default)]
     pub controller: Vec<String>,
+    /// `"Message.Signal"` carrying each action component, in action order: the actuator
+    /// frames a controller node sends (`can-table`; the simulation does not read them).
+    #[serde(default)]
+    pub action: Vec<String>,
     /// Name of the rolling sampling-counter signal in sensor messages (emission tick modulo
     /// 2^length), if the network has one.
     pub counter: Option<String>,
@@ -79,6 +83,7 @@ impl DbcMap {
         DbcMap {
             observation: Vec::new(),
             controller: Vec::new(),
+            action: Vec::new(),
             counter: None,
             bus: BusConfig { nodes: Vec::new(), ..BusConfig::default() },
             phase_us: BTreeMap::new(),
@@ -653,7 +658,8 @@ pub fn codec(dbc: &Dbc, m: &Message, signal: &can_dbc::Signal) -> SignalCodec {
     }
 }
 
-fn sender(m: &Message) -> String {
+/// The node that sends a message (the message's name when the DBC names none).
+pub fn sender(m: &Message) -> String {
     m.transmitter.clone().filter(|t| t != "Vector__XXX").unwrap_or_else(|| m.name.clone())
 }
 

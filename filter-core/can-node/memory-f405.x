@@ -1,0 +1,6 @@
+/* STM32F405RG (QEMU netduinoplus2): 1 MiB flash, 128 KiB SRAM (CCM not used). */
+MEMORY
+{
+  FLASH : ORIGIN = 0x08000000, LENGTH = 1024K
+  RAM   : ORIGIN = 0x20000000, LENGTH = 128K
+}
