@@ -603,4 +603,16 @@ fn a_fifo_is_refused_where_host_train_reads_a_file() {
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
         assert!(err(&o).contains("FIFO"), "{args:?}: {}", err(&o));
     }
+    // A run's result.json that is a FIFO, where `--collect` reads it.
+    std::fs::write(
+        d.join("p.toml"),
+        "name = \"p\"\nsteps = 1000\nseeds = [0]\n[[part]]\nname = \"a\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmethods = [\"da\"]\n",
+    )
+    .unwrap();
+    let run = d.join("s/runs/half-cheetah.da.uniform-0-10.s0");
+    std::fs::create_dir_all(&run).unwrap();
+    mkfifo(&run.join("result.json"));
+    let o = ht(&["sweep", "p.toml", "--out", "s", "--collect"], d);
+    assert_eq!(o.status.code(), Some(2), "--collect: {}", err(&o));
+    assert!(err(&o).contains("FIFO"), "--collect: {}", err(&o));
 }

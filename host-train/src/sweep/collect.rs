@@ -209,10 +209,13 @@ fn eval_curve(dir: &Path) -> Vec<(f64, f64)> {
     ) else {
         return Vec::new();
     };
+    // Only finite points: an `inf` or `NaN` in a damaged or hand-edited file would give the
+    // plot an unbounded axis (its tick search then never ends).
     lines
         .filter_map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            Some((f.get(xs)?.parse().ok()?, f.get(ys)?.parse().ok()?))
+            let point: (f64, f64) = (f.get(xs)?.parse().ok()?, f.get(ys)?.parse().ok()?);
+            (point.0.is_finite() && point.1.is_finite()).then_some(point)
         })
         .collect()
 }
@@ -683,6 +686,27 @@ part = "hidden"
         let csv = std::fs::read_to_string(d.join("results.csv")).unwrap();
         assert!(csv.lines().next().unwrap().ends_with(",returns,upside_down"), "{csv}");
         assert!(csv.lines().nth(1).unwrap().ends_with(",0:100.0 1:200.0 2:300.0,0:0/3 1:2/3"));
+    }
+
+    /// A metrics.csv with `inf` and `NaN` evaluations (a damaged file) is collected, with
+    /// those points left out of the curves, instead of hanging the plot.
+    #[test]
+    fn non_finite_metrics_points_are_left_out() {
+        let grid = Grid::parse(PLAN).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        for seed in 0..3 {
+            let id = format!("half-cheetah.da.uniform-0-10.s{seed}");
+            finish(d, &grid, &id, 100.0);
+            std::fs::write(
+                run_dir(d, &id).join("metrics.csv"),
+                "env_steps,eval_return\n500,inf\n1000,12.5\ninf,3.0\n1500,NaN\n2000,-inf\n",
+            )
+            .unwrap();
+            assert_eq!(eval_curve(&run_dir(d, &id)), [(1000.0, 12.5)]);
+        }
+        let c = collect(&grid, d, d, &RunOptions::default()).unwrap();
+        assert!(c.markdown.contains("| 100, 100, 100 |"), "{}", c.markdown);
     }
 
     #[test]

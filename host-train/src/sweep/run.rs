@@ -114,13 +114,17 @@ impl RunResult {
     /// Reads `result.json` from a run folder (`None` when absent).
     pub fn read(dir: &Path) -> Result<Option<RunResult>> {
         let path = dir.join("result.json");
-        match std::fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str(&text)
-                .map(Some)
-                .map_err(|e| TrainError::BadRun(format!("{}: {e}", path.display()))),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(TrainError::io_at(&path, e)),
+        // Absent: no result yet. Present: a regular file only (a FIFO, device or folder is
+        // refused at once, as every input is), read as the run's own state: not remembered
+        // as an input, since the sweep replaces it when an evaluation lands.
+        if std::fs::symlink_metadata(&path).is_err() {
+            return Ok(None);
         }
+        let text = firmware_sim::inputs::read_state_to_string(&path)
+            .map_err(|e| TrainError::BadRun(e.to_string()))?;
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| TrainError::BadRun(format!("{}: {e}", path.display())))
     }
 
     fn write(&self, dir: &Path) -> Result<()> {
