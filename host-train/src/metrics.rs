@@ -5,7 +5,8 @@
 use crate::losses::WorldLoss;
 use serde::{Deserialize, Serialize};
 
-/// One metrics row.
+/// One metrics row: one per collected episode; the update figures (losses, gradient norms,
+/// imagination diagnostics) are the mean over the updates that episode paid for.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Metrics {
     /// Environment steps so far.
@@ -29,7 +30,7 @@ pub struct Metrics {
     /// The run's replay ratio (replayed steps per environment step).
     #[serde(default)]
     pub train_ratio: f64,
-    /// Global gradient norms of the last update before clipping: world model, actor, critic.
+    /// Global gradient norms before clipping: world model, actor, critic.
     #[serde(default)]
     pub grad_norms: [f32; 3],
     /// Entropy of the actor's Gaussian in imagination (nats per action vector).

@@ -38,6 +38,67 @@ struct UpdateFigures {
     repval_loss: f32,
 }
 
+impl UpdateFigures {
+    /// The figures as one list, in a fixed order ([`UpdateFigures::from_values`]).
+    fn values(&self) -> [f64; 17] {
+        let (w, d) = (self.wm.values(), &self.diagnostics);
+        let [g0, g1, g2] = self.grad_norms;
+        [
+            w[0],
+            w[1],
+            w[2],
+            w[3],
+            w[4],
+            self.actor,
+            self.critic,
+            self.imag_return,
+            g0,
+            g1,
+            g2,
+            self.return_scale,
+            d.entropy,
+            d.adv_mean,
+            d.adv_std,
+            d.imag_reward,
+            self.repval_loss,
+        ]
+        .map(f64::from)
+    }
+
+    fn from_values(v: [f64; 17]) -> UpdateFigures {
+        let v = v.map(|x| x as f32);
+        UpdateFigures {
+            wm: WorldLoss { dec: v[0], rew: v[1], cont: v[2], dyn_kl: v[3], rep_kl: v[4] },
+            actor: v[5],
+            critic: v[6],
+            imag_return: v[7],
+            grad_norms: [v[8], v[9], v[10]],
+            return_scale: v[11],
+            diagnostics: Diagnostics {
+                entropy: v[12],
+                adv_mean: v[13],
+                adv_std: v[14],
+                imag_reward: v[15],
+            },
+            repval_loss: v[16],
+        }
+    }
+
+    /// The mean of every figure over `updates` (the default when there are none).
+    fn mean(updates: &[UpdateFigures]) -> UpdateFigures {
+        if updates.is_empty() {
+            return UpdateFigures::default();
+        }
+        let mut sum = [0f64; 17];
+        for u in updates {
+            for (s, v) in sum.iter_mut().zip(u.values()) {
+                *s += v;
+            }
+        }
+        UpdateFigures::from_values(sum.map(|s| s / updates.len() as f64))
+    }
+}
+
 /// Named sets of the learner's settings: how the actor-critic learns, and the size of the
 /// training-only heads. `legacy` is the trainer before these settings existed (runs saved
 /// then resume with it); `dv3` is every DreamerV3 setting below except the learning rates;
@@ -866,15 +927,18 @@ impl Trainer {
         }
         self.episodes += 1;
         self.env_steps += summary.episodes.iter().map(|e| e.steps).sum::<u64>();
-        let mut last = UpdateFigures::default();
+        let mut figures = Vec::new();
         while self.updates < self.env_steps / self.cfg.train_every {
             // Until the replay holds one window there is nothing to learn from; the updates
             // owed are made once it does.
             match self.update()? {
-                Some(parts) => last = parts,
+                Some(parts) => figures.push(parts),
                 None => break,
             }
         }
+        // The row's figures are the mean over the updates this episode paid for (not the
+        // last one's: one update's entropy or ratio is noise).
+        let last = UpdateFigures::mean(&figures);
         let (eval_return, eval_upside_down) =
             if self.env_steps >= self.next_eval || self.env_steps >= self.cfg.steps {
                 while self.next_eval <= self.env_steps {
@@ -969,6 +1033,21 @@ impl Trainer {
 mod tests {
     use super::*;
     use firmware_sim::closed_loop::UpsideDownEnd;
+
+    /// A metrics row's update figures are the mean over its episode's updates.
+    #[test]
+    fn update_figures_average_over_the_episode() {
+        let one = UpdateFigures { actor: 1.0, grad_norms: [2.0, 4.0, 6.0], ..Default::default() };
+        let two = UpdateFigures { actor: 3.0, grad_norms: [4.0, 8.0, 2.0], ..Default::default() };
+        let m = UpdateFigures::mean(&[one, two]);
+        assert_eq!((m.actor, m.grad_norms), (2.0, [3.0, 6.0, 4.0]));
+        assert_eq!(UpdateFigures::mean(&[]).actor, 0.0);
+        // Every figure goes through the list and back.
+        let d = Diagnostics { entropy: -4.0, adv_mean: 0.1, adv_std: 0.5, imag_reward: 2.0 };
+        let u = UpdateFigures { diagnostics: d, repval_loss: 7.0, ..one };
+        let back = UpdateFigures::from_values(u.values());
+        assert_eq!((back.diagnostics, back.repval_loss, back.actor), (d, 7.0, 1.0));
+    }
 
     /// Every run, however its config was made (the `train` command or a sweep), goes through
     /// the same checks.
