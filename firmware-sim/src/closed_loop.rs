@@ -97,6 +97,27 @@ pub struct RunConfig {
     pub log_bus: bool,
     /// Record this episode's states and belief into `RunSummary::video` (`--video`).
     pub video_episode: Option<usize>,
+    /// Gaussian noise of this variance added to each component of the normalised action
+    /// before the plant, clipped to [-1, 1] (the paper's stochastic tasks, alpha; `None`: a
+    /// deterministic plant). The agent, its filter and the recorded episode keep the action
+    /// it chose; only the plant sees the noise.
+    pub action_noise: Option<f64>,
+}
+
+/// The largest action-noise variance a run takes (the normalised action spans [-1, 1]).
+pub const MAX_ACTION_NOISE: f64 = 100.0;
+
+/// Refuses an action-noise variance that is not finite, not positive or above
+/// [`MAX_ACTION_NOISE`].
+pub fn check_action_noise(noise: Option<f64>) -> Result<(), SimError> {
+    match noise {
+        Some(a) if !(a.is_finite() && a > 0.0 && a <= MAX_ACTION_NOISE) => {
+            Err(SimError::BadOption(format!(
+                "--action-noise {a}: a variance in (0, {MAX_ACTION_NOISE}] (the paper's alpha; leave it out for a deterministic plant)"
+            )))
+        }
+        _ => Ok(()),
+    }
 }
 
 impl RunConfig {
@@ -124,6 +145,7 @@ impl RunConfig {
             surprise: true,
             log_bus: false,
             video_episode: None,
+            action_noise: None,
         })
     }
 }
@@ -214,6 +236,7 @@ pub fn run(blob: &[u8], cfg: &RunConfig) -> Result<(RunSummary, Vec<StepRow>), S
 
 /// Runs the closed loop and also returns every episode's trajectory with its delays.
 pub fn run_recorded(blob: &[u8], cfg: &RunConfig) -> Result<Outcome, SimError> {
+    check_action_noise(cfg.action_noise)?;
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
     let frame = weights.input.frame_len(weights.dims.obs).unwrap_or(0);
@@ -291,6 +314,8 @@ struct EpisodeRun {
     newest_arrived: Option<u64>,
     /// Emission tick of the newest frame accepted so far.
     newest_accepted: Option<u64>,
+    /// The plant's action noise (drawn only with `RunConfig::action_noise`).
+    noise: SimRng,
     /// Delay of the newest frame received so far, when it arrived.
     newest_delay: Option<u64>,
     ret: f64,
@@ -346,7 +371,14 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
             self.health.add(h);
             self.has_health = true;
         }
-        let actuator = model.to_actuator(&action);
+        let mut applied = action;
+        if let Some(variance) = cfg.action_noise {
+            let sd = variance.sqrt();
+            for a in applied.as_mut_slice() {
+                *a = (f64::from(*a) + sd * ep.noise.normal()).clamp(-1.0, 1.0) as f32;
+            }
+        }
+        let actuator = model.to_actuator(&applied);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;
         let posture = self.plant.upside_down();
@@ -508,6 +540,10 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             used_at: BTreeMap::new(),
             newest_arrived: None,
             newest_accepted: None,
+            noise: SimRng::new(
+                cfg.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                0xAC7,
+            ),
             newest_delay: None,
             ret: 0.0,
             t: 0,
@@ -549,6 +585,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         seed: cfg.seed,
         sample_actions: cfg.explore,
         signal: cfg.signal,
+        action_noise: cfg.action_noise,
         model: info,
         episodes,
         mean_return,

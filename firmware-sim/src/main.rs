@@ -56,6 +56,11 @@ struct RunArgs {
     /// Observation index whose decoded belief goes into steps.csv and the plot.
     #[arg(long, default_value_t = 0)]
     signal: usize,
+    /// Gaussian noise of this variance (the paper's alpha, e.g. 0.6) added to every
+    /// component of the normalised action before the plant, clipped to [-1, 1]: a
+    /// stochastic task. Default: none.
+    #[arg(long = "action-noise", value_name = "VARIANCE")]
+    action_noise: Option<f64>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -346,7 +351,9 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
         surprise: true,
         log_bus: a.log_candump.is_some(),
         video_episode: a.video().map(|v| v.episode),
+        action_noise: a.action_noise,
     };
+    firmware_sim::closed_loop::check_action_noise(cfg.action_noise)?;
     if let Some(p) = &a.log_candump {
         if !matches!(cfg.delay, DelaySpec::Can(_) | DelaySpec::CanDbc(_)) {
             return Err(SimError::BadOption(format!(

@@ -98,6 +98,9 @@ pub struct RunSummary {
     pub sample_actions: bool,
     /// Observation index recorded as the signal (steps.csv, the plot).
     pub signal: usize,
+    /// The plant's action-noise variance (`RunConfig::action_noise`), when set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_noise: Option<f64>,
     /// The model's provenance, as the blob states it.
     pub model: ModelInfo,
     /// Per-episode results.
@@ -336,6 +339,12 @@ pub fn summary_text(s: &RunSummary) -> String {
         s.seed,
         s.episodes.len()
     ));
+    if let Some(a) = s.action_noise {
+        out.push_str(&format!(
+            "noise      Gaussian action noise of variance {a} (std {:.3}) before the plant\n",
+            a.sqrt()
+        ));
+    }
     if s.sample_actions {
         out.push_str("actions    sampled from the actor (as in training), not its mean\n");
     }

@@ -87,3 +87,41 @@ fn the_newest_frames_age_follows_its_law() {
     }
     assert!((a.mean - 2.85).abs() < 0.2, "mean age {}", a.mean);
 }
+
+/// Action noise (the paper's stochastic tasks): the plant gets the agent's action plus
+/// Gaussian noise of variance alpha, clipped to the action range; the agent and the recorded
+/// episode keep the action it chose. Same seed, same numbers; a bad variance is refused.
+#[test]
+fn action_noise_reaches_the_plant_only() {
+    let run = |noise: Option<f64>| {
+        let cfg = RunConfig {
+            episodes: 1,
+            seed: 4,
+            explore: true,
+            time_limit: Some(200),
+            action_noise: noise,
+            ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        };
+        run_recorded(&default_blob(17, 6), &cfg).unwrap()
+    };
+    let (plain, rows0, eps0) = run(None);
+    let (noisy, rows1, eps1) = run(Some(0.6));
+    let (again, _, _) = run(Some(0.6));
+    assert_eq!(noisy.mean_return, again.mean_return, "same seed, same numbers");
+    assert_ne!(plain.mean_return, noisy.mean_return);
+    assert_eq!((plain.action_noise, noisy.action_noise), (None, Some(0.6)));
+    // The first tick's observation is the reset's (same seed); the agent's first action is
+    // the same (it has seen the same frames), the plant's differs.
+    assert_eq!(eps0[0].actions[0], eps1[0].actions[0]);
+    assert_ne!(rows0[0].action_0, rows1[0].action_0);
+    // Applied actions stay in HalfCheetah's control range [-1, 1].
+    assert!(rows1.iter().all(|r| (-1.0..=1.0).contains(&r.action_0)));
+    for bad in [0.0, -0.5, f64::NAN, f64::INFINITY, 1e9] {
+        let cfg = RunConfig {
+            action_noise: Some(bad),
+            ..RunConfig::new("half-cheetah", "fixed:0", 10).unwrap()
+        };
+        let e = run_recorded(&default_blob(17, 6), &cfg).unwrap_err().to_string();
+        assert!(e.contains("--action-noise"), "{e}");
+    }
+}

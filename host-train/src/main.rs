@@ -573,6 +573,10 @@ struct Overrides {
     /// With --imagination belief: the belief branch passes no gradient (an ablation).
     #[arg(long = "detach-belief", conflicts_with = "resume")]
     detach_belief: bool,
+    /// A stochastic task: Gaussian noise of this variance (the paper's alpha, e.g. 0.6) on
+    /// the normalised action before the plant, in collection and evaluation. Default: none.
+    #[arg(long = "action-noise", value_name = "VARIANCE", conflicts_with = "resume")]
+    action_noise: Option<f64>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -658,6 +662,7 @@ fn train(a: TrainArgs) -> Result<()> {
             };
             cfg.imagination = o.imagination.unwrap_or(cfg.imagination);
             cfg.detach_belief = o.detach_belief;
+            cfg.action_noise = o.action_noise;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.

@@ -360,6 +360,11 @@ pub struct TrainConfig {
     /// The belief branch passes no gradient ([`ImagConfig::detach_belief`]).
     #[serde(default)]
     pub detach_belief: bool,
+    /// The task's action noise: Gaussian noise of this variance on the normalised action
+    /// before the plant, in collection and evaluation alike (firmware-sim's
+    /// `RunConfig::action_noise`; runs saved before it: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_noise: Option<f64>,
 }
 
 impl TrainConfig {
@@ -424,6 +429,7 @@ impl TrainConfig {
             }
         };
         self.posture.check(&self.task)?;
+        firmware_sim::closed_loop::check_action_noise(self.action_noise)?;
         if self.imagination != ImagMode::FilterStart && self.method != Method::Da {
             return Err(TrainError::BadSetting(format!(
                 "--imagination {}: only method da imagines from delayed beliefs (method {} imagines from the posterior already)",
@@ -547,6 +553,7 @@ impl TrainConfig {
             posture: PostureAid::default(),
             imagination: ImagMode::FilterStart,
             detach_belief: false,
+            action_noise: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -798,6 +805,8 @@ impl Trainer {
             turn_over_cost: posture.turn_over_cost,
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
+            // The task's noise, in collection and evaluation alike.
+            action_noise: self.cfg.action_noise,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
         })
     }

@@ -150,6 +150,7 @@ pub fn check_result(
     }
     differ("imagination", r.imagination.name().into(), spec.imagination.name().into());
     differ("detach_belief", r.detach_belief.to_string(), spec.detach_belief.to_string());
+    differ("action_noise", format!("{:?}", r.action_noise), format!("{:?}", spec.action_noise));
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -498,7 +499,13 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(r.qat_from, &r.posture, r.imagination, r.detach_belief)
+                variant_suffix(
+                    r.qat_from,
+                    &r.posture,
+                    r.imagination,
+                    r.detach_belief,
+                    r.action_noise
+                )
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -554,7 +561,13 @@ fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
     format!(
         "{method}@{train}{learner}{}",
-        variant_suffix(row.qat_from, &row.posture, row.imagination, row.detach_belief)
+        variant_suffix(
+            row.qat_from,
+            &row.posture,
+            row.imagination,
+            row.detach_belief,
+            row.action_noise
+        )
     )
 }
 
@@ -567,7 +580,13 @@ fn method_label(row: &Row) -> String {
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(row.qat_from, &row.posture, row.imagination, row.detach_belief)
+        variant_suffix(
+            row.qat_from,
+            &row.posture,
+            row.imagination,
+            row.detach_belief,
+            row.action_noise
+        )
     )
 }
 
@@ -579,11 +598,13 @@ fn variant_suffix(
     posture: &PostureAid,
     imagination: ImagMode,
     detach_belief: bool,
+    action_noise: Option<f64>,
 ) -> String {
     qat_from.map_or(String::new(), |q| format!("+qat{q}"))
         + &posture.suffix('+')
         + &imagination.suffix().replace('.', "+")
         + if detach_belief { "+detached" } else { "" }
+        + &action_noise.map_or(String::new(), |a| format!("+noise{a}"))
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -641,6 +662,7 @@ part = "hidden"
             posture: spec.posture,
             imagination: spec.imagination,
             detach_belief: spec.detach_belief,
+            action_noise: spec.action_noise,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

@@ -63,6 +63,14 @@
 //!                            # (`.fromK`) starts at attempt K, the earlier ones trained
 //!                            # already
 //!
+//! [[part]]                   # a stochastic task: Gaussian noise of variance 0.6 on the
+//! name = "noise"             # normalised action before the plant, in training and in the
+//! task = "half-cheetah"      # final blobs' evaluations (`train --action-noise`); the run
+//! train = "uniform:0:10"     # ids gain `.noise0.6`; a cell may set its own `action_noise`
+//! eval = ["uniform:0:10"]
+//! action_noise = 0.6
+//! methods = ["da", "stack"]
+//!
 //! [[gap]]                    # does da's lead over memoryless change from part to part?
 //! name = "hidden"
 //! a = "da"                   # cells as METHOD or METHOD@TRAIN-DELAY
@@ -190,6 +198,9 @@ pub struct Part {
     /// Cells with their own settings.
     #[serde(default, rename = "cell")]
     pub cells: Vec<CellSpec>,
+    /// The task's action-noise variance for every cell of the part (a cell may set its own):
+    /// the part's labels and reference name its noisy cells.
+    pub action_noise: Option<f64>,
     /// The row the others are tested against: `METHOD` or `METHOD@TRAIN-DELAY`.
     pub reference: Option<String>,
 }
@@ -248,6 +259,9 @@ pub struct CellSpec {
     pub imagination: Option<ImagMode>,
     /// The belief branch passes no gradient (`train --detach-belief`; id `.detached`).
     pub detach_belief: Option<bool>,
+    /// The task's action-noise variance (`train --action-noise`): the run id gains
+    /// `.noiseALPHA`, and the final blob's evaluations run with the same noise.
+    pub action_noise: Option<f64>,
 }
 
 impl CellSpec {
@@ -339,6 +353,8 @@ pub struct RunSpec {
     pub imagination: ImagMode,
     /// The belief branch passes no gradient.
     pub detach_belief: bool,
+    /// The task's action-noise variance.
+    pub action_noise: Option<f64>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -356,6 +372,7 @@ impl RunSpec {
         cfg.posture = self.posture;
         cfg.imagination = self.imagination;
         cfg.detach_belief = self.detach_belief;
+        cfg.action_noise = self.action_noise;
         cfg
     }
 }
@@ -381,6 +398,8 @@ pub struct Row {
     pub imagination: ImagMode,
     /// The belief branch passes no gradient.
     pub detach_belief: bool,
+    /// The task's action-noise variance.
+    pub action_noise: Option<f64>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -555,11 +574,12 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 /// Whether a row is the cell (any training delay or learner where the label has none; a
 /// label never names a quantisation-aware row or one whose training episodes end upside down,
 /// which is compared with the plain run's reference).
-fn is_cell(row: &Row, cell: &CellLabel) -> bool {
+fn is_cell(row: &Row, cell: &CellLabel, noise: Option<f64>) -> bool {
     row.qat_from.is_none()
         && row.posture.is_none()
         && row.imagination == ImagMode::FilterStart
         && !row.detach_belief
+        && row.action_noise == noise
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
         && cell.learner.is_none_or(|p| row.learner == p)
@@ -678,6 +698,7 @@ impl Grid {
                     restart_first_attempt: None,
                     imagination: None,
                     detach_belief: None,
+                    action_noise: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -815,6 +836,13 @@ impl Grid {
                 }
                 let base =
                     base + imagination.suffix() + if detach_belief { ".detached" } else { "" };
+                let action_noise = cell.action_noise.or(part.action_noise);
+                firmware_sim::closed_loop::check_action_noise(action_noise)
+                    .map_err(|e| ctx(e.to_string().replace("--action-noise", "action_noise =")))?;
+                let base = match action_noise {
+                    Some(a) => format!("{base}.noise{a}"),
+                    None => base,
+                };
                 let seeds = match &cell.seeds {
                     Some(s) => {
                         check_seeds(s).map_err(|e| ctx(format!("`seeds` {e}")))?;
@@ -839,6 +867,7 @@ impl Grid {
                             posture,
                             imagination,
                             detach_belief,
+                            action_noise,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -859,6 +888,7 @@ impl Grid {
                             && r.posture == posture
                             && r.imagination == imagination
                             && r.detach_belief == detach_belief
+                            && r.action_noise == action_noise
                             && r.eval == e
                     });
                     if dup {
@@ -878,6 +908,7 @@ impl Grid {
                         posture,
                         imagination,
                         detach_belief,
+                        action_noise,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -899,7 +930,7 @@ impl Grid {
                     learner: Some(part.learner.unwrap_or(TRAINER_DEFAULT)),
                 },
             };
-            let is_ref = |r: &Row| is_cell(r, &reference);
+            let is_ref = |r: &Row| is_cell(r, &reference, part.action_noise);
             if part.reference.is_some() && !rows[first_row..].iter().any(is_ref) {
                 return Err(TrainError::BadPlan(format!(
                     "part `{}`: the reference `{}` is not one of its cells",
@@ -940,7 +971,7 @@ impl Grid {
                 let matches: Vec<usize> = part_rows[p]
                     .clone()
                     .filter(|&j| {
-                        is_cell(&rows[j], &cell)
+                        is_cell(&rows[j], &cell, plan.parts[p].action_noise)
                             && spec.eval.as_ref().is_none_or(|e| &rows[j].eval.delay == e)
                     })
                     .collect();
@@ -1055,6 +1086,29 @@ eval = ["uniform:0:10"]
             );
             let e = Grid::parse(&plan).unwrap_err().to_string();
             assert!(e.contains(says), "{e}");
+        }
+    }
+
+    #[test]
+    fn action_noise_parts_name_their_runs_and_reference() {
+        let plan = format!(
+            "{PLAN}\n[[part]]\nname = \"noise\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\naction_noise = 0.6\nmethods = [\"da\", \"memoryless\"]\n"
+        );
+        let g = Grid::parse(&plan).unwrap();
+        let r = g.run("half-cheetah.memoryless.uniform-0-10.noise0.6.s1").unwrap();
+        assert_eq!(r.train_config(1000, false).action_noise, Some(0.6));
+        assert_eq!(g.run("half-cheetah.da.uniform-0-10.s0").unwrap().action_noise, None);
+        // In the noise part, memoryless is tested against the noisy da, not the plain one.
+        let row =
+            g.rows.iter().find(|r| r.part == "noise" && r.method == Method::Memoryless).unwrap();
+        let reference = &g.rows[row.reference.unwrap()];
+        assert_eq!((reference.method, reference.action_noise), (Method::Da, Some(0.6)));
+        for bad in ["0", "-1", "nan", "1000"] {
+            let e =
+                Grid::parse(&plan.replace("action_noise = 0.6", &format!("action_noise = {bad}")))
+                    .unwrap_err()
+                    .to_string();
+            assert!(e.contains("action_noise ="), "{bad}: {e}");
         }
     }
 

@@ -90,6 +90,9 @@ pub struct RunResult {
     /// Its belief branch passed no gradient.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub detach_belief: bool,
+    /// Its task's action-noise variance.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_noise: Option<f64>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -375,6 +378,7 @@ fn train(
             || c.posture != spec.posture
             || c.imagination != spec.imagination
             || c.detach_belief != spec.detach_belief
+            || c.action_noise != spec.action_noise
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
@@ -440,6 +444,7 @@ fn train(
         posture: t.cfg.posture,
         imagination: t.cfg.imagination,
         detach_belief: t.cfg.detach_belief,
+        action_noise: t.cfg.action_noise,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: t.train_seconds.unwrap_or(0.0),
@@ -470,6 +475,7 @@ fn evaluate(
         seed: grid.plan.eval_seed,
         agent: e.agent,
         time_limit: opts.quick.then_some(crate::train::QUICK_TIME_LIMIT),
+        action_noise: spec.action_noise,
         ..RunConfig::new(&spec.task, &e.delay, spec.max_delay)?
     };
     let (summary, _) = run(&blob, &cfg)
