@@ -1,5 +1,5 @@
 """What the evaluation scripts share (`scripts/ship-check.py`,
-`results/large-seeds-flipend/second-seed.py`): a blob's CRC as `host-train inspect` reads it,
+`results/posture/large-seeds-flipend/second-seed.py`): a blob's CRC as `host-train inspect` reads it,
 and one `firmware-sim run` evaluation whose summary.json is reused when it is of the same blob,
 delay, seed, episode count and action choice, so a stopped script continues where it stopped.
 
