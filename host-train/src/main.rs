@@ -636,10 +636,12 @@ fn train(a: TrainArgs) -> Result<()> {
                 }
                 cfg.train_every = replayed / ratio;
             }
+            // The default number of starts adapts to a smaller batch (a batch of B x L rows
+            // holds at most B x L starts); a number the user gives is checked.
             cfg.imag_starts = bounded(
                 "--imag-starts",
                 o.imag_starts,
-                cfg.imag_starts,
+                cfg.imag_starts.min(cfg.batch * cfg.seq_len),
                 1,
                 cfg.batch * cfg.seq_len,
             )?;
@@ -675,9 +677,11 @@ fn train(a: TrainArgs) -> Result<()> {
                     out.display()
                 )));
             }
+            // Every refusal before the folder is made: a refused run leaves nothing behind.
+            let trainer = Trainer::new(cfg)?;
             writable(&out)?;
             host_train::checkpoint::clean_run_dir(&out);
-            (Trainer::new(cfg)?, out)
+            (trainer, out)
         }
     };
     writable(&dir)?;

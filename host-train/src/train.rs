@@ -606,6 +606,63 @@ pub struct Trainer {
     pub restarts: Vec<Restart>,
 }
 
+/// The model dimensions and input of a run's config, with every check that depends on the
+/// task, the model size, the method and the window (the trainer's, and a sweep plan's
+/// before any run starts, so that `sweep --list` refuses what `train` would).
+pub fn run_dims(cfg: &TrainConfig) -> Result<(Dims, Input)> {
+    let task = Task::parse(&cfg.task)?;
+    DelaySpec::parse(&cfg.delay, cfg.max_delay)?;
+    if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
+        return Err(TrainError::BadSetting(format!(
+            "--max-delay {} is not compiled into firmware-sim; use one of {:?}",
+            cfg.max_delay,
+            firmware_sim::models::SUPPORTED_D
+        )));
+    }
+    let mut dims = task_dims(task)?;
+    let sized = match cfg.model {
+        ModelSize::Reference => None,
+        ModelSize::Wide256 => Some(("256-unit", firmware_sim::models::WIDE_HALF_CHEETAH)),
+        ModelSize::Large => Some(("large", firmware_sim::models::LARGE_HALF_CHEETAH)),
+    };
+    if let Some((name, wide)) = sized {
+        // The larger model runs the stack baseline too (at D = 10, below); 256-unit not.
+        let stack_refused = cfg.method == Method::Stack && cfg.model != ModelSize::Large;
+        if (dims.obs, dims.act) != (wide.obs, wide.act) || stack_refused {
+            return Err(TrainError::BadSetting(format!(
+                "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d; the larger model also with method stack at --max-delay 10); {} with method {} is not",
+                wide.obs,
+                wide.act,
+                cfg.task,
+                cfg.method.name()
+            )));
+        }
+        dims = wide;
+    }
+    let input = cfg.input();
+    if let Input::Stack { window } = input {
+        let shape = (dims.obs, dims.act, window);
+        let compiled = if cfg.model == ModelSize::Large {
+            firmware_sim::models::LARGE_STACK_SHAPES
+        } else {
+            firmware_sim::models::STACK_SHAPES
+        };
+        if !compiled.contains(&shape) {
+            return Err(TrainError::BadSetting(format!(
+                "method stack for {} at --max-delay {} with --model {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
+                cfg.task,
+                cfg.max_delay,
+                cfg.model.name(),
+                dims.obs,
+                dims.act,
+                compiled
+            )));
+        }
+        dims.obs = window * (dims.obs + 1);
+    }
+    Ok((dims, input))
+}
+
 /// The reference model's dimensions (filter-core's [`filter_core::RefModel`]) with the
 /// task's observation and action sizes.
 pub fn task_dims(task: Task) -> Result<Dims> {
@@ -634,56 +691,7 @@ impl Trainer {
     pub(crate) fn new_attempt(cfg: TrainConfig, attempt: u32) -> Result<Trainer> {
         cfg.check()?;
         let seed = attempt_seed(cfg.seed, attempt);
-        let task = Task::parse(&cfg.task)?;
-        DelaySpec::parse(&cfg.delay, cfg.max_delay)?;
-        if !firmware_sim::models::SUPPORTED_D.contains(&cfg.max_delay) {
-            return Err(TrainError::BadSetting(format!(
-                "--max-delay {} is not compiled into firmware-sim; use one of {:?}",
-                cfg.max_delay,
-                firmware_sim::models::SUPPORTED_D
-            )));
-        }
-        let mut dims = task_dims(task)?;
-        let sized = match cfg.model {
-            ModelSize::Reference => None,
-            ModelSize::Wide256 => Some(("256-unit", firmware_sim::models::WIDE_HALF_CHEETAH)),
-            ModelSize::Large => Some(("large", firmware_sim::models::LARGE_HALF_CHEETAH)),
-        };
-        if let Some((name, wide)) = sized {
-            // The larger model runs the stack baseline too (at D = 10, below); 256-unit not.
-            let stack_refused = cfg.method == Method::Stack && cfg.model != ModelSize::Large;
-            if (dims.obs, dims.act) != (wide.obs, wide.act) || stack_refused {
-                return Err(TrainError::BadSetting(format!(
-                    "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d; the larger model also with method stack at --max-delay 10); {} with method {} is not",
-                    wide.obs,
-                    wide.act,
-                    cfg.task,
-                    cfg.method.name()
-                )));
-            }
-            dims = wide;
-        }
-        let input = cfg.input();
-        if let Input::Stack { window } = input {
-            let shape = (dims.obs, dims.act, window);
-            let compiled = if cfg.model == ModelSize::Large {
-                firmware_sim::models::LARGE_STACK_SHAPES
-            } else {
-                firmware_sim::models::STACK_SHAPES
-            };
-            if !compiled.contains(&shape) {
-                return Err(TrainError::BadSetting(format!(
-                    "method stack for {} at --max-delay {} with --model {} is not compiled into firmware-sim (frames of {}, {} actions); it runs (frame, actions, window D + 1) in {:?}",
-                    cfg.task,
-                    cfg.max_delay,
-                    cfg.model.name(),
-                    dims.obs,
-                    dims.act,
-                    compiled
-                )));
-            }
-            dims.obs = window * (dims.obs + 1);
-        }
+        let (dims, input) = run_dims(&cfg)?;
         let heads =
             HeadShape { critic_belief: cfg.imagination == ImagMode::Belief, ..cfg.learner.heads };
         if heads.layers == 0 || heads.layers > 4 || heads.units > 1024 {

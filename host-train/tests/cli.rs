@@ -580,6 +580,28 @@ fn no_output_replaces_an_input_of_the_command() {
     assert_eq!(std::fs::read(r.join("model.blob")).unwrap(), blob);
 }
 
+/// A default that depends on other options adapts to them (the imagination starts to a
+/// batch of 1 x 16 rows); a number the user gives is checked and named; a refused run
+/// leaves no folder behind.
+#[test]
+fn defaults_adapt_and_refusals_leave_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = ht(&["train", "--quick", "--batch", "1", "--out", "b1"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let o =
+        ht(&["train", "--quick", "--batch", "1", "--imag-starts", "32", "--out", "b2"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("--imag-starts 32"), "{}", err(&o));
+    assert!(!dir.path().join("b2").exists(), "a refused run made its folder");
+    // Refused by the trainer's own checks (the larger model has no Hopper build).
+    let o = ht(
+        &["train", "--quick", "--task", "hopper", "--model", "large", "--out", "b3"],
+        dir.path(),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(!dir.path().join("b3").exists(), "a refused run made its folder");
+}
+
 /// A FIFO with no writer where host-train reads a file (a plan, a blob, a run's pointer, a
 /// compared run's metrics) is refused at once with its path (it used to hang).
 #[test]

@@ -1010,6 +1010,12 @@ impl Grid {
                 ))
             })?;
         }
+        // Every run through the trainer's own checks of task, model size, method and window,
+        // so that a plan is refused here for what `train` would refuse at the run's start.
+        for r in &runs {
+            crate::train::run_dims(&r.train_config(plan.steps, false))
+                .map_err(|e| TrainError::BadPlan(format!("run {}: {e}", r.id)))?;
+        }
         Ok(Grid { plan, runs, rows, gaps })
     }
 
@@ -1110,6 +1116,18 @@ eval = ["uniform:0:10"]
                     .to_string();
             assert!(e.contains("action_noise ="), "{bad}: {e}");
         }
+    }
+
+    /// `sweep --list` refuses what `train` would: the larger model on Hopper.
+    #[test]
+    fn a_run_the_trainer_refuses_is_refused_by_the_plan() {
+        let plan = PLAN.replacen(
+            "name = \"delays\"\ntask = \"half-cheetah\"",
+            "name = \"delays\"\ntask = \"hopper\"\nmodel = \"large\"",
+            1,
+        );
+        let e = Grid::parse(&plan).unwrap_err().to_string();
+        assert!(e.contains("run hopper.") && e.contains("--model large"), "{e}");
     }
 
     #[test]
