@@ -2,7 +2,7 @@
 //! an emitted observation into arrivals at later ticks.
 //!
 //! Specs: `fixed:N`, `uniform:A:B` (i.i.d. on A..=B), `gauss:MU:SIGMA` (i.i.d., rounded,
-//! truncated to [0, D]), and the CAN bus, `can:...`, whose grammar (presets, bus TOML
+//! truncated to [0, D]; MU within [0, D]), and the CAN bus, `can:...`, whose grammar (presets, bus TOML
 //! files, DBC networks) is [`crate::can::preset`]'s.
 
 use crate::can::preset::{CanSpec, PresetError};
@@ -57,6 +57,14 @@ impl DelaySpec {
                 let (mu, sigma) = (float(mu)?, float(sigma)?);
                 if sigma < 0.0 {
                     return Err(bad("SIGMA must be >= 0"));
+                }
+                // The law is truncated to [0, D]: a mean outside it would put nearly every
+                // frame at the bound, which is another law than the one asked for (as
+                // fixed:N beyond D is refused, not clamped).
+                if !(0.0..=max_delay as f64).contains(&mu) {
+                    return Err(bad(&format!(
+                        "MU = {mu} is outside [0, the max delay D = {max_delay}] (the law is truncated to [0, D])"
+                    )));
                 }
                 Ok(DelaySpec::Gauss(mu, sigma))
             }

@@ -301,6 +301,8 @@ fn delay_specs_parse_and_refuse() {
         "uniform:5:2",
         "uniform:0:20",
         "gauss:1:-1",
+        "gauss:100:1",
+        "gauss:-3:1",
         "poisson:3",
         "can:fast",
         "can:500k:load=2",
