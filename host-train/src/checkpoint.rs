@@ -152,6 +152,14 @@ impl Trainer {
         let mut cfg: TrainConfig =
             serde_json::from_value(state["config"].clone()).map_err(TrainError::bad_run)?;
         if let Some(s) = steps {
+            // A run is continued, never cut back: a smaller --steps was ignored before.
+            let trained = state["env_steps"].as_u64().unwrap_or(0);
+            if s < trained {
+                return Err(TrainError::BadSetting(format!(
+                    "--steps {s} is below the {trained} environment steps {} has trained: a run is continued, never cut back (its evaluated/ blobs hold its earlier policies)",
+                    dir.display()
+                )));
+            }
             cfg.steps = s;
         }
         let mut t = Trainer::new(cfg)?;

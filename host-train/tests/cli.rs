@@ -600,6 +600,10 @@ fn defaults_adapt_and_refusals_leave_nothing() {
     );
     assert_eq!(o.status.code(), Some(2), "{}", err(&o));
     assert!(!dir.path().join("b3").exists(), "a refused run made its folder");
+    // --resume with fewer steps than trained is refused, not ignored.
+    let o = ht(&["train", "--resume", "b1", "--steps", "100"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("--steps 100 is below the 300"), "{}", err(&o));
 }
 
 /// A FIFO with no writer where host-train reads a file (a plan, a blob, a run's pointer, a
