@@ -428,22 +428,29 @@ fn a_bus_config_is_checked_in_one_pass_before_the_bus_exists() {
         ))
         .unwrap()
     };
-    for line in [
-        "period_us = 0",
-        "period_us = -5",
-        "period_us = nan",
-        "period_us = inf",
-        "period_us = 1000\nbytes = 9",
+    // Each bad field is named with its value (one message per check, not one for all).
+    for (line, says) in [
+        ("period_us = 0", "period_us = 0 must be finite and > 0"),
+        ("period_us = -5", "period_us = -5 must be finite and > 0"),
+        ("period_us = nan", "period_us = NaN must be finite and > 0"),
+        ("period_us = inf", "period_us = inf must be finite and > 0"),
+        ("period_us = 10000\nbytes = 9", "bytes = 9 does not fit one frame (at most 8)"),
+        ("period_us = 10000\noffset_us = nan", "offset_us = NaN must be finite and >= 0"),
+        ("period_us = 10000\njitter_us = -1", "jitter_us = -1 must be finite and >= 0"),
+        ("period_us = 10000\ndeadline_us = 0", "deadline_us = 0 must be finite and > 0"),
+        ("period_us = 10000\ndeadline_us = nan", "deadline_us = NaN must be finite and > 0"),
     ] {
         let err = with_message(line).validate().unwrap_err().to_string();
-        assert_eq!(
-            err, "bus config: message m: period_us must be > 0 and bytes fit one frame",
-            "{line}"
-        );
+        assert!(err.starts_with("bus config: message m: ") && err.contains(says), "{line}: {err}");
         let bus = CanBus::new(with_message(line), 3, 0).err().map(|e| e.to_string());
         assert_eq!(bus.as_deref(), Some(err.as_str()), "{line}");
     }
-    let ok = with_message("period_us = 1000");
+    let twice: BusConfig = toml::from_str(
+        "bitrate = 125000\n[[messages]]\nname = \"m\"\nid = 0x200\nperiod_us = 10000\n[[messages]]\nname = \"m\"\nid = 0x201\nperiod_us = 10000\n",
+    )
+    .unwrap();
+    assert!(twice.validate().unwrap_err().to_string().contains("message m is listed twice"));
+    let ok = with_message("period_us = 10000");
     ok.validate().unwrap();
     let layout = ok.sensor_layout(3).unwrap();
     assert_eq!(layout.len(), 1);

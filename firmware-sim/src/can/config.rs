@@ -416,10 +416,43 @@ impl BusConfig {
                 claim(CanId::new(n.id + k, ext), format!("node {} frame {k}", n.name))?;
             }
         }
+        let mut names: Vec<&str> = Vec::new();
         for m in &self.messages {
-            if !(m.period_us > 0.0 && m.period_us.is_finite()) || m.bytes > max_payload {
+            // One check, one message: the field, its value and what it must be.
+            if m.name.trim().is_empty() {
+                return bad("a message has an empty name".into());
+            }
+            if names.contains(&m.name.as_str()) {
+                return bad(format!("message {} is listed twice", m.name));
+            }
+            names.push(&m.name);
+            if m.bytes > max_payload {
                 return bad(format!(
-                    "message {}: period_us must be > 0 and bytes fit one frame",
+                    "message {}: bytes = {} does not fit one frame (at most {max_payload})",
+                    m.name, m.bytes
+                ));
+            }
+            if !(m.period_us.is_finite() && m.period_us > 0.0) {
+                return bad(format!(
+                    "message {}: period_us = {} must be finite and > 0",
+                    m.name, m.period_us
+                ));
+            }
+            if !(m.offset_us.is_finite() && m.offset_us >= 0.0) {
+                return bad(format!(
+                    "message {}: offset_us = {} must be finite and >= 0 (a NaN offset never sends it)",
+                    m.name, m.offset_us
+                ));
+            }
+            if !(m.jitter_us.is_finite() && m.jitter_us >= 0.0) {
+                return bad(format!(
+                    "message {}: jitter_us = {} must be finite and >= 0",
+                    m.name, m.jitter_us
+                ));
+            }
+            if let Some(d) = m.deadline_us.filter(|d| !(d.is_finite() && *d > 0.0)) {
+                return bad(format!(
+                    "message {}: deadline_us = {d} must be finite and > 0",
                     m.name
                 ));
             }
