@@ -787,9 +787,11 @@ fn inspect(path: &Path) -> Result<()> {
     let w = filter_core::Weights::parse(&bytes)
         .map_err(|e| TrainError::BadBlob(format!("{}: {e}", path.display())))?;
     let d = w.dims;
+    // The blob's own strings and its path: escaped, a blob (or a file name) may hold anything.
+    use firmware_sim::printable::escaped;
     println!(
         "blob       {} ({} bytes, format version {}, crc {:08x}, {} weights)",
-        path.display(),
+        escaped(&path.display().to_string()),
         bytes.len(),
         w.version,
         w.crc,
@@ -800,8 +802,6 @@ fn inspect(path: &Path) -> Result<()> {
         d.obs, d.act, d.deter, d.groups, d.classes, d.hidden
     );
     let p = w.provenance;
-    // The blob's own strings: escaped, a blob may hold anything.
-    use firmware_sim::printable::escaped;
     println!(
         "provenance task {}, delay {}, method {}, seed {}, commit {}, env steps {}{}",
         escaped(p.task),
@@ -815,7 +815,10 @@ fn inspect(path: &Path) -> Result<()> {
     match w.training {
         Some(t) => println!(
             "training   train ratio {} (batch {} x {} steps), actor gradient {}",
-            t.train_ratio, t.batch, t.seq_len, t.actor_grad
+            t.train_ratio,
+            t.batch,
+            t.seq_len,
+            escaped(t.actor_grad)
         ),
         None => println!("training   not recorded (random weights, or a format version 1-2 blob)"),
     }

@@ -540,6 +540,34 @@ fn inspect_escapes_control_characters_of_a_blob() {
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(!out.contains('\x1b') && !out.lines().any(|l| l.starts_with("FORGED")), "{out}");
     assert!(out.contains("c\\u{1b}[2J\\nFORGED"), "{out}");
+    // The training record's actor-gradient string and the file's own name too.
+    let m = host_train::model::HostModel::random(dims, 0).unwrap();
+    let blob = m
+        .to_blob(
+            filter_core::blob::Provenance {
+                task: "half-cheetah",
+                delay: "uniform:0:10",
+                method: "da",
+                seed: 0,
+                commit: "c",
+                env_steps: 1,
+                random_init: false,
+            },
+            Some(filter_core::blob::Training {
+                train_ratio: 1.0,
+                batch: 1,
+                seq_len: 2,
+                actor_grad: "g\x1b[2J\nFORGED",
+            }),
+        )
+        .unwrap();
+    let name = "t\x1b[1m.blob";
+    std::fs::write(dir.path().join(name), blob).unwrap();
+    let o = ht(&["inspect", name], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(!out.contains('\x1b') && !out.lines().any(|l| l.starts_with("FORGED")), "{out}");
+    assert!(out.contains("g\\u{1b}[2J\\nFORGED") && out.contains("t\\u{1b}[1m.blob"), "{out}");
 }
 
 fn mkfifo(p: &Path) {
