@@ -740,22 +740,28 @@ fn export(
     }
     check_not_an_input(out, "--out", &inputs)?;
     check_replaceable(out)?;
-    let (f32_blob, source) = match (run, blob) {
+    let (f32_blob, source, what) = match (run, blob) {
         (Some(run), _) => {
             let t = Trainer::load(&run, None)?;
             // The run's pointer and checkpoint files are this command's inputs too.
             host_train::checkpoint::remember_as_inputs(&run);
-            (t.blob(&commit())?, format!("{} env steps", t.env_steps))
+            let what = format!("the latest checkpoint of {}", run.display());
+            (t.blob(&commit())?, format!("{} env steps", t.env_steps), what)
         }
         (None, Some(b)) => {
-            (firmware_sim::models::read_blob_file(&b)?, format!("from {}", b.display()))
+            let what = b.display().to_string();
+            (firmware_sim::models::read_blob_file(&b)?, format!("from {}", b.display()), what)
         }
         (None, None) => {
             return Err(TrainError::BadSetting("export needs --run DIR or --blob FILE".into()));
         }
     };
-    let weights = filter_core::Weights::parse(&f32_blob)?;
-    let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding, keep_decoder)?;
+    // A refused blob is named: the input file, or the run it was exported from.
+    let named = |e: TrainError| TrainError::BadBlob(format!("{}: {e}", escaped_text(&what)));
+    let weights =
+        filter_core::Weights::parse(&f32_blob).map_err(TrainError::from).map_err(named)?;
+    let bytes = host_train::model::HostModel::reencode_blob(&f32_blob, encoding, keep_decoder)
+        .map_err(named)?;
     // What quantisation did to the weights, so the user sees the cost before evaluating.
     let written = filter_core::Weights::parse(&bytes)?;
     let (mut max_err, mut max_w) = (0.0f32, 0.0f32);
@@ -772,14 +778,20 @@ fn export(
     }
     firmware_sim::atomic::write_atomic(out, &bytes)?;
     println!(
-        "wrote {} ({} bytes, {} weights, format version {}, {}, {source}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
-        out.display(),
+        "wrote {} ({} bytes, {} weights, format version {}, {}, {}; largest weight change {max_err:.3e} of |w| <= {max_w:.3})",
+        escaped_text(&out.display().to_string()),
         bytes.len(),
         written.encoding.name(),
         written.version,
         if written.has_decoder { "with its decoder" } else { "no decoder" },
+        escaped_text(&source),
     );
     Ok(())
+}
+
+/// Text from a path or a file, printable on a terminal.
+fn escaped_text(s: &str) -> String {
+    firmware_sim::printable::escaped(s).into_owned()
 }
 
 fn inspect(path: &Path) -> Result<()> {

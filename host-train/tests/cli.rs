@@ -526,6 +526,20 @@ fn resume_refuses_options_it_would_ignore() {
     }
 }
 
+/// A blob `export` refuses is named in the error (it was not).
+#[test]
+fn export_names_the_blob_it_refuses() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("broken.blob"), b"not a blob at all, too short").unwrap();
+    let o = ht(
+        &["export", "--blob", "broken.blob", "--weights", "int8", "--out", "x.blob"],
+        dir.path(),
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("broken.blob: "), "{}", err(&o));
+    assert!(!dir.path().join("x.blob").exists());
+}
+
 /// `inspect` prints a blob's free-text provenance with its control characters escaped.
 #[test]
 fn inspect_escapes_control_characters_of_a_blob() {
