@@ -87,8 +87,9 @@ fn row_distance(a: &[f32], b: &[f32], width: usize) -> Vec<f64> {
         .collect()
 }
 
-/// One prior step of `rows` states with `actions`, sampled with `u`.
-fn prior_step(
+/// One prior step of the states with `actions` (plain values), sampled with `u`: the
+/// imagination's own step (`imagine::prior_step`).
+fn step_with(
     n: &mut Net<'_, '_>,
     deter: Node,
     stoch: Node,
@@ -97,10 +98,7 @@ fn prior_step(
 ) -> (Node, Node) {
     let rows = n.t.shape(deter).0;
     let a = n.t.leaf(rows, n.d.act as usize, actions);
-    let h = n.transition(deter, stoch, a);
-    let logits = n.head(h, n.l.prior);
-    let p = n.probs(logits);
-    (h, n.stoch(p, HostSampling::Sample, Some(u)))
+    super::imagine::prior_step(n, deter, stoch, a, u)
 }
 
 /// The three gaps of `batch` for window `d`, from the world-model pass `wm` that ran with
@@ -174,7 +172,7 @@ pub fn belief_gap(
         let acts: Vec<f32> =
             starts.iter().flat_map(|&(i, t)| step(i, t + a).prev_action.clone()).collect();
         let u = uniforms(rng, r, groups);
-        (od, oz) = prior_step(&mut n, od, oz, acts, &u);
+        (od, oz) = step_with(&mut n, od, oz, acts, &u);
         let (dv, zv) = (n.t.value(od).to_vec(), n.t.value(oz).to_vec());
         let dec = decode(&mut n, &dv, &zv, r);
         for (k, &(i, t)) in starts.iter().enumerate() {
@@ -198,8 +196,8 @@ pub fn belief_gap(
             (0..r * adim).map(|k| (mv[k] + sv[k] * rng.normal() as f32).clamp(-1.0, 1.0)).collect();
         let uw = uniforms(rng, r, groups);
         let ub = uniforms(rng, r, groups);
-        (wd, wz) = prior_step(&mut n, wd, wz, acts.clone(), &uw);
-        (bd, bz) = prior_step(&mut n, bd, bz, acts, &ub);
+        (wd, wz) = step_with(&mut n, wd, wz, acts.clone(), &uw);
+        (bd, bz) = step_with(&mut n, bd, bz, acts, &ub);
         let (wdv, wzv) = (n.t.value(wd).to_vec(), n.t.value(wz).to_vec());
         let (bdv, bzv) = (n.t.value(bd).to_vec(), n.t.value(bz).to_vec());
         let wdec = decode(&mut n, &wdv, &wzv, r);

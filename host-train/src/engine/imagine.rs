@@ -725,7 +725,7 @@ impl Chains {
 }
 
 /// One prior step: the transition with `action`, the prior's sample drawn with `u`.
-fn prior_step(
+pub(super) fn prior_step(
     n: &mut Net<'_, '_>,
     deter: Node,
     stoch: Node,
