@@ -8,6 +8,9 @@
 //! the future, NaN frames, random arrival order, and a bus-off burst with no frames at all.
 
 pub use crate::tensor::{KernelCheck, KernelMismatch, int8_kernel_check};
+pub use node::{NODE_SCRIPT_SEED, NODE_SCRIPT_TICKS, NodeRunSummary, run_node_script};
+
+mod node;
 
 use crate::crc32::Crc32;
 use crate::dims::{ModelDims, Vector};

@@ -7,6 +7,7 @@ use filter_core::writer::{self, TensorSource};
 use filter_core::{Dims, Input, Latent, Model, ModelDims, Sampling, StepKey, Vector};
 
 pub mod cycles;
+pub mod node;
 pub mod oracle;
 pub mod qemu;
 

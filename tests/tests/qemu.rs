@@ -101,6 +101,29 @@ fn check_large_firmware(features: &str, ram: usize) {
     assert!(used < available && available <= ram, "stack high-water {used} B of {available}");
     let model = Model::<LargeModel>::from_weights(weights).unwrap();
     check_scripted_run(&out, "int8", &model);
+    check_node_run(&out, &buf[..n]);
+}
+
+/// The CAN node's logic (its queue, counter unwrap, assembly, filter, actor and encode, on
+/// its own signal table and settings) computes on the device what it computes on the host.
+fn check_node_run(out: &str, blob: &[u8]) {
+    use filter_core::selftest::{NODE_SCRIPT_SEED, NODE_SCRIPT_TICKS};
+    let device = &lines_with(out, "NODE")[0];
+    let host = da_tests::node::node_run(blob, NODE_SCRIPT_TICKS, NODE_SCRIPT_SEED);
+    let expected = [
+        ("ticks", host.ticks.to_string()),
+        ("offered", host.offered.to_string()),
+        ("dropped", host.dropped.to_string()),
+        ("fused", host.fused.to_string()),
+        ("refused", host.refused.to_string()),
+        ("last_fused", host.last_fused.to_string()),
+        ("sent", host.sent.to_string()),
+        ("status", format!("{:016x}", u64::from_be_bytes(host.status))),
+        ("checksum", format!("{:08x}", host.checksum)),
+    ];
+    for (key, value) in expected {
+        assert_eq!(device[key], value, "CAN node run, {key}: device and host differ\n{out}");
+    }
 }
 
 /// Runs the scripted scenario on the host with `model` and checks the device's run line of

@@ -5,8 +5,8 @@
 //!   mapping file: `firmware-sim can-table NET.dbc --map MAP.toml --out
 //!   filter-core/can-node/src/signals.rs` (here the vehicle network of
 //!   `firmware-sim/networks/`). Its sensor IDs become CAN1's acceptance filters.
-//! - The RX interrupt (`CAN1_RX0`) only takes frames out of the FIFO into a `heapless` queue
-//!   (no allocation; a full queue drops the frame and counts it).
+//! - The RX interrupt (`CAN1_RX0`) only takes frames out of the FIFO into a
+//!   `filter_core::can::RxQueue` (no allocation; a full queue drops the frame and counts it).
 //! - A 50 ms timer tick (TIM2, polled) hands the queued frames to [`filter_core::can::Node`]:
 //!   each frame's emission tick from its rolling counter, its signals into the observation,
 //!   the completed observation to the delay filter; then the action from the belief, the
@@ -15,21 +15,23 @@
 //! - The model is the shipped int8 HalfCheetah blob without its decoder, read in place from
 //!   flash.
 //!
-//! Everything but the peripheral glue below (queue contents, counter unwrap, decode, tick,
-//! encode) is `filter_core::can` and is tested on the host against firmware-sim's decoder.
+//! Everything but the peripheral glue below (queue, counter unwrap, decode, tick, encode) is
+//! `filter_core::can` and is tested on the host against firmware-sim's decoder, and in QEMU
+//! against the host (the scripted node run of `filter-core/qemu-firmware`, on this node's
+//! `signals.rs` and `node_config.rs`).
 #![no_std]
 #![no_main]
 
+mod node_config;
 #[rustfmt::skip]
 mod signals;
 
 use core::cell::RefCell;
-use core::sync::atomic::{AtomicU32, Ordering};
 use cortex_m::interrupt::Mutex;
 use cortex_m_rt::entry;
-use filter_core::can::{Node, Outgoing};
+use filter_core::can::{Node, Outgoing, Received, RxQueue};
 use filter_core::{FilterConfig, LargeModel, Model};
-use heapless::Deque;
+use node_config::{PENDING, QUEUE, STATUS_ID, STEP_BUDGET, WINDOW};
 use stm32f4xx_hal::{
     pac::{self, CAN1, interrupt},
     prelude::*,
@@ -44,31 +46,15 @@ static BLOB_ALIGNED: &Aligned<[u8]> =
     &Aligned(*include_bytes!(concat!(env!("OUT_DIR"), "/model.blob")));
 static BLOB: &[u8] = &BLOB_ALIGNED.0;
 
-/// The status frame's identifier (standard): below the sensor frames' priority on the
-/// vehicle network, above its diagnostics.
-const STATUS_ID: u32 = 0x7E0;
-/// Ticks of assembly a frame may arrive late into (the filter's window D = 10, with room).
-const PENDING: usize = 12;
-/// Frames the RX interrupt may queue between two ticks (six sensor frames a tick).
-const QUEUE: usize = 64;
 /// APB1's clock, CAN1's time base.
 const PCLK1_HZ: u32 = 42_000_000;
-
-/// A received frame as the interrupt queues it.
-#[derive(Clone, Copy)]
-struct Received {
-    id: u32,
-    extended: bool,
-    len: u8,
-    data: [u8; 8],
-}
 
 type Rx0 = bxcan::Rx0<stm32f4xx_hal::can::Can<CAN1>>;
 
 static RX: Mutex<RefCell<Option<Rx0>>> = Mutex::new(RefCell::new(None));
-static QUEUED: Mutex<RefCell<Deque<Received, QUEUE>>> = Mutex::new(RefCell::new(Deque::new()));
-/// Frames the full queue (or a FIFO overrun) lost.
-static DROPPED: AtomicU32 = AtomicU32::new(0);
+/// The frames received since the last tick (a full queue, or a FIFO overrun, drops and
+/// counts).
+static QUEUED: Mutex<RefCell<RxQueue<QUEUE>>> = Mutex::new(RefCell::new(RxQueue::new()));
 
 /// bxCAN's bit timing register for `bitrate` at `pclk1`: 14 time quanta a bit (sync 1,
 /// segment 1 of 11, segment 2 of 2: sample point at 85.7%), jump width 1. `None` when the
@@ -110,18 +96,10 @@ fn CAN1_RX0() {
                         bxcan::Id::Standard(s) => (u32::from(s.as_raw()), false),
                         bxcan::Id::Extended(e) => (e.as_raw(), true),
                     };
-                    let mut data = [0u8; 8];
-                    let bytes = frame.data().map_or(&[][..], |d| d);
-                    let len = bytes.len().min(8);
-                    data[..len].copy_from_slice(&bytes[..len]);
-                    let r = Received { id, extended, len: len as u8, data };
-                    if queue.push_back(r).is_err() {
-                        DROPPED.fetch_add(1, Ordering::Relaxed);
-                    }
+                    let payload = frame.data().map_or(&[][..], |d| d);
+                    queue.push(Received::new(id, extended, payload));
                 }
-                Err(nb::Error::Other(_overrun)) => {
-                    DROPPED.fetch_add(1, Ordering::Relaxed);
-                }
+                Err(nb::Error::Other(_overrun)) => queue.count_dropped(),
                 Err(nb::Error::WouldBlock) => break,
             }
         }
@@ -185,8 +163,8 @@ fn main() -> ! {
 
     let Ok(model) = Model::<LargeModel>::from_blob(BLOB) else { halt() };
     // The F405's step budget for the shipped model within the 50 ms period (docs/device.md).
-    let config = FilterConfig { max_steps_per_tick: Some(4), ..FilterConfig::default() };
-    let Ok(mut node) = Node::<LargeModel, 10, { signals::OBS_LEN }, PENDING>::new(
+    let config = FilterConfig { max_steps_per_tick: Some(STEP_BUDGET), ..FilterConfig::default() };
+    let Ok(mut node) = Node::<LargeModel, WINDOW, { signals::OBS_LEN }, PENDING>::new(
         &model,
         config,
         &signals::SENSORS,
@@ -203,10 +181,8 @@ fn main() -> ! {
     loop {
         let _ = nb::block!(timer.wait());
         // The tick's frames, each taken out under a short critical section.
-        while let Some(r) =
-            cortex_m::interrupt::free(|cs| QUEUED.borrow(cs).borrow_mut().pop_front())
-        {
-            node.receive(r.id, r.extended, r.data.get(..usize::from(r.len)).unwrap_or(&[]));
+        while let Some(r) = cortex_m::interrupt::free(|cs| QUEUED.borrow(cs).borrow_mut().pop()) {
+            node.receive(r.id, r.extended, r.payload());
         }
         let Ok((_action, n)) = node.tick(&mut out) else { continue };
         for o in out.iter().take(n) {

@@ -312,6 +312,8 @@ fn main() -> ! {
     report::<10>(&model, Pattern::Scripted, Recompute::Incremental, None, FIRMWARE_TICKS);
     #[cfg(not(feature = "large"))]
     int8_reference();
+    #[cfg(all(feature = "large", not(feature = "bench")))]
+    can_node_run(&model);
     #[cfg(feature = "bench")]
     {
         profile_parts(&model);
@@ -337,6 +339,54 @@ fn main() -> ! {
         cortex_m::asm::wfi();
     }
 }
+
+/// The CAN node's logic off the board: its signal table and configuration
+/// (`filter-core/can-node/src/signals.rs`, `node_config.rs`), the scripted frames through
+/// its receive queue into [`filter_core::can::Node`], and a checksum of every outcome,
+/// action and frame sent, which the host test recomputes.
+#[cfg(all(feature = "large", not(feature = "bench")))]
+fn can_node_run(model: &Model<'_, M>) {
+    use can_node::{PENDING, QUEUE, STATUS_ID, STEP_BUDGET, WINDOW};
+    use filter_core::selftest::{NODE_SCRIPT_SEED, NODE_SCRIPT_TICKS, run_node_script};
+    let config = FilterConfig { max_steps_per_tick: Some(STEP_BUDGET), ..FilterConfig::default() };
+    let run = run_node_script::<M, WINDOW, { signals::OBS_LEN }, PENDING, QUEUE>(
+        model,
+        config,
+        &signals::SENSORS,
+        &signals::ACTUATORS,
+        (STATUS_ID, false),
+        NODE_SCRIPT_TICKS,
+        NODE_SCRIPT_SEED,
+    );
+    match run {
+        Ok(r) => hprintln!(
+            "NODE ticks={} offered={} dropped={} fused={} refused={} last_fused={} sent={} status={:016x} checksum={:08x}",
+            r.ticks,
+            r.offered,
+            r.dropped,
+            r.fused,
+            r.refused,
+            r.last_fused,
+            r.sent,
+            u64::from_be_bytes(r.status),
+            r.checksum,
+        ),
+        Err(_) => fail("the CAN node refused its table or a tick"),
+    }
+}
+
+/// The CAN node's sizes and settings (`filter-core/can-node/src/node_config.rs`).
+#[cfg(all(feature = "large", not(feature = "bench")))]
+#[path = "../../can-node/src/node_config.rs"]
+#[allow(dead_code)]
+mod can_node;
+
+/// The CAN node's signal table, generated from the vehicle network's DBC.
+#[cfg(all(feature = "large", not(feature = "bench")))]
+#[path = "../../can-node/src/signals.rs"]
+#[rustfmt::skip]
+#[allow(dead_code)]
+mod signals;
 
 /// The reference model's weights as int8 (format version 5): load cost, the checksum run,
 /// and with `bench` the per-part profile and three scenarios.

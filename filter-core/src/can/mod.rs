@@ -7,9 +7,10 @@
 //! types here, so that the device and firmware-sim's decoder read a frame the same way: the
 //! tests check them bit for bit against each other on a vehicle network and a candump log.
 //!
-//! [`Assembler`] gathers a tick's sensor frames into one observation; [`Node`] is a node's
-//! whole control tick without the peripheral (frames in, the filter, the actor, actuator and
-//! status frames out), which `filter-core/can-node` runs on an STM32F405's CAN1.
+//! [`Assembler`] gathers a tick's sensor frames into one observation; [`RxQueue`] holds the
+//! frames received between ticks; [`Node`] is a node's whole control tick without the
+//! peripheral (frames in, the filter, the actor, actuator and status frames out), which
+//! `filter-core/can-node` runs on an STM32F405's CAN1.
 //!
 //! A signal occupies `size` bits from `start_bit` in Intel order (little-endian: `start_bit`
 //! is the least significant bit, counting up) or Motorola order (big-endian: `start_bit` is
@@ -31,7 +32,9 @@
 //! ```
 
 mod node;
+mod queue;
 pub use node::{Arrival, Node, NodeError, Outgoing};
+pub use queue::{Received, RxQueue};
 
 /// How a signal's raw bits are read.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
