@@ -8,7 +8,7 @@
 //! compile instead of misbehaving.
 
 /// A fixed-size `f32` vector: implemented for `[f32; N]`.
-pub trait Vector: Copy + core::fmt::Debug + PartialEq + 'static {
+pub trait Vector: Copy + core::fmt::Debug + PartialEq + Send + Sync + 'static {
     /// Number of elements.
     const LEN: usize;
     /// The all-zero vector.
@@ -33,7 +33,7 @@ impl<const N: usize> Vector for [f32; N] {
 /// The dimensions of one RSSM + actor, as associated buffer types.
 ///
 /// Use [`model_dims!`](crate::model_dims) to define one; see [`check_dims`] for the rules.
-pub trait ModelDims: 'static {
+pub trait ModelDims: Send + Sync + 'static {
     /// Observation vector, `OBS` elements.
     type Obs: Vector;
     /// Action vector, `ACT` elements.

@@ -239,18 +239,8 @@ pub fn run_recorded(blob: &[u8], cfg: &RunConfig) -> Result<Outcome, SimError> {
     check_action_noise(cfg.action_noise)?;
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     let plant = Plant::new(cfg.task, &assets_dir()?)?;
+    crate::models::check_blob_fits(&weights, &plant, cfg.task)?;
     let frame = weights.input.frame_len(weights.dims.obs).unwrap_or(0);
-    if frame as usize != plant.obs_dim() || weights.dims.act as usize != plant.act_dim() {
-        return Err(SimError::BlobMismatch(format!(
-            "the blob's model takes {} observations{} and {} actions; {} has {} and {} (train or pick a blob for this task)",
-            frame,
-            if weights.input == Input::Frames { "" } else { " per stacked frame" },
-            weights.dims.act,
-            cfg.task.name(),
-            plant.obs_dim(),
-            plant.act_dim()
-        )));
-    }
     match (weights.input, cfg.agent) {
         (Input::Stack { window }, Agent::Stack) => {
             if window != cfg.max_delay + 1 {

@@ -16,6 +16,9 @@
 //!   running a [`controller`] (which one: [`agent`]) and reporting a [`summary`] (its
 //!   intervals from [`stats`], which host-train's sweep tables use too);
 //!   [`models`] compiles filter-core's const-generic types for each task's dims and window.
+//! - [`env`]: the same loop stepped by an outside agent (the Python package's environments):
+//!   reset, step, and each tick's frames, newest frame and belief; the blob's actor as a
+//!   [`env::Policy`].
 //! - [`replay`]: a recorded bus log (JSON lines, or a candump log decoded with a DBC network
 //!   by [`candump`]) through the filter; [`plot`]: the run and curve PNGs; [`video`]: an
 //!   episode rendered offscreen by MuJoCo with the belief as a ghost (`run --video`); both
@@ -36,6 +39,7 @@ pub mod candump;
 pub mod closed_loop;
 pub mod controller;
 pub mod delay;
+pub mod env;
 pub mod error;
 pub mod font;
 pub mod inputs;

@@ -305,13 +305,7 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
             .map_or_else(|| models::default_blob(plant.obs_dim(), plant.act_dim()), <[u8]>::to_vec),
     };
     if let Ok(w) = filter_core::Weights::parse(&blob) {
-        let trained = w.provenance.task;
-        if !w.provenance.random_init && trained != "none" && trained != task.name() && !a.force {
-            return Err(SimError::BlobMismatch(format!(
-                "the blob was trained on {trained}, this run is {} (same sizes, other dynamics); pass --force to run it anyway",
-                task.name()
-            )));
-        }
+        models::check_blob_task(&w, task, a.force)?;
     }
     let window = stacked(&blob);
     let agent = a.agent.unwrap_or(if window.is_some() { Agent::Stack } else { Agent::Belief });

@@ -268,3 +268,41 @@ pub fn read_blob_file(path: &std::path::Path) -> Result<Vec<u8>, SimError> {
     }
     Ok(bytes)
 }
+
+/// Refuses a trained blob whose provenance names another task than `task` (same sizes, other
+/// dynamics) unless `force`; random-weight blobs and task `none` run anywhere.
+pub fn check_blob_task(
+    w: &filter_core::Weights<'_>,
+    task: crate::plant::Task,
+    force: bool,
+) -> Result<(), SimError> {
+    let trained = w.provenance.task;
+    if !w.provenance.random_init && trained != "none" && trained != task.name() && !force {
+        return Err(SimError::BlobMismatch(format!(
+            "the blob was trained on {trained}, this run is {} (same sizes, other dynamics); pass --force to run it anyway",
+            task.name()
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses a blob whose model's frame and action sizes are not the plant's.
+pub fn check_blob_fits(
+    w: &filter_core::Weights<'_>,
+    plant: &crate::plant::Plant,
+    task: crate::plant::Task,
+) -> Result<(), SimError> {
+    let frame = w.input.frame_len(w.dims.obs).unwrap_or(0);
+    if frame as usize != plant.obs_dim() || w.dims.act as usize != plant.act_dim() {
+        return Err(SimError::BlobMismatch(format!(
+            "the blob's model takes {} observations{} and {} actions; {} has {} and {} (train or pick a blob for this task)",
+            frame,
+            if w.input == Input::Frames { "" } else { " per stacked frame" },
+            w.dims.act,
+            task.name(),
+            plant.obs_dim(),
+            plant.act_dim()
+        )));
+    }
+    Ok(())
+}
