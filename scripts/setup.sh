@@ -2,8 +2,8 @@
 # Installs what the build and tests need, skipping what is already there:
 # the Cortex-M target for rustup, QEMU for the firmware test, binutils for section sizes,
 # Slurm (slurmctld, slurmd, sbatch) for the sweep's cluster test, can-utils (log2asc), Mesa's
-# EGL for the video, and cantools (PyPI, in the venv) as the reference encoder of the DBC
-# signal test.
+# EGL for the video, cantools (PyPI, in the venv) as the reference encoder of the DBC
+# signal test, and maturin and pytest (PyPI, in the venv) for the Python package.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -48,6 +48,14 @@ if [ ! -f "$marker" ]; then
   ln -s libmujoco.so.3.17.0 "$deps/mujoco-lib/libmujoco.so"
   cp -r "$gym/envs/mujoco/assets" "$deps/gym-assets"
   touch "$marker"
+fi
+
+# maturin (the Python package's build backend: `pip install firmware-sim/python`) and pytest
+# (its tests in scripts/test.sh).
+if [ ! -f "$deps/.maturin-1.16.0-pytest-8.3.4" ]; then
+  echo "setup: installing maturin==1.16.0 and pytest==8.3.4 into .deps/venv"
+  "$deps/venv/bin/pip" install -q --disable-pip-version-check "maturin==1.16.0" "pytest==8.3.4"
+  touch "$deps/.maturin-1.16.0-pytest-8.3.4"
 fi
 
 # cantools: the reference for the DBC signal encoding test (firmware-sim/tests/dbc.rs).

@@ -51,6 +51,18 @@ else
   cargo test --workspace --all-features
 fi
 
+# The Python package (firmware-sim/python): its wheel built in the dev profile, which shares
+# the test build's compiled crates (Cargo.toml: dev has the test profile's settings), with
+# clippy's driver still linting it (`pip install firmware-sim/python` builds the release
+# wheel for use); installed into the project's virtualenv; then its tests, which also run the
+# test build's firmware-sim binary.
+echo "== the Python package (maturin, dev profile) and its tests (pytest)"
+rm -rf target/wheels-test
+.deps/venv/bin/maturin build --quiet --profile dev --compatibility linux --auditwheel skip \
+  -m firmware-sim/python/Cargo.toml -o target/wheels-test
+.deps/venv/bin/pip install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels-test/dafilter-*.whl
+FIRMWARE_SIM="$(pwd)/target/debug/firmware-sim" .deps/venv/bin/python -m pytest -q -p no:cacheprovider firmware-sim/python/tests
+
 # A short coverage-guided fuzz of the blob parser, filter call sequences (step budgets
 # included), candump logs, DBC networks and sweep plans: libFuzzer, FUZZ_SECONDS per target
 # (default 10).

@@ -96,7 +96,7 @@ pub struct Arrival {
 }
 
 /// Turns emitted observations into arrivals.
-pub trait DelayLine: Send {
+pub trait DelayLine: Send + Sync {
     /// Observation `tick` leaves the sensors.
     fn emit(&mut self, tick: u64, obs: &[f32]);
     /// Everything that has arrived by the controller's read point of `tick`, in arrival order.

@@ -60,8 +60,9 @@ pub struct EnvConfig {
     pub max_delay: u32,
     /// What the agent sees.
     pub observation: ObservationKind,
-    /// The weight blob (the filter's model and the action bounds); `None`: the task's
-    /// shipped blob if it has one, else none (then [`ObservationKind::Belief`] is refused).
+    /// The weight blob (the filter's model and the action bounds); `None`: with
+    /// [`ObservationKind::Belief`] the task's shipped blob, else firmware-sim's random-weight
+    /// one (as `run` without `--model`); with the other kinds no filter runs.
     pub blob: Option<Vec<u8>>,
     /// Run a blob trained on another task of the same sizes.
     pub force: bool,
@@ -112,7 +113,7 @@ pub struct StepOutcome {
 }
 
 /// A blob's model and window, behind one type: the filter and the actor.
-trait Belief: Send {
+trait Belief: Send + Sync {
     fn reset(&mut self, seed: u64);
     fn receive(&mut self, tick: u64, frame: &[f32]) -> Result<Receipt, FrameError>;
     fn features(&mut self) -> Vec<f32>;
@@ -287,8 +288,13 @@ impl Env {
             return Err(SimError::BadOption("step budget 0: at least 1 model step a tick".into()));
         }
         let plant = Plant::new(cfg.task, &assets_dir()?)?;
-        if cfg.blob.is_none() {
-            cfg.blob = crate::models::shipped_blob(cfg.task).map(<[u8]>::to_vec);
+        if cfg.blob.is_none() && cfg.observation == ObservationKind::Belief {
+            // As `firmware-sim run` without --model: the task's shipped blob, else the
+            // deterministic random-weight one (its provenance says `random_init`).
+            cfg.blob = Some(crate::models::shipped_blob(cfg.task).map_or_else(
+                || crate::models::default_blob(plant.obs_dim(), plant.act_dim()),
+                <[u8]>::to_vec,
+            ));
         }
         let (belief, features) = match &cfg.blob {
             Some(blob) => {
@@ -317,12 +323,6 @@ impl Env {
                 let make = MakeBelief { blob, max_delay: cfg.max_delay, config };
                 let features = (w.dims.deter + w.dims.groups * w.dims.classes) as usize;
                 (Some(with_model(w.dims, make)??), features)
-            }
-            None if cfg.observation == ObservationKind::Belief => {
-                return Err(SimError::BadOption(format!(
-                    "observation belief needs a model: {} has no shipped blob; pass one trained by host-train",
-                    cfg.task.name()
-                )));
             }
             None => (None, 0),
         };

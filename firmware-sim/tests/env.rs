@@ -158,11 +158,12 @@ fn bad_actions_and_blobs_are_refused_with_the_reason() {
     };
     let err = Env::new(forced).err().unwrap();
     assert!(err.to_string().contains("hopper has 11 and 3"), "{err}");
-    let err =
-        Env::new(EnvConfig { blob: None, ..config("hopper", vec![], ObservationKind::Belief) })
-            .err()
-            .unwrap();
-    assert!(err.to_string().contains("needs a model"), "{err}");
+    // Without a model the belief is firmware-sim's random-weight blob's (as `run`'s), and
+    // the other kinds run no filter.
+    let e = Env::new(EnvConfig { blob: None, ..config("hopper", vec![], ObservationKind::Belief) });
+    assert!(e.unwrap().features_len() > 0);
+    let e = Env::new(EnvConfig { blob: None, ..config("hopper", vec![], ObservationKind::Frames) });
+    assert_eq!(e.unwrap().features_len(), 0);
     let policy = Policy::new(SHIPPED_HALF_CHEETAH).unwrap();
     let err = policy.act(&[0.0; 3]).unwrap_err().to_string();
     assert!(err.contains("length 3"), "{err}");
