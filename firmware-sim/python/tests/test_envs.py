@@ -174,3 +174,12 @@ def test_rgb_array_renders_the_plant():
     frame = env.render()
     assert frame.shape == (64, 96, 3) and frame.dtype == np.uint8 and frame.std() > 0
     env.close()
+
+
+def test_the_docs_training_example_runs_and_repeats():
+    import runpy
+
+    example = runpy.run_path(str(ROOT / "firmware-sim/python/examples/train_linear.py"))
+    a = example["train"](iterations=2, candidates=4, ticks=40, seed=3)
+    b = example["train"](iterations=2, candidates=4, ticks=40, seed=3)
+    assert a[1] == b[1] and np.array_equal(a[0], b[0])
