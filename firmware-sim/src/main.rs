@@ -446,11 +446,11 @@ fn run_into(
         written.push(file);
     }
     replace_dir(stage, &a.out, RUN_OUTPUTS)?;
-    println!("wrote {} in {}", written.join(", "), a.out.display());
+    println!("wrote {} in {}", written.join(", "), firmware_sim::printable::path(&a.out));
     if let Some(p) = &a.log_candump {
         let text = firmware_sim::candump::format_log(&summary.bus_log, "can0");
         write_atomic(p, text.as_bytes())?;
-        println!("wrote {} ({} frames)", p.display(), summary.bus_log.len());
+        println!("wrote {} ({} frames)", firmware_sim::printable::path(p), summary.bus_log.len());
     }
     if summary.frames.delivered == 0 {
         // A run in which the filter never saw a frame tests nothing: say so, and fail.
@@ -537,7 +537,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 let text = serde_json::to_string_pretty(&report)
                     .map_err(|e| SimError::OutputFailed(e.to_string()))?;
                 write_atomic(&p, text.as_bytes())?;
-                println!("wrote {}", p.display());
+                println!("wrote {}", firmware_sim::printable::path(&p));
             }
         }
         Command::Replay {
@@ -645,7 +645,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 }
                 (None, None) => unreachable!("clap requires --log or --candump"),
             };
-            println!("wrote {} ({n} ticks)", out.display());
+            println!("wrote {} ({n} ticks)", firmware_sim::printable::path(&out));
         }
         Command::Bench { quick, json } => {
             if let Some(p) = &json {
@@ -657,7 +657,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 let text = serde_json::to_string_pretty(&r)
                     .map_err(|e| SimError::OutputFailed(e.to_string()))?;
                 write_atomic(&p, text.as_bytes())?;
-                println!("wrote {}", p.display());
+                println!("wrote {}", firmware_sim::printable::path(&p));
             }
         }
         Command::CanTable { dbc, map, task, out } => {
@@ -680,12 +680,12 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 &command,
             )?;
             firmware_sim::atomic::write_atomic(&out, text.as_bytes())?;
-            println!("wrote {}", firmware_sim::printable::escaped(&out.display().to_string()));
+            println!("wrote {}", firmware_sim::printable::path(&out));
         }
         Command::Rollout { task, state, actions, out } => {
             check_writable(&out)?;
             let n = firmware_sim::rollout::run(&task, &state, &actions, &out)?;
-            println!("wrote {} ({n} steps)", out.display());
+            println!("wrote {} ({n} steps)", firmware_sim::printable::path(&out));
         }
     }
     Ok(())

@@ -270,20 +270,29 @@ pub fn read_blob_file(path: &std::path::Path) -> Result<Vec<u8>, SimError> {
 }
 
 /// Refuses a trained blob whose provenance names another task than `task` (same sizes, other
-/// dynamics) unless `force`; random-weight blobs and task `none` run anywhere.
+/// dynamics), or no task firmware-sim knows (`none`, or a name that does not parse), unless
+/// `force`; random-weight blobs run anywhere. Task names compare as tasks, so a blob trained
+/// with `--task HalfCheetah-v5` is a `half-cheetah` blob.
 pub fn check_blob_task(
     w: &filter_core::Weights<'_>,
     task: crate::plant::Task,
     force: bool,
 ) -> Result<(), SimError> {
+    if w.provenance.random_init || force {
+        return Ok(());
+    }
     let trained = w.provenance.task;
-    if !w.provenance.random_init && trained != "none" && trained != task.name() && !force {
-        return Err(SimError::BlobMismatch(format!(
+    match crate::plant::Task::parse(trained) {
+        Ok(t) if t == task => Ok(()),
+        Ok(_) => Err(SimError::BlobMismatch(format!(
             "the blob was trained on {trained}, this run is {} (same sizes, other dynamics); pass --force to run it anyway",
             task.name()
-        )));
+        ))),
+        Err(_) => Err(SimError::BlobMismatch(format!(
+            "the blob's provenance names no task firmware-sim knows (`{trained}`), this run is {}; pass --force to run it anyway",
+            task.name()
+        ))),
     }
-    Ok(())
 }
 
 /// Refuses a blob whose model's frame and action sizes are not the plant's.

@@ -614,3 +614,42 @@ fn control_characters_from_a_blob_are_escaped() {
     assert_eq!(e.lines().count(), 1, "{e:?}");
     assert!(!e.contains('\x1b') && e.contains("hop\\u{1b}[31mper\\nX"), "{e:?}");
 }
+
+/// A trained blob's task compares as a task (gymnasium's id is the same task); a trained blob
+/// that names no task firmware-sim knows is refused like one of another task, unless --force.
+#[test]
+fn blob_tasks_compare_as_tasks_and_an_unknown_one_needs_force() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, task) in
+        [("gym.blob", "HalfCheetah-v5"), ("none.blob", "none"), ("odd.blob", "cheetah")]
+    {
+        std::fs::write(dir.path().join(name), blob_with_provenance(task, "da", "none", "c"))
+            .unwrap();
+    }
+    let run = |model: &str, extra: &[&str]| {
+        let mut args = vec!["run", "--model", model, "--episodes", "1", "--quiet", "--out", "o"];
+        args.extend_from_slice(extra);
+        sim(&args, dir.path())
+    };
+    assert!(run("gym.blob", &[]).status.success(), "{}", stderr(&run("gym.blob", &[])));
+    for model in ["none.blob", "odd.blob"] {
+        let o = run(model, &[]);
+        assert_eq!(o.status.code(), Some(2), "{model}: {}", stderr(&o));
+        assert!(stderr(&o).contains("names no task firmware-sim knows"), "{}", stderr(&o));
+        assert!(run(model, &["--force"]).status.success(), "{model} with --force");
+    }
+}
+
+/// Output paths reach the terminal escaped: a folder named with ESC, a newline and a
+/// right-to-left override gives one "wrote" line without them.
+#[test]
+fn written_paths_are_printed_escaped() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = "o\x1b[2J\nFORGED\u{202e}txt";
+    let o = sim(&["run", "--episodes", "1", "--delay", "fixed:0", "--out", out], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(!text.contains('\x1b') && !text.contains('\u{202e}'), "{text:?}");
+    assert!(!text.lines().any(|l| l.starts_with("FORGED")), "{text}");
+    assert!(text.contains("o\\u{1b}[2J\\nFORGED\\u{202e}txt"), "{text}");
+}

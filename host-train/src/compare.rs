@@ -161,13 +161,17 @@ pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>
         let num = |v: f64| if v.is_nan() { "-".to_string() } else { format!("{v:.1}") };
         println!(
             "{:<16} {:>10} {:>6} {:>12} {:>12}",
-            c.label,
+            firmware_sim::printable::escaped(&c.label),
             c.env_steps,
             c.eval.len(),
             num(c.final_eval()),
             num(c.best_eval())
         );
     }
-    println!("wrote {} and {}", out.display(), csv_path.display());
+    println!(
+        "wrote {} and {}",
+        firmware_sim::printable::path(out),
+        firmware_sim::printable::path(&csv_path)
+    );
     Ok(())
 }

@@ -270,7 +270,7 @@ fn sweep(a: SweepArgs) -> Result<()> {
         let c = collect::collect(&grid, &out, &out, &opts)?;
         print!("{}", c.markdown);
         for f in &c.files {
-            println!("wrote {}", f.display());
+            println!("wrote {}", firmware_sim::printable::path(f));
         }
         if let Some(first) = c.problems.first() {
             return Err(TrainError::BadRun(format!(
@@ -297,9 +297,9 @@ fn sweep(a: SweepArgs) -> Result<()> {
         firmware_sim::atomic::write_atomic(&path, text.as_bytes())?;
         println!(
             "wrote {} ({} array tasks); submit with: sbatch {}",
-            path.display(),
+            firmware_sim::printable::path(&path),
             grid.runs.len(),
-            path.display()
+            firmware_sim::printable::path(&path)
         );
         println!(
             "then aggregate with: host-train sweep {} --out {} --collect",
@@ -396,7 +396,7 @@ fn sweep(a: SweepArgs) -> Result<()> {
     let c = collect::collect(&grid, &out, &out, &opts)?;
     print!("{}", c.markdown);
     for f in &c.files {
-        println!("wrote {}", f.display());
+        println!("wrote {}", firmware_sim::printable::path(f));
     }
     if let Some((id, log)) = report.failed.first() {
         return Err(TrainError::RunFailed(format!(
@@ -702,7 +702,7 @@ fn train(a: TrainArgs) -> Result<()> {
     );
     println!(
         "wrote model.blob, metrics.jsonl, metrics.csv, learning-curve.png and checkpoints in {}",
-        dir.display()
+        firmware_sim::printable::path(&dir)
     );
     Ok(())
 }
@@ -970,7 +970,7 @@ fn main() {
                     let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
                     firmware_sim::atomic::write_atomic(&p, text.as_bytes())
                         .map_err(TrainError::io)?;
-                    println!("wrote {}", p.display());
+                    println!("wrote {}", firmware_sim::printable::path(&p));
                 }
                 Ok(())
             })
