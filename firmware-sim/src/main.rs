@@ -645,7 +645,26 @@ fn run(cli: Cli) -> Result<(), SimError> {
                 }
                 (None, None) => unreachable!("clap requires --log or --candump"),
             };
-            println!("wrote {} ({n} ticks)", firmware_sim::printable::path(&out));
+            println!(
+                "wrote {} ({} ticks; {} of {} frames taken by the filter)",
+                firmware_sim::printable::path(&out),
+                n.ticks,
+                n.accepted,
+                n.frames
+            );
+            if n.accepted == 0 {
+                // A replay in which the filter took no frame tests nothing: say why, and fail.
+                return Err(SimError::NothingDelivered(match &n.first_refusal {
+                    Some(why) => format!(
+                        "the filter refused every one of the log's {} frames (the first: {why}); is the blob for this network's task?",
+                        n.frames
+                    ),
+                    None => format!(
+                        "the log gave the filter no frame in {} ticks (no complete observation)",
+                        n.ticks
+                    ),
+                }));
+            }
         }
         Command::Bench { quick, json } => {
             if let Some(p) = &json {

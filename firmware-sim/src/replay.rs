@@ -72,8 +72,21 @@ struct Replay<'a> {
     step_budget: Option<u32>,
 }
 
+/// What a replay did: ticks written, frames handed to the filter, and how many it took.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ReplayCount {
+    /// Ticks replayed (lines written).
+    pub ticks: usize,
+    /// Frames handed to the filter.
+    pub frames: usize,
+    /// Of those, accepted (not refused, not duplicates).
+    pub accepted: usize,
+    /// Why the first refused frame was refused.
+    pub first_refusal: Option<String>,
+}
+
 impl ModelVisitor for Replay<'_> {
-    type Out = Result<usize, SimError>;
+    type Out = Result<ReplayCount, SimError>;
     fn visit<M: ModelDims>(self) -> Self::Out {
         with_window::<M, _>(self.window, self)?
     }
@@ -83,7 +96,7 @@ impl ModelVisitor for Replay<'_> {
 pub const REPLAY_D: u32 = 20;
 
 impl WindowVisitor for Replay<'_> {
-    type Out = Result<usize, SimError>;
+    type Out = Result<ReplayCount, SimError>;
     fn visit<M: ModelDims, const D: usize>(self) -> Self::Out {
         let model =
             Model::<M>::from_blob(self.blob).map_err(|e| SimError::Blob("model".into(), e))?;
@@ -117,16 +130,24 @@ impl WindowVisitor for Replay<'_> {
                 )
             }
         };
-        let mut ticks = 0u64;
+        let mut count = ReplayCount::default();
         for t in source {
             let t = &t?;
-            ticks += 1;
+            count.ticks += 1;
             let mut receipts = Vec::new();
             for f in &t.frames {
+                count.frames += 1;
                 receipts.push(match filter.receive(f.tick, &f.obs) {
-                    Ok(Receipt::Accepted) => "accepted".to_string(),
+                    Ok(Receipt::Accepted) => {
+                        count.accepted += 1;
+                        "accepted".to_string()
+                    }
                     Ok(Receipt::Duplicate) => "duplicate".to_string(),
-                    Err(e) => e.to_string(),
+                    Err(e) => {
+                        let why = e.to_string();
+                        count.first_refusal.get_or_insert_with(|| why.clone());
+                        why
+                    }
                 });
             }
             let features = filter.features();
@@ -154,11 +175,11 @@ impl WindowVisitor for Replay<'_> {
                 .advance(&action)
                 .map_err(|e| SimError::BadFile(format!("tick {}: action refused: {e}", t.tick)))?;
         }
-        Ok(ticks as usize)
+        Ok(count)
     }
 }
 
-/// The whole `replay` command; returns the number of ticks. The output is written to a
+/// The whole `replay` command; returns what it did ([`ReplayCount`]). The output is written to a
 /// temporary beside `out` and renamed in when the whole log has been replayed, so an error
 /// (or a kill) part-way leaves no partial output.
 pub fn run(
@@ -167,7 +188,7 @@ pub fn run(
     out: &Path,
     seed: u64,
     step_budget: Option<u32>,
-) -> Result<usize, SimError> {
+) -> Result<ReplayCount, SimError> {
     run_ticks(blob, log_path, None, REPLAY_D, out, seed, step_budget)
 }
 
@@ -181,7 +202,7 @@ pub fn run_decoded<'a>(
     out: &'a Path,
     seed: u64,
     step_budget: Option<u32>,
-) -> Result<usize, SimError> {
+) -> Result<ReplayCount, SimError> {
     let decoded = ticks.map(|t| {
         t.map(|t| LogTick {
             tick: t.tick,
@@ -200,7 +221,7 @@ pub fn run_ticks_window(
     out: &Path,
     seed: u64,
     step_budget: Option<u32>,
-) -> Result<usize, SimError> {
+) -> Result<ReplayCount, SimError> {
     run_ticks(blob, log_path, None, window, out, seed, step_budget)
 }
 
@@ -212,7 +233,7 @@ fn run_ticks<'a>(
     out: &Path,
     seed: u64,
     step_budget: Option<u32>,
-) -> Result<usize, SimError> {
+) -> Result<ReplayCount, SimError> {
     let weights = Weights::parse(blob).map_err(|e| SimError::Blob("model".into(), e))?;
     if weights.input != filter_core::Input::Frames {
         return Err(SimError::BlobMismatch(

@@ -264,7 +264,10 @@ fn interfaces_short_frames_and_fd_frames_on_a_classic_network() {
         stderr(&o)
     );
     let o = replay(d, &net, "two.log", "two.jsonl", &["--interface", "can0"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    // Every tick lost a message to can1: no observation completes, which the replay says
+    // (after its summary line) and fails on.
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no frame in") && stderr(&o).contains("no complete observation"));
     let half = text.lines().count() / 2;
     assert!(
         stdout(&o).contains(&format!("({half} on other interfaces than can0, skipped)")),
@@ -277,7 +280,7 @@ fn interfaces_short_frames_and_fd_frames_on_a_classic_network() {
         format!("{head}#{}", &data[..data.len().min(8)])
     });
     let o = replay(d, &net, "short.log", "short.jsonl", &[]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let line = stdout(&o);
     let malformed: usize = line
         .split(" malformed")
@@ -289,7 +292,7 @@ fn interfaces_short_frames_and_fd_frames_on_a_classic_network() {
     // Every other frame as CAN FD (`##` and a flags digit) on the classic network.
     edit("fd.log", &|l| l.replacen('#', "##0", 1));
     let o = replay(d, &net, "fd.log", "fd.jsonl", &[]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(!stdout(&o).contains("(0 malformed"), "{}", stdout(&o));
     // The unmodified log has none.
     let o = replay(d, &net, "bus.log", "ok.jsonl", &[]);

@@ -653,3 +653,36 @@ fn written_paths_are_printed_escaped() {
     assert!(!text.lines().any(|l| l.starts_with("FORGED")), "{text}");
     assert!(text.contains("o\\u{1b}[2J\\nFORGED\\u{202e}txt"), "{text}");
 }
+
+/// A replay in which the filter takes no frame tests nothing: a log without frames, or one
+/// whose every frame a blob of another task refuses, writes its output and exits 2 saying why.
+#[test]
+fn a_replay_that_fuses_nothing_fails_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = |frames: bool| {
+        (0..20u64)
+            .map(|t| {
+                let f: Vec<_> = if frames {
+                    vec![serde_json::json!({"tick": t, "obs": vec![0.1f32; 17]})]
+                } else {
+                    vec![]
+                };
+                serde_json::json!({"tick": t, "frames": f}).to_string() + "\n"
+            })
+            .collect::<String>()
+    };
+    std::fs::write(dir.path().join("empty.jsonl"), log(false)).unwrap();
+    std::fs::write(dir.path().join("frames.jsonl"), log(true)).unwrap();
+    std::fs::write(dir.path().join("hopper.blob"), default_blob(11, 3)).unwrap();
+    let o = sim(&["replay", "--log", "empty.jsonl", "--out", "a.jsonl"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no frame in 20 ticks"), "{}", stderr(&o));
+    assert!(dir.path().join("a.jsonl").is_file(), "the output is written first");
+    let args = ["replay", "--log", "frames.jsonl", "--model", "hopper.blob", "--out", "b.jsonl"];
+    let o = sim(&args, dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("refused every one of the log's 20 frames"), "{}", stderr(&o));
+    let o = sim(&["replay", "--log", "frames.jsonl", "--out", "c.jsonl"], dir.path());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("20 of 20 frames taken by the filter"), "{}", stdout(&o));
+}
