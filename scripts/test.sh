@@ -51,17 +51,19 @@ else
   cargo test --workspace --all-features
 fi
 
-# The Python package (firmware-sim/python): its wheel built in the dev profile, which shares
-# the test build's compiled crates (Cargo.toml: dev has the test profile's settings), with
-# clippy's driver still linting it (`pip install firmware-sim/python` builds the release
-# wheel for use); installed into the project's virtualenv; then its tests, which also run the
-# test build's firmware-sim binary.
-echo "== the Python package (maturin, dev profile) and its tests (pytest)"
-rm -rf target/wheels-test
-.deps/venv/bin/maturin build --quiet --profile dev --compatibility linux --auditwheel skip \
-  -m firmware-sim/python/Cargo.toml -o target/wheels-test
-.deps/venv/bin/pip install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels-test/dafilter-*.whl
-FIRMWARE_SIM="$(pwd)/target/debug/firmware-sim" .deps/venv/bin/python -m pytest -q -p no:cacheprovider firmware-sim/python/tests
+# The Python package (firmware-sim/python): its extension built in the test profile with the
+# test build's package selection and features, so that it reuses the test build's compiled
+# crates (only the extension compiles) and clippy's driver lints it (a wheel from
+# `pip install firmware-sim/python` is a release build of the same crate), staged beside the
+# package's Python sources; then its tests, which also run the test build's firmware-sim.
+echo "== the Python package (its extension in the test profile) and its tests (pytest)"
+cargo build --quiet --profile test --workspace --all-features --lib
+stage=target/python-test
+rm -rf "$stage" && mkdir -p "$stage"
+cp -r firmware-sim/python/python/dafilter "$stage/"
+cp target/debug/lib_dafilter.so "$stage/dafilter/_dafilter.abi3.so"
+PYTHONPATH="$(pwd)/$stage" FIRMWARE_SIM="$(pwd)/target/debug/firmware-sim" \
+  .deps/venv/bin/python -m pytest -q -p no:cacheprovider firmware-sim/python/tests
 
 # A short coverage-guided fuzz of the blob parser, filter call sequences (step budgets
 # included), candump logs, DBC networks and sweep plans: libFuzzer, FUZZ_SECONDS per target
