@@ -80,15 +80,18 @@ def run_threads(args, n):
     return sum(counts) / wall
 
 
-def run_vector(args, n):
+def run_vector(args, n, with_policy):
+    """AsyncVectorEnv of `n` copies (one process each); the actions from the blob's actor in
+    this process (an agent's loop), or a fixed action (the environments' own throughput)."""
     make = lambda: gym.make("dafilter/HalfCheetah-v5", delay=args.delay, observation="belief")
     vec = gym.vector.AsyncVectorEnv([make] * n)
     policy = dafilter.Policy()
     obs, _ = vec.reset(seed=[args.seed + i for i in range(n)])
     steps = args.episodes * 1000
+    fixed = np.full((n, 6), 0.3, np.float32)
     t = time.perf_counter()
     for _ in range(steps):
-        actions = np.stack([policy.act(o) for o in obs])
+        actions = np.stack([policy.act(o) for o in obs]) if with_policy else fixed
         obs, *_ = vec.step(actions)
     wall = time.perf_counter() - t
     vec.close()
@@ -107,8 +110,8 @@ def main():
     cli2 = run_cli(args)  # again after the environment: the pair brackets it
     threads1 = run_threads(args, 1)
     threads2 = run_threads(args, 2)
-    vec1 = run_vector(args, 1)
-    vec2 = run_vector(args, 2)
+    vec1, vec2 = run_vector(args, 1, False), run_vector(args, 2, False)
+    pvec1, pvec2 = run_vector(args, 1, True), run_vector(args, 2, True)
     result = {
         "cpu": cpu(),
         "delay": args.delay,
@@ -120,12 +123,15 @@ def main():
         "threads_scaling": round(threads2 / threads1, 2),
         "async_vector_ticks_per_s": {"1": round(vec1), "2": round(vec2)},
         "async_vector_scaling": round(vec2 / vec1, 2),
+        "async_vector_with_policy_ticks_per_s": {"1": round(pvec1), "2": round(pvec2)},
+        "async_vector_with_policy_scaling": round(pvec2 / pvec1, 2),
     }
     print(f"CPU: {result['cpu']}; {args.episodes} episodes of HalfCheetah, the shipped blob, delay {args.delay}")
     print(f"firmware-sim run      {cli:8.0f} and {cli2:8.0f} ticks/s (before and after)")
     print(f"dafilter env + Policy {env:8.0f} ticks/s  ({result['env_over_run']:.3f} of run)")
     print(f"two threads           {threads2:8.0f} ticks/s against {threads1:.0f} in one ({result['threads_scaling']:.2f}x: the step releases the GIL)")
-    print(f"AsyncVectorEnv 2      {vec2:8.0f} ticks/s against {vec1:.0f} with 1 copy ({result['async_vector_scaling']:.2f}x)")
+    print(f"AsyncVectorEnv 2      {vec2:8.0f} ticks/s against {vec1:.0f} with 1 copy ({result['async_vector_scaling']:.2f}x; a fixed action)")
+    print(f"  with the actor      {pvec2:8.0f} ticks/s against {pvec1:.0f} with 1 copy ({result['async_vector_with_policy_scaling']:.2f}x; the actor in the main process)")
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
 

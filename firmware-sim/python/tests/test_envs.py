@@ -159,13 +159,20 @@ def test_bad_arguments_raise_with_the_cli_messages(tmp_path):
 
 
 def test_vector_envs_step_copies_in_process_and_in_subprocesses():
-    make = lambda: gym.make("dafilter/Hopper-v5", observation="newest", delay="fixed:0")
-    for vec in (gym.vector.SyncVectorEnv([make, make]), gym.vector.AsyncVectorEnv([make, make])):
-        obs, _ = vec.reset(seed=[1, 2])
-        assert obs.shape == (2, 12) and not np.array_equal(obs[0], obs[1])
-        obs, r, term, trunc, _ = vec.step(np.zeros((2, 3), np.float32))
-        assert r.shape == (2,)
-        vec.close()
+    # The first copy has a frame from tick 0, the second none before tick 3: the infos keep
+    # their types, so the vector envs can stack them.
+    for kind in ("newest", "belief"):
+        makers = [
+            lambda d=d: gym.make("dafilter/Hopper-v5", observation=kind, delay=d)
+            for d in ("fixed:0", "fixed:3")
+        ]
+        for vec in (gym.vector.SyncVectorEnv(makers), gym.vector.AsyncVectorEnv(makers)):
+            obs, _ = vec.reset(seed=[1, 2])
+            assert obs.shape[0] == 2 and not np.array_equal(obs[0], obs[1])
+            for _ in range(12):
+                obs, r, term, trunc, info = vec.step(np.zeros((2, 3), np.float32))
+            assert r.shape == (2,) and info["newest_age"].shape == (2,)
+            vec.close()
 
 
 def test_rgb_array_renders_the_plant():

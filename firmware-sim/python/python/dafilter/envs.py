@@ -124,10 +124,15 @@ class DelayedEnv(gymnasium.Env):
             "arrived": len(o["frames"]),
             "accepted": o["accepted"],
             "late": o["late"],
-            "newest_age": None if o["newest"] is None else tick - o["newest"][0],
+            # -1 before any frame has arrived (every value keeps its type from tick to tick,
+            # as gymnasium's vector environments stack them into arrays).
+            "newest_age": -1 if o["newest"] is None else tick - o["newest"][0],
         }
         if o["health"] is not None:
-            info["health"] = o["health"]
+            health = dict(o["health"])
+            if health["surprise"] is None:
+                health["surprise"] = float("nan")
+            info["health"] = health
         if self.observation == "frames":
             k = self.max_delay + 1
             frames = sorted(o["frames"], key=lambda f: -f[0])  # newest first
