@@ -80,11 +80,12 @@ def run_threads(args, n):
     return sum(counts) / wall
 
 
-def run_vector(args, n, with_policy):
-    """AsyncVectorEnv of `n` copies (one process each); the actions from the blob's actor in
-    this process (an agent's loop), or a fixed action (the environments' own throughput)."""
+def run_vector(args, n, with_policy, kind=gym.vector.AsyncVectorEnv):
+    """A vector env of `n` copies (AsyncVectorEnv: one process each; dafilter's
+    ThreadVectorEnv: one thread each); the actions from the blob's actor in this process (an
+    agent's loop), or a fixed action (the environments' own throughput)."""
     make = lambda: gym.make("dafilter/HalfCheetah-v5", delay=args.delay, observation="belief")
-    vec = gym.vector.AsyncVectorEnv([make] * n)
+    vec = kind([make] * n)
     policy = dafilter.Policy()
     obs, _ = vec.reset(seed=[args.seed + i for i in range(n)])
     steps = args.episodes * 1000
@@ -112,6 +113,9 @@ def main():
     threads2 = run_threads(args, 2)
     vec1, vec2 = run_vector(args, 1, False), run_vector(args, 2, False)
     pvec1, pvec2 = run_vector(args, 1, True), run_vector(args, 2, True)
+    tv = dafilter.ThreadVectorEnv
+    tvec1, tvec2 = run_vector(args, 1, False, tv), run_vector(args, 2, False, tv)
+    ptvec1, ptvec2 = run_vector(args, 1, True, tv), run_vector(args, 2, True, tv)
     result = {
         "cpu": cpu(),
         "delay": args.delay,
@@ -125,6 +129,10 @@ def main():
         "async_vector_scaling": round(vec2 / vec1, 2),
         "async_vector_with_policy_ticks_per_s": {"1": round(pvec1), "2": round(pvec2)},
         "async_vector_with_policy_scaling": round(pvec2 / pvec1, 2),
+        "thread_vector_ticks_per_s": {"1": round(tvec1), "2": round(tvec2)},
+        "thread_vector_scaling": round(tvec2 / tvec1, 2),
+        "thread_vector_with_policy_ticks_per_s": {"1": round(ptvec1), "2": round(ptvec2)},
+        "thread_vector_with_policy_scaling": round(ptvec2 / ptvec1, 2),
     }
     print(f"CPU: {result['cpu']}; {args.episodes} episodes of HalfCheetah, the shipped blob, delay {args.delay}")
     print(f"firmware-sim run      {cli:8.0f} and {cli2:8.0f} ticks/s (before and after)")
@@ -132,6 +140,8 @@ def main():
     print(f"two threads           {threads2:8.0f} ticks/s against {threads1:.0f} in one ({result['threads_scaling']:.2f}x: the step releases the GIL)")
     print(f"AsyncVectorEnv 2      {vec2:8.0f} ticks/s against {vec1:.0f} with 1 copy ({result['async_vector_scaling']:.2f}x; a fixed action)")
     print(f"  with the actor      {pvec2:8.0f} ticks/s against {pvec1:.0f} with 1 copy ({result['async_vector_with_policy_scaling']:.2f}x; the actor in the main process)")
+    print(f"ThreadVectorEnv 2     {tvec2:8.0f} ticks/s against {tvec1:.0f} with 1 copy ({result['thread_vector_scaling']:.2f}x; a fixed action)")
+    print(f"  with the actor      {ptvec2:8.0f} ticks/s against {ptvec1:.0f} with 1 copy ({result['thread_vector_with_policy_scaling']:.2f}x)")
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
 

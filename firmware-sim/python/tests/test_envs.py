@@ -166,7 +166,8 @@ def test_vector_envs_step_copies_in_process_and_in_subprocesses():
             lambda d=d: gym.make("dafilter/Hopper-v5", observation=kind, delay=d)
             for d in ("fixed:0", "fixed:3")
         ]
-        for vec in (gym.vector.SyncVectorEnv(makers), gym.vector.AsyncVectorEnv(makers)):
+        kinds = (gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv, dafilter.ThreadVectorEnv)
+        for vec in (k(makers) for k in kinds):
             obs, _ = vec.reset(seed=[1, 2])
             assert obs.shape[0] == 2 and not np.array_equal(obs[0], obs[1])
             for _ in range(12):
@@ -190,3 +191,19 @@ def test_the_docs_training_example_runs_and_repeats():
     a = example["train"](iterations=2, candidates=4, ticks=40, seed=3)
     b = example["train"](iterations=2, candidates=4, ticks=40, seed=3)
     assert a[1] == b[1] and np.array_equal(a[0], b[0])
+
+
+def test_the_thread_vector_env_is_the_sync_one_bit_for_bit_across_autoresets():
+    make = lambda: gym.make("dafilter/Hopper-v5", observation="belief", delay="uniform:0:5", time_limit=30)
+    sync, threads = gym.vector.SyncVectorEnv([make] * 3), dafilter.ThreadVectorEnv([make] * 3)
+    a, b = sync.reset(seed=[4, 5, 6]), threads.reset(seed=[4, 5, 6])
+    assert np.array_equal(a[0], b[0])
+    rng = np.random.default_rng(0)
+    for t in range(70):  # past two time limits: autoresets included
+        act = rng.uniform(-1, 1, (3, 3)).astype(np.float32)
+        x, y = sync.step(act), threads.step(act)
+        for u, v in zip(x[:4], y[:4]):
+            assert np.array_equal(u, v), t
+        assert np.array_equal(x[4]["tick"], y[4]["tick"])
+    sync.close()
+    threads.close()

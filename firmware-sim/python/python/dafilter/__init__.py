@@ -17,8 +17,18 @@ The plant, the bus and the filter are firmware-sim's and filter-core's own code,
 
 from dafilter._dafilter import gym_id, shipped_blob, task_names
 from dafilter.envs import DelayedEnv, Policy, read_model
+from dafilter.vector import ThreadVectorEnv
 
-__all__ = ["DelayedEnv", "Policy", "gym_id", "read_model", "shipped_blob", "task_names", "env_ids"]
+__all__ = [
+    "DelayedEnv",
+    "Policy",
+    "ThreadVectorEnv",
+    "env_ids",
+    "gym_id",
+    "read_model",
+    "shipped_blob",
+    "task_names",
+]
 
 
 def env_ids():
