@@ -145,12 +145,24 @@ impl Trainer {
                 ck.display()
             )));
         }
-        let state: serde_json::Value = serde_json::from_str(
-            &firmware_sim::inputs::read_state_to_string(&ck.join("state.json"))?,
-        )
-        .map_err(TrainError::bad_run)?;
+        // Every refusal of a damaged checkpoint names the file and what in it is wrong.
+        let state_file = ck.join("state.json");
+        let damaged = |file: &Path, what: &str, e: &dyn std::fmt::Display| {
+            TrainError::BadRun(format!(
+                "{}: {what}: {e} (a damaged checkpoint: delete {} and `latest` to resume from the one before, or train again)",
+                file.display(),
+                ck.display()
+            ))
+        };
+        let field = |what: &'static str| {
+            let (damaged, state_file) = (&damaged, &state_file);
+            move |e: serde_json::Error| damaged(state_file, what, &e)
+        };
+        let state: serde_json::Value =
+            serde_json::from_str(&firmware_sim::inputs::read_state_to_string(&state_file)?)
+                .map_err(field("not JSON"))?;
         let mut cfg: TrainConfig =
-            serde_json::from_value(state["config"].clone()).map_err(TrainError::bad_run)?;
+            serde_json::from_value(state["config"].clone()).map_err(field("its config"))?;
         if let Some(s) = steps {
             // A run is continued, never cut back: a smaller --steps was ignored before.
             let trained = state["env_steps"].as_u64().unwrap_or(0);
@@ -164,7 +176,7 @@ impl Trainer {
         }
         let mut t = Trainer::new(cfg)?;
         let dims: Vec<u32> =
-            serde_json::from_value(state["dims"].clone()).map_err(TrainError::bad_run)?;
+            serde_json::from_value(state["dims"].clone()).map_err(field("its model dims"))?;
         let d = t.model.dims;
         if dims != vec![d.obs, d.act, d.deter, d.groups, d.classes, d.hidden] {
             return Err(TrainError::BadRun(format!(
@@ -173,15 +185,17 @@ impl Trainer {
             )));
         }
         let shapes: Vec<Vec<usize>> =
-            serde_json::from_value(state["shapes"].clone()).map_err(TrainError::bad_run)?;
-        let bytes = firmware_sim::inputs::read_state(&ck.join("tensors.bin"))?;
+            serde_json::from_value(state["shapes"].clone()).map_err(field("its tensor shapes"))?;
+        let tensors_file = ck.join("tensors.bin");
+        let bytes = firmware_sim::inputs::read_state(&tensors_file)?;
         let mut at = 0;
         let mut tensors = Vec::new();
         for s in &shapes {
             let n: usize = s.iter().product();
-            let chunk = bytes
-                .get(at..at + 4 * n)
-                .ok_or_else(|| TrainError::BadRun("checkpoint tensors.bin is truncated".into()))?;
+            let chunk = bytes.get(at..at + 4 * n).ok_or_else(|| {
+                let why = format!("{} bytes, the shapes need more", bytes.len());
+                damaged(&tensors_file, "truncated", &why)
+            })?;
             let v: Vec<f32> = chunk
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -190,15 +204,20 @@ impl Trainer {
             at += 4 * n;
         }
         let nv = t.model.vars.len();
-        if tensors.len() < nv {
-            return Err(TrainError::BadRun("checkpoint holds fewer tensors than the model".into()));
+        let held = tensors.len();
+        if held < nv {
+            let why = format!("{held} tensors, the model has {nv}");
+            return Err(damaged(&state_file, "too few tensors", &why));
         }
         let mut it = tensors.into_iter();
         for var in &t.model.vars {
-            var.set(&it.next().ok_or_else(|| TrainError::BadRun("truncated".into()))?)?;
+            var.set(&it.next().ok_or_else(|| damaged(&tensors_file, "truncated", &"no tensor"))?)?;
         }
         let steps3: Vec<u64> =
-            serde_json::from_value(state["steps"].clone()).map_err(TrainError::bad_run)?;
+            serde_json::from_value(state["steps"].clone()).map_err(field("its optimiser steps"))?;
+        if steps3.len() < 3 {
+            return Err(damaged(&state_file, "its optimiser steps", &"fewer than 3"));
+        }
         let take = |it: &mut std::vec::IntoIter<Tensor>, n: usize| -> Vec<Tensor> {
             it.by_ref().take(n).collect()
         };
@@ -212,7 +231,7 @@ impl Trainer {
         t.critic_opt.restore(steps3[2], take(&mut it, 2 * c))?;
         t.ac.slow = it.collect();
         t.ac.range_ema = state["range_ema"].as_f64().unwrap_or(0.0);
-        t.rng = serde_json::from_value(state["rng"].clone()).map_err(TrainError::bad_run)?;
+        t.rng = serde_json::from_value(state["rng"].clone()).map_err(field("its generator"))?;
         t.env_steps = state["env_steps"].as_u64().unwrap_or(0);
         t.updates = state["updates"].as_u64().unwrap_or(0);
         t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
@@ -221,15 +240,14 @@ impl Trainer {
         // Checkpoints written before the posture gate existed: attempt 0, no restarts.
         t.attempt = state["attempt"].as_u64().unwrap_or(0) as u32;
         t.restarts = match state.get("restarts") {
-            Some(r) => serde_json::from_value(r.clone()).map_err(TrainError::bad_run)?,
+            Some(r) => serde_json::from_value(r.clone()).map_err(field("its restarts"))?,
             None => Vec::new(),
         };
         t.metrics =
-            serde_json::from_value(state["metrics"].clone()).map_err(TrainError::bad_run)?;
-        t.replay = serde_json::from_str(&firmware_sim::inputs::read_state_to_string(
-            &ck.join("replay.json"),
-        )?)
-        .map_err(TrainError::bad_run)?;
+            serde_json::from_value(state["metrics"].clone()).map_err(field("its metrics"))?;
+        let replay_file = ck.join("replay.json");
+        t.replay = serde_json::from_str(&firmware_sim::inputs::read_state_to_string(&replay_file)?)
+            .map_err(|e| damaged(&replay_file, "its replay buffer", &e))?;
         Ok(t)
     }
 }

@@ -684,3 +684,30 @@ fn a_fifo_is_refused_where_host_train_reads_a_file() {
     assert_eq!(o.status.code(), Some(2), "--collect: {}", err(&o));
     assert!(err(&o).contains("FIFO"), "--collect: {}", err(&o));
 }
+
+/// A damaged checkpoint is refused with the file that is damaged, what in it, and what to do.
+#[test]
+fn a_damaged_checkpoint_names_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["train", "--quick", "--method", "memoryless", "--out", "r", "--steps", "100"];
+    let o = ht(&args, dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    let latest = std::fs::read_to_string(dir.path().join("r/latest")).unwrap();
+    let ck = dir.path().join("r").join(latest.trim());
+    let cases: [(&str, fn(&[u8]) -> Vec<u8>, &str); 3] = [
+        ("tensors.bin", |b| b[..b.len() / 2].to_vec(), "truncated"),
+        ("state.json", |b| b[..b.len() / 2].to_vec(), "not JSON"),
+        ("replay.json", |_| b"{\"episodes\": 3}".to_vec(), "its replay buffer"),
+    ];
+    for (file, damage, what) in cases {
+        let good = std::fs::read(ck.join(file)).unwrap();
+        std::fs::write(ck.join(file), damage(&good)).unwrap();
+        let o = ht(&["train", "--resume", "r", "--steps", "200"], dir.path());
+        assert_eq!(o.status.code(), Some(2), "{file}: {}", err(&o));
+        let e = err(&o);
+        assert!(e.contains(file) && e.contains(what) && e.contains("damaged checkpoint"), "{e}");
+        std::fs::write(ck.join(file), good).unwrap();
+    }
+    let o = ht(&["train", "--resume", "r", "--steps", "200"], dir.path());
+    assert!(o.status.success(), "the repaired checkpoint resumes: {}", err(&o));
+}
