@@ -694,7 +694,8 @@ fn a_damaged_checkpoint_names_its_file() {
     assert!(o.status.success(), "{}", err(&o));
     let latest = std::fs::read_to_string(dir.path().join("r/latest")).unwrap();
     let ck = dir.path().join("r").join(latest.trim());
-    let cases: [(&str, fn(&[u8]) -> Vec<u8>, &str); 3] = [
+    type Damage = fn(&[u8]) -> Vec<u8>;
+    let cases: [(&str, Damage, &str); 3] = [
         ("tensors.bin", |b| b[..b.len() / 2].to_vec(), "truncated"),
         ("state.json", |b| b[..b.len() / 2].to_vec(), "not JSON"),
         ("replay.json", |_| b"{\"episodes\": 3}".to_vec(), "its replay buffer"),
