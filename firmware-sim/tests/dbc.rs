@@ -657,3 +657,27 @@ fn dbc_and_mapping_semantics_are_checked() {
     let e = cfg(&utf16, map).unwrap_err();
     assert!(e.contains("a NUL byte at offset 1 (UTF-16?"), "{e}");
 }
+
+/// The parser's refusal says where and why in one line (not just its `--> 7:8` marker), and
+/// an attribute value is written as the DBC writes it (not as Rust's `Int(-10)`).
+#[test]
+fn dbc_refusals_say_where_and_why_in_the_dbcs_own_terms() {
+    let text = "VERSION \"\"\n\nBU_: A B\n\nBO_ 256 M: 8 A\n SG_ S : 0|8@1+ (1,0) [0|255] \"\" B\n SG_ T : oops\n";
+    let e = firmware_sim::can::dbc::parse_dbc(text, "bad.dbc").unwrap_err().to_string();
+    assert!(e.contains("line 7, column") && e.contains("expected"), "{e}");
+    assert_eq!(e.lines().count(), 1, "{e}");
+}
+
+#[test]
+fn a_bad_cycle_time_is_quoted_as_the_dbc_writes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+    let text = std::fs::read_to_string(root.join("vehicle.dbc")).unwrap();
+    let text =
+        text.replace("BA_ \"GenMsgCycleTime\" BO_ 304 50;", "BA_ \"GenMsgCycleTime\" BO_ 304 -10;");
+    std::fs::write(dir.path().join("v.dbc"), text).unwrap();
+    let map = root.join("vehicle.map.toml");
+    let net = firmware_sim::can::dbc::DbcNetwork::load(&dir.path().join("v.dbc"), Some(&map));
+    let e = net.and_then(|n| n.bus_config(17, 0.05)).err().unwrap().to_string();
+    assert!(e.contains("GenMsgCycleTime -10 is not a whole number"), "{e}");
+}

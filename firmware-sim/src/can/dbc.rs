@@ -293,20 +293,40 @@ pub fn parse_dbc(dbc_text: &str, dbc_name: &str) -> Result<Dbc, SimError> {
             }
         }
     }
-    let dbc = Dbc::try_from(dbc_text).map_err(|e| {
-        // The parser's diagnostic can span lines and quote raw input: one printable line.
-        let text = e.to_string();
-        let line: String = text
-            .lines()
-            .next()
-            .unwrap_or("")
-            .chars()
-            .map(|c| if c.is_control() { '?' } else { c })
-            .take(120)
-            .collect();
-        bad(dbc_name, format!("not a DBC file: {line}"))
-    })?;
+    let dbc = Dbc::try_from(dbc_text)
+        .map_err(|e| bad(dbc_name, format!("not a DBC file: {}", parser_reason(&e.to_string()))))?;
     Ok(dbc)
+}
+
+/// The DBC parser's diagnostic as one printable line: where (its `--> LINE:COLUMN`) and why
+/// (its `= expected ...` note), without the quoted input between them, which may hold
+/// anything the file holds.
+fn parser_reason(text: &str) -> String {
+    let location = text.lines().find_map(|l| l.trim().strip_prefix("--> ")).map(|loc| {
+        match loc.trim().split_once(':') {
+            Some((line, column)) => format!("line {line}, column {column}"),
+            None => loc.trim().to_string(),
+        }
+    });
+    let note = text.lines().rev().find_map(|l| l.trim().strip_prefix("= "));
+    let first = text.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or("");
+    let reason = match (location, note) {
+        (Some(at), Some(why)) => format!("{at}: {why}"),
+        (Some(at), None) => at,
+        (None, Some(why)) => why.to_string(),
+        (None, None) => first.to_string(),
+    };
+    reason.chars().map(|c| if c.is_control() { '?' } else { c }).take(200).collect()
+}
+
+/// An attribute's value as the DBC writes it (`-10`, `2.5`, `"fast"`), not Rust's `Int(-10)`.
+fn attribute_text(v: &AttributeValue) -> String {
+    match v {
+        AttributeValue::Uint(v) => v.to_string(),
+        AttributeValue::Int(v) => v.to_string(),
+        AttributeValue::Double(v) => v.to_string(),
+        AttributeValue::String(s) => format!("{s:?}"),
+    }
 }
 
 /// Longest cycle time a message may have, ms (an hour).
@@ -528,8 +548,9 @@ fn check_network(dbc: &Dbc, map: &DbcMap, period: f64, what: &str) -> Result<(),
                 return Err(bad(
                     what,
                     format!(
-                        "message {}: GenMsgCycleTime {v:?} is not a whole number of milliseconds from 0 (event-driven) to {MAX_CYCLE_MS}",
-                        m.name
+                        "message {}: GenMsgCycleTime {} is not a whole number of milliseconds from 0 (event-driven) to {MAX_CYCLE_MS}",
+                        m.name,
+                        attribute_text(v)
                     ),
                 ));
             }
