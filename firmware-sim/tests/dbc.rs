@@ -673,11 +673,31 @@ fn a_bad_cycle_time_is_quoted_as_the_dbc_writes_it() {
     let dir = tempfile::tempdir().unwrap();
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
     let text = std::fs::read_to_string(root.join("vehicle.dbc")).unwrap();
-    let text =
-        text.replace("BA_ \"GenMsgCycleTime\" BO_ 304 50;", "BA_ \"GenMsgCycleTime\" BO_ 304 -10;");
-    std::fs::write(dir.path().join("v.dbc"), text).unwrap();
     let map = root.join("vehicle.map.toml");
-    let net = firmware_sim::can::dbc::DbcNetwork::load(&dir.path().join("v.dbc"), Some(&map));
-    let e = net.and_then(|n| n.bus_config(17, 0.05)).err().unwrap().to_string();
-    assert!(e.contains("GenMsgCycleTime -10 is not a whole number"), "{e}");
+    let refusal = |from: &str, to: &str| {
+        assert!(text.contains(from), "{from}");
+        std::fs::write(dir.path().join("v.dbc"), text.replace(from, to)).unwrap();
+        let net = firmware_sim::can::dbc::DbcNetwork::load(&dir.path().join("v.dbc"), Some(&map));
+        net.and_then(|n| n.bus_config(17, 0.05)).err().map(|e| e.to_string()).unwrap_or_default()
+    };
+    let cycle = "BA_ \"GenMsgCycleTime\" BO_ 304 50;";
+    let e = refusal(cycle, "BA_ \"GenMsgCycleTime\" BO_ 304 2.5;");
+    assert!(e.contains("GenMsgCycleTime 2.5 is not a whole number"), "{e}");
+    // What the parser accepts silently, refused in the line's own terms:
+    let e = refusal(cycle, "BA_ \"GenMsgCycleTime\" BO_ 304 -10;");
+    let want = "RearJoints: BA_ \"GenMsgCycleTime\" -10 is outside its BA_DEF_ range 0..10000";
+    assert!(e.contains(want), "{e}");
+    let e = refusal(cycle, &format!("{cycle}\nBA_ \"GenMsgCycleTime\" BO_ 304 100;"));
+    assert!(e.contains("RearJoints: BA_ \"GenMsgCycleTime\" is given 2 times"), "{e}");
+    let e = refusal(cycle, &format!("{cycle}\nBA_ \"GenMsgCycleTime\" BO_ 999 50;"));
+    assert!(e.contains("names message 999, which no BO_ defines"), "{e}");
+    let e = refusal(cycle, &format!("{cycle}\nVAL_ 304 NoSuchSignal 0 \"off\" 1 \"on\" ;"));
+    assert!(e.contains("VAL_ names signal NoSuchSignal of message RearJoints"), "{e}");
+}
+
+#[test]
+fn a_signal_range_with_its_minimum_above_its_maximum_is_refused() {
+    let text = "VERSION \"\"\n\nBU_: A B\n\nBO_ 256 M: 8 A\n SG_ S : 0|8@1+ (1,0) [10|5] \"\" B\n";
+    let e = firmware_sim::can::dbc::parse_dbc(text, "r.dbc").unwrap_err().to_string();
+    assert!(e.contains("signal M.S: its range [10|5] has the minimum above the maximum"), "{e}");
 }

@@ -295,7 +295,107 @@ pub fn parse_dbc(dbc_text: &str, dbc_name: &str) -> Result<Dbc, SimError> {
     }
     let dbc = Dbc::try_from(dbc_text)
         .map_err(|e| bad(dbc_name, format!("not a DBC file: {}", parser_reason(&e.to_string()))))?;
+    check_references(&dbc).map_err(|why| bad(dbc_name, why))?;
     Ok(dbc)
+}
+
+/// A message's ID as the DBC writes it (`BO_ 304`, the extended flag included).
+fn id_text(id: &MessageId) -> String {
+    match *id {
+        MessageId::Standard(v) => v.to_string(),
+        MessageId::Extended(v) => (u64::from(v) | 0x8000_0000).to_string(),
+    }
+}
+
+/// What the parser accepts but a network cannot mean: a signal whose range has its minimum
+/// above its maximum; a `BA_`, `VAL_` or `SIG_VALTYPE_` line naming a message or signal the
+/// file does not define; one message attribute given twice for one message; a numeric message
+/// attribute outside the range its `BA_DEF_` gives (a range of `0 0` is unbounded, as Vector's
+/// tools read it).
+fn check_references(dbc: &Dbc) -> Result<(), String> {
+    let message = |id: &MessageId| dbc.messages.iter().find(|m| m.id == *id);
+    let signal = |id: &MessageId, name: &str, line: &str| -> Result<(), String> {
+        let m = message(id)
+            .ok_or_else(|| format!("{line} names message {}, which no BO_ defines", id_text(id)))?;
+        // (Two messages with one ID are refused later, by name: here any of them counts.)
+        let with_id = dbc.messages.iter().filter(|m| m.id == *id);
+        if with_id.flat_map(|m| &m.signals).any(|s| s.name == name) {
+            Ok(())
+        } else {
+            Err(format!(
+                "{line} names signal {name} of message {}, which has none of that name",
+                m.name
+            ))
+        }
+    };
+    for m in &dbc.messages {
+        for s in &m.signals {
+            if num(&s.min) > num(&s.max) {
+                return Err(format!(
+                    "signal {}.{}: its range [{}|{}] has the minimum above the maximum",
+                    m.name,
+                    s.name,
+                    num(&s.min),
+                    num(&s.max)
+                ));
+            }
+        }
+    }
+    for a in &dbc.attribute_values_message {
+        let Some(m) = message(&a.message_id) else {
+            return Err(format!(
+                "BA_ \"{}\" names message {}, which no BO_ defines",
+                a.name,
+                id_text(&a.message_id)
+            ));
+        };
+        let given = dbc
+            .attribute_values_message
+            .iter()
+            .filter(|b| b.name == a.name && b.message_id == a.message_id)
+            .count();
+        if given > 1 {
+            return Err(format!("message {}: BA_ \"{}\" is given {given} times", m.name, a.name));
+        }
+        use can_dbc::{AttributeDefinition as Def, AttributeValueType as Type};
+        let range = dbc.attribute_definitions.iter().find_map(|d| match d {
+            Def::Message(name, Type::Int(lo, hi) | Type::Hex(lo, hi) | Type::Float(lo, hi))
+                if *name == a.name =>
+            {
+                Some((num(lo), num(hi)))
+            }
+            _ => None,
+        });
+        let value = match &a.value {
+            AttributeValue::Uint(v) => Some(*v as f64),
+            AttributeValue::Int(v) => Some(*v as f64),
+            AttributeValue::Double(v) => Some(*v),
+            AttributeValue::String(_) => None,
+        };
+        if let (Some((lo, hi)), Some(v)) = (range, value)
+            && (lo, hi) != (0.0, 0.0)
+            && !(lo..=hi).contains(&v)
+        {
+            return Err(format!(
+                "message {}: BA_ \"{}\" {} is outside its BA_DEF_ range {lo}..{hi}",
+                m.name,
+                a.name,
+                attribute_text(&a.value)
+            ));
+        }
+    }
+    for a in &dbc.attribute_values_signal {
+        signal(&a.message_id, &a.signal_name, &format!("BA_ \"{}\"", a.name))?;
+    }
+    for v in &dbc.value_descriptions {
+        if let can_dbc::ValueDescription::Signal { message_id, name, .. } = v {
+            signal(message_id, name, "VAL_")?;
+        }
+    }
+    for v in &dbc.signal_extended_value_type_list {
+        signal(&v.message_id, &v.signal_name, "SIG_VALTYPE_")?;
+    }
+    Ok(())
 }
 
 /// The DBC parser's diagnostic as one printable line: where (its `--> LINE:COLUMN`) and why
