@@ -82,6 +82,14 @@ pub fn read_state(path: &Path) -> Result<Vec<u8>, SimError> {
 
 fn open_regular(path: &Path) -> Result<(File, u64, u64), SimError> {
     let io = |e| SimError::Io(path.to_path_buf(), e);
+    // What cannot be opened for reading at all (a Unix socket: ENXIO) is named before the
+    // open, not left to the OS's error; the check after the open covers a file swapped in
+    // between.
+    if let Ok(meta) = std::fs::metadata(path)
+        && !meta.file_type().is_file()
+    {
+        return Err(not_regular(path, kind(meta.file_type())));
+    }
     let file = std::fs::OpenOptions::new()
         .read(true)
         .custom_flags(libc::O_NONBLOCK)

@@ -298,3 +298,24 @@ fn interfaces_short_frames_and_fd_frames_on_a_classic_network() {
     let o = replay(d, &net, "bus.log", "ok.jsonl", &[]);
     assert!(stdout(&o).contains("(0 malformed"), "{}", stdout(&o));
 }
+
+/// A Unix socket where a file is read is named as a socket (the OS's own error was a raw
+/// "No such device or address").
+#[test]
+fn a_socket_is_refused_where_a_file_is_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let _listener = std::os::unix::net::UnixListener::bind(d.join("sock")).unwrap();
+    for args in [
+        vec!["run", "--model", "sock", "--episodes", "1"],
+        vec!["replay", "--log", "sock", "--out", "o.jsonl"],
+    ] {
+        let o = sim(&args, d);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(
+            e.contains("sock") && e.contains("is a socket, not a regular file"),
+            "{args:?}: {e}"
+        );
+    }
+}
