@@ -131,7 +131,9 @@ class DelayedEnv(gymnasium.Env):
         if o["health"] is not None:
             health = dict(o["health"])
             if health["surprise"] is None:
-                health["surprise"] = float("nan")
+                # A KL divergence is never negative: -1 says none yet (NaN would not equal
+                # itself, and gymnasium's check of same seed, same info would fail).
+                health["surprise"] = -1.0
             info["health"] = health
         if self.observation == "frames":
             k = self.max_delay + 1
