@@ -465,6 +465,14 @@ fn a_bus_config_is_checked_in_one_pass_before_the_bus_exists() {
     let err = short.sensor_layout(3).unwrap_err().to_string();
     assert!(err.contains("carry 2 signals, the observation has 3 (component 2"), "{err}");
     assert_eq!(CanBus::new(short, 3, 0).err().map(|e| e.to_string()), Some(err));
+    // More signals declared than the observation has: refused, naming the node.
+    let over: BusConfig = toml::from_str(
+        "bitrate = 125000\n[[nodes]]\nname = \"a\"\nid = 0x100\nsignals = 9\n[[nodes]]\nname = \"b\"\nid = 0x110\nsignals = 9\n",
+    )
+    .unwrap();
+    let err = over.sensor_layout(17).unwrap_err().to_string();
+    assert!(err.contains("node `b` declares 9 signals, but the observation's 17 leave 8"), "{err}");
+    assert!(over.sensor_layout(18).is_ok());
     let none: BusConfig = toml::from_str("bitrate = 125000\nnodes = []\n").unwrap();
     assert!(none.sensor_layout(0).unwrap().is_empty());
     assert!(none.sensor_layout(1).unwrap_err().to_string().contains("`nodes = []`"));

@@ -243,11 +243,17 @@ impl BusConfig {
         for (i, n) in self.nodes.iter().enumerate() {
             let layout = if n.frames.is_empty() {
                 let left = obs_len.saturating_sub(start);
-                let share = if n.signals > 0 {
-                    n.signals.min(left)
-                } else {
-                    left.div_ceil(self.nodes.len() - i)
-                };
+                if n.signals > left {
+                    // More signals than the observation has left for this node: a config for
+                    // another task, or a miscount; cutting it short would hide either.
+                    return Err(SimError::BadBusConfig(format!(
+                        "bus config: node `{}` declares {} signals, but the observation's {obs_len} leave {left} for it after the nodes before it (a config for another task?)",
+                        crate::printable::escaped(&n.name),
+                        n.signals
+                    )));
+                }
+                let share =
+                    if n.signals > 0 { n.signals } else { left.div_ceil(self.nodes.len() - i) };
                 let signals: Vec<usize> = (start..start + share).collect();
                 start += share;
                 let ext = n.extended.unwrap_or(self.extended_ids);
