@@ -120,6 +120,7 @@ trait Belief: Send + Sync {
     fn health(&self) -> Health;
     fn advance(&mut self, action: &[f32]);
     fn to_actuator(&self, action: &[f32]) -> Vec<f64>;
+    fn decode(&self, features: &[f32]) -> Option<Vec<f32>>;
 }
 
 struct BeliefOf<M: ModelDims, const D: usize> {
@@ -149,6 +150,11 @@ impl<M: ModelDims, const D: usize> Belief for BeliefOf<M, D> {
         let mut a = M::Act::ZERO;
         a.as_mut_slice().iter_mut().zip(action).for_each(|(o, v)| *o = *v);
         self.model.to_actuator(&a).as_slice().iter().map(|v| f64::from(*v)).collect()
+    }
+    fn decode(&self, features: &[f32]) -> Option<Vec<f32>> {
+        let mut f = M::Feat::ZERO;
+        f.as_mut_slice().iter_mut().zip(features).for_each(|(o, v)| *o = *v);
+        self.model.decode(&f).map(|o| o.as_slice().to_vec())
     }
 }
 
@@ -275,6 +281,8 @@ pub struct Env {
     episode: u64,
     obs: Vec<f64>,
     newest: Option<Arrival>,
+    /// The belief features of the last observation (for [`Env::belief_qpos`]).
+    features_now: Option<Vec<f32>>,
     t: u64,
     started: bool,
 }
@@ -341,6 +349,7 @@ impl Env {
             episode: 0,
             obs: Vec::new(),
             newest: None,
+            features_now: None,
             t: 0,
             started: false,
         })
@@ -374,6 +383,16 @@ impl Env {
     /// The plant (its state, for rendering).
     pub fn plant(&self) -> &Plant {
         &self.plant
+    }
+
+    /// The joint positions the belief decodes to (the ghost `run --video` draws): the blob's
+    /// decoder on the last observation's features, mapped back to positions
+    /// ([`Task::positions_from_obs`]); `None` without a filter or a decoder. Reads only what
+    /// the last step computed: it changes nothing.
+    pub fn belief_qpos(&self) -> Option<Vec<f64>> {
+        let obs = self.belief.as_ref()?.decode(self.features_now.as_deref()?)?;
+        let obs: Vec<f64> = obs.iter().map(|v| f64::from(*v)).collect();
+        self.cfg.task.positions_from_obs(&obs, &self.plant.state().0)
     }
 
     /// Starts an episode: with `seed`, everything from that seed (the run's episode 0 of
@@ -428,6 +447,7 @@ impl Env {
             Some(b) => (Some(b.features()), Some(b.health())),
             None => (None, None),
         };
+        self.features_now.clone_from(&features);
         TickObservation {
             tick: self.t,
             emitted: sent,
@@ -506,6 +526,7 @@ impl Env {
             Some(b) => (Some(b.features()), Some(b.health())),
             None => (None, None),
         };
+        self.features_now.clone_from(&features);
         TickObservation {
             tick: self.t,
             emitted: self.obs.iter().map(|v| *v as f32).collect(),

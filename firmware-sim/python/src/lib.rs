@@ -174,6 +174,12 @@ impl Core {
     fn qpos(&self) -> Vec<f64> {
         self.env.plant().state().0
     }
+
+    /// The joint positions the belief decodes to (`run --video`'s ghost), if the model has a
+    /// decoder.
+    fn belief_qpos(&self) -> Option<Vec<f64>> {
+        self.env.belief_qpos()
+    }
 }
 
 /// A blob's actor, as the firmware runs it.
@@ -226,9 +232,16 @@ impl Renderer {
         Ok(Renderer { renderer })
     }
 
-    /// RGB bytes (`height * width * 3`, top row first) of the plant at `qpos`.
-    fn render<'py>(&mut self, py: Python<'py>, qpos: Vec<f64>) -> PyResult<Bound<'py, PyBytes>> {
-        let rgb = self.renderer.render(&qpos, None).map_err(value_error)?;
+    /// RGB bytes (`height * width * 3`, top row first) of the plant at `qpos` and, if given,
+    /// the belief's ghost at `ghost`.
+    #[pyo3(signature = (qpos, ghost=None))]
+    fn render<'py>(
+        &mut self,
+        py: Python<'py>,
+        qpos: Vec<f64>,
+        ghost: Option<Vec<f64>>,
+    ) -> PyResult<Bound<'py, PyBytes>> {
+        let rgb = self.renderer.render(&qpos, ghost.as_deref()).map_err(value_error)?;
         Ok(PyBytes::new(py, rgb))
     }
 }

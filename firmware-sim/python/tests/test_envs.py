@@ -176,12 +176,20 @@ def test_vector_envs_step_copies_in_process_and_in_subprocesses():
             vec.close()
 
 
-def test_rgb_array_renders_the_plant():
-    env = gym.make("dafilter/HalfCheetah-v5", observation="newest", render_mode="rgb_array", width=96, height=64)
-    env.reset(seed=0)
-    frame = env.render()
-    assert frame.shape == (64, 96, 3) and frame.dtype == np.uint8 and frame.std() > 0
-    env.close()
+def test_rgb_array_renders_the_plant_and_the_beliefs_ghost():
+    frames = {}
+    for kind in ("newest", "belief"):
+        env = gym.make("dafilter/HalfCheetah-v5", observation=kind, delay="fixed:2",
+                       render_mode="rgb_array", width=96, height=64)
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step(np.zeros(6, np.float32))
+        frames[kind] = env.render()
+        assert frames[kind].shape == (64, 96, 3) and frames[kind].dtype == np.uint8
+        assert frames[kind].std() > 0
+        env.close()
+    # The same plant state; the belief's ghost (the shipped blob has a decoder) is drawn too.
+    assert not np.array_equal(frames["newest"], frames["belief"])
 
 
 def test_the_docs_training_example_runs_and_repeats():

@@ -187,7 +187,9 @@ class DelayedEnv(gymnasium.Env):
         if self._renderer is None:
             self._renderer = _dafilter.Renderer(self.task, *self._size)
         w, h = self._size
-        rgb = self._renderer.render(self._core.qpos())
+        # The plant and, with a filter whose blob has a decoder, the belief as run --video's
+        # translucent blue ghost.
+        rgb = self._renderer.render(self._core.qpos(), self._core.belief_qpos())
         return np.frombuffer(rgb, dtype=np.uint8).reshape(h, w, 3).copy()
 
     def close(self):
