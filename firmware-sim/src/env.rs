@@ -443,11 +443,7 @@ impl Env {
                 }
             }
         }
-        let (features, health) = match &mut self.belief {
-            Some(b) => (Some(b.features()), Some(b.health())),
-            None => (None, None),
-        };
-        self.features_now.clone_from(&features);
+        let (features, health) = self.belief_now();
         TickObservation {
             tick: self.t,
             emitted: sent,
@@ -514,6 +510,17 @@ impl Env {
         })
     }
 
+    /// The filter's features and health at this point of the tick (with a filter), the
+    /// features kept for [`Env::belief_qpos`].
+    fn belief_now(&mut self) -> (Option<Vec<f32>>, Option<Health>) {
+        let (features, health) = match &mut self.belief {
+            Some(b) => (Some(b.features()), Some(b.health())),
+            None => (None, None),
+        };
+        self.features_now.clone_from(&features);
+        (features, health)
+    }
+
     /// The observation after an episode's last step: the plant's final frame, nothing
     /// delivered, the belief as the filter predicts it. The frames still in flight are
     /// drained for D + 1 ticks as the closed loop drains them (for the recorded delays; the
@@ -522,11 +529,7 @@ impl Env {
         for extra in self.t..self.t + u64::from(self.cfg.max_delay) + 1 {
             let _ = self.line.arrivals(extra);
         }
-        let (features, health) = match &mut self.belief {
-            Some(b) => (Some(b.features()), Some(b.health())),
-            None => (None, None),
-        };
-        self.features_now.clone_from(&features);
+        let (features, health) = self.belief_now();
         TickObservation {
             tick: self.t,
             emitted: self.obs.iter().map(|v| *v as f32).collect(),
