@@ -263,10 +263,11 @@ pub fn report_text(r: &BusReport) -> String {
     }
     let k = &r.counters;
     s.push_str(&format!(
-        "frames ok {}, error frames {}, dropped {}, bus-off events {} ({} frames discarded), reordered in mailboxes {}, stuff bits/frame {:.2}\n",
+        "frames ok {}, error frames {}, dropped {}, refused by a full transmit queue {}, bus-off events {} ({} frames discarded), reordered in mailboxes {}, stuff bits/frame {:.2}\n",
         k.frames_ok,
         k.errors,
         k.dropped,
+        k.tx_queue_full,
         k.bus_off_events,
         k.bus_off_discarded,
         k.reordered_frames,

@@ -270,9 +270,14 @@ pub struct LogSummary {
     pub other_interface: usize,
 }
 
-/// Most control ticks a candump replay covers, from t0 to its last frame (at 50 ms, 13.9
-/// hours): a timestamp further out is refused before anything is allocated for it.
-pub const MAX_REPLAY_TICKS: u64 = 1_000_000;
+/// How many control ticks a candump replay covers by default, from t0 to its last frame (at
+/// 50 ms, 83 minutes; the output is a few KB a tick, so about 300 MB): the work and the
+/// output a log sets are bounded, and a timestamp further out (a typo, a clock jump) is
+/// refused before anything is written for it. `replay --max-ticks` raises it.
+pub const DEFAULT_MAX_REPLAY_TICKS: u64 = 100_000;
+
+/// The largest `--max-ticks` (at 50 ms, 58 days).
+pub const MAX_REPLAY_TICKS: u64 = 100_000_000;
 
 /// An observation still missing frames this many ticks after its tick is given up (counted
 /// incomplete), so that lost frames do not accumulate over a long log.
@@ -300,6 +305,8 @@ pub struct DecodeConfig {
     pub interface: Option<String>,
     /// Whether the network is CAN FD (a classic network's frames are never FD).
     pub fd: bool,
+    /// Most ticks from tick 0 to the log's last frame ([`DEFAULT_MAX_REPLAY_TICKS`]).
+    pub max_ticks: u64,
 }
 
 impl DecodeConfig {
@@ -331,6 +338,7 @@ impl DecodeConfig {
             emission,
             interface: None,
             fd: bus.fd,
+            max_ticks: DEFAULT_MAX_REPLAY_TICKS,
         }
     }
 }
@@ -460,12 +468,12 @@ impl<I: Iterator<Item = Result<(usize, DumpFrame), SimError>>> Decoder<I> {
             ));
         }
         let span = (f.time - t0) / period;
-        if span > MAX_REPLAY_TICKS as f64 {
+        if span > self.cfg.max_ticks as f64 {
             return Err(self.bad(
                 line,
                 format!(
-                    "timestamp {:.6} is {span:.0} control periods after tick 0 ({t0}); a replay covers at most {MAX_REPLAY_TICKS} (set --t0 or cut the log)",
-                    f.time
+                    "timestamp {:.6} is {span:.0} control periods after tick 0 ({t0}); the replay covers at most --max-ticks {} (raise it up to {MAX_REPLAY_TICKS}, set --t0 or cut the log)",
+                    f.time, self.cfg.max_ticks
                 ),
             ));
         }
@@ -620,6 +628,7 @@ pub fn ticks_from_log(
         emission,
         interface: None,
         fd: true,
+        max_ticks: MAX_REPLAY_TICKS,
     };
     let frames = log.iter().cloned().enumerate().map(|(i, f)| Ok((i + 1, f)));
     let decoder = Decoder::new(frames, cfg, "log")?;

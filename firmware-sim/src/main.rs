@@ -220,6 +220,10 @@ enum Command {
         /// The filter's window D (ticks).
         #[arg(long = "max-delay")]
         max_delay: Option<u32>,
+        /// Most control ticks a --candump replay covers, from tick 0 to the log's last frame
+        /// (one output line each): a frame later than that is refused.
+        #[arg(long = "max-ticks", requires = "candump", default_value_t = firmware_sim::candump::DEFAULT_MAX_REPLAY_TICKS)]
+        max_ticks: u64,
     },
     /// Benchmark: plant steps/s, bus frames/s, closed-loop ticks/s (table and JSON).
     Bench {
@@ -356,7 +360,10 @@ fn run_command(a: RunArgs) -> Result<(), SimError> {
             )));
         }
         check_writable(p)?;
-        // Not one of the run's own outputs, nor its model.
+        // Not a file the run has read (its DBC, mapping or bus TOML, parsed with the delay
+        // model above), nor one of the run's own outputs, nor its model: all checked now,
+        // before the simulation, so a refusal leaves --out as it was.
+        firmware_sim::inputs::check_output(p)?;
         let outputs: Vec<PathBuf> = RUN_OUTPUTS.iter().map(|f| a.out.join(f)).collect();
         let mut inputs: Vec<(&str, &Path)> =
             outputs.iter().map(|o| ("run's output", o.as_path())).collect();
@@ -556,6 +563,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             t0,
             interface,
             max_delay,
+            max_ticks,
         } => {
             let step_budget = check_budget(step_budget)?;
             // The output replaces a regular file only, and never one of the inputs.
@@ -603,6 +611,13 @@ fn run(cli: Cli) -> Result<(), SimError> {
                         emission,
                     );
                     cfg.interface = interface.clone();
+                    if !(1..=firmware_sim::candump::MAX_REPLAY_TICKS).contains(&max_ticks) {
+                        return Err(SimError::BadOption(format!(
+                            "--max-ticks {max_ticks}: takes 1 to {}",
+                            firmware_sim::candump::MAX_REPLAY_TICKS
+                        )));
+                    }
+                    cfg.max_ticks = max_ticks;
                     let emission = cfg.emission;
                     // A regular file only (a FIFO, directory or device is refused).
                     let file = firmware_sim::inputs::open(path)?;

@@ -9,11 +9,28 @@ use std::path::Path;
 
 /// Registers the label font, creates `path`'s folder and returns the temporary file a PNG is
 /// drawn into before it is renamed over `path` (so a reader never sees half a PNG).
-fn png_staging(path: &Path, tag: &str) -> Result<std::path::PathBuf, SimError> {
+/// Draws a PNG with `draw` into a temporary beside `path` and renames it into place. The
+/// output is checked first (not a file the process read, a regular file if it exists), and
+/// the temporary is removed whenever drawing or the rename fails: a refused or failed plot
+/// leaves `path` as it was and nothing beside it.
+fn write_png(
+    path: &Path,
+    tag: &str,
+    draw: impl FnOnce(&Path) -> Result<(), SimError>,
+) -> Result<(), SimError> {
+    crate::inputs::check_output(path)?;
+    crate::atomic::check_replaceable(path)?;
     register_font()?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
-    Ok(dir.join(format!(".{tag}.{}.tmp.png", std::process::id())))
+    let tmp = dir.join(format!(".{tag}.{}.tmp.png", std::process::id()));
+    let result = draw(&tmp).and_then(|()| {
+        crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
 }
 
 fn plot_err<E: std::fmt::Display>(e: E) -> SimError {
@@ -22,9 +39,8 @@ fn plot_err<E: std::fmt::Display>(e: E) -> SimError {
 
 /// Draws the run plot to `path` (PNG, written atomically).
 pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(), SimError> {
-    let tmp = png_staging(path, "plot")?;
-    {
-        let root = BitMapBackend::new(&tmp, (2000, 500)).into_drawing_area();
+    write_png(path, "plot", |tmp| {
+        let root = BitMapBackend::new(tmp, (2000, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let title = format!(
             "{} | {} | D={} | agent {}{}",
@@ -160,8 +176,8 @@ pub fn write_run_plot(path: &Path, s: &RunSummary, rows: &[StepRow]) -> Result<(
         ))
         .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
-    }
-    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+        Ok(())
+    })
 }
 
 /// A line chart of one or more named series (e.g. a learning curve), written atomically.
@@ -172,9 +188,8 @@ pub fn write_curve(
     y_label: &str,
     series: &[(&str, Vec<(f64, f64)>)],
 ) -> Result<(), SimError> {
-    let tmp = png_staging(path, "curve")?;
-    {
-        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+    write_png(path, "curve", |tmp| {
+        let root = BitMapBackend::new(tmp, (900, 540)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let pts = series.iter().flat_map(|(_, v)| v.iter());
         let (x0, x1, y0, y1) = pts.fold(
@@ -208,8 +223,8 @@ pub fn write_curve(
             .draw()
             .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
-    }
-    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+        Ok(())
+    })
 }
 
 /// A named curve with a shaded band: points `(x, line, band low, band high)`.
@@ -230,9 +245,8 @@ pub fn write_band_curve(
     y_label: &str,
     series: &[BandSeries],
 ) -> Result<(), SimError> {
-    let tmp = png_staging(path, "band")?;
-    {
-        let root = BitMapBackend::new(&tmp, (1000, 600)).into_drawing_area();
+    write_png(path, "band", |tmp| {
+        let root = BitMapBackend::new(tmp, (1000, 600)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let pts = series.iter().flat_map(|s| s.points.iter());
         let (x0, x1, y0, y1) = pts
@@ -291,6 +305,6 @@ pub fn write_band_curve(
             .draw()
             .map_err(plot_err)?;
         root.present().map_err(plot_err)?;
-    }
-    crate::atomic::rename(&tmp, path).map_err(|e| SimError::Io(path.to_path_buf(), e))
+        Ok(())
+    })
 }

@@ -247,6 +247,9 @@ fn run_ticks<'a>(
     }
     let dir = out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(dir.to_path_buf(), e))?;
+    // A replay killed before its rename left its temporary beside `out`: removed now (as
+    // `run` does for its stage), so a killed replay leaves nothing behind for long.
+    crate::atomic::clean_stale_temporaries_for(out);
     let tmp = crate::atomic::temporary_for(out);
     let file = std::fs::File::create(&tmp).map_err(|e| SimError::Io(out.to_path_buf(), e))?;
     let mut writer = std::io::BufWriter::new(file);

@@ -434,6 +434,9 @@ fn a_bus_config_is_checked_in_one_pass_before_the_bus_exists() {
         ("period_us = -5", "period_us = -5 must be finite and > 0"),
         ("period_us = nan", "period_us = NaN must be finite and > 0"),
         ("period_us = inf", "period_us = inf must be finite and > 0"),
+        // Shorter than its own 8-byte frame at 125 kbit/s (about 0.9 ms on the wire).
+        ("period_us = 1", "period_us = 1 is shorter than its own frame"),
+        ("period_us = 800", "period_us = 800 is shorter than its own frame"),
         ("period_us = 10000\nbytes = 9", "bytes = 9 does not fit one frame (at most 8)"),
         ("period_us = 10000\noffset_us = nan", "offset_us = NaN must be finite and >= 0"),
         ("period_us = 10000\njitter_us = -1", "jitter_us = -1 must be finite and >= 0"),

@@ -99,7 +99,11 @@ fn bad_candump_inputs_are_refused_with_one_line() {
         ("t0 inf", text.clone(), vec!["--t0", "inf"], "--t0 inf"),
         ("t0 negative", text.clone(), vec!["--t0=-1e300"], "--t0 -1e300: the time of tick 0"),
         ("t0 after a frame", text.clone(), vec!["--t0", "1.0"], "is before --t0"),
-        ("frame far out", with(&format!("(100000.000000) {rest}")), vec![], "at most 1000000"),
+        ("frame far out", with(&format!("(100000.000000) {rest}")), vec![], "--max-ticks 100000"),
+        // The run's 1,000 ticks under a bound of 500: refused at the frame that passes it.
+        ("longer than the bound", text.clone(), vec!["--max-ticks", "500"], "--max-ticks 500"),
+        ("bound 0", text.clone(), vec!["--max-ticks", "0"], "--max-ticks 0: takes 1 to"),
+        ("bound too large", text.clone(), vec!["--max-ticks", "100000001"], "takes 1 to 100000000"),
         ("empty log", String::new(), vec![], "no CAN frames"),
         ("trailing garbage", format!("{first} hello world 123\n"), vec![], "unexpected `hello`"),
         ("CR line endings", text.replace('\n', "\r"), vec![], "CR-only line endings"),
@@ -204,6 +208,62 @@ fn no_output_replaces_an_implicit_input_or_a_link_to_one() {
     assert_eq!(o.status.code(), Some(2), "bus --json: {}", stderr(&o));
     assert!(stderr(&o).contains("command reads"), "{}", stderr(&o));
     assert_eq!(std::fs::read(d.join("vehicle.map.toml")).unwrap(), map);
+    // run --log-candump over the network it runs (the DBC, its map, a link to the map, a bus
+    // TOML): refused before the simulation, so --out keeps its old files.
+    std::fs::write(d.join("bus.toml"), "bitrate = 500000\n").unwrap();
+    let summary = std::fs::read(d.join("run/summary.json")).unwrap();
+    for (delay, target) in [
+        ("can:vehicle.dbc", "vehicle.dbc"),
+        ("can:vehicle.dbc", "vehicle.map.toml"),
+        ("can:vehicle.dbc", "map-link.toml"),
+        ("can:bus.toml", "bus.toml"),
+    ] {
+        let before = std::fs::read(d.join(target)).unwrap();
+        let o = sim(
+            &["run", "--delay", delay, "--episodes", "1", "--quiet", "--out", "run"]
+                .iter()
+                .copied()
+                .chain(["--log-candump", target])
+                .collect::<Vec<_>>(),
+            d,
+        );
+        assert_eq!(o.status.code(), Some(2), "{target}: {}", stderr(&o));
+        assert!(stderr(&o).contains("command reads"), "{target}: {}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).is_empty(), "{target}: it ran");
+        assert_eq!(std::fs::read(d.join(target)).unwrap(), before, "{target}");
+        assert_eq!(std::fs::read(d.join("run/summary.json")).unwrap(), summary, "{target}");
+    }
+}
+
+/// A replay killed before it renames its output into place leaves a temporary beside it;
+/// the next replay to that output removes it (other files there are kept).
+#[test]
+fn a_killed_replay_leaves_no_temporary_after_the_next() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let net = logged_run(d);
+    std::fs::write(d.join(".mine.tmp"), "not ours").unwrap();
+    let temporaries = || -> Vec<String> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(".beliefs.jsonl.") && n.ends_with(".tmp"))
+            .collect()
+    };
+    let o = Command::new(env!("CARGO_BIN_EXE_firmware-sim"))
+        .args(["replay", "--candump", "bus.log", "--dbc", &net, "--out", "beliefs.jsonl"])
+        .env("DA_KILL_AT_RENAME", "1")
+        .current_dir(d)
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "the kill did not happen");
+    assert_eq!(temporaries().len(), 1, "the killed replay's temporary");
+    assert!(!d.join("beliefs.jsonl").exists());
+    let o = replay(d, &net, "bus.log", "beliefs.jsonl", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(temporaries().is_empty(), "{:?}", temporaries());
+    assert!(d.join("beliefs.jsonl").exists());
+    assert!(d.join(".mine.tmp").exists(), "another program's temporary is kept");
 }
 
 /// A FIFO with no writer where a file is read is refused at once, naming the path and what

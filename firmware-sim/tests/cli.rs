@@ -368,10 +368,11 @@ bytes = 8
     assert!(text.contains("deadline us") && text.contains("(jittered) release"), "{text}");
 
     // A message that hogs the bus starves every lower-priority one: they are still listed,
-    // with no frames, marked starved and not schedulable.
+    // with no frames, marked starved and not schedulable. Its period is its shortest frame
+    // at 125 kbit/s (912 us): a shorter one is refused, since it could never be sent.
     std::fs::write(
         dir.path().join("hog.toml"),
-        "bitrate = 125000\nbackground_load = 0.0\n[[nodes]]\nname = \"imu\"\nid = 0x080\n[[messages]]\nname = \"hog\"\nid = 0x001\nperiod_us = 100\nbytes = 8\n",
+        "bitrate = 125000\nbackground_load = 0.0\n[[nodes]]\nname = \"imu\"\nid = 0x080\n[[messages]]\nname = \"hog\"\nid = 0x001\nperiod_us = 912\nbytes = 8\n",
     )
     .unwrap();
     let o =

@@ -143,6 +143,20 @@ pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>
             None => read_curve(a, until),
         })
         .collect::<Result<Vec<_>, _>>()?;
+    // Both outputs checked before either is written (the runs read above are inputs now, so
+    // an output over one of their files is refused here too): a refusal leaves no PNG.
+    let csv_path = out.with_extension("csv");
+    if csv_path == out {
+        return Err(TrainError::BadSetting(format!(
+            "--out {}: the table is written beside the plot as NAME.csv; name the plot NAME.png",
+            firmware_sim::printable::path(out)
+        )));
+    }
+    for (what, path) in [("--out", out), ("--out's table", csv_path.as_path())] {
+        crate::run_files::check_not_a_run_file(path, what)?;
+        firmware_sim::inputs::check_output(path)?;
+        firmware_sim::atomic::check_replaceable(path)?;
+    }
     let series: Vec<(&str, Vec<(f64, f64)>)> =
         curves.iter().map(|c| (c.label.as_str(), c.eval.clone())).collect();
     let (title, y) = match metric {
@@ -151,7 +165,6 @@ pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>
     };
     firmware_sim::plot::write_curve(out, &title, "environment steps", &y, &series)?;
     let csv = table_csv(&curves);
-    let csv_path = out.with_extension("csv");
     write_atomic(&csv_path, csv.as_bytes())?;
     println!(
         "{:<16} {:>10} {:>6} {:>12} {:>12}",

@@ -27,6 +27,7 @@
 //! - [`metrics`]: one row of a run's training metrics and `metrics.csv`; [`posture`]: the
 //!   aids that change how HalfCheetah's training episodes treat the torso upside down, one
 //!   value from plan to `result.json`.
+//! - [`run_files`]: the files of a run folder, which no other command's output replaces.
 //! - [`train`]: the collect / update / evaluate step and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
 //!   crash-safe save and exact resume; [`driver`]: a run to its last step (progress,
@@ -56,5 +57,6 @@ pub mod optim;
 pub mod posture;
 pub mod reference;
 pub mod replay;
+pub mod run_files;
 pub mod sweep;
 pub mod train;

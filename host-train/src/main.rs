@@ -228,6 +228,27 @@ struct SweepArgs {
     quiet: bool,
 }
 
+/// Refuses a plan kept among the runs it makes: a run's own file (a worker appends its log
+/// to `worker.log`, `--collect` rereads `result.json`), or anywhere under the sweep's or the
+/// publish folder's `runs/`, whose folders the sweep writes. Checked before any run starts.
+fn check_plan_outside_runs(plan: &Path, out: &Path, publish: Option<&Path>) -> Result<()> {
+    host_train::run_files::check_not_a_run_file(plan, "the plan")?;
+    let real =
+        |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| firmware_sim::atomic::resolved(p));
+    let plan_real = real(plan);
+    for (what, folder) in std::iter::once(("sweep", out)).chain(publish.map(|p| ("publish", p))) {
+        let runs = real(&folder.join("runs"));
+        if plan_real.starts_with(&runs) {
+            return Err(TrainError::BadSetting(format!(
+                "the plan {} is inside the {what} folder's runs/ ({}), whose run folders the sweep writes; keep it outside (plans/ is the place)",
+                firmware_sim::printable::path(plan),
+                firmware_sim::printable::path(&runs)
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Cores of this machine (1 if unknown).
 fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -237,6 +258,7 @@ fn sweep(a: SweepArgs) -> Result<()> {
     use host_train::sweep::{collect, plan::Grid, pool, run, slurm};
     let grid = Grid::load(&a.plan)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from("sweeps").join(&grid.plan.name));
+    check_plan_outside_runs(&a.plan, &out, a.publish.as_deref())?;
     let opts = run::RunOptions {
         quick: a.quick,
         publish: a.publish.clone(),
@@ -271,12 +293,6 @@ fn sweep(a: SweepArgs) -> Result<()> {
         print!("{}", c.markdown);
         for f in &c.files {
             println!("wrote {}", firmware_sim::printable::path(f));
-        }
-        if let Some(first) = c.problems.first() {
-            return Err(TrainError::BadRun(format!(
-                "{} result file(s) inconsistent with the plan and left out, first: {first}",
-                c.problems.len()
-            )));
         }
         if c.finished < c.planned {
             eprintln!(
@@ -740,6 +756,7 @@ fn export(
     }
     check_not_an_input(out, "--out", &inputs)?;
     check_replaceable(out)?;
+    host_train::run_files::check_not_a_run_file(out, "--out")?;
     let (f32_blob, source, what) = match (run, blob) {
         (Some(run), _) => {
             let t = Trainer::load(&run, None)?;
@@ -923,8 +940,10 @@ fn main() {
             // The JSON may not replace the blob: refused before any work.
             firmware_sim::inputs::remember(&blob);
             json.as_deref()
-                .map_or(Ok(()), firmware_sim::inputs::check_output)
-                .map_err(TrainError::from)
+                .map_or(Ok(()), |p| {
+                    firmware_sim::inputs::check_output(p)?;
+                    host_train::run_files::check_not_a_run_file(p, "--json")
+                })
                 .and_then(|()| host_train::gap::run(&blob, &cfg))
                 .and_then(|report| {
                     print!("{}", host_train::gap::text(&report));
@@ -955,25 +974,33 @@ fn main() {
             ..
         } => {
             let reps = reps.max(1);
-            host_train::bench::run(
-                reps,
-                reference_only,
-                tape_only,
-                starts,
-                model,
-                products,
-                imagination,
-            )
-            .and_then(|rows| {
-                print!("{}", host_train::bench::text(&rows));
-                if let Some(p) = json {
-                    let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
-                    firmware_sim::atomic::write_atomic(&p, text.as_bytes())
-                        .map_err(TrainError::io)?;
-                    println!("wrote {}", firmware_sim::printable::path(&p));
-                }
-                Ok(())
-            })
+            // The JSON's path is checked before the minutes of timing, not after them.
+            json.as_deref()
+                .map_or(Ok(()), |p| {
+                    firmware_sim::atomic::check_replaceable(p)?;
+                    host_train::run_files::check_not_a_run_file(p, "--json")
+                })
+                .and_then(|()| {
+                    host_train::bench::run(
+                        reps,
+                        reference_only,
+                        tape_only,
+                        starts,
+                        model,
+                        products,
+                        imagination,
+                    )
+                })
+                .and_then(|rows| {
+                    print!("{}", host_train::bench::text(&rows));
+                    if let Some(p) = json {
+                        let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
+                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
+                            .map_err(TrainError::io)?;
+                        println!("wrote {}", firmware_sim::printable::path(&p));
+                    }
+                    Ok(())
+                })
         }
     };
     if let Err(e) = result {

@@ -601,19 +601,57 @@ fn no_output_replaces_an_input_of_the_command() {
     let r = dir.path().join("r");
     let latest = std::fs::read_to_string(r.join("latest")).unwrap();
     let ck = format!("r/{}/state.json", latest.trim());
-    for out in ["r/latest", ck.as_str()] {
+    // The pointer is a run file (refused by name, before the run is read); the checkpoint's
+    // state is refused as an input the export read.
+    for (out, says) in [("r/latest", "is a file of the run"), (ck.as_str(), "command reads")] {
         let before = std::fs::read(dir.path().join(out)).unwrap();
         let o = ht(&["export", "--run", "r", "--out", out], dir.path());
         assert_eq!(o.status.code(), Some(2), "export --out {out}: {}", err(&o));
-        assert!(err(&o).contains("command reads"), "{out}: {}", err(&o));
+        assert!(err(&o).contains(says), "{out}: {}", err(&o));
         assert_eq!(std::fs::read(dir.path().join(out)).unwrap(), before, "{out} changed");
     }
-    // compare --metric reads metrics.csv; its CSV goes beside --out's PNG.
+    // compare's CSV goes beside --out's PNG: into a run folder as the run's metrics.csv
+    // (read by compare --metric and --collect) it is refused, whether compare reads that run
+    // or not, before the PNG is drawn (none is left, nor its temporary).
+    let o = ht(&["train", "--quick", "--out", "s", "--seed", "2"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
     let csv = std::fs::read(r.join("metrics.csv")).unwrap();
-    let o = ht(&["compare", "r", "--metric", "eval_return", "--out", "r/metrics.png"], dir.path());
-    assert_eq!(o.status.code(), Some(2), "compare: {}", err(&o));
-    assert!(err(&o).contains("command reads"), "{}", err(&o));
-    assert_eq!(std::fs::read(r.join("metrics.csv")).unwrap(), csv);
+    for args in [
+        vec!["compare", "r", "--metric", "eval_return", "--out", "r/metrics.png"],
+        vec!["compare", "s", "--out", "r/metrics.png"],
+        vec!["compare", "s", "--out", "r/learning-curve.png"],
+    ] {
+        let o = ht(&args, dir.path());
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", err(&o));
+        assert!(err(&o).contains("is a file of the run in r"), "{args:?}: {}", err(&o));
+        assert_eq!(std::fs::read(r.join("metrics.csv")).unwrap(), csv);
+        let left: Vec<String> = std::fs::read_dir(&r)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".png") && n != "learning-curve.png")
+            .collect();
+        assert!(left.is_empty(), "{args:?} left {left:?}");
+    }
+    // A new name beside the run's files is the user's.
+    let o = ht(&["compare", "s", "--out", "r/compare.png"], dir.path());
+    assert!(o.status.success(), "{}", err(&o));
+    assert!(r.join("compare.csv").exists());
+    // A plot named .csv would be overwritten by its own table.
+    let o = ht(&["compare", "s", "--out", "t.csv"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("name the plot NAME.png"), "{}", err(&o));
+    assert!(!dir.path().join("t.csv").exists());
+    // Other commands' outputs into a run's files: export over another run's blob,
+    // belief-gap's JSON as a run's result.
+    let blob_r = std::fs::read(r.join("model.blob")).unwrap();
+    let o = ht(&["export", "--run", "s", "--out", "r/model.blob"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("`model.blob` is a file of the run"), "{}", err(&o));
+    assert_eq!(std::fs::read(r.join("model.blob")).unwrap(), blob_r);
+    let o = ht(&["belief-gap", "--blob", "s/model.blob", "--json", "r/result.json"], dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("`result.json` is a file of the run"), "{}", err(&o));
+    assert!(!r.join("result.json").exists());
     // A new run into a folder holding one: refused, its blob untouched.
     let blob = std::fs::read(r.join("model.blob")).unwrap();
     let o = ht(&["train", "--quick", "--out", "r", "--seed", "2"], dir.path());

@@ -154,8 +154,9 @@ fn local_pool_runs_skips_resumes_and_collects() {
     assert_eq!(blob("pub").unwrap(), blob("a").unwrap());
     ok(ht(&["sweep", "plan.toml", "--out", "pub", "--collect", "--quick"], d));
     assert_eq!(read(&d.join("pub/results.csv")), csv);
-    // Result files that do not fit the plan are named and left out (exit 2); a table with
-    // fewer runs than the plan says so (exit 3).
+    // Result files that do not fit the plan are named and refused (exit 2), and no table is
+    // written (a table without them would read as complete); a table with fewer runs than
+    // the plan says so (exit 3).
     let copy = |to: &str| {
         for id in RUNS {
             let (from, to) = (d.join("pub/runs").join(id), d.join(to).join("runs").join(id));
@@ -186,7 +187,10 @@ fn local_pool_runs_skips_resumes_and_collects() {
         let e = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{case}: {e}");
         assert!(e.contains(want), "{case}: {e}");
-        assert!(read(&d.join("bad/results.md")).contains("Result files left out"), "{case}");
+        assert!(e.contains("no table was written"), "{case}: {e}");
+        for f in ["results.md", "results.csv"] {
+            assert!(!d.join("bad").join(f).exists(), "{case}: {f} written");
+        }
     }
     copy("part");
     std::fs::remove_dir_all(d.join("part/runs").join(RUNS[0])).unwrap();
@@ -280,6 +284,27 @@ fn bad_plans_and_arguments_fail_with_one_line() {
     let o = ht(&["sweep", "plan.toml", "--slurm", "--out", "plain-dir"], d);
     assert!(o.status.success(), "{o:?}");
     assert!(d.join("plain-dir/sweep.sbatch").exists());
+    // A plan kept among the runs it makes (as a run's worker.log, which the worker appends
+    // to, or anywhere under the sweep's or the publish folder's runs/) is refused before any
+    // run starts, and stays as it was.
+    let id = "half-cheetah.da.uniform-0-10.s0";
+    let run = d.join("sw/runs").join(id);
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("worker.log"), PLAN).unwrap();
+    std::fs::create_dir_all(d.join("pub/runs")).unwrap();
+    std::fs::write(d.join("pub/runs/plan.toml"), PLAN).unwrap();
+    let log = format!("sw/runs/{id}/worker.log");
+    for (plan, extra) in [(log.as_str(), vec![]), ("pub/runs/plan.toml", vec!["--publish", "pub"])]
+    {
+        let mut args = vec!["sweep", plan, "--out", "sw", "--quick", "--jobs", "1"];
+        args.extend(extra);
+        let o = ht(&args, d);
+        assert_eq!(o.status.code(), Some(2), "{plan}: {o:?}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("runs/") && e.contains("keep it outside"), "{plan}: {e}");
+        assert_eq!(std::fs::read_to_string(d.join(plan)).unwrap(), PLAN, "{plan} changed");
+    }
+    assert!(!run.join("progress").exists(), "a run started");
 }
 
 /// A single-node Slurm cluster in a temporary folder, stopped on drop.

@@ -12,8 +12,10 @@
 //! errors destroy a frame at a random bit, cost an error frame, and the frame re-arbitrates;
 //! the transmit error counter (+8 per error, -1 per success) drives bus-off (128 x 11
 //! recessive bits, then the node rejoins with empty mailboxes). A received frame can still
-//! be dropped (controller overrun) with a set probability. An observation is delivered when
-//! all its frames have arrived.
+//! be dropped (controller overrun) with a set probability. A node's software transmit queue
+//! holds at most [`TX_QUEUE_FRAMES`] frames (a driver's ring): a frame released into a full
+//! queue is refused and counted, so a saturated bus costs bounded memory whatever its
+//! load. An observation is delivered when all its frames have arrived.
 
 pub use super::config::{
     BusConfig, MAX_BACKGROUND_MESSAGES, MAX_NODES, MAX_PERIOD_TICKS, MAX_SIGNALS, MessageConfig,
@@ -315,9 +317,17 @@ pub struct ConfiguredMessage {
     pub sensor: bool,
 }
 
+/// Frames a node's software transmit queue holds besides its mailboxes (as a CAN driver's
+/// transmit ring, e.g. SocketCAN's default `txqueuelen` of 10 to 1000): a frame released
+/// into a full queue is refused ([`BusCounters::tx_queue_full`]). At a schedulable load a
+/// queue holds a few frames; only a saturated bus fills one.
+pub const TX_QUEUE_FRAMES: usize = 256;
+
 /// Bus-wide counters.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct BusCounters {
+    /// Frames refused because their node's transmit queue was full (a saturated bus).
+    pub tx_queue_full: u64,
     /// Frames sent successfully.
     pub frames_ok: u64,
     /// Error frames (corrupted transmissions).
@@ -558,6 +568,11 @@ impl CanBus {
             }
             let bytes = f.spec.encode(tick, obs);
             let node = &mut self.nodes[f.node];
+            if node.queue.len() >= TX_QUEUE_FRAMES {
+                // The frame is lost at its sender (its observation never completes).
+                self.counters.tx_queue_full += 1;
+                continue;
+            }
             let seq = node.next_seq;
             node.next_seq += 1;
             node.queue.push_back(TxFrame {
@@ -597,13 +612,17 @@ impl CanBus {
                         Payload::Zeros => vec![0; bg.bytes],
                         Payload::Worst => bg.worst.clone(),
                     };
-                    node.queue.push_back(TxFrame {
-                        id: bg.id,
-                        bytes,
-                        release: bg.next_release,
-                        source: Source::Background,
-                        seq,
-                    });
+                    if node.queue.len() < TX_QUEUE_FRAMES {
+                        node.queue.push_back(TxFrame {
+                            id: bg.id,
+                            bytes,
+                            release: bg.next_release,
+                            source: Source::Background,
+                            seq,
+                        });
+                    } else {
+                        self.counters.tx_queue_full += 1;
+                    }
                     bg.next_nominal += bg.period;
                     bg.next_release = bg.next_nominal + self.rng.range(0.0, bg.jitter.max(0.0));
                 }
@@ -857,6 +876,34 @@ mod tests {
         beam.into_iter()
             .max_by_key(|p| (config.timing().frame_bits(id, p).stuff, std::cmp::Reverse(p.clone())))
             .unwrap_or_default()
+    }
+
+    /// A message at the highest priority sent as often as its frame allows keeps the bus
+    /// busy: the sensor node behind it never sends, and its queue stops at TX_QUEUE_FRAMES
+    /// (the frames beyond are refused and counted) instead of growing with the run.
+    #[test]
+    fn a_saturated_bus_keeps_every_transmit_queue_bounded() {
+        let mut cfg: BusConfig = toml::from_str(
+            "bitrate = 125000\n[[nodes]]\nname = \"s\"\nid = 0x100\n[[messages]]\nname = \"hog\"\nid = 0x001\nperiod_us = 10000\npayload = \"zeros\"\n",
+        )
+        .unwrap();
+        let t = cfg.timing();
+        // The hog's longest frame (zeros stuff the most), so it is always queued.
+        let frame = t.seconds(t.frame_bits(CanId::new(1, false), &[0; 8]));
+        cfg.messages[0].period_us = frame * 1e6 * 0.999;
+        cfg.validate().unwrap();
+        let mut bus = CanBus::new(cfg, 3, 0).unwrap();
+        let period = 0.01;
+        for tick in 0..400u64 {
+            bus.emit(tick, tick as f64 * period, &[0.0; 3]);
+            bus.advance_to((tick + 1) as f64 * period);
+            for n in &bus.nodes {
+                assert!(n.queue.len() <= TX_QUEUE_FRAMES, "{}: {}", n.name, n.queue.len());
+            }
+        }
+        let k = bus.counters();
+        assert!(k.tx_queue_full > 0, "the queues never filled: {k:?}");
+        assert!(k.frames_ok > 0);
     }
 
     #[test]

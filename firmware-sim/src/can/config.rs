@@ -462,7 +462,21 @@ impl BusConfig {
                     m.name
                 ));
             }
-            claim(m.can_id(self.extended_ids), format!("message {}", m.name))?;
+            // A message sent more often than its own frame takes on the wire could never be
+            // sent at that rate: its queue would grow without end (a 1 us period once took
+            // 5 GB for one episode).
+            let id = m.can_id(self.extended_ids);
+            let bytes = if self.fd { fd_length(m.bytes).unwrap_or(64) } else { m.bytes };
+            let timing = self.timing();
+            // 0x55 stuffs no data bit: the frame's shortest time with this ID and length.
+            let frame_us = timing.seconds(timing.frame_bits(id, &vec![0x55; bytes])) * 1e6;
+            if m.period_us < frame_us {
+                return bad(format!(
+                    "message {}: period_us = {} is shorter than its own frame ({frame_us:.1} us at {} bit/s): it could never be sent that often",
+                    m.name, m.period_us, self.bitrate
+                ));
+            }
+            claim(id, format!("message {}", m.name))?;
         }
         Ok(())
     }

@@ -70,9 +70,6 @@ pub struct Collected {
     pub finished: usize,
     /// Runs in the plan.
     pub planned: usize,
-    /// What is wrong with the result files (unreadable, another run's, inconsistent); each
-    /// such run is left out of the tables.
-    pub problems: Vec<String>,
     /// The Markdown text (also in `results.md`).
     pub markdown: String,
     /// Files written.
@@ -258,7 +255,7 @@ fn p_text(p: f64) -> String {
 
 /// Aggregates the sweep folder `sweep` into `out` (often the same folder).
 pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Result<Collected> {
-    let mut problems = Vec::new();
+    let mut problems: Vec<String> = Vec::new();
     let mut results: BTreeMap<String, RunResult> = BTreeMap::new();
     for spec in &grid.runs {
         match finished(grid, sweep, spec, opts) {
@@ -268,6 +265,16 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             Ok(None) => {}
             Err(e) => problems.push(e.to_string()),
         }
+    }
+    // A result file that is there but refused (unreadable, another run's, inconsistent with
+    // the plan) stops the collection before any table is written: tables without it would
+    // read as complete, so the outputs stay as they were until it is fixed or removed.
+    if !problems.is_empty() {
+        return Err(TrainError::BadRun(format!(
+            "{} result file(s) refused, so no table was written (results.csv, results.md, gaps.csv and the curves are as they were): {}",
+            problems.len(),
+            problems.join("; ")
+        )));
     }
     let values = |row: &Row| -> Vec<(u64, f64)> {
         row.runs
@@ -476,12 +483,6 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
         write_atomic(&gaps_path, csv.as_bytes())?;
         files.push(gaps_path);
     }
-    if !problems.is_empty() {
-        md.push_str("\n**Result files left out** (the tables do not use them):\n\n");
-        for p in &problems {
-            md.push_str(&format!("- {p}\n"));
-        }
-    }
     let md_path = out.join("results.md");
     write_atomic(&md_path, md.as_bytes())?;
     files.push(md_path);
@@ -544,7 +545,6 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
         gaps,
         finished: results.len(),
         planned: grid.runs.len(),
-        problems,
         markdown: md,
         files,
     })
@@ -802,6 +802,7 @@ part = "hidden"
         for id in ids {
             finish(d, &grid, id, 100.0);
         }
+        collect(&grid, d, d, &opts).unwrap();
         let edit = |id: &str, f: &dyn Fn(&mut RunResult)| {
             let dir = run_dir(d, id);
             let mut r = RunResult::read(&dir).unwrap().unwrap();
@@ -818,12 +819,23 @@ part = "hidden"
             r.evals[0].returns = vec![1.7e308; r.evals[0].returns.len()];
             r.evals[0].mean_return = 1.7e308;
         });
-        let c = collect(&grid, d, d, &opts).unwrap();
-        let all = c.problems.join("\n");
-        for want in ["model is", "window D is", "listed twice", "out of range"] {
+        // The tables of a collection before the damage: a refused collection leaves them.
+        let before: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_file())
+            .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+            .collect();
+        assert!(before.iter().any(|(p, _)| p.ends_with("results.csv")), "{before:?}");
+        let all = collect(&grid, d, d, &opts).unwrap_err().to_string();
+        for want in
+            ["4 result file(s) refused", "model is", "window D is", "listed twice", "out of range"]
+        {
             assert!(all.contains(want), "{want}: {all}");
         }
-        assert_eq!(c.problems.len(), 4, "{all}");
+        for (p, bytes) in &before {
+            assert_eq!(&std::fs::read(p).unwrap(), bytes, "{} was rewritten", p.display());
+        }
         assert_eq!(csv_field("mix:0.5,uniform:0:10"), "\"mix:0.5,uniform:0:10\"");
         assert_eq!(csv_field("a\"b"), "\"a\"\"b\"");
         assert_eq!(csv_field("uniform:0:10"), "uniform:0:10");

@@ -273,6 +273,8 @@ pub fn run_pool(
             std::fs::create_dir_all(&dir)
                 .map_err(|e| TrainError::Io(format!("{}: {e}", dir.display())))?;
             let log = dir.join("worker.log");
+            // An append is not a rename, which refuses inputs itself: checked here.
+            firmware_sim::inputs::check_output(&log)?;
             let out = std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)

@@ -31,7 +31,7 @@ fuzz_target!(|data: &[u8]| {
     let cfg = DecodeConfig::for_bus(bus, *counter, 17, 0.05, t0, Some(emission));
     let frames = frames_of(std::io::Cursor::new(data), Path::new("fuzz.log"));
     if let Ok(decoder) = Decoder::new(frames, cfg, "fuzz.log") {
-        // A log may span up to MAX_REPLAY_TICKS ticks; the first 100,000 keep a run fast.
+        // A log may span up to DEFAULT_MAX_REPLAY_TICKS ticks (100,000), all decoded.
         for tick in decoder.take(100_000) {
             if tick.is_err() {
                 break;
