@@ -61,33 +61,6 @@ pub struct RunConfig {
     pub explore: bool,
     /// End episodes after this many ticks (truncation), if shorter than the task's limit.
     pub time_limit: Option<usize>,
-    /// End an episode once the torso has been upside down ([`crate::plant::Plant::upside_down`])
-    /// for some ticks in a row ([`UpsideDownEnd`]): for collecting training data on tasks with
-    /// a posture measure (HalfCheetah), where a policy that turns over early would otherwise
-    /// fill the replay with running on its back. `None` (the default): never.
-    pub end_upside_down: Option<UpsideDownEnd>,
-    /// Subtracted from the recorded reward ([`Episode::rewards`], what host-train's replay
-    /// learns from) of every tick that ends with the torso upside down; the episode's return
-    /// ([`EpisodeSummary::ret`]) stays the task's. For collecting training data on tasks with
-    /// a posture measure: the cost of turning over then reaches the reward model on every tick
-    /// spent on the back. `None` (the default): the task's rewards.
-    pub upside_down_penalty: Option<f64>,
-    /// Added to the recorded reward of every tick that ends with the torso upright (the
-    /// complement of [`RunConfig::upside_down_penalty`]; the return stays the task's), as
-    /// gymnasium's Hopper pays `healthy_reward` on every tick alive: beside an episode that
-    /// ends upside down as a termination ([`UpsideDownEnd::terminate`]) it makes turning over
-    /// cost the rest of the episode's rewards, where with negative rewards alone ending
-    /// early would be worth more than going on. `None` (the default): the task's rewards.
-    pub upright_reward: Option<f64>,
-    /// Subtracted from the recorded reward of each tick on which the torso turns upside down
-    /// (upright at the tick before, or at the start), and added back on each tick on which it
-    /// turns upright again (the return stays the task's). This is a shaping by the potential
-    /// `-cost` upside down and 0 upright: an episode's recorded rewards sum to the task's
-    /// return less `cost` if it ends upside down, and no tick is priced for the posture it
-    /// keeps, so neither running upright nor running on the back gains or loses per tick;
-    /// only the turning over is priced, and the turning back paid. `None` (the default): the
-    /// task's rewards.
-    pub turn_over_cost: Option<f64>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`); `None`: unlimited.
     pub step_budget: Option<u32>,
     /// Compute the surprise health figure (one extra prior head per newly fused frame; on by
@@ -137,10 +110,6 @@ impl RunConfig {
             progress: false,
             explore: false,
             time_limit: None,
-            end_upside_down: None,
-            upside_down_penalty: None,
-            upright_reward: None,
-            turn_over_cost: None,
             step_budget: None,
             surprise: true,
             log_bus: false,
@@ -148,17 +117,6 @@ impl RunConfig {
             action_noise: None,
         })
     }
-}
-
-/// How [`RunConfig::end_upside_down`] ends an episode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct UpsideDownEnd {
-    /// Ticks upside down in a row that end the episode (at least 1).
-    pub ticks: usize,
-    /// End it as a termination (the recorded episode's `terminated`: no return after it, as
-    /// gymnasium's Hopper ends when unhealthy), else as a truncation (as at the time limit:
-    /// the task's returns unchanged).
-    pub terminate: bool,
 }
 
 /// One recorded episode, complete and time-ordered, with each observation's delay: what
@@ -312,8 +270,6 @@ struct EpisodeRun {
     t: u64,
     /// Ticks that ended with the torso upside down ([`crate::plant::Plant::upside_down`]).
     upside_down_ticks: u64,
-    /// Of those, how many in a row up to now (for [`RunConfig::end_upside_down`]).
-    upside_down_streak: u64,
 }
 
 impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
@@ -371,28 +327,11 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         let actuator = model.to_actuator(&applied);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;
-        let posture = self.plant.upside_down();
-        let upside_down = posture == Some(true);
-        let was_upside_down = ep.upside_down_streak > 0;
-        if upside_down {
+        if self.plant.upside_down() == Some(true) {
             ep.upside_down_ticks += 1;
-            ep.upside_down_streak += 1;
-        } else {
-            ep.upside_down_streak = 0;
         }
-        let per_tick = match posture {
-            Some(true) => -cfg.upside_down_penalty.unwrap_or(0.0),
-            Some(false) => cfg.upright_reward.unwrap_or(0.0),
-            None => 0.0,
-        };
-        let turn = match (was_upside_down, posture) {
-            (false, Some(true)) => -cfg.turn_over_cost.unwrap_or(0.0),
-            (true, Some(false)) => cfg.turn_over_cost.unwrap_or(0.0),
-            _ => 0.0,
-        };
-        let shaping = per_tick + turn;
         ep.rec.actions.push(action.as_slice().to_vec());
-        ep.rec.rewards.push(step.reward + shaping);
+        ep.rec.rewards.push(step.reward);
         self.ctl.advance(action.as_slice());
         let kappa_lag = self.ctl.kappa_lag(t);
         self.frames.delivered += accepted as u64;
@@ -538,17 +477,14 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
             ret: 0.0,
             t: 0,
             upside_down_ticks: 0,
-            upside_down_streak: 0,
         };
         let terminated = loop {
             let step = lp.tick(&mut ep)?;
             ep.obs = step.obs;
             bar.inc(1);
             let limit = cfg.time_limit.is_some_and(|l| ep.t as usize >= l);
-            let turned_over =
-                cfg.end_upside_down.filter(|e| ep.upside_down_streak as usize >= e.ticks);
-            if step.terminated || step.truncated || limit || turned_over.is_some() {
-                break step.terminated || turned_over.is_some_and(|e| e.terminate);
+            if step.terminated || step.truncated || limit {
+                break step.terminated;
             }
         };
         let ret = ep.ret;

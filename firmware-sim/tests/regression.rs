@@ -131,7 +131,7 @@ fn a_trained_policy_that_runs_on_its_back_is_measured_upside_down() {
     }
 }
 
-/// The episode the posture options are tested on: one of 150 ticks of HalfCheetah under
+/// The episode the posture measure is tested on: one of 150 ticks of HalfCheetah under
 /// U{0,10}, seed 100 (the published seed-2 policy is on its back within 20-50 ticks of it).
 fn posture_episode() -> RunConfig {
     RunConfig {
@@ -142,125 +142,20 @@ fn posture_episode() -> RunConfig {
     }
 }
 
-/// `end_upside_down` ends an episode once the torso has been upside down that many ticks in a
-/// row, as a truncation or (`terminate`) a termination, and never ends an upright one: the
-/// published seed-2 policy (on its back) is cut short, seed 1's (upright) runs to the time
-/// limit, and the recorded episode is the uncut one's tick for tick up to the cut.
+/// The posture measure counts exactly the ticks whose next observation has the torso past a
+/// quarter turn (HalfCheetah's observation 1, qpos 2): the published seed-2 policy is on its
+/// back within 20-50 ticks, seed 1's runs upright.
 #[test]
-fn end_upside_down_ends_only_episodes_that_stay_turned_over() {
-    use firmware_sim::closed_loop::{UpsideDownEnd, run_recorded};
-    for (seed, on_its_back) in [(1, false), (2, true)] {
-        let blob = published_large_seed(seed);
-        let base = posture_episode();
-        let (whole, _, whole_rec) = run_recorded(&blob, &base).unwrap();
-        for terminate in [false, true] {
-            let end = UpsideDownEnd { ticks: 20, terminate };
-            let cut = RunConfig { end_upside_down: Some(end), ..base.clone() };
-            let (summary, _, recorded) = run_recorded(&blob, &cut).unwrap();
-            let (ep, rec) = (&summary.episodes[0], &recorded[0]);
-            assert_eq!(rec.actions.len() as u64, ep.steps, "seed {seed}");
-            if on_its_back {
-                assert!(ep.steps < 150, "seed {seed}: ran {} ticks on its back uncut", ep.steps);
-                assert_eq!((ep.terminated, rec.terminated), (terminate, terminate), "{end:?}");
-                // The last 20 ticks were upside down, so at least 20 of them were.
-                let upside = ep.upside_down.unwrap() * ep.steps as f64;
-                assert!(upside >= 19.5, "seed {seed}: {upside} ticks upside down before the cut");
-                let n = ep.steps as usize;
-                assert_eq!(rec.rewards[..], whole_rec[0].rewards[..n], "seed {seed}");
-                assert_eq!(rec.obs[..], whole_rec[0].obs[..=n], "seed {seed}");
-            } else {
-                assert_eq!(ep.steps, 150, "seed {seed}: an upright episode was cut");
-                assert!(!ep.terminated && !rec.terminated, "seed {seed}");
-                assert_eq!(ep.ret, whole.episodes[0].ret, "seed {seed}");
-            }
-        }
-    }
-}
-
-/// Runs `cfg` (the plain episode `plain` with some reward shaping) on `blob` and checks that
-/// only its recorded rewards differ: the same actions, observations and return. Returns its
-/// run summary and recording.
-fn shaped_run(
-    blob: &[u8],
-    cfg: &RunConfig,
-    plain: &firmware_sim::closed_loop::Outcome,
-    seed: u64,
-) -> (firmware_sim::summary::RunSummary, firmware_sim::closed_loop::Episode) {
-    let (summary, _, mut recorded) = firmware_sim::closed_loop::run_recorded(blob, cfg).unwrap();
-    let (rec, base) = (recorded.remove(0), &plain.2[0]);
-    assert_eq!(summary.episodes[0].ret, plain.0.episodes[0].ret, "seed {seed}: the return");
-    assert_eq!((&rec.actions, &rec.obs), (&base.actions, &base.obs), "seed {seed}");
-    (summary, rec)
-}
-
-/// `upside_down_penalty` lowers the recorded reward of exactly the ticks that end upside down,
-/// `upright_reward` raises that of the others, and neither changes anything else: the
-/// published seed-2 policy (on its back within 20-50 ticks) and seed 1's (upright) run the
-/// same episode with and without them, action for action, with the task's return, and each
-/// recorded reward differs by the penalty where the next observation's pitch (HalfCheetah's
-/// observation 1, qpos 2) is past a quarter turn, by the upright reward elsewhere.
-#[test]
-fn the_posture_rewards_shape_only_the_recorded_rewards_of_their_ticks() {
+fn the_posture_measure_counts_the_ticks_past_a_quarter_turn() {
     use firmware_sim::closed_loop::run_recorded;
-    const PENALTY: f64 = 5.0;
-    const UPRIGHT: f64 = 0.75;
     for (seed, on_its_back) in [(1, false), (2, true)] {
         let blob = published_large_seed(seed);
-        let base = posture_episode();
-        let whole = run_recorded(&blob, &base).unwrap();
-        let penalised = RunConfig { upside_down_penalty: Some(PENALTY), ..base.clone() };
-        let (summary, rec) = shaped_run(&blob, &penalised, &whole, seed);
-        let plain = &whole.2[0];
-        let shaped = RunConfig { upright_reward: Some(UPRIGHT), ..penalised.clone() };
-        let (_, both) = shaped_run(&blob, &shaped, &whole, seed);
-        let mut penalised_ticks = 0;
-        for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
-            let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
-            let expected = if upside_down { want - PENALTY } else { *want };
-            assert_eq!(*got, expected, "seed {seed} tick {t}");
-            let expected = if upside_down { want - PENALTY } else { want + UPRIGHT };
-            assert_eq!(both.rewards[t], expected, "seed {seed} tick {t}: with the upright reward");
-            penalised_ticks += upside_down as usize;
-        }
+        let (summary, _, recorded) = run_recorded(&blob, &posture_episode()).unwrap();
+        let rec = &recorded[0];
+        let upside_down =
+            (1..rec.obs.len()).filter(|&t| (rec.obs[t][1] as f64).cos() < 0.0).count();
         let share = summary.episodes[0].upside_down.unwrap();
-        assert_eq!(penalised_ticks, (share * 150.0).round() as usize, "seed {seed}");
-        assert_eq!(penalised_ticks > 50, on_its_back, "seed {seed}: {penalised_ticks} ticks");
-    }
-}
-
-/// `turn_over_cost` prices the turning over, not the posture kept: each recorded reward
-/// differs from the task's by `-cost` on a tick whose observation turns upside down after an
-/// upright one (or the start), by `+cost` on one that turns upright again, by nothing
-/// elsewhere, so an episode's shaping sums to `-cost` if it ends upside down and to 0 if it
-/// ends upright; the actions, observations and return are the task's. The published seed-2
-/// policy turns over within 20-50 ticks; seed 1's runs upright and is not priced at all.
-#[test]
-fn the_turn_over_cost_prices_only_the_ticks_that_change_the_posture() {
-    use firmware_sim::closed_loop::run_recorded;
-    const COST: f64 = 20.0;
-    for (seed, on_its_back) in [(1, false), (2, true)] {
-        let blob = published_large_seed(seed);
-        let base = posture_episode();
-        let whole = run_recorded(&blob, &base).unwrap();
-        let cfg = RunConfig { turn_over_cost: Some(COST), ..base.clone() };
-        let (_, rec) = shaped_run(&blob, &cfg, &whole, seed);
-        let plain = &whole.2[0];
-        let (mut was, mut turns, mut sum) = (false, 0, 0.0);
-        for (t, (got, want)) in rec.rewards.iter().zip(&plain.rewards).enumerate() {
-            let upside_down = (rec.obs[t + 1][1] as f64).cos() < 0.0;
-            let expected = match (was, upside_down) {
-                (false, true) => want - COST,
-                (true, false) => want + COST,
-                _ => *want,
-            };
-            assert_eq!(*got, expected, "seed {seed} tick {t}");
-            turns += (was != upside_down) as usize;
-            sum += got - want;
-            was = upside_down;
-        }
-        let ends_upside_down = was;
-        assert!((sum + if ends_upside_down { COST } else { 0.0 }).abs() < 1e-9, "{sum}");
-        assert_eq!(turns > 0, on_its_back, "seed {seed}: {turns} turns");
-        assert_eq!(ends_upside_down, on_its_back, "seed {seed}");
+        assert_eq!(upside_down, (share * 150.0).round() as usize, "seed {seed}");
+        assert_eq!(upside_down > 50, on_its_back, "seed {seed}: {upside_down} ticks");
     }
 }

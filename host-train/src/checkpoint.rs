@@ -104,8 +104,6 @@ impl Trainer {
             "episodes": self.episodes,
             "next_eval": self.next_eval,
             "train_seconds": self.train_seconds,
-            "attempt": self.attempt,
-            "restarts": self.restarts,
             "metrics": self.metrics,
         });
         std::fs::write(
@@ -161,6 +159,11 @@ impl Trainer {
         let state: serde_json::Value =
             serde_json::from_str(&firmware_sim::inputs::read_state_to_string(&state_file)?)
                 .map_err(field("not JSON"))?;
+        // A run of a retired setting is not continued without it.
+        for settings in [&state["config"], &state] {
+            crate::retired::check_json(settings, &format!("{}", state_file.display()))
+                .map_err(TrainError::BadRun)?;
+        }
         let mut cfg: TrainConfig =
             serde_json::from_value(state["config"].clone()).map_err(field("its config"))?;
         if let Some(s) = steps {
@@ -237,12 +240,6 @@ impl Trainer {
         t.episodes = state["episodes"].as_u64().unwrap_or(0) as usize;
         t.next_eval = state["next_eval"].as_u64().unwrap_or(0);
         t.train_seconds = state["train_seconds"].as_f64();
-        // Checkpoints written before the posture gate existed: attempt 0, no restarts.
-        t.attempt = state["attempt"].as_u64().unwrap_or(0) as u32;
-        t.restarts = match state.get("restarts") {
-            Some(r) => serde_json::from_value(r.clone()).map_err(field("its restarts"))?,
-            None => Vec::new(),
-        };
         t.metrics =
             serde_json::from_value(state["metrics"].clone()).map_err(field("its metrics"))?;
         let replay_file = ck.join("replay.json");

@@ -1,51 +1,13 @@
 //! Drives a [`Trainer`] to its last step: episodes with their updates, the progress bar,
-//! periodic checkpoints with the curve and blob so far, the blob of every periodic
-//! evaluation, and the posture gate's restarts. Above [`crate::train`] and
+//! periodic checkpoints with the curve and blob so far, and the blob of every periodic
+//! evaluation. Above [`crate::train`] and
 //! [`crate::checkpoint`], which it uses.
 
 use crate::error::{Result, TrainError};
-use crate::posture::{Restart, attempt_seed};
 use crate::train::Trainer;
 use firmware_sim::atomic::write_atomic;
 use std::path::Path;
 use std::time::Instant;
-
-/// Ends this attempt (the gate's figure `upside_down`) and starts the next from scratch
-/// in `dir`: this attempt's outputs and evaluated blobs go to [`Trainer::attempt_dir`],
-/// the next attempt's first checkpoint replaces this attempt's. The training seconds go
-/// on counting. A kill before the new checkpoint resumes this attempt from its last one,
-/// which reaches the gate again with the same numbers.
-pub fn restart(t: &mut Trainer, dir: &Path, commit: &str, upside_down: f64) -> Result<()> {
-    let ended = Trainer::attempt_dir(dir, t.attempt);
-    std::fs::create_dir_all(&ended).map_err(|e| TrainError::io_at(&ended, e))?;
-    t.write_outputs(&ended, commit)?;
-    // Blob by blob, so that after a kill and a second pass to the gate the first pass's
-    // blobs stay beside the second's (the same names, the same bytes).
-    let (evaluated, to) = (dir.join("evaluated"), ended.join("evaluated"));
-    if evaluated.is_dir() {
-        std::fs::create_dir_all(&to).map_err(|e| TrainError::io_at(&to, e))?;
-        for entry in std::fs::read_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))? {
-            let from = entry.map_err(|e| TrainError::io_at(&evaluated, e))?.path();
-            let name = from.file_name().unwrap_or_default();
-            std::fs::rename(&from, to.join(name)).map_err(|e| TrainError::io_at(&from, e))?;
-        }
-        std::fs::remove_dir(&evaluated).map_err(|e| TrainError::io_at(&evaluated, e))?;
-    }
-    let mut next = Trainer::new_attempt(t.cfg.clone(), t.attempt + 1)?;
-    next.train_seconds = t.train_seconds;
-    next.restarts = std::mem::take(&mut t.restarts);
-    next.restarts.push(Restart {
-        attempt: t.attempt,
-        seed: t.seed(),
-        env_steps: t.env_steps,
-        eval_return: t.metrics.iter().rev().find_map(|m| m.eval_return).unwrap_or(0.0),
-        upside_down,
-        train_seconds: t.train_seconds.unwrap_or(0.0),
-    });
-    *t = next;
-    t.save(dir)?;
-    crate::checkpoint::remove_all_but_latest(dir)
-}
 
 /// Progress figures for the bar.
 pub struct Rate {
@@ -119,7 +81,7 @@ pub fn train_to_end(
     on_episode: &mut dyn FnMut(&Trainer) -> Result<()>,
 ) -> Result<Finished> {
     bar.set_position(t.env_steps);
-    let mut rate = Rate::new(t);
+    let rate = Rate::new(t);
     let (started, before) = (Instant::now(), t.train_seconds);
     let mut last_eval = None;
     while t.env_steps < t.cfg.steps {
@@ -129,28 +91,10 @@ pub fn train_to_end(
             last_eval = m.eval_return;
             write_evaluated_blob(t, dir, commit)?;
         }
-        if let Some(upside_down) = t.cfg.posture.restart_due(&t.metrics, t.attempt) {
-            bar.println(format!(
-                "attempt {} (seed {}) at {} steps: its last two evaluations spent {upside_down:.2} of their ticks upside down; starting attempt {} (seed {})",
-                t.attempt,
-                t.seed(),
-                t.env_steps,
-                t.attempt + 1,
-                attempt_seed(t.cfg.seed, t.attempt + 1)
-            ));
-            restart(t, dir, commit, upside_down)?;
-            rate = Rate::new(t);
-            last_eval = None;
-            bar.set_position(0);
-            on_episode(t)?;
-            continue;
-        }
         let (sps, ups) = rate.rates(t);
         bar.set_position(t.env_steps);
-        let attempt =
-            if t.attempt > 0 { format!("attempt {} | ", t.attempt) } else { String::new() };
         bar.set_message(format!(
-            "{attempt}{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
+            "{sps:.0} steps/s {ups:.2} upd/s | eval {} | wm dec {:.2} kl {:.2} | actor {:.3} critic {:.2}",
             last_eval.map_or("-".into(), |v: f64| format!("{v:.1}")),
             m.wm.dec,
             m.wm.dyn_kl,

@@ -24,14 +24,14 @@
 //!   [`reference::belief`]):
 //!   the oracle the engine's tests compare with, and the baseline of [`bench`](mod@bench) (per-update
 //!   cost by part, for two model sizes).
-//! - [`metrics`]: one row of a run's training metrics and `metrics.csv`; [`posture`]: the
-//!   aids that change how HalfCheetah's training episodes treat the torso upside down, one
-//!   value from plan to `result.json`.
-//! - [`run_files`]: the files of a run folder, which no other command's output replaces.
+//! - [`metrics`]: one row of a run's training metrics and `metrics.csv`.
+//! - [`run_files`]: the files of a run folder, which no other command's output replaces;
+//!   [`retired`]: the settings that no longer exist (the posture aids), refused by name
+//!   where a plan, result or checkpoint still carries one.
 //! - [`train`]: the collect / update / evaluate step and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
 //!   crash-safe save and exact resume; [`driver`]: a run to its last step (progress,
-//!   checkpoints, evaluated blobs, the posture gate's restarts).
+//!   checkpoints, evaluated blobs).
 //! - [`gap`]: `belief-gap`, how stale beliefs are by age on a blob's own replayed episodes
 //!   (filter, open loop, imagination).
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
@@ -54,9 +54,9 @@ pub mod losses;
 pub mod metrics;
 pub mod model;
 pub mod optim;
-pub mod posture;
 pub mod reference;
 pub mod replay;
+pub mod retired;
 pub mod run_files;
 pub mod sweep;
 pub mod train;

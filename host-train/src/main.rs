@@ -518,66 +518,6 @@ struct Overrides {
     /// Hidden layers of the training-only heads (1 to 4).
     #[arg(long = "head-layers", conflicts_with = "resume")]
     head_layers: Option<usize>,
-    /// End a training episode once HalfCheetah's torso has been upside down this many ticks
-    /// in a row (truncated, as at the time limit: the reward and the evaluations are the
-    /// task's). A policy that turns over early otherwise fills the replay with running on its
-    /// back, a local optimum (docs/results.md). Default: never.
-    #[arg(long = "truncate-upside-down", value_name = "TICKS", conflicts_with = "resume")]
-    truncate_upside_down: Option<u32>,
-    /// End a training episode as a termination (no return after it, as gymnasium's Hopper
-    /// when unhealthy) once HalfCheetah's torso has been upside down this many ticks in a row:
-    /// training then maximises the return before turning over; evaluations are the task's.
-    #[arg(
-        long = "terminate-upside-down",
-        value_name = "TICKS",
-        conflicts_with_all = ["resume", "truncate_upside_down"]
-    )]
-    terminate_upside_down: Option<u32>,
-    /// Subtract this from the replay's reward of every training tick that ends with
-    /// HalfCheetah's torso upside down, so that the world model's reward head prices each tick
-    /// on the back; the evaluations and the reported returns are the task's. Combines with
-    /// --truncate-upside-down or --terminate-upside-down. Default: the task's rewards.
-    #[arg(long = "upside-down-penalty", value_name = "REWARD", conflicts_with = "resume")]
-    upside_down_penalty: Option<f64>,
-    /// Add this to the replay's reward of every training tick that ends with HalfCheetah's
-    /// torso upright, as gymnasium's Hopper pays `healthy_reward` beside its termination:
-    /// with --terminate-upside-down, turning over then costs the rest of the episode's
-    /// rewards (without it, while the rewards are negative, ending early is worth more than
-    /// going on). The evaluations and the reported returns are the task's. Default: the
-    /// task's rewards.
-    #[arg(long = "upright-reward", value_name = "REWARD", conflicts_with = "resume")]
-    upright_reward: Option<f64>,
-    /// Subtract this from the replay's reward of each training tick on which HalfCheetah's
-    /// torso turns upside down, and add it back on each on which it turns upright again: a
-    /// shaping by a potential of the posture, so running upright and running on the back are
-    /// each the task's per tick, and only turning over is priced. The evaluations and the
-    /// reported returns are the task's. Default: the task's rewards.
-    #[arg(long = "turn-over-cost", value_name = "REWARD", conflicts_with = "resume")]
-    turn_over_cost: Option<f64>,
-    /// Apply the posture options above only to the training episodes that start before this
-    /// environment step (a start-up aid against the back-running optimum of the first
-    /// policies); later episodes are the task's. Default: throughout.
-    #[arg(long = "upside-down-until", value_name = "STEP", conflicts_with = "resume")]
-    upside_down_until: Option<u64>,
-    /// The posture gate: at the first periodic evaluation at or after this environment step,
-    /// if the last two evaluations spent on average at least --restart-upside-down-share of
-    /// their ticks upside down (HalfCheetah on its back), start the run over from scratch
-    /// with the next seed of its sequence (attempt 0 is --seed itself, so a run that passes
-    /// is the run without the gate). The ended attempt's metrics and blobs stay in
-    /// OUT/attempt-K/. Default: no gate.
-    #[arg(long = "restart-upside-down-at", value_name = "STEP", conflicts_with = "resume")]
-    restart_upside_down_at: Option<u64>,
-    /// The gate's share of ticks upside down (default 0.25).
-    #[arg(long = "restart-upside-down-share", value_name = "SHARE", conflicts_with = "resume")]
-    restart_upside_down_share: Option<f64>,
-    /// The most restarts; the last attempt trains to the end (default 3).
-    #[arg(long = "restart-attempts", value_name = "N", conflicts_with = "resume")]
-    restart_attempts: Option<u32>,
-    /// Start at attempt K of the gate's sequence (its seed, from scratch): the run the gate
-    /// gives after K restarts, for a seed whose earlier attempts were trained already and
-    /// failed the gate. Default 0.
-    #[arg(long = "restart-first-attempt", value_name = "K", conflicts_with = "resume")]
-    restart_first_attempt: Option<u32>,
     /// Imagination (method da): filter-start (the default, the paper's: the imagined world
     /// starts at the delay filter's belief and the actor acts on it), belief (the world
     /// starts at the posterior and the actor acts on a belief that sees the imagined world's
@@ -666,18 +606,6 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.actor_backprop =
                 o.actor_grad.as_deref().map_or(cfg.actor_backprop, |g| g == "backprop");
             cfg.qat_from = qat.then_some(0);
-            cfg.posture = host_train::posture::PostureAid {
-                truncate_upside_down: o.truncate_upside_down,
-                terminate_upside_down: o.terminate_upside_down,
-                upside_down_penalty: o.upside_down_penalty,
-                upright_reward: o.upright_reward,
-                turn_over_cost: o.turn_over_cost,
-                upside_down_until: o.upside_down_until,
-                restart_upside_down_at: o.restart_upside_down_at,
-                restart_upside_down_share: o.restart_upside_down_share,
-                restart_attempts: o.restart_attempts,
-                restart_first_attempt: o.restart_first_attempt,
-            };
             cfg.imagination = o.imagination.unwrap_or(cfg.imagination);
             cfg.detach_belief = o.detach_belief;
             cfg.action_noise = o.action_noise;

@@ -1,6 +1,6 @@
 //! One row of a run's training metrics (losses, gradient norms, imagination diagnostics,
 //! posture shares) and `metrics.csv`, the one place its columns are named. Read by the
-//! trainer, the posture gate, `compare` and the sweep's collection.
+//! trainer, `compare` and the sweep's collection.
 
 use crate::losses::WorldLoss;
 use serde::{Deserialize, Serialize};

@@ -10,7 +10,6 @@ use crate::losses::WorldLoss;
 use crate::metrics::{Metrics, metrics_csv};
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
-use crate::posture::{PostureAid, Restart, attempt_seed};
 use crate::replay::BeliefKind;
 use crate::replay::Replay;
 use candle_core::Var;
@@ -348,11 +347,6 @@ pub struct TrainConfig {
     /// straight through, and the run's blobs (evaluation, collection, `model.blob`) are int8.
     #[serde(default)]
     pub qat_from: Option<u64>,
-    /// How the training episodes treat the torso upside down (HalfCheetah; collection
-    /// only: the evaluations and the training returns reported are the task's). The
-    /// default: the task as it is.
-    #[serde(flatten)]
-    pub posture: PostureAid,
     /// Where imagination starts and what the actor acts on in it (`da` only; runs saved
     /// before the setting existed: the filter-start imagination they trained with).
     #[serde(default)]
@@ -428,7 +422,6 @@ impl TrainConfig {
                 Err(TrainError::BadSetting(format!("{name} {v} must be finite and positive")))
             }
         };
-        self.posture.check(&self.task)?;
         firmware_sim::closed_loop::check_action_noise(self.action_noise)?;
         if self.imagination != ImagMode::FilterStart && self.method != Method::Da {
             return Err(TrainError::BadSetting(format!(
@@ -550,7 +543,6 @@ impl TrainConfig {
             preset: TRAINER_DEFAULT,
             learner: Learner::default(),
             qat_from: None,
-            posture: PostureAid::default(),
             imagination: ImagMode::FilterStart,
             detach_belief: false,
             action_noise: None,
@@ -599,11 +591,6 @@ pub struct Trainer {
     /// after a kill counts once. `None`: loaded from a checkpoint written before the figure
     /// was saved with it.
     pub train_seconds: Option<f64>,
-    /// Which attempt of the run this is (0 unless the posture gate restarted it,
-    /// [`PostureAid::restart_upside_down_at`]); it trains with [`Trainer::seed`].
-    pub attempt: u32,
-    /// The attempts the posture gate ended, oldest first.
-    pub restarts: Vec<Restart>,
 }
 
 /// The model dimensions and input of a run's config, with every check that depends on the
@@ -676,21 +663,15 @@ pub(crate) fn group(model: &HostModel, pick: impl Fn(&str) -> bool) -> Vec<Var> 
 }
 
 impl Trainer {
+    /// The seed the run trains with.
+    pub fn seed(&self) -> u64 {
+        self.cfg.seed
+    }
+
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer> {
-        let first = cfg.posture.first_attempt();
-        Trainer::new_attempt(cfg, first)
-    }
-
-    /// The seed this attempt trains with: the run's own for attempt 0 ([`attempt_seed`]).
-    pub fn seed(&self) -> u64 {
-        attempt_seed(self.cfg.seed, self.attempt)
-    }
-
-    /// Attempt `attempt` of a run from scratch: the fresh run of the attempt's seed.
-    pub(crate) fn new_attempt(cfg: TrainConfig, attempt: u32) -> Result<Trainer> {
         cfg.check()?;
-        let seed = attempt_seed(cfg.seed, attempt);
+        let seed = cfg.seed;
         let (dims, input) = run_dims(&cfg)?;
         let heads =
             HeadShape { critic_belief: cfg.imagination == ImagMode::Belief, ..cfg.learner.heads };
@@ -713,8 +694,6 @@ impl Trainer {
             rng: SimRng::new(seed, 0x7A1),
             next_eval: cfg.eval_every,
             train_seconds: Some(0.0),
-            attempt,
-            restarts: Vec::new(),
             cfg,
             model,
             wm_opt,
@@ -788,13 +767,6 @@ impl Trainer {
         seed: u64,
     ) -> Result<RunConfig> {
         let delay = if delayed { self.cfg.delay.clone() } else { "fixed:0".to_string() };
-        // Training episodes only (evaluations run the task as it is), and only those that
-        // start before the posture options' last step.
-        let posture = if explore {
-            self.cfg.posture.for_episode_at(self.env_steps)
-        } else {
-            PostureAid::default()
-        };
         let agent = match self.cfg.method {
             Method::Memoryless => Agent::Memoryless,
             Method::Wait => Agent::Wait,
@@ -807,10 +779,6 @@ impl Trainer {
             agent,
             explore,
             time_limit: self.cfg.time_limit,
-            end_upside_down: posture.end(),
-            upside_down_penalty: posture.upside_down_penalty,
-            upright_reward: posture.upright_reward,
-            turn_over_cost: posture.turn_over_cost,
             // Collection and evaluation read returns, not health: skip the extra prior head.
             surprise: false,
             // The task's noise, in collection and evaluation alike.
@@ -1011,12 +979,8 @@ impl Trainer {
             .collect();
         let train: Vec<(f64, f64)> =
             self.metrics.iter().map(|m| (m.env_steps as f64, m.train_return)).collect();
-        let attempt = match self.attempt {
-            0 => String::new(),
-            k => format!(" (attempt {k}: seed {})", self.seed()),
-        };
         let title = format!(
-            "{} | {} | method {} | seed {}{attempt}",
+            "{} | {} | method {} | seed {}",
             self.cfg.task,
             self.cfg.delay,
             self.cfg.method.name(),
@@ -1032,24 +996,11 @@ impl Trainer {
         write_atomic(&dir.join("model.blob"), &self.blob(commit)?).map_err(TrainError::io)?;
         Ok(())
     }
-
-    /// Environment steps trained over all attempts: this one's and those the posture gate
-    /// ended (what the training seconds were spent on).
-    pub fn trained_steps(&self) -> u64 {
-        crate::posture::steps_over_attempts(self.env_steps, &self.restarts)
-    }
-
-    /// Where the attempt `attempt` of the run in `dir` keeps what its restart ended
-    /// ([`crate::posture::attempt_folder`] in `dir`).
-    pub fn attempt_dir(dir: &Path, attempt: u32) -> std::path::PathBuf {
-        dir.join(crate::posture::attempt_folder(attempt))
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use firmware_sim::closed_loop::UpsideDownEnd;
 
     /// A metrics row's update figures are the mean over its episode's updates.
     #[test]
@@ -1079,159 +1030,10 @@ mod tests {
             (TrainConfig { train_every: 0, ..ok.clone() }, "--train-every 0"),
             (TrainConfig { wm_lr: f64::NAN, ..ok.clone() }, "learning rate"),
             (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
-            (
-                TrainConfig {
-                    posture: PostureAid { truncate_upside_down: Some(0), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--truncate-upside-down 0",
-            ),
-            (
-                TrainConfig {
-                    task: "hopper".into(),
-                    posture: PostureAid { truncate_upside_down: Some(5), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--truncate-upside-down 5: hopper has no posture measure",
-            ),
-            (
-                TrainConfig {
-                    task: "hopper".into(),
-                    posture: PostureAid { terminate_upside_down: Some(5), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--terminate-upside-down 5: hopper has no posture measure",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid {
-                        truncate_upside_down: Some(5),
-                        terminate_upside_down: Some(5),
-                        ..PostureAid::default()
-                    },
-                    ..ok.clone()
-                },
-                "pick one",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid {
-                        upside_down_penalty: Some(f64::NAN),
-                        ..PostureAid::default()
-                    },
-                    ..ok.clone()
-                },
-                "--upside-down-penalty NaN must be finite and positive",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid {
-                        upside_down_penalty: Some(-1.0),
-                        ..PostureAid::default()
-                    },
-                    ..ok.clone()
-                },
-                "--upside-down-penalty -1 must be finite and positive",
-            ),
-            (
-                TrainConfig {
-                    task: "hopper".into(),
-                    posture: PostureAid { upside_down_penalty: Some(5.0), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--upside-down-penalty 5: hopper has no posture measure",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid { upright_reward: Some(0.0), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--upright-reward 0 must be finite and positive",
-            ),
-            (
-                TrainConfig {
-                    task: "hopper".into(),
-                    posture: PostureAid { upright_reward: Some(1.0), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--upright-reward 1: hopper has no posture measure",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid {
-                        turn_over_cost: Some(f64::INFINITY),
-                        ..PostureAid::default()
-                    },
-                    ..ok.clone()
-                },
-                "--turn-over-cost inf must be finite and positive",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid { upside_down_until: Some(100), ..PostureAid::default() },
-                    ..ok.clone()
-                },
-                "--upside-down-until 100: limits a posture option",
-            ),
-            (
-                TrainConfig {
-                    posture: PostureAid {
-                        upside_down_until: Some(0),
-                        terminate_upside_down: Some(10),
-                        ..PostureAid::default()
-                    },
-                    ..ok.clone()
-                },
-                "--upside-down-until 0: no training episode would have the posture option",
-            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
             assert!(e.to_string().contains(want), "{want}: {e}");
-        }
-    }
-
-    /// Upside-down truncation and termination reach the training episodes' closed loop only:
-    /// evaluations run the task as it is.
-    #[test]
-    fn upside_down_truncation_applies_to_collection_not_evaluation() {
-        let base = TrainConfig::new("half-cheetah", "uniform:0:10", Method::Da, 300, 0, true);
-        let with = |posture| TrainConfig { posture, ..base.clone() };
-        let cut = PostureAid { truncate_upside_down: Some(50), ..PostureAid::default() };
-        let t = Trainer::new(with(cut)).unwrap();
-        let cut = UpsideDownEnd { ticks: 50, terminate: false };
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(cut));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let ends = PostureAid { terminate_upside_down: Some(20), ..PostureAid::default() };
-        let t = Trainer::new(with(ends)).unwrap();
-        let end = UpsideDownEnd { ticks: 20, terminate: true };
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().end_upside_down, Some(end));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().end_upside_down, None);
-        let priced = PostureAid {
-            upside_down_penalty: Some(5.0),
-            upright_reward: Some(1.0),
-            turn_over_cost: Some(20.0),
-            ..ends
-        };
-        let t = Trainer::new(with(priced)).unwrap();
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().upside_down_penalty, Some(5.0));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().upright_reward, Some(1.0));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().upright_reward, None);
-        assert_eq!(t.run_config(true, true, 1, 0).unwrap().turn_over_cost, Some(20.0));
-        assert_eq!(t.run_config(true, false, 10, 0).unwrap().turn_over_cost, None);
-        // With a last step, the episodes that start before it have the options, later ones
-        // none.
-        let mut t =
-            Trainer::new(with(PostureAid { upside_down_until: Some(200), ..priced })).unwrap();
-        for (at, on) in [(0, true), (199, true), (200, false), (250, false)] {
-            t.env_steps = at;
-            let rc = t.run_config(true, true, 1, 0).unwrap();
-            assert_eq!(rc.end_upside_down, on.then_some(end), "step {at}");
-            assert_eq!(rc.upside_down_penalty, on.then_some(5.0), "step {at}");
-            assert_eq!(rc.upright_reward, on.then_some(1.0), "step {at}");
-            assert_eq!(rc.turn_over_cost, on.then_some(20.0), "step {at}");
-            assert_eq!(t.run_config(true, false, 10, 0).unwrap().upside_down_penalty, None);
         }
     }
 

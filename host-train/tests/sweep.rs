@@ -499,59 +499,6 @@ fn a_quantisation_aware_cell_continues_a_copied_f32_run() {
     assert!(md.contains("| da+qat100 | uniform:0:10 |"), "{md}");
 }
 
-/// A cell whose posture option stops at a step (`upside_down_until`): a run of the cell with
-/// the option throughout, copied into its folder before that step, is continued as the cell's
-/// run, to the same blob and metrics as the cell trained from scratch; its result and row name
-/// the step (`da+flipend10+until100`). A run copied in past the step is refused.
-#[test]
-fn a_posture_cell_with_a_last_step_continues_a_copied_run() {
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
-    let plan = |steps: u64, until: &str| {
-        format!(
-            "name = \"u\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\n{until}"
-        )
-    };
-    std::fs::write(d.join("throughout.toml"), plan(100, "")).unwrap();
-    std::fs::write(d.join("until.toml"), plan(300, "upside_down_until = 100\n")).unwrap();
-    std::fs::write(d.join("early.toml"), plan(300, "upside_down_until = 50\n")).unwrap();
-    ok(ht(&["sweep", "throughout.toml", "--out", "a", "--quick"], d));
-    let (from_run, until_run) = (
-        "half-cheetah.da.uniform-0-10.flipend10.s0",
-        "half-cheetah.da.uniform-0-10.flipend10.until100.s0",
-    );
-    let from = d.join("a/runs").join(from_run);
-    let copy_to = |folder: &str, run: &str| {
-        let to = d.join(folder).join("runs").join(run);
-        copy_latest_checkpoint(&from, &to);
-        to
-    };
-    let to = copy_to("b", until_run);
-    let out = ok(ht(&["sweep", "until.toml", "--out", "b", "--quick", "--run", until_run], d));
-    assert!(out.contains(until_run), "{out}");
-    ok(ht(&["sweep", "until.toml", "--out", "c", "--quick", "--run", until_run], d));
-    let file = |s: &str, f: &str| std::fs::read(d.join(s).join("runs").join(until_run).join(f));
-    assert!(file("b", "metrics.csv").unwrap() == file("c", "metrics.csv").unwrap());
-    assert!(
-        file("b", "model.blob").unwrap() == file("c", "model.blob").unwrap(),
-        "the copied run continued differs from the cell trained from scratch"
-    );
-    let result = read(&to.join("result.json"));
-    assert!(result.contains("\"upside_down_until\": 100"), "{result}");
-    let o = ht(&["sweep", "until.toml", "--out", "b", "--quick", "--collect"], d);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let md = read(&d.join("b/results.md"));
-    assert!(md.contains("| da+flipend10+until100 | uniform:0:10 |"), "{md}");
-    // The copied run has collected episodes from step 50 on with the option: not the run of a
-    // cell that stops it at 50.
-    let early_run = "half-cheetah.da.uniform-0-10.flipend10.until50.s0";
-    copy_to("e", early_run);
-    let o = ht(&["sweep", "early.toml", "--out", "e", "--quick", "--run", early_run], d);
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("holds a different run"), "{err}");
-}
-
 /// A run's training seconds are those its checkpoint holds: work a kill lost after the last
 /// checkpoint (the folder's `train-seconds`, written every episode) is redone on resume and
 /// counted once. A checkpoint written before it kept the figure continues from the folder's.
@@ -612,10 +559,19 @@ fn every_committed_plan_loads_and_names_its_runs() {
     // The plans in plans/ are what results/ were made with: each must still parse and expand
     // (a renamed setting or a tightened bound would otherwise surface only when rerun).
     let plans = Path::new(env!("CARGO_MANIFEST_DIR")).join("../plans");
-    let mut n = 0;
+    let (mut n, mut retired) = (0, 0);
     for entry in std::fs::read_dir(&plans).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        // A plan of the retired posture settings says so in its header and is refused by
+        // name; every other plan loads.
+        let text = read(&path);
+        if text.contains("retired posture setting") {
+            let e = host_train::sweep::plan::Grid::load(&path).unwrap_err().to_string();
+            assert!(e.contains(host_train::retired::LAST_BINARY), "{}: {e}", path.display());
+            retired += 1;
             continue;
         }
         let grid = host_train::sweep::plan::Grid::load(&path)
@@ -631,6 +587,7 @@ fn every_committed_plan_loads_and_names_its_runs() {
         n += 1;
     }
     assert!(n >= 5, "{n} plans in {}", plans.display());
+    assert!(retired >= 1, "the retired plans are still in {}", plans.display());
 }
 
 /// Before it starts, the pool says what is left and, once runs of the sweep have finished, how
@@ -783,79 +740,41 @@ fn publish_checks_the_blob_and_keeps_full_results() {
     assert!(!d.join("pub2/runs").join(id).join("model.blob").exists());
 }
 
-/// The posture gate (`restart_upside_down_at`): a run that reaches the gate with the share met
-/// (0 here, so every attempt does) ends that attempt and starts over with the next seed of its
-/// sequence. Attempt 0 up to the gate is the plain run of the seed, number for number; the last
-/// attempt is the plain run of its own seed (`train --seed`), also when the sweep resumes it
-/// after the restart; the ended attempt's metrics are published beside the result, which
-/// names it.
+/// The retired posture settings: a plan that sets one, a result that records one and a
+/// checkpoint of a restarted attempt are refused, naming the setting and the binary that
+/// still has it, before any training; the plain run in the same folder is untouched.
 #[test]
-fn the_posture_gate_restarts_a_run_as_the_plain_run_of_the_next_seed() {
+fn retired_posture_settings_are_refused_wherever_they_stand() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let plan = |steps: u64| {
-        format!(
-            "name = \"g\"\nsteps = {steps}\nseeds = [0]\n[[part]]\nname = \"p\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\n[[part.cell]]\nmethod = \"da\"\nrestart_upside_down_at = 100\nrestart_upside_down_share = 0\nrestart_attempts = 1\n"
-        )
-    };
-    std::fs::write(d.join("short.toml"), plan(200)).unwrap();
-    std::fs::write(d.join("long.toml"), plan(300)).unwrap();
-    let id = "half-cheetah.da.uniform-0-10.restart100.share0.attempts1.s0";
-    ok(ht(&["sweep", "short.toml", "--out", "a", "--quick", "--run", id], d));
-    ok(ht(&["sweep", "long.toml", "--out", "a", "--quick", "--run", id, "--publish", "pub"], d));
-    // The next seed of seed 0's sequence, as `host_train::posture::attempt_seed(0, 1)`.
-    let next = host_train::posture::attempt_seed(0, 1).to_string();
-    let plain = |seed: &str, steps: &str, out: &str| {
-        ok(ht(&["train", "--quick", "--seed", seed, "--steps", steps, "--out", out, "--quiet"], d));
-        std::fs::read(d.join(out).join("metrics.csv")).unwrap()
-    };
-    let run = d.join("a/runs").join(id);
-    let file = |p: PathBuf| std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    assert!(
-        file(run.join("attempt-0/metrics.csv")) == plain("0", "100", "seed0"),
-        "attempt 0 up to the gate differs from the plain run of seed 0"
-    );
-    let next_plain = plain(&next, "300", "next");
-    assert!(
-        file(run.join("metrics.csv")) == next_plain,
-        "the attempt after the restart, resumed, differs from the plain run of its seed"
-    );
-    // A run started at attempt 1 (its attempt 0 trained already) is that attempt from
-    // scratch, and with no restart left it trains to the end.
-    let gate = ["--restart-upside-down-at", "100", "--restart-upside-down-share", "0"];
-    let from1 = ["--restart-attempts", "1", "--restart-first-attempt", "1", "--quiet"];
-    let args = ["train", "--quick", "--seed", "0", "--steps", "300", "--out", "from1"];
-    ok(ht(&[&args[..], &gate, &from1].concat(), d));
-    assert!(
-        file(d.join("from1/metrics.csv")) == next_plain,
-        "a run started at attempt 1 differs from the plain run of that attempt's seed"
-    );
-    assert!(!d.join("from1/attempt-0").exists() && !d.join("from1/attempt-1").exists());
-    let published = d.join("pub/runs").join(id);
-    assert!(
-        file(published.join("attempt-0/metrics.csv")) == file(run.join("attempt-0/metrics.csv"))
-    );
-    let result: serde_json::Value =
-        serde_json::from_str(&read(&published.join("result.json"))).unwrap();
-    let restarts = result["restarts"].as_array().expect("result.json lists the restarts");
-    assert_eq!(restarts.len(), 1, "{result}");
-    assert_eq!((restarts[0]["attempt"].as_u64(), restarts[0]["seed"].as_u64()), (Some(0), Some(0)));
-    assert_eq!(restarts[0]["env_steps"].as_u64(), Some(100));
-    assert_eq!(result["env_steps"].as_u64(), Some(300));
-    // The training seconds count both attempts, so the steps they were spent on are both's.
-    assert_eq!(read(&run.join("trained-steps")).trim(), "400");
-    // The ended attempt's blobs stay in its folder; the run's checkpoints are the last
-    // attempt's alone.
-    assert!(run.join("attempt-0/evaluated").is_dir());
-    let checkpoints: Vec<String> = std::fs::read_dir(&run)
-        .unwrap()
-        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
-        .filter(|n| n.starts_with("ckpt-"))
-        .collect();
-    assert!(checkpoints.len() <= 2, "{checkpoints:?}");
-    let md = {
-        ok(ht(&["sweep", "long.toml", "--out", "pub", "--quick", "--collect"], d));
-        read(&d.join("pub/results.md"))
-    };
-    assert!(md.contains("| da+restart100+share0+attempts1 | uniform:0:10 |"), "{md}");
+    let last = host_train::retired::LAST_BINARY;
+    std::fs::write(d.join("plan.toml"), PLAN).unwrap();
+    let posture =
+        PLAN.replace("method = \"undelayed\"", "method = \"undelayed\"\nupright_reward = 1");
+    std::fs::write(d.join("posture.toml"), posture).unwrap();
+    let o = ht(&["sweep", "posture.toml", "--quick", "--out", "p"], d);
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("`upright_reward`") && e.contains(last), "{e}");
+    assert!(!d.join("p").exists(), "a refused plan made its sweep folder");
+    // A quick plain run, then its checkpoint and result as a restarted posture run's.
+    let id = "half-cheetah.da.uniform-0-10.s0";
+    ok(ht(&["sweep", "plan.toml", "--quick", "--out", "s", "--run", id], d));
+    let run = d.join("s/runs").join(id);
+    let state_path = run.join(read(&run.join("latest")).trim()).join("state.json");
+    let mut state: serde_json::Value = serde_json::from_str(&read(&state_path)).unwrap();
+    state["attempt"] = serde_json::json!(1);
+    std::fs::write(&state_path, state.to_string()).unwrap();
+    let o = ht(&["train", "--resume", run.to_str().unwrap(), "--steps", "400"], d);
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("a restarted run") && e.contains(last), "{e}");
+    let result_path = run.join("result.json");
+    let mut result: serde_json::Value = serde_json::from_str(&read(&result_path)).unwrap();
+    result["terminate_upside_down"] = serde_json::json!(10);
+    std::fs::write(&result_path, result.to_string()).unwrap();
+    let o = ht(&["sweep", "plan.toml", "--quick", "--out", "s", "--collect"], d);
+    assert_eq!(o.status.code(), Some(2), "{o:?}");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("`terminate_upside_down`") && e.contains(last), "{e}");
 }

@@ -17,7 +17,6 @@ use super::plan::{Gap, Grid, Row, trains_undelayed};
 use super::run::{RunOptions, RunResult, run_dir, run_steps};
 use crate::error::{Result, TrainError};
 use crate::imagination::ImagMode;
-use crate::posture::PostureAid;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
 use firmware_sim::stats::{contrast, summarise, welch};
@@ -142,9 +141,6 @@ pub fn check_result(
     differ("seed", r.seed.to_string(), spec.seed.to_string());
     differ("learner", r.learner.name().into(), spec.learner.name().into());
     differ("qat_from", format!("{:?}", r.qat_from), format!("{:?}", spec.qat_from));
-    for (what, got, want) in r.posture.differences(&spec.posture) {
-        differ(what, got, want);
-    }
     differ("imagination", r.imagination.name().into(), spec.imagination.name().into());
     differ("detach_belief", r.detach_belief.to_string(), spec.detach_belief.to_string());
     differ("action_noise", format!("{:?}", r.action_noise), format!("{:?}", spec.action_noise));
@@ -500,13 +496,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(
-                    r.qat_from,
-                    &r.posture,
-                    r.imagination,
-                    r.detach_belief,
-                    r.action_noise
-                )
+                variant_suffix(r.qat_from, r.imagination, r.detach_belief, r.action_noise)
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -561,47 +551,30 @@ fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
     format!(
         "{method}@{train}{learner}{}",
-        variant_suffix(
-            row.qat_from,
-            &row.posture,
-            row.imagination,
-            row.detach_belief,
-            row.action_noise
-        )
+        variant_suffix(row.qat_from, row.imagination, row.detach_belief, row.action_noise)
     )
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
-/// (`da+qat95000`) and upside-down truncation, termination or penalty (`da+flipcut50`,
-/// `da+flipend50`, `da+flippen5`, `da+flipend10+until30000`):
-/// the method column of the tables.
+/// (`da+qat95000`), imagination and action noise: the method column of the tables.
 fn method_label(row: &Row) -> String {
     format!(
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(
-            row.qat_from,
-            &row.posture,
-            row.imagination,
-            row.detach_belief,
-            row.action_noise
-        )
+        variant_suffix(row.qat_from, row.imagination, row.detach_belief, row.action_noise)
     )
 }
 
-/// `+qatN` for a run quantisation-aware from step N, then its posture aid
-/// ([`PostureAid::suffix`]: `+flipcut50`, `+flipend10+upright1+until30000`), then its
-/// imagination (`+imagbelief`, `+imagpost`, `+detached`); nothing for a plain run.
+/// `+qatN` for a run quantisation-aware from step N, then its imagination (`+imagbelief`,
+/// `+imagpost`, `+detached`) and action noise (`+noise0.6`); nothing for a plain run.
 fn variant_suffix(
     qat_from: Option<u64>,
-    posture: &PostureAid,
     imagination: ImagMode,
     detach_belief: bool,
     action_noise: Option<f64>,
 ) -> String {
     qat_from.map_or(String::new(), |q| format!("+qat{q}"))
-        + &posture.suffix('+')
         + &imagination.suffix().replace('.', "+")
         + if detach_belief { "+detached" } else { "" }
         + &action_noise.map_or(String::new(), |a| format!("+noise{a}"))
@@ -659,14 +632,12 @@ part = "hidden"
             learner: spec.learner,
             model: spec.model,
             qat_from: spec.qat_from,
-            posture: spec.posture,
             imagination: spec.imagination,
             detach_belief: spec.detach_belief,
             action_noise: spec.action_noise,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,
-            restarts: Vec::new(),
             evals: vec![EvalResult {
                 agent: e.agent.name().into(),
                 delay: e.delay.clone(),

@@ -38,31 +38,6 @@
 //! method = "da"              # run id gains `.qat95000`, its blob is int8; an f32 run's
 //! qat_from = 95000           # folder copied in before that step is continued
 //!
-//! [[part.cell]]              # training episodes end once the torso has been upside down
-//! method = "da"              # 50 ticks in a row (`train --truncate-upside-down`); the run
-//! truncate_upside_down = 50  # id gains `.flipcut50`; `terminate_upside_down = 20` ends them
-//!                            # as terminations (`train --terminate-upside-down`, `.flipend20`);
-//!                            # `upside_down_penalty = 5` takes 5 off the replay's reward of
-//!                            # each tick upside down (`train --upside-down-penalty`, `.flippen5`);
-//!                            # `upright_reward = 1` adds 1 to that of each tick upright
-//!                            # (`train --upright-reward`, `.upright1`);
-//!                            # `turn_over_cost = 20` takes 20 off the tick that turns it
-//!                            # upside down and gives 20 to the one that turns it back
-//!                            # (`train --turn-over-cost`, `.turnover20`);
-//!                            # `upside_down_until = 30000` keeps them to the training episodes
-//!                            # that start before step 30000 (`train --upside-down-until`,
-//!                            # `.until30000`); a run's folder copied in from a cell without it,
-//!                            # stopped before that step, is continued
-//!
-//! [[part.cell]]              # the posture gate (`train --restart-upside-down-at`): a run
-//! method = "da"              # whose evaluations at step 30000 and the one before spend at
-//! restart_upside_down_at = 30000 # least a quarter of their ticks upside down starts over
-//!                            # with the next seed of its sequence, at most 3 times
-//!                            # (`restart_upside_down_share`, `restart_attempts`); the id
-//!                            # gains `.restart30000`; `restart_first_attempt = K`
-//!                            # (`.fromK`) starts at attempt K, the earlier ones trained
-//!                            # already
-//!
 //! [[part]]                   # a stochastic task: Gaussian noise of variance 0.6 on the
 //! name = "noise"             # normalised action before the plant, in training and in the
 //! task = "half-cheetah"      # final blobs' evaluations (`train --action-noise`); the run
@@ -90,7 +65,6 @@
 
 use crate::error::{Result, TrainError};
 use crate::imagination::ImagMode;
-use crate::posture::PostureAid;
 use crate::train::{LearnerPreset, Method, ModelSize, TRAINER_DEFAULT, TrainConfig};
 use firmware_sim::closed_loop::Agent;
 use firmware_sim::delay::DelaySpec;
@@ -225,35 +199,6 @@ pub struct CellSpec {
     /// Quantisation-aware training from this environment step on (`train --qat`;
     /// [`TrainConfig::qat_from`]); below the plan's `steps`.
     pub qat_from: Option<u64>,
-    /// Training episodes end once the torso has been upside down this many ticks in a row
-    /// (`train --truncate-upside-down`; [`PostureAid::truncate_upside_down`]).
-    pub truncate_upside_down: Option<u32>,
-    /// Training episodes end as terminations once the torso has been upside down this many
-    /// ticks in a row (`train --terminate-upside-down`; [`PostureAid::terminate_upside_down`]).
-    pub terminate_upside_down: Option<u32>,
-    /// Subtracted from the replay's reward of every training tick upside down
-    /// (`train --upside-down-penalty`; [`PostureAid::upside_down_penalty`]).
-    pub upside_down_penalty: Option<f64>,
-    /// Added to the replay's reward of every training tick upright
-    /// (`train --upright-reward`; [`PostureAid::upright_reward`]).
-    pub upright_reward: Option<f64>,
-    /// Subtracted from the replay's reward of each training tick that turns the torso upside
-    /// down, added on each that turns it upright (`train --turn-over-cost`;
-    /// [`PostureAid::turn_over_cost`]).
-    pub turn_over_cost: Option<f64>,
-    /// The posture options apply to the training episodes that start before this step
-    /// (`train --upside-down-until`; [`PostureAid::upside_down_until`]).
-    pub upside_down_until: Option<u64>,
-    /// The posture gate's step: a run on its back there starts over with the next seed
-    /// (`train --restart-upside-down-at`; [`PostureAid::restart_upside_down_at`]).
-    pub restart_upside_down_at: Option<u64>,
-    /// The gate's share of ticks upside down (`train --restart-upside-down-share`).
-    pub restart_upside_down_share: Option<f64>,
-    /// The most restarts (`train --restart-attempts`).
-    pub restart_attempts: Option<u32>,
-    /// The attempt the run starts at (`train --restart-first-attempt`;
-    /// [`PostureAid::restart_first_attempt`]).
-    pub restart_first_attempt: Option<u32>,
     /// Imagination (`train --imagination`; da only): the run id gains `.imagbelief` or
     /// `.imagpost`.
     pub imagination: Option<ImagMode>,
@@ -262,24 +207,6 @@ pub struct CellSpec {
     /// The task's action-noise variance (`train --action-noise`): the run id gains
     /// `.noiseALPHA`, and the final blob's evaluations run with the same noise.
     pub action_noise: Option<f64>,
-}
-
-impl CellSpec {
-    /// The cell's posture settings (the plan file writes them flat, as `train` takes them).
-    pub fn posture(&self) -> PostureAid {
-        PostureAid {
-            truncate_upside_down: self.truncate_upside_down,
-            terminate_upside_down: self.terminate_upside_down,
-            upside_down_penalty: self.upside_down_penalty,
-            upright_reward: self.upright_reward,
-            turn_over_cost: self.turn_over_cost,
-            upside_down_until: self.upside_down_until,
-            restart_upside_down_at: self.restart_upside_down_at,
-            restart_upside_down_share: self.restart_upside_down_share,
-            restart_attempts: self.restart_attempts,
-            restart_first_attempt: self.restart_first_attempt,
-        }
-    }
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -347,8 +274,6 @@ pub struct RunSpec {
     pub model: ModelSize,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
-    /// How its training episodes treat the torso upside down.
-    pub posture: PostureAid,
     /// Imagination.
     pub imagination: ImagMode,
     /// The belief branch passes no gradient.
@@ -369,7 +294,6 @@ impl RunSpec {
         cfg.max_delay = self.max_delay;
         cfg.model = self.model;
         cfg.qat_from = self.qat_from;
-        cfg.posture = self.posture;
         cfg.imagination = self.imagination;
         cfg.detach_belief = self.detach_belief;
         cfg.action_noise = self.action_noise;
@@ -392,8 +316,6 @@ pub struct Row {
     pub learner: LearnerPreset,
     /// Quantisation-aware from this environment step on.
     pub qat_from: Option<u64>,
-    /// How its training episodes treat the torso upside down.
-    pub posture: PostureAid,
     /// Imagination.
     pub imagination: ImagMode,
     /// The belief branch passes no gradient.
@@ -572,11 +494,10 @@ fn parse_cell(label: &str, default_train: Option<&String>) -> Option<CellLabel> 
 }
 
 /// Whether a row is the cell (any training delay or learner where the label has none; a
-/// label never names a quantisation-aware row or one whose training episodes end upside down,
-/// which is compared with the plain run's reference).
+/// label never names a quantisation-aware row, which is compared with the plain run's
+/// reference).
 fn is_cell(row: &Row, cell: &CellLabel, noise: Option<f64>) -> bool {
     row.qat_from.is_none()
-        && row.posture.is_none()
         && row.imagination == ImagMode::FilterStart
         && !row.detach_belief
         && row.action_noise == noise
@@ -612,6 +533,9 @@ impl Grid {
     /// Parses and expands plan text; every task, delay and method is checked here, before
     /// any work starts.
     pub fn parse(text: &str) -> Result<Grid> {
+        if let Ok(value) = text.parse::<toml::Table>() {
+            crate::retired::check_toml(&value).map_err(TrainError::BadPlan)?;
+        }
         let plan: Plan =
             toml::from_str(text).map_err(|e| TrainError::BadPlan(e.message().to_string()))?;
         Grid::expand(plan)
@@ -686,16 +610,6 @@ impl Grid {
                     seeds: None,
                     learner: None,
                     qat_from: None,
-                    truncate_upside_down: None,
-                    terminate_upside_down: None,
-                    upside_down_penalty: None,
-                    upright_reward: None,
-                    turn_over_cost: None,
-                    upside_down_until: None,
-                    restart_upside_down_at: None,
-                    restart_upside_down_share: None,
-                    restart_attempts: None,
-                    restart_first_attempt: None,
                     imagination: None,
                     detach_belief: None,
                     action_noise: None,
@@ -804,23 +718,6 @@ impl Grid {
                     Some(q) => format!("{base}.qat{q}"),
                     None => base,
                 };
-                // The posture options' own checks (one way to end an episode, a finite
-                // penalty, a last step that limits an option) are the trainer's, applied to
-                // every run below; the plan adds only what depends on its steps.
-                let posture = cell.posture();
-                if let Some(n) = posture.upside_down_until.filter(|&n| n > plan.steps) {
-                    return Err(ctx(format!(
-                        "upside_down_until = {n} is past the plan's steps ({}): the option would apply throughout; leave upside_down_until out",
-                        plan.steps
-                    )));
-                }
-                if let Some(n) = posture.restart_upside_down_at.filter(|&n| n >= plan.steps) {
-                    return Err(ctx(format!(
-                        "restart_upside_down_at = {n} is not before the plan's steps ({}): no run would reach the gate with steps left to train",
-                        plan.steps
-                    )));
-                }
-                let base = base + &posture.suffix('.');
                 let imagination = cell.imagination.unwrap_or_default();
                 let detach_belief = cell.detach_belief.unwrap_or(false);
                 if imagination != ImagMode::FilterStart && cell.method != Method::Da {
@@ -864,7 +761,6 @@ impl Grid {
                             learner,
                             model,
                             qat_from: cell.qat_from,
-                            posture,
                             imagination,
                             detach_belief,
                             action_noise,
@@ -885,7 +781,6 @@ impl Grid {
                             && r.train == train
                             && r.learner == learner
                             && r.qat_from == cell.qat_from
-                            && r.posture == posture
                             && r.imagination == imagination
                             && r.detach_belief == detach_belief
                             && r.action_noise == action_noise
@@ -905,7 +800,6 @@ impl Grid {
                         train: train.clone(),
                         learner,
                         qat_from: cell.qat_from,
-                        posture,
                         imagination,
                         detach_belief,
                         action_noise,
@@ -1296,134 +1190,20 @@ part = "hidden"
         assert!(Grid::parse(&bad).is_err());
     }
 
-    /// A cell whose training episodes end upside down is its own run and row
-    /// (`.flipcutT`), compared with the plain cell as its reference, and reaches the run's
-    /// training settings; the plain run keeps its id and never truncates.
+    /// A cell with a retired posture setting is refused, naming the setting and the binary
+    /// that still runs it, in whichever table of the plan it stands.
     #[test]
-    fn an_upside_down_truncation_cell_is_its_own_run_beside_the_plain_one() {
-        let text = "name = \"f\"\nsteps = 30000\nseeds = [2, 3]\n\n[[part]]\nname = \"large\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmodel = \"large\"\nmethods = [\"da\"]\n\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n";
-        let g = Grid::parse(text).unwrap();
-        let ids: Vec<&str> = g.runs.iter().map(|r| r.id.as_str()).collect();
-        assert_eq!(
-            ids,
-            [
-                "half-cheetah.da.uniform-0-10.large.s2",
-                "half-cheetah.da.uniform-0-10.large.s3",
-                "half-cheetah.da.uniform-0-10.large.flipcut50.s2",
-                "half-cheetah.da.uniform-0-10.large.flipcut50.s3",
-            ]
-        );
-        assert_eq!(g.runs[0].train_config(30_000, false).posture.truncate_upside_down, None);
-        assert_eq!(g.runs[2].train_config(30_000, false).posture.truncate_upside_down, Some(50));
-        assert_eq!(g.rows.len(), 2);
-        assert!(g.rows[0].is_reference && !g.rows[1].is_reference);
-        assert_eq!(g.rows[1].reference, Some(0));
-        assert_eq!(g.rows[1].posture.truncate_upside_down, Some(50));
-        // The same cell twice is refused, as any duplicate cell.
-        let twice = format!("{text}\n[[part.cell]]\nmethod = \"da\"\ntruncate_upside_down = 50\n");
-        assert!(Grid::parse(&twice).unwrap_err().to_string().contains("listed twice"));
-        // Termination is another cell (`.flipendT`); one cell cannot have both.
-        let end = format!("{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 20\n");
-        let g = Grid::parse(&end).unwrap();
-        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend20.s2");
-        let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!(
-            (cfg.posture.truncate_upside_down, cfg.posture.terminate_upside_down),
-            (None, Some(20))
-        );
-        assert_eq!(g.rows[2].reference, Some(0));
-        let both = text.replace(
-            "truncate_upside_down = 50",
-            "truncate_upside_down = 50\nterminate_upside_down = 20",
-        );
-        assert!(Grid::parse(&both).unwrap_err().to_string().contains("ends one way"));
-        // The penalty is another cell (`.flippenP`), alone or with a termination.
-        let pen = format!(
-            "{text}\n[[part.cell]]\nmethod = \"da\"\nupside_down_penalty = 2.5\n\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupside_down_penalty = 5\n"
-        );
-        let g = Grid::parse(&pen).unwrap();
-        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flippen2.5.s2");
-        assert_eq!(g.runs[6].id, "half-cheetah.da.uniform-0-10.large.flipend10.flippen5.s2");
-        let cfg = g.runs[6].train_config(30_000, false);
-        assert_eq!(
-            (cfg.posture.terminate_upside_down, cfg.posture.upside_down_penalty),
-            (Some(10), Some(5.0))
-        );
-        assert_eq!(g.runs[0].train_config(30_000, false).posture.upside_down_penalty, None);
-        assert_eq!(
-            (g.rows[2].posture.upside_down_penalty, g.rows[2].reference),
-            (Some(2.5), Some(0))
-        );
-        for bad in ["0", "-1", "nan", "inf"] {
-            let text =
-                pen.replace("upside_down_penalty = 2.5", &format!("upside_down_penalty = {bad}"));
-            let e = Grid::parse(&text).unwrap_err().to_string();
-            assert!(e.contains("must be finite and positive"), "{bad}: {e}");
+    fn a_plan_with_a_retired_posture_setting_is_refused() {
+        let text = "name = \"f\"\nsteps = 30000\nseeds = [2, 3]\n\n[[part]]\nname = \"large\"\ntask = \"half-cheetah\"\ntrain = \"uniform:0:10\"\neval = [\"uniform:0:10\"]\nmodel = \"large\"\nmethods = [\"da\"]\n";
+        assert!(Grid::parse(text).is_ok());
+        for key in crate::retired::POSTURE_KEYS {
+            let with = format!("{text}\n[[part.cell]]\nmethod = \"da\"\n{key} = 1\n");
+            let e = Grid::parse(&with).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("`{key}`")) && e.contains(crate::retired::LAST_BINARY),
+                "{key}: {e}"
+            );
         }
-        // A last step for the posture options is another cell (`.untilN`), and needs one.
-        let until = format!(
-            "{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupside_down_until = 20000\n"
-        );
-        let g = Grid::parse(&until).unwrap();
-        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.flipend10.until20000.s2");
-        let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!(
-            (cfg.posture.terminate_upside_down, cfg.posture.upside_down_until),
-            (Some(10), Some(20_000))
-        );
-        assert_eq!(g.runs[2].train_config(30_000, false).posture.upside_down_until, None);
-        assert_eq!(
-            (g.rows[2].posture.upside_down_until, g.rows[2].reference),
-            (Some(20_000), Some(0))
-        );
-        for (cell, want) in [
-            ("upside_down_until = 100", "limits a posture option"),
-            ("terminate_upside_down = 10\nupside_down_until = 0", "no training episode would"),
-            (
-                "terminate_upside_down = 10\nupside_down_until = 30001",
-                "past the plan's steps (30000)",
-            ),
-            // The trainer's own checks reach the plan's cells: ticks past an episode, and a
-            // task without a posture measure.
-            ("terminate_upside_down = 0", "it takes 1 to 1000"),
-            ("truncate_upside_down = 1001", "it takes 1 to 1000"),
-        ] {
-            let text = format!("{text}\n[[part.cell]]\nmethod = \"da\"\n{cell}\n");
-            let e = Grid::parse(&text).unwrap_err().to_string();
-            assert!(e.contains(want), "{cell}: {e}");
-        }
-        // The upright reward is another cell (`.uprightR`), with a termination and a last step.
-        let upright = format!(
-            "{text}\n[[part.cell]]\nmethod = \"da\"\nterminate_upside_down = 10\nupright_reward = 1\nupside_down_until = 20000\n"
-        );
-        let g = Grid::parse(&upright).unwrap();
-        assert_eq!(
-            g.runs[4].id,
-            "half-cheetah.da.uniform-0-10.large.flipend10.upright1.until20000.s2"
-        );
-        let cfg = g.runs[4].train_config(30_000, false);
-        assert_eq!(
-            (cfg.posture.terminate_upside_down, cfg.posture.upright_reward),
-            (Some(10), Some(1.0))
-        );
-        assert_eq!(g.runs[2].train_config(30_000, false).posture.upright_reward, None);
-        assert_eq!((g.rows[2].posture.upright_reward, g.rows[2].reference), (Some(1.0), Some(0)));
-        let bad = upright.replace("upright_reward = 1", "upright_reward = -1");
-        let e = Grid::parse(&bad).unwrap_err().to_string();
-        assert!(e.contains("--upright-reward -1 must be finite and positive"), "{e}");
-        // The turn-over cost is a cell of its own (`.turnoverC`), positive and finite.
-        let turn = format!("{text}\n[[part.cell]]\nmethod = \"da\"\nturn_over_cost = 20\n");
-        let g = Grid::parse(&turn).unwrap();
-        assert_eq!(g.runs[4].id, "half-cheetah.da.uniform-0-10.large.turnover20.s2");
-        assert_eq!(g.runs[4].train_config(30_000, false).posture.turn_over_cost, Some(20.0));
-        assert_eq!(g.runs[2].train_config(30_000, false).posture.turn_over_cost, None);
-        assert_eq!((g.rows[2].posture.turn_over_cost, g.rows[2].reference), (Some(20.0), Some(0)));
-        let bad = turn.replace("turn_over_cost = 20", "turn_over_cost = 0");
-        let e = Grid::parse(&bad).unwrap_err().to_string();
-        assert!(e.contains("--turn-over-cost 0 must be finite and positive"), "{e}");
-        let hopper = text.replace("half-cheetah", "hopper").replace("model = \"large\"\n", "");
-        let e = Grid::parse(&hopper).unwrap_err().to_string();
-        assert!(e.contains("hopper has no posture measure"), "{e}");
     }
 
     /// A quantisation-aware cell is its own run and row (`.qatN`), compared with the f32

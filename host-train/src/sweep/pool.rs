@@ -10,7 +10,6 @@
 use super::plan::Grid;
 use super::run::{
     RunOptions, RunResult, Status, progress, recorded_train_seconds, run_dir, run_steps, status,
-    trained_steps,
 };
 use crate::error::{Result, TrainError};
 use std::path::{Path, PathBuf};
@@ -161,9 +160,9 @@ fn start_estimate(
         if let Ok(Some(res)) = RunResult::read(&dir) {
             if res.quick == opts.quick && res.train_seconds > 0.0 {
                 done_secs += res.train_seconds;
-                done_steps += res.trained_steps();
+                done_steps += res.env_steps;
             }
-        } else if let (Some(at), Some(secs)) = (trained_steps(&dir), recorded_train_seconds(&dir))
+        } else if let (Some(at), Some(secs)) = (progress(&dir), recorded_train_seconds(&dir))
             && at > 0
             && secs > 0.0
         {

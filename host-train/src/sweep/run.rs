@@ -10,7 +10,6 @@ use super::plan::{EvalSpec, Grid, RunSpec};
 use crate::driver::train_to_end;
 use crate::error::{Result, TrainError};
 use crate::imagination::ImagMode;
-use crate::posture::PostureAid;
 use crate::train::Trainer;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::closed_loop::{RunConfig, run};
@@ -80,10 +79,6 @@ pub struct RunResult {
     /// Quantisation-aware from this environment step on (`None`: f32 throughout).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qat_from: Option<u64>,
-    /// How its training episodes treated the torso upside down (flat: its keys, each
-    /// written only when set).
-    #[serde(flatten)]
-    pub posture: PostureAid,
     /// Its imagination (runs before the setting existed: the filter-start default).
     #[serde(default, skip_serializing_if = "is_default_imagination")]
     pub imagination: ImagMode,
@@ -100,11 +95,6 @@ pub struct RunResult {
     /// Wall-clock seconds of the training stretches that ended in this result (the work a
     /// kill lost after a checkpoint, redone on resume, counts once).
     pub train_seconds: f64,
-    /// The attempts the posture gate ended before the one this result is of
-    /// ([`PostureAid::restart_upside_down_at`]; their metrics in `attempt-K/metrics.csv`);
-    /// absent when it ended none.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub restarts: Vec<crate::posture::Restart>,
     /// Evaluations done so far.
     pub evals: Vec<EvalResult>,
 }
@@ -125,7 +115,12 @@ impl RunResult {
         }
         let text = firmware_sim::inputs::read_state_to_string(&path)
             .map_err(|e| TrainError::BadRun(e.to_string()))?;
-        serde_json::from_str(&text)
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| TrainError::BadRun(format!("{}: {e}", path.display())))?;
+        // A result of a retired setting is not read as a plain run's.
+        crate::retired::check_json(&value, &path.display().to_string())
+            .map_err(TrainError::BadRun)?;
+        serde_json::from_value(value)
             .map(Some)
             .map_err(|e| TrainError::BadRun(format!("{}: {e}", path.display())))
     }
@@ -221,23 +216,6 @@ pub fn progress(dir: &Path) -> Option<u64> {
     }
 }
 
-/// The environment steps a run folder's training seconds were spent on: its `progress`, or
-/// after a restart by the posture gate the steps of every attempt (`trained-steps`).
-pub fn trained_steps(dir: &Path) -> Option<u64> {
-    match std::fs::read_to_string(dir.join("trained-steps")) {
-        Ok(text) => text.trim().parse().ok(),
-        Err(_) => progress(dir),
-    }
-}
-
-impl RunResult {
-    /// Environment steps trained over all attempts (the result's and those the posture gate
-    /// ended).
-    pub fn trained_steps(&self) -> u64 {
-        crate::posture::steps_over_attempts(self.env_steps, &self.restarts)
-    }
-}
-
 /// An exclusive lock on a run folder, released when dropped or when the process dies.
 struct RunLock {
     _file: std::fs::File,
@@ -330,16 +308,6 @@ pub fn run_one(
                 std::fs::read(dir.join(f)).map_err(|e| TrainError::Io(format!("{f}: {e}")))?;
             write_atomic(&to.join(f), &bytes)?;
         }
-        // The metrics of the attempts the posture gate ended, so that its decisions can be
-        // checked from the published files.
-        for r in &result.restarts {
-            let f = crate::posture::attempt_folder(r.attempt).join("metrics.csv");
-            let bytes = std::fs::read(dir.join(&f))
-                .map_err(|e| TrainError::Io(format!("{}: {e}", f.display())))?;
-            std::fs::create_dir_all(to.join(&f).parent().unwrap_or(&to))
-                .map_err(|e| TrainError::Io(format!("{}: {e}", to.display())))?;
-            write_atomic(&to.join(&f), &bytes)?;
-        }
     }
     Ok(Outcome::Finished(Box::new(result)))
 }
@@ -358,14 +326,6 @@ fn train(
         if t.cfg.qat_from.is_none() && spec.qat_from.is_some_and(|q| t.env_steps <= q) {
             t.cfg.qat_from = spec.qat_from;
         }
-        // Likewise a run with the posture options throughout, copied in while every training
-        // episode it collected started before the cell's last step for them, is that cell's
-        // run so far (plans/large-seeds-early-flipend10.toml continues the 30k screens).
-        if t.cfg.posture.upside_down_until.is_none()
-            && spec.posture.upside_down_until.is_some_and(|n| t.last_episode_start() < n)
-        {
-            t.cfg.posture.upside_down_until = spec.posture.upside_down_until;
-        }
         let c = &t.cfg;
         if c.task != spec.task
             || c.method != spec.method
@@ -375,14 +335,13 @@ fn train(
             || c.preset != spec.learner
             || c.model != spec.model
             || c.qat_from != spec.qat_from
-            || c.posture != spec.posture
             || c.imagination != spec.imagination
             || c.detach_belief != spec.detach_belief
             || c.action_noise != spec.action_noise
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}{}, imagination {}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}, imagination {}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -392,7 +351,6 @@ fn train(
                 c.preset.name(),
                 c.model.name(),
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
-                c.posture.describe(),
                 c.imagination.name(),
                 if c.detach_belief { " detached" } else { "" },
                 if c.time_limit.is_some() { ", quick" } else { "" }
@@ -419,11 +377,6 @@ fn train(
         let secs = t.train_seconds.unwrap_or(0.0);
         write_atomic(&dir.join("train-seconds"), format!("{secs:.1}\n").as_bytes())
             .map_err(TrainError::io)?;
-        // After a restart the seconds count more steps than `progress` (the attempt's).
-        if !t.restarts.is_empty() {
-            write_atomic(&dir.join("trained-steps"), format!("{}\n", t.trained_steps()).as_bytes())
-                .map_err(TrainError::io)?;
-        }
         Ok(())
     };
     train_to_end(&mut t, dir, commit, &bar, &mut on_episode)?;
@@ -441,14 +394,12 @@ fn train(
         learner: t.cfg.preset,
         model: t.cfg.model,
         qat_from: t.cfg.qat_from,
-        posture: t.cfg.posture,
         imagination: t.cfg.imagination,
         detach_belief: t.cfg.detach_belief,
         action_noise: t.cfg.action_noise,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: t.train_seconds.unwrap_or(0.0),
-        restarts: t.restarts.clone(),
         evals: Vec::new(),
     };
     result.write(dir)?;
