@@ -249,6 +249,17 @@ fn check_plan_outside_runs(plan: &Path, out: &Path, publish: Option<&Path>) -> R
     Ok(())
 }
 
+/// Checks a `--json` output before the command's work: not a file the command read, not
+/// something other than a regular file, not a run folder's own file.
+fn check_json_output(path: Option<&Path>) -> Result<()> {
+    let Some(p) = path else {
+        return Ok(());
+    };
+    firmware_sim::inputs::check_output(p)?;
+    firmware_sim::atomic::check_replaceable(p)?;
+    host_train::run_files::check_not_a_run_file(p, "--json")
+}
+
 /// Cores of this machine (1 if unknown).
 fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -867,11 +878,7 @@ fn main() {
                 host_train::gap::GapConfig { task, delay, max_delay, episodes, batches, seed };
             // The JSON may not replace the blob: refused before any work.
             firmware_sim::inputs::remember(&blob);
-            json.as_deref()
-                .map_or(Ok(()), |p| {
-                    firmware_sim::inputs::check_output(p)?;
-                    host_train::run_files::check_not_a_run_file(p, "--json")
-                })
+            check_json_output(json.as_deref())
                 .and_then(|()| host_train::gap::run(&blob, &cfg))
                 .and_then(|report| {
                     print!("{}", host_train::gap::text(&report));
@@ -903,11 +910,7 @@ fn main() {
         } => {
             let reps = reps.max(1);
             // The JSON's path is checked before the minutes of timing, not after them.
-            json.as_deref()
-                .map_or(Ok(()), |p| {
-                    firmware_sim::atomic::check_replaceable(p)?;
-                    host_train::run_files::check_not_a_run_file(p, "--json")
-                })
+            check_json_output(json.as_deref())
                 .and_then(|()| {
                     host_train::bench::run(
                         reps,
