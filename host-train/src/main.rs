@@ -260,6 +260,9 @@ fn check_json_output(path: Option<&Path>) -> Result<()> {
     host_train::run_files::check_not_a_run_file(p, "--json")
 }
 
+/// Most repetitions of `bench` (each times every row; the default is 5).
+const MAX_BENCH_REPS: usize = 1000;
+
 /// Cores of this machine (1 if unknown).
 fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -908,7 +911,12 @@ fn main() {
             imagination,
             ..
         } => {
-            let reps = reps.max(1);
+            // Each repetition times every row: a bound keeps a typo from running for days.
+            if !(1..=MAX_BENCH_REPS).contains(&reps) {
+                fail(TrainError::BadSetting(format!(
+                    "--reps {reps}: takes 1 to {MAX_BENCH_REPS} (the median of the repetitions is reported)"
+                )));
+            }
             // The JSON's path is checked before the minutes of timing, not after them.
             check_json_output(json.as_deref())
                 .and_then(|()| {

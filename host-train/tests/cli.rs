@@ -469,7 +469,7 @@ fn dv3_learner_resumes_exactly_and_logs_its_diagnostics() {
 /// `bench --starts` out of its range is refused with one line and exit code 2 (0 used to
 /// panic with an index out of bounds; 100,000,000 was clamped without a word).
 #[test]
-fn bench_refuses_start_counts_out_of_range() {
+fn bench_refuses_start_counts_and_repetitions_out_of_range() {
     let dir = tempfile::tempdir().unwrap();
     for starts in ["0", "1025", "100000000"] {
         let o = ht(&["bench", "--model", "large", "--tape-only", "--starts", starts], dir.path());
@@ -477,6 +477,12 @@ fn bench_refuses_start_counts_out_of_range() {
         let e = err(&o);
         assert!(e.contains(&format!("--starts {starts}")) && e.contains("1 to 1024"), "{e}");
         assert_eq!(e.lines().count(), 1, "{e}");
+    }
+    // The repetitions too: 0 used to be taken as 1, a billion to run for days.
+    for reps in ["0", "1001", "1000000000"] {
+        let o = ht(&["bench", "--model", "large", "--tape-only", "--reps", reps], dir.path());
+        assert_eq!(o.status.code(), Some(2), "--reps {reps}: {}", err(&o));
+        assert!(err(&o).contains(&format!("--reps {reps}: takes 1 to 1000")), "{}", err(&o));
     }
 }
 
