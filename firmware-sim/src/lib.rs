@@ -50,6 +50,7 @@ pub mod printable;
 pub mod replay;
 pub mod rng;
 pub mod rollout;
+pub mod run_files;
 pub mod stats;
 pub mod summary;
 pub mod video;

@@ -271,6 +271,7 @@ enum Command {
 /// reported before any work, not after it).
 fn check_writable(path: &Path) -> Result<(), SimError> {
     firmware_sim::atomic::check_replaceable(path)?;
+    firmware_sim::run_files::check_not_a_run_file(path, "output")?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| SimError::Io(path.to_path_buf(), e))?;
     let probe = temporary_for(path);
@@ -564,6 +565,7 @@ fn run(cli: Cli) -> Result<(), SimError> {
             let step_budget = check_budget(step_budget)?;
             // The output replaces a regular file only, and never one of the inputs.
             firmware_sim::atomic::check_replaceable(&out)?;
+            firmware_sim::run_files::check_not_a_run_file(&out, "--out")?;
             let named: [(&str, &Option<PathBuf>); 5] = [
                 ("--model", &model),
                 ("--log", &log),

@@ -139,6 +139,22 @@ fn outputs_never_overwrite_inputs_or_non_files() {
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     let net = logged_run(d);
+    // Nor over a host-train run folder's own files (compare and --collect read them).
+    std::fs::create_dir(d.join("trained")).unwrap();
+    std::fs::write(d.join("trained/metrics.csv"), "env_steps\n").unwrap();
+    for (args, file) in [
+        (
+            vec!["replay", "--candump", "bus.log", "--dbc", &net, "--out", "trained/metrics.csv"],
+            "metrics.csv",
+        ),
+        (vec!["bus", "--seconds", "1", "--json", "trained/result.json"], "result.json"),
+    ] {
+        let o = sim(&args, d);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(&format!("`{file}` is a file of the run")), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read_to_string(d.join("trained/metrics.csv")).unwrap(), "env_steps\n");
+    assert!(!d.join("trained/result.json").exists());
     let log = std::fs::read(d.join("bus.log")).unwrap();
     for (out, want) in [
         ("bus.log", "also the --candump log"),

@@ -153,7 +153,7 @@ pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>
         )));
     }
     for (what, path) in [("--out", out), ("--out's table", csv_path.as_path())] {
-        crate::run_files::check_not_a_run_file(path, what)?;
+        firmware_sim::run_files::check_not_a_run_file(path, what)?;
         firmware_sim::inputs::check_output(path)?;
         firmware_sim::atomic::check_replaceable(path)?;
     }

@@ -25,8 +25,7 @@
 //!   the oracle the engine's tests compare with, and the baseline of [`bench`](mod@bench) (per-update
 //!   cost by part, for two model sizes).
 //! - [`metrics`]: one row of a run's training metrics and `metrics.csv`.
-//! - [`run_files`]: the files of a run folder, which no other command's output replaces;
-//!   [`retired`]: the settings that no longer exist (the posture aids), refused by name
+//! - [`retired`]: the settings that no longer exist (the posture aids), refused by name
 //!   where a plan, result or checkpoint still carries one.
 //! - [`train`]: the collect / update / evaluate step and its outputs, for every method
 //!   (`da`, `undelayed`, `memoryless`, `stack`, `wait`, `da-inference`); [`checkpoint`]:
@@ -57,6 +56,5 @@ pub mod optim;
 pub mod reference;
 pub mod replay;
 pub mod retired;
-pub mod run_files;
 pub mod sweep;
 pub mod train;

@@ -232,7 +232,7 @@ struct SweepArgs {
 /// to `worker.log`, `--collect` rereads `result.json`), or anywhere under the sweep's or the
 /// publish folder's `runs/`, whose folders the sweep writes. Checked before any run starts.
 fn check_plan_outside_runs(plan: &Path, out: &Path, publish: Option<&Path>) -> Result<()> {
-    host_train::run_files::check_not_a_run_file(plan, "the plan")?;
+    firmware_sim::run_files::check_not_a_run_file(plan, "the plan")?;
     let real =
         |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| firmware_sim::atomic::resolved(p));
     let plan_real = real(plan);
@@ -257,7 +257,8 @@ fn check_json_output(path: Option<&Path>) -> Result<()> {
     };
     firmware_sim::inputs::check_output(p)?;
     firmware_sim::atomic::check_replaceable(p)?;
-    host_train::run_files::check_not_a_run_file(p, "--json")
+    firmware_sim::run_files::check_not_a_run_file(p, "--json")?;
+    Ok(())
 }
 
 /// Most repetitions of `bench` (each times every row; the default is 5).
@@ -698,7 +699,7 @@ fn export(
     }
     check_not_an_input(out, "--out", &inputs)?;
     check_replaceable(out)?;
-    host_train::run_files::check_not_a_run_file(out, "--out")?;
+    firmware_sim::run_files::check_not_a_run_file(out, "--out")?;
     let (f32_blob, source, what) = match (run, blob) {
         (Some(run), _) => {
             let t = Trainer::load(&run, None)?;

@@ -1,6 +1,7 @@
-//! The files of a run folder, and the rule that no other command's output replaces them.
+//! The files of a host-train run folder, and the rule that no other command's output (of
+//! host-train or of firmware-sim) replaces them.
 //!
-//! A run folder (`train --out`, a sweep's `runs/<id>/`, a published run) holds files that
+//! A run folder (`host-train train --out`, a sweep's `runs/<id>/`, a published run) holds files that
 //! other tools read: `compare` reads `metrics.jsonl` and `metrics.csv`, `sweep --collect`
 //! reads `result.json` and `metrics.csv`, `export` and `--resume` read `latest` and the
 //! checkpoints, firmware-sim runs `model.blob`. An output of another command written over one
@@ -8,7 +9,7 @@
 //! kept as a run's `worker.log` is appended to by its own sweep) silently changes what those
 //! tools read, so [`check_not_a_run_file`] refuses it before any work.
 
-use crate::error::{Result, TrainError};
+use crate::error::SimError;
 use std::path::Path;
 
 /// The files a run folder holds besides its `ckpt-*` checkpoints.
@@ -40,16 +41,16 @@ pub fn is_run_file_name(name: &str) -> bool {
 /// Refuses `path` as the output `what` when it names one of a run folder's own files (in a
 /// folder that holds a run, under any spelling of the folder): the run's readers would read
 /// this command's output instead.
-pub fn check_not_a_run_file(path: &Path, what: &str) -> Result<()> {
+pub fn check_not_a_run_file(path: &Path, what: &str) -> Result<(), SimError> {
     let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
         return Ok(());
     };
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     if is_run_file_name(&name) && is_run_folder(dir) {
-        return Err(TrainError::BadSetting(format!(
+        return Err(SimError::OutputRefused(format!(
             "{what} {}: `{name}` is a file of the run in {}, which compare, sweep --collect, export and --resume read; write the output elsewhere",
-            firmware_sim::printable::path(path),
-            firmware_sim::printable::path(dir)
+            crate::printable::path(path),
+            crate::printable::path(dir)
         )));
     }
     Ok(())
