@@ -93,6 +93,18 @@ pub fn check_action_noise(noise: Option<f64>) -> Result<(), SimError> {
     }
 }
 
+/// Adds the task's action noise (`variance`: the paper's alpha) to the normalised action
+/// the plant will see, one draw of `rng` per component, clipped to [-1, 1]; nothing without
+/// it. The closed loop and [`crate::env`] share it, so that both draw the same numbers.
+pub fn add_action_noise(applied: &mut [f32], variance: Option<f64>, rng: &mut SimRng) {
+    if let Some(variance) = variance {
+        let sd = variance.sqrt();
+        for a in applied {
+            *a = (f64::from(*a) + sd * rng.normal()).clamp(-1.0, 1.0) as f32;
+        }
+    }
+}
+
 impl RunConfig {
     /// One episode of `task` under `delay` with window `max_delay`, seed 0, the belief agent,
     /// acting on the actor's mean, no progress bar, the task's own time limit. Parses both
@@ -318,12 +330,7 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
             self.has_health = true;
         }
         let mut applied = action;
-        if let Some(variance) = cfg.action_noise {
-            let sd = variance.sqrt();
-            for a in applied.as_mut_slice() {
-                *a = (f64::from(*a) + sd * ep.noise.normal()).clamp(-1.0, 1.0) as f32;
-            }
-        }
+        add_action_noise(applied.as_mut_slice(), cfg.action_noise, &mut ep.noise);
         let actuator = model.to_actuator(&applied);
         let cmd: Vec<f64> = actuator.as_slice().iter().map(|v| *v as f64).collect();
         let step = self.plant.step(&cmd)?;

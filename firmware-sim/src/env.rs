@@ -475,12 +475,7 @@ impl Env {
         // As the agent's output reaches the device: f32, within [-1, 1].
         let chosen: Vec<f32> = action.iter().map(|v| (*v as f32).clamp(-1.0, 1.0)).collect();
         let mut applied = chosen.clone();
-        if let Some(variance) = self.cfg.action_noise {
-            let sd = variance.sqrt();
-            for a in &mut applied {
-                *a = (f64::from(*a) + sd * self.noise.normal()).clamp(-1.0, 1.0) as f32;
-            }
-        }
+        crate::closed_loop::add_action_noise(&mut applied, self.cfg.action_noise, &mut self.noise);
         let command = match &self.belief {
             Some(b) => b.to_actuator(&applied),
             None => applied

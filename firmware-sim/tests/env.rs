@@ -10,6 +10,15 @@ use firmware_sim::models::SHIPPED_HALF_CHEETAH;
 use firmware_sim::plant::Task;
 
 fn env(observation: ObservationKind, delay: &str, blob: Option<&[u8]>) -> Env {
+    noisy_env(observation, delay, blob, None)
+}
+
+fn noisy_env(
+    observation: ObservationKind,
+    delay: &str,
+    blob: Option<&[u8]>,
+    action_noise: Option<f64>,
+) -> Env {
     Env::new(EnvConfig {
         task: Task::parse("half-cheetah").unwrap(),
         delay: DelaySpec::parse(delay, 10).unwrap(),
@@ -17,7 +26,7 @@ fn env(observation: ObservationKind, delay: &str, blob: Option<&[u8]>) -> Env {
         observation,
         blob: blob.map(<[u8]>::to_vec),
         force: false,
-        action_noise: None,
+        action_noise,
         step_budget: None,
         time_limit: Some(150),
     })
@@ -68,6 +77,25 @@ fn the_actor_stepped_on_the_belief_is_firmware_sim_run_bit_for_bit() {
             assert_eq!(ret.to_bits(), summary.episodes[episode].ret.to_bits(), "{delay}: return");
         }
     }
+    // With the task's action noise the plant sees the same draws as in `run` (one shared
+    // function), so the returns are the same to the bit.
+    let noise = Some(0.6);
+    let cfg = RunConfig {
+        seed: 5,
+        episodes: 2,
+        time_limit: Some(ticks),
+        action_noise: noise,
+        ..RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+    };
+    let (summary, _) = run(SHIPPED_HALF_CHEETAH, &cfg).unwrap();
+    let mut e = noisy_env(ObservationKind::Belief, "uniform:0:10", None, noise);
+    let policy = Policy::new(SHIPPED_HALF_CHEETAH).unwrap();
+    for episode in 0..2 {
+        let (_, ret) = policy_episode(&mut e, &policy, (episode == 0).then_some(5), ticks);
+        assert_eq!(ret.to_bits(), summary.episodes[episode].ret.to_bits(), "noise: return");
+    }
+    let (plain, _) = run(SHIPPED_HALF_CHEETAH, &RunConfig { action_noise: None, ..cfg }).unwrap();
+    assert_ne!(plain.episodes[0].ret, summary.episodes[0].ret, "the noise changed nothing");
 }
 
 #[test]
