@@ -15,11 +15,11 @@ macro_rules! shapes {
 
         /// Calls `v` with the compile-time model matching `dims`.
         pub fn with_model<V: ModelVisitor>(dims: Dims, v: V) -> Result<V::Out, SimError> {
-            if dims == WIDE_HALF_CHEETAH {
-                return Ok(v.visit::<Wide17x6>());
-            }
             if dims == LARGE_HALF_CHEETAH {
                 return Ok(v.visit::<filter_core::LargeModel>());
+            }
+            if dims == LARGE_HALF_CHEETAH_POS {
+                return Ok(v.visit::<LargePos8x6>());
             }
             if !filter_core::dims::reference::is_core(&dims) {
                 return Err(unsupported(dims));
@@ -48,20 +48,20 @@ shapes! {
 }
 
 filter_core::model_dims! {
-    /// A wider model for HalfCheetah's 17 observations and 6 actions: a 256-unit GRU,
-    /// 16 x 16 latents, 256 hidden units (host-train `--model 256-unit`). Too large for the
-    /// reference Cortex-M4F (`scripts/device-cost.py`); compiled here so that it can be
-    /// trained and evaluated in the closed loop, to see what model size buys.
-    pub struct Wide17x6 { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 }
+    /// The larger device model's core ([`filter_core::LargeModel`]) for 8 observations and 6
+    /// actions: HalfCheetah with its velocities hidden (`half-cheetah-pos`; walker2d-pos), so
+    /// that the hidden-velocities comparison runs at the size that ships (host-train
+    /// `--model large` on those tasks). It took the place of a 256-hidden-unit model too large
+    /// for the device (each compiled model costs the test build about 12 s on 2 cores).
+    pub struct LargePos8x6 { obs: 8, act: 6, deter: 256, groups: 16, classes: 16, hidden: 192 }
 }
 
 /// The dims of [`filter_core::LargeModel`], the larger device model for int8 weights
 /// (host-train `--model large`): a 256-unit GRU, 16 x 16 latents, 192 hidden units.
 pub const LARGE_HALF_CHEETAH: Dims = Dims::of::<filter_core::LargeModel>();
 
-/// The dims of [`Wide17x6`].
-pub const WIDE_HALF_CHEETAH: Dims =
-    Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
+/// The dims of [`LargePos8x6`].
+pub const LARGE_HALF_CHEETAH_POS: Dims = Dims::of::<LargePos8x6>();
 
 macro_rules! stack_shapes {
     ($($name:ident: $frame:literal x $act:literal, window $w:literal),* $(,)?) => {

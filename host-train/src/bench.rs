@@ -337,14 +337,15 @@ pub fn bench_model(
 
 /// The reference (device-sized) model.
 pub const REFERENCE: Dims = filter_core::dims::reference::dims(17, 6);
-/// The 256-unit model.
+/// A 256-unit model (deter 256, 16 x 16 latents, 256 hidden units): the bench's second
+/// size, larger than any the device runs, to show how the engine scales (it is not a
+/// training option: firmware-sim compiles no closed loop for it).
 pub const BIG: Dims = Dims { obs: 17, act: 6, deter: 256, groups: 16, classes: 16, hidden: 256 };
 
 /// The HalfCheetah dims of a `--model` size.
 fn size_dims(size: ModelSize) -> Dims {
     match size {
         ModelSize::Reference => REFERENCE,
-        ModelSize::Wide256 => firmware_sim::models::WIDE_HALF_CHEETAH,
         ModelSize::Large => firmware_sim::models::LARGE_HALF_CHEETAH,
     }
 }

@@ -512,9 +512,9 @@ struct Overrides {
     /// Evaluate every this many environment steps (default 5000).
     #[arg(long = "eval-every", conflicts_with = "resume")]
     eval_every: Option<u64>,
-    /// Model size: reference (device-sized, the default), large (deter 256, 16 x 16, hidden
-    /// 192: the larger device model, which fits the microcontroller as int8) or 256-unit
-    /// (does not fit it). large and 256-unit: HalfCheetah and Walker2d.
+    /// Model size: reference (device-sized, the default) or large (deter 256, 16 x 16,
+    /// hidden 192: the larger device model, which fits the microcontroller as int8; HalfCheetah
+    /// and Walker2d, with velocities or without).
     #[arg(long, value_enum, conflicts_with = "resume")]
     model: Option<host_train::train::ModelSize>,
     /// Actor gradient: backprop (the default: through the imagined dynamics, DreamerV3's

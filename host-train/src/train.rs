@@ -258,14 +258,9 @@ pub enum ModelSize {
     /// The device-sized reference core: deter 128, 8 x 8 latents, hidden 96.
     #[default]
     Reference,
-    /// deter 256, 16 x 16 latents, hidden 256 (HalfCheetah only; too large for the
-    /// reference microcontroller, see `scripts/device-cost.py`).
-    #[value(name = "256-unit")]
-    #[serde(rename = "256-unit")]
-    Wide256,
     /// The larger device model for int8 weights: deter 256, 16 x 16 latents, hidden 192
-    /// (HalfCheetah; fits the reference microcontroller's flash only as int8, `export
-    /// --weights int8`).
+    /// (HalfCheetah and Walker2d, with velocities or without; fits the reference
+    /// microcontroller's flash only as int8, `export --weights int8`).
     Large,
 }
 
@@ -274,7 +269,6 @@ impl ModelSize {
     pub fn name(self) -> &'static str {
         match self {
             ModelSize::Reference => "reference",
-            ModelSize::Wide256 => "256-unit",
             ModelSize::Large => "large",
         }
     }
@@ -607,24 +601,23 @@ pub fn run_dims(cfg: &TrainConfig) -> Result<(Dims, Input)> {
         )));
     }
     let mut dims = task_dims(task)?;
-    let sized = match cfg.model {
-        ModelSize::Reference => None,
-        ModelSize::Wide256 => Some(("256-unit", firmware_sim::models::WIDE_HALF_CHEETAH)),
-        ModelSize::Large => Some(("large", firmware_sim::models::LARGE_HALF_CHEETAH)),
-    };
-    if let Some((name, wide)) = sized {
-        // The larger model runs the stack baseline too (at D = 10, below); 256-unit not.
-        let stack_refused = cfg.method == Method::Stack && cfg.model != ModelSize::Large;
-        if (dims.obs, dims.act) != (wide.obs, wide.act) || stack_refused {
+    if cfg.model == ModelSize::Large {
+        // Compiled into firmware-sim for 17 and 8 observations with 6 actions (HalfCheetah
+        // and Walker2d, with and without velocities); the stack baseline for 17 only (at
+        // D = 10, below).
+        use firmware_sim::models::{LARGE_HALF_CHEETAH, LARGE_HALF_CHEETAH_POS};
+        let large = [LARGE_HALF_CHEETAH, LARGE_HALF_CHEETAH_POS]
+            .into_iter()
+            .find(|l| (l.obs, l.act) == (dims.obs, dims.act))
+            .filter(|l| cfg.method != Method::Stack || l.obs == LARGE_HALF_CHEETAH.obs);
+        let Some(large) = large else {
             return Err(TrainError::BadSetting(format!(
-                "--model {name} is compiled into firmware-sim for {} observations and {} actions with frame input (half-cheetah, walker2d; the larger model also with method stack at --max-delay 10); {} with method {} is not",
-                wide.obs,
-                wide.act,
+                "--model large is compiled into firmware-sim for 17 or 8 observations and 6 actions with frame input (half-cheetah, walker2d, half-cheetah-pos, walker2d-pos; also with method stack at --max-delay 10 on the first two); {} with method {} is not",
                 cfg.task,
                 cfg.method.name()
             )));
-        }
-        dims = wide;
+        };
+        dims = large;
     }
     let input = cfg.input();
     if let Input::Stack { window } = input {

@@ -271,8 +271,8 @@ fn bad_input_is_one_line_and_exit_code_2() {
         (vec!["train", "--quick", "--train-ratio", "65", "--out", "x"], "--train-ratio 65"),
         (vec!["train", "--quick", "--train-ratio", "5", "--out", "x"], "does not divide"),
         (
-            vec!["train", "--quick", "--model", "256-unit", "--task", "hopper", "--out", "x"],
-            "256-unit",
+            vec!["train", "--quick", "--model", "large", "--task", "hopper", "--out", "x"],
+            "--model large is compiled",
         ),
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
@@ -293,19 +293,24 @@ fn bad_input_is_one_line_and_exit_code_2() {
     assert_eq!(o.status.code(), Some(2));
 }
 
-/// The wider model trains, exports and runs in firmware-sim's closed loop.
+/// The larger model on HalfCheetah with its velocities hidden (8 observations) trains,
+/// exports and runs in firmware-sim's closed loop; its stack baseline is not compiled.
 #[test]
-fn the_256_unit_model_trains_and_runs_in_the_simulator() {
+fn the_larger_model_trains_on_hidden_velocities_and_runs_in_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
-    let o = ht(&["train", "--quick", "--model", "256-unit", "--out", "run", "--quiet"], dir.path());
+    let args = ["train", "--quick", "--model", "large", "--task", "half-cheetah-pos"];
+    let o = ht(&[&args[..], &["--out", "run", "--quiet"]].concat(), dir.path());
     assert!(o.status.success(), "{}", err(&o));
     let o = ht(&["inspect", "run/model.blob"], dir.path());
     let text = String::from_utf8_lossy(&o.stdout).to_string();
-    assert!(text.contains("deter 256, latents 16x16, hidden 256"), "{text}");
+    assert!(text.contains("obs 8, act 6, deter 256, latents 16x16, hidden 192"), "{text}");
+    let o = ht(&[&args[..], &["--method", "stack", "--out", "stack"]].concat(), dir.path());
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("--model large is compiled"), "{}", err(&o));
     let blob = std::fs::read(dir.path().join("run/model.blob")).unwrap();
     let cfg = firmware_sim::closed_loop::RunConfig {
         time_limit: Some(50),
-        ..firmware_sim::closed_loop::RunConfig::new("half-cheetah", "uniform:0:10", 10).unwrap()
+        ..firmware_sim::closed_loop::RunConfig::new("half-cheetah-pos", "uniform:0:10", 10).unwrap()
     };
     let (summary, _) = firmware_sim::closed_loop::run(&blob, &cfg).unwrap();
     assert!(summary.mean_return.is_finite() && summary.episodes[0].steps == 50);
