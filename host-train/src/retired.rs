@@ -1,7 +1,5 @@
 //! Settings that no longer exist, and the refusal of files that still carry them.
 //!
-//! Also the `256-unit` model size ([`MODEL_SIZES`]).
-//!
 //! The posture aids (HalfCheetah's training episodes ended, penalised, rewarded or charged
 //! for the torso upside down, a last step for them, and the restart gate that started a run
 //! over with another seed) were built and screened, and none lifted every seed above the
@@ -10,7 +8,7 @@
 //! files and checkpoints stay in the repository as files; the last binary that had them,
 //! [`LAST_BINARY`], re-runs or re-collects them. A plan, result or checkpoint that still names
 //! one is refused here, naming the setting and that commit, rather than trained or read as if
-//! the setting were not there.
+//! the setting were not there. The `256-unit` model size ([`MODEL_SIZES`]) went the same way.
 
 /// The retired settings, as plans, `result.json` and checkpoints spelled them.
 pub const POSTURE_KEYS: &[&str] = &[
