@@ -7,9 +7,8 @@ use crate::font::register_font;
 use plotters::prelude::*;
 use std::path::Path;
 
-/// Registers the label font, creates `path`'s folder and returns the temporary file a PNG is
-/// drawn into before it is renamed over `path` (so a reader never sees half a PNG).
-/// Draws a PNG with `draw` into a temporary beside `path` and renames it into place. The
+/// Draws a PNG with `draw` into a temporary beside `path` (the label font registered, the
+/// folder made) and renames it into place, so a reader never sees half a PNG. The
 /// output is checked first (not a file the process read, a regular file if it exists), and
 /// the temporary is removed whenever drawing or the rename fails: a refused or failed plot
 /// leaves `path` as it was and nothing beside it.

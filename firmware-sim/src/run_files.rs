@@ -56,6 +56,16 @@ pub fn check_not_a_run_file(path: &Path, what: &str) -> Result<(), SimError> {
     Ok(())
 }
 
+/// Checks an output path before the command's work: not a run folder's own file
+/// ([`check_not_a_run_file`]; `what` names the option), not a file the process read
+/// ([`crate::inputs::check_output`]), a regular file if it exists
+/// ([`crate::atomic::check_replaceable`]).
+pub fn check_output(path: &Path, what: &str) -> Result<(), SimError> {
+    check_not_a_run_file(path, what)?;
+    crate::inputs::check_output(path)?;
+    crate::atomic::check_replaceable(path)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

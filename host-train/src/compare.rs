@@ -153,9 +153,7 @@ pub fn run(args: &[String], out: &Path, until: Option<u64>, metric: Option<&str>
         )));
     }
     for (what, path) in [("--out", out), ("--out's table", csv_path.as_path())] {
-        firmware_sim::run_files::check_not_a_run_file(path, what)?;
-        firmware_sim::inputs::check_output(path)?;
-        firmware_sim::atomic::check_replaceable(path)?;
+        firmware_sim::run_files::check_output(path, what)?;
     }
     let series: Vec<(&str, Vec<(f64, f64)>)> =
         curves.iter().map(|c| (c.label.as_str(), c.eval.clone())).collect();

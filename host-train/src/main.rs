@@ -249,15 +249,22 @@ fn check_plan_outside_runs(plan: &Path, out: &Path, publish: Option<&Path>) -> R
     Ok(())
 }
 
-/// Checks a `--json` output before the command's work: not a file the command read, not
-/// something other than a regular file, not a run folder's own file.
+/// Checks a `--json` output before the command's work ([`firmware_sim::run_files::check_output`]).
 fn check_json_output(path: Option<&Path>) -> Result<()> {
+    match path {
+        Some(p) => Ok(firmware_sim::run_files::check_output(p, "--json")?),
+        None => Ok(()),
+    }
+}
+
+/// Writes `value` as pretty JSON to `--json`'s path, if one was given, and says so.
+fn write_json(path: Option<&Path>, value: &impl serde::Serialize) -> Result<()> {
     let Some(p) = path else {
         return Ok(());
     };
-    firmware_sim::inputs::check_output(p)?;
-    firmware_sim::atomic::check_replaceable(p)?;
-    firmware_sim::run_files::check_not_a_run_file(p, "--json")?;
+    let text = serde_json::to_string_pretty(value).map_err(TrainError::io)?;
+    firmware_sim::atomic::write_atomic(p, text.as_bytes()).map_err(TrainError::io)?;
+    println!("wrote {}", firmware_sim::printable::path(p));
     Ok(())
 }
 
@@ -886,16 +893,7 @@ fn main() {
                 .and_then(|()| host_train::gap::run(&blob, &cfg))
                 .and_then(|report| {
                     print!("{}", host_train::gap::text(&report));
-                    if let Some(p) = json {
-                        let text = serde_json::to_string_pretty(&report).map_err(TrainError::io)?;
-                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
-                            .map_err(TrainError::io)?;
-                        println!(
-                            "wrote {}",
-                            firmware_sim::printable::escaped(&p.display().to_string())
-                        );
-                    }
-                    Ok(())
+                    write_json(json.as_deref(), &report)
                 })
         }
         Command::Compare { runs, out, until, metric } => {
@@ -913,13 +911,16 @@ fn main() {
             ..
         } => {
             // Each repetition times every row: a bound keeps a typo from running for days.
-            if !(1..=MAX_BENCH_REPS).contains(&reps) {
-                fail(TrainError::BadSetting(format!(
+            let reps_in_range = if (1..=MAX_BENCH_REPS).contains(&reps) {
+                Ok(())
+            } else {
+                Err(TrainError::BadSetting(format!(
                     "--reps {reps}: takes 1 to {MAX_BENCH_REPS} (the median of the repetitions is reported)"
-                )));
-            }
+                )))
+            };
             // The JSON's path is checked before the minutes of timing, not after them.
-            check_json_output(json.as_deref())
+            reps_in_range
+                .and_then(|()| check_json_output(json.as_deref()))
                 .and_then(|()| {
                     host_train::bench::run(
                         reps,
@@ -933,13 +934,7 @@ fn main() {
                 })
                 .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));
-                    if let Some(p) = json {
-                        let text = serde_json::to_string_pretty(&rows).map_err(TrainError::io)?;
-                        firmware_sim::atomic::write_atomic(&p, text.as_bytes())
-                            .map_err(TrainError::io)?;
-                        println!("wrote {}", firmware_sim::printable::path(&p));
-                    }
-                    Ok(())
+                    write_json(json.as_deref(), &rows)
                 })
         }
     };

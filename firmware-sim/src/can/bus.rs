@@ -235,6 +235,16 @@ struct Background {
     worst: Vec<u8>,
 }
 
+/// Queues `frame` in a node's transmit `queue`, unless it holds [`TX_QUEUE_FRAMES`] already
+/// (a full driver ring refuses it): whether it was queued.
+fn enqueue(queue: &mut VecDeque<TxFrame>, frame: TxFrame) -> bool {
+    let room = queue.len() < TX_QUEUE_FRAMES;
+    if room {
+        queue.push_back(frame);
+    }
+    room
+}
+
 impl Node {
     fn new(
         name: String,
@@ -568,20 +578,18 @@ impl CanBus {
             }
             let bytes = f.spec.encode(tick, obs);
             let node = &mut self.nodes[f.node];
-            if node.queue.len() >= TX_QUEUE_FRAMES {
-                // The frame is lost at its sender (its observation never completes).
-                self.counters.tx_queue_full += 1;
-                continue;
-            }
             let seq = node.next_seq;
             node.next_seq += 1;
-            node.queue.push_back(TxFrame {
+            // A frame refused by a full queue is lost at its sender (its observation never
+            // completes).
+            let frame = TxFrame {
                 id: f.spec.id,
                 bytes,
                 release: time + phases[f.node],
                 source: Source::Sensor { tick, index },
                 seq,
-            });
+            };
+            self.counters.tx_queue_full += u64::from(!enqueue(&mut node.queue, frame));
         }
     }
 
@@ -612,17 +620,14 @@ impl CanBus {
                         Payload::Zeros => vec![0; bg.bytes],
                         Payload::Worst => bg.worst.clone(),
                     };
-                    if node.queue.len() < TX_QUEUE_FRAMES {
-                        node.queue.push_back(TxFrame {
-                            id: bg.id,
-                            bytes,
-                            release: bg.next_release,
-                            source: Source::Background,
-                            seq,
-                        });
-                    } else {
-                        self.counters.tx_queue_full += 1;
-                    }
+                    let frame = TxFrame {
+                        id: bg.id,
+                        bytes,
+                        release: bg.next_release,
+                        source: Source::Background,
+                        seq,
+                    };
+                    self.counters.tx_queue_full += u64::from(!enqueue(&mut node.queue, frame));
                     bg.next_nominal += bg.period;
                     bg.next_release = bg.next_nominal + self.rng.range(0.0, bg.jitter.max(0.0));
                 }
