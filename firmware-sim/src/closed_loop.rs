@@ -93,6 +93,18 @@ pub fn check_action_noise(noise: Option<f64>) -> Result<(), SimError> {
     }
 }
 
+/// Refuses a step budget below filter-core's [`filter_core::MIN_STEP_BUDGET`] (the filter
+/// would raise it silently; a user who asked for 2 steps a tick should hear that 3 is least).
+pub fn check_step_budget(budget: Option<u32>) -> Result<(), SimError> {
+    match budget {
+        Some(b) if b < filter_core::MIN_STEP_BUDGET => Err(SimError::BadOption(format!(
+            "--step-budget {b} is below the minimum of {} (one step carries the belief forward, one keeps pace with the new tick, one catches up)",
+            filter_core::MIN_STEP_BUDGET
+        ))),
+        _ => Ok(()),
+    }
+}
+
 /// Adds the task's action noise (`variance`: the paper's alpha) to the normalised action
 /// the plant will see, one draw of `rng` per component, clipped to [-1, 1]; nothing without
 /// it. The closed loop and [`crate::env`] share it, so that both draw the same numbers.

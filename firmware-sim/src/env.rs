@@ -292,9 +292,7 @@ impl Env {
     /// observation kind; nothing runs until [`Env::reset`]).
     pub fn new(mut cfg: EnvConfig) -> Result<Env, SimError> {
         crate::closed_loop::check_action_noise(cfg.action_noise)?;
-        if cfg.step_budget == Some(0) {
-            return Err(SimError::BadOption("step budget 0: at least 1 model step a tick".into()));
-        }
+        crate::closed_loop::check_step_budget(cfg.step_budget)?;
         let plant = Plant::new(cfg.task, &assets_dir()?)?;
         if cfg.blob.is_none() && cfg.observation == ObservationKind::Belief {
             // As `firmware-sim run` without --model: the task's shipped blob, else the

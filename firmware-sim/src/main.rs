@@ -123,13 +123,7 @@ impl RunArgs {
 
 /// A step budget as the command line gives it: at least filter-core's minimum.
 fn check_budget(budget: Option<u32>) -> Result<Option<u32>, SimError> {
-    match budget {
-        Some(b) if b < filter_core::MIN_STEP_BUDGET => Err(SimError::BadOption(format!(
-            "--step-budget {b} is below the minimum of {} (one step carries the belief forward, one keeps pace with the new tick, one catches up)",
-            filter_core::MIN_STEP_BUDGET
-        ))),
-        b => Ok(b),
-    }
+    firmware_sim::closed_loop::check_step_budget(budget).map(|()| budget)
 }
 
 #[derive(Subcommand)]

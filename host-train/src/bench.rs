@@ -155,6 +155,7 @@ pub fn bench_model(
     backprop: bool,
     products: bool,
     mode: ImagMode,
+    step_budget: Option<u32>,
 ) -> candle_core::Result<ModelBench> {
     let mut rng = SimRng::new(0, 0);
     let heads = HeadShape { critic_belief: mode == ImagMode::Belief, ..HeadShape::default() };
@@ -172,7 +173,7 @@ pub fn bench_model(
     let mut a_opt = Adam::new(group(&|n: &str| n.starts_with("actor.")), 8e-5, 100.0)?;
     let mut c_opt = Adam::new(group(&|n: &str| n.starts_with("critic.")), 8e-5, 100.0)?;
     let mut ac = AcState { slow: m.critic_params(), range_ema: 0.0 };
-    let imag = ImagConfig { starts, backprop, mode, ..ImagConfig::default() };
+    let imag = ImagConfig { starts, backprop, mode, step_budget, ..ImagConfig::default() };
     let threads = crate::engine::tape::threads();
     let kind = if mode == ImagMode::PosteriorStart {
         BeliefKind::Posterior
@@ -308,9 +309,10 @@ pub fn bench_model(
     let gflop = median(t_flops) / 1e9;
     let cpu_ms = median(t_cpu) * 1e3;
     Ok(ModelBench {
-        model: match mode {
-            ImagMode::FilterStart => label.to_string(),
-            other => format!("{label} {}", other.name()),
+        model: match (mode, step_budget) {
+            (ImagMode::FilterStart, _) => label.to_string(),
+            (other, None) => format!("{label} {}", other.name()),
+            (other, Some(b)) => format!("{label} {} budget{b}", other.name()),
         },
         engine,
         actor_grad: if backprop { "backprop" } else { "reinforce" }.into(),
@@ -350,21 +352,49 @@ fn size_dims(size: ModelSize) -> Dims {
     }
 }
 
+/// What [`run`] measures.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BenchOptions {
+    /// Repetitions (the median is reported; the first only warms up).
+    pub reps: usize,
+    /// Skip the 256-unit model.
+    pub reference_only: bool,
+    /// Skip the candle baseline.
+    pub tape_only: bool,
+    /// One imagination-start count instead of 256 and 1024.
+    pub starts: Option<usize>,
+    /// That one size instead, at 256 starts unless `starts` says otherwise.
+    pub model: Option<ModelSize>,
+    /// Also time the tape's matrix products by shape.
+    pub products: bool,
+    /// Also time each tape update with this imagination, right after today's.
+    pub imagination: Option<ImagMode>,
+    /// With `imagination` belief: also time it under this step budget's catch-up lag.
+    pub step_budget: Option<u32>,
+}
+
 /// The whole benchmark: both sizes at 256 and 1024 imagination starts; per size and count the
 /// candle baseline (REINFORCE, as the JAX reference), then the tape engine with REINFORCE and
-/// with backpropagation through the dynamics, back to back in one process.
-/// `reference_only` skips the 256-unit model, `tape_only` the candle baseline; `starts`
-/// measures one imagination-start count instead of 256 and 1024.
-/// `model` measures that one size instead, at 256 starts unless `starts` says otherwise.
-pub fn run(
-    reps: usize,
-    reference_only: bool,
-    tape_only: bool,
-    starts: Option<usize>,
-    model: Option<ModelSize>,
-    products: bool,
-    imagination: Option<ImagMode>,
-) -> Result<Vec<ModelBench>, TrainError> {
+/// with backpropagation through the dynamics, back to back in one process ([`BenchOptions`]
+/// narrows it).
+pub fn run(opts: &BenchOptions) -> Result<Vec<ModelBench>, TrainError> {
+    let BenchOptions {
+        reps,
+        reference_only,
+        tape_only,
+        starts,
+        model,
+        products,
+        imagination,
+        step_budget,
+    } = *opts;
+    if step_budget.is_some() && imagination != Some(ImagMode::Belief) {
+        return Err(TrainError::BadSetting(
+            "--step-budget times the belief branch's catch-up lag: it needs --imagination belief"
+                .into(),
+        ));
+    }
+    firmware_sim::closed_loop::check_step_budget(step_budget)?;
     if let Some(s) = starts.filter(|s| !(1..=16 * 64).contains(s)) {
         return Err(TrainError::BadSetting(format!(
             "--starts {s} is out of range: it takes 1 to 1024 (the batch's 16 x 64 rows)"
@@ -394,14 +424,19 @@ pub fn run(
                     false,
                     false,
                     ImagMode::FilterStart,
+                    None,
                 )?);
             }
             // With --imagination, each tape row of today's update is followed by the same
-            // update with that imagination (back to back, one process).
-            let modes: Vec<ImagMode> =
-                std::iter::once(ImagMode::FilterStart).chain(imagination).collect();
+            // update with that imagination, and with --step-budget by that imagination under
+            // the budget (back to back, one process).
+            let modes: Vec<(ImagMode, Option<u32>)> =
+                std::iter::once((ImagMode::FilterStart, None))
+                    .chain(imagination.map(|m| (m, None)))
+                    .chain(imagination.zip(step_budget).map(|(m, b)| (m, Some(b))))
+                    .collect();
             for backprop in [false, true] {
-                for &mode in &modes {
+                for &(mode, budget) in &modes {
                     rows.push(bench_model(
                         label,
                         *dims,
@@ -411,6 +446,7 @@ pub fn run(
                         backprop,
                         products,
                         mode,
+                        budget,
                     )?);
                 }
             }

@@ -128,13 +128,22 @@ pub fn belief_uniforms(key: u64, start: usize, offset: i64, groups: usize) -> Ve
 /// from the row's window start to `t` keep their stored delays, imagined ticks draw theirs
 /// from the batch's stored delays (a step chosen uniformly, keyed by `key`, start and tick;
 /// a lost frame never arrives). The anchor at each step is the newest frame that has arrived.
+///
+/// With a step budget `budget` that can bind in window `d` ([`crate::catch_up::binds`]) the
+/// anchor is the newest frame the budgeted filter has fused: received by `k - lag_k` and not
+/// dropped, with the lag and the drops of filter-core's own filter run on the start's
+/// arrivals from the row's window start ([`crate::catch_up::trace`]; a filter started there
+/// carries no backlog from before it, so starts near a window's start lag a little less than
+/// a deployed filter can).
 pub fn belief_schedule(
     batch: &Batch,
     rows: &[usize],
     d: u32,
     horizon: usize,
+    budget: Option<u32>,
     key: u64,
 ) -> BeliefSchedule {
+    let budget = budget.filter(|&b| crate::catch_up::binds(b, d));
     let len = batch.len;
     let total = batch.steps.len() as u64;
     let mut newest = Vec::with_capacity(rows.len());
@@ -160,13 +169,20 @@ pub fn belief_schedule(
             dl.map(|x| o + x as i64)
         };
         let lo = start as i64 - t as i64;
+        let catch_up = budget.map(|b| {
+            let ticks = (lo..=horizon as i64).map(|o| arrival(o).map(|a| (a - lo) as u64));
+            crate::catch_up::trace(&ticks.collect::<Vec<_>>(), d, b)
+        });
+        // Whether the frame of tick `o` is in the belief at step `k`.
+        let fused = |o: i64, k: i64| match &catch_up {
+            None => arrival(o).is_some_and(|a| a <= k),
+            Some(c) => {
+                let by = k - c.lag[(k - lo) as usize] as i64;
+                !c.dropped[(o - lo) as usize] && arrival(o).is_some_and(|a| a <= by)
+            }
+        };
         let per_step: Vec<Anchor> = (0..=horizon as i64)
-            .map(|k| {
-                (lo..=k)
-                    .rev()
-                    .find(|&o| arrival(o).is_some_and(|a| a <= k))
-                    .map_or(Anchor::Filter, Anchor::Tick)
-            })
+            .map(|k| (lo..=k).rev().find(|&o| fused(o, k)).map_or(Anchor::Filter, Anchor::Tick))
             .collect();
         newest.push(per_step);
         delays.push(drawn);
@@ -217,6 +233,9 @@ pub struct ImagConfig {
     /// The belief branch passes no gradient (an ablation): the actor's return reaches it
     /// through the world's dynamics only.
     pub detach_belief: bool,
+    /// The deployed filter's step budget (`FilterConfig::max_steps_per_tick`): the belief
+    /// branch follows its catch-up lag ([`belief_schedule`]); `None`: unlimited.
+    pub step_budget: Option<u32>,
 }
 
 impl Default for ImagConfig {
@@ -238,6 +257,7 @@ impl Default for ImagConfig {
             mode: ImagMode::FilterStart,
             max_delay: 10,
             detach_belief: false,
+            step_budget: None,
         }
     }
 }
@@ -359,7 +379,7 @@ mod tests {
         // Ticks 0-5; the start is tick 5. Frame 3 arrived at 3, frame 4 arrives at 7, frame
         // 5 at 7, frame 2 is lost, frame 1 too late for the window (delay 11 > D = 10).
         let b = batch(&[Some(0), Some(11), None, Some(0), Some(3), Some(2)]);
-        let s = belief_schedule(&b, &[5], 10, 3, 42);
+        let s = belief_schedule(&b, &[5], 10, 3, None, 42);
         let n = &s.newest[0];
         assert_eq!(n[0], Anchor::Tick(-2), "frame 3 is the newest at tick 5");
         // Later steps: real frames 4 and 5 land at tick 7 (offset 2); an imagined frame of
@@ -393,24 +413,70 @@ mod tests {
     #[test]
     fn fresh_frames_make_every_step_its_own_anchor() {
         let b = batch(&[Some(0); 8]);
-        let s = belief_schedule(&b, &[2, 7, 0], 10, 5, 1);
+        let s = belief_schedule(&b, &[2, 7, 0], 10, 5, None, 1);
         for steps in &s.newest {
             assert_eq!(steps, &(0..=5).map(Anchor::Tick).collect::<Vec<_>>());
         }
     }
 
     #[test]
+    fn a_step_budget_holds_anchors_back_by_the_filters_catch_up() {
+        // Every stored frame D = 10 late: the unbudgeted filter's worst case, D + 1 steps a
+        // tick. At a budget of 3 the filter falls behind; at 11 it never does.
+        let b = batch(&[Some(10); 48]);
+        let rows: Vec<usize> = (12..48).collect();
+        let plain = belief_schedule(&b, &rows, 10, 15, None, 3);
+        assert_eq!(plain, belief_schedule(&b, &rows, 10, 15, Some(11), 3), "cannot bind");
+        let tight = belief_schedule(&b, &rows, 10, 15, Some(3), 3);
+        assert_eq!(plain.delays, tight.delays, "the budget draws nothing");
+        let tick = |a: &Anchor| match a {
+            Anchor::Tick(o) => Some(*o),
+            Anchor::Filter => None,
+        };
+        let mut held_back = 0;
+        for (s, (p, q)) in plain.newest.iter().zip(&tight.newest).enumerate() {
+            for (k, (p, q)) in p.iter().zip(q).enumerate() {
+                // Never newer than the unbudgeted filter's newest frame, and, where it has
+                // one, a frame received by k - lag that the budget did not drop.
+                assert!(tick(q) <= tick(p), "start {s} step {k}: {q:?} after {p:?}");
+                held_back += usize::from(q != p);
+            }
+        }
+        assert!(held_back > 0, "the budget binds on this pattern");
+        // The same as the filter's own trace, recomputed for one start.
+        let (row, s) = (30usize, 18usize);
+        let lo = -(row as i64);
+        let arrival = |o: i64| -> Option<i64> {
+            if o <= 0 {
+                Some(o + 10)
+            } else {
+                tight.delays[s][(o - 1) as usize].map(|d| o + d as i64)
+            }
+        };
+        let ticks: Vec<Option<u64>> =
+            (lo..=15).map(|o| arrival(o).map(|a| (a - lo) as u64)).collect();
+        let c = crate::catch_up::trace(&ticks, 10, 3);
+        for k in 0..=15i64 {
+            let by = k - c.lag[(k - lo) as usize] as i64;
+            let want = (lo..=k)
+                .rev()
+                .find(|&o| !c.dropped[(o - lo) as usize] && arrival(o).is_some_and(|a| a <= by));
+            assert_eq!(tick(&tight.newest[s][k as usize]), want, "step {k}");
+        }
+    }
+
+    #[test]
     fn nothing_arrived_falls_back_to_the_filter_and_draws_are_keyed() {
         let b = batch(&[None, None, None]);
-        let s = belief_schedule(&b, &[2, 1], 10, 4, 9);
+        let s = belief_schedule(&b, &[2, 1], 10, 4, None, 9);
         // Every stored frame is lost, so are the drawn ones.
         assert!(s.newest.iter().flatten().all(|a| *a == Anchor::Filter));
         // The same key draws the same; another key other delays (over many starts).
         let b = batch(&(0..64).map(|t| Some(t % 9)).collect::<Vec<_>>());
         let rows: Vec<usize> = (0..64).collect();
-        let one = belief_schedule(&b, &rows, 10, 15, 5);
-        assert_eq!(one, belief_schedule(&b, &rows, 10, 15, 5));
-        assert_ne!(one.delays, belief_schedule(&b, &rows, 10, 15, 6).delays);
+        let one = belief_schedule(&b, &rows, 10, 15, None, 5);
+        assert_eq!(one, belief_schedule(&b, &rows, 10, 15, None, 5));
+        assert_ne!(one.delays, belief_schedule(&b, &rows, 10, 15, None, 6).delays);
         assert_eq!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 3, 2, 4));
         assert_ne!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 4, 2, 4));
         assert_ne!(belief_uniforms(5, 3, 2, 4), belief_uniforms(5, 3, 1, 4));

@@ -14,7 +14,9 @@
 //!   where each row's belief window starts under those delays.
 //! - [`losses`]: the world model's loss terms by name, their weights and free nats;
 //!   [`imagination`]: the imagination settings, actor-critic state and return arithmetic;
-//!   [`optim`]: Adam with global-norm clipping. All three serve both implementations below.
+//!   [`optim`]: Adam with global-norm clipping; [`catch_up`]: a budgeted filter's catch-up lag
+//!   on the belief branch's arrivals (filter-core's own filter on a placeholder model). All
+//!   four serve both implementations below.
 //! - [`engine`]: the update the trainer runs, on [`engine::tape`] (a small reverse-mode
 //!   autodiff with fused, hand-differentiated layers, `gemm` products and
 //!   [`engine::fastmath`]'s vectorisable `exp`): every loss of an update at one parameter
@@ -41,6 +43,7 @@
 #![deny(missing_docs)]
 
 pub mod bench;
+pub mod catch_up;
 pub mod checkpoint;
 pub mod compare;
 pub mod driver;

@@ -76,6 +76,10 @@ enum Command {
         /// `belief`: the delay-aware imagination's cost against the default's).
         #[arg(long, value_enum)]
         imagination: Option<host_train::imagination::ImagMode>,
+        /// With --imagination belief: also time it with the belief branch following a step
+        /// budget's catch-up lag (the synthetic replay's delays are U{0,10} with 5% lost).
+        #[arg(long = "step-budget", value_name = "STEPS")]
+        step_budget: Option<u32>,
     },
     /// Compare runs: their evaluation curves in one PNG and a table (final and best eval
     /// return, env steps) on stdout and as CSV.
@@ -555,6 +559,12 @@ struct Overrides {
     /// the normalised action before the plant, in collection and evaluation. Default: none.
     #[arg(long = "action-noise", value_name = "VARIANCE", conflicts_with = "resume")]
     action_noise: Option<f64>,
+    /// The delay filter's step budget (model steps a tick, at least 3; methods da and
+    /// da-inference), as the device runs it: collection and evaluation run the budgeted
+    /// filter, and with --imagination belief the branch follows its catch-up lag. Default:
+    /// unlimited.
+    #[arg(long = "step-budget", value_name = "STEPS", conflicts_with = "resume")]
+    step_budget: Option<u32>,
 }
 
 fn train(a: TrainArgs) -> Result<()> {
@@ -631,6 +641,7 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg.imagination = o.imagination.unwrap_or(cfg.imagination);
             cfg.detach_belief = o.detach_belief;
             cfg.action_noise = o.action_noise;
+            cfg.step_budget = o.step_budget;
             cfg.check()?;
             // A folder that holds a run (its pointer or its blob) is that run's: training
             // from scratch there would replace its model.blob and metrics.
@@ -908,6 +919,7 @@ fn main() {
             model,
             products,
             imagination,
+            step_budget,
             ..
         } => {
             // Each repetition times every row: a bound keeps a typo from running for days.
@@ -922,7 +934,7 @@ fn main() {
             reps_in_range
                 .and_then(|()| check_json_output(json.as_deref()))
                 .and_then(|()| {
-                    host_train::bench::run(
+                    host_train::bench::run(&host_train::bench::BenchOptions {
                         reps,
                         reference_only,
                         tape_only,
@@ -930,7 +942,8 @@ fn main() {
                         model,
                         products,
                         imagination,
-                    )
+                        step_budget,
+                    })
                 })
                 .and_then(|rows| {
                     print!("{}", host_train::bench::text(&rows));

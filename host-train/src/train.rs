@@ -353,6 +353,11 @@ pub struct TrainConfig {
     /// `RunConfig::action_noise`; runs saved before it: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_noise: Option<f64>,
+    /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`) in collection and
+    /// evaluation, and the catch-up lag the belief branch follows ([`ImagConfig::step_budget`]);
+    /// `None` (runs saved before it): unlimited.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_budget: Option<u32>,
 }
 
 impl TrainConfig {
@@ -417,6 +422,13 @@ impl TrainConfig {
             }
         };
         firmware_sim::closed_loop::check_action_noise(self.action_noise)?;
+        firmware_sim::closed_loop::check_step_budget(self.step_budget)?;
+        if self.step_budget.is_some() && !matches!(self.method, Method::Da | Method::DaInference) {
+            return Err(TrainError::BadSetting(format!(
+                "--step-budget: the budget is the delay filter's, and method {} does not act on the filter's belief (da and da-inference do)",
+                self.method.name()
+            )));
+        }
         if self.imagination != ImagMode::FilterStart && self.method != Method::Da {
             return Err(TrainError::BadSetting(format!(
                 "--imagination {}: only method da imagines from delayed beliefs (method {} imagines from the posterior already)",
@@ -495,6 +507,7 @@ impl TrainConfig {
             mode: self.imagination,
             max_delay: self.max_delay,
             detach_belief: self.detach_belief,
+            step_budget: self.step_budget,
             ..ImagConfig::default()
         }
     }
@@ -540,6 +553,7 @@ impl TrainConfig {
             imagination: ImagMode::FilterStart,
             detach_belief: false,
             action_noise: None,
+            step_budget: None,
         };
         c = c.with_preset(TRAINER_DEFAULT);
         if quick {
@@ -776,6 +790,8 @@ impl Trainer {
             surprise: false,
             // The task's noise, in collection and evaluation alike.
             action_noise: self.cfg.action_noise,
+            // The deployed filter's budget, in collection and evaluation alike.
+            step_budget: self.cfg.step_budget,
             ..RunConfig::new(&self.cfg.task, &delay, self.cfg.max_delay)?
         })
     }
@@ -1023,11 +1039,25 @@ mod tests {
             (TrainConfig { train_every: 0, ..ok.clone() }, "--train-every 0"),
             (TrainConfig { wm_lr: f64::NAN, ..ok.clone() }, "learning rate"),
             (TrainConfig { steps: 0, ..ok.clone() }, "--steps 0"),
+            (TrainConfig { step_budget: Some(2), ..ok.clone() }, "--step-budget 2 is below"),
+            (
+                TrainConfig { step_budget: Some(4), method: Method::Memoryless, ..ok.clone() },
+                "method memoryless does not act on the filter's belief",
+            ),
         ] {
             let e = Trainer::new(bad).err().expect(want);
             assert!(matches!(e, TrainError::BadSetting(_)), "{want}: {e:?}");
             assert!(e.to_string().contains(want), "{want}: {e}");
         }
+        // A budget reaches the imagination and the closed loop's filter.
+        let budgeted = TrainConfig { step_budget: Some(4), ..ok.clone() };
+        let t = Trainer::new(budgeted).unwrap();
+        assert_eq!(t.cfg.imagination().step_budget, Some(4));
+        assert_eq!(t.run_config(true, true, 1, 0).unwrap().step_budget, Some(4));
+        assert_eq!(
+            Trainer::new(ok).unwrap().run_config(true, true, 1, 0).unwrap().step_budget,
+            None
+        );
     }
 
     /// Training evaluates 10 episodes by default (noise of 3 passed for swings), one in a

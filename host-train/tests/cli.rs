@@ -276,6 +276,15 @@ fn bad_input_is_one_line_and_exit_code_2() {
         ),
         (vec!["train", "--quick", "--eval-every", "0", "--out", "x"], "--eval-every 0"),
         (vec!["train", "--steps", "0", "--out", "x"], "--steps 0"),
+        (vec!["train", "--quick", "--step-budget", "2", "--out", "x"], "--step-budget 2 is below"),
+        (
+            vec!["train", "--quick", "--method", "wait", "--step-budget", "4", "--out", "x"],
+            "method wait does not act on the filter's belief",
+        ),
+        (
+            vec!["bench", "--model", "large", "--tape-only", "--step-budget", "4"],
+            "needs --imagination belief",
+        ),
         (vec!["train", "--quick", "--steps", "800", "--out", "x"], "at most 300"),
         (vec!["inspect", "/dev/zero"], "is a character device, not a regular file"),
         // A regular file past the blob limit (sparse: no disk used) is refused unread.
@@ -695,6 +704,31 @@ fn defaults_adapt_and_refusals_leave_nothing() {
     let o = ht(&["train", "--resume", "b1", "--steps", "100"], dir.path());
     assert_eq!(o.status.code(), Some(2), "{}", err(&o));
     assert!(err(&o).contains("--steps 100 is below the 300"), "{}", err(&o));
+}
+
+/// A step budget trains: the belief branch follows the budgeted filter's catch-up, the run
+/// records the budget, and its collection and evaluations ran the budgeted filter (another
+/// run than the unbudgeted one from the same seed).
+#[test]
+fn a_step_budget_trains_and_is_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = |budget: Option<&'static str>, out: &'static str| {
+        let mut a = vec!["train", "--quick", "--imagination", "belief", "--out", out];
+        if let Some(b) = budget {
+            a.extend(["--step-budget", b]);
+        }
+        a
+    };
+    for (budget, out) in [(Some("3"), "budget"), (None, "plain")] {
+        let o = ht(&args(budget, out), dir.path());
+        assert!(o.status.success(), "{out}: {}", err(&o));
+    }
+    let t = host_train::train::Trainer::load(&dir.path().join("budget"), None).unwrap();
+    assert_eq!(t.cfg.step_budget, Some(3));
+    let plain = host_train::train::Trainer::load(&dir.path().join("plain"), None).unwrap();
+    assert_eq!(plain.cfg.step_budget, None);
+    let metrics = |run: &str| std::fs::read_to_string(dir.path().join(run).join("metrics.csv"));
+    assert_ne!(metrics("budget").unwrap(), metrics("plain").unwrap());
 }
 
 /// A FIFO with no writer where host-train reads a file (a plan, a blob, a run's pointer, a

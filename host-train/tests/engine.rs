@@ -509,8 +509,9 @@ fn belief_branch_on_fresh_frames_is_the_world_and_lags_it_under_delays() {
 /// stepped per tick) against the candle reference's exact version (every belief rolled afresh
 /// from its anchor at every step), from the same posterior starts, filter beliefs and keyed
 /// draws, under U{0,10} with lost frames: losses, returns and every actor and critic
-/// gradient agree, for both actor estimators, with and without the branch's gradient.
-fn belief_branch_equal(backprop: bool, detach_belief: bool) {
+/// gradient agree, for both actor estimators, with and without the branch's gradient, and
+/// with a step budget whose catch-up lag holds the anchors back.
+fn belief_branch_equal(backprop: bool, detach_belief: bool, step_budget: Option<u32>) {
     let r = replay();
     let heads = HeadShape { critic_belief: true, ..HeadShape::default() };
     let m = model_with(heads);
@@ -558,12 +559,18 @@ fn belief_branch_equal(backprop: bool, detach_belief: bool) {
         backprop,
         detach_belief,
         mode: imagination::ImagMode::Belief,
+        step_budget,
         ..ImagConfig::default()
     };
+    let key = 77;
+    if let Some(b) = step_budget {
+        let plain = imagination::belief_schedule(&batch, &rows, 10, cfg.horizon, None, key);
+        let held = imagination::belief_schedule(&batch, &rows, 10, cfg.horizon, Some(b), key);
+        assert_ne!(plain.newest, held.newest, "the budget binds on this batch");
+    }
     let slow: Vec<Tensor> = m.critic_params().iter().map(|t| (t * 0.7).unwrap()).collect();
     let mut ac_c = AcState { slow: slow.clone(), range_ema: 3.0 };
     let mut ac_t = AcState { slow, range_ema: 3.0 };
-    let key = 77;
     let branch_c = learn::RefBranch {
         batch: &batch,
         rows: &rows,
@@ -624,15 +631,20 @@ fn belief_branch_equal(backprop: bool, detach_belief: bool) {
 
 #[test]
 fn belief_branch_backprop_equals_candle() {
-    belief_branch_equal(true, false);
+    belief_branch_equal(true, false, None);
 }
 
 #[test]
 fn belief_branch_reinforce_equals_candle() {
-    belief_branch_equal(false, false);
+    belief_branch_equal(false, false, None);
 }
 
 #[test]
 fn belief_branch_detached_equals_candle() {
-    belief_branch_equal(true, true);
+    belief_branch_equal(true, true, None);
+}
+
+#[test]
+fn belief_branch_under_a_step_budget_equals_candle() {
+    belief_branch_equal(true, false, Some(3));
 }

@@ -346,10 +346,9 @@ pub fn actor_critic_from(
 ) -> candle_core::Result<AcStep> {
     let (targets, slow) = critic_constants(m, params, ac, cfg)?;
     let (count, act, groups) = (starts.world.n, m.dims.act as usize, m.dims.groups as usize);
-    let schedule = starts
-        .branch
-        .as_ref()
-        .map(|b| belief_schedule(b.batch, b.rows, cfg.max_delay, cfg.horizon, b.key));
+    let schedule = starts.branch.as_ref().map(|b| {
+        belief_schedule(b.batch, b.rows, cfg.max_delay, cfg.horizon, cfg.step_budget, b.key)
+    });
     let draws: Vec<StepDraws> = (0..cfg.horizon)
         .map(|_| StepDraws {
             noise: (0..count * act).map(|_| rng.normal() as f32).collect(),

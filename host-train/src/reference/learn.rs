@@ -477,7 +477,14 @@ pub struct RefBranch<'a> {
 
 impl RefBranch<'_> {
     fn schedule(&self, cfg: &ImagConfig) -> BeliefSchedule {
-        belief_schedule(self.batch, self.rows, cfg.max_delay, cfg.horizon, self.key)
+        belief_schedule(
+            self.batch,
+            self.rows,
+            cfg.max_delay,
+            cfg.horizon,
+            cfg.step_budget,
+            self.key,
+        )
     }
 
     /// Every start's belief features at step `k`, each rolled afresh from its anchor (the

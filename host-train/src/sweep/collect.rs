@@ -144,6 +144,7 @@ pub fn check_result(
     differ("imagination", r.imagination.name().into(), spec.imagination.name().into());
     differ("detach_belief", r.detach_belief.to_string(), spec.detach_belief.to_string());
     differ("action_noise", format!("{:?}", r.action_noise), format!("{:?}", spec.action_noise));
+    differ("step_budget", format!("{:?}", r.step_budget), format!("{:?}", spec.step_budget));
     differ("model", r.model.name().into(), spec.model.name().into());
     differ("window D", r.max_delay.to_string(), spec.max_delay.to_string());
     let episodes = if opts.quick { 1 } else { grid.plan.eval_episodes };
@@ -496,7 +497,13 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 "{}{}{}",
                 r.method.name(),
                 learner_suffix(r.learner),
-                variant_suffix(r.qat_from, r.imagination, r.detach_belief, r.action_noise)
+                variant_suffix(
+                    r.qat_from,
+                    r.imagination,
+                    r.detach_belief,
+                    r.action_noise,
+                    r.step_budget
+                )
             );
             let name = if trains_undelayed(r.method) {
                 format!("{method} (no delay)")
@@ -551,7 +558,13 @@ fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
     format!(
         "{method}@{train}{learner}{}",
-        variant_suffix(row.qat_from, row.imagination, row.detach_belief, row.action_noise)
+        variant_suffix(
+            row.qat_from,
+            row.imagination,
+            row.detach_belief,
+            row.action_noise,
+            row.step_budget,
+        )
     )
 }
 
@@ -562,22 +575,31 @@ fn method_label(row: &Row) -> String {
         "{}{}{}",
         row.method.name(),
         learner_suffix(row.learner),
-        variant_suffix(row.qat_from, row.imagination, row.detach_belief, row.action_noise)
+        variant_suffix(
+            row.qat_from,
+            row.imagination,
+            row.detach_belief,
+            row.action_noise,
+            row.step_budget,
+        )
     )
 }
 
 /// `+qatN` for a run quantisation-aware from step N, then its imagination (`+imagbelief`,
-/// `+imagpost`, `+detached`) and action noise (`+noise0.6`); nothing for a plain run.
+/// `+imagpost`, `+detached`), action noise (`+noise0.6`) and the filter's step budget
+/// (`+budget4`); nothing for a plain run.
 fn variant_suffix(
     qat_from: Option<u64>,
     imagination: ImagMode,
     detach_belief: bool,
     action_noise: Option<f64>,
+    step_budget: Option<u32>,
 ) -> String {
     qat_from.map_or(String::new(), |q| format!("+qat{q}"))
         + &imagination.suffix().replace('.', "+")
         + if detach_belief { "+detached" } else { "" }
         + &action_noise.map_or(String::new(), |a| format!("+noise{a}"))
+        + &step_budget.map_or(String::new(), |b| format!("+budget{b}"))
 }
 
 /// `#name` of a learner preset other than `legacy` (whose runs predate presets), else
@@ -635,6 +657,7 @@ part = "hidden"
             imagination: spec.imagination,
             detach_belief: spec.detach_belief,
             action_noise: spec.action_noise,
+            step_budget: spec.step_budget,
             quick: false,
             commit: "test".into(),
             train_seconds: 0.0,

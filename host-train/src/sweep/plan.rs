@@ -207,6 +207,9 @@ pub struct CellSpec {
     /// The task's action-noise variance (`train --action-noise`): the run id gains
     /// `.noiseALPHA`, and the final blob's evaluations run with the same noise.
     pub action_noise: Option<f64>,
+    /// The delay filter's step budget (`train --step-budget`; da and da-inference): the run
+    /// id gains `.budgetB`, and the final blob's evaluations run the budgeted filter.
+    pub step_budget: Option<u32>,
 }
 
 /// A difference of gaps: does the lead of cell `a` over cell `b` change from part `base` to
@@ -280,6 +283,8 @@ pub struct RunSpec {
     pub detach_belief: bool,
     /// The task's action-noise variance.
     pub action_noise: Option<f64>,
+    /// The delay filter's step budget.
+    pub step_budget: Option<u32>,
     /// Evaluations of its final blob.
     pub evals: Vec<EvalSpec>,
 }
@@ -297,6 +302,7 @@ impl RunSpec {
         cfg.imagination = self.imagination;
         cfg.detach_belief = self.detach_belief;
         cfg.action_noise = self.action_noise;
+        cfg.step_budget = self.step_budget;
         cfg
     }
 }
@@ -322,6 +328,8 @@ pub struct Row {
     pub detach_belief: bool,
     /// The task's action-noise variance.
     pub action_noise: Option<f64>,
+    /// The delay filter's step budget.
+    pub step_budget: Option<u32>,
     /// Evaluation.
     pub eval: EvalSpec,
     /// The run ids, one per seed (the plan's seed order).
@@ -500,6 +508,7 @@ fn is_cell(row: &Row, cell: &CellLabel, noise: Option<f64>) -> bool {
     row.qat_from.is_none()
         && row.imagination == ImagMode::FilterStart
         && !row.detach_belief
+        && row.step_budget.is_none()
         && row.action_noise == noise
         && row.method == cell.method
         && cell.train.as_ref().is_none_or(|t| &row.train == t)
@@ -613,6 +622,7 @@ impl Grid {
                     imagination: None,
                     detach_belief: None,
                     action_noise: None,
+                    step_budget: None,
                 })
                 .collect();
             cells.extend(part.cells.iter().cloned());
@@ -740,6 +750,20 @@ impl Grid {
                     Some(a) => format!("{base}.noise{a}"),
                     None => base,
                 };
+                let step_budget = cell.step_budget;
+                firmware_sim::closed_loop::check_step_budget(step_budget)
+                    .map_err(|e| ctx(e.to_string().replace("--step-budget", "step_budget =")))?;
+                if step_budget.is_some() && !matches!(cell.method, Method::Da | Method::DaInference)
+                {
+                    return Err(ctx(
+                        "step_budget is the delay filter's: for methods da and da-inference only"
+                            .into(),
+                    ));
+                }
+                let base = match step_budget {
+                    Some(b) => format!("{base}.budget{b}"),
+                    None => base,
+                };
                 let seeds = match &cell.seeds {
                     Some(s) => {
                         check_seeds(s).map_err(|e| ctx(format!("`seeds` {e}")))?;
@@ -764,6 +788,7 @@ impl Grid {
                             imagination,
                             detach_belief,
                             action_noise,
+                            step_budget,
                             evals: Vec::new(),
                         });
                         runs.len() - 1
@@ -784,6 +809,7 @@ impl Grid {
                             && r.imagination == imagination
                             && r.detach_belief == detach_belief
                             && r.action_noise == action_noise
+                            && r.step_budget == step_budget
                             && r.eval == e
                     });
                     if dup {
@@ -803,6 +829,7 @@ impl Grid {
                         imagination,
                         detach_belief,
                         action_noise,
+                        step_budget,
                         eval: e,
                         runs: ids.clone(),
                         is_reference: false,
@@ -986,6 +1013,34 @@ eval = ["uniform:0:10"]
             );
             let e = Grid::parse(&plan).unwrap_err().to_string();
             assert!(e.contains(says), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_step_budget_cell_names_its_runs_and_is_a_variant() {
+        let plan = PLAN.replacen(
+            "method = \"undelayed\"\neval = [\"fixed:0\"]",
+            "method = \"undelayed\"\neval = [\"fixed:0\"]\n[[part.cell]]\nmethod = \"da\"\nimagination = \"belief\"\nstep_budget = 4",
+            1,
+        );
+        let g = Grid::parse(&plan).unwrap();
+        let r = g.run("half-cheetah.da.uniform-0-10.imagbelief.budget4.s0").unwrap();
+        assert_eq!(r.train_config(1000, false).step_budget, Some(4));
+        assert_eq!(g.run("half-cheetah.da.uniform-0-10.s0").unwrap().step_budget, None);
+        // The part's reference stays the plain da cell.
+        let budgeted = g.rows.iter().find(|r| r.step_budget == Some(4)).unwrap();
+        assert_eq!(g.rows[budgeted.reference.unwrap()].step_budget, None);
+        for (cell, says) in [
+            ("method = \"da\"\nstep_budget = 2", "step_budget = 2 is below"),
+            ("method = \"wait\"\nstep_budget = 4", "da and da-inference only"),
+        ] {
+            let plan = PLAN.replacen(
+                "method = \"undelayed\"\neval = [\"fixed:0\"]",
+                &format!("method = \"undelayed\"\neval = [\"fixed:0\"]\n[[part.cell]]\n{cell}"),
+                1,
+            );
+            let e = Grid::parse(&plan).unwrap_err().to_string();
+            assert!(e.contains(says), "{cell}: {e}");
         }
     }
 

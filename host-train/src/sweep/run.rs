@@ -88,6 +88,9 @@ pub struct RunResult {
     /// Its task's action-noise variance.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_noise: Option<f64>,
+    /// Its delay filter's step budget (collection, evaluation, the belief branch's lag).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_budget: Option<u32>,
     /// A `--quick` run (tests, smoke runs), not a result.
     pub quick: bool,
     /// The commit of the binary that finished the training.
@@ -338,10 +341,11 @@ fn train(
             || c.imagination != spec.imagination
             || c.detach_belief != spec.detach_belief
             || c.action_noise != spec.action_noise
+            || c.step_budget != spec.step_budget
             || c.time_limit.is_some() != opts.quick
         {
             return Err(TrainError::BadRun(format!(
-                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}, imagination {}{}{}); move it away or use another --out",
+                "{}: the folder holds a different run ({} {} {} seed {} D {} learner {} model {}{}, imagination {}{}{}{}{}); move it away or use another --out",
                 dir.display(),
                 c.task,
                 c.method.name(),
@@ -353,6 +357,8 @@ fn train(
                 c.qat_from.map_or(String::new(), |q| format!(" qat from {q}")),
                 c.imagination.name(),
                 if c.detach_belief { " detached" } else { "" },
+                c.action_noise.map_or(String::new(), |a| format!(", action noise {a}")),
+                c.step_budget.map_or(String::new(), |b| format!(", step budget {b}")),
                 if c.time_limit.is_some() { ", quick" } else { "" }
             )));
         }
@@ -397,6 +403,7 @@ fn train(
         imagination: t.cfg.imagination,
         detach_belief: t.cfg.detach_belief,
         action_noise: t.cfg.action_noise,
+        step_budget: t.cfg.step_budget,
         quick: opts.quick,
         commit: commit.into(),
         train_seconds: t.train_seconds.unwrap_or(0.0),
@@ -427,6 +434,7 @@ fn evaluate(
         agent: e.agent,
         time_limit: opts.quick.then_some(crate::train::QUICK_TIME_LIMIT),
         action_noise: spec.action_noise,
+        step_budget: spec.step_budget,
         ..RunConfig::new(&spec.task, &e.delay, spec.max_delay)?
     };
     let (summary, _) = run(&blob, &cfg)
