@@ -259,19 +259,8 @@ pub fn bench_model(
                 all_rows_cpu = process_cpu_seconds() - c;
                 let s = Instant::now();
                 // As the trainer: the belief branch starts the world at the posterior.
-                let starts = match mode {
-                    ImagMode::Belief => engine::ImagStarts {
-                        world: engine::rows_of(&out.post, &batch, &start_rows),
-                        branch: Some(engine::BeliefBranch {
-                            batch: &batch,
-                            rows: &start_rows,
-                            post: &out.post,
-                            filter: &bel,
-                            key: rep as u64,
-                        }),
-                    },
-                    _ => engine::ImagStarts { world: bel.clone(), branch: None },
-                };
+                let starts =
+                    engine::ImagStarts::of(mode, &batch, &start_rows, &out.post, &bel, rep as u64);
                 let o = engine::actor_critic_from(
                     &m, &params, &starts, &mut ac, &imag, &mut rng, threads,
                 )?;

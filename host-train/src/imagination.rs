@@ -236,6 +236,9 @@ pub struct ImagConfig {
     /// The deployed filter's step budget (`FilterConfig::max_steps_per_tick`): the belief
     /// branch follows its catch-up lag ([`belief_schedule`]); `None`: unlimited.
     pub step_budget: Option<u32>,
+    /// Also report the trained critic's error at every imagined step by the belief's age
+    /// (`host-train diagnose`; one more forward pass of the critic's output, off the loss).
+    pub critic_by_age: bool,
 }
 
 impl Default for ImagConfig {
@@ -258,6 +261,7 @@ impl Default for ImagConfig {
             max_delay: 10,
             detach_belief: false,
             step_budget: None,
+            critic_by_age: false,
         }
     }
 }

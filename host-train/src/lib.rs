@@ -35,6 +35,8 @@
 //!   checkpoints, evaluated blobs).
 //! - [`gap`]: `belief-gap`, how stale beliefs are by age on a blob's own replayed episodes
 //!   (filter, open loop, imagination).
+//! - [`diagnose`]: `diagnose`, a trained run's critic error by the belief's age and its
+//!   actor's gradient by path, on its own replay (changes nothing of the run).
 //! - [`compare`]: several runs' evaluation curves in one plot and table.
 //! - [`sweep`]: a grid of runs (tasks x delays x methods x seeds) from a plan file, run by a
 //!   local process pool or a Slurm job array, aggregated over seeds with
@@ -46,6 +48,7 @@ pub mod bench;
 pub mod catch_up;
 pub mod checkpoint;
 pub mod compare;
+pub mod diagnose;
 pub mod driver;
 pub mod engine;
 pub mod error;

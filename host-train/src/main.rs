@@ -132,6 +132,23 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// What a trained run's actor-critic sees in imagination, on batches of its own replay
+    /// at its last checkpoint: the trained critic's error by the belief's age, and the actor's
+    /// gradient norm by path (world dynamics, belief branch). Changes nothing of the run
+    /// (table on stdout, JSON optional).
+    Diagnose {
+        /// The run folder (its `latest` checkpoint is read).
+        run: PathBuf,
+        /// Batches of the run's own shape replayed.
+        #[arg(long, default_value_t = 20)]
+        batches: usize,
+        /// Seed of the batches and every draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the tables as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Print a blob's header, dims, provenance and per-tensor statistics.
     Inspect {
         /// The blob.
@@ -907,6 +924,12 @@ fn main() {
                     write_json(json.as_deref(), &report)
                 })
         }
+        Command::Diagnose { run, batches, seed, json } => check_json_output(json.as_deref())
+            .and_then(|()| host_train::diagnose::run(&run, batches, seed))
+            .and_then(|d| {
+                print!("{}", host_train::diagnose::text(&d));
+                write_json(json.as_deref(), &d)
+            }),
         Command::Compare { runs, out, until, metric } => {
             host_train::compare::run(&runs, &out, until, metric.as_deref())
         }

@@ -3,15 +3,14 @@
 //! delays, then update the world model and the actor-critic; evaluate periodically in the
 //! delayed task; checkpoint at episode boundaries so that `--resume` continues exactly.
 
-use crate::engine::{self, BeliefBranch, Diagnostics, ImagStarts};
+use crate::engine::{self, Diagnostics, ImagStarts};
 use crate::error::{Result, TrainError};
 use crate::imagination::{AcState, ImagConfig, ImagMode, update_slow};
 use crate::losses::WorldLoss;
 use crate::metrics::{Metrics, metrics_csv};
 use crate::model::{HeadShape, HostModel, HostSampling};
 use crate::optim::Adam;
-use crate::replay::BeliefKind;
-use crate::replay::Replay;
+use crate::replay::{Batch, BeliefKind, Replay};
 use candle_core::Var;
 use filter_core::blob::{Provenance, Training};
 use filter_core::{Dims, Input};
@@ -491,6 +490,16 @@ impl TrainConfig {
         )
     }
 
+    /// The beliefs an update's imagination starts from: the delay filter's for `da` (except
+    /// the posterior-start ablation), the posterior otherwise.
+    pub fn start_beliefs(&self) -> BeliefKind {
+        if self.method == Method::Da && self.imagination != ImagMode::PosteriorStart {
+            BeliefKind::Delayed(self.max_delay)
+        } else {
+            BeliefKind::Posterior
+        }
+    }
+
     /// The imagination settings of an update.
     pub fn imagination(&self) -> ImagConfig {
         let l = &self.learner;
@@ -675,6 +684,12 @@ impl Trainer {
         self.cfg.seed
     }
 
+    /// The key of the next update's belief-branch draws: the run's seed and the update,
+    /// outside the main stream ([`crate::imagination::belief_rng`]).
+    pub fn branch_key(&self) -> u64 {
+        self.seed().wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.updates
+    }
+
     /// A fresh run.
     pub fn new(cfg: TrainConfig) -> Result<Trainer> {
         cfg.check()?;
@@ -832,41 +847,18 @@ impl Trainer {
             engine::round_device_matrices_to_int8(&mut params)?;
         }
         let imag = self.cfg.imagination();
-        let kind = if matches!(self.cfg.method, Method::Da) && imag.mode != ImagMode::PosteriorStart
-        {
-            BeliefKind::Delayed(self.cfg.max_delay)
-        } else {
-            BeliefKind::Posterior
-        };
         // Only the imagination starts' beliefs are rebuilt.
         let (wm, filter, rows, _) = engine::world_step_and_start_rows(
             &self.model,
             &params,
             &batch,
-            kind,
+            self.cfg.start_beliefs(),
             HostSampling::Sample,
             self.cfg.imag_starts,
             &mut self.rng,
             threads,
         );
-        let starts = match imag.mode {
-            ImagMode::FilterStart | ImagMode::PosteriorStart => {
-                ImagStarts { world: filter, branch: None }
-            }
-            // The world starts at the posterior; the belief branch anchors there and at the
-            // filter's belief while nothing has arrived. Its draws are keyed by the run's
-            // seed and the update, outside the main stream.
-            ImagMode::Belief => ImagStarts {
-                world: engine::rows_of(&wm.post, &batch, &rows),
-                branch: Some(BeliefBranch {
-                    batch: &batch,
-                    rows: &rows,
-                    post: &wm.post,
-                    filter: &filter,
-                    key: self.seed().wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.updates,
-                }),
-            },
-        };
+        let starts = ImagStarts::of(imag.mode, &batch, &rows, &wm.post, &filter, self.branch_key());
         let out = engine::actor_critic_from(
             &self.model,
             &params,
@@ -908,6 +900,36 @@ impl Trainer {
             diagnostics: out.diagnostics,
             repval_loss,
         }))
+    }
+
+    /// The actor-critic step an update would take on `batch` with the settings `imag`
+    /// (world model, starts, imagination, losses and gradients; the draws from `rng`, the
+    /// branch's keyed by the next update), changing nothing of the run: no optimiser steps,
+    /// the return scale's running range untouched (`host-train diagnose`).
+    pub fn probe_step(
+        &self,
+        batch: &Batch,
+        imag: &ImagConfig,
+        rng: &mut SimRng,
+    ) -> Result<engine::AcStep> {
+        let threads = crate::engine::tape::threads();
+        let mut params = engine::snapshot(&self.model)?;
+        if self.quantisation_aware() {
+            engine::round_device_matrices_to_int8(&mut params)?;
+        }
+        let (wm, filter, rows, _) = engine::world_step_and_start_rows(
+            &self.model,
+            &params,
+            batch,
+            self.cfg.start_beliefs(),
+            HostSampling::Sample,
+            self.cfg.imag_starts,
+            rng,
+            threads,
+        );
+        let starts = ImagStarts::of(imag.mode, batch, &rows, &wm.post, &filter, self.branch_key());
+        let mut ac = AcState { slow: self.ac.slow.clone(), range_ema: self.ac.range_ema };
+        Ok(engine::actor_critic_from(&self.model, &params, &starts, &mut ac, imag, rng, threads)?)
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.

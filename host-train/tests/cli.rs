@@ -731,6 +731,62 @@ fn a_step_budget_trains_and_is_recorded() {
     assert_ne!(metrics("budget").unwrap(), metrics("plain").unwrap());
 }
 
+/// `diagnose` reads a run's checkpoint and changes nothing: the critic's error by the
+/// belief's age (every imagined step in one bucket; a plain run in one row) and, with the
+/// belief branch and the backprop actor, the gradient by path (the branch adds to the world's
+/// path); the same seed gives the same JSON; bad settings are refused.
+#[test]
+fn diagnose_tables_the_critic_by_age_and_the_gradient_by_path() {
+    let dir = tempfile::tempdir().unwrap();
+    for (extra, out) in [(&["--imagination", "belief"][..], "belief"), (&[][..], "plain")] {
+        let mut a = vec!["train", "--quick", "--out", out];
+        a.extend(extra);
+        let o = ht(&a, dir.path());
+        assert!(o.status.success(), "{out}: {}", err(&o));
+    }
+    let ckpt = |run: &str| {
+        let latest = std::fs::read_to_string(dir.path().join(run).join("latest")).unwrap();
+        let state = dir.path().join(run).join(latest.trim()).join("state.json");
+        std::fs::read(state).unwrap()
+    };
+    let before = ckpt("belief");
+    let diag = |run: &str, json: &str| {
+        let o = ht(&["diagnose", run, "--batches", "3", "--seed", "4", "--json", json], dir.path());
+        assert!(o.status.success(), "{run}: {}", err(&o));
+        let text = String::from_utf8(o.stdout).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join(json)).unwrap()).unwrap();
+        (text, v)
+    };
+    let (text, v) = diag("belief", "a.json");
+    assert!(text.contains("age-0") && text.contains("cosine(world, belief)"), "{text}");
+    let rows = v["critic_by_age"].as_array().unwrap();
+    let share: f64 = rows.iter().map(|r| r["weight_share"].as_f64().unwrap()).sum();
+    assert!((share - 1.0).abs() < 1e-9, "{share}");
+    // The quick run's 32 starts x 5 steps, 3 batches.
+    let steps: u64 = rows.iter().map(|r| r["steps"].as_u64().unwrap()).sum();
+    assert_eq!(steps, 3 * 32 * 5);
+    assert!(rows.iter().all(|r| r["mean_abs_error"].as_f64().unwrap() >= 0.0));
+    let g = &v["actor_gradient"];
+    let (full, world, belief) =
+        (g["full"].as_f64().unwrap(), g["world"].as_f64().unwrap(), g["belief"].as_f64().unwrap());
+    assert!(full > 0.0 && world > 0.0 && belief > 0.0, "{g}");
+    assert!(full <= world + belief + 1e-9, "the triangle inequality: {g}");
+    let (_, again) = diag("belief", "b.json");
+    assert_eq!(v, again, "same seed, same figures");
+    assert_eq!(ckpt("belief"), before, "the run is unchanged");
+    let (text, v) = diag("plain", "c.json");
+    assert!(text.contains("no-branch") && text.contains("no belief branch"), "{text}");
+    assert_eq!(v["critic_by_age"].as_array().unwrap().len(), 1);
+    assert!(v["actor_gradient"].is_null());
+    let o = ht(&["diagnose", "belief", "--batches", "0"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("--batches 0: takes 1 to 10000"), "{}", err(&o));
+    let o = ht(&["diagnose", "no-such-run"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("no-such-run"), "{}", err(&o));
+}
+
 /// A FIFO with no writer where host-train reads a file (a plan, a blob, a run's pointer, a
 /// compared run's metrics) is refused at once with its path (it used to hang).
 #[test]

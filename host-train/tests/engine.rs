@@ -427,7 +427,7 @@ fn replay_critic_loss_equals_candle_and_finite_differences() {
 /// One actor-critic step from the posterior at 64 starts of a batch collected under
 /// `delay`: without a branch (the posterior-start ablation, `belief = None`) or with the
 /// belief branch (`Some(detach)`), each with its own critic shape.
-fn posterior_start_step(delay: &str, belief: Option<bool>) -> engine::AcStep {
+fn posterior_start_step(delay: &str, belief: Option<bool>, by_age: bool) -> engine::AcStep {
     let cfg = RunConfig {
         explore: true,
         episodes: 1,
@@ -463,6 +463,7 @@ fn posterior_start_step(delay: &str, belief: Option<bool>) -> engine::AcStep {
         backprop: true,
         mode,
         detach_belief: belief == Some(true),
+        critic_by_age: by_age,
         ..ImagConfig::default()
     };
     let branch = belief.map(|_| engine::BeliefBranch {
@@ -484,14 +485,30 @@ fn posterior_start_step(delay: &str, belief: Option<bool>) -> engine::AcStep {
 /// world and they differ; detaching the branch changes the actor's gradient, not the step.
 #[test]
 fn belief_branch_on_fresh_frames_is_the_world_and_lags_it_under_delays() {
-    let plain = posterior_start_step("fixed:0", None);
-    let branch = posterior_start_step("fixed:0", Some(false));
+    let plain = posterior_start_step("fixed:0", None, true);
+    let branch = posterior_start_step("fixed:0", Some(false), true);
     assert_eq!(plain.diagnostics.imag_reward, branch.diagnostics.imag_reward);
     assert_eq!(plain.diagnostics.entropy, branch.diagnostics.entropy);
+    // The critic's error by age: fresh frames make every step's belief age 0; without a
+    // branch there is no age. 64 starts x 6 steps either way.
+    let buckets = |s: &engine::AcStep| -> Vec<(engine::AgeBucket, usize)> {
+        s.critic_by_age.iter().map(|e| (e.bucket, e.steps)).collect()
+    };
+    assert_eq!(buckets(&branch), [(engine::AgeBucket::Age(0), 64 * 6)]);
+    assert_eq!(buckets(&plain), [(engine::AgeBucket::NoBranch, 64 * 6)]);
 
-    let plain = posterior_start_step("uniform:0:10", None);
-    let branch = posterior_start_step("uniform:0:10", Some(false));
-    let detached = posterior_start_step("uniform:0:10", Some(true));
+    let plain = posterior_start_step("uniform:0:10", None, true);
+    let branch = posterior_start_step("uniform:0:10", Some(false), true);
+    let detached = posterior_start_step("uniform:0:10", Some(true), true);
+    let ages = buckets(&branch);
+    assert!(ages.len() > 3, "stale beliefs of several ages: {ages:?}");
+    assert_eq!(ages.iter().map(|a| a.1).sum::<usize>(), 64 * 6);
+    assert!(branch.critic_by_age.iter().all(|e| e.abs_error >= e.error.abs() && e.weight > 0.0));
+    // The figure is off the loss: without it, the same losses and gradients.
+    let quiet = posterior_start_step("uniform:0:10", Some(false), false);
+    assert!(quiet.critic_by_age.is_empty());
+    assert_eq!((quiet.actor, quiet.critic), (branch.actor, branch.critic));
+    assert_eq!(quiet.grads, branch.grads);
     assert_ne!(plain.diagnostics.imag_reward, branch.diagnostics.imag_reward);
     assert_eq!(branch.diagnostics.imag_reward, detached.diagnostics.imag_reward);
     assert_eq!(branch.actor, detached.actor);

@@ -29,6 +29,53 @@ pub struct AcStep {
     pub imagine_secs: f64,
     /// Entropy, advantages and imagined rewards.
     pub diagnostics: Diagnostics,
+    /// With [`ImagConfig::critic_by_age`]: the trained critic's error by the belief's age
+    /// (ordered by bucket); empty otherwise.
+    pub critic_by_age: Vec<AgeError>,
+}
+
+/// How old the belief the actor acts on is at an imagined step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AgeBucket {
+    /// The newest arrived frame is this many ticks old.
+    Age(u32),
+    /// No frame of the window has arrived: the filter's own belief, rolled on.
+    NoFrame,
+    /// No belief branch: the actor acts on the imagined world itself.
+    NoBranch,
+}
+
+/// The trained critic's error `(V - R) / S` over the imagined steps of one [`AgeBucket`]:
+/// its value against the lambda-return it learns, in units of the return scale `S`, weighted
+/// by the imagination weights the critic's loss uses. Sums, so that batches add up.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct AgeError {
+    /// The belief's age.
+    pub bucket: AgeBucket,
+    /// Imagined steps.
+    pub steps: usize,
+    /// Sum of their weights.
+    pub weight: f64,
+    /// Weighted sum of `(V - R) / S`.
+    pub error: f64,
+    /// Weighted sum of `|V - R| / S`.
+    pub abs_error: f64,
+}
+
+impl AgeError {
+    /// Adds `other` (the same bucket) into `self`.
+    pub fn add(&mut self, other: &AgeError) {
+        self.steps += other.steps;
+        self.weight += other.weight;
+        self.error += other.error;
+        self.abs_error += other.abs_error;
+    }
+
+    /// The weighted mean error and mean absolute error (`NaN` without weight).
+    pub fn means(&self) -> (f64, f64) {
+        (self.error / self.weight, self.abs_error / self.weight)
+    }
 }
 
 /// One part's imagined rollout and heads, before the return scale is known.
@@ -238,8 +285,9 @@ fn imagine_part<'p>(
     }
 }
 
-/// A part's actor loss, critic loss and gradients.
-type PartResult = (f32, f32, Vec<Option<Vec<f32>>>);
+/// A part's actor loss, critic loss, gradients and (with [`ImagConfig::critic_by_age`]) the
+/// trained critic's values at the imagined steps.
+type PartResult = (f32, f32, Vec<Option<Vec<f32>>>, Vec<f32>);
 
 /// One part's losses at the common return scale, each weighted by the part's share of the
 /// starts (so that the parts' losses and gradients add up to those of one whole batch), and
@@ -285,8 +333,15 @@ fn finish_part(
         let reg = n.t.weighted_mean(reg, w.iter().map(|w| w * k).collect());
         critic = n.t.add(critic, reg);
     }
+    let critic_values = if cfg.critic_by_age {
+        // Off the loss: a node nothing downstream of `total` reads.
+        let v = n.t.two_hot_mean(logits, bins());
+        n.t.value(v).to_vec()
+    } else {
+        Vec::new()
+    };
     let total = n.t.add(actor, critic);
-    (im.tape.scalar(actor), im.tape.scalar(critic), im.tape.backward(total))
+    (im.tape.scalar(actor), im.tape.scalar(critic), im.tape.backward(total), critic_values)
 }
 
 /// Imagines `cfg.horizon` steps from every start and returns the actor's and critic's losses
@@ -315,6 +370,31 @@ pub struct ImagStarts<'a> {
     pub world: Latents,
     /// The belief branch's inputs, if the actor acts on a belief.
     pub branch: Option<BeliefBranch<'a>>,
+}
+
+impl<'a> ImagStarts<'a> {
+    /// The starts of `mode` at batch rows `rows`: the delay filter's (or the posterior's)
+    /// beliefs `filter` at the rows, or, for the belief branch, the posterior `post` (every row,
+    /// time-major) with the branch anchored there and at `filter`, its draws keyed by `key`.
+    pub fn of(
+        mode: crate::imagination::ImagMode,
+        batch: &'a Batch,
+        rows: &'a [usize],
+        post: &'a Latents,
+        filter: &'a Latents,
+        key: u64,
+    ) -> ImagStarts<'a> {
+        use crate::imagination::ImagMode;
+        match mode {
+            ImagMode::FilterStart | ImagMode::PosteriorStart => {
+                ImagStarts { world: filter.clone(), branch: None }
+            }
+            ImagMode::Belief => ImagStarts {
+                world: super::rows_of(post, batch, rows),
+                branch: Some(BeliefBranch { batch, rows, post, filter, key }),
+            },
+        }
+    }
 }
 
 /// The belief branch's inputs ([`belief_schedule`]).
@@ -382,6 +462,12 @@ pub fn actor_critic_from(
         parts.iter().map(|p| p.imagine_secs).sum()
     };
     let diagnostics = Diagnostics::of(&parts, scale, m.dims.act as usize);
+    // The returns and weights of each part, kept for the critic's error by age.
+    let kept: Vec<(Vec<f32>, Vec<f32>)> = if cfg.critic_by_age {
+        parts.iter().map(|p| (p.returns.clone(), p.w.clone())).collect()
+    } else {
+        Vec::new()
+    };
     let shares: Vec<f32> = parts.iter().map(|p| p.count as f32 / count as f32).collect();
     let finished: Vec<PartResult> = if threads > 1 && parts.len() == 2 {
         let mut it = parts.into_iter();
@@ -396,12 +482,52 @@ pub fn actor_critic_from(
     };
     let (mut actor, mut critic) = (0.0, 0.0);
     let mut grads: Vec<Option<Vec<f32>>> = vec![None; m.vars.len()];
-    for (a, c, g) in finished {
+    let mut by_age = std::collections::BTreeMap::<AgeBucket, AgeError>::new();
+    for (p, (a, c, g, values)) in finished.into_iter().enumerate() {
         actor += a;
         critic += c;
         add_grads(&mut grads, g);
+        if let Some((returns, w)) = kept.get(p) {
+            let (first, n) = (ranges[p].start, ranges[p].len());
+            for (j, ((v, r), w)) in values.iter().zip(returns).zip(w).enumerate() {
+                let (k, i) = (j / n, j % n);
+                let bucket = match schedule.as_ref().map(|s| s.newest[first + i][k]) {
+                    Some(Anchor::Tick(o)) => AgeBucket::Age((k as i64 - o) as u32),
+                    Some(Anchor::Filter) => AgeBucket::NoFrame,
+                    None => AgeBucket::NoBranch,
+                };
+                let e = (v - r) as f64 / scale;
+                let w = *w as f64;
+                by_age
+                    .entry(bucket)
+                    .or_insert(AgeError {
+                        bucket,
+                        steps: 0,
+                        weight: 0.0,
+                        error: 0.0,
+                        abs_error: 0.0,
+                    })
+                    .add(&AgeError {
+                        bucket,
+                        steps: 1,
+                        weight: w,
+                        error: w * e,
+                        abs_error: w * e.abs(),
+                    });
+            }
+        }
     }
-    Ok(AcStep { actor, critic, grads, mean_return, scale, imagine_secs, diagnostics })
+    let critic_by_age = by_age.into_values().collect();
+    Ok(AcStep {
+        actor,
+        critic,
+        grads,
+        mean_return,
+        scale,
+        imagine_secs,
+        diagnostics,
+        critic_by_age,
+    })
 }
 
 /// The critic parameters the returns bootstrap from (with fast targets the critic being

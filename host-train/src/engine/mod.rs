@@ -24,8 +24,8 @@ mod world;
 
 pub use gap::{BeliefGap, GapSums, belief_gap};
 pub use imagine::{
-    AcStep, BeliefBranch, Diagnostics, ImagStarts, actor_critic, actor_critic_from, add_grads,
-    replay_critic,
+    AcStep, AgeBucket, AgeError, BeliefBranch, Diagnostics, ImagStarts, actor_critic,
+    actor_critic_from, add_grads, replay_critic,
 };
 pub use layers::{Layout, round_device_matrices_to_int8, snapshot, trainable};
 pub use world::{

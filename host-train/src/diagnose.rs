@@ -1,0 +1,231 @@
+//! `host-train diagnose`: what a trained run's actor-critic sees in imagination, on batches
+//! of its own replay at its last checkpoint. Two figures the delay-aware imagination is
+//! judged by when it misses its targets:
+//! - **the critic's error by the belief's age**: the trained critic's value against the
+//!   lambda-return it learns, `(V - R) / S` in units of the return scale, weighted as its loss
+//!   weighs them, grouped by the age of the newest frame the actor's belief is anchored at
+//!   (a plain run has no branch: one row);
+//! - **the actor's gradient by path** (backprop actor with the belief branch): the gradient's
+//!   norm with the branch (`full`), with the branch detached (`world`: the return reaches the
+//!   actor through the world's dynamics only), and their difference (`belief`: what the
+//!   branch adds), with the cosine between the two paths.
+//!
+//! Nothing of the run changes ([`Trainer::probe_step`]); one seed gives one table.
+
+use crate::engine::{AcStep, AgeBucket, AgeError};
+use crate::error::{Result, TrainError};
+use crate::imagination::ImagMode;
+use crate::train::Trainer;
+use firmware_sim::rng::SimRng;
+use serde::Serialize;
+use std::path::Path;
+
+/// Most batches of one diagnosis.
+pub const MAX_BATCHES: usize = 10_000;
+
+/// One age's figures.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct AgeRow {
+    /// The belief's age (`age-N`, `no-frame`: the filter's belief while nothing arrived,
+    /// `no-branch`: the actor acts on the world).
+    pub bucket: String,
+    /// Imagined steps of this age.
+    pub steps: usize,
+    /// Their share of the critic loss's weight.
+    pub weight_share: f64,
+    /// Weighted mean of `(V - R) / S`.
+    pub mean_error: f64,
+    /// Weighted mean of `|V - R| / S`.
+    pub mean_abs_error: f64,
+}
+
+/// The actor's gradient norms by path, means over the batches.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct PathNorms {
+    /// Both paths.
+    pub full: f64,
+    /// Through the world's dynamics only (branch detached).
+    pub world: f64,
+    /// What the belief branch adds (`full - world`).
+    pub belief: f64,
+    /// Cosine between the world and the belief paths.
+    pub cosine: f64,
+}
+
+/// The diagnosis of one run.
+#[derive(Clone, Debug, Serialize)]
+pub struct Diagnosis {
+    /// The run folder.
+    pub run: String,
+    /// Its imagination.
+    pub imagination: String,
+    /// Environment steps at its last checkpoint.
+    pub env_steps: u64,
+    /// Batches, seed.
+    pub batches: usize,
+    /// Seed of the batches and draws.
+    pub seed: u64,
+    /// The critic's error by the belief's age.
+    pub critic_by_age: Vec<AgeRow>,
+    /// The actor's gradient by path (backprop actor with the belief branch only).
+    pub actor_gradient: Option<PathNorms>,
+    /// Why there is no gradient by path, if there is none.
+    pub no_paths: Option<String>,
+}
+
+fn bucket_name(b: AgeBucket) -> String {
+    match b {
+        AgeBucket::Age(a) => format!("age-{a}"),
+        AgeBucket::NoFrame => "no-frame".into(),
+        AgeBucket::NoBranch => "no-branch".into(),
+    }
+}
+
+/// The actor's gradient as one flat vector (every `actor.` parameter in order).
+fn actor_gradient(t: &Trainer, step: &AcStep) -> Vec<f64> {
+    t.model
+        .names
+        .iter()
+        .zip(&step.grads)
+        .filter(|(n, _)| n.starts_with("actor."))
+        .flat_map(|(_, g)| g.iter().flatten().map(|v| *v as f64))
+        .collect()
+}
+
+fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+/// Loads the run's last checkpoint and measures ([module docs](self)).
+pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
+    if !(1..=MAX_BATCHES).contains(&batches) {
+        return Err(TrainError::BadSetting(format!(
+            "--batches {batches}: takes 1 to {MAX_BATCHES}"
+        )));
+    }
+    let t = Trainer::load(dir, None)?;
+    let mut imag = t.cfg.imagination();
+    imag.critic_by_age = true;
+    let paths = imag.mode == ImagMode::Belief && imag.backprop && !imag.detach_belief;
+    let no_paths = (!paths).then(|| {
+        if imag.mode != ImagMode::Belief {
+            "no belief branch: the actor acts on the imagined world".to_string()
+        } else if !imag.backprop {
+            "REINFORCE: the branch is off the tape, the gradient has one path".to_string()
+        } else {
+            "the run's branch is detached: the gradient has one path".to_string()
+        }
+    });
+    let mut rng = SimRng::new(seed, 0xD1A6_0515);
+    let mut by_age = std::collections::BTreeMap::<AgeBucket, AgeError>::new();
+    let mut sums = [0f64; 4];
+    for _ in 0..batches {
+        let batch = t
+            .replay
+            .sample_as(&mut rng, t.cfg.batch, t.cfg.seq_len, t.model.input)
+            .ok_or_else(|| {
+                TrainError::BadRun(format!(
+                    "{}: its replay holds {} steps, fewer than one sequence of {}",
+                    dir.display(),
+                    t.replay.len(),
+                    t.cfg.seq_len
+                ))
+            })?;
+        // The detached twin takes the same draws.
+        let mut twin = rng.clone();
+        let full = t.probe_step(&batch, &imag, &mut rng)?;
+        for e in &full.critic_by_age {
+            by_age.entry(e.bucket).and_modify(|s| s.add(e)).or_insert(*e);
+        }
+        if paths {
+            let detached = crate::imagination::ImagConfig { detach_belief: true, ..imag };
+            let world = t.probe_step(&batch, &detached, &mut twin)?;
+            let (g, w) = (actor_gradient(&t, &full), actor_gradient(&t, &world));
+            let b: Vec<f64> = g.iter().zip(&w).map(|(g, w)| g - w).collect();
+            let dot: f64 = w.iter().zip(&b).map(|(w, b)| w * b).sum();
+            let (nw, nb) = (norm(&w), norm(&b));
+            sums[0] += norm(&g);
+            sums[1] += nw;
+            sums[2] += nb;
+            sums[3] += if nw > 0.0 && nb > 0.0 { dot / (nw * nb) } else { 0.0 };
+        }
+    }
+    let total: f64 = by_age.values().map(|e| e.weight).sum();
+    let critic_by_age = by_age
+        .values()
+        .map(|e| {
+            let (mean_error, mean_abs_error) = e.means();
+            AgeRow {
+                bucket: bucket_name(e.bucket),
+                steps: e.steps,
+                weight_share: e.weight / total,
+                mean_error,
+                mean_abs_error,
+            }
+        })
+        .collect();
+    let n = batches as f64;
+    Ok(Diagnosis {
+        run: dir.display().to_string(),
+        imagination: t.cfg.imagination.name().into(),
+        env_steps: t.env_steps,
+        batches,
+        seed,
+        critic_by_age,
+        actor_gradient: paths.then(|| PathNorms {
+            full: sums[0] / n,
+            world: sums[1] / n,
+            belief: sums[2] / n,
+            cosine: sums[3] / n,
+        }),
+        no_paths,
+    })
+}
+
+/// The diagnosis as tables.
+pub fn text(d: &Diagnosis) -> String {
+    let mut s = format!(
+        "diagnosis of {} (imagination {}, {} env steps; {} batches, seed {})\n\
+         the trained critic against its lambda-return, (V - R) / S, by the belief's age\n\
+         age        steps  weight  mean error  mean |error|\n",
+        firmware_sim::printable::escaped(&d.run),
+        d.imagination,
+        d.env_steps,
+        d.batches,
+        d.seed
+    );
+    for r in &d.critic_by_age {
+        s += &format!(
+            "{:<9} {:>6}  {:>6.3}  {:>10.4}  {:>12.4}\n",
+            r.bucket, r.steps, r.weight_share, r.mean_error, r.mean_abs_error
+        );
+    }
+    match (&d.actor_gradient, &d.no_paths) {
+        (Some(g), _) => {
+            s += &format!(
+                "actor gradient norm by path (mean over batches): full {:.4e}, world {:.4e}, belief {:.4e} (belief / world {:.2}), cosine(world, belief) {:.3}\n",
+                g.full,
+                g.world,
+                g.belief,
+                g.belief / g.world,
+                g.cosine
+            );
+        }
+        (None, Some(why)) => s += &format!("actor gradient by path: none ({why})\n"),
+        (None, None) => {}
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buckets_are_named_for_the_table() {
+        assert_eq!(bucket_name(AgeBucket::Age(3)), "age-3");
+        assert_eq!(bucket_name(AgeBucket::NoFrame), "no-frame");
+        assert_eq!(bucket_name(AgeBucket::NoBranch), "no-branch");
+        assert!(AgeBucket::Age(10) < AgeBucket::NoFrame, "ages first in the table");
+    }
+}
