@@ -367,16 +367,9 @@ pub struct BenchOptions {
 /// with backpropagation through the dynamics, back to back in one process ([`BenchOptions`]
 /// narrows it).
 pub fn run(opts: &BenchOptions) -> Result<Vec<ModelBench>, TrainError> {
-    let BenchOptions {
-        reps,
-        reference_only,
-        tape_only,
-        starts,
-        model,
-        products,
-        imagination,
-        step_budget,
-    } = *opts;
+    let &BenchOptions {
+        reps, tape_only, starts, model, products, imagination, step_budget, ..
+    } = opts;
     if step_budget.is_some() && imagination != Some(ImagMode::Belief) {
         return Err(TrainError::BadSetting(
             "--step-budget times the belief branch's catch-up lag: it needs --imagination belief"
@@ -396,7 +389,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<ModelBench>, TrainError> {
             one = [(size.name(), size_dims(size))];
             &one
         }
-        None if reference_only => &[("reference (device)", REFERENCE)],
+        None if opts.reference_only => &[("reference (device)", REFERENCE)],
         None => &[("reference (device)", REFERENCE), ("256-unit", BIG)],
     };
     for (label, dims) in models {

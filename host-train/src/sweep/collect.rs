@@ -556,32 +556,23 @@ fn trained_on(row: &Row) -> String {
 /// a row's cell, as plans write it).
 fn label(row: &Row) -> String {
     let (method, train, learner) = (row.method.name(), &row.train, learner_suffix(row.learner));
-    format!(
-        "{method}@{train}{learner}{}",
-        variant_suffix(
-            row.qat_from,
-            row.imagination,
-            row.detach_belief,
-            row.action_noise,
-            row.step_budget,
-        )
-    )
+    format!("{method}@{train}{learner}{}", row_variant(row))
 }
 
 /// The method with its learner preset (`da`, `da#dv3`), quantisation-aware step
 /// (`da+qat95000`), imagination and action noise: the method column of the tables.
 fn method_label(row: &Row) -> String {
-    format!(
-        "{}{}{}",
-        row.method.name(),
-        learner_suffix(row.learner),
-        variant_suffix(
-            row.qat_from,
-            row.imagination,
-            row.detach_belief,
-            row.action_noise,
-            row.step_budget,
-        )
+    format!("{}{}{}", row.method.name(), learner_suffix(row.learner), row_variant(row))
+}
+
+/// A row's [`variant_suffix`].
+fn row_variant(row: &Row) -> String {
+    variant_suffix(
+        row.qat_from,
+        row.imagination,
+        row.detach_belief,
+        row.action_noise,
+        row.step_budget,
     )
 }
 
