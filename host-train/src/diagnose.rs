@@ -61,7 +61,7 @@ pub struct Diagnosis {
     pub imagination: String,
     /// Environment steps at its last checkpoint.
     pub env_steps: u64,
-    /// Batches, seed.
+    /// Batches replayed.
     pub batches: usize,
     /// Seed of the batches and draws.
     pub seed: u64,

@@ -354,7 +354,8 @@ pub struct TrainConfig {
     pub action_noise: Option<f64>,
     /// The delay filter's step budget (`FilterConfig::max_steps_per_tick`) in collection and
     /// evaluation, and the catch-up lag the belief branch follows ([`ImagConfig::step_budget`]);
-    /// `None` (runs saved before it): unlimited.
+    /// `None` (runs saved before it): unlimited. The filter-start imagination's starts stay
+    /// the unbudgeted filter's beliefs (the replay rebuilds them from the stored delays).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub step_budget: Option<u32>,
 }

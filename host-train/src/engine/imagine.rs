@@ -64,6 +64,17 @@ pub struct AgeError {
 }
 
 impl AgeError {
+    /// One imagined step of weight `weight` and error `error`.
+    pub fn step(bucket: AgeBucket, weight: f64, error: f64) -> AgeError {
+        AgeError {
+            bucket,
+            steps: 1,
+            weight,
+            error: weight * error,
+            abs_error: weight * error.abs(),
+        }
+    }
+
     /// Adds `other` (the same bucket) into `self`.
     pub fn add(&mut self, other: &AgeError) {
         self.steps += other.steps;
@@ -496,24 +507,8 @@ pub fn actor_critic_from(
                     Some(Anchor::Filter) => AgeBucket::NoFrame,
                     None => AgeBucket::NoBranch,
                 };
-                let e = (v - r) as f64 / scale;
-                let w = *w as f64;
-                by_age
-                    .entry(bucket)
-                    .or_insert(AgeError {
-                        bucket,
-                        steps: 0,
-                        weight: 0.0,
-                        error: 0.0,
-                        abs_error: 0.0,
-                    })
-                    .add(&AgeError {
-                        bucket,
-                        steps: 1,
-                        weight: w,
-                        error: w * e,
-                        abs_error: w * e.abs(),
-                    });
+                let one = AgeError::step(bucket, *w as f64, (v - r) as f64 / scale);
+                by_age.entry(bucket).and_modify(|s| s.add(&one)).or_insert(one);
             }
         }
     }
