@@ -268,6 +268,8 @@ struct Loop<'a, 'm, M: ModelDims, C: Controller<M>> {
     frames: FrameCounts,
     hist: BTreeMap<u64, u64>,
     newest_age: crate::summary::NewestAge,
+    /// With a step budget: the newest fused frame's age ([`RunSummary::newest_fused_age`]).
+    newest_fused_age: Option<crate::summary::NewestAge>,
     total_steps: u64,
     total_ticks: u64,
     total_ns: u128,
@@ -340,6 +342,17 @@ impl<M: ModelDims, C: Controller<M>> Loop<'_, '_, M, C> {
         if let Some(h) = &health {
             self.health.add(h);
             self.has_health = true;
+        }
+        if let (Some(fused), Some(h)) = (self.newest_fused_age.as_mut(), &health) {
+            // The belief is exact given the frames received by t - lag: the newest of them.
+            let by = t.checked_sub(h.lag);
+            let newest = ep
+                .used_at
+                .iter()
+                .rev()
+                .find(|(_, arrived)| by.is_some_and(|by| **arrived <= by))
+                .map(|(tick, _)| t - tick);
+            fused.add(newest);
         }
         let mut applied = action;
         add_action_noise(applied.as_mut_slice(), cfg.action_noise, &mut ep.noise);
@@ -466,6 +479,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         frames: FrameCounts::default(),
         hist: BTreeMap::new(),
         newest_age: Default::default(),
+        newest_fused_age: cfg.step_budget.map(|_| Default::default()),
         total_steps: 0,
         total_ticks: 0,
         total_ns: 0,
@@ -539,6 +553,7 @@ fn run_loop<M: ModelDims, C: Controller<M>>(
         frames,
         delay_histogram: lp.hist,
         newest_age: std::mem::take(&mut lp.newest_age).finish(),
+        newest_fused_age: lp.newest_fused_age.take().map(crate::summary::NewestAge::finish),
         compute: Compute {
             steps_per_tick: lp.total_steps as f64 / ticks,
             host_ns_per_tick: lp.total_ns as f64 / ticks,

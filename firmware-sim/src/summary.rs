@@ -117,6 +117,11 @@ pub struct RunSummary {
     pub delay_histogram: BTreeMap<u64, u64>,
     /// The age of the newest accepted frame, tick by tick (its law per run).
     pub newest_age: NewestAge,
+    /// With a step budget: the age of the newest frame the published belief has fused, tick
+    /// by tick (the newest accepted frame received by `t - lag`, the filter's catch-up lag):
+    /// what the agent acts on. Without a budget it is [`RunSummary::newest_age`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub newest_fused_age: Option<NewestAge>,
     /// Filter work per tick.
     pub compute: Compute,
     /// The delay filter's health figures over the run (none for the stack agent).
@@ -395,6 +400,12 @@ pub fn summary_text(s: &RunSummary) -> String {
         a.none,
         law.join(", ")
     ));
+    if let Some(f) = &s.newest_fused_age {
+        out.push_str(&format!(
+            "fused      newest fused frame's age under the step budget {:.2} mean, {} max ticks ({} ticks before a first)\n",
+            f.mean, f.max, f.none
+        ));
+    }
     out.push_str(&format!(
         "compute    {:.2} model steps per tick, {:.1} us per tick on this host\n",
         s.compute.steps_per_tick,

@@ -88,6 +88,34 @@ fn the_newest_frames_age_follows_its_law() {
     assert!((a.mean - 2.85).abs() < 0.2, "mean age {}", a.mean);
 }
 
+/// Under a step budget the summary also gives the age of the newest frame the belief has
+/// fused (received by `t - lag`): a budget that cannot bind gives the newest accepted frame's
+/// age exactly; every frame D late at the smallest budget makes the filter lag, so the fused
+/// frame is older; without a budget there is no such figure.
+#[test]
+fn the_newest_fused_frames_age_follows_the_budgets_lag() {
+    let run = |budget: Option<u32>| {
+        let cfg = RunConfig {
+            episodes: 1,
+            seed: 9,
+            time_limit: Some(300),
+            step_budget: budget,
+            ..RunConfig::new("half-cheetah", "fixed:10", 10).unwrap()
+        };
+        run_recorded(&default_blob(17, 6), &cfg).unwrap().0
+    };
+    assert_eq!(run(None).newest_fused_age, None);
+    let loose = run(Some(11));
+    let f = loose.newest_fused_age.as_ref().expect("a budget reports it");
+    assert_eq!((&f.histogram, f.none), (&loose.newest_age.histogram, loose.newest_age.none));
+    let tight = run(Some(3));
+    let f = tight.newest_fused_age.as_ref().unwrap();
+    assert!(tight.health.as_ref().unwrap().max_lag > 0, "the budget binds");
+    assert_eq!(tight.newest_age.mean, 10.0, "every accepted frame is 10 ticks old");
+    assert!(f.mean > 10.0 && f.max > 10, "the fused frame lags: {f:?}");
+    assert!(firmware_sim::summary::summary_text(&tight).contains("newest fused frame's age"));
+}
+
 /// Action noise (the paper's stochastic tasks): the plant gets the agent's action plus
 /// Gaussian noise of variance alpha, clipped to the action range; the agent and the recorded
 /// episode keep the action it chose. Same seed, same numbers; a bad variance is refused.
