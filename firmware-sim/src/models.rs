@@ -205,6 +205,23 @@ pub fn default_stack_blob(frame: usize, act: usize, window: u32) -> Vec<u8> {
     default_blob_for(obs, act, Input::Stack { window })
 }
 
+/// Runs a filter-core blob writer (which writes into a slice and reports the size it needs
+/// when the slice is too small) twice, first on an empty slice to size the buffer, and
+/// returns the blob.
+pub fn write_to_vec(
+    write: impl Fn(&mut [u8]) -> Result<usize, filter_core::writer::WriteError>,
+) -> Result<Vec<u8>, filter_core::writer::WriteError> {
+    let needed = match write(&mut []) {
+        Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
+        Err(e) => return Err(e),
+        Ok(n) => n,
+    };
+    let mut out = vec![0u8; needed];
+    let n = write(&mut out)?;
+    out.truncate(n);
+    Ok(out)
+}
+
 fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
     let dims = filter_core::dims::reference::dims(obs as u32, act as u32);
     let write = |buf: &mut [u8]| {
@@ -218,14 +235,7 @@ fn default_blob_for(obs: usize, act: usize, input: Input) -> Vec<u8> {
         )
     };
     // Sized by the writer itself, so any observation size gets its blob.
-    let needed = match write(&mut []) {
-        Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
-        _ => 0,
-    };
-    let mut buf = vec![0u8; needed];
-    let n = write(&mut buf).unwrap_or(0);
-    buf.truncate(n);
-    buf
+    write_to_vec(write).unwrap_or_default()
 }
 
 /// The trained HalfCheetah model shipped in `models/`: the larger device model

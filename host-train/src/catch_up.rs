@@ -34,21 +34,19 @@ pub fn binds(budget: u32, d: u32) -> bool {
     budget.max(MIN_STEP_BUDGET) <= d
 }
 
-fn probe_blob() -> &'static [u8] {
+/// The probe model, loaded once (a trace runs per imagination start, many times an update).
+fn probe() -> &'static Model<'static, Probe> {
     static BLOB: OnceLock<Vec<u8>> = OnceLock::new();
-    BLOB.get_or_init(|| {
-        let dims = filter_core::Dims::of::<Probe>();
-        let write = |out: &mut [u8]| {
-            filter_core::writer::write_random_blob(out, dims, 1, false, "catch-up probe")
-        };
-        let needed = match write(&mut []) {
-            Err(filter_core::writer::WriteError::BufferTooSmall { needed }) => needed,
-            other => unreachable!("sizing the probe blob: {other:?}"),
-        };
-        let mut out = vec![0u8; needed];
-        let n = write(&mut out).expect("the probe blob fits its own size");
-        out.truncate(n);
-        out
+    static MODEL: OnceLock<Model<'static, Probe>> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let blob = BLOB.get_or_init(|| {
+            let dims = filter_core::Dims::of::<Probe>();
+            firmware_sim::models::write_to_vec(|out| {
+                filter_core::writer::write_random_blob(out, dims, 1, false, "catch-up probe")
+            })
+            .expect("the probe blob is written")
+        });
+        Model::from_blob(blob).expect("the probe blob loads")
     })
 }
 
@@ -60,11 +58,11 @@ fn probe_blob() -> &'static [u8] {
 /// # Panics
 /// If `d` is not a window firmware-sim compiles (`firmware_sim::models::SUPPORTED_D`).
 pub fn trace(arrival: &[Option<u64>], d: u32, budget: u32) -> CatchUp {
-    let model = Model::<Probe>::from_blob(probe_blob()).expect("the probe blob loads");
+    let model = probe();
     macro_rules! windows {
         ($($w:literal)*) => {
             match d {
-                $($w => run::<$w>(&model, arrival, budget),)*
+                $($w => run::<$w>(model, arrival, budget),)*
                 _ => panic!("window D = {d} is not one firmware-sim compiles"),
             }
         };

@@ -10,7 +10,7 @@
 //!   actor through the world's dynamics only), and their difference (`belief`: what the
 //!   branch adds), with the cosine between the two paths.
 //!
-//! Nothing of the run changes ([`Trainer::probe_step`]); one seed gives one table.
+//! Nothing of the run changes ([`Trainer::probe_steps`]); one seed gives one table.
 
 use crate::engine::{AcStep, AgeBucket, AgeError};
 use crate::error::{Result, TrainError};
@@ -131,16 +131,16 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
                     t.cfg.seq_len
                 ))
             })?;
-        // The detached twin takes the same draws.
-        let mut twin = rng.clone();
-        let full = t.probe_step(&batch, &imag, &mut rng)?;
+        // With paths, the detached twin on the same world step, starts and draws.
+        let detached = crate::imagination::ImagConfig { detach_belief: true, ..imag };
+        let imags = if paths { vec![imag, detached] } else { vec![imag] };
+        let steps = t.probe_steps(&batch, &imags, &mut rng)?;
+        let full = &steps[0];
         for e in &full.critic_by_age {
             by_age.entry(e.bucket).and_modify(|s| s.add(e)).or_insert(*e);
         }
-        if paths {
-            let detached = crate::imagination::ImagConfig { detach_belief: true, ..imag };
-            let world = t.probe_step(&batch, &detached, &mut twin)?;
-            let (g, w) = (actor_gradient(&t, &full), actor_gradient(&t, &world));
+        if let Some(world) = steps.get(1) {
+            let (g, w) = (actor_gradient(&t, full), actor_gradient(&t, world));
             let b: Vec<f64> = g.iter().zip(&w).map(|(g, w)| g - w).collect();
             let dot: f64 = w.iter().zip(&b).map(|(w, b)| w * b).sum();
             let (nw, nb) = (norm(&w), norm(&b));

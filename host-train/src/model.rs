@@ -269,15 +269,7 @@ impl HostModel {
             }
             (None, _) => writer::write_blob_with_input(out, dims, input, provenance, &sources),
         };
-        let needed = match write(&mut []) {
-            Err(writer::WriteError::BufferTooSmall { needed }) => needed,
-            Err(e) => return Err(e.into()),
-            Ok(_) => 0,
-        };
-        let mut out = vec![0u8; needed];
-        let n = write(&mut out)?;
-        out.truncate(n);
-        Ok(out)
+        Ok(firmware_sim::models::write_to_vec(write)?)
     }
 
     /// Writes `blob` again with its weight matrices stored as `encoding` (int8 rows: post-
@@ -291,16 +283,8 @@ impl HostModel {
     ) -> crate::error::Result<Vec<u8>> {
         let weights = Weights::parse(blob)?;
         let write = |out: &mut [u8]| writer::write_reencoded(out, &weights, encoding, keep_decoder);
-        let needed = match write(&mut []) {
-            Err(writer::WriteError::BufferTooSmall { needed }) => needed,
-            Err(e) => return Err(TrainError::BadBlob(format!("cannot write the blob: {e}"))),
-            Ok(n) => n,
-        };
-        let mut out = vec![0u8; needed];
-        let n = write(&mut out)
-            .map_err(|e| TrainError::BadBlob(format!("cannot write the blob: {e}")))?;
-        out.truncate(n);
-        Ok(out)
+        firmware_sim::models::write_to_vec(write)
+            .map_err(|e| TrainError::BadBlob(format!("cannot write the blob: {e}")))
     }
 
     fn linear(&self, x: &Tensor, w: &str) -> Result<Tensor> {

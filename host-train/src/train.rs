@@ -903,16 +903,17 @@ impl Trainer {
         }))
     }
 
-    /// The actor-critic step an update would take on `batch` with the settings `imag`
-    /// (world model, starts, imagination, losses and gradients; the draws from `rng`, the
-    /// branch's keyed by the next update), changing nothing of the run: no optimiser steps,
-    /// the return scale's running range untouched (`host-train diagnose`).
-    pub fn probe_step(
+    /// The actor-critic steps an update would take on `batch` with each of the settings
+    /// `imags` (world model and starts once, then imagination, losses and gradients for each
+    /// setting from the same draws of `rng`, the branch's keyed by the next update), changing
+    /// nothing of the run: no optimiser steps, the return scale's running range untouched
+    /// (`host-train diagnose`). `rng` moves on as the first setting's step drew.
+    pub fn probe_steps(
         &self,
         batch: &Batch,
-        imag: &ImagConfig,
+        imags: &[ImagConfig],
         rng: &mut SimRng,
-    ) -> Result<engine::AcStep> {
+    ) -> Result<Vec<engine::AcStep>> {
         let threads = crate::engine::tape::threads();
         let mut params = engine::snapshot(&self.model)?;
         if self.quantisation_aware() {
@@ -928,9 +929,25 @@ impl Trainer {
             rng,
             threads,
         );
-        let starts = ImagStarts::of(imag.mode, batch, &rows, &wm.post, &filter, self.branch_key());
-        let mut ac = AcState { slow: self.ac.slow.clone(), range_ema: self.ac.range_ema };
-        Ok(engine::actor_critic_from(&self.model, &params, &starts, &mut ac, imag, rng, threads)?)
+        let after_world = rng.clone();
+        let mut steps = Vec::with_capacity(imags.len());
+        for (i, imag) in imags.iter().enumerate() {
+            let starts =
+                ImagStarts::of(imag.mode, batch, &rows, &wm.post, &filter, self.branch_key());
+            let mut ac = AcState { slow: self.ac.slow.clone(), range_ema: self.ac.range_ema };
+            let mut twin = after_world.clone();
+            let draws = if i == 0 { &mut *rng } else { &mut twin };
+            steps.push(engine::actor_critic_from(
+                &self.model,
+                &params,
+                &starts,
+                &mut ac,
+                imag,
+                draws,
+                threads,
+            )?);
+        }
+        Ok(steps)
     }
 
     /// Collects one episode and runs the updates it pays for. Returns the new metrics row.
