@@ -8,7 +8,11 @@
 //! - **the actor's gradient by path** (backprop actor with the belief branch): the gradient's
 //!   norm with the branch (`full`), with the branch detached (`world`: the return reaches the
 //!   actor through the world's dynamics only), and their difference (`belief`: what the
-//!   branch adds), with the cosine between the two paths.
+//!   branch adds), with the cosine between the two paths;
+//! - **how consistent each path is from batch to batch**: the norm of the mean gradient over
+//!   the batches over the mean of their norms (1: every batch points the same way; about
+//!   `1 / sqrt(batches)` for directions that are noise), for every run's actor gradient and,
+//!   with the branch, for each path.
 //!
 //! Nothing of the run changes ([`Trainer::probe_steps`]); one seed gives one table.
 
@@ -52,6 +56,44 @@ pub struct PathNorms {
     pub cosine: f64,
 }
 
+/// How consistent the actor's gradient is from batch to batch: `|mean g| / mean |g|` over
+/// the batches ([module docs](self)).
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Consistency {
+    /// The actor's gradient (both paths where there are two).
+    pub full: f64,
+    /// Through the world's dynamics only (with the belief branch).
+    pub world: Option<f64>,
+    /// What the belief branch adds (with the belief branch).
+    pub belief: Option<f64>,
+    /// The figure's value for directions that are noise, `1 / sqrt(batches)`.
+    pub noise_level: f64,
+}
+
+/// Sums one path's gradients over batches: their sum and the sum of their norms.
+#[derive(Default)]
+struct PathSum {
+    sum: Vec<f64>,
+    norms: f64,
+}
+
+impl PathSum {
+    fn add(&mut self, g: &[f64]) {
+        if self.sum.is_empty() {
+            self.sum = vec![0.0; g.len()];
+        }
+        for (s, g) in self.sum.iter_mut().zip(g) {
+            *s += g;
+        }
+        self.norms += norm(g);
+    }
+
+    /// `|sum g| / sum |g|` (= `|mean g| / mean |g|`); 0 for gradients that are all zero.
+    fn consistency(&self) -> f64 {
+        if self.norms > 0.0 { norm(&self.sum) / self.norms } else { 0.0 }
+    }
+}
+
 /// The diagnosis of one run.
 #[derive(Clone, Debug, Serialize)]
 pub struct Diagnosis {
@@ -71,6 +113,8 @@ pub struct Diagnosis {
     pub actor_gradient: Option<PathNorms>,
     /// Why there is no gradient by path, if there is none.
     pub no_paths: Option<String>,
+    /// How consistent the actor's gradient is from batch to batch, by path.
+    pub actor_consistency: Consistency,
 }
 
 fn bucket_name(b: AgeBucket) -> String {
@@ -119,6 +163,8 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
     let mut rng = SimRng::new(seed, 0xD1A6_0515);
     let mut by_age = std::collections::BTreeMap::<AgeBucket, AgeError>::new();
     let mut sums = [0f64; 4];
+    let (mut full_sum, mut world_sum, mut belief_sum) =
+        (PathSum::default(), PathSum::default(), PathSum::default());
     for _ in 0..batches {
         let batch = t
             .replay
@@ -139,9 +185,13 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
         for e in &full.critic_by_age {
             by_age.entry(e.bucket).and_modify(|s| s.add(e)).or_insert(*e);
         }
+        let g = actor_gradient(&t, full);
+        full_sum.add(&g);
         if let Some(world) = steps.get(1) {
-            let (g, w) = (actor_gradient(&t, full), actor_gradient(&t, world));
+            let w = actor_gradient(&t, world);
             let b: Vec<f64> = g.iter().zip(&w).map(|(g, w)| g - w).collect();
+            world_sum.add(&w);
+            belief_sum.add(&b);
             let dot: f64 = w.iter().zip(&b).map(|(w, b)| w * b).sum();
             let (nw, nb) = (norm(&w), norm(&b));
             sums[0] += norm(&g);
@@ -179,6 +229,12 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
             cosine: sums[3] / n,
         }),
         no_paths,
+        actor_consistency: Consistency {
+            full: full_sum.consistency(),
+            world: paths.then(|| world_sum.consistency()),
+            belief: paths.then(|| belief_sum.consistency()),
+            noise_level: 1.0 / n.sqrt(),
+        },
     })
 }
 
@@ -214,6 +270,15 @@ pub fn text(d: &Diagnosis) -> String {
         (None, Some(why)) => s += &format!("actor gradient by path: none ({why})\n"),
         (None, None) => {}
     }
+    let c = &d.actor_consistency;
+    s += &format!(
+        "actor gradient consistency |mean g| / mean |g| over the batches (noise: {:.3}): full {:.3}",
+        c.noise_level, c.full
+    );
+    if let (Some(w), Some(b)) = (c.world, c.belief) {
+        s += &format!(", world {w:.3}, belief {b:.3}");
+    }
+    s += "\n";
     s
 }
 
@@ -227,5 +292,22 @@ mod tests {
         assert_eq!(bucket_name(AgeBucket::NoFrame), "no-frame");
         assert_eq!(bucket_name(AgeBucket::NoBranch), "no-branch");
         assert!(AgeBucket::Age(10) < AgeBucket::NoFrame, "ages first in the table");
+    }
+
+    #[test]
+    fn consistency_is_one_for_one_direction_and_falls_for_opposed_ones() {
+        let mut same = PathSum::default();
+        same.add(&[3.0, 4.0]);
+        same.add(&[0.6, 0.8]);
+        assert!((same.consistency() - 1.0).abs() < 1e-12);
+        let mut opposed = PathSum::default();
+        opposed.add(&[1.0, 0.0]);
+        opposed.add(&[-1.0, 0.0]);
+        assert_eq!(opposed.consistency(), 0.0);
+        let mut orthogonal = PathSum::default();
+        orthogonal.add(&[1.0, 0.0]);
+        orthogonal.add(&[0.0, 1.0]);
+        assert!((orthogonal.consistency() - 0.5f64.sqrt()).abs() < 1e-12);
+        assert_eq!(PathSum::default().consistency(), 0.0, "no gradient: 0, not NaN");
     }
 }

@@ -134,8 +134,8 @@ enum Command {
     },
     /// What a trained run's actor-critic sees in imagination, on batches of its own replay
     /// at its last checkpoint: the trained critic's error by the belief's age, and the actor's
-    /// gradient norm by path (world dynamics, belief branch). Changes nothing of the run
-    /// (table on stdout, JSON optional).
+    /// gradient norm by path (world dynamics, belief branch) and how consistent each path
+    /// is from batch to batch. Changes nothing of the run (table on stdout, JSON optional).
     Diagnose {
         /// The run folder (its `latest` checkpoint is read).
         run: PathBuf,

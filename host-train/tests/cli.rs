@@ -772,6 +772,13 @@ fn diagnose_tables_the_critic_by_age_and_the_gradient_by_path() {
         (g["full"].as_f64().unwrap(), g["world"].as_f64().unwrap(), g["belief"].as_f64().unwrap());
     assert!(full > 0.0 && world > 0.0 && belief > 0.0, "{g}");
     assert!(full <= world + belief + 1e-9, "the triangle inequality: {g}");
+    let c = &v["actor_consistency"];
+    for path in ["full", "world", "belief"] {
+        let x = c[path].as_f64().unwrap();
+        assert!(x > 0.0 && x <= 1.0 + 1e-9, "{path}: {c}");
+    }
+    assert!((c["noise_level"].as_f64().unwrap() - 1.0 / 3f64.sqrt()).abs() < 1e-12, "{c}");
+    assert!(text.contains("consistency") && text.contains("belief "), "{text}");
     let (_, again) = diag("belief", "b.json");
     assert_eq!(v, again, "same seed, same figures");
     assert_eq!(ckpt("belief"), before, "the run is unchanged");
@@ -779,6 +786,8 @@ fn diagnose_tables_the_critic_by_age_and_the_gradient_by_path() {
     assert!(text.contains("no-branch") && text.contains("no belief branch"), "{text}");
     assert_eq!(v["critic_by_age"].as_array().unwrap().len(), 1);
     assert!(v["actor_gradient"].is_null());
+    let c = &v["actor_consistency"];
+    assert!(c["full"].as_f64().unwrap() > 0.0 && c["world"].is_null(), "{c}");
     let o = ht(&["diagnose", "belief", "--batches", "0"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     assert!(err(&o).contains("--batches 0: takes 1 to 10000"), "{}", err(&o));
