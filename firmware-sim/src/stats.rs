@@ -1,11 +1,13 @@
 //! Small-sample statistics for episodes and seeds: mean, 95% confidence interval (Student t),
 //! Welch's unequal-variance t-test and its generalisation to a contrast of several groups
-//! (the difference of two gaps), from the regularised incomplete beta function. The one home
+//! (the difference of two gaps), from the regularised incomplete beta function, and Fisher's
+//! exact test of two counts (episodes upside down in two arms). The one home
 //! of the interval both CLIs print: `firmware-sim run`'s return and `host-train sweep`'s
 //! tables.
 //!
-//! Checked against SciPy (`scipy.stats.t.ppf`, `t.cdf`, `ttest_ind(equal_var=False)`) in the
-//! tests below.
+//! Checked against SciPy (`scipy.stats.t.ppf`, `t.cdf`, `ttest_ind(equal_var=False)`) and,
+//! for Fisher's test, exact rational sums (Python's `fractions`, `math.comb`) in the tests
+//! below.
 
 /// Mean, sample standard deviation and 95% CI half-width of one cell's values.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -70,6 +72,32 @@ pub fn contrast(groups: &[(&[f64], f64)]) -> Option<(f64, f64, f64)> {
     let df = se2 * se2 / df_denominator;
     let p = 2.0 * t_cdf(-t.abs(), df);
     Some((t, df, p.min(1.0)))
+}
+
+/// Fisher's exact test, two-sided, of `a` events in `n_a` trials against `b` in `n_b` (a 2 x 2
+/// table with both margins fixed): the probability, under the hypergeometric law of tables
+/// with those margins, of every table no more probable than the one observed (R's
+/// `fisher.test` and SciPy's `fisher_exact` sum the same tables, with a relative tolerance of
+/// 1e-7 for ties). `None` when a count exceeds its trials or an arm has no trial.
+pub fn fisher_exact(a: usize, n_a: usize, b: usize, n_b: usize) -> Option<f64> {
+    if a > n_a || b > n_b || n_a == 0 || n_b == 0 {
+        return None;
+    }
+    let events = a + b;
+    let ln_choose = |n: usize, k: usize| {
+        ln_gamma(n as f64 + 1.0) - ln_gamma(k as f64 + 1.0) - ln_gamma((n - k) as f64 + 1.0)
+    };
+    let ln_total = ln_choose(n_a + n_b, events);
+    let ln_p = |x: usize| ln_choose(n_a, x) + ln_choose(n_b, events - x) - ln_total;
+    let observed = ln_p(a);
+    // Ties within a relative 1e-7 count as "no more probable", as R and SciPy do.
+    let cut = observed + 1e-7f64.ln_1p();
+    let p: f64 = (events.saturating_sub(n_b)..=events.min(n_a))
+        .map(ln_p)
+        .filter(|&l| l <= cut)
+        .map(f64::exp)
+        .sum();
+    Some(p.min(1.0))
 }
 
 /// Student t cumulative distribution function with `df` (> 0, may be fractional) degrees of
@@ -187,6 +215,30 @@ mod tests {
         // scipy.stats.t.cdf(-1.3, 3.7)
         assert!(close(t_cdf(-1.3, 3.7), 0.13433336208631375, 1e-9));
         assert!(close(t_cdf(1.3, 3.7), 1.0 - 0.13433336208631375, 1e-9));
+    }
+
+    #[test]
+    fn fisher_matches_exact_sums() {
+        // Exact two-sided sums (fractions.Fraction over math.comb); the first is R's
+        // `fisher.test` on the tea-tasting table, 0.4857.
+        for ((a, n_a, b, n_b), want) in [
+            ((3, 4, 1, 4), 0.4857142857142857),
+            ((1, 10, 11, 14), 0.0027594561852200836),
+            ((4, 40, 57, 80), 8.603374155091774e-11),
+            ((0, 100, 20, 100), 6.643374155415397e-07),
+            ((4, 100, 7, 100), 0.5371378752365882),
+            ((23, 100, 40, 100), 0.014529468314870005),
+            ((2, 60, 20, 100), 0.0035318191543882403),
+            ((5, 5, 0, 5), 0.007936507936507936),
+            ((0, 5, 0, 5), 1.0),
+        ] {
+            let got = fisher_exact(a, n_a, b, n_b).unwrap();
+            assert!(close(got, want, 1e-9), "{a}/{n_a} vs {b}/{n_b}: {got} vs {want}");
+            let swapped = fisher_exact(b, n_b, a, n_a).unwrap();
+            assert!(close(swapped, got, 1e-12), "symmetric in the arms");
+        }
+        assert_eq!(fisher_exact(3, 2, 0, 5), None, "more events than trials");
+        assert_eq!(fisher_exact(0, 0, 1, 5), None, "an arm with no trial");
     }
 
     #[test]

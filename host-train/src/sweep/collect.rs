@@ -19,7 +19,7 @@ use crate::error::{Result, TrainError};
 use crate::imagination::ImagMode;
 use firmware_sim::atomic::write_atomic;
 use firmware_sim::plot::{BandSeries, write_band_curve};
-use firmware_sim::stats::{contrast, summarise, welch};
+use firmware_sim::stats::{contrast, fisher_exact, summarise, welch};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -43,6 +43,18 @@ pub struct RowStats {
     /// Each finished seed's episodes that ran mostly upside down, of its episodes, where the
     /// task measures it: (seed, episodes more than half upside down, episodes).
     pub upside_down: Vec<(u64, usize, usize)>,
+    /// Fisher's exact test (two-sided p) of the episodes upside down, pooled over the seeds,
+    /// against the reference row's; `None` without a reference or where either row has no
+    /// measure.
+    pub upside_down_fisher: Option<f64>,
+}
+
+impl RowStats {
+    /// Episodes upside down and episodes, pooled over the seeds that measured them.
+    pub fn upside_down_pooled(&self) -> Option<(usize, usize)> {
+        (!self.upside_down.is_empty())
+            .then(|| self.upside_down.iter().fold((0, 0), |(k, n), (_, dk, dn)| (k + dk, n + dn)))
+    }
 }
 
 /// One aggregated difference of gaps.
@@ -305,19 +317,24 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             let ys: Vec<f64> = values(&grid.rows[j]).iter().map(|v| v.1).collect();
             welch(&xs, &ys)
         });
-        rows.push((
-            row.clone(),
-            RowStats {
-                done: returns.len(),
-                planned: row.runs.len(),
-                returns,
-                mean: s.mean,
-                ci95: s.ci95,
-                std: s.std,
-                welch,
-                upside_down: upside_down(row),
-            },
-        ));
+        let mut stats = RowStats {
+            done: returns.len(),
+            planned: row.runs.len(),
+            returns,
+            mean: s.mean,
+            ci95: s.ci95,
+            std: s.std,
+            welch,
+            upside_down: upside_down(row),
+            upside_down_fisher: None,
+        };
+        stats.upside_down_fisher = row.reference.and_then(|j| {
+            let reference = RowStats { upside_down: upside_down(&grid.rows[j]), ..stats.clone() };
+            let ((a, n_a), (b, n_b)) =
+                (stats.upside_down_pooled()?, reference.upside_down_pooled()?);
+            fisher_exact(a, n_a, b, n_b)
+        });
+        rows.push((row.clone(), stats));
     }
     let gaps: Vec<GapStats> = grid
         .gaps
@@ -338,7 +355,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
     let mut files = Vec::new();
 
     let mut csv = String::from(
-        "part,task,method,train_delay,agent,eval_delay,seeds_done,seeds_planned,mean,ci95,std,min,max,reference,welch_t,welch_df,p_value,returns,upside_down\n",
+        "part,task,method,train_delay,agent,eval_delay,seeds_done,seeds_planned,mean,ci95,std,min,max,reference,welch_t,welch_df,p_value,returns,upside_down,upside_down_pooled,upside_down_fisher_p\n",
     );
     for (row, s) in &rows {
         let (lo, hi) = s
@@ -351,8 +368,10 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
         let flipped: Vec<String> =
             s.upside_down.iter().map(|(seed, k, n)| format!("{seed}:{k}/{n}")).collect();
+        let pooled = s.upside_down_pooled().map_or(String::new(), |(k, n)| format!("{k}/{n}"));
+        let fisher = s.upside_down_fisher.map_or(String::new(), |p| format!("{p:.4e}"));
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             csv_field(&row.part),
             csv_field(&row.task),
             csv_field(&method_label(row)),
@@ -371,7 +390,9 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             df,
             p,
             seeds.join(" "),
-            flipped.join(" ")
+            flipped.join(" "),
+            pooled,
+            fisher
         ));
     }
     let csv_path = out.join("results.csv");
@@ -390,14 +411,14 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
         grid.plan.eval_seed,
         if opts.quick { ", QUICK (not a result)" } else { "" }
     ));
-    md.push_str("Mean over seeds of each seed's mean evaluation return, 95% CI (Student t over seeds), Welch t-test against the part's reference row under the same evaluation delay; a seed's return is followed by how many of its episodes ran mostly upside down, when any did (HalfCheetah).\n");
+    md.push_str("Mean over seeds of each seed's mean evaluation return, 95% CI (Student t over seeds), Welch t-test against the part's reference row under the same evaluation delay; a seed's return is followed by how many of its episodes ran mostly upside down, when any did (HalfCheetah), and the last column pools those episodes over the seeds, with Fisher's exact test (two-sided p) against the reference row's.\n");
     let mut part = String::new();
     for (row, s) in &rows {
         if row.part != part {
             part = row.part.clone();
             md.push_str(&format!("\n**{}** ({})\n\n", row.part, row.task));
-            md.push_str("| method | trained on | evaluated on | seeds | mean | 95% CI | per seed | vs reference (p) |\n");
-            md.push_str("|---|---|---|---|---|---|---|---|\n");
+            md.push_str("| method | trained on | evaluated on | seeds | mean | 95% CI | per seed | vs reference (p) | upside down (Fisher p) |\n");
+            md.push_str("|---|---|---|---|---|---|---|---|---|\n");
         }
         let vs = if row.is_reference {
             "reference".to_string()
@@ -417,8 +438,13 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
                 _ => format!("{v:.0}"),
             })
             .collect();
+        let flipped = match (s.upside_down_pooled(), s.upside_down_fisher) {
+            (Some((k, n)), Some(p)) => format!("{k} of {n} ({})", p_text(p)),
+            (Some((k, n)), None) => format!("{k} of {n}"),
+            (None, _) => "-".into(),
+        };
         md.push_str(&format!(
-            "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} ({}) | {}/{} | {} | {} | {} | {} | {} |\n",
             method_label(row),
             trained_on(row),
             row.eval.delay,
@@ -428,7 +454,8 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             if s.done > 0 { fmt(s.mean, 1) } else { "-".into() },
             if s.ci95.is_finite() { format!("± {}", fmt(s.ci95, 1)) } else { "-".into() },
             seeds.join(", "),
-            vs
+            vs,
+            flipped
         ));
     }
     if !gaps.is_empty() {
@@ -691,8 +718,33 @@ part = "hidden"
         assert_eq!(c.rows[0].1.upside_down, [(0, 0, 3), (1, 2, 3)]);
         assert!(c.markdown.contains("| 100, 200 (2 of 3 upside down), 300 |"), "{}", c.markdown);
         let csv = std::fs::read_to_string(d.join("results.csv")).unwrap();
-        assert!(csv.lines().next().unwrap().ends_with(",returns,upside_down"), "{csv}");
-        assert!(csv.lines().nth(1).unwrap().ends_with(",0:100.0 1:200.0 2:300.0,0:0/3 1:2/3"));
+        assert!(
+            csv.lines()
+                .next()
+                .unwrap()
+                .ends_with(",returns,upside_down,upside_down_pooled,upside_down_fisher_p"),
+            "{csv}"
+        );
+        assert!(csv.lines().nth(1).unwrap().ends_with(",0:100.0 1:200.0 2:300.0,0:0/3 1:2/3,2/6,"));
+        // The reference row has no test of its own; memoryless, with every episode upside
+        // down in its two seeds, is tested against da's pooled 2 of 6 (the exact two-sided
+        // sum is 2 / 33).
+        assert_eq!(c.rows[0].1.upside_down_fisher, None);
+        for seed in 0..2 {
+            let mid = format!("half-cheetah.memoryless.uniform-0-10.s{seed}");
+            finish(d, &grid, &mid, 50.0);
+            let path = run_dir(d, &mid).join("result.json");
+            let mut r: RunResult =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            r.evals[0].upside_down = vec![0.9; 3];
+            std::fs::write(&path, serde_json::to_string(&r).unwrap()).unwrap();
+        }
+        let c = collect(&grid, d, d, &RunOptions::default()).unwrap();
+        assert_eq!(c.rows[1].1.upside_down_pooled(), Some((6, 6)));
+        let p = c.rows[1].1.upside_down_fisher.unwrap();
+        assert!((p - 2.0 / 33.0).abs() < 1e-12, "{p}");
+        assert!(c.markdown.contains("| 6 of 6 (0.061) |"), "{}", c.markdown);
+        assert!(c.markdown.contains("| 2 of 6 |"), "{}", c.markdown);
     }
 
     /// A metrics.csv with `inf` and `NaN` evaluations (a damaged file) is collected, with
