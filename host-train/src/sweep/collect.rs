@@ -52,9 +52,15 @@ pub struct RowStats {
 impl RowStats {
     /// Episodes upside down and episodes, pooled over the seeds that measured them.
     pub fn upside_down_pooled(&self) -> Option<(usize, usize)> {
-        (!self.upside_down.is_empty())
-            .then(|| self.upside_down.iter().fold((0, 0), |(k, n), (_, dk, dn)| (k + dk, n + dn)))
+        pooled(&self.upside_down)
     }
+}
+
+/// (episodes upside down, episodes) summed over seeds' `(seed, upside down, episodes)`;
+/// `None` where no seed measured them.
+fn pooled(by_seed: &[(u64, usize, usize)]) -> Option<(usize, usize)> {
+    (!by_seed.is_empty())
+        .then(|| by_seed.iter().fold((0, 0), |(k, n), (_, dk, dn)| (k + dk, n + dn)))
 }
 
 /// One aggregated difference of gaps.
@@ -317,24 +323,25 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             let ys: Vec<f64> = values(&grid.rows[j]).iter().map(|v| v.1).collect();
             welch(&xs, &ys)
         });
-        let mut stats = RowStats {
-            done: returns.len(),
-            planned: row.runs.len(),
-            returns,
-            mean: s.mean,
-            ci95: s.ci95,
-            std: s.std,
-            welch,
-            upside_down: upside_down(row),
-            upside_down_fisher: None,
-        };
-        stats.upside_down_fisher = row.reference.and_then(|j| {
-            let reference = RowStats { upside_down: upside_down(&grid.rows[j]), ..stats.clone() };
-            let ((a, n_a), (b, n_b)) =
-                (stats.upside_down_pooled()?, reference.upside_down_pooled()?);
+        let flipped = upside_down(row);
+        let upside_down_fisher = row.reference.and_then(|j| {
+            let ((a, n_a), (b, n_b)) = (pooled(&flipped)?, pooled(&upside_down(&grid.rows[j]))?);
             fisher_exact(a, n_a, b, n_b)
         });
-        rows.push((row.clone(), stats));
+        rows.push((
+            row.clone(),
+            RowStats {
+                done: returns.len(),
+                planned: row.runs.len(),
+                returns,
+                mean: s.mean,
+                ci95: s.ci95,
+                std: s.std,
+                welch,
+                upside_down: flipped,
+                upside_down_fisher,
+            },
+        ));
     }
     let gaps: Vec<GapStats> = grid
         .gaps
