@@ -70,7 +70,8 @@ pub struct Consistency {
     pub noise_level: f64,
 }
 
-/// Sums one path's gradients over batches: their sum and the sum of their norms.
+/// Sums one path's gradients over batches: their sum and the sum of their norms (the mean
+/// norm of [`PathNorms`] and the consistency of [`Consistency`] both come from it).
 #[derive(Default)]
 struct PathSum {
     sum: Vec<f64>,
@@ -78,14 +79,17 @@ struct PathSum {
 }
 
 impl PathSum {
-    fn add(&mut self, g: &[f64]) {
+    /// Adds one batch's gradient; returns its norm.
+    fn add(&mut self, g: &[f64]) -> f64 {
         if self.sum.is_empty() {
             self.sum = vec![0.0; g.len()];
         }
         for (s, g) in self.sum.iter_mut().zip(g) {
             *s += g;
         }
-        self.norms += norm(g);
+        let n = norm(g);
+        self.norms += n;
+        n
     }
 
     /// `|sum g| / sum |g|` (= `|mean g| / mean |g|`); 0 for gradients that are all zero.
@@ -162,7 +166,10 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
     });
     let mut rng = SimRng::new(seed, 0xD1A6_0515);
     let mut by_age = std::collections::BTreeMap::<AgeBucket, AgeError>::new();
-    let mut sums = [0f64; 4];
+    let mut cosines = 0f64;
+    // With paths, the detached twin on the same world step, starts and draws.
+    let detached = crate::imagination::ImagConfig { detach_belief: true, ..imag };
+    let imags = if paths { vec![imag, detached] } else { vec![imag] };
     let (mut full_sum, mut world_sum, mut belief_sum) =
         (PathSum::default(), PathSum::default(), PathSum::default());
     for _ in 0..batches {
@@ -177,9 +184,6 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
                     t.cfg.seq_len
                 ))
             })?;
-        // With paths, the detached twin on the same world step, starts and draws.
-        let detached = crate::imagination::ImagConfig { detach_belief: true, ..imag };
-        let imags = if paths { vec![imag, detached] } else { vec![imag] };
         let steps = t.probe_steps(&batch, &imags, &mut rng)?;
         let full = &steps[0];
         for e in &full.critic_by_age {
@@ -190,14 +194,9 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
         if let Some(world) = steps.get(1) {
             let w = actor_gradient(&t, world);
             let b: Vec<f64> = g.iter().zip(&w).map(|(g, w)| g - w).collect();
-            world_sum.add(&w);
-            belief_sum.add(&b);
+            let (nw, nb) = (world_sum.add(&w), belief_sum.add(&b));
             let dot: f64 = w.iter().zip(&b).map(|(w, b)| w * b).sum();
-            let (nw, nb) = (norm(&w), norm(&b));
-            sums[0] += norm(&g);
-            sums[1] += nw;
-            sums[2] += nb;
-            sums[3] += if nw > 0.0 && nb > 0.0 { dot / (nw * nb) } else { 0.0 };
+            cosines += if nw > 0.0 && nb > 0.0 { dot / (nw * nb) } else { 0.0 };
         }
     }
     let total: f64 = by_age.values().map(|e| e.weight).sum();
@@ -223,10 +222,10 @@ pub fn run(dir: &Path, batches: usize, seed: u64) -> Result<Diagnosis> {
         seed,
         critic_by_age,
         actor_gradient: paths.then(|| PathNorms {
-            full: sums[0] / n,
-            world: sums[1] / n,
-            belief: sums[2] / n,
-            cosine: sums[3] / n,
+            full: full_sum.norms / n,
+            world: world_sum.norms / n,
+            belief: belief_sum.norms / n,
+            cosine: cosines / n,
         }),
         no_paths,
         actor_consistency: Consistency {

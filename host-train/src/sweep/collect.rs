@@ -375,7 +375,8 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             s.returns.iter().map(|(seed, v)| format!("{seed}:{v:.1}")).collect();
         let flipped: Vec<String> =
             s.upside_down.iter().map(|(seed, k, n)| format!("{seed}:{k}/{n}")).collect();
-        let pooled = s.upside_down_pooled().map_or(String::new(), |(k, n)| format!("{k}/{n}"));
+        let flipped_pooled =
+            s.upside_down_pooled().map_or(String::new(), |(k, n)| format!("{k}/{n}"));
         let fisher = s.upside_down_fisher.map_or(String::new(), |p| format!("{p:.4e}"));
         csv.push_str(&format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
@@ -398,7 +399,7 @@ pub fn collect(grid: &Grid, sweep: &Path, out: &Path, opts: &RunOptions) -> Resu
             p,
             seeds.join(" "),
             flipped.join(" "),
-            pooled,
+            flipped_pooled,
             fisher
         ));
     }
